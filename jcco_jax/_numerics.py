@@ -1,0 +1,87 @@
+"""Small float64 linear-algebra kernels shared by the filter and the Riccati recursion.
+
+Both kernels are sequential rank-1 eliminations that *skip* pivots whose remaining value
+is below a tolerance relative to the pivot's starting value.  For a PSD matrix this is
+exact in exact arithmetic: a vanishing Schur-complement pivot means the whole row and
+column vanish.  It is what makes singular covariances (exact sharing, zero noise, already
+known components) and singular cost blocks safe without SVD-based pseudo-inverses, and
+it batches well under vmap (elementwise work, no LAPACK calls).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64"]
+
+#: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
+RTOL = 5e4 * float(np.finfo(np.float64).eps)
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+def sym(M):
+    """Symmetric part of a (..., n, n) array."""
+    return 0.5 * (M + jnp.swapaxes(M, -1, -2))
+
+
+def check_float64(*arrays, where: str = "jcco_jax") -> None:
+    """Trace-time guard: refuse anything but float64 (never silently run in float32)."""
+    for a in arrays:
+        dt = getattr(a, "dtype", None)
+        if dt is not None and dt != jnp.float64:
+            raise TypeError(
+                f"{where}: expected float64 arrays, got {dt}; enable 64-bit JAX with "
+                "jax.config.update('jax_enable_x64', True) or use the public API, which does"
+            )
+
+
+def x64(fn):
+    """Run ``fn`` with 64-bit JAX enabled (the public API is wrapped with this)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctx = contextlib.nullcontext() if jax.config.jax_enable_x64 else jax.enable_x64(True)
+        with ctx:
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def psd_solve(M, b, rtol: float = RTOL):
+    """A solution x of M x = b for symmetric PSD M, b in range(M) (a minimiser of x'Mx/2 - b'x).
+
+    M: (n, n); b: (n,) or (n, m).  Gauss-Jordan elimination in a fixed pivot order; a
+    pivot below ``rtol`` times its starting diagonal is skipped and its unknown set to 0.
+    When M is singular the minimiser is not unique; the minimum value is.
+    """
+    vec = b.ndim == 1
+    b2 = b[:, None] if vec else b
+    n = M.shape[0]
+    d0 = jnp.diagonal(M)
+    eye = jnp.eye(n, dtype=M.dtype)
+
+    def body(k, carry):
+        S, r, done = carry
+        e = eye[k]
+        col = S @ e
+        p = e @ col
+        ok = p > rtol * d0[k] + _TINY
+        p_safe = jnp.where(ok, p, 1.0)
+        row = (e @ S) / p_safe
+        rk = (e @ r) / p_safe
+        # eliminate column k from every other row; row k becomes the normalised pivot row
+        S_new = S - jnp.outer(col - e, row)
+        r_new = r - jnp.outer(col - e, rk)
+        S = jnp.where(ok, S_new, S)
+        r = jnp.where(ok, r_new, r)
+        done = done.at[k].set(ok)
+        return S, r, done
+
+    S, r, done = jax.lax.fori_loop(0, n, body, (M, b2, jnp.zeros(n, dtype=bool)))
+    x = jnp.where(done[:, None], r, 0.0)
+    return x[:, 0] if vec else x

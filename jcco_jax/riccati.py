@@ -1,0 +1,84 @@
+"""The Riccati-type backward recursion of Theorem 4 on the fixed-shape layout.
+
+At stage h the value function is V_h(Theta) = Theta' R_h Theta + c_h.  With
+L1 = Sel Tu and L2 = Sel T (the paper's L^1 = L^3 and L^2), and the filter's C, D
+(C = L^4 Sigma_h, D = L^4 Sigma_h L^4' + Upsilon_h):
+
+    Lambda_h = Q2_h + L1' R_{h+1} L1
+    Ehat_h   = -Lambda_h^+ L1' R_{h+1} L2
+    R_h      = Q1_h (on X) + Ehat' Q2 Ehat + (L2 + L1 Ehat)' R_{h+1} (L2 + L1 Ehat)
+    F_h      = argmin over block-diagonal F (agent i's rows act only on agent i's private
+               slots) of tr(F Sigma F' Lambda) + 2 tr(L1' R_{h+1} C F')
+    c_h      = tr(Q1 Sigma_xx) + tr(F Sigma F' Lambda) + 2 tr(L1' R C F') + tr(D R_{h+1}) + c_{h+1}
+
+The control is U_h = Ehat_h Theta_h + F_h (Z_h - Theta_h), i.e. the paper's
+E~_h = Ehat_h - F_h Pi_p and F~_h = F_h.  The optimal control cost is c~_0 = c_0 (stage 0
+adds E[Theta_1' R_1 Theta_1]).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._numerics import RTOL, psd_solve, sym
+from .filter import FilterResult, Stages
+
+__all__ = ["RiccatiResult", "riccati"]
+
+
+class RiccatiResult(NamedTuple):
+    """Output of :func:`riccati`.
+
+    c0:   ()                  optimal expected control cost c~_0
+    R:    (H+1, n_Z, n_Z)     R_h, h = 0..H
+    c:    (H+1,)              c_h, h = 0..H
+    Ehat: (H+1, du, n_Z)      common-mean gain of stage h
+    F:    (H+1, du, n_Z)      private-innovation gain (zero outside agents' own slots)
+    """
+
+    c0: jax.Array
+    R: jax.Array
+    c: jax.Array
+    Ehat: jax.Array
+    F: jax.Array
+
+
+def _riccati_step(carry, xs, rtol):
+    R, c = carry
+    T, Tu, Q1, Q2, sel, Sigma, C, D, FR, FC = xs
+    dx = Q1.shape[0]
+    L1 = sel @ Tu
+    L2 = sel @ T
+    RL1 = R @ L1
+    Lam = sym(Q2 + L1.T @ RL1)
+    Ehat = psd_solve(Lam, -(RL1.T @ L2), rtol)
+    Acl = L2 + L1 @ Ehat
+    R_h = (Acl.T @ R @ Acl + Ehat.T @ Q2 @ Ehat).at[:dx, :dx].add(Q1)
+    b = RL1.T @ C                                              # (du, n_Z)
+    Hq = (FR @ Lam @ FR.T) * (FC @ Sigma @ FC.T)               # (n_q, n_q)
+    bq = jnp.einsum("qr,rc,qc->q", FR, b, FC)
+    f = psd_solve(Hq, -bq, rtol)
+    F = jnp.einsum("q,qr,qc->rc", f, FR, FC)
+    c_h = (jnp.vdot(Q1, Sigma[:dx, :dx]) + jnp.vdot(F @ Sigma @ F.T, Lam)
+           + 2.0 * jnp.vdot(b, F) + jnp.vdot(D, R) + c)
+    return (sym(R_h), c_h), (R_h, c_h, Ehat, F)
+
+
+def riccati(stages: Stages, sel, free_rows, free_cols, filt: FilterResult, Q_terminal,
+            rtol: float = RTOL) -> RiccatiResult:
+    """Backward recursion over stages H..0.
+
+    sel: (H+1, n_Z, n_V); free_rows: (H+1, n_q, du); free_cols: (H+1, n_q, n_Z);
+    filt: the :class:`FilterResult` of the same schedule; Q_terminal: (dx, dx) Q^1_{H+1}.
+    """
+    n_Z = sel.shape[1]
+    dx = Q_terminal.shape[0]
+    R_end = jnp.zeros((n_Z, n_Z), dtype=Q_terminal.dtype).at[:dx, :dx].set(Q_terminal)
+    xs = (stages.T, stages.Tu, stages.Q1, stages.Q2, sel, filt.Sigma, filt.C, filt.D, free_rows, free_cols)
+    (_, c0), (R, c, Ehat, F) = jax.lax.scan(
+        lambda carry, x: _riccati_step(carry, x, rtol), (R_end, jnp.zeros((), Q_terminal.dtype)), xs,
+        reverse=True)
+    return RiccatiResult(c0=c0, R=R, c=c, Ehat=Ehat, F=F)

@@ -1,0 +1,215 @@
+"""Schedule costs and the exhaustive open-loop schedule search.
+
+A schedule is a float64 array of 0/1 weights over the sharing options (the spec's bit
+order).  :func:`control_cost` is the Theorem 4 path (CIB filter + Riccati recursion) as one
+pure function of (params, layout, weights): jit it once per problem size and vmap it over
+schedules and over stacked instances.  The exhaustive search enumerates every distinct
+schedule (each observation shared at most once) by a mixed-radix index, in chunks, so
+memory stays bounded however many schedules there are.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._numerics import RTOL, x64
+from .filter import cib_filter, stage_arrays
+from .problem import Params, Problem
+from .riccati import riccati
+from .structure import InfoStructure, Layout, compile_structure, require_conditions
+
+__all__ = [
+    "control_cost",
+    "total_cost",
+    "schedule_costs",
+    "SearchResult",
+    "exhaustive_search",
+    "index_to_bits",
+    "default_chunk_size",
+]
+
+
+def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
+    """Optimal expected control cost c~_0 of the schedule ``weights`` (shape (k,)): a scalar.
+
+    Pure and jittable; vmap over ``weights`` (schedules) and/or ``params`` (instances).
+    """
+    stages = stage_arrays(params, layout)
+    mask = layout.base_mask + jnp.tensordot(weights, layout.option_mask, axes=1)
+    filt = cib_filter(stages, layout.sel, mask, rtol=rtol)
+    return riccati(stages, layout.sel, layout.free_rows, layout.free_cols, filt, params.Q1[-1], rtol).c0
+
+
+def total_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
+    """Control cost plus communication cost ``weights @ option_cost``: a scalar."""
+    return control_cost(params, layout, weights, rtol) + weights @ layout.option_cost
+
+
+_batched_control_cost = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))
+
+
+@x64
+def schedule_costs(problem: Problem, bits) -> np.ndarray:
+    """Control costs of the schedules ``bits`` (shape (m, k) of 0/1): (m,) float64."""
+    info = compile_structure(problem)
+    require_conditions(problem)
+    bits = np.asarray(bits, dtype=np.float64).reshape(-1, info.n_options)
+    return np.asarray(_batched_control_cost(_as_jax(problem.params), _as_jax(info.layout), jnp.asarray(bits)))
+
+
+def _as_jax(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.float64), tree)
+
+
+# ----------------------------------------------------------------------------- enumeration
+
+
+def _radix_tables(info: InfoStructure):
+    radices = np.array([1 + len(o) for o in info.choice_options], dtype=np.int64)
+    opt_choice = np.zeros(info.n_options, dtype=np.int64)   # which observation
+    opt_digit = np.zeros(info.n_options, dtype=np.int64)    # digit value selecting it
+    for q, opts in enumerate(info.choice_options):
+        for d, o in enumerate(opts, start=1):
+            opt_choice[o] = q
+            opt_digit[o] = d
+    return radices, opt_choice, opt_digit
+
+
+def index_to_bits(info: InfoStructure, index):
+    """Schedule number(s) -> bits.  Index 0 is no sharing; digits are per observation.
+
+    index: integer array (m,); returns float64 (m, k).  Pure jnp (works inside jit).
+    """
+    radices, opt_choice, opt_digit = _radix_tables(info)
+    idx = jnp.asarray(index, dtype=jnp.int64)
+    digits = []
+    for r in radices:
+        digits.append(idx % r)
+        idx = idx // r
+    if not digits:
+        return jnp.zeros(idx.shape + (0,), dtype=jnp.float64)
+    digits = jnp.stack(digits, axis=-1)
+    return (digits[..., opt_choice] == opt_digit).astype(jnp.float64)
+
+
+def bits_to_index(info: InfoStructure, bits) -> int:
+    """Inverse of :func:`index_to_bits` for one valid schedule."""
+    radices, opt_choice, opt_digit = _radix_tables(info)
+    digits = np.zeros(len(radices), dtype=np.int64)
+    for o, b in enumerate(np.asarray(bits)):
+        if b:
+            digits[opt_choice[o]] = opt_digit[o]
+    index, mult = 0, 1
+    for d, r in zip(digits, radices):
+        index += int(d) * mult
+        mult *= int(r)
+    return index
+
+
+def default_chunk_size(info: InfoStructure, budget_bytes: float = 256e6) -> int:
+    """Schedules per chunk so that the per-chunk working set stays within ``budget_bytes``."""
+    per = 8 * (info.horizon + 1) * (3 * info.n_Z ** 2 + 4 * info.n_V ** 2 + info.n_q ** 2 + info.n_options)
+    size = int(budget_bytes // max(per, 1))
+    size = max(256, min(size, 1 << 16))
+    return 1 << int(math.log2(size))
+
+
+class SearchResult(NamedTuple):
+    """Result of a schedule search.
+
+    best_bits: (k,) int; best_total, best_control: floats; evaluated: schedules costed;
+    no_sharing_control: control cost of the all-zero schedule; method: str;
+    control_costs, total_costs: (N,) arrays in schedule-index order, or None;
+    seconds: wall time of the search (compilation included).
+    """
+
+    best_bits: np.ndarray
+    best_total: float
+    best_control: float
+    no_sharing_control: float
+    evaluated: int
+    method: str
+    control_costs: Optional[np.ndarray]
+    total_costs: Optional[np.ndarray]
+    seconds: float
+
+
+def _chunk_fn(info: InfoStructure, chunk: int):
+    total = info.n_schedules
+
+    @jax.jit
+    def run(params, layout, start):
+        idx = start + jnp.arange(chunk, dtype=jnp.int64)
+        bits = index_to_bits(info, jnp.minimum(idx, total - 1))
+        ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
+        tot = ctrl + bits @ layout.option_cost
+        valid = idx < total
+        tot_masked = jnp.where(valid, tot, jnp.inf)
+        j = jnp.argmin(tot_masked)
+        return ctrl, tot, tot_masked[j], idx[j]
+
+    return run
+
+
+@x64
+def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
+                      progress: Optional[bool] = None, info: Optional[InfoStructure] = None) -> SearchResult:
+    """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
+
+    Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
+    schedule's costs (8 bytes x 2 per schedule); ``progress`` shows a bar on standard
+    error (default: when there is more than one chunk and stderr is a terminal).
+    """
+    t0 = time.perf_counter()
+    require_conditions(problem)
+    info = info or compile_structure(problem)
+    N = info.n_schedules
+    chunk = min(chunk_size or default_chunk_size(info), N)
+    chunk = max(chunk, 1)
+    run = _chunk_fn(info, chunk)
+    params, layout = _as_jax(problem.params), _as_jax(info.layout)
+    n_chunks = -(-N // chunk)
+    ctrl_all = np.empty(N) if keep_all else None
+    tot_all = np.empty(N) if keep_all else None
+    best_val, best_idx, no_share = np.inf, 0, None
+    bar = _progress(n_chunks, chunk, N, progress)
+    for c in range(n_chunks):
+        start = c * chunk
+        ctrl, tot, val, idx = run(params, layout, jnp.asarray(start, dtype=jnp.int64))
+        val = float(val)
+        if c == 0:
+            no_share = float(ctrl[0])
+        if val < best_val:
+            best_val, best_idx = val, int(idx)
+        if keep_all:
+            m = min(chunk, N - start)
+            ctrl_all[start:start + m] = np.asarray(ctrl[:m])
+            tot_all[start:start + m] = np.asarray(tot[:m])
+        if bar is not None:
+            bar.update(min(chunk, N - start))
+    if bar is not None:
+        bar.close()
+    best_bits = np.asarray(index_to_bits(info, jnp.asarray([best_idx]))[0]).astype(int)
+    best_ctrl = float(_batched_control_cost(params, layout, jnp.asarray(best_bits[None], jnp.float64))[0])
+    if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
+        from .errors import ProblemError
+        raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
+    return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
+                        no_sharing_control=no_share, evaluated=N, method="exhaustive",
+                        control_costs=ctrl_all, total_costs=tot_all, seconds=time.perf_counter() - t0)
+
+
+def _progress(n_chunks, chunk, N, progress):
+    import sys
+    if progress is None:
+        progress = n_chunks > 1 and sys.stderr.isatty()
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=N, unit="sched", unit_scale=True, desc="schedules", file=sys.stderr, leave=False)

@@ -1,0 +1,355 @@
+"""Information structure: sharing options, the paper's conditions, and the fixed-shape layout.
+
+Compilation turns a problem's release table into a :class:`Layout`: arrays of fixed shape
+that let one compiled function cost *any* open-loop schedule, given as a 0/1 weight per
+sharing option.
+
+The representation.  At time h (after sharing, h^+) the common-information belief is a
+Gaussian over the augmented vector
+
+    Z_h = [X_h ; Y_{i,t} for every slot (i, t) with t <= h < release(i, t)]     (n_Z)
+
+whose slots are the observations that *may* still be private at h (their set depends only
+on the baseline, so the shape is schedule independent).  A slot that the schedule has
+shared is simply known exactly: its conditional variance is zero.  Stage h (h = 0..H)
+maps Z_h to Z_{h+1} through
+
+    V_{h+1} = [X_{h+1} ; Y_{h+1} (all agents) ; the slots of Z_h]                (n_V)
+
+followed by exact (masked) measurements of the components of V_{h+1} that become common
+at (h+1) -- released by the baseline or shared by the schedule -- and a selection of the
+components that Z_{h+1} keeps.  Stage 0 is a virtual first step whose "noise" is the prior
+of [X_1; Y_1]; at stage H the measurement of X_{H+1} closes the recursion (the paper's
+L_H, Upsilon_H).  All stages are padded to the same n_Z, n_V so they run in one lax.scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, NamedTuple, Optional, Tuple
+
+import numpy as np
+
+from .errors import ProblemError
+from .problem import Problem
+
+__all__ = [
+    "SharingOption",
+    "InfoStructure",
+    "Layout",
+    "Condition",
+    "compile_structure",
+    "check_conditions",
+    "require_conditions",
+]
+
+_INFLUENCE_RTOL = 1e-12
+
+
+class SharingOption(NamedTuple):
+    """Agent ``agent`` may share Y_{agent,label_time} at ``share_time`` (after baseline sharing)."""
+
+    agent: int
+    label_time: int
+    share_time: int
+
+
+class Layout(NamedTuple):
+    """Fixed-shape arrays describing the information structure (a pytree of arrays).
+
+    Shapes: H+1 stages, k options, n_V, n_Z, n_q free prescription entries, du controls.
+
+    base_mask:   (H+1, n_V)     1 where the baseline makes a component of V_{h+1} common
+    option_mask: (k, H+1, n_V)  1 where sharing option o makes a component common
+    sel:         (H+1, n_Z, n_V) selection V_{h+1} -> Z_{h+1}
+    free_rows:   (H+1, n_q, du)  one-hot control row of each free prescription entry
+    free_cols:   (H+1, n_q, n_Z) one-hot private slot column of each free entry
+    option_cost: (k,)            communication cost of each option (alpha_i * d_y^i)
+    """
+
+    base_mask: np.ndarray
+    option_mask: np.ndarray
+    sel: np.ndarray
+    free_rows: np.ndarray
+    free_cols: np.ndarray
+    option_cost: np.ndarray
+
+
+@dataclass(frozen=True)
+class InfoStructure:
+    """Static description of the information structure of one problem."""
+
+    horizon: int
+    agents: int
+    state_dim: int
+    obs_dims: Tuple[int, ...]
+    control_dims: Tuple[int, ...]
+    release: Tuple[Tuple[Optional[int], ...], ...]
+    useful: Tuple[Tuple[bool, ...], ...]          # useful[h-1][i-1]: B_{i,h} != 0
+    options: Tuple[SharingOption, ...]            # in bit order (share_time, agent, label_time)
+    choice_obs: Tuple[Tuple[int, int], ...]       # observations (i, t) that have options
+    choice_options: Tuple[Tuple[int, ...], ...]   # their option indices, by share time
+    slots: Tuple[Tuple[Tuple[int, int], ...], ...]  # slots[h] for h = 0..H+1 (Z_h), sorted
+    n_Z: int
+    n_V: int
+    n_q: int
+    layout: Layout
+
+    @property
+    def n_options(self) -> int:
+        return len(self.options)
+
+    @property
+    def n_schedules(self) -> int:
+        """Number of distinct open-loop schedules (each observation shared at most once)."""
+        out = 1
+        for opts in self.choice_options:
+            out *= 1 + len(opts)
+        return out
+
+    def is_valid_bits(self, bits) -> bool:
+        bits = np.asarray(bits)
+        if bits.shape != (self.n_options,) or not np.all((bits == 0) | (bits == 1)):
+            return False
+        return all(int(bits[list(o)].sum()) <= 1 for o in self.choice_options)
+
+    def common_time(self, bits) -> dict:
+        """{(i, t): time from which Y_{i,t} is common after sharing, or None}."""
+        out = {}
+        for i in range(1, self.agents + 1):
+            for t in range(1, self.horizon + 1):
+                out[(i, t)] = self.release[i - 1][t - 1]
+        for b, o in zip(np.asarray(bits), self.options):
+            if b:
+                out[(o.agent, o.label_time)] = o.share_time
+        return out
+
+    def action_common_time(self, i: int, t: int) -> Optional[int]:
+        """Time from which a useful action U_{i,t} is common in the strict expansion (t + 1)."""
+        if not self.useful[t - 1][i - 1] or t >= self.horizon:
+            return None
+        return t + 1
+
+
+def _options(release, H, n):
+    opts = []
+    for i in range(1, n + 1):
+        for t in range(1, H + 1):
+            r = release[i - 1][t - 1]
+            last = H if r is None else r - 1
+            opts.extend(SharingOption(i, t, h) for h in range(t, last + 1))
+    return tuple(sorted(opts, key=lambda o: (o.share_time, o.agent, o.label_time)))
+
+
+def compile_structure(problem: Problem) -> InfoStructure:
+    """Compile a problem's information structure into static index data and a :class:`Layout`.
+
+    Does not check the paper's conditions; :func:`require_conditions` does.
+    """
+    H, n, dx = problem.horizon, problem.agents, problem.state_dim
+    dys, dus = problem.obs_dims, problem.control_dims
+    dy, du = sum(dys), sum(dus)
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
+    rel = problem.release
+    B = np.asarray(problem.params.B)
+    useful = tuple(tuple(bool(np.any(B[h, :, cu[i]:cu[i + 1]] != 0)) for i in range(n)) for h in range(H))
+
+    options = _options(rel, H, n)
+    by_obs = {}
+    for k, o in enumerate(options):
+        by_obs.setdefault((o.agent, o.label_time), []).append(k)
+    choice_obs = tuple(sorted(by_obs))
+    choice_options = tuple(tuple(sorted(by_obs[q], key=lambda k: options[k].share_time)) for q in choice_obs)
+
+    def private_possible(i, t, h):
+        r = rel[i - 1][t - 1]
+        return t <= h and (r is None or h < r)
+
+    # slots[h]: observations that may be private at h^+, h = 0..H+1 (empty at 0 and H+1)
+    slots = [()]
+    for h in range(1, H + 1):
+        slots.append(tuple((i, t) for i in range(1, n + 1) for t in range(1, h + 1) if private_possible(i, t, h)))
+    slots.append(())
+    slot_pos = []  # slot_pos[h][(i, t)] = offset within the slot part of Z_h
+    D_s = 0
+    for h in range(H + 2):
+        pos, off = {}, 0
+        for (i, t) in slots[h]:
+            pos[(i, t)] = off
+            off += dys[i - 1]
+        slot_pos.append(pos)
+        D_s = max(D_s, off)
+    n_Z = dx + D_s
+    n_V = dx + dy + D_s
+    yoff, soff = dx, dx + dy  # offsets of the Y_{h+1} block and the old-slot block in V
+
+    base_mask = np.zeros((H + 1, n_V))
+    sel = np.zeros((H + 1, n_Z, n_V))
+    for h in range(H + 1):  # stage h: V_{h+1} -> Z_{h+1}
+        if h == H:
+            base_mask[h, :dx] = 1.0  # X_{H+1} is measured to close the recursion
+        else:
+            for i in range(1, n + 1):
+                if rel[i - 1][h] == h + 1:
+                    base_mask[h, yoff + cy[i - 1]: yoff + cy[i]] = 1.0
+        for (i, t), p in slot_pos[h].items():
+            if rel[i - 1][t - 1] == h + 1:
+                base_mask[h, soff + p: soff + p + dys[i - 1]] = 1.0
+        sel[h, np.arange(dx), np.arange(dx)] = 1.0
+        for (i, t), p in slot_pos[h + 1].items():
+            src = yoff + cy[i - 1] if t == h + 1 else soff + slot_pos[h][(i, t)]
+            for c in range(dys[i - 1]):
+                sel[h, dx + p + c, src + c] = 1.0
+
+    k = len(options)
+    option_mask = np.zeros((k, H + 1, n_V))
+    alpha = np.asarray(problem.alpha)
+    option_cost = np.zeros(k)
+    for o_idx, o in enumerate(options):
+        i, t, s = o
+        h = s - 1
+        start = yoff + cy[i - 1] if t == s else soff + slot_pos[h][(i, t)]
+        option_mask[o_idx, h, start: start + dys[i - 1]] = 1.0
+        option_cost[o_idx] = alpha[i - 1] * dys[i - 1]
+
+    # free prescription entries: agent i's control rows x agent i's slot components of Z_h
+    free = []
+    for h in range(H + 1):
+        entries = []
+        if 1 <= h <= H:
+            for (i, t), p in slot_pos[h].items():
+                for r in range(cu[i - 1], cu[i]):
+                    for c in range(dys[i - 1]):
+                        entries.append((r, dx + p + c))
+        free.append(entries)
+    n_q = max(1, max(len(e) for e in free))
+    free_rows = np.zeros((H + 1, n_q, du))
+    free_cols = np.zeros((H + 1, n_q, n_Z))
+    for h, entries in enumerate(free):
+        for q, (r, c) in enumerate(entries):
+            free_rows[h, q, r] = 1.0
+            free_cols[h, q, c] = 1.0
+
+    layout = Layout(base_mask=base_mask, option_mask=option_mask, sel=sel, free_rows=free_rows,
+                    free_cols=free_cols, option_cost=option_cost)
+    return InfoStructure(
+        horizon=H, agents=n, state_dim=dx, obs_dims=tuple(dys), control_dims=tuple(dus), release=rel,
+        useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,
+        slots=tuple(slots), n_Z=n_Z, n_V=n_V, n_q=n_q, layout=layout,
+    )
+
+
+# ----------------------------------------------------------------------------- conditions
+
+
+class Condition(NamedTuple):
+    """One of the paper's conditions: ``holds`` or not, with the reason when it fails."""
+
+    name: str
+    holds: bool
+    reason: str
+
+
+def _fmt_release(r):
+    return "never within the horizon" if r is None else f"only at time {r}"
+
+
+def check_conditions(problem: Problem) -> List[Condition]:
+    """Check the paper's conditions for the problem's baseline information structure.
+
+    * Assumption 1 (information evolution) holds by construction of the release-table
+      format: information only grows, observations are released once and stay common.
+    * Assumption 2 (useless actions are never used or shared) holds by construction: an
+      action with B_{i,h} = 0 never enters anyone's information.
+    * Assumption 3 (non-degeneracy): B_{i,h} != 0 implies E_{-i,h+1} B_{i,h} != 0, h < H.
+    * Partial nestedness, from the dynamics: if U_{j,t} influences an observation in agent
+      k's information at time s (E_{k',s'} A_{s'-1}..A_{t+1} B_{j,t} != 0), then agent k
+      at s knows agent j's information at t.
+    """
+    H, n = problem.horizon, problem.agents
+    P = problem.params
+    dys, dus = problem.obs_dims, problem.control_dims
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
+    rel = problem.release
+    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
+    out = [
+        Condition("Assumption 1 (information evolution)", True, "release-table protocol: information only grows"),
+        Condition("Assumption 2 (useless actions unused)", True, "actions with B = 0 never enter any information"),
+    ]
+
+    def nz(M, scale):
+        return np.max(np.abs(M), initial=0.0) > _INFLUENCE_RTOL * scale
+
+    # Assumption 3
+    a3 = None
+    for h in range(1, H):
+        for j in range(n):
+            Bj = B[h - 1][:, cu[j]:cu[j + 1]]
+            if not np.any(Bj != 0):
+                continue
+            others = [k for k in range(n) if k != j]
+            scale = max(np.linalg.norm(Bj), 1e-300) * max(np.linalg.norm(E[h]), 1e-300)
+            if not others or not any(nz(E[h][cy[k]:cy[k + 1]] @ Bj, scale) for k in others):
+                who = "no other agent" if not others else "no other agent observes its effect"
+                a3 = (f"breaks Assumption 3: B_{{{j + 1},{h}}} != 0 but E_{{-{j + 1},{h + 1}}} "
+                      f"B_{{{j + 1},{h}}} = 0 ({who} at time {h + 1})")
+                break
+        if a3:
+            break
+    out.append(Condition("Assumption 3 (non-degeneracy)", a3 is None, a3 or "holds"))
+
+    # partial nestedness of the baseline
+    pn = None
+    INF = H + 1
+
+    def r_of(i, t):  # 0-based agent, 1-based time
+        r = rel[i][t - 1]
+        return INF if r is None else r
+
+    for t in range(1, H):
+        for j in range(n):
+            Bj = B[t - 1][:, cu[j]:cu[j + 1]]
+            if not np.any(Bj != 0):
+                continue
+            need = max(r_of(j, tp) for tp in range(1, t + 1))  # when all of I_{j,t} is common
+            worst = max(range(1, t + 1), key=lambda tp: r_of(j, tp))
+            M = Bj.copy()
+            for s in range(t + 1, H + 1):
+                scale_m = np.linalg.norm(M)
+                if scale_m == 0:
+                    break
+                for k in range(n):
+                    Ek = E[s - 1][cy[k]:cy[k + 1]]
+                    if not nz(Ek @ M, max(np.linalg.norm(Ek), 1e-300) * scale_m):
+                        continue
+                    # Y_{k,s} is in agent k's information from s, everyone's from its release
+                    knowers = [] if k == j else [(k, s)]
+                    if r_of(k, s) <= H and n > 1:
+                        knowers.append((next(x for x in range(n) if x != j), r_of(k, s)))
+                    for (k2, s2) in knowers:
+                        if need > s2:
+                            pn = (f"not partially nested: U_{{{j + 1},{t}}} influences Y_{{{k + 1},{s}}}, "
+                                  f"but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s information "
+                                  f"at time {t} (Y_{{{j + 1},{worst}}} becomes common "
+                                  f"{_fmt_release(rel[j][worst - 1])})")
+                            break
+                    if pn:
+                        break
+                if pn:
+                    break
+                M = A[s - 1] @ M
+            if pn:
+                break
+        if pn:
+            break
+    out.append(Condition("partial nestedness (baseline)", pn is None, pn or "holds"))
+    return out
+
+
+def require_conditions(problem: Problem) -> None:
+    """Raise :class:`ProblemError` with the first failing condition's reason."""
+    for c in check_conditions(problem):
+        if not c.holds:
+            raise ProblemError(c.reason)
