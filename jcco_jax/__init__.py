@@ -1,1 +1,40 @@
-"""jcco_jax: exact joint communication-control strategy optimisation for multi-agent LQG."""
+"""jcco_jax: exact joint communication-control strategy optimisation (JCCO) for multi-agent LQG.
+
+The functional core (pure, jittable, float64):
+
+* :func:`stage_arrays`, :func:`cib_filter`, :func:`riccati` -- the CIB Kalman filter
+  (Lemma 3) and the Riccati recursion of Theorem 4 on a fixed-shape layout;
+* :func:`control_cost`, :func:`total_cost` -- the cost of a schedule given as 0/1 weights;
+* :func:`simulate_costs` -- Monte Carlo of a linear strategy.
+
+The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustive_search`,
+:func:`optimal_policy`, :func:`solve`, :func:`monte_carlo`.
+"""
+
+from .errors import ProblemError
+from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
+from .policy import Policy, optimal_policy, policy_terms
+from .problem import Params, Problem, load_problem, make_problem, problem_from_dict, problem_to_dict, release_table
+from .riccati import RiccatiResult, riccati
+from .schedule import (SearchResult, bits_to_index, control_cost, exhaustive_search, index_to_bits,
+                       schedule_costs, total_cost)
+from .simulate import MonteCarlo, monte_carlo, simulate_costs
+from .solve import Solution, solution_json, solution_report, solve
+from .structure import (Condition, InfoStructure, Layout, SharingOption, check_conditions, compile_structure,
+                        require_conditions)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ProblemError",
+    "Params", "Problem", "load_problem", "make_problem", "problem_from_dict", "problem_to_dict", "release_table",
+    "SharingOption", "InfoStructure", "Layout", "Condition", "compile_structure", "check_conditions",
+    "require_conditions",
+    "Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances",
+    "RiccatiResult", "riccati",
+    "control_cost", "total_cost", "schedule_costs", "exhaustive_search", "SearchResult", "index_to_bits",
+    "bits_to_index",
+    "Policy", "optimal_policy", "policy_terms",
+    "MonteCarlo", "monte_carlo", "simulate_costs",
+    "Solution", "solve", "solution_json", "solution_report",
+]

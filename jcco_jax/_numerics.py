@@ -67,21 +67,16 @@ def psd_solve(M, b, rtol: float = RTOL):
 
     def body(k, carry):
         S, r, done = carry
-        e = eye[k]
-        col = S @ e
-        p = e @ col
+        col = S[:, k] - eye[k]
+        p = S[k, k]
         ok = p > rtol * d0[k] + _TINY
         p_safe = jnp.where(ok, p, 1.0)
-        row = (e @ S) / p_safe
-        rk = (e @ r) / p_safe
         # eliminate column k from every other row; row k becomes the normalised pivot row
-        S_new = S - jnp.outer(col - e, row)
-        r_new = r - jnp.outer(col - e, rk)
-        S = jnp.where(ok, S_new, S)
-        r = jnp.where(ok, r_new, r)
+        S = jnp.where(ok, S - jnp.outer(col, S[k] / p_safe), S)
+        r = jnp.where(ok, r - jnp.outer(col, r[k] / p_safe), r)
         done = done.at[k].set(ok)
         return S, r, done
 
-    S, r, done = jax.lax.fori_loop(0, n, body, (M, b2, jnp.zeros(n, dtype=bool)))
+    S, r, done = jax.lax.fori_loop(0, n, body, (M, b2, jnp.zeros(n, dtype=bool)), unroll=n <= 32)
     x = jnp.where(done[:, None], r, 0.0)
     return x[:, 0] if vec else x

@@ -13,6 +13,7 @@ once per schedule, without any control strategy.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -25,6 +26,7 @@ from .structure import Layout
 __all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances"]
 
 _TINY = float(jnp.finfo(jnp.float64).tiny)
+UNROLL = 8
 
 
 class Stages(NamedTuple):
@@ -88,6 +90,11 @@ def stage_arrays(params: Params, layout: Layout) -> Stages:
     SigN = jnp.zeros((H + 1, n_V, n_V)).at[:, : dx + dy, : dx + dy].set(SigN_xy)
     Q1 = jnp.concatenate([zx, params.Q1[:H]])
     Q2 = jnp.concatenate([jnp.zeros((1, du, du)), params.Q2])
+    # store V in the layout's per-stage component order
+    perm = jnp.asarray(layout.perm)
+    T = jnp.take_along_axis(T, perm[:, :, None], axis=1)
+    Tu = jnp.take_along_axis(Tu, perm[:, :, None], axis=1)
+    SigN = jnp.take_along_axis(jnp.take_along_axis(SigN, perm[:, :, None], axis=1), perm[:, None, :], axis=2)
     return Stages(T=T, Tu=Tu, SigN=sym(SigN), Q1=Q1, Q2=Q2)
 
 
@@ -96,74 +103,86 @@ def _predict(Sigma, T, SigN):
     return sym(T @ Sigma @ T.T + SigN)
 
 
-def _condition_on(Sigma_V, weights, ref_var, rtol: float = RTOL):
-    """Condition on the components of V with weight > 0, one scalar at a time.
+def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False, rtol: float = RTOL):
+    """Condition on components 0..n_m-1 of V (those with weight > 0), one scalar at a time.
+
+    Sigma_V: (n_V, n_V) prior; weights, ref_var: (n_V,) (components from n_m on are
+    never measured); TS: (n_V, n_Z) Cov(V, Z_h) = T Sigma_h.
 
     Component k is observed as sqrt(w_k) V_k + sqrt(1 - w_k) noise, noise ~ N(0, ref_var_k):
     exactly when w_k = 1, not at all when w_k = 0.  A component whose remaining variance
     is below ``rtol`` of its prior is already known and is skipped (exact for singular
-    covariances).  Returns (Delta, G): the posterior is Sigma_V - Delta, and the posterior
-    mean is prior + G (V - prior) + (channel noise terms).
+    covariances).  Returns (Sigma_post, X, G): X = Cov(mean update, Z_h) (n_V, n_Z) when TS
+    is given, and G (n_V, n_V), the composite gain (posterior mean = prior + G (V - prior)),
+    when ``with_gain``.
     """
     n = Sigma_V.shape[0]
-    eye = jnp.eye(n, dtype=Sigma_V.dtype)
     d0 = jnp.diagonal(Sigma_V)
-
-    def body(k, carry):
-        Delta, G = carry
-        e = eye[k]
+    S = Sigma_V
+    X = jnp.zeros_like(TS) if TS is not None else None
+    G = jnp.zeros_like(Sigma_V) if with_gain else None
+    for k in range(n_m):  # static positions: plain slices, fused by XLA
         w = weights[k]
-        col = (Sigma_V - Delta) @ e
-        s = e @ col
-        denom = w * s + (1.0 - w) * ref_var[k]
+        col = S[:, k]
+        denom = w * col[k] + (1.0 - w) * ref_var[k]
         ok = (w > 0) & (denom > rtol * (w * d0[k] + (1.0 - w) * ref_var[k]) + _TINY)
         g = jnp.where(ok, w * col / jnp.where(ok, denom, 1.0), 0.0)
-        Delta = Delta + jnp.outer(g, col)
-        G = G + jnp.outer(g, e - e @ G)
-        return Delta, G
+        S = S - jnp.outer(g, col)
+        if X is not None:
+            X = X + jnp.outer(g, TS[k] - X[k])
+        if G is not None:
+            G = G.at[:, k].add(g) - jnp.outer(g, G[k])
+    if G is None:
+        G = jnp.zeros((n, 0), Sigma_V.dtype)
+    return sym(S), X, G
 
-    zero = jnp.zeros_like(Sigma_V)
-    Delta, G = jax.lax.fori_loop(0, n, body, (zero, zero))
-    return sym(Delta), G
+
+def _select(M, idx, on):
+    """Rows and columns ``idx`` of M (zero where ``on`` is 0): Sel M Sel' without a matmul."""
+    return M[idx][:, idx] * (on[:, None] * on[None, :])
 
 
-def _filter_step(Sigma, xs, rtol):
-    T, SigN, sel, mask, ref = xs
+def _filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
+    """One stage: prior of V_{h+1}, conditioning, selection of Z_{h+1}."""
+    T, SigN, idx, on, mask, ref = xs
     Sigma_V = _predict(Sigma, T, SigN)
-    Delta, G = _condition_on(Sigma_V, mask, ref, rtol)
-    Sigma_next = sym(sel @ (Sigma_V - Delta) @ sel.T)
-    C = sel @ G @ T @ Sigma
-    D = sym(sel @ Delta @ sel.T)
-    return Sigma_next, FilterResult(Sigma=Sigma, C=C, D=D, G=G)
+    Sigma_post, X, G = _condition_on(Sigma_V, mask, ref, n_m, T @ Sigma, with_gain, rtol)
+    Sigma_next = sym(_select(Sigma_post, idx, on))
+    D = sym(_select(Sigma_V - Sigma_post, idx, on))
+    return Sigma_next, FilterResult(Sigma=Sigma, C=X[idx] * on[:, None], D=D, G=G)
 
 
-def cib_filter(stages: Stages, sel, mask, ref_var=None, rtol: float = RTOL) -> FilterResult:
+def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float = RTOL,
+               with_gain: bool = False) -> FilterResult:
     """Run the CIB filter over stages 0..H.
 
-    stages: :class:`Stages`; sel: (H+1, n_Z, n_V); mask: (H+1, n_V) measurement weights
-    in [0, 1] (1 = becomes common exactly); ref_var: (H+1, n_V) channel reference
-    variances (only used where 0 < mask < 1).
+    stages: :class:`Stages`; layout: :class:`Layout`; mask: (H+1, n_V) measurement
+    weights in [0, 1] (1 = becomes common exactly); ref_var: (H+1, n_V) channel reference
+    variances (only used where 0 < mask < 1).  ``G`` is returned (else empty) only with
+    ``with_gain``.
     """
-    n_Z = sel.shape[1]
+    n_Z = layout.sel.shape[1]
+    n_m = layout.may_measure.shape[-1]
     if ref_var is None:
         ref_var = jnp.ones_like(mask)
+    mask = mask.at[:, :n_m].multiply(layout.may_measure)
     Sigma0 = jnp.zeros((n_Z, n_Z), dtype=stages.T.dtype)
-    _, out = jax.lax.scan(lambda c, xs: _filter_step(c, xs, rtol), Sigma0,
-                          (stages.T, stages.SigN, sel, mask, ref_var))
+    step = functools.partial(_filter_step, n_m=n_m, with_gain=with_gain, rtol=rtol)
+    _, out = jax.lax.scan(step, Sigma0, (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, mask, ref_var))
     return out
 
 
-def reference_variances(stages: Stages, sel) -> jax.Array:
+def reference_variances(stages: Stages, layout: Layout) -> jax.Array:
     """Unconditional variances of every V_{h+1} component under zero control: (H+1, n_V).
 
     Schedule independent; the relaxation's channel uses them as reference noise levels.
     """
-    n_Z = sel.shape[1]
+    n_Z = layout.sel.shape[1]
 
     def step(Pi, xs):
-        T, SigN, s = xs
+        T, SigN, idx, on = xs
         PV = _predict(Pi, T, SigN)
-        return sym(s @ PV @ s.T), jnp.diagonal(PV)
+        return sym(_select(PV, idx, on)), jnp.diagonal(PV)
 
-    _, ref = jax.lax.scan(step, jnp.zeros((n_Z, n_Z)), (stages.T, stages.SigN, sel))
-    return ref
+    _, ref = jax.lax.scan(step, jnp.zeros((n_Z, n_Z)), (stages.T, stages.SigN, layout.sel_idx, layout.sel_on))
+    return ref  # in the layout's permuted component order, like every stage array

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from ._numerics import RTOL, psd_solve, sym
 from .filter import FilterResult, Stages
+from .structure import Layout
 
 __all__ = ["RiccatiResult", "riccati"]
 
@@ -48,7 +49,7 @@ class RiccatiResult(NamedTuple):
 
 def _riccati_step(carry, xs, rtol):
     R, c = carry
-    T, Tu, Q1, Q2, sel, Sigma, C, D, FR, FC = xs
+    T, Tu, Q1, Q2, sel, Sigma, C, D, fr, fc, fon = xs
     dx = Q1.shape[0]
     L1 = sel @ Tu
     L2 = sel @ T
@@ -57,27 +58,29 @@ def _riccati_step(carry, xs, rtol):
     Ehat = psd_solve(Lam, -(RL1.T @ L2), rtol)
     Acl = L2 + L1 @ Ehat
     R_h = (Acl.T @ R @ Acl + Ehat.T @ Q2 @ Ehat).at[:dx, :dx].add(Q1)
-    b = RL1.T @ C                                              # (du, n_Z)
-    Hq = (FR @ Lam @ FR.T) * (FC @ Sigma @ FC.T)               # (n_q, n_q)
-    bq = jnp.einsum("qr,rc,qc->q", FR, b, FC)
+    # prescription entries f_q = F[fr_q, fc_q]: tr(F Sigma F' Lam) = f' Hq f and
+    # tr(L1' R C F') = bq . f, so the stage cost needs no dense F
+    on2 = fon[:, None] * fon[None, :]
+    Hq = Lam[fr][:, fr] * Sigma[fc][:, fc] * on2                      # (n_q, n_q)
+    bq = jnp.sum(RL1.T[fr] * C[:, fc].T, axis=1) * fon                # (n_q,)
     f = psd_solve(Hq, -bq, rtol)
-    F = jnp.einsum("q,qr,qc->rc", f, FR, FC)
-    c_h = (jnp.vdot(Q1, Sigma[:dx, :dx]) + jnp.vdot(F @ Sigma @ F.T, Lam)
-           + 2.0 * jnp.vdot(b, F) + jnp.vdot(D, R) + c)
+    F = jnp.zeros_like(Ehat).at[fr, fc].add(f * fon)
+    c_h = jnp.vdot(Q1, Sigma[:dx, :dx]) + f @ Hq @ f + 2.0 * bq @ f + jnp.vdot(D, R) + c
     return (sym(R_h), c_h), (R_h, c_h, Ehat, F)
 
 
-def riccati(stages: Stages, sel, free_rows, free_cols, filt: FilterResult, Q_terminal,
-            rtol: float = RTOL) -> RiccatiResult:
+def riccati(stages: Stages, layout: Layout, filt: FilterResult, Q_terminal, rtol: float = RTOL) -> RiccatiResult:
     """Backward recursion over stages H..0.
 
-    sel: (H+1, n_Z, n_V); free_rows: (H+1, n_q, du); free_cols: (H+1, n_q, n_Z);
-    filt: the :class:`FilterResult` of the same schedule; Q_terminal: (dx, dx) Q^1_{H+1}.
+    layout: the :class:`Layout` (selections and free prescription entries); filt: the
+    :class:`FilterResult` of the same schedule; Q_terminal: (dx, dx) Q^1_{H+1}.
     """
+    sel = layout.sel
     n_Z = sel.shape[1]
     dx = Q_terminal.shape[0]
     R_end = jnp.zeros((n_Z, n_Z), dtype=Q_terminal.dtype).at[:dx, :dx].set(Q_terminal)
-    xs = (stages.T, stages.Tu, stages.Q1, stages.Q2, sel, filt.Sigma, filt.C, filt.D, free_rows, free_cols)
+    xs = (stages.T, stages.Tu, stages.Q1, stages.Q2, sel, filt.Sigma, filt.C, filt.D,
+          layout.free_row, layout.free_col, layout.free_on)
     (_, c0), (R, c, Ehat, F) = jax.lax.scan(
         lambda carry, x: _riccati_step(carry, x, rtol), (R_end, jnp.zeros((), Q_terminal.dtype)), xs,
         reverse=True)

@@ -10,6 +10,7 @@ memory stays bounded however many schedules there are.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import NamedTuple, Optional
@@ -42,8 +43,8 @@ def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
     """
     stages = stage_arrays(params, layout)
     mask = layout.base_mask + jnp.tensordot(weights, layout.option_mask, axes=1)
-    filt = cib_filter(stages, layout.sel, mask, rtol=rtol)
-    return riccati(stages, layout.sel, layout.free_rows, layout.free_cols, filt, params.Q1[-1], rtol).c0
+    filt = cib_filter(stages, layout, mask, rtol=rtol)
+    return riccati(stages, layout, filt, params.Q1[-1], rtol).c0
 
 
 def total_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
@@ -64,7 +65,11 @@ def schedule_costs(problem: Problem, bits) -> np.ndarray:
 
 
 def _as_jax(tree):
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.float64), tree)
+    """numpy pytree -> jax arrays: floats as float64, integer index arrays kept integer."""
+    def conv(a):
+        a = np.asarray(a)
+        return jnp.asarray(a, dtype=jnp.int64 if np.issubdtype(a.dtype, np.integer) else jnp.float64)
+    return jax.tree_util.tree_map(conv, tree)
 
 
 # ----------------------------------------------------------------------------- enumeration
@@ -81,21 +86,26 @@ def _radix_tables(info: InfoStructure):
     return radices, opt_choice, opt_digit
 
 
-def index_to_bits(info: InfoStructure, index):
-    """Schedule number(s) -> bits.  Index 0 is no sharing; digits are per observation.
-
-    index: integer array (m,); returns float64 (m, k).  Pure jnp (works inside jit).
-    """
-    radices, opt_choice, opt_digit = _radix_tables(info)
+def _digits_to_bits(index, radices, opt_choice, opt_digit):
     idx = jnp.asarray(index, dtype=jnp.int64)
     digits = []
     for r in radices:
         digits.append(idx % r)
         idx = idx // r
     if not digits:
-        return jnp.zeros(idx.shape + (0,), dtype=jnp.float64)
+        return jnp.zeros(idx.shape + (len(opt_choice),), dtype=jnp.float64)
     digits = jnp.stack(digits, axis=-1)
-    return (digits[..., opt_choice] == opt_digit).astype(jnp.float64)
+    return (digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
+            ).astype(jnp.float64)
+
+
+@x64
+def index_to_bits(info: InfoStructure, index):
+    """Schedule number(s) -> bits.  Index 0 is no sharing; digits are per observation.
+
+    index: integer array (m,); returns float64 (m, k).  Pure jnp (works inside jit).
+    """
+    return _digits_to_bits(index, *_radix_tables(info))
 
 
 def bits_to_index(info: InfoStructure, bits) -> int:
@@ -140,13 +150,15 @@ class SearchResult(NamedTuple):
     seconds: float
 
 
-def _chunk_fn(info: InfoStructure, chunk: int):
-    total = info.n_schedules
+@functools.lru_cache(maxsize=64)
+def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int):
+    """One compiled chunk evaluator per (structure, chunk size); params and layout are arguments."""
+    total = int(np.prod(radices, dtype=object)) if radices else 1
 
     @jax.jit
     def run(params, layout, start):
         idx = start + jnp.arange(chunk, dtype=jnp.int64)
-        bits = index_to_bits(info, jnp.minimum(idx, total - 1))
+        bits = _digits_to_bits(jnp.minimum(idx, total - 1), radices, opt_choice, opt_digit)
         ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
         tot = ctrl + bits @ layout.option_cost
         valid = idx < total
@@ -172,7 +184,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     N = info.n_schedules
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
-    run = _chunk_fn(info, chunk)
+    run = _chunk_fn(*(tuple(int(x) for x in a) for a in _radix_tables(info)), chunk)
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None

@@ -62,17 +62,30 @@ class Layout(NamedTuple):
     base_mask:   (H+1, n_V)     1 where the baseline makes a component of V_{h+1} common
     option_mask: (k, H+1, n_V)  1 where sharing option o makes a component common
     sel:         (H+1, n_Z, n_V) selection V_{h+1} -> Z_{h+1}
-    free_rows:   (H+1, n_q, du)  one-hot control row of each free prescription entry
-    free_cols:   (H+1, n_q, n_Z) one-hot private slot column of each free entry
+    free_row:    (H+1, n_q) int  control row of each free prescription entry
+    free_col:    (H+1, n_q) int  private slot column (in Z_h) of each free entry
+    free_on:     (H+1, n_q)      1 for real entries, 0 for padding
     option_cost: (k,)            communication cost of each option (alpha_i * d_y^i)
+    sel_idx:     (H+1, n_Z) int  the same selection as indices (sel_on: 1 where used)
+    sel_on:      (H+1, n_Z)
+    perm:        (H+1, n_V) int  order of the components of V_{h+1} in all stage arrays
+                                 (V stored as V[perm[h]]): the measurable ones first
+    may_measure: (H+1, n_m)      1 for the (leading) components some schedule may measure
+
+    base_mask, option_mask and sel are already in the permuted order.
     """
 
     base_mask: np.ndarray
     option_mask: np.ndarray
     sel: np.ndarray
-    free_rows: np.ndarray
-    free_cols: np.ndarray
+    free_row: np.ndarray
+    free_col: np.ndarray
+    free_on: np.ndarray
     option_cost: np.ndarray
+    sel_idx: np.ndarray
+    sel_on: np.ndarray
+    perm: np.ndarray
+    may_measure: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -224,15 +237,31 @@ def compile_structure(problem: Problem) -> InfoStructure:
                         entries.append((r, dx + p + c))
         free.append(entries)
     n_q = max(1, max(len(e) for e in free))
-    free_rows = np.zeros((H + 1, n_q, du))
-    free_cols = np.zeros((H + 1, n_q, n_Z))
+    free_row = np.zeros((H + 1, n_q), dtype=np.int64)
+    free_col = np.zeros((H + 1, n_q), dtype=np.int64)
+    free_on = np.zeros((H + 1, n_q))
     for h, entries in enumerate(free):
         for q, (r, c) in enumerate(entries):
-            free_rows[h, q, r] = 1.0
-            free_cols[h, q, c] = 1.0
+            free_row[h, q], free_col[h, q], free_on[h, q] = r, c, 1.0
 
-    layout = Layout(base_mask=base_mask, option_mask=option_mask, sel=sel, free_rows=free_rows,
-                    free_cols=free_cols, option_cost=option_cost)
+    # Order the components of each V_{h+1} so that those some schedule may measure come
+    # first: the conditioning loop then runs over static positions 0..n_m-1.
+    measurable = (base_mask > 0) | np.any(option_mask > 0, axis=0)        # (H+1, n_V)
+    n_m = max(1, int(measurable.sum(axis=1).max()))
+    perm = np.zeros((H + 1, n_V), dtype=np.int64)
+    may_measure = np.zeros((H + 1, n_m))
+    for h in range(H + 1):
+        on = np.flatnonzero(measurable[h])
+        perm[h] = np.concatenate([on, np.flatnonzero(~measurable[h])])
+        may_measure[h, : len(on)] = 1.0
+        base_mask[h] = base_mask[h][perm[h]]
+        option_mask[:, h] = option_mask[:, h][:, perm[h]]
+        sel[h] = sel[h][:, perm[h]]
+    sel_on = sel.sum(axis=2)
+    sel_idx = np.argmax(sel, axis=2).astype(np.int64)
+    layout = Layout(base_mask=base_mask, option_mask=option_mask, sel=sel, free_row=free_row,
+                    free_col=free_col, free_on=free_on, option_cost=option_cost, sel_idx=sel_idx, sel_on=sel_on,
+                    perm=perm, may_measure=may_measure)
     return InfoStructure(
         horizon=H, agents=n, state_dim=dx, obs_dims=tuple(dys), control_dims=tuple(dus), release=rel,
         useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,

@@ -1,0 +1,93 @@
+"""The ``jcco`` command line.
+
+    jcco solve PROBLEM.json [--json] [--all-schedules] [-o FILE] [--chunk-size N] [--no-progress]
+    jcco check PROBLEM.json
+
+Errors are one line on standard error and a nonzero exit status (2 for a problem the
+library refuses, 1 for anything else); set JCCO_DEBUG=1 for a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jcco", description="Joint communication-control strategy optimisation (LQG).")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("solve", help="optimal open-loop schedule and control strategy of a problem file")
+    s.add_argument("problem", help="a jcco-problem/1 JSON file")
+    s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output")
+    s.add_argument("--all-schedules", action="store_true", help="add every schedule's costs (with --json)")
+    s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
+    s.add_argument("--chunk-size", type=int, default=None, help="schedules costed per compiled batch")
+    s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
+    c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
+    c.add_argument("problem")
+    return p
+
+
+def _solve(args) -> int:
+    from .problem import load_problem
+    from .solve import dumps, solution_json, solution_report, solve, write_atomic
+
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise _Usage("--chunk-size: must be >= 1")
+    problem = load_problem(args.problem)
+    sol = solve(problem, keep_all=args.all_schedules, progress=False if args.no_progress else None,
+                chunk_size=args.chunk_size)
+    if args.json or args.output:
+        text = dumps(solution_json(sol, all_schedules=args.all_schedules))
+        if args.output:
+            write_atomic(args.output, text)
+    if args.json:
+        sys.stdout.write(text)
+    else:
+        sys.stdout.write(solution_report(sol) + "\n")
+    return 0
+
+
+def _check(args) -> int:
+    from .problem import load_problem
+    from .structure import check_conditions
+
+    problem = load_problem(args.problem)
+    conds = check_conditions(problem)
+    w = max(len(c.name) for c in conds)
+    for c in conds:
+        sys.stdout.write(f"{c.name:<{w}}  {'holds' if c.holds else 'FAILS'}  {'' if c.holds else c.reason}\n")
+    return 0 if all(c.holds for c in conds) else 2
+
+
+class _Usage(Exception):
+    pass
+
+
+def main(argv=None) -> int:
+    from .errors import ProblemError
+
+    args = _parser().parse_args(argv)
+    try:
+        return {"solve": _solve, "check": _check}[args.command](args)
+    except ProblemError as e:
+        print(f"jcco: error: {e}", file=sys.stderr)
+        return 2
+    except _Usage as e:
+        print(f"jcco: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jcco: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line, never a traceback, unless debugging
+        if os.environ.get("JCCO_DEBUG"):
+            raise
+        print(f"jcco: internal error: {type(e).__name__}: {e}".splitlines()[0], file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

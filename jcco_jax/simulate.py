@@ -1,0 +1,100 @@
+"""Monte Carlo simulation of a linear control strategy on the true system.
+
+The strategy is U_h = Gy[h] @ Y_{1:H} + Gu[h] @ U_{1:H} with causal gains (an observation
+form has Gu = 0; the expanded form uses past common actions).  One jitted scan over time,
+vmapped over independent samples of X_1 and all noises.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._numerics import x64
+from .problem import Params, Problem
+
+__all__ = ["MonteCarlo", "simulate_costs", "monte_carlo"]
+
+
+class MonteCarlo(NamedTuple):
+    """mean, standard error and number of samples of the simulated total control cost."""
+
+    mean: float
+    stderr: float
+    samples: int
+
+
+def _sqrt_psd(S):
+    """A square root L (L L' = S) of PSD matrices (..., n, n) that works for singular S."""
+    w, V = jnp.linalg.eigh(S)
+    return V * jnp.sqrt(jnp.clip(w, 0.0))[..., None, :]
+
+
+def simulate_costs(params: Params, Gy, Gu, key, samples: int):
+    """Total control cost of ``samples`` independent runs: (samples,).
+
+    Gy: (H, du, H dy), Gu: (H, du, H du) causal gains (row block h uses only past actions).
+    """
+    A, B, E = params.A, params.B, params.E
+    H, dx = A.shape[0], A.shape[-1]
+    dy, du = E.shape[1], B.shape[-1]
+    L1, L0, Lo = _sqrt_psd(params.Sigma_1), _sqrt_psd(params.Sigma_0), _sqrt_psd(params.Sigma_obs)
+
+    def one(k):
+        k1, k0, ko = jax.random.split(k, 3)
+        x = L1 @ jax.random.normal(k1, (dx,))
+        w0 = jnp.einsum("hij,hj->hi", L0, jax.random.normal(k0, (H, dx)))
+        wo = jnp.einsum("hij,hj->hi", Lo, jax.random.normal(ko, (H, dy)))
+
+        def step(carry, xs):
+            x, yh, uh, cost = carry
+            h, A_h, B_h, E_h, Q1, Q2, w0_h, wo_h, Gy_h, Gu_h = xs
+            y = E_h @ x + wo_h
+            yh = jax.lax.dynamic_update_slice(yh, y, (h * dy,))
+            u = Gy_h @ yh + Gu_h @ uh
+            uh = jax.lax.dynamic_update_slice(uh, u, (h * du,))
+            cost = cost + x @ Q1 @ x + u @ Q2 @ u
+            return (A_h @ x + B_h @ u + w0_h, yh, uh, cost), None
+
+        init = (x, jnp.zeros(H * dy), jnp.zeros(H * du), jnp.zeros(()))
+        xs = (jnp.arange(H), A, B, E, params.Q1[:H], params.Q2, w0, wo, Gy, Gu)
+        (xT, _, _, cost), _ = jax.lax.scan(step, init, xs)
+        return cost + xT @ params.Q1[H] @ xT
+
+    return jax.vmap(one)(jax.random.split(key, samples))
+
+
+_simulate = jax.jit(simulate_costs, static_argnames=("samples",))
+
+
+@x64
+def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000, seed: int = 0,
+                batch: int = 50_000) -> MonteCarlo:
+    """Monte Carlo estimate of a strategy's control cost.
+
+    Give either ``G_obs`` (H du, H dy) (observation form) or ``K`` (H du, H dy + H du)
+    (expanded form, as :class:`jcco_jax.policy.Policy` holds them).
+    """
+    H = problem.horizon
+    dy, du = sum(problem.obs_dims), sum(problem.control_dims)
+    if K is not None:
+        K = np.asarray(K)
+        Gy, Gu = K[:, : H * dy], K[:, H * dy:]
+    else:
+        Gy, Gu = np.asarray(G_obs), np.zeros((H * du, H * du))
+    Gy = jnp.asarray(Gy.reshape(H, du, H * dy))
+    Gu = jnp.asarray(Gu.reshape(H, du, H * du))
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.params)
+    key = jax.random.PRNGKey(seed)
+    costs = []
+    done = 0
+    while done < samples:
+        m = min(batch, samples - done)
+        key, sub = jax.random.split(key)
+        costs.append(np.asarray(_simulate(params, Gy, Gu, sub, samples=batch))[:m])
+        done += m
+    c = np.concatenate(costs)
+    return MonteCarlo(mean=float(c.mean()), stderr=float(c.std(ddof=1) / np.sqrt(len(c))), samples=len(c))

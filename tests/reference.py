@@ -1,0 +1,113 @@
+"""Independent exact reference: the Ho-Chu static reduction, solved as a convex QP in NumPy.
+
+Under partial nestedness the optimal linear team strategy of a fixed schedule can be found
+by writing each U_{i,h} as a linear function G of the *zero-control* observations
+Y^0_{j,t} in agent i's information at h, and minimising the (convex, quadratic) expected
+cost over the gains.  Nothing here uses the library's filter, Riccati recursion, layout or
+information-structure code: only the problem's arrays, its release table and the shares.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def information_sets(release, shares, n, H):
+    """labels[(i, h)] = set of observation labels (j, t) agent i knows at h^+ (1-based).
+
+    release: n x H table of release times or None; shares: {(i, t): share time}.
+    """
+    common = {}
+    for i in range(1, n + 1):
+        for t in range(1, H + 1):
+            c = release[i - 1][t - 1]
+            s = shares.get((i, t))
+            if s is not None:
+                c = s if c is None else min(c, s)
+            common[(i, t)] = c
+    labels = {}
+    for i in range(1, n + 1):
+        for h in range(1, H + 1):
+            L = {(i, t) for t in range(1, h + 1)}
+            L |= {(j, t) for (j, t), c in common.items() if t <= h and c is not None and c <= h}
+            labels[(i, h)] = L
+    return labels
+
+
+def ho_chu(problem, shares):
+    """Optimal control cost and observation-form gains of the schedule ``shares``.
+
+    Returns (cost, G_obs) with G_obs of shape (H du, H dy): U = G_obs @ Y (actual Y).
+    """
+    P = problem.params
+    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
+    H, dx = A.shape[0], A.shape[1]
+    dy, du = E.shape[1], B.shape[2]
+    n = problem.agents
+    dys, dus = problem.obs_dims, problem.control_dims
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
+
+    # primitive randomness xi = [X_1, W_0 (H dx), W_obs (H dy)]
+    nxi = dx + H * dx + H * dy
+    S = np.zeros((nxi, nxi))
+    S[:dx, :dx] = P.Sigma_1
+    for h in range(H):
+        o = dx + h * dx
+        S[o:o + dx, o:o + dx] = P.Sigma_0[h]
+        o = dx + H * dx + h * dy
+        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
+    # zero-control states X^0_h = Xmap[h] xi, h = 1..H+1; controls' effect X_h += Bmap[h] u
+    Xmap = np.zeros((H + 1, dx, nxi))
+    Xmap[0][:, :dx] = np.eye(dx)
+    Bmap = np.zeros((H + 1, dx, H * du))
+    for h in range(H):
+        Xmap[h + 1] = A[h] @ Xmap[h]
+        Xmap[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
+        Bmap[h + 1] = A[h] @ Bmap[h]
+        Bmap[h + 1][:, h * du:(h + 1) * du] += B[h]
+    Ymap = np.zeros((H * dy, nxi))      # Y^0 = Ymap xi
+    YB = np.zeros((H * dy, H * du))     # Y = Y^0 + YB u
+    for h in range(H):
+        Ymap[h * dy:(h + 1) * dy] = E[h] @ Xmap[h]
+        Ymap[h * dy:(h + 1) * dy, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
+        YB[h * dy:(h + 1) * dy] = E[h] @ Bmap[h]
+
+    Xall = Xmap.reshape((H + 1) * dx, nxi)
+    Ball = Bmap.reshape((H + 1) * dx, H * du)
+    Q1 = np.zeros(((H + 1) * dx, (H + 1) * dx))
+    Q2 = np.zeros((H * du, H * du))
+    for h in range(H + 1):
+        Q1[h * dx:(h + 1) * dx, h * dx:(h + 1) * dx] = P.Q1[h]
+    for h in range(H):
+        Q2[h * du:(h + 1) * du, h * du:(h + 1) * du] = P.Q2[h]
+
+    Sy = Ymap @ S @ Ymap.T
+    Sxy = Xall @ S @ Ymap.T
+    M = Ball.T @ Q1 @ Ball + Q2
+    lin = Ball.T @ Q1 @ Sxy            # gradient/2 at G = 0
+    const = np.trace(Q1 @ Xall @ S @ Xall.T)
+
+    labels = information_sets(problem.release, shares, n, H)
+    free = []
+    for h in range(1, H + 1):
+        for i in range(1, n + 1):
+            cols = [(t - 1) * dy + cy[j - 1] + c for (j, t) in sorted(labels[(i, h)]) for c in range(dys[j - 1])]
+            rows = [(h - 1) * du + r for r in range(cu[i - 1], cu[i])]
+            free.extend((r, c) for r in rows for c in cols)
+    r_idx = np.array([f[0] for f in free])
+    c_idx = np.array([f[1] for f in free])
+    Hess = M[np.ix_(r_idx, r_idx)] * Sy[np.ix_(c_idx, c_idx)]
+    b = lin[r_idx, c_idx]
+    g, *_ = np.linalg.lstsq(Hess, -b, rcond=1e-13)
+    G0 = np.zeros((H * du, H * dy))
+    G0[r_idx, c_idx] = g
+    cost = const + 2 * b @ g + g @ Hess @ g
+    # U = G0 Y^0 = G0 (Y - YB U)  =>  U = (I + G0 YB)^{-1} G0 Y
+    G_obs = np.linalg.solve(np.eye(H * du) + G0 @ YB, G0)
+    return float(cost), G_obs
+
+
+def shares_of(info, bits):
+    """{(agent, label_time): share_time} of a bit vector, from the spec's option order."""
+    return {(o.agent, o.label_time): o.share_time for b, o in zip(bits, info.options) if b}
