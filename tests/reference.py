@@ -111,3 +111,91 @@ def ho_chu(problem, shares):
 def shares_of(info, bits):
     """{(agent, label_time): share_time} of a bit vector, from the spec's option order."""
     return {(o.agent, o.label_time): o.share_time for b, o in zip(bits, info.options) if b}
+
+
+def policy_cost(problem, G_obs):
+    """Exact expected control cost of the observation-form strategy U = G_obs Y (closed loop).
+
+    Independent of the library: U = G (Y^0 + YB U)  =>  U = (I - G YB)^{-1} G Y^0.
+    """
+    P = problem.params
+    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
+    H, dx = A.shape[0], A.shape[1]
+    dy, du = E.shape[1], B.shape[2]
+    nxi = dx + H * dx + H * dy
+    S = np.zeros((nxi, nxi))
+    S[:dx, :dx] = P.Sigma_1
+    for h in range(H):
+        o = dx + h * dx
+        S[o:o + dx, o:o + dx] = P.Sigma_0[h]
+        o = dx + H * dx + h * dy
+        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
+    Xmap = np.zeros((H + 1, dx, nxi))
+    Xmap[0][:, :dx] = np.eye(dx)
+    Bmap = np.zeros((H + 1, dx, H * du))
+    for h in range(H):
+        Xmap[h + 1] = A[h] @ Xmap[h]
+        Xmap[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
+        Bmap[h + 1] = A[h] @ Bmap[h]
+        Bmap[h + 1][:, h * du:(h + 1) * du] += B[h]
+    Ymap = np.zeros((H * dy, nxi))
+    YB = np.zeros((H * dy, H * du))
+    for h in range(H):
+        Ymap[h * dy:(h + 1) * dy] = E[h] @ Xmap[h]
+        Ymap[h * dy:(h + 1) * dy, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
+        YB[h * dy:(h + 1) * dy] = E[h] @ Bmap[h]
+    G0 = np.linalg.solve(np.eye(H * du) - G_obs @ YB, G_obs)       # U = G0 Y^0 = G0 Ymap xi
+    Umap = G0 @ Ymap
+    Xall = Xmap.reshape((H + 1) * dx, nxi) + Bmap.reshape((H + 1) * dx, H * du) @ Umap
+    cost = 0.0
+    for h in range(H + 1):
+        Xh = Xall[h * dx:(h + 1) * dx]
+        cost += np.trace(P.Q1[h] @ Xh @ S @ Xh.T)
+    for h in range(H):
+        Uh = Umap[h * du:(h + 1) * du]
+        cost += np.trace(P.Q2[h] @ Uh @ S @ Uh.T)
+    return float(cost)
+
+
+def dense_belief_covariance(problem, slots_h, common_labels, h):
+    """Cov([X_h; Y_{slots}] | common observations) by dense joint-Gaussian conditioning.
+
+    Zero control (the covariance is strategy independent); pseudo-inverse for singular cases.
+    slots_h: labels (i, t) in the order of the belief vector; common_labels: labels known
+    to everyone at h.
+    """
+    P = problem.params
+    A, E = np.asarray(P.A), np.asarray(P.E)
+    H, dx = A.shape[0], A.shape[1]
+    dy = E.shape[1]
+    dys = problem.obs_dims
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    nxi = dx + H * dx + H * dy
+    S = np.zeros((nxi, nxi))
+    S[:dx, :dx] = P.Sigma_1
+    for t in range(H):
+        o = dx + t * dx
+        S[o:o + dx, o:o + dx] = P.Sigma_0[t]
+        o = dx + H * dx + t * dy
+        S[o:o + dy, o:o + dy] = P.Sigma_obs[t]
+    X = [None] * (H + 2)
+    X[1] = np.zeros((dx, nxi))
+    X[1][:, :dx] = np.eye(dx)
+    for t in range(1, H + 1):
+        X[t + 1] = A[t - 1] @ X[t]
+        X[t + 1][:, dx + (t - 1) * dx: dx + t * dx] += np.eye(dx)
+
+    def ymap(i, t):
+        rows = slice(cy[i - 1], cy[i])
+        M = E[t - 1][rows] @ X[t]
+        M[:, dx + H * dx + (t - 1) * dy + cy[i - 1]: dx + H * dx + (t - 1) * dy + cy[i]] += np.eye(dys[i - 1])
+        return M
+
+    Zm = np.vstack([X[h]] + [ymap(i, t) for (i, t) in slots_h])
+    Cm = np.vstack([ymap(i, t) for (i, t) in sorted(common_labels)] or [np.zeros((0, nxi))])
+    Szz = Zm @ S @ Zm.T
+    if Cm.shape[0] == 0:
+        return Szz
+    Szc = Zm @ S @ Cm.T
+    Scc = Cm @ S @ Cm.T
+    return Szz - Szc @ np.linalg.pinv(Scc, rcond=1e-12, hermitian=True) @ Szc.T

@@ -1,0 +1,102 @@
+"""Exhaustive Theorem 4 schedule costing: JAX (vmapped, chunked) against plain NumPy.
+
+    python bench/bench_exhaustive.py [--structure one_step_delay] [--agents 3] [--horizon 7]
+                                     [--numpy-samples 2000] [--full] [--csv bench/results/exhaustive.csv]
+
+Prints a table (throughput in schedules per second, and the ratio) and writes a CSV.
+``--full`` also times the whole exhaustive search (2,097,152 schedules at the paper size).
+Run by hand; never by CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+
+import jcco_jax  # noqa: E402
+from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
+from numpy_baseline import control_cost_np, stage_arrays_np  # noqa: E402
+from problems import random_problem  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--structure", default="one_step_delay")
+    ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--horizon", type=int, default=7)
+    ap.add_argument("--numpy-samples", type=int, default=2000)
+    ap.add_argument("--jax-batch", type=int, default=65536)
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--csv", default="bench/results/exhaustive.csv")
+    a = ap.parse_args()
+
+    p = random_problem(np.random.default_rng(a.seed), a.structure, n=a.agents, H=a.horizon)
+    info = jcco_jax.compile_structure(p)
+    N = info.n_schedules
+    print(f"{a.structure}, n={a.agents}, H={a.horizon}: k={info.n_options} options, {N:,} schedules; "
+          f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
+          f"on {jax.devices()[0].platform}")
+    rng = np.random.default_rng(0)
+
+    # NumPy: one schedule at a time
+    m = min(a.numpy_samples, N)
+    idx = rng.choice(N, m, replace=False)
+    bits = np.asarray(jcco_jax.index_to_bits(info, idx))
+    stages = stage_arrays_np(p, info)
+    t = time.perf_counter()
+    ref = np.array([control_cost_np(p, info, stages, b) for b in bits])
+    t_np = time.perf_counter() - t
+    thr_np = m / t_np
+
+    # JAX: the vmapped Theorem 4 path, compiled once
+    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    B = min(a.jax_batch, N)
+    bj = np.asarray(jcco_jax.index_to_bits(info, rng.choice(N, B, replace=B > N)))
+    t = time.perf_counter()
+    _batched_control_cost(params, layout, bj).block_until_ready()
+    t_compile = time.perf_counter() - t
+    reps, t = 0, time.perf_counter()
+    while time.perf_counter() - t < 3.0:
+        _batched_control_cost(params, layout, bj).block_until_ready()
+        reps += 1
+    t_jax = (time.perf_counter() - t) / reps
+    thr_jax = B / t_jax
+    check = np.asarray(_batched_control_cost(params, layout, bits))
+    err = float(np.max(np.abs(check - ref) / np.abs(ref)))
+
+    rows = [("numpy (per schedule)", thr_np, 1.0), ("jax (vmapped)", thr_jax, thr_jax / thr_np)]
+    print(f"\n{'implementation':<24}{'schedules/s':>14}{'ratio':>10}")
+    for name, thr, r in rows:
+        print(f"{name:<24}{thr:>14,.0f}{r:>10.1f}")
+    print(f"\nagreement on {m} schedules: max relative difference {err:.2e}; jax compile + first batch {t_compile:.2f} s")
+    t_full = None
+    if a.full:
+        t = time.perf_counter()
+        res = jcco_jax.exhaustive_search(p, progress=False)
+        t_full = time.perf_counter() - t
+        print(f"full exhaustive search of {N:,} schedules: {t_full:.1f} s (best total {res.best_total:.6f})")
+    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
+    with open(a.csv, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["structure", "agents", "horizon", "schedules", "numpy_per_s", "jax_per_s", "ratio",
+                    "max_rel_diff", "compile_s", "full_search_s"])
+        w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_np:.1f}", f"{thr_jax:.1f}",
+                    f"{thr_jax / thr_np:.1f}", f"{err:.3e}", f"{t_compile:.2f}", "" if t_full is None else f"{t_full:.1f}"])
+    print(f"wrote {a.csv}")
+
+
+if __name__ == "__main__":
+    main()
