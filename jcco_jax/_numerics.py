@@ -67,13 +67,16 @@ def psd_solve(M, b, rtol: float = RTOL):
 
     def body(k, carry):
         S, r, done = carry
-        col = S[:, k] - eye[k]
         p = S[k, k]
         ok = p > rtol * d0[k] + _TINY
         p_safe = jnp.where(ok, p, 1.0)
+        row, rk = S[k] / p_safe, r[k] / p_safe
+        col = S[:, k] * (1.0 - eye[k])          # multipliers of the other rows
         # eliminate column k from every other row; row k becomes the normalised pivot row
-        S = jnp.where(ok, S - jnp.outer(col, S[k] / p_safe), S)
-        r = jnp.where(ok, r - jnp.outer(col, r[k] / p_safe), r)
+        S_new = (S - jnp.outer(col, row)).at[k].set(row)
+        r_new = (r - jnp.outer(col, rk)).at[k].set(rk)
+        S = jnp.where(ok, S_new, S)
+        r = jnp.where(ok, r_new, r)
         done = done.at[k].set(ok)
         return S, r, done
 

@@ -157,7 +157,10 @@ def _int(d: dict, key: str, minimum: int) -> int:
 
 
 def _short(v) -> str:
-    s = json.dumps(v) if not isinstance(v, float) or math.isfinite(v) else repr(v)
+    try:
+        s = json.dumps(v) if not isinstance(v, float) or math.isfinite(v) else repr(v)
+    except (TypeError, ValueError):
+        s = repr(v)
     return s if len(s) <= 40 else s[:37] + "..."
 
 

@@ -84,3 +84,96 @@ def test_long_window_custom_release_is_accepted(rng):
     jcco_jax.require_conditions(p)
     info = compile_structure(p)
     assert info.slots[3] == ((1, 3), (2, 1), (2, 2), (2, 3))
+
+
+def _witsenhausen(E22=1.0, release_y11=None, k=0.2, sigma=5.0):
+    """Witsenhausen's counterexample as a two-agent JCCO problem (paper, Lemmas 1 and 3).
+
+    Agent 1 sees X_1 exactly and acts once (cost k^2 U^2); agent 2 sees X_2 = X_1 + U_{1,1}
+    through unit noise and acts once, paying (X_2 - U_{2,2})^2 at the end.
+    """
+    z = [[0.0]]
+    return jcco_jax.problem_from_dict({
+        "format": "jcco-problem/1", "name": "Witsenhausen", "horizon": 2, "agents": 2, "state_dim": 1,
+        "obs_dims": [1, 1], "control_dims": [1, 1],
+        "A": [[[1.0]], [[1.0]]],
+        "B": [[[[1.0]], z], [z, [[-1.0]]]],
+        "E": [[[[1.0]], z], [z, [[E22]]]],
+        "Sigma_1": [[sigma ** 2]], "Sigma_0": [z, z],
+        "Sigma_obs": [[z, z], [z, [[1.0]]]],
+        "Q1": [z, z, [[1.0]]], "Q2": [[[k ** 2, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]],
+        "baseline": {"release": [[release_y11, None], [None, None]]},
+        "communication": {"cost_per_element": 100.0},
+    })
+
+
+def test_lemma1_witsenhausen_not_partially_nested():
+    p = _witsenhausen()
+    conds = {c.name: c for c in jcco_jax.check_conditions(p)}
+    assert conds["Assumption 3 (non-degeneracy)"].holds
+    pn = conds["partial nestedness (baseline)"]
+    assert not pn.holds
+    assert pn.reason == ("not partially nested: U_{1,1} influences Y_{2,2}, but agent 2 at time 2 does not know "
+                         "agent 1's information at time 1 (Y_{1,1} becomes common never within the horizon)")
+    with pytest.raises(ProblemError, match="not partially nested"):
+        jcco_jax.solve(p)
+
+
+def test_lemma1_made_partially_nested_is_solved():
+    """Releasing Y_{1,1} at time 2 makes the same system partially nested (a centralized fix)."""
+    p = _witsenhausen(release_y11=2)
+    assert all(c.holds for c in jcco_jax.check_conditions(p))
+    sol = jcco_jax.solve(p)
+    assert sol.control_cost == pytest.approx(0.0, abs=1e-12)   # agent 2 learns X_1 and cancels it
+
+
+def test_lemma3_null_observation_breaks_assumption_3():
+    p = _witsenhausen(E22=0.0)
+    conds = {c.name: c for c in jcco_jax.check_conditions(p)}
+    assert conds["partial nestedness (baseline)"].holds          # nobody else sees U_{1,1}'s effect
+    a3 = conds["Assumption 3 (non-degeneracy)"]
+    assert not a3.holds
+    assert a3.reason.startswith("breaks Assumption 3: B_{1,1} != 0 but E_{-1,2} B_{1,1} = 0")
+    with pytest.raises(ProblemError, match="breaks Assumption 3"):
+        jcco_jax.solve(p)
+
+
+def test_lemma2_useless_actions_never_enter_information(paper_dict):
+    """Assumption 2 holds by construction: the format cannot share an action, and an action
+    with B = 0 is in nobody's information (so the construction of Lemma 2 cannot be written)."""
+    d = dict(paper_dict, B=[[[[1.0]], [[0.0]]], [[[0.85]], [[1.1]]]])   # U_{2,1} useless
+    d["E"] = paper_dict["E"]
+    p = jcco_jax.problem_from_dict(d)
+    assert all(c.holds for c in jcco_jax.check_conditions(p))
+    sol = jcco_jax.solve(p)
+    for e in jcco_jax.policy_terms(p, sol.bits, sol.policy):
+        assert all(not (t["variable"] == "U" and t["agent"] == 2 and t["time"] == 1) for t in e["expanded_form"])
+        if e["time"] == 2:
+            assert any(t["variable"] == "U" and t["agent"] == 1 and t["time"] == 1 for t in e["expanded_form"])
+
+
+def test_check_cli_reports_the_failure(tmp_path, capsys):
+    from jcco_jax.cli import main
+    f = tmp_path / "w.json"
+    f.write_text(__import__("json").dumps(jcco_jax.problem_to_dict(_witsenhausen())))
+    assert main(["check", str(f)]) == 2
+    out = capsys.readouterr().out
+    assert "partial nestedness (baseline)" in out and "FAILS" in out and "U_{1,1} influences Y_{2,2}" in out
+    assert main(["solve", str(f)]) == 2
+    assert capsys.readouterr().err.startswith("jcco: error: not partially nested")
+
+
+@pytest.mark.parametrize("release,B_mask", [
+    ([[1, 2, 3], [None, None, None]], [[1, 0], [1, 0], [1, 0]]),          # agent 1 centralised, agent 2 silent
+    ([[2, 3, None], [3, 3, None]], [[1, 0], [1, 1], [1, 1]]),              # agent 2 acts from t = 2 only
+    ([[1, 3, 3], [2, 3, None]], [[1, 1], [0, 1], [1, 1]]),                 # a two-step window for agent 1
+])
+def test_unusual_release_tables_are_accepted_and_solved(rng, release, B_mask):
+    p = _two_agent(rng, release, B_mask)
+    jcco_jax.require_conditions(p)
+    from reference import ho_chu, shares_of
+    info = compile_structure(p)
+    res = jcco_jax.exhaustive_search(p, keep_all=True)
+    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+    ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
+    np.testing.assert_allclose(res.control_costs, ref, rtol=1e-8)
