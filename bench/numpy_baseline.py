@@ -44,7 +44,9 @@ def control_cost_np(problem, info, stages, bits):
     H, dx = problem.horizon, problem.state_dim
     T, Tu, SigN = stages
     inv = np.argsort(lay.perm, axis=1)                   # layout arrays are stored permuted
-    mask = lay.base_mask + np.tensordot(np.asarray(bits, float), lay.option_mask, axes=1)
+    mask = lay.base_mask.copy()
+    for o in np.flatnonzero(np.asarray(bits)):
+        mask[lay.opt_stage[o], lay.opt_comp[o][lay.opt_on[o] > 0]] += 1.0
     mask = np.take_along_axis(mask, inv, axis=1)
     sel = np.stack([lay.sel[h][:, inv[h]] for h in range(H + 1)])
     Sig = np.zeros((info.n_Z, info.n_Z))

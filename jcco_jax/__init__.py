@@ -11,6 +11,7 @@ The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustiv
 :func:`optimal_policy`, :func:`solve`, :func:`monte_carlo`.
 """
 
+from .decomposition import decomposition_costs, decomposition_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
 from .policy import Policy, optimal_policy, policy_terms
@@ -21,7 +22,7 @@ from .schedule import (SearchResult, bits_to_index, control_cost, exhaustive_sea
 from .simulate import MonteCarlo, monte_carlo, simulate_costs
 from .solve import Solution, solution_json, solution_report, solve
 from .structure import (Condition, InfoStructure, Layout, SharingOption, check_conditions, compile_structure,
-                        require_conditions)
+                        require_conditions, schedule_mask)
 
 __version__ = "0.1.0"
 
@@ -29,12 +30,13 @@ __all__ = [
     "ProblemError",
     "Params", "Problem", "load_problem", "make_problem", "problem_from_dict", "problem_to_dict", "release_table",
     "SharingOption", "InfoStructure", "Layout", "Condition", "compile_structure", "check_conditions",
-    "require_conditions",
+    "require_conditions", "schedule_mask",
     "Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances",
     "RiccatiResult", "riccati",
     "control_cost", "total_cost", "schedule_costs", "exhaustive_search", "SearchResult", "index_to_bits",
     "bits_to_index",
     "Policy", "optimal_policy", "policy_terms",
     "MonteCarlo", "monte_carlo", "simulate_costs",
+    "decomposition_search", "decomposition_costs",
     "Solution", "solve", "solution_json", "solution_report",
 ]

@@ -1,6 +1,7 @@
 """The ``jcco`` command line.
 
-    jcco solve PROBLEM.json [--json] [--all-schedules] [-o FILE] [--chunk-size N] [--no-progress]
+    jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition] [--prune]
+               [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
     jcco check PROBLEM.json
 
 Errors are one line on standard error and a nonzero exit status (2 for a problem the
@@ -24,6 +25,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output")
     s.add_argument("--all-schedules", action="store_true", help="add every schedule's costs (with --json)")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
+    s.add_argument("--method", choices=["auto", "exhaustive", "decomposition"], default="auto",
+                   help="exhaustive: Theorem 4 on every schedule; decomposition: the per-time dynamic "
+                        "program; auto (default): the decomposition unless --all-schedules")
+    s.add_argument("--prune", action="store_true",
+                   help="only schedules that share each observation at its own time or never (exact)")
+    s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
     s.add_argument("--chunk-size", type=int, default=None, help="schedules costed per compiled batch")
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
@@ -38,8 +45,9 @@ def _solve(args) -> int:
     if args.chunk_size is not None and args.chunk_size < 1:
         raise _Usage("--chunk-size: must be >= 1")
     problem = load_problem(args.problem)
-    sol = solve(problem, keep_all=args.all_schedules, progress=False if args.no_progress else None,
-                chunk_size=args.chunk_size)
+    method = "exhaustive" if args.all_schedules and args.method == "auto" else args.method
+    sol = solve(problem, method=method, prune=args.prune, keep_all=args.all_schedules,
+                progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy)
     if args.json or args.output:
         text = dumps(solution_json(sol, all_schedules=args.all_schedules))
         if args.output:

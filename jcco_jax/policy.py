@@ -21,7 +21,7 @@ from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .riccati import riccati
 from .schedule import _as_jax
-from .structure import InfoStructure, Layout, compile_structure
+from .structure import InfoStructure, Layout, compile_structure, schedule_mask
 
 __all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms"]
 
@@ -92,7 +92,7 @@ def variable_maps(info: InfoStructure) -> VariableMaps:
 def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights, rtol: float = RTOL):
     """Expanded-form coefficients of U_h on all variables, stages 1..H: (H, du, N), and c~_0."""
     stages = stage_arrays(params, layout)
-    mask = layout.base_mask + jnp.tensordot(weights, layout.option_mask, axes=1)
+    mask = schedule_mask(layout, weights)
     filt = cib_filter(stages, layout, mask, rtol=rtol, with_gain=True)
     ric = riccati(stages, layout, filt, params.Q1[-1], rtol)
     n_V = layout.sel.shape[2]

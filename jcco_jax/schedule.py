@@ -23,7 +23,7 @@ from ._numerics import RTOL, x64
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .riccati import riccati
-from .structure import InfoStructure, Layout, compile_structure, require_conditions
+from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
 
 __all__ = [
     "control_cost",
@@ -42,7 +42,7 @@ def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
     Pure and jittable; vmap over ``weights`` (schedules) and/or ``params`` (instances).
     """
     stages = stage_arrays(params, layout)
-    mask = layout.base_mask + jnp.tensordot(weights, layout.option_mask, axes=1)
+    mask = schedule_mask(layout, weights)
     filt = cib_filter(stages, layout, mask, rtol=rtol)
     return riccati(stages, layout, filt, params.Q1[-1], rtol).c0
 
@@ -75,14 +75,21 @@ def _as_jax(tree):
 # ----------------------------------------------------------------------------- enumeration
 
 
-def _radix_tables(info: InfoStructure):
-    radices = np.array([1 + len(o) for o in info.choice_options], dtype=np.int64)
+def _radix_tables(info: InfoStructure, prune: bool = False):
+    """Mixed-radix enumeration tables; ``prune`` keeps only sharing at the label time."""
+    choices = [[o for o in opts if not prune or info.options[o].share_time == info.options[o].label_time]
+               for opts in info.choice_options]
+    radices = np.array([1 + len(o) for o in choices if o], dtype=np.int64)
     opt_choice = np.zeros(info.n_options, dtype=np.int64)   # which observation
-    opt_digit = np.zeros(info.n_options, dtype=np.int64)    # digit value selecting it
-    for q, opts in enumerate(info.choice_options):
+    opt_digit = np.full(info.n_options, -1, dtype=np.int64)  # digit value selecting it (-1: never)
+    q = 0
+    for opts in choices:
+        if not opts:
+            continue
         for d, o in enumerate(opts, start=1):
             opt_choice[o] = q
             opt_digit[o] = d
+        q += 1
     return radices, opt_choice, opt_digit
 
 
@@ -95,22 +102,25 @@ def _digits_to_bits(index, radices, opt_choice, opt_digit):
     if not digits:
         return jnp.zeros(idx.shape + (len(opt_choice),), dtype=jnp.float64)
     digits = jnp.stack(digits, axis=-1)
-    return (digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
-            ).astype(jnp.float64)
+    sel = digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
+    return sel.astype(jnp.float64)
 
 
 @x64
-def index_to_bits(info: InfoStructure, index):
+def index_to_bits(info: InfoStructure, index, prune: bool = False):
     """Schedule number(s) -> bits.  Index 0 is no sharing; digits are per observation.
 
-    index: integer array (m,); returns float64 (m, k).  Pure jnp (works inside jit).
+    index: integer array (m,); returns float64 (m, k).  With ``prune`` the numbering runs
+    over the schedules that share each observation at its own time or never.
     """
-    return _digits_to_bits(index, *_radix_tables(info))
+    return _digits_to_bits(index, *_radix_tables(info, prune))
 
 
 def bits_to_index(info: InfoStructure, bits) -> int:
     """Inverse of :func:`index_to_bits` for one valid schedule."""
     radices, opt_choice, opt_digit = _radix_tables(info)
+    if len(radices) == 0:
+        return 0
     digits = np.zeros(len(radices), dtype=np.int64)
     for o, b in enumerate(np.asarray(bits)):
         if b:
@@ -171,20 +181,24 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int):
 
 @x64
 def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
-                      progress: Optional[bool] = None, info: Optional[InfoStructure] = None) -> SearchResult:
+                      progress: Optional[bool] = None, info: Optional[InfoStructure] = None,
+                      prune: bool = False) -> SearchResult:
     """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
 
     Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
-    schedule's costs (8 bytes x 2 per schedule); ``progress`` shows a bar on standard
-    error (default: when there is more than one chunk and stderr is a terminal).
+    schedule's costs (8 bytes x 2 per schedule, in :func:`index_to_bits` order);
+    ``progress`` shows a bar on standard error (default: when there is more than one chunk
+    and stderr is a terminal).  ``prune`` enumerates only the schedules that share each
+    observation at its own time or never (exact: docs/decomposition.md).
     """
     t0 = time.perf_counter()
     require_conditions(problem)
     info = info or compile_structure(problem)
-    N = info.n_schedules
+    tables = _radix_tables(info, prune)
+    N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
-    run = _chunk_fn(*(tuple(int(x) for x in a) for a in _radix_tables(info)), chunk)
+    run = _chunk_fn(*(tuple(int(x) for x in a) for a in tables), chunk)
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
@@ -207,13 +221,13 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
             bar.update(min(chunk, N - start))
     if bar is not None:
         bar.close()
-    best_bits = np.asarray(index_to_bits(info, jnp.asarray([best_idx]))[0]).astype(int)
+    best_bits = np.asarray(_digits_to_bits(jnp.asarray([best_idx]), *tables)[0]).astype(int)
     best_ctrl = float(_batched_control_cost(params, layout, jnp.asarray(best_bits[None], jnp.float64))[0])
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
         from .errors import ProblemError
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
-                        no_sharing_control=no_share, evaluated=N, method="exhaustive",
+                        no_sharing_control=no_share, evaluated=N, method="exhaustive" + (" (pruned)" if prune else ""),
                         control_costs=ctrl_all, total_costs=tot_all, seconds=time.perf_counter() - t0)
 
 

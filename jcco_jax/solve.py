@@ -34,14 +34,47 @@ class Solution(NamedTuple):
     policy: Policy
 
 
+METHODS = ("auto", "exhaustive", "decomposition")
+
+
+def choose_method(info: InfoStructure, method: str = "auto", keep_all: bool = False) -> str:
+    """``auto``: the decomposition (exact whenever the paper's conditions hold) unless all
+    schedules' costs are asked for or too many observations may be private at once."""
+    from .decomposition import MAX_SLOTS
+    if method not in METHODS:
+        raise ProblemError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if method != "auto":
+        return method
+    m = max(len(s) for s in info.slots)
+    return "exhaustive" if keep_all or m > MAX_SLOTS else "decomposition"
+
+
 @x64
-def solve(problem: Problem, *, keep_all: bool = False, progress: Optional[bool] = None,
-          chunk_size: Optional[int] = None) -> Solution:
-    """Check the paper's conditions, search every schedule, and build the optimal policy."""
+def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_all: bool = False,
+          progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True) -> Solution:
+    """Check the paper's conditions, find the optimal schedule, and build the optimal policy.
+
+    method: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the per-time
+    dynamic program, docs/decomposition.md) or ``auto``; ``prune``: only schedules that
+    share each observation at its own time or never (exact); ``keep_all``: every
+    schedule's costs (exhaustive); ``policy=False`` skips the strategy (for huge problems).
+    """
+    from .decomposition import decomposition_search
     require_conditions(problem)
     info = compile_structure(problem)
-    search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size, info=info)
+    method = choose_method(info, method, keep_all)
+    if keep_all and method != "exhaustive":
+        raise ProblemError("all schedules' costs need --method exhaustive")
+    if method == "exhaustive":
+        search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
+                                   info=info, prune=prune)
+    else:
+        search = decomposition_search(problem, prune=prune, info=info)
     bits = search.best_bits
+    if not policy:
+        comm = float(bits @ info.layout.option_cost)
+        return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
+                        communication_cost=comm, total_cost=search.best_control + comm, policy=None)
     policy, c0 = optimal_policy(problem, bits, info=info)
     comm = float(bits @ info.layout.option_cost)
     if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * max(1.0, abs(c0)):
@@ -66,7 +99,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
             "total_cost": sol.total_cost,
             "control_cost": sol.control_cost,
             "communication_cost": sol.communication_cost,
-            "policy": policy_terms(sol.problem, sol.bits, sol.policy, info),
+            "policy": None if sol.policy is None else policy_terms(sol.problem, sol.bits, sol.policy, info),
         },
         "no_sharing": {"total_cost": sol.search.no_sharing_control,
                        "control_cost": sol.search.no_sharing_control},
@@ -76,7 +109,8 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
     if all_schedules:
         if sol.search.control_costs is None:
             raise ValueError("solve(keep_all=True) is needed for all_schedules")
-        bits = np.asarray(index_to_bits(info, np.arange(sol.search.evaluated))).astype(int)
+        prune = sol.search.method.endswith("(pruned)")
+        bits = np.asarray(index_to_bits(info, np.arange(sol.search.evaluated), prune=prune)).astype(int)
         out["schedules"] = [
             {"bits": b.tolist(), "control_cost": float(c), "total_cost": float(t)}
             for b, c, t in zip(bits, sol.search.control_costs, sol.search.total_costs)
@@ -127,6 +161,9 @@ def solution_report(sol: Solution) -> str:
         "",
         "optimal control strategy (expanded form: CIB mean over common information; observation form):",
     ]
+    if sol.policy is None:
+        lines.append("  (not computed)")
+        return "\n".join(lines)
     for e in policy_terms(p, sol.bits, sol.policy, info):
         head = f"U_{{{e['agent']},{e['time']}}}"
         lines.append(f"  {head} = {_fmt_terms(e['expanded_form'])}")

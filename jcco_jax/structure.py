@@ -39,6 +39,7 @@ __all__ = [
     "Layout",
     "Condition",
     "compile_structure",
+    "schedule_mask",
     "check_conditions",
     "require_conditions",
 ]
@@ -60,7 +61,9 @@ class Layout(NamedTuple):
     Shapes: H+1 stages, k options, n_V, n_Z, n_q free prescription entries, du controls.
 
     base_mask:   (H+1, n_V)     1 where the baseline makes a component of V_{h+1} common
-    option_mask: (k, H+1, n_V)  1 where sharing option o makes a component common
+    opt_stage:   (k,) int        stage (share time - 1) at which option o measures
+    opt_comp:    (k, d) int      the components of V it makes common (d = max d_y)
+    opt_on:      (k, d)          1 for real components (d_y^i of them)
     sel:         (H+1, n_Z, n_V) selection V_{h+1} -> Z_{h+1}
     free_row:    (H+1, n_q) int  control row of each free prescription entry
     free_col:    (H+1, n_q) int  private slot column (in Z_h) of each free entry
@@ -72,11 +75,14 @@ class Layout(NamedTuple):
                                  (V stored as V[perm[h]]): the measurable ones first
     may_measure: (H+1, n_m)      1 for the (leading) components some schedule may measure
 
-    base_mask, option_mask and sel are already in the permuted order.
+    base_mask, opt_comp and sel are already in the permuted order; :func:`schedule_mask`
+    turns a weight vector into the (H+1, n_V) measurement mask.
     """
 
     base_mask: np.ndarray
-    option_mask: np.ndarray
+    opt_stage: np.ndarray
+    opt_comp: np.ndarray
+    opt_on: np.ndarray
     sel: np.ndarray
     free_row: np.ndarray
     free_col: np.ndarray
@@ -216,14 +222,21 @@ def compile_structure(problem: Problem) -> InfoStructure:
                 sel[h, dx + p + c, src + c] = 1.0
 
     k = len(options)
-    option_mask = np.zeros((k, H + 1, n_V))
+    dmax = max(dys)
+    opt_stage = np.zeros(k, dtype=np.int64)
+    opt_comp = np.zeros((k, dmax), dtype=np.int64)
+    opt_on = np.zeros((k, dmax))
     alpha = np.asarray(problem.alpha)
     option_cost = np.zeros(k)
+    measurable = base_mask > 0                                          # (H+1, n_V)
     for o_idx, o in enumerate(options):
         i, t, s = o
         h = s - 1
         start = yoff + cy[i - 1] if t == s else soff + slot_pos[h][(i, t)]
-        option_mask[o_idx, h, start: start + dys[i - 1]] = 1.0
+        opt_stage[o_idx] = h
+        opt_comp[o_idx, : dys[i - 1]] = np.arange(start, start + dys[i - 1])
+        opt_on[o_idx, : dys[i - 1]] = 1.0
+        measurable[h, start: start + dys[i - 1]] = True
         option_cost[o_idx] = alpha[i - 1] * dys[i - 1]
 
     # free prescription entries: agent i's control rows x agent i's slot components of Z_h
@@ -246,7 +259,6 @@ def compile_structure(problem: Problem) -> InfoStructure:
 
     # Order the components of each V_{h+1} so that those some schedule may measure come
     # first: the conditioning loop then runs over static positions 0..n_m-1.
-    measurable = (base_mask > 0) | np.any(option_mask > 0, axis=0)        # (H+1, n_V)
     n_m = max(1, int(measurable.sum(axis=1).max()))
     perm = np.zeros((H + 1, n_V), dtype=np.int64)
     may_measure = np.zeros((H + 1, n_m))
@@ -255,11 +267,12 @@ def compile_structure(problem: Problem) -> InfoStructure:
         perm[h] = np.concatenate([on, np.flatnonzero(~measurable[h])])
         may_measure[h, : len(on)] = 1.0
         base_mask[h] = base_mask[h][perm[h]]
-        option_mask[:, h] = option_mask[:, h][:, perm[h]]
         sel[h] = sel[h][:, perm[h]]
+    inv = np.argsort(perm, axis=1)
+    opt_comp = inv[opt_stage[:, None], opt_comp] * (opt_on > 0)
     sel_on = sel.sum(axis=2)
     sel_idx = np.argmax(sel, axis=2).astype(np.int64)
-    layout = Layout(base_mask=base_mask, option_mask=option_mask, sel=sel, free_row=free_row,
+    layout = Layout(base_mask=base_mask, opt_stage=opt_stage, opt_comp=opt_comp, opt_on=opt_on, sel=sel, free_row=free_row,
                     free_col=free_col, free_on=free_on, option_cost=option_cost, sel_idx=sel_idx, sel_on=sel_on,
                     perm=perm, may_measure=may_measure)
     return InfoStructure(
@@ -267,6 +280,18 @@ def compile_structure(problem: Problem) -> InfoStructure:
         useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,
         slots=tuple(slots), n_Z=n_Z, n_V=n_V, n_q=n_q, layout=layout,
     )
+
+
+def schedule_mask(layout: Layout, weights):
+    """Measurement mask (H+1, n_V) of a schedule: the baseline plus each option's weight.
+
+    weights: (k,) in [0, 1] (0/1 for an exact schedule).  Pure jnp, vmappable.
+    """
+    import jax.numpy as jnp
+
+    w = jnp.asarray(weights)
+    vals = w[:, None] * layout.opt_on
+    return jnp.asarray(layout.base_mask).at[layout.opt_stage[:, None], layout.opt_comp].add(vals)
 
 
 # ----------------------------------------------------------------------------- conditions
@@ -345,7 +370,9 @@ def check_conditions(problem: Problem) -> List[Condition]:
             need = max(r_of(j, tp) for tp in range(1, t + 1))  # when all of I_{j,t} is common
             worst = max(range(1, t + 1), key=lambda tp: r_of(j, tp))
             M = Bj.copy()
-            for s in range(t + 1, H + 1):
+            # PN can only fail at times s < need (agent k != j at s, or everyone at the release
+            # time R(j, s) >= s of one of agent j's own later observations)
+            for s in range(t + 1, min(need, H + 1)):
                 scale_m = np.linalg.norm(M)
                 if scale_m == 0:
                     break

@@ -36,7 +36,7 @@ def test_solve_json_contract(capsys, paper_path):
     assert opt["communication_cost"] == pytest.approx(0.4, abs=1e-15)
     assert round(ans["no_sharing"]["control_cost"], 3) == 46.410
     assert ans["no_sharing"]["total_cost"] == ans["no_sharing"]["control_cost"]
-    assert ans["method"] == "exhaustive" and ans["schedules_evaluated"] == 16
+    assert ans["method"] == "decomposition" and ans["schedules_evaluated"] == 16
     pol = {(e["agent"], e["time"]): e for e in opt["policy"]}
     assert set(pol) == {(1, 1), (2, 1), (1, 2), (2, 2)}
     for e in opt["policy"]:
@@ -100,3 +100,20 @@ def test_console_entry_point(paper_path):
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", "/nonexistent.json"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_methods_agree(capsys, paper_path):
+    answers = {}
+    for args in (["--method", "exhaustive"], ["--method", "decomposition"], ["--method", "exhaustive", "--prune"],
+                 ["--method", "decomposition", "--prune"]):
+        code, out, _ = run(capsys, "solve", str(paper_path), "--json", *args)
+        assert code == 0
+        answers[" ".join(args)] = json.loads(out)
+    methods = {k: a["method"] for k, a in answers.items()}
+    assert methods == {"--method exhaustive": "exhaustive", "--method decomposition": "decomposition",
+                       "--method exhaustive --prune": "exhaustive (pruned)",
+                       "--method decomposition --prune": "decomposition (pruned)"}
+    ref = answers["--method exhaustive"]["optimal"]
+    for a in answers.values():
+        assert a["optimal"]["bits"] == ref["bits"]
+        assert a["optimal"]["total_cost"] == pytest.approx(ref["total_cost"], rel=1e-12)

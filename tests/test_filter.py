@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import jcco_jax
+from jcco_jax.structure import schedule_mask
 from jcco_jax import cib_filter, compile_structure, stage_arrays
 from jcco_jax.schedule import _as_jax
 from problems import random_problem
@@ -29,7 +30,7 @@ def test_covariances_match_dense_conditioning(rng, case):
     stages = stage_arrays(params, layout)
     idx = rng.choice(info.n_schedules, size=min(6, info.n_schedules), replace=False)
     for bits in np.asarray(jcco_jax.index_to_bits(info, idx)):
-        mask = layout.base_mask + jnp.tensordot(bits, layout.option_mask, axes=1)
+        mask = schedule_mask(layout, jnp.asarray(bits))
         filt = jax.jit(cib_filter)(stages, layout, mask)
         shares = shares_of(info, bits)
         ct = info.common_time(bits)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jcco_jax.structure import schedule_mask
 from jcco_jax import cib_filter, compile_structure, index_to_bits, riccati, stage_arrays
 from jcco_jax.schedule import _as_jax
 from problems import random_problem
@@ -38,7 +39,7 @@ def test_value_function_quadratic_part(rng, case):
     Pc = centralized_riccati(p)
     dx = p.state_dim
     for bits in np.asarray(index_to_bits(info, [0, info.n_schedules - 1, info.n_schedules // 3])):
-        mask = layout.base_mask + jnp.tensordot(bits, layout.option_mask, axes=1)
+        mask = schedule_mask(layout, jnp.asarray(bits))
         filt = cib_filter(stages, layout, mask)
         ric = jax.jit(riccati)(stages, layout, filt, params.Q1[-1])
         for h in range(1, p.horizon + 1):

@@ -1,0 +1,271 @@
+"""Exact schedule search in polynomial time: the per-time decomposition of the optimal cost.
+
+With P_h the centralized Riccati solution, Lambda_h = Q2_h + B_h' P_{h+1} B_h and
+K_h = Lambda_h^+ B_h' P_{h+1} A_h, completing the square gives for every strategy
+
+    J = tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) + sum_h E||U_h + K_h X_h||^2_{Lambda_h}.
+
+Every useful action is common one step later (partial nestedness + Assumption 3), so the
+common part of U_h can cancel K_h E[X_h | C_h] whatever happened before, and the last sum
+splits into independent static team problems, one per time (docs/decomposition.md):
+
+    f_h(sigma_h) = min_F E||K_h e_x + F e_p||^2_{Lambda_h},    e = Z_h - E[Z_h | C_h],
+
+F block diagonal (agent i's rows on agent i's private slots), where sigma_h is the set of
+slots of Z_h (observations that may still be private at h) that the schedule has shared
+by h.  Cov(e) is the no-sharing CIB covariance conditioned on the shared slots, so every
+f_h(sigma) comes from one filter run.  The best schedule is a shortest path over
+sigma_1, ..., sigma_H: a slot once shared stays shared until the baseline releases it, and
+adding slot b at time h costs alpha_i d_y^i.
+
+Work: H x 2^m stage problems, m = max_h |slots(h)|, instead of 2^k schedules.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._numerics import RTOL, psd_solve, sym, x64
+from .errors import ProblemError
+from .filter import cib_filter, stage_arrays
+from .problem import Params, Problem
+from .schedule import SearchResult, _as_jax
+from .structure import InfoStructure, Layout, compile_structure, require_conditions
+
+__all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables",
+           "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
+
+#: Largest number of possibly-private observations at one time the tables are built for.
+MAX_SLOTS = 22
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+class DecompositionTables(NamedTuple):
+    """Static per-time data of the decomposition (numpy; m = max_h |slots(h)|, d = max d_y).
+
+    comp:    (H, m, d) int   Z_h component indices of slot b's elements
+    comp_on: (H, m, d)       1 for real elements
+    real:    (H, m)          1 for real slots (the rest is padding)
+    nxt:     (H, m) int      bit of slot b in slots(h+1), or -1 when it leaves (released)
+    price:   (H, m)          cost of sharing slot b at time h (inf for padding; with
+                             pruning, inf unless the slot is observed at h)
+    contrib: (k, H) int      sigma_h += bits_o * contrib[o, h]: schedule -> per-time states
+    """
+
+    comp: np.ndarray
+    comp_on: np.ndarray
+    real: np.ndarray
+    nxt: np.ndarray
+    price: np.ndarray
+    contrib: np.ndarray
+
+
+def decomposition_tables(info: InfoStructure, alpha, prune: bool = False) -> DecompositionTables:
+    H, dx = info.horizon, info.state_dim
+    dys = info.obs_dims
+    m = max(1, max(len(info.slots[h]) for h in range(1, H + 1)))
+    if m > MAX_SLOTS:
+        raise ProblemError(f"decomposition: {m} observations may be private at one time (limit {MAX_SLOTS})")
+    d = max(dys)
+    comp = np.zeros((H, m, d), np.int64)
+    comp_on = np.zeros((H, m, d))
+    real = np.zeros((H, m))
+    nxt = -np.ones((H, m), np.int64)
+    price = np.full((H, m), np.inf)
+    pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(H + 2)]
+    for h in range(1, H + 1):
+        off = dx
+        for b, (i, t) in enumerate(info.slots[h]):
+            for c in range(dys[i - 1]):
+                comp[h - 1, b, c] = off + c
+                comp_on[h - 1, b, c] = 1.0
+            off += dys[i - 1]
+            real[h - 1, b] = 1.0
+            nxt[h - 1, b] = pos[h + 1].get((i, t), -1)
+            if not prune or t == h:
+                price[h - 1, b] = alpha[i - 1] * dys[i - 1]
+    contrib = np.zeros((info.n_options, H), np.int64)
+    for o, (i, t, s) in enumerate(info.options):
+        for h in range(s, H + 1):
+            b = pos[h].get((i, t))
+            if b is not None:
+                contrib[o, h - 1] = 1 << b
+    return DecompositionTables(comp=comp, comp_on=comp_on, real=real, nxt=nxt, price=price, contrib=contrib)
+
+
+def centralized_riccati(params: Params, rtol: float = RTOL):
+    """P_h (h = 1..H+1), Lambda_h and K_h (h = 1..H): shapes (H+1, dx, dx), (H, du, du), (H, du, dx)."""
+
+    def step(P, xs):
+        A, B, Q1, Q2 = xs
+        BP = B.T @ P
+        Lam = sym(Q2 + BP @ B)
+        K = psd_solve(Lam, BP @ A, rtol)
+        P_h = sym(Q1 + A.T @ P @ A - (BP @ A).T @ K)
+        return P_h, (P_h, Lam, K)
+
+    H = params.A.shape[0]
+    P_end = params.Q1[H]
+    _, (P, Lam, K) = jax.lax.scan(step, P_end, (params.A, params.B, params.Q1[:H], params.Q2), reverse=True)
+    return jnp.concatenate([P, P_end[None]]), Lam, K
+
+
+def _condition_slot(S, comp, on, rtol):
+    """Condition a covariance on the (exact) elements ``comp`` of one slot."""
+    d0 = jnp.diagonal(S)
+    for c in range(comp.shape[0]):
+        k = comp[c]
+        col = S[:, k]
+        ok = (on[c] > 0) & (col[k] > rtol * d0[k] + _TINY)
+        g = jnp.where(ok, col / jnp.where(ok, col[k], 1.0), 0.0)
+        S = S - jnp.outer(g, col)
+    return sym(S)
+
+
+def _stage_values_one(Sigma_base, comp, comp_on, Lam, K, fr, fc, fon, rtol):
+    """f_h(sigma) for all 2^m states sigma of one time: (2^m,)."""
+    m = comp.shape[0]
+    S = Sigma_base[None]
+    for b in range(m):          # subset lattice: states with top bit b from those without
+        S = jnp.concatenate([S, jax.vmap(lambda s: _condition_slot(s, comp[b], comp_on[b], rtol))(S)])
+    dx = K.shape[1]
+    LK = Lam @ K
+    on2 = fon[:, None] * fon[None, :]
+    Lq = Lam[fr][:, fr] * on2
+
+    def value(Sig):
+        Hq = Lq * Sig[fc][:, fc]
+        bq = jnp.sum(LK[fr] * Sig[:dx, fc].T, axis=1) * fon
+        f = psd_solve(Hq, -bq, rtol)
+        return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
+
+    return jax.vmap(value)(S)
+
+
+def stage_value_tables(params: Params, layout: Layout, comp, comp_on, rtol: float = RTOL):
+    """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
+
+    Pure and jittable (comp, comp_on from :func:`decomposition_tables`).
+    """
+    P, Lam, K = centralized_riccati(params, rtol)
+    stages = stage_arrays(params, layout)
+    filt = cib_filter(stages, layout, layout.base_mask, rtol=rtol)       # no sharing
+    const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
+    xs = (filt.Sigma[1:], comp, comp_on, Lam, K, layout.free_row[1:], layout.free_col[1:], layout.free_on[1:])
+    f = jax.lax.map(lambda x: _stage_values_one(*x, rtol), xs)
+    return const, f
+
+
+_stage_value_tables = jax.jit(stage_value_tables)
+
+
+def _superset_min(V, price, m):
+    """W(tau) = min over sigma >= tau of V(sigma) + price(sigma - tau), and its argmin."""
+    n = V.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int64)
+    best = idx
+    W = V
+    for b in range(m):
+        bit = jnp.int64(1) << b
+        has = (idx & bit) != 0
+        up = idx | bit
+        cand = W[up] + price[b]
+        take = (~has) & (cand < W)
+        W = jnp.where(take, cand, W)
+        best = jnp.where(take, best[up], best)
+    return W, best
+
+
+@functools.partial(jax.jit, static_argnames=("m",))
+def _dp(f, price, nxt, real, m: int):
+    """Backward shortest path over the per-time states; returns (J - const, argmin table)."""
+    H, n = f.shape
+    idx = jnp.arange(n, dtype=jnp.int64)
+    bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
+
+    def step(W_next, xs):
+        f_h, price_h, nxt_h, real_h, price_next = xs
+        del price_next
+        # tau(sigma): continuing slots' bits at their positions in slots(h+1)
+        shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
+        tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
+        V = f_h + W_next[tau]
+        W, best = _superset_min(V, price_h, m)
+        return W, (W, best)
+
+    W_end = jnp.zeros(n, f.dtype)
+    xs = (f, price, nxt, real, price)
+    W1, (W, best) = jax.lax.scan(step, W_end, xs, reverse=True)
+    return W1[0], best, W
+
+
+@x64
+def decomposition_search(problem: Problem, *, prune: bool = False, info: Optional[InfoStructure] = None
+                         ) -> SearchResult:
+    """The exact optimal open-loop schedule by the per-time dynamic program.
+
+    ``prune`` allows only sharing at the observation's own time (exact when prices do not
+    depend on the share time, as in the problem format: docs/decomposition.md).
+    """
+    t0 = time.perf_counter()
+    require_conditions(problem)
+    info = info or compile_structure(problem)
+    tab = decomposition_tables(info, problem.alpha, prune)
+    H, m = tab.real.shape
+    params, layout = _as_jax(problem.params), _as_jax(info.layout)
+    const, f = _stage_value_tables(params, layout, jnp.asarray(tab.comp), jnp.asarray(tab.comp_on))
+    best_rest, best, _ = _dp(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
+    best = np.asarray(best)
+    # forward reconstruction of sigma_1..sigma_H
+    bits = np.zeros(info.n_options, dtype=int)
+    opt_index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
+    tau = 0
+    for h in range(1, H + 1):
+        sigma = int(best[h - 1, tau])
+        new = sigma & ~tau
+        for b, (i, t) in enumerate(info.slots[h]):
+            if new >> b & 1:
+                bits[opt_index[(i, t, h)]] = 1
+        tau = 0
+        for b in range(len(info.slots[h])):
+            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
+                tau |= 1 << int(tab.nxt[h - 1, b])
+    total = float(const + best_rest)
+    control = float(_costs_from_tables(const, f, jnp.asarray(tab.contrib), jnp.asarray(bits[None], jnp.int64))[0])
+    no_share = float(const + jnp.sum(f[:, 0]))
+    comm = float(bits @ info.layout.option_cost)
+    if not all(np.isfinite(v) for v in (total, control, no_share)):
+        raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
+    if abs(control + comm - total) > 1e-9 * max(1.0, abs(total)):
+        raise ProblemError("decomposition: internal inconsistency between the path and its schedule")
+    n_sched = 1
+    for opts in info.choice_options:
+        n_sched *= 1 + (1 if prune else len(opts))
+    return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
+                        evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),
+                        control_costs=None, total_costs=None, seconds=time.perf_counter() - t0)
+
+
+@jax.jit
+def _costs_from_tables(const, f, contrib, bits):
+    sigma = bits @ contrib                                     # (m, H) state index per time
+    H = f.shape[0]
+    return const + jnp.sum(f[jnp.arange(H)[None, :], sigma], axis=1)
+
+
+@x64
+def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = None) -> np.ndarray:
+    """Control cost of each schedule in ``bits`` (m, k) by the decomposition: (m,)."""
+    require_conditions(problem)
+    info = info or compile_structure(problem)
+    tab = decomposition_tables(info, problem.alpha)
+    const, f = _stage_value_tables(_as_jax(problem.params), _as_jax(info.layout), jnp.asarray(tab.comp),
+                                   jnp.asarray(tab.comp_on))
+    b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, info.n_options))
+    return np.asarray(_costs_from_tables(const, f, jnp.asarray(tab.contrib), b))

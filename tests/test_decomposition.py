@@ -1,0 +1,76 @@
+"""The per-time decomposition against the Theorem 4 path (docs/decomposition.md)."""
+
+import zlib
+
+import chex
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax import compile_structure, decomposition_costs, decomposition_search, exhaustive_search, index_to_bits
+from jcco_jax.decomposition import decomposition_tables, stage_value_tables
+from jcco_jax.schedule import _as_jax
+from problems import random_pn_release, random_problem
+
+CASES = [
+    dict(structure="one_step_delay", n=3, H=3),
+    dict(structure="one_direction_one_step_delay", n=3, H=3),
+    dict(structure="single_controller", n=3, H=4, delay=2),
+    dict(structure="single_controller", n=2, H=5, delay=3, dx=2, dys=[1, 2]),
+    dict(structure="turn_based", n=3, H=4),
+    dict(structure="turn_based", n=2, H=4, dx=2, dys=[2, 1], dus=[1, 2]),
+    dict(structure="release", n=3, H=3),
+    dict(structure="release", n=2, H=4, dx=3, dys=[2, 1], singular=True),
+    dict(structure="one_step_delay", n=2, H=3, dx=3, dys=[2, 2], dus=[2, 1], singular=True),
+]
+
+
+def _id(c):
+    return f"{c['structure']}-n{c['n']}-H{c['H']}-dx{c.get('dx', 1)}{'-s' if c.get('singular') else ''}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=_id)
+def test_every_schedule_and_the_optimum(case):
+    rng = np.random.default_rng(zlib.crc32(_id(case).encode()))
+    p = random_problem(rng, **case, alpha=float(rng.choice([0.01, 0.1, 0.5])))
+    info = compile_structure(p)
+    ex = exhaustive_search(p, keep_all=True)
+    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+    dec = decomposition_costs(p, bits)
+    chex.assert_trees_all_close(dec, ex.control_costs, rtol=1e-9)
+    d = decomposition_search(p)
+    assert d.best_total == pytest.approx(ex.best_total, rel=1e-10)
+    assert d.best_control == pytest.approx(ex.control_costs[jcco_jax.bits_to_index(info, d.best_bits)], rel=1e-9)
+    assert d.no_sharing_control == pytest.approx(ex.no_sharing_control, rel=1e-10)
+    # dominance: sharing at the label time or never loses nothing
+    for r in (exhaustive_search(p, prune=True), decomposition_search(p, prune=True)):
+        assert r.best_total == pytest.approx(ex.best_total, rel=1e-10)
+        assert all(o.share_time == o.label_time for b, o in zip(r.best_bits, info.options) if b)
+
+
+def test_random_release_tables(rng):
+    for _ in range(4):
+        p = random_problem(rng, "release", n=3, H=3, release=random_pn_release(rng, 3, 3), alpha=0.05)
+        info = compile_structure(p)
+        bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+        chex.assert_trees_all_close(decomposition_costs(p, bits), jcco_jax.schedule_costs(p, bits), rtol=1e-9)
+        assert decomposition_search(p).best_total == pytest.approx(exhaustive_search(p).best_total, rel=1e-10)
+
+
+def test_stage_values_are_monotone(rng):
+    """More common information never raises a stage cost (the dominance argument)."""
+    p = random_problem(rng, "turn_based", n=3, H=5, dx=2)
+    info = compile_structure(p)
+    tab = decomposition_tables(info, p.alpha)
+    _, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), tab.comp, tab.comp_on)
+    f = np.asarray(f)
+    H, n = f.shape
+    for b in range(tab.real.shape[1]):
+        lo = np.array([s for s in range(n) if not s >> b & 1])
+        assert np.all(f[:, lo | (1 << b)] <= f[:, lo] * (1 + 1e-12) + 1e-12)
+
+
+def test_paper_example(paper):
+    d = decomposition_search(paper)
+    assert d.best_bits.tolist() == [1, 0, 0, 1]
+    assert round(d.best_control, 3) == 45.947 and round(d.best_total, 3) == 46.347
