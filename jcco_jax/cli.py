@@ -3,6 +3,7 @@
     jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition] [--prune]
                [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
     jcco check PROBLEM.json
+    jcco experiment --out DIR [--structures ...] [--agents N] [--horizon H] [--delay D] [--alpha A ...] [--seeds 1-10]
 
 Errors are one line on standard error and a nonzero exit status (2 for a problem the
 library refuses, 1 for anything else); set JCCO_DEBUG=1 for a traceback.
@@ -35,6 +36,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
     c.add_argument("problem")
+    e = sub.add_parser("experiment", help="the paper's Section VI experiments over random seeds")
+    e.add_argument("--out", required=True, help="output folder (results.csv, problems/, figures)")
+    e.add_argument("--structures", nargs="+", default=None, help="default: all four named structures")
+    e.add_argument("--agents", type=int, default=3)
+    e.add_argument("--horizon", type=int, default=None, help="default: 6 (single controller, turn-based) or 7")
+    e.add_argument("--delay", type=int, default=2, help="single-controller delay (default 2)")
+    e.add_argument("--alpha", nargs="+", type=float, default=None, help="default: 0.05 0.1 0.2 0.5")
+    e.add_argument("--seeds", default="1-10", help="e.g. 1-10 or 1,3,5 (default 1-10)")
+    e.add_argument("--no-figures", action="store_true")
+    e.add_argument("--no-progress", action="store_true")
     return p
 
 
@@ -59,6 +70,24 @@ def _solve(args) -> int:
     return 0
 
 
+def _experiment(args) -> int:
+    import time
+
+    from .experiment import PAPER_ALPHAS, run_experiment
+    from .problem import STRUCTURES
+
+    if args.agents < 2:
+        raise _Usage("--agents: must be >= 2")
+    t0 = time.perf_counter()
+    rows = run_experiment(args.out, structures=args.structures or STRUCTURES, agents=args.agents,
+                          horizon=args.horizon, delay=args.delay, alphas=args.alpha or PAPER_ALPHAS,
+                          seeds=args.seeds, figures=not args.no_figures,
+                          progress=False if args.no_progress else None)
+    sys.stdout.write(f"{len(rows)} exact optima in {time.perf_counter() - t0:.1f} s; wrote "
+                     f"{os.path.join(args.out, 'results.csv')}\n")
+    return 0
+
+
 def _check(args) -> int:
     from .problem import load_problem
     from .structure import check_conditions
@@ -80,7 +109,7 @@ def main(argv=None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "check": _check}[args.command](args)
+        return {"solve": _solve, "check": _check, "experiment": _experiment}[args.command](args)
     except ProblemError as e:
         print(f"jcco: error: {e}", file=sys.stderr)
         return 2

@@ -38,7 +38,8 @@ from .problem import Params, Problem
 from .schedule import SearchResult, _as_jax
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
-__all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables",
+__all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
+           "active_entries",
            "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
@@ -116,53 +117,133 @@ def centralized_riccati(params: Params, rtol: float = RTOL):
     return jnp.concatenate([P, P_end[None]]), Lam, K
 
 
-def _condition_slot(S, comp, on, rtol):
-    """Condition a covariance on the (exact) elements ``comp`` of one slot."""
-    d0 = jnp.diagonal(S)
-    for c in range(comp.shape[0]):
-        k = comp[c]
-        col = S[:, k]
-        ok = (on[c] > 0) & (col[k] > rtol * d0[k] + _TINY)
-        g = jnp.where(ok, col / jnp.where(ok, col[k], 1.0), 0.0)
-        S = S - jnp.outer(g, col)
-    return sym(S)
+def _stage_values_one(Sigma_base, ridx, sidx, s_on, Lam, K, fr, fcR, fon, rtol):
+    """f_h(sigma) for all 2^m states sigma of one time: (2^m,).
 
-
-def _stage_values_one(Sigma_base, comp, comp_on, Lam, K, fr, fc, fon, rtol):
-    """f_h(sigma) for all 2^m states sigma of one time: (2^m,)."""
-    m = comp.shape[0]
-    S = Sigma_base[None]
-    for b in range(m):          # subset lattice: states with top bit b from those without
-        S = jnp.concatenate([S, jax.vmap(lambda s: _condition_slot(s, comp[b], comp_on[b], rtol))(S)])
+    The states are built on the subset lattice: level b conditions the states without
+    slot b on slot b.  Each level carries only the covariance of R (X and the slots the
+    stage problem needs, ``ridx``) and of the slots not yet decided (``sidx[b:]``), so the
+    matrices shrink as the number of states grows.  A slot in R appears twice; conditioning
+    on its copy zeroes both (exact Gaussian conditioning of duplicated variables).
+    Index n_Z points at an appended zero row (padding).
+    """
+    n_Z = Sigma_base.shape[0]
+    m, d = sidx.shape
+    r = ridx.shape[0]
+    Sp = jnp.zeros((n_Z + 1, n_Z + 1), Sigma_base.dtype).at[:n_Z, :n_Z].set(Sigma_base)
+    idx = jnp.concatenate([ridx, sidx.reshape(-1)])
+    S = Sp[idx][:, idx][None]                                    # (1, r + m d, r + m d)
+    for b in range(m):
+        C = S
+        d0 = jnp.diagonal(S, axis1=1, axis2=2)
+        for c in range(d):
+            k = r + c
+            col = C[:, :, k]                                     # (states, D)
+            piv = col[:, k]
+            ok = (s_on[b, c] > 0) & (piv > rtol * d0[:, k] + _TINY)
+            g = jnp.where(ok[:, None], col / jnp.where(ok, piv, 1.0)[:, None], 0.0)
+            C = C - g[:, :, None] * col[:, None, :]
+        S = jnp.concatenate([S, sym(C)])
+        keep = np.r_[0:r, r + d: S.shape[1]]                     # drop slot b's block
+        S = S[:, keep][:, :, keep]
     dx = K.shape[1]
     LK = Lam @ K
     on2 = fon[:, None] * fon[None, :]
     Lq = Lam[fr][:, fr] * on2
 
     def value(Sig):
-        Hq = Lq * Sig[fc][:, fc]
-        bq = jnp.sum(LK[fr] * Sig[:dx, fc].T, axis=1) * fon
+        Hq = Lq * Sig[fcR][:, fcR]
+        bq = jnp.sum(LK[fr] * Sig[:dx, fcR].T, axis=1) * fon
         f = psd_solve(Hq, -bq, rtol)
         return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
 
     return jax.vmap(value)(S)
 
 
-def stage_value_tables(params: Params, layout: Layout, comp, comp_on, rtol: float = RTOL):
+def _restricted_indices(info: InfoStructure, comp, comp_on, free):
+    """ridx (H, r) and the free columns as positions in R, for :func:`_stage_values_one`."""
+    fr, fc, fon = (np.asarray(x) for x in free)
+    H = fr.shape[0]
+    dx, n_Z = info.state_dim, info.n_Z
+    rel = [sorted({int(c) for c, o in zip(fc[h], fon[h]) if o > 0}) for h in range(H)]
+    r = dx + max(len(x) for x in rel)
+    ridx = np.full((H, r), n_Z, np.int64)
+    fcR = np.zeros_like(fc)
+    for h in range(H):
+        ridx[h, :dx] = np.arange(dx)
+        ridx[h, dx: dx + len(rel[h])] = rel[h]
+        pos = {c: dx + j for j, c in enumerate(rel[h])}
+        fcR[h] = [pos.get(int(c), 0) for c in fc[h]]
+    sidx = np.where(np.asarray(comp_on) > 0, np.asarray(comp), n_Z)
+    return ridx, sidx, fcR
+
+
+def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL):
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
-    Pure and jittable (comp, comp_on from :func:`decomposition_tables`).
+    Pure and jittable; ``index`` = (ridx, sidx, s_on, fr, fcR, fon) from :func:`stage_index`.
     """
     P, Lam, K = centralized_riccati(params, rtol)
     stages = stage_arrays(params, layout)
     filt = cib_filter(stages, layout, layout.base_mask, rtol=rtol)       # no sharing
     const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
-    xs = (filt.Sigma[1:], comp, comp_on, Lam, K, layout.free_row[1:], layout.free_col[1:], layout.free_on[1:])
+    ridx, sidx, s_on, fr, fcR, fon = index
+    xs = (filt.Sigma[1:], ridx, sidx, s_on, Lam, K, fr, fcR, fon)
     f = jax.lax.map(lambda x: _stage_values_one(*x, rtol), xs)
     return const, f
 
 
 _stage_value_tables = jax.jit(stage_value_tables)
+_centralized_riccati = jax.jit(centralized_riccati)
+
+
+def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):
+    """Index arrays for :func:`stage_value_tables` (jnp); Lams, Ks (optional, one or a
+    batch of instances) let :func:`active_entries` drop exactly decoupled agents."""
+    lay = info.layout
+    if Lams is None:
+        free = (np.asarray(lay.free_row)[1:], np.asarray(lay.free_col)[1:], np.asarray(lay.free_on)[1:])
+    else:
+        free = active_entries(lay, info.control_dims, Lams, Ks)
+    ridx, sidx, fcR = _restricted_indices(info, tab.comp, tab.comp_on, free)
+    return tuple(jnp.asarray(x) for x in (ridx, sidx, tab.comp_on, free[0], fcR, free[2]))
+
+
+def active_entries(layout: Layout, control_dims, Lams, Ks):
+    """Prescription entries that can be nonzero at the optimum, per time: (row, col, on) (H, n_q').
+
+    Agent i's entries are dropped at time h when its control is exactly decoupled there:
+    Lambda_h[i, j] = 0 for every j != i and (Lambda_h K_h)[i] = 0.  Its block of the stage
+    problem then has a zero linear term and no coupling, so F_i = 0 is optimal (exact: the
+    test is on exact zeros, which structural zeros of B and Q^2 produce).  Lams, Ks:
+    (..., H, du, du), (..., H, du, dx), several instances at once (the union is kept).
+    """
+    Lams, Ks = np.asarray(Lams), np.asarray(Ks)
+    Lams = Lams.reshape((-1,) + Lams.shape[-3:])
+    Ks = Ks.reshape((-1,) + Ks.shape[-3:])
+    cu = np.concatenate([[0], np.cumsum(control_dims)]).astype(int)
+    agent_of_row = np.repeat(np.arange(len(control_dims)), control_dims)
+    H = Lams.shape[1]
+    LK = np.einsum("shij,shjk->shik", Lams, Ks)
+    keep = []
+    for h in range(H):
+        active = np.zeros(len(control_dims), bool)
+        for i in range(len(control_dims)):
+            r = slice(cu[i], cu[i + 1])
+            off = np.delete(Lams[:, h, r, :], np.arange(cu[i], cu[i + 1]), axis=2)
+            active[i] = np.any(LK[:, h, r, :] != 0) or np.any(off != 0)
+        on = np.asarray(layout.free_on[h + 1]) > 0
+        rows = np.asarray(layout.free_row[h + 1])
+        keep.append([q for q in range(len(on)) if on[q] and active[agent_of_row[rows[q]]]])
+    n_q = max(1, max(len(k) for k in keep))
+    fr = np.zeros((H, n_q), np.int64)
+    fc = np.zeros((H, n_q), np.int64)
+    fon = np.zeros((H, n_q))
+    for h, k in enumerate(keep):
+        fr[h, : len(k)] = np.asarray(layout.free_row[h + 1])[k]
+        fc[h, : len(k)] = np.asarray(layout.free_col[h + 1])[k]
+        fon[h, : len(k)] = 1.0
+    return fr, fc, fon
 
 
 def _superset_min(V, price, m):
@@ -219,7 +300,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     tab = decomposition_tables(info, problem.alpha, prune)
     H, m = tab.real.shape
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
-    const, f = _stage_value_tables(params, layout, jnp.asarray(tab.comp), jnp.asarray(tab.comp_on))
+    _, Lam, K = _centralized_riccati(params)
+    const, f = _stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     best_rest, best, _ = _dp(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
     best = np.asarray(best)
     # forward reconstruction of sigma_1..sigma_H
@@ -265,7 +347,8 @@ def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = 
     require_conditions(problem)
     info = info or compile_structure(problem)
     tab = decomposition_tables(info, problem.alpha)
-    const, f = _stage_value_tables(_as_jax(problem.params), _as_jax(info.layout), jnp.asarray(tab.comp),
-                                   jnp.asarray(tab.comp_on))
+    params = _as_jax(problem.params)
+    _, Lam, K = _centralized_riccati(params)
+    const, f = _stage_value_tables(params, _as_jax(info.layout), stage_index(info, tab, Lam, K))
     b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, info.n_options))
     return np.asarray(_costs_from_tables(const, f, jnp.asarray(tab.contrib), b))

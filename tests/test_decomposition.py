@@ -8,7 +8,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax import compile_structure, decomposition_costs, decomposition_search, exhaustive_search, index_to_bits
-from jcco_jax.decomposition import decomposition_tables, stage_value_tables
+from jcco_jax.decomposition import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.schedule import _as_jax
 from problems import random_pn_release, random_problem
 
@@ -62,7 +62,7 @@ def test_stage_values_are_monotone(rng):
     p = random_problem(rng, "turn_based", n=3, H=5, dx=2)
     info = compile_structure(p)
     tab = decomposition_tables(info, p.alpha)
-    _, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), tab.comp, tab.comp_on)
+    _, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), stage_index(info, tab))
     f = np.asarray(f)
     H, n = f.shape
     for b in range(tab.real.shape[1]):

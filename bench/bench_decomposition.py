@@ -1,0 +1,73 @@
+"""Scale of the decomposition method, and its agreement with exhaustive search.
+
+    python bench/bench_decomposition.py [--csv bench/results/decomposition.csv]
+
+Times the per-time dynamic program on the issue's large instances (warm: the second run,
+after compilation) and on the paper-size instances next to the exhaustive search.
+Run by hand; never by CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jcco_jax  # noqa: E402
+from jcco_jax.experiment import random_instance  # noqa: E402
+
+LARGE = [("one_step_delay", dict(n=10, H=1000)), ("turn_based", dict(n=5, H=200)),
+         ("single_controller", dict(n=6, H=200, delay=3))]
+PAPER = [("one_step_delay", dict(n=3, H=7)), ("one_direction_one_step_delay", dict(n=3, H=7)),
+         ("single_controller", dict(n=3, H=6, delay=2)), ("turn_based", dict(n=3, H=6))]
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--csv", default="bench/results/decomposition.csv")
+    ap.add_argument("--skip-large", action="store_true")
+    ap.add_argument("--exhaustive-limit", type=int, default=2 ** 21)
+    a = ap.parse_args()
+    rows = []
+    print(f"{'instance':<44}{'k':>7}{'m':>4}{'first s':>9}{'warm s':>9}{'exhaustive s':>14}{'|diff|':>10}")
+    cases = ([] if a.skip_large else LARGE) + PAPER
+    for structure, kw in cases:
+        # Section VI-B instances (Q^2 = I, B zero where the structure says), seed 0
+        p = random_instance(0, structure, **kw)
+        info = jcco_jax.compile_structure(p)
+        m = max(len(s) for s in info.slots)
+        r1, t1 = timed(lambda: jcco_jax.decomposition_search(p, info=info))
+        r2, t2 = timed(lambda: jcco_jax.decomposition_search(p, info=info))
+        tex, diff = None, None
+        if info.n_schedules <= a.exhaustive_limit:
+            ex, tex = timed(lambda: jcco_jax.exhaustive_search(p, info=info, progress=False))
+            diff = abs(ex.best_total - r2.best_total)
+        name = f"{structure} " + " ".join(f"{k}={v}" for k, v in kw.items())
+        print(f"{name:<44}{info.n_options:>7}{m:>4}{t1:>9.2f}{t2:>9.2f}"
+              f"{'' if tex is None else f'{tex:.1f}':>14}{'' if diff is None else f'{diff:.1e}':>10}")
+        rows.append([structure, kw, info.n_options, m, f"{t1:.3f}", f"{t2:.3f}",
+                     "" if tex is None else f"{tex:.2f}", "" if diff is None else f"{diff:.3e}"])
+    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
+    with open(a.csv, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["structure", "size", "options", "max_slots", "first_s", "warm_s", "exhaustive_s", "abs_diff"])
+        w.writerows(rows)
+    print(f"wrote {a.csv}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,259 @@
+"""Batched studies over random instances: the paper's Section VI-B, reproducible by seed.
+
+Instances (Section VI-B): each nonzero block of A_h, B_{i,h}, E_{i,h} uniform on
+[0.8, 1.3], [0.5, 1.2], [0.7, 1.3]; noise covariances diagonal with entries uniform on
+[0.5, 2.0]; Sigma_1 diagonal, uniform on [1.0, 3.0]; B zero where the structure says so.
+The paper does not state its cost matrices: Q^1_h = I and Q^2_h = I here.  For vector
+dimensions every entry of a block is drawn from its range, and A_h is divided by d_x to
+keep its spectral radius comparable to the scalar case.  A seed (with the structure and
+sizes) fully determines an instance through jax.random; instances of one size stack into
+one Params pytree, so the stage tables are vmapped over seeds, computed once and reused
+for every alpha.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from typing import Dict, List, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._numerics import x64
+from .decomposition import _centralized_riccati, _dp, _stage_value_tables, decomposition_tables, stage_index
+from .errors import ProblemError
+from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
+from .schedule import _as_jax
+from .solve import write_atomic, dumps
+from .structure import InfoStructure, compile_structure, require_conditions
+
+__all__ = ["PAPER_HORIZON", "PAPER_ALPHAS", "controller_mask", "random_params", "random_instance",
+           "ExperimentRow", "run_experiment", "best_cost_by_count"]
+
+PAPER_HORIZON = {"one_step_delay": 7, "one_direction_one_step_delay": 7, "single_controller": 6, "turn_based": 6}
+PAPER_ALPHAS = (0.05, 0.1, 0.2, 0.5)
+_CSV_COLUMNS = ["structure", "seed", "alpha", "total_cost", "control_cost", "communication_cost",
+                "shared_elements", "schedule", "problem"]
+
+
+def controller_mask(structure: str, n: int, H: int) -> np.ndarray:
+    """(H, n) 1 where B_{i,h} may be nonzero under the named structure."""
+    m = np.ones((H, n))
+    if structure == "single_controller":
+        m[:, 1:] = 0
+    elif structure == "turn_based":
+        m[:] = 0
+        for h in range(1, H + 1):
+            m[h - 1, turn_based_controller(h, n) - 1] = 1
+    return m
+
+
+def random_params(key, structure: str, n: int, H: int, dx: int = 1, dy: int = 1, du: int = 1) -> Params:
+    """One random instance's arrays (jittable, vmappable over ``key``)."""
+    ks = jax.random.split(key, 7)
+    u = jax.random.uniform
+    A = u(ks[0], (H, dx, dx), minval=0.8, maxval=1.3) / dx
+    cmask = jnp.repeat(jnp.asarray(controller_mask(structure, n, H)), du, axis=1)[:, None, :]
+    B = u(ks[1], (H, dx, n * du), minval=0.5, maxval=1.2) * cmask
+    E = u(ks[2], (H, n * dy, dx), minval=0.7, maxval=1.3)
+    S0 = jax.vmap(jnp.diag)(u(ks[3], (H, dx), minval=0.5, maxval=2.0))
+    So = jax.vmap(jnp.diag)(u(ks[4], (H, n * dy), minval=0.5, maxval=2.0))
+    S1 = jnp.diag(u(ks[5], (dx,), minval=1.0, maxval=3.0))
+    Q1 = jnp.broadcast_to(jnp.eye(dx), (H + 1, dx, dx))
+    Q2 = jnp.broadcast_to(jnp.eye(n * du), (H, n * du, n * du))
+    return Params(A=A, B=B, E=E, Sigma_1=S1, Sigma_0=S0, Sigma_obs=So, Q1=Q1, Q2=Q2)
+
+
+_random_params_batch = jax.jit(jax.vmap(random_params, in_axes=(0, None, None, None, None, None, None)),
+                               static_argnums=(1, 2, 3, 4, 5, 6))
+
+
+def _baseline(structure: str, delay: int) -> dict:
+    b = {"structure": structure}
+    if structure == "single_controller":
+        b["delay"] = delay
+    return b
+
+
+def _problem(params: Params, structure: str, n: int, delay: int, alpha: float, name: str, dy: int, du: int) -> Problem:
+    P = jax.tree_util.tree_map(np.asarray, params)
+    return make_problem(A=P.A, B=P.B, E=P.E, Sigma_1=P.Sigma_1, Sigma_0=P.Sigma_0, Sigma_obs=P.Sigma_obs, Q1=P.Q1,
+                        Q2=P.Q2, obs_dims=[dy] * n, control_dims=[du] * n, baseline=_baseline(structure, delay),
+                        alpha=alpha, name=name)
+
+
+@x64
+def random_instance(seed: int, structure: str, n: int = 3, H: Optional[int] = None, delay: int = 2,
+                    alpha: float = 0.1, dx: int = 1, dy: int = 1, du: int = 1) -> Problem:
+    """The instance of ``seed`` (Section VI-B sampling), as a validated Problem."""
+    H = H or PAPER_HORIZON[structure]
+    params = jax.tree_util.tree_map(lambda a: a[0], _random_params_batch(
+        jnp.asarray([jax.random.PRNGKey(seed)]), structure, n, H, dx, dy, du))
+    return _problem(params, structure, n, delay, alpha, f"{structure} n={n} H={H} seed={seed}", dy, du)
+
+
+class ExperimentRow(NamedTuple):
+    structure: str
+    seed: int
+    alpha: float
+    total_cost: float
+    control_cost: float
+    communication_cost: float
+    shared_elements: int
+    schedule: str
+    problem: str
+
+
+def _reconstruct(info: InfoStructure, tab, best) -> np.ndarray:
+    bits = np.zeros(info.n_options, dtype=int)
+    index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
+    tau = 0
+    for h in range(1, info.horizon + 1):
+        sigma = int(best[h - 1, tau])
+        new = sigma & ~tau
+        for b, (i, t) in enumerate(info.slots[h]):
+            if new >> b & 1:
+                bits[index[(i, t, h)]] = 1
+        tau = 0
+        for b in range(len(info.slots[h])):
+            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
+                tau |= 1 << int(tab.nxt[h - 1, b])
+    return bits
+
+
+def best_cost_by_count(info: InfoStructure, tab, const: float, f: np.ndarray) -> np.ndarray:
+    """Least control cost among schedules sharing exactly N elements, N = 0..max: (N_max+1,).
+
+    A forward dynamic program over (sigma_h, elements shared so far) on the decomposition's
+    stage tables (inf where no schedule shares exactly N elements).
+    """
+    H = info.horizon
+    dys = info.obs_dims
+    total_el = sum(dys[i - 1] for (i, t) in info.choice_obs)
+    C = total_el + 1
+    INF = np.inf
+    D = np.full((1, C), INF)
+    D[0, 0] = 0.0
+    prev_slots: Sequence = ()
+    for h in range(1, H + 1):
+        slots = info.slots[h]
+        m = len(slots)
+        pos = {s: b for b, s in enumerate(slots)}
+        # project the previous states onto the slots that continue to h
+        E = np.full((1 << m, C), INF)
+        for sp in range(D.shape[0]):
+            tau = 0
+            for b, s in enumerate(prev_slots):
+                if sp >> b & 1 and s in pos:
+                    tau |= 1 << pos[s]
+            E[tau] = np.minimum(E[tau], D[sp])
+        el = np.array([dys[i - 1] for (i, t) in slots], dtype=int)
+        Dn = np.full((1 << m, C), INF)
+        for tau in range(1 << m):
+            if not np.isfinite(E[tau]).any():
+                continue
+            free = [b for b in range(m) if not tau >> b & 1]
+            for r in range(1 << len(free)):
+                add = sum(1 << free[j] for j in range(len(free)) if r >> j & 1)
+                k = int(sum(el[b] for b in range(m) if add >> b & 1))
+                shifted = np.full(C, INF)
+                shifted[k:] = E[tau][: C - k]
+                Dn[tau | add] = np.minimum(Dn[tau | add], shifted)
+        D = Dn + f[h - 1][: 1 << m, None]
+        prev_slots = slots
+    return const + D.min(axis=0)
+
+
+def _parse_seeds(spec) -> List[int]:
+    if isinstance(spec, (list, tuple)):
+        return [int(s) for s in spec]
+    out = []
+    for part in str(spec).split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    return out
+
+
+@x64
+def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents: int = 3,
+                   horizon: Optional[int] = None, delay: int = 2, alphas: Sequence[float] = PAPER_ALPHAS,
+                   seeds="1-10", figures: bool = True, progress: Optional[bool] = None,
+                   dims: Sequence[int] = (1, 1, 1)) -> List[ExperimentRow]:
+    """Exact optima for every (structure, seed, alpha); writes results.csv, problems/, figures.
+
+    Every file is written whole or not at all (temporary file + rename).
+    """
+    import sys
+    seeds = _parse_seeds(seeds)
+    dx, dy, du = dims
+    for s in structures:
+        if s not in STRUCTURES:
+            raise ProblemError(f"--structures: unknown structure {s!r} (expected {', '.join(STRUCTURES)})")
+    if any(a < 0 for a in alphas):
+        raise ProblemError("--alpha: prices must be >= 0")
+    os.makedirs(os.path.join(out_dir, "problems"), exist_ok=True)
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = None
+    if show:
+        from tqdm import tqdm
+        bar = tqdm(total=len(structures) * len(seeds), desc="instances", file=sys.stderr, leave=False)
+    rows: List[ExperimentRow] = []
+    fig2: Dict[str, dict] = {}
+    for structure in structures:
+        H = horizon or PAPER_HORIZON[structure]
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+        batch = _random_params_batch(keys, structure, agents, H, dx, dy, du)      # seeds stacked
+        first = _problem(jax.tree_util.tree_map(lambda a: a[0], batch), structure, agents, delay, alphas[0],
+                         "", dy, du)
+        require_conditions(first)
+        info = compile_structure(first)
+        tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
+        layout = _as_jax(info.layout)
+        _, Lam, K = jax.vmap(_centralized_riccati)(batch)
+        index = stage_index(info, tab, Lam, K)                                   # union over seeds
+        const, f = jax.vmap(_stage_value_tables, in_axes=(0, None, None))(batch, layout, index)  # (S,), (S, H, 2^m)
+        f_np, const_np = np.asarray(f), np.asarray(const)
+        H_, m = tab.real.shape
+        for a in alphas:
+            price = jnp.asarray(tab.price) * a
+            rest, best, _ = jax.vmap(lambda fs: _dp(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
+            rest, best = np.asarray(rest), np.asarray(best)
+            for si, seed in enumerate(seeds):
+                bits = _reconstruct(info, tab, best[si])
+                sigma = bits @ tab.contrib
+                control = float(const_np[si] + f_np[si][np.arange(H_), sigma].sum())
+                shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))
+                comm = float(a * shared)
+                if abs(control + comm - (const_np[si] + rest[si])) > 1e-9 * max(1.0, control):
+                    raise ProblemError("experiment: internal inconsistency in the dynamic program")
+                rel = os.path.join("problems", f"{structure}-n{agents}-H{H}-seed{seed}-alpha{a:g}.json")
+                prob = _problem(jax.tree_util.tree_map(lambda x: x[si], batch), structure, agents, delay, a,
+                                f"{structure} n={agents} H={H} seed={seed} alpha={a:g}", dy, du)
+                write_atomic(os.path.join(out_dir, rel), dumps(problem_to_dict(prob)))
+                rows.append(ExperimentRow(structure, seed, float(a), control + comm, control, comm, shared,
+                                          "".join(str(int(b)) for b in bits), rel))
+        if structure in ("one_step_delay", "one_direction_one_step_delay"):
+            fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const_np[0]), f_np[0])}
+        if bar is not None:
+            bar.update(len(seeds))
+    if bar is not None:
+        bar.close()
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_CSV_COLUMNS)
+    for r in rows:
+        w.writerow([r.structure, r.seed, f"{r.alpha:g}", repr(r.total_cost), repr(r.control_cost),
+                    repr(r.communication_cost), r.shared_elements, r.schedule, r.problem])
+    write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
+    if figures:
+        from .figures import figure1, figure2
+        figure1(rows, os.path.join(out_dir, "figure1.png"), structures, alphas)
+        if fig2:
+            figure2(fig2, os.path.join(out_dir, "figure2.png"))
+    return rows

@@ -1,0 +1,75 @@
+"""The paper's Figures 1 and 2 from an experiment (matplotlib's object API: no global state)."""
+
+from __future__ import annotations
+
+import io
+from typing import Dict, Sequence
+
+import numpy as np
+
+from .solve import write_atomic
+
+__all__ = ["figure1", "figure2"]
+
+_LABELS = {"one_step_delay": "one-step delay", "one_direction_one_step_delay": "one-direction one-step delay",
+           "single_controller": "single controller", "turn_based": "turn-based"}
+
+
+def _save(fig, path):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=130, bbox_inches="tight")
+    write_atomic(path, buf.getvalue())
+
+
+def figure1(rows, path: str, structures: Sequence[str], alphas: Sequence[float]) -> None:
+    """(a) mean control and communication cost, stacked; (b) mean number of shared elements."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 4.6))
+    ax1, ax2 = fig.subplots(1, 2)
+    width = 0.8 / max(len(alphas), 1)
+    x = np.arange(len(structures))
+    colors = [f"C{j}" for j in range(len(alphas))]
+    for j, a in enumerate(alphas):
+        ctrl = [np.mean([r.control_cost for r in rows if r.structure == s and r.alpha == a]) for s in structures]
+        comm = [np.mean([r.communication_cost for r in rows if r.structure == s and r.alpha == a]) for s in structures]
+        shared = [np.mean([r.shared_elements for r in rows if r.structure == s and r.alpha == a]) for s in structures]
+        pos = x - 0.4 + width * (j + 0.5)
+        ax1.bar(pos, ctrl, width, color=colors[j], label=f"alpha = {a:g}: control")
+        ax1.bar(pos, comm, width, bottom=ctrl, color=colors[j], alpha=0.35, hatch="//",
+                label=f"alpha = {a:g}: communication")
+        ax2.bar(pos, shared, width, color=colors[j], label=f"alpha = {a:g}")
+    for ax in (ax1, ax2):
+        ax.set_xticks(x)
+        ax.set_xticklabels([_LABELS.get(s, s) for s in structures], rotation=12)
+        ax.set_xlabel("baseline sharing protocol")
+    n_seeds = len({r.seed for r in rows})
+    ax1.set_ylabel("mean cost (cost units)")
+    ax1.set_title(f"(a) optimal total cost = control (solid) + communication (hatched), mean of {n_seeds} seeds")
+    ax1.legend(fontsize=7, ncol=2)
+    ax2.set_ylabel("mean number of additionally shared elements")
+    ax2.set_title(f"(b) shared elements at the optimum, mean of {n_seeds} seeds")
+    ax2.legend(fontsize=8)
+    _save(fig, path)
+
+
+def figure2(data: Dict[str, dict], path: str, alpha_max: float = 0.6) -> None:
+    """Total cost against alpha for the best schedule with each number N of shared elements."""
+    from matplotlib.figure import Figure
+
+    keys = list(data)
+    fig = Figure(figsize=(6 * len(keys), 4.6))
+    axes = np.atleast_1d(fig.subplots(1, len(keys)))
+    alpha = np.linspace(0.0, alpha_max, 121)
+    for ax, key, tag in zip(axes, keys, "abcd"):
+        by = data[key]["by_count"]
+        Ns = [N for N in range(len(by)) if np.isfinite(by[N])]
+        lines = np.array([by[N] + alpha * N for N in Ns])
+        for k, N in enumerate(Ns):
+            ax.plot(alpha, lines[k], lw=1.0, color=f"C{k % 10}", label=f"N = {N}")
+        ax.plot(alpha, lines.min(axis=0), "k--", lw=2.0, label="optimum (lower envelope)")
+        ax.set_xlabel("communication price alpha (cost per shared element)")
+        ax.set_ylabel("total cost J = control + communication (cost units)")
+        ax.set_title(f"({tag}) {_LABELS.get(key, key)}, seed {data[key]['seed']}: best schedule per N")
+        ax.legend(fontsize=6, ncol=3)
+    _save(fig, path)

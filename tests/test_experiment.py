@@ -1,0 +1,108 @@
+"""Batched experiments over seeds (Section VI-B) and the `jcco experiment` command."""
+
+import csv
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax.cli import main
+from jcco_jax.decomposition import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.experiment import best_cost_by_count, random_instance, run_experiment, _random_params_batch
+from jcco_jax.schedule import _as_jax
+
+
+def test_instances_follow_section_vi_b():
+    p = random_instance(4, "turn_based", n=3, H=6)
+    q = random_instance(4, "turn_based", n=3, H=6)
+    chex.assert_trees_all_equal(p.params, q.params)                       # a seed determines it
+    r = random_instance(5, "turn_based", n=3, H=6)
+    assert not np.allclose(p.params.A, r.params.A)
+    P = p.params
+    assert np.all((P.A >= 0.8) & (P.A <= 1.3)) and np.all((P.E >= 0.7) & (P.E <= 1.3))
+    for h in range(6):
+        for i in range(3):
+            b = P.B[h, 0, i]
+            assert (0.5 <= b <= 1.2) if i == h % 3 else b == 0.0
+    assert np.all(np.diag(P.Sigma_1) >= 1.0) and np.all(np.diag(P.Sigma_1) <= 3.0)
+    d = np.diagonal(P.Sigma_obs, axis1=1, axis2=2)
+    assert np.all((d >= 0.5) & (d <= 2.0)) and np.count_nonzero(P.Sigma_obs - np.eye(3) * d[:, None, :]) == 0
+    jcco_jax.require_conditions(p)
+
+
+def test_batched_over_seeds_equals_one_at_a_time():
+    seeds = [1, 2, 3]
+    batch = _random_params_batch(jnp.stack([jax.random.PRNGKey(s) for s in seeds]), "one_step_delay", 3, 4, 1, 1, 1)
+    one = random_instance(1, "one_step_delay", n=3, H=4)
+    info = jcco_jax.compile_structure(one)
+    tab = decomposition_tables(info, one.alpha)
+    layout = _as_jax(info.layout)
+    c_b, f_b = jax.vmap(stage_value_tables, in_axes=(0, None, None))(batch, layout, stage_index(info, tab))
+    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules)))
+    both = jax.vmap(jax.vmap(jcco_jax.control_cost, in_axes=(None, None, 0)), in_axes=(0, None, None))(
+        batch, layout, jnp.asarray(bits))
+    for k, s in enumerate(seeds):
+        p = random_instance(s, "one_step_delay", n=3, H=4)
+        c, f = stage_value_tables(_as_jax(p.params), layout, stage_index(info, tab))
+        chex.assert_trees_all_close((c_b[k], f_b[k]), (c, f), rtol=1e-13)
+        chex.assert_trees_all_close(both[k], jcco_jax.schedule_costs(p, bits), rtol=1e-13)
+
+
+@pytest.mark.parametrize("structure", ["one_step_delay", "one_direction_one_step_delay"])
+def test_best_cost_by_count_against_exhaustive(structure):
+    p = random_instance(2, structure, n=3, H=3)
+    info = jcco_jax.compile_structure(p)
+    ex = jcco_jax.exhaustive_search(p, keep_all=True)
+    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+    counts = bits.sum(axis=1)
+    tab = decomposition_tables(info, p.alpha)
+    const, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), stage_index(info, tab))
+    by = best_cost_by_count(info, tab, float(const), np.asarray(f))
+    for N in range(len(by)):
+        assert by[N] == pytest.approx(ex.control_costs[counts == N].min(), rel=1e-10)
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    code = main(["experiment", "--out", str(out), "--structures", "one_step_delay", "turn_based",
+                 "single_controller", "--agents", "2", "--horizon", "4", "--alpha", "0.02", "0.2", "2",
+                 "--seeds", "1-3", "--no-progress"])
+    assert code == 0
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    return out, rows
+
+
+def test_results_table(experiment):
+    out, rows = experiment
+    assert len(rows) == 3 * 3 * 3
+    assert list(rows[0]) == ["structure", "seed", "alpha", "total_cost", "control_cost", "communication_cost",
+                             "shared_elements", "schedule", "problem"]
+    for r in rows:
+        assert float(r["total_cost"]) == pytest.approx(float(r["control_cost"]) + float(r["communication_cost"]),
+                                                       rel=1e-14)
+        assert float(r["communication_cost"]) == pytest.approx(float(r["alpha"]) * int(r["shared_elements"]))
+        assert r["schedule"].count("1") == int(r["shared_elements"])
+    for s in {(r["structure"], r["seed"]) for r in rows}:
+        rs = sorted((r for r in rows if (r["structure"], r["seed"]) == s), key=lambda r: float(r["alpha"]))
+        shared = [int(r["shared_elements"]) for r in rs]
+        total = [float(r["total_cost"]) for r in rs]
+        assert shared == sorted(shared, reverse=True)            # cheaper talk, more sharing
+        assert total == sorted(total)                            # and a lower total cost
+    assert {(out / name).read_bytes()[:8] for name in ("figure1.png", "figure2.png")} == {b"\x89PNG\r\n\x1a\n"}
+    assert not [p for p in out.rglob(".jcco-*")]
+
+
+def test_rows_resolve_with_jcco_solve(experiment, capsys):
+    out, rows = experiment
+    for r in rows[::4]:
+        code = main(["solve", str(out / r["problem"]), "--json", "--method", "exhaustive", "--no-progress"])
+        assert code == 0
+        ans = json.loads(capsys.readouterr().out)
+        assert ans["optimal"]["total_cost"] == pytest.approx(float(r["total_cost"]), rel=1e-9)
+        assert "".join(map(str, ans["optimal"]["bits"])) == r["schedule"]
