@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--delay", type=int, default=2, help="single-controller delay (default 2)")
     e.add_argument("--alpha", nargs="+", type=float, default=None, help="default: 0.05 0.1 0.2 0.5")
     e.add_argument("--seeds", default="1-10", help="e.g. 1-10 or 1,3,5 (default 1-10)")
+    e.add_argument("--dims", nargs=3, type=int, default=[1, 1, 1], metavar=("DX", "DY", "DU"),
+                   help="state, per-agent observation and per-agent control dimensions (default 1 1 1)")
     e.add_argument("--no-figures", action="store_true")
     e.add_argument("--no-progress", action="store_true")
     return p
@@ -78,10 +80,12 @@ def _experiment(args) -> int:
 
     if args.agents < 2:
         raise _Usage("--agents: must be >= 2")
+    if min(args.dims) < 1:
+        raise _Usage("--dims: dimensions must be >= 1")
     t0 = time.perf_counter()
     rows = run_experiment(args.out, structures=args.structures or STRUCTURES, agents=args.agents,
                           horizon=args.horizon, delay=args.delay, alphas=args.alpha or PAPER_ALPHAS,
-                          seeds=args.seeds, figures=not args.no_figures,
+                          seeds=args.seeds, figures=not args.no_figures, dims=tuple(args.dims),
                           progress=False if args.no_progress else None)
     sys.stdout.write(f"{len(rows)} exact optima in {time.perf_counter() - t0:.1f} s; wrote "
                      f"{os.path.join(args.out, 'results.csv')}\n")

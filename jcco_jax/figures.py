@@ -11,7 +11,7 @@ from .solve import write_atomic
 
 __all__ = ["figure1", "figure2"]
 
-_LABELS = {"one_step_delay": "one-step delay", "one_direction_one_step_delay": "one-direction one-step delay",
+_LABELS = {"one_step_delay": "one-step delay", "one_direction_one_step_delay": "one-direction\none-step delay",
            "single_controller": "single controller", "turn_based": "turn-based"}
 
 
@@ -41,14 +41,15 @@ def figure1(rows, path: str, structures: Sequence[str], alphas: Sequence[float])
         ax2.bar(pos, shared, width, color=colors[j], label=f"alpha = {a:g}")
     for ax in (ax1, ax2):
         ax.set_xticks(x)
-        ax.set_xticklabels([_LABELS.get(s, s) for s in structures], rotation=12)
+        ax.set_xticklabels([_LABELS.get(s, s) for s in structures], fontsize=8)
         ax.set_xlabel("baseline sharing protocol")
     n_seeds = len({r.seed for r in rows})
     ax1.set_ylabel("mean cost (cost units)")
-    ax1.set_title(f"(a) optimal total cost = control (solid) + communication (hatched), mean of {n_seeds} seeds")
+    ax1.set_title(f"(a) optimal cost: control (solid) + communication (hatched)\nmean of {n_seeds} seeds",
+                  fontsize=10)
     ax1.legend(fontsize=7, ncol=2)
     ax2.set_ylabel("mean number of additionally shared elements")
-    ax2.set_title(f"(b) shared elements at the optimum, mean of {n_seeds} seeds")
+    ax2.set_title(f"(b) additionally shared elements at the optimum\nmean of {n_seeds} seeds", fontsize=10)
     ax2.legend(fontsize=8)
     _save(fig, path)
 
@@ -70,6 +71,7 @@ def figure2(data: Dict[str, dict], path: str, alpha_max: float = 0.6) -> None:
         ax.plot(alpha, lines.min(axis=0), "k--", lw=2.0, label="optimum (lower envelope)")
         ax.set_xlabel("communication price alpha (cost per shared element)")
         ax.set_ylabel("total cost J = control + communication (cost units)")
-        ax.set_title(f"({tag}) {_LABELS.get(key, key)}, seed {data[key]['seed']}: best schedule per N")
+        ax.set_title(f"({tag}) {_LABELS.get(key, key).replace(chr(10), ' ')}, seed {data[key]['seed']}:\n"
+                     "total cost of the best schedule sharing N elements", fontsize=10)
         ax.legend(fontsize=6, ncol=3)
     _save(fig, path)

@@ -106,3 +106,14 @@ def test_rows_resolve_with_jcco_solve(experiment, capsys):
         ans = json.loads(capsys.readouterr().out)
         assert ans["optimal"]["total_cost"] == pytest.approx(float(r["total_cost"]), rel=1e-9)
         assert "".join(map(str, ans["optimal"]["bits"])) == r["schedule"]
+
+
+def test_vector_dimension_variant(tmp_path):
+    rows = run_experiment(str(tmp_path), structures=["one_direction_one_step_delay"], agents=2, horizon=3,
+                          alphas=[0.05, 1.0], seeds="1-2", figures=False, progress=False, dims=(2, 2, 1))
+    assert len(rows) == 4
+    for r in rows:
+        p = jcco_jax.load_problem(tmp_path / r.problem)
+        assert p.state_dim == 2 and p.obs_dims == (2, 2)
+        ex = jcco_jax.exhaustive_search(p)
+        assert ex.best_total == pytest.approx(r.total_cost, rel=1e-9)
