@@ -12,12 +12,9 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import pathlib
-import sys
 import time
 
 import jax
-import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 

@@ -303,21 +303,7 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     _, Lam, K = _centralized_riccati(params)
     const, f = _stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     best_rest, best, _ = _dp(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
-    best = np.asarray(best)
-    # forward reconstruction of sigma_1..sigma_H
-    bits = np.zeros(info.n_options, dtype=int)
-    opt_index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
-    tau = 0
-    for h in range(1, H + 1):
-        sigma = int(best[h - 1, tau])
-        new = sigma & ~tau
-        for b, (i, t) in enumerate(info.slots[h]):
-            if new >> b & 1:
-                bits[opt_index[(i, t, h)]] = 1
-        tau = 0
-        for b in range(len(info.slots[h])):
-            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
-                tau |= 1 << int(tab.nxt[h - 1, b])
+    bits = reconstruct_schedule(info, tab, np.asarray(best))
     total = float(const + best_rest)
     control = float(_costs_from_tables(const, f, jnp.asarray(tab.contrib), jnp.asarray(bits[None], jnp.int64))[0])
     no_share = float(const + jnp.sum(f[:, 0]))
@@ -332,6 +318,24 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
                         evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0)
+
+
+def reconstruct_schedule(info: InfoStructure, tab: DecompositionTables, best) -> np.ndarray:
+    """Bits of the optimal path: sigma_h = best[h-1, tau_h], tau_1 = empty (forward pass)."""
+    bits = np.zeros(info.n_options, dtype=int)
+    index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
+    tau = 0
+    for h in range(1, info.horizon + 1):
+        sigma = int(best[h - 1, tau])
+        new = sigma & ~tau
+        for b, (i, t) in enumerate(info.slots[h]):
+            if new >> b & 1:
+                bits[index[(i, t, h)]] = 1
+        tau = 0
+        for b in range(len(info.slots[h])):
+            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
+                tau |= 1 << int(tab.nxt[h - 1, b])
+    return bits
 
 
 @jax.jit

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import x64
-from .decomposition import _centralized_riccati, _dp, _stage_value_tables, decomposition_tables, stage_index
+from .decomposition import _centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule, stage_index
 from .errors import ProblemError
 from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
 from .schedule import _as_jax
@@ -105,23 +105,6 @@ class ExperimentRow(NamedTuple):
     shared_elements: int
     schedule: str
     problem: str
-
-
-def _reconstruct(info: InfoStructure, tab, best) -> np.ndarray:
-    bits = np.zeros(info.n_options, dtype=int)
-    index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
-    tau = 0
-    for h in range(1, info.horizon + 1):
-        sigma = int(best[h - 1, tau])
-        new = sigma & ~tau
-        for b, (i, t) in enumerate(info.slots[h]):
-            if new >> b & 1:
-                bits[index[(i, t, h)]] = 1
-        tau = 0
-        for b in range(len(info.slots[h])):
-            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
-                tau |= 1 << int(tab.nxt[h - 1, b])
-    return bits
 
 
 def best_cost_by_count(info: InfoStructure, tab, const: float, f: np.ndarray) -> np.ndarray:
@@ -225,7 +208,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
             rest, best, _ = jax.vmap(lambda fs: _dp(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
             rest, best = np.asarray(rest), np.asarray(best)
             for si, seed in enumerate(seeds):
-                bits = _reconstruct(info, tab, best[si])
+                bits = reconstruct_schedule(info, tab, best[si])
                 sigma = bits @ tab.contrib
                 control = float(const_np[si] + f_np[si][np.arange(H_), sigma].sum())
                 shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))

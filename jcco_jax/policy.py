@@ -170,7 +170,7 @@ def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStru
     """
     info = info or compile_structure(problem)
     H, n = info.horizon, info.agents
-    dy, du = sum(info.obs_dims), sum(info.control_dims)
+    du = sum(info.control_dims)
     cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
     exp, obs = _info_masks(info, bits)
     out = []

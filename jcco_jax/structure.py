@@ -167,7 +167,7 @@ def compile_structure(problem: Problem) -> InfoStructure:
     """
     H, n, dx = problem.horizon, problem.agents, problem.state_dim
     dys, dus = problem.obs_dims, problem.control_dims
-    dy, du = sum(dys), sum(dus)
+    dy = sum(dys)
     cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
     cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
     rel = problem.release

@@ -34,6 +34,43 @@ def information_sets(release, shares, n, H):
     return labels
 
 
+def primitives(problem):
+    """Linear maps from the primitive randomness xi = [X_1, W_0 (H dx), W_obs (H dy)].
+
+    Returns (S, Xmap, Bmap, Ymap, YB): Cov(xi); zero-control states X^0_h = Xmap[h-1] xi
+    (h = 1..H+1); the effect of the controls on the state, X_h = X^0_h + Bmap[h-1] U;
+    zero-control observations Y^0 = Ymap xi; and Y = Y^0 + YB U.
+    """
+    P = problem.params
+    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
+    H, dx = A.shape[0], A.shape[1]
+    dy, du = E.shape[1], B.shape[2]
+    nxi = dx + H * dx + H * dy
+    S = np.zeros((nxi, nxi))
+    S[:dx, :dx] = P.Sigma_1
+    for h in range(H):
+        o = dx + h * dx
+        S[o:o + dx, o:o + dx] = P.Sigma_0[h]
+        o = dx + H * dx + h * dy
+        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
+    Xmap = np.zeros((H + 1, dx, nxi))
+    Xmap[0][:, :dx] = np.eye(dx)
+    Bmap = np.zeros((H + 1, dx, H * du))
+    for h in range(H):
+        Xmap[h + 1] = A[h] @ Xmap[h]
+        Xmap[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
+        Bmap[h + 1] = A[h] @ Bmap[h]
+        Bmap[h + 1][:, h * du:(h + 1) * du] += B[h]
+    Ymap = np.zeros((H * dy, nxi))
+    YB = np.zeros((H * dy, H * du))
+    for h in range(H):
+        Ymap[h * dy:(h + 1) * dy] = E[h] @ Xmap[h]
+        Ymap[h * dy:(h + 1) * dy, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
+        YB[h * dy:(h + 1) * dy] = E[h] @ Bmap[h]
+    return S, Xmap, Bmap, Ymap, YB
+
+
+
 def ho_chu(problem, shares):
     """Optimal control cost and observation-form gains of the schedule ``shares``.
 
@@ -48,30 +85,8 @@ def ho_chu(problem, shares):
     cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
     cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
 
-    # primitive randomness xi = [X_1, W_0 (H dx), W_obs (H dy)]
-    nxi = dx + H * dx + H * dy
-    S = np.zeros((nxi, nxi))
-    S[:dx, :dx] = P.Sigma_1
-    for h in range(H):
-        o = dx + h * dx
-        S[o:o + dx, o:o + dx] = P.Sigma_0[h]
-        o = dx + H * dx + h * dy
-        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
-    # zero-control states X^0_h = Xmap[h] xi, h = 1..H+1; controls' effect X_h += Bmap[h] u
-    Xmap = np.zeros((H + 1, dx, nxi))
-    Xmap[0][:, :dx] = np.eye(dx)
-    Bmap = np.zeros((H + 1, dx, H * du))
-    for h in range(H):
-        Xmap[h + 1] = A[h] @ Xmap[h]
-        Xmap[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
-        Bmap[h + 1] = A[h] @ Bmap[h]
-        Bmap[h + 1][:, h * du:(h + 1) * du] += B[h]
-    Ymap = np.zeros((H * dy, nxi))      # Y^0 = Ymap xi
-    YB = np.zeros((H * dy, H * du))     # Y = Y^0 + YB u
-    for h in range(H):
-        Ymap[h * dy:(h + 1) * dy] = E[h] @ Xmap[h]
-        Ymap[h * dy:(h + 1) * dy, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
-        YB[h * dy:(h + 1) * dy] = E[h] @ Bmap[h]
+    S, Xmap, Bmap, Ymap, YB = primitives(problem)
+    nxi = S.shape[0]
 
     Xall = Xmap.reshape((H + 1) * dx, nxi)
     Ball = Bmap.reshape((H + 1) * dx, H * du)
@@ -119,31 +134,10 @@ def policy_cost(problem, G_obs):
     Independent of the library: U = G (Y^0 + YB U)  =>  U = (I - G YB)^{-1} G Y^0.
     """
     P = problem.params
-    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
-    H, dx = A.shape[0], A.shape[1]
-    dy, du = E.shape[1], B.shape[2]
-    nxi = dx + H * dx + H * dy
-    S = np.zeros((nxi, nxi))
-    S[:dx, :dx] = P.Sigma_1
-    for h in range(H):
-        o = dx + h * dx
-        S[o:o + dx, o:o + dx] = P.Sigma_0[h]
-        o = dx + H * dx + h * dy
-        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
-    Xmap = np.zeros((H + 1, dx, nxi))
-    Xmap[0][:, :dx] = np.eye(dx)
-    Bmap = np.zeros((H + 1, dx, H * du))
-    for h in range(H):
-        Xmap[h + 1] = A[h] @ Xmap[h]
-        Xmap[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
-        Bmap[h + 1] = A[h] @ Bmap[h]
-        Bmap[h + 1][:, h * du:(h + 1) * du] += B[h]
-    Ymap = np.zeros((H * dy, nxi))
-    YB = np.zeros((H * dy, H * du))
-    for h in range(H):
-        Ymap[h * dy:(h + 1) * dy] = E[h] @ Xmap[h]
-        Ymap[h * dy:(h + 1) * dy, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
-        YB[h * dy:(h + 1) * dy] = E[h] @ Bmap[h]
+    H, dx = P.A.shape[0], P.A.shape[1]
+    du = P.B.shape[2]
+    S, Xmap, Bmap, Ymap, YB = primitives(problem)
+    nxi = S.shape[0]
     G0 = np.linalg.solve(np.eye(H * du) - G_obs @ YB, G_obs)       # U = G0 Y^0 = G0 Ymap xi
     Umap = G0 @ Ymap
     Xall = Xmap.reshape((H + 1) * dx, nxi) + Bmap.reshape((H + 1) * dx, H * du) @ Umap
@@ -165,25 +159,14 @@ def dense_belief_covariance(problem, slots_h, common_labels, h):
     to everyone at h.
     """
     P = problem.params
-    A, E = np.asarray(P.A), np.asarray(P.E)
-    H, dx = A.shape[0], A.shape[1]
+    E = np.asarray(P.E)
+    H, dx = P.A.shape[0], P.A.shape[1]
     dy = E.shape[1]
     dys = problem.obs_dims
     cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
-    nxi = dx + H * dx + H * dy
-    S = np.zeros((nxi, nxi))
-    S[:dx, :dx] = P.Sigma_1
-    for t in range(H):
-        o = dx + t * dx
-        S[o:o + dx, o:o + dx] = P.Sigma_0[t]
-        o = dx + H * dx + t * dy
-        S[o:o + dy, o:o + dy] = P.Sigma_obs[t]
-    X = [None] * (H + 2)
-    X[1] = np.zeros((dx, nxi))
-    X[1][:, :dx] = np.eye(dx)
-    for t in range(1, H + 1):
-        X[t + 1] = A[t - 1] @ X[t]
-        X[t + 1][:, dx + (t - 1) * dx: dx + t * dx] += np.eye(dx)
+    S, Xmap, _, _, _ = primitives(problem)
+    nxi = S.shape[0]
+    X = [None] + list(Xmap)
 
     def ymap(i, t):
         rows = slice(cy[i - 1], cy[i])

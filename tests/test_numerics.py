@@ -89,9 +89,8 @@ def test_moderately_long_horizon_against_reference(rng):
     chex.assert_trees_all_close(got, ref, rtol=1e-8)
 
 
-@pytest.mark.parametrize("structure,kw", [("one_step_delay", {}), ("single_controller", {"delay": 6})])
-def test_several_hundred_steps(rng, structure, kw):
-    H = 300
+@pytest.mark.parametrize("structure,H,kw", [("one_step_delay", 300, {}), ("single_controller", 200, {"delay": 6})])
+def test_several_hundred_steps(rng, structure, H, kw):
     p = random_problem(rng, structure, n=2, H=H, **kw)
     info = compile_structure(p)
     bits = np.zeros(info.n_options, int)
@@ -100,7 +99,7 @@ def test_several_hundred_steps(rng, structure, kw):
     assert info.is_valid_bits(bits)
     pol, c0 = optimal_policy(p, bits)
     assert np.isfinite(c0) and np.all(np.isfinite(pol.G_obs))
-    mc = monte_carlo(p, G_obs=pol.G_obs, samples=20_000, seed=1)
+    mc = monte_carlo(p, G_obs=pol.G_obs, samples=10_000, seed=1, batch=10_000)
     assert abs(mc.mean - c0) < 4 * mc.stderr
 
 

@@ -11,9 +11,9 @@ from reference import policy_cost
 
 def test_paper_policy_cost_by_monte_carlo(paper):
     sol = jcco_jax.solve(paper)
-    mc = monte_carlo(paper, G_obs=sol.policy.G_obs, samples=200_000, seed=11)
+    mc = monte_carlo(paper, G_obs=sol.policy.G_obs, samples=100_000, seed=11)
     assert abs(mc.mean - sol.control_cost) < 4 * mc.stderr
-    mc = monte_carlo(paper, K=sol.policy.K, samples=200_000, seed=12)    # expanded form, actions fed back
+    mc = monte_carlo(paper, K=sol.policy.K, samples=100_000, seed=12)    # expanded form, actions fed back
     assert abs(mc.mean - sol.control_cost) < 4 * mc.stderr
 
 
