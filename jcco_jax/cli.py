@@ -28,7 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     s.add_argument("--method", choices=["auto", "exhaustive", "decomposition"], default="auto",
                    help="exhaustive: Theorem 4 on every schedule; decomposition: the per-time dynamic "
-                        "program; auto (default): the decomposition unless --all-schedules")
+                        "program (and, with --all-schedules, every schedule's cost from its stage tables); "
+                        "auto (default): the decomposition")
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
@@ -58,8 +59,7 @@ def _solve(args) -> int:
     if args.chunk_size is not None and args.chunk_size < 1:
         raise _Usage("--chunk-size: must be >= 1")
     problem = load_problem(args.problem)
-    method = "exhaustive" if args.all_schedules and args.method == "auto" else args.method
-    sol = solve(problem, method=method, prune=args.prune, keep_all=args.all_schedules,
+    sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
                 progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy)
     if args.json or args.output:
         text = dumps(solution_json(sol, all_schedules=args.all_schedules))

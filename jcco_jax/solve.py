@@ -38,15 +38,15 @@ METHODS = ("auto", "exhaustive", "decomposition")
 
 
 def choose_method(info: InfoStructure, method: str = "auto", keep_all: bool = False) -> str:
-    """``auto``: the decomposition (exact whenever the paper's conditions hold) unless all
-    schedules' costs are asked for or too many observations may be private at once."""
+    """``auto``: the decomposition (exact whenever the paper's conditions hold) unless too
+    many observations may be private at one time."""
     from .decomposition import MAX_SLOTS
     if method not in METHODS:
         raise ProblemError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if method != "auto":
         return method
     m = max(len(s) for s in info.slots)
-    return "exhaustive" if keep_all or m > MAX_SLOTS else "decomposition"
+    return "exhaustive" if m > MAX_SLOTS else "decomposition"
 
 
 @x64
@@ -63,13 +63,16 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     require_conditions(problem)
     info = compile_structure(problem)
     method = choose_method(info, method, keep_all)
-    if keep_all and method != "exhaustive":
-        raise ProblemError("all schedules' costs need --method exhaustive")
     if method == "exhaustive":
         search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
                                    info=info, prune=prune)
     else:
         search = decomposition_search(problem, prune=prune, info=info)
+        if keep_all:  # every schedule's cost by the decomposition (same order as exhaustive)
+            from .decomposition import decomposition_costs
+            all_bits = np.asarray(index_to_bits(info, np.arange(search.evaluated), prune=prune))
+            ctrl = decomposition_costs(problem, all_bits, info=info)
+            search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
     bits = search.best_bits
     if not policy:
         comm = float(bits @ info.layout.option_cost)

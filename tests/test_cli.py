@@ -117,3 +117,16 @@ def test_methods_agree(capsys, paper_path):
     for a in answers.values():
         assert a["optimal"]["bits"] == ref["bits"]
         assert a["optimal"]["total_cost"] == pytest.approx(ref["total_cost"], rel=1e-12)
+
+
+def test_all_schedules_both_ways(capsys, paper_path):
+    tables = {}
+    for method in ("exhaustive", "decomposition"):
+        code, out, _ = run(capsys, "solve", str(paper_path), "--json", "--all-schedules", "--method", method)
+        assert code == 0
+        tables[method] = json.loads(out)["schedules"]
+    ex, de = tables["exhaustive"], tables["decomposition"]
+    assert [s["bits"] for s in ex] == [s["bits"] for s in de]
+    for a, b in zip(ex, de):
+        assert a["control_cost"] == pytest.approx(b["control_cost"], rel=1e-9)
+        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9)
