@@ -271,8 +271,7 @@ def _dp(f, price, nxt, real, m: int):
     bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
 
     def step(W_next, xs):
-        f_h, price_h, nxt_h, real_h, price_next = xs
-        del price_next
+        f_h, price_h, nxt_h, real_h = xs
         # tau(sigma): continuing slots' bits at their positions in slots(h+1)
         shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
         tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
@@ -281,8 +280,7 @@ def _dp(f, price, nxt, real, m: int):
         return W, (W, best)
 
     W_end = jnp.zeros(n, f.dtype)
-    xs = (f, price, nxt, real, price)
-    W1, (W, best) = jax.lax.scan(step, W_end, xs, reverse=True)
+    W1, (W, best) = jax.lax.scan(step, W_end, (f, price, nxt, real), reverse=True)
     return W1[0], best, W
 
 

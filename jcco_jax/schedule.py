@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import RTOL, x64
+from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .riccati import riccati
@@ -224,7 +225,6 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     best_bits = np.asarray(_digits_to_bits(jnp.asarray([best_idx]), *tables)[0]).astype(int)
     best_ctrl = float(_batched_control_cost(params, layout, jnp.asarray(best_bits[None], jnp.float64))[0])
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
-        from .errors import ProblemError
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
                         no_sharing_control=no_share, evaluated=N, method="exhaustive" + (" (pruned)" if prune else ""),
