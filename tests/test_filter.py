@@ -11,7 +11,7 @@ from jcco_jax.structure import schedule_mask
 from jcco_jax import cib_filter, compile_structure, stage_arrays
 from jcco_jax.schedule import _as_jax
 from problems import random_problem
-from reference import dense_belief_covariance, shares_of
+from reference import dense_belief_covariance
 
 CASES = [
     dict(structure="one_step_delay", n=2, H=3),
@@ -32,7 +32,7 @@ def test_covariances_match_dense_conditioning(rng, case):
     for bits in np.asarray(jcco_jax.index_to_bits(info, idx)):
         mask = schedule_mask(layout, jnp.asarray(bits))
         filt = jax.jit(cib_filter)(stages, layout, mask)
-        shares = shares_of(info, bits)
+
         ct = info.common_time(bits)
         for h in range(1, p.horizon + 1):
             common = {(j, t) for (j, t), c in ct.items() if t <= h and c is not None and c <= h}
@@ -42,7 +42,6 @@ def test_covariances_match_dense_conditioning(rng, case):
             scale = max(1.0, np.abs(ref).max())
             chex.assert_trees_all_close(got[:m, :m], ref, atol=1e-9 * scale)
             assert np.all(got[m:, :] == 0) and np.all(got[:, m:] == 0)
-        assert shares is not None
 
 
 def test_float32_is_refused(paper):
