@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64"]
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
 RTOL = 5e4 * float(np.finfo(np.float64).eps)
@@ -50,6 +50,14 @@ def x64(fn):
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def as_jax(tree):
+    """numpy pytree -> jax arrays: floats as float64, integer index arrays kept integer."""
+    def conv(a):
+        a = np.asarray(a)
+        return jnp.asarray(a, dtype=jnp.int64 if np.issubdtype(a.dtype, np.integer) else jnp.float64)
+    return jax.tree_util.tree_map(conv, tree)
 
 
 def psd_solve(M, b, rtol: float = RTOL):

@@ -31,11 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, psd_solve, sym, x64
+from ._numerics import RTOL, as_jax, psd_solve, sym, x64
 from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
-from .schedule import SearchResult, _as_jax
+from .schedule import SearchResult, _radix_tables
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
@@ -285,19 +285,20 @@ def _dp(f, price, nxt, real, m: int):
 
 
 @x64
-def decomposition_search(problem: Problem, *, prune: bool = False, info: Optional[InfoStructure] = None
-                         ) -> SearchResult:
+def decomposition_search(problem: Problem, *, prune: bool = False, info: Optional[InfoStructure] = None,
+                         check: bool = True) -> SearchResult:
     """The exact optimal open-loop schedule by the per-time dynamic program.
 
     ``prune`` allows only sharing at the observation's own time (exact when prices do not
     depend on the share time, as in the problem format: docs/decomposition.md).
     """
     t0 = time.perf_counter()
-    require_conditions(problem)
+    if check:
+        require_conditions(problem)
     info = info or compile_structure(problem)
     tab = decomposition_tables(info, problem.alpha, prune)
     H, m = tab.real.shape
-    params, layout = _as_jax(problem.params), _as_jax(info.layout)
+    params, layout = as_jax(problem.params), as_jax(info.layout)
     _, Lam, K = _centralized_riccati(params)
     const, f = _stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     best_rest, best, _ = _dp(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
@@ -310,9 +311,7 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
     if abs(control + comm - total) > 1e-9 * max(1.0, abs(total)):
         raise ProblemError("decomposition: internal inconsistency between the path and its schedule")
-    n_sched = 1
-    for opts in info.choice_options:
-        n_sched *= 1 + (1 if prune else len(opts))
+    n_sched = int(np.prod(_radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
                         evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0)
@@ -344,13 +343,15 @@ def _costs_from_tables(const, f, contrib, bits):
 
 
 @x64
-def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = None) -> np.ndarray:
+def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = None,
+                        check: bool = True) -> np.ndarray:
     """Control cost of each schedule in ``bits`` (m, k) by the decomposition: (m,)."""
-    require_conditions(problem)
+    if check:
+        require_conditions(problem)
     info = info or compile_structure(problem)
     tab = decomposition_tables(info, problem.alpha)
-    params = _as_jax(problem.params)
+    params = as_jax(problem.params)
     _, Lam, K = _centralized_riccati(params)
-    const, f = _stage_value_tables(params, _as_jax(info.layout), stage_index(info, tab, Lam, K))
+    const, f = _stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
     b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, info.n_options))
     return np.asarray(_costs_from_tables(const, f, jnp.asarray(tab.contrib), b))

@@ -22,11 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import x64
+from ._numerics import as_jax, x64
 from .decomposition import _centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule, stage_index
 from .errors import ProblemError
 from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
-from .schedule import _as_jax
 from .solve import write_atomic, dumps
 from .structure import InfoStructure, compile_structure, require_conditions
 
@@ -197,7 +196,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         require_conditions(first)
         info = compile_structure(first)
         tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
-        layout = _as_jax(info.layout)
+        layout = as_jax(info.layout)
         _, Lam, K = jax.vmap(_centralized_riccati)(batch)
         index = stage_index(info, tab, Lam, K)                                   # union over seeds
         const, f = jax.vmap(_stage_value_tables, in_axes=(0, None, None))(batch, layout, index)  # (S,), (S, H, 2^m)

@@ -16,11 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, x64
+from ._numerics import RTOL, as_jax, x64
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .riccati import riccati
-from .schedule import _as_jax
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask
 
 __all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms"]
@@ -146,7 +145,7 @@ def optimal_policy(problem: Problem, bits, info: Optional[InfoStructure] = None)
     """The optimal strategy of schedule ``bits``: (Policy, control cost c~_0)."""
     info = info or compile_structure(problem)
     maps = variable_maps(info)
-    K, c0 = policy_matrices(_as_jax(problem.params), _as_jax(info.layout), _as_jax(maps),
+    K, c0 = policy_matrices(as_jax(problem.params), as_jax(info.layout), as_jax(maps),
                             jnp.asarray(np.asarray(bits, np.float64)))
     H, dy, du = info.horizon, sum(info.obs_dims), sum(info.control_dims)
     K = np.asarray(K).reshape(H * du, H * dy + H * du)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, x64
+from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
@@ -65,12 +65,7 @@ def schedule_costs(problem: Problem, bits) -> np.ndarray:
     return np.asarray(_batched_control_cost(_as_jax(problem.params), _as_jax(info.layout), jnp.asarray(bits)))
 
 
-def _as_jax(tree):
-    """numpy pytree -> jax arrays: floats as float64, integer index arrays kept integer."""
-    def conv(a):
-        a = np.asarray(a)
-        return jnp.asarray(a, dtype=jnp.int64 if np.issubdtype(a.dtype, np.integer) else jnp.float64)
-    return jax.tree_util.tree_map(conv, tree)
+_as_jax = as_jax
 
 
 # ----------------------------------------------------------------------------- enumeration
@@ -183,17 +178,19 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int):
 @x64
 def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
                       progress: Optional[bool] = None, info: Optional[InfoStructure] = None,
-                      prune: bool = False) -> SearchResult:
+                      prune: bool = False, check: bool = True) -> SearchResult:
     """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
 
     Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
     schedule's costs (8 bytes x 2 per schedule, in :func:`index_to_bits` order);
     ``progress`` shows a bar on standard error (default: when there is more than one chunk
     and stderr is a terminal).  ``prune`` enumerates only the schedules that share each
-    observation at its own time or never (exact: docs/decomposition.md).
+    observation at its own time or never (exact: docs/decomposition.md).  ``check=False``
+    skips the paper's conditions (for callers that have just checked them).
     """
     t0 = time.perf_counter()
-    require_conditions(problem)
+    if check:
+        require_conditions(problem)
     info = info or compile_structure(problem)
     tables = _radix_tables(info, prune)
     N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import x64
+from ._numerics import as_jax, x64
 from .problem import Params, Problem
 
 __all__ = ["MonteCarlo", "simulate_costs", "monte_carlo"]
@@ -87,7 +87,7 @@ def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000,
         Gy, Gu = np.asarray(G_obs), np.zeros((H * du, H * du))
     Gy = jnp.asarray(Gy.reshape(H, du, H * dy))
     Gu = jnp.asarray(Gu.reshape(H, du, H * du))
-    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.params)
+    params = as_jax(problem.params)
     key = jax.random.PRNGKey(seed)
     costs = []
     done = 0

@@ -65,13 +65,13 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     method = choose_method(info, method, keep_all)
     if method == "exhaustive":
         search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
-                                   info=info, prune=prune)
+                                   info=info, prune=prune, check=False)
     else:
-        search = decomposition_search(problem, prune=prune, info=info)
+        search = decomposition_search(problem, prune=prune, info=info, check=False)
         if keep_all:  # every schedule's cost by the decomposition (same order as exhaustive)
             from .decomposition import decomposition_costs
             all_bits = np.asarray(index_to_bits(info, np.arange(search.evaluated), prune=prune))
-            ctrl = decomposition_costs(problem, all_bits, info=info)
+            ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
             search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
     bits = search.best_bits
     if not policy:
