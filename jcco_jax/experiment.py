@@ -153,12 +153,17 @@ def _parse_seeds(spec) -> List[int]:
     if isinstance(spec, (list, tuple)):
         return [int(s) for s in spec]
     out = []
-    for part in str(spec).split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
+    try:
+        for part in str(spec).split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out.extend(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ProblemError(f"--seeds: expected a list like 1-10 or 1,3,5, got {spec!r}") from None
+    if not out:
+        raise ProblemError(f"--seeds: no seeds in {spec!r}")
     return out
 
 

@@ -117,3 +117,12 @@ def test_vector_dimension_variant(tmp_path):
         assert p.state_dim == 2 and p.obs_dims == (2, 2)
         ex = jcco_jax.exhaustive_search(p)
         assert ex.best_total == pytest.approx(r.total_cost, rel=1e-9)
+
+
+def test_bad_experiment_options_are_one_line(tmp_path, capsys):
+    for args, msg in ((["--seeds", "a-b"], "--seeds: expected a list"), (["--seeds", "5-1"], "--seeds: no seeds"),
+                      (["--structures", "ring"], "--structures: unknown structure 'ring'"),
+                      (["--alpha", "-1"], "--alpha: prices must be >= 0")):
+        code = main(["experiment", "--out", str(tmp_path / "x"), "--no-progress", *args])
+        err = capsys.readouterr().err
+        assert code == 2 and err.startswith("jcco: error: " + msg) and err.count("\n") == 1
