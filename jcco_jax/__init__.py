@@ -8,7 +8,8 @@ The functional core (pure, jittable, float64):
 * :func:`simulate_costs` -- Monte Carlo of a linear strategy.
 
 The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustive_search`,
-:func:`optimal_policy`, :func:`solve`, :func:`monte_carlo`.
+:func:`optimal_policy`, :func:`solve`, :func:`monte_carlo`; the relaxation:
+:func:`relaxed_total_cost` (differentiable J(w) + alpha-cost) and :func:`relax_search`.
 """
 
 from .decomposition import decomposition_costs, decomposition_search
@@ -16,6 +17,10 @@ from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
 from .policy import Policy, optimal_policy, policy_terms
 from .problem import Params, Problem, load_problem, make_problem, problem_from_dict, problem_to_dict, release_table
+from .relaxation import (RelaxedProblem, RelaxedTables, RelaxResult, default_optimizer, local_search,
+                         optimize_logits, relax_search, relax_search_batch, relaxed_control_cost,
+                         relaxed_control_cost_decomposition, relaxed_objective, relaxed_objective_decomposition,
+                         relaxed_problem, relaxed_tables, relaxed_total_cost, round_weights)
 from .riccati import RiccatiResult, riccati
 from .schedule import (SearchResult, bits_to_index, control_cost, exhaustive_search, index_to_bits,
                        schedule_costs, total_cost)
@@ -38,5 +43,9 @@ __all__ = [
     "Policy", "optimal_policy", "policy_terms",
     "MonteCarlo", "monte_carlo", "simulate_costs",
     "decomposition_search", "decomposition_costs",
+    "RelaxedProblem", "RelaxedTables", "RelaxResult", "relaxed_problem", "relaxed_tables", "relaxed_control_cost",
+    "relaxed_objective", "relaxed_control_cost_decomposition", "relaxed_objective_decomposition",
+    "relaxed_total_cost", "round_weights", "local_search", "default_optimizer", "optimize_logits", "relax_search",
+    "relax_search_batch",
     "Solution", "solve", "solution_json", "solution_report",
 ]

@@ -3,6 +3,8 @@
     jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition] [--prune]
                [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
     jcco check PROBLEM.json
+    jcco relax PROBLEM.json [--json] [--compare] [--steps N] [--restarts R] [--learning-rate LR] [--seed S]
+               [--engine auto|riccati|decomposition] [--no-local-search] [-o FILE]
     jcco experiment --out DIR [--structures ...] [--agents N] [--horizon H] [--delay D] [--alpha A ...] [--seeds 1-10]
 
 Errors are one line on standard error and a nonzero exit status (2 for a problem the
@@ -37,6 +39,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
     c.add_argument("problem")
+    r = sub.add_parser("relax", help="gradient search on the relaxed schedule cost, rounding, exact local search")
+    r.add_argument("problem", help="a jcco-problem/1 JSON file")
+    r.add_argument("--json", action="store_true", help="print the jcco-relax/1 answer on standard output")
+    r.add_argument("--compare", action="store_true", help="also solve exactly and report the relative gap")
+    r.add_argument("--steps", type=int, default=200, help="optimiser steps per restart (default 200)")
+    r.add_argument("--restarts", type=int, default=8, help="vmapped random restarts (default 8)")
+    r.add_argument("--learning-rate", type=float, default=0.2, help="Adam step, cosine decayed (default 0.2)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the restarts' starting points")
+    r.add_argument("--engine", choices=["auto", "riccati", "decomposition"], default="auto",
+                   help="how J(w) is computed (same value): Theorem 4 scan or per-time decomposition (auto)")
+    r.add_argument("--no-local-search", action="store_true", help="stop after rounding")
+    r.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     e = sub.add_parser("experiment", help="the paper's Section VI experiments over random seeds")
     e.add_argument("--out", required=True, help="output folder (results.csv, problems/, figures)")
     e.add_argument("--structures", nargs="+", default=None, help="default: all four named structures")
@@ -47,6 +61,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seeds", default="1-10", help="e.g. 1-10 or 1,3,5 (default 1-10)")
     e.add_argument("--dims", nargs=3, type=int, default=[1, 1, 1], metavar=("DX", "DY", "DU"),
                    help="state, per-agent observation and per-agent control dimensions (default 1 1 1)")
+    e.add_argument("--relax", action="store_true",
+                   help="also run the relaxation study (gradient search vs the exact optimum): relax.csv, figures")
+    e.add_argument("--relax-steps", type=int, default=200)
+    e.add_argument("--relax-restarts", type=int, default=8)
     e.add_argument("--no-figures", action="store_true")
     e.add_argument("--no-progress", action="store_true")
     return p
@@ -72,6 +90,29 @@ def _solve(args) -> int:
     return 0
 
 
+def _relax(args) -> int:
+    from .problem import load_problem
+    from .relaxation import relax_json, relax_report, relax_search
+    from .solve import dumps, solve, write_atomic
+    from .structure import compile_structure
+
+    if args.steps < 1 or args.restarts < 1:
+        raise _Usage("--steps and --restarts: must be >= 1")
+    if not args.learning_rate > 0:
+        raise _Usage("--learning-rate: must be > 0")
+    problem = load_problem(args.problem)
+    r = relax_search(problem, steps=args.steps, restarts=args.restarts, learning_rate=args.learning_rate,
+                     seed=args.seed, engine=args.engine, polish=not args.no_local_search)
+    exact = solve(problem, policy=False).search if args.compare else None
+    info = compile_structure(problem)
+    if args.json or args.output:
+        text = dumps(relax_json(info, r, exact))
+        if args.output:
+            write_atomic(args.output, text)
+    sys.stdout.write(text if args.json else relax_report(problem, info, r, exact) + "\n")
+    return 0
+
+
 def _experiment(args) -> int:
     import time
 
@@ -82,13 +123,25 @@ def _experiment(args) -> int:
         raise _Usage("--agents: must be >= 2")
     if min(args.dims) < 1:
         raise _Usage("--dims: dimensions must be >= 1")
+    if args.relax_steps < 1 or args.relax_restarts < 1:
+        raise _Usage("--relax-steps and --relax-restarts: must be >= 1")
     t0 = time.perf_counter()
+    relaxed: list = []
     rows = run_experiment(args.out, structures=args.structures or STRUCTURES, agents=args.agents,
                           horizon=args.horizon, delay=args.delay, alphas=args.alpha or PAPER_ALPHAS,
                           seeds=args.seeds, figures=not args.no_figures, dims=tuple(args.dims),
-                          progress=False if args.no_progress else None)
+                          progress=False if args.no_progress else None, relax=args.relax,
+                          relax_options=dict(steps=args.relax_steps, restarts=args.relax_restarts),
+                          relax_rows=relaxed)
     sys.stdout.write(f"{len(rows)} exact optima in {time.perf_counter() - t0:.1f} s; wrote "
                      f"{os.path.join(args.out, 'results.csv')}\n")
+    if relaxed:
+        import numpy as np
+        gaps = np.array([r.relative_gap for r in relaxed])
+        found = sum(r.found_optimum for r in relaxed)
+        sys.stdout.write(f"relaxation: exact optimum found on {found}/{len(relaxed)}; relative gap median "
+                         f"{np.median(gaps):.2e}, worst {gaps.max():.2e}; {sum(r.seconds for r in relaxed):.1f} s "
+                         f"of search; wrote {os.path.join(args.out, 'relax.csv')}\n")
     return 0
 
 
@@ -113,7 +166,7 @@ def main(argv=None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "check": _check, "experiment": _experiment}[args.command](args)
+        return {"solve": _solve, "check": _check, "relax": _relax, "experiment": _experiment}[args.command](args)
     except ProblemError as e:
         print(f"jcco: error: {e}", file=sys.stderr)
         return 2

@@ -39,7 +39,7 @@ from .schedule import SearchResult, _radix_tables
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
-           "active_entries",
+           "active_entries", "stage_value",
            "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
@@ -146,18 +146,21 @@ def _stage_values_one(Sigma_base, ridx, sidx, s_on, Lam, K, fr, fcR, fon, rtol):
         S = jnp.concatenate([S, sym(C)])
         keep = np.r_[0:r, r + d: S.shape[1]]                     # drop slot b's block
         S = S[:, keep][:, :, keep]
+    return jax.vmap(lambda Sig: stage_value(Sig, Lam, K, fr, fcR, fon, rtol))(S)
+
+
+def stage_value(Sig, Lam, K, fr, fc, fon, rtol: float = RTOL):
+    """f = min over block-diagonal F of E||K e_x + F e_p||^2_Lambda for e ~ N(0, Sig): a scalar.
+
+    Sig: (r, r) covariance whose first dx components are e_x; fr, fc, fon: (n_q,) the free
+    entries F[fr, fc] (fc indexes Sig); Lam: (du, du); K: (du, dx).
+    """
     dx = K.shape[1]
     LK = Lam @ K
-    on2 = fon[:, None] * fon[None, :]
-    Lq = Lam[fr][:, fr] * on2
-
-    def value(Sig):
-        Hq = Lq * Sig[fcR][:, fcR]
-        bq = jnp.sum(LK[fr] * Sig[:dx, fcR].T, axis=1) * fon
-        f = psd_solve(Hq, -bq, rtol)
-        return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
-
-    return jax.vmap(value)(S)
+    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
+    bq = jnp.sum(LK[fr] * Sig[:dx, fc].T, axis=1) * fon
+    f = psd_solve(Hq, -bq, rtol)
+    return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
 
 
 def _restricted_indices(info: InfoStructure, comp, comp_on, free):

@@ -30,12 +30,17 @@ from .solve import write_atomic, dumps
 from .structure import InfoStructure, compile_structure, require_conditions
 
 __all__ = ["PAPER_HORIZON", "PAPER_ALPHAS", "controller_mask", "random_params", "random_instance",
-           "ExperimentRow", "run_experiment", "best_cost_by_count"]
+           "ExperimentRow", "RelaxRow", "run_experiment", "best_cost_by_count"]
 
 PAPER_HORIZON = {"one_step_delay": 7, "one_direction_one_step_delay": 7, "single_controller": 6, "turn_based": 6}
 PAPER_ALPHAS = (0.05, 0.1, 0.2, 0.5)
 _CSV_COLUMNS = ["structure", "seed", "alpha", "total_cost", "control_cost", "communication_cost",
                 "shared_elements", "schedule", "problem"]
+_RELAX_COLUMNS = ["structure", "seed", "alpha", "k", "exact_total", "relaxed_total", "rounded_total", "improved_total",
+                  "relative_gap", "found_optimum", "rounds", "exact_evaluations", "seconds", "exact_schedule",
+                  "improved_schedule"]
+#: relative gap under which the search counts as having found the exact optimum
+FOUND_RTOL = 1e-9
 
 
 def controller_mask(structure: str, n: int, H: int) -> np.ndarray:
@@ -106,6 +111,25 @@ class ExperimentRow(NamedTuple):
     problem: str
 
 
+class RelaxRow(NamedTuple):
+    structure: str
+    seed: int
+    alpha: float
+    k: int
+    exact_total: float
+    relaxed_total: float
+    rounded_total: float
+    improved_total: float
+    relative_gap: float
+    found_optimum: bool
+    rounds: int
+    exact_evaluations: int
+    seconds: float
+    exact_schedule: str
+    improved_schedule: str
+    history: np.ndarray
+
+
 def best_cost_by_count(info: InfoStructure, tab, const: float, f: np.ndarray) -> np.ndarray:
     """Least control cost among schedules sharing exactly N elements, N = 0..max: (N_max+1,).
 
@@ -171,9 +195,14 @@ def _parse_seeds(spec) -> List[int]:
 def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents: int = 3,
                    horizon: Optional[int] = None, delay: int = 2, alphas: Sequence[float] = PAPER_ALPHAS,
                    seeds="1-10", figures: bool = True, progress: Optional[bool] = None,
-                   dims: Sequence[int] = (1, 1, 1)) -> List[ExperimentRow]:
+                   dims: Sequence[int] = (1, 1, 1), relax: bool = False, relax_options: Optional[dict] = None,
+                   relax_rows: Optional[list] = None) -> List[ExperimentRow]:
     """Exact optima for every (structure, seed, alpha); writes results.csv, problems/, figures.
 
+    With ``relax`` the relaxation study runs too: for every (structure, alpha) the gradient
+    search of :func:`relax_search_batch` (vmapped over the seeds; ``relax_options`` are its
+    keyword arguments) is compared with the exact optimum; writes relax.csv,
+    relax_gaps.png and relax_curves.png, and appends :class:`RelaxRow` s to ``relax_rows``.
     Every file is written whole or not at all (temporary file + rename).
     """
     import sys
@@ -191,6 +220,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         from tqdm import tqdm
         bar = tqdm(total=len(structures) * len(seeds), desc="instances", file=sys.stderr, leave=False)
     rows: List[ExperimentRow] = []
+    relaxed: list = [] if relax_rows is None else relax_rows
     fig2: Dict[str, dict] = {}
     for structure in structures:
         H = horizon or PAPER_HORIZON[structure]
@@ -208,6 +238,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         f_np, const_np = np.asarray(f), np.asarray(const)
         H_, m = tab.real.shape
         for a in alphas:
+            alpha_probs, alpha_rows = [], []
             price = jnp.asarray(tab.price) * a
             rest, best, _ = jax.vmap(lambda fs: _dp(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
             rest, best = np.asarray(rest), np.asarray(best)
@@ -225,6 +256,10 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                 write_atomic(os.path.join(out_dir, rel), dumps(problem_to_dict(prob)))
                 rows.append(ExperimentRow(structure, seed, float(a), control + comm, control, comm, shared,
                                           "".join(str(int(b)) for b in bits), rel))
+                alpha_probs.append(prob)
+                alpha_rows.append(rows[-1])
+            if relax:
+                relaxed.extend(_relax_rows(alpha_probs, alpha_rows, info.n_options, relax_options or {}))
         if structure in ("one_step_delay", "one_direction_one_step_delay"):
             fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const_np[0]), f_np[0])}
         if bar is not None:
@@ -238,9 +273,38 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         w.writerow([r.structure, r.seed, f"{r.alpha:g}", repr(r.total_cost), repr(r.control_cost),
                     repr(r.communication_cost), r.shared_elements, r.schedule, r.problem])
     write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
+    if relax:
+        write_relax_csv(relaxed, os.path.join(out_dir, "relax.csv"))
     if figures:
-        from .figures import figure1, figure2
+        from .figures import figure1, figure2, relax_curves, relax_gaps
         figure1(rows, os.path.join(out_dir, "figure1.png"), structures, alphas)
         if fig2:
             figure2(fig2, os.path.join(out_dir, "figure2.png"))
+        if relax:
+            relax_gaps(relaxed, os.path.join(out_dir, "relax_gaps.png"))
+            relax_curves(relaxed, os.path.join(out_dir, "relax_curves.png"))
     return rows
+
+
+def _relax_rows(probs, exact_rows, k, options) -> List[RelaxRow]:
+    from .relaxation import relax_search_batch
+    out = []
+    for r, e in zip(relax_search_batch(probs, **options), exact_rows):
+        gap = (r.improved_total - e.total_cost) / abs(e.total_cost)
+        if gap < -1e-9:
+            raise ProblemError(f"experiment: the relaxation beat the exact optimum ({e.structure}, seed {e.seed})")
+        out.append(RelaxRow(e.structure, e.seed, e.alpha, k, e.total_cost, r.relaxed_total, r.rounded_total,
+                            r.improved_total, gap, bool(gap <= FOUND_RTOL), r.rounds, r.evaluations, r.seconds,
+                            e.schedule, "".join(str(int(b)) for b in r.improved_bits), r.history))
+    return out
+
+
+def write_relax_csv(rows: Sequence[RelaxRow], path: str) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_RELAX_COLUMNS)
+    for r in rows:
+        w.writerow([r.structure, r.seed, f"{r.alpha:g}", r.k, repr(r.exact_total), repr(r.relaxed_total),
+                    repr(r.rounded_total), repr(r.improved_total), repr(r.relative_gap), int(r.found_optimum),
+                    r.rounds, r.exact_evaluations, f"{r.seconds:.4f}", r.exact_schedule, r.improved_schedule])
+    write_atomic(path, buf.getvalue())

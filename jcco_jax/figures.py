@@ -9,7 +9,7 @@ import numpy as np
 
 from .solve import write_atomic
 
-__all__ = ["figure1", "figure2"]
+__all__ = ["figure1", "figure2", "relax_gaps", "relax_curves"]
 
 _LABELS = {"one_step_delay": "one-step delay", "one_direction_one_step_delay": "one-direction\none-step delay",
            "single_controller": "single controller", "turn_based": "turn-based"}
@@ -74,4 +74,46 @@ def figure2(data: Dict[str, dict], path: str, alpha_max: float = 0.6) -> None:
         ax.set_title(f"({tag}) {_LABELS.get(key, key).replace(chr(10), ' ')}, seed {data[key]['seed']}:\n"
                      "total cost of the best schedule sharing N elements", fontsize=10)
         ax.legend(fontsize=6, ncol=3)
+    _save(fig, path)
+
+
+def relax_gaps(rows, path: str) -> None:
+    """Distribution of the relaxation search's relative gap to the exact optimum, per structure."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.subplots()
+    structures = list(dict.fromkeys(r.structure for r in rows))
+    floor = 1e-12
+    for j, s in enumerate(structures):
+        g = np.sort([max(r.relative_gap, floor) for r in rows if r.structure == s])
+        ax.step(g, np.arange(1, len(g) + 1) / len(g), where="post", color=f"C{j}",
+                label=f"{_LABELS.get(s, s).replace(chr(10), ' ')} ({np.mean([x <= 1e-9 for x in g]):.0%} exact)")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"relative gap to the exact optimum (gaps below {floor:g} drawn at {floor:g})")
+    ax.set_ylabel("fraction of instances")
+    ax.set_title(f"relaxation + rounding + local search: {len(rows)} instances")
+    ax.legend(fontsize=8, loc="lower right")
+    _save(fig, path)
+
+
+def relax_curves(rows, path: str, count: int = 4) -> None:
+    """Relaxed objective against optimisation step (best restart) for a few instances."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.subplots()
+    picked = []
+    for r in rows:                      # first instance of each structure, then any
+        if r.structure not in {p.structure for p in picked}:
+            picked.append(r)
+    picked = picked[:count]
+    for j, r in enumerate(picked):
+        h = r.history[int(np.argmin(r.history[:, -1]))]
+        ax.plot(np.arange(len(h)), h / r.exact_total, color=f"C{j}",
+                label=f"{_LABELS.get(r.structure, r.structure).replace(chr(10), ' ')}, seed {r.seed}, alpha {r.alpha:g}")
+    ax.axhline(1.0, color="k", lw=0.8, ls="--", label="exact optimum")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("relaxed J(w) + alpha w  /  exact optimum")
+    ax.legend(fontsize=8)
     _save(fig, path)

@@ -110,7 +110,8 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
     never measured); TS: (n_V, n_Z) Cov(V, Z_h) = T Sigma_h.
 
     Component k is observed as sqrt(w_k) V_k + sqrt(1 - w_k) noise, noise ~ N(0, ref_var_k):
-    exactly when w_k = 1, not at all when w_k = 0.  A component whose remaining variance
+    exactly when w_k = 1, not at all when w_k = 0 (ref_var_k > 0 required where
+    0 <= w_k < 1).  The update is smooth in w_k on [0, 1) (gain w col / (w S_kk + (1-w) r)).  A component whose remaining variance
     is below ``rtol`` of its prior is already known and is skipped (exact for singular
     covariances).  Returns (Sigma_post, X, G): X = Cov(mean update, Z_h) (n_V, n_Z) when TS
     is given, and G (n_V, n_V), the composite gain (posterior mean = prior + G (V - prior)),
@@ -125,7 +126,8 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
         w = weights[k]
         col = S[:, k]
         denom = w * col[k] + (1.0 - w) * ref_var[k]
-        ok = (w > 0) & (denom > rtol * (w * d0[k] + (1.0 - w) * ref_var[k]) + _TINY)
+        # no ``w > 0`` test: g = 0 at w = 0 anyway, and its derivative there (col / ref) is kept
+        ok = denom > rtol * (w * d0[k] + (1.0 - w) * ref_var[k]) + _TINY
         g = jnp.where(ok, w * col / jnp.where(ok, denom, 1.0), 0.0)
         S = S - jnp.outer(g, col)
         if X is not None:

@@ -37,14 +37,23 @@ __all__ = [
 ]
 
 
-def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
+def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL, ref_var=None):
     """Optimal expected control cost c~_0 of the schedule ``weights`` (shape (k,)): a scalar.
 
     Pure and jittable; vmap over ``weights`` (schedules) and/or ``params`` (instances).
+    Differentiable in every array of ``params`` (``jax.grad``): the derivative is that of
+    the exact optimal cost wherever the ranks of the conditioned covariances and of the
+    stage Hessians are locally constant (exact zeros from sharing, zero noise or structure
+    stay zero under perturbation, so the usual singular cases are fine).  At a point where
+    a rank changes (e.g. a noise variance exactly 0 perturbed to > 0) the cost is
+    continuous but the pseudo-inverse makes the derivative undefined; what is returned
+    there is the one-sided derivative along the rank-preserving directions.
+    Fractional ``weights`` with ``ref_var`` (H+1, n_V) give the relaxed cost J(w) of
+    :mod:`jcco_jax.relaxation` (Gaussian channels).
     """
     stages = stage_arrays(params, layout)
     mask = schedule_mask(layout, weights)
-    filt = cib_filter(stages, layout, mask, rtol=rtol)
+    filt = cib_filter(stages, layout, mask, ref_var=ref_var, rtol=rtol)
     return riccati(stages, layout, filt, params.Q1[-1], rtol).c0
 
 
@@ -100,6 +109,18 @@ def _digits_to_bits(index, radices, opt_choice, opt_digit):
     digits = jnp.stack(digits, axis=-1)
     sel = digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
     return sel.astype(jnp.float64)
+
+
+def _digits_to_bits_np(index: int, radices, opt_choice, opt_digit) -> np.ndarray:
+    """One schedule number -> int bits (k,), in NumPy (no compilation)."""
+    digits = []
+    for r in radices:
+        digits.append(index % int(r))
+        index //= int(r)
+    bits = np.zeros(len(opt_choice), dtype=int)
+    for o, (q, d) in enumerate(zip(opt_choice, opt_digit)):
+        bits[o] = int(d >= 0 and digits[q] == d)
+    return bits
 
 
 @x64
@@ -170,7 +191,7 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int):
         valid = idx < total
         tot_masked = jnp.where(valid, tot, jnp.inf)
         j = jnp.argmin(tot_masked)
-        return ctrl, tot, tot_masked[j], idx[j]
+        return ctrl, tot, tot_masked[j], idx[j], ctrl[j]
 
     return run
 
@@ -201,16 +222,16 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
     tot_all = np.empty(N) if keep_all else None
-    best_val, best_idx, no_share = np.inf, 0, None
+    best_val, best_idx, best_ctrl, no_share = np.inf, 0, np.nan, None
     bar = _progress(n_chunks, chunk, N, progress)
     for c in range(n_chunks):
         start = c * chunk
-        ctrl, tot, val, idx = run(params, layout, jnp.asarray(start, dtype=jnp.int64))
+        ctrl, tot, val, idx, val_ctrl = run(params, layout, jnp.asarray(start, dtype=jnp.int64))
         val = float(val)
         if c == 0:
             no_share = float(ctrl[0])
         if val < best_val:
-            best_val, best_idx = val, int(idx)
+            best_val, best_idx, best_ctrl = val, int(idx), float(val_ctrl)
         if keep_all:
             m = min(chunk, N - start)
             ctrl_all[start:start + m] = np.asarray(ctrl[:m])
@@ -219,8 +240,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
             bar.update(min(chunk, N - start))
     if bar is not None:
         bar.close()
-    best_bits = np.asarray(_digits_to_bits(jnp.asarray([best_idx]), *tables)[0]).astype(int)
-    best_ctrl = float(_batched_control_cost(params, layout, jnp.asarray(best_bits[None], jnp.float64))[0])
+    best_bits = _digits_to_bits_np(best_idx, *tables)
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,

@@ -71,10 +71,16 @@ def primitives(problem):
 
 
 
-def ho_chu(problem, shares):
+def ho_chu(problem, shares, channels=()):
     """Optimal control cost and observation-form gains of the schedule ``shares``.
 
     Returns (cost, G_obs) with G_obs of shape (H du, H dy): U = G_obs @ Y (actual Y).
+
+    ``channels``: extra common measurements (agent, label_time, share_time, w): every
+    component c of Y_{i,t} reaches everyone from share_time on as sqrt(w) Y_c +
+    sqrt(1 - w) V_c, V_c ~ N(0, Var(Y^0_c)) independent (the relaxation's channel; under
+    partial nestedness its zero-control version is an information variable like Y^0).
+    G_obs is then only meaningful without channels.
     """
     P = problem.params
     A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
@@ -97,17 +103,45 @@ def ho_chu(problem, shares):
     for h in range(H):
         Q2[h * du:(h + 1) * du, h * du:(h + 1) * du] = P.Q2[h]
 
+    labels = information_sets(problem.release, shares, n, H)
+    n_y = Ymap.shape[0]
+    if channels:                       # append channel noises to xi and channel outputs to Y^0
+        var_y = np.diag(Ymap @ S @ Ymap.T)
+        rows, noise = [], []
+        for (i, t, s, w) in channels:
+            for c in range(dys[i - 1]):
+                r = (t - 1) * dy + cy[i - 1] + c
+                v = var_y[r] if var_y[r] > 0 else 1.0
+                rows.append((r, w))
+                noise.append(v)
+        m = len(rows)
+        S = np.block([[S, np.zeros((nxi, m))], [np.zeros((m, nxi)), np.diag(noise)]])
+        Ymap = np.hstack([Ymap, np.zeros((n_y, m))])
+        Zrows = np.zeros((m, nxi + m))
+        for j, (r, w) in enumerate(rows):
+            Zrows[j] = np.sqrt(w) * Ymap[r]
+            Zrows[j, nxi + j] = np.sqrt(1.0 - w)
+        Ymap = np.vstack([Ymap, Zrows])
+        Xall = np.hstack([Xall, np.zeros((Xall.shape[0], m))])
+        chan_cols = []
+        j = 0
+        for (i, t, s, w) in channels:
+            chan_cols.append((s, [n_y + j + c for c in range(dys[i - 1])]))
+            j += dys[i - 1]
+    else:
+        chan_cols = []
+
     Sy = Ymap @ S @ Ymap.T
     Sxy = Xall @ S @ Ymap.T
     M = Ball.T @ Q1 @ Ball + Q2
     lin = Ball.T @ Q1 @ Sxy            # gradient/2 at G = 0
     const = np.trace(Q1 @ Xall @ S @ Xall.T)
 
-    labels = information_sets(problem.release, shares, n, H)
     free = []
     for h in range(1, H + 1):
         for i in range(1, n + 1):
             cols = [(t - 1) * dy + cy[j - 1] + c for (j, t) in sorted(labels[(i, h)]) for c in range(dys[j - 1])]
+            cols += [c for (s, cc) in chan_cols if s <= h for c in cc]
             rows = [(h - 1) * du + r for r in range(cu[i - 1], cu[i])]
             free.extend((r, c) for r in rows for c in cols)
     r_idx = np.array([f[0] for f in free])
@@ -115,9 +149,11 @@ def ho_chu(problem, shares):
     Hess = M[np.ix_(r_idx, r_idx)] * Sy[np.ix_(c_idx, c_idx)]
     b = lin[r_idx, c_idx]
     g, *_ = np.linalg.lstsq(Hess, -b, rcond=1e-13)
+    cost = const + 2 * b @ g + g @ Hess @ g
+    if channels:
+        return float(cost), None
     G0 = np.zeros((H * du, H * dy))
     G0[r_idx, c_idx] = g
-    cost = const + 2 * b @ g + g @ Hess @ g
     # U = G0 Y^0 = G0 (Y - YB U)  =>  U = (I + G0 YB)^{-1} G0 Y
     G_obs = np.linalg.solve(np.eye(H * du) + G0 @ YB, G0)
     return float(cost), G_obs

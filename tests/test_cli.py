@@ -130,3 +130,31 @@ def test_all_schedules_both_ways(capsys, paper_path):
     for a, b in zip(ex, de):
         assert a["control_cost"] == pytest.approx(b["control_cost"], rel=1e-9)
         assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9)
+
+
+def test_relax_json_and_compare(capsys, paper_path, tmp_path):
+    out_file = tmp_path / "relax.json"
+    code, out, err = run(capsys, "relax", str(paper_path), "--json", "--compare", "--steps", "60", "--restarts", "4",
+                         "-o", str(out_file))
+    assert code == 0, err
+    ans = json.loads(out)
+    assert json.loads(out_file.read_text()) == ans
+    assert {"weights", "relaxed_total_cost", "rounded", "improved", "steps", "seconds", "exact_optimum",
+            "relative_gap"} <= set(ans)
+    assert len(ans["weights"]) == 4 and all(0 <= w <= 1 for w in ans["weights"])
+    assert set(ans["rounded"]) == set(ans["improved"]) == {"bits", "total_cost"}
+    assert ans["steps"] == 60
+    assert ans["improved"]["total_cost"] <= ans["rounded"]["total_cost"] + 1e-12
+    assert ans["exact_optimum"]["bits"] == [1, 0, 0, 1]
+    assert round(ans["exact_optimum"]["total_cost"], 3) == 46.347
+    gap = (ans["improved"]["total_cost"] - ans["exact_optimum"]["total_cost"]) / ans["exact_optimum"]["total_cost"]
+    assert ans["relative_gap"] == pytest.approx(gap, abs=1e-15) and gap >= -1e-12
+    # the readable report
+    code, out, _ = run(capsys, "relax", str(paper_path), "--steps", "60", "--restarts", "4", "--compare")
+    assert code == 0 and "relative gap" in out and "after local search" in out
+
+
+def test_relax_errors_are_one_line(capsys, paper_path):
+    for args in (["--steps", "0"], ["--learning-rate", "-1"]):
+        code, out, err = run(capsys, "relax", str(paper_path), *args)
+        assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and err.startswith("jcco: error:")

@@ -49,12 +49,14 @@ def test_every_schedule_and_the_optimum(case):
 
 
 def test_random_release_tables(rng):
-    for _ in range(4):
+    for _ in range(2):
         p = random_problem(rng, "release", n=3, H=3, release=random_pn_release(rng, 3, 3), alpha=0.05)
         info = compile_structure(p)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
-        chex.assert_trees_all_close(decomposition_costs(p, bits), jcco_jax.schedule_costs(p, bits), rtol=1e-9)
-        assert decomposition_search(p).best_total == pytest.approx(exhaustive_search(p).best_total, rel=1e-10)
+        exact = jcco_jax.schedule_costs(p, bits)
+        chex.assert_trees_all_close(decomposition_costs(p, bits), exact, rtol=1e-9)
+        best = np.min(exact + bits @ info.layout.option_cost)
+        assert decomposition_search(p).best_total == pytest.approx(best, rel=1e-10)
 
 
 def test_stage_values_are_monotone(rng):

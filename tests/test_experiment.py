@@ -41,13 +41,14 @@ def test_batched_over_seeds_equals_one_at_a_time():
     info = jcco_jax.compile_structure(one)
     tab = decomposition_tables(info, one.alpha)
     layout = _as_jax(info.layout)
-    c_b, f_b = jax.vmap(stage_value_tables, in_axes=(0, None, None))(batch, layout, stage_index(info, tab))
+    c_b, f_b = jax.jit(jax.vmap(stage_value_tables, in_axes=(0, None, None)))(batch, layout, stage_index(info, tab))
     bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules)))
-    both = jax.vmap(jax.vmap(jcco_jax.control_cost, in_axes=(None, None, 0)), in_axes=(0, None, None))(
+    both = jax.jit(jax.vmap(jax.vmap(jcco_jax.control_cost, in_axes=(None, None, 0)), in_axes=(0, None, None)))(
         batch, layout, jnp.asarray(bits))
+    one_tables = jax.jit(stage_value_tables)
     for k, s in enumerate(seeds):
         p = random_instance(s, "one_step_delay", n=3, H=4)
-        c, f = stage_value_tables(_as_jax(p.params), layout, stage_index(info, tab))
+        c, f = one_tables(_as_jax(p.params), layout, stage_index(info, tab))
         chex.assert_trees_all_close((c_b[k], f_b[k]), (c, f), rtol=1e-13)
         chex.assert_trees_all_close(both[k], jcco_jax.schedule_costs(p, bits), rtol=1e-13)
 
@@ -101,7 +102,8 @@ def test_results_table(experiment):
 def test_rows_resolve_with_jcco_solve(experiment, capsys):
     out, rows = experiment
     for r in rows[::4]:
-        code = main(["solve", str(out / r["problem"]), "--json", "--method", "exhaustive", "--no-progress"])
+        code = main(["solve", str(out / r["problem"]), "--json", "--method", "exhaustive", "--no-progress",
+                     "--no-policy"])
         assert code == 0
         ans = json.loads(capsys.readouterr().out)
         assert ans["optimal"]["total_cost"] == pytest.approx(float(r["total_cost"]), rel=1e-9)
@@ -126,3 +128,31 @@ def test_bad_experiment_options_are_one_line(tmp_path, capsys):
         code = main(["experiment", "--out", str(tmp_path / "x"), "--no-progress", *args])
         err = capsys.readouterr().err
         assert code == 2 and err.startswith("jcco: error: " + msg) and err.count("\n") == 1
+
+
+def test_relaxation_study(tmp_path, capsys):
+    """`jcco experiment --relax`: gaps measured against the exact optima of the same run."""
+    code = main(["experiment", "--out", str(tmp_path), "--structures", "one_step_delay", "--agents", "2",
+                 "--horizon", "3", "--alpha", "0.05", "0.5", "--seeds", "1-2", "--relax", "--relax-steps", "30",
+                 "--relax-restarts", "3", "--no-progress"])
+    assert code == 0
+    assert "relaxation: exact optimum found on" in capsys.readouterr().out
+    with open(tmp_path / "results.csv") as f:
+        exact = {(r["seed"], r["alpha"]): r for r in csv.DictReader(f)}
+    with open(tmp_path / "relax.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4
+    for r in rows:
+        e = exact[(r["seed"], r["alpha"])]
+        assert float(r["exact_total"]) == float(e["total_cost"])
+        assert float(r["improved_total"]) <= float(r["rounded_total"]) + 1e-12
+        gap = float(r["relative_gap"])
+        assert gap >= -1e-12 and (r["found_optimum"] == "1") == (gap <= 1e-9)
+        # the improved schedule's cost is its exact cost
+        p = jcco_jax.load_problem(tmp_path / e["problem"])
+        bits = np.array([int(c) for c in r["improved_schedule"]])
+        info = jcco_jax.compile_structure(p)
+        tot = jcco_jax.schedule_costs(p, bits[None])[0] + bits @ info.layout.option_cost
+        assert tot == pytest.approx(float(r["improved_total"]), rel=1e-12)
+    for name in ("relax_gaps.png", "relax_curves.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

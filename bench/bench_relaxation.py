@@ -1,0 +1,76 @@
+"""The relaxation search against the exact optimum, and its scale.
+
+    python bench/bench_relaxation.py [--csv bench/results/relaxation.csv] [--skip-large]
+
+For paper-size instances (one per structure, Section VI-B sampling, seed 1, alpha 0.1):
+relaxation search time (first call, compilation included, and warm) against the exhaustive
+Theorem 4 search of the same instance, and the gap.  For large instances (k in the
+hundreds): the search with both engines against the decomposition's exact optimum.
+Run by hand; never by CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jcco_jax  # noqa: E402
+from jcco_jax.experiment import random_instance  # noqa: E402
+
+PAPER = [("one_step_delay", dict(n=3, H=7)), ("one_direction_one_step_delay", dict(n=3, H=7)),
+         ("single_controller", dict(n=3, H=6, delay=2)), ("turn_based", dict(n=3, H=6))]
+LARGE = [("one_step_delay", dict(n=10, H=50)), ("turn_based", dict(n=5, H=40)),
+         ("single_controller", dict(n=4, H=40, delay=3))]
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--csv", default="bench/results/relaxation.csv")
+    ap.add_argument("--skip-large", action="store_true")
+    ap.add_argument("--skip-exhaustive", action="store_true")
+    ap.add_argument("--alpha", type=float, default=0.1)
+    a = ap.parse_args()
+    rows = []
+    print(f"{'instance':<40}{'k':>6}{'engine':>15}{'first s':>9}{'warm s':>9}{'exact s':>9}"
+          f"{'exact method':>14}{'gap':>10}")
+    cases = [(s, kw, True) for s, kw in PAPER] + ([] if a.skip_large else [(s, kw, False) for s, kw in LARGE])
+    for structure, kw, small in cases:
+        p = random_instance(1, structure, alpha=a.alpha, **kw)
+        info = jcco_jax.compile_structure(p)
+        if small and not a.skip_exhaustive:
+            ex, t_ex = timed(lambda: jcco_jax.exhaustive_search(p, info=info, progress=False))
+        else:
+            ex, t_ex = timed(lambda: jcco_jax.decomposition_search(p, info=info))
+        for engine in ("decomposition", "riccati"):
+            r1, t1 = timed(lambda: jcco_jax.relax_search(p, engine=engine))
+            r2, t2 = timed(lambda: jcco_jax.relax_search(p, engine=engine))
+            gap = (r2.improved_total - ex.best_total) / abs(ex.best_total)
+            name = f"{structure} n={kw['n']} H={kw['H']}"
+            print(f"{name:<40}{info.n_options:>6}{engine:>15}{t1:>9.2f}{t2:>9.2f}{t_ex:>9.2f}"
+                  f"{ex.method.split()[0]:>14}{gap:>10.2e}")
+            rows.append(dict(instance=name, k=info.n_options, engine=engine, first_s=t1, warm_s=t2, exact_s=t_ex,
+                             exact_method=ex.method, exact_total=ex.best_total, relaxed_total=r2.relaxed_total,
+                             rounded_total=r2.rounded_total, improved_total=r2.improved_total, gap=gap,
+                             local_search_rounds=r2.rounds, exact_evaluations=r2.evaluations))
+    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
+    with open(a.csv, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {a.csv}")
+
+
+if __name__ == "__main__":
+    main()

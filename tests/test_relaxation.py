@@ -1,0 +1,228 @@
+"""The relaxed cost J(w) (both engines) against exact schedule costs, the Ho-Chu optimum of
+the channel problem, finite differences; the gradient search and its guarantees."""
+
+import zlib
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from jax.test_util import check_grads
+
+import jcco_jax
+from jcco_jax import compile_structure, exhaustive_search, index_to_bits, relaxation as R
+from jcco_jax.schedule import _as_jax, control_cost, schedule_costs
+from problems import random_problem
+from reference import ho_chu
+
+CASES = [
+    dict(structure="one_direction_one_step_delay", n=3, H=2),
+    dict(structure="single_controller", n=2, H=4, delay=2),
+    dict(structure="turn_based", n=2, H=3),
+    dict(structure="release", n=3, H=2),
+    dict(structure="one_step_delay", n=2, H=2, dx=2, dys=[2, 1], dus=[1, 2]),
+    dict(structure="release", n=2, H=3, dx=2, dys=[1, 2], singular=True),
+]
+
+
+_J = jax.jit(R.relaxed_control_cost)
+_Jd = jax.jit(R.relaxed_control_cost_decomposition)
+_obj = jax.jit(R.relaxed_objective)
+_obj_d = jax.jit(R.relaxed_objective_decomposition)
+
+
+def _id(c):
+    return f"{c['structure']}-n{c['n']}-H{c['H']}-dx{c.get('dx', 1)}{'-singular' if c.get('singular') else ''}"
+
+
+def _case(c):
+    rng = np.random.default_rng(zlib.crc32(_id(c).encode()))
+    kw = {k: v for k, v in c.items() if k != "structure"}
+    return random_problem(rng, c["structure"], **kw), rng
+
+
+@pytest.fixture(scope="module", params=CASES, ids=_id)
+def case(request):
+    p, rng = _case(request.param)
+    return p, compile_structure(p), R.relaxed_problem(p), R.relaxed_tables(p), rng
+
+
+def test_vertices_equal_exact_costs(case):
+    p, info, rp, rt, _ = case
+    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
+    exact = schedule_costs(p, bits)
+    a = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))(rp, jnp.asarray(bits)))
+    d = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost_decomposition, in_axes=(None, 0)))(rt, jnp.asarray(bits)))
+    np.testing.assert_allclose(a, exact, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(d, exact, rtol=1e-9, atol=0)
+
+
+def test_interior_equals_ho_chu_of_the_channel_problem(case):
+    """J(w) is the exact optimum of the problem with Gaussian common channels (independent QP)."""
+    p, info, rp, rt, rng = case
+    for _ in range(3):
+        w = rng.uniform(size=info.n_options)
+        channels = [(o.agent, o.label_time, o.share_time, wi) for o, wi in zip(info.options, w)]
+        ref, _ = ho_chu(p, {}, channels)
+        a = float(_J(rp, jnp.asarray(w)))
+        d = float(_Jd(rt, jnp.asarray(w)))
+        np.testing.assert_allclose([a, d], ref, rtol=1e-9)
+
+
+@pytest.mark.parametrize("c", ["paper", CASES[4]], ids=lambda c: c if isinstance(c, str) else _id(c))
+def test_gradients_match_finite_differences(c, paper):
+    """check_grads (reverse mode against central differences) at w = 0 and inside the box."""
+    p, rng = (paper, np.random.default_rng(3)) if c == "paper" else _case(c)
+    info = compile_structure(p)
+    rp, rt = R.relaxed_problem(p), R.relaxed_tables(p)
+    k = info.n_options
+    grad = jax.jit(jax.grad(_obj, argnums=1))
+    for w in (jnp.zeros(k), jnp.asarray(rng.uniform(0.1, 0.9, size=k))):
+        check_grads(lambda x: _obj(rp, x), (w,), order=1, modes=("rev",))
+        check_grads(lambda x: _obj_d(rt, x), (w,), order=1, modes=("rev",))
+        chex.assert_tree_all_finite(grad(rp, w))
+
+
+def test_continuous_at_the_vertices(paper):
+    info = compile_structure(paper)
+    rp = R.relaxed_problem(paper)
+    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
+    exact = schedule_costs(paper, bits)
+    f = jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))
+    for eps in (1e-3, 1e-6):
+        near = np.abs(bits - eps)                     # every weight eps away from its vertex
+        gap = np.abs(np.asarray(f(rp, jnp.asarray(near))) - exact)
+        assert gap.max() < 50 * eps * np.abs(exact).max()
+    assert gap.max() > 0
+
+
+def test_public_relaxed_total_cost(paper):
+    info = compile_structure(paper)
+    w = jnp.asarray([0.3, 0.0, 1.0, 0.7])
+    val = jcco_jax.relaxed_total_cost(paper, w)
+    jitted = jax.jit(lambda x: jcco_jax.relaxed_total_cost(paper, x))(w)
+    np.testing.assert_allclose(float(jitted), float(val), rtol=1e-13)
+    chex.assert_shape(val, ())
+    g = jax.grad(lambda x: jcco_jax.relaxed_total_cost(paper, x))(w)
+    chex.assert_shape(g, (info.n_options,))
+    # at a vertex it is the exact total cost
+    b = np.array([1, 0, 0, 1])
+    exact = schedule_costs(paper, b[None])[0] + b @ info.layout.option_cost
+    np.testing.assert_allclose(float(jcco_jax.relaxed_total_cost(paper, jnp.asarray(b, jnp.float64))), exact,
+                               rtol=1e-12)
+    with pytest.raises(TypeError, match="float64"):
+        jcco_jax.relaxed_total_cost(paper, jnp.zeros(4, jnp.float32))
+    with pytest.raises(jcco_jax.ProblemError, match="weights: expected shape"):
+        jcco_jax.relaxed_total_cost(paper, jnp.zeros(3))
+
+
+def test_rounding_keeps_the_earliest_share():
+    p, _ = _case(dict(structure="single_controller", n=2, H=4, delay=2))
+    info = compile_structure(p)
+    w = np.full(info.n_options, 0.9)
+    bits = R.round_weights(info, w)
+    assert info.is_valid_bits(bits)
+    for opts in info.choice_options:
+        assert bits[opts[0]] == 1 and bits[list(opts[1:])].sum() == 0
+    assert R.round_weights(info, np.full(info.n_options, 0.4)).sum() == 0
+
+
+PARAM_FIELDS = ["A", "B", "E", "Sigma_1", "Sigma_0", "Sigma_obs", "Q1", "Q2"]
+
+
+@pytest.mark.parametrize("which", ["paper", "vector"])
+def test_optimal_cost_differentiable_in_every_problem_array(paper, which):
+    """d c~_0 / d(params) of a fixed schedule against finite differences, array by array."""
+    if which == "paper":
+        p, bits = paper, np.array([1.0, 0.0, 0.0, 1.0])
+    else:
+        p, _ = _case(CASES[4])
+        bits = np.zeros(compile_structure(p).n_options)
+        bits[::2] = 1.0
+    info = compile_structure(p)
+    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    w = jnp.asarray(bits)
+    cost = jax.jit(control_cost)
+    if which == "paper":  # reverse mode against central differences in a random direction of all arrays ...
+        check_grads(lambda P: cost(P, layout, w), (params,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
+    # ... and array by array: <grad, d> against central differences along d (d random, in that array only)
+    grad = jax.jit(jax.grad(control_cost))(params, layout, w)
+    chex.assert_tree_all_finite(grad)
+    rng = np.random.default_rng(7)
+    for name in PARAM_FIELDS:
+        x = np.asarray(getattr(params, name))
+        d = rng.normal(size=x.shape)
+        eps = 1e-5 * max(1.0, np.abs(x).max())
+        plus = cost(params._replace(**{name: jnp.asarray(x + eps * d)}), layout, w)
+        minus = cost(params._replace(**{name: jnp.asarray(x - eps * d)}), layout, w)
+        fd = float(plus - minus) / (2 * eps)
+        an = float(np.sum(np.asarray(getattr(grad, name)) * d))
+        assert abs(fd - an) <= 1e-6 * max(1.0, abs(an)), (name, fd, an)
+
+
+def test_search_never_worse_than_its_rounding_and_finds_the_paper_optimum(paper):
+    exact = exhaustive_search(paper)
+    r = R.relax_search(paper, steps=60, restarts=4)
+    info = compile_structure(paper)
+    assert info.is_valid_bits(r.improved_bits) and info.is_valid_bits(r.rounded_bits)
+    assert r.improved_total <= r.rounded_total + 1e-12
+    np.testing.assert_array_equal(r.improved_bits, exact.best_bits)
+    np.testing.assert_allclose(r.improved_total, exact.best_total, rtol=1e-12)
+    # the reported costs are exact costs of the reported schedules
+    for bits, tot in ((r.rounded_bits, r.rounded_total), (r.improved_bits, r.improved_total)):
+        np.testing.assert_allclose(schedule_costs(paper, bits[None])[0] + bits @ info.layout.option_cost, tot,
+                                   rtol=1e-12)
+    np.testing.assert_allclose(float(jcco_jax.relaxed_total_cost(paper, jnp.asarray(r.weights))), r.relaxed_total,
+                               rtol=1e-10)
+    chex.assert_shape(r.history, (4, 60))
+    assert r.history[:, -1].min() <= r.history[:, 0].min()
+
+
+def test_search_any_optax_optimizer_and_batch_equals_single():
+    probs = [random_problem(np.random.default_rng(s), "turn_based", n=2, H=3, alpha=0.05) for s in range(2)]
+    opt = optax.sgd(0.5)
+    batch = R.relax_search_batch(probs, steps=10, restarts=2, optimizer=opt)
+    one = R.relax_search(probs[1], steps=10, restarts=2, optimizer=opt)
+    np.testing.assert_allclose(one.history, batch[1].history, rtol=1e-10)
+    np.testing.assert_array_equal(one.improved_bits, batch[1].improved_bits)
+    for p, rb in zip(probs, batch):
+        assert rb.improved_total <= rb.rounded_total + 1e-12
+        assert rb.improved_total >= exhaustive_search(p).best_total - 1e-12
+        assert rb.engine == "decomposition"
+    # without pruning every option gets a weight (same compiled search: the mask is data)
+    info = compile_structure(probs[0])
+    later = np.array([o.share_time > o.label_time for o in info.options])
+    assert later.any()
+    full = R.relax_search(probs[0], steps=10, restarts=2, optimizer=opt, prune=False)
+    assert np.all(full.weights[later] > 0) and np.all(one.weights[later] == 0)
+    assert info.is_valid_bits(full.improved_bits)
+    assert exhaustive_search(probs[0]).best_total - 1e-12 <= full.improved_total <= full.rounded_total + 1e-12
+
+
+def test_local_search_reaches_a_local_optimum(rng):
+    p = random_problem(rng, "single_controller", n=2, H=4, alpha=0.02)
+    info = compile_structure(p)
+    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    start = np.zeros(info.n_options, np.int64)
+    obs = R._obs_of_option(info)
+    same = obs[:, None] == obs[None, :]
+    for pairs in (False, True):
+        bits, tot, ctrl, rounds, evals = R.local_search(info, params, layout, start, pairs=pairs)
+        assert info.is_valid_bits(bits) and rounds >= 1 and evals >= info.n_options
+        assert tot <= schedule_costs(p, start[None])[0] + 1e-12
+        # no single move (and with pairs, no pair of moves) improves on the result
+        nb = R._neighbours(bits, same)
+        if pairs:
+            nb = np.concatenate([nb, R._pair_neighbours(nb, same, np.arange(info.n_options))])
+        assert all(info.is_valid_bits(b) for b in nb)
+        costs = schedule_costs(p, nb) + nb @ info.layout.option_cost
+        assert costs.min() >= tot - 1e-12
+
+
+def test_search_rejects_bad_arguments(paper):
+    with pytest.raises(jcco_jax.ProblemError, match="engine"):
+        R.relax_search(paper, engine="newton")
+    with pytest.raises(jcco_jax.ProblemError, match="steps"):
+        R.relax_search(paper, steps=0)
