@@ -1,9 +1,12 @@
-"""Exhaustive Theorem 4 schedule costing: JAX (vmapped, chunked) against plain NumPy.
+"""Exhaustive Theorem 4 schedule costing: JAX (vmapped, chunked) against plain NumPy and Ho-Chu.
 
     python bench/bench_exhaustive.py [--structure one_step_delay] [--agents 3] [--horizon 7]
                                      [--numpy-samples 2000] [--full] [--csv bench/results/exhaustive.csv]
 
-Prints a table (throughput in schedules per second, and the ratio) and writes a CSV.
+Prints a table (throughput in schedules per second, and the ratios) and writes a CSV.
+Baselines, in the same run: a plain NumPy per-schedule implementation of the same
+computation (bench/numpy_baseline.py) and the Ho-Chu convex reformulation, one QP per
+schedule (tests/reference.py).
 ``--full`` also times the whole exhaustive search (2,097,152 schedules at the paper size).
 Run by hand; never by CI.
 """
@@ -29,6 +32,7 @@ import jcco_jax  # noqa: E402
 from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
 from numpy_baseline import control_cost_np, stage_arrays_np  # noqa: E402
 from problems import random_problem  # noqa: E402
+from reference import ho_chu, shares_of  # noqa: E402
 
 
 def main():
@@ -37,6 +41,7 @@ def main():
     ap.add_argument("--agents", type=int, default=3)
     ap.add_argument("--horizon", type=int, default=7)
     ap.add_argument("--numpy-samples", type=int, default=2000)
+    ap.add_argument("--qp-samples", type=int, default=100)
     ap.add_argument("--jax-batch", type=int, default=65536)
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
@@ -61,6 +66,14 @@ def main():
     t_np = time.perf_counter() - t
     thr_np = m / t_np
 
+    # Ho-Chu: one convex QP in the gains per schedule
+    mq = min(a.qp_samples, m)
+    t = time.perf_counter()
+    ref_qp = np.array([ho_chu(p, shares_of(info, b.astype(int)))[0] for b in bits[:mq]])
+    t_qp = time.perf_counter() - t
+    thr_qp = mq / t_qp
+    err_qp = float(np.max(np.abs(ref_qp - ref[:mq]) / np.abs(ref[:mq])))
+
     # JAX: the vmapped Theorem 4 path, compiled once
     params, layout = _as_jax(p.params), _as_jax(info.layout)
     B = min(a.jax_batch, N)
@@ -77,11 +90,12 @@ def main():
     check = np.asarray(_batched_control_cost(params, layout, bits))
     err = float(np.max(np.abs(check - ref) / np.abs(ref)))
 
-    rows = [("numpy (per schedule)", thr_np, 1.0), ("jax (vmapped)", thr_jax, thr_jax / thr_np)]
-    print(f"\n{'implementation':<24}{'schedules/s':>14}{'ratio':>10}")
-    for name, thr, r in rows:
-        print(f"{name:<24}{thr:>14,.0f}{r:>10.1f}")
-    print(f"\nagreement on {m} schedules: max relative difference {err:.2e}; jax compile + first batch {t_compile:.2f} s")
+    rows = [("ho-chu QP (per schedule)", thr_qp), ("numpy (per schedule)", thr_np), ("jax (vmapped)", thr_jax)]
+    print(f"\n{'implementation':<26}{'schedules/s':>14}{'jax / this':>12}")
+    for name, thr in rows:
+        print(f"{name:<26}{thr:>14,.1f}{thr_jax / thr:>12,.1f}")
+    print(f"\nagreement on {m} schedules: jax vs numpy max relative difference {err:.2e}; numpy vs Ho-Chu on {mq}: "
+          f"{err_qp:.2e}; jax compile + first batch {t_compile:.2f} s")
     t_full = None
     if a.full:
         t = time.perf_counter()
@@ -91,10 +105,11 @@ def main():
     os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
     with open(a.csv, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["structure", "agents", "horizon", "schedules", "numpy_per_s", "jax_per_s", "ratio",
-                    "max_rel_diff", "compile_s", "full_search_s"])
-        w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_np:.1f}", f"{thr_jax:.1f}",
-                    f"{thr_jax / thr_np:.1f}", f"{err:.3e}", f"{t_compile:.2f}", "" if t_full is None else f"{t_full:.1f}"])
+        w.writerow(["structure", "agents", "horizon", "schedules", "hochu_per_s", "numpy_per_s", "jax_per_s",
+                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s", "device"])
+        w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_qp:.2f}", f"{thr_np:.1f}", f"{thr_jax:.1f}",
+                    f"{thr_jax / thr_np:.1f}", f"{thr_jax / thr_qp:.1f}", f"{err:.3e}", f"{t_compile:.2f}",
+                    "" if t_full is None else f"{t_full:.1f}", jax.devices()[0].device_kind])
     print(f"wrote {a.csv}")
 
 

@@ -12,6 +12,7 @@ The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustiv
 :func:`relaxed_total_cost` (differentiable J(w) + alpha-cost) and :func:`relax_search`.
 """
 
+from .closed_loop import ClosedLoopResult, MonteCarloRule, closed_loop_solve, simulate_closed_loop
 from .decomposition import decomposition_costs, decomposition_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
@@ -48,4 +49,5 @@ __all__ = [
     "relaxed_total_cost", "round_weights", "local_search", "default_optimizer", "optimize_logits", "relax_search",
     "relax_search_batch",
     "Solution", "solve", "solution_json", "solution_report",
+    "ClosedLoopResult", "MonteCarloRule", "closed_loop_solve", "simulate_closed_loop",
 ]

@@ -1,7 +1,7 @@
 """The ``jcco`` command line.
 
     jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition] [--prune]
-               [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
+               [-o FILE] [--no-policy] [--chunk-size N] [--no-progress] [--closed-loop]
     jcco check PROBLEM.json
     jcco relax PROBLEM.json [--json] [--compare] [--steps N] [--restarts R] [--learning-rate LR] [--seed S]
                [--engine auto|riccati|decomposition] [--no-local-search] [-o FILE]
@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
+    s.add_argument("--closed-loop", action="store_true",
+                   help="also solve closed-loop communication (Algorithm 1): adds a closed_loop object")
     s.add_argument("--chunk-size", type=int, default=None, help="schedules costed per compiled batch")
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
@@ -79,14 +81,27 @@ def _solve(args) -> int:
     problem = load_problem(args.problem)
     sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
                 progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy)
+    closed = None
+    if args.closed_loop:
+        from .closed_loop import closed_loop_json, closed_loop_solve
+        cl = closed_loop_solve(problem)
+        closed = closed_loop_json(sol.info, cl)
     if args.json or args.output:
-        text = dumps(solution_json(sol, all_schedules=args.all_schedules))
+        ans = solution_json(sol, all_schedules=args.all_schedules)
+        if closed is not None:
+            ans["closed_loop"] = closed
+        text = dumps(ans)
         if args.output:
             write_atomic(args.output, text)
     if args.json:
         sys.stdout.write(text)
     else:
         sys.stdout.write(solution_report(sol) + "\n")
+        if closed is not None:
+            dep = "depends" if closed["depends_on_common_information"] else "does not depend"
+            sys.stdout.write(f"\nclosed-loop communication (Algorithm 1, {closed['method']}): total cost "
+                             f"{closed['total_cost']:.6f}; the optimal rule {dep} on the common information"
+                             f" (open-loop optimum {closed['open_loop_total_cost']:.6f})\n")
     return 0
 
 

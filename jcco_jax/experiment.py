@@ -14,6 +14,7 @@ for every alpha.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import os
 from typing import Dict, List, NamedTuple, Optional, Sequence
@@ -23,7 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import as_jax, x64
-from .decomposition import _centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule, stage_index
+from .decomposition import (_centralized_riccati, _dp, decomposition_tables, reconstruct_schedule, stage_index,
+                            stage_value_tables)
+from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
 from .errors import ProblemError
 from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
 from .solve import write_atomic, dumps
@@ -196,13 +199,14 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                    horizon: Optional[int] = None, delay: int = 2, alphas: Sequence[float] = PAPER_ALPHAS,
                    seeds="1-10", figures: bool = True, progress: Optional[bool] = None,
                    dims: Sequence[int] = (1, 1, 1), relax: bool = False, relax_options: Optional[dict] = None,
-                   relax_rows: Optional[list] = None) -> List[ExperimentRow]:
+                   relax_rows: Optional[list] = None, devices: Optional[int] = None) -> List[ExperimentRow]:
     """Exact optima for every (structure, seed, alpha); writes results.csv, problems/, figures.
 
     With ``relax`` the relaxation study runs too: for every (structure, alpha) the gradient
     search of :func:`relax_search_batch` (vmapped over the seeds; ``relax_options`` are its
     keyword arguments) is compared with the exact optimum; writes relax.csv,
     relax_gaps.png and relax_curves.png, and appends :class:`RelaxRow` s to ``relax_rows``.
+    The seeds are split over ``devices`` local devices (default all).
     Every file is written whole or not at all (temporary file + rename).
     """
     import sys
@@ -234,7 +238,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         layout = as_jax(info.layout)
         _, Lam, K = jax.vmap(_centralized_riccati)(batch)
         index = stage_index(info, tab, Lam, K)                                   # union over seeds
-        const, f = jax.vmap(_stage_value_tables, in_axes=(0, None, None))(batch, layout, index)  # (S,), (S, H, 2^m)
+        const, f = _seed_tables(batch, layout, index, devices)                  # (S,), (S, H, 2^m)
         f_np, const_np = np.asarray(f), np.asarray(const)
         H_, m = tab.real.shape
         for a in alphas:
@@ -259,7 +263,8 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                 alpha_probs.append(prob)
                 alpha_rows.append(rows[-1])
             if relax:
-                relaxed.extend(_relax_rows(alpha_probs, alpha_rows, info.n_options, relax_options or {}))
+                relaxed.extend(_relax_rows(alpha_probs, alpha_rows, info.n_options,
+                                           dict(devices=devices, **(relax_options or {}))))
         if structure in ("one_step_delay", "one_direction_one_step_delay"):
             fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const_np[0]), f_np[0])}
         if bar is not None:
@@ -284,6 +289,19 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
             relax_gaps(relaxed, os.path.join(out_dir, "relax_gaps.png"))
             relax_curves(relaxed, os.path.join(out_dir, "relax_curves.png"))
     return rows
+
+
+@functools.lru_cache(maxsize=8)
+def _seed_tables_fn(devices):
+    f = jax.vmap(stage_value_tables, in_axes=(0, None, None))
+    return jax.jit(sharded_batch_map(f, device_mesh(devices), (True, False, False)))
+
+
+def _seed_tables(batch, layout, index, devices):
+    """Stage tables of every seed (vmapped, the seeds split over the devices)."""
+    n = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    const, f = _seed_tables_fn(devices)(pad_batch(batch, pad_to_multiple(n, device_mesh(devices))), layout, index)
+    return const[:n], f[:n]
 
 
 def _relax_rows(probs, exact_rows, k, options) -> List[RelaxRow]:

@@ -49,6 +49,7 @@ from .errors import ProblemError
 from .filter import cib_filter, reference_variances, stage_arrays
 from .problem import Params, Problem
 from .schedule import _batched_control_cost, control_cost
+from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = [
@@ -387,8 +388,10 @@ def _masked(objective: Callable) -> Callable:
 
 
 @functools.lru_cache(maxsize=32)
-def _runner(objective: Callable, optimizer: optax.GradientTransformation, steps: int, batched: bool):
-    """jit(vmap over restarts [, vmap over instances]) of optimize_logits + final values."""
+def _runner(objective: Callable, optimizer: optax.GradientTransformation, steps: int, batched: bool,
+            devices: Optional[int] = None):
+    """jit(vmap over restarts [, vmap over instances, split over the devices]) of
+    optimize_logits + final values."""
     def one(data, theta0):
         theta, values = optimize_logits(objective, data, theta0, optimizer, steps)
         w = jax.nn.sigmoid(theta) * data[1]
@@ -396,7 +399,7 @@ def _runner(objective: Callable, optimizer: optax.GradientTransformation, steps:
 
     f = jax.vmap(one, in_axes=(None, 0))
     if batched:
-        f = jax.vmap(f, in_axes=(0, 0))
+        f = sharded_batch_map(jax.vmap(f, in_axes=(0, 0)), device_mesh(devices), (True, True))
     return jax.jit(f)
 
 
@@ -447,11 +450,12 @@ def _choose_engine(engine: str) -> str:
 def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restarts: int = 8,
                        optimizer: Optional[optax.GradientTransformation] = None, learning_rate: float = 0.2,
                        seed: int = 0, engine: str = "auto", polish: bool = True, prune: bool = True,
-                       pairs="auto", max_rounds: Optional[int] = None) -> list:
+                       pairs="auto", max_rounds: Optional[int] = None, devices: Optional[int] = None) -> list:
     """:func:`relax_search` for several instances of one structure and size (stacked, vmapped).
 
     All problems must share the information structure (baseline, sizes); their arrays and
-    prices may differ.  Returns one :class:`RelaxResult` per problem.
+    prices may differ.  The instances are split over ``devices`` local devices (default
+    all).  Returns one :class:`RelaxResult` per problem.
     """
     t0 = time.perf_counter()
     if steps < 1 or restarts < 1:
@@ -485,8 +489,11 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     optimizer = optimizer or default_optimizer(steps, learning_rate)
     # the same starting points for every instance: a problem's answer does not depend on its batch
     theta0 = jnp.broadcast_to(_initial_logits(jax.random.PRNGKey(seed), restarts, k), (len(problems), restarts, k))
-    W, finals, hist = _runner(objective, optimizer, steps, True)(data, theta0)
-    W, finals, hist = np.asarray(W), np.asarray(finals), np.asarray(hist)
+    n = len(problems)
+    size = pad_to_multiple(n, device_mesh(devices))
+    W, finals, hist = _runner(objective, optimizer, steps, True, devices)(pad_batch(data, size),
+                                                                         pad_batch(theta0, size))
+    W, finals, hist = (np.asarray(x)[:n] for x in (W, finals, hist))
     t_relax = time.perf_counter() - t0
     out = []
     for s, (p, inf) in enumerate(zip(problems, infos)):

@@ -23,6 +23,7 @@ from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
+from .sharding import device_mesh, pad_to_multiple, sharded_batch_map
 from .riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
 
@@ -178,28 +179,37 @@ class SearchResult(NamedTuple):
 
 
 @functools.lru_cache(maxsize=64)
-def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int):
-    """One compiled chunk evaluator per (structure, chunk size); params and layout are arguments."""
+def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None):
+    """One compiled chunk evaluator per (structure, chunk size, devices); params and layout are
+    arguments.  The chunk's schedules are split over the local devices (``devices``: how
+    many; None = all).  Returns (run, chunk) with the chunk rounded up to a multiple of them."""
     total = int(np.prod(radices, dtype=object)) if radices else 1
+    mesh = device_mesh(devices)
+    chunk = pad_to_multiple(chunk, mesh)
+
+    def local(params, layout, idx):                       # this device's slice of the chunk
+        bits = _digits_to_bits(jnp.minimum(idx, total - 1), radices, opt_choice, opt_digit)
+        ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
+        return ctrl, ctrl + bits @ layout.option_cost
+
+    costs = sharded_batch_map(local, mesh, (False, False, True))
 
     @jax.jit
     def run(params, layout, start):
         idx = start + jnp.arange(chunk, dtype=jnp.int64)
-        bits = _digits_to_bits(jnp.minimum(idx, total - 1), radices, opt_choice, opt_digit)
-        ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
-        tot = ctrl + bits @ layout.option_cost
+        ctrl, tot = costs(params, layout, idx)
         valid = idx < total
         tot_masked = jnp.where(valid, tot, jnp.inf)
         j = jnp.argmin(tot_masked)
         return ctrl, tot, tot_masked[j], idx[j], ctrl[j]
 
-    return run
+    return run, chunk
 
 
 @x64
 def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
                       progress: Optional[bool] = None, info: Optional[InfoStructure] = None,
-                      prune: bool = False, check: bool = True) -> SearchResult:
+                      prune: bool = False, check: bool = True, devices: Optional[int] = None) -> SearchResult:
     """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
 
     Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
@@ -207,7 +217,9 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     ``progress`` shows a bar on standard error (default: when there is more than one chunk
     and stderr is a terminal).  ``prune`` enumerates only the schedules that share each
     observation at its own time or never (exact: docs/decomposition.md).  ``check=False``
-    skips the paper's conditions (for callers that have just checked them).
+    skips the paper's conditions (for callers that have just checked them).  Each chunk
+    is split over ``devices`` local devices (default: all, e.g. every GPU of the machine;
+    results are identical to one device).
     """
     t0 = time.perf_counter()
     if check:
@@ -217,7 +229,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
-    run = _chunk_fn(*(tuple(int(x) for x in a) for a in tables), chunk)
+    run, chunk = _chunk_fn(*(tuple(int(x) for x in a) for a in tables), chunk, devices)
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None

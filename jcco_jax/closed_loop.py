@@ -1,0 +1,326 @@
+"""Closed-loop communication (Section V, Algorithm 1) in the linear-quadratic case.
+
+Under Assumption 4 the message M_h may depend on the common information before sharing,
+C_{h^-}, and on past messages.  docs/closed_loop.md proves (via the per-time decomposition
+of docs/decomposition.md, which holds for *every* strategy) that the value functions of
+Algorithm 1 are
+
+    V_{h^-}(Theta, M_{1:h-1}) = q_h(Theta) + W_h(M_{1:h-1}),
+
+with a quadratic part q_h that does not depend on the message history, and a constant
+W_h that does not depend on Theta.  Hence the optimal communication rule
+g^m_h(C_{h^-}, M_{1:h-1}) does not depend on the realised common information, and the
+closed-loop optimum equals the open-loop optimum.
+
+:func:`closed_loop_solve` runs Algorithm 1 on the tree of message histories (every M_h
+a subset of the options of time h whose observation is not yet shared), with stage costs
+f_h(sigma_h(M_{1:h})) and prices, certifies that the Riccati quadratic parts R_h are the
+same for every history it visits, and returns the optimal rule; beyond ``max_histories``
+it collapses histories to the states sigma_h (the decomposition's dynamic program, the
+same recursion).  :func:`simulate_closed_loop` evaluates any closed-loop rule by Monte
+Carlo on the true system, in NumPy, with the team-optimal controls for the realised
+messages (common part -K_h E[X_h | C_h], private part F_h(sigma_h) times the private
+innovations).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
+
+from ._numerics import as_jax, x64
+from .decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
+                            stage_index)
+from .errors import ProblemError
+from .problem import Problem
+from .structure import InfoStructure, compile_structure, require_conditions
+
+__all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule"]
+
+History = Tuple[int, ...]  # option indices shared so far, in time order
+
+
+class ClosedLoopResult(NamedTuple):
+    """total_cost: Algorithm 1's optimum; open_loop_total: the open-loop optimum (same
+    problem); depends_on_common_information: whether the optimal rule depends on C_{h^-};
+    quadratic_deviation: max |R_h(M) - R_h(no sharing)| / max|R_h| over the histories
+    checked; histories: message histories in the tree (0 when collapsed); method;
+    rule: {(h, history): options shared at h} on every visited history (tree) or on the
+    optimal path (collapsed); bits: the optimal (open-loop) schedule the rule produces."""
+
+    total_cost: float
+    open_loop_total: float
+    depends_on_common_information: bool
+    quadratic_deviation: float
+    histories: int
+    method: str
+    rule: Dict[Tuple[int, History], Tuple[int, ...]]
+    bits: np.ndarray
+
+
+def _tables(problem: Problem, info: InfoStructure):
+    tab = decomposition_tables(info, problem.alpha)
+    params = as_jax(problem.params)
+    _, Lam, K = _centralized_riccati(params)
+    const, f = _stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
+    return tab, float(const), np.asarray(f)
+
+
+def _quadratic_parts(problem: Problem, info: InfoStructure, schedules: np.ndarray) -> float:
+    """max relative deviation of the Riccati R_h across ``schedules`` (m, k)."""
+    import jax
+
+    from .filter import cib_filter, stage_arrays
+    from .riccati import riccati
+    from .structure import schedule_mask
+
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+
+    def R_of(w):
+        st = stage_arrays(params, layout)
+        filt = cib_filter(st, layout, schedule_mask(layout, w))
+        return riccati(st, layout, filt, params.Q1[-1]).R
+
+    Rs = np.asarray(jax.jit(jax.vmap(R_of))(jax.numpy.asarray(schedules, jax.numpy.float64)))
+    scale = max(np.abs(Rs).max(), 1e-300)
+    return float(np.abs(Rs - Rs[:1]).max() / scale)
+
+
+@x64
+def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_histories: int = 64,
+                      seed: int = 0) -> ClosedLoopResult:
+    """Algorithm 1 for closed-loop communication (see the module docstring)."""
+    require_conditions(problem)
+    info = compile_structure(problem)
+    tab, const, f = _tables(problem, info)
+    H = info.horizon
+    cost = np.asarray(info.layout.option_cost)
+    pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(H + 2)]
+    by_time = [[o for o, op in enumerate(info.options) if op.share_time == h] for h in range(H + 2)]
+    rule: Dict[Tuple[int, History], Tuple[int, ...]] = {}
+    if info.n_schedules <= max_histories:
+        memo: Dict[Tuple[int, History], float] = {}
+
+        def sigma(h: int, hist: History) -> int:
+            s = 0
+            for o in hist:
+                b = pos[h].get((info.options[o].agent, info.options[o].label_time))
+                if b is not None:
+                    s |= 1 << b
+            return s
+
+        def V(h: int, hist: History) -> float:       # W_h(M_{1:h-1}): the Theta-free part of V_{h^-}
+            if h > H:
+                return 0.0
+            key = (h, hist)
+            if key in memo:
+                return memo[key]
+            shared = {(info.options[o].agent, info.options[o].label_time) for o in hist}
+            avail = [o for o in by_time[h] if (info.options[o].agent, info.options[o].label_time) not in shared]
+            best, best_m = np.inf, ()
+            for r in range(len(avail) + 1):
+                for m in itertools.combinations(avail, r):
+                    labels = [(info.options[o].agent, info.options[o].label_time) for o in m]
+                    if len(set(labels)) < len(labels):
+                        continue
+                    new = hist + m
+                    val = float(cost[list(m)].sum()) + f[h - 1, sigma(h, new)] + V(h + 1, new)
+                    if not np.isfinite(best) or val < best - 1e-15 * abs(best):
+                        best, best_m = val, m
+            memo[key] = best
+            rule[key] = best_m
+            return best
+
+        total = const + V(1, ())
+        hist: History = ()
+        for h in range(1, H + 1):
+            hist = hist + rule[(h, hist)]
+        bits = np.zeros(info.n_options, int)
+        bits[list(hist)] = 1
+        n_hist, method = len(memo), "message-history tree"
+    else:   # collapse histories to sigma-states: the decomposition's dynamic program
+        rest, best, _ = _dp(*(np.asarray(x) for x in (f, tab.price, tab.nxt, tab.real)), tab.real.shape[1])
+        total = const + float(rest)
+        bits = reconstruct_schedule(info, tab, np.asarray(best))
+        hist = tuple(int(o) for o in np.flatnonzero(bits))
+        prefix: History = ()
+        for h in range(1, H + 1):
+            m = tuple(o for o in hist if info.options[o].share_time == h)
+            rule[(h, prefix)] = m
+            prefix = prefix + m
+        n_hist, method = 0, "sigma-state dynamic program"
+    from .decomposition import decomposition_search
+    open_loop = decomposition_search(problem, info=info, check=False).best_total
+    rng = np.random.default_rng(seed)
+    from .relaxation import round_weights
+    checks = np.concatenate([np.zeros((1, info.n_options)), bits[None].astype(float),
+                             round_weights(info, rng.uniform(size=(check_histories, info.n_options)))])
+    dev = _quadratic_parts(problem, info, checks)
+    if not np.isfinite(total):
+        raise ProblemError("numerical failure: a closed-loop value is not finite (check the problem's scaling)")
+    return ClosedLoopResult(total_cost=float(total), open_loop_total=float(open_loop),
+                            depends_on_common_information=bool(dev > 1e-9), quadratic_deviation=dev,
+                            histories=n_hist, method=method, rule=rule, bits=bits)
+
+
+def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int = 512) -> dict:
+    """The ``closed_loop`` object of ``jcco solve --closed-loop``."""
+    def opt(o):
+        op = info.options[o]
+        return {"agent": op.agent, "label_time": op.label_time, "share_time": op.share_time}
+
+    entries = sorted(r.rule.items(), key=lambda kv: (kv[0][0], len(kv[0][1]), kv[0][1]))
+    return {
+        "total_cost": r.total_cost,
+        "open_loop_total_cost": r.open_loop_total,
+        "depends_on_common_information": r.depends_on_common_information,
+        "quadratic_part_max_relative_deviation": r.quadratic_deviation,
+        "method": r.method,
+        "message_histories": r.histories,
+        "rule": [{"time": h, "history": [opt(o) for o in hist], "share": [opt(o) for o in m]}
+                 for (h, hist), m in entries[:max_entries]],
+        "rule_truncated": len(entries) > max_entries,
+    }
+
+
+# ----------------------------------------------------------------------------- Monte Carlo of rules
+
+
+class MonteCarloRule(NamedTuple):
+    """mean and standard error of the total cost (control + communication) of a rule, the
+    mean communication cost, and the number of samples."""
+
+    mean: float
+    stderr: float
+    communication: float
+    samples: int
+
+
+def _primitives(problem: Problem):
+    """Zero-control maps from xi = [X_1, W_0 (H dx), W_obs (H dy)]: Cov(xi), X^0_h, B-effect, Y^0."""
+    P = problem.params
+    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
+    H, dx = A.shape[0], A.shape[1]
+    dy, du = E.shape[1], B.shape[2]
+    nxi = dx + H * dx + H * dy
+    S = np.zeros((nxi, nxi))
+    S[:dx, :dx] = P.Sigma_1
+    for h in range(H):
+        S[dx + h * dx: dx + (h + 1) * dx, dx + h * dx: dx + (h + 1) * dx] = P.Sigma_0[h]
+        o = dx + H * dx + h * dy
+        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
+    X = np.zeros((H + 1, dx, nxi))
+    X[0][:, :dx] = np.eye(dx)
+    Bm = np.zeros((H + 1, dx, H * du))
+    for h in range(H):
+        X[h + 1] = A[h] @ X[h]
+        X[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
+        Bm[h + 1] = A[h] @ Bm[h]
+        Bm[h + 1][:, h * du:(h + 1) * du] += B[h]
+    Y = np.zeros((H, dy, nxi))
+    for h in range(H):
+        Y[h] = E[h] @ X[h]
+        Y[h][:, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
+    return S, X, Bm, Y
+
+
+def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_000, seed: int = 0) -> MonteCarloRule:
+    """Monte Carlo of a closed-loop communication rule with the team-optimal controls.
+
+    ``rule(h, xhat, history)`` -> option indices with share time h to share, given the common
+    estimate xhat = E[X_h | C_{h^-}] (dx,) of one sample path and its past shares ``history``
+    (a tuple of option indices).  Everything is simulated on the true system (NumPy, dense
+    Gaussian conditioning: for small problems).
+    """
+    require_conditions(problem)
+    info = compile_structure(problem)
+    P = problem.params
+    H, dx, n = info.horizon, info.state_dim, info.agents
+    dys, dus = info.obs_dims, info.control_dims
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
+    du = cu[-1]
+    S, X, Bm, Y = _primitives(problem)
+    _, Lam, K = (np.asarray(x) for x in _centralized_riccati(as_jax(P)))
+    price = np.asarray(info.layout.option_cost)
+    rng = np.random.default_rng(seed)
+    w, V = np.linalg.eigh(S)
+    xi = rng.standard_normal((samples, S.shape[0])) @ (V * np.sqrt(np.clip(w, 0, None))).T
+    rel = info.release
+
+    def ymap(i, t):
+        return Y[t - 1][cy[i - 1]:cy[i]]
+
+    def cond_mean(targets, labels, idx):
+        """E[targets xi | Y^0_labels] for the samples idx: (len(idx), rows)."""
+        if not labels:
+            return np.zeros((len(idx), targets.shape[0]))
+        C = np.vstack([ymap(i, t) for (i, t) in labels])
+        G = targets @ S @ C.T @ np.linalg.pinv(C @ S @ C.T, rcond=1e-12, hermitian=True)
+        return xi[idx] @ (G @ C).T
+
+    hist = [()] * samples
+    U = np.zeros((samples, H * du))
+    comm = np.zeros(samples)
+    for h in range(1, H + 1):
+        base = {(i, t) for i in range(1, n + 1) for t in range(1, h + 1) if rel[i - 1][t - 1] is not None
+                and rel[i - 1][t - 1] <= h}
+        groups: Dict[History, List[int]] = {}
+        for s, hs in enumerate(hist):
+            groups.setdefault(hs, []).append(s)
+        new_hist = list(hist)
+        for hs, idx in groups.items():          # h^-: the rule sees E[X_h | C_{h^-}]
+            idx = np.asarray(idx)
+            common = sorted(base | {(info.options[o].agent, info.options[o].label_time) for o in hs})
+            xm = cond_mean(X[h - 1], common, idx) + U[idx] @ Bm[h - 1].T
+            for j, s in enumerate(idx):
+                m = tuple(int(o) for o in rule(h, xm[j], hs))
+                for o in m:
+                    op = info.options[o]
+                    if op.share_time != h or any((info.options[q].agent, info.options[q].label_time)
+                                                 == (op.agent, op.label_time) for q in hs):
+                        raise ProblemError(f"rule: option {o} cannot be shared at time {h} after {hs}")
+                new_hist[s] = hs + m
+                comm[s] += price[list(m)].sum()
+        hist = new_hist
+        groups = {}
+        for s, hs in enumerate(hist):
+            groups.setdefault(hs, []).append(s)
+        for hs, idx in groups.items():          # h^+: the team-optimal controls for this history
+            idx = np.asarray(idx)
+            common = sorted(base | {(info.options[o].agent, info.options[o].label_time) for o in hs})
+            private = [[(i, t) for t in range(1, h + 1) if (i, t) not in common] for i in range(1, n + 1)]
+            Zm = np.vstack([X[h - 1]] + [ymap(i, t) for i in range(1, n + 1) for (_, t) in private[i - 1]])
+            mean = cond_mean(Zm, common, idx)
+            e = xi[idx] @ Zm.T - mean                                   # innovations (samples, r)
+            Cz = Zm @ S @ Zm.T
+            if common:
+                Cm = np.vstack([ymap(i, t) for (i, t) in common])
+                Szc = Zm @ S @ Cm.T
+                Cz = Cz - Szc @ np.linalg.pinv(Cm @ S @ Cm.T, rcond=1e-12, hermitian=True) @ Szc.T
+            # free entries F[r, c]: agent i's control rows on agent i's private components
+            free, off = [], dx
+            for i in range(1, n + 1):
+                width = sum(dys[i - 1] for _ in private[i - 1])
+                free += [(r, c) for r in range(cu[i - 1], cu[i]) for c in range(off, off + width)]
+                off += width
+            Lh, Kh = Lam[h - 1], K[h - 1]
+            F = np.zeros((du, Zm.shape[0]))
+            if free:
+                r_idx = np.array([a for a, _ in free])
+                c_idx = np.array([b for _, b in free])
+                Hq = Lh[np.ix_(r_idx, r_idx)] * Cz[np.ix_(c_idx, c_idx)]
+                bq = (Lh @ Kh @ Cz[:dx, :])[r_idx, c_idx]
+                g, *_ = np.linalg.lstsq(Hq, -bq, rcond=1e-12)
+                F[r_idx, c_idx] = g
+            xhat = mean[:, :dx] + U[idx] @ Bm[h - 1].T
+            u = -xhat @ Kh.T + e @ F.T
+            U[idx, (h - 1) * du: h * du] = u
+    Xs = np.einsum("hij,sj->shi", X, xi) + np.einsum("hij,sj->shi", Bm, U)
+    cost = np.einsum("shi,hij,shj->s", Xs, np.asarray(P.Q1), Xs)
+    Us = U.reshape(samples, H, du)
+    cost = cost + np.einsum("shi,hij,shj->s", Us, np.asarray(P.Q2), Us) + comm
+    return MonteCarloRule(mean=float(cost.mean()), stderr=float(cost.std(ddof=1) / np.sqrt(samples)),
+                          communication=float(comm.mean()), samples=samples)
