@@ -4,7 +4,7 @@ against H and n; peak memory against k; compile time against run time.
     python bench/bench_scaling.py [--out bench/results] [--quick]
 
 Prints tables, writes scaling.csv and scaling.png.  Instances: Section VI-B sampling
-(seed 1), one-step delay unless stated.  Peak memory is the child process's max RSS.
+(seed 1), one-step delay unless stated.  Peak memory is the peak RSS (VmHWM) of a fresh process per point.
 Run by hand; never by CI.
 """
 
@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -58,7 +57,7 @@ def decomposition_time(structure, n, H):
 
 
 PEAK = """
-import jax, resource, sys
+import jax, sys
 jax.config.update("jax_enable_x64", True)
 import jcco_jax
 from jcco_jax.experiment import random_instance
@@ -67,7 +66,9 @@ p = random_instance(1, "one_step_delay", n=n, H=H)
 info = jcco_jax.compile_structure(p)
 (jcco_jax.exhaustive_search(p, progress=False) if method == "exhaustive"
     else jcco_jax.decomposition_search(p))
-print(info.n_options, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# VmHWM: this process's peak RSS (ru_maxrss would inherit the parent's value across fork)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
+print(info.n_options, hwm)
 """
 
 
@@ -81,11 +82,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="bench/results")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--memory-only", action="store_true")
     a = ap.parse_args()
     rows = []
     Hs = [4, 8, 16] if a.quick else [4, 8, 16, 32, 64]
     ns = [2, 3, 4] if a.quick else [2, 3, 4, 6, 8]
     dxs = [1, 2, 4] if a.quick else [1, 2, 4, 8]
+    if a.memory_only:
+        Hs = ns = dxs = []
     print(f"{'curve':<26}{'value':>7}{'k':>7}{'compile s':>11}{'us/schedule':>13}")
     for name, vals, mk in (("theorem4 vs H (n=3)", Hs, lambda v: ("one_step_delay", 3, v, 1)),
                            ("theorem4 vs n (H=7)", ns, lambda v: ("one_step_delay", v, 7, 1)),
@@ -95,8 +99,8 @@ def main():
             print(f"{name:<26}{v:>7}{k:>7}{tc:>11.2f}{ts * 1e6:>13.2f}")
             rows.append(dict(curve=name, value=v, k=k, compile_s=tc, seconds=ts, peak_mib=""))
     print(f"\n{'curve':<26}{'value':>7}{'k':>7}{'first s':>11}{'warm s':>13}")
-    dHs = [100, 200, 400] if a.quick else [100, 200, 400, 800, 1600]
-    dns = [2, 4, 6] if a.quick else [2, 4, 6, 8, 10, 12]
+    dHs = [] if a.memory_only else [100, 200, 400] if a.quick else [100, 200, 400, 800, 1600]
+    dns = [] if a.memory_only else [2, 4, 6] if a.quick else [2, 4, 6, 8, 10, 12]
     for name, vals, mk in (("decomposition vs H (n=5)", dHs, lambda v: ("one_step_delay", 5, v)),
                            ("decomposition vs n (H=100)", dns, lambda v: ("one_step_delay", v, 100))):
         for v in vals:
