@@ -78,12 +78,38 @@ def peak_memory(method, n, H):
     return int(out[0]), int(out[1]) / 1024.0  # MiB (ru_maxrss is KiB on Linux)
 
 
+def plot(rows, path):
+    """Three panels: Theorem 4 cost per schedule, decomposition time, peak memory, against k."""
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(12, 3.8))
+    axs = fig.subplots(1, 3)
+    for ax, prefix, ylab in ((axs[0], "theorem4", "us per schedule"), (axs[1], "decomposition", "warm s"),
+                             (axs[2], "peak memory", "peak RSS MiB")):
+        for c in dict.fromkeys(r["curve"] for r in rows if r["curve"].startswith(prefix)):
+            rs = [r for r in rows if r["curve"] == c]
+            x = [r["k"] for r in rs]
+            y = [r["peak_mib"] if prefix == "peak memory" else r["seconds"] * (1e6 if prefix == "theorem4" else 1)
+                 for r in rs]
+            ax.plot(x, y, "o-", label=c)
+        ax.set_xscale("log")
+        ax.set_xlabel("k (sharing options)")
+        ax.set_ylabel(ylab)
+        ax.legend(fontsize=7)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="bench/results")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--memory-only", action="store_true")
+    ap.add_argument("--plot-only", metavar="CSV", help="only redraw scaling.png from a CSV of this script")
     a = ap.parse_args()
+    if a.plot_only:
+        rows = [{k: (float(v) if k in ("k", "seconds", "peak_mib", "compile_s") and v != "" else v)
+                 for k, v in r.items()} for r in csv.DictReader(open(a.plot_only))]
+        plot(rows, os.path.join(a.out, "scaling.png"))
+        return
     rows = []
     Hs = [4, 8, 16] if a.quick else [4, 8, 16, 32, 64]
     ns = [2, 3, 4] if a.quick else [2, 3, 4, 6, 8]
@@ -120,22 +146,7 @@ def main():
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    from matplotlib.figure import Figure
-    fig = Figure(figsize=(12, 3.8))
-    axs = fig.subplots(1, 3)
-    for ax, prefix, ylab in ((axs[0], "theorem4", "us per schedule"), (axs[1], "decomposition", "warm s"),
-                             (axs[2], "peak memory", "peak RSS MiB")):
-        for c in dict.fromkeys(r["curve"] for r in rows if r["curve"].startswith(prefix)):
-            rs = [r for r in rows if r["curve"] == c]
-            x = [r["k"] for r in rs]
-            y = [r["peak_mib"] if prefix == "peak memory" else r["seconds"] * (1e6 if prefix == "theorem4" else 1)
-                 for r in rs]
-            ax.plot(x, y, "o-", label=c)
-        ax.set_xscale("log")
-        ax.set_xlabel("k (sharing options)")
-        ax.set_ylabel(ylab)
-        ax.legend(fontsize=7)
-    fig.savefig(os.path.join(a.out, "scaling.png"), dpi=120, bbox_inches="tight")
+    plot(rows, os.path.join(a.out, "scaling.png"))
     print(f"wrote {path} and scaling.png")
 
 

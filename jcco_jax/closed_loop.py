@@ -37,7 +37,8 @@ from .errors import ProblemError
 from .problem import Problem
 from .structure import InfoStructure, compile_structure, require_conditions
 
-__all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule"]
+__all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule",
+           "two_phase_covariances"]
 
 History = Tuple[int, ...]  # option indices shared so far, in time order
 
@@ -48,7 +49,10 @@ class ClosedLoopResult(NamedTuple):
     quadratic_deviation: max |R_h(M) - R_h(no sharing)| / max|R_h| over the histories
     checked; histories: message histories in the tree (0 when collapsed); method;
     rule: {(h, history): options shared at h} on every visited history (tree) or on the
-    optimal path (collapsed); bits: the optimal (open-loop) schedule the rule produces."""
+    optimal path (collapsed); bits: the optimal (open-loop) schedule the rule produces;
+    branch_values: {(h, history): c_0 + costs of times < h along the history +
+    W_h(history)}, the expected total cost of following ``history`` and then the optimal
+    rule (tree only; the constant part of Algorithm 1's V_{h^-} plus the cost so far)."""
 
     total_cost: float
     open_loop_total: float
@@ -58,6 +62,48 @@ class ClosedLoopResult(NamedTuple):
     method: str
     rule: Dict[Tuple[int, History], Tuple[int, ...]]
     bits: np.ndarray
+    branch_values: Dict[Tuple[int, History], float]
+
+
+def _two_phase(params, layout, opt_time, bits):
+    """Sigma_{h^-}, Sigma_{h^+} (H, n_Z, n_Z) of one message history ``bits`` (k,): pure."""
+    import jax
+    import jax.numpy as jnp
+
+    from .filter import cib_filter, stage_arrays
+    from .structure import schedule_mask
+
+    stages = stage_arrays(params, layout)
+    H = stages.T.shape[0] - 1
+
+    def at(h, w):                                   # covariance of Z_h given C_h for messages w
+        return cib_filter(stages, layout, schedule_mask(layout, w)).Sigma[h]
+
+    hs = jnp.arange(1, H + 1)
+    minus = jax.vmap(lambda h: at(h, bits * (opt_time < h)))(hs)     # messages of times < h only
+    plus = cib_filter(stages, layout, schedule_mask(layout, bits)).Sigma[1:]
+    return minus, plus
+
+
+@x64
+def two_phase_covariances(problem: Problem, bits):
+    """The two-phase CIB covariances of message histories, batched.
+
+    bits: (m, k) 0/1 message histories (the spec's option order).  Returns
+    (Sigma_minus, Sigma_plus), each (m, H, n_Z, n_Z): row h-1 is the covariance of Z_h given
+    the common information before the messages of time h (C_{h^-}: the baseline and the
+    messages of times < h) and after them (C_{h^+}).  They depend on the history only, never
+    on the realised data (Theorem 5).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    info = compile_structure(problem)
+    opt_time = jnp.asarray([o.share_time for o in info.options], jnp.int64)
+    f = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0)))
+    b = jnp.asarray(np.asarray(bits, np.float64).reshape(-1, info.n_options))
+    minus, plus = f(as_jax(problem.params), as_jax(info.layout), opt_time, b)
+    return np.asarray(minus), np.asarray(plus)
 
 
 def _tables(problem: Problem, info: InfoStructure):
@@ -134,6 +180,21 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
             return best
 
         total = const + V(1, ())
+        branch: Dict[Tuple[int, History], float] = {}
+
+        def walk(h: int, hist: History, so_far: float):
+            if h > H:
+                return
+            branch[(h, hist)] = const + so_far + memo[(h, hist)]
+            shared = {(info.options[o].agent, info.options[o].label_time) for o in hist}
+            avail = [o for o in by_time[h] if (info.options[o].agent, info.options[o].label_time) not in shared]
+            for r_ in range(len(avail) + 1):
+                for m in itertools.combinations(avail, r_):
+                    new = hist + m
+                    walk(h + 1, new, so_far + float(cost[list(m)].sum()) + f[h - 1, sigma(h, new)])
+
+        if len(memo) <= 4096:
+            walk(1, (), 0.0)
         hist: History = ()
         for h in range(1, H + 1):
             hist = hist + rule[(h, hist)]
@@ -150,7 +211,7 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
             m = tuple(o for o in hist if info.options[o].share_time == h)
             rule[(h, prefix)] = m
             prefix = prefix + m
-        n_hist, method = 0, "sigma-state dynamic program"
+        n_hist, method, branch = 0, "sigma-state dynamic program", {}
     from .decomposition import decomposition_search
     open_loop = decomposition_search(problem, info=info, check=False).best_total
     rng = np.random.default_rng(seed)
@@ -162,7 +223,7 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
         raise ProblemError("numerical failure: a closed-loop value is not finite (check the problem's scaling)")
     return ClosedLoopResult(total_cost=float(total), open_loop_total=float(open_loop),
                             depends_on_common_information=bool(dev > 1e-9), quadratic_deviation=dev,
-                            histories=n_hist, method=method, rule=rule, bits=bits)
+                            histories=n_hist, method=method, rule=rule, bits=bits, branch_values=branch)
 
 
 def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int = 512) -> dict:

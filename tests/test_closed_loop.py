@@ -76,3 +76,44 @@ def test_cli_closed_loop(capsys, paper_path):
     assert first["share"] == [{"agent": 1, "label_time": 1, "share_time": 1}]
     assert main(["solve", str(paper_path), "--closed-loop"]) == 0
     assert "does not depend on the common information" in capsys.readouterr().out
+
+
+def test_value_functions_match_monte_carlo(paper):
+    """Algorithm 1's values (constant part of V_{h^-} + cost so far) of every history of the first
+    two times, against Monte Carlo of "follow this history, then the optimal rule"."""
+    r = closed_loop_solve(paper)
+    info = jcco_jax.compile_structure(paper)
+    branches = [(k, v) for k, v in r.branch_values.items() if k[0] <= 2]
+    assert len(branches) == 1 + 4          # the root and the 4 message choices at time 1
+    for (h, hist), value in branches:
+        def rule(t, xm, past, hist=hist):
+            if t < h:
+                return tuple(o for o in hist if info.options[o].share_time == t)
+            return r.rule[(t, past)]
+        mc = simulate_closed_loop(paper, rule, samples=20_000, seed=h + len(hist))
+        assert abs(mc.mean - value) < 4 * mc.stderr, (hist, mc, value)
+    assert min(v for (h, _), v in branches if h == 2) == pytest.approx(r.total_cost, rel=1e-12)
+
+
+def test_two_phase_covariances_match_dense_conditioning():
+    """Sigma_{h^-}, Sigma_{h^+} of message histories against dense joint-Gaussian conditioning."""
+    from jcco_jax.closed_loop import two_phase_covariances
+    from reference import dense_belief_covariance
+
+    p = random_problem(np.random.default_rng(5), "single_controller", n=2, H=3, delay=2, dx=2, dys=[1, 2])
+    info = jcco_jax.compile_structure(p)
+    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules)))
+    minus, plus = two_phase_covariances(p, bits)
+    assert minus.shape == plus.shape == (len(bits), p.horizon, info.n_Z, info.n_Z)
+    for b, Sm, Sp in zip(bits, minus, plus):
+        shares = {(o.agent, o.label_time): o.share_time for x, o in zip(b, info.options) if x}
+        for h in range(1, p.horizon + 1):
+            base = {(i, t) for i in range(1, p.agents + 1) for t in range(1, h + 1)
+                    if p.release[i - 1][t - 1] is not None and p.release[i - 1][t - 1] <= h}
+            for S, last in ((Sm, h - 1), (Sp, h)):
+                common = base | {lab for lab, s in shares.items() if s <= last}
+                ref = dense_belief_covariance(p, info.slots[h], common, h)
+                m = ref.shape[0]
+                np.testing.assert_allclose(S[h - 1][:m, :m], ref, atol=1e-9 * max(1.0, np.abs(ref).max()))
+        # sharing can only shrink the covariance: Sigma^+ <= Sigma^-
+        assert np.all(np.linalg.eigvalsh(Sm - Sp) > -1e-9)

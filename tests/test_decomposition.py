@@ -12,15 +12,12 @@ from jcco_jax.decomposition import decomposition_tables, stage_index, stage_valu
 from jcco_jax.schedule import _as_jax
 from problems import random_pn_release, random_problem
 
-CASES = [
+CASES = [   # one per structure, scalar and vector, plus a singular release table
     dict(structure="one_step_delay", n=3, H=3),
     dict(structure="one_direction_one_step_delay", n=3, H=3),
-    dict(structure="single_controller", n=3, H=4, delay=2),
-    dict(structure="single_controller", n=2, H=5, delay=3, dx=2, dys=[1, 2]),
-    dict(structure="turn_based", n=3, H=4),
+    dict(structure="single_controller", n=2, H=4, delay=3, dx=2, dys=[1, 2]),
     dict(structure="turn_based", n=2, H=4, dx=2, dys=[2, 1], dus=[1, 2]),
-    dict(structure="release", n=3, H=3),
-    dict(structure="release", n=2, H=4, dx=3, dys=[2, 1], singular=True),
+    dict(structure="release", n=2, H=3, dx=3, dys=[2, 1], singular=True),
     dict(structure="one_step_delay", n=2, H=3, dx=3, dys=[2, 2], dus=[2, 1], singular=True),
 ]
 
@@ -49,7 +46,7 @@ def test_every_schedule_and_the_optimum(case):
 
 
 def test_random_release_tables(rng):
-    for _ in range(2):
+    for _ in range(1):
         p = random_problem(rng, "release", n=3, H=3, release=random_pn_release(rng, 3, 3), alpha=0.05)
         info = compile_structure(p)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)

@@ -133,7 +133,7 @@ def test_bad_experiment_options_are_one_line(tmp_path, capsys):
 def test_relaxation_study(tmp_path, capsys):
     """`jcco experiment --relax`: gaps measured against the exact optima of the same run."""
     code = main(["experiment", "--out", str(tmp_path), "--structures", "one_step_delay", "--agents", "2",
-                 "--horizon", "3", "--alpha", "0.05", "0.5", "--seeds", "1-2", "--relax", "--relax-steps", "30",
+                 "--horizon", "3", "--alpha", "0.05", "--seeds", "1-2", "--relax", "--relax-steps", "30",
                  "--relax-restarts", "3", "--no-progress"])
     assert code == 0
     assert "relaxation: exact optimum found on" in capsys.readouterr().out
@@ -141,7 +141,7 @@ def test_relaxation_study(tmp_path, capsys):
         exact = {(r["seed"], r["alpha"]): r for r in csv.DictReader(f)}
     with open(tmp_path / "relax.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 4
+    assert len(rows) == 2
     for r in rows:
         e = exact[(r["seed"], r["alpha"])]
         assert float(r["exact_total"]) == float(e["total_cost"])

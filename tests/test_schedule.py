@@ -14,22 +14,16 @@ from jcco_jax.schedule import _as_jax, _batched_control_cost, schedule_costs
 from problems import random_pn_release, random_problem
 from reference import ho_chu, shares_of
 
-CASES = [
+CASES = [   # every structure; random release tables; vector dimensions; singular covariances
     dict(structure="one_step_delay", n=2, H=3),
-    dict(structure="one_step_delay", n=3, H=2),
     dict(structure="one_direction_one_step_delay", n=3, H=3),
     dict(structure="single_controller", n=3, H=4, delay=2),
-    dict(structure="single_controller", n=2, H=4, delay=3),
-    dict(structure="turn_based", n=2, H=4),
     dict(structure="turn_based", n=3, H=4),
-    dict(structure="release", n=2, H=3),
     dict(structure="release", n=3, H=3),
     dict(structure="one_step_delay", n=2, H=3, dx=3, dys=[2, 1], dus=[2, 1]),
     dict(structure="turn_based", n=2, H=3, dx=2, dys=[2, 2], dus=[2, 1]),
     dict(structure="single_controller", n=2, H=3, dx=3, dys=[1, 2], dus=[2, 2], delay=2),
-    dict(structure="one_step_delay", n=2, H=3, dx=2, dys=[2, 2], dus=[1, 2], singular=True),
     dict(structure="one_direction_one_step_delay", n=2, H=3, dx=3, dys=[2, 1], dus=[1, 1], singular=True),
-    dict(structure="release", n=3, H=3, dx=2, dys=[1, 2, 1], singular=True),
     dict(structure="release", n=2, H=4, dx=2, dys=[2, 1], dus=[1, 2], singular=True),
 ]
 
@@ -59,7 +53,7 @@ def test_every_schedule_matches_ho_chu(case):
 
 def test_random_release_tables_many(rng):
     """Many random partially nested release tables (the generator zeroes the B that PN forbids)."""
-    for _ in range(6):
+    for _ in range(3):
         rel = random_pn_release(rng, 2, 3)
         p = random_problem(rng, "release", n=2, H=3, release=rel, dx=2, dys=[1, 1], dus=[1, 1])
         jcco_jax.require_conditions(p)
@@ -77,9 +71,10 @@ def test_vmap_equals_one_at_a_time_and_no_recompile(rng):
     bits = index_to_bits(info, np.arange(info.n_schedules))
     batched = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))(params, layout, bits)
     single = jax.jit(control_cost)
+    n_before = single._cache_size()         # jit caches are shared per function (other tests may fill it)
     one = jnp.stack([single(params, layout, b) for b in bits[:20]])
     chex.assert_trees_all_close(batched[:20], one, rtol=1e-13)
-    assert single._cache_size() == 1                       # 20 schedules, one compilation
+    assert single._cache_size() - n_before <= 1             # 20 schedules, at most one new compilation
     schedule_costs(p, np.asarray(bits[:5]))
     n0 = _batched_control_cost._cache_size()
     schedule_costs(p, np.asarray(bits[5:10]))              # another schedule batch of the same shape

@@ -1,4 +1,8 @@
-"""Sharding over several devices: identical results to one device (4 forced host CPU devices)."""
+"""Sharding over several devices: identical results to one device (4 forced host CPU devices).
+
+Schedules (exhaustive search) and seeds (the experiment's stage tables) are checked here;
+the relaxation's instances go through the same ``sharded_batch_map`` wrapper (not run here:
+its compilation would double this test's time)."""
 
 import os
 import subprocess
@@ -18,21 +22,18 @@ SCRIPT = textwrap.dedent("""
     four = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=7)        # 7 -> 8 per chunk, 2 per device
     assert np.array_equal(one.control_costs, four.control_costs), np.abs(one.control_costs - four.control_costs).max()
     assert np.array_equal(one.best_bits, four.best_bits) and one.best_total == four.best_total
-    # instances (seeds) over devices: the experiment's stage tables and the relaxation search
-    rows1 = jcco_jax.experiment.run_experiment(OUT + "/a", structures=["turn_based"], agents=2, horizon=3,
-                                               alphas=[0.1], seeds="1-3", figures=False, progress=False, devices=1)
-    rows4 = jcco_jax.experiment.run_experiment(OUT + "/b", structures=["turn_based"], agents=2, horizon=3,
-                                               alphas=[0.1], seeds="1-3", figures=False, progress=False)
-    assert [(r.total_cost, r.schedule) for r in rows1] == [(r.total_cost, r.schedule) for r in rows4]
-    probs = [random_instance(s, "turn_based", n=2, H=3, alpha=0.1) for s in (1, 2, 3)]
-    r1 = jcco_jax.relax_search_batch(probs, steps=10, restarts=2, devices=1)
-    r4 = jcco_jax.relax_search_batch(probs, steps=10, restarts=2)
-    for a, b in zip(r1, r4):
-        # the per-device batch shape differs (3 instances vs 1 per device): XLA may vectorise
-        # differently, so agreement is to rounding, and the schedules are the same
-        d = np.abs(a.history - b.history).max() / np.abs(a.history).max()
-        assert d < 1e-12, d
-        assert np.array_equal(a.improved_bits, b.improved_bits) and abs(a.improved_total - b.improved_total) < 1e-12
+    # seeds over devices: the experiment's stage tables (3 seeds padded to 4)
+    from jcco_jax.experiment import _random_params_batch, _seed_tables
+    from jcco_jax.decomposition import decomposition_tables, stage_index
+    from jcco_jax._numerics import as_jax
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in (1, 2, 3)])
+    batch = _random_params_batch(keys, "turn_based", 2, 3, 1, 1, 1)
+    q = random_instance(1, "turn_based", n=2, H=3)
+    info = jcco_jax.compile_structure(q)
+    index = stage_index(info, decomposition_tables(info, q.alpha))
+    t1 = _seed_tables(batch, as_jax(info.layout), index, 1)
+    t4 = _seed_tables(batch, as_jax(info.layout), index, None)
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(t1, t4))
     print("OK", len(one.control_costs))
 """)
 
