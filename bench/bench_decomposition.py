@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import time
 
 import jax
 
@@ -20,17 +19,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jcco_jax  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
+from common import PAPER, timed  # noqa: E402
 
 LARGE = [("one_step_delay", dict(n=10, H=1000)), ("turn_based", dict(n=5, H=200)),
          ("single_controller", dict(n=6, H=200, delay=3))]
-PAPER = [("one_step_delay", dict(n=3, H=7)), ("one_direction_one_step_delay", dict(n=3, H=7)),
-         ("single_controller", dict(n=3, H=6, delay=2)), ("turn_based", dict(n=3, H=6))]
-
-
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t
 
 
 def main():

@@ -12,9 +12,6 @@ Run by hand; never by CI.
 from __future__ import annotations
 
 import argparse
-import csv
-import os
-import time
 
 import jax
 
@@ -22,17 +19,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jcco_jax  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
+from common import PAPER, timed, write_csv  # noqa: E402
 
-PAPER = [("one_step_delay", dict(n=3, H=7)), ("one_direction_one_step_delay", dict(n=3, H=7)),
-         ("single_controller", dict(n=3, H=6, delay=2)), ("turn_based", dict(n=3, H=6))]
 LARGE = [("one_step_delay", dict(n=10, H=50)), ("turn_based", dict(n=5, H=40)),
          ("single_controller", dict(n=4, H=40, delay=3))]
-
-
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t
 
 
 def main():
@@ -64,11 +54,7 @@ def main():
                              exact_method=ex.method, exact_total=ex.best_total, relaxed_total=r2.relaxed_total,
                              rounded_total=r2.rounded_total, improved_total=r2.improved_total, gap=gap,
                              local_search_rounds=r2.rounds, exact_evaluations=r2.evaluations))
-    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
-    with open(a.csv, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(a.csv, rows)
     print(f"wrote {a.csv}")
 
 

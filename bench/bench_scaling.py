@@ -25,6 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import jcco_jax  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
 from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
+from common import write_csv  # noqa: E402
 
 
 def per_schedule(structure, n, H, dx, batch=4096):
@@ -108,6 +109,7 @@ def main():
     if a.plot_only:
         rows = [{k: (float(v) if k in ("k", "seconds", "peak_mib", "compile_s") and v != "" else v)
                  for k, v in r.items()} for r in csv.DictReader(open(a.plot_only))]
+        os.makedirs(a.out, exist_ok=True)
         plot(rows, os.path.join(a.out, "scaling.png"))
         return
     rows = []
@@ -142,10 +144,7 @@ def main():
         rows.append(dict(curve=f"peak memory {method}", value=H, k=k, compile_s="", seconds="", peak_mib=mib))
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "scaling.csv")
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(path, rows)
     plot(rows, os.path.join(a.out, "scaling.png"))
     print(f"wrote {path} and scaling.png")
 

@@ -28,14 +28,19 @@ from __future__ import annotations
 import itertools
 from typing import Callable, Dict, List, NamedTuple, Tuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import as_jax, x64
 from .decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
                             stage_index)
 from .errors import ProblemError
+from .filter import cib_filter, stage_arrays
 from .problem import Problem
-from .structure import InfoStructure, compile_structure, require_conditions
+from .relaxation import round_weights
+from .riccati import riccati
+from .structure import InfoStructure, compile_structure, require_conditions, schedule_mask
 
 __all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule",
            "two_phase_covariances"]
@@ -65,24 +70,21 @@ class ClosedLoopResult(NamedTuple):
     branch_values: Dict[Tuple[int, History], float]
 
 
+def _covariance_after(stages, layout, w, h):
+    """Covariance of Z_h given the common information with messages ``w`` (k,): pure."""
+    return cib_filter(stages, layout, schedule_mask(layout, w)).Sigma[h]
+
+
 def _two_phase(params, layout, opt_time, bits):
     """Sigma_{h^-}, Sigma_{h^+} (H, n_Z, n_Z) of one message history ``bits`` (k,): pure."""
-    import jax
-    import jax.numpy as jnp
-
-    from .filter import cib_filter, stage_arrays
-    from .structure import schedule_mask
-
     stages = stage_arrays(params, layout)
-    H = stages.T.shape[0] - 1
-
-    def at(h, w):                                   # covariance of Z_h given C_h for messages w
-        return cib_filter(stages, layout, schedule_mask(layout, w)).Sigma[h]
-
-    hs = jnp.arange(1, H + 1)
-    minus = jax.vmap(lambda h: at(h, bits * (opt_time < h)))(hs)     # messages of times < h only
+    hs = jnp.arange(1, stages.T.shape[0])
+    minus = jax.vmap(lambda h: _covariance_after(stages, layout, bits * (opt_time < h), h))(hs)
     plus = cib_filter(stages, layout, schedule_mask(layout, bits)).Sigma[1:]
     return minus, plus
+
+
+_two_phase_batch = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0)))
 
 
 @x64
@@ -95,43 +97,27 @@ def two_phase_covariances(problem: Problem, bits):
     messages of times < h) and after them (C_{h^+}).  They depend on the history only, never
     on the realised data (Theorem 5).
     """
-    import jax
-    import jax.numpy as jnp
-
     info = compile_structure(problem)
     opt_time = jnp.asarray([o.share_time for o in info.options], jnp.int64)
-    f = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0)))
     b = jnp.asarray(np.asarray(bits, np.float64).reshape(-1, info.n_options))
-    minus, plus = f(as_jax(problem.params), as_jax(info.layout), opt_time, b)
+    minus, plus = _two_phase_batch(as_jax(problem.params), as_jax(info.layout), opt_time, b)
     return np.asarray(minus), np.asarray(plus)
 
 
-def _tables(problem: Problem, info: InfoStructure):
-    tab = decomposition_tables(info, problem.alpha)
-    params = as_jax(problem.params)
-    _, Lam, K = _centralized_riccati(params)
-    const, f = _stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
-    return tab, float(const), np.asarray(f)
+def _quadratic_part(params, layout, w):
+    """R_h (H+1, n_Z, n_Z) of the value functions for the messages ``w``: pure."""
+    stages = stage_arrays(params, layout)
+    filt = cib_filter(stages, layout, schedule_mask(layout, w))
+    return riccati(stages, layout, filt, params.Q1[-1]).R
 
 
-def _quadratic_parts(problem: Problem, info: InfoStructure, schedules: np.ndarray) -> float:
-    """max relative deviation of the Riccati R_h across ``schedules`` (m, k)."""
-    import jax
+_quadratic_parts_batch = jax.jit(jax.vmap(_quadratic_part, in_axes=(None, None, 0)))
 
-    from .filter import cib_filter, stage_arrays
-    from .riccati import riccati
-    from .structure import schedule_mask
 
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-
-    def R_of(w):
-        st = stage_arrays(params, layout)
-        filt = cib_filter(st, layout, schedule_mask(layout, w))
-        return riccati(st, layout, filt, params.Q1[-1]).R
-
-    Rs = np.asarray(jax.jit(jax.vmap(R_of))(jax.numpy.asarray(schedules, jax.numpy.float64)))
-    scale = max(np.abs(Rs).max(), 1e-300)
-    return float(np.abs(Rs - Rs[:1]).max() / scale)
+def _quadratic_deviation(params, layout, schedules: np.ndarray) -> float:
+    """max |R_h(M) - R_h(first)| / max |R_h| over the message histories ``schedules`` (m, k)."""
+    Rs = np.asarray(_quadratic_parts_batch(params, layout, jnp.asarray(schedules, jnp.float64)))
+    return float(np.abs(Rs - Rs[:1]).max() / max(np.abs(Rs).max(), 1e-300))
 
 
 @x64
@@ -140,59 +126,51 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
     """Algorithm 1 for closed-loop communication (see the module docstring)."""
     require_conditions(problem)
     info = compile_structure(problem)
-    tab, const, f = _tables(problem, info)
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+    tab = decomposition_tables(info, problem.alpha)
+    _, Lam, K = _centralized_riccati(params)
+    const, f = _stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
+    const, f = float(const), np.asarray(f)
+    # the open-loop optimum for comparison: the shortest path over sigma-states, same tables
+    rest, best, _ = _dp(jnp.asarray(f), jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real),
+                        tab.real.shape[1])
+    open_loop = const + float(rest)
     H = info.horizon
     cost = np.asarray(info.layout.option_cost)
+    label = [(o.agent, o.label_time) for o in info.options]
     pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(H + 2)]
     by_time = [[o for o, op in enumerate(info.options) if op.share_time == h] for h in range(H + 2)]
     rule: Dict[Tuple[int, History], Tuple[int, ...]] = {}
+    branch: Dict[Tuple[int, History], float] = {}
+
+    def choices(h: int, hist: History):
+        """(message, new history, its price + stage cost f_h(sigma_h)) for every M_h."""
+        shared = {label[o] for o in hist}
+        avail = [o for o in by_time[h] if label[o] not in shared]    # one option per observation and time
+        for r in range(len(avail) + 1):
+            for m in itertools.combinations(avail, r):
+                new = hist + m
+                sigma = sum(1 << pos[h][label[o]] for o in new if label[o] in pos[h])
+                yield m, new, float(cost[list(m)].sum()) + f[h - 1, sigma]
+
     if info.n_schedules <= max_histories:
         memo: Dict[Tuple[int, History], float] = {}
-
-        def sigma(h: int, hist: History) -> int:
-            s = 0
-            for o in hist:
-                b = pos[h].get((info.options[o].agent, info.options[o].label_time))
-                if b is not None:
-                    s |= 1 << b
-            return s
 
         def V(h: int, hist: History) -> float:       # W_h(M_{1:h-1}): the Theta-free part of V_{h^-}
             if h > H:
                 return 0.0
-            key = (h, hist)
-            if key in memo:
-                return memo[key]
-            shared = {(info.options[o].agent, info.options[o].label_time) for o in hist}
-            avail = [o for o in by_time[h] if (info.options[o].agent, info.options[o].label_time) not in shared]
-            best, best_m = np.inf, ()
-            for r in range(len(avail) + 1):
-                for m in itertools.combinations(avail, r):
-                    labels = [(info.options[o].agent, info.options[o].label_time) for o in m]
-                    if len(set(labels)) < len(labels):
-                        continue
-                    new = hist + m
-                    val = float(cost[list(m)].sum()) + f[h - 1, sigma(h, new)] + V(h + 1, new)
-                    if not np.isfinite(best) or val < best - 1e-15 * abs(best):
-                        best, best_m = val, m
-            memo[key] = best
-            rule[key] = best_m
-            return best
-
-        total = const + V(1, ())
-        branch: Dict[Tuple[int, History], float] = {}
+            if (h, hist) not in memo:
+                vals = [(c + V(h + 1, new), m) for m, new, c in choices(h, hist)]
+                memo[(h, hist)], rule[(h, hist)] = min(vals, key=lambda v: v[0])   # first minimum on ties
+            return memo[(h, hist)]
 
         def walk(h: int, hist: History, so_far: float):
-            if h > H:
-                return
-            branch[(h, hist)] = const + so_far + memo[(h, hist)]
-            shared = {(info.options[o].agent, info.options[o].label_time) for o in hist}
-            avail = [o for o in by_time[h] if (info.options[o].agent, info.options[o].label_time) not in shared]
-            for r_ in range(len(avail) + 1):
-                for m in itertools.combinations(avail, r_):
-                    new = hist + m
-                    walk(h + 1, new, so_far + float(cost[list(m)].sum()) + f[h - 1, sigma(h, new)])
+            if h <= H:
+                branch[(h, hist)] = const + so_far + memo[(h, hist)]
+                for _, new, c in choices(h, hist):
+                    walk(h + 1, new, so_far + c)
 
+        total = const + V(1, ())
         if len(memo) <= 4096:
             walk(1, (), 0.0)
         hist: History = ()
@@ -201,24 +179,19 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
         bits = np.zeros(info.n_options, int)
         bits[list(hist)] = 1
         n_hist, method = len(memo), "message-history tree"
-    else:   # collapse histories to sigma-states: the decomposition's dynamic program
-        rest, best, _ = _dp(*(np.asarray(x) for x in (f, tab.price, tab.nxt, tab.real)), tab.real.shape[1])
-        total = const + float(rest)
+    else:   # histories collapsed to sigma-states: the shortest path above is Algorithm 1
+        total = open_loop
         bits = reconstruct_schedule(info, tab, np.asarray(best))
-        hist = tuple(int(o) for o in np.flatnonzero(bits))
         prefix: History = ()
         for h in range(1, H + 1):
-            m = tuple(o for o in hist if info.options[o].share_time == h)
+            m = tuple(int(o) for o in np.flatnonzero(bits) if info.options[o].share_time == h)
             rule[(h, prefix)] = m
             prefix = prefix + m
-        n_hist, method, branch = 0, "sigma-state dynamic program", {}
-    from .decomposition import decomposition_search
-    open_loop = decomposition_search(problem, info=info, check=False).best_total
+        n_hist, method = 0, "sigma-state dynamic program"
     rng = np.random.default_rng(seed)
-    from .relaxation import round_weights
     checks = np.concatenate([np.zeros((1, info.n_options)), bits[None].astype(float),
                              round_weights(info, rng.uniform(size=(check_histories, info.n_options)))])
-    dev = _quadratic_parts(problem, info, checks)
+    dev = _quadratic_deviation(params, layout, checks)
     if not np.isfinite(total):
         raise ProblemError("numerical failure: a closed-loop value is not finite (check the problem's scaling)")
     return ClosedLoopResult(total_cost=float(total), open_loop_total=float(open_loop),
@@ -228,10 +201,6 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
 
 def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int = 512) -> dict:
     """The ``closed_loop`` object of ``jcco solve --closed-loop``."""
-    def opt(o):
-        op = info.options[o]
-        return {"agent": op.agent, "label_time": op.label_time, "share_time": op.share_time}
-
     entries = sorted(r.rule.items(), key=lambda kv: (kv[0][0], len(kv[0][1]), kv[0][1]))
     return {
         "total_cost": r.total_cost,
@@ -240,7 +209,8 @@ def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int 
         "quadratic_part_max_relative_deviation": r.quadratic_deviation,
         "method": r.method,
         "message_histories": r.histories,
-        "rule": [{"time": h, "history": [opt(o) for o in hist], "share": [opt(o) for o in m]}
+        "rule": [{"time": h, "history": [info.options[o].as_dict() for o in hist],
+                  "share": [info.options[o].as_dict() for o in m]}
                  for (h, hist), m in entries[:max_entries]],
         "rule_truncated": len(entries) > max_entries,
     }

@@ -39,7 +39,7 @@ from .schedule import SearchResult, _radix_tables
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
-           "active_entries", "stage_value",
+           "active_entries", "stage_value", "no_sharing_basis",
            "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
@@ -181,17 +181,24 @@ def _restricted_indices(info: InfoStructure, comp, comp_on, free):
     return ridx, sidx, fcR
 
 
+def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL):
+    """What every stage problem starts from (pure): the constant tr(P_1 Sigma_1) +
+    sum_h tr(P_{h+1} Sigma_{0,h}) (), the no-sharing CIB covariances of Z_h (H, n_Z, n_Z),
+    and the centralized Lambda_h (H, du, du), K_h (H, du, dx)."""
+    P, Lam, K = centralized_riccati(params, rtol)
+    filt = cib_filter(stage_arrays(params, layout), layout, layout.base_mask, rtol=rtol)
+    const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
+    return const, filt.Sigma[1:], Lam, K
+
+
 def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL):
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
     Pure and jittable; ``index`` = (ridx, sidx, s_on, fr, fcR, fon) from :func:`stage_index`.
     """
-    P, Lam, K = centralized_riccati(params, rtol)
-    stages = stage_arrays(params, layout)
-    filt = cib_filter(stages, layout, layout.base_mask, rtol=rtol)       # no sharing
-    const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
+    const, Sigma, Lam, K = no_sharing_basis(params, layout, rtol)
     ridx, sidx, s_on, fr, fcR, fon = index
-    xs = (filt.Sigma[1:], ridx, sidx, s_on, Lam, K, fr, fcR, fon)
+    xs = (Sigma, ridx, sidx, s_on, Lam, K, fr, fcR, fon)
     f = jax.lax.map(lambda x: _stage_values_one(*x, rtol), xs)
     return const, f
 

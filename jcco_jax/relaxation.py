@@ -44,9 +44,9 @@ import numpy as np
 import optax
 
 from ._numerics import RTOL, as_jax, sym, x64
-from .decomposition import centralized_riccati, stage_value
+from .decomposition import no_sharing_basis, stage_value
 from .errors import ProblemError
-from .filter import cib_filter, reference_variances, stage_arrays
+from .filter import reference_variances, stage_arrays
 from .problem import Params, Problem
 from .schedule import _batched_control_cost, control_cost
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
@@ -150,15 +150,12 @@ def _measurement_index(info: InfoStructure):
 
 def _tables(params: Params, layout: Layout, ref_var, m_opt, m_comp, m_on, rtol=RTOL) -> RelaxedTables:
     """Pure (vmappable over ``params``): the parameter-dependent part of :class:`RelaxedTables`."""
-    P, Lam, K = centralized_riccati(params, rtol)
-    stages = stage_arrays(params, layout)
-    filt = cib_filter(stages, layout, layout.base_mask, rtol=rtol)
-    const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
+    const, Sigma, Lam, K = no_sharing_basis(params, layout, rtol)
     # reference variance of option o's components: ref_var at its share stage and V components
     opt_ref = ref_var[layout.opt_stage[:, None], layout.opt_comp]                   # (k, d)
     opt_ref = jnp.concatenate([opt_ref, jnp.ones((1, opt_ref.shape[1]))])           # padding option k
     m_ref = jnp.where(m_on > 0, opt_ref[m_opt], 1.0)
-    return RelaxedTables(const=const, Sigma=filt.Sigma[1:], Lam=Lam, K=K, fr=layout.free_row[1:],
+    return RelaxedTables(const=const, Sigma=Sigma, Lam=Lam, K=K, fr=layout.free_row[1:],
                          fc=layout.free_col[1:], fon=layout.free_on[1:], m_opt=m_opt, m_comp=m_comp, m_on=m_on,
                          m_ref=m_ref, option_cost=layout.option_cost)
 
@@ -242,6 +239,7 @@ _objective_jit = jax.jit(relaxed_objective)
 def relaxed_total_cost(problem: Problem, weights):
     """J(w) + alpha-cost of the float64 weights (k,) in the spec's option order: a scalar.
 
+    Concrete weights outside [0, 1] are refused (traced ones cannot be checked).
     Jittable and differentiable in ``weights`` (close over ``problem``), e.g.
     ``jax.grad(lambda w: relaxed_total_cost(problem, w))``.  64-bit JAX must be enabled
     for tracing (``jax.config.update('jax_enable_x64', True)``); float32 weights are refused.
@@ -252,6 +250,10 @@ def relaxed_total_cost(problem: Problem, weights):
         raise TypeError(f"relaxed_total_cost: weights must be float64, got {w.dtype} (enable jax_enable_x64)")
     if w.shape != rp.layout.option_cost.shape:
         raise ProblemError(f"weights: expected shape {tuple(rp.layout.option_cost.shape)}, got {tuple(w.shape)}")
+    if not isinstance(w, jax.core.Tracer):       # concrete weights: refuse what would give NaN
+        wn = np.asarray(w)
+        if not np.all(np.isfinite(wn) & (wn >= 0) & (wn <= 1)):
+            raise ProblemError("weights: every weight must be a finite number in [0, 1]")
     return _objective_jit(rp, w)
 
 
@@ -311,13 +313,14 @@ def _pair_neighbours(single: np.ndarray, same_obs: np.ndarray, moves: np.ndarray
 
 
 def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optional[int] = None,
-                 chunk: Optional[int] = None, allowed=None, pairs="auto"):
+                 chunk: Optional[int] = None, allowed=None, pairs="auto", start_control: Optional[float] = None):
     """Best-improvement descent, every schedule costed exactly (Theorem 4).
 
     Moves: single moves (share an observation at another allowed time, or stop sharing it),
     and, when no single move improves, pairs of single moves on two observations
     (``pairs``: True, False or "auto" = when at most 64 options are allowed).  ``allowed``
-    (k,) bool restricts the options a move may switch on.  Returns (bits, total_cost,
+    (k,) bool restricts the options a move may switch on; ``start_control`` is the control
+    cost of ``bits`` when the caller already has it.  Returns (bits, total_cost,
     control_cost, rounds, evaluations); never worse than ``bits``.
     """
     option_cost = np.asarray(layout.option_cost)
@@ -327,7 +330,7 @@ def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optio
     bits = np.asarray(bits, np.int64)
     use_pairs = (int(allowed.sum()) <= 64) if pairs == "auto" else bool(pairs)
     chunk = chunk or _batch_size(info.n_options)
-    ctrl = float(_exact_costs(params, layout, bits[None], chunk)[0])
+    ctrl = float(_exact_costs(params, layout, bits[None], chunk)[0]) if start_control is None else float(start_control)
     best = ctrl + float(bits @ option_cost)
     rounds = evals = 0
     while info.n_options and (max_rounds is None or rounds < max_rounds):
@@ -462,6 +465,8 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
         raise ProblemError("relax: steps and restarts must be >= 1")
     engine = _choose_engine(engine)
     problems = list(problems)
+    if not problems:
+        raise ProblemError("relax: no problems given")
     infos = []
     for p in problems:
         require_conditions(p)
@@ -505,7 +510,7 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
         rb, rt = rounded[j], float(tot[j])
         if polish:
             ib, it, ic, rounds, evals = local_search(inf, params[s], layouts[s], rb, max_rounds=max_rounds,
-                                                     allowed=allowed, pairs=pairs)
+                                                     allowed=allowed, pairs=pairs, start_control=ctrl[j])
         else:
             ib, it, ic, rounds, evals = rb, rt, float(ctrl[j]), 0, 0
         if not all(np.isfinite(v) for v in (rt, it, *finals[s])):
@@ -544,8 +549,7 @@ def relax_json(info: InfoStructure, r: RelaxResult, exact=None) -> dict:
     """The ``jcco relax --json`` answer; ``exact`` (a SearchResult) adds the comparison."""
     out = {
         "format": RELAX_FORMAT,
-        "sharing_options": [{"agent": o.agent, "label_time": o.label_time, "share_time": o.share_time}
-                            for o in info.options],
+        "sharing_options": [o.as_dict() for o in info.options],
         "weights": [float(x) for x in r.weights],
         "relaxed_total_cost": r.relaxed_total,
         "rounded": {"bits": [int(b) for b in r.rounded_bits], "total_cost": r.rounded_total},

@@ -99,29 +99,18 @@ def _radix_tables(info: InfoStructure, prune: bool = False):
     return radices, opt_choice, opt_digit
 
 
-def _digits_to_bits(index, radices, opt_choice, opt_digit):
-    idx = jnp.asarray(index, dtype=jnp.int64)
+def _digits_to_bits(index, radices, opt_choice, opt_digit, xp=jnp):
+    """Schedule number(s) -> float64 bits (..., k); ``xp`` = jnp (traceable) or np (no compilation)."""
+    idx = xp.asarray(index, dtype=xp.int64)
     digits = []
     for r in radices:
         digits.append(idx % r)
         idx = idx // r
     if not digits:
-        return jnp.zeros(idx.shape + (len(opt_choice),), dtype=jnp.float64)
-    digits = jnp.stack(digits, axis=-1)
+        return xp.zeros(idx.shape + (len(opt_choice),), dtype=xp.float64)
+    digits = xp.stack(digits, axis=-1)
     sel = digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
-    return sel.astype(jnp.float64)
-
-
-def _digits_to_bits_np(index: int, radices, opt_choice, opt_digit) -> np.ndarray:
-    """One schedule number -> int bits (k,), in NumPy (no compilation)."""
-    digits = []
-    for r in radices:
-        digits.append(index % int(r))
-        index //= int(r)
-    bits = np.zeros(len(opt_choice), dtype=int)
-    for o, (q, d) in enumerate(zip(opt_choice, opt_digit)):
-        bits[o] = int(d >= 0 and digits[q] == d)
-    return bits
+    return sel.astype(xp.float64)
 
 
 @x64
@@ -252,7 +241,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
             bar.update(min(chunk, N - start))
     if bar is not None:
         bar.close()
-    best_bits = _digits_to_bits_np(best_idx, *tables)
+    best_bits = _digits_to_bits(best_idx, *tables, xp=np).astype(int)
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,

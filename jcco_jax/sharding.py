@@ -21,14 +21,14 @@ from typing import Callable, Optional, Sequence
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 try:  # public since JAX 0.6
     from jax import shard_map as _shard_map
 except ImportError:  # pragma: no cover - older JAX
     from jax.experimental.shard_map import shard_map as _shard_map
 
-__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch", "replicated"]
+__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch"]
 
 AXIS = "batch"
 
@@ -72,11 +72,6 @@ def sharded_batch_map(f: Callable, mesh: Optional[Mesh], batched: Sequence[bool]
         return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
     except TypeError:  # pragma: no cover - JAX before the check_rep -> check_vma rename
         return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
-
-
-def replicated(mesh: Optional[Mesh]):
-    """The replicated sharding of ``mesh`` (None without a mesh)."""
-    return None if mesh is None else NamedSharding(mesh, PartitionSpec())
 
 
 def pad_batch(tree, size: int):

@@ -86,19 +86,15 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
                     communication_cost=comm, total_cost=search.best_control + comm, policy=policy)
 
 
-def _option(o) -> Dict[str, int]:
-    return {"agent": o.agent, "label_time": o.label_time, "share_time": o.share_time}
-
-
 def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
     """The spec's ``jcco solve --json`` answer."""
     info = sol.info
     out = {
         "format": SOLUTION_FORMAT,
-        "sharing_options": [_option(o) for o in info.options],
+        "sharing_options": [o.as_dict() for o in info.options],
         "optimal": {
             "bits": [int(b) for b in sol.bits],
-            "shares": [_option(o) for b, o in zip(sol.bits, info.options) if b],
+            "shares": [o.as_dict() for b, o in zip(sol.bits, info.options) if b],
             "total_cost": sol.total_cost,
             "control_cost": sol.control_cost,
             "communication_cost": sol.communication_cost,

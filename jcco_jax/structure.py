@@ -54,6 +54,10 @@ class SharingOption(NamedTuple):
     label_time: int
     share_time: int
 
+    def as_dict(self) -> dict:
+        """The spec's JSON form ``{"agent", "label_time", "share_time"}``."""
+        return {"agent": self.agent, "label_time": self.label_time, "share_time": self.share_time}
+
 
 class Layout(NamedTuple):
     """Fixed-shape arrays describing the information structure (a pytree of arrays).

@@ -116,6 +116,9 @@ def test_public_relaxed_total_cost(paper):
         jcco_jax.relaxed_total_cost(paper, jnp.zeros(4, jnp.float32))
     with pytest.raises(jcco_jax.ProblemError, match="weights: expected shape"):
         jcco_jax.relaxed_total_cost(paper, jnp.zeros(3))
+    for bad in ([0.3, 0.0, 1.5, 0.7], [0.3, np.nan, 1.0, 0.7], [-0.1, 0.0, 1.0, 0.7]):
+        with pytest.raises(jcco_jax.ProblemError, match=r"in \[0, 1\]"):
+            jcco_jax.relaxed_total_cost(paper, jnp.asarray(bad))
 
 
 def test_rounding_keeps_the_earliest_share():

@@ -1,0 +1,27 @@
+"""Shared pieces of the bench scripts (run as ``python bench/NAME.py``, so this is importable)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+
+#: the paper's Section VI experiment sizes, one instance family per structure
+PAPER = [("one_step_delay", dict(n=3, H=7)), ("one_direction_one_step_delay", dict(n=3, H=7)),
+         ("single_controller", dict(n=3, H=6, delay=2)), ("turn_based", dict(n=3, H=6))]
+
+
+def timed(fn):
+    """(fn(), wall seconds)."""
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def write_csv(path: str, rows) -> None:
+    """rows: a list of dicts with the same keys."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
