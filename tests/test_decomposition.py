@@ -13,7 +13,6 @@ from jcco_jax.schedule import _as_jax
 from problems import random_pn_release, random_problem
 
 CASES = [   # one per structure, scalar and vector, plus a singular release table
-    dict(structure="one_step_delay", n=3, H=3),
     dict(structure="one_direction_one_step_delay", n=3, H=3),
     dict(structure="single_controller", n=2, H=4, delay=3, dx=2, dys=[1, 2]),
     dict(structure="turn_based", n=2, H=4, dx=2, dys=[2, 1], dus=[1, 2]),

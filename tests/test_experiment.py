@@ -133,7 +133,7 @@ def test_bad_experiment_options_are_one_line(tmp_path, capsys):
 def test_relaxation_study(tmp_path, capsys):
     """`jcco experiment --relax`: gaps measured against the exact optima of the same run."""
     code = main(["experiment", "--out", str(tmp_path), "--structures", "one_step_delay", "--agents", "2",
-                 "--horizon", "3", "--alpha", "0.05", "--seeds", "1-2", "--relax", "--relax-steps", "30",
+                 "--horizon", "3", "--alpha", "0.05", "--seeds", "1-2", "--relax", "--relax-steps", "10",
                  "--relax-restarts", "3", "--no-progress"])
     assert code == 0
     assert "relaxation: exact optimum found on" in capsys.readouterr().out

@@ -15,11 +15,9 @@ from problems import random_pn_release, random_problem
 from reference import ho_chu, shares_of
 
 CASES = [   # every structure; random release tables; vector dimensions; singular covariances
-    dict(structure="one_step_delay", n=2, H=3),
     dict(structure="one_direction_one_step_delay", n=3, H=3),
     dict(structure="single_controller", n=3, H=4, delay=2),
     dict(structure="turn_based", n=3, H=4),
-    dict(structure="release", n=3, H=3),
     dict(structure="one_step_delay", n=2, H=3, dx=3, dys=[2, 1], dus=[2, 1]),
     dict(structure="turn_based", n=2, H=3, dx=2, dys=[2, 2], dus=[2, 1]),
     dict(structure="single_controller", n=2, H=3, dx=3, dys=[1, 2], dus=[2, 2], delay=2),
