@@ -12,7 +12,8 @@ The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustiv
 :func:`relaxed_total_cost` (differentiable J(w) + alpha-cost) and :func:`relax_search`.
 """
 
-from .closed_loop import ClosedLoopResult, MonteCarloRule, closed_loop_solve, simulate_closed_loop
+from .closed_loop import (ClosedLoopResult, MonteCarloRule, TwoPhaseBeliefs, ValueFunctions, closed_loop_solve, continuation,
+                          simulate_closed_loop, two_phase_beliefs, value_functions)
 from .decomposition import decomposition_costs, decomposition_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
@@ -50,4 +51,5 @@ __all__ = [
     "relax_search_batch",
     "Solution", "solve", "solution_json", "solution_report",
     "ClosedLoopResult", "MonteCarloRule", "closed_loop_solve", "simulate_closed_loop",
+    "TwoPhaseBeliefs", "two_phase_beliefs", "ValueFunctions", "value_functions", "continuation",
 ]

@@ -12,6 +12,9 @@ W_h that does not depend on Theta.  Hence the optimal communication rule
 g^m_h(C_{h^-}, M_{1:h-1}) does not depend on the realised common information, and the
 closed-loop optimum equals the open-loop optimum.
 
+:func:`two_phase_beliefs` is the two-phase CIB filter (Theta and Sigma at h^- and h^+, batched
+over message histories and data paths); :func:`value_functions` gives the value functions in
+closed form (Theta' R_h Theta + constants) with the control prescriptions.
 :func:`closed_loop_solve` runs Algorithm 1 on the tree of message histories (every M_h
 a subset of the options of time h whose observation is not yet shared), with stage costs
 f_h(sigma_h(M_{1:h})) and prices, certifies that the Riccati quadratic parts R_h are the
@@ -32,18 +35,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import as_jax, x64
+from ._numerics import RTOL, as_jax, sym, x64
 from .decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
                             stage_index)
 from .errors import ProblemError
-from .filter import cib_filter, stage_arrays
+from .filter import _condition_on, _predict, _select, cib_filter, stage_arrays
 from .problem import Problem
 from .relaxation import round_weights
 from .riccati import riccati
 from .structure import InfoStructure, compile_structure, require_conditions, schedule_mask
 
 __all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule",
-           "two_phase_covariances"]
+           "TwoPhaseBeliefs", "two_phase_beliefs", "ValueFunctions", "value_functions",
+           "continuation"]
 
 History = Tuple[int, ...]  # option indices shared so far, in time order
 
@@ -70,38 +74,201 @@ class ClosedLoopResult(NamedTuple):
     branch_values: Dict[Tuple[int, History], float]
 
 
-def _covariance_after(stages, layout, w, h):
-    """Covariance of Z_h given the common information with messages ``w`` (k,): pure."""
-    return cib_filter(stages, layout, schedule_mask(layout, w)).Sigma[h]
+class TwoPhaseBeliefs(NamedTuple):
+    """The two-phase CIB beliefs N(Theta, Sigma) of Z_h = [X_h; private slots of time h].
+
+    Theta_minus: (..., H, n_Z)     E[Z_h | C_{h^-}] (baseline and messages of times < h)
+    Theta_plus:  (..., H, n_Z)     E[Z_h | C_{h^+}] (and the messages of time h)
+    Sigma_minus: (..., H, n_Z, n_Z) the conditional covariances; they depend on the message
+    Sigma_plus:  (..., H, n_Z, n_Z) history only, never on the realised data (Theorem 5)
+
+    Row h-1 belongs to time h; the first d_x components of Z_h are the state, the others the
+    slots ``info.slots[h]`` in order (a slot already common holds its realised value).
+    """
+
+    Theta_minus: jax.Array
+    Theta_plus: jax.Array
+    Sigma_minus: jax.Array
+    Sigma_plus: jax.Array
 
 
-def _two_phase(params, layout, opt_time, bits):
-    """Sigma_{h^-}, Sigma_{h^+} (H, n_Z, n_Z) of one message history ``bits`` (k,): pure."""
+def _two_phase_gains(params, layout, bits, rtol: float = RTOL):
+    """Covariance pass of the two-phase filter for one message history ``bits`` (k,): pure.
+
+    At stage s the prior of V_{s+1} given C_{s^+} is conditioned twice: on the baseline
+    components only (C_{(s+1)^-}; an option's component is measured at its share time, so the
+    messages of time s+1 are exactly the schedule's part of row s) and on the baseline plus the
+    messages (C_{(s+1)^+}), which the recursion carries on.  Returns (Sigma_minus, Sigma_plus)
+    (H+1, n_Z, n_Z) and the composite gains (G_minus, G_plus) (H+1, n_V, n_V) of stages 0..H.
+    """
     stages = stage_arrays(params, layout)
-    hs = jnp.arange(1, stages.T.shape[0])
-    minus = jax.vmap(lambda h: _covariance_after(stages, layout, bits * (opt_time < h), h))(hs)
-    plus = cib_filter(stages, layout, schedule_mask(layout, bits)).Sigma[1:]
-    return minus, plus
+    n_m = layout.may_measure.shape[-1]
+    plus = schedule_mask(layout, bits).at[:, :n_m].multiply(layout.may_measure)
+    minus = jnp.asarray(layout.base_mask).at[:, :n_m].multiply(layout.may_measure)
+    ones = jnp.ones_like(plus)
+
+    def step(Sigma, xs):
+        T, SigN, idx, on, m_minus, m_plus, ref = xs
+        Sigma_V = _predict(Sigma, T, SigN)
+        post_m, _, G_m = _condition_on(Sigma_V, m_minus, ref, n_m, None, True, rtol)
+        post_p, _, G_p = _condition_on(Sigma_V, m_plus, ref, n_m, None, True, rtol)
+        S_m, S_p = sym(_select(post_m, idx, on)), sym(_select(post_p, idx, on))
+        return S_p, (S_m, S_p, G_m, G_p)
+
+    n_Z = layout.sel.shape[1]
+    _, out = jax.lax.scan(step, jnp.zeros((n_Z, n_Z), stages.T.dtype),
+                          (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, minus, plus, ones))
+    return out
 
 
-_two_phase_batch = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0)))
+def _two_phase_means(stages, layout, G_minus, G_plus, V, U):
+    """Mean pass for one data path: (Theta_minus, Theta_plus) (H+1, n_Z) of times 1..H+1.
+
+    V: (H+1, n_V) realised V_{s+1} in the layout's order (components never measured may hold
+    anything); U: (H+1, du) the actions of stage s (zero at stage 0), known to all at s+1.
+    """
+    def step(Theta, xs):
+        T, Tu, G_m, G_p, idx, on, v, u = xs
+        prior = T @ Theta + Tu @ u
+        th_m = (prior + G_m @ (v - prior))[idx] * on
+        th_p = (prior + G_p @ (v - prior))[idx] * on
+        return th_p, (th_m, th_p)
+
+    _, out = jax.lax.scan(step, jnp.zeros(layout.sel.shape[1], stages.T.dtype),
+                          (stages.T, stages.Tu, G_minus, G_plus, layout.sel_idx, layout.sel_on, V, U))
+    return out
+
+
+def _two_phase(params, layout, maps, bits, Y, U):
+    """TwoPhaseBeliefs (times 1..H) of one history ``bits`` (k,) and data paths Y (s, H dy),
+    U (s, H du): the covariance pass once, the mean pass vmapped over the paths."""
+    S_m, S_p, G_m, G_p = _two_phase_gains(params, layout, bits)
+    stages = stage_arrays(params, layout)
+    data = jnp.concatenate([Y, U], axis=1)                                # (s, N)
+    V = jnp.einsum("hvn,sn->shv", maps.JV, data)
+    Us = jnp.einsum("hun,sn->shu", maps.JU, data)
+    th_m, th_p = jax.vmap(lambda v, u: _two_phase_means(stages, layout, G_m, G_p, v, u))(V, Us)
+    H = S_m.shape[0] - 1
+    return TwoPhaseBeliefs(Theta_minus=th_m[:, :H], Theta_plus=th_p[:, :H], Sigma_minus=S_m[:H], Sigma_plus=S_p[:H])
+
+
+_two_phase_batch = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0, None, None)))
+_two_phase_paired = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0, 0, 0)))
 
 
 @x64
-def two_phase_covariances(problem: Problem, bits):
-    """The two-phase CIB covariances of message histories, batched.
+def two_phase_beliefs(problem: Problem, bits, Y=None, U=None) -> TwoPhaseBeliefs:
+    """The two-phase CIB filter of Section V, batched over message histories and data paths.
 
-    bits: (m, k) 0/1 message histories (the spec's option order).  Returns
-    (Sigma_minus, Sigma_plus), each (m, H, n_Z, n_Z): row h-1 is the covariance of Z_h given
-    the common information before the messages of time h (C_{h^-}: the baseline and the
-    messages of times < h) and after them (C_{h^+}).  They depend on the history only, never
-    on the realised data (Theorem 5).
+    bits: (k,) or (m, k) 0/1 message histories (the spec's option order: the messages a path
+    has sent, of any time; time h's beliefs use those of times <= h).  Y: (s, H, dy) realised
+    observations and U: (s, H, du) realised actions (any strategy of the problem's information
+    structure, e.g. the team-optimal one), the same paths for every history; or (m, s, H, .),
+    paths per history; or (H, .), one path.  Both default to one zero path.  Returns
+    :class:`TwoPhaseBeliefs` with Theta (m, s, H, n_Z) and Sigma (m, H, n_Z, n_Z); the axes of
+    a single history and of a single path are dropped.  One covariance pass per history, a
+    mean pass per path (jit + vmap).
+    """
+    from .policy import variable_maps
+
+    info = compile_structure(problem)
+    H, dy, du = info.horizon, sum(info.obs_dims), sum(info.control_dims)
+    b = np.asarray(bits, np.float64)
+    if b.ndim not in (1, 2) or b.shape[-1] != info.n_options:
+        raise ProblemError(f"two_phase_beliefs: bits must be ({info.n_options},) or (m, {info.n_options}); got {b.shape}")
+    single_b = b.ndim == 1
+    b = b.reshape(-1, info.n_options)
+    Y = np.zeros((H, dy)) if Y is None else np.asarray(Y, np.float64)
+    U = np.zeros(Y.shape[:-2] + (H, du)) if U is None else np.asarray(U, np.float64)
+    paired = Y.ndim == 4
+    if (Y.shape[-2:] != (H, dy) or U.shape[-2:] != (H, du) or Y.shape[:-2] != U.shape[:-2] or Y.ndim not in (2, 3, 4)
+            or (paired and Y.shape[0] != len(b))):
+        raise ProblemError(f"two_phase_beliefs: Y must be ([m,] s, {H}, {dy}) and U ([m,] s, {H}, {du}) with the same "
+                           f"leading axes (m = {len(b)} histories); got {Y.shape} and {U.shape}")
+    single_s = Y.ndim == 2
+    lead = (len(b), -1) if paired else (-1,)
+    Y, U = jnp.asarray(Y.reshape(lead + (H * dy,))), jnp.asarray(U.reshape(lead + (H * du,)))
+    run = _two_phase_paired if paired else _two_phase_batch
+    out = run(as_jax(problem.params), as_jax(info.layout), as_jax(variable_maps(info)), jnp.asarray(b), Y, U)
+    out = TwoPhaseBeliefs(*(np.asarray(x) for x in out))
+    if single_s:
+        out = out._replace(Theta_minus=out.Theta_minus[:, 0], Theta_plus=out.Theta_plus[:, 0])
+    if single_b:
+        out = TwoPhaseBeliefs(*(x[0] for x in out))
+    return out
+
+
+class ValueFunctions(NamedTuple):
+    """Algorithm 1's value functions along one history-and-continuation schedule (times 1..H):
+
+        V_{h^-}(Theta, M_{1:h-1}) = Theta' R_h Theta + c_minus_h,
+        V_{h^+}(Theta, M_{1:h})   = Theta' R_h Theta + c_plus_h,
+
+    the expected remaining cost (state and control costs of times >= h, the terminal cost and
+    the prices of the messages still to be sent: times >= h for V_{h^-}, > h for V_{h^+})
+    given the common information, with Theta the matching two-phase mean.
+
+    R: (H, n_Z, n_Z) (the same for every history, docs/closed_loop.md); c_minus, c_plus: (H,)
+    Ehat, F: (H, du, n_Z) the optimal control prescriptions at h^+: U_h = Ehat_h Theta_{h^+}
+    + F_h (Z_h - Theta_{h^+}), F_h nonzero only on each agent's own private slots.
+    """
+
+    R: jax.Array
+    c_minus: jax.Array
+    c_plus: jax.Array
+    Ehat: jax.Array
+    F: jax.Array
+
+
+def _value_functions(params, layout, opt_time, price, bits):
+    """ValueFunctions of one schedule ``bits`` (k,) read as history + continuation: pure."""
+    stages = stage_arrays(params, layout)
+    ric = riccati(stages, layout, cib_filter(stages, layout, schedule_mask(layout, bits)), params.Q1[-1])
+    S_m, S_p, _, _ = _two_phase_gains(params, layout, bits)
+    H = params.A.shape[0]
+    hs = jnp.arange(1, H + 1)
+    R = ric.R[1:]
+    later = jnp.sum((opt_time[None, :] > hs[:, None]) * bits * price, axis=1)
+    now = jnp.sum((opt_time[None, :] == hs[:, None]) * bits * price, axis=1)
+    c_plus = ric.c[1:] + later
+    c_minus = c_plus + now + jnp.einsum("hij,hij->h", R, S_m[:H] - S_p[:H])
+    return ValueFunctions(R=R, c_minus=c_minus, c_plus=c_plus, Ehat=ric.Ehat[1:], F=ric.F[1:])
+
+
+_value_functions_batch = jax.jit(jax.vmap(_value_functions, in_axes=(None, None, None, None, 0)))
+
+
+@x64
+def value_functions(problem: Problem, bits) -> ValueFunctions:
+    """:class:`ValueFunctions` of schedules ``bits`` (k,) or (m, k), batched (jit + vmap).
+
+    With ``bits`` = a message history followed by the optimal rule (:func:`continuation`),
+    these are Algorithm 1's V_{h^-}, V_{h^+} at that history; for any other continuation they
+    are the value functions of following it.  (Their difference at h^- is the change of the
+    mean's second moment: E[Theta_+' R Theta_+ | C_{h^-}] = Theta_-' R Theta_- +
+    tr R (Sigma_- - Sigma_+).)
     """
     info = compile_structure(problem)
-    opt_time = jnp.asarray([o.share_time for o in info.options], jnp.int64)
-    b = jnp.asarray(np.asarray(bits, np.float64).reshape(-1, info.n_options))
-    minus, plus = _two_phase_batch(as_jax(problem.params), as_jax(info.layout), opt_time, b)
-    return np.asarray(minus), np.asarray(plus)
+    b = np.asarray(bits, np.float64)
+    out = _value_functions_batch(as_jax(problem.params), as_jax(info.layout),
+                                 jnp.asarray([o.share_time for o in info.options], jnp.int64),
+                                 jnp.asarray(info.layout.option_cost), jnp.asarray(b.reshape(-1, info.n_options)))
+    out = ValueFunctions(*(np.asarray(x) for x in out))
+    return ValueFunctions(*(x[0] for x in out)) if b.ndim == 1 else out
+
+
+def continuation(info: InfoStructure, r: "ClosedLoopResult", h: int, history: History) -> np.ndarray:
+    """Bits (k,) of the message ``history`` (options of times < h) followed, from time h on, by
+    the optimal rule of ``r``.  Off the optimal path this needs the message-history tree."""
+    hist = tuple(history)
+    for t in range(h, info.horizon + 1):
+        if (t, hist) not in r.rule:
+            raise ProblemError(f"continuation: the rule of this result has no entry at time {t} after {hist} "
+                               "(solve with the message-history tree: raise max_histories)")
+        hist = hist + tuple(r.rule[(t, hist)])
+    bits = np.zeros(info.n_options, int)
+    bits[list(hist)] = 1
+    return bits
 
 
 def _quadratic_part(params, layout, w):

@@ -1,12 +1,36 @@
 import json
+import os
 import pathlib
+import shutil
 import sys
+import tempfile
 
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_configure(config):
+    """One persistent XLA compilation cache per test run, made by the controlling process and
+    shared (through the environment) by the xdist workers and the CLI/sharding subprocesses: the
+    suite is bound by compilation, and the workers compile many of the same programs.  It starts
+    empty on every run (CI sees no cache from an earlier run) and is removed at the end."""
+    if not hasattr(config, "workerinput") and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        config._jcco_cache = tempfile.mkdtemp(prefix="jcco-jax-test-xla-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = config._jcco_cache
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")))
+
+
+def pytest_unconfigure(config):
+    d = getattr(config, "_jcco_cache", None)
+    if d:
+        shutil.rmtree(d, ignore_errors=True)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))

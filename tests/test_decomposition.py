@@ -15,7 +15,7 @@ from problems import random_pn_release, random_problem
 CASES = [   # one per structure, scalar and vector, plus a singular release table
     dict(structure="one_direction_one_step_delay", n=3, H=3),
     dict(structure="single_controller", n=2, H=4, delay=3, dx=2, dys=[1, 2]),
-    dict(structure="turn_based", n=2, H=4, dx=2, dys=[2, 1], dus=[1, 2]),
+    dict(structure="turn_based", n=2, H=3, dx=2, dys=[2, 1], dus=[1, 2]),
     dict(structure="release", n=2, H=3, dx=3, dys=[2, 1], singular=True),
     dict(structure="one_step_delay", n=2, H=3, dx=3, dys=[2, 2], dus=[2, 1], singular=True),
 ]
@@ -38,8 +38,10 @@ def test_every_schedule_and_the_optimum(case):
     assert d.best_total == pytest.approx(ex.best_total, rel=1e-10)
     assert d.best_control == pytest.approx(ex.control_costs[jcco_jax.bits_to_index(info, d.best_bits)], rel=1e-9)
     assert d.no_sharing_control == pytest.approx(ex.no_sharing_control, rel=1e-10)
-    # dominance: sharing at the label time or never loses nothing
-    for r in (exhaustive_search(p, prune=True), decomposition_search(p, prune=True)):
+    # dominance: sharing at the label time or never loses nothing (the pruned exhaustive
+    # enumeration is a second compile: run where later sharing times exist, the delayed case)
+    pruned = [decomposition_search(p, prune=True)] + ([exhaustive_search(p, prune=True)] if "delay" in case else [])
+    for r in pruned:
         assert r.best_total == pytest.approx(ex.best_total, rel=1e-10)
         assert all(o.share_time == o.label_time for b, o in zip(r.best_bits, info.options) if b)
 

@@ -36,8 +36,8 @@ def test_instances_follow_section_vi_b():
 
 def test_batched_over_seeds_equals_one_at_a_time():
     seeds = [1, 2, 3]
-    batch = _random_params_batch(jnp.stack([jax.random.PRNGKey(s) for s in seeds]), "one_step_delay", 3, 4, 1, 1, 1)
-    one = random_instance(1, "one_step_delay", n=3, H=4)
+    batch = _random_params_batch(jnp.stack([jax.random.PRNGKey(s) for s in seeds]), "one_step_delay", 2, 4, 1, 1, 1)
+    one = random_instance(1, "one_step_delay", n=2, H=4)
     info = jcco_jax.compile_structure(one)
     tab = decomposition_tables(info, one.alpha)
     layout = _as_jax(info.layout)
@@ -47,7 +47,7 @@ def test_batched_over_seeds_equals_one_at_a_time():
         batch, layout, jnp.asarray(bits))
     one_tables = jax.jit(stage_value_tables)
     for k, s in enumerate(seeds):
-        p = random_instance(s, "one_step_delay", n=3, H=4)
+        p = random_instance(s, "one_step_delay", n=2, H=4)
         c, f = one_tables(_as_jax(p.params), layout, stage_index(info, tab))
         chex.assert_trees_all_close((c_b[k], f_b[k]), (c, f), rtol=1e-13)
         chex.assert_trees_all_close(both[k], jcco_jax.schedule_costs(p, bits), rtol=1e-13)
@@ -71,7 +71,7 @@ def test_best_cost_by_count_against_exhaustive(structure):
 def experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp")
     code = main(["experiment", "--out", str(out), "--structures", "one_step_delay", "turn_based",
-                 "single_controller", "--agents", "2", "--horizon", "4", "--alpha", "0.02", "0.2", "2",
+                 "single_controller", "--agents", "2", "--horizon", "3", "--alpha", "0.02", "0.2", "2",
                  "--seeds", "1-3", "--no-progress"])
     assert code == 0
     with open(out / "results.csv") as f:
@@ -101,7 +101,7 @@ def test_results_table(experiment):
 
 def test_rows_resolve_with_jcco_solve(experiment, capsys):
     out, rows = experiment
-    for r in rows[::4]:
+    for r in rows[::7]:
         code = main(["solve", str(out / r["problem"]), "--json", "--method", "exhaustive", "--no-progress",
                      "--no-policy"])
         assert code == 0

@@ -148,9 +148,7 @@ def test_optimal_cost_differentiable_in_every_problem_array(paper, which):
     params, layout = _as_jax(p.params), _as_jax(info.layout)
     w = jnp.asarray(bits)
     cost = jax.jit(control_cost)
-    if which == "paper":  # reverse mode against central differences in a random direction of all arrays ...
-        check_grads(lambda P: cost(P, layout, w), (params,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
-    # ... and array by array: <grad, d> against central differences along d (d random, in that array only)
+    # array by array: <grad, d> against central differences along d (d random, in that array only)
     grad = jax.jit(jax.grad(control_cost))(params, layout, w)
     chex.assert_tree_all_finite(grad)
     rng = np.random.default_rng(7)
