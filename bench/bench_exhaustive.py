@@ -42,18 +42,23 @@ def main():
     ap.add_argument("--horizon", type=int, default=7)
     ap.add_argument("--numpy-samples", type=int, default=2000)
     ap.add_argument("--qp-samples", type=int, default=100)
-    ap.add_argument("--jax-batch", type=int, default=65536)
+    ap.add_argument("--jax-batch", type=int, default=4096)
+    ap.add_argument("--host-devices", action="store_true",
+                    help="one XLA host device per core (what the jcco command does on CPU)")
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--csv", default="bench/results/exhaustive.csv")
     a = ap.parse_args()
+    if a.host_devices:
+        from jcco_jax.sharding import host_cores_as_devices
+        host_cores_as_devices()                 # before the first JAX computation
 
     p = random_problem(np.random.default_rng(a.seed), a.structure, n=a.agents, H=a.horizon)
     info = jcco_jax.compile_structure(p)
     N = info.n_schedules
     print(f"{a.structure}, n={a.agents}, H={a.horizon}: k={info.n_options} options, {N:,} schedules; "
           f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
-          f"on {jax.devices()[0].platform}")
+          f"on {jax.devices()[0].platform} x {jax.local_device_count()}")
     rng = np.random.default_rng(0)
 
     # NumPy: one schedule at a time
@@ -101,15 +106,18 @@ def main():
         t = time.perf_counter()
         res = jcco_jax.exhaustive_search(p, progress=False)
         t_full = time.perf_counter() - t
-        print(f"full exhaustive search of {N:,} schedules: {t_full:.1f} s (best total {res.best_total:.6f})")
+        print(f"full exhaustive search of {N:,} schedules: {t_full:.1f} s = {N / t_full:,.0f} schedules/s, "
+              f"{N / t_full / thr_qp:,.0f}x Ho-Chu, {N / t_full / thr_np:,.0f}x numpy (default chunk, "
+              f"{jax.local_device_count()} device(s); best total {res.best_total:.6f})")
     os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
     with open(a.csv, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["structure", "agents", "horizon", "schedules", "hochu_per_s", "numpy_per_s", "jax_per_s",
-                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s", "device"])
+                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s", "device",
+                    "devices"])
         w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_qp:.2f}", f"{thr_np:.1f}", f"{thr_jax:.1f}",
                     f"{thr_jax / thr_np:.1f}", f"{thr_jax / thr_qp:.1f}", f"{err:.3e}", f"{t_compile:.2f}",
-                    "" if t_full is None else f"{t_full:.1f}", jax.devices()[0].device_kind])
+                    "" if t_full is None else f"{t_full:.1f}", jax.devices()[0].device_kind, jax.local_device_count()])
     print(f"wrote {a.csv}")
 
 

@@ -495,6 +495,8 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     # the same starting points for every instance: a problem's answer does not depend on its batch
     theta0 = jnp.broadcast_to(_initial_logits(jax.random.PRNGKey(seed), restarts, k), (len(problems), restarts, k))
     n = len(problems)
+    if devices is None:          # no device idles on padding copies of the batch
+        devices = min(n, jax.local_device_count())
     size = pad_to_multiple(n, device_mesh(devices))
     W, finals, hist = _runner(objective, optimizer, steps, True, devices)(pad_batch(data, size),
                                                                          pad_batch(theta0, size))

@@ -139,11 +139,17 @@ def bits_to_index(info: InfoStructure, bits) -> int:
     return index
 
 
-def default_chunk_size(info: InfoStructure, budget_bytes: float = 256e6) -> int:
-    """Schedules per chunk so that the per-chunk working set stays within ``budget_bytes``."""
+def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None) -> int:
+    """Schedules per chunk so that the per-chunk working set stays within ``budget_bytes``
+    (default 256 MB on CPU, 1 GB on an accelerator),
+    at most 4096 on CPU (on the project's CPU, chunks of 1024-4096 ran 14-30% faster than
+    65,536: a cache-resident working set) and 2^18 on an accelerator (which needs wide batches)."""
+    cpu = jax.default_backend() == "cpu"
+    budget_bytes = budget_bytes or (256e6 if cpu else 1e9)
     per = 8 * (info.horizon + 1) * (3 * info.n_Z ** 2 + 4 * info.n_V ** 2 + info.n_q ** 2 + info.n_options)
     size = int(budget_bytes // max(per, 1))
-    size = max(256, min(size, 1 << 16))
+    cap = 1 << 12 if cpu else 1 << 18
+    size = max(256, min(size, cap))
     return 1 << int(math.log2(size))
 
 
@@ -225,9 +231,15 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     tot_all = np.empty(N) if keep_all else None
     best_val, best_idx, best_ctrl, no_share = np.inf, 0, np.nan, None
     bar = _progress(n_chunks, chunk, N, progress)
+
+    def launch(c):        # asynchronous dispatch: returns at once, the device computes
+        return run(params, layout, jnp.asarray(c * chunk, dtype=jnp.int64)) if c < n_chunks else None
+
+    pending = launch(0)
     for c in range(n_chunks):
         start = c * chunk
-        ctrl, tot, val, idx, val_ctrl = run(params, layout, jnp.asarray(start, dtype=jnp.int64))
+        out, pending = pending, launch(c + 1)      # the next chunk runs while this one is read back
+        ctrl, tot, val, idx, val_ctrl = out
         val = float(val)
         if c == 0:
             no_share = float(ctrl[0])

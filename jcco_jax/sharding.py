@@ -17,7 +17,8 @@ local devices.
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+import os
+from typing import Callable, MutableMapping, Optional, Sequence
 
 import jax
 import numpy as np
@@ -28,9 +29,26 @@ try:  # public since JAX 0.6
 except ImportError:  # pragma: no cover - older JAX
     from jax.experimental.shard_map import shard_map as _shard_map
 
-__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch"]
+__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch", "host_cores_as_devices"]
 
 AXIS = "batch"
+
+
+def host_cores_as_devices(environ: MutableMapping[str, str] = os.environ, cores: Optional[int] = None) -> bool:
+    """For entry points (the ``jcco`` command), before JAX starts its CPU backend: ask XLA for
+    one host device per usable core, so that the sharded batches use every core of a
+    CPU-only machine (one XLA:CPU program keeps about 1.4 of 2 cores busy; split over two
+    host devices the exhaustive search ran 1.28x faster on the project's 2-core machine).
+    Leaves a device count the user set in ``XLA_FLAGS`` alone; no effect once a backend
+    is running, and none on the accelerators.  Returns whether it set the flag."""
+    flags = environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return False
+    n = cores or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    if n <= 1:
+        return False
+    environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
+    return True
 
 
 def device_mesh(devices: Optional[int] = None, global_: bool = False) -> Optional[Mesh]:

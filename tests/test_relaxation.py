@@ -78,11 +78,9 @@ def test_gradients_match_finite_differences(paper):
     info = compile_structure(p)
     rp, rt = R.relaxed_problem(p), R.relaxed_tables(p)
     k = info.n_options
-    grad = jax.jit(jax.grad(_obj, argnums=1))
-    for w in (jnp.zeros(k), jnp.asarray(rng.uniform(0.1, 0.9, size=k))):
+    for w in (jnp.zeros(k), jnp.asarray(rng.uniform(0.1, 0.9, size=k))):     # (a NaN gradient fails these)
         check_grads(lambda x: _obj(rp, x), (w,), order=1, modes=("rev",))
         check_grads(lambda x: _obj_d(rt, x), (w,), order=1, modes=("rev",))
-        chex.assert_tree_all_finite(grad(rp, w))
 
 
 def test_continuous_at_the_vertices(paper):

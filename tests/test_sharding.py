@@ -44,3 +44,17 @@ def test_four_devices_identical_to_one(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.startswith("OK")
+
+
+def test_host_cores_as_devices_sets_the_flag_once():
+    from jcco_jax.sharding import host_cores_as_devices
+
+    env = {}
+    assert host_cores_as_devices(env, cores=3) and env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
+    env = {"XLA_FLAGS": "--xla_cpu_foo=1"}
+    assert host_cores_as_devices(env, cores=2)
+    assert env["XLA_FLAGS"] == "--xla_cpu_foo=1 --xla_force_host_platform_device_count=2"
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}                # the user's count is kept
+    assert not host_cores_as_devices(env, cores=2) and env["XLA_FLAGS"].endswith("=4")
+    env = {}
+    assert not host_cores_as_devices(env, cores=1) and env == {}
