@@ -44,7 +44,7 @@ def main():
     ap.add_argument("--qp-samples", type=int, default=100)
     ap.add_argument("--jax-batch", type=int, default=4096)
     ap.add_argument("--host-devices", action="store_true",
-                    help="one XLA host device per core (what the jcco command does on CPU)")
+                    help="one XLA host device per core (jcco_jax.sharding.host_cores_as_devices)")
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--csv", default="bench/results/exhaustive.csv")
@@ -101,23 +101,31 @@ def main():
         print(f"{name:<26}{thr:>14,.1f}{thr_jax / thr:>12,.1f}")
     print(f"\nagreement on {m} schedules: jax vs numpy max relative difference {err:.2e}; numpy vs Ho-Chu on {mq}: "
           f"{err_qp:.2e}; jax compile + first batch {t_compile:.2f} s")
-    t_full = None
-    if a.full:
-        t = time.perf_counter()
-        res = jcco_jax.exhaustive_search(p, progress=False)
-        t_full = time.perf_counter() - t
-        print(f"full exhaustive search of {N:,} schedules: {t_full:.1f} s = {N / t_full:,.0f} schedules/s, "
-              f"{N / t_full / thr_qp:,.0f}x Ho-Chu, {N / t_full / thr_np:,.0f}x numpy (default chunk, "
-              f"{jax.local_device_count()} device(s); best total {res.best_total:.6f})")
+    t_full = t_whole = None
+    if a.full:   # the search as users run it (shared prefixes) and with the whole path per schedule
+        for shared in (True, False):
+            t = time.perf_counter()
+            res = jcco_jax.exhaustive_search(p, progress=False, shared_prefixes=shared)
+            dt = time.perf_counter() - t
+            if shared:
+                t_full, best = dt, res.best_total
+            else:
+                t_whole = dt
+                assert res.best_total == best or abs(res.best_total - best) <= 1e-12 * abs(best)
+            print(f"full exhaustive search of {N:,} schedules, {'shared prefixes' if shared else 'whole path per schedule'}"
+                  f": {dt:.1f} s (compile included) = {N / dt:,.0f} schedules/s, {N / dt / thr_qp:,.0f}x Ho-Chu, "
+                  f"{N / dt / thr_np:,.0f}x numpy ({jax.local_device_count()} device(s); best total {res.best_total:.6f})")
+        print(f"shared prefixes / whole path: {t_whole / t_full:.2f}x")
     os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
     with open(a.csv, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["structure", "agents", "horizon", "schedules", "hochu_per_s", "numpy_per_s", "jax_per_s",
-                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s", "device",
-                    "devices"])
+                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s",
+                    "full_search_whole_path_s", "device", "devices"])
         w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_qp:.2f}", f"{thr_np:.1f}", f"{thr_jax:.1f}",
                     f"{thr_jax / thr_np:.1f}", f"{thr_jax / thr_qp:.1f}", f"{err:.3e}", f"{t_compile:.2f}",
-                    "" if t_full is None else f"{t_full:.1f}", jax.devices()[0].device_kind, jax.local_device_count()])
+                    "" if t_full is None else f"{t_full:.1f}", "" if t_whole is None else f"{t_whole:.1f}",
+                    jax.devices()[0].device_kind, jax.local_device_count()])
     print(f"wrote {a.csv}")
 
 

@@ -178,9 +178,6 @@ class _Usage(Exception):
 
 def main(argv=None) -> int:
     from .errors import ProblemError
-    from .sharding import host_cores_as_devices
-
-    host_cores_as_devices()          # every core a device on CPU (before JAX starts; see sharding.py)
 
     args = _parser().parse_args(argv)
     try:

@@ -154,6 +154,11 @@ def _filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
     return Sigma_next, FilterResult(Sigma=Sigma, C=X[idx] * on[:, None], D=D, G=G)
 
 
+def measured(layout: Layout, mask):
+    """The mask (H+1, n_V) restricted to the components a schedule may measure."""
+    return mask.at[:, :layout.may_measure.shape[-1]].multiply(layout.may_measure)
+
+
 def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float = RTOL,
                with_gain: bool = False) -> FilterResult:
     """Run the CIB filter over stages 0..H.
@@ -167,7 +172,7 @@ def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float =
     n_m = layout.may_measure.shape[-1]
     if ref_var is None:
         ref_var = jnp.ones_like(mask)
-    mask = mask.at[:, :n_m].multiply(layout.may_measure)
+    mask = measured(layout, mask)
     Sigma0 = jnp.zeros((n_Z, n_Z), dtype=stages.T.dtype)
     step = functools.partial(_filter_step, n_m=n_m, with_gain=with_gain, rtol=rtol)
     _, out = jax.lax.scan(step, Sigma0, (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, mask, ref_var))

@@ -18,13 +18,14 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
-from .filter import cib_filter, stage_arrays
+from .filter import _filter_step, cib_filter, measured, stage_arrays
 from .problem import Params, Problem
 from .sharding import device_mesh, pad_to_multiple, sharded_batch_map
-from .riccati import riccati
+from .riccati import _stage_cost, riccati, stage_cost_constants
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
 
 __all__ = [
@@ -99,16 +100,21 @@ def _radix_tables(info: InfoStructure, prune: bool = False):
     return radices, opt_choice, opt_digit
 
 
-def _digits_to_bits(index, radices, opt_choice, opt_digit, xp=jnp):
-    """Schedule number(s) -> float64 bits (..., k); ``xp`` = jnp (traceable) or np (no compilation)."""
+def _digits(index, radices, xp=jnp):
+    """Schedule number(s) -> mixed-radix digits (..., q), one per observation."""
     idx = xp.asarray(index, dtype=xp.int64)
     digits = []
     for r in radices:
         digits.append(idx % r)
         idx = idx // r
-    if not digits:
-        return xp.zeros(idx.shape + (len(opt_choice),), dtype=xp.float64)
-    digits = xp.stack(digits, axis=-1)
+    return xp.stack(digits, axis=-1) if digits else xp.zeros(idx.shape + (0,), dtype=xp.int64)
+
+
+def _digits_to_bits(index, radices, opt_choice, opt_digit, xp=jnp):
+    """Schedule number(s) -> float64 bits (..., k); ``xp`` = jnp (traceable) or np (no compilation)."""
+    digits = _digits(index, radices, xp)
+    if digits.shape[-1] == 0:
+        return xp.zeros(digits.shape[:-1] + (len(opt_choice),), dtype=xp.float64)
     sel = digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
     return sel.astype(xp.float64)
 
@@ -153,6 +159,95 @@ def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None
     return 1 << int(math.log2(size))
 
 
+# ----------------------------------------------------------------------------- shared prefixes
+#
+# Theorem 4's cost is a sum of stage terms, c~_0 = sum_h term_h, where term_h depends on the
+# filter's (Sigma_h, C_h, D_h) and on R_{h+1}; R never depends on the schedule, and the filter
+# at stage h only on the options measured at stages <= h.  So the exhaustive search runs the
+# filter and the stage terms of stages 0..L once per *prefix* (the options of those stages),
+# and per schedule only stages L+1..H, starting from its prefix's Sigma_{L+1} and partial sum.
+# Same formulas, same step functions; only the summation order of the terms differs.
+
+
+def _prefix_plan(info: InfoStructure, tables, budget_bytes: float = 64e6, min_schedules: int = 1 << 14):
+    """(L, prefix radices) for the largest L whose prefixes pay off (at most 1/8 of the
+    schedules) and fit ``budget_bytes``; None when no split pays, or below ``min_schedules``
+    (where the second compilation would cost more than it saves)."""
+    radices, opt_choice, opt_digit = tables
+    N = int(np.prod(radices, dtype=object)) if len(radices) else 1
+    if N < min_schedules:
+        return None
+    stage = np.asarray(info.layout.opt_stage)
+    best = None
+    for L in range(info.horizon + 1):
+        pre = np.ones(len(radices), dtype=np.int64)
+        for o in range(info.n_options):
+            if opt_digit[o] >= 1 and stage[o] <= L:
+                pre[opt_choice[o]] += 1
+        P = int(np.prod(pre, dtype=object)) if len(pre) else 1
+        if P * 8 > N or P * 8 * info.n_Z ** 2 > budget_bytes:
+            break
+        best = (L, tuple(int(r) for r in pre))
+    return best
+
+
+def _cost_step(Sigma, xs, n_m: int, rtol: float):
+    """One stage of the Theorem 4 path: filter step and the stage's cost term."""
+    T, SigN, idx, on, mask, ref, R_next, RL1, Lam, Q1, fr, fc, fon = xs
+    Sigma_next, out = _filter_step(Sigma, (T, SigN, idx, on, mask, ref), n_m, False, rtol)
+    term, _ = _stage_cost(R_next, RL1, Lam, Q1, out.Sigma, out.C, out.D, fr, fc, fon, rtol)
+    return Sigma_next, term
+
+
+def _stage_xs(params, layout, rtol):
+    """Per-stage inputs of :func:`_cost_step` except the mask (H+1 leading), schedule free."""
+    stages = stage_arrays(params, layout)
+    R_next, RL1, Lam = stage_cost_constants(stages, layout, params.Q1[-1], rtol)
+    return (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, R_next, RL1, Lam, stages.Q1,
+            layout.free_row, layout.free_col, layout.free_on)
+
+
+def _run_stages(xs, lo: int, hi: int, Sigma, mask, n_m: int, rtol: float):
+    """Stages lo..hi-1 from Sigma for one schedule's mask (H+1, n_V): (Sigma_hi, sum of terms)."""
+    T, SigN, idx, on, R_next, RL1, Lam, Q1, fr, fc, fon = (x[lo:hi] for x in xs)
+    m = mask[lo:hi]
+    step = functools.partial(_cost_step, n_m=n_m, rtol=rtol)
+    Sigma, terms = jax.lax.scan(step, Sigma, (T, SigN, idx, on, m, jnp.ones_like(m), R_next, RL1, Lam, Q1,
+                                              fr, fc, fon))
+    return Sigma, jnp.sum(terms)
+
+
+@functools.lru_cache(maxsize=64)
+def _prefix_fn(L: int, pre_radices: tuple, opt_choice: tuple, opt_digit: tuple, devices: Optional[int] = None,
+               rtol: float = RTOL):
+    """jit: (Sigma_{L+1} (P', n_Z, n_Z), partial cost (P',)) of every prefix (P' >= P: padded to
+    the devices, which split the prefixes), 4096 at a time per device; the result is then
+    replicated on every device, ready for the chunks."""
+    P = int(np.prod(pre_radices, dtype=object)) if pre_radices else 1
+    mesh = device_mesh(devices)
+    P_pad = pad_to_multiple(P, mesh)
+
+    def local(params, layout, pids):
+        xs = _stage_xs(params, layout, rtol)
+        n_m = layout.may_measure.shape[-1]
+        n_Z = layout.sel.shape[1]
+
+        def one(pid):
+            bits = _digits_to_bits(jnp.minimum(pid, P - 1), pre_radices, opt_choice, opt_digit)
+            mask = measured(layout, schedule_mask(layout, bits))
+            return _run_stages(xs, 0, L + 1, jnp.zeros((n_Z, n_Z), params.A.dtype), mask, n_m, rtol)
+
+        return jax.lax.map(one, pids, batch_size=min(pids.shape[0], 4096))
+
+    tables = jax.jit(sharded_batch_map(local, mesh, (False, False, True)))
+
+    def run(params, layout):
+        out = tables(params, layout, jnp.arange(P_pad, dtype=jnp.int64))
+        return out if mesh is None else jax.device_put(out, NamedSharding(mesh, PartitionSpec()))
+
+    return run
+
+
 class SearchResult(NamedTuple):
     """Result of a schedule search.
 
@@ -174,25 +269,44 @@ class SearchResult(NamedTuple):
 
 
 @functools.lru_cache(maxsize=64)
-def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None):
-    """One compiled chunk evaluator per (structure, chunk size, devices); params and layout are
-    arguments.  The chunk's schedules are split over the local devices (``devices``: how
-    many; None = all).  Returns (run, chunk) with the chunk rounded up to a multiple of them."""
+def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None,
+              plan: Optional[tuple] = None):
+    """One compiled chunk evaluator per (structure, chunk size, devices, prefix plan); params,
+    layout and the prefix tables are arguments.  The chunk's schedules are split over the
+    local devices (``devices``: how many; None = all).  With ``plan`` = (L, prefix radices)
+    each schedule runs stages L+1..H from its prefix's tables; without, the whole path
+    (:func:`control_cost`).  Returns (run, chunk), the chunk a multiple of the devices."""
     total = int(np.prod(radices, dtype=object)) if radices else 1
     mesh = device_mesh(devices)
     chunk = pad_to_multiple(chunk, mesh)
 
-    def local(params, layout, idx):                       # this device's slice of the chunk
-        bits = _digits_to_bits(jnp.minimum(idx, total - 1), radices, opt_choice, opt_digit)
-        ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
+    def local(params, layout, idx, pre_Sigma, pre_cost):      # this device's slice of the chunk
+        idx = jnp.minimum(idx, total - 1)
+        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        if plan is None:
+            ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
+        else:
+            L, pre_r = plan
+            d = _digits(idx, radices)
+            mult = np.cumprod((1,) + pre_r[:-1], dtype=np.int64)
+            pid = jnp.sum(jnp.where(d < np.asarray(pre_r), d, 0) * mult, axis=-1)
+            xs = _stage_xs(params, layout, RTOL)
+            n_m = layout.may_measure.shape[-1]
+            H1 = layout.sel.shape[0]
+
+            def tail(b, p):
+                mask = measured(layout, schedule_mask(layout, b))
+                return pre_cost[p] + _run_stages(xs, L + 1, H1, pre_Sigma[p], mask, n_m, RTOL)[1]
+
+            ctrl = jax.vmap(tail)(bits, pid)
         return ctrl, ctrl + bits @ layout.option_cost
 
-    costs = sharded_batch_map(local, mesh, (False, False, True))
+    costs = sharded_batch_map(local, mesh, (False, False, True, False, False))
 
     @jax.jit
-    def run(params, layout, start):
+    def run(params, layout, start, pre_Sigma, pre_cost):
         idx = start + jnp.arange(chunk, dtype=jnp.int64)
-        ctrl, tot = costs(params, layout, idx)
+        ctrl, tot = costs(params, layout, idx, pre_Sigma, pre_cost)
         valid = idx < total
         tot_masked = jnp.where(valid, tot, jnp.inf)
         j = jnp.argmin(tot_masked)
@@ -204,7 +318,8 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
 @x64
 def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
                       progress: Optional[bool] = None, info: Optional[InfoStructure] = None,
-                      prune: bool = False, check: bool = True, devices: Optional[int] = None) -> SearchResult:
+                      prune: bool = False, check: bool = True, devices: Optional[int] = None,
+                      shared_prefixes: bool = True) -> SearchResult:
     """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
 
     Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
@@ -214,7 +329,9 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     observation at its own time or never (exact: docs/decomposition.md).  ``check=False``
     skips the paper's conditions (for callers that have just checked them).  Each chunk
     is split over ``devices`` local devices (default: all, e.g. every GPU of the machine;
-    results are identical to one device).
+    the same optimum as one device, costs equal to rounding).  With ``shared_prefixes`` (default) the filter and
+    stage costs of the first stages are computed once per prefix of the schedule (see
+    :func:`_prefix_plan`); ``False`` runs the whole Theorem 4 path per schedule.
     """
     t0 = time.perf_counter()
     if check:
@@ -224,8 +341,14 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
-    run, chunk = _chunk_fn(*(tuple(int(x) for x in a) for a in tables), chunk, devices)
+    key = tuple(tuple(int(x) for x in a) for a in tables)
+    plan = _prefix_plan(info, key) if shared_prefixes else None
+    run, chunk = _chunk_fn(*key, chunk, devices, plan)
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
+    if plan is None:
+        pre = (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
+    else:
+        pre = _prefix_fn(plan[0], plan[1], key[1], key[2], devices)(params, layout)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
     tot_all = np.empty(N) if keep_all else None
@@ -233,7 +356,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     bar = _progress(n_chunks, chunk, N, progress)
 
     def launch(c):        # asynchronous dispatch: returns at once, the device computes
-        return run(params, layout, jnp.asarray(c * chunk, dtype=jnp.int64)) if c < n_chunks else None
+        return run(params, layout, jnp.asarray(c * chunk, dtype=jnp.int64), *pre) if c < n_chunks else None
 
     pending = launch(0)
     for c in range(n_chunks):

@@ -5,7 +5,8 @@ stack of instances) are maps over a leading axis with everything else replicated
 they shard trivially: :func:`sharded_batch_map` wraps a per-batch function in
 ``shard_map`` over a one-dimensional :class:`jax.sharding.Mesh` of the local devices
 (axis ``"batch"``), each device computing its contiguous slice.  Every element is
-computed by the same program on its device, so results are identical to one device.
+computed by the same program on its device, so results equal one device's (bitwise, or to
+the last bit where a different batch width vectorises the same program differently).
 
 On one device the wrapper is the plain function (no mesh, no overhead).  For several
 hosts, start every process with ``jax.distributed.initialize()`` (coordinator address,
@@ -35,12 +36,13 @@ AXIS = "batch"
 
 
 def host_cores_as_devices(environ: MutableMapping[str, str] = os.environ, cores: Optional[int] = None) -> bool:
-    """For entry points (the ``jcco`` command), before JAX starts its CPU backend: ask XLA for
-    one host device per usable core, so that the sharded batches use every core of a
-    CPU-only machine (one XLA:CPU program keeps about 1.4 of 2 cores busy; split over two
-    host devices the exhaustive search ran 1.28x faster on the project's 2-core machine).
-    Leaves a device count the user set in ``XLA_FLAGS`` alone; no effect once a backend
-    is running, and none on the accelerators.  Returns whether it set the flag."""
+    """Opt-in, for scripts, before JAX starts its CPU backend: ask XLA for one host device per
+    usable core, so that the sharded batches are split over the cores of a CPU-only machine.
+    Measured on the project's 2-core machine (bench/bench_exhaustive.py --host-devices): the
+    whole-path-per-schedule search ran 1.13-1.28x faster, the default shared-prefix search
+    not faster (15.4 s against 14.2 s), so nothing calls it by default.  Leaves a device
+    count the user set in ``XLA_FLAGS`` alone; no effect once a backend is running.
+    Returns whether it set the flag."""
     flags = environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:
         return False

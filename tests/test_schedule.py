@@ -101,3 +101,22 @@ def test_chunking_does_not_change_results(rng):
         np.testing.assert_array_equal(r.best_bits, full.best_bits)
         chex.assert_trees_all_close(r.control_costs, full.control_costs, rtol=1e-14)
         assert r.evaluated == full.evaluated == compile_structure(p).n_schedules
+
+
+def test_shared_prefixes_equal_the_whole_path_per_schedule(rng):
+    """The search's prefix split (filter and stage terms of the first stages once per prefix)
+    against schedule_costs (the whole Theorem 4 path per schedule), every schedule."""
+    from jcco_jax.schedule import _prefix_plan, _radix_tables
+
+    for p in (random_problem(rng, "one_step_delay", n=2, H=7, singular=True),):   # 16,384 schedules
+        info = compile_structure(p)
+        plan = _prefix_plan(info, tuple(tuple(int(x) for x in a) for a in _radix_tables(info)))
+        assert plan is not None and plan[0] >= 1                    # the split is exercised
+        small = random_problem(rng, "one_step_delay", n=2, H=3)
+        assert _prefix_plan(compile_structure(small), tuple(tuple(int(x) for x in a)
+                                                            for a in _radix_tables(compile_structure(small)))) is None
+        r = exhaustive_search(p, keep_all=True)
+        bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
+        chex.assert_trees_all_close(r.control_costs, schedule_costs(p, bits), rtol=1e-12)
+        tot = r.control_costs + bits @ info.layout.option_cost
+        assert r.best_total == tot.min() and r.best_bits.tolist() == bits[np.argmin(tot)].astype(int).tolist()

@@ -1,8 +1,9 @@
-"""Sharding over several devices: identical results to one device (4 forced host CPU devices).
+"""Sharding over several devices against one device (4 forced host CPU devices).
 
-Schedules (exhaustive search) and seeds (the experiment's stage tables) are checked here;
-the relaxation's instances go through the same ``sharded_batch_map`` wrapper (not run here:
-its compilation would double this test's time)."""
+Schedules (the exhaustive search: the same optimum, costs equal to rounding, since a 1024- and
+a 4096-schedule batch may vectorise differently) and seeds (the experiment's stage tables,
+bitwise identical) are checked here; the relaxation's instances go through the same
+``sharded_batch_map`` wrapper (not run here: its compilation would double this test's time)."""
 
 import os
 import subprocess
@@ -17,11 +18,16 @@ SCRIPT = textwrap.dedent("""
     from jcco_jax.experiment import random_instance
     from jcco_jax.sharding import device_mesh
     assert device_mesh() is not None and device_mesh(1) is None
-    p = random_instance(3, "one_step_delay", n=2, H=4, alpha=0.05)
-    one = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=7, devices=1)
-    four = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=7)        # 7 -> 8 per chunk, 2 per device
-    assert np.array_equal(one.control_costs, four.control_costs), np.abs(one.control_costs - four.control_costs).max()
-    assert np.array_equal(one.best_bits, four.best_bits) and one.best_total == four.best_total
+    p = random_instance(3, "one_step_delay", n=2, H=7, alpha=0.05)          # 16,384: the shared-prefix search
+    one = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=4095, devices=1)
+    four = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=4095)     # 4095 -> 4096, 1024 per device
+    # the same program per schedule; the vectorised code of a 1024- and a 4096-schedule batch may
+    # round differently in the last bit, so the costs agree to rounding and the optimum exactly
+    rel = np.abs(one.control_costs - four.control_costs).max() / np.abs(one.control_costs).max()
+    assert rel <= 4 * np.finfo(float).eps, rel
+    assert np.array_equal(one.best_bits, four.best_bits)
+    assert abs(one.best_total - four.best_total) <= 4 * np.finfo(float).eps * abs(one.best_total)
+    print("REL", rel, np.count_nonzero(one.control_costs != four.control_costs))
     # seeds over devices: the experiment's stage tables (3 seeds padded to 4)
     from jcco_jax.experiment import _random_params_batch, _seed_tables
     from jcco_jax.decomposition import decomposition_tables, stage_index
@@ -43,7 +49,8 @@ def test_four_devices_identical_to_one(tmp_path):
     code = f"OUT = {str(tmp_path)!r}\n" + SCRIPT
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.startswith("OK")
+    assert "OK" in res.stdout
+    print(res.stdout)
 
 
 def test_host_cores_as_devices_sets_the_flag_once():
