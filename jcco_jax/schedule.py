@@ -5,7 +5,9 @@ order).  :func:`control_cost` is the Theorem 4 path (CIB filter + Riccati recurs
 pure function of (params, layout, weights): jit it once per problem size and vmap it over
 schedules and over stacked instances.  The exhaustive search enumerates every distinct
 schedule (each observation shared at most once) by a mixed-radix index, in chunks, so
-memory stays bounded however many schedules there are.
+memory stays bounded however many schedules there are; for large searches the filter and
+stage terms of the first stages are computed once per schedule prefix and reused by every
+schedule that shares it (see "shared prefixes" below).
 """
 
 from __future__ import annotations
