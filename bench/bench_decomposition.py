@@ -10,8 +10,6 @@ Run by hand; never by CI.
 from __future__ import annotations
 
 import argparse
-import csv
-import os
 
 import jax
 
@@ -19,7 +17,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jcco_jax  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
-from common import PAPER, timed  # noqa: E402
+from common import PAPER, timed, write_csv  # noqa: E402
 
 LARGE = [("one_step_delay", dict(n=10, H=1000)), ("turn_based", dict(n=5, H=200)),
          ("single_controller", dict(n=6, H=200, delay=3))]
@@ -48,13 +46,10 @@ def main():
         name = f"{structure} " + " ".join(f"{k}={v}" for k, v in kw.items())
         print(f"{name:<44}{info.n_options:>7}{m:>4}{t1:>9.2f}{t2:>9.2f}"
               f"{'' if tex is None else f'{tex:.1f}':>14}{'' if diff is None else f'{diff:.1e}':>10}")
-        rows.append([structure, kw, info.n_options, m, f"{t1:.3f}", f"{t2:.3f}",
-                     "" if tex is None else f"{tex:.2f}", "" if diff is None else f"{diff:.3e}"])
-    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
-    with open(a.csv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["structure", "size", "options", "max_slots", "first_s", "warm_s", "exhaustive_s", "abs_diff"])
-        w.writerows(rows)
+        rows.append(dict(structure=structure, size=kw, options=info.n_options, max_slots=m, first_s=f"{t1:.3f}",
+                         warm_s=f"{t2:.3f}", exhaustive_s="" if tex is None else f"{tex:.2f}",
+                         abs_diff="" if diff is None else f"{diff:.3e}"))
+    write_csv(a.csv, rows)
     print(f"wrote {a.csv}")
 
 

@@ -14,7 +14,6 @@ Run by hand; never by CI.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import pathlib
 import platform
@@ -30,6 +29,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 
 import jcco_jax  # noqa: E402
 from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
+from common import write_csv  # noqa: E402
 from numpy_baseline import control_cost_np, stage_arrays_np  # noqa: E402
 from problems import random_problem  # noqa: E402
 from reference import ho_chu, shares_of  # noqa: E402
@@ -116,16 +116,13 @@ def main():
                   f": {dt:.1f} s (compile included) = {N / dt:,.0f} schedules/s, {N / dt / thr_qp:,.0f}x Ho-Chu, "
                   f"{N / dt / thr_np:,.0f}x numpy ({jax.local_device_count()} device(s); best total {res.best_total:.6f})")
         print(f"shared prefixes / whole path: {t_whole / t_full:.2f}x")
-    os.makedirs(os.path.dirname(a.csv) or ".", exist_ok=True)
-    with open(a.csv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["structure", "agents", "horizon", "schedules", "hochu_per_s", "numpy_per_s", "jax_per_s",
-                    "jax_over_numpy", "jax_over_hochu", "max_rel_diff", "compile_s", "full_search_s",
-                    "full_search_whole_path_s", "device", "devices"])
-        w.writerow([a.structure, a.agents, a.horizon, N, f"{thr_qp:.2f}", f"{thr_np:.1f}", f"{thr_jax:.1f}",
-                    f"{thr_jax / thr_np:.1f}", f"{thr_jax / thr_qp:.1f}", f"{err:.3e}", f"{t_compile:.2f}",
-                    "" if t_full is None else f"{t_full:.1f}", "" if t_whole is None else f"{t_whole:.1f}",
-                    jax.devices()[0].device_kind, jax.local_device_count()])
+    write_csv(a.csv, [dict(structure=a.structure, agents=a.agents, horizon=a.horizon, schedules=N,
+                           hochu_per_s=f"{thr_qp:.2f}", numpy_per_s=f"{thr_np:.1f}", jax_per_s=f"{thr_jax:.1f}",
+                           jax_over_numpy=f"{thr_jax / thr_np:.1f}", jax_over_hochu=f"{thr_jax / thr_qp:.1f}",
+                           max_rel_diff=f"{err:.3e}", compile_s=f"{t_compile:.2f}",
+                           full_search_s="" if t_full is None else f"{t_full:.1f}",
+                           full_search_whole_path_s="" if t_whole is None else f"{t_whole:.1f}",
+                           device=jax.devices()[0].device_kind, devices=jax.local_device_count())])
     print(f"wrote {a.csv}")
 
 

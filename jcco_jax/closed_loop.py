@@ -35,11 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, sym, x64
+from ._numerics import RTOL, as_jax, x64
 from .decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
                             stage_index)
 from .errors import ProblemError
-from .filter import _condition_on, _predict, _select, cib_filter, stage_arrays
+from .filter import _filter_step, cib_filter, stage_arrays
 from .problem import Problem
 from .relaxation import round_weights
 from .riccati import riccati
@@ -92,33 +92,31 @@ class TwoPhaseBeliefs(NamedTuple):
     Sigma_plus: jax.Array
 
 
-def _two_phase_gains(params, layout, bits, rtol: float = RTOL):
+def _two_phase_pass(stages, layout, bits, rtol: float = RTOL):
     """Covariance pass of the two-phase filter for one message history ``bits`` (k,): pure.
 
-    At stage s the prior of V_{s+1} given C_{s^+} is conditioned twice: on the baseline
-    components only (C_{(s+1)^-}; an option's component is measured at its share time, so the
-    messages of time s+1 are exactly the schedule's part of row s) and on the baseline plus the
-    messages (C_{(s+1)^+}), which the recursion carries on.  Returns (Sigma_minus, Sigma_plus)
-    (H+1, n_Z, n_Z) and the composite gains (G_minus, G_plus) (H+1, n_V, n_V) of stages 0..H.
+    At stage s the prior of V_{s+1} given C_{s^+} is conditioned twice by the filter's own
+    step: on the baseline components only (C_{(s+1)^-}: an option's component is measured at
+    its share time, so the messages of time s+1 are exactly the schedule's part of row s) and
+    on the baseline plus the messages (C_{(s+1)^+}), which the recursion carries on.  Returns
+    Sigma_minus (H+1, n_Z, n_Z) of times 1..H+1, G_minus (H+1, n_V, n_V) and the h^+ filter
+    (:class:`FilterResult` with gains, the same as ``cib_filter(..., with_gain=True)``).
     """
-    stages = stage_arrays(params, layout)
     n_m = layout.may_measure.shape[-1]
-    plus = schedule_mask(layout, bits).at[:, :n_m].multiply(layout.may_measure)
-    minus = jnp.asarray(layout.base_mask).at[:, :n_m].multiply(layout.may_measure)
+    plus = schedule_mask(layout, bits)
     ones = jnp.ones_like(plus)
 
     def step(Sigma, xs):
         T, SigN, idx, on, m_minus, m_plus, ref = xs
-        Sigma_V = _predict(Sigma, T, SigN)
-        post_m, _, G_m = _condition_on(Sigma_V, m_minus, ref, n_m, None, True, rtol)
-        post_p, _, G_p = _condition_on(Sigma_V, m_plus, ref, n_m, None, True, rtol)
-        S_m, S_p = sym(_select(post_m, idx, on)), sym(_select(post_p, idx, on))
-        return S_p, (S_m, S_p, G_m, G_p)
+        S_m, out_m = _filter_step(Sigma, (T, SigN, idx, on, m_minus, ref), n_m, True, rtol)
+        S_p, out_p = _filter_step(Sigma, (T, SigN, idx, on, m_plus, ref), n_m, True, rtol)
+        return S_p, (S_m, out_m.G, out_p)
 
     n_Z = layout.sel.shape[1]
-    _, out = jax.lax.scan(step, jnp.zeros((n_Z, n_Z), stages.T.dtype),
-                          (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, minus, plus, ones))
-    return out
+    _, (S_m, G_m, filt) = jax.lax.scan(step, jnp.zeros((n_Z, n_Z), stages.T.dtype),
+                                       (stages.T, stages.SigN, layout.sel_idx, layout.sel_on,
+                                        jnp.asarray(layout.base_mask), plus, ones))
+    return S_m, G_m, filt
 
 
 def _two_phase_means(stages, layout, G_minus, G_plus, V, U):
@@ -142,14 +140,15 @@ def _two_phase_means(stages, layout, G_minus, G_plus, V, U):
 def _two_phase(params, layout, maps, bits, Y, U):
     """TwoPhaseBeliefs (times 1..H) of one history ``bits`` (k,) and data paths Y (s, H dy),
     U (s, H du): the covariance pass once, the mean pass vmapped over the paths."""
-    S_m, S_p, G_m, G_p = _two_phase_gains(params, layout, bits)
     stages = stage_arrays(params, layout)
+    S_m, G_m, filt = _two_phase_pass(stages, layout, bits)
     data = jnp.concatenate([Y, U], axis=1)                                # (s, N)
     V = jnp.einsum("hvn,sn->shv", maps.JV, data)
     Us = jnp.einsum("hun,sn->shu", maps.JU, data)
-    th_m, th_p = jax.vmap(lambda v, u: _two_phase_means(stages, layout, G_m, G_p, v, u))(V, Us)
+    th_m, th_p = jax.vmap(lambda v, u: _two_phase_means(stages, layout, G_m, filt.G, v, u))(V, Us)
     H = S_m.shape[0] - 1
-    return TwoPhaseBeliefs(Theta_minus=th_m[:, :H], Theta_plus=th_p[:, :H], Sigma_minus=S_m[:H], Sigma_plus=S_p[:H])
+    return TwoPhaseBeliefs(Theta_minus=th_m[:, :H], Theta_plus=th_p[:, :H], Sigma_minus=S_m[:H],
+                           Sigma_plus=filt.Sigma[1:])
 
 
 _two_phase_batch = jax.jit(jax.vmap(_two_phase, in_axes=(None, None, None, 0, None, None)))
@@ -171,20 +170,18 @@ def two_phase_beliefs(problem: Problem, bits, Y=None, U=None) -> TwoPhaseBeliefs
     """
     from .policy import variable_maps
 
-    info = compile_structure(problem)
+    info, b = _histories(problem, bits, "two_phase_beliefs")
     H, dy, du = info.horizon, sum(info.obs_dims), sum(info.control_dims)
-    b = np.asarray(bits, np.float64)
-    if b.ndim not in (1, 2) or b.shape[-1] != info.n_options:
-        raise ProblemError(f"two_phase_beliefs: bits must be ({info.n_options},) or (m, {info.n_options}); got {b.shape}")
-    single_b = b.ndim == 1
-    b = b.reshape(-1, info.n_options)
+    single_b = np.ndim(bits) == 1
     Y = np.zeros((H, dy)) if Y is None else np.asarray(Y, np.float64)
     U = np.zeros(Y.shape[:-2] + (H, du)) if U is None else np.asarray(U, np.float64)
     paired = Y.ndim == 4
-    if (Y.shape[-2:] != (H, dy) or U.shape[-2:] != (H, du) or Y.shape[:-2] != U.shape[:-2] or Y.ndim not in (2, 3, 4)
+    if (Y.ndim not in (2, 3, 4) or Y.shape[-2:] != (H, dy) or U.shape[-2:] != (H, du) or Y.shape[:-2] != U.shape[:-2]
             or (paired and Y.shape[0] != len(b))):
         raise ProblemError(f"two_phase_beliefs: Y must be ([m,] s, {H}, {dy}) and U ([m,] s, {H}, {du}) with the same "
                            f"leading axes (m = {len(b)} histories); got {Y.shape} and {U.shape}")
+    if not (np.isfinite(Y).all() and np.isfinite(U).all()):
+        raise ProblemError("two_phase_beliefs: Y and U must be finite (NaN or inf found)")
     single_s = Y.ndim == 2
     lead = (len(b), -1) if paired else (-1,)
     Y, U = jnp.asarray(Y.reshape(lead + (H * dy,))), jnp.asarray(U.reshape(lead + (H * du,)))
@@ -223,15 +220,15 @@ class ValueFunctions(NamedTuple):
 def _value_functions(params, layout, opt_time, price, bits):
     """ValueFunctions of one schedule ``bits`` (k,) read as history + continuation: pure."""
     stages = stage_arrays(params, layout)
-    ric = riccati(stages, layout, cib_filter(stages, layout, schedule_mask(layout, bits)), params.Q1[-1])
-    S_m, S_p, _, _ = _two_phase_gains(params, layout, bits)
+    S_m, _, filt = _two_phase_pass(stages, layout, bits)      # the h^+ filter is the schedule's filter
+    ric = riccati(stages, layout, filt, params.Q1[-1])
     H = params.A.shape[0]
     hs = jnp.arange(1, H + 1)
     R = ric.R[1:]
     later = jnp.sum((opt_time[None, :] > hs[:, None]) * bits * price, axis=1)
     now = jnp.sum((opt_time[None, :] == hs[:, None]) * bits * price, axis=1)
     c_plus = ric.c[1:] + later
-    c_minus = c_plus + now + jnp.einsum("hij,hij->h", R, S_m[:H] - S_p[:H])
+    c_minus = c_plus + now + jnp.einsum("hij,hij->h", R, S_m[:H] - filt.Sigma[1:])
     return ValueFunctions(R=R, c_minus=c_minus, c_plus=c_plus, Ehat=ric.Ehat[1:], F=ric.F[1:])
 
 
@@ -248,24 +245,40 @@ def value_functions(problem: Problem, bits) -> ValueFunctions:
     mean's second moment: E[Theta_+' R Theta_+ | C_{h^-}] = Theta_-' R Theta_- +
     tr R (Sigma_- - Sigma_+).)
     """
-    info = compile_structure(problem)
-    b = np.asarray(bits, np.float64)
+    info, b = _histories(problem, bits, "value_functions")
     out = _value_functions_batch(as_jax(problem.params), as_jax(info.layout),
                                  jnp.asarray([o.share_time for o in info.options], jnp.int64),
-                                 jnp.asarray(info.layout.option_cost), jnp.asarray(b.reshape(-1, info.n_options)))
+                                 jnp.asarray(info.layout.option_cost), jnp.asarray(b))
     out = ValueFunctions(*(np.asarray(x) for x in out))
-    return ValueFunctions(*(x[0] for x in out)) if b.ndim == 1 else out
+    return ValueFunctions(*(x[0] for x in out)) if np.ndim(bits) == 1 else out
+
+
+def _histories(problem: Problem, bits, where: str):
+    """(info, float64 (m, k) bits) after the paper's conditions and one-line checks of ``bits``."""
+    require_conditions(problem)
+    info = compile_structure(problem)
+    b = np.asarray(bits, np.float64)
+    if b.ndim not in (1, 2) or b.shape[-1] != info.n_options:
+        raise ProblemError(f"{where}: bits must be ({info.n_options},) or (m, {info.n_options}); got {b.shape}")
+    b = b.reshape(-1, info.n_options)
+    if not np.isin(b, (0.0, 1.0)).all() or not all(info.is_valid_bits(r) for r in b):
+        raise ProblemError(f"{where}: bits must be 0/1 message histories sharing each observation at most once")
+    return info, b
 
 
 def continuation(info: InfoStructure, r: "ClosedLoopResult", h: int, history: History) -> np.ndarray:
     """Bits (k,) of the message ``history`` (options of times < h) followed, from time h on, by
     the optimal rule of ``r``.  Off the optimal path this needs the message-history tree."""
-    hist = tuple(history)
+    return _follow(info, r.rule, h, tuple(history))
+
+
+def _follow(info: InfoStructure, rule, h: int, hist: History) -> np.ndarray:
+    """Bits of ``hist`` extended by ``rule`` from time h to H."""
     for t in range(h, info.horizon + 1):
-        if (t, hist) not in r.rule:
+        if (t, hist) not in rule:
             raise ProblemError(f"continuation: the rule of this result has no entry at time {t} after {hist} "
                                "(solve with the message-history tree: raise max_histories)")
-        hist = hist + tuple(r.rule[(t, hist)])
+        hist = hist + tuple(rule[(t, hist)])
     bits = np.zeros(info.n_options, int)
     bits[list(hist)] = 1
     return bits
@@ -340,11 +353,7 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
         total = const + V(1, ())
         if len(memo) <= 4096:
             walk(1, (), 0.0)
-        hist: History = ()
-        for h in range(1, H + 1):
-            hist = hist + rule[(h, hist)]
-        bits = np.zeros(info.n_options, int)
-        bits[list(hist)] = 1
+        bits = _follow(info, rule, 1, ())
         n_hist, method = len(memo), "message-history tree"
     else:   # histories collapsed to sigma-states: the shortest path above is Algorithm 1
         total = open_loop

@@ -103,6 +103,17 @@ def _predict(Sigma, T, SigN):
     return sym(T @ Sigma @ T.T + SigN)
 
 
+def channel_gain(col, s_kk, d0_k, w, ref, rtol: float = RTOL):
+    """Gain (n,) of one scalar measurement sqrt(w) V_k + sqrt(1 - w) noise (noise variance
+    ``ref``) given the current column ``col`` = Cov(V, V_k), its diagonal entry ``s_kk`` and
+    the prior variance ``d0_k``; zero when the remaining variance is below ``rtol`` of the
+    prior (already known).  No ``w > 0`` test: g = 0 at w = 0 anyway, and its derivative
+    there (col / ref) is kept."""
+    denom = w * s_kk + (1.0 - w) * ref
+    ok = denom > rtol * (w * d0_k + (1.0 - w) * ref) + _TINY
+    return jnp.where(ok, w * col / jnp.where(ok, denom, 1.0), 0.0)
+
+
 def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False, rtol: float = RTOL):
     """Condition on components 0..n_m-1 of V (those with weight > 0), one scalar at a time.
 
@@ -123,12 +134,8 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
     X = jnp.zeros_like(TS) if TS is not None else None
     G = jnp.zeros_like(Sigma_V) if with_gain else None
     for k in range(n_m):  # static positions: plain slices, fused by XLA
-        w = weights[k]
         col = S[:, k]
-        denom = w * col[k] + (1.0 - w) * ref_var[k]
-        # no ``w > 0`` test: g = 0 at w = 0 anyway, and its derivative there (col / ref) is kept
-        ok = denom > rtol * (w * d0[k] + (1.0 - w) * ref_var[k]) + _TINY
-        g = jnp.where(ok, w * col / jnp.where(ok, denom, 1.0), 0.0)
+        g = channel_gain(col, col[k], d0[k], weights[k], ref_var[k], rtol)
         S = S - jnp.outer(g, col)
         if X is not None:
             X = X + jnp.outer(g, TS[k] - X[k])

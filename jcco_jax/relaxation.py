@@ -46,7 +46,7 @@ import optax
 from ._numerics import RTOL, as_jax, sym, x64
 from .decomposition import no_sharing_basis, stage_value
 from .errors import ProblemError
-from .filter import reference_variances, stage_arrays
+from .filter import channel_gain, reference_variances, stage_arrays
 from .problem import Params, Problem
 from .schedule import _batched_control_cost, control_cost
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
@@ -60,7 +60,6 @@ __all__ = [
 ]
 
 ENGINES = ("riccati", "decomposition")
-_TINY = float(np.finfo(np.float64).tiny)
 
 
 # ----------------------------------------------------------------------------- the relaxed cost
@@ -171,10 +170,7 @@ def _condition_channels(S, w, comp, on, ref, rtol):
         wk = w[mi] * on[mi, c]
         r = ref[mi, c]
         col = S[:, k]
-        denom = wk * col[k] + (1.0 - wk) * r
-        ok = denom > rtol * (wk * d0[k] + (1.0 - wk) * r) + _TINY
-        g = jnp.where(ok, wk * col / jnp.where(ok, denom, 1.0), 0.0)
-        return S - jnp.outer(g, col)
+        return S - jnp.outer(channel_gain(col, col[k], d0[k], wk, r, rtol), col)
 
     return sym(jax.lax.fori_loop(0, M * d, body, S, unroll=M * d <= 16))
 

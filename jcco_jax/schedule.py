@@ -24,7 +24,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
-from .filter import _filter_step, cib_filter, measured, stage_arrays
+from .filter import _filter_step, cib_filter, stage_arrays
 from .problem import Params, Problem
 from .sharding import device_mesh, pad_to_multiple, sharded_batch_map
 from .riccati import _stage_cost, riccati, stage_cost_constants
@@ -236,7 +236,7 @@ def _prefix_fn(L: int, pre_radices: tuple, opt_choice: tuple, opt_digit: tuple, 
 
         def one(pid):
             bits = _digits_to_bits(jnp.minimum(pid, P - 1), pre_radices, opt_choice, opt_digit)
-            mask = measured(layout, schedule_mask(layout, bits))
+            mask = schedule_mask(layout, bits)
             return _run_stages(xs, 0, L + 1, jnp.zeros((n_Z, n_Z), params.A.dtype), mask, n_m, rtol)
 
         return jax.lax.map(one, pids, batch_size=min(pids.shape[0], 4096))
@@ -297,7 +297,7 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
             H1 = layout.sel.shape[0]
 
             def tail(b, p):
-                mask = measured(layout, schedule_mask(layout, b))
+                mask = schedule_mask(layout, b)
                 return pre_cost[p] + _run_stages(xs, L + 1, H1, pre_Sigma[p], mask, n_m, RTOL)[1]
 
             ctrl = jax.vmap(tail)(bits, pid)

@@ -289,7 +289,8 @@ def compile_structure(problem: Problem) -> InfoStructure:
 def schedule_mask(layout: Layout, weights):
     """Measurement mask (H+1, n_V) of a schedule: the baseline plus each option's weight.
 
-    weights: (k,) in [0, 1] (0/1 for an exact schedule).  Pure jnp, vmappable.
+    weights: (k,) in [0, 1] (0/1 for an exact schedule).  Pure jnp, vmappable.  Nonzero only
+    on components some schedule may measure (``may_measure``), so it needs no restriction.
     """
     import jax.numpy as jnp
 

@@ -216,3 +216,24 @@ def test_value_functions_match_conditional_monte_carlo():
     m = len(prior)
     cov_theta = prior - bel.Sigma_minus[0][:m, :m]             # Cov(Theta_{1^-}); Sigma_{1^-} is history free
     assert np.vdot(vf.R[k, 0][:m, :m], cov_theta) + vf.c_minus[k, 0] == pytest.approx(r.total_cost, rel=1e-10)
+
+
+def test_two_phase_and_value_function_inputs_are_one_line_errors(paper):
+    from jcco_jax.closed_loop import two_phase_beliefs, value_functions
+
+    for fn in (two_phase_beliefs, value_functions):
+        name = fn.__name__
+        with pytest.raises(jcco_jax.ProblemError, match=rf"^{name}: bits must be \(4,\)"):
+            fn(paper, np.zeros(3))
+        with pytest.raises(jcco_jax.ProblemError, match=rf"^{name}: bits must be 0/1"):
+            fn(paper, np.full(4, 0.5))                        # relaxed weights are not histories
+    q = random_problem(np.random.default_rng(1), "single_controller", n=2, H=3, delay=2)
+    twice = np.zeros(jcco_jax.compile_structure(q).n_options)
+    twice[list(next(o for o in jcco_jax.compile_structure(q).choice_options if len(o) > 1))] = 1
+    for fn in (two_phase_beliefs, value_functions):        # one observation shared at two times
+        with pytest.raises(jcco_jax.ProblemError, match=rf"^{fn.__name__}: bits must be 0/1"):
+            fn(q, twice)
+    with pytest.raises(jcco_jax.ProblemError, match=r"^two_phase_beliefs: Y must be"):
+        two_phase_beliefs(paper, np.zeros(4), np.zeros((2, 3)))
+    with pytest.raises(jcco_jax.ProblemError, match=r"^two_phase_beliefs: Y and U must be finite"):
+        two_phase_beliefs(paper, np.zeros(4), np.full((2, 2), np.nan))

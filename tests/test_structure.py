@@ -177,3 +177,23 @@ def test_unusual_release_tables_are_accepted_and_solved(rng, release, B_mask):
     bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
     ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
     np.testing.assert_allclose(res.control_costs, ref, rtol=1e-8)
+
+
+def test_schedule_mask_only_on_measurable_components():
+    """Callers pass schedule_mask straight to the filter steps: it must already be zero where
+    no schedule may measure (the restriction cib_filter applies to arbitrary masks)."""
+    import jax.numpy as jnp
+
+    from jcco_jax.filter import measured
+    from jcco_jax.schedule import _as_jax
+    from jcco_jax.structure import schedule_mask
+    from problems import random_problem
+
+    rng = np.random.default_rng(0)
+    for st in ("one_step_delay", "single_controller", "turn_based", "release", "one_direction_one_step_delay"):
+        p = random_problem(rng, st, n=3, H=4, dx=2, dys=[1, 2, 1])
+        info = compile_structure(p)
+        layout = _as_jax(info.layout)
+        m = schedule_mask(layout, jnp.asarray(rng.uniform(size=info.n_options)))
+        np.testing.assert_array_equal(np.asarray(m), np.asarray(measured(layout, m)))
+        assert np.asarray(m).max() > 0
