@@ -26,7 +26,7 @@ import numpy as np
 from ._numerics import as_jax, x64
 from .decomposition import (_centralized_riccati, _dp, decomposition_tables, reconstruct_schedule, stage_index,
                             stage_value_tables)
-from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
+from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .errors import ProblemError
 from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
 from .solve import write_atomic, dumps
@@ -206,7 +206,8 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
     search of :func:`relax_search_batch` (vmapped over the seeds; ``relax_options`` are its
     keyword arguments) is compared with the exact optimum; writes relax.csv,
     relax_gaps.png and relax_curves.png, and appends :class:`RelaxRow` s to ``relax_rows``.
-    The seeds are split over ``devices`` local devices (default all).
+    The seeds are split over ``devices`` local devices (default all; after
+    ``jax.distributed.initialize`` every device of every process).
     Every file is written whole or not at all (temporary file + rename).
     """
     import sys
@@ -238,8 +239,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         layout = as_jax(info.layout)
         _, Lam, K = jax.vmap(_centralized_riccati)(batch)
         index = stage_index(info, tab, Lam, K)                                   # union over seeds
-        const, f = _seed_tables(batch, layout, index, devices)                  # (S,), (S, H, 2^m)
-        f_np, const_np = np.asarray(f), np.asarray(const)
+        const, f = _seed_tables(batch, layout, index, devices)       # NumPy (S,), (S, H, 2^m)
         H_, m = tab.real.shape
         for a in alphas:
             alpha_probs, alpha_rows = [], []
@@ -249,10 +249,10 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
             for si, seed in enumerate(seeds):
                 bits = reconstruct_schedule(info, tab, best[si])
                 sigma = bits @ tab.contrib
-                control = float(const_np[si] + f_np[si][np.arange(H_), sigma].sum())
+                control = float(const[si] + f[si][np.arange(H_), sigma].sum())
                 shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))
                 comm = float(a * shared)
-                if abs(control + comm - (const_np[si] + rest[si])) > 1e-9 * max(1.0, control):
+                if abs(control + comm - (const[si] + rest[si])) > 1e-9 * max(1.0, control):
                     raise ProblemError("experiment: internal inconsistency in the dynamic program")
                 rel = os.path.join("problems", f"{structure}-n{agents}-H{H}-seed{seed}-alpha{a:g}.json")
                 prob = _problem(jax.tree_util.tree_map(lambda x: x[si], batch), structure, agents, delay, a,
@@ -266,7 +266,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                 relaxed.extend(_relax_rows(alpha_probs, alpha_rows, info.n_options,
                                            dict(devices=devices, **(relax_options or {}))))
         if structure in ("one_step_delay", "one_direction_one_step_delay"):
-            fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const_np[0]), f_np[0])}
+            fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const[0]), f[0])}
         if bar is not None:
             bar.update(len(seeds))
     if bar is not None:
@@ -300,7 +300,8 @@ def _seed_tables_fn(devices):
 def _seed_tables(batch, layout, index, devices):
     """Stage tables of every seed (vmapped, the seeds split over the devices)."""
     n = jax.tree_util.tree_leaves(batch)[0].shape[0]
-    const, f = _seed_tables_fn(devices)(pad_batch(batch, pad_to_multiple(n, device_mesh(devices))), layout, index)
+    const, f = to_host(_seed_tables_fn(devices)(pad_batch(batch, pad_to_multiple(n, device_mesh(devices))), layout,
+                                                 index))
     return const[:n], f[:n]
 
 

@@ -49,7 +49,7 @@ from .errors import ProblemError
 from .filter import channel_gain, reference_variances, stage_arrays
 from .problem import Params, Problem
 from .schedule import _batched_control_cost, control_cost
-from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map
+from .sharding import default_devices, device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = [
@@ -453,8 +453,9 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     """:func:`relax_search` for several instances of one structure and size (stacked, vmapped).
 
     All problems must share the information structure (baseline, sizes); their arrays and
-    prices may differ.  The instances are split over ``devices`` local devices (default
-    all).  Returns one :class:`RelaxResult` per problem.
+    prices may differ.  The instances are split over ``devices`` local devices (default:
+    as many as there are instances; after ``jax.distributed.initialize``, every device of
+    every process, :mod:`jcco_jax.sharding`).  Returns one :class:`RelaxResult` per problem.
     """
     t0 = time.perf_counter()
     if steps < 1 or restarts < 1:
@@ -491,12 +492,12 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     # the same starting points for every instance: a problem's answer does not depend on its batch
     theta0 = jnp.broadcast_to(_initial_logits(jax.random.PRNGKey(seed), restarts, k), (len(problems), restarts, k))
     n = len(problems)
-    if devices is None:          # no device idles on padding copies of the batch
-        devices = min(n, jax.local_device_count())
+    if devices is None:
+        devices = default_devices(n)
     size = pad_to_multiple(n, device_mesh(devices))
     W, finals, hist = _runner(objective, optimizer, steps, True, devices)(pad_batch(data, size),
                                                                          pad_batch(theta0, size))
-    W, finals, hist = (np.asarray(x)[:n] for x in (W, finals, hist))
+    W, finals, hist = (x[:n] for x in to_host((W, finals, hist)))
     t_relax = time.perf_counter() - t0
     out = []
     for s, (p, inf) in enumerate(zip(problems, infos)):

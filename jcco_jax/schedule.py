@@ -20,13 +20,12 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
 from .filter import _filter_step, cib_filter, stage_arrays
 from .problem import Params, Problem
-from .sharding import device_mesh, pad_to_multiple, sharded_batch_map
+from .sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
 from .riccati import _stage_cost, riccati, stage_cost_constants
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
 
@@ -201,8 +200,10 @@ def _cost_step(Sigma, xs, n_m: int, rtol: float):
     return Sigma_next, term
 
 
-def _stage_xs(params, layout, rtol):
-    """Per-stage inputs of :func:`_cost_step` except the mask (H+1 leading), schedule free."""
+@functools.partial(jax.jit, static_argnames="rtol")
+def _stage_xs(params, layout, rtol: float = RTOL):
+    """Per-stage inputs of :func:`_cost_step` except the mask (H+1 leading), schedule free:
+    computed once per search and passed to the prefix and chunk programs."""
     stages = stage_arrays(params, layout)
     R_next, RL1, Lam = stage_cost_constants(stages, layout, params.Q1[-1], rtol)
     return (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, R_next, RL1, Lam, stages.Q1,
@@ -229,23 +230,21 @@ def _prefix_fn(L: int, pre_radices: tuple, opt_choice: tuple, opt_digit: tuple, 
     mesh = device_mesh(devices)
     P_pad = pad_to_multiple(P, mesh)
 
-    def local(params, layout, pids):
-        xs = _stage_xs(params, layout, rtol)
+    def local(xs, layout, pids):
         n_m = layout.may_measure.shape[-1]
         n_Z = layout.sel.shape[1]
 
         def one(pid):
             bits = _digits_to_bits(jnp.minimum(pid, P - 1), pre_radices, opt_choice, opt_digit)
             mask = schedule_mask(layout, bits)
-            return _run_stages(xs, 0, L + 1, jnp.zeros((n_Z, n_Z), params.A.dtype), mask, n_m, rtol)
+            return _run_stages(xs, 0, L + 1, jnp.zeros((n_Z, n_Z), xs[0].dtype), mask, n_m, rtol)
 
         return jax.lax.map(one, pids, batch_size=min(pids.shape[0], 4096))
 
     tables = jax.jit(sharded_batch_map(local, mesh, (False, False, True)))
 
-    def run(params, layout):
-        out = tables(params, layout, jnp.arange(P_pad, dtype=jnp.int64))
-        return out if mesh is None else jax.device_put(out, NamedSharding(mesh, PartitionSpec()))
+    def run(xs, layout):
+        return replicate(tables(xs, layout, jnp.arange(P_pad, dtype=jnp.int64)), mesh)
 
     return run
 
@@ -282,7 +281,7 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
     mesh = device_mesh(devices)
     chunk = pad_to_multiple(chunk, mesh)
 
-    def local(params, layout, idx, pre_Sigma, pre_cost):      # this device's slice of the chunk
+    def local(params, xs, layout, idx, pre_Sigma, pre_cost):      # this device's slice of the chunk
         idx = jnp.minimum(idx, total - 1)
         bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
         if plan is None:
@@ -292,7 +291,6 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
             d = _digits(idx, radices)
             mult = np.cumprod((1,) + pre_r[:-1], dtype=np.int64)
             pid = jnp.sum(jnp.where(d < np.asarray(pre_r), d, 0) * mult, axis=-1)
-            xs = _stage_xs(params, layout, RTOL)
             n_m = layout.may_measure.shape[-1]
             H1 = layout.sel.shape[0]
 
@@ -303,16 +301,16 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
             ctrl = jax.vmap(tail)(bits, pid)
         return ctrl, ctrl + bits @ layout.option_cost
 
-    costs = sharded_batch_map(local, mesh, (False, False, True, False, False))
+    costs = sharded_batch_map(local, mesh, (False, False, False, True, False, False))
 
     @jax.jit
-    def run(params, layout, start, pre_Sigma, pre_cost):
+    def run(params, xs, layout, start, pre_Sigma, pre_cost):
         idx = start + jnp.arange(chunk, dtype=jnp.int64)
-        ctrl, tot = costs(params, layout, idx, pre_Sigma, pre_cost)
+        ctrl, tot = costs(params, xs, layout, idx, pre_Sigma, pre_cost)
         valid = idx < total
         tot_masked = jnp.where(valid, tot, jnp.inf)
         j = jnp.argmin(tot_masked)
-        return ctrl, tot, tot_masked[j], idx[j], ctrl[j]
+        return ctrl, tot, tot_masked[j], idx[j], ctrl[j], ctrl[0]
 
     return run, chunk
 
@@ -330,7 +328,8 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     and stderr is a terminal).  ``prune`` enumerates only the schedules that share each
     observation at its own time or never (exact: docs/decomposition.md).  ``check=False``
     skips the paper's conditions (for callers that have just checked them).  Each chunk
-    is split over ``devices`` local devices (default: all, e.g. every GPU of the machine;
+    is split over ``devices`` local devices (default: all, e.g. every GPU of the machine, and
+    after ``jax.distributed.initialize`` every device of every process, :mod:`jcco_jax.sharding`;
     the same optimum as one device, costs equal to rounding).  With ``shared_prefixes`` (default) the filter and
     stage costs of the first stages are computed once per prefix of the schedule (see
     :func:`_prefix_plan`); ``False`` runs the whole Theorem 4 path per schedule.
@@ -348,9 +347,10 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     run, chunk = _chunk_fn(*key, chunk, devices, plan)
     params, layout = _as_jax(problem.params), _as_jax(info.layout)
     if plan is None:
-        pre = (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
+        xs, pre = (), (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
     else:
-        pre = _prefix_fn(plan[0], plan[1], key[1], key[2], devices)(params, layout)
+        xs = replicate(_stage_xs(params, layout), device_mesh(devices))
+        pre = _prefix_fn(plan[0], plan[1], key[1], key[2], devices)(xs, layout)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
     tot_all = np.empty(N) if keep_all else None
@@ -358,22 +358,23 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     bar = _progress(n_chunks, chunk, N, progress)
 
     def launch(c):        # asynchronous dispatch: returns at once, the device computes
-        return run(params, layout, jnp.asarray(c * chunk, dtype=jnp.int64), *pre) if c < n_chunks else None
+        return run(params, xs, layout, jnp.asarray(c * chunk, dtype=jnp.int64), *pre) if c < n_chunks else None
 
     pending = launch(0)
     for c in range(n_chunks):
         start = c * chunk
         out, pending = pending, launch(c + 1)      # the next chunk runs while this one is read back
-        ctrl, tot, val, idx, val_ctrl = out
+        ctrl, tot, val, idx, val_ctrl, first = out
         val = float(val)
         if c == 0:
-            no_share = float(ctrl[0])
+            no_share = float(first)                 # schedule 0: no sharing
         if val < best_val:
             best_val, best_idx, best_ctrl = val, int(idx), float(val_ctrl)
         if keep_all:
             m = min(chunk, N - start)
-            ctrl_all[start:start + m] = np.asarray(ctrl[:m])
-            tot_all[start:start + m] = np.asarray(tot[:m])
+            ctrl, tot = to_host((ctrl, tot))
+            ctrl_all[start:start + m] = ctrl[:m]
+            tot_all[start:start + m] = tot[:m]
         if bar is not None:
             bar.update(min(chunk, N - start))
     if bar is not None:

@@ -1,4 +1,4 @@
-"""Batches split over the local devices: schedules and instances (seeds) across accelerators.
+"""Batches split over devices: schedules and instances (seeds) across accelerators and hosts.
 
 The batched computations of this library (costing a chunk of schedules, stage tables of a
 stack of instances) are maps over a leading axis with everything else replicated, so
@@ -8,12 +8,18 @@ they shard trivially: :func:`sharded_batch_map` wraps a per-batch function in
 computed by the same program on its device, so results equal one device's (bitwise, or to
 the last bit where a different batch width vectorises the same program differently).
 
-On one device the wrapper is the plain function (no mesh, no overhead).  For several
-hosts, start every process with ``jax.distributed.initialize()`` (coordinator address,
-process count and id, or the cluster's environment) before the first JAX call; then build
-the mesh over ``jax.devices()`` (all hosts' devices) with :func:`device_mesh(global_=True)`
-and give each process the same chunk indices: each host computes the shards of its
-local devices.
+On one device the wrapper is the plain function (no mesh, no overhead).
+
+Several hosts (or several processes on one host): start every process with
+``jax.distributed.initialize(...)`` (coordinator address, process count and id, or the
+cluster's environment) before the first JAX computation (on CPUs also
+``jax.config.update("jax_cpu_collectives_implementation", "gloo")``), then run the *same*
+script with the same arguments in every process.  Once ``jax.process_count() > 1`` the
+mesh spans every process's devices (:func:`device_mesh`), each process computes the
+shards of its own devices, and :func:`to_host` gathers the results, so
+``exhaustive_search``, ``run_experiment`` and ``relax_search_batch`` return the same
+answer in every process (the search and the seeds' tables tested with 2 processes x 2 CPU
+devices over gloo against one device; the relaxation takes the same gathering path).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ try:  # public since JAX 0.6
 except ImportError:  # pragma: no cover - older JAX
     from jax.experimental.shard_map import shard_map as _shard_map
 
-__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch", "host_cores_as_devices"]
+__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch", "replicate", "to_host", "default_devices", "host_cores_as_devices"]
 
 AXIS = "batch"
 
@@ -53,20 +59,32 @@ def host_cores_as_devices(environ: MutableMapping[str, str] = os.environ, cores:
     return True
 
 
-def device_mesh(devices: Optional[int] = None, global_: bool = False) -> Optional[Mesh]:
-    """A 1-D mesh over the first ``devices`` local devices (all by default); None for one.
+def device_mesh(devices: Optional[int] = None, global_: Optional[bool] = None) -> Optional[Mesh]:
+    """A 1-D mesh over the first ``devices`` devices (all by default); None for one.
 
-    ``global_`` uses ``jax.devices()`` (every process's devices, after
-    ``jax.distributed.initialize``) instead of the local ones.
+    ``global_`` (default: whether several processes run, after ``jax.distributed.initialize``)
+    uses ``jax.devices()``, every process's devices, instead of the local ones; then every
+    process must take part, so ``devices`` must be None or all of them.
     """
+    if global_ is None:
+        global_ = jax.process_count() > 1
     devs = jax.devices() if global_ else jax.local_devices()
     if devices is not None:
         if devices < 1 or devices > len(devs):
             raise ValueError(f"devices: expected 1..{len(devs)}, got {devices}")
+        if global_ and jax.process_count() > 1 and devices != len(devs):
+            raise ValueError(f"devices: with {jax.process_count()} processes every device takes part "
+                             f"(None or {len(devs)}), got {devices}")
         devs = devs[:devices]
     if len(devs) == 1:
         return None
     return Mesh(np.asarray(devs), (AXIS,))
+
+
+def default_devices(n: int) -> Optional[int]:
+    """Devices for a batch of ``n``: as many local devices as there are elements (no device
+    idles on padding copies), or all of them (None) when several processes run."""
+    return None if jax.process_count() > 1 else max(1, min(n, jax.local_device_count()))
 
 
 def pad_to_multiple(n: int, mesh: Optional[Mesh]) -> int:
@@ -92,6 +110,28 @@ def sharded_batch_map(f: Callable, mesh: Optional[Mesh], batched: Sequence[bool]
         return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
     except TypeError:  # pragma: no cover - JAX before the check_rep -> check_vma rename
         return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
+
+
+def replicate(tree, mesh: Optional[Mesh]):
+    """``tree`` placed once on every device of ``mesh`` (unchanged when ``mesh`` is None), so
+    that repeated calls of a sharded program do not transfer it again."""
+    if mesh is None:
+        return tree
+    from jax.sharding import NamedSharding
+    # an identity program, not device_put: it also gathers arrays sharded over other processes
+    return jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))(tree)
+
+
+def to_host(tree):
+    """NumPy copies of the arrays of ``tree``; an array spread over several processes' devices
+    is gathered first (every process gets the whole array)."""
+    def get(a):
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            from jax.experimental import multihost_utils
+            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+        return np.asarray(a)
+
+    return jax.tree_util.tree_map(get, tree)
 
 
 def pad_batch(tree, size: int):

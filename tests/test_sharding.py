@@ -2,13 +2,19 @@
 
 Schedules (the exhaustive search: the same optimum, costs equal to rounding, since a 1024- and
 a 4096-schedule batch may vectorise differently) and seeds (the experiment's stage tables,
-bitwise identical) are checked here; the relaxation's instances go through the same
-``sharded_batch_map`` wrapper (not run here: its compilation would double this test's time)."""
+bitwise identical) and the relaxation's instances (one optax search per instance, split over the
+devices) are checked here, each in its own subprocess with 4 host devices.  The search and the
+seeds are checked again with 2 processes of 2 devices each (``jax.distributed`` over gloo, as on
+several hosts); the relaxation's instances take the same gathering path (``sharding.to_host``)
+and are not run there, to keep the suite's time."""
 
 import os
+import socket
 import subprocess
 import sys
 import textwrap
+
+import numpy as np
 
 SCRIPT = textwrap.dedent("""
     import jax, numpy as np
@@ -44,13 +50,40 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_four_devices_identical_to_one(tmp_path):
+RELAX_SCRIPT = textwrap.dedent("""
+    import jax, numpy as np, optax
+    jax.config.update("jax_enable_x64", True)
+    assert jax.local_device_count() == 4, jax.local_devices()
+    import jcco_jax
+    from jcco_jax.experiment import random_instance
+    probs = [random_instance(s, "turn_based", n=2, H=3, alpha=0.05) for s in (1, 2, 3)]   # 3 -> 4 devices
+    kw = dict(steps=6, restarts=3, optimizer=optax.sgd(0.5), polish=False)
+    one = jcco_jax.relax_search_batch(probs, devices=1, **kw)
+    four = jcco_jax.relax_search_batch(probs, devices=4, **kw)   # padded to 4, one instance per device
+    for a, b in zip(one, four):
+        # the same program per instance (batch width 3 on one device, 1 per device on four)
+        np.testing.assert_allclose(b.history, a.history, rtol=4 * np.finfo(float).eps, atol=0)
+        np.testing.assert_allclose(b.weights, a.weights, rtol=0, atol=4 * np.finfo(float).eps)
+        np.testing.assert_array_equal(b.rounded_bits, a.rounded_bits)
+        assert b.rounded_total == a.rounded_total
+    print("OK", [float(np.abs(a.history - b.history).max()) for a, b in zip(one, four)])
+""")
+
+
+def _run_on_four_devices(script):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    code = f"OUT = {str(tmp_path)!r}\n" + SCRIPT
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "OK" in res.stdout
     print(res.stdout)
+
+
+def test_four_devices_identical_to_one():
+    _run_on_four_devices(SCRIPT)
+
+
+def test_relaxation_instances_over_four_devices_equal_one():
+    _run_on_four_devices(RELAX_SCRIPT)
 
 
 def test_host_cores_as_devices_sets_the_flag_once():
@@ -65,3 +98,72 @@ def test_host_cores_as_devices_sets_the_flag_once():
     assert not host_cores_as_devices(env, cores=2) and env["XLA_FLAGS"].endswith("=4")
     env = {}
     assert not host_cores_as_devices(env, cores=1) and env == {}
+
+
+MULTI_SCRIPT = textwrap.dedent("""
+    import sys, jax, numpy as np
+    pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address="localhost:" + port, num_processes=2, process_id=pid,
+                               initialization_timeout=120)
+    assert jax.process_count() == 2 and jax.local_device_count() == 2 and jax.device_count() == 4
+    from common_multi import run
+    np.savez(out + "/%d.npz" % pid, **run(devices=None))
+    print("OK", pid)
+""")
+
+COMMON_MULTI = textwrap.dedent("""
+    import jax, numpy as np
+    import jcco_jax
+    from jcco_jax.experiment import random_instance, _random_params_batch, _seed_tables
+    from jcco_jax.decomposition import decomposition_tables, stage_index
+    from jcco_jax._numerics import as_jax
+
+    def run(devices):
+        p = random_instance(3, "one_step_delay", n=2, H=7, alpha=0.05)      # 16,384: shared prefixes
+        s = jcco_jax.exhaustive_search(p, keep_all=True, chunk_size=4096, devices=devices)
+        keys = jax.numpy.stack([jax.random.PRNGKey(k) for k in (1, 2, 3)])
+        q = random_instance(1, "turn_based", n=2, H=3)
+        info = jcco_jax.compile_structure(q)
+        index = stage_index(info, decomposition_tables(info, q.alpha))
+        const, f = _seed_tables(_random_params_batch(keys, "turn_based", 2, 3, 1, 1, 1), as_jax(info.layout),
+                                index, devices)
+        return dict(ctrl=s.control_costs, tot=s.total_costs, best=s.best_bits, best_total=s.best_total,
+                    no_share=s.no_sharing_control, const=np.asarray(const), f=np.asarray(f))
+""")
+
+
+def test_two_processes_of_two_devices_equal_one_device(tmp_path):
+    (tmp_path / "common_multi.py").write_text(COMMON_MULTI)
+    with socket.socket() as s:                     # a free port for the coordinator
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    procs = [subprocess.Popen([sys.executable, "-c", MULTI_SCRIPT, str(i), port, str(tmp_path)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    try:
+        outs = [p.communicate(timeout=420) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0 and "OK" in o, e[-3000:]
+    sys.path.insert(0, str(tmp_path))
+    try:
+        from common_multi import run
+        one = run(devices=1)                       # this process: one device, no jax.distributed
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("common_multi", None)
+    eps = np.finfo(float).eps
+    for i in (0, 1):                               # every process has the whole, same answer
+        got = np.load(tmp_path / f"{i}.npz")
+        assert np.abs(got["ctrl"] - one["ctrl"]).max() <= 4 * eps * np.abs(one["ctrl"]).max()
+        assert np.abs(got["tot"] - one["tot"]).max() <= 4 * eps * np.abs(one["tot"]).max()
+        np.testing.assert_array_equal(got["best"], one["best"])
+        assert abs(got["best_total"] - one["best_total"]) <= 4 * eps * abs(one["best_total"])
+        assert got["no_share"] == one["no_share"]
+        for key in ("const", "f"):
+            np.testing.assert_array_equal(got[key], one[key])
