@@ -102,13 +102,17 @@ def _radix_tables(info: InfoStructure, prune: bool = False):
 
 
 def _digits(index, radices, xp=jnp):
-    """Schedule number(s) -> mixed-radix digits (..., q), one per observation."""
-    idx = xp.asarray(index, dtype=xp.int64)
+    """Schedule number(s) (non-negative) -> mixed-radix digits (..., q), one per observation."""
+    # unsigned arithmetic (indices are >= 0): no sign fix-ups in % and //, a shorter program
+    idx = xp.asarray(index, dtype=xp.int64).astype(xp.uint64)
     digits = []
     for r in radices:
+        r = xp.asarray(r, dtype=xp.uint64)
         digits.append(idx % r)
         idx = idx // r
-    return xp.stack(digits, axis=-1) if digits else xp.zeros(idx.shape + (0,), dtype=xp.int64)
+    if not digits:
+        return xp.zeros(idx.shape + (0,), dtype=xp.int64)
+    return xp.stack(digits, axis=-1).astype(xp.int64)
 
 
 def _digits_to_bits(index, radices, opt_choice, opt_digit, xp=jnp):
@@ -125,9 +129,16 @@ def index_to_bits(info: InfoStructure, index, prune: bool = False):
     """Schedule number(s) -> bits.  Index 0 is no sharing; digits are per observation.
 
     index: integer array (m,); returns float64 (m, k).  With ``prune`` the numbering runs
-    over the schedules that share each observation at its own time or never.
+    over the schedules that share each observation at its own time or never.  Concrete
+    indices outside 0..N-1 are refused (a traced index is the caller's to keep in range).
     """
-    return _digits_to_bits(index, *_radix_tables(info, prune))
+    tables = _radix_tables(info, prune)
+    if not isinstance(index, jax.core.Tracer):
+        i = np.asarray(index)
+        N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
+        if not np.issubdtype(i.dtype, np.integer) or (i.size and (i.min() < 0 or i.max() >= N)):
+            raise ProblemError(f"index: schedule numbers must be integers in 0..{N - 1}")
+    return _digits_to_bits(index, *tables)
 
 
 def bits_to_index(info: InfoStructure, bits) -> int:
@@ -165,30 +176,42 @@ def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None
 # Theorem 4's cost is a sum of stage terms, c~_0 = sum_h term_h, where term_h depends on the
 # filter's (Sigma_h, C_h, D_h) and on R_{h+1}; R never depends on the schedule, and the filter
 # at stage h only on the options measured at stages <= h.  So the exhaustive search runs the
-# filter and the stage terms of stages 0..L once per *prefix* (the options of those stages),
-# and per schedule only stages L+1..H, starting from its prefix's Sigma_{L+1} and partial sum.
-# Same formulas, same step functions; only the summation order of the terms differs.
+# filter and the stage terms once per *prefix* (the options of stages 0..j), level by level:
+# the level-j table (Sigma_{j+1} and the partial sum of every prefix) is one filter step and
+# one stage term from its parent's entry in the level-(j-1) table.  The schedules then run only
+# stages L+1..H from their level-L entry.  Same formulas, same step functions; only the
+# summation order of the terms differs.
+
+
+def _prefix_radices(info: InfoStructure, tables, L: int) -> tuple:
+    """Mixed radices of the level-L prefixes: per observation, 1 + its options of stages <= L
+    (an observation's options are numbered in share-time order, so a prefix digit is the
+    schedule digit where that is below the prefix radix, else 0: not shared yet)."""
+    radices, opt_choice, opt_digit = tables
+    stage = np.asarray(info.layout.opt_stage)
+    pre = np.ones(len(radices), dtype=np.int64)
+    for o in range(info.n_options):
+        if opt_digit[o] >= 1 and stage[o] <= L:
+            pre[opt_choice[o]] += 1
+    return tuple(int(r) for r in pre)
 
 
 def _prefix_plan(info: InfoStructure, tables, budget_bytes: float = 64e6, min_schedules: int = 1 << 14):
     """(L, prefix radices) for the largest L whose prefixes pay off (at most 1/8 of the
-    schedules) and fit ``budget_bytes``; None when no split pays, or below ``min_schedules``
-    (where the second compilation would cost more than it saves)."""
-    radices, opt_choice, opt_digit = tables
+    schedules) and whose table fits ``budget_bytes`` (two are held while a level is built);
+    None when no split pays, or below ``min_schedules`` (where the second compilation would
+    cost more than it saves)."""
+    radices = tables[0]
     N = int(np.prod(radices, dtype=object)) if len(radices) else 1
     if N < min_schedules:
         return None
-    stage = np.asarray(info.layout.opt_stage)
     best = None
     for L in range(info.horizon + 1):
-        pre = np.ones(len(radices), dtype=np.int64)
-        for o in range(info.n_options):
-            if opt_digit[o] >= 1 and stage[o] <= L:
-                pre[opt_choice[o]] += 1
-        P = int(np.prod(pre, dtype=object)) if len(pre) else 1
+        pre = _prefix_radices(info, tables, L)
+        P = int(np.prod(pre, dtype=object)) if pre else 1
         if P * 8 > N or P * 8 * info.n_Z ** 2 > budget_bytes:
             break
-        best = (L, tuple(int(r) for r in pre))
+        best = (L, pre)
     return best
 
 
@@ -210,43 +233,73 @@ def _stage_xs(params, layout, rtol: float = RTOL):
             layout.free_row, layout.free_col, layout.free_on)
 
 
+def _with_mask(x, mask):
+    """:func:`_cost_step` inputs of one stage from the schedule-free ones and the mask."""
+    T, SigN, idx, on, R_next, RL1, Lam, Q1, fr, fc, fon = x
+    return (T, SigN, idx, on, mask, jnp.ones_like(mask), R_next, RL1, Lam, Q1, fr, fc, fon)
+
+
 def _run_stages(xs, lo: int, hi: int, Sigma, mask, n_m: int, rtol: float):
     """Stages lo..hi-1 from Sigma for one schedule's mask (H+1, n_V): (Sigma_hi, sum of terms)."""
-    T, SigN, idx, on, R_next, RL1, Lam, Q1, fr, fc, fon = (x[lo:hi] for x in xs)
-    m = mask[lo:hi]
     step = functools.partial(_cost_step, n_m=n_m, rtol=rtol)
-    Sigma, terms = jax.lax.scan(step, Sigma, (T, SigN, idx, on, m, jnp.ones_like(m), R_next, RL1, Lam, Q1,
-                                              fr, fc, fon))
+    Sigma, terms = jax.lax.scan(step, Sigma, _with_mask(tuple(x[lo:hi] for x in xs), mask[lo:hi]))
     return Sigma, jnp.sum(terms)
 
 
+def _parent_index(digits, parent_radices):
+    """Index (...,) of the prefix table entry of the nodes with these digits (..., q): a digit at
+    or above its parent radix is an option of a later stage, so the parent has 0 there."""
+    pr = jnp.asarray(parent_radices, dtype=jnp.int64)
+    mult = jnp.cumprod(jnp.concatenate([jnp.ones(1, jnp.int64), pr[:-1]]))
+    return jnp.sum(jnp.where(digits < pr, digits, 0) * mult, axis=-1)
+
+
 @functools.lru_cache(maxsize=64)
-def _prefix_fn(L: int, pre_radices: tuple, opt_choice: tuple, opt_digit: tuple, devices: Optional[int] = None,
-               rtol: float = RTOL):
-    """jit: (Sigma_{L+1} (P', n_Z, n_Z), partial cost (P',)) of every prefix (P' >= P: padded to
-    the devices, which split the prefixes), 4096 at a time per device; the result is then
-    replicated on every device, ready for the chunks."""
-    P = int(np.prod(pre_radices, dtype=object)) if pre_radices else 1
-    mesh = device_mesh(devices)
-    P_pad = pad_to_multiple(P, mesh)
+def _expand_fn(opt_choice: tuple, opt_digit: tuple, chunk: int, rtol: float = RTOL):
+    """jit: ``chunk`` entries [start, start + chunk) of a level-j prefix table from the
+    level-(j-1) table, written in place into ``out``.  The level (j, its radices, its parent's
+    radices, its size) is data, so one compilation serves every level; the tables are padded to
+    one size.  On several devices every device computes the (small) tables in full, so they
+    are replicated for the chunks without a transfer."""
 
-    def local(xs, layout, pids):
+    def expand(xs, layout, j, radices, parent_radices, size, parent, out, start):
         n_m = layout.may_measure.shape[-1]
-        n_Z = layout.sel.shape[1]
+        idx = jnp.minimum(start + jnp.arange(chunk, dtype=jnp.int64), size - 1)
+        pid = _parent_index(_digits(idx, radices), parent_radices)
+        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        x = tuple(a[j] for a in xs)
 
-        def one(pid):
-            bits = _digits_to_bits(jnp.minimum(pid, P - 1), pre_radices, opt_choice, opt_digit)
-            mask = schedule_mask(layout, bits)
-            return _run_stages(xs, 0, L + 1, jnp.zeros((n_Z, n_Z), xs[0].dtype), mask, n_m, rtol)
+        def one(b, p):
+            mask = schedule_mask(layout, b)[j]
+            Sigma, term = _cost_step(parent[0][p], _with_mask(x, mask), n_m, rtol)
+            return Sigma, parent[1][p] + term
 
-        return jax.lax.map(one, pids, batch_size=min(pids.shape[0], 4096))
+        Sigma, cost = jax.vmap(one)(bits, pid)
+        return (jax.lax.dynamic_update_slice(out[0], Sigma, (start, 0, 0)),
+                jax.lax.dynamic_update_slice(out[1], cost, (start,)))
 
-    tables = jax.jit(sharded_batch_map(local, mesh, (False, False, True)))
+    return jax.jit(expand, donate_argnums=(7,))
 
-    def run(xs, layout):
-        return replicate(tables(xs, layout, jnp.arange(P_pad, dtype=jnp.int64)), mesh)
 
-    return run
+def _prefix_tables(info: InfoStructure, tables, plan, xs, layout, mesh):
+    """(Sigma_{L+1}, partial cost) of every level-L prefix, (P', n_Z, n_Z) and (P',) with
+    P' >= P (padding), built level by level from stage 0 (:func:`_expand_fn`), in batches of
+    :func:`default_chunk_size` prefixes."""
+    L, pre_L = plan
+    P_L = int(np.prod(pre_L, dtype=object)) if pre_L else 1
+    chunk = min(default_chunk_size(info), 1 << max(0, (P_L - 1).bit_length()))
+    size = -(-P_L // chunk) * chunk
+    expand = _expand_fn(tuple(int(x) for x in tables[1]), tuple(int(x) for x in tables[2]), chunk)
+    empty = lambda: replicate((jnp.zeros((size, info.n_Z, info.n_Z)), jnp.zeros(size)), mesh)  # noqa: E731
+    src, dst = empty(), empty()                  # level -1: one zero Sigma, cost 0, at index 0
+    parent = np.ones(len(tables[0]), dtype=np.int64)
+    for j in range(L + 1):
+        rad = np.asarray(_prefix_radices(info, tables, j), dtype=np.int64)
+        P_j = int(np.prod(rad, dtype=object)) if len(rad) else 1
+        for c in range(-(-P_j // chunk)):
+            dst = expand(xs, layout, j, rad, parent, P_j, src, dst, c * chunk)
+        src, dst, parent = dst, src, rad
+    return src
 
 
 class SearchResult(NamedTuple):
@@ -288,9 +341,7 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
             ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
         else:
             L, pre_r = plan
-            d = _digits(idx, radices)
-            mult = np.cumprod((1,) + pre_r[:-1], dtype=np.int64)
-            pid = jnp.sum(jnp.where(d < np.asarray(pre_r), d, 0) * mult, axis=-1)
+            pid = _parent_index(_digits(idx, radices), pre_r)
             n_m = layout.may_measure.shape[-1]
             H1 = layout.sel.shape[0]
 
@@ -331,8 +382,9 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     is split over ``devices`` local devices (default: all, e.g. every GPU of the machine, and
     after ``jax.distributed.initialize`` every device of every process, :mod:`jcco_jax.sharding`;
     the same optimum as one device, costs equal to rounding).  With ``shared_prefixes`` (default) the filter and
-    stage costs of the first stages are computed once per prefix of the schedule (see
-    :func:`_prefix_plan`); ``False`` runs the whole Theorem 4 path per schedule.
+    stage costs of the first stages are computed once per prefix of the schedule, level by
+    level (see :func:`_prefix_plan`, :func:`_prefix_tables`); ``False`` runs the whole Theorem 4
+    path per schedule.
     """
     t0 = time.perf_counter()
     if check:
@@ -349,8 +401,9 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     if plan is None:
         xs, pre = (), (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
     else:
-        xs = replicate(_stage_xs(params, layout), device_mesh(devices))
-        pre = _prefix_fn(plan[0], plan[1], key[1], key[2], devices)(xs, layout)
+        mesh = device_mesh(devices)
+        xs, layout = replicate((_stage_xs(params, layout), layout), mesh)
+        pre = _prefix_tables(info, key, plan, xs, layout, mesh)
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
     tot_all = np.empty(N) if keep_all else None

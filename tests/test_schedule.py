@@ -108,10 +108,14 @@ def test_shared_prefixes_equal_the_whole_path_per_schedule(rng):
     against schedule_costs (the whole Theorem 4 path per schedule), every schedule."""
     from jcco_jax.schedule import _prefix_plan, _radix_tables
 
-    for p in (random_problem(rng, "one_step_delay", n=2, H=7, singular=True),):   # 16,384 schedules
+    for p, partial in ((random_problem(rng, "one_step_delay", n=2, H=7, singular=True), False),  # 16,384
+                       (random_problem(rng, "single_controller", n=3, H=5), True)):   # 26,244, radices 2-3
         info = compile_structure(p)
+        radices = _radix_tables(info)[0]
         plan = _prefix_plan(info, tuple(tuple(int(x) for x in a) for a in _radix_tables(info)))
         assert plan is not None and plan[0] >= 1                    # the split is exercised
+        # with delay 2 an observation can be shared at two stages; the split may fall between them
+        assert partial == any(1 < r < R for r, R in zip(plan[1], radices))
         small = random_problem(rng, "one_step_delay", n=2, H=3)
         assert _prefix_plan(compile_structure(small), tuple(tuple(int(x) for x in a)
                                                             for a in _radix_tables(compile_structure(small)))) is None
@@ -120,3 +124,19 @@ def test_shared_prefixes_equal_the_whole_path_per_schedule(rng):
         chex.assert_trees_all_close(r.control_costs, schedule_costs(p, bits), rtol=1e-12)
         tot = r.control_costs + bits @ info.layout.option_cost
         assert r.best_total == tot.min() and r.best_bits.tolist() == bits[np.argmin(tot)].astype(int).tolist()
+
+
+def test_schedule_numbers_round_trip_and_out_of_range_is_one_error(rng):
+    from jcco_jax.schedule import bits_to_index
+
+    p = random_problem(rng, "single_controller", n=2, H=3, delay=2)           # radices 2 and 3
+    info = compile_structure(p)
+    N = info.n_schedules
+    bits = np.asarray(index_to_bits(info, np.arange(N)))
+    assert len({tuple(b) for b in bits}) == N and all(info.is_valid_bits(b.astype(int)) for b in bits)
+    assert [bits_to_index(info, b) for b in bits] == list(range(N))
+    traced = jax.jit(lambda i: index_to_bits(info, i))(jnp.arange(N))         # the traced path agrees
+    np.testing.assert_array_equal(np.asarray(traced), bits)
+    for bad in ([N], [-1], [0.5]):
+        with pytest.raises(jcco_jax.ProblemError, match=rf"^index: schedule numbers must be integers in 0\.\.{N - 1}$"):
+            index_to_bits(info, np.asarray(bad))
