@@ -36,7 +36,8 @@ try:  # public since JAX 0.6
 except ImportError:  # pragma: no cover - older JAX
     from jax.experimental.shard_map import shard_map as _shard_map
 
-__all__ = ["AXIS", "device_mesh", "sharded_batch_map", "pad_to_multiple", "pad_batch", "replicate", "to_host", "default_devices", "host_cores_as_devices"]
+__all__ = ["AXIS", "device_mesh", "default_devices", "sharded_batch_map", "pad_to_multiple", "pad_batch",
+           "replicate", "to_host", "host_cores_as_devices"]
 
 AXIS = "batch"
 
@@ -45,9 +46,10 @@ def host_cores_as_devices(environ: MutableMapping[str, str] = os.environ, cores:
     """Opt-in, for scripts, before JAX starts its CPU backend: ask XLA for one host device per
     usable core, so that the sharded batches are split over the cores of a CPU-only machine.
     Measured on the project's 2-core machine (bench/bench_exhaustive.py --host-devices): the
-    whole-path-per-schedule search ran 1.13-1.28x faster, the default shared-prefix search
-    not faster (15.4 s against 14.2 s), so nothing calls it by default.  Leaves a device
-    count the user set in ``XLA_FLAGS`` alone; no effect once a backend is running.
+    whole-path-per-schedule search ran 1.13-1.65x faster, the default shared-prefix search
+    hardly (11.7 s against 12.3 s, within run-to-run variation), so nothing calls it by
+    default.  Leaves a device count the user set in ``XLA_FLAGS`` alone; no effect once a
+    backend is running.
     Returns whether it set the flag."""
     flags = environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:
