@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax"]
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
 RTOL = 5e4 * float(np.finfo(np.float64).eps)
@@ -50,6 +50,14 @@ def x64(fn):
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def concrete(x):
+    """``x`` as a NumPy array, or None while it is traced (no values to check then)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def as_jax(tree):

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._numerics import RTOL, as_jax, sym, x64
+from ._numerics import RTOL, as_jax, concrete, sym, x64
 from .decomposition import no_sharing_basis, stage_value
 from .errors import ProblemError
 from .filter import channel_gain, reference_variances, stage_arrays
@@ -246,8 +246,8 @@ def relaxed_total_cost(problem: Problem, weights):
         raise TypeError(f"relaxed_total_cost: weights must be float64, got {w.dtype} (enable jax_enable_x64)")
     if w.shape != rp.layout.option_cost.shape:
         raise ProblemError(f"weights: expected shape {tuple(rp.layout.option_cost.shape)}, got {tuple(w.shape)}")
-    if not isinstance(w, jax.core.Tracer):       # concrete weights: refuse what would give NaN
-        wn = np.asarray(w)
+    wn = concrete(w)
+    if wn is not None:                           # concrete weights: refuse what would give NaN
         if not np.all(np.isfinite(wn) & (wn >= 0) & (wn <= 1)):
             raise ProblemError("weights: every weight must be a finite number in [0, 1]")
     return _objective_jit(rp, w)

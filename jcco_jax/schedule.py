@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, x64
+from ._numerics import RTOL, as_jax, concrete, x64
 from .errors import ProblemError
 from .filter import _filter_step, cib_filter, stage_arrays
 from .problem import Params, Problem
@@ -133,8 +133,8 @@ def index_to_bits(info: InfoStructure, index, prune: bool = False):
     indices outside 0..N-1 are refused (a traced index is the caller's to keep in range).
     """
     tables = _radix_tables(info, prune)
-    if not isinstance(index, jax.core.Tracer):
-        i = np.asarray(index)
+    i = concrete(index)
+    if i is not None:
         N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
         if not np.issubdtype(i.dtype, np.integer) or (i.size and (i.min() < 0 or i.max() >= N)):
             raise ProblemError(f"index: schedule numbers must be integers in 0..{N - 1}")
