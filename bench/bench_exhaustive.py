@@ -35,6 +35,35 @@ from problems import random_problem  # noqa: E402
 from reference import ho_chu, shares_of  # noqa: E402
 
 
+def stage_rate(p, info, params, layout, bits):
+    """Stage evaluations per second of one vmapped :func:`jcco_jax.schedule._cost_step` (the
+    first stage run per schedule by the shared-prefix search, from real filter states), and
+    how many stages that search runs per schedule."""
+    import jax.numpy as jnp
+    from jcco_jax._numerics import RTOL
+    from jcco_jax.filter import cib_filter, stage_arrays
+    from jcco_jax.schedule import _cost_step, _prefix_plan, _radix_tables, _stage_xs, _with_mask
+    from jcco_jax.structure import schedule_mask
+
+    key = tuple(tuple(int(x) for x in a) for a in _radix_tables(info))
+    plan = _prefix_plan(info, key)
+    h = info.horizon - 1 if plan is None else plan[0] + 1
+    xs = _stage_xs(params, layout)
+    n_m = layout.may_measure.shape[-1]
+    stages = stage_arrays(params, layout)
+    bits = jnp.asarray(bits)
+    masks = jax.vmap(lambda b: schedule_mask(layout, b)[h])(bits)
+    Sig = jax.vmap(lambda b: cib_filter(stages, layout, schedule_mask(layout, b)).Sigma[h])(bits)
+    x = tuple(a[h] for a in xs)
+    f = jax.jit(jax.vmap(lambda S, m: _cost_step(S, _with_mask(x, m), n_m, RTOL)))
+    f(Sig, masks)[1].block_until_ready()
+    reps, t = 0, time.perf_counter()
+    while time.perf_counter() - t < 2.0:
+        f(Sig, masks)[1].block_until_ready()
+        reps += 1
+    return bits.shape[0] * reps / (time.perf_counter() - t), info.horizon + 1 - h
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--structure", default="one_step_delay")
@@ -95,10 +124,17 @@ def main():
     check = np.asarray(_batched_control_cost(params, layout, bits))
     err = float(np.max(np.abs(check - ref) / np.abs(ref)))
 
+    # one Theorem 4 stage (filter step + stage term) vmapped over the same batch: the rate that
+    # bounds the shared-prefix search, which still runs the last stages of every schedule
+    thr_stage, tail_stages = stage_rate(p, info, params, layout, bj)
+
     rows = [("ho-chu QP (per schedule)", thr_qp), ("numpy (per schedule)", thr_np), ("jax (vmapped)", thr_jax)]
     print(f"\n{'implementation':<26}{'schedules/s':>14}{'jax / this':>12}")
     for name, thr in rows:
         print(f"{name:<26}{thr:>14,.1f}{thr_jax / thr:>12,.1f}")
+    print(f"\none stage (filter step + stage term) vmapped: {thr_stage:,.0f} per s; the shared-prefix search runs "
+          f"{tail_stages} stage(s) per schedule, so it cannot pass {thr_stage / tail_stages:,.0f} schedules/s "
+          f"({thr_stage / tail_stages / thr_qp:,.0f}x Ho-Chu) here")
     print(f"\nagreement on {m} schedules: jax vs numpy max relative difference {err:.2e}; numpy vs Ho-Chu on {mq}: "
           f"{err_qp:.2e}; jax compile + first batch {t_compile:.2f} s")
     t_full = t_whole = None
@@ -120,6 +156,7 @@ def main():
                            hochu_per_s=f"{thr_qp:.2f}", numpy_per_s=f"{thr_np:.1f}", jax_per_s=f"{thr_jax:.1f}",
                            jax_over_numpy=f"{thr_jax / thr_np:.1f}", jax_over_hochu=f"{thr_jax / thr_qp:.1f}",
                            max_rel_diff=f"{err:.3e}", compile_s=f"{t_compile:.2f}",
+                           stage_per_s=f"{thr_stage:.1f}", tail_stages=tail_stages,
                            full_search_s="" if t_full is None else f"{t_full:.1f}",
                            full_search_whole_path_s="" if t_whole is None else f"{t_whole:.1f}",
                            device=jax.devices()[0].device_kind, devices=jax.local_device_count())])
