@@ -18,8 +18,8 @@ script with the same arguments in every process.  Once ``jax.process_count() > 1
 mesh spans every process's devices (:func:`device_mesh`), each process computes the
 shards of its own devices, and :func:`to_host` gathers the results, so
 ``exhaustive_search``, ``run_experiment`` and ``relax_search_batch`` return the same
-answer in every process (the search and the seeds' tables tested with 2 processes x 2 CPU
-devices over gloo against one device; the relaxation takes the same gathering path).
+answer in every process (tested with 2 processes x 2 CPU devices over gloo against one
+device).
 """
 
 from __future__ import annotations

@@ -3,10 +3,8 @@
 Schedules (the exhaustive search: the same optimum, costs equal to rounding, since a 1024- and
 a 4096-schedule batch may vectorise differently) and seeds (the experiment's stage tables,
 bitwise identical) and the relaxation's instances (one optax search per instance, split over the
-devices) are checked here, each in its own subprocess with 4 host devices.  The search and the
-seeds are checked again with 2 processes of 2 devices each (``jax.distributed`` over gloo, as on
-several hosts); the relaxation's instances take the same gathering path (``sharding.to_host``)
-and are not run there, to keep the suite's time."""
+devices) are checked here, each in its own subprocess with 4 host devices, and all three again
+with 2 processes of 2 devices each (``jax.distributed`` over gloo, as on several hosts)."""
 
 import os
 import socket
@@ -114,7 +112,7 @@ MULTI_SCRIPT = textwrap.dedent("""
 """)
 
 COMMON_MULTI = textwrap.dedent("""
-    import jax, numpy as np
+    import jax, numpy as np, optax
     import jcco_jax
     from jcco_jax.experiment import random_instance, _random_params_batch, _seed_tables
     from jcco_jax.decomposition import decomposition_tables, stage_index
@@ -129,8 +127,13 @@ COMMON_MULTI = textwrap.dedent("""
         index = stage_index(info, decomposition_tables(info, q.alpha))
         const, f = _seed_tables(_random_params_batch(keys, "turn_based", 2, 3, 1, 1, 1), as_jax(info.layout),
                                 index, devices)
+        probs = [random_instance(k, "turn_based", n=2, H=3, alpha=0.05) for k in (1, 2, 3)]
+        r = jcco_jax.relax_search_batch(probs, steps=6, restarts=3, optimizer=optax.sgd(0.5), polish=False,
+                                        devices=devices)
         return dict(ctrl=s.control_costs, tot=s.total_costs, best=s.best_bits, best_total=s.best_total,
-                    no_share=s.no_sharing_control, const=np.asarray(const), f=np.asarray(f))
+                    no_share=s.no_sharing_control, const=np.asarray(const), f=np.asarray(f),
+                    hist=np.stack([x.history for x in r]), w=np.stack([x.weights for x in r]),
+                    rounded=np.stack([x.rounded_bits for x in r]))
 """)
 
 
@@ -165,5 +168,5 @@ def test_two_processes_of_two_devices_equal_one_device(tmp_path):
         np.testing.assert_array_equal(got["best"], one["best"])
         assert abs(got["best_total"] - one["best_total"]) <= 4 * eps * abs(one["best_total"])
         assert got["no_share"] == one["no_share"]
-        for key in ("const", "f"):
+        for key in ("const", "f", "hist", "w", "rounded"):
             np.testing.assert_array_equal(got[key], one[key])
