@@ -24,6 +24,7 @@ device).
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Callable, MutableMapping, Optional, Sequence
 
@@ -119,9 +120,16 @@ def replicate(tree, mesh: Optional[Mesh]):
     that repeated calls of a sharded program do not transfer it again."""
     if mesh is None:
         return tree
+    return _replicator(mesh)(tree)
+
+
+@functools.lru_cache(maxsize=16)
+def _replicator(mesh: Mesh):
+    """jit of the identity onto every device of ``mesh``, one per mesh (so one compilation per
+    shape); a program rather than device_put, since it also gathers arrays sharded over other
+    processes."""
     from jax.sharding import NamedSharding
-    # an identity program, not device_put: it also gathers arrays sharded over other processes
-    return jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))(tree)
+    return jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))
 
 
 def to_host(tree):
