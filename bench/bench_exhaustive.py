@@ -36,13 +36,14 @@ from reference import ho_chu, shares_of  # noqa: E402
 
 
 def stage_rate(p, info, params, layout, bits):
-    """Stage evaluations per second of one vmapped :func:`jcco_jax.schedule._cost_step` (the
+    """Stage evaluations per second of one vmapped :func:`jcco_jax.search.exhaustive._cost_step` (the
     first stage run per schedule by the shared-prefix search, from real filter states), and
     how many stages that search runs per schedule."""
     import jax.numpy as jnp
     from jcco_jax._numerics import RTOL
     from jcco_jax.filter import cib_filter, stage_arrays
-    from jcco_jax.schedule import _cost_step, _prefix_plan, _radix_tables, _stage_xs, _with_mask
+    from jcco_jax.schedule import _radix_tables
+    from jcco_jax.search.exhaustive import _cost_step, _prefix_plan, _stage_xs, _with_mask
     from jcco_jax.structure import schedule_mask
 
     key = tuple(tuple(int(x) for x in a) for a in _radix_tables(info))

@@ -14,7 +14,7 @@ The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustiv
 
 from .closed_loop import (ClosedLoopResult, MonteCarloRule, TwoPhaseBeliefs, ValueFunctions, closed_loop_solve, continuation,
                           simulate_closed_loop, two_phase_beliefs, value_functions)
-from .decomposition import decomposition_costs, decomposition_search
+from .search import SearchResult, decomposition_costs, decomposition_search, exhaustive_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
 from .policy import Policy, optimal_policy, policy_terms
@@ -24,7 +24,7 @@ from .relaxation import (RelaxedProblem, RelaxedTables, RelaxResult, default_opt
                          relaxed_control_cost_decomposition, relaxed_objective, relaxed_objective_decomposition,
                          relaxed_problem, relaxed_tables, relaxed_total_cost, round_weights)
 from .riccati import RiccatiResult, riccati
-from .schedule import (SearchResult, bits_to_index, control_cost, exhaustive_search, index_to_bits,
+from .schedule import (bits_to_index, control_cost, index_to_bits,
                        schedule_costs, total_cost)
 from .simulate import MonteCarlo, monte_carlo, simulate_costs
 from .solve import Solution, solution_json, solution_report, solve

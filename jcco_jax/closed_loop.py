@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import RTOL, as_jax, x64
-from .decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
+from .search.decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
                             stage_index)
 from .errors import ProblemError
 from .filter import _filter_step, cib_filter, stage_arrays

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import as_jax, x64
-from .decomposition import (_centralized_riccati, _dp, decomposition_tables, reconstruct_schedule, stage_index,
+from .search.decomposition import (_centralized_riccati, _dp, decomposition_tables, reconstruct_schedule, stage_index,
                             stage_value_tables)
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .errors import ProblemError

@@ -44,7 +44,7 @@ import numpy as np
 import optax
 
 from ._numerics import RTOL, as_jax, concrete, sym, x64
-from .decomposition import no_sharing_basis, stage_value
+from .search.decomposition import no_sharing_basis, stage_value
 from .errors import ProblemError
 from .filter import channel_gain, reference_variances, stage_arrays
 from .problem import Params, Problem

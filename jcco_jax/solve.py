@@ -13,7 +13,8 @@ from ._numerics import x64
 from .errors import ProblemError
 from .policy import Policy, optimal_policy, policy_terms
 from .problem import Problem
-from .schedule import SearchResult, exhaustive_search, index_to_bits
+from .schedule import index_to_bits
+from .search.exhaustive import SearchResult, exhaustive_search
 from .structure import InfoStructure, compile_structure, require_conditions
 
 __all__ = ["Solution", "solve", "solution_json", "solution_report", "write_atomic"]
@@ -40,7 +41,7 @@ METHODS = ("auto", "exhaustive", "decomposition")
 def choose_method(info: InfoStructure, method: str = "auto", keep_all: bool = False) -> str:
     """``auto``: the decomposition (exact whenever the paper's conditions hold) unless too
     many observations may be private at one time."""
-    from .decomposition import MAX_SLOTS
+    from .search.decomposition import MAX_SLOTS
     if method not in METHODS:
         raise ProblemError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if method != "auto":
@@ -59,7 +60,7 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     share each observation at its own time or never (exact); ``keep_all``: every
     schedule's costs (exhaustive); ``policy=False`` skips the strategy (for huge problems).
     """
-    from .decomposition import decomposition_search
+    from .search.decomposition import decomposition_search
     require_conditions(problem)
     info = compile_structure(problem)
     method = choose_method(info, method, keep_all)
@@ -69,7 +70,7 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     else:
         search = decomposition_search(problem, prune=prune, info=info, check=False)
         if keep_all:  # every schedule's cost by the decomposition (same order as exhaustive)
-            from .decomposition import decomposition_costs
+            from .search.decomposition import decomposition_costs
             all_bits = np.asarray(index_to_bits(info, np.arange(search.evaluated), prune=prune))
             ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
             search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)

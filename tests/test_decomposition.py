@@ -8,7 +8,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax import compile_structure, decomposition_costs, decomposition_search, exhaustive_search, index_to_bits
-from jcco_jax.decomposition import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.schedule import _as_jax
 from problems import random_pn_release, random_problem
 

@@ -11,7 +11,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax.cli import main
-from jcco_jax.decomposition import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.experiment import best_cost_by_count, random_instance, run_experiment, _random_params_batch
 from jcco_jax.schedule import _as_jax
 

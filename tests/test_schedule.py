@@ -106,7 +106,8 @@ def test_chunking_does_not_change_results(rng):
 def test_shared_prefixes_equal_the_whole_path_per_schedule(rng):
     """The search's prefix split (filter and stage terms of the first stages once per prefix)
     against schedule_costs (the whole Theorem 4 path per schedule), every schedule."""
-    from jcco_jax.schedule import _prefix_plan, _radix_tables
+    from jcco_jax.schedule import _radix_tables
+    from jcco_jax.search.exhaustive import _prefix_plan
 
     for p, partial in ((random_problem(rng, "one_step_delay", n=2, H=7, singular=True), False),  # 16,384
                        (random_problem(rng, "single_controller", n=3, H=5), True)):   # 26,244, radices 2-3

@@ -19,7 +19,7 @@ CASES = textwrap.dedent("""
     import jax, numpy as np, optax
     import jcco_jax
     from jcco_jax.experiment import random_instance, _random_params_batch, _seed_tables
-    from jcco_jax.decomposition import decomposition_tables, stage_index
+    from jcco_jax.search.decomposition import decomposition_tables, stage_index
     from jcco_jax._numerics import as_jax
 
     def run(devices):

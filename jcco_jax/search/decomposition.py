@@ -31,12 +31,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, psd_solve, sym, x64
-from .errors import ProblemError
-from .filter import cib_filter, stage_arrays
-from .problem import Params, Problem
-from .schedule import SearchResult, _radix_tables
-from .structure import InfoStructure, Layout, compile_structure, require_conditions
+from .._numerics import RTOL, as_jax, psd_solve, sym, x64
+from ..errors import ProblemError
+from ..filter import cib_filter, stage_arrays
+from ..problem import Params, Problem
+from ..schedule import _radix_tables
+from .exhaustive import SearchResult
+from ..structure import InfoStructure, Layout, compile_structure, require_conditions
 
 __all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
            "active_entries", "stage_value", "no_sharing_basis",

@@ -1,0 +1,13 @@
+"""Schedule search engines, one module each (arrows point one way: each engine uses the
+schedule costing of :mod:`jcco_jax.schedule` and the layers below it, never the reverse).
+
+* :mod:`.exhaustive` -- Theorem 4 on every schedule, chunked (shared prefixes);
+* :mod:`.decomposition` -- the per-time decomposition and its exact dynamic program
+  (docs/decomposition.md);
+"""
+
+from .decomposition import MAX_SLOTS, decomposition_costs, decomposition_search
+from .exhaustive import SearchResult, default_chunk_size, exhaustive_search
+
+__all__ = ["SearchResult", "exhaustive_search", "default_chunk_size", "decomposition_search", "decomposition_costs",
+           "MAX_SLOTS"]

@@ -1,0 +1,322 @@
+"""The exhaustive open-loop schedule search: Theorem 4 on every schedule, in chunks.
+
+The search enumerates every distinct schedule by its mixed-radix number
+(:mod:`jcco_jax.schedule`), in chunks, so memory stays bounded however many schedules there
+are; for large searches the filter and stage terms of the first stages are computed once per
+schedule prefix and reused by every schedule that shares it (see "shared prefixes" below).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._numerics import RTOL, as_jax, x64
+from ..errors import ProblemError
+from ..filter import _filter_step, stage_arrays
+from ..problem import Problem
+from ..riccati import _stage_cost, stage_cost_constants
+from ..schedule import _digits, _digits_to_bits, _radix_tables, control_cost
+from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
+from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
+
+__all__ = ["SearchResult", "exhaustive_search", "default_chunk_size"]
+
+
+def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None) -> int:
+    """Schedules per chunk so that the per-chunk working set stays within ``budget_bytes``
+    (default 256 MB on CPU, 1 GB on an accelerator),
+    at most 4096 on CPU (on the project's CPU, chunks of 1024-4096 ran 14-30% faster than
+    65,536: a cache-resident working set) and 2^18 on an accelerator (which needs wide batches)."""
+    cpu = jax.default_backend() == "cpu"
+    budget_bytes = budget_bytes or (256e6 if cpu else 1e9)
+    per = 8 * (info.horizon + 1) * (3 * info.n_Z ** 2 + 4 * info.n_V ** 2 + info.n_q ** 2 + info.n_options)
+    size = int(budget_bytes // max(per, 1))
+    cap = 1 << 12 if cpu else 1 << 18
+    size = max(256, min(size, cap))
+    return 1 << int(math.log2(size))
+
+
+# ----------------------------------------------------------------------------- shared prefixes
+#
+# Theorem 4's cost is a sum of stage terms, c~_0 = sum_h term_h, where term_h depends on the
+# filter's (Sigma_h, C_h, D_h) and on R_{h+1}; R never depends on the schedule, and the filter
+# at stage h only on the options measured at stages <= h.  So the exhaustive search runs the
+# filter and the stage terms once per *prefix* (the options of stages 0..j), level by level:
+# the level-j table (Sigma_{j+1} and the partial sum of every prefix) is one filter step and
+# one stage term from its parent's entry in the level-(j-1) table.  The schedules then run only
+# stages L+1..H from their level-L entry.  Same formulas, same step functions; only the
+# summation order of the terms differs.
+
+
+def _prefix_radices(info: InfoStructure, tables, L: int) -> tuple:
+    """Mixed radices of the level-L prefixes: per observation, 1 + its options of stages <= L
+    (an observation's options are numbered in share-time order, so a prefix digit is the
+    schedule digit where that is below the prefix radix, else 0: not shared yet)."""
+    radices, opt_choice, opt_digit = tables
+    stage = np.asarray(info.layout.opt_stage)
+    pre = np.ones(len(radices), dtype=np.int64)
+    for o in range(info.n_options):
+        if opt_digit[o] >= 1 and stage[o] <= L:
+            pre[opt_choice[o]] += 1
+    return tuple(int(r) for r in pre)
+
+
+def _prefix_plan(info: InfoStructure, tables, budget_bytes: float = 64e6, min_schedules: int = 1 << 14):
+    """(L, prefix radices) for the largest L whose prefixes pay off (at most 1/8 of the
+    schedules) and whose table fits ``budget_bytes`` (two are held while a level is built);
+    None when no split pays, or below ``min_schedules`` (where the second compilation would
+    cost more than it saves)."""
+    radices = tables[0]
+    N = int(np.prod(radices, dtype=object)) if len(radices) else 1
+    if N < min_schedules:
+        return None
+    best = None
+    for L in range(info.horizon + 1):
+        pre = _prefix_radices(info, tables, L)
+        P = int(np.prod(pre, dtype=object)) if pre else 1
+        if P * 8 > N or P * 8 * info.n_Z ** 2 > budget_bytes:
+            break
+        best = (L, pre)
+    return best
+
+
+def _cost_step(Sigma, xs, n_m: int, rtol: float):
+    """One stage of the Theorem 4 path: filter step and the stage's cost term."""
+    T, SigN, idx, on, mask, ref, R_next, RL1, Lam, Q1, fr, fc, fon = xs
+    Sigma_next, out = _filter_step(Sigma, (T, SigN, idx, on, mask, ref), n_m, False, rtol)
+    term, _ = _stage_cost(R_next, RL1, Lam, Q1, out.Sigma, out.C, out.D, fr, fc, fon, rtol)
+    return Sigma_next, term
+
+
+@functools.partial(jax.jit, static_argnames="rtol")
+def _stage_xs(params, layout, rtol: float = RTOL):
+    """Per-stage inputs of :func:`_cost_step` except the mask (H+1 leading), schedule free:
+    computed once per search and passed to the prefix and chunk programs."""
+    stages = stage_arrays(params, layout)
+    R_next, RL1, Lam = stage_cost_constants(stages, layout, params.Q1[-1], rtol)
+    return (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, R_next, RL1, Lam, stages.Q1,
+            layout.free_row, layout.free_col, layout.free_on)
+
+
+def _with_mask(x, mask):
+    """:func:`_cost_step` inputs of one stage from the schedule-free ones and the mask."""
+    T, SigN, idx, on, R_next, RL1, Lam, Q1, fr, fc, fon = x
+    return (T, SigN, idx, on, mask, jnp.ones_like(mask), R_next, RL1, Lam, Q1, fr, fc, fon)
+
+
+def _run_stages(xs, lo: int, hi: int, Sigma, mask, n_m: int, rtol: float):
+    """Stages lo..hi-1 from Sigma for one schedule's mask (H+1, n_V): (Sigma_hi, sum of terms)."""
+    step = functools.partial(_cost_step, n_m=n_m, rtol=rtol)
+    Sigma, terms = jax.lax.scan(step, Sigma, _with_mask(tuple(x[lo:hi] for x in xs), mask[lo:hi]))
+    return Sigma, jnp.sum(terms)
+
+
+def _parent_index(digits, parent_radices):
+    """Index (...,) of the prefix table entry of the nodes with these digits (..., q): a digit at
+    or above its parent radix is an option of a later stage, so the parent has 0 there."""
+    pr = jnp.asarray(parent_radices, dtype=jnp.int64)
+    mult = jnp.cumprod(jnp.concatenate([jnp.ones(1, jnp.int64), pr[:-1]]))
+    return jnp.sum(jnp.where(digits < pr, digits, 0) * mult, axis=-1)
+
+
+@functools.lru_cache(maxsize=64)
+def _expand_fn(opt_choice: tuple, opt_digit: tuple, chunk: int, rtol: float = RTOL):
+    """jit: ``chunk`` entries [start, start + chunk) of a level-j prefix table from the
+    level-(j-1) table, written in place into ``out``.  The level (j, its radices, its parent's
+    radices, its size) is data, so one compilation serves every level; the tables are padded to
+    one size.  On several devices every device computes the (small) tables in full, so they
+    are replicated for the chunks without a transfer."""
+
+    def expand(xs, layout, j, radices, parent_radices, size, parent, out, start):
+        n_m = layout.may_measure.shape[-1]
+        idx = jnp.minimum(start + jnp.arange(chunk, dtype=jnp.int64), size - 1)
+        pid = _parent_index(_digits(idx, radices), parent_radices)
+        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        x = tuple(a[j] for a in xs)
+
+        def one(b, p):
+            mask = schedule_mask(layout, b)[j]
+            Sigma, term = _cost_step(parent[0][p], _with_mask(x, mask), n_m, rtol)
+            return Sigma, parent[1][p] + term
+
+        Sigma, cost = jax.vmap(one)(bits, pid)
+        return (jax.lax.dynamic_update_slice(out[0], Sigma, (start, 0, 0)),
+                jax.lax.dynamic_update_slice(out[1], cost, (start,)))
+
+    return jax.jit(expand, donate_argnums=(7,))
+
+
+def _prefix_tables(info: InfoStructure, tables, plan, xs, layout, mesh):
+    """(Sigma_{L+1}, partial cost) of every level-L prefix, (P', n_Z, n_Z) and (P',) with
+    P' >= P (padding), built level by level from stage 0 (:func:`_expand_fn`), in batches of
+    :func:`default_chunk_size` prefixes."""
+    L, pre_L = plan
+    P_L = int(np.prod(pre_L, dtype=object)) if pre_L else 1
+    chunk = min(default_chunk_size(info), 1 << max(0, (P_L - 1).bit_length()))
+    size = -(-P_L // chunk) * chunk
+    expand = _expand_fn(tuple(int(x) for x in tables[1]), tuple(int(x) for x in tables[2]), chunk)
+    empty = lambda: replicate((jnp.zeros((size, info.n_Z, info.n_Z)), jnp.zeros(size)), mesh)  # noqa: E731
+    src, dst = empty(), empty()                  # level -1: one zero Sigma, cost 0, at index 0
+    parent = np.ones(len(tables[0]), dtype=np.int64)
+    for j in range(L + 1):
+        rad = np.asarray(_prefix_radices(info, tables, j), dtype=np.int64)
+        P_j = int(np.prod(rad, dtype=object)) if len(rad) else 1
+        for c in range(-(-P_j // chunk)):
+            dst = expand(xs, layout, j, rad, parent, P_j, src, dst, c * chunk)
+        src, dst, parent = dst, src, rad
+    return src
+
+
+class SearchResult(NamedTuple):
+    """Result of a schedule search.
+
+    best_bits: (k,) int; best_total, best_control: floats; evaluated: schedules costed;
+    no_sharing_control: control cost of the all-zero schedule; method: str;
+    control_costs, total_costs: (N,) arrays in schedule-index order, or None;
+    seconds: wall time of the search (compilation included).
+    """
+
+    best_bits: np.ndarray
+    best_total: float
+    best_control: float
+    no_sharing_control: float
+    evaluated: int
+    method: str
+    control_costs: Optional[np.ndarray]
+    total_costs: Optional[np.ndarray]
+    seconds: float
+
+
+@functools.lru_cache(maxsize=64)
+def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None,
+              plan: Optional[tuple] = None):
+    """One compiled chunk evaluator per (structure, chunk size, devices, prefix plan); params,
+    layout and the prefix tables are arguments.  The chunk's schedules are split over the
+    local devices (``devices``: how many; None = all).  With ``plan`` = (L, prefix radices)
+    each schedule runs stages L+1..H from its prefix's tables; without, the whole path
+    (:func:`control_cost`).  Returns (run, chunk), the chunk a multiple of the devices."""
+    total = int(np.prod(radices, dtype=object)) if radices else 1
+    mesh = device_mesh(devices)
+    chunk = pad_to_multiple(chunk, mesh)
+
+    def local(params, xs, layout, idx, pre_Sigma, pre_cost):      # this device's slice of the chunk
+        idx = jnp.minimum(idx, total - 1)
+        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        if plan is None:
+            ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
+        else:
+            L, pre_r = plan
+            pid = _parent_index(_digits(idx, radices), pre_r)
+            n_m = layout.may_measure.shape[-1]
+            H1 = layout.sel.shape[0]
+
+            def tail(b, p):
+                mask = schedule_mask(layout, b)
+                return pre_cost[p] + _run_stages(xs, L + 1, H1, pre_Sigma[p], mask, n_m, RTOL)[1]
+
+            ctrl = jax.vmap(tail)(bits, pid)
+        return ctrl, ctrl + bits @ layout.option_cost
+
+    costs = sharded_batch_map(local, mesh, (False, False, False, True, False, False))
+
+    @jax.jit
+    def run(params, xs, layout, start, pre_Sigma, pre_cost):
+        idx = start + jnp.arange(chunk, dtype=jnp.int64)
+        ctrl, tot = costs(params, xs, layout, idx, pre_Sigma, pre_cost)
+        valid = idx < total
+        tot_masked = jnp.where(valid, tot, jnp.inf)
+        j = jnp.argmin(tot_masked)
+        return ctrl, tot, tot_masked[j], idx[j], ctrl[j], ctrl[0]
+
+    return run, chunk
+
+
+@x64
+def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
+                      progress: Optional[bool] = None, info: Optional[InfoStructure] = None,
+                      prune: bool = False, check: bool = True, devices: Optional[int] = None,
+                      shared_prefixes: bool = True) -> SearchResult:
+    """Cost every distinct open-loop schedule with the Theorem 4 path and return the best.
+
+    Ties are broken towards the smaller schedule index.  ``keep_all`` returns every
+    schedule's costs (8 bytes x 2 per schedule, in :func:`index_to_bits` order);
+    ``progress`` shows a bar on standard error (default: when there is more than one chunk
+    and stderr is a terminal).  ``prune`` enumerates only the schedules that share each
+    observation at its own time or never (exact: docs/decomposition.md).  ``check=False``
+    skips the paper's conditions (for callers that have just checked them).  Each chunk
+    is split over ``devices`` local devices (default: all, e.g. every GPU of the machine, and
+    after ``jax.distributed.initialize`` every device of every process, :mod:`jcco_jax.sharding`;
+    the same optimum as one device, costs equal to rounding).  With ``shared_prefixes`` (default) the filter and
+    stage costs of the first stages are computed once per prefix of the schedule, level by
+    level (see :func:`_prefix_plan`, :func:`_prefix_tables`); ``False`` runs the whole Theorem 4
+    path per schedule.
+    """
+    t0 = time.perf_counter()
+    if check:
+        require_conditions(problem)
+    info = info or compile_structure(problem)
+    tables = _radix_tables(info, prune)
+    N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
+    chunk = min(chunk_size or default_chunk_size(info), N)
+    chunk = max(chunk, 1)
+    key = tuple(tuple(int(x) for x in a) for a in tables)
+    plan = _prefix_plan(info, key) if shared_prefixes else None
+    run, chunk = _chunk_fn(*key, chunk, devices, plan)
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+    if plan is None:
+        xs, pre = (), (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
+    else:
+        mesh = device_mesh(devices)
+        xs, layout = replicate((_stage_xs(params, layout), layout), mesh)
+        pre = _prefix_tables(info, key, plan, xs, layout, mesh)
+    n_chunks = -(-N // chunk)
+    ctrl_all = np.empty(N) if keep_all else None
+    tot_all = np.empty(N) if keep_all else None
+    best_val, best_idx, best_ctrl, no_share = np.inf, 0, np.nan, None
+    bar = _progress(n_chunks, chunk, N, progress)
+
+    def launch(c):        # asynchronous dispatch: returns at once, the device computes
+        return run(params, xs, layout, jnp.asarray(c * chunk, dtype=jnp.int64), *pre) if c < n_chunks else None
+
+    pending = launch(0)
+    for c in range(n_chunks):
+        start = c * chunk
+        out, pending = pending, launch(c + 1)      # the next chunk runs while this one is read back
+        ctrl, tot, val, idx, val_ctrl, first = out
+        val = float(val)
+        if c == 0:
+            no_share = float(first)                 # schedule 0: no sharing
+        if val < best_val:
+            best_val, best_idx, best_ctrl = val, int(idx), float(val_ctrl)
+        if keep_all:
+            m = min(chunk, N - start)
+            ctrl, tot = to_host((ctrl, tot))
+            ctrl_all[start:start + m] = ctrl[:m]
+            tot_all[start:start + m] = tot[:m]
+        if bar is not None:
+            bar.update(min(chunk, N - start))
+    if bar is not None:
+        bar.close()
+    best_bits = _digits_to_bits(best_idx, *tables, xp=np).astype(int)
+    if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
+        raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
+    return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
+                        no_sharing_control=no_share, evaluated=N, method="exhaustive" + (" (pruned)" if prune else ""),
+                        control_costs=ctrl_all, total_costs=tot_all, seconds=time.perf_counter() - t0)
+
+
+def _progress(n_chunks, chunk, N, progress):
+    import sys
+    if progress is None:
+        progress = n_chunks > 1 and sys.stderr.isatty()
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=N, unit="sched", unit_scale=True, desc="schedules", file=sys.stderr, leave=False)
