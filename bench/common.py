@@ -25,3 +25,10 @@ def write_csv(path: str, rows) -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far (VmHWM, MiB)."""
+    with open("/proc/self/status") as f:
+        kib = next(int(line.split()[1]) for line in f if line.startswith("VmHWM"))
+    return kib / 1024.0

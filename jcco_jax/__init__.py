@@ -14,11 +14,12 @@ The user level: :func:`load_problem`, :func:`check_conditions`, :func:`exhaustiv
 
 from .closed_loop import (ClosedLoopResult, MonteCarloRule, TwoPhaseBeliefs, ValueFunctions, closed_loop_solve, continuation,
                           simulate_closed_loop, two_phase_beliefs, value_functions)
-from .search import SearchResult, decomposition_costs, decomposition_search, exhaustive_search
+from .search import BoundedStats, SearchResult, bounded_search, decomposition_costs, decomposition_search, exhaustive_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
 from .policy import Policy, optimal_policy, policy_terms
-from .problem import Params, Problem, load_problem, make_problem, problem_from_dict, problem_to_dict, release_table
+from .problem import (Params, Problem, load_problem, make_problem, problem_from_dict, problem_to_dict, release_table,
+                      time_invariant_problem)
 from .relaxation import (RelaxedProblem, RelaxedTables, RelaxResult, default_optimizer, local_search,
                          optimize_logits, relax_search, relax_search_batch, relaxed_control_cost,
                          relaxed_control_cost_decomposition, relaxed_objective, relaxed_objective_decomposition,
@@ -26,6 +27,8 @@ from .relaxation import (RelaxedProblem, RelaxedTables, RelaxResult, default_opt
 from .riccati import RiccatiResult, riccati
 from .schedule import (bits_to_index, control_cost, index_to_bits,
                        schedule_costs, total_cost)
+from .stationary import (StationaryPlan, StationaryResult, periodic_params, simulate_stationary, solve_stationary,
+                         stationary_cost, stationary_json, stationary_plan, stationary_report)
 from .simulate import MonteCarlo, monte_carlo, simulate_costs
 from .solve import Solution, solution_json, solution_report, solve
 from .structure import (Condition, InfoStructure, Layout, SharingOption, check_conditions, compile_structure,
@@ -36,6 +39,7 @@ __version__ = "0.1.0"
 __all__ = [
     "ProblemError",
     "Params", "Problem", "load_problem", "make_problem", "problem_from_dict", "problem_to_dict", "release_table",
+    "time_invariant_problem",
     "SharingOption", "InfoStructure", "Layout", "Condition", "compile_structure", "check_conditions",
     "require_conditions", "schedule_mask",
     "Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances",
@@ -44,7 +48,7 @@ __all__ = [
     "bits_to_index",
     "Policy", "optimal_policy", "policy_terms",
     "MonteCarlo", "monte_carlo", "simulate_costs",
-    "decomposition_search", "decomposition_costs",
+    "decomposition_search", "decomposition_costs", "bounded_search", "BoundedStats",
     "RelaxedProblem", "RelaxedTables", "RelaxResult", "relaxed_problem", "relaxed_tables", "relaxed_control_cost",
     "relaxed_objective", "relaxed_control_cost_decomposition", "relaxed_objective_decomposition",
     "relaxed_total_cost", "round_weights", "local_search", "default_optimizer", "optimize_logits", "relax_search",
@@ -52,4 +56,6 @@ __all__ = [
     "Solution", "solve", "solution_json", "solution_report",
     "ClosedLoopResult", "MonteCarloRule", "closed_loop_solve", "simulate_closed_loop",
     "TwoPhaseBeliefs", "two_phase_beliefs", "ValueFunctions", "value_functions", "continuation",
+    "StationaryResult", "StationaryPlan", "solve_stationary", "stationary_cost", "stationary_plan", "periodic_params",
+    "stationary_json", "stationary_report", "simulate_stationary",
 ]

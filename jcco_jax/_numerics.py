@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete"]
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete", "available_memory_bytes"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
 RTOL = 5e4 * float(np.finfo(np.float64).eps)
@@ -58,6 +59,38 @@ def concrete(x):
         return np.asarray(x)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         return None
+
+
+def available_memory_bytes():
+    """Memory this process can still allocate, in bytes: the smaller of the system's
+    MemAvailable and the cgroup (v2 or v1) limit minus usage; None when neither is known."""
+    vals = []
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    vals.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    for lim_path, use_path in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                               ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(lim_path) as f:
+                lim = f.read().strip()
+            with open(use_path) as f:
+                use = int(f.read().strip())
+            if lim != "max" and int(lim) < (1 << 60):
+                vals.append(max(0, int(lim) - use))
+            break
+        except (OSError, ValueError):
+            continue
+    if not vals:
+        try:
+            vals.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            return None
+    return min(vals)
 
 
 def as_jax(tree):

@@ -1,10 +1,12 @@
 """The ``jcco`` command line.
 
-    jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition] [--prune]
-               [-o FILE] [--no-policy] [--chunk-size N] [--no-progress] [--closed-loop]
+    jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition|bounded] [--prune]
+               [--time-limit SECONDS] [--gap G] [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
+               [--closed-loop]
     jcco check PROBLEM.json
     jcco relax PROBLEM.json [--json] [--compare] [--steps N] [--restarts R] [--learning-rate LR] [--seed S]
                [--engine auto|riccati|decomposition] [--no-local-search] [-o FILE]
+    jcco stationary PROBLEM.json [--json] [-o FILE] [--no-prune]
     jcco experiment --out DIR [--structures ...] [--agents N] [--horizon H] [--delay D] [--alpha A ...] [--seeds 1-10]
 
 Errors are one line on standard error and a nonzero exit status (2 for a problem the
@@ -28,10 +30,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output")
     s.add_argument("--all-schedules", action="store_true", help="add every schedule's costs (with --json)")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
-    s.add_argument("--method", choices=["auto", "exhaustive", "decomposition"], default="auto",
+    s.add_argument("--method", choices=["auto", "exhaustive", "decomposition", "bounded"], default="auto",
                    help="exhaustive: Theorem 4 on every schedule; decomposition: the per-time dynamic "
                         "program (and, with --all-schedules, every schedule's cost from its stage tables); "
-                        "auto (default): the decomposition")
+                        "bounded: branch and bound with a certified lower bound (any size); "
+                        "auto (default): the decomposition where its tables fit, else bounded")
+    s.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop a bounded search after this long with its best schedule and certified bound "
+                        "(default 60)")
+    s.add_argument("--gap", type=float, default=0.0,
+                   help="stop a bounded search once its certified relative gap is at most this (default 0: prove)")
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
@@ -69,6 +77,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--relax-restarts", type=int, default=8)
     e.add_argument("--no-figures", action="store_true")
     e.add_argument("--no-progress", action="store_true")
+    from .stationary.cli import add_parser as add_stationary
+    add_stationary(sub)
     return p
 
 
@@ -78,9 +88,14 @@ def _solve(args) -> int:
 
     if args.chunk_size is not None and args.chunk_size < 1:
         raise _Usage("--chunk-size: must be >= 1")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise _Usage("--time-limit: must be > 0 seconds")
+    if not 0 <= args.gap < 1:
+        raise _Usage("--gap: must be in [0, 1)")
     problem = load_problem(args.problem)
     sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
-                progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy)
+                progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy,
+                time_limit=args.time_limit, gap=args.gap)
     closed = None
     if args.closed_loop:
         from .closed_loop import closed_loop_json, closed_loop_solve
@@ -108,7 +123,7 @@ def _solve(args) -> int:
 def _relax(args) -> int:
     from .problem import load_problem
     from .relaxation import relax_json, relax_report, relax_search
-    from .solve import dumps, solve, write_atomic
+    from .solve import bound_json, dumps, solve, write_atomic
     from .structure import compile_structure
 
     if args.steps < 1 or args.restarts < 1:
@@ -118,13 +133,24 @@ def _relax(args) -> int:
     problem = load_problem(args.problem)
     r = relax_search(problem, steps=args.steps, restarts=args.restarts, learning_rate=args.learning_rate,
                      seed=args.seed, engine=args.engine, polish=not args.no_local_search)
-    exact = solve(problem, policy=False).search if args.compare else None
+    # the bound for the relaxation's schedule: from the exact search where it is proven,
+    # else from a bounded search's certified lower bound (default time limit)
+    best = solve(problem, policy=False).search
+    exact = best if args.compare else None
     info = compile_structure(problem)
+    bound = bound_json(best, total=r.improved_total)
     if args.json or args.output:
-        text = dumps(relax_json(info, r, exact))
+        ans = relax_json(info, r, exact)
+        ans["bound"] = bound
+        text = dumps(ans)
         if args.output:
             write_atomic(args.output, text)
-    sys.stdout.write(text if args.json else relax_report(problem, info, r, exact) + "\n")
+    if args.json:
+        sys.stdout.write(text)
+    else:
+        tag = "proven optimal" if bound["proven_optimal"] else f"certified gap {bound['gap']:.3%}"
+        sys.stdout.write(relax_report(problem, info, r, exact) + f"\nlower bound on the optimum: "
+                         f"{bound['lower']:.6f} ({tag})\n")
     return 0
 
 
@@ -181,7 +207,9 @@ def main(argv=None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "check": _check, "relax": _relax, "experiment": _experiment}[args.command](args)
+        from .stationary.cli import run as _stationary
+        return {"solve": _solve, "check": _check, "relax": _relax, "experiment": _experiment,
+                "stationary": _stationary}[args.command](args)
     except ProblemError as e:
         print(f"jcco: error: {e}", file=sys.stderr)
         return 2

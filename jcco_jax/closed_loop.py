@@ -21,15 +21,14 @@ f_h(sigma_h(M_{1:h})) and prices, certifies that the Riccati quadratic parts R_h
 same for every history it visits, and returns the optimal rule; beyond ``max_histories``
 it collapses histories to the states sigma_h (the decomposition's dynamic program, the
 same recursion).  :func:`simulate_closed_loop` evaluates any closed-loop rule by Monte
-Carlo on the true system, in NumPy, with the team-optimal controls for the realised
-messages (common part -K_h E[X_h | C_h], private part F_h(sigma_h) times the private
-innovations).
+Carlo on the true system with the team-optimal controls for the realised messages (the
+two-phase filter's means and Algorithm 1's prescriptions of the realised history).
 """
 
 from __future__ import annotations
 
 import itertools
-from typing import Callable, Dict, List, NamedTuple, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -397,137 +396,107 @@ def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int 
 
 class MonteCarloRule(NamedTuple):
     """mean and standard error of the total cost (control + communication) of a rule, the
-    mean communication cost, and the number of samples."""
+    mean communication cost, the number of samples, and the per-path total costs (samples,)."""
 
     mean: float
     stderr: float
     communication: float
     samples: int
+    costs: Optional[np.ndarray] = None
 
 
-def _primitives(problem: Problem):
-    """Zero-control maps from xi = [X_1, W_0 (H dx), W_obs (H dy)]: Cov(xi), X^0_h, B-effect, Y^0."""
-    P = problem.params
-    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
-    H, dx = A.shape[0], A.shape[1]
-    dy, du = E.shape[1], B.shape[2]
-    nxi = dx + H * dx + H * dy
-    S = np.zeros((nxi, nxi))
-    S[:dx, :dx] = P.Sigma_1
-    for h in range(H):
-        S[dx + h * dx: dx + (h + 1) * dx, dx + h * dx: dx + (h + 1) * dx] = P.Sigma_0[h]
-        o = dx + H * dx + h * dy
-        S[o:o + dy, o:o + dy] = P.Sigma_obs[h]
-    X = np.zeros((H + 1, dx, nxi))
-    X[0][:, :dx] = np.eye(dx)
-    Bm = np.zeros((H + 1, dx, H * du))
-    for h in range(H):
-        X[h + 1] = A[h] @ X[h]
-        X[h + 1][:, dx + h * dx: dx + (h + 1) * dx] += np.eye(dx)
-        Bm[h + 1] = A[h] @ Bm[h]
-        Bm[h + 1][:, h * du:(h + 1) * du] += B[h]
-    Y = np.zeros((H, dy, nxi))
-    for h in range(H):
-        Y[h] = E[h] @ X[h]
-        Y[h][:, dx + H * dx + h * dy: dx + H * dx + (h + 1) * dy] += np.eye(dy)
-    return S, X, Bm, Y
+def _sqrt_psd(S: np.ndarray) -> np.ndarray:
+    """L (..., n, n) with L L' = S for PSD (possibly singular) S."""
+    w, V = np.linalg.eigh(S)
+    return V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
 
 
-def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_000, seed: int = 0) -> MonteCarloRule:
+def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_000, seed: int = 0,
+                         noise=None) -> MonteCarloRule:
     """Monte Carlo of a closed-loop communication rule with the team-optimal controls.
 
     ``rule(h, xhat, history)`` -> option indices with share time h to share, given the common
     estimate xhat = E[X_h | C_{h^-}] (dx,) of one sample path and its past shares ``history``
-    (a tuple of option indices).  Everything is simulated on the true system (NumPy, dense
-    Gaussian conditioning: for small problems).
+    (a tuple of option indices).  The system is simulated forward (X_{h+1} = A_h X_h + B_h U_h +
+    W_{0,h}); the common estimates are the two-phase filter's (:func:`two_phase_beliefs`) of
+    the realised observations and actions, and the controls Algorithm 1's prescriptions
+    (:func:`value_functions`) for the realised message history, U_h = Ehat_h Theta_{h^+} +
+    F_h (Z_h - Theta_{h^+}).  ``noise``: optional (X_1 (s, dx), W_0 (s, H, dx), W_obs (s, H, dy))
+    samples to use instead of drawing ``samples`` of them from ``seed`` (common random numbers).
     """
     require_conditions(problem)
     info = compile_structure(problem)
     P = problem.params
-    H, dx, n = info.horizon, info.state_dim, info.agents
-    dys, dus = info.obs_dims, info.control_dims
-    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
-    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
-    du = cu[-1]
-    S, X, Bm, Y = _primitives(problem)
-    _, Lam, K = (np.asarray(x) for x in _centralized_riccati(as_jax(P)))
+    A, B, E, Q1, Q2 = (np.asarray(x, np.float64) for x in (P.A, P.B, P.E, P.Q1, P.Q2))
+    H, dx, k = info.horizon, info.state_dim, info.n_options
+    dy, du = sum(info.obs_dims), sum(info.control_dims)
+    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    if noise is None:
+        rng = np.random.default_rng(seed)
+        X1 = rng.standard_normal((samples, dx)) @ _sqrt_psd(np.asarray(P.Sigma_1)).T
+        W0 = np.einsum("hij,shj->shi", _sqrt_psd(np.asarray(P.Sigma_0)), rng.standard_normal((samples, H, dx)))
+        Wo = np.einsum("hij,shj->shi", _sqrt_psd(np.asarray(P.Sigma_obs)), rng.standard_normal((samples, H, dy)))
+    else:
+        X1, W0, Wo = (np.asarray(a, np.float64) for a in noise)
+        samples = len(X1)
+        if X1.shape != (samples, dx) or W0.shape != (samples, H, dx) or Wo.shape != (samples, H, dy):
+            raise ProblemError(f"simulate_closed_loop: noise must be (X_1 (s, {dx}), W_0 (s, {H}, {dx}), "
+                               f"W_obs (s, {H}, {dy})); got {X1.shape}, {W0.shape}, {Wo.shape}")
     price = np.asarray(info.layout.option_cost)
-    rng = np.random.default_rng(seed)
-    w, V = np.linalg.eigh(S)
-    xi = rng.standard_normal((samples, S.shape[0])) @ (V * np.sqrt(np.clip(w, 0, None))).T
-    rel = info.release
+    label = [(o.agent, o.label_time) for o in info.options]
+    x = X1.copy()
+    Y, U = np.zeros((samples, H, dy)), np.zeros((samples, H, du))
+    cost, comm = np.zeros(samples), np.zeros(samples)
+    hist: List[History] = [()] * samples
 
-    def ymap(i, t):
-        return Y[t - 1][cy[i - 1]:cy[i]]
+    # The two-phase means are linear in the data [Y, U] (zero initial mean): the filter is run
+    # once per message history on the N = H (dy + du) unit data vectors (one compiled shape per
+    # problem, whatever the number of samples), and applied to the paths as matrices.
+    N = H * (dy + du)
+    basis = np.eye(N)
+    Yb, Ub = basis[:, :H * dy].reshape(N, H, dy), basis[:, H * dy:].reshape(N, H, du)
+    cache: Dict[History, tuple] = {}
 
-    def cond_mean(targets, labels, idx):
-        """E[targets xi | Y^0_labels] for the samples idx: (len(idx), rows)."""
-        if not labels:
-            return np.zeros((len(idx), targets.shape[0]))
-        C = np.vstack([ymap(i, t) for (i, t) in labels])
-        G = targets @ S @ C.T @ np.linalg.pinv(C @ S @ C.T, rcond=1e-12, hermitian=True)
-        return xi[idx] @ (G @ C).T
+    def maps(hs):
+        if hs not in cache:
+            b = np.zeros(k)
+            b[list(hs)] = 1.0
+            bel = two_phase_beliefs(problem, b, Yb, Ub)
+            cache[hs] = (bel.Theta_minus, bel.Theta_plus, value_functions(problem, b))
+        return cache[hs]
 
-    hist = [()] * samples
-    U = np.zeros((samples, H * du))
-    comm = np.zeros(samples)
-    for h in range(1, H + 1):
-        base = {(i, t) for i in range(1, n + 1) for t in range(1, h + 1) if rel[i - 1][t - 1] is not None
-                and rel[i - 1][t - 1] <= h}
-        groups: Dict[History, List[int]] = {}
+    def groups():
+        g: Dict[History, List[int]] = {}
         for s, hs in enumerate(hist):
-            groups.setdefault(hs, []).append(s)
+            g.setdefault(hs, []).append(s)
+        return [(hs, np.asarray(ix)) for hs, ix in g.items()]
+
+    def data(ix):
+        return np.concatenate([Y[ix].reshape(len(ix), -1), U[ix].reshape(len(ix), -1)], axis=1)
+
+    for h in range(1, H + 1):
+        Y[:, h - 1] = x @ E[h - 1].T + Wo[:, h - 1]
         new_hist = list(hist)
-        for hs, idx in groups.items():          # h^-: the rule sees E[X_h | C_{h^-}]
-            idx = np.asarray(idx)
-            common = sorted(base | {(info.options[o].agent, info.options[o].label_time) for o in hs})
-            xm = cond_mean(X[h - 1], common, idx) + U[idx] @ Bm[h - 1].T
-            for j, s in enumerate(idx):
+        for hs, ix in groups():               # h^-: the rule sees E[X_h | C_{h^-}]
+            xm = data(ix) @ maps(hs)[0][:, h - 1, :dx]
+            for j, s in enumerate(ix):
                 m = tuple(int(o) for o in rule(h, xm[j], hs))
                 for o in m:
-                    op = info.options[o]
-                    if op.share_time != h or any((info.options[q].agent, info.options[q].label_time)
-                                                 == (op.agent, op.label_time) for q in hs):
+                    if (not 0 <= o < k or info.options[o].share_time != h
+                            or any(label[q] == label[o] for q in hs) or m.count(o) > 1):
                         raise ProblemError(f"rule: option {o} cannot be shared at time {h} after {hs}")
                 new_hist[s] = hs + m
                 comm[s] += price[list(m)].sum()
         hist = new_hist
-        groups = {}
-        for s, hs in enumerate(hist):
-            groups.setdefault(hs, []).append(s)
-        for hs, idx in groups.items():          # h^+: the team-optimal controls for this history
-            idx = np.asarray(idx)
-            common = sorted(base | {(info.options[o].agent, info.options[o].label_time) for o in hs})
-            private = [[(i, t) for t in range(1, h + 1) if (i, t) not in common] for i in range(1, n + 1)]
-            Zm = np.vstack([X[h - 1]] + [ymap(i, t) for i in range(1, n + 1) for (_, t) in private[i - 1]])
-            mean = cond_mean(Zm, common, idx)
-            e = xi[idx] @ Zm.T - mean                                   # innovations (samples, r)
-            Cz = Zm @ S @ Zm.T
-            if common:
-                Cm = np.vstack([ymap(i, t) for (i, t) in common])
-                Szc = Zm @ S @ Cm.T
-                Cz = Cz - Szc @ np.linalg.pinv(Cm @ S @ Cm.T, rcond=1e-12, hermitian=True) @ Szc.T
-            # free entries F[r, c]: agent i's control rows on agent i's private components
-            free, off = [], dx
-            for i in range(1, n + 1):
-                width = sum(dys[i - 1] for _ in private[i - 1])
-                free += [(r, c) for r in range(cu[i - 1], cu[i]) for c in range(off, off + width)]
-                off += width
-            Lh, Kh = Lam[h - 1], K[h - 1]
-            F = np.zeros((du, Zm.shape[0]))
-            if free:
-                r_idx = np.array([a for a, _ in free])
-                c_idx = np.array([b for _, b in free])
-                Hq = Lh[np.ix_(r_idx, r_idx)] * Cz[np.ix_(c_idx, c_idx)]
-                bq = (Lh @ Kh @ Cz[:dx, :])[r_idx, c_idx]
-                g, *_ = np.linalg.lstsq(Hq, -bq, rcond=1e-12)
-                F[r_idx, c_idx] = g
-            xhat = mean[:, :dx] + U[idx] @ Bm[h - 1].T
-            u = -xhat @ Kh.T + e @ F.T
-            U[idx, (h - 1) * du: h * du] = u
-    Xs = np.einsum("hij,sj->shi", X, xi) + np.einsum("hij,sj->shi", Bm, U)
-    cost = np.einsum("shi,hij,shj->s", Xs, np.asarray(P.Q1), Xs)
-    Us = U.reshape(samples, H, du)
-    cost = cost + np.einsum("shi,hij,shj->s", Us, np.asarray(P.Q2), Us) + comm
+        for hs, ix in groups():               # h^+: Algorithm 1's prescriptions for this history
+            _, plus, vf = maps(hs)
+            th = data(ix) @ plus[:, h - 1]
+            Z = np.concatenate([x[ix]] + [Y[ix, t - 1, cy[i - 1]:cy[i]] for (i, t) in info.slots[h]], axis=1)
+            m = Z.shape[1]
+            U[ix, h - 1] = th[:, :m] @ vf.Ehat[h - 1][:, :m].T + (Z - th[:, :m]) @ vf.F[h - 1][:, :m].T
+        u = U[:, h - 1]
+        cost += np.einsum("si,ij,sj->s", x, Q1[h - 1], x) + np.einsum("si,ij,sj->s", u, Q2[h - 1], u)
+        x = x @ A[h - 1].T + u @ B[h - 1].T + W0[:, h - 1]
+    cost += np.einsum("si,ij,sj->s", x, Q1[H], x) + comm
     return MonteCarloRule(mean=float(cost.mean()), stderr=float(cost.std(ddof=1) / np.sqrt(samples)),
-                          communication=float(comm.mean()), samples=samples)
+                          communication=float(comm.mean()), samples=samples, costs=cost)

@@ -9,7 +9,7 @@ import numpy as np
 
 from .solve import write_atomic
 
-__all__ = ["figure1", "figure2", "relax_gaps", "relax_curves"]
+__all__ = ["make_figure1", "make_figure2", "figure1", "figure2", "relax_gaps", "relax_curves"]
 
 _LABELS = {"one_step_delay": "one-step delay", "one_direction_one_step_delay": "one-direction\none-step delay",
            "single_controller": "single controller", "turn_based": "turn-based"}
@@ -21,24 +21,29 @@ def _save(fig, path):
     write_atomic(path, buf.getvalue())
 
 
-def figure1(rows, path: str, structures: Sequence[str], alphas: Sequence[float]) -> None:
-    """(a) mean control and communication cost, stacked; (b) mean number of shared elements."""
+def make_figure1(rows, structures: Sequence[str], alphas: Sequence[float]):
+    """Figure 1 as a matplotlib Figure: (a) mean control and communication cost, stacked;
+    (b) mean number of shared elements.  Bars coloured by alpha (a sequential map); each
+    legend sits outside its axes, so it never covers a bar."""
+    from matplotlib import colormaps
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
 
-    fig = Figure(figsize=(12, 4.6))
+    fig = Figure(figsize=(13, 5.2), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     width = 0.8 / max(len(alphas), 1)
     x = np.arange(len(structures))
-    colors = [f"C{j}" for j in range(len(alphas))]
+    cmap = colormaps["viridis"]
+    colors = [cmap(0.1 + 0.75 * j / max(len(alphas) - 1, 1)) for j in range(len(alphas))]
     for j, a in enumerate(alphas):
         ctrl = [np.mean([r.control_cost for r in rows if r.structure == s and r.alpha == a]) for s in structures]
         comm = [np.mean([r.communication_cost for r in rows if r.structure == s and r.alpha == a]) for s in structures]
         shared = [np.mean([r.shared_elements for r in rows if r.structure == s and r.alpha == a]) for s in structures]
         pos = x - 0.4 + width * (j + 0.5)
-        ax1.bar(pos, ctrl, width, color=colors[j], label=f"alpha = {a:g}: control")
-        ax1.bar(pos, comm, width, bottom=ctrl, color=colors[j], alpha=0.35, hatch="//",
-                label=f"alpha = {a:g}: communication")
-        ax2.bar(pos, shared, width, color=colors[j], label=f"alpha = {a:g}")
+        ax1.bar(pos, ctrl, width, color=colors[j], edgecolor="k", linewidth=0.4, label=f"alpha = {a:g}")
+        ax1.bar(pos, comm, width, bottom=ctrl, color=colors[j], alpha=0.4, hatch="//", edgecolor="k",
+                linewidth=0.4)
+        ax2.bar(pos, shared, width, color=colors[j], edgecolor="k", linewidth=0.4, label=f"alpha = {a:g}")
     for ax in (ax1, ax2):
         ax.set_xticks(x)
         ax.set_xticklabels([_LABELS.get(s, s) for s in structures], fontsize=8)
@@ -47,34 +52,59 @@ def figure1(rows, path: str, structures: Sequence[str], alphas: Sequence[float])
     ax1.set_ylabel("mean cost (cost units)")
     ax1.set_title(f"(a) optimal cost: control (solid) + communication (hatched)\nmean of {n_seeds} seeds",
                   fontsize=10)
-    ax1.legend(fontsize=7, ncol=2)
+    handles = [Patch(facecolor=c, edgecolor="k", label=f"alpha = {a:g}") for c, a in zip(colors, alphas)]
+    handles += [Patch(facecolor="0.5", edgecolor="k", label="control cost"),
+                Patch(facecolor="0.5", alpha=0.4, hatch="//", edgecolor="k", label="communication cost")]
+    ax1.legend(handles=handles, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3,
+               frameon=False)
     ax2.set_ylabel("mean number of additionally shared elements")
     ax2.set_title(f"(b) additionally shared elements at the optimum\nmean of {n_seeds} seeds", fontsize=10)
-    ax2.legend(fontsize=8)
-    _save(fig, path)
+    ax2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=len(alphas), frameon=False)
+    return fig
 
 
-def figure2(data: Dict[str, dict], path: str, alpha_max: float = 0.6) -> None:
-    """Total cost against alpha for the best schedule with each number N of shared elements."""
+def figure1(rows, path: str, structures: Sequence[str], alphas: Sequence[float]) -> None:
+    """Write :func:`make_figure1` to ``path`` (PNG, whole or not at all)."""
+    _save(make_figure1(rows, structures, alphas), path)
+
+
+def make_figure2(data: Dict[str, dict], alpha_max: float = 0.6):
+    """Figure 2 as a matplotlib Figure: total cost against alpha for the best schedule with
+    each number N of shared elements, one colour per N from a sequential map (colour bar),
+    the lower envelope dashed; the legend sits outside the axes."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import BoundaryNorm
     from matplotlib.figure import Figure
 
     keys = list(data)
-    fig = Figure(figsize=(6 * len(keys), 4.6))
+    fig = Figure(figsize=(6.2 * len(keys) + 1.2, 5.0), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(keys)))
     alpha = np.linspace(0.0, alpha_max, 121)
+    cmap = colormaps["viridis"]
+    n_max = max(len(data[k]["by_count"]) for k in keys) - 1
+    norm = BoundaryNorm(np.arange(-0.5, n_max + 1.5), cmap.N)
     for ax, key, tag in zip(axes, keys, "abcd"):
         by = data[key]["by_count"]
         Ns = [N for N in range(len(by)) if np.isfinite(by[N])]
         lines = np.array([by[N] + alpha * N for N in Ns])
         for k, N in enumerate(Ns):
-            ax.plot(alpha, lines[k], lw=1.0, color=f"C{k % 10}", label=f"N = {N}")
-        ax.plot(alpha, lines.min(axis=0), "k--", lw=2.0, label="optimum (lower envelope)")
+            ax.plot(alpha, lines[k], lw=1.2, color=cmap(norm(N)))
+        ax.plot(alpha, lines.min(axis=0), "--", color="crimson", lw=2.2, label="optimum (lower envelope)")
         ax.set_xlabel("communication price alpha (cost per shared element)")
         ax.set_ylabel("total cost J = control + communication (cost units)")
         ax.set_title(f"({tag}) {_LABELS.get(key, key).replace(chr(10), ' ')}, seed {data[key]['seed']}:\n"
                      "total cost of the best schedule sharing N elements", fontsize=10)
-        ax.legend(fontsize=6, ncol=3)
-    _save(fig, path)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), frameon=False)
+    cb = fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=list(axes), pad=0.02,
+                      ticks=np.arange(0, n_max + 1, max(1, (n_max + 1) // 11)))
+    cb.set_label("N = number of additionally shared elements")
+    return fig
+
+
+def figure2(data: Dict[str, dict], path: str, alpha_max: float = 0.6) -> None:
+    """Write :func:`make_figure2` to ``path`` (PNG, whole or not at all)."""
+    _save(make_figure2(data, alpha_max), path)
 
 
 def relax_gaps(rows, path: str) -> None:

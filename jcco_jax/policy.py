@@ -3,9 +3,15 @@
 * expanded form (the paper's g~*): U_{i,h} = E~_{i,h} Theta_h + F~_{i,h} P~_{i,h}, with the
   CIB mean Theta_h written out as the linear function of the common information (common
   observations *and* common actions) that the filter computes;
-* observation form (the paper's g^{a,*}): the actions substituted out, U = (I - K_U)^{-1} K_Y Y.
+* observation form (the paper's g^{a,*}): the actions substituted out, U = (I - K_U)^{-1} K_Y Y;
+* the recursive form (:func:`policy_recursion`): per time the CIB filter's gains, which
+  update the common estimate Theta_h = E[Z_h | C_h], and the control gains on Theta_h and
+  on each agent's private innovation.  O(H) memory (for a bounded number of possibly
+  private observations per time), where both dense forms grow as H^2 gains over all past
+  variables (:func:`dense_policy_bytes` estimates their size before anything is allocated).
 
-:func:`policy_matrices` is jitted and pure; :func:`optimal_policy` adds the bookkeeping.
+:func:`policy_matrices` and :func:`recursion_arrays` are jitted/pure; :func:`optimal_policy`
+and :func:`policy_recursion` add the bookkeeping.
 """
 
 from __future__ import annotations
@@ -16,13 +22,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, x64
+from ._numerics import RTOL, as_jax, available_memory_bytes, x64
+from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask
 
-__all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms"]
+__all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms",
+           "PolicyRecursion", "recursion_arrays", "slot_index", "policy_recursion", "policy_recursion_json",
+           "recursion_controls", "batch_controls", "recursion_gains", "recursion_monte_carlo", "dense_policy_bytes",
+           "recursion_bytes", "require_dense_policy_fits"]
 
 
 class VariableMaps(NamedTuple):
@@ -200,3 +210,379 @@ def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStru
                 "expanded_form": terms(exp[(i, h)], policy.K, True),
             })
     return out
+
+
+# ----------------------------------------------------------------------------- the recursive form
+
+
+class PolicyRecursion(NamedTuple):
+    """The optimal strategy as a recursion, times h = 1..H (index h - 1); a pytree of arrays.
+
+    With Z_h = [X_h; s_h], s_h the observations that may still be private at h (their
+    values; ``slot_index`` names them) and Theta_h = E[Z_h | C_h] the common estimate
+    (Theta_0 = 0, U_0 = 0, s_0 = 0):
+
+        Theta_h = estimate_prev[h] Theta_{h-1} + control_prev[h] U_{h-1}
+                  + observation[h] Y_h + slot_prev[h] s_{h-1}                 (CIB filter)
+        U_h     = common_gain[h] Theta_h + private_gain[h] (s_h - Theta_h[dx:])
+
+    Agent i's rows of ``private_gain`` are nonzero only on agent i's own slots (its private
+    information); ``observation`` and ``slot_prev`` only on what becomes common at h, and
+    ``control_prev`` only on useful (common) actions, so every agent can run the filter.
+    Shapes (n_Z = dx + D_s, padded over time; padding rows and columns are zero):
+
+    estimate_prev: (H, n_Z, n_Z);  control_prev: (H, n_Z, du);  observation: (H, n_Z, dy);
+    slot_prev: (H, n_Z, D_s);  common_gain: (H, du, n_Z);  private_gain: (H, du, D_s);
+    slot_index: (H, D_s) int, position (t-1) dy + (offset of agent i) + c of component c of
+    slot Y_{i,t} in the time-major observation vector, -1 for padding;  control_cost: ()
+    the optimal expected control cost c~_0 of the schedule.
+    """
+
+    estimate_prev: jax.Array
+    control_prev: jax.Array
+    observation: jax.Array
+    slot_prev: jax.Array
+    common_gain: jax.Array
+    private_gain: jax.Array
+    slot_index: jax.Array
+    control_cost: jax.Array
+
+
+def slot_index(info: InfoStructure) -> np.ndarray:
+    """(H, D_s) int: the observation (flat time-major index) of every slot component of Z_h."""
+    H, dx = info.horizon, info.state_dim
+    D_s = info.n_Z - dx
+    dy = sum(info.obs_dims)
+    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    out = -np.ones((H, D_s), np.int64)
+    for h in range(1, H + 1):
+        off = 0
+        for (i, t) in info.slots[h]:
+            d = info.obs_dims[i - 1]
+            out[h - 1, off:off + d] = (t - 1) * dy + cy[i - 1] + np.arange(d)
+            off += d
+    return out
+
+
+def recursion_arrays(params: Params, layout: Layout, weights, slot_idx, rtol: float = RTOL) -> PolicyRecursion:
+    """The recursive form of the optimal strategy of schedule ``weights`` (k,) (pure, jittable).
+
+    slot_idx: (H, D_s) int from :func:`slot_index`.  Work and memory O(H n_V^2).
+    """
+    stages = stage_arrays(params, layout)
+    mask = schedule_mask(layout, weights)
+    filt = cib_filter(stages, layout, mask, rtol=rtol, with_gain=True)
+    ric = riccati(stages, layout, filt, params.Q1[-1], rtol)
+    n_V = layout.sel.shape[2]
+    n_Z = layout.sel.shape[1]
+    dx = params.A.shape[-1]
+    dy = n_V - n_Z
+    H = params.A.shape[0]
+    sel, G = layout.sel[:H], filt.G[:H]                       # stages 0..H-1 give Theta_1..Theta_H
+    M = sel @ (jnp.eye(n_V) - G)                              # (H, n_Z, n_V)
+    L = sel @ G                                               # gains on V_{h+1}, layout order
+    inv = jnp.argsort(layout.perm[:H], axis=1)
+    L = jnp.take_along_axis(L, inv[:, None, :], axis=2)       # V_{h+1} = [X; Y_{h+1}; slots of Z_h]
+    return PolicyRecursion(estimate_prev=M @ stages.T[:H], control_prev=M @ stages.Tu[:H],
+                           observation=L[:, :, dx:dx + dy], slot_prev=L[:, :, dx + dy:],
+                           common_gain=ric.Ehat[1:], private_gain=ric.F[1:, :, dx:],
+                           slot_index=jnp.asarray(slot_idx), control_cost=ric.c0)
+
+
+_recursion_jit = jax.jit(recursion_arrays)
+
+
+@x64
+def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = None) -> PolicyRecursion:
+    """The optimal strategy of schedule ``bits`` (k,) in recursive form (arrays on the host)."""
+    info = info or compile_structure(problem)
+    bits = np.asarray(bits, np.float64)
+    if bits.shape != (info.n_options,):
+        raise ProblemError(f"bits: expected {info.n_options} entries, got shape {bits.shape}")
+    sl = slot_index(info)
+    rec = PolicyRecursion(*(np.asarray(a) for a in _recursion_jit(as_jax(problem.params), as_jax(info.layout),
+                                                                   jnp.asarray(bits), jnp.asarray(sl))))
+    # a slot already common at h has zero conditional variance, so its private gain is not
+    # determined (the solver may leave a meaningless finite value there); it acts on a zero
+    # innovation, and is set to 0 so that private_gain acts on private information only
+    ct = info.common_time(bits)
+    dy = sum(info.obs_dims)
+    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    F = rec.private_gain.copy()
+    for h in range(1, info.horizon + 1):
+        for c in np.flatnonzero(sl[h - 1] >= 0):
+            t, off = divmod(int(sl[h - 1, c]), dy)
+            j = int(np.searchsorted(cy, off, side="right"))
+            when = ct[(j, t + 1)]
+            if when is not None and when <= h:
+                F[h - 1, :, c] = 0.0
+    return rec._replace(private_gain=F)
+
+
+def recursion_controls(rec: PolicyRecursion, Y):
+    """Controls U (H, du) of the recursion on one observation path Y (H, dy) (pure, jittable).
+
+    Each U_h uses only Y_1..Y_h (the recursion is causal); the filter is fed the controls
+    it produced, as the agents' common filter is.
+    """
+    H, du, n_Z = rec.common_gain.shape
+    dx = n_Z - rec.private_gain.shape[-1]
+    flat = jnp.concatenate([jnp.ravel(Y), jnp.zeros((1,), Y.dtype)])     # index -1: padding -> 0
+
+    def step(carry, xs):
+        theta, u, s = carry
+        Ap, Bp, Ly, Ls, Eh, Fp, idx, y = xs
+        theta = Ap @ theta + Bp @ u + Ly @ y + Ls @ s
+        s = flat[idx]
+        u = Eh @ theta + Fp @ (s - theta[dx:])
+        return (theta, u, s), u
+
+    D_s = rec.private_gain.shape[-1]
+    init = (jnp.zeros(n_Z, Y.dtype), jnp.zeros(du, Y.dtype), jnp.zeros(D_s, Y.dtype))
+    xs = (rec.estimate_prev, rec.control_prev, rec.observation, rec.slot_prev, rec.common_gain, rec.private_gain,
+          rec.slot_index, Y)
+    return jax.lax.scan(step, init, xs)[1]
+
+
+_controls_batch = jax.jit(jax.vmap(recursion_controls, in_axes=(None, 0)))
+
+
+@x64
+def batch_controls(rec: PolicyRecursion, Y) -> np.ndarray:
+    """:func:`recursion_controls` of a batch of observation paths Y (m, H, dy): (m, H, du)."""
+    return np.asarray(_controls_batch(PolicyRecursion(*(jnp.asarray(a) for a in rec)), jnp.asarray(Y, jnp.float64)))
+
+
+@x64
+def recursion_gains(rec: PolicyRecursion) -> np.ndarray:
+    """The observation form (H du, H dy) of a recursion (dense: for small problems and tests),
+    from the controls of the unit observation paths (the recursion is linear in Y)."""
+    H, du = rec.common_gain.shape[:2]
+    dy = rec.observation.shape[-1]
+    U = batch_controls(rec, np.eye(H * dy).reshape(H * dy, H, dy))        # column c: Y = e_c
+    return U.reshape(H * dy, H * du).T
+
+
+def _sqrt_psd(S):
+    w, V = jnp.linalg.eigh(S)
+    return V * jnp.sqrt(jnp.clip(w, 0.0))[..., None, :]
+
+
+def recursion_costs(params: Params, rec: PolicyRecursion, key, samples: int):
+    """Total control cost of ``samples`` runs of the recursion on the true system: (samples,).
+
+    Memory O(samples (H dy + n_Z)): the observation history is kept for the slot look-ups.
+    """
+    A, B, E = params.A, params.B, params.E
+    H, dx = A.shape[0], A.shape[-1]
+    dy = E.shape[1]
+    du = B.shape[-1]
+    n_Z = rec.common_gain.shape[-1]
+    D_s = rec.private_gain.shape[-1]
+    L1, L0, Lo = _sqrt_psd(params.Sigma_1), _sqrt_psd(params.Sigma_0), _sqrt_psd(params.Sigma_obs)
+
+    def one(k):
+        k1, k0, ko = jax.random.split(k, 3)
+        x = L1 @ jax.random.normal(k1, (dx,))
+
+        def step(carry, xs):
+            x, theta, u, s, hist, cost = carry
+            h, kh, A_h, B_h, E_h, Q1, Q2, L0_h, Lo_h, Ap, Bp, Ly, Ls, Eh, Fp, idx = xs
+            ka, kb = jax.random.split(kh)
+            y = E_h @ x + Lo_h @ jax.random.normal(kb, (dy,))
+            hist = jax.lax.dynamic_update_slice(hist, y, (h * dy,))
+            theta = Ap @ theta + Bp @ u + Ly @ y + Ls @ s
+            s = hist[idx]
+            u = Eh @ theta + Fp @ (s - theta[dx:])
+            cost = cost + x @ Q1 @ x + u @ Q2 @ u
+            x = A_h @ x + B_h @ u + L0_h @ jax.random.normal(ka, (dx,))
+            return (x, theta, u, s, hist, cost), None
+
+        init = (x, jnp.zeros(n_Z), jnp.zeros(du), jnp.zeros(D_s), jnp.zeros(H * dy + 1), jnp.zeros(()))
+        xs = (jnp.arange(H), jax.random.split(jax.random.fold_in(k0, 1), H), A, B, E, params.Q1[:H], params.Q2,
+              L0, Lo, rec.estimate_prev, rec.control_prev, rec.observation, rec.slot_prev, rec.common_gain,
+              rec.private_gain, rec.slot_index)
+        (xT, *_, cost), _ = jax.lax.scan(step, init, xs)
+        return cost + xT @ params.Q1[H] @ xT
+
+    return jax.vmap(one)(jax.random.split(key, samples))
+
+
+_recursion_costs = jax.jit(recursion_costs, static_argnames=("samples",))
+
+
+@x64
+def recursion_monte_carlo(problem: Problem, rec: PolicyRecursion, *, samples: int = 20_000, seed: int = 0,
+                          batch: int = 10_000):
+    """Monte Carlo estimate (mean, standard error) of the recursion's control cost on the true system."""
+    params = as_jax(problem.params)
+    rec = PolicyRecursion(*(jnp.asarray(a) for a in rec))
+    key = jax.random.PRNGKey(seed)
+    out, done = [], 0
+    while done < samples:
+        key, sub = jax.random.split(key)
+        out.append(np.asarray(_recursion_costs(params, rec, sub, samples=batch))[: samples - done])
+        done += out[-1].shape[0]
+    c = np.concatenate(out)
+    return float(c.mean()), float(c.std(ddof=1) / np.sqrt(c.size))
+
+
+def _mat(M) -> list:
+    return np.asarray(M, np.float64).tolist()
+
+
+def policy_recursion_json(problem: Problem, bits, rec: PolicyRecursion,
+                          info: Optional[InfoStructure] = None) -> Dict:
+    """A JSON-able form of the recursion: the estimate's components and, per time, the
+    filter's gains and each agent's control gains (matrices trimmed to the real sizes).
+
+    ``{"estimate_definition", "control_cost", "times": [{"time", "estimate": [components of
+    Z_h], "filter": {"previous_estimate", "previous_controls", "observations",
+    "previous_slots"}, "controls": [{"agent", "common_gain", "private": [{"variable": "Y",
+    "agent", "time", "gain"}]}]}]}``; ``private`` lists the agent's own observations that
+    are still private at h under the schedule, with the gain on Y - E[Y | C_h].
+    """
+    info = info or compile_structure(problem)
+    H, dx, n = info.horizon, info.state_dim, info.agents
+    dys = info.obs_dims
+    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
+    ct = info.common_time(np.asarray(bits))
+    rec = PolicyRecursion(*(np.asarray(a) for a in rec))
+
+    def comps(h):
+        out = [{"variable": "X", "dim": dx}]
+        out += [{"variable": "Y", "agent": i, "time": t, "dim": dys[i - 1]} for (i, t) in info.slots[h]]
+        return out
+
+    size = [dx + sum(dys[i - 1] for (i, t) in info.slots[h]) for h in range(H + 1)]
+    times = []
+    for h in range(1, H + 1):
+        nz, nz0 = size[h], size[h - 1]
+        controls = []
+        for i in range(1, n + 1):
+            rows = slice(cu[i - 1], cu[i])
+            private, off = [], 0
+            for (j, t) in info.slots[h]:
+                d = dys[j - 1]
+                c = ct[(j, t)]
+                if j == i and (c is None or c > h):
+                    private.append({"variable": "Y", "agent": j, "time": t,
+                                    "gain": _mat(rec.private_gain[h - 1, rows, off:off + d])})
+                off += d
+            controls.append({"agent": i, "common_gain": _mat(rec.common_gain[h - 1, rows, :nz]), "private": private})
+        times.append({
+            "time": h,
+            "estimate": comps(h),
+            "filter": {"previous_estimate": _mat(rec.estimate_prev[h - 1, :nz, :nz0]),
+                       "previous_controls": _mat(rec.control_prev[h - 1, :nz]),
+                       "observations": _mat(rec.observation[h - 1, :nz]),
+                       "previous_slots": _mat(rec.slot_prev[h - 1, :nz, :nz0 - dx])},
+            "controls": controls,
+        })
+    return {
+        "estimate_definition": "Theta_h = E[Z_h | common information at h], Z_h = [X_h; estimate components]; "
+                               "Theta_h = previous_estimate Theta_{h-1} + previous_controls U_{h-1} "
+                               "+ observations Y_h + previous_slots s_{h-1} (Theta_0 = 0, U_0 = 0); "
+                               "U_{i,h} = common_gain Theta_h + sum over private of gain (Y - E[Y | C_h])",
+        "control_cost": float(rec.control_cost),
+        "times": times,
+    }
+
+
+# ----------------------------------------------------------------------------- sizes before allocating
+
+#: Bytes per term of the spec's policy list: growth of the peak RSS of optimal_policy +
+#: policy_terms + json.dumps per term, measured on CPython 3.12 (one-step delay, n = 2,
+#: H = 100 and 200: 199 and 491 MB for 59,934 and 239,868 terms, so 1.62 kB per term; dict,
+#: lists, float, JSON text, allocator slack); a d x e gain adds about 64 bytes per entry.
+_TERM_BYTES = 1560
+_ENTRY_BYTES = 64
+
+
+def _term_counts(info: InfoStructure, bits=None):
+    """(terms, gain entries) of the spec's ``policy`` list, counted in O(n H) without building
+    it: exact for ``bits``; without, the largest over schedules (every observation that has a
+    sharing option shared at its own time)."""
+    H, n = info.horizon, info.agents
+    dys = np.asarray(info.obs_dims, np.int64)
+    dus = np.asarray(info.control_dims, np.int64)
+    INF = H + 1
+    C = np.array([[INF if r is None else r for r in row] for row in info.release], np.int64)   # (n, H)
+    if bits is None:
+        for (i, t) in info.choice_obs:
+            C[i - 1, t - 1] = t
+    else:
+        for b, o in zip(np.asarray(bits), info.options):
+            if b:
+                C[o.agent - 1, o.label_time - 1] = min(C[o.agent - 1, o.label_time - 1], o.share_time)
+    t = np.arange(1, H + 1)
+    start = np.maximum(C, t[None, :])                                    # common to everyone from h = start
+    hist = np.zeros((n, H + 2), np.int64)
+    np.add.at(hist, (np.repeat(np.arange(n), H), np.minimum(start, INF).ravel()), 1)
+    common_h = np.cumsum(hist.sum(axis=0))[1:H + 1]                      # #common observations at h
+    common_el = np.cumsum((hist * dys[:, None]).sum(axis=0))[1:H + 1]
+    # agent i's own observations still private at h: t <= h < start
+    own = np.zeros((n, H + 2), np.int64)
+    np.add.at(own, (np.repeat(np.arange(n), H), np.tile(t, n)), 1)
+    np.add.at(own, (np.repeat(np.arange(n), H), np.minimum(start, INF).ravel()), -1)
+    own_h = np.cumsum(own, axis=1)[:, 1:H + 1]                          # (n, H)
+    useful = np.array([[info.action_common_time(j, s) is not None for j in range(1, n + 1)]
+                       for s in range(1, H + 1)], bool)                 # (H, n): U_{j,s} common from s + 1
+    act_h = np.concatenate([[0], np.cumsum(useful.sum(axis=1))])[:H]     # actions common at h
+    act_el = np.concatenate([[0], np.cumsum((useful * dus[None, :]).sum(axis=1))])[:H]
+    obs_terms = n * common_h + own_h.sum(axis=0)                         # per h, summed over agents
+    terms = int(np.sum(2 * obs_terms + n * act_h))
+    obs_el = common_el[None, :] + own_h * dys[:, None]                   # (n, H) observation elements
+    entries = int(np.sum(dus[:, None] * (2 * obs_el + act_el[None, :])))
+    return terms, entries
+
+
+def dense_policy_bytes(info: InfoStructure, bits=None) -> int:
+    """Estimated peak bytes of the dense forms (the spec's ``policy``) before allocating them.
+
+    Counts the variable maps and the expanded-form scan (float64, host and device copies),
+    the observation-form solve, the information masks, and the Python term list with its
+    JSON text (``_TERM_BYTES`` per term, ``_ENTRY_BYTES`` per gain entry).  ``bits`` gives
+    the exact term count of that schedule; without it, an upper bound.  Grows as H^2
+    (n H times up to n H terms each).
+    """
+    H, n, dx = info.horizon, info.agents, info.state_dim
+    dy, du = sum(info.obs_dims), sum(info.control_dims)
+    N = H * (dy + du)
+    maps = (H + 1) * (info.n_V + info.n_Z + du) * N * 8
+    scan = (H + 1) * (info.n_Z + 2 * du) * N * 8          # Psi, the two einsums
+    dense = (H * du) * N * 8 * 2 + (H * du) ** 2 * 8 * 3 + (H * du) * (H * dy) * 8
+    masks = 2 * n * H * N
+    terms, entries = _term_counts(info, bits)
+    return int(2 * maps + 2 * scan + dense + masks + terms * _TERM_BYTES + entries * _ENTRY_BYTES)
+
+
+def recursion_bytes(info: InfoStructure) -> int:
+    """Estimated bytes of :func:`policy_recursion` (the filter and Riccati stage arrays it
+    computes from, and the result): O(H n_V^2)."""
+    H, n_Z, n_V = info.horizon, info.n_Z, info.n_V
+    du, dy = sum(info.control_dims), sum(info.obs_dims)
+    per_stage = 8 * (6 * n_V * n_V + 4 * n_V * n_Z + 6 * n_Z * n_Z + 4 * du * n_Z + n_Z * (dy + n_Z))
+    return int((H + 1) * per_stage)
+
+
+def _fmt_bytes(b: float) -> str:
+    for unit, s in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= s:
+            return f"{b / s:.1f} {unit}"
+    return f"{int(b)} B"
+
+
+def require_dense_policy_fits(info: InfoStructure, bits=None, limit: Optional[int] = None) -> int:
+    """Refuse (one-line :class:`ProblemError`) when the dense policy would not fit in
+    ``limit`` bytes (default: half the memory available now); returns the estimate."""
+    est = dense_policy_bytes(info, bits)
+    avail = available_memory_bytes() if limit is None else None
+    lim = limit if limit is not None else (None if avail is None else avail // 2)
+    if lim is not None and est > lim:
+        where = f"{_fmt_bytes(lim)} limit" if limit is not None else f"half of the {_fmt_bytes(avail)} of memory available"
+        raise ProblemError(
+            f"policy: the dense policy tables (the answer's policy field) would need about {_fmt_bytes(est)}, "
+            f"more than {where}; rerun with --no-policy (the recursive form, jcco_jax.policy_recursion, "
+            f"needs about {_fmt_bytes(recursion_bytes(info))})")
+    return est

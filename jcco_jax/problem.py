@@ -432,3 +432,46 @@ def make_problem(
         "communication": {"cost_per_element": alpha if np.isscalar(alpha) else list(alpha)},
     }
     return problem_from_dict(d)
+
+
+def time_invariant_problem(
+    *, A, B, E, Sigma_0, Sigma_obs, Q1, Q2, Sigma_1, baseline: dict, alpha, horizon: int,
+    Q1_final=None, name: str = "",
+) -> Problem:
+    """A time-invariant problem from matrices without a time axis, repeated over ``horizon``.
+
+    A: (dx, dx); B: a list of n matrices (dx, d_u^i); E: a list of n matrices (d_y^i, dx);
+    Sigma_0: (dx, dx); Sigma_obs: a list of n matrices (d_y^i, d_y^i); Q1: (dx, dx) (also the
+    terminal cost unless ``Q1_final`` is given); Q2: (du, du), du = sum_i d_u^i; Sigma_1:
+    (dx, dx); baseline: as in a problem file (``{"structure": ...}`` or ``{"release": R}``
+    with R for this horizon); alpha: a number or one per agent.  Validated like a problem
+    file (:class:`ProblemError` naming the key), so every finite-horizon function accepts
+    the result, and ``jcco_jax.stationary`` detects its period 1.
+    """
+    if not _is_int(horizon) or horizon < 1:
+        raise ProblemError(f"horizon: must be an integer >= 1, got {_short(horizon)}")
+    if not isinstance(B, (list, tuple)) or not isinstance(E, (list, tuple)) or not isinstance(Sigma_obs, (list, tuple)):
+        raise ProblemError("B, E, Sigma_obs: expected one matrix per agent (a list)")
+    n = len(B)
+    if len(E) != n or len(Sigma_obs) != n:
+        raise ProblemError(f"E, Sigma_obs: expected {n} matrices (one per agent, as B), got {len(E)} and {len(Sigma_obs)}")
+    Bs = [np.atleast_2d(np.asarray(b, np.float64)) for b in B]
+    Es = [np.atleast_2d(np.asarray(e, np.float64)) for e in E]
+    Ss = [np.atleast_2d(np.asarray(s, np.float64)) for s in Sigma_obs]
+    H = int(horizon)
+
+    def m(x):
+        return np.atleast_2d(np.asarray(x, np.float64)).tolist()
+
+    q_end = Q1 if Q1_final is None else Q1_final
+    d = {
+        "format": FORMAT, "name": name, "horizon": H, "agents": n,
+        "state_dim": int(np.atleast_2d(np.asarray(A)).shape[0]),
+        "obs_dims": [int(e.shape[0]) for e in Es], "control_dims": [int(b.shape[1]) for b in Bs],
+        "A": [m(A)] * H, "B": [[b.tolist() for b in Bs]] * H, "E": [[e.tolist() for e in Es]] * H,
+        "Sigma_1": m(Sigma_1), "Sigma_0": [m(Sigma_0)] * H,
+        "Sigma_obs": [[s.tolist() for s in Ss]] * H,
+        "Q1": [m(Q1)] * H + [m(q_end)], "Q2": [m(Q2)] * H, "baseline": baseline,
+        "communication": {"cost_per_element": alpha if np.isscalar(alpha) else [float(a) for a in alpha]},
+    }
+    return problem_from_dict(d)

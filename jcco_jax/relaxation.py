@@ -196,25 +196,47 @@ _reference_jit = jax.jit(_reference)
 _tables_jit = jax.jit(_tables)
 
 
+def _concrete_tree(tree, where: str):
+    """``tree`` unchanged after checking that no leaf is a tracer (what a cache may keep)."""
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if isinstance(leaf, jax.core.Tracer):
+            raise AssertionError(f"{where}: a traced value would outlive its trace")  # pragma: no cover
+    return tree
+
+
 @x64
 def relaxed_problem(problem: Problem, info: Optional[InfoStructure] = None) -> RelaxedProblem:
-    """The Theorem 4 engine's data for ``problem`` (conditions checked)."""
+    """The Theorem 4 engine's data for ``problem`` (conditions checked).
+
+    Always concrete arrays, even when called inside ``jit``/``grad``/``vmap``: the data
+    depend only on the (NumPy) problem, so they are computed eagerly
+    (``jax.ensure_compile_time_eval``) and never become tracers of the caller's trace.
+    Build it once and close over it: ``jax.jit(lambda w: relaxed_objective(rp, w))``.
+    """
     require_conditions(problem)
     info = info or compile_structure(problem)
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-    return RelaxedProblem(params=params, layout=layout, ref_var=_reference_jit(params, layout))
+    with jax.ensure_compile_time_eval():
+        params, layout = as_jax(problem.params), as_jax(info.layout)
+        rp = RelaxedProblem(params=params, layout=layout, ref_var=_reference_jit(params, layout))
+    return _concrete_tree(rp, "relaxed_problem")
 
 
 @x64
 def relaxed_tables(problem: Problem, info: Optional[InfoStructure] = None) -> RelaxedTables:
-    """The decomposition engine's data for ``problem`` (conditions checked)."""
+    """The decomposition engine's data for ``problem`` (conditions checked); concrete even
+    under a trace, like :func:`relaxed_problem`."""
     require_conditions(problem)
     info = info or compile_structure(problem)
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-    idx = tuple(jnp.asarray(x) for x in _measurement_index(info))
-    return _tables_jit(params, layout, _reference_jit(params, layout), *idx)
+    with jax.ensure_compile_time_eval():
+        params, layout = as_jax(problem.params), as_jax(info.layout)
+        idx = tuple(jnp.asarray(x) for x in _measurement_index(info))
+        rt = _tables_jit(params, layout, _reference_jit(params, layout), *idx)
+    return _concrete_tree(rt, "relaxed_tables")
 
 
+#: id(problem) -> (problem, RelaxedProblem), at most 16 entries.  Filled only with concrete
+#: arrays (:func:`relaxed_problem` computes eagerly even under a trace), so a first call
+#: under ``jit``/``grad``/``vmap`` cannot leave tracers here (issue 16).
 _CACHE: dict = {}
 
 
@@ -222,35 +244,50 @@ def _cached_relaxed_problem(problem: Problem) -> RelaxedProblem:
     key = id(problem)
     hit = _CACHE.get(key)
     if hit is None or hit[0] is not problem:
+        rp = relaxed_problem(problem)
         if len(_CACHE) >= 16:
             _CACHE.pop(next(iter(_CACHE)))
-        hit = (problem, relaxed_problem(problem))
+        hit = (problem, _concrete_tree(rp, "relaxed_total_cost cache"))
         _CACHE[key] = hit
     return hit[1]
 
 
 _objective_jit = jax.jit(relaxed_objective)
+_objective_decomposition_jit = jax.jit(relaxed_objective_decomposition)
 
 
-def relaxed_total_cost(problem: Problem, weights):
+def relaxed_total_cost(problem, weights):
     """J(w) + alpha-cost of the float64 weights (k,) in the spec's option order: a scalar.
 
-    Concrete weights outside [0, 1] are refused (traced ones cannot be checked).
-    Jittable and differentiable in ``weights`` (close over ``problem``), e.g.
+    ``problem``: a :class:`Problem` (its :class:`RelaxedProblem` is built once, eagerly,
+    and reused), a :class:`RelaxedProblem` (Theorem 4 engine; its arrays may be traced,
+    e.g. stacked instances under ``vmap`` or ``grad`` in ``params``) or a
+    :class:`RelaxedTables` (decomposition engine).  Concrete weights outside [0, 1] are
+    refused (traced ones cannot be checked).  Jittable, vmappable and differentiable in
+    ``weights`` in any order of first use (close over ``problem``), e.g.
     ``jax.grad(lambda w: relaxed_total_cost(problem, w))``.  64-bit JAX must be enabled
     for tracing (``jax.config.update('jax_enable_x64', True)``); float32 weights are refused.
     """
-    rp = _cached_relaxed_problem(problem)
+    if isinstance(problem, RelaxedTables):
+        data, objective, cost = problem, _objective_decomposition_jit, problem.option_cost
+    elif isinstance(problem, RelaxedProblem):
+        data, objective, cost = problem, _objective_jit, problem.layout.option_cost
+    elif isinstance(problem, Problem):
+        data = _cached_relaxed_problem(problem)
+        objective, cost = _objective_jit, data.layout.option_cost
+    else:
+        raise TypeError(f"relaxed_total_cost: expected a Problem, RelaxedProblem or RelaxedTables, "
+                        f"got {type(problem).__name__}")
     w = jnp.asarray(weights)
     if w.dtype != jnp.float64:
         raise TypeError(f"relaxed_total_cost: weights must be float64, got {w.dtype} (enable jax_enable_x64)")
-    if w.shape != rp.layout.option_cost.shape:
-        raise ProblemError(f"weights: expected shape {tuple(rp.layout.option_cost.shape)}, got {tuple(w.shape)}")
+    if w.shape != cost.shape:
+        raise ProblemError(f"weights: expected shape {tuple(cost.shape)}, got {tuple(w.shape)}")
     wn = concrete(w)
     if wn is not None:                           # concrete weights: refuse what would give NaN
         if not np.all(np.isfinite(wn) & (wn >= 0) & (wn <= 1)):
             raise ProblemError("weights: every weight must be a finite number in [0, 1]")
-    return _objective_jit(rp, w)
+    return objective(data, w)
 
 
 # ----------------------------------------------------------------------------- rounding, local search

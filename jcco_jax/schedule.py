@@ -28,6 +28,7 @@ __all__ = [
     "index_to_bits",
     "bits_to_index",
     "schedule_count",
+    "full_sharing_bits",
 ]
 
 
@@ -151,3 +152,8 @@ def bits_to_index(info: InfoStructure, bits) -> int:
 def schedule_count(info: InfoStructure, prune: bool = False) -> int:
     """The number of distinct schedules (a Python int: it may exceed every integer dtype)."""
     return int(np.prod(_radix_tables(info, prune)[0], dtype=object)) if info.n_options else 1
+
+
+def full_sharing_bits(info: InfoStructure) -> np.ndarray:
+    """(k,) 0/1: every observation shared at its own time (where it may be private then)."""
+    return np.array([1 if o.share_time == o.label_time else 0 for o in info.options], dtype=np.int64)

@@ -13,11 +13,11 @@ from ._numerics import x64
 from .errors import ProblemError
 from .policy import Policy, optimal_policy, policy_terms
 from .problem import Problem
-from .schedule import index_to_bits
+from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
 from .search.exhaustive import SearchResult, exhaustive_search
 from .structure import InfoStructure, compile_structure, require_conditions
 
-__all__ = ["Solution", "solve", "solution_json", "solution_report", "write_atomic"]
+__all__ = ["Solution", "solve", "solution_json", "solution_report", "bound_json", "write_atomic", "METHODS"]
 
 SOLUTION_FORMAT = "jcco-solution/1"
 
@@ -35,56 +35,92 @@ class Solution(NamedTuple):
     policy: Policy
 
 
-METHODS = ("auto", "exhaustive", "decomposition")
+METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 
 
 def choose_method(info: InfoStructure, method: str = "auto", keep_all: bool = False) -> str:
-    """``auto``: the decomposition (exact whenever the paper's conditions hold) unless too
-    many observations may be private at one time."""
-    from .search.decomposition import MAX_SLOTS
+    """``auto``: the decomposition (exact whenever the paper's conditions hold) where its
+    tables fit this machine's memory and its estimated time is short, else the bounded
+    search (exact where it proves optimality, else a certified gap).  An explicit method
+    that cannot finish is refused in one line (:mod:`jcco_jax.limits`)."""
+    from .limits import decomposition_estimate, require_decomposition, require_exhaustive
     if method not in METHODS:
         raise ProblemError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if method == "exhaustive":
+        require_exhaustive(info)
+    elif method == "decomposition":
+        require_decomposition(info)
     if method != "auto":
         return method
-    m = max(len(s) for s in info.slots)
-    return "exhaustive" if m > MAX_SLOTS else "decomposition"
+    est = decomposition_estimate(info)
+    return "decomposition" if est.fits and est.seconds <= AUTO_DECOMPOSITION_SECONDS else "bounded"
+
+
+#: ``auto`` prefers the bounded search where the decomposition's estimated time is longer.
+AUTO_DECOMPOSITION_SECONDS = 30.0
 
 
 @x64
 def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_all: bool = False,
-          progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True) -> Solution:
+          progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True,
+          time_limit: Optional[float] = None, gap: float = 0.0) -> Solution:
     """Check the paper's conditions, find the optimal schedule, and build the optimal policy.
 
     method: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the per-time
-    dynamic program, docs/decomposition.md) or ``auto``; ``prune``: only schedules that
-    share each observation at its own time or never (exact); ``keep_all``: every
-    schedule's costs (exhaustive); ``policy=False`` skips the strategy (for huge problems).
+    dynamic program, docs/decomposition.md), ``bounded`` (branch and bound with a certified
+    lower bound, docs/bounded.md) or ``auto``; ``prune``: only schedules that share each
+    observation at its own time or never (exact); ``keep_all``: every schedule's costs;
+    ``policy=False`` skips the strategy (for huge problems); ``time_limit`` (seconds; the
+    bounded search only, default :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) and
+    ``gap`` (relative) stop a bounded search early with its certified bound.
     """
-    from .search.decomposition import decomposition_search
+    from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
+    from .limits import require_structure_fits
+    from .search.decomposition import decomposition_costs, decomposition_search
+    require_structure_fits(problem)
     require_conditions(problem)
     info = compile_structure(problem)
     method = choose_method(info, method, keep_all)
+    if keep_all:
+        from .limits import require_exhaustive
+        require_exhaustive(info, prune=prune, what="--all-schedules")
     if method == "exhaustive":
         search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
                                    info=info, prune=prune, check=False)
+    elif method == "bounded":
+        search, _ = bounded_search(problem, info=info, check=False, progress=progress, gap=gap,
+                                   time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
     else:
         search = decomposition_search(problem, prune=prune, info=info, check=False)
-        if keep_all:  # every schedule's cost by the decomposition (same order as exhaustive)
-            from .search.decomposition import decomposition_costs
-            all_bits = np.asarray(index_to_bits(info, np.arange(search.evaluated), prune=prune))
-            ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
-            search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
+    if keep_all and search.control_costs is None:  # every schedule's cost by the decomposition (exhaustive order)
+        all_bits = np.asarray(index_to_bits(info, np.arange(schedule_count(info, prune)), prune=prune))
+        ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
+        search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
+    if search.full_sharing_control is None:
+        full = float(schedule_costs(problem, full_sharing_bits(info)[None])[0])
+        search = search._replace(full_sharing_control=full)
     bits = search.best_bits
+    comm = float(bits @ info.layout.option_cost)
     if not policy:
-        comm = float(bits @ info.layout.option_cost)
         return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                         communication_cost=comm, total_cost=search.best_control + comm, policy=None)
     policy, c0 = optimal_policy(problem, bits, info=info)
-    comm = float(bits @ info.layout.option_cost)
     if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * max(1.0, abs(c0)):
         raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
     return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                     communication_cost=comm, total_cost=search.best_control + comm, policy=policy)
+
+
+def bound_json(search: SearchResult, total: Optional[float] = None) -> Dict[str, Any]:
+    """``{"lower", "gap", "proven_optimal"}`` of a search; ``total``: the cost of the schedule
+    the bound is reported for (default: the search's own best)."""
+    total = search.best_total if total is None else float(total)
+    lower = search.best_total if search.lower_bound is None else search.lower_bound
+    lower = min(lower, total)
+    proven = bool(search.proven_optimal and total <= search.best_total + 1e-12 * max(1.0, abs(total)))
+    if proven:
+        lower = total
+    return {"lower": lower, "gap": (total - lower) / abs(total) if total else 0.0, "proven_optimal": proven}
 
 
 def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
@@ -103,6 +139,10 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
         },
         "no_sharing": {"total_cost": sol.search.no_sharing_control,
                        "control_cost": sol.search.no_sharing_control},
+        "full_sharing": {"total_cost": sol.search.full_sharing_control + float(full_sharing_bits(info)
+                                                                                @ info.layout.option_cost),
+                         "control_cost": sol.search.full_sharing_control},
+        "bound": bound_json(sol.search),
         "method": sol.search.method,
         "schedules_evaluated": int(sol.search.evaluated),
     }
@@ -110,7 +150,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
         if sol.search.control_costs is None:
             raise ValueError("solve(keep_all=True) is needed for all_schedules")
         prune = sol.search.method.endswith("(pruned)")
-        bits = np.asarray(index_to_bits(info, np.arange(sol.search.evaluated), prune=prune)).astype(int)
+        bits = np.asarray(index_to_bits(info, np.arange(len(sol.search.control_costs)), prune=prune)).astype(int)
         out["schedules"] = [
             {"bits": b.tolist(), "control_cost": float(c), "total_cost": float(t)}
             for b, c, t in zip(bits, sol.search.control_costs, sol.search.total_costs)
@@ -146,6 +186,8 @@ def solution_report(sol: Solution) -> str:
         "optimal schedule:",
     ]
     shares = [o for b, o in zip(sol.bits, info.options) if b]
+    bound = bound_json(sol.search)
+    full_total = sol.search.full_sharing_control + float(full_sharing_bits(info) @ info.layout.option_cost)
     if shares:
         lines += [f"  share Y_{{{o.agent},{o.label_time}}} at time {o.share_time}" for o in shares]
     else:
@@ -158,6 +200,10 @@ def solution_report(sol: Solution) -> str:
         f"  communication cost    {sol.communication_cost:14.6f}",
         f"  total cost J          {sol.total_cost:14.6f}",
         f"  no sharing: total     {sol.search.no_sharing_control:14.6f}",
+        f"  full sharing: total   {full_total:14.6f}   (control {sol.search.full_sharing_control:.6f}: "
+        "every observation shared at once)",
+        f"  lower bound           {bound['lower']:14.6f}   "
+        + ("(proven optimal)" if bound["proven_optimal"] else f"(NOT proven optimal: certified gap {bound['gap']:.3%})"),
         "",
         "optimal control strategy (expanded form: CIB mean over common information; observation form):",
     ]

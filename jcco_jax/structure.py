@@ -185,15 +185,15 @@ def compile_structure(problem: Problem) -> InfoStructure:
     choice_obs = tuple(sorted(by_obs))
     choice_options = tuple(tuple(sorted(by_obs[q], key=lambda k: options[k].share_time)) for q in choice_obs)
 
-    def private_possible(i, t, h):
-        r = rel[i - 1][t - 1]
-        return t <= h and (r is None or h < r)
-
     # slots[h]: observations that may be private at h^+, h = 0..H+1 (empty at 0 and H+1)
-    slots = [()]
-    for h in range(1, H + 1):
-        slots.append(tuple((i, t) for i in range(1, n + 1) for t in range(1, h + 1) if private_possible(i, t, h)))
-    slots.append(())
+    # built from each observation's window t..R(i,t)-1: work proportional to the slots
+    windows = [[] for _ in range(H + 2)]
+    for i in range(1, n + 1):
+        for t in range(1, H + 1):
+            r = rel[i - 1][t - 1]
+            for h in range(t, H + 1 if r is None else min(r, H + 1)):
+                windows[h].append((i, t))
+    slots = [()] + [tuple(sorted(windows[h])) for h in range(1, H + 1)] + [()]
     slot_pos = []  # slot_pos[h][(i, t)] = offset within the slot part of Z_h
     D_s = 0
     for h in range(H + 2):

@@ -4,6 +4,7 @@ import pathlib
 import shutil
 import sys
 import tempfile
+import zlib
 
 import jax
 import numpy as np
@@ -54,6 +55,17 @@ def paper_dict():
     return json.loads(PAPER_EXAMPLE.read_text())
 
 
+def seed_of(name: str) -> int:
+    """A test's own seed: CRC-32 of its name (different tests draw different problems, a test
+    draws the same ones on every run)."""
+    return zlib.crc32(name.encode())
+
+
 @pytest.fixture
-def rng():
-    return np.random.default_rng(20261213)
+def seed(request):
+    return seed_of(request.node.nodeid)
+
+
+@pytest.fixture
+def rng(seed):
+    return np.random.default_rng(seed)

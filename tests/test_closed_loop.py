@@ -1,113 +1,331 @@
-"""Closed-loop communication: Algorithm 1 on the message-history tree against the open-loop
-optimum (decomposition and exhaustive), and Monte Carlo of closed-loop rules on the true system."""
+"""Closed-loop communication (Section V, Algorithm 1; docs/closed_loop.md).
+
+The certification is the independent oracle of tests/reference.py (NumPy, no library code):
+closed-loop rules that react to the common estimate, evaluated on the true system with paired
+samples (common random numbers and a zero-mean control variate), against the open-loop
+optimum of the Ho-Chu reference.  The library's Algorithm 1, its closed-loop simulator, its
+two-phase beliefs and its value functions are then checked against that oracle, exactly
+where an exact evaluation exists.  That the quadratic part R_h of the value functions does
+not depend on the message history is a structural fact of the recursion (R_h never reads the
+filter), asserted as such and not as evidence for the theorem.
+"""
 
 import json
 
+import chex
 import numpy as np
 import pytest
 
 import jcco_jax
+import reference as R
 from jcco_jax.cli import main
 from jcco_jax.closed_loop import closed_loop_solve, simulate_closed_loop
 from problems import random_problem
 
+# A Monte Carlo comparison passes within 4 standard errors; a difference of 6 SE is detected
+# with probability >= 97.7 % (one-sided normal tail at 2 SE).  "Detectable" below means 6 SE.
+BAND, DETECT = 4.0, 6.0
+PAPER_PATHS = 200_000
+RANDOM_PATHS = 150_000
+
 CASES = [("one_step_delay", dict(n=2, H=3)), ("one_direction_one_step_delay", dict(n=2, H=3)),
-         ("single_controller", dict(n=2, H=3, delay=2)), ("turn_based", dict(n=2, H=3))]
+         ("single_controller", dict(n=2, H=3, delay=2)), ("single_controller", dict(n=2, H=4, delay=3)),
+         ("turn_based", dict(n=2, H=3))]
 
 
-@pytest.mark.parametrize("structure,kw", CASES, ids=[c[0] for c in CASES])
-def test_algorithm1_equals_open_loop_optimum(structure, kw):
-    p = random_problem(np.random.default_rng(11), structure, alpha=0.05, **kw)
-    r = closed_loop_solve(p)
-    ex = jcco_jax.exhaustive_search(p)
-    assert not r.depends_on_common_information and r.quadratic_deviation <= 1e-12
-    assert r.method == "message-history tree" and r.histories >= jcco_jax.compile_structure(p).horizon
-    assert r.total_cost == pytest.approx(ex.best_total, rel=1e-10)        # never above, here equal
-    assert r.total_cost == pytest.approx(r.open_loop_total, rel=1e-10)
+def _id(c):
+    return f"{c[0]}-H{c[1]['H']}" + (f"-d{c[1]['delay']}" if "delay" in c[1] else "")
+
+
+class Table:
+    """The reference's exact open-loop table of a problem: every schedule's total cost."""
+
+    def __init__(self, problem):
+        self.options, bits, self.control, self.total = R.all_schedule_costs(problem)
+        self.sets = [frozenset(o for b, o in zip(row, self.options) if b) for row in bits]
+        self.cost = dict(zip(self.sets, self.total))
+        self.best = self.sets[int(np.argmin(self.total))]
+        self.optimum = float(self.total.min())
+        self.gap = float(np.sort(self.total)[1] - self.optimum)     # best vs second-best schedule
+
+    def continuation(self, history, h):
+        """The cheapest schedule that agrees with ``history`` (options of times < h) before h."""
+        past = frozenset(history)
+        ok = [s for s in self.sets if {o for o in s if o[2] < h} == past]
+        return min(ok, key=self.cost.get)
+
+
+def _paths(problem, n, seed):
+    """n samples of the primitive randomness xi = [X_1, W_0, W_obs] (the reference's layout)."""
+    L = R.primitive_sqrt(problem)
+    return np.random.default_rng(seed).standard_normal((n, L.shape[0])) @ L.T
+
+
+def _noise(problem, xi):
+    """The same samples as (X_1, W_0, W_obs) for the library's simulator."""
+    H, dx, dy = problem.horizon, problem.state_dim, sum(problem.obs_dims)
+    s = len(xi)
+    return xi[:, :dx], xi[:, dx:dx + H * dx].reshape(s, H, dx), xi[:, dx + H * dx:].reshape(s, H, dy)
+
+
+def optimal_rule(table):
+    return lambda h, x, hs: ([[o for o in table.continuation(hs, h) if o[2] == h]], 0)
+
+
+def threshold_rule(table, at, c, low, high, *, prefix=None, signed=False):
+    """Share ``prefix``'s options before ``at``; at ``at`` share ``low`` when z <= c and ``high``
+    otherwise (z = |xhat_1|, or xhat_1 when signed: xhat = E[X_at | C_{at^-}]); afterwards the
+    best open-loop continuation of the history."""
+    def rule(h, x, hs):
+        if h < at:
+            src = table.best if prefix is None else prefix
+            return [[o for o in src if o[2] == h]], 0
+        if h == at:
+            z = x[:, 0] if signed else np.abs(x[:, 0])
+            return [list(low), list(high)], (z > c).astype(int)
+        return [[o for o in table.continuation(hs, h) if o[2] == h]], 0
+    return rule
+
+
+def _paired(problem, table, rules, xi):
+    """Paired differences of the rules against the open-loop optimum on common random numbers.
+
+    y = control + communication - martingale has the mean of the total cost (the martingale is
+    the zero-mean term 2 W_{0,h}' P_{h+1}(A X_h + B U_h)); returns, per rule, the mean excess
+    D, its standard error, and the excess the open-loop costs of the realised histories predict
+    (mean over paths of J(history) - J*) with the standard error of D minus that prediction."""
+    def y(o):
+        return o.control + o.communication - o.martingale
+
+    base = R.closed_loop_costs(problem, optimal_rule(table), xi)
+    y0 = y(base)
+    out = []
+    for rule in rules:
+        o = R.closed_loop_costs(problem, rule, xi)
+        d = y(o) - y0
+        j = np.array([table.cost[frozenset(hs)] for hs in o.histories])[o.history] - table.optimum
+        se = lambda v: float(v.std(ddof=1) / np.sqrt(len(v)))  # noqa: E731
+        out.append((float(d.mean()), se(d), float(j.mean()), float((d - j).mean()), se(d - j)))
+    return y0, out
+
+
+@pytest.fixture(scope="module")
+def paper_table(paper):
+    return Table(paper)
+
+
+def _random_case():
+    # seed 1, alpha = 0.05: the optimum shares Y_{2,1} at 1 and Y_{2,2} at 2; best and second
+    # best schedule differ by 0.041; Y_{1,t} is common at t, so the rule at time 1 sees data
+    return random_problem(np.random.default_rng(1), "single_controller", n=2, H=3, delay=2, alpha=0.05)
+
+
+def test_oracle_is_exact_on_open_loop_rules(paper, paper_table):
+    """The oracle's controls (team-optimal given the realised history) are checked where its
+    cost is exact: for a rule that ignores the data, every schedule's cost equals the Ho-Chu
+    optimum of that schedule (two derivations in the reference: step-1 controls and the QP)."""
+    for p, table in ((paper, paper_table), (_random_case(), None)):
+        table = table or Table(p)
+        got = np.array([R.exact_schedule_cost(p, s) for s in table.sets])
+        chex.assert_trees_all_close(got, table.control, rtol=1e-12)
+    assert paper_table.optimum == pytest.approx(46.347440254, abs=1e-8)    # J* = 45.947440 + 0.4
+    assert paper_table.gap == pytest.approx(0.016082, abs=1e-6)            # {Y11, Y22} vs {Y11}
+
+
+def _paper_rules(table, q):
+    """Closed-loop rules of the paper example: C_{1^-} is empty (one-step delay), so the first
+    message is a constant M_1; at time 2 the rule switches on the common estimate E[X_2 | C_{2^-}]."""
+    t2 = [(1, 2, 2), (2, 2, 2)]
+    msgs = [(), (t2[0],), (t2[1],), tuple(t2)]
+    rules = []
+    best2 = tuple(o for o in table.best if o[2] == 2)
+    for other in msgs:                            # after the optimal M_1: switch to/from the best M_2
+        if other == best2:
+            continue
+        for c in q:
+            rules.append((f"M2=best if |x|<={c:.3f} else {other}",
+                          threshold_rule(table, 2, c, best2, other)))
+        rules.append((f"M2={other} if |x|<={q[1]:.3f} else best", threshold_rule(table, 2, q[1], other, best2)))
+        rules.append((f"M2=best if x<=0 else {other}", threshold_rule(table, 2, 0.0, best2, other, signed=True)))
+    for m1 in ([(1, 1, 1), (2, 1, 1)],):                    # another first message
+        cont = tuple(o for o in table.continuation(m1, 2) if o[2] == 2)
+        other = () if cont else (t2[1],)
+        rules.append((f"M1={m1}, M2=best if |x|<={q[1]:.3f} else {other}",
+                      threshold_rule(table, 2, q[1], cont, other, prefix=m1)))
+    return rules
+
+
+def test_no_closed_loop_rule_beats_the_open_loop_optimum(paper, paper_table, seed):
+    """Paired Monte Carlo (200,000 common paths) of 16 rules that react to the common estimate:
+    none beats the open-loop optimum J*, each one's excess equals the mean open-loop excess of
+    the histories it produces (so reacting to the data gains nothing), and the detectable
+    difference (6 SE of the paired excess) is below the best/second-best gap (0.0161)."""
+    table = paper_table
+    xi = _paths(paper, PAPER_PATHS, seed)
+    seen = []
+    xs = []
+
+    def record(h, x, hs):
+        if h == 2:
+            xs.append(np.abs(x[:, 0]))
+        return optimal_rule(table)(h, x, hs)
+
+    R.closed_loop_costs(paper, record, xi[:4000])
+    q = tuple(np.quantile(np.concatenate(xs), [0.1, 0.5, 0.9]))
+    rules = _paper_rules(table, q)
+    y0, res = _paired(paper, table, [r for _, r in rules], xi)
+    se0 = y0.std(ddof=1) / np.sqrt(len(y0))
+    assert abs(y0.mean() - table.optimum) < BAND * se0            # the oracle attains J* (SE 0.08)
+    for (name, _), (d, se, pred, resid, se_r) in zip(rules, res):
+        seen.append((name, d, se, pred))
+        assert d >= -BAND * se, (name, d, se)                    # never better than the optimum
+        assert abs(resid) <= BAND * se_r, (name, d, pred, se_r)  # no gain from the data
+        assert DETECT * max(se, se_r) < table.gap, (name, se, se_r)
+    print("\n".join(f"{n:45s} D={d:.5f} SE={se:.5f} open-loop excess={pr:.5f}" for n, d, se, pr in seen))
+    # detection: every rule whose open-loop excess is above the detectable 6 SE is seen as worse
+    # (>= 4 SE), and among them are rules worse than J* by less than the gap (e.g. the one that
+    # drops the best M_2 when |xhat| is above its median: excess 0.5 x gap)
+    above = [(name, d, se, pred) for (name, d, se, pred) in seen if pred > DETECT * se]
+    assert all(d > BAND * se for (name, d, se, pred) in above), above
+    assert any(pred < 0.75 * table.gap for (name, d, se, pred) in above), seen
+
+
+def test_no_closed_loop_rule_beats_the_optimum_random_single_controller(seed):
+    """The same on a random single-controller problem, where the rule at time 1 already sees
+    data (Y_{1,1} is common at 1): thresholds at times 1 and 2 (150,000 paired paths)."""
+    p = _random_case()
+    table = Table(p)
+    xi = _paths(p, RANDOM_PATHS, seed)
+    m1 = tuple(o for o in table.best if o[2] == 1)
+    alt1 = [(), ((2, 1, 1),)][m1 == ()]
+    rules = []
+    for c in (0.3, 1.0, 3.0):
+        rules += [threshold_rule(table, 1, c, m1, alt1), threshold_rule(table, 1, c, alt1, m1)]
+    m2 = tuple(o for o in table.best if o[2] == 2)
+    alt2 = [(), ((2, 2, 2),)][m2 == ()]
+    xs = []
+
+    def record(h, x, hs):
+        if h == 2:
+            xs.append(x[:, 0])
+        return optimal_rule(table)(h, x, hs)
+
+    R.closed_loop_costs(p, record, xi[:4000])
+    x2 = np.concatenate(xs)
+    # at time 2 the paired variance is larger (dropping Y_{2,2} moves the controls a lot): the
+    # rules deviate on 10 % of the paths, which keeps 6 SE below the gap
+    rules += [threshold_rule(table, 2, float(np.quantile(np.abs(x2), 0.9)), m2, alt2),
+              threshold_rule(table, 2, float(np.quantile(x2, 0.9)), m2, alt2, signed=True)]
+    _, res = _paired(p, table, rules, xi)
+    for k, (d, se, pred, resid, se_r) in enumerate(res):
+        assert d >= -BAND * se and abs(resid) <= BAND * se_r, (k, d, se, pred, resid, se_r)
+        assert DETECT * max(se, se_r) < table.gap, (k, se, se_r, table.gap)
+    assert any(d > BAND * se for d, se, *_ in res)                # some rule is seen to be worse
+    print("\n".join(f"D={d:.5f} SE={se:.5f} open-loop excess={pr:.5f} gap={table.gap:.4f}" for d, se, pr, *_ in res))
+
+
+def _library_rule(info, rule):
+    """The reference rule as the library's per-path rule (option indices)."""
+    opts = [tuple(o) for o in info.options]
+
+    def lib(h, x, hist):
+        cands, pick = rule(h, np.asarray(x)[None], tuple(opts[o] for o in hist))
+        return [opts.index(o) for o in cands[int(np.asarray(pick).reshape(-1)[0])]]
+    return lib
+
+
+@pytest.mark.parametrize("which", ["paper", "random"])
+def test_library_simulator_equals_the_oracle_path_by_path(paper, which, seed):
+    """simulate_closed_loop (the library's two-phase filter and Algorithm 1's prescriptions,
+    simulated forward) against the oracle (dense conditioning of the primitive randomness) on
+    the same noise: every path's total cost, for the optimal and a data-dependent rule."""
+    p = paper if which == "paper" else _random_case()
+    table = Table(p)
     info = jcco_jax.compile_structure(p)
-    assert info.is_valid_bits(r.bits)
-    tot = jcco_jax.schedule_costs(p, r.bits[None])[0] + r.bits @ info.layout.option_cost
-    assert tot == pytest.approx(r.total_cost, rel=1e-10)
+    assert [tuple(o) for o in info.options] == table.options
+    xi = _paths(p, 1000, seed)
+    at = 2 if which == "paper" else 1
+    best = tuple(o for o in table.best if o[2] == at)
+    for rule in (optimal_rule(table), threshold_rule(table, at, 0.1, best, ())):
+        ref = R.closed_loop_costs(p, rule, xi)
+        mc = simulate_closed_loop(p, _library_rule(info, rule), noise=_noise(p, xi))
+        total = ref.control + ref.communication
+        chex.assert_trees_all_close(mc.costs, total, rtol=1e-10, atol=1e-10 * np.abs(total).max())
+        assert mc.samples == len(xi) and mc.communication == pytest.approx(ref.communication.mean(), rel=1e-12)
+
+
+@pytest.mark.parametrize("structure,kw", CASES, ids=[_id(c) for c in CASES])
+def test_algorithm1_against_the_reference_optimum(structure, kw):
+    """Algorithm 1's optimum, rule and branch values against the reference's exact open-loop
+    table: the optimum is the minimum over every schedule, and every branch value (follow this
+    history, then the optimal rule) is the exact total cost of that open-loop schedule."""
+    p = random_problem(np.random.default_rng(11), structure, alpha=0.05, **kw)
+    table = Table(p)
+    r = closed_loop_solve(p)
+    info = jcco_jax.compile_structure(p)
+    assert r.method == "message-history tree"
+    assert r.total_cost == pytest.approx(table.optimum, rel=1e-12)
+    assert r.open_loop_total == pytest.approx(table.optimum, rel=1e-12)
+    assert frozenset(tuple(info.options[o]) for o in np.flatnonzero(r.bits)) == table.best
+    opts = [tuple(o) for o in info.options]
+    checked = 0
+    for (h, hist), value in r.branch_values.items():
+        cont = jcco_jax.closed_loop.continuation(info, r, h, hist)
+        exact = table.cost[frozenset(opts[o] for o in np.flatnonzero(cont))]
+        assert value == pytest.approx(exact, rel=1e-12), (h, hist)
+        # and the rule picks the cheapest continuation at every history (not only on the path)
+        assert exact == pytest.approx(table.cost[table.continuation([opts[o] for o in hist], h)], rel=1e-12)
+        checked += 1
+    assert checked == len(r.branch_values) >= info.horizon
     if structure == "single_controller":   # collapsing histories to sigma-states gives the same optimum
         c = closed_loop_solve(p, max_histories=0)
-        assert c.method == "sigma-state dynamic program" and c.total_cost == pytest.approx(r.total_cost, rel=1e-10)
+        assert c.method == "sigma-state dynamic program"
+        assert c.total_cost == pytest.approx(table.optimum, rel=1e-12)
 
 
-def test_monte_carlo_of_rules(paper):
-    """Simulated on the true system: the optimal rule attains the certified optimum, and
-    hand-written rules that react to the common estimate do not beat it."""
-    r = closed_loop_solve(paper)
-    info = jcco_jax.compile_structure(paper)
-    n = 40_000
-    opt = simulate_closed_loop(paper, lambda h, xm, hist: r.rule.get((h, hist), ()), samples=n, seed=1)
-    assert abs(opt.mean - r.total_cost) < 4 * opt.stderr
-    assert opt.communication == pytest.approx(0.4)
-
-    def threshold(c):
-        def rule(h, xm, hist):
-            shared = {(info.options[o].agent, info.options[o].label_time) for o in hist}
-            if abs(xm[0]) <= c:
-                return ()
-            return tuple(o for o, op in enumerate(info.options)
-                         if op.share_time == h and (op.agent, op.label_time) not in shared)
-        return rule
-
-    for rule in (threshold(0.2), threshold(0.05), lambda h, xm, hist: ()):
-        mc = simulate_closed_loop(paper, rule, samples=n, seed=2)
-        assert mc.mean > r.total_cost - 4 * mc.stderr
-    none = simulate_closed_loop(paper, lambda h, xm, hist: (), samples=n, seed=3)
-    exact_none = jcco_jax.schedule_costs(paper, np.zeros((1, 4)))[0]
-    assert abs(none.mean - exact_none) < 4 * none.stderr
+def test_structural_fact_quadratic_part_is_history_free():
+    """A documented structural fact, not a certification of the theorem: the recursion for
+    R_h reads only the stage matrices, never the filter, so R_h is the same for every message
+    history (``quadratic_deviation`` is 0 by construction)."""
+    p = random_problem(np.random.default_rng(3), "single_controller", n=2, H=3, delay=2)
+    r = closed_loop_solve(p)
+    assert not r.depends_on_common_information and r.quadratic_deviation == 0.0
 
 
 def test_rule_errors(paper):
     with pytest.raises(jcco_jax.ProblemError, match="rule: option"):
         simulate_closed_loop(paper, lambda h, xm, hist: (0,), samples=10)     # option 0 shares at time 1 only
+    with pytest.raises(jcco_jax.ProblemError, match="noise must be"):
+        simulate_closed_loop(paper, lambda h, xm, hist: (), noise=(np.zeros((3, 1)), np.zeros((3, 2, 1)),
+                                                                  np.zeros((3, 1, 2))))
 
 
-def test_cli_closed_loop(capsys, paper_path):
+def test_cli_closed_loop(capsys, paper_path, paper_table):
     assert main(["solve", str(paper_path), "--json", "--closed-loop"]) == 0
     ans = json.loads(capsys.readouterr().out)
     cl = ans["closed_loop"]
     assert cl["depends_on_common_information"] is False
-    assert cl["total_cost"] == pytest.approx(ans["optimal"]["total_cost"], rel=1e-10)
+    assert cl["total_cost"] == pytest.approx(paper_table.optimum, rel=1e-12)
     first = [e for e in cl["rule"] if e["time"] == 1 and e["history"] == []][0]
     assert first["share"] == [{"agent": 1, "label_time": 1, "share_time": 1}]
     assert main(["solve", str(paper_path), "--closed-loop"]) == 0
     assert "does not depend on the common information" in capsys.readouterr().out
 
 
-def test_value_functions_match_monte_carlo(paper):
-    """Algorithm 1's values (constant part of V_{h^-} + cost so far) of every history of the first
-    two times, against Monte Carlo of "follow this history, then the optimal rule"."""
-    r = closed_loop_solve(paper)
-    info = jcco_jax.compile_structure(paper)
-    branches = [(k, v) for k, v in r.branch_values.items() if k[0] <= 2]
-    assert len(branches) == 1 + 4          # the root and the 4 message choices at time 1
-    for (h, hist), value in branches:
-        def rule(t, xm, past, hist=hist):
-            if t < h:
-                return tuple(o for o in hist if info.options[o].share_time == t)
-            return r.rule[(t, past)]
-        mc = simulate_closed_loop(paper, rule, samples=20_000, seed=h + len(hist))
-        assert abs(mc.mean - value) < 4 * mc.stderr, (hist, mc, value)
-    assert min(v for (h, _), v in branches if h == 2) == pytest.approx(r.total_cost, rel=1e-12)
-
-
-def _common_labels(p, info, bits, h, last):
-    """Observation labels common at time h: the baseline and the shares of times <= last."""
+def _common_labels(p, bits, h, last):
+    """Observation labels common at time h: the baseline and the shares of times <= last
+    (the reference's release table and options)."""
+    rel = R.problem_release(p)
     base = {(i, t) for i in range(1, p.agents + 1) for t in range(1, h + 1)
-            if p.release[i - 1][t - 1] is not None and p.release[i - 1][t - 1] <= h}
-    return sorted(base | {(o.agent, o.label_time) for x, o in zip(bits, info.options) if x and o.share_time <= last})
+            if rel[i - 1][t - 1] is not None and rel[i - 1][t - 1] <= h}
+    return sorted(base | {(o[0], o[1]) for x, o in zip(bits, R.problem_options(p)) if x and o[2] <= last})
 
 
 def _closed_loop_paths(p, bits, xi):
     """Y, U (s, H*dy), (s, H*du) of the primitive samples xi under the schedule's optimal
-    observation-form strategy, solved in closed loop independently of the library's filter."""
-    from reference import primitives
-
-    S, Xmap, Bmap, Ymap, YB = primitives(p)
-    G = jcco_jax.optimal_policy(p, bits)[0].G_obs
+    observation-form strategy of the Ho-Chu reference, solved in closed loop."""
+    S, Xmap, Bmap, Ymap, YB = R.primitives(p)
+    G = R.ho_chu(p, R.shares_of(R.problem_options(p), bits))[1]
     G0 = np.linalg.solve(np.eye(G.shape[0]) - G @ YB, G)            # U = G0 Y^0
     U = xi @ Ymap.T @ G0.T
     return xi @ Ymap.T + U @ YB.T, U
@@ -123,15 +341,13 @@ def test_two_phase_beliefs_match_dense_conditioning():
     """Theta and Sigma at h^- and h^+ of every message history, on paths driven by the optimal
     strategy, against dense joint-Gaussian conditioning on the common observations."""
     from jcco_jax.closed_loop import two_phase_beliefs
-    from reference import dense_belief_covariance, primitives
 
     p = random_problem(np.random.default_rng(5), "single_controller", n=2, H=3, delay=2, dx=2, dys=[1, 2])
     info = jcco_jax.compile_structure(p)
     H, dy, du = p.horizon, sum(p.obs_dims), sum(p.control_dims)
-    S, Xmap, Bmap, Ymap, YB = primitives(p)
-    w, V = np.linalg.eigh(S)
-    xi = np.random.default_rng(0).standard_normal((3, len(S))) @ (V * np.sqrt(np.clip(w, 0, None))).T
-    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules)))
+    S, Xmap, Bmap, Ymap, YB = R.primitives(p)
+    xi = _paths(p, 3, 0)
+    bits = R.spec_schedules(R.problem_options(p))
     paths = [_closed_loop_paths(p, b, xi) for b in bits]
     bel = two_phase_beliefs(p, bits, np.stack([Y.reshape(3, H, dy) for Y, _ in paths]),
                             np.stack([U.reshape(3, H, du) for _, U in paths]))
@@ -142,8 +358,8 @@ def test_two_phase_beliefs_match_dense_conditioning():
             Zm = np.vstack([Xmap[h - 1]] + [Ymap[_yrows(p, [lab])] for lab in info.slots[h]])
             Zu = np.vstack([Bmap[h - 1]] + [YB[_yrows(p, [lab])] for lab in info.slots[h]])
             for Sig, Th, last in ((Sm, Tm, h - 1), (Sp, Tp, h)):
-                common = _common_labels(p, info, b, h, last)
-                ref = dense_belief_covariance(p, info.slots[h], common, h)
+                common = _common_labels(p, b, h, last)
+                ref = R.dense_belief_covariance(p, info.slots[h], common, h)
                 m = ref.shape[0]
                 np.testing.assert_allclose(Sig[h - 1][:m, :m], ref, atol=1e-9 * max(1.0, np.abs(ref).max()))
                 C = Ymap[_yrows(p, common)]
@@ -154,68 +370,70 @@ def test_two_phase_beliefs_match_dense_conditioning():
         assert np.all(np.linalg.eigvalsh(Sm - Sp) > -1e-9)
 
 
-def test_value_functions_match_conditional_monte_carlo():
-    """V_{h^-}(Theta, M_{1:h-1}) and V_{h^+}(Theta, M_{1:h}) of Algorithm 1 at every message history
-    of time 2, at the realised common information c and at 0: the expected remaining cost given
-    C = c, by Monte Carlo of the optimal rule on the true system with the primitives drawn from
-    their conditional law given c (exact conditional sampling)."""
+def test_value_functions_equal_exact_conditional_expectations():
+    """V_{h^-}(Theta, M_{1:h-1}) and V_{h^+}(Theta, M_{1:h}) of Algorithm 1 at every message
+    history of time 2, at two realisations c of the common information (0 and a draw scaled by
+    2.5, so that the Theta' R Theta term matters): the expected remaining cost given C = c of
+    the Ho-Chu strategy of the history's continuation, computed exactly (the cost is a
+    quadratic form xi' M xi; given C xi = c, xi is Gaussian with known mean and covariance)."""
     from jcco_jax.closed_loop import continuation, two_phase_beliefs, value_functions
-    from reference import primitives
 
     p = random_problem(np.random.default_rng(2), "single_controller", n=2, H=3, delay=2, dx=2, alpha=0.02)
     r = closed_loop_solve(p)
     info = jcco_jax.compile_structure(p)
     H, dy, du, h = p.horizon, sum(p.obs_dims), sum(p.control_dims), 2
     P = p.params
-    S, Xmap, Bmap, Ymap, YB = primitives(p)
-    w, V = np.linalg.eigh(S)
-    L = V * np.sqrt(np.clip(w, 0, None))
+    S, Xmap, Bmap, Ymap, YB = R.primitives(p)
+    L = R.primitive_sqrt(p)
     rng = np.random.default_rng(7)
-    opt_time = np.array([o.share_time for o in info.options])
+    opt_time = np.array([o[2] for o in R.problem_options(p)])
+    price = R.prices(p, R.problem_options(p))
     hists = sorted(hist for (t, hist) in r.rule if t == h)
     assert len(hists) >= 2
     vf = value_functions(p, np.stack([continuation(info, r, h, hist) for hist in hists]))
-    np.testing.assert_allclose(vf.R, np.broadcast_to(vf.R[:1], vf.R.shape), rtol=0, atol=1e-12 * np.abs(vf.R).max())
     values = []
     for k, hist in enumerate(hists):
         bits = continuation(info, r, h, hist)
+        G = R.ho_chu(p, R.shares_of(R.problem_options(p), bits))[1]
+        Umap = np.linalg.solve(np.eye(G.shape[0]) - G @ YB, G) @ Ymap     # U = Umap xi
+        M = np.zeros_like(S)
+        for t in range(h, H + 2):
+            Xt = Xmap[t - 1] + Bmap[t - 1] @ Umap
+            M += Xt.T @ P.Q1[t - 1] @ Xt
+        for t in range(h, H + 1):
+            Ut = Umap[(t - 1) * du:t * du]
+            M += Ut.T @ P.Q2[t - 1] @ Ut
         for phase, last in (("minus", h - 1), ("plus", h)):
-            C = Ymap[_yrows(p, _common_labels(p, info, bits, h, last))]
+            C = Ymap[_yrows(p, _common_labels(p, bits, h, last))]
             Kc = S @ C.T @ np.linalg.pinv(C @ S @ C.T, rcond=1e-12, hermitian=True)
+            S_c = S - Kc @ C @ S                                       # Cov(xi | C xi)
             for scale in (0.0, 2.5):
                 c = C @ (scale * (L @ rng.standard_normal(len(S))))
-                free = rng.standard_normal((30_000, len(S))) @ L.T
-                xi = free + (c - free @ C.T) @ Kc.T                    # xi | C xi = c
+                mu = Kc @ c                                            # E[xi | C xi = c]
+                exact = mu @ M @ mu + np.vdot(M, S_c) + bits @ (price * (opt_time >= (h if phase == "minus" else h + 1)))
+                free = rng.standard_normal((20, len(S))) @ L.T
+                xi = free + (c - free @ C.T) @ Kc.T                    # 20 paths with C xi = c
                 Y, U = _closed_loop_paths(p, bits, xi)
-                cost = bits @ (info.layout.option_cost * (opt_time >= (h if phase == "minus" else h + 1)))
-                for t in range(h, H + 2):
-                    Xt = xi @ Xmap[t - 1].T + U @ Bmap[t - 1].T
-                    cost = cost + np.einsum("si,ij,sj->s", Xt, P.Q1[t - 1], Xt)
-                for t in range(h, H + 1):
-                    Ut = U[:, (t - 1) * du:t * du]
-                    cost = cost + np.einsum("si,ij,sj->s", Ut, P.Q2[t - 1], Ut)
-                bel = two_phase_beliefs(p, bits, Y[:20].reshape(20, H, dy), U[:20].reshape(20, H, du))
+                bel = two_phase_beliefs(p, bits, Y.reshape(20, H, dy), U.reshape(20, H, du))
                 Th = (bel.Theta_minus if phase == "minus" else bel.Theta_plus)[:, h - 1]
                 np.testing.assert_allclose(Th, np.broadcast_to(Th[:1], Th.shape), atol=1e-9 * max(1, np.abs(Th).max()))
-                if phase == "plus":     # the prescriptions reproduce the simulated team-optimal actions
-                    Z = np.hstack([xi[:20] @ Xmap[h - 1].T + U[:20] @ Bmap[h - 1].T]
-                                  + [Y[:20, _yrows(p, [lab])] for lab in info.slots[h]])
+                if phase == "plus":     # the prescriptions reproduce the reference's team-optimal actions
+                    Z = np.hstack([xi @ Xmap[h - 1].T + U @ Bmap[h - 1].T]
+                                  + [Y[:, _yrows(p, [lab])] for lab in info.slots[h]])
                     m = Z.shape[1]
                     u = Th[:, :m] @ vf.Ehat[k, h - 1][:, :m].T + (Z - Th[:, :m]) @ vf.F[k, h - 1][:, :m].T
-                    np.testing.assert_allclose(u, U[:20, (h - 1) * du:h * du], atol=1e-9 * max(1, np.abs(u).max()))
+                    np.testing.assert_allclose(u, U[:, (h - 1) * du:h * du], atol=1e-9 * max(1, np.abs(u).max()))
                 const = (vf.c_minus if phase == "minus" else vf.c_plus)[k, h - 1]
                 value = Th[0] @ vf.R[k, h - 1] @ Th[0] + const
-                se = cost.std(ddof=1) / np.sqrt(len(cost))
-                assert abs(cost.mean() - value) < 4 * se, (hist, phase, scale, cost.mean(), se, value)
+                assert value == pytest.approx(exact, rel=1e-10), (hist, phase, scale, value, exact)
                 values.append((phase, scale, value))
     assert len({round(v, 6) for ph, sc, v in values if sc > 0}) > 1       # the Theta term is exercised
-    # at the root, E[V_{1^-}(Theta_{1^-})] = tr R_1 Cov(Theta_{1^-}) + c_minus is Algorithm 1's optimum
-    from reference import dense_belief_covariance
+    # at the root, E[V_{1^-}(Theta_{1^-})] = tr R_1 Cov(Theta_{1^-}) + c_minus is the reference optimum
     k = [tuple(continuation(info, r, h, hist)) for hist in hists].index(tuple(r.bits))
-    prior = dense_belief_covariance(p, info.slots[1], [], 1)
+    prior = R.dense_belief_covariance(p, info.slots[1], [], 1)
     m = len(prior)
     cov_theta = prior - bel.Sigma_minus[0][:m, :m]             # Cov(Theta_{1^-}); Sigma_{1^-} is history free
-    assert np.vdot(vf.R[k, 0][:m, :m], cov_theta) + vf.c_minus[k, 0] == pytest.approx(r.total_cost, rel=1e-10)
+    assert np.vdot(vf.R[k, 0][:m, :m], cov_theta) + vf.c_minus[k, 0] == pytest.approx(Table(p).optimum, rel=1e-12)
 
 
 def test_two_phase_and_value_function_inputs_are_one_line_errors(paper):

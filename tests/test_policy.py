@@ -1,4 +1,5 @@
-"""The optimal strategy: observation-form gains against Ho-Chu, exact evaluation, information sets."""
+"""The optimal strategy: observation-form gains against Ho-Chu, exact evaluation, information sets;
+the recursive form against the dense forms, Ho-Chu and Monte Carlo; the dense size estimate."""
 
 import chex
 import jax
@@ -10,7 +11,11 @@ from jcco_jax import compile_structure, index_to_bits, optimal_policy
 from jcco_jax.simulate import simulate_costs
 from jcco_jax.schedule import _as_jax
 from problems import random_problem
-from reference import ho_chu, information_sets, policy_cost, shares_of
+from reference import ho_chu, information_sets, policy_cost
+
+def shares_of(info, bits):
+    return {(o.agent, o.label_time): o.share_time for b, o in zip(bits, info.options) if b}
+
 
 CASES = [
     dict(structure="one_step_delay", n=2, H=3, dx=2, dys=[1, 2], dus=[2, 1]),
@@ -73,3 +78,127 @@ def test_policy_terms_list_information_variables(paper):
         ("Y", 1, 1), ("Y", 2, 1), ("U", 1, 1), ("U", 2, 1), ("Y", 2, 2)]
     assert [(t["variable"], t["agent"], t["time"]) for t in e[(1, 1)]["observation_form"]] == [("Y", 1, 1)]
     assert info.n_options == 4
+
+
+# ----------------------------------------------------------------------------- the recursive form
+
+
+@pytest.mark.parametrize("case", [CASES[1], CASES[4]], ids=lambda c: f"{c['structure']}{'-singular' if c.get('singular') else ''}")
+def test_recursion_matches_dense_form_and_ho_chu(rng, case):
+    """On simulated data the recursion's controls equal the dense observation form's; its
+    observation form (the Jacobian of the recursion) costs the Ho-Chu optimum exactly."""
+    from jcco_jax import policy as P
+    p = random_problem(rng, **case)
+    info = compile_structure(p)
+    H, dy, du = p.horizon, sum(p.obs_dims), sum(p.control_dims)
+    bits = np.asarray(index_to_bits(info, [rng.integers(info.n_schedules)]))[0].astype(int)
+    pol, c0 = optimal_policy(p, bits)
+    rec = P.policy_recursion(p, bits, info=info)
+    ref_cost, _ = ho_chu(p, shares_of(info, bits))
+    assert float(rec.control_cost) == pytest.approx(ref_cost, rel=1e-8)
+    # simulated observation paths of the true system driven by the dense observation form
+    m = H * dy                                     # as many paths as unit paths: one compiled batch
+    Y = _simulated_observations(p, pol.G_obs, np.random.default_rng(5), m)         # (m, H, dy)
+    U_dense = np.einsum("ij,sj->si", pol.G_obs, Y.reshape(m, H * dy)).reshape(m, H, du)
+    U_rec = P.batch_controls(rec, Y)
+    chex.assert_trees_all_close(U_rec, U_dense, atol=1e-9 * max(1.0, np.abs(U_dense).max()))
+    G = P.recursion_gains(rec)
+    assert policy_cost(p, G) == pytest.approx(ref_cost, rel=1e-8)
+    # filter gains only on what becomes common; private gains only on the agent's own slots
+    sl = P.slot_index(info)
+    cu = np.concatenate([[0], np.cumsum(p.control_dims)]).astype(int)
+    cy = np.concatenate([[0], np.cumsum(p.obs_dims)]).astype(int)
+    ct = info.common_time(bits)
+    for h in range(1, H + 1):
+        for c, idx in enumerate(sl[h - 1]):
+            if idx < 0:
+                assert np.all(rec.private_gain[h - 1][:, c] == 0)
+                continue
+            t, j = idx // dy + 1, int(np.searchsorted(cy, idx % dy, side="right"))
+            others = np.r_[0:cu[j - 1], cu[j]:du]
+            assert np.all(rec.private_gain[h - 1][others, c] == 0)
+            if ct[(j, t)] is not None and ct[(j, t)] <= h:              # common by now: no private gain
+                assert np.abs(rec.private_gain[h - 1][:, c]).max() < 1e-12
+        for j in range(1, p.agents + 1):                                 # Y_{j,h} not common at h: no gain
+            if ct[(j, h)] is None or ct[(j, h)] > h:
+                assert np.abs(rec.observation[h - 1][:, cy[j - 1]:cy[j]]).max() < 1e-12
+
+
+def _simulated_observations(p, G_obs, rng, samples):
+    """Observations (samples, H, dy) of the true system under U = G_obs Y (NumPy, causal)."""
+    P = p.params
+    H, dx = P.A.shape[0], P.A.shape[1]
+    dy = P.E.shape[1]
+    du = P.B.shape[2]
+    out = np.zeros((samples, H, dy))
+
+    def draw(S):
+        w, V = np.linalg.eigh(S)
+        return V @ (np.sqrt(np.clip(w, 0, None)) * rng.normal(size=w.shape))
+
+    for s in range(samples):
+        x = draw(P.Sigma_1)
+        Y = np.zeros(H * dy)
+        for h in range(H):
+            Y[h * dy:(h + 1) * dy] = P.E[h] @ x + draw(P.Sigma_obs[h])
+            u = G_obs[h * du:(h + 1) * du] @ Y
+            x = P.A[h] @ x + P.B[h] @ u + draw(P.Sigma_0[h])
+        out[s] = Y.reshape(H, dy)
+    return out
+
+
+def test_recursion_monte_carlo_and_json(paper):
+    """The paper's optimum: Monte Carlo of the recursion on the true system within 4 standard
+    errors of c~_0 = 45.947; the JSON form lists each agent's private gains and round-trips."""
+    import json
+    from jcco_jax import policy as P
+    bits = [1, 0, 0, 1]
+    rec = P.policy_recursion(paper, bits)
+    assert float(rec.control_cost) == pytest.approx(45.947, abs=5e-4)
+    mean, se = P.recursion_monte_carlo(paper, rec, samples=20_000, batch=20_000)
+    assert abs(mean - 45.947) < 4 * se + 5e-4
+    js = json.loads(json.dumps(P.policy_recursion_json(paper, bits, rec)))
+    assert [t["time"] for t in js["times"]] == [1, 2]
+    t2 = js["times"][1]
+    # at 2, Y_{1,1}, Y_{2,1} are common and Y_{2,2} is shared: only agent 1's Y_{1,2} is private
+    assert [(e["variable"], e["agent"], e["time"]) for e in t2["estimate"][1:]] == [("Y", 1, 2), ("Y", 2, 2)]
+    assert [[(q["agent"], q["time"]) for q in c["private"]] for c in t2["controls"]] == [[(1, 2)], []]
+    assert np.shape(t2["filter"]["previous_estimate"]) == (3, 3)
+    assert js["control_cost"] == pytest.approx(45.947, abs=5e-4)
+    # the paper's printed gains, observation form (Section VI-A), from the recursion
+    pol, _ = optimal_policy(paper, bits)
+    chex.assert_trees_all_close(P.recursion_gains(rec), pol.G_obs, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", [CASES[0], CASES[1], CASES[2], CASES[3]],
+                         ids=lambda c: c["structure"])
+def test_dense_size_counts(rng, case):
+    """The estimate's term and entry counts equal those of the built policy list (exact with
+    bits, and the bound without bits equals the count of the all-shared-at-once schedule)."""
+    from jcco_jax import policy as P
+    p = random_problem(rng, **case)
+    info = compile_structure(p)
+    early = np.array([o.share_time == o.label_time for o in info.options], int)
+    for bits in (np.zeros(info.n_options, int), early):
+        pol, _ = optimal_policy(p, bits)
+        terms = jcco_jax.policy_terms(p, bits, pol)
+        n_terms = sum(len(e[f]) for e in terms for f in ("observation_form", "expanded_form"))
+        n_entries = sum(np.size(t["gain"]) for e in terms for f in ("observation_form", "expanded_form") for t in e[f])
+        assert P._term_counts(info, bits) == (n_terms, n_entries)
+    assert P._term_counts(info) == P._term_counts(info, early)
+    assert P.dense_policy_bytes(info) >= P.dense_policy_bytes(info, np.zeros(info.n_options, int))
+
+
+def test_dense_refusal_is_one_line():
+    from jcco_jax import policy as P
+    from jcco_jax.experiment import random_instance
+    p = random_instance(0, "one_step_delay", n=2, H=300)
+    info = compile_structure(p)
+    est = P.dense_policy_bytes(info)
+    assert 1.0e9 < est < 3.0e9                       # ~ 1.6 kB x 540,000 terms: grows as H^2
+    with pytest.raises(jcco_jax.ProblemError) as e:
+        P.require_dense_policy_fits(info, limit=10**8)
+    msg = str(e.value)
+    assert "\n" not in msg and "--no-policy" in msg and "GB" in msg and "100.0 MB limit" in msg
+    assert P.require_dense_policy_fits(info, limit=10**12) == est
+    assert P.recursion_bytes(info) < 10**7

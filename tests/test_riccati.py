@@ -10,6 +10,7 @@ from jcco_jax.structure import schedule_mask
 from jcco_jax import cib_filter, compile_structure, index_to_bits, riccati, stage_arrays
 from jcco_jax.schedule import _as_jax
 from problems import random_problem
+from reference import ho_chu, problem_options, shares_of
 
 
 def centralized_riccati(p):
@@ -46,5 +47,7 @@ def test_value_function_quadratic_part(rng, case):
             R = np.asarray(ric.R[h])
             chex.assert_trees_all_close(R[:dx, :dx], Pc[h], rtol=1e-10, atol=1e-10)
             assert np.abs(R[dx:, :]).max(initial=0) < 1e-10 * np.abs(Pc[h]).max()
-        chex.assert_trees_all_close(ric.c[0], ric.c0)
+        # the optimal cost c~_0 of the recursion against the Ho-Chu optimum of the schedule
+        ref = ho_chu(p, shares_of(problem_options(p), bits))[0]
+        chex.assert_trees_all_close(float(ric.c0), ref, rtol=1e-11)
         assert np.all(np.diff(np.asarray(ric.c)) <= 1e-12 * float(ric.c0))  # costs-to-go shrink

@@ -3,11 +3,15 @@ schedule costing of :mod:`jcco_jax.schedule` and the layers below it, never the 
 
 * :mod:`.exhaustive` -- Theorem 4 on every schedule, chunked (shared prefixes);
 * :mod:`.decomposition` -- the per-time decomposition and its exact dynamic program
-  (docs/decomposition.md);
+  (docs/decomposition.md), for up to about 20 observations private at one time;
+* :mod:`.stage` -- the decomposition's stage costs one (batch) at a time, any size;
+* :mod:`.bounded` -- branch and bound on the stage costs with a certified lower bound
+  (docs/bounded.md): exact where it proves optimality, else the best schedule and its gap.
 """
 
 from .decomposition import MAX_SLOTS, decomposition_costs, decomposition_search
 from .exhaustive import SearchResult, default_chunk_size, exhaustive_search
+from .bounded import BoundedStats, bounded_search
 
 __all__ = ["SearchResult", "exhaustive_search", "default_chunk_size", "decomposition_search", "decomposition_costs",
-           "MAX_SLOTS"]
+           "MAX_SLOTS", "bounded_search", "BoundedStats"]

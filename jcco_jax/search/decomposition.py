@@ -39,7 +39,7 @@ from ..schedule import _radix_tables
 from .exhaustive import SearchResult
 from ..structure import InfoStructure, Layout, compile_structure, require_conditions
 
-__all__ = ["DecompositionTables", "decomposition_tables", "centralized_riccati", "stage_value_tables", "stage_index",
+__all__ = ["DecompositionTables", "decomposition_tables", "max_slots", "centralized_riccati", "stage_value_tables", "stage_index",
            "active_entries", "stage_value", "no_sharing_basis",
            "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
 
@@ -68,11 +68,18 @@ class DecompositionTables(NamedTuple):
     contrib: np.ndarray
 
 
-def decomposition_tables(info: InfoStructure, alpha, prune: bool = False) -> DecompositionTables:
+def max_slots(info: InfoStructure) -> int:
+    """m: the most observations that may be private at one time (at least 1)."""
+    return max(1, max(len(info.slots[h]) for h in range(1, info.horizon + 1)))
+
+
+def decomposition_tables(info: InfoStructure, alpha, prune: bool = False, limit: bool = True) -> DecompositionTables:
+    """The static tables; ``limit=False`` (the stage oracle of :mod:`.stage`) allows any m
+    and leaves ``contrib`` (a bit set per time, which needs m < 63) as None."""
     H, dx = info.horizon, info.state_dim
     dys = info.obs_dims
-    m = max(1, max(len(info.slots[h]) for h in range(1, H + 1)))
-    if m > MAX_SLOTS:
+    m = max_slots(info)
+    if limit and m > MAX_SLOTS:
         raise ProblemError(f"decomposition: {m} observations may be private at one time (limit {MAX_SLOTS})")
     d = max(dys)
     comp = np.zeros((H, m, d), np.int64)
@@ -92,6 +99,8 @@ def decomposition_tables(info: InfoStructure, alpha, prune: bool = False) -> Dec
             nxt[h - 1, b] = pos[h + 1].get((i, t), -1)
             if not prune or t == h:
                 price[h - 1, b] = alpha[i - 1] * dys[i - 1]
+    if not limit:
+        return DecompositionTables(comp=comp, comp_on=comp_on, real=real, nxt=nxt, price=price, contrib=None)
     contrib = np.zeros((info.n_options, H), np.int64)
     for o, (i, t, s) in enumerate(info.options):
         for h in range(s, H + 1):
@@ -317,6 +326,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     total = float(const + best_rest)
     control = float(_costs_from_tables(const, f, jnp.asarray(tab.contrib), jnp.asarray(bits[None], jnp.int64))[0])
     no_share = float(const + jnp.sum(f[:, 0]))
+    full = np.array([(1 << len(info.slots[h])) - 1 for h in range(1, H + 1)])
+    full_share = float(const + jnp.sum(f[jnp.arange(H), jnp.asarray(full)]))
     comm = float(bits @ info.layout.option_cost)
     if not all(np.isfinite(v) for v in (total, control, no_share)):
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
@@ -325,7 +336,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     n_sched = int(np.prod(_radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
                         evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),
-                        control_costs=None, total_costs=None, seconds=time.perf_counter() - t0)
+                        control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
+                        full_sharing_control=full_share)
 
 
 def reconstruct_schedule(info: InfoStructure, tab: DecompositionTables, best) -> np.ndarray:

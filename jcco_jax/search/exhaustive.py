@@ -180,7 +180,10 @@ class SearchResult(NamedTuple):
     best_bits: (k,) int; best_total, best_control: floats; evaluated: schedules costed;
     no_sharing_control: control cost of the all-zero schedule; method: str;
     control_costs, total_costs: (N,) arrays in schedule-index order, or None;
-    seconds: wall time of the search (compilation included).
+    seconds: wall time of the search (compilation included); lower_bound: a proven lower
+    bound on the optimal total cost (None: the search is exact, lower = best_total);
+    proven_optimal: whether best_total is the optimum; full_sharing_control: control cost
+    of sharing every observation at its own time (None where the search did not compute it).
     """
 
     best_bits: np.ndarray
@@ -192,6 +195,9 @@ class SearchResult(NamedTuple):
     control_costs: Optional[np.ndarray]
     total_costs: Optional[np.ndarray]
     seconds: float
+    lower_bound: Optional[float] = None
+    proven_optimal: bool = True
+    full_sharing_control: Optional[float] = None
 
 
 @functools.lru_cache(maxsize=64)

@@ -1,0 +1,162 @@
+"""Stage costs f_h(sigma) one at a time, for any number of slots (docs/bounded.md).
+
+The decomposition (docs/decomposition.md) writes every schedule's control cost as
+
+    c~_0 = const + sum_h f_h(sigma_h),
+
+f_h(sigma) the static team cost of stage h when the slots sigma of Z_h are shared.  Its
+dynamic program tabulates f_h on all 2^m subsets; here f_h is evaluated for a batch of
+(stage, subset) pairs instead, so m is unlimited: the no-sharing CIB covariance of Z_h is
+conditioned on the shared slots' components and the stage problem solved on the result.
+
+Conditioning is sequential (one scalar component at a time, skipping a pivot below
+``rtol`` of its starting variance, as :func:`jcco_jax._numerics.psd_solve` does), so singular
+covariances (noise-free or duplicated observations) are exact; on this CPU it ran 25x faster
+than a Cholesky-based Schur complement, whose batched XLA kernels are slow.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Iterable, List, NamedTuple, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._numerics import RTOL, as_jax, sym
+from ..problem import Problem
+from ..structure import InfoStructure
+from .decomposition import active_entries, decomposition_tables, no_sharing_basis, stage_value
+
+__all__ = ["StageData", "stage_data", "stage_values", "StageOracle"]
+
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+class StageData(NamedTuple):
+    """Per-stage inputs of f_h (a pytree of arrays; H stages, n = n_Z, m slots, d = max d_y).
+
+    Sigma:   (H, n, n)  no-sharing CIB covariance of Z_h
+    Lam:     (H, du, du), K: (H, du, dx)  the centralized Lambda_h, K_h
+    fr, fc, fon: (H, n_q)  free prescription entries (row, Z_h column, 1 if real)
+    comp:    (H, m, d) int  Z_h components of slot b (padding points at component 0 ...
+    comp_on: (H, m, d)      ... and is switched off here)
+    """
+
+    Sigma: jnp.ndarray
+    Lam: jnp.ndarray
+    K: jnp.ndarray
+    fr: jnp.ndarray
+    fc: jnp.ndarray
+    fon: jnp.ndarray
+    comp: jnp.ndarray
+    comp_on: jnp.ndarray
+
+
+_basis = jax.jit(no_sharing_basis)
+
+
+def stage_data(problem: Problem, info: InfoStructure):
+    """(const, StageData) of a problem: one no-sharing filter run and one Riccati pass.
+
+    const = tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) (a float).  Call it outside any
+    trace (it builds index tables on the host)."""
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+    const, Sigma, Lam, K = _basis(params, layout)
+    tab = decomposition_tables(info, problem.alpha, limit=False)
+    fr, fc, fon = active_entries(info.layout, info.control_dims, np.asarray(Lam), np.asarray(K))
+    data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=jnp.asarray(fr), fc=jnp.asarray(fc), fon=jnp.asarray(fon),
+                     comp=jnp.asarray(tab.comp), comp_on=jnp.asarray(tab.comp_on))
+    return float(const), data
+
+
+def _component_mask(data: StageData, h, mask):
+    """Slot mask (m,) of stage h -> component mask (n,) of Z_h."""
+    n = data.Sigma.shape[-1]
+    on = (mask[:, None] * data.comp_on[h]).reshape(-1)
+    return jnp.zeros(n, on.dtype).at[data.comp[h].reshape(-1)].max(on)
+
+
+def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
+    """f_h(mask): condition Sigma_h on the shared slots' components, one scalar at a time
+    (a pivot below ``rtol`` of its starting variance is skipped: already known, exact for
+    singular covariances), then solve the stage problem (psd_solve)."""
+    Sig = data.Sigma[h]
+    comps = data.comp[h].reshape(-1)
+    on = (mask[:, None] * data.comp_on[h]).reshape(-1)
+    d0 = jnp.diagonal(Sig)
+
+    def body(q, S):
+        k = comps[q]
+        col = S[:, k]
+        piv = col[k]
+        ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
+        return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
+
+    C = sym(jax.lax.fori_loop(0, comps.shape[0], body, Sig))
+    return stage_value(C, data.Lam[h], data.K[h], data.fr[h], data.fc[h], data.fon[h], rtol)
+
+
+def stage_values(data: StageData, h, mask):
+    """f_h for a batch: h (B,) int stage indices (0-based: stage h+1), mask (B, m) 0/1 over
+    the slots of that stage; returns (B,).  Pure, jittable, differentiable in ``data``."""
+    return jax.vmap(lambda hh, mm: _stage_value_at(data, hh, mm))(h, mask)
+
+
+_stage_values = jax.jit(stage_values)
+
+
+_SIZES = (16, 256)
+
+
+class StageOracle:
+    """Host-side memo of f_h(sigma), sigma a Python int bit set over the slots of stage h.
+
+    Values are computed in padded batches of fixed sizes (one compiled program per size
+    and problem shape).  Holds only concrete arrays, built outside any trace.
+    """
+
+    def __init__(self, data: StageData, m: int):
+        self.data = data
+        self.m = max(1, m)
+        self.cache: Dict[Tuple[int, int], float] = {}
+        self.evaluations = 0
+        self._nbytes = (self.m + 7) // 8
+
+    def _bits(self, masks: Sequence[int]) -> np.ndarray:
+        raw = b"".join(int(s).to_bytes(self._nbytes, "little") for s in masks)
+        arr = np.unpackbits(np.frombuffer(raw, np.uint8).reshape(len(masks), self._nbytes), axis=1,
+                            bitorder="little")
+        return arr[:, : self.m].astype(np.float64)
+
+    def get(self, h: int, sigma: int) -> float:
+        return self.cache[(h, sigma)]
+
+    def ensure(self, items: Iterable[Tuple[int, int]]) -> None:
+        """Compute every (h, sigma) not yet known (h 0-based)."""
+        todo = list({it for it in items if it not in self.cache})
+        if not todo:
+            return
+        big = _SIZES[-1]
+        for lo in range(0, len(todo), big):
+            part = todo[lo: lo + big]
+            size = next(s for s in _SIZES if s >= len(part))
+            hs = np.zeros(size, np.int64)
+            hs[: len(part)] = [h for h, _ in part]
+            masks = np.zeros((size, self.m))
+            masks[: len(part)] = self._bits([s for _, s in part])
+            vals = np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+            self.evaluations += len(part)
+            for it, v in zip(part, vals):
+                self.cache[it] = float(v)
+
+    def values(self, items: List[Tuple[int, int]]) -> np.ndarray:
+        self.ensure(items)
+        return np.array([self.cache[it] for it in items])
+
+
+def full_sharing_control(const: float, oracle: StageOracle, info: InfoStructure) -> float:
+    """const + sum_h f_h(every slot shared): every observation shared at its own time."""
+    items = [(h - 1, (1 << len(info.slots[h])) - 1) for h in range(1, info.horizon + 1)]
+    return const + float(np.sum(oracle.values(items)))
+

@@ -1,0 +1,149 @@
+"""The bounded search (branch and bound, certified bounds) and the stage oracle it uses.
+
+Oracles: the decomposition's subset-lattice tables (a different conditioning order and
+code path) for the stage values, the decomposition's dynamic program for the optimum, the
+NumPy Ho-Chu reference (tests/reference.py, no library code) for the reported schedule's
+cost, and a NumPy centralized Kalman filter + LQR for the full-sharing cost.
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax._numerics import as_jax
+from jcco_jax.search.bounded import bounded_search
+from jcco_jax.search.decomposition import (_centralized_riccati, decomposition_tables, max_slots, stage_index,
+                                           stage_value_tables)
+from jcco_jax.search.stage import StageOracle, stage_data, stage_values
+from problems import random_problem
+from reference import centralized_riccati, ho_chu
+
+CASES = [
+    dict(structure="one_step_delay", n=3, H=4),
+    dict(structure="one_direction_one_step_delay", n=3, H=4),
+    dict(structure="single_controller", n=3, H=5, delay=3),
+    dict(structure="turn_based", n=3, H=5),
+    dict(structure="release", n=3, H=4),
+    dict(structure="one_step_delay", n=2, H=3, dx=2, dys=[2, 1], dus=[1, 2]),
+    dict(structure="single_controller", n=2, H=4, delay=2, dx=2, singular=True),
+]
+IDS = ["osd", "odosd", "sc3", "tb", "release", "vector", "singular"]
+
+
+def _case(rng, kw, alpha):
+    kw = dict(kw)
+    return random_problem(rng, kw.pop("structure"), alpha=alpha, **kw)
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
+    """Per structure: the stage oracle equals the decomposition's tables on every state, and
+    the bounded search proves the decomposition's optimum at three prices, its schedule
+    re-costed by Ho-Chu."""
+    p = _case(rng, kw, 0.1)
+    info = jcco_jax.compile_structure(p)
+    const, data = stage_data(p, info)
+    oracle = StageOracle(data, max_slots(info))
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = _centralized_riccati(params)
+    c2, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
+    f = np.asarray(f)
+    items = [(h, s) for h in range(info.horizon) for s in range(1 << len(info.slots[h + 1]))]
+    got = oracle.values(items)
+    want = np.array([f[h, s] for h, s in items])
+    scale = np.max(np.abs(want))
+    assert abs(const - float(c2)) <= 1e-12 * abs(const)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * scale)
+    # the pure function under jit and vmap gives the same values
+    hs = jnp.asarray([h for h, _ in items[:16]])
+    masks = jnp.asarray(oracle._bits([s for _, s in items[:16]]))
+    chex.assert_trees_all_close(np.asarray(jax.jit(stage_values)(data, hs, masks)), got[:16], rtol=1e-13)
+
+    for alpha in (0.01, 0.1, 0.4):
+        p = p._replace(alpha=tuple(alpha for _ in p.alpha))
+        info = jcco_jax.compile_structure(p)            # the options' prices change
+        exact = jcco_jax.decomposition_search(p, info=info)
+        r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+        assert r.proven_optimal and st.stopped == "proven"
+        assert abs(r.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total), alpha
+        assert r.lower_bound == r.best_total
+        assert info.is_valid_bits(r.best_bits)
+        shares = {(o.agent, o.label_time): o.share_time for b, o in zip(r.best_bits, info.options) if b}
+        hc, _ = ho_chu(p, shares)                        # the reported schedule, re-costed independently
+        assert abs(hc - r.best_control) <= 1e-9 * abs(hc)
+        assert abs(r.no_sharing_control - exact.no_sharing_control) <= 1e-9 * abs(exact.no_sharing_control)
+        assert abs(r.full_sharing_control - exact.full_sharing_control) <= 1e-9 * abs(exact.full_sharing_control)
+
+
+@pytest.mark.parametrize("kw", CASES[2:5], ids=IDS[2:5])
+def test_lower_bounds_hold_when_stopped_early(kw, rng):
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    tol = 1e-12 * abs(opt)
+    stops = set()
+    for limits in (dict(time_limit=0.0), dict(time_limit=None, max_nodes=1), dict(time_limit=None, gap=0.05),
+                   dict(time_limit=None, batch_nodes=1, max_nodes=3), dict(time_limit=None)):
+        r, st = bounded_search(p, info=info, progress=False, **limits)
+        stops.add(st.stopped)
+        assert r.lower_bound <= opt + tol, limits
+        assert r.best_total >= opt - tol, limits
+        assert r.lower_bound <= r.best_total
+        cost = float(jcco_jax.schedule_costs(p, r.best_bits[None])[0]) + r.best_bits @ info.layout.option_cost
+        assert abs(cost - r.best_total) <= 1e-9 * abs(cost)          # the schedule costs what is reported
+        if r.proven_optimal:
+            assert abs(r.best_total - opt) <= 1e-9 * abs(opt)
+        if "gap" in limits:
+            assert r.proven_optimal or r.best_total - r.lower_bound <= 0.05 * r.best_total
+    assert "proven" in stops and len(stops) >= 2          # some run really stopped early
+
+
+def test_stage_values_never_rise_with_sharing(rng):
+    """Monotonicity (docs/bounded.md), on random chains of subsets of a problem with more
+    slots than the tables are built for in the tests (m = 12)."""
+    p = random_problem(rng, "single_controller", n=3, H=8, delay=6)
+    info = jcco_jax.compile_structure(p)
+    m = max_slots(info)
+    assert m >= 12
+    oracle = StageOracle(stage_data(p, info)[1], m)
+    items = []
+    for _ in range(40):
+        h = int(rng.integers(info.horizon))
+        k = len(info.slots[h + 1])
+        s = 0
+        for b in rng.permutation(k):
+            items.append((h, s, s | (1 << int(b))))
+            s |= 1 << int(b)
+    vals = oracle.values([(h, a) for h, a, _ in items]), oracle.values([(h, b) for h, _, b in items])
+    scale = np.max(np.abs(vals[0]))
+    assert np.all(vals[1] <= vals[0] + 1e-12 * scale)
+    assert np.any(vals[1] < vals[0] - 1e-6 * scale)      # sharing does help somewhere
+
+
+def _centralized_lqg(p):
+    """NumPy: tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) + sum_h tr(Lam_h K_h Sigma_{h|h} K_h'),
+    with Sigma_{h|h} the Kalman filter's covariance given every observation up to h."""
+    P, Lam, K = centralized_riccati(p)
+    A, E = np.asarray(p.params.A), np.asarray(p.params.E)
+    S0, So = np.asarray(p.params.Sigma_0), np.asarray(p.params.Sigma_obs)
+    Sig = np.asarray(p.params.Sigma_1)
+    J = np.trace(P[0] @ Sig) + sum(np.trace(P[h + 1] @ S0[h]) for h in range(p.horizon))
+    for h in range(p.horizon):
+        S_y = E[h] @ Sig @ E[h].T + So[h]
+        post = Sig - Sig @ E[h].T @ np.linalg.pinv(S_y, hermitian=True) @ E[h] @ Sig
+        J += np.trace(Lam[h] @ K[h] @ post @ K[h].T)
+        Sig = A[h] @ post @ A[h].T + S0[h]
+    return J
+
+
+@pytest.mark.parametrize("kw", [CASES[0], CASES[2], CASES[5]], ids=["osd", "sc3", "vector"])
+def test_full_sharing_is_the_centralized_lqg(kw, rng):
+    p = _case(rng, kw, 0.1)
+    r, _ = bounded_search(p, time_limit=0.0, progress=False)
+    want = _centralized_lqg(p)
+    assert abs(r.full_sharing_control - want) <= 1e-10 * abs(want)
+    assert r.full_sharing_control <= r.best_control + 1e-12 * abs(want)   # a lower bound on every schedule

@@ -1,0 +1,292 @@
+"""The public pure functions compose with jit, grad and vmap in any order of first use (issue 16).
+
+Every function the README calls jittable or differentiable is evaluated by one composite
+function ``outputs(problem, x)`` (x = [weights w (k,); two scales s of the problem's
+Sigma_obs and Q2]): control_cost, total_cost, relaxed_total_cost (from a Problem: the cached
+path), relaxed_problem / relaxed_control_cost / relaxed_objective, relaxed_tables /
+relaxed_*_decomposition, the decomposition's stage_value_tables / no_sharing_basis /
+centralized_riccati, stage_arrays / cib_filter / riccati, and the policy recursion's
+arrays.  Each order of first use starts from a fresh Problem object and an empty
+relaxed-problem cache, so in that order every function and every cache is first used
+under the transformation it names.  Results must agree across orders, and with oracles
+that do not depend on the order: central finite differences for the gradient, a Python
+loop for vmap, and the exact schedule cost (the paper's printed c~_0) at a vertex.
+
+Also: the caches of the package are listed (a new one fails the audit test), filled from
+inside a trace first under ``jax.checking_leaks()`` and then used outside.
+"""
+
+import functools
+import importlib
+import pkgutil
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax import relaxation
+from jcco_jax._numerics import as_jax
+from jcco_jax.search import decomposition as dec
+from problems import random_problem
+
+RTOL = 1e-11
+
+
+def _scaled(params, s):
+    return params._replace(Sigma_obs=params.Sigma_obs * (1.0 + s[0]), Q2=params.Q2 * (1.0 + s[1]))
+
+
+def outputs(problem, x):
+    """Every public jittable function of the weights (and of two problem scales): a dict."""
+    info = jcco_jax.compile_structure(problem)
+    k = info.n_options
+    w, s = x[:k], x[k:]
+    params = _scaled(as_jax(problem.params), s)
+    layout = as_jax(info.layout)
+    rp = jcco_jax.relaxed_problem(problem)
+    rt = jcco_jax.relaxed_tables(problem)
+    tab = dec.decomposition_tables(info, problem.alpha)
+    stages = jcco_jax.stage_arrays(params, layout)
+    filt = jcco_jax.cib_filter(stages, layout, jcco_jax.schedule_mask(layout, w), with_gain=True)
+    ric = jcco_jax.riccati(stages, layout, filt, params.Q1[-1])
+    const, f = dec.stage_value_tables(params, layout, dec.stage_index(info, tab))
+    rec = jcco_jax.policy.recursion_arrays(params, layout, w, jcco_jax.policy.slot_index(info))
+    return {
+        "control_cost": jcco_jax.control_cost(params, layout, w),
+        "total_cost": jcco_jax.total_cost(params, layout, w),
+        "relaxed_total_cost": jcco_jax.relaxed_total_cost(problem, w),
+        "relaxed_control_cost": jcco_jax.relaxed_control_cost(rp, w),
+        "relaxed_objective": jcco_jax.relaxed_objective(rp, w),
+        "relaxed_control_cost_decomposition": jcco_jax.relaxed_control_cost_decomposition(rt, w),
+        "relaxed_objective_decomposition": jcco_jax.relaxed_objective_decomposition(rt, w),
+        "stage_value_tables": (const, f),
+        "no_sharing_basis": dec.no_sharing_basis(params, layout),
+        "centralized_riccati": dec.centralized_riccati(params),
+        "stage_arrays": stages,
+        "cib_filter": filt,
+        "riccati": ric,
+        "policy_recursion": rec,
+    }
+
+
+def scalar(problem, x):
+    """A fixed weighted sum of every output (so its gradient involves every function)."""
+    leaves = jax.tree_util.tree_leaves(outputs(problem, x))
+    return sum(jnp.sum(jnp.cos(0.1 * jnp.arange(a.size)) * jnp.ravel(a)) for a in leaves
+               if jnp.issubdtype(a.dtype, jnp.floating))
+
+
+def _fresh(problem):
+    """A new Problem object with the same content and an empty relaxed-problem cache."""
+    relaxation._CACHE.clear()
+    return problem._replace()
+
+
+def _point(problem, shift=0.0):
+    k = jcco_jax.compile_structure(problem).n_options
+    w = 0.3 + 0.4 * (np.arange(k) % 3) / 2 + shift
+    return jnp.asarray(np.concatenate([w, [0.05, -0.1]]))
+
+
+def _orders(p1, p2):
+    """{order: (value, grad, batch of two values)} of p1, each first used in that order."""
+    x = _point(p1)
+    X = jnp.stack([x, _point(p1, 0.05)])
+    out = {}
+
+    p = _fresh(p1)
+    v = outputs(p, x)
+    jv = jax.jit(functools.partial(outputs, p))(x)
+    out["eager, then jit"] = (v, None, None)
+    out["jit after eager"] = (jv, None, None)
+
+    p = _fresh(p1)
+    jv = jax.jit(functools.partial(outputs, p))(x)
+    g = jax.grad(functools.partial(scalar, p))(x)
+    out["jit, then grad"] = (jv, g, None)
+
+    p = _fresh(p1)
+    g = jax.grad(functools.partial(scalar, p))(x)
+    jv = jax.jit(functools.partial(outputs, p))(x)
+    out["grad, then jit"] = (jv, g, None)
+
+    p = _fresh(p1)
+    b = jax.vmap(functools.partial(outputs, p))(X)
+    jv = jax.jit(functools.partial(outputs, p))(x)
+    out["vmap, then jit"] = (jv, None, b)
+
+    p = _fresh(p1)
+    g = jax.jit(jax.grad(functools.partial(scalar, p)))(x)
+    out["jit of grad"] = (None, g, None)
+
+    p = _fresh(p1)
+    jv = jax.jit(functools.partial(outputs, p))(x)
+    q = _fresh(p2)                                   # another shape in between, under jit and grad
+    x2 = _point(q)
+    jv2 = jax.jit(functools.partial(outputs, q))(x2)
+    g2 = jax.grad(functools.partial(scalar, q))(x2)
+    g = jax.grad(functools.partial(scalar, p))(x)
+    b = jax.vmap(functools.partial(outputs, p))(X)
+    out["jit, another shape, then grad and vmap"] = (jv, g, b)
+    out["the other shape"] = (jv2, g2, None)
+    return out, x, X
+
+
+@pytest.fixture(scope="module")
+def matrix(paper):
+    p2 = random_problem(np.random.default_rng(7), "one_step_delay", n=2, H=3, dx=2, dys=[1, 2], dus=[1, 1])
+    out, x, X = _orders(paper, p2)
+    return out, x, X, paper, p2
+
+
+def test_orders_agree(matrix):
+    out, x, X, paper, _ = matrix
+    ref_v, _, _ = out["eager, then jit"]
+    ref_g = out["jit of grad"][1]
+    ref_b = out["vmap, then jit"][2]
+    for order, (v, g, b) in out.items():
+        if order == "the other shape":
+            continue
+        if v is not None:
+            chex.assert_trees_all_close(v, ref_v, rtol=RTOL, atol=1e-12, custom_message=order)
+        if g is not None:
+            chex.assert_trees_all_close(g, ref_g, rtol=RTOL, atol=1e-12, custom_message=order)
+        if b is not None:
+            chex.assert_trees_all_close(b, ref_b, rtol=RTOL, atol=1e-12, custom_message=order)
+    # the relaxed cost through the cached Problem path equals the one through relaxed_problem
+    chex.assert_trees_all_close(ref_v["relaxed_total_cost"], ref_v["relaxed_objective"], rtol=1e-14)
+    chex.assert_trees_all_close(ref_v["relaxed_objective"], ref_v["relaxed_objective_decomposition"], rtol=1e-9)
+
+
+def test_oracles(matrix):
+    """Order-independent oracles: finite differences, a Python loop for vmap, a printed value."""
+    out, x, X, paper, p2 = matrix
+    jf = jax.jit(functools.partial(scalar, paper))
+    eps = 1e-6
+    fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
+    np.testing.assert_allclose(out["jit of grad"][1], fd, rtol=1e-5, atol=1e-6)
+    jo = jax.jit(functools.partial(outputs, paper))
+    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
+    chex.assert_trees_all_close(out["vmap, then jit"][2], loop, rtol=RTOL, atol=1e-12)
+    # at the paper's optimal vertex the relaxed cost is the exact one: c~_0 = 45.947 (Section VI-A)
+    v = jo(jnp.asarray([1.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+    assert abs(float(v["control_cost"]) - 45.947) < 5e-4
+    assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
+    # the other shape: jit of grad agrees with the eager grad taken after jit
+    jv2, g2, _ = out["the other shape"]
+    x2 = _point(p2)
+    chex.assert_trees_all_close(jax.jit(jax.grad(functools.partial(scalar, p2)))(x2), g2, rtol=RTOL, atol=1e-12)
+    chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective"], rtol=1e-14)
+    chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
+
+
+def test_issue_snippet(paper):
+    """The issue's snippet, in its order: jit first, then eager grad, on one Problem object."""
+    p = _fresh(paper)
+    f = jax.jit(lambda w: jcco_jax.relaxed_total_cost(p, w))
+    v = f(jnp.full(4, 0.5))
+    g = jax.grad(lambda w: jcco_jax.relaxed_total_cost(p, w))(jnp.full(4, 0.5))
+    chex.assert_trees_all_close(v, jcco_jax.relaxed_total_cost(p, jnp.full(4, 0.5)), rtol=1e-13)
+    chex.assert_tree_all_finite(g)
+    chex.assert_shape(g, (4,))
+
+
+# ----------------------------------------------------------------------------- caches
+
+
+def _package_caches():
+    """Every lru_cache and every module-level dict of the package: {qualified name: object}."""
+    found = {}
+    for m in pkgutil.walk_packages(jcco_jax.__path__, "jcco_jax."):
+        mod = importlib.import_module(m.name)
+        for name, obj in vars(mod).items():
+            if getattr(obj, "__module__", None) != mod.__name__ and not isinstance(obj, dict):
+                continue
+            if hasattr(obj, "cache_clear") and hasattr(obj, "cache_info"):
+                found[f"{mod.__name__}.{name}"] = obj
+            elif isinstance(obj, dict) and not name.startswith("__"):
+                found[f"{mod.__name__}.{name}"] = obj
+    return found
+
+
+#: The audit of issue 16: every cache of the package and why a traced call cannot leave a
+#: tracer in it.  A new cache fails test_cache_audit_is_complete until it is audited here.
+AUDITED = {
+    "jcco_jax.relaxation._CACHE": "RelaxedProblem built eagerly (ensure_compile_time_eval), checked trace-free",
+    "jcco_jax.relaxation.default_optimizer": "keys: Python ints/floats (a tracer is unhashable); optax closures",
+    "jcco_jax.relaxation._masked": "key: a function; stores a closure over it only",
+    "jcco_jax.relaxation._runner": "keys: function, optimizer, ints; stores a jit object",
+    "jcco_jax.sharding._replicator": "key: a Mesh; stores a jit object",
+    "jcco_jax.search.exhaustive._expand_fn": "keys: tuples of ints; stores a jit object",
+    "jcco_jax.search.exhaustive._chunk_fn": "keys: tuples of ints; stores a jit object",
+    "jcco_jax.experiment._seed_tables_fn": "key: device count; stores a jit object",
+    "jcco_jax.figures._LABELS": "constant strings",
+}
+
+
+def test_cache_audit_is_complete():
+    found = _package_caches()
+    unknown = set(found) - set(AUDITED)
+    assert not unknown, f"caches not audited for traced values: {sorted(unknown)}"
+
+
+def _tracers_in(obj, seen=None):
+    """Tracers reachable from ``obj`` through containers and closures."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return []
+    seen.add(id(obj))
+    if isinstance(obj, jax.core.Tracer):
+        return [obj]
+    if isinstance(obj, dict):
+        return [t for k, v in obj.items() for t in _tracers_in(k, seen) + _tracers_in(v, seen)]
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [t for v in obj for t in _tracers_in(v, seen)]
+    cells = getattr(obj, "__closure__", None) or ()
+    return [t for c in cells for t in _tracers_in(c.cell_contents, seen)]
+
+
+def test_caches_filled_inside_a_trace_are_used_outside(paper):
+    """Empty every cache, fill each from inside a jit, a grad and a vmap trace first (under
+    ``jax.checking_leaks``, which raises if a tracer outlives its trace), then use them outside."""
+    from jax.sharding import Mesh
+    from jcco_jax.sharding import _replicator, replicate
+    caches = _package_caches()
+    for c in caches.values():
+        (c.cache_clear if hasattr(c, "cache_clear") else c.clear)()
+    p = paper._replace()
+    mesh = Mesh(np.asarray(jax.devices()[:1]), ("batch",))
+    w0 = jnp.full(4, 0.5)
+
+    def inside(w):
+        opt = relaxation.default_optimizer(3, 0.1)
+        obj = relaxation._masked(relaxation.relaxed_objective_decomposition)
+        relaxation._runner(obj, opt, 3, False)
+        _replicator(mesh)
+        v = jcco_jax.relaxed_total_cost(p, replicate(w, mesh))
+        return v + 0.0 * opt.init(w)[0].count
+
+    with jax.checking_leaks():
+        jit_value = jax.jit(inside)(w0)
+    relaxation._CACHE.clear()
+    with jax.checking_leaks():
+        grad_value = jax.grad(inside)(w0)
+    relaxation._CACHE.clear()
+    with jax.checking_leaks():
+        vmap_value = jax.vmap(inside)(jnp.stack([w0, w0]))
+    for name, c in caches.items():
+        if isinstance(c, dict):
+            assert not _tracers_in(c), name
+    # outside any trace: the cached data give the same numbers as fresh ones
+    fresh = float(jcco_jax.relaxed_objective(jcco_jax.relaxed_problem(paper), w0))
+    assert float(jcco_jax.relaxed_total_cost(p, w0)) == pytest.approx(fresh, rel=1e-13)
+    assert float(jit_value) == pytest.approx(fresh, rel=1e-13)
+    np.testing.assert_allclose(vmap_value, [fresh, fresh], rtol=1e-13)
+    chex.assert_trees_all_close(grad_value, jax.grad(lambda w: jcco_jax.relaxed_total_cost(p, w))(w0), rtol=1e-12)
+    # the optimizer, masked objective and runner made inside the trace drive a search outside
+    r = jcco_jax.relax_search(p, steps=3, restarts=2, optimizer=relaxation.default_optimizer(3, 0.1))
+    assert np.isfinite(r.improved_total) and r.improved_total >= 46.347 - 1e-3
+    chex.assert_trees_all_close(replicate(w0, mesh), w0)
