@@ -17,7 +17,8 @@ from .closed_loop import (ClosedLoopResult, MonteCarloRule, TwoPhaseBeliefs, Val
 from .search import BoundedStats, SearchResult, bounded_search, decomposition_costs, decomposition_search, exhaustive_search
 from .errors import ProblemError
 from .filter import FilterResult, Stages, cib_filter, reference_variances, stage_arrays
-from .policy import Policy, optimal_policy, policy_terms
+from .policy import (Policy, PolicyRecursion, dense_policy_bytes, optimal_policy, policy_recursion,
+                     policy_recursion_json, policy_terms, recursion_monte_carlo)
 from .problem import (Params, Problem, load_problem, make_problem, problem_from_dict, problem_to_dict, release_table,
                       time_invariant_problem)
 from .relaxation import (RelaxedProblem, RelaxedTables, RelaxResult, default_optimizer, local_search,
@@ -46,7 +47,8 @@ __all__ = [
     "RiccatiResult", "riccati",
     "control_cost", "total_cost", "schedule_costs", "exhaustive_search", "SearchResult", "index_to_bits",
     "bits_to_index",
-    "Policy", "optimal_policy", "policy_terms",
+    "Policy", "optimal_policy", "policy_terms", "PolicyRecursion", "policy_recursion", "policy_recursion_json",
+    "dense_policy_bytes", "recursion_monte_carlo",
     "MonteCarlo", "monte_carlo", "simulate_costs",
     "decomposition_search", "decomposition_costs", "bounded_search", "BoundedStats",
     "RelaxedProblem", "RelaxedTables", "RelaxResult", "relaxed_problem", "relaxed_tables", "relaxed_control_cost",

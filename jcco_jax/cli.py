@@ -1,6 +1,6 @@
 """The ``jcco`` command line.
 
-    jcco solve PROBLEM.json [--json] [--all-schedules] [--method auto|exhaustive|decomposition|bounded] [--prune]
+    jcco solve PROBLEM.json [PROBLEM.json ...] [--json] [--all-schedules] [--method auto|exhaustive|decomposition|bounded] [--prune]
                [--time-limit SECONDS] [--gap G] [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
                [--closed-loop]
     jcco check PROBLEM.json
@@ -26,8 +26,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jcco", description="Joint communication-control strategy optimisation (LQG).")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="optimal open-loop schedule and control strategy of a problem file")
-    s.add_argument("problem", help="a jcco-problem/1 JSON file")
-    s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output")
+    s.add_argument("problem", nargs="+", help="jcco-problem/1 JSON file(s); several are solved in one process")
+    s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output "
+                                                       "(several files: one answer per line)")
     s.add_argument("--all-schedules", action="store_true", help="add every schedule's costs (with --json)")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     s.add_argument("--method", choices=["auto", "exhaustive", "decomposition", "bounded"], default="auto",
@@ -43,6 +44,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
+    s.add_argument("--policy-recursion", action="store_true",
+                   help="also give the strategy in recursive form (policy_recursion: the CIB filter's gains and "
+                        "the control gains per time, O(H)); given anyway where the dense tables do not fit")
     s.add_argument("--closed-loop", action="store_true",
                    help="also solve closed-loop communication (Algorithm 1): adds a closed_loop object")
     s.add_argument("--chunk-size", type=int, default=None, help="schedules costed per compiled batch")
@@ -83,6 +87,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _solve(args) -> int:
+    """One file: the answer as one indented JSON object (the spec).  Several files: solved in
+    one process (compiled programs reused across problems of one shape), with ``--json`` one
+    compact answer per line in the files' order; a refused file gives its one error line
+    (naming the file) and the others are still solved (exit status 2 if any was refused)."""
+    import json
+
+    from .errors import ProblemError
     from .problem import load_problem
     from .solve import dumps, solution_json, solution_report, solve, write_atomic
 
@@ -92,32 +103,45 @@ def _solve(args) -> int:
         raise _Usage("--time-limit: must be > 0 seconds")
     if not 0 <= args.gap < 1:
         raise _Usage("--gap: must be in [0, 1)")
-    problem = load_problem(args.problem)
-    sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
-                progress=False if args.no_progress else None, chunk_size=args.chunk_size, policy=not args.no_policy,
-                time_limit=args.time_limit, gap=args.gap)
-    closed = None
-    if args.closed_loop:
-        from .closed_loop import closed_loop_json, closed_loop_solve
-        cl = closed_loop_solve(problem)
-        closed = closed_loop_json(sol.info, cl)
-    if args.json or args.output:
-        ans = solution_json(sol, all_schedules=args.all_schedules)
-        if closed is not None:
-            ans["closed_loop"] = closed
-        text = dumps(ans)
-        if args.output:
-            write_atomic(args.output, text)
-    if args.json:
-        sys.stdout.write(text)
-    else:
-        sys.stdout.write(solution_report(sol) + "\n")
-        if closed is not None:
-            dep = "depends" if closed["depends_on_common_information"] else "does not depend"
-            sys.stdout.write(f"\nclosed-loop communication (Algorithm 1, {closed['method']}): total cost "
-                             f"{closed['total_cost']:.6f}; the optimal rule {dep} on the common information"
-                             f" (open-loop optimum {closed['open_loop_total_cost']:.6f})\n")
-    return 0
+    many = len(args.problem) > 1
+    texts, status = [], 0
+    for path in args.problem:
+        try:
+            problem = load_problem(path)
+            sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
+                        progress=False if args.no_progress else None, chunk_size=args.chunk_size,
+                        policy=not args.no_policy, time_limit=args.time_limit, gap=args.gap,
+                        recursion=args.policy_recursion)
+            closed = None
+            if args.closed_loop:
+                from .closed_loop import closed_loop_json, closed_loop_solve
+                closed = closed_loop_json(sol.info, closed_loop_solve(problem))
+        except ProblemError as e:
+            if not many:
+                raise
+            msg = str(e)
+            print(f"jcco: error: {msg if msg.startswith(str(path)) else f'{path}: {msg}'}", file=sys.stderr)
+            status = 2
+            continue
+        if args.json or args.output:
+            ans = solution_json(sol, all_schedules=args.all_schedules)
+            if closed is not None:
+                ans["closed_loop"] = closed
+            text = json.dumps(ans, allow_nan=False) + "\n" if many else dumps(ans)
+            texts.append(text)
+        if args.json:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        else:
+            sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol) + "\n")
+            if closed is not None:
+                dep = "depends" if closed["depends_on_common_information"] else "does not depend"
+                sys.stdout.write(f"\nclosed-loop communication (Algorithm 1, {closed['method']}): total cost "
+                                 f"{closed['total_cost']:.6f}; the optimal rule {dep} on the common information"
+                                 f" (open-loop optimum {closed['open_loop_total_cost']:.6f})\n")
+    if args.output and texts:
+        write_atomic(args.output, "".join(texts))
+    return status
 
 
 def _relax(args) -> int:
@@ -202,10 +226,28 @@ class _Usage(Exception):
     pass
 
 
+def _compilation_cache() -> None:
+    """Keep compiled programs between runs (``jcco`` only, never on import of the library):
+    JAX's persistent cache in $XDG_CACHE_HOME/jcco_jax/xla (default ~/.cache), unless the
+    user set JAX_COMPILATION_CACHE_DIR (then JAX uses theirs) or JCCO_NO_CACHE=1."""
+    if os.environ.get("JCCO_NO_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "jcco_jax", "xla")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return                      # a read-only home: run without the cache
+    import jax
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
 def main(argv=None) -> int:
     from .errors import ProblemError
 
     args = _parser().parse_args(argv)
+    _compilation_cache()
     try:
         from .stationary.cli import run as _stationary
         return {"solve": _solve, "check": _check, "relax": _relax, "experiment": _experiment,

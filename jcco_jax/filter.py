@@ -27,6 +27,8 @@ __all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_va
 
 _TINY = float(jnp.finfo(jnp.float64).tiny)
 UNROLL = 8
+#: measured components conditioned on in straight-line code (fused by XLA); a loop beyond
+MAX_UNROLLED = 32
 
 
 class Stages(NamedTuple):
@@ -133,7 +135,7 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
     S = Sigma_V
     X = jnp.zeros_like(TS) if TS is not None else None
     G = jnp.zeros_like(Sigma_V) if with_gain else None
-    for k in range(n_m):  # static positions: plain slices, fused by XLA
+    def one(k, S, X, G):
         col = S[:, k]
         g = channel_gain(col, col[k], d0[k], weights[k], ref_var[k], rtol)
         S = S - jnp.outer(g, col)
@@ -141,6 +143,13 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
             X = X + jnp.outer(g, TS[k] - X[k])
         if G is not None:
             G = G.at[:, k].add(g) - jnp.outer(g, G[k])
+        return S, X, G
+
+    if n_m <= MAX_UNROLLED:
+        for k in range(n_m):  # static positions: plain slices, fused by XLA
+            S, X, G = one(k, S, X, G)
+    else:  # a loop: the program (and its compile time) stays the same size for any n_m
+        S, X, G = jax.lax.fori_loop(0, n_m, lambda k, c: one(k, *c), (S, X, G))
     if G is None:
         G = jnp.zeros((n, 0), Sigma_V.dtype)
     return sym(S), X, G

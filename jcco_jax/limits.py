@@ -4,7 +4,7 @@ Every estimate here is an estimate (stated as such in the messages): bytes from 
 shapes the computation allocates, seconds from rates measured on this project's 2-core CPU
 machine (README, Performance; an accelerator is assumed 50x faster for the exhaustive
 search).  The memory budget is 75% of the memory the operating system reports available
-(``MemAvailable``), or ``JCCO_MEMORY_LIMIT`` (bytes, or with a K/M/G suffix) where set.
+(``MemAvailable``, or the container's limit), or ``JCCO_MEMORY_LIMIT`` (bytes, or with a K/M/G suffix) where set.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from ._numerics import available_memory_bytes
 from .errors import ProblemError
 from .schedule import schedule_count
 from .structure import InfoStructure
@@ -38,18 +39,16 @@ class Estimate(NamedTuple):
 
 
 def memory_budget() -> float:
-    """Bytes a computation may use: JCCO_MEMORY_LIMIT, else 75% of MemAvailable."""
+    """Bytes a computation may use: JCCO_MEMORY_LIMIT, else 75% of what this process can
+    still allocate (MemAvailable, or the container's limit where smaller)."""
     env = os.environ.get("JCCO_MEMORY_LIMIT", "").strip().upper()
     if env:
         try:
             return float(env[:-1]) * _SUFFIX[env[-1]] if env[-1] in _SUFFIX else float(env)
         except ValueError:
             raise ProblemError(f"JCCO_MEMORY_LIMIT: expected bytes such as 4G, got {env!r}") from None
-    try:
-        with open("/proc/meminfo") as f:
-            avail = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable"))
-    except (OSError, StopIteration, ValueError):
-        avail = 8 * 2 ** 30
+    avail = available_memory_bytes()
+    avail = 8 * 2 ** 30 if avail is None else avail
     return 0.75 * avail
 
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, available_memory_bytes, x64
+from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
 from .filter import cib_filter, stage_arrays
 from .problem import Params, Problem
@@ -546,7 +546,7 @@ def dense_policy_bytes(info: InfoStructure, bits=None) -> int:
     the exact term count of that schedule; without it, an upper bound.  Grows as H^2
     (n H times up to n H terms each).
     """
-    H, n, dx = info.horizon, info.agents, info.state_dim
+    H, n = info.horizon, info.agents
     dy, du = sum(info.obs_dims), sum(info.control_dims)
     N = H * (dy + du)
     maps = (H + 1) * (info.n_V + info.n_Z + du) * N * 8
@@ -566,23 +566,19 @@ def recursion_bytes(info: InfoStructure) -> int:
     return int((H + 1) * per_stage)
 
 
-def _fmt_bytes(b: float) -> str:
-    for unit, s in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
-        if b >= s:
-            return f"{b / s:.1f} {unit}"
-    return f"{int(b)} B"
+def dense_policy_fits(info: InfoStructure, bits=None) -> bool:
+    """Whether the dense tables' estimate (:func:`dense_policy_bytes`) is within half the
+    memory budget (:func:`jcco_jax.limits.memory_budget`)."""
+    from .limits import memory_budget
+    return dense_policy_bytes(info, bits) <= memory_budget() / 2
 
 
-def require_dense_policy_fits(info: InfoStructure, bits=None, limit: Optional[int] = None) -> int:
-    """Refuse (one-line :class:`ProblemError`) when the dense policy would not fit in
-    ``limit`` bytes (default: half the memory available now); returns the estimate."""
+def require_dense_policy_fits(info: InfoStructure, bits=None) -> int:
+    """Refuse (one-line :class:`ProblemError`) when the dense policy would not fit in half
+    the memory budget; returns the estimate."""
+    from .limits import fmt_bytes, require_memory
     est = dense_policy_bytes(info, bits)
-    avail = available_memory_bytes() if limit is None else None
-    lim = limit if limit is not None else (None if avail is None else avail // 2)
-    if lim is not None and est > lim:
-        where = f"{_fmt_bytes(lim)} limit" if limit is not None else f"half of the {_fmt_bytes(avail)} of memory available"
-        raise ProblemError(
-            f"policy: the dense policy tables (the answer's policy field) would need about {_fmt_bytes(est)}, "
-            f"more than {where}; rerun with --no-policy (the recursive form, jcco_jax.policy_recursion, "
-            f"needs about {_fmt_bytes(recursion_bytes(info))})")
+    require_memory("policy: the dense policy tables (the answer's policy field)", 2 * est,
+                   f"rerun with --no-policy (the recursive form, jcco_jax.policy_recursion, needs about "
+                   f"{fmt_bytes(recursion_bytes(info))})")
     return est

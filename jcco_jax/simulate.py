@@ -7,7 +7,7 @@ vmapped over independent samples of X_1 and all noises.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +25,7 @@ class MonteCarlo(NamedTuple):
     mean: float
     stderr: float
     samples: int
+    costs: Optional[np.ndarray] = None     # per-sample costs (with keep_costs=True)
 
 
 def _sqrt_psd(S):
@@ -72,11 +73,13 @@ _simulate = jax.jit(simulate_costs, static_argnames=("samples",))
 
 @x64
 def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000, seed: int = 0,
-                batch: int = 50_000) -> MonteCarlo:
+                batch: int = 50_000, keep_costs: bool = False) -> MonteCarlo:
     """Monte Carlo estimate of a strategy's control cost.
 
     Give either ``G_obs`` (H du, H dy) (observation form) or ``K`` (H du, H dy + H du)
-    (expanded form, as :class:`jcco_jax.policy.Policy` holds them).
+    (expanded form, as :class:`jcco_jax.policy.Policy` holds them).  The noise depends only on
+    ``seed``, ``samples`` and ``batch``, not on the strategy: two strategies simulated with the
+    same ones see the same paths (paired samples; ``keep_costs`` returns the per-sample costs).
     """
     H = problem.horizon
     dy, du = sum(problem.obs_dims), sum(problem.control_dims)
@@ -97,4 +100,5 @@ def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000,
         costs.append(np.asarray(_simulate(params, Gy, Gu, sub, samples=batch))[:m])
         done += m
     c = np.concatenate(costs)
-    return MonteCarlo(mean=float(c.mean()), stderr=float(c.std(ddof=1) / np.sqrt(len(c))), samples=len(c))
+    return MonteCarlo(mean=float(c.mean()), stderr=float(c.std(ddof=1) / np.sqrt(len(c))), samples=len(c),
+                      costs=c if keep_costs else None)

@@ -11,7 +11,9 @@ import numpy as np
 
 from ._numerics import x64
 from .errors import ProblemError
-from .policy import Policy, optimal_policy, policy_terms
+from .limits import fmt_bytes
+from .policy import (Policy, PolicyRecursion, dense_policy_bytes, dense_policy_fits, optimal_policy, policy_recursion,
+                     policy_recursion_json, policy_terms)
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
 from .search.exhaustive import SearchResult, exhaustive_search
@@ -32,7 +34,8 @@ class Solution(NamedTuple):
     control_cost: float
     communication_cost: float
     total_cost: float
-    policy: Policy
+    policy: Optional[Policy]
+    recursion: Optional[PolicyRecursion] = None
 
 
 METHODS = ("auto", "exhaustive", "decomposition", "bounded")
@@ -63,7 +66,7 @@ AUTO_DECOMPOSITION_SECONDS = 30.0
 @x64
 def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_all: bool = False,
           progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True,
-          time_limit: Optional[float] = None, gap: float = 0.0) -> Solution:
+          time_limit: Optional[float] = None, gap: float = 0.0, recursion: bool = False) -> Solution:
     """Check the paper's conditions, find the optimal schedule, and build the optimal policy.
 
     method: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the per-time
@@ -72,7 +75,11 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     observation at its own time or never (exact); ``keep_all``: every schedule's costs;
     ``policy=False`` skips the strategy (for huge problems); ``time_limit`` (seconds; the
     bounded search only, default :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) and
-    ``gap`` (relative) stop a bounded search early with its certified bound.
+    ``gap`` (relative) stop a bounded search early with its certified bound.  The policy
+    is given in the spec's dense form where its tables fit half the memory budget
+    (:func:`~jcco_jax.policy.dense_policy_fits`), and in recursive form
+    (:func:`~jcco_jax.policy.policy_recursion`, O(H) memory) where they do not or with
+    ``recursion``; either form's cost is checked against the search's.
     """
     from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .limits import require_structure_fits
@@ -104,11 +111,18 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     if not policy:
         return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                         communication_cost=comm, total_cost=search.best_control + comm, policy=None)
-    policy, c0 = optimal_policy(problem, bits, info=info)
-    if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * max(1.0, abs(c0)):
-        raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
+    dense, rec, costs = None, None, []
+    if dense_policy_fits(info, bits):
+        dense, c0 = optimal_policy(problem, bits, info=info)
+        costs.append(c0)
+    if recursion or dense is None:
+        rec = policy_recursion(problem, bits, info=info)
+        costs.append(float(rec.control_cost))
+    for c0 in costs:
+        if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * max(1.0, abs(c0)):
+            raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
     return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
-                    communication_cost=comm, total_cost=search.best_control + comm, policy=policy)
+                    communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec)
 
 
 def bound_json(search: SearchResult, total: Optional[float] = None) -> Dict[str, Any]:
@@ -146,6 +160,8 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
         "method": sol.search.method,
         "schedules_evaluated": int(sol.search.evaluated),
     }
+    if sol.recursion is not None:
+        out["policy_recursion"] = policy_recursion_json(sol.problem, sol.bits, sol.recursion, info)
     if all_schedules:
         if sol.search.control_costs is None:
             raise ValueError("solve(keep_all=True) is needed for all_schedules")
@@ -208,7 +224,11 @@ def solution_report(sol: Solution) -> str:
         "optimal control strategy (expanded form: CIB mean over common information; observation form):",
     ]
     if sol.policy is None:
-        lines.append("  (not computed)")
+        if sol.recursion is not None:
+            lines.append(f"  (the dense tables would need about {fmt_bytes(dense_policy_bytes(info, sol.bits))}; "
+                         "the recursive form is in the --json answer, policy_recursion)")
+        else:
+            lines.append("  (not computed)")
         return "\n".join(lines)
     for e in policy_terms(p, sol.bits, sol.policy, info):
         head = f"U_{{{e['agent']},{e['time']}}}"

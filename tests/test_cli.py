@@ -22,8 +22,13 @@ def test_solve_json_contract(capsys, paper_path):
     code, out, err = run(capsys, "solve", str(paper_path), "--json")
     assert code == 0
     ans = json.loads(out)
-    assert set(ans) == SPEC_TOP_KEYS
+    assert set(ans) == SPEC_TOP_KEYS | {"full_sharing", "bound"}      # the spec's keys, two optional ones
     assert ans["format"] == "jcco-solution/1"
+    assert ans["bound"] == {"lower": ans["optimal"]["total_cost"], "gap": 0.0, "proven_optimal": True}
+    # full sharing (both observations at their own times) is the least control cost of the 16
+    # schedules (computed, 45.788, the minimum of test_all_schedules' range) and costs 0.8
+    assert round(ans["full_sharing"]["control_cost"], 3) == 45.788
+    assert ans["full_sharing"]["total_cost"] == pytest.approx(ans["full_sharing"]["control_cost"] + 0.8, abs=1e-12)
     assert ans["sharing_options"] == [
         {"agent": 1, "label_time": 1, "share_time": 1}, {"agent": 2, "label_time": 1, "share_time": 1},
         {"agent": 1, "label_time": 2, "share_time": 2}, {"agent": 2, "label_time": 2, "share_time": 2}]

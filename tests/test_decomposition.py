@@ -11,6 +11,7 @@ from jcco_jax import compile_structure, decomposition_costs, decomposition_searc
 from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.schedule import _as_jax
 from problems import random_pn_release, random_problem
+from reference import ho_chu, prices, problem_options, shares_of
 
 CASES = [   # one per structure, scalar and vector, plus a singular release table
     dict(structure="one_direction_one_step_delay", n=3, H=3),
@@ -34,6 +35,13 @@ def test_every_schedule_and_the_optimum(case):
     bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
     dec = decomposition_costs(p, bits)
     chex.assert_trees_all_close(dec, ex.control_costs, rtol=1e-9)
+    # and directly against the Ho-Chu reference (the spec's options, every schedule)
+    opts = problem_options(p)
+    assert [tuple(o) for o in info.options] == opts
+    ref = np.array([ho_chu(p, shares_of(opts, b))[0] for b in bits])
+    chex.assert_trees_all_close(dec, ref, rtol=1e-9)
+    ref_total = ref + bits @ prices(p, opts)
+    assert decomposition_search(p).best_total == pytest.approx(ref_total.min(), rel=1e-10)
     d = decomposition_search(p)
     assert d.best_total == pytest.approx(ex.best_total, rel=1e-10)
     assert d.best_control == pytest.approx(ex.control_costs[jcco_jax.bits_to_index(info, d.best_bits)], rel=1e-9)
@@ -51,7 +59,7 @@ def test_random_release_tables(rng):
         p = random_problem(rng, "release", n=3, H=3, release=random_pn_release(rng, 3, 3), alpha=0.05)
         info = compile_structure(p)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
-        exact = jcco_jax.schedule_costs(p, bits)
+        exact = np.array([ho_chu(p, shares_of(problem_options(p), b))[0] for b in bits])
         chex.assert_trees_all_close(decomposition_costs(p, bits), exact, rtol=1e-9)
         best = np.min(exact + bits @ info.layout.option_cost)
         assert decomposition_search(p).best_total == pytest.approx(best, rel=1e-10)
@@ -71,6 +79,9 @@ def test_stage_values_are_monotone(rng):
 
 
 def test_paper_example(paper):
+    bits = np.asarray(index_to_bits(compile_structure(paper), np.arange(16))).astype(int)
+    ref = [ho_chu(paper, shares_of(problem_options(paper), b))[0] for b in bits]
+    chex.assert_trees_all_close(decomposition_costs(paper, bits), np.array(ref), rtol=1e-12)
     d = decomposition_search(paper)
     assert d.best_bits.tolist() == [1, 0, 0, 1]
     assert round(d.best_control, 3) == 45.947 and round(d.best_total, 3) == 46.347

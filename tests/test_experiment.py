@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import jcco_jax
+import reference as R
 from jcco_jax.cli import main
 from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.experiment import best_cost_by_count, random_instance, run_experiment, _random_params_batch
@@ -84,10 +85,21 @@ def test_results_table(experiment):
     assert len(rows) == 3 * 3 * 3
     assert list(rows[0]) == ["structure", "seed", "alpha", "total_cost", "control_cost", "communication_cost",
                              "shared_elements", "schedule", "problem"]
+    # every row against the Ho-Chu reference: the optimum over every schedule of its problem
+    # file, the control cost of the reported schedule, and its price (alpha x elements)
+    tables = {}
     for r in rows:
-        assert float(r["total_cost"]) == pytest.approx(float(r["control_cost"]) + float(r["communication_cost"]),
-                                                       rel=1e-14)
-        assert float(r["communication_cost"]) == pytest.approx(float(r["alpha"]) * int(r["shared_elements"]))
+        p = jcco_jax.load_problem(out / r["problem"])
+        key = (r["structure"], r["seed"])
+        if key not in tables:
+            tables[key] = R.all_schedule_costs(p)[:3]
+        opts, bits, ctrl = tables[key]
+        assert [tuple(o) for o in jcco_jax.compile_structure(p).options] == opts
+        tot = ctrl + bits @ R.prices(p, opts)
+        k = ["".join(map(str, b)) for b in bits].index(r["schedule"])
+        assert float(r["total_cost"]) == pytest.approx(tot.min(), rel=1e-12)
+        assert float(r["control_cost"]) == pytest.approx(ctrl[k], rel=1e-12)
+        assert float(r["communication_cost"]) == pytest.approx(float(r["alpha"]) * bits[k].sum(), rel=1e-15)
         assert r["schedule"].count("1") == int(r["shared_elements"])
     for s in {(r["structure"], r["seed"]) for r in rows}:
         rs = sorted((r for r in rows if (r["structure"], r["seed"]) == s), key=lambda r: float(r["alpha"]))

@@ -6,7 +6,6 @@ those of the bars and of the axes, the line colours, the colour bar.
 """
 
 import numpy as np
-import pytest
 
 from jcco_jax.experiment import ExperimentRow
 from jcco_jax.figures import figure1, figure2, make_figure1, make_figure2

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, index_to_bits, monte_carlo, optimal_policy, schedule_costs
+from jcco_jax import compile_structure, index_to_bits, optimal_policy, schedule_costs
 from jcco_jax._numerics import psd_solve
 from problems import random_problem
-from reference import ho_chu, shares_of
+from reference import ho_chu, policy_cost, problem_options, shares_of
 
 
 def _rebuild(p, **kw):
@@ -36,7 +36,7 @@ def base():
 def _all_costs(p):
     info = compile_structure(p)
     bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
-    ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
+    ref = np.array([ho_chu(p, shares_of(problem_options(p), b))[0] for b in bits])
     return schedule_costs(p, bits), ref
 
 
@@ -85,7 +85,7 @@ def test_moderately_long_horizon_against_reference(rng):
     info = compile_structure(p)
     bits = (rng.random((3, info.n_options)) < 0.5).astype(int)
     got = schedule_costs(p, bits)
-    ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
+    ref = np.array([ho_chu(p, shares_of(problem_options(p), b))[0] for b in bits])
     chex.assert_trees_all_close(got, ref, rtol=1e-8)
 
 
@@ -99,8 +99,8 @@ def test_several_hundred_steps(rng, structure, H, kw):
     assert info.is_valid_bits(bits)
     pol, c0 = optimal_policy(p, bits)
     assert np.isfinite(c0) and np.all(np.isfinite(pol.G_obs))
-    mc = monte_carlo(p, G_obs=pol.G_obs, samples=10_000, seed=1, batch=10_000)
-    assert abs(mc.mean - c0) < 4 * mc.stderr
+    # the exact cost of the returned policy (no Monte Carlo: the exact evaluation is cheap)
+    assert policy_cost(p, pol.G_obs) == pytest.approx(c0, rel=1e-10)
 
 
 @pytest.mark.parametrize("n,rank,scale", [(6, 6, 1.0), (6, 3, 1.0), (5, 1, 1e9), (4, 0, 1.0), (7, 5, 1e-9)])

@@ -4,9 +4,11 @@ import json
 
 import chex
 import numpy as np
+import pytest
 
 import jcco_jax
 from conftest import SHARED_EXAMPLE
+from reference import all_schedule_costs
 
 # (variable, agent, time) -> gain, as printed in the paper (three decimals)
 PAPER_EXPANDED = {
@@ -25,9 +27,44 @@ PAPER_OBSERVATION = {
 }
 
 
+# the data of the paper's Section VI-A, as printed
+PAPER_DATA = dict(A=[1.25, 1.15], B=[[1.0, 0.9], [0.85, 1.1]], E=[[1.1, 0.8], [0.9, 1.2]], Sigma_0=[1.5, 2.0],
+                  Sigma_obs=[[1.0, 1.5], [2.0, 0.8]], Sigma_1=2.0, Q1=[5.0, 6.0, 8.0], alpha=0.2)
+
+
+def test_bundled_example_is_the_papers(paper):
+    """examples/paper_example.json (always present: every paper test reads it) holds the
+    paper's printed data."""
+    P = paper.params
+    np.testing.assert_array_equal(P.A[:, 0, 0], PAPER_DATA["A"])
+    np.testing.assert_array_equal(P.B[:, 0, :], PAPER_DATA["B"])
+    np.testing.assert_array_equal(P.E[:, :, 0], PAPER_DATA["E"])
+    np.testing.assert_array_equal(P.Sigma_0[:, 0, 0], PAPER_DATA["Sigma_0"])
+    np.testing.assert_array_equal(np.diagonal(P.Sigma_obs, axis1=1, axis2=2), PAPER_DATA["Sigma_obs"])
+    assert np.count_nonzero(P.Sigma_obs - np.eye(2) * np.diagonal(P.Sigma_obs, axis1=1, axis2=2)[:, None, :]) == 0
+    np.testing.assert_array_equal(P.Sigma_1, [[PAPER_DATA["Sigma_1"]]])
+    np.testing.assert_array_equal(P.Q1[:, 0, 0], PAPER_DATA["Q1"])
+    np.testing.assert_array_equal(P.Q2, np.broadcast_to(np.eye(2), (2, 2, 2)))
+    assert tuple(paper.alpha) == (0.2, 0.2) and dict(paper.baseline) == {"structure": "one_step_delay"}
+
+
 def test_bundled_example_is_the_shared_one(paper_dict):
-    if SHARED_EXAMPLE.exists():
-        assert json.loads(SHARED_EXAMPLE.read_text()) == paper_dict
+    if not SHARED_EXAMPLE.exists():
+        pytest.skip(f"{SHARED_EXAMPLE} is not in this checkout (the bundled copy is checked above)")
+    assert json.loads(SHARED_EXAMPLE.read_text()) == paper_dict
+
+
+def test_ho_chu_reference_on_the_paper_example(paper):
+    """The reference itself against the paper: the optimal schedule {Y_11 at 1, Y_22 at 2}
+    costs c~_0 = 45.947 (45.947440 to the digits the README gives), J = 46.347; the 16 control
+    costs span 45.788 (share everything) to 46.410 (share nothing), values the paper states in
+    its text (the range is computed here, not printed in the paper)."""
+    opts, bits, ctrl, tot = all_schedule_costs(paper)
+    best = [o for b, o in zip(bits[int(np.argmin(tot))], opts) if b]
+    assert best == [(1, 1, 1), (2, 2, 2)]
+    assert abs(ctrl[int(np.argmin(tot))] - 45.947440) < 5e-7 and round(tot.min(), 3) == 46.347
+    assert round(ctrl.min(), 3) == 45.788 and round(ctrl.max(), 3) == 46.410
+    assert bits[int(np.argmin(ctrl))].all() and not bits[int(np.argmax(ctrl))].any()
 
 
 def test_optimal_schedule_and_costs(paper):

@@ -127,7 +127,7 @@ def test_recursion_matches_dense_form_and_ho_chu(rng, case):
 def _simulated_observations(p, G_obs, rng, samples):
     """Observations (samples, H, dy) of the true system under U = G_obs Y (NumPy, causal)."""
     P = p.params
-    H, dx = P.A.shape[0], P.A.shape[1]
+    H = P.A.shape[0]
     dy = P.E.shape[1]
     du = P.B.shape[2]
     out = np.zeros((samples, H, dy))
@@ -189,16 +189,19 @@ def test_dense_size_counts(rng, case):
     assert P.dense_policy_bytes(info) >= P.dense_policy_bytes(info, np.zeros(info.n_options, int))
 
 
-def test_dense_refusal_is_one_line():
+def test_dense_refusal_is_one_line(monkeypatch):
     from jcco_jax import policy as P
     from jcco_jax.experiment import random_instance
     p = random_instance(0, "one_step_delay", n=2, H=300)
     info = compile_structure(p)
     est = P.dense_policy_bytes(info)
     assert 1.0e9 < est < 3.0e9                       # ~ 1.6 kB x 540,000 terms: grows as H^2
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "1G")
+    assert not P.dense_policy_fits(info)
     with pytest.raises(jcco_jax.ProblemError) as e:
-        P.require_dense_policy_fits(info, limit=10**8)
+        P.require_dense_policy_fits(info)
     msg = str(e.value)
-    assert "\n" not in msg and "--no-policy" in msg and "GB" in msg and "100.0 MB limit" in msg
-    assert P.require_dense_policy_fits(info, limit=10**12) == est
+    assert "\n" not in msg and "--no-policy" in msg and "GB" in msg and "1.1 GB available" in msg
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "1T")
+    assert P.dense_policy_fits(info) and P.require_dense_policy_fits(info) == est
     assert P.recursion_bytes(info) < 10**7

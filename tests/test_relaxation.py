@@ -15,7 +15,7 @@ import jcco_jax
 from jcco_jax import compile_structure, exhaustive_search, index_to_bits, relaxation as R
 from jcco_jax.schedule import _as_jax, control_cost, schedule_costs
 from problems import random_problem
-from reference import ho_chu
+from reference import ho_chu, problem_options
 
 CASES = [
     dict(structure="one_direction_one_step_delay", n=3, H=2),
@@ -64,7 +64,7 @@ def test_interior_equals_ho_chu_of_the_channel_problem(case):
     p, info, rp, rt, rng = case
     for _ in range(3):
         w = rng.uniform(size=info.n_options)
-        channels = [(o.agent, o.label_time, o.share_time, wi) for o, wi in zip(info.options, w)]
+        channels = [(o[0], o[1], o[2], wi) for o, wi in zip(problem_options(p), w)]
         ref, _ = ho_chu(p, {}, channels)
         a = float(_J(rp, jnp.asarray(w)))
         d = float(_Jd(rt, jnp.asarray(w)))
@@ -84,16 +84,25 @@ def test_gradients_match_finite_differences(paper):
 
 
 def test_continuous_at_the_vertices(paper):
+    """Next to every vertex (every weight eps away) J equals the Ho-Chu optimum of the channel
+    problem there (1e-12), and it moves linearly in eps: |J - J(vertex)| / eps is the same at
+    eps = 1e-3 and 1e-6 (1 %), and at 1e-3 it is below 1 % of J's range over the vertices."""
     info = compile_structure(paper)
     rp = R.relaxed_problem(paper)
     bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
     exact = schedule_costs(paper, bits)
+    opts = problem_options(paper)
     f = jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))
+    slope = {}
     for eps in (1e-3, 1e-6):
         near = np.abs(bits - eps)                     # every weight eps away from its vertex
-        gap = np.abs(np.asarray(f(rp, jnp.asarray(near))) - exact)
-        assert gap.max() < 50 * eps * np.abs(exact).max()
-    assert gap.max() > 0
+        J = np.asarray(f(rp, jnp.asarray(near)))
+        ref = [ho_chu(paper, {}, [(o[0], o[1], o[2], w) for o, w in zip(opts, wv)])[0] for wv in near]
+        np.testing.assert_allclose(J, ref, rtol=1e-12)
+        slope[eps] = np.abs(J - exact) / eps
+    assert slope[1e-3].min() > 0
+    np.testing.assert_allclose(slope[1e-6], slope[1e-3], rtol=1e-2)
+    assert 1e-3 * slope[1e-3].max() < 1e-2 * (exact.max() - exact.min())
 
 
 def test_public_relaxed_total_cost(paper):

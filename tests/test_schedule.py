@@ -12,7 +12,7 @@ import jcco_jax
 from jcco_jax import compile_structure, control_cost, exhaustive_search, index_to_bits
 from jcco_jax.schedule import _as_jax, _batched_control_cost, schedule_costs
 from problems import random_pn_release, random_problem
-from reference import ho_chu, shares_of
+from reference import ho_chu, problem_options, shares_of, spec_schedules
 
 CASES = [   # every structure; random release tables; vector dimensions; singular covariances
     dict(structure="one_direction_one_step_delay", n=3, H=3),
@@ -26,6 +26,11 @@ CASES = [   # every structure; random release tables; vector dimensions; singula
 ]
 
 
+# agreement asserted with the Ho-Chu reference; measured when this bound was set: <= 4e-15
+# relative on the regular cases below, 5.6e-13 on the singular release case
+RTOL = 1e-11
+
+
 def _id(c):
     return f"{c['structure']}-n{c['n']}-H{c['H']}-dx{c.get('dx', 1)}{'-singular' if c.get('singular') else ''}"
 
@@ -37,12 +42,14 @@ def test_every_schedule_matches_ho_chu(case):
     info = compile_structure(p)
     res = exhaustive_search(p, keep_all=True)
     N = info.n_schedules
+    assert [tuple(o) for o in info.options] == problem_options(p)              # the spec's options
+    assert N == len(spec_schedules(problem_options(p)))
     idx = np.arange(N) if N <= 400 else np.concatenate([[0, N - 1], rng.choice(N, 300, replace=False)])
     bits = np.asarray(index_to_bits(info, idx)).astype(int)
-    ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
+    ref = np.array([ho_chu(p, shares_of(problem_options(p), b))[0] for b in bits])
     got = res.control_costs[idx]
     assert np.all(np.isfinite(got))
-    chex.assert_trees_all_close(got, ref, rtol=1e-8)
+    chex.assert_trees_all_close(got, ref, rtol=RTOL)
     # the optimum is the arg-min of the exactly costed totals
     tot = res.control_costs + np.asarray(index_to_bits(info, np.arange(N))) @ info.layout.option_cost
     assert res.best_total == pytest.approx(tot.min(), rel=1e-14)
@@ -58,8 +65,8 @@ def test_random_release_tables_many(rng):
         info = compile_structure(p)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
         got = schedule_costs(p, bits)
-        ref = np.array([ho_chu(p, shares_of(info, b))[0] for b in bits])
-        chex.assert_trees_all_close(got, ref, rtol=1e-8)
+        ref = np.array([ho_chu(p, shares_of(problem_options(p), b))[0] for b in bits])
+        chex.assert_trees_all_close(got, ref, rtol=RTOL)
 
 
 def test_vmap_equals_one_at_a_time_and_no_recompile(rng):

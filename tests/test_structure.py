@@ -197,3 +197,27 @@ def test_schedule_mask_only_on_measurable_components():
         m = schedule_mask(layout, jnp.asarray(rng.uniform(size=info.n_options)))
         np.testing.assert_array_equal(np.asarray(m), np.asarray(measured(layout, m)))
         assert np.asarray(m).max() > 0
+
+
+@pytest.mark.parametrize("structure,n,H,kw", [
+    ("one_step_delay", 3, 7, {}), ("one_direction_one_step_delay", 3, 7, {}), ("single_controller", 3, 6, {}),
+    ("single_controller", 2, 4, {"delay": 3}), ("turn_based", 3, 6, {}), ("turn_based", 2, 4, {}),
+    ("release", 3, 4, {}), ("release", 2, 3, {})])
+def test_release_tables_and_options_follow_the_spec(rng, structure, n, H, kw):
+    """The library's release table, sharing options (in bit order) and schedule count against
+    the reference's, derived from the spec's definitions (tests/reference.py)."""
+    from reference import problem_options, problem_release, spec_schedules
+
+    p = random_problem(rng, structure, n=n, H=H, **kw)
+    info = compile_structure(p)
+    assert [list(r) for r in p.release] == problem_release(p)
+    assert [tuple(o) for o in info.options] == problem_options(p)
+    if info.n_schedules <= 5000:
+        ref = spec_schedules(problem_options(p))
+        got = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+        assert {tuple(b) for b in got} == {tuple(b) for b in ref} and len(got) == len(ref)
+    else:
+        counts = {}
+        for (i, t, h) in problem_options(p):
+            counts[(i, t)] = counts.get((i, t), 1) + 1
+        assert info.n_schedules == int(np.prod(list(counts.values())))

@@ -72,11 +72,15 @@ def outputs(problem, x):
     }
 
 
+def _reduce(tree, xp=np):
+    """A fixed weighted sum of every floating leaf."""
+    return sum(xp.sum(xp.cos(0.1 * xp.arange(a.size)) * xp.ravel(a)) for a in jax.tree_util.tree_leaves(tree)
+               if jnp.issubdtype(a.dtype, jnp.floating))
+
+
 def scalar(problem, x):
     """A fixed weighted sum of every output (so its gradient involves every function)."""
-    leaves = jax.tree_util.tree_leaves(outputs(problem, x))
-    return sum(jnp.sum(jnp.cos(0.1 * jnp.arange(a.size)) * jnp.ravel(a)) for a in leaves
-               if jnp.issubdtype(a.dtype, jnp.floating))
+    return _reduce(outputs(problem, x), jnp)
 
 
 def _fresh(problem):
@@ -91,84 +95,110 @@ def _point(problem, shift=0.0):
     return jnp.asarray(np.concatenate([w, [0.05, -0.1]]))
 
 
-def _orders(p1, p2):
-    """{order: (value, grad, batch of two values)} of p1, each first used in that order."""
-    x = _point(p1)
-    X = jnp.stack([x, _point(p1, 0.05)])
+def relaxed_costs(problem, w):
+    """The stateful entry point (a Problem, cached) and the two data objects built inside the trace."""
+    return jnp.stack([jcco_jax.relaxed_total_cost(problem, w),
+                      jcco_jax.relaxed_total_cost(jcco_jax.relaxed_problem(problem), w),
+                      jcco_jax.relaxed_total_cost(jcco_jax.relaxed_tables(problem), w)])
+
+
+def _run_orders(fn, p1, p2, x, X, x2, jit_only):
+    """{order: (value, grad, batch)} of ``fn`` (problem, x) -> pytree, each order on a fresh
+    problem object.  ``jit_only``: grad and vmap taken under jit (pure functions: no state,
+    and the eager forms of the big composite would compile every scan body anew)."""
+    val = lambda p: functools.partial(fn, p)                                        # noqa: E731
+    def sc(p):
+        if fn is relaxed_costs:
+            return lambda z: jnp.sum(jnp.cos(0.1 * jnp.arange(3)) * fn(p, z))
+        return functools.partial(scalar, p)
+    grad = (lambda p: jax.jit(jax.grad(sc(p)))) if jit_only else (lambda p: jax.grad(sc(p)))  # noqa: E731
+    vmap = (lambda p: jax.jit(jax.vmap(val(p)))) if jit_only else (lambda p: jax.vmap(val(p)))  # noqa: E731
     out = {}
-
     p = _fresh(p1)
-    v = outputs(p, x)
-    jv = jax.jit(functools.partial(outputs, p))(x)
-    out["eager, then jit"] = (v, None, None)
-    out["jit after eager"] = (jv, None, None)
-
+    out["eager, then jit"] = (val(p)(x), None, None)
+    out["jit after eager"] = (jax.jit(val(p))(x), None, None)
     p = _fresh(p1)
-    jv = jax.jit(functools.partial(outputs, p))(x)
-    g = jax.grad(functools.partial(scalar, p))(x)
-    out["jit, then grad"] = (jv, g, None)
-
+    jv = jax.jit(val(p))(x)
+    out["jit, then grad"] = (jv, grad(p)(x), None)
     p = _fresh(p1)
-    g = jax.grad(functools.partial(scalar, p))(x)
-    jv = jax.jit(functools.partial(outputs, p))(x)
-    out["grad, then jit"] = (jv, g, None)
-
+    g = grad(p)(x)
+    out["grad, then jit"] = (jax.jit(val(p))(x), g, None)
     p = _fresh(p1)
-    b = jax.vmap(functools.partial(outputs, p))(X)
-    jv = jax.jit(functools.partial(outputs, p))(x)
-    out["vmap, then jit"] = (jv, None, b)
-
+    b = vmap(p)(X)
+    out["vmap, then jit"] = (jax.jit(val(p))(x), None, b)
     p = _fresh(p1)
-    g = jax.jit(jax.grad(functools.partial(scalar, p)))(x)
-    out["jit of grad"] = (None, g, None)
-
+    out["jit of grad"] = (None, jax.jit(jax.grad(sc(p)))(x), None)
     p = _fresh(p1)
-    jv = jax.jit(functools.partial(outputs, p))(x)
+    jv = jax.jit(val(p))(x)
     q = _fresh(p2)                                   # another shape in between, under jit and grad
-    x2 = _point(q)
-    jv2 = jax.jit(functools.partial(outputs, q))(x2)
-    g2 = jax.grad(functools.partial(scalar, q))(x2)
-    g = jax.grad(functools.partial(scalar, p))(x)
-    b = jax.vmap(functools.partial(outputs, p))(X)
-    out["jit, another shape, then grad and vmap"] = (jv, g, b)
-    out["the other shape"] = (jv2, g2, None)
-    return out, x, X
+    # (the composite's gradient on the other shape would be its most expensive compilation)
+    out["the other shape"] = (jax.jit(val(q))(x2), None if jit_only else grad(q)(x2), None)
+    out["jit, another shape, then grad and vmap"] = (jv, grad(p)(x), vmap(p)(X))
+    return out
 
 
 @pytest.fixture(scope="module")
-def matrix(paper):
-    p2 = random_problem(np.random.default_rng(7), "one_step_delay", n=2, H=3, dx=2, dys=[1, 2], dus=[1, 1])
-    out, x, X = _orders(paper, p2)
-    return out, x, X, paper, p2
+def problems(paper):
+    return paper, random_problem(np.random.default_rng(7), "turn_based", n=2, H=3)
 
 
-def test_orders_agree(matrix):
-    out, x, X, paper, _ = matrix
-    ref_v, _, _ = out["eager, then jit"]
+@pytest.fixture(scope="module")
+def matrix(problems):
+    p1, p2 = problems
+    x, x2 = _point(p1), _point(p2)
+    X = jnp.stack([x, _point(p1, 0.05)])
+    return _run_orders(outputs, p1, p2, x, X, x2, jit_only=True), x, X
+
+
+def _assert_orders_agree(out):
+    ref_v = out["eager, then jit"][0]
     ref_g = out["jit of grad"][1]
     ref_b = out["vmap, then jit"][2]
     for order, (v, g, b) in out.items():
         if order == "the other shape":
             continue
-        if v is not None:
-            chex.assert_trees_all_close(v, ref_v, rtol=RTOL, atol=1e-12, custom_message=order)
-        if g is not None:
-            chex.assert_trees_all_close(g, ref_g, rtol=RTOL, atol=1e-12, custom_message=order)
-        if b is not None:
-            chex.assert_trees_all_close(b, ref_b, rtol=RTOL, atol=1e-12, custom_message=order)
+        for got, ref in ((v, ref_v), (g, ref_g), (b, ref_b)):
+            if got is not None:
+                chex.assert_trees_all_close(got, ref, rtol=RTOL, atol=1e-12, custom_message=order)
+
+
+def test_orders_agree(matrix):
+    out, x, X = matrix
+    _assert_orders_agree(out)
+    v = out["eager, then jit"][0]
     # the relaxed cost through the cached Problem path equals the one through relaxed_problem
-    chex.assert_trees_all_close(ref_v["relaxed_total_cost"], ref_v["relaxed_objective"], rtol=1e-14)
-    chex.assert_trees_all_close(ref_v["relaxed_objective"], ref_v["relaxed_objective_decomposition"], rtol=1e-9)
+    chex.assert_trees_all_close(v["relaxed_total_cost"], v["relaxed_objective"], rtol=1e-14)
+    chex.assert_trees_all_close(v["relaxed_objective"], v["relaxed_objective_decomposition"], rtol=1e-9)
 
 
-def test_oracles(matrix):
+def test_relaxed_total_cost_orders_eager_transforms(problems):
+    """The stateful path with eager grad and vmap (the issue's failing order among them)."""
+    p1, p2 = problems
+    k1, k2 = (jcco_jax.compile_structure(p).n_options for p in problems)
+    w, w2 = _point(p1)[:k1], _point(p2)[:k2]
+    W = jnp.stack([w, w + 0.05])
+    out = _run_orders(relaxed_costs, p1, p2, w, W, w2, jit_only=False)
+    _assert_orders_agree(out)
+    v, g, _ = out["eager, then jit"][0], out["jit of grad"][1], None
+    chex.assert_trees_all_close(v, jnp.full(3, v[0]), rtol=1e-9)          # three data kinds agree
+    f = jax.jit(lambda z: jnp.sum(jnp.cos(0.1 * jnp.arange(3)) * relaxed_costs(p1, z)))
+    eps = 1e-6
+    fd = np.array([(f(w.at[j].add(eps)) - f(w.at[j].add(-eps))) / (2 * eps) for j in range(k1)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+    v2, g2, _ = out["the other shape"]
+    chex.assert_shape(g2, (k2,))
+    chex.assert_trees_all_close(v2, jnp.full(3, v2[0]), rtol=1e-9)
+
+
+def test_oracles(matrix, problems):
     """Order-independent oracles: finite differences, a Python loop for vmap, a printed value."""
-    out, x, X, paper, p2 = matrix
-    jf = jax.jit(functools.partial(scalar, paper))
+    out, x, X = matrix
+    paper, p2 = problems
+    jo = jax.jit(functools.partial(outputs, paper))
+    jf = lambda z: _reduce(jo(z))                                                   # noqa: E731
     eps = 1e-6
     fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
     np.testing.assert_allclose(out["jit of grad"][1], fd, rtol=1e-5, atol=1e-6)
-    jo = jax.jit(functools.partial(outputs, paper))
     loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
     chex.assert_trees_all_close(out["vmap, then jit"][2], loop, rtol=RTOL, atol=1e-12)
     # at the paper's optimal vertex the relaxed cost is the exact one: c~_0 = 45.947 (Section VI-A)
@@ -176,9 +206,7 @@ def test_oracles(matrix):
     assert abs(float(v["control_cost"]) - 45.947) < 5e-4
     assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
     # the other shape: jit of grad agrees with the eager grad taken after jit
-    jv2, g2, _ = out["the other shape"]
-    x2 = _point(p2)
-    chex.assert_trees_all_close(jax.jit(jax.grad(functools.partial(scalar, p2)))(x2), g2, rtol=RTOL, atol=1e-12)
+    jv2 = out["the other shape"][0]
     chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective"], rtol=1e-14)
     chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
 
@@ -201,6 +229,8 @@ def _package_caches():
     """Every lru_cache and every module-level dict of the package: {qualified name: object}."""
     found = {}
     for m in pkgutil.walk_packages(jcco_jax.__path__, "jcco_jax."):
+        if m.name.endswith("__main__"):
+            continue
         mod = importlib.import_module(m.name)
         for name, obj in vars(mod).items():
             if getattr(obj, "__module__", None) != mod.__name__ and not isinstance(obj, dict):
@@ -224,6 +254,8 @@ AUDITED = {
     "jcco_jax.search.exhaustive._chunk_fn": "keys: tuples of ints; stores a jit object",
     "jcco_jax.experiment._seed_tables_fn": "key: device count; stores a jit object",
     "jcco_jax.figures._LABELS": "constant strings",
+    "jcco_jax.experiment.PAPER_HORIZON": "constant ints",
+    "jcco_jax.limits._SUFFIX": "constant (another engineer's module: audit its use when it lands)",
 }
 
 

@@ -249,19 +249,28 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                 moves.append((c, d, I, newI))
         oracle.ensure(req)
         costed += len(moves)
-        best_move = {}
+        improving = {}
         for c, d, I, newI in moves:
             sgn = -1.0 if d in state[id(c)] else 1.0
             delta = sgn * c.price[d] + sum(oracle.get(c.stages[s], newI[s]) - oracle.get(c.stages[s], I[s])
                                            for s, _ in c.touch[d])
-            if delta < best_move.get(id(c), (0.0, None))[0] - 1e-14 * max(1.0, abs(no_share)):
-                best_move[id(c)] = (delta, d)
+            if delta < -1e-14 * max(1.0, abs(no_share)):
+                improving.setdefault(id(c), []).append((delta, d))
+        # steepest first; further flips in the same round only where their windows are
+        # disjoint from the ones taken (their changes then add up exactly)
         still = []
         for c in active:
-            mv = best_move.get(id(c))
-            if mv is not None:
-                state[id(c)] ^= {mv[1]}
-                still.append(c)
+            cand = sorted(improving.get(id(c), []))
+            if not cand:
+                continue
+            used = set()
+            for _, d in cand:
+                st = {s for s, _ in c.touch[d]}
+                if st & used:
+                    continue
+                used |= st
+                state[id(c)] ^= {d}
+            still.append(c)
         active = still
         if time_limit is not None and time.perf_counter() - t0 > time_limit:
             limit_hit = True

@@ -79,7 +79,6 @@ def _first_break(problem: Problem, p: int) -> Optional[str]:
             for (key, M), (_, M0) in zip(per_h[h], per_h[h - p]):
                 if _differs(np.asarray(M), np.asarray(M0)):
                     return f"{key}: differs from {key.split('[')[0]}[{h - p}]{key[key.index(']') + 1:]}"
-    rel = problem.release
     structure = problem.baseline_dict.get("structure")
     if structure is None:  # a release table: the delay must repeat too (checked by _delays)
         try:

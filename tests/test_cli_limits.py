@@ -1,0 +1,131 @@
+"""Every valid problem gets an answer or a one-line refusal (issue 14/16): the method
+choice, the refusals by estimate, time limits with certified bounds, and a structural fuzz
+through `jcco solve`.  Oracles: the decomposition's exact optimum (computed separately)."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax.cli import main
+from jcco_jax.problem import problem_to_dict
+from problems import random_problem
+
+
+def run(capsys, *args):
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _write(tmp_path, p, name="p.json"):
+    path = tmp_path / name
+    path.write_text(json.dumps(problem_to_dict(p)))
+    return path
+
+
+def _one_line_refusal(code, out, err, *words):
+    assert code == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jcco: error: ") and "internal error" not in lines[0], err
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def test_exhaustive_beyond_2_62_schedules_is_refused(capsys, tmp_path, rng):
+    p = random_problem(rng, "one_step_delay", n=64, H=1)        # 64 options: 2^64 schedules
+    code, out, err = run(capsys, "solve", _write(tmp_path, p), "--json", "--method", "exhaustive")
+    _one_line_refusal(code, out, err, "1.845e+19 schedules", "cannot be enumerated", "--method decomposition")
+    code, out, err = run(capsys, "solve", _write(tmp_path, p), "--json", "--all-schedules")
+    _one_line_refusal(code, out, err, "--all-schedules", "cannot be enumerated")
+
+
+def test_auto_chooses_bounded_where_the_tables_do_not_fit(capsys, tmp_path, rng, monkeypatch):
+    p = random_problem(rng, "single_controller", n=3, H=6, delay=4, alpha=0.05)
+    exact = jcco_jax.decomposition_search(p)
+    path = _write(tmp_path, p)
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "250K")              # filter arrays fit (113 kB), tables do not (500 kB)
+    code, out, err = run(capsys, "solve", path, "--json")
+    assert code == 0 and err == ""
+    ans = json.loads(out)
+    assert ans["method"] == "bounded"
+    assert ans["bound"]["proven_optimal"] and ans["bound"]["gap"] == 0.0
+    assert abs(ans["optimal"]["total_cost"] - exact.best_total) <= 1e-9 * exact.best_total
+    assert ans["optimal"]["policy"] is not None                   # re-costed by Theorem 4 inside solve
+    code, out, err = run(capsys, "solve", path, "--json", "--method", "decomposition")
+    _one_line_refusal(code, out, err, "--method decomposition", "tables need about", "--method bounded")
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "20K")               # not even the filter's arrays
+    code, out, err = run(capsys, "solve", path, "--json")
+    _one_line_refusal(code, out, err, "CIB filter", "needs about", "available")
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "lots")
+    code, out, err = run(capsys, "solve", path, "--json")
+    _one_line_refusal(code, out, err, "JCCO_MEMORY_LIMIT")
+
+
+def test_time_limit_answers_with_a_certified_bound(capsys, tmp_path, rng):
+    p = random_problem(rng, "turn_based", n=3, H=6, alpha=0.01)
+    opt = jcco_jax.decomposition_search(p).best_total
+    path = _write(tmp_path, p)
+    for extra in (["--time-limit", "1e-9"], ["--gap", "0.5"], []):
+        code, out, err = run(capsys, "solve", path, "--json", "--method", "bounded", "--no-policy", *extra)
+        assert code == 0, err
+        ans = json.loads(out)
+        b, total = ans["bound"], ans["optimal"]["total_cost"]
+        assert b["lower"] <= opt + 1e-12 * opt and total >= opt - 1e-12 * opt
+        assert b["gap"] == pytest.approx((total - b["lower"]) / total, abs=1e-15)
+        if b["proven_optimal"]:
+            assert abs(total - opt) <= 1e-9 * opt and b["gap"] == 0.0
+    assert b["proven_optimal"]                                  # no limit: proven
+    code, out, err = run(capsys, "solve", path, "--method", "bounded", "--time-limit", "1e-9")
+    assert code == 0 and "lower bound" in out and "full sharing" in out
+    for bad in (["--time-limit", "0"], ["--gap", "1.5"]):
+        _one_line_refusal(*run(capsys, "solve", path, *bad))
+
+
+def _fuzz_problem(rng, case):
+    """A random valid problem of a size a user might try, small enough to write as a file:
+    many agents and a short horizon, or few agents and a long horizon, or wide dimensions."""
+    kind = case % 4
+    if kind == 0:
+        n, H, dx, dy, du = int(rng.integers(20, 61)), int(rng.integers(1, 4)), 1, 1, 1
+    elif kind == 1:
+        n, H, dx, dy, du = 2, int(rng.integers(200, 600)), 1, 1, 1
+    elif kind == 2:
+        n, H, dx, dy, du = 2, int(rng.integers(2, 4)), int(rng.integers(10, 31)), int(rng.integers(3, 11)), 2
+    else:
+        n, H, dx, dy, du = int(rng.integers(3, 9)), int(rng.integers(8, 25)), 1, 1, 1
+    structure = ["one_step_delay", "one_direction_one_step_delay", "single_controller", "turn_based"][rng.integers(4)]
+    if kind in (1, 2):
+        structure = "one_step_delay"
+    delay = int(rng.integers(2, 7))
+    return random_problem(rng, structure, n=n, H=H, dx=dx, dys=[dy] * n, dus=[du] * n, delay=delay,
+                          alpha=float(rng.choice([0.01, 0.1]))), (structure, n, H, dx, dy, du)
+
+
+@pytest.mark.slow
+def test_structural_fuzz_answers_or_refuses_in_one_line(capsys, tmp_path, rng, monkeypatch):
+    """Random valid sizes through `jcco solve --json` (derandomized by the test's seed, 5 s
+    search limit): exit 0 with a valid answer whose bound holds, or exit 2 with one line; never
+    an internal error."""
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "3G")
+    outcomes = []
+    for case in range(4):
+        t0 = time.perf_counter()
+        p, size = _fuzz_problem(rng, case)
+        path = _write(tmp_path, p, f"fuzz{case}.json")
+        code, out, err = run(capsys, "solve", path, "--json", "--time-limit", "5", "--no-progress")
+        assert code in (0, 2), (size, err)
+        if code == 2:
+            _one_line_refusal(code, out, err)
+            outcomes.append(("refused", size, err.strip()))
+            continue
+        ans = json.loads(out)
+        b, opt = ans["bound"], ans["optimal"]
+        assert np.isfinite(opt["total_cost"]) and b["lower"] <= opt["total_cost"] + 1e-12 * opt["total_cost"]
+        assert ans["full_sharing"]["control_cost"] <= opt["control_cost"] + 1e-9 * opt["control_cost"]
+        assert opt["control_cost"] <= ans["no_sharing"]["control_cost"] + 1e-9 * opt["control_cost"]
+        outcomes.append((ans["method"], size, b["gap"], round(time.perf_counter() - t0, 1)))
+    print(outcomes)
+    assert sum(o[0] != "refused" for o in outcomes) >= 3, outcomes
