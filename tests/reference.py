@@ -309,9 +309,15 @@ def dense_belief_covariance(problem, slots_h, common_labels, h):
     Szz = Zm @ S @ Zm.T
     if Cm.shape[0] == 0:
         return Szz
-    Szc = Zm @ S @ Cm.T
-    Scc = Cm @ S @ Cm.T
-    return Szz - Szc @ np.linalg.pinv(Scc, rcond=1e-12, hermitian=True) @ Szc.T
+    # on square roots (S = L L'): Cov(Z | C) = (Z L)(I - Pi)(Z L)', Pi the projection onto the
+    # row space of C L (an SVD of C L, not a pseudo-inverse of C S C', which squares its condition)
+    w, V = np.linalg.eigh(S)
+    L = V * np.sqrt(np.clip(w, 0, None))
+    _, sv, Vt = np.linalg.svd(Cm @ L, full_matrices=False)
+    Vr = Vt[sv > 1e-12 * max(sv.max(initial=0), 1e-300)]
+    ZL = Zm @ L
+    R = ZL - (ZL @ Vr.T) @ Vr
+    return R @ R.T
 
 
 # ----------------------------------------------------------------------------- closed-loop rules

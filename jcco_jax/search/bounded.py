@@ -117,38 +117,44 @@ def _components(H: int, variables: List[_Var]) -> List[Tuple[List[int], List[int
 
 
 class _Component:
-    """One component's search state (stages local 0..S-1, variables in branching order)."""
+    """One component's search state: stages (global, 0-based) local 0..S-1, its variables in
+    branching order (``touch[d]``: the (local stage, slot bit) pairs of the d-th), and
+    ``base``: slot bits shared at every node (the own-time relaxation's free slots)."""
 
-    def __init__(self, stages, var_ids, variables, order_key):
-        self.stages = stages
-        loc = {h: s for s, h in enumerate(stages)}
-        self.vars = sorted(var_ids, key=order_key)
-        self.K = len(self.vars)
-        S = len(stages)
-        # per variable (in order): [(local stage, bit)], price, option
-        self.touch = [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)] for j in self.vars]
-        self.price = [variables[j].price for j in self.vars]
-        self.option = [variables[j].option for j in self.vars]
-        full = [0] * S
-        for tl in self.touch:
+    def __init__(self, stages, touch, price, option, base=None):
+        self.stages = list(stages)
+        self.touch, self.price, self.option = touch, price, option
+        self.K = len(touch)
+        S = len(self.stages)
+        self.base = tuple(base) if base is not None else (0,) * S
+        full = list(self.base)
+        for tl in touch:
             for s, bit in tl:
                 full[s] |= bit
         self.full = tuple(full)
         # suffix minima of the price shares per stage, for both splits: (S, K + 1)
         self.minlam = []
-        for split in ("equal", "own"):
+        splits = ("equal", "own") if any(len(tl) > 1 for tl in touch) else ("own",)
+        for split in splits:
             tab = np.full((S, self.K + 1), np.inf)
             for d in range(self.K - 1, -1, -1):
                 tab[:, d] = tab[:, d + 1]
-                tl = self.touch[d]
+                tl = touch[d]
                 for r, (s, _) in enumerate(tl):
-                    share = self.price[d] / len(tl) if split == "equal" else (self.price[d] if r == 0 else 0.0)
+                    share = price[d] / len(tl) if split == "equal" else (price[d] if r == 0 else 0.0)
                     tab[s, d] = min(tab[s, d], share)
             self.minlam.append(tab)
         self.heap: List[tuple] = []
         self.best = math.inf
-        self.best_set: frozenset = frozenset()
+        self.best_set = 0                       # bit d: the d-th variable shared
         self.closed = False
+
+    def masks(self, chosen: int):
+        I = list(self.base)
+        for d in _ones(chosen):
+            for s, bit in self.touch[d]:
+                I[s] |= bit
+        return I
 
     def bound(self, d, fI, fU, I, U, alphaI):
         lb = -math.inf
@@ -168,19 +174,185 @@ class _Component:
             return self.best
         return min(self.best, self.heap[0][0])
 
+    def offer(self, value, chosen):
+        if value < self.best:
+            self.best, self.best_set = value, chosen
+
+
+def _ones(x: int):
+    while x:
+        low = x & -x
+        yield low.bit_length() - 1
+        x ^= low
+
+
+class _Engine:
+    """Greedy incumbents and best-first branch and bound over a list of components that
+    share one stage oracle; ``const`` is added to every total."""
+
+    def __init__(self, comps, oracle, const, tol, batch_nodes):
+        self.comps, self.oracle, self.const, self.tol, self.batch = comps, oracle, const, tol, batch_nodes
+        self.nodes = 0
+        self.costed = 0
+        self.seq = itertools.count()
+        for c in comps:
+            if not c.K:
+                c.best = sum(oracle.get(h, b) for h, b in zip(c.stages, c.base))
+                c.closed = True
+
+    def value(self, c, chosen: int) -> float:
+        I = c.masks(chosen)
+        self.oracle.ensure(list(zip(c.stages, I)))
+        return sum(c.price[d] for d in _ones(chosen)) + sum(self.oracle.get(h, m) for h, m in zip(c.stages, I))
+
+    def totals(self):
+        ub = self.const + sum(c.best for c in self.comps)
+        lo = self.const + sum(c.lower() for c in self.comps)
+        return ub, min(lo, ub)
+
+    def greedy(self, deadline):
+        """Steepest single flips (add or drop) from no sharing, all components at once;
+        flips whose windows are disjoint are taken in the same round (their changes add)."""
+        state = {id(c): 0 for c in self.comps}
+        active = [c for c in self.comps if c.K]
+        eps = 1e-14 * max(1.0, abs(self.const))
+        while active and (deadline is None or time.perf_counter() < deadline):
+            req, moves = [], []
+            for c in active:
+                I = c.masks(state[id(c)])
+                for d in range(c.K):
+                    newI = list(I)
+                    for s, bit in c.touch[d]:
+                        newI[s] ^= bit
+                    req += [(c.stages[s], newI[s]) for s, _ in c.touch[d]] + [(c.stages[s], I[s]) for s, _ in c.touch[d]]
+                    moves.append((c, d, I, newI))
+            self.oracle.ensure(req)
+            self.costed += len(moves)
+            improving = {}
+            for c, d, I, newI in moves:
+                sgn = -1.0 if state[id(c)] >> d & 1 else 1.0
+                delta = sgn * c.price[d] + sum(self.oracle.get(c.stages[s], newI[s])
+                                               - self.oracle.get(c.stages[s], I[s]) for s, _ in c.touch[d])
+                if delta < -eps:
+                    improving.setdefault(id(c), []).append((delta, d))
+            still = []
+            for c in active:
+                cand = sorted(improving.get(id(c), []))
+                if not cand:
+                    continue
+                used = set()
+                for _, d in cand:
+                    st = {s for s, _ in c.touch[d]}
+                    if not st & used:
+                        used |= st
+                        state[id(c)] ^= 1 << d
+                still.append(c)
+            active = still
+        for c in self.comps:
+            if c.K:
+                c.offer(self.value(c, state[id(c)]), state[id(c)])
+
+    def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf):
+        """Best first until every component is closed ('proven'), the gap (with ``floor``,
+        another proven lower bound on the total) is at most ``gap``, the deadline, or the
+        node limit; returns why it stopped."""
+        oracle, tol = self.oracle, self.tol
+        starts = []
+        for c in self.comps:
+            if c.K and not c.heap and not c.closed:
+                I0, U0 = c.base, c.full
+                starts.append((c, I0, U0))
+        oracle.ensure([it for c, I0, U0 in starts for it in zip(c.stages + c.stages, I0 + U0)])
+        for c, I0, U0 in starts:
+            fI = [oracle.get(h, m) for h, m in zip(c.stages, I0)]
+            fU = [oracle.get(h, m) for h, m in zip(c.stages, U0)]
+            c.offer(sum(fI), 0)
+            c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
+            heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0))
+        last_bar = 0.0
+        while True:
+            open_comps = []
+            for c in self.comps:
+                while c.heap and c.heap[0][0] >= c.best - tol:
+                    heapq.heappop(c.heap)
+                if not c.heap:
+                    c.closed = True
+                if not c.closed:
+                    open_comps.append(c)
+            ub, lo = self.totals()
+            lo = max(lo, min(floor, ub))
+            now = time.perf_counter()
+            if bar is not None and now - last_bar > 0.2:
+                bar.set_postfix_str(f"gap {(ub - lo) / abs(ub):.2e}, {self.nodes:,} nodes")
+                bar.update(0)
+                last_bar = now
+            if not open_comps:
+                return "proven"
+            if ub - lo <= self.tol * len(self.comps):
+                return "proven"
+            if gap > 0 and (ub - lo) <= gap * abs(ub):
+                return "gap"
+            if deadline is not None and now > deadline:
+                return "time limit"
+            if sum(len(c.heap) for c in self.comps) > max_nodes:
+                return "node limit"
+            open_comps.sort(key=lambda c: c.lower() - c.best)       # widest gap first
+            per = max(1, self.batch // len(open_comps))
+            popped = []
+            for c in open_comps:
+                for _ in range(per):
+                    if not c.heap:
+                        break
+                    node = heapq.heappop(c.heap)
+                    if node[0] < c.best - tol:
+                        popped.append((c, node))
+                if len(popped) >= self.batch:
+                    break
+            children, req = [], []
+            for c, (_, _, d, I, U, aI, chosen) in popped:
+                self.nodes += 1
+                tl = c.touch[d]
+                I_in, U_out = list(I), list(U)
+                for s, bit in tl:
+                    I_in[s] |= bit
+                    U_out[s] &= ~bit
+                I_in, U_out = tuple(I_in), tuple(U_out)
+                children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | (1 << d)))
+                children.append((c, d + 1, I, U_out, aI, chosen))
+                req += [(c.stages[s], I_in[s]) for s, _ in tl] + [(c.stages[s], U_out[s]) for s, _ in tl]
+            oracle.ensure(req)
+            self.costed += 2 * len(children)
+            for c, d, I, U, aI, chosen in children:
+                fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
+                c.offer(aI + sum(fI), chosen)
+                if d == c.K or I == U:
+                    continue
+                fU = [oracle.get(h, m) for h, m in zip(c.stages, U)]
+                rest = ((1 << c.K) - 1) ^ ((1 << d) - 1)
+                c.offer(aI + sum(c.price[d:]) + sum(fU), chosen | rest)
+                lb = c.bound(d, fI, fU, I, U, aI)
+                if lb < c.best - tol:
+                    heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen))
+
 
 @x64
 def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TIME_LIMIT, gap: float = 0.0,
                    info: Optional[InfoStructure] = None, check: bool = True, progress: Optional[bool] = None,
-                   max_nodes: int = MAX_NODES, batch_nodes: int = 64) -> Tuple[SearchResult, BoundedStats]:
+                   max_nodes: Optional[int] = None, batch_nodes: int = 64) -> Tuple[SearchResult, BoundedStats]:
     """Best-first branch and bound over own-time schedules with certified bounds.
 
-    Stops when optimality is proven (``proven_optimal``), when the relative gap
-    (total - lower) / total is at most ``gap``, after ``time_limit`` seconds (None: no
-    limit), or when ``max_nodes`` nodes are open; the result always carries the best
-    schedule found and a proven lower bound on the optimal total cost.
+    Where observations stay private over several stages, the own-time relaxation is solved
+    first (docs/bounded.md): its optimum is a proven lower bound, often within a small
+    fraction of a percent, and its schedule a candidate.  Stops when optimality is proven
+    (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
+    after ``time_limit`` seconds (None: no limit), or when ``max_nodes`` nodes are open
+    (default: :data:`MAX_NODES`, fewer where a quarter of the memory budget holds fewer);
+    the result always carries the best schedule found and a proven lower bound on the
+    optimal total cost.
     """
+    from ..limits import memory_budget
     t0 = time.perf_counter()
+    deadline = None if time_limit is None else t0 + time_limit
     if check:
         require_conditions(problem)
     info = info or compile_structure(problem)
@@ -188,205 +360,80 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     const, data = stage_data(problem, info)
     oracle = StageOracle(data, max_slots(info))
     variables = _variables(info, problem.alpha)
+    full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
 
     # root values and single-share gains (the branching order)
-    empty = [(h, 0) for h in range(H)]
-    oracle.ensure(empty + [(h, (1 << len(info.slots[h + 1])) - 1) for h in range(H)]
+    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)]
                   + [(v.stages[0], 1 << v.bits[0]) for v in variables])
     gain = [oracle.get(v.stages[0], 0) - oracle.get(v.stages[0], 1 << v.bits[0]) for v in variables]
     no_share = const + sum(oracle.get(h, 0) for h in range(H))
-    full_share = const + sum(oracle.get(h, (1 << len(info.slots[h + 1])) - 1) for h in range(H))
+    full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
+    tol = _PRUNE_RTOL * max(1.0, abs(no_share))
+
+    def order(vids):
+        return sorted(vids, key=lambda j: (variables[j].stages[0], -gain[j], variables[j].option))
 
     comps = []
     for stages, vids in _components(H, variables):
-        comps.append(_Component(stages, vids, variables,
-                                order_key=lambda j: (variables[j].stages[0], -gain[j], variables[j].option)))
-    seq = itertools.count()
-    nodes = 0
-
-    def stage_vals(c, I, U):
-        fI = [oracle.get(c.stages[s], I[s]) for s in range(len(I))]
-        fU = [oracle.get(c.stages[s], U[s]) for s in range(len(U))]
-        return fI, fU
-
-    def offer(c, value, chosen):
-        if value < c.best:
-            c.best, c.best_set = value, chosen
-
-    # --- incumbents: greedy forward selection, then single flips, all components at once
-    state = {id(c): set() for c in comps}
-
-    def set_masks(c, chosen):
-        I = [0] * len(c.stages)
-        for d in chosen:
-            for s, bit in c.touch[d]:
-                I[s] |= bit
-        return I
-
-    def value_of(c, chosen):
-        I = set_masks(c, chosen)
-        return sum(c.price[d] for d in chosen) + sum(oracle.get(c.stages[s], I[s]) for s in range(len(I)))
-
-    active = [c for c in comps if c.K]
-    costed = 0
-    for c in comps:
-        if not c.K:
-            c.best = sum(oracle.get(h, 0) for h in c.stages)
-            c.closed = True
-    limit_hit = False
-    rounds = 0
-    while active:
-        rounds += 1
-        req, moves = [], []
-        for c in active:
-            chosen = state[id(c)]
-            I = set_masks(c, chosen)
-            for d in range(c.K):
-                newI = list(I)
-                for s, bit in c.touch[d]:
-                    newI[s] = (newI[s] ^ bit)
-                req += [(c.stages[s], newI[s]) for s, _ in c.touch[d]] + [(c.stages[s], I[s]) for s, _ in c.touch[d]]
-                moves.append((c, d, I, newI))
-        oracle.ensure(req)
-        costed += len(moves)
-        improving = {}
-        for c, d, I, newI in moves:
-            sgn = -1.0 if d in state[id(c)] else 1.0
-            delta = sgn * c.price[d] + sum(oracle.get(c.stages[s], newI[s]) - oracle.get(c.stages[s], I[s])
-                                           for s, _ in c.touch[d])
-            if delta < -1e-14 * max(1.0, abs(no_share)):
-                improving.setdefault(id(c), []).append((delta, d))
-        # steepest first; further flips in the same round only where their windows are
-        # disjoint from the ones taken (their changes then add up exactly)
-        still = []
-        for c in active:
-            cand = sorted(improving.get(id(c), []))
-            if not cand:
-                continue
-            used = set()
-            for _, d in cand:
-                st = {s for s, _ in c.touch[d]}
-                if st & used:
-                    continue
-                used |= st
-                state[id(c)] ^= {d}
-            still.append(c)
-        active = still
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
-            limit_hit = True
-            break
-    for c in comps:
-        if c.K:
-            offer(c, value_of(c, state[id(c)]), frozenset(state[id(c)]))
-
-    # --- branch and bound
-    for c in comps:
-        if not c.K:
-            continue
-        I0, U0 = (0,) * len(c.stages), c.full
-        fI, fU = stage_vals(c, I0, U0)
-        lb = c.bound(0, fI, fU, I0, U0, 0.0)
-        offer(c, sum(fI), frozenset())
-        offer(c, sum(c.price) + sum(fU), frozenset(range(c.K)))
-        heapq.heappush(c.heap, (lb, next(seq), 0, I0, U0, 0.0, frozenset()))
-
-    scale = max(1.0, abs(no_share))
-    tol = _PRUNE_RTOL * scale
-
-    def totals():
-        ub = const + sum(c.best for c in comps)
-        lo = const + sum(c.lower() for c in comps)
-        return ub, min(lo, ub)
-
+        loc = {h: s for s, h in enumerate(stages)}
+        vids = order(vids)
+        comps.append(_Component(stages, [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)]
+                                         for j in vids], [variables[j].price for j in vids], vids))
+    S_max = max(len(c.stages) for c in comps)
+    K_max = max(c.K for c in comps)
+    per_node = 200 + 2 * (S_max * 40 + 56) + K_max / 8
+    if max_nodes is None:
+        max_nodes = int(min(MAX_NODES, memory_budget() / 4 / per_node))
+    engine = _Engine(comps, oracle, const, tol, batch_nodes)
     bar = _progress_bar(progress)
-    stopped = "proven"
-    last_bar = 0.0
-    while True:
-        open_comps = []
-        for c in comps:
-            while c.heap and c.heap[0][0] >= c.best - tol:
-                heapq.heappop(c.heap)
-            if not c.heap:
-                c.closed = True
-            if not c.closed:
-                open_comps.append(c)
-        ub, lo = totals()
-        now = time.perf_counter()
-        if bar is not None and now - last_bar > 0.2:
-            bar.set_postfix_str(f"gap {(ub - lo) / abs(ub):.2e}, {nodes:,} nodes")
-            bar.update(0)
-            last_bar = now
-        if not open_comps:
-            break
-        if gap > 0 and (ub - lo) <= gap * abs(ub):
-            stopped = "gap"
-            break
-        if limit_hit or (time_limit is not None and now - t0 > time_limit):
-            stopped = "time limit"
-            break
-        if sum(len(c.heap) for c in comps) > max_nodes:
-            stopped = "node limit"
-            break
-        # pop a batch, widest-gap components first
-        open_comps.sort(key=lambda c: c.lower() - c.best)
-        per = max(1, batch_nodes // len(open_comps))
-        popped = []
-        for c in open_comps:
-            for _ in range(per):
-                if not c.heap:
-                    break
-                node = heapq.heappop(c.heap)
-                if node[0] >= c.best - tol:
-                    continue
-                popped.append((c, node))
-            if len(popped) >= batch_nodes:
-                break
-        children, req = [], []
-        for c, (lb, _, d, I, U, aI, chosen) in popped:
-            nodes += 1
-            tl = c.touch[d]
-            I_in, U_out = list(I), list(U)
-            for s, bit in tl:
-                I_in[s] |= bit
-                U_out[s] &= ~bit
-            I_in, U_out = tuple(I_in), tuple(U_out)
-            children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | {d}))
-            children.append((c, d + 1, I, U_out, aI, chosen))
-            req += [(c.stages[s], I_in[s]) for s, _ in tl] + [(c.stages[s], U_out[s]) for s, _ in tl]
-        oracle.ensure(req)
-        costed += 2 * len(children)
-        for c, d, I, U, aI, chosen in children:
-            fI, fU = stage_vals(c, I, U)
-            vI = aI + sum(fI)
-            offer(c, vI, chosen)
-            if d == c.K or I == U:
-                continue
-            rest = frozenset(range(d, c.K))
-            offer(c, aI + sum(c.price[e] for e in rest) + sum(fU), chosen | rest)
-            lb = c.bound(d, fI, fU, I, U, aI)
-            if lb < c.best - tol:
-                heapq.heappush(c.heap, (lb, next(seq), d, I, U, aI, chosen))
+
+    floor, relax_nodes = -math.inf, 0
+    if any(len(v.stages) > 1 for v in variables):
+        # the own-time relaxation: stage h alone, its own-time observations as the variables,
+        # the older slots shared free (docs/bounded.md); a proven lower bound and a candidate
+        rcomps = []
+        for h in range(H):
+            vids = order([j for j, v in enumerate(variables) if v.stages[0] == h])
+            own = 0
+            for j in vids:
+                own |= 1 << variables[j].bits[0]
+            rcomps.append(_Component([h], [[(0, 1 << variables[j].bits[0])] for j in vids],
+                                     [variables[j].price for j in vids], vids, base=[full_h[h] & ~own]))
+        relax = _Engine(rcomps, oracle, const, tol, batch_nodes)
+        rdeadline = None if deadline is None else t0 + 0.4 * time_limit
+        relax.greedy(rdeadline)
+        relax.search(rdeadline, 0.0, max_nodes, bar)
+        floor = relax.totals()[1]
+        relax_nodes = relax.nodes
+        picked = {variables[j].option for c in rcomps for d, j in enumerate(c.option) if c.best_set >> d & 1}
+        for c in comps:                                   # the relaxation's schedule, costed exactly
+            chosen = sum(1 << d for d, j in enumerate(c.option) if variables[j].option in picked)
+            if c.K:
+                c.offer(engine.value(c, chosen), chosen)
+    engine.greedy(deadline)
+    stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor)
     if bar is not None:
         bar.close()
 
-    ub, lo = totals()
-    proven = all(c.closed for c in comps)
+    ub, lo = engine.totals()
+    lo = max(lo, min(floor, ub))
+    proven = stopped == "proven"
     if proven:
         lo = ub
     bits = np.zeros(info.n_options, dtype=int)
     for c in comps:
-        for d in c.best_set:
-            bits[c.option[d]] = 1
+        for d in _ones(c.best_set):
+            bits[variables[c.option[d]].option] = 1
     comm = float(bits @ info.layout.option_cost)
     control = ub - comm
     if not all(np.isfinite(v) for v in (ub, lo, no_share, full_share)):
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
-    evaluated = schedule_count(info) if proven else costed
+    evaluated = schedule_count(info) if proven else engine.costed
     res = SearchResult(best_bits=bits, best_total=ub, best_control=control, no_sharing_control=no_share,
                        evaluated=evaluated, method="bounded", control_costs=None, total_costs=None,
                        seconds=time.perf_counter() - t0, lower_bound=lo, proven_optimal=proven,
                        full_sharing_control=full_share)
-    stats = BoundedStats(nodes=nodes, stage_evaluations=oracle.evaluations,
+    stats = BoundedStats(nodes=engine.nodes + relax_nodes, stage_evaluations=oracle.evaluations,
                          components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped)
     return res, stats
 
