@@ -53,7 +53,10 @@ def test_auto_chooses_bounded_where_the_tables_do_not_fit(capsys, tmp_path, rng,
     assert ans["method"] == "bounded"
     assert ans["bound"]["proven_optimal"] and ans["bound"]["gap"] == 0.0
     assert abs(ans["optimal"]["total_cost"] - exact.best_total) <= 1e-9 * exact.best_total
-    assert ans["optimal"]["policy"] is not None                   # re-costed by Theorem 4 inside solve
+    # the dense policy does not fit either: the recursive form instead, its cost (Theorem 4's
+    # filter and recursion, checked inside solve) the optimum
+    assert ans["optimal"]["policy"] is None
+    assert abs(ans["policy_recursion"]["control_cost"] - ans["optimal"]["control_cost"]) <= 1e-9 * exact.best_total
     code, out, err = run(capsys, "solve", path, "--json", "--method", "decomposition")
     _one_line_refusal(code, out, err, "--method decomposition", "tables need about", "--method bounded")
     monkeypatch.setenv("JCCO_MEMORY_LIMIT", "20K")               # not even the filter's arrays
@@ -89,13 +92,13 @@ def _fuzz_problem(rng, case):
     many agents and a short horizon, or few agents and a long horizon, or wide dimensions."""
     kind = case % 4
     if kind == 0:
-        n, H, dx, dy, du = int(rng.integers(20, 61)), int(rng.integers(1, 4)), 1, 1, 1
+        n, H, dx, dy, du = int(rng.integers(20, 101)), int(rng.integers(1, 3)), 1, 1, 1
     elif kind == 1:
         n, H, dx, dy, du = 2, int(rng.integers(200, 600)), 1, 1, 1
     elif kind == 2:
         n, H, dx, dy, du = 2, int(rng.integers(2, 4)), int(rng.integers(10, 31)), int(rng.integers(3, 11)), 2
     else:
-        n, H, dx, dy, du = int(rng.integers(3, 9)), int(rng.integers(8, 25)), 1, 1, 1
+        n, H, dx, dy, du = int(rng.integers(3, 6)), int(rng.integers(8, 201)), 1, 1, 1
     structure = ["one_step_delay", "one_direction_one_step_delay", "single_controller", "turn_based"][rng.integers(4)]
     if kind in (1, 2):
         structure = "one_step_delay"
@@ -106,7 +109,7 @@ def _fuzz_problem(rng, case):
 
 @pytest.mark.slow
 def test_structural_fuzz_answers_or_refuses_in_one_line(capsys, tmp_path, rng, monkeypatch):
-    """Random valid sizes through `jcco solve --json` (derandomized by the test's seed, 5 s
+    """Random valid sizes through `jcco solve --json` (derandomized by the test's seed, 2 s
     search limit): exit 0 with a valid answer whose bound holds, or exit 2 with one line; never
     an internal error."""
     monkeypatch.setenv("JCCO_MEMORY_LIMIT", "3G")
@@ -115,7 +118,7 @@ def test_structural_fuzz_answers_or_refuses_in_one_line(capsys, tmp_path, rng, m
         t0 = time.perf_counter()
         p, size = _fuzz_problem(rng, case)
         path = _write(tmp_path, p, f"fuzz{case}.json")
-        code, out, err = run(capsys, "solve", path, "--json", "--time-limit", "5", "--no-progress")
+        code, out, err = run(capsys, "solve", path, "--json", "--time-limit", "2", "--no-progress")
         assert code in (0, 2), (size, err)
         if code == 2:
             _one_line_refusal(code, out, err)
@@ -129,3 +132,22 @@ def test_structural_fuzz_answers_or_refuses_in_one_line(capsys, tmp_path, rng, m
         outcomes.append((ans["method"], size, b["gap"], round(time.perf_counter() - t0, 1)))
     print(outcomes)
     assert sum(o[0] != "refused" for o in outcomes) >= 3, outcomes
+
+
+def test_several_files_in_one_process(capsys, tmp_path, rng, paper_path):
+    """One answer per line, in the files' order; a refused file gives its own line and the
+    others are still answered (exit 2)."""
+    p = random_problem(rng, "one_step_delay", n=2, H=2)
+    other = _write(tmp_path, p)
+    code, out, err = run(capsys, "solve", paper_path, other, paper_path, "--json")
+    assert code == 0 and err == ""
+    lines = out.splitlines()
+    assert len(lines) == 3
+    ans = [json.loads(line) for line in lines]
+    assert ans[0] == ans[2] and ans[0]["optimal"]["bits"] == [1, 0, 0, 1]
+    assert abs(ans[1]["optimal"]["total_cost"] - jcco_jax.decomposition_search(p).best_total) <= 1e-12
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    code, out, err = run(capsys, "solve", paper_path, bad, "--json")
+    assert code == 2 and len(out.splitlines()) == 1
+    assert len(err.strip().splitlines()) == 1 and str(bad) in err and "internal" not in err

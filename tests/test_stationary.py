@@ -6,12 +6,10 @@ brute force over periodic schedules (the cycle search), Monte Carlo on the true 
 finite differences (check_grads).
 """
 
-import argparse
 import itertools
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -19,8 +17,8 @@ import jcco_jax
 from jcco_jax.errors import ProblemError
 from jcco_jax.problem import make_problem, problem_to_dict, time_invariant_problem
 from jcco_jax.stationary import (howard, karp, periodic_params, simulate_stationary, solve_stationary,
-                                 stationary_cost, stationary_json, stationary_plan, stationary_report, unroll)
-from jcco_jax.stationary import cli as scli
+                                 stationary_cost, stationary_plan, unroll)
+from jcco_jax.cli import main as jcco_main
 
 
 def _ti(structure, n=2, dx=1, dy=1, du=1, seed=0, alpha=0.1, delay=2, H=4, A_scale=1.0):
@@ -38,7 +36,6 @@ def _ti(structure, n=2, dx=1, dy=1, du=1, seed=0, alpha=0.1, delay=2, H=4, A_sca
     if structure == "single_controller":
         base["delay"] = delay
     if structure == "turn_based":
-        Bt = []
         # time-invariant B is impossible for turn-based: build a period-n problem by hand below
         raise AssertionError("use _turn_based")
     return time_invariant_problem(A=A, B=B, E=E, Sigma_0=S0, Sigma_obs=So, Q1=np.eye(dx), Q2=np.eye(n * du),
@@ -285,11 +282,8 @@ def test_cli_json_report_and_output(tmp_path, capsys):
     p = _ti("one_step_delay", n=2, seed=1)
     path = tmp_path / "p.json"
     path.write_text(json.dumps(problem_to_dict(p)))
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers(dest="command")
-    scli.add_parser(sub)
     out = tmp_path / "ans.json"
-    assert scli.run(parser.parse_args(["stationary", str(path), "--json", "-o", str(out)])) == 0
+    assert jcco_main(["stationary", str(path), "--json", "-o", str(out)]) == 0
     ans = json.loads(capsys.readouterr().out)
     assert ans == json.loads(out.read_text())
     assert ans["format"] == "jcco-stationary/1"
@@ -299,12 +293,12 @@ def test_cli_json_report_and_output(tmp_path, capsys):
     assert len(ans["schedule"]) == ans["period"]
     assert abs(ans["total_cost"] - ans["control_cost"] - ans["communication_cost"]) < 1e-12
     assert set(ans["no_sharing"]) >= {"total_cost", "control_cost"}
-    assert scli.run(parser.parse_args(["stationary", str(path)])) == 0
+    assert jcco_main(["stationary", str(path)]) == 0
     rep = capsys.readouterr().out
     assert "optimal schedule, period" in rep and "agent 2" in rep
     bad = tmp_path / "bad.json"
     d = problem_to_dict(_ti_simple(B=[[[0.0]], [[0.0]]]))
     bad.write_text(json.dumps(d))
-    assert scli.main([str(bad)]) == 2
+    assert jcco_main(["stationary", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jcco: error: (A, B) is not stabilizable") and err.count("\n") == 1

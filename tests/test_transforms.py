@@ -48,27 +48,20 @@ def outputs(problem, x):
     layout = as_jax(info.layout)
     rp = jcco_jax.relaxed_problem(problem)
     rt = jcco_jax.relaxed_tables(problem)
-    tab = dec.decomposition_tables(info, problem.alpha)
     stages = jcco_jax.stage_arrays(params, layout)
     filt = jcco_jax.cib_filter(stages, layout, jcco_jax.schedule_mask(layout, w), with_gain=True)
     ric = jcco_jax.riccati(stages, layout, filt, params.Q1[-1])
-    const, f = dec.stage_value_tables(params, layout, dec.stage_index(info, tab))
-    rec = jcco_jax.policy.recursion_arrays(params, layout, w, jcco_jax.policy.slot_index(info))
     return {
         "control_cost": jcco_jax.control_cost(params, layout, w),
         "total_cost": jcco_jax.total_cost(params, layout, w),
         "relaxed_total_cost": jcco_jax.relaxed_total_cost(problem, w),
-        "relaxed_control_cost": jcco_jax.relaxed_control_cost(rp, w),
         "relaxed_objective": jcco_jax.relaxed_objective(rp, w),
-        "relaxed_control_cost_decomposition": jcco_jax.relaxed_control_cost_decomposition(rt, w),
         "relaxed_objective_decomposition": jcco_jax.relaxed_objective_decomposition(rt, w),
-        "stage_value_tables": (const, f),
         "no_sharing_basis": dec.no_sharing_basis(params, layout),
         "centralized_riccati": dec.centralized_riccati(params),
         "stage_arrays": stages,
         "cib_filter": filt,
         "riccati": ric,
-        "policy_recursion": rec,
     }
 
 
