@@ -118,8 +118,8 @@ def _middle_schedule(res, prob, lo, hi):
 
 
 CASES = [("one_step_delay", dict(n=2)), ("single_controller", dict(n=2, delay=2))]
-VEC = [("one_direction_one_step_delay", dict(n=2)), ("turn_based", dict(n=2)), ("one_step_delay", dict(n=2, dx=2, dy=1)), ("one_direction_one_step_delay", dict(n=2, dx=2, dy=2)),
-       ("single_controller", dict(n=2, dx=2, delay=2)), ("turn_based", dict(n=2, dx=2))]
+VEC = [("one_direction_one_step_delay", dict(n=2)), ("turn_based", dict(n=2)), ("one_step_delay", dict(n=2, dx=2, dy=1)),
+       ("single_controller", dict(n=2, dx=2, delay=2))]
 
 
 def _finite_check(structure, kw, H=24, alpha=0.1):

@@ -155,13 +155,30 @@ def _assert_orders_agree(out):
                 chex.assert_trees_all_close(got, ref, rtol=RTOL, atol=1e-12, custom_message=order)
 
 
-def test_orders_agree(matrix):
+def test_orders_agree_and_oracles(matrix, problems):
     out, x, X = matrix
     _assert_orders_agree(out)
     v = out["eager, then jit"][0]
     # the relaxed cost through the cached Problem path equals the one through relaxed_problem
     chex.assert_trees_all_close(v["relaxed_total_cost"], v["relaxed_objective"], rtol=1e-14)
     chex.assert_trees_all_close(v["relaxed_objective"], v["relaxed_objective_decomposition"], rtol=1e-9)
+    # order-independent oracles: finite differences, a Python loop for vmap, a printed value
+    paper, p2 = problems
+    jo = jax.jit(functools.partial(outputs, paper))
+    jf = lambda z: _reduce(jo(z))                                                   # noqa: E731
+    eps = 1e-6
+    fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
+    np.testing.assert_allclose(out["jit of grad"][1], fd, rtol=1e-5, atol=1e-6)
+    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
+    chex.assert_trees_all_close(out["vmap, then jit"][2], loop, rtol=RTOL, atol=1e-12)
+    # at the paper's optimal vertex the relaxed cost is the exact one: c~_0 = 45.947 (Section VI-A)
+    v = jo(jnp.asarray([1.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+    assert abs(float(v["control_cost"]) - 45.947) < 5e-4
+    assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
+    # the other shape: jit of grad agrees with the eager grad taken after jit
+    jv2 = out["the other shape"][0]
+    chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective"], rtol=1e-14)
+    chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
 
 
 def test_relaxed_total_cost_orders_eager_transforms(problems):
@@ -181,27 +198,6 @@ def test_relaxed_total_cost_orders_eager_transforms(problems):
     v2, g2, _ = out["the other shape"]
     chex.assert_shape(g2, (k2,))
     chex.assert_trees_all_close(v2, jnp.full(3, v2[0]), rtol=1e-9)
-
-
-def test_oracles(matrix, problems):
-    """Order-independent oracles: finite differences, a Python loop for vmap, a printed value."""
-    out, x, X = matrix
-    paper, p2 = problems
-    jo = jax.jit(functools.partial(outputs, paper))
-    jf = lambda z: _reduce(jo(z))                                                   # noqa: E731
-    eps = 1e-6
-    fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
-    np.testing.assert_allclose(out["jit of grad"][1], fd, rtol=1e-5, atol=1e-6)
-    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
-    chex.assert_trees_all_close(out["vmap, then jit"][2], loop, rtol=RTOL, atol=1e-12)
-    # at the paper's optimal vertex the relaxed cost is the exact one: c~_0 = 45.947 (Section VI-A)
-    v = jo(jnp.asarray([1.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
-    assert abs(float(v["control_cost"]) - 45.947) < 5e-4
-    assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
-    # the other shape: jit of grad agrees with the eager grad taken after jit
-    jv2 = out["the other shape"][0]
-    chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective"], rtol=1e-14)
-    chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
 
 
 def test_issue_snippet(paper):
