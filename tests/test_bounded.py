@@ -19,7 +19,7 @@ from jcco_jax.search.decomposition import (_centralized_riccati, decomposition_t
                                            stage_value_tables)
 from jcco_jax.search.stage import StageOracle, stage_data, stage_values
 from problems import random_problem
-from reference import centralized_riccati, ho_chu
+from reference import all_schedule_costs, centralized_riccati, ho_chu
 
 CASES = [
     dict(structure="one_step_delay", n=3, H=4),
@@ -70,7 +70,9 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
         r, st = bounded_search(p, info=info, time_limit=None, progress=False)
         assert r.proven_optimal and st.stopped == "proven"
         assert abs(r.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total), alpha
-        assert r.lower_bound == r.best_total
+        if info.n_schedules <= 400:                      # the NumPy reference's minimum over every schedule
+            _, _, _, tot = all_schedule_costs(p)
+            assert abs(r.best_total - tot.min()) <= 1e-9 * abs(tot.min()), alpha
         assert info.is_valid_bits(r.best_bits)
         shares = {(o.agent, o.label_time): o.share_time for b, o in zip(r.best_bits, info.options) if b}
         hc, _ = ho_chu(p, shares)                        # the reported schedule, re-costed independently
@@ -88,6 +90,7 @@ def _early_stops_bound_the_optimum(p, info, opt):
                    dict(time_limit=None, batch_nodes=1, max_nodes=3)):
         r, st = bounded_search(p, info=info, progress=False, **limits)
         assert r.lower_bound <= opt + tol, limits
+        assert r.lower_bound >= r.full_sharing_control - tol      # every node bound is at least that
         assert r.best_total >= opt - tol, limits
         assert r.lower_bound <= r.best_total
         cost = float(jcco_jax.schedule_costs(p, r.best_bits[None])[0]) + r.best_bits @ info.layout.option_cost

@@ -77,6 +77,11 @@ def test_time_limit_answers_with_a_certified_bound(capsys, tmp_path, rng):
         ans = json.loads(out)
         b, total = ans["bound"], ans["optimal"]["total_cost"]
         assert b["lower"] <= opt + 1e-12 * opt and total >= opt - 1e-12 * opt
+        assert b["lower"] >= ans["full_sharing"]["control_cost"] - 1e-12 * opt
+        if extra[:1] == ["--time-limit"]:
+            assert not b["proven_optimal"] and b["lower"] < total     # it really stopped early
+        if extra[:1] == ["--gap"]:
+            assert b["proven_optimal"] or b["gap"] <= 0.5
         assert b["gap"] == pytest.approx((total - b["lower"]) / total, abs=1e-15)
         if b["proven_optimal"]:
             assert abs(total - opt) <= 1e-9 * opt and b["gap"] == 0.0
@@ -126,6 +131,7 @@ def test_structural_fuzz_answers_or_refuses_in_one_line(capsys, tmp_path, rng, m
         ans = json.loads(out)
         b, opt = ans["bound"], ans["optimal"]
         assert np.isfinite(opt["total_cost"]) and b["lower"] <= opt["total_cost"] + 1e-12 * opt["total_cost"]
+        assert b["lower"] >= ans["full_sharing"]["control_cost"] - 1e-12 * opt["total_cost"]
         assert ans["full_sharing"]["control_cost"] <= opt["control_cost"] + 1e-9 * opt["control_cost"]
         assert opt["control_cost"] <= ans["no_sharing"]["control_cost"] + 1e-9 * opt["control_cost"]
         outcomes.append((ans["method"], size, b["gap"], round(time.perf_counter() - t0, 1)))

@@ -23,10 +23,10 @@ from jcco_jax import ProblemError, problem_from_dict
 
 EXAMPLES = 300
 EXTREME = 1e100          # a numerical failure is accepted only for inputs beyond this scale ...
-FAST_STATE = 100.0       # ... or for dynamics |A| >= 100: the state's prior variance grows by >= 1e4 a step,
-#                          so float64 Schur complements of the covariance form lose >= 8 digits over the
-#                          paper's horizon (found by this fuzz: A x 1e3 with E x 1e6 or B x 1e3); such
-#                          answers are checked for finiteness and consistency only, not at 1e-9
+FAST_STATE = 1e3         # ... or for dynamics |A| >= 1e3: the state's prior variance grows by >= 1e6 a step,
+#                          so float64 Schur complements of the covariance form lose digits (found by this
+#                          fuzz: A x 1e3 with E x 1e6 or B x 1e3); such answers are checked against the
+#                          reference at 1e-6 instead of 1e-9, and such refusals may be at most 5% of cases
 
 _VALUES = st.one_of(
     st.integers(-3, 8),
@@ -132,7 +132,7 @@ def _valid(d, kind, field, where, value):
         d["baseline"] = {"structure": field}
 
 
-def _check_against_reference(problem, sol):
+def _check_against_reference(problem, sol, rtol=1e-9):
     """The solver's answer against every schedule's Ho-Chu cost and the policy's exact cost:
     the reported control cost is the exact cost of the returned policy, and the reported
     optimum equals the reference's minimum over every schedule (1e-9 of the largest cost)."""
@@ -140,10 +140,10 @@ def _check_against_reference(problem, sol):
     assert [tuple(o) for o in sol.info.options] == opts
     scale = max(1.0, float(np.abs(tot).max()))
     exact = R.policy_cost(problem, sol.policy.G_obs)
-    assert abs(exact - sol.control_cost) <= 1e-9 * scale, (exact, sol.control_cost)
-    assert abs(sol.total_cost - tot.min()) <= 1e-9 * scale, (sol.total_cost, tot.min())
+    assert abs(exact - sol.control_cost) <= rtol * scale, (exact, sol.control_cost)
+    assert abs(sol.total_cost - tot.min()) <= rtol * scale, (sol.total_cost, tot.min())
     k = [tuple(b) for b in bits].index(tuple(int(b) for b in sol.bits))
-    assert abs(sol.control_cost - ctrl[k]) <= 1e-9 * scale, (sol.control_cost, ctrl[k])
+    assert abs(sol.control_cost - ctrl[k]) <= rtol * scale, (sol.control_cost, ctrl[k])
 
 
 def _fast_state(d):
@@ -189,7 +189,7 @@ def test_noise_free_observation_of_a_moderate_state_is_solved(paper_dict):
 
 def test_mutated_problems_solve_or_fail_cleanly(paper_dict):
     counts = {"solved": 0, "refused": 0, "extreme numerical failure": 0, "known numerical failure (xfail test)": 0,
-              "numerical failure, fast state (named)": 0, "solved, fast state (not re-checked)": 0}
+              "numerical failure, fast state (named)": 0, "solved, fast state (1e-6)": 0}
 
     @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
               database=None)
@@ -224,7 +224,8 @@ def test_mutated_problems_solve_or_fail_cleanly(paper_dict):
             assert math.isfinite(v)
         assert np.all(np.isfinite(sol.policy.G_obs))
         if _fast_state(d):
-            counts["solved, fast state (not re-checked)"] += 1
+            _check_against_reference(problem, sol, rtol=1e-6)
+            counts["solved, fast state (1e-6)"] += 1
             return
         _check_against_reference(problem, sol)
         counts["solved"] += 1
@@ -232,5 +233,6 @@ def test_mutated_problems_solve_or_fail_cleanly(paper_dict):
     run()
     total = sum(counts.values())
     print(counts)
-    solved = counts["solved"] + counts["solved, fast state (not re-checked)"]
+    solved = counts["solved"] + counts["solved, fast state (1e-6)"]
     assert total >= EXAMPLES and solved >= 0.5 * total and counts["solved"] >= 0.4 * total, counts
+    assert counts["numerical failure, fast state (named)"] <= 0.05 * total, counts

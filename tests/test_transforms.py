@@ -46,16 +46,13 @@ def outputs(problem, x):
     w, s = x[:k], x[k:]
     params = _scaled(as_jax(problem.params), s)
     layout = as_jax(info.layout)
-    rp = jcco_jax.relaxed_problem(problem)
     rt = jcco_jax.relaxed_tables(problem)
     stages = jcco_jax.stage_arrays(params, layout)
     filt = jcco_jax.cib_filter(stages, layout, jcco_jax.schedule_mask(layout, w), with_gain=True)
     ric = jcco_jax.riccati(stages, layout, filt, params.Q1[-1])
     return {
         "control_cost": jcco_jax.control_cost(params, layout, w),
-        "total_cost": jcco_jax.total_cost(params, layout, w),
         "relaxed_total_cost": jcco_jax.relaxed_total_cost(problem, w),
-        "relaxed_objective": jcco_jax.relaxed_objective(rp, w),
         "relaxed_objective_decomposition": jcco_jax.relaxed_objective_decomposition(rt, w),
         "no_sharing_basis": dec.no_sharing_basis(params, layout),
         "centralized_riccati": dec.centralized_riccati(params),
@@ -159,9 +156,8 @@ def test_orders_agree_and_oracles(matrix, problems):
     out, x, X = matrix
     _assert_orders_agree(out)
     v = out["eager, then jit"][0]
-    # the relaxed cost through the cached Problem path equals the one through relaxed_problem
-    chex.assert_trees_all_close(v["relaxed_total_cost"], v["relaxed_objective"], rtol=1e-14)
-    chex.assert_trees_all_close(v["relaxed_objective"], v["relaxed_objective_decomposition"], rtol=1e-9)
+    # the relaxed cost through the Problem (Theorem 4 engine) equals the decomposition engine's
+    chex.assert_trees_all_close(v["relaxed_total_cost"], v["relaxed_objective_decomposition"], rtol=1e-9)
     # order-independent oracles: finite differences, a Python loop for vmap, a printed value
     paper, p2 = problems
     jo = jax.jit(functools.partial(outputs, paper))
@@ -177,7 +173,7 @@ def test_orders_agree_and_oracles(matrix, problems):
     assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
     # the other shape: jit of grad agrees with the eager grad taken after jit
     jv2 = out["the other shape"][0]
-    chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective"], rtol=1e-14)
+    chex.assert_trees_all_close(jv2["relaxed_total_cost"], jv2["relaxed_objective_decomposition"], rtol=1e-9)
     chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
 
 
@@ -275,8 +271,8 @@ def test_caches_filled_inside_a_trace_are_used_outside(paper):
     ``jax.checking_leaks``, which raises if a tracer outlives its trace), then use them outside."""
     from jax.sharding import Mesh
     from jcco_jax.sharding import _replicator, replicate
-    caches = _package_caches()
-    for c in caches.values():
+    caches = {k: v for k, v in _package_caches().items() if "constant" not in AUDITED.get(k, "")}
+    for c in caches.values():           # the real caches only: constant tables stay as they are
         (c.cache_clear if hasattr(c, "cache_clear") else c.clear)()
     p = paper._replace()
     mesh = Mesh(np.asarray(jax.devices()[:1]), ("batch",))
