@@ -41,7 +41,7 @@ class Solution(NamedTuple):
 METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 
 
-def choose_method(info: InfoStructure, method: str = "auto", keep_all: bool = False) -> str:
+def choose_method(info: InfoStructure, method: str = "auto") -> str:
     """``auto``: the decomposition (exact whenever the paper's conditions hold) where its
     tables fit this machine's memory and its estimated time is short, else the bounded
     search (exact where it proves optimality, else a certified gap).  An explicit method
@@ -87,7 +87,7 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     require_structure_fits(problem)
     require_conditions(problem)
     info = compile_structure(problem)
-    method = choose_method(info, method, keep_all)
+    method = choose_method(info, method)
     if keep_all:
         from .limits import require_exhaustive
         require_exhaustive(info, prune=prune, what="--all-schedules")

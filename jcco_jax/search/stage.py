@@ -99,7 +99,7 @@ def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
 
 def stage_values(data: StageData, h, mask):
     """f_h for a batch: h (B,) int stage indices (0-based: stage h+1), mask (B, m) 0/1 over
-    the slots of that stage; returns (B,).  Pure, jittable, differentiable in ``data``."""
+    the slots of that stage; returns (B,).  Pure and jittable (vmapped over the batch)."""
     return jax.vmap(lambda hh, mm: _stage_value_at(data, hh, mm))(h, mask)
 
 
@@ -153,10 +153,3 @@ class StageOracle:
     def values(self, items: List[Tuple[int, int]]) -> np.ndarray:
         self.ensure(items)
         return np.array([self.cache[it] for it in items])
-
-
-def full_sharing_control(const: float, oracle: StageOracle, info: InfoStructure) -> float:
-    """const + sum_h f_h(every slot shared): every observation shared at its own time."""
-    items = [(h - 1, (1 << len(info.slots[h])) - 1) for h in range(1, info.horizon + 1)]
-    return const + float(np.sum(oracle.values(items)))
-
