@@ -205,6 +205,11 @@ def test_issue_snippet(paper):
     chex.assert_trees_all_close(v, jcco_jax.relaxed_total_cost(p, jnp.full(4, 0.5)), rtol=1e-13)
     chex.assert_tree_all_finite(g)
     chex.assert_shape(g, (4,))
+    # the same gradient from central differences of the jitted value (an order-free oracle)
+    eps = 1e-6
+    fd = np.array([(f(jnp.full(4, 0.5).at[j].add(eps)) - f(jnp.full(4, 0.5).at[j].add(-eps))) / (2 * eps)
+                   for j in range(4)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
 
 
 # ----------------------------------------------------------------------------- caches
