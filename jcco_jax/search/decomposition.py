@@ -39,7 +39,8 @@ from ..schedule import _radix_tables
 from .exhaustive import SearchResult
 from ..structure import InfoStructure, Layout, compile_structure, require_conditions
 
-__all__ = ["DecompositionTables", "decomposition_tables", "max_slots", "centralized_riccati", "stage_value_tables", "stage_index",
+__all__ = ["DecompositionTables", "decomposition_tables", "max_slots", "lqr_step", "centralized_riccati",
+           "stage_value_tables", "stage_index",
            "active_entries", "stage_value", "no_sharing_basis",
            "decomposition_search", "decomposition_costs", "MAX_SLOTS"]
 
@@ -110,20 +111,23 @@ def decomposition_tables(info: InfoStructure, alpha, prune: bool = False, limit:
     return DecompositionTables(comp=comp, comp_on=comp_on, real=real, nxt=nxt, price=price, contrib=contrib)
 
 
+def lqr_step(P_next, xs, rtol: float = RTOL):
+    """One step of the centralized Riccati recursion: xs = (A, B, Q1, Q2) of time h and
+    P_{h+1} -> (P_h, (P_h, Lambda_h, K_h)) (a ``lax.scan`` body; U_h = -K_h X_h)."""
+    A, B, Q1, Q2 = xs
+    BP = B.T @ P_next
+    Lam = sym(Q2 + BP @ B)
+    K = psd_solve(Lam, BP @ A, rtol)
+    P = sym(Q1 + A.T @ P_next @ A - (BP @ A).T @ K)
+    return P, (P, Lam, K)
+
+
 def centralized_riccati(params: Params, rtol: float = RTOL):
     """P_h (h = 1..H+1), Lambda_h and K_h (h = 1..H): shapes (H+1, dx, dx), (H, du, du), (H, du, dx)."""
-
-    def step(P, xs):
-        A, B, Q1, Q2 = xs
-        BP = B.T @ P
-        Lam = sym(Q2 + BP @ B)
-        K = psd_solve(Lam, BP @ A, rtol)
-        P_h = sym(Q1 + A.T @ P @ A - (BP @ A).T @ K)
-        return P_h, (P_h, Lam, K)
-
     H = params.A.shape[0]
     P_end = params.Q1[H]
-    _, (P, Lam, K) = jax.lax.scan(step, P_end, (params.A, params.B, params.Q1[:H], params.Q2), reverse=True)
+    _, (P, Lam, K) = jax.lax.scan(functools.partial(lqr_step, rtol=rtol), P_end,
+                                  (params.A, params.B, params.Q1[:H], params.Q2), reverse=True)
     return jnp.concatenate([P, P_end[None]]), Lam, K
 
 

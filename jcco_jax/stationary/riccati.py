@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, psd_solve, sym
+from .._numerics import RTOL
 from ..errors import ProblemError
+from ..search.decomposition import lqr_step
 
 __all__ = ["fixed_point", "PeriodicRiccati", "periodic_riccati", "riccati_map",
            "lifted", "check_stabilizable", "check_detectable", "MAX_ITER", "TOL"]
@@ -88,18 +89,9 @@ class PeriodicRiccati(NamedTuple):
     residual: jax.Array
 
 
-def _step(P_next, xs, rtol):
-    A, B, Q1, Q2 = xs
-    BP = B.T @ P_next
-    Lam = sym(Q2 + BP @ B)
-    K = psd_solve(Lam, BP @ A, rtol)
-    P = sym(Q1 + A.T @ P_next @ A - (BP @ A).T @ K)
-    return P, (P, Lam, K)
-
-
 def riccati_map(arrays, P_next, rtol: float = RTOL):
     """One period of the backward recursion: P_1 from P_{p+1} (arrays = (A, B, Q1, Q2), each (p, ...))."""
-    P, _ = jax.lax.scan(functools.partial(_step, rtol=rtol), P_next, arrays, reverse=True)
+    P, _ = jax.lax.scan(functools.partial(lqr_step, rtol=rtol), P_next, arrays, reverse=True)
     return P
 
 
@@ -112,7 +104,7 @@ def periodic_riccati(A, B, Q1, Q2, rtol: float = RTOL) -> PeriodicRiccati:
     """
     arrays = (A, B, Q1, Q2)
     P1 = fixed_point(lambda a, P: riccati_map(a, P, rtol), arrays, jnp.zeros_like(A[0]))
-    _, (P, Lam, K) = jax.lax.scan(functools.partial(_step, rtol=rtol), P1, arrays, reverse=True)
+    _, (P, Lam, K) = jax.lax.scan(functools.partial(lqr_step, rtol=rtol), P1, arrays, reverse=True)
     return PeriodicRiccati(P=P, Lam=Lam, K=K, residual=jnp.max(jnp.abs(P[0] - P1)))
 
 
