@@ -125,6 +125,11 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
                     communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec)
 
 
+def full_sharing_total(sol: Solution) -> float:
+    """Total cost of sharing every observation at its own time (control + its price)."""
+    return sol.search.full_sharing_control + float(full_sharing_bits(sol.info) @ sol.info.layout.option_cost)
+
+
 def bound_json(search: SearchResult, total: Optional[float] = None) -> Dict[str, Any]:
     """``{"lower", "gap", "proven_optimal"}`` of a search; ``total``: the cost of the schedule
     the bound is reported for (default: the search's own best)."""
@@ -153,9 +158,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
         },
         "no_sharing": {"total_cost": sol.search.no_sharing_control,
                        "control_cost": sol.search.no_sharing_control},
-        "full_sharing": {"total_cost": sol.search.full_sharing_control + float(full_sharing_bits(info)
-                                                                                @ info.layout.option_cost),
-                         "control_cost": sol.search.full_sharing_control},
+        "full_sharing": {"total_cost": full_sharing_total(sol), "control_cost": sol.search.full_sharing_control},
         "bound": bound_json(sol.search),
         "method": sol.search.method,
         "schedules_evaluated": int(sol.search.evaluated),
@@ -203,7 +206,7 @@ def solution_report(sol: Solution) -> str:
     ]
     shares = [o for b, o in zip(sol.bits, info.options) if b]
     bound = bound_json(sol.search)
-    full_total = sol.search.full_sharing_control + float(full_sharing_bits(info) @ info.layout.option_cost)
+    full_total = full_sharing_total(sol)
     if shares:
         lines += [f"  share Y_{{{o.agent},{o.label_time}}} at time {o.share_time}" for o in shares]
     else:

@@ -78,7 +78,7 @@ def _variables(info: InfoStructure, alpha) -> List[_Var]:
     index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
     pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(info.horizon + 2)]
     out = []
-    for (i, t), opts in zip(info.choice_obs, info.choice_options):
+    for (i, t) in info.choice_obs:
         k = index.get((i, t, t))
         if k is None:
             continue
