@@ -19,6 +19,7 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jcco_jax  # noqa: E402
+import jcco_jax.core.team  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
 from jcco_jax.search.bounded import bounded_search  # noqa: E402
 
@@ -47,7 +48,7 @@ def main():
         info = jcco_jax.compile_structure(p)
         r, st = bounded_search(p, info=info, time_limit=a.time_limit, progress=False)
         gap = (r.best_total - r.lower_bound) / r.best_total
-        print(f"{name:16s} k={info.n_options:5d} m={jcco_jax.search.decomposition.max_slots(info):3d} "
+        print(f"{name:16s} k={info.n_options:5d} m={jcco_jax.core.team.max_slots(info):3d} "
               f"J={r.best_total:.6f} lower={r.lower_bound:.6f} gap={gap:.2e} proven={r.proven_optimal} "
               f"search {r.seconds:.1f} s (wall {time.perf_counter() - t0:.1f} s) nodes={st.nodes} "
               f"stage values={st.stage_evaluations} comps={st.closed_components}/"

@@ -28,7 +28,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 
 import jcco_jax  # noqa: E402
-from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
+from jcco_jax._numerics import as_jax  # noqa: E402
+from jcco_jax.schedule import batched_control_cost  # noqa: E402
 from common import write_csv  # noqa: E402
 from numpy_baseline import control_cost_np, stage_arrays_np  # noqa: E402
 from problems import random_problem  # noqa: E402
@@ -42,11 +43,11 @@ def stage_rate(p, info, params, layout, bits):
     import jax.numpy as jnp
     from jcco_jax._numerics import RTOL
     from jcco_jax.filter import cib_filter, stage_arrays
-    from jcco_jax.schedule import _radix_tables
+    from jcco_jax.core.digits import radix_tables
     from jcco_jax.search.exhaustive import _cost_step, _prefix_plan, _stage_xs, _with_mask
     from jcco_jax.structure import schedule_mask
 
-    key = tuple(tuple(int(x) for x in a) for a in _radix_tables(info))
+    key = tuple(tuple(int(x) for x in a) for a in radix_tables(info))
     plan = _prefix_plan(info, key)
     h = info.horizon - 1 if plan is None else plan[0] + 1
     xs = _stage_xs(params, layout)
@@ -94,7 +95,7 @@ def main():
     # NumPy: one schedule at a time
     m = min(a.numpy_samples, N)
     idx = rng.choice(N, m, replace=False)
-    bits = np.asarray(jcco_jax.index_to_bits(info, idx))
+    bits = np.asarray(jcco_jax.schedule.index_to_bits(info, idx))
     stages = stage_arrays_np(p, info)
     t = time.perf_counter()
     ref = np.array([control_cost_np(p, info, stages, b) for b in bits])
@@ -110,19 +111,19 @@ def main():
     err_qp = float(np.max(np.abs(ref_qp - ref[:mq]) / np.abs(ref[:mq])))
 
     # JAX: the vmapped Theorem 4 path, compiled once
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     B = min(a.jax_batch, N)
-    bj = np.asarray(jcco_jax.index_to_bits(info, rng.choice(N, B, replace=B > N)))
+    bj = np.asarray(jcco_jax.schedule.index_to_bits(info, rng.choice(N, B, replace=B > N)))
     t = time.perf_counter()
-    _batched_control_cost(params, layout, bj).block_until_ready()
+    batched_control_cost(params, layout, bj).block_until_ready()
     t_compile = time.perf_counter() - t
     reps, t = 0, time.perf_counter()
     while time.perf_counter() - t < 3.0:
-        _batched_control_cost(params, layout, bj).block_until_ready()
+        batched_control_cost(params, layout, bj).block_until_ready()
         reps += 1
     t_jax = (time.perf_counter() - t) / reps
     thr_jax = B / t_jax
-    check = np.asarray(_batched_control_cost(params, layout, bits))
+    check = np.asarray(batched_control_cost(params, layout, bits))
     err = float(np.max(np.abs(check - ref) / np.abs(ref)))
 
     # one Theorem 4 stage (filter step + stage term) vmapped over the same batch: the rate that

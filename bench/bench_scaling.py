@@ -24,18 +24,19 @@ jax.config.update("jax_enable_x64", True)
 
 import jcco_jax  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
-from jcco_jax.schedule import _as_jax, _batched_control_cost  # noqa: E402
+from jcco_jax._numerics import as_jax  # noqa: E402
+from jcco_jax.schedule import batched_control_cost  # noqa: E402
 from common import write_csv  # noqa: E402
 
 
 def per_schedule(structure, n, H, dx, batch=4096):
     p = random_instance(1, structure, n=n, H=H, dx=dx, dy=1, du=1)
     info = jcco_jax.compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     rng = np.random.default_rng(0)
-    bits = jcco_jax.round_weights(info, rng.uniform(size=(batch, info.n_options))).astype(np.float64)
+    bits = jcco_jax.relaxation.round_weights(info, rng.uniform(size=(batch, info.n_options))).astype(np.float64)
     t = time.perf_counter()
-    f = _batched_control_cost.lower(params, layout, bits).compile()
+    f = batched_control_cost.lower(params, layout, bits).compile()
     t_compile = time.perf_counter() - t
     f(params, layout, bits).block_until_ready()
     reps, t = 0, time.perf_counter()

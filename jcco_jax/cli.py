@@ -95,7 +95,8 @@ def _solve(args) -> int:
 
     from .errors import ProblemError
     from .problem import load_problem
-    from .solve import dumps, solution_json, solution_report, solve, write_atomic
+    from .answers import dumps, solution_json, solution_report, write_atomic
+    from .solve import solve
 
     if args.chunk_size is not None and args.chunk_size < 1:
         raise _Usage("--chunk-size: must be >= 1")
@@ -114,7 +115,8 @@ def _solve(args) -> int:
                         recursion=args.policy_recursion)
             closed = None
             if args.closed_loop:
-                from .closed_loop import closed_loop_json, closed_loop_solve
+                from .answers import closed_loop_json
+                from .closed_loop import closed_loop_solve
                 closed = closed_loop_json(sol.info, closed_loop_solve(problem))
         except ProblemError as e:
             if not many:
@@ -146,8 +148,9 @@ def _solve(args) -> int:
 
 def _relax(args) -> int:
     from .problem import load_problem
-    from .relaxation import relax_json, relax_report, relax_search
-    from .solve import bound_json, dumps, solve, write_atomic
+    from .answers import bound_json, dumps, relax_json, relax_report, write_atomic
+    from .relaxation import relax_search
+    from .solve import solve
     from .structure import compile_structure
 
     if args.steps < 1 or args.restarts < 1:

@@ -35,16 +35,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import RTOL, as_jax, x64
-from .search.decomposition import (_centralized_riccati, _dp, _stage_value_tables, decomposition_tables, reconstruct_schedule,
-                            stage_index)
+from .core.dp import reconstruct_schedule, shortest_path
+from .core.lqr import centralized_riccati_jit
+from .core.team import decomposition_tables, stage_index, stage_value_tables_jit
 from .errors import ProblemError
-from .filter import _filter_step, cib_filter, stage_arrays
+from .core.filter import cib_filter, filter_step, stage_arrays
 from .problem import Problem
 from .relaxation import round_weights
-from .riccati import riccati
+from .core.riccati import riccati
 from .structure import InfoStructure, compile_structure, require_conditions, schedule_mask
 
-__all__ = ["ClosedLoopResult", "closed_loop_solve", "closed_loop_json", "simulate_closed_loop", "MonteCarloRule",
+__all__ = ["ClosedLoopResult", "closed_loop_solve", "simulate_closed_loop", "MonteCarloRule",
            "TwoPhaseBeliefs", "two_phase_beliefs", "ValueFunctions", "value_functions",
            "continuation"]
 
@@ -107,8 +108,8 @@ def _two_phase_pass(stages, layout, bits, rtol: float = RTOL):
 
     def step(Sigma, xs):
         T, SigN, idx, on, m_minus, m_plus, ref = xs
-        S_m, out_m = _filter_step(Sigma, (T, SigN, idx, on, m_minus, ref), n_m, True, rtol)
-        S_p, out_p = _filter_step(Sigma, (T, SigN, idx, on, m_plus, ref), n_m, True, rtol)
+        S_m, out_m = filter_step(Sigma, (T, SigN, idx, on, m_minus, ref), n_m, True, rtol)
+        S_p, out_p = filter_step(Sigma, (T, SigN, idx, on, m_plus, ref), n_m, True, rtol)
         return S_p, (S_m, out_m.G, out_p)
 
     n_Z = layout.sel.shape[1]
@@ -307,11 +308,11 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
     info = compile_structure(problem)
     params, layout = as_jax(problem.params), as_jax(info.layout)
     tab = decomposition_tables(info, problem.alpha)
-    _, Lam, K = _centralized_riccati(params)
-    const, f = _stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
+    _, Lam, K = centralized_riccati_jit(params)
+    const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
     const, f = float(const), np.asarray(f)
     # the open-loop optimum for comparison: the shortest path over sigma-states, same tables
-    rest, best, _ = _dp(jnp.asarray(f), jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real),
+    rest, best, _ = shortest_path(jnp.asarray(f), jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real),
                         tab.real.shape[1])
     open_loop = const + float(rest)
     H = info.horizon
@@ -372,23 +373,6 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
     return ClosedLoopResult(total_cost=float(total), open_loop_total=float(open_loop),
                             depends_on_common_information=bool(dev > 1e-9), quadratic_deviation=dev,
                             histories=n_hist, method=method, rule=rule, bits=bits, branch_values=branch)
-
-
-def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int = 512) -> dict:
-    """The ``closed_loop`` object of ``jcco solve --closed-loop``."""
-    entries = sorted(r.rule.items(), key=lambda kv: (kv[0][0], len(kv[0][1]), kv[0][1]))
-    return {
-        "total_cost": r.total_cost,
-        "open_loop_total_cost": r.open_loop_total,
-        "depends_on_common_information": r.depends_on_common_information,
-        "quadratic_part_max_relative_deviation": r.quadratic_deviation,
-        "method": r.method,
-        "message_histories": r.histories,
-        "rule": [{"time": h, "history": [info.options[o].as_dict() for o in hist],
-                  "share": [info.options[o].as_dict() for o in m]}
-                 for (h, hist), m in entries[:max_entries]],
-        "rule_truncated": len(entries) > max_entries,
-    }
 
 
 # ----------------------------------------------------------------------------- Monte Carlo of rules

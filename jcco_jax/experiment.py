@@ -24,12 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import as_jax, x64
-from .search.decomposition import (_centralized_riccati, _dp, decomposition_tables, reconstruct_schedule, stage_index,
-                            stage_value_tables)
+from .core.dp import reconstruct_schedule, shortest_path
+from .core.lqr import centralized_riccati_jit
+from .core.team import decomposition_tables, stage_index, stage_value_tables
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .errors import ProblemError
 from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
-from .solve import write_atomic, dumps
+from .answers import dumps, write_atomic
 from .structure import InfoStructure, compile_structure, require_conditions
 
 __all__ = ["PAPER_HORIZON", "PAPER_ALPHAS", "controller_mask", "random_params", "random_instance",
@@ -237,14 +238,14 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         info = compile_structure(first)
         tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
         layout = as_jax(info.layout)
-        _, Lam, K = jax.vmap(_centralized_riccati)(batch)
+        _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
         index = stage_index(info, tab, Lam, K)                                   # union over seeds
         const, f = _seed_tables(batch, layout, index, devices)       # NumPy (S,), (S, H, 2^m)
         H_, m = tab.real.shape
         for a in alphas:
             alpha_probs, alpha_rows = [], []
             price = jnp.asarray(tab.price) * a
-            rest, best, _ = jax.vmap(lambda fs: _dp(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
+            rest, best, _ = jax.vmap(lambda fs: shortest_path(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
             rest, best = np.asarray(rest), np.asarray(best)
             for si, seed in enumerate(seeds):
                 bits = reconstruct_schedule(info, tab, best[si])

@@ -7,7 +7,7 @@ from typing import Dict, Sequence
 
 import numpy as np
 
-from .solve import write_atomic
+from .answers import write_atomic
 
 __all__ = ["make_figure1", "make_figure2", "figure1", "figure2", "relax_gaps", "relax_curves"]
 

@@ -18,6 +18,7 @@ import numpy as np
 from ._numerics import available_memory_bytes
 from .errors import ProblemError
 from .schedule import schedule_count
+from .core.team import max_slots
 from .structure import InfoStructure
 
 __all__ = ["Estimate", "memory_budget", "structure_sizes", "require_structure_fits", "decomposition_estimate",
@@ -101,7 +102,6 @@ def decomposition_estimate(info: InfoStructure) -> Estimate:
     """The decomposition's tables: H x 2^m stage problems; the subset-lattice build holds
     about 3 x 2^b covariances of size (r + (m - b) d)^2 at level b, and the dynamic program
     three (H, 2^m) tables.  Time: 1e-8 s x H x 2^m x r^2 (79 s measured for m = 20, H = 4)."""
-    from .search.decomposition import max_slots
     m = max_slots(info)
     d = max(info.obs_dims)
     r = info.state_dim + m * d
@@ -134,7 +134,6 @@ def require_exhaustive(info: InfoStructure, prune: bool = False, what: str = "--
 
 def require_decomposition(info: InfoStructure) -> None:
     """Refuse, in one line, a decomposition whose tables would not fit in memory."""
-    from .search.decomposition import max_slots
     est = decomposition_estimate(info)
     if not est.fits:
         raise ProblemError(

@@ -24,13 +24,13 @@ import numpy as np
 
 from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
-from .filter import cib_filter, stage_arrays
+from .core.filter import cib_filter, stage_arrays
 from .problem import Params, Problem
-from .riccati import riccati
+from .core.riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask
 
 __all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms",
-           "PolicyRecursion", "recursion_arrays", "slot_index", "policy_recursion", "policy_recursion_json",
+           "PolicyRecursion", "recursion_arrays", "slot_index", "policy_recursion",
            "recursion_controls", "batch_controls", "recursion_gains", "recursion_monte_carlo", "dense_policy_bytes",
            "recursion_bytes", "require_dense_policy_fits"]
 
@@ -425,68 +425,6 @@ def recursion_monte_carlo(problem: Problem, rec: PolicyRecursion, *, samples: in
         done += out[-1].shape[0]
     c = np.concatenate(out)
     return float(c.mean()), float(c.std(ddof=1) / np.sqrt(c.size))
-
-
-def _mat(M) -> list:
-    return np.asarray(M, np.float64).tolist()
-
-
-def policy_recursion_json(problem: Problem, bits, rec: PolicyRecursion,
-                          info: Optional[InfoStructure] = None) -> Dict:
-    """A JSON-able form of the recursion: the estimate's components and, per time, the
-    filter's gains and each agent's control gains (matrices trimmed to the real sizes).
-
-    ``{"estimate_definition", "control_cost", "times": [{"time", "estimate": [components of
-    Z_h], "filter": {"previous_estimate", "previous_controls", "observations",
-    "previous_slots"}, "controls": [{"agent", "common_gain", "private": [{"variable": "Y",
-    "agent", "time", "gain"}]}]}]}``; ``private`` lists the agent's own observations that
-    are still private at h under the schedule, with the gain on Y - E[Y | C_h].
-    """
-    info = info or compile_structure(problem)
-    H, dx, n = info.horizon, info.state_dim, info.agents
-    dys = info.obs_dims
-    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
-    ct = info.common_time(np.asarray(bits))
-    rec = PolicyRecursion(*(np.asarray(a) for a in rec))
-
-    def comps(h):
-        out = [{"variable": "X", "dim": dx}]
-        out += [{"variable": "Y", "agent": i, "time": t, "dim": dys[i - 1]} for (i, t) in info.slots[h]]
-        return out
-
-    size = [dx + sum(dys[i - 1] for (i, t) in info.slots[h]) for h in range(H + 1)]
-    times = []
-    for h in range(1, H + 1):
-        nz, nz0 = size[h], size[h - 1]
-        controls = []
-        for i in range(1, n + 1):
-            rows = slice(cu[i - 1], cu[i])
-            private, off = [], 0
-            for (j, t) in info.slots[h]:
-                d = dys[j - 1]
-                c = ct[(j, t)]
-                if j == i and (c is None or c > h):
-                    private.append({"variable": "Y", "agent": j, "time": t,
-                                    "gain": _mat(rec.private_gain[h - 1, rows, off:off + d])})
-                off += d
-            controls.append({"agent": i, "common_gain": _mat(rec.common_gain[h - 1, rows, :nz]), "private": private})
-        times.append({
-            "time": h,
-            "estimate": comps(h),
-            "filter": {"previous_estimate": _mat(rec.estimate_prev[h - 1, :nz, :nz0]),
-                       "previous_controls": _mat(rec.control_prev[h - 1, :nz]),
-                       "observations": _mat(rec.observation[h - 1, :nz]),
-                       "previous_slots": _mat(rec.slot_prev[h - 1, :nz, :nz0 - dx])},
-            "controls": controls,
-        })
-    return {
-        "estimate_definition": "Theta_h = E[Z_h | common information at h], Z_h = [X_h; estimate components]; "
-                               "Theta_h = previous_estimate Theta_{h-1} + previous_controls U_{h-1} "
-                               "+ observations Y_h + previous_slots s_{h-1} (Theta_0 = 0, U_0 = 0); "
-                               "U_{i,h} = common_gain Theta_h + sum over private of gain (Y - E[Y | C_h])",
-        "control_cost": float(rec.control_cost),
-        "times": times,
-    }
 
 
 # ----------------------------------------------------------------------------- sizes before allocating

@@ -44,11 +44,11 @@ import numpy as np
 import optax
 
 from ._numerics import RTOL, as_jax, concrete, sym, x64
-from .search.decomposition import no_sharing_basis, stage_value
+from .core.team import no_sharing_basis, stage_value
 from .errors import ProblemError
-from .filter import channel_gain, reference_variances, stage_arrays
+from .core.filter import channel_gain, reference_variances, stage_arrays
 from .problem import Params, Problem
-from .schedule import _batched_control_cost, control_cost
+from .schedule import batched_control_cost, control_cost
 from .sharding import default_devices, device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 
@@ -332,7 +332,7 @@ def _exact_costs(params, layout, bits, size: int):
     for s in range(0, bits.shape[0], size):
         b = bits[s:s + size]
         bb = np.concatenate([b, np.repeat(b[:1], size - b.shape[0], axis=0)])
-        out.append(np.asarray(_batched_control_cost(params, layout, jnp.asarray(bb, jnp.float64)))[: b.shape[0]])
+        out.append(np.asarray(batched_control_cost(params, layout, jnp.asarray(bb, jnp.float64)))[: b.shape[0]])
     return np.concatenate(out)
 
 
@@ -576,52 +576,3 @@ def relax_search(problem: Problem, **kwargs) -> RelaxResult:
 
 
 # ----------------------------------------------------------------------------- answers
-
-
-RELAX_FORMAT = "jcco-relax/1"
-
-
-def relax_json(info: InfoStructure, r: RelaxResult, exact=None) -> dict:
-    """The ``jcco relax --json`` answer; ``exact`` (a SearchResult) adds the comparison."""
-    out = {
-        "format": RELAX_FORMAT,
-        "sharing_options": [o.as_dict() for o in info.options],
-        "weights": [float(x) for x in r.weights],
-        "relaxed_total_cost": r.relaxed_total,
-        "rounded": {"bits": [int(b) for b in r.rounded_bits], "total_cost": r.rounded_total},
-        "improved": {"bits": [int(b) for b in r.improved_bits], "total_cost": r.improved_total},
-        "steps": r.steps,
-        "restarts": r.restarts,
-        "engine": r.engine,
-        "local_search": {"rounds": r.rounds, "exact_evaluations": r.evaluations},
-        "seconds": r.seconds,
-    }
-    if exact is not None:
-        out["exact_optimum"] = {"bits": [int(b) for b in exact.best_bits], "total_cost": exact.best_total,
-                                "method": exact.method}
-        out["relative_gap"] = (r.improved_total - exact.best_total) / abs(exact.best_total)
-    return out
-
-
-def relax_report(problem: Problem, info: InfoStructure, r: RelaxResult, exact=None) -> str:
-    """A readable report of a relaxation search."""
-    bits = lambda b: "".join(str(int(x)) for x in b) or "(none)"  # noqa: E731
-    lines = [
-        f"problem: {problem.name or '(unnamed)'}",
-        f"  sharing options k={info.n_options}; {r.restarts} restarts x {r.steps} steps ({r.engine} engine), "
-        f"{r.seconds:.2f} s",
-        "",
-        f"relaxed optimum J(w) + alpha w   {r.relaxed_total:14.6f}",
-        f"rounded schedule                 {r.rounded_total:14.6f}   bits {bits(r.rounded_bits)}",
-        f"after local search               {r.improved_total:14.6f}   bits {bits(r.improved_bits)}"
-        f"   ({r.rounds} rounds, {r.evaluations} exact costings)",
-    ]
-    if exact is not None:
-        gap = (r.improved_total - exact.best_total) / abs(exact.best_total)
-        lines.append(f"exact optimum ({exact.method:<13})  {exact.best_total:14.6f}   bits {bits(exact.best_bits)}")
-        lines.append(f"relative gap                     {gap:14.3e}")
-    shares = [o for b, o in zip(r.improved_bits, info.options) if b]
-    lines += ["", "schedule found:"]
-    lines += [f"  share Y_{{{o.agent},{o.label_time}}} at time {o.share_time}" for o in shares] or \
-        ["  no additional sharing"]
-    return "\n".join(lines)

@@ -16,9 +16,10 @@ import numpy as np
 
 from ._numerics import RTOL, as_jax, concrete, x64
 from .errors import ProblemError
-from .filter import cib_filter, stage_arrays
+from .core.digits import digits_to_bits, radix_tables
+from .core.filter import cib_filter, stage_arrays
 from .problem import Params, Problem
-from .riccati import riccati
+from .core.riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "bits_to_index",
     "schedule_count",
     "full_sharing_bits",
+    "batched_control_cost",
 ]
 
 
@@ -57,7 +59,7 @@ def total_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
     return control_cost(params, layout, weights, rtol) + weights @ layout.option_cost
 
 
-_batched_control_cost = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))
+batched_control_cost = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))
 
 
 @x64
@@ -66,54 +68,10 @@ def schedule_costs(problem: Problem, bits) -> np.ndarray:
     info = compile_structure(problem)
     require_conditions(problem)
     bits = np.asarray(bits, dtype=np.float64).reshape(-1, info.n_options)
-    return np.asarray(_batched_control_cost(_as_jax(problem.params), _as_jax(info.layout), jnp.asarray(bits)))
-
-
-_as_jax = as_jax
+    return np.asarray(batched_control_cost(as_jax(problem.params), as_jax(info.layout), jnp.asarray(bits)))
 
 
 # ----------------------------------------------------------------------------- enumeration
-
-
-def _radix_tables(info: InfoStructure, prune: bool = False):
-    """Mixed-radix enumeration tables; ``prune`` keeps only sharing at the label time."""
-    choices = [[o for o in opts if not prune or info.options[o].share_time == info.options[o].label_time]
-               for opts in info.choice_options]
-    radices = np.array([1 + len(o) for o in choices if o], dtype=np.int64)
-    opt_choice = np.zeros(info.n_options, dtype=np.int64)   # which observation
-    opt_digit = np.full(info.n_options, -1, dtype=np.int64)  # digit value selecting it (-1: never)
-    q = 0
-    for opts in choices:
-        if not opts:
-            continue
-        for d, o in enumerate(opts, start=1):
-            opt_choice[o] = q
-            opt_digit[o] = d
-        q += 1
-    return radices, opt_choice, opt_digit
-
-
-def _digits(index, radices, xp=jnp):
-    """Schedule number(s) (non-negative) -> mixed-radix digits (..., q), one per observation."""
-    # unsigned arithmetic (indices are >= 0): no sign fix-ups in % and //, a shorter program
-    idx = xp.asarray(index, dtype=xp.int64).astype(xp.uint64)
-    digits = []
-    for r in radices:
-        r = xp.asarray(r, dtype=xp.uint64)
-        digits.append(idx % r)
-        idx = idx // r
-    if not digits:
-        return xp.zeros(idx.shape + (0,), dtype=xp.int64)
-    return xp.stack(digits, axis=-1).astype(xp.int64)
-
-
-def _digits_to_bits(index, radices, opt_choice, opt_digit, xp=jnp):
-    """Schedule number(s) -> float64 bits (..., k); ``xp`` = jnp (traceable) or np (no compilation)."""
-    digits = _digits(index, radices, xp)
-    if digits.shape[-1] == 0:
-        return xp.zeros(digits.shape[:-1] + (len(opt_choice),), dtype=xp.float64)
-    sel = digits[..., np.asarray(opt_choice, dtype=np.int64)] == np.asarray(opt_digit, dtype=np.int64)
-    return sel.astype(xp.float64)
 
 
 @x64
@@ -124,18 +82,18 @@ def index_to_bits(info: InfoStructure, index, prune: bool = False):
     over the schedules that share each observation at its own time or never.  Concrete
     indices outside 0..N-1 are refused (a traced index is the caller's to keep in range).
     """
-    tables = _radix_tables(info, prune)
+    tables = radix_tables(info, prune)
     i = concrete(index)
     if i is not None:
         N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
         if not np.issubdtype(i.dtype, np.integer) or (i.size and (i.min() < 0 or i.max() >= N)):
             raise ProblemError(f"index: schedule numbers must be integers in 0..{N - 1}")
-    return _digits_to_bits(index, *tables)
+    return digits_to_bits(index, *tables)
 
 
 def bits_to_index(info: InfoStructure, bits) -> int:
     """Inverse of :func:`index_to_bits` for one valid schedule."""
-    radices, opt_choice, opt_digit = _radix_tables(info)
+    radices, opt_choice, opt_digit = radix_tables(info)
     if len(radices) == 0:
         return 0
     digits = np.zeros(len(radices), dtype=np.int64)
@@ -151,7 +109,7 @@ def bits_to_index(info: InfoStructure, bits) -> int:
 
 def schedule_count(info: InfoStructure, prune: bool = False) -> int:
     """The number of distinct schedules (a Python int: it may exceed every integer dtype)."""
-    return int(np.prod(_radix_tables(info, prune)[0], dtype=object)) if info.n_options else 1
+    return int(np.prod(radix_tables(info, prune)[0], dtype=object)) if info.n_options else 1
 
 
 def full_sharing_bits(info: InfoStructure) -> np.ndarray:

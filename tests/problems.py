@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from jcco_jax import make_problem, release_table
+from jcco_jax import make_problem
+from jcco_jax.problem import release_table
 from jcco_jax.problem import turn_based_controller
 
 

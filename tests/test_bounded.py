@@ -15,8 +15,9 @@ import pytest
 import jcco_jax
 from jcco_jax._numerics import as_jax
 from jcco_jax.search.bounded import bounded_search
-from jcco_jax.search.decomposition import (_centralized_riccati, decomposition_tables, max_slots, stage_index,
-                                           stage_value_tables)
+from jcco_jax.core.lqr import centralized_riccati_jit
+from jcco_jax.core.team import (decomposition_tables, max_slots, stage_index,
+                                stage_value_tables)
 from jcco_jax.search.stage import StageOracle, stage_data, stage_values
 from problems import random_problem
 from reference import all_schedule_costs, centralized_riccati, ho_chu
@@ -49,7 +50,7 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
     oracle = StageOracle(data, max_slots(info))
     tab = decomposition_tables(info, p.alpha)
     params = as_jax(p.params)
-    _, Lam, K = _centralized_riccati(params)
+    _, Lam, K = centralized_riccati_jit(params)
     c2, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
     f = np.asarray(f)
     items = [(h, s) for h in range(info.horizon) for s in range(1 << len(info.slots[h + 1]))]
@@ -93,7 +94,7 @@ def _early_stops_bound_the_optimum(p, info, opt):
         assert r.lower_bound >= r.full_sharing_control - tol      # every node bound is at least that
         assert r.best_total >= opt - tol, limits
         assert r.lower_bound <= r.best_total
-        cost = float(jcco_jax.schedule_costs(p, r.best_bits[None])[0]) + r.best_bits @ info.layout.option_cost
+        cost = float(jcco_jax.schedule.schedule_costs(p, r.best_bits[None])[0]) + r.best_bits @ info.layout.option_cost
         assert abs(cost - r.best_total) <= 1e-9 * abs(cost)
         if r.proven_optimal:
             assert abs(r.best_total - opt) <= 1e-9 * abs(opt)

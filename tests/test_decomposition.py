@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, decomposition_costs, decomposition_search, exhaustive_search, index_to_bits
-from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
-from jcco_jax.schedule import _as_jax
+from jcco_jax import compile_structure, decomposition_search, exhaustive_search
+from jcco_jax.search import decomposition_costs
+from jcco_jax.schedule import index_to_bits
+from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax._numerics import as_jax
 from problems import random_pn_release, random_problem
 from reference import ho_chu, prices, problem_options, shares_of
 
@@ -44,7 +46,7 @@ def test_every_schedule_and_the_optimum(case):
     assert decomposition_search(p).best_total == pytest.approx(ref_total.min(), rel=1e-10)
     d = decomposition_search(p)
     assert d.best_total == pytest.approx(ex.best_total, rel=1e-10)
-    assert d.best_control == pytest.approx(ex.control_costs[jcco_jax.bits_to_index(info, d.best_bits)], rel=1e-9)
+    assert d.best_control == pytest.approx(ex.control_costs[jcco_jax.schedule.bits_to_index(info, d.best_bits)], rel=1e-9)
     assert d.no_sharing_control == pytest.approx(ex.no_sharing_control, rel=1e-10)
     # dominance: sharing at the label time or never loses nothing (the pruned exhaustive
     # enumeration is a second compile: run where later sharing times exist, the delayed case)
@@ -70,7 +72,7 @@ def test_stage_values_are_monotone(rng):
     p = random_problem(rng, "turn_based", n=3, H=5, dx=2)
     info = compile_structure(p)
     tab = decomposition_tables(info, p.alpha)
-    _, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), stage_index(info, tab))
+    _, f = stage_value_tables(as_jax(p.params), as_jax(info.layout), stage_index(info, tab))
     f = np.asarray(f)
     H, n = f.shape
     for b in range(tab.real.shape[1]):

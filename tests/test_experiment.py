@@ -12,9 +12,9 @@ import pytest
 import jcco_jax
 import reference as R
 from jcco_jax.cli import main
-from jcco_jax.search.decomposition import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.experiment import best_cost_by_count, random_instance, run_experiment, _random_params_batch
-from jcco_jax.schedule import _as_jax
+from jcco_jax._numerics import as_jax
 
 
 def test_instances_follow_section_vi_b():
@@ -32,7 +32,7 @@ def test_instances_follow_section_vi_b():
     assert np.all(np.diag(P.Sigma_1) >= 1.0) and np.all(np.diag(P.Sigma_1) <= 3.0)
     d = np.diagonal(P.Sigma_obs, axis1=1, axis2=2)
     assert np.all((d >= 0.5) & (d <= 2.0)) and np.count_nonzero(P.Sigma_obs - np.eye(3) * d[:, None, :]) == 0
-    jcco_jax.require_conditions(p)
+    jcco_jax.structure.require_conditions(p)
 
 
 def test_batched_over_seeds_equals_one_at_a_time():
@@ -41,17 +41,17 @@ def test_batched_over_seeds_equals_one_at_a_time():
     one = random_instance(1, "one_step_delay", n=2, H=4)
     info = jcco_jax.compile_structure(one)
     tab = decomposition_tables(info, one.alpha)
-    layout = _as_jax(info.layout)
+    layout = as_jax(info.layout)
     c_b, f_b = jax.jit(jax.vmap(stage_value_tables, in_axes=(0, None, None)))(batch, layout, stage_index(info, tab))
-    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules)))
+    bits = np.asarray(jcco_jax.schedule.index_to_bits(info, np.arange(info.n_schedules)))
     both = jax.jit(jax.vmap(jax.vmap(jcco_jax.control_cost, in_axes=(None, None, 0)), in_axes=(0, None, None)))(
         batch, layout, jnp.asarray(bits))
     one_tables = jax.jit(stage_value_tables)
     for k, s in enumerate(seeds):
         p = random_instance(s, "one_step_delay", n=2, H=4)
-        c, f = one_tables(_as_jax(p.params), layout, stage_index(info, tab))
+        c, f = one_tables(as_jax(p.params), layout, stage_index(info, tab))
         chex.assert_trees_all_close((c_b[k], f_b[k]), (c, f), rtol=1e-13)
-        chex.assert_trees_all_close(both[k], jcco_jax.schedule_costs(p, bits), rtol=1e-13)
+        chex.assert_trees_all_close(both[k], jcco_jax.schedule.schedule_costs(p, bits), rtol=1e-13)
 
 
 @pytest.mark.parametrize("structure", ["one_step_delay", "one_direction_one_step_delay"])
@@ -59,10 +59,10 @@ def test_best_cost_by_count_against_exhaustive(structure):
     p = random_instance(2, structure, n=3, H=3)
     info = jcco_jax.compile_structure(p)
     ex = jcco_jax.exhaustive_search(p, keep_all=True)
-    bits = np.asarray(jcco_jax.index_to_bits(info, np.arange(info.n_schedules))).astype(int)
+    bits = np.asarray(jcco_jax.schedule.index_to_bits(info, np.arange(info.n_schedules))).astype(int)
     counts = bits.sum(axis=1)
     tab = decomposition_tables(info, p.alpha)
-    const, f = stage_value_tables(_as_jax(p.params), _as_jax(info.layout), stage_index(info, tab))
+    const, f = stage_value_tables(as_jax(p.params), as_jax(info.layout), stage_index(info, tab))
     by = best_cost_by_count(info, tab, float(const), np.asarray(f))
     for N in range(len(by)):
         assert by[N] == pytest.approx(ex.control_costs[counts == N].min(), rel=1e-10)
@@ -164,7 +164,7 @@ def test_relaxation_study(tmp_path, capsys):
         p = jcco_jax.load_problem(tmp_path / e["problem"])
         bits = np.array([int(c) for c in r["improved_schedule"]])
         info = jcco_jax.compile_structure(p)
-        tot = jcco_jax.schedule_costs(p, bits[None])[0] + bits @ info.layout.option_cost
+        tot = jcco_jax.schedule.schedule_costs(p, bits[None])[0] + bits @ info.layout.option_cost
         assert tot == pytest.approx(float(r["improved_total"]), rel=1e-12)
     for name in ("relax_gaps.png", "relax_curves.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

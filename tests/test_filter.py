@@ -8,8 +8,9 @@ import pytest
 
 import jcco_jax
 from jcco_jax.structure import schedule_mask
-from jcco_jax import cib_filter, compile_structure, stage_arrays
-from jcco_jax.schedule import _as_jax
+from jcco_jax import compile_structure
+from jcco_jax.core import cib_filter, stage_arrays
+from jcco_jax._numerics import as_jax
 from problems import random_problem
 from reference import dense_belief_covariance
 
@@ -26,10 +27,10 @@ CASES = [
 def test_covariances_match_dense_conditioning(rng, case):
     p = random_problem(rng, **case)
     info = compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     stages = stage_arrays(params, layout)
     idx = rng.choice(info.n_schedules, size=min(6, info.n_schedules), replace=False)
-    for bits in np.asarray(jcco_jax.index_to_bits(info, idx)):
+    for bits in np.asarray(jcco_jax.schedule.index_to_bits(info, idx)):
         mask = schedule_mask(layout, jnp.asarray(bits))
         filt = jax.jit(cib_filter)(stages, layout, mask)
 

@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 import jcco_jax
 import reference as R
-from jcco_jax import ProblemError, problem_from_dict
+from jcco_jax import ProblemError
+from jcco_jax.problem import problem_from_dict
 
 EXAMPLES = 300
 EXTREME = 1e100          # a numerical failure is accepted only for inputs beyond this scale ...

@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, index_to_bits, optimal_policy, schedule_costs
+from jcco_jax import compile_structure, optimal_policy
+from jcco_jax.schedule import index_to_bits, schedule_costs
 from jcco_jax._numerics import psd_solve
 from problems import random_problem
 from reference import ho_chu, policy_cost, problem_options, shares_of
 
 
 def _rebuild(p, **kw):
-    P, d = p.params, jcco_jax.problem_to_dict(p)
+    P, d = p.params, jcco_jax.problem.problem_to_dict(p)
     args = dict(A=P.A, B=P.B, E=P.E, Sigma_1=P.Sigma_1, Sigma_0=P.Sigma_0, Sigma_obs=P.Sigma_obs, Q1=P.Q1,
                 Q2=P.Q2, obs_dims=p.obs_dims, control_dims=p.control_dims, baseline=d["baseline"], alpha=0.1)
     args.update(kw)

@@ -89,7 +89,7 @@ def _as_dict(terms):
 
 def test_printed_gains_both_forms(paper):
     sol = jcco_jax.solve(paper)
-    entries = jcco_jax.policy_terms(paper, sol.bits, sol.policy, sol.info)
+    entries = jcco_jax.policy.policy_terms(paper, sol.bits, sol.policy, sol.info)
     assert len(entries) == 4
     for e in entries:
         key = (e["agent"], e["time"])

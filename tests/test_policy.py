@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, index_to_bits, optimal_policy
+import jcco_jax.answers
+from jcco_jax import compile_structure, optimal_policy
+from jcco_jax.schedule import index_to_bits
 from jcco_jax.simulate import simulate_costs
-from jcco_jax.schedule import _as_jax
+from jcco_jax._numerics import as_jax
 from problems import random_problem
 from reference import ho_chu, information_sets, policy_cost
 
@@ -60,7 +62,7 @@ def test_expanded_form_substitutes_to_observation_form(rng):
     bits = np.asarray(index_to_bits(info, [info.n_schedules // 2]))[0]
     pol, _ = optimal_policy(p, bits)
     H, dy, du = p.horizon, sum(p.obs_dims), sum(p.control_dims)
-    params = _as_jax(p.params)
+    params = as_jax(p.params)
     key = jax.random.PRNGKey(3)
     K = pol.K
     a = simulate_costs(params, K[:, :H * dy].reshape(H, du, H * dy), K[:, H * dy:].reshape(H, du, H * du), key, 64)
@@ -71,7 +73,7 @@ def test_expanded_form_substitutes_to_observation_form(rng):
 def test_policy_terms_list_information_variables(paper):
     info = compile_structure(paper)
     pol, _ = optimal_policy(paper, [0, 0, 0, 0])
-    entries = jcco_jax.policy_terms(paper, [0, 0, 0, 0], pol)
+    entries = jcco_jax.policy.policy_terms(paper, [0, 0, 0, 0], pol)
     e = {(x["agent"], x["time"]): x for x in entries}
     # no sharing: agent 2 at time 2 knows Y_{1,1}, Y_{2,1}, U_{1,1}, U_{2,1} (common) and its own Y_{2,2}
     assert [(t["variable"], t["agent"], t["time"]) for t in e[(2, 2)]["expanded_form"]] == [
@@ -157,7 +159,7 @@ def test_recursion_monte_carlo_and_json(paper):
     assert float(rec.control_cost) == pytest.approx(45.947, abs=5e-4)
     mean, se = P.recursion_monte_carlo(paper, rec, samples=20_000, batch=20_000)
     assert abs(mean - 45.947) < 4 * se + 5e-4
-    js = json.loads(json.dumps(P.policy_recursion_json(paper, bits, rec)))
+    js = json.loads(json.dumps(jcco_jax.answers.policy_recursion_json(paper, bits, rec)))
     assert [t["time"] for t in js["times"]] == [1, 2]
     t2 = js["times"][1]
     # at 2, Y_{1,1}, Y_{2,1} are common and Y_{2,2} is shared: only agent 1's Y_{1,2} is private
@@ -181,7 +183,7 @@ def test_dense_size_counts(rng, case):
     early = np.array([o.share_time == o.label_time for o in info.options], int)
     for bits in (np.zeros(info.n_options, int), early):
         pol, _ = optimal_policy(p, bits)
-        terms = jcco_jax.policy_terms(p, bits, pol)
+        terms = jcco_jax.policy.policy_terms(p, bits, pol)
         n_terms = sum(len(e[f]) for e in terms for f in ("observation_form", "expanded_form"))
         n_entries = sum(np.size(t["gain"]) for e in terms for f in ("observation_form", "expanded_form") for t in e[f])
         assert P._term_counts(info, bits) == (n_terms, n_entries)

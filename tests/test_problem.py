@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import ProblemError, problem_from_dict, problem_to_dict, release_table
+from jcco_jax import ProblemError
+from jcco_jax.problem import problem_from_dict, problem_to_dict, release_table
 
 
 def test_load_paper_example(paper):

@@ -12,8 +12,10 @@ import pytest
 from jax.test_util import check_grads
 
 import jcco_jax
-from jcco_jax import compile_structure, exhaustive_search, index_to_bits, relaxation as R
-from jcco_jax.schedule import _as_jax, control_cost, schedule_costs
+from jcco_jax import compile_structure, exhaustive_search, relaxation as R
+from jcco_jax.schedule import index_to_bits
+from jcco_jax._numerics import as_jax
+from jcco_jax.schedule import control_cost, schedule_costs
 from problems import random_problem
 from reference import ho_chu, problem_options
 
@@ -152,7 +154,7 @@ def test_optimal_cost_differentiable_in_every_problem_array(paper, which):
         bits = np.zeros(compile_structure(p).n_options)
         bits[::2] = 1.0
     info = compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     w = jnp.asarray(bits)
     cost = jax.jit(control_cost)
     # array by array: <grad, d> against central differences along d (d random, in that array only)
@@ -213,7 +215,7 @@ def test_search_any_optax_optimizer_and_batch_equals_single():
 def test_local_search_reaches_a_local_optimum(rng):
     p = random_problem(rng, "single_controller", n=2, H=4, alpha=0.02)
     info = compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     start = np.zeros(info.n_options, np.int64)
     obs = R._obs_of_option(info)
     same = obs[:, None] == obs[None, :]

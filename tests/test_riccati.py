@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from jcco_jax.structure import schedule_mask
-from jcco_jax import cib_filter, compile_structure, index_to_bits, riccati, stage_arrays
-from jcco_jax.schedule import _as_jax
+from jcco_jax import compile_structure
+from jcco_jax.core import cib_filter, riccati, stage_arrays
+from jcco_jax.schedule import index_to_bits
+from jcco_jax._numerics import as_jax
 from problems import random_problem
 from reference import ho_chu, problem_options, shares_of
 
@@ -35,7 +37,7 @@ def test_value_function_quadratic_part(rng, case):
     of the mean dynamics): an independent check of the Theorem 4 recursion."""
     p = random_problem(rng, **case)
     info = compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     stages = stage_arrays(params, layout)
     Pc = centralized_riccati(p)
     dx = p.state_dim

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, control_cost, exhaustive_search, index_to_bits
-from jcco_jax.schedule import _as_jax, _batched_control_cost, schedule_costs
+from jcco_jax import compile_structure, control_cost, exhaustive_search
+from jcco_jax.schedule import index_to_bits
+from jcco_jax._numerics import as_jax
+from jcco_jax.schedule import batched_control_cost, schedule_costs
 from problems import random_pn_release, random_problem
 from reference import ho_chu, problem_options, shares_of, spec_schedules
 
@@ -61,7 +63,7 @@ def test_random_release_tables_many(rng):
     for _ in range(3):
         rel = random_pn_release(rng, 2, 3)
         p = random_problem(rng, "release", n=2, H=3, release=rel, dx=2, dys=[1, 1], dus=[1, 1])
-        jcco_jax.require_conditions(p)
+        jcco_jax.structure.require_conditions(p)
         info = compile_structure(p)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules))).astype(int)
         got = schedule_costs(p, bits)
@@ -72,7 +74,7 @@ def test_random_release_tables_many(rng):
 def test_vmap_equals_one_at_a_time_and_no_recompile(rng):
     p = random_problem(rng, "one_step_delay", n=3, H=3)
     info = compile_structure(p)
-    params, layout = _as_jax(p.params), _as_jax(info.layout)
+    params, layout = as_jax(p.params), as_jax(info.layout)
     bits = index_to_bits(info, np.arange(info.n_schedules))
     batched = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))(params, layout, bits)
     single = jax.jit(control_cost)
@@ -81,17 +83,17 @@ def test_vmap_equals_one_at_a_time_and_no_recompile(rng):
     chex.assert_trees_all_close(batched[:20], one, rtol=1e-13)
     assert single._cache_size() - n_before <= 1             # 20 schedules, at most one new compilation
     schedule_costs(p, np.asarray(bits[:5]))
-    n0 = _batched_control_cost._cache_size()
+    n0 = batched_control_cost._cache_size()
     schedule_costs(p, np.asarray(bits[5:10]))              # another schedule batch of the same shape
-    assert _batched_control_cost._cache_size() == n0
+    assert batched_control_cost._cache_size() == n0
 
 
 def test_vmap_over_instances(rng):
     """Instances of one size stack into one pytree; the cost vmaps over seeds and schedules."""
     probs = [random_problem(np.random.default_rng(s), "turn_based", n=2, H=3) for s in range(3)]
     info = compile_structure(probs[0])
-    layout = _as_jax(info.layout)
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[_as_jax(q.params) for q in probs])
+    layout = as_jax(info.layout)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[as_jax(q.params) for q in probs])
     bits = index_to_bits(info, np.arange(info.n_schedules))
     both = jax.jit(jax.vmap(jax.vmap(control_cost, in_axes=(None, None, 0)), in_axes=(0, None, None)))(
         stacked, layout, bits)
@@ -113,20 +115,20 @@ def test_chunking_does_not_change_results(rng):
 def test_shared_prefixes_equal_the_whole_path_per_schedule(rng):
     """The search's prefix split (filter and stage terms of the first stages once per prefix)
     against schedule_costs (the whole Theorem 4 path per schedule), every schedule."""
-    from jcco_jax.schedule import _radix_tables
+    from jcco_jax.core.digits import radix_tables
     from jcco_jax.search.exhaustive import _prefix_plan
 
     for p, partial in ((random_problem(rng, "one_step_delay", n=2, H=7, singular=True), False),  # 16,384
                        (random_problem(rng, "single_controller", n=3, H=5), True)):   # 26,244, radices 2-3
         info = compile_structure(p)
-        radices = _radix_tables(info)[0]
-        plan = _prefix_plan(info, tuple(tuple(int(x) for x in a) for a in _radix_tables(info)))
+        radices = radix_tables(info)[0]
+        plan = _prefix_plan(info, tuple(tuple(int(x) for x in a) for a in radix_tables(info)))
         assert plan is not None and plan[0] >= 1                    # the split is exercised
         # with delay 2 an observation can be shared at two stages; the split may fall between them
         assert partial == any(1 < r < R for r, R in zip(plan[1], radices))
         small = random_problem(rng, "one_step_delay", n=2, H=3)
         assert _prefix_plan(compile_structure(small), tuple(tuple(int(x) for x in a)
-                                                            for a in _radix_tables(compile_structure(small)))) is None
+                                                            for a in radix_tables(compile_structure(small)))) is None
         r = exhaustive_search(p, keep_all=True)
         bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
         chex.assert_trees_all_close(r.control_costs, schedule_costs(p, bits), rtol=1e-12)

@@ -19,7 +19,7 @@ CASES = textwrap.dedent("""
     import jax, numpy as np, optax
     import jcco_jax
     from jcco_jax.experiment import random_instance, _random_params_batch, _seed_tables
-    from jcco_jax.search.decomposition import decomposition_tables, stage_index
+    from jcco_jax.core.team import decomposition_tables, stage_index
     from jcco_jax._numerics import as_jax
 
     def run(devices):
@@ -33,7 +33,7 @@ CASES = textwrap.dedent("""
         const, f = _seed_tables(_random_params_batch(keys, "turn_based", 2, 3, 1, 1, 1), as_jax(info.layout),
                                 index, devices)
         probs = [random_instance(k, "turn_based", n=2, H=3, alpha=0.05) for k in (1, 2, 3)]
-        r = jcco_jax.relax_search_batch(probs, steps=6, restarts=3, optimizer=optax.sgd(0.5), polish=False,
+        r = jcco_jax.relaxation.relax_search_batch(probs, steps=6, restarts=3, optimizer=optax.sgd(0.5), polish=False,
                                         devices=devices)
         return dict(ctrl=s.control_costs, tot=s.total_costs, best=s.best_bits, best_total=s.best_total,
                     no_share=s.no_sharing_control, const=np.asarray(const), f=np.asarray(f),

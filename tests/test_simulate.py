@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import compile_structure, index_to_bits, monte_carlo, optimal_policy
+from jcco_jax import compile_structure, monte_carlo, optimal_policy
+from jcco_jax.schedule import index_to_bits
 from problems import random_problem
 from reference import all_schedule_costs, policy_cost
 

@@ -251,20 +251,20 @@ def test_non_periodic_file_is_refused_with_key_and_time():
     d = problem_to_dict(_ti_simple(horizon=4))
     d["A"][2] = [[0.5]]
     with pytest.raises(ProblemError, match=r"^A\[2\]: differs from A\[1\] \(not periodic"):
-        solve_stationary(jcco_jax.problem_from_dict(d))
+        solve_stationary(jcco_jax.problem.problem_from_dict(d))
     d = problem_to_dict(_ti_simple(horizon=4))
     d["E"][3][1] = [[0.3]]
     with pytest.raises(ProblemError, match=r"^E\[3\]\[1\]: differs from E\[2\]\[1\]"):
-        solve_stationary(jcco_jax.problem_from_dict(d))
+        solve_stationary(jcco_jax.problem.problem_from_dict(d))
     # a period-2 file is accepted, with period 2
     d = problem_to_dict(_ti_simple(horizon=4, A=[[0.9]]))
     d["A"][1] = d["A"][3] = [[1.1]]
-    assert jcco_jax.stationary.detect_period(jcco_jax.problem_from_dict(d)) == 2
+    assert jcco_jax.stationary.detect_period(jcco_jax.problem.problem_from_dict(d)) == 2
     # a release table that does not repeat
     d = problem_to_dict(_ti_simple(horizon=4))
     d["baseline"] = {"release": [[2, 3, 4, None], [3, 3, 4, None]]}
     with pytest.raises(ProblemError, match=r"^baseline\.release\[1\]\[1\]: release delay 1 differs from 2"):
-        solve_stationary(jcco_jax.problem_from_dict(d))
+        solve_stationary(jcco_jax.problem.problem_from_dict(d))
 
 
 def test_schedule_refusals():

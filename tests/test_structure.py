@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 import jcco_jax
-from jcco_jax import ProblemError, compile_structure, index_to_bits, bits_to_index
+from jcco_jax import ProblemError, compile_structure
+from jcco_jax.schedule import index_to_bits, bits_to_index
 from problems import random_problem
 
 
@@ -50,7 +51,7 @@ def test_paper_conditions_hold(paper):
 
 def _two_agent(rng, release, B_mask, E2=1.0):
     p = random_problem(rng, "release", n=2, H=3, release=release)
-    d = jcco_jax.problem_to_dict(p)
+    d = jcco_jax.problem.problem_to_dict(p)
     for h in range(3):
         for i in range(2):
             if not B_mask[h][i]:
@@ -58,7 +59,7 @@ def _two_agent(rng, release, B_mask, E2=1.0):
             else:
                 d["B"][h][i] = [[1.0]]
     d["E"][1][1] = [[E2]]
-    return jcco_jax.problem_from_dict(d)
+    return jcco_jax.problem.problem_from_dict(d)
 
 
 def test_not_partially_nested_is_refused(rng):
@@ -66,7 +67,7 @@ def test_not_partially_nested_is_refused(rng):
     p = _two_agent(rng, [[3, 3, None], [2, 3, None]], [[1, 0], [0, 0], [0, 0]])
     with pytest.raises(ProblemError, match=r"not partially nested: U_\{1,1\} influences Y_\{2,2\}, but agent 2 "
                                            r"at time 2 does not know agent 1's information at time 1"):
-        jcco_jax.require_conditions(p)
+        jcco_jax.structure.require_conditions(p)
     with pytest.raises(ProblemError, match="not partially nested"):
         jcco_jax.exhaustive_search(p)
 
@@ -75,13 +76,13 @@ def test_assumption_3_is_refused(rng):
     # B_{1,1} != 0 but agent 2 does not see X_2 at all (E_{2,2} = 0)
     p = _two_agent(rng, [[2, 3, None], [2, 3, None]], [[1, 0], [0, 0], [0, 0]], E2=0.0)
     with pytest.raises(ProblemError, match=r"breaks Assumption 3: B_\{1,1\} != 0 but E_\{-1,2\} B_\{1,1\} = 0"):
-        jcco_jax.require_conditions(p)
+        jcco_jax.structure.require_conditions(p)
 
 
 def test_long_window_custom_release_is_accepted(rng):
     # agent 2 never acts and keeps Y_{2,t} private for the whole horizon
     p = _two_agent(rng, [[2, 3, None], [None, None, None]], [[1, 0], [1, 0], [1, 0]])
-    jcco_jax.require_conditions(p)
+    jcco_jax.structure.require_conditions(p)
     info = compile_structure(p)
     assert info.slots[3] == ((1, 3), (2, 1), (2, 2), (2, 3))
 
@@ -93,7 +94,7 @@ def _witsenhausen(E22=1.0, release_y11=None, k=0.2, sigma=5.0):
     through unit noise and acts once, paying (X_2 - U_{2,2})^2 at the end.
     """
     z = [[0.0]]
-    return jcco_jax.problem_from_dict({
+    return jcco_jax.problem.problem_from_dict({
         "format": "jcco-problem/1", "name": "Witsenhausen", "horizon": 2, "agents": 2, "state_dim": 1,
         "obs_dims": [1, 1], "control_dims": [1, 1],
         "A": [[[1.0]], [[1.0]]],
@@ -143,10 +144,10 @@ def test_lemma2_useless_actions_never_enter_information(paper_dict):
     with B = 0 is in nobody's information (so the construction of Lemma 2 cannot be written)."""
     d = dict(paper_dict, B=[[[[1.0]], [[0.0]]], [[[0.85]], [[1.1]]]])   # U_{2,1} useless
     d["E"] = paper_dict["E"]
-    p = jcco_jax.problem_from_dict(d)
+    p = jcco_jax.problem.problem_from_dict(d)
     assert all(c.holds for c in jcco_jax.check_conditions(p))
     sol = jcco_jax.solve(p)
-    for e in jcco_jax.policy_terms(p, sol.bits, sol.policy):
+    for e in jcco_jax.policy.policy_terms(p, sol.bits, sol.policy):
         assert all(not (t["variable"] == "U" and t["agent"] == 2 and t["time"] == 1) for t in e["expanded_form"])
         if e["time"] == 2:
             assert any(t["variable"] == "U" and t["agent"] == 1 and t["time"] == 1 for t in e["expanded_form"])
@@ -155,7 +156,7 @@ def test_lemma2_useless_actions_never_enter_information(paper_dict):
 def test_check_cli_reports_the_failure(tmp_path, capsys):
     from jcco_jax.cli import main
     f = tmp_path / "w.json"
-    f.write_text(__import__("json").dumps(jcco_jax.problem_to_dict(_witsenhausen())))
+    f.write_text(__import__("json").dumps(jcco_jax.problem.problem_to_dict(_witsenhausen())))
     assert main(["check", str(f)]) == 2
     out = capsys.readouterr().out
     assert "partial nestedness (baseline)" in out and "FAILS" in out and "U_{1,1} influences Y_{2,2}" in out
@@ -170,7 +171,7 @@ def test_check_cli_reports_the_failure(tmp_path, capsys):
 ])
 def test_unusual_release_tables_are_accepted_and_solved(rng, release, B_mask):
     p = _two_agent(rng, release, B_mask)
-    jcco_jax.require_conditions(p)
+    jcco_jax.structure.require_conditions(p)
     from reference import ho_chu, shares_of
     info = compile_structure(p)
     res = jcco_jax.exhaustive_search(p, keep_all=True)
@@ -184,8 +185,8 @@ def test_schedule_mask_only_on_measurable_components():
     no schedule may measure (the restriction cib_filter applies to arbitrary masks)."""
     import jax.numpy as jnp
 
-    from jcco_jax.filter import measured
-    from jcco_jax.schedule import _as_jax
+    from jcco_jax.core.filter import measured
+    from jcco_jax._numerics import as_jax
     from jcco_jax.structure import schedule_mask
     from problems import random_problem
 
@@ -193,7 +194,7 @@ def test_schedule_mask_only_on_measurable_components():
     for st in ("one_step_delay", "single_controller", "turn_based", "release", "one_direction_one_step_delay"):
         p = random_problem(rng, st, n=3, H=4, dx=2, dys=[1, 2, 1])
         info = compile_structure(p)
-        layout = _as_jax(info.layout)
+        layout = as_jax(info.layout)
         m = schedule_mask(layout, jnp.asarray(rng.uniform(size=info.n_options)))
         np.testing.assert_array_equal(np.asarray(m), np.asarray(measured(layout, m)))
         assert np.asarray(m).max() > 0

@@ -46,14 +46,14 @@ def outputs(problem, x):
     w, s = x[:k], x[k:]
     params = _scaled(as_jax(problem.params), s)
     layout = as_jax(info.layout)
-    rt = jcco_jax.relaxed_tables(problem)
-    stages = jcco_jax.stage_arrays(params, layout)
-    filt = jcco_jax.cib_filter(stages, layout, jcco_jax.schedule_mask(layout, w), with_gain=True)
-    ric = jcco_jax.riccati(stages, layout, filt, params.Q1[-1])
+    rt = jcco_jax.relaxation.relaxed_tables(problem)
+    stages = jcco_jax.core.stage_arrays(params, layout)
+    filt = jcco_jax.core.cib_filter(stages, layout, jcco_jax.structure.schedule_mask(layout, w), with_gain=True)
+    ric = jcco_jax.core.riccati(stages, layout, filt, params.Q1[-1])
     return {
         "control_cost": jcco_jax.control_cost(params, layout, w),
         "relaxed_total_cost": jcco_jax.relaxed_total_cost(problem, w),
-        "relaxed_objective_decomposition": jcco_jax.relaxed_objective_decomposition(rt, w),
+        "relaxed_objective_decomposition": jcco_jax.relaxation.relaxed_objective_decomposition(rt, w),
         "no_sharing_basis": dec.no_sharing_basis(params, layout),
         "centralized_riccati": dec.centralized_riccati(params),
         "stage_arrays": stages,
@@ -88,8 +88,8 @@ def _point(problem, shift=0.0):
 def relaxed_costs(problem, w):
     """The stateful entry point (a Problem, cached) and the two data objects built inside the trace."""
     return jnp.stack([jcco_jax.relaxed_total_cost(problem, w),
-                      jcco_jax.relaxed_total_cost(jcco_jax.relaxed_problem(problem), w),
-                      jcco_jax.relaxed_total_cost(jcco_jax.relaxed_tables(problem), w)])
+                      jcco_jax.relaxed_total_cost(jcco_jax.relaxation.relaxed_problem(problem), w),
+                      jcco_jax.relaxed_total_cost(jcco_jax.relaxation.relaxed_tables(problem), w)])
 
 
 def _run_orders(fn, p1, p2, x, X, x2, jit_only):
@@ -303,7 +303,7 @@ def test_caches_filled_inside_a_trace_are_used_outside(paper):
         if isinstance(c, dict):
             assert not _tracers_in(c), name
     # outside any trace: the cached data give the same numbers as fresh ones
-    fresh = float(jcco_jax.relaxed_objective(jcco_jax.relaxed_problem(paper), w0))
+    fresh = float(jcco_jax.relaxation.relaxed_objective(jcco_jax.relaxation.relaxed_problem(paper), w0))
     assert float(jcco_jax.relaxed_total_cost(p, w0)) == pytest.approx(fresh, rel=1e-13)
     assert float(jit_value) == pytest.approx(fresh, rel=1e-13)
     np.testing.assert_allclose(vmap_value, [fresh, fresh], rtol=1e-13)

@@ -9,8 +9,10 @@ schedule costing of :mod:`jcco_jax.schedule` and the layers below it, never the 
   (docs/bounded.md): exact where it proves optimality, else the best schedule and its gap.
 """
 
-from .decomposition import MAX_SLOTS, decomposition_costs, decomposition_search
-from .exhaustive import SearchResult, default_chunk_size, exhaustive_search
+from ..core.team import MAX_SLOTS
+from .decomposition import decomposition_costs, decomposition_search
+from .exhaustive import default_chunk_size, exhaustive_search
+from .result import SearchResult
 from .bounded import BoundedStats, bounded_search
 
 __all__ = ["SearchResult", "exhaustive_search", "default_chunk_size", "decomposition_search", "decomposition_costs",

@@ -43,8 +43,8 @@ from ..errors import ProblemError
 from ..problem import Problem
 from ..schedule import schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
-from .decomposition import max_slots
-from .exhaustive import SearchResult
+from ..core.team import max_slots
+from .result import SearchResult
 from .stage import StageOracle, stage_data
 
 __all__ = ["BoundedStats", "bounded_search", "DEFAULT_TIME_LIMIT", "MAX_NODES"]

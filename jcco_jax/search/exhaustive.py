@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from typing import NamedTuple, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -19,12 +19,14 @@ import numpy as np
 
 from .._numerics import RTOL, as_jax, x64
 from ..errors import ProblemError
-from ..filter import _filter_step, stage_arrays
+from ..core.digits import digits, digits_to_bits, radix_tables
+from ..core.filter import filter_step, stage_arrays
 from ..problem import Problem
-from ..riccati import _stage_cost, stage_cost_constants
-from ..schedule import _digits, _digits_to_bits, _radix_tables, control_cost
+from ..core.riccati import stage_cost, stage_cost_constants
+from ..schedule import control_cost
 from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
 from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
+from .result import SearchResult
 
 __all__ = ["SearchResult", "exhaustive_search", "default_chunk_size"]
 
@@ -90,8 +92,8 @@ def _prefix_plan(info: InfoStructure, tables, budget_bytes: float = 64e6, min_sc
 def _cost_step(Sigma, xs, n_m: int, rtol: float):
     """One stage of the Theorem 4 path: filter step and the stage's cost term."""
     T, SigN, idx, on, mask, ref, R_next, RL1, Lam, Q1, fr, fc, fon = xs
-    Sigma_next, out = _filter_step(Sigma, (T, SigN, idx, on, mask, ref), n_m, False, rtol)
-    term, _ = _stage_cost(R_next, RL1, Lam, Q1, out.Sigma, out.C, out.D, fr, fc, fon, rtol)
+    Sigma_next, out = filter_step(Sigma, (T, SigN, idx, on, mask, ref), n_m, False, rtol)
+    term, _ = stage_cost(R_next, RL1, Lam, Q1, out.Sigma, out.C, out.D, fr, fc, fon, rtol)
     return Sigma_next, term
 
 
@@ -137,8 +139,8 @@ def _expand_fn(opt_choice: tuple, opt_digit: tuple, chunk: int, rtol: float = RT
     def expand(xs, layout, j, radices, parent_radices, size, parent, out, start):
         n_m = layout.may_measure.shape[-1]
         idx = jnp.minimum(start + jnp.arange(chunk, dtype=jnp.int64), size - 1)
-        pid = _parent_index(_digits(idx, radices), parent_radices)
-        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        pid = _parent_index(digits(idx, radices), parent_radices)
+        bits = digits_to_bits(idx, radices, opt_choice, opt_digit)
         x = tuple(a[j] for a in xs)
 
         def one(b, p):
@@ -174,32 +176,6 @@ def _prefix_tables(info: InfoStructure, tables, plan, xs, layout, mesh):
     return src
 
 
-class SearchResult(NamedTuple):
-    """Result of a schedule search.
-
-    best_bits: (k,) int; best_total, best_control: floats; evaluated: schedules costed;
-    no_sharing_control: control cost of the all-zero schedule; method: str;
-    control_costs, total_costs: (N,) arrays in schedule-index order, or None;
-    seconds: wall time of the search (compilation included); lower_bound: a proven lower
-    bound on the optimal total cost (None: the search is exact, lower = best_total);
-    proven_optimal: whether best_total is the optimum; full_sharing_control: control cost
-    of sharing every observation at its own time (None where the search did not compute it).
-    """
-
-    best_bits: np.ndarray
-    best_total: float
-    best_control: float
-    no_sharing_control: float
-    evaluated: int
-    method: str
-    control_costs: Optional[np.ndarray]
-    total_costs: Optional[np.ndarray]
-    seconds: float
-    lower_bound: Optional[float] = None
-    proven_optimal: bool = True
-    full_sharing_control: Optional[float] = None
-
-
 @functools.lru_cache(maxsize=64)
 def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None,
               plan: Optional[tuple] = None):
@@ -214,12 +190,12 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
 
     def local(params, xs, layout, idx, pre_Sigma, pre_cost):      # this device's slice of the chunk
         idx = jnp.minimum(idx, total - 1)
-        bits = _digits_to_bits(idx, radices, opt_choice, opt_digit)
+        bits = digits_to_bits(idx, radices, opt_choice, opt_digit)
         if plan is None:
             ctrl = jax.vmap(control_cost, in_axes=(None, None, 0))(params, layout, bits)
         else:
             L, pre_r = plan
-            pid = _parent_index(_digits(idx, radices), pre_r)
+            pid = _parent_index(digits(idx, radices), pre_r)
             n_m = layout.may_measure.shape[-1]
             H1 = layout.sel.shape[0]
 
@@ -268,7 +244,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     if check:
         require_conditions(problem)
     info = info or compile_structure(problem)
-    tables = _radix_tables(info, prune)
+    tables = radix_tables(info, prune)
     N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
@@ -310,7 +286,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
             bar.update(min(chunk, N - start))
     if bar is not None:
         bar.close()
-    best_bits = _digits_to_bits(best_idx, *tables, xp=np).astype(int)
+    best_bits = digits_to_bits(best_idx, *tables, xp=np).astype(int)
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,

@@ -26,7 +26,7 @@ import numpy as np
 from .._numerics import RTOL, as_jax, sym
 from ..problem import Problem
 from ..structure import InfoStructure
-from .decomposition import active_entries, decomposition_tables, no_sharing_basis, stage_value
+from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
 
 __all__ = ["StageData", "stage_data", "stage_values", "StageOracle"]
 

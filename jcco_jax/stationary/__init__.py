@@ -14,7 +14,7 @@ from .riccati import PeriodicRiccati, fixed_point, periodic_riccati
 from .filter import StationaryPlan, stationary_filter
 from .search import CycleResult, howard, karp
 from .solve import (Averages, StationaryResult, check_stationary, periodic_params, solve_stationary,
-                    stationary_cost, stationary_json, stationary_plan, stationary_report)
+                    stationary_cost, stationary_plan)
 from .simulate import StationaryMonteCarlo, simulate_stationary
 
 __all__ = [
@@ -23,6 +23,6 @@ __all__ = [
     "StationaryPlan", "stationary_filter",
     "CycleResult", "howard", "karp",
     "Averages", "StationaryResult", "check_stationary", "periodic_params", "solve_stationary",
-    "stationary_cost", "stationary_json", "stationary_plan", "stationary_report",
+    "stationary_cost", "stationary_plan",
     "StationaryMonteCarlo", "simulate_stationary",
 ]

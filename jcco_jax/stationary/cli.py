@@ -25,8 +25,8 @@ def add_parser(subparsers):
 
 def run(args) -> int:
     from ..problem import load_problem
-    from ..solve import dumps, write_atomic
-    from .solve import solve_stationary, stationary_json, stationary_report
+    from ..answers import dumps, stationary_json, stationary_report, write_atomic
+    from .solve import solve_stationary
 
     problem = load_problem(args.problem)
     res = solve_stationary(problem, prune=not getattr(args, "no_prune", False))

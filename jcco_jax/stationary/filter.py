@@ -22,7 +22,7 @@ import numpy as np
 
 from .._numerics import RTOL
 from ..errors import ProblemError
-from ..filter import FilterResult, _filter_step, stage_arrays
+from ..core.filter import FilterResult, filter_step, stage_arrays
 from ..problem import Params
 from ..structure import InfoStructure, Layout, compile_structure
 from .periodic import PeriodicModel, unroll
@@ -130,7 +130,7 @@ def unrolled_params(params: Params, phase) -> Params:
 
 def _period_map(arrays, Sigma, n_m, rtol):
     T, SigN, idx, on, mask = arrays
-    step = functools.partial(_filter_step, n_m=n_m, with_gain=False, rtol=rtol)
+    step = functools.partial(filter_step, n_m=n_m, with_gain=False, rtol=rtol)
     ref = jnp.ones_like(mask)
     S, _ = jax.lax.scan(step, Sigma, (T, SigN, idx, on, mask, ref))
     return S
@@ -157,7 +157,7 @@ def stationary_filter_residual(params: Params, plan: StationaryPlan, rtol: float
     n_Z = lay.sel.shape[1]
     Sigma0 = jnp.zeros((n_Z, n_Z), st.T.dtype)
     Sig = fixed_point(lambda a, S: _period_map(a, S, n_m, rtol), arrays, Sigma0)
-    step = functools.partial(_filter_step, n_m=n_m, with_gain=True, rtol=rtol)
+    step = functools.partial(filter_step, n_m=n_m, with_gain=True, rtol=rtol)
     last, out = jax.lax.scan(step, Sig, arrays + (jnp.ones_like(plan.mask),))
     return out, jnp.max(jnp.abs(last - Sig))
 

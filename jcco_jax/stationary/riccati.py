@@ -20,7 +20,7 @@ import numpy as np
 
 from .._numerics import RTOL
 from ..errors import ProblemError
-from ..search.decomposition import lqr_step
+from ..core.lqr import lqr_step
 
 __all__ = ["fixed_point", "PeriodicRiccati", "periodic_riccati", "riccati_map",
            "lifted", "check_stabilizable", "check_detectable", "MAX_ITER", "TOL"]

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..search.decomposition import _restricted_indices, active_entries
+from ..core.team import active_entries, restricted_indices
 from .filter import PlanStatic
 
 __all__ = ["WindowTables", "window_tables", "stage_index", "window_graph", "howard", "karp", "CycleResult",
@@ -81,13 +81,13 @@ def window_tables(static: PlanStatic, alpha, max_slots: int = MAX_WINDOW_SLOTS) 
 
 
 def stage_index(static: PlanStatic, tab: WindowTables, Lam, K, control_dims):
-    """Index arrays for :func:`jcco_jax.search.decomposition._stage_values_one`, per phase."""
+    """Index arrays for :func:`jcco_jax.core.team.stage_values_lattice`, per phase."""
     lay, h0, L = static.info.layout, static.h0, static.period
     cut = slice(h0 - 1, h0 + L)                       # active_entries reads free_*[j + 1]
     lay_cut = lay._replace(free_row=np.asarray(lay.free_row)[cut], free_col=np.asarray(lay.free_col)[cut],
                            free_on=np.asarray(lay.free_on)[cut])
     free = active_entries(lay_cut, control_dims, np.asarray(Lam)[None], np.asarray(K)[None])
-    ridx, sidx, fcR = _restricted_indices(static.info, tab.comp, tab.comp_on, free)
+    ridx, sidx, fcR = restricted_indices(static.info, tab.comp, tab.comp_on, free)
     return tuple(jnp.asarray(x) for x in (ridx, sidx, tab.comp_on, free[0], fcR, free[2]))
 
 

@@ -17,14 +17,13 @@ from .filter import (PlanStatic, StationaryPlan, build_plan, stationary_filter_r
                      z_labels)
 from .periodic import PeriodicModel, periodic_model, unroll
 from .riccati import check_detectable, check_stabilizable, periodic_riccati, psd_sqrt
-from ..search.decomposition import _stage_values_one
+from ..core.team import stage_values_lattice
 from .search import howard, stage_index, window_graph, window_tables
-from ..filter import stage_arrays
+from ..core.filter import stage_arrays
 
 __all__ = ["StationaryResult", "Averages", "solve_stationary", "stationary_cost", "stationary_plan",
-           "periodic_params", "stationary_json", "stationary_report", "check_stationary", "FORMAT"]
+           "periodic_params", "check_stationary"]
 
-FORMAT = "jcco-stationary/1"
 
 
 class Averages(NamedTuple):
@@ -138,7 +137,7 @@ def _controller_arrays(params: Params, plan: StationaryPlan):
 @jax.jit
 def _stage_values(Sigma, Lam, K, index):
     ridx, sidx, s_on, fr, fcR, fon = index
-    return jax.lax.map(lambda x: _stage_values_one(*x, RTOL), (Sigma, ridx, sidx, s_on, Lam, K, fr, fcR, fon))
+    return jax.lax.map(lambda x: stage_values_lattice(*x, RTOL), (Sigma, ridx, sidx, s_on, Lam, K, fr, fcR, fon))
 
 
 def _check_converged(arr) -> None:
@@ -271,66 +270,3 @@ def _controller(static: PlanStatic, arr, schedule, problem: Problem):
                        "gain": G[np.ix_(rows, meas)].tolist()},
         })
     return tuple(out)
-
-
-def stationary_json(r: StationaryResult) -> Dict[str, Any]:
-    """The ``jcco-stationary/1`` answer (every key in docs/stationary.md)."""
-    def avg(a: Averages):
-        return {"total_cost": a.total_cost, "control_cost": a.control_cost, "communication_cost": a.communication_cost}
-
-    return {
-        "format": FORMAT, "name": r.name, "problem_period": r.problem_period,
-        "total_cost": r.total_cost, "control_cost": r.control_cost, "communication_cost": r.communication_cost,
-        "period": r.period, "schedule": [list(s) for s in r.schedule],
-        "no_sharing": avg(r.no_sharing), "full_sharing": avg(r.full_sharing),
-        "method": r.method, "window_states": r.window_states,
-        "controller": list(r.controller),
-    }
-
-
-def _mat(M, indent):
-    M = np.asarray(M)
-    if M.size == 0:
-        return "[]"
-    rows = ["[" + " ".join(f"{x: .4g}" for x in row) + "]" for row in M]
-    return ("\n" + " " * indent).join(rows)
-
-
-def stationary_report(r: StationaryResult) -> str:
-    """The readable report: costs, the schedule as an agent x phase table, the controller."""
-    pr = r.model.problem
-    base = pr.baseline_dict
-    bl = base.get("structure", "release table") + (f", delay {base['delay']}" if "delay" in base else "")
-    lines = [f"jcco stationary: {r.name or '(unnamed problem)'}",
-             f"  problem period {r.problem_period}, {pr.agents} agents, baseline {bl}",
-             "",
-             f"optimal average cost per stage  {r.total_cost:.6f}  = control {r.control_cost:.6f}"
-             f" + communication {r.communication_cost:.6f}",
-             f"  no sharing                    {r.no_sharing.total_cost:.6f}",
-             f"  full sharing                  {r.full_sharing.total_cost:.6f}  = control "
-             f"{r.full_sharing.control_cost:.6f} + communication {r.full_sharing.communication_cost:.6f}",
-             "",
-             f"optimal schedule, period {r.period} (x: shares its current observation, .: keeps it, "
-             f"-: common at once by the baseline)"]
-    p = r.model.period
-    head = "  phase   " + " ".join(f"{j + 1:>3}" for j in range(r.period))
-    lines.append(head)
-    for i in range(1, pr.agents + 1):
-        cells = []
-        for j in range(r.period):
-            if r.model.delay[i - 1, j % p] == 0:
-                cells.append("  -")
-            else:
-                cells.append("  x" if i in r.schedule[j] else "  .")
-        lines.append(f"  agent {i:<2}" + " ".join(cells))
-    lines += ["", "stationary controller, per phase: U_h = common_gain x_hat_h + sum_i private_gain_i "
-                  "(agent i's private innovations)"]
-    for c in r.controller:
-        lines.append(f"  phase {c['phase']}: common_gain = {_mat(c['common_gain'], 24)}")
-        for pg in c["private_gains"]:
-            lines.append(f"    agent {pg['agent']} on {', '.join(pg['innovations'])}: {_mat(pg['gain'], 8)}")
-        fl = c["filter"]
-        lines.append(f"    CIB filter gain: {len(fl['state'])} x {len(fl['measured'])} "
-                     f"(Z_h+1 = {', '.join(fl['state'])}; measured {', '.join(fl['measured']) or 'nothing'})")
-    lines += ["", f"method: {r.method}; {r.iterations} policy iterations; {r.seconds:.2f} s"]
-    return "\n".join(lines)

@@ -23,11 +23,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._numerics import RTOL, psd_solve, sym
+from .._numerics import RTOL, psd_solve, sym
 from .filter import FilterResult, Stages
-from .structure import Layout
+from ..structure import Layout
 
-__all__ = ["RiccatiResult", "riccati", "stage_cost_constants"]
+__all__ = ["RiccatiResult", "riccati", "riccati_step", "stage_cost", "stage_matrices", "stage_cost_constants"]
 
 
 class RiccatiResult(NamedTuple):
@@ -47,14 +47,14 @@ class RiccatiResult(NamedTuple):
     F: jax.Array
 
 
-def _stage_matrices(R, T, Tu, Q2, sel):
+def stage_matrices(R, T, Tu, Q2, sel):
     """L1 = Sel Tu, L2 = Sel T, R L1 and Lambda = Q2 + L1' R L1 of one stage (R = R_{h+1})."""
     L1 = sel @ Tu
     RL1 = R @ L1
     return L1, sel @ T, RL1, sym(Q2 + L1.T @ RL1)
 
 
-def _stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol):
+def stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol):
     """c_h - c_{h+1} and the prescription entries f of one stage (R = R_{h+1}).
 
     The entries f_q = F[fr_q, fc_q]: tr(F Sigma F' Lam) = f' Hq f and tr(L1' R C F') = bq . f,
@@ -68,15 +68,15 @@ def _stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol):
     return jnp.vdot(Q1, Sigma[:dx, :dx]) + f @ Hq @ f + 2.0 * bq @ f + jnp.vdot(D, R), f
 
 
-def _riccati_step(carry, xs, rtol):
+def riccati_step(carry, xs, rtol):
     R, c = carry
     T, Tu, Q1, Q2, sel, Sigma, C, D, fr, fc, fon = xs
     dx = Q1.shape[0]
-    L1, L2, RL1, Lam = _stage_matrices(R, T, Tu, Q2, sel)
+    L1, L2, RL1, Lam = stage_matrices(R, T, Tu, Q2, sel)
     Ehat = psd_solve(Lam, -(RL1.T @ L2), rtol)
     Acl = L2 + L1 @ Ehat
     R_h = (Acl.T @ R @ Acl + Ehat.T @ Q2 @ Ehat).at[:dx, :dx].add(Q1)
-    term, f = _stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol)
+    term, f = stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol)
     F = jnp.zeros_like(Ehat).at[fr, fc].add(f * fon)
     c_h = term + c
     return (sym(R_h), c_h), (R_h, c_h, Ehat, F)
@@ -95,7 +95,7 @@ def riccati(stages: Stages, layout: Layout, filt: FilterResult, Q_terminal, rtol
     xs = (stages.T, stages.Tu, stages.Q1, stages.Q2, sel, filt.Sigma, filt.C, filt.D,
           layout.free_row, layout.free_col, layout.free_on)
     (_, c0), (R, c, Ehat, F) = jax.lax.scan(
-        lambda carry, x: _riccati_step(carry, x, rtol), (R_end, jnp.zeros((), Q_terminal.dtype)), xs,
+        lambda carry, x: riccati_step(carry, x, rtol), (R_end, jnp.zeros((), Q_terminal.dtype)), xs,
         reverse=True)
     return RiccatiResult(c0=c0, R=R, c=c, Ehat=Ehat, F=F)
 
@@ -110,5 +110,5 @@ def stage_cost_constants(stages: Stages, layout: Layout, Q_terminal, rtol: float
     ric = riccati(stages, layout, FilterResult(Sigma=z, C=z, D=z, G=z), Q_terminal, rtol)
     R_end = jnp.zeros((n_Z, n_Z), dtype=Q_terminal.dtype).at[:Q_terminal.shape[0], :Q_terminal.shape[0]].set(Q_terminal)
     R_next = jnp.concatenate([ric.R[1:], R_end[None]])
-    _, _, RL1, Lam = jax.vmap(_stage_matrices)(R_next, stages.T, stages.Tu, stages.Q2, layout.sel)
+    _, _, RL1, Lam = jax.vmap(stage_matrices)(R_next, stages.T, stages.Tu, stages.Q2, layout.sel)
     return R_next, RL1, Lam

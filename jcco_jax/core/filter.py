@@ -19,11 +19,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._numerics import RTOL, check_float64, sym
-from .problem import Params
-from .structure import Layout
+from .._numerics import RTOL, check_float64, sym
+from ..problem import Params
+from ..structure import Layout
 
-__all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances"]
+__all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances", "filter_step", "channel_gain",
+           "measured"]
 
 _TINY = float(jnp.finfo(jnp.float64).tiny)
 UNROLL = 8
@@ -160,7 +161,7 @@ def _select(M, idx, on):
     return M[idx][:, idx] * (on[:, None] * on[None, :])
 
 
-def _filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
+def filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
     """One stage: prior of V_{h+1}, conditioning, selection of Z_{h+1}."""
     T, SigN, idx, on, mask, ref = xs
     Sigma_V = _predict(Sigma, T, SigN)
@@ -190,7 +191,7 @@ def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float =
         ref_var = jnp.ones_like(mask)
     mask = measured(layout, mask)
     Sigma0 = jnp.zeros((n_Z, n_Z), dtype=stages.T.dtype)
-    step = functools.partial(_filter_step, n_m=n_m, with_gain=with_gain, rtol=rtol)
+    step = functools.partial(filter_step, n_m=n_m, with_gain=with_gain, rtol=rtol)
     _, out = jax.lax.scan(step, Sigma0, (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, mask, ref_var))
     return out
 

@@ -1,0 +1,87 @@
+"""The shortest path over per-time slot states (the decomposition's dynamic program).
+
+States sigma_h are bit sets over slots(h); a slot once shared stays shared until the
+baseline releases it; adding slot b at time h costs price[h, b].
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..structure import InfoStructure
+from .team import DecompositionTables
+
+__all__ = ["shortest_path", "reconstruct_schedule", "costs_from_tables"]
+
+
+def _superset_min(V, price, m):
+    """W(tau) = min over sigma >= tau of V(sigma) + price(sigma - tau), and its argmin."""
+    n = V.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int64)
+    best = idx
+    W = V
+    for b in range(m):
+        bit = jnp.int64(1) << b
+        has = (idx & bit) != 0
+        up = idx | bit
+        cand = W[up] + price[b]
+        take = (~has) & (cand < W)
+        W = jnp.where(take, cand, W)
+        best = jnp.where(take, best[up], best)
+    return W, best
+
+
+
+@functools.partial(jax.jit, static_argnames=("m",))
+def shortest_path(f, price, nxt, real, m: int):
+    """Backward shortest path over the per-time states; returns (J - const, argmin table)."""
+    H, n = f.shape
+    idx = jnp.arange(n, dtype=jnp.int64)
+    bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
+
+    def step(W_next, xs):
+        f_h, price_h, nxt_h, real_h = xs
+        # tau(sigma): continuing slots' bits at their positions in slots(h+1)
+        shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
+        tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
+        V = f_h + W_next[tau]
+        W, best = _superset_min(V, price_h, m)
+        return W, (W, best)
+
+    W_end = jnp.zeros(n, f.dtype)
+    W1, (W, best) = jax.lax.scan(step, W_end, (f, price, nxt, real), reverse=True)
+    return W1[0], best, W
+
+
+
+def reconstruct_schedule(info: InfoStructure, tab: DecompositionTables, best) -> np.ndarray:
+    """Bits of the optimal path: sigma_h = best[h-1, tau_h], tau_1 = empty (forward pass)."""
+    bits = np.zeros(info.n_options, dtype=int)
+    index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
+    tau = 0
+    for h in range(1, info.horizon + 1):
+        sigma = int(best[h - 1, tau])
+        new = sigma & ~tau
+        for b, (i, t) in enumerate(info.slots[h]):
+            if new >> b & 1:
+                bits[index[(i, t, h)]] = 1
+        tau = 0
+        for b in range(len(info.slots[h])):
+            if sigma >> b & 1 and tab.nxt[h - 1, b] >= 0:
+                tau |= 1 << int(tab.nxt[h - 1, b])
+    return bits
+
+
+
+@jax.jit
+def costs_from_tables(const, f, contrib, bits):
+    """Control costs of schedules from the stage tables: const (), f (H, 2^m), contrib (k, H), bits (s, k) -> (s,)."""
+    sigma = bits @ contrib                                     # (m, H) state index per time
+    H = f.shape[0]
+    return const + jnp.sum(f[jnp.arange(H)[None, :], sigma], axis=1)
+
+
