@@ -1,14 +1,22 @@
 """The bounded search (branch and bound with certified bounds) past the decomposition's reach.
 
     python bench/bench_bounded.py [--time-limit 60] [--only NAME ...]
+    python bench/bench_bounded.py --random N [--time-limit 60] [--only NAME ...] [--seed S]
 
-Section VI-B random instances (seed 1, alpha 0.1 unless named); prints, per family, the time
-to proof or the gap reached at the time limit, nodes, stage values computed and the peak
-memory of this process (VmHWM).  First calls: compilation included.
+Default: Section VI-B random instances (seed 1, alpha 0.1 unless named); prints, per family,
+the time to proof or the gap reached at the time limit, nodes, stage values computed and the
+peak memory of this process (VmHWM).  First calls: compilation included.
+
+``--random N``: N instances per family that are NOT the bench's (``random_family_instance``:
+dynamics with off-diagonal coupling, d_x drawn in 1..3, one price per agent log-uniform in
+[0.005, 1], seeds S, S+1, ...), each family in its own process; prints one line per instance
+and, per family, the proven count, the worst and median certified gap, the median and worst
+search time and the family's peak memory (VmHWM of its process).
 """
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -16,11 +24,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import peak_rss_mib  # noqa: E402
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jcco_jax  # noqa: E402
 import jcco_jax.core.team  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
+from jcco_jax.problem import turn_based_controller  # noqa: E402
 from jcco_jax.search.bounded import bounded_search  # noqa: E402
 
 FAMILIES = {
@@ -33,13 +43,88 @@ FAMILIES = {
 }
 
 
+#: the issue's aims: one-step delay n <= 100, H <= 10; overlapping windows n <= 4, delay 9 / n <= 8
+RANDOM_FAMILIES = {
+    "osd-n100-H10": dict(structure="one_step_delay", n=100, H=10),
+    "osd-n40-H10": dict(structure="one_step_delay", n=40, H=10),
+    "sc-n4-d9-H24": dict(structure="single_controller", n=4, H=24, delay=9),
+    "tb-n8-H24": dict(structure="turn_based", n=8, H=24),
+}
+
+
+def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int = 2, dx=None):
+    """A random instance unlike the bench's: A with off-diagonal coupling (spectral radius
+    drawn in 0.8..1.1), d_x drawn in 1..3 unless given, B, E normal (B zero where the
+    structure lets an agent not act), observation noise variances in 0.2..2, one price per
+    agent log-uniform in [0.005, 1]."""
+    rng = np.random.default_rng(10_000 + seed)
+    dx = int(rng.integers(1, 4)) if dx is None else dx
+    A = np.empty((H, dx, dx))
+    base = rng.normal(size=(dx, dx))
+    for h in range(H):
+        M = base + 0.3 * rng.normal(size=(dx, dx))
+        A[h] = M * rng.uniform(0.8, 1.1) / max(np.max(np.abs(np.linalg.eigvals(M))), 1e-9)
+    B = rng.normal(size=(H, dx, n))
+    for h in range(1, H + 1):
+        for i in range(1, n + 1):
+            if (structure == "single_controller" and i != 1) or \
+                    (structure == "turn_based" and turn_based_controller(h, n) != i):
+                B[h - 1][:, i - 1] = 0.0
+    E = rng.normal(size=(H, n, dx))
+
+    def psd(d, eps):
+        G = rng.normal(size=(d, d))
+        return G @ G.T / d + eps * np.eye(d)
+
+    So = np.stack([np.diag(rng.uniform(0.2, 2.0, size=n)) for _ in range(H)])
+    baseline = {"structure": structure}
+    if structure == "single_controller":
+        baseline["delay"] = delay
+    return jcco_jax.make_problem(
+        A=A, B=B, E=E, Sigma_1=psd(dx, 0.5), Sigma_0=np.stack([psd(dx, 0.1) for _ in range(H)]), Sigma_obs=So,
+        Q1=np.stack([psd(dx, 0.5) for _ in range(H + 1)]), Q2=np.stack([np.diag(rng.uniform(0.5, 1.5, size=n))
+                                                                         for _ in range(H)]),
+        obs_dims=[1] * n, control_dims=[1] * n, baseline=baseline,
+        alpha=[float(x) for x in np.exp(rng.uniform(np.log(0.005), np.log(1.0), size=n))],
+        name=f"random {structure} n={n} H={H} dx={dx} seed={seed}")
+
+
+def random_family(name: str, count: int, seed: int, time_limit: float) -> None:
+    """One family's instances (in this process) and its summary line."""
+    gaps, times, proven = [], [], 0
+    for k in range(count):
+        p = random_family_instance(seed + k, **RANDOM_FAMILIES[name])
+        r, st = bounded_search(p, time_limit=time_limit, progress=False)
+        gap = 0.0 if r.proven_optimal else (r.best_total - r.lower_bound) / r.best_total
+        gaps.append(gap)
+        times.append(r.seconds)
+        proven += bool(r.proven_optimal)
+        print(f"  {p.name:45s} J={r.best_total:.6f} gap={gap:.2e} proven={r.proven_optimal} "
+              f"{r.seconds:.1f} s nodes={st.nodes} stopped={st.stopped}", flush=True)
+    print(f"{name:14s} proven {proven}/{count}  gap worst {max(gaps):.2e} median {np.median(gaps):.2e}  "
+          f"time median {np.median(times):.1f} s worst {max(times):.1f} s (limit {time_limit:g})  "
+          f"peak {peak_rss_mib():.0f} MiB", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--alpha", type=float, default=0.1)
+    ap.add_argument("--random", type=int, default=0, metavar="N", help="N random instances per family")
+    ap.add_argument("--family", default=None, help=argparse.SUPPRESS)    # one family, in this process
     a = ap.parse_args()
+    if a.family:
+        random_family(a.family, a.random, a.seed, a.time_limit)
+        return
+    if a.random:
+        for name in RANDOM_FAMILIES:
+            if a.only and name not in a.only:
+                continue
+            subprocess.run([sys.executable, __file__, "--random", str(a.random), "--family", name,
+                            "--seed", str(a.seed), "--time-limit", str(a.time_limit)], check=True)
+        return
     for name, kw in FAMILIES.items():
         if a.only and name not in a.only:
             continue

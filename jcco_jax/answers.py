@@ -8,12 +8,11 @@ docs/format.md), ``jcco-stationary/1`` (docs/stationary.md), ``jcco-relax/1``.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ._io import write_atomic          # whole or nothing, honouring the umask (one implementation)
 from .limits import fmt_bytes
 from .policy import PolicyRecursion, dense_policy_bytes, policy_terms
 from .problem import Problem
@@ -27,7 +26,8 @@ from .structure import InfoStructure, compile_structure
 
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
-           "policy_recursion_json", "full_sharing_total", "write_atomic", "dumps"]
+           "policy_recursion_json", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
+           "wrap_items", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
 
 SOLUTION_FORMAT = "jcco-solution/1"
 STATIONARY_FORMAT = "jcco-stationary/1"
@@ -86,83 +86,239 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
     return out
 
 
+#: the report's line width (a terminal's): every line of the default report fits
+REPORT_WIDTH = 120
+#: gains printed in the policy tables: terms whose every entry is below this are left out
+SMALL_GAIN = 5e-4
+#: codes of :func:`schedule_grid`'s cells (a shared observation's code is its delay + 1)
+GRID_BASELINE = -1       # common at once by the baseline: nothing to decide
+GRID_KEPT = 0            # not shared: common at the baseline's release (or never)
+
+
+def schedule_grid(info: InfoStructure, bits) -> np.ndarray:
+    """The schedule as an agent x time grid: (n, H) ints, cell [i-1, t-1] for Y_{i,t}.
+
+    :data:`GRID_BASELINE` (-1): the baseline makes Y_{i,t} common at t (no sharing option);
+    :data:`GRID_KEPT` (0): not shared (common at its baseline release, or never);
+    d + 1 >= 1: shared d steps after t (1: at its own time t).
+    """
+    grid = np.full((info.agents, info.horizon), GRID_BASELINE, dtype=int)
+    for b, o in zip(np.asarray(bits), info.options):
+        i, t = o.agent - 1, o.label_time - 1
+        if grid[i, t] == GRID_BASELINE:
+            grid[i, t] = GRID_KEPT
+        if b:
+            grid[i, t] = o.share_time - o.label_time + 1
+    return grid
+
+
+def _grid_char(code: int) -> str:
+    if code == GRID_BASELINE:
+        return "-"
+    if code == GRID_KEPT:
+        return "."
+    if code == 1:
+        return "x"
+    return str(code - 1) if code <= 10 else "+"
+
+
+GRID_LEGEND = ("x: shared at its own time t; 1-9: shared that many steps after t (+: more); "
+               ".: not shared, common at the baseline's release; -: common at once by the baseline")
+
+
+def grid_lines(cells: np.ndarray, head: str = "time", width: int = REPORT_WIDTH, first: int = 1) -> List[str]:
+    """An (n, T) grid of single characters as text rows ``agent i``, one column per time,
+    in blocks of as many times as fit ``width``."""
+    n, T = cells.shape
+    cw = max(3, len(str(first + T - 1)) + 1)
+    label = max(8, len(f"agent {n}") + 1, len(head) + 1)
+    per = max(1, (width - 2 - label) // cw)
+    out: List[str] = []
+    for s in range(0, T, per):
+        if s:
+            out.append("")
+        cols = range(s, min(T, s + per))
+        out.append("  " + f"{head:<{label}}" + "".join(f"{first + j:>{cw}}" for j in cols))
+        for i in range(n):
+            out.append("  " + f"{f'agent {i + 1}':<{label}}" + "".join(f"{cells[i, j]:>{cw}}" for j in cols))
+    return out
+
+
+def wrap_items(items: Sequence[str], width: int = REPORT_WIDTH, indent: str = "  ", sep: str = ", ") -> List[str]:
+    """``items`` joined by ``sep`` into lines of at most ``width`` characters (an item longer
+    than a line stands alone)."""
+    lines, cur = [], ""
+    for k, it in enumerate(items):
+        piece = it + (sep.rstrip() if k < len(items) - 1 else "")
+        cand = (cur + " " + piece) if cur else indent + piece
+        if cur and len(cand) > width:
+            lines.append(cur)
+            cur = indent + piece
+        else:
+            cur = cand
+    if cur:
+        lines.append(cur)
+    return lines
+
+
 def _fmt_gain(g: List[List[float]]) -> str:
     if len(g) == 1 and len(g[0]) == 1:
         return f"{g[0][0]:+.3f}"
     return "[" + "; ".join(" ".join(f"{x:+.3f}" for x in row) for row in g) + "]"
 
 
-def _fmt_terms(terms) -> str:
-    parts = [f"{_fmt_gain(t['gain'])} {t['variable']}_{{{t['agent']},{t['time']}}}" for t in terms]
-    return " ".join(parts) if parts else "0"
+def _small(g) -> bool:
+    return bool(np.all(np.abs(np.asarray(g, np.float64)) < SMALL_GAIN))
 
 
-def solution_report(sol: Solution) -> str:
-    """A readable report: problem, schedule, costs and the policy table."""
+def _term_strings(terms) -> Tuple[List[str], int]:
+    """Printed terms (gain and variable) and the number left out as negligible."""
+    kept = [t for t in terms if not _small(t["gain"])]
+    return ([f"{_fmt_gain(t['gain'])} {t['variable']}_{{{t['agent']},{t['time']}}}" for t in kept],
+            len(terms) - len(kept))
+
+
+def _equation(head: str, parts: Sequence[str], tail: str, width: int) -> List[str]:
+    """``head = part part ...  tail`` wrapped at ``width``, continuation lines under the first term."""
+    first = f"  {head} = "
+    body = wrap_items(list(parts) or ["0"], width=width - len(first), indent="", sep=" ")
+    lines = [first + body[0]] + [" " * len(first) + b for b in body[1:]]
+    if tail:
+        if len(lines[-1]) + 2 + len(tail) <= width:
+            lines[-1] += "  " + tail
+        else:
+            lines.append(" " * len(first) + tail)
+    return lines
+
+
+def _alpha_text(alpha) -> str:
+    if len(set(alpha)) == 1:
+        return f"price alpha = {alpha[0]:g} per shared element"
+    if len(alpha) <= 12:
+        return "prices alpha = " + ", ".join(f"{a:g}" for a in alpha) + " per shared element (agents 1..n)"
+    return f"prices alpha from {min(alpha):g} to {max(alpha):g} per shared element (one per agent)"
+
+
+def _dims_text(d) -> str:
+    if len(set(d)) == 1:
+        return str(d[0])
+    return " ".join(str(x) for x in d) if len(d) <= 12 else f"{min(d)}..{max(d)} (per agent)"
+
+
+def _pct(x: float, ref: float) -> str:
+    return f"{x / abs(ref):.2%}" if ref else "-"
+
+
+def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WIDTH) -> str:
+    """The readable report of ``jcco solve``: problem summary, costs and bound, the value of
+    communication, the schedule as an agent x time grid (:func:`schedule_grid`) and, with
+    ``policy``, the strategy's gains (both dense forms where computed, terms below
+    :data:`SMALL_GAIN` left out; the recursive form where computed).  No line is wider than
+    ``width`` (except a single term longer than a line)."""
     p, info = sol.problem, sol.info
     base = p.baseline_dict
     bname = base.get("structure", "release table")
     if "delay" in base:
         bname += f" (delay {base['delay']})"
-    lines = [
-        f"problem: {p.name or '(unnamed)'}",
-        f"  agents n={p.agents}, horizon H={p.horizon}, d_x={p.state_dim}, d_y={list(p.obs_dims)}, "
-        f"d_u={list(p.control_dims)}; baseline: {bname}",
-        f"  sharing options k={info.n_options}; schedules evaluated: {sol.search.evaluated:,} "
-        f"({sol.search.method}, {sol.search.seconds:.2f} s)",
-        "",
-        "optimal schedule:",
-    ]
     shares = [o for b, o in zip(sol.bits, info.options) if b]
+    elements = sum(info.obs_dims[o.agent - 1] for o in shares)
+    full_bits = full_sharing_bits(info)
+    full_elements = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(full_bits, info.options) if b))
     bound = bound_json(sol.search)
     full_total = full_sharing_total(sol)
-    if shares:
-        lines += [f"  share Y_{{{o.agent},{o.label_time}}} at time {o.share_time}" for o in shares]
-    else:
-        lines.append("  no additional sharing")
-    lines += [
-        f"  bits: {''.join(str(int(b)) for b in sol.bits) or '(none)'}",
+    none_total = sol.search.no_sharing_control
+    full_ctrl = sol.search.full_sharing_control
+    lines = [
+        f"problem: {p.name or '(unnamed)'}",
+        f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
+        f"d_u = {_dims_text(p.control_dims)}",
+        f"  baseline {bname}; {_alpha_text(p.alpha)}",
+        f"  sharing options k = {info.n_options}; schedules covered: {sol.search.evaluated:,} "
+        f"({sol.search.method}, {sol.search.seconds:.2f} s)",
         "",
         "costs:",
-        f"  control cost c~_0     {sol.control_cost:14.6f}",
-        f"  communication cost    {sol.communication_cost:14.6f}",
-        f"  total cost J          {sol.total_cost:14.6f}",
-        f"  no sharing: total     {sol.search.no_sharing_control:14.6f}",
-        f"  full sharing: total   {full_total:14.6f}   (control {sol.search.full_sharing_control:.6f}: "
-        "every observation shared at once)",
-        f"  lower bound           {bound['lower']:14.6f}   "
-        + ("(proven optimal)" if bound["proven_optimal"] else f"(NOT proven optimal: certified gap {bound['gap']:.3%})"),
+        f"  optimal total J  {sol.total_cost:14.6f}  = control c~_0 {sol.control_cost:.6f} + communication "
+        f"{sol.communication_cost:.6f} ({elements} elements)",
+        f"  lower bound      {bound['lower']:14.6f}  "
+        + ("(proven optimal)" if bound["proven_optimal"]
+           else f"(NOT proven optimal: certified gap {bound['gap']:.3%})"),
+        f"  no sharing       {none_total:14.6f}  (control only)",
+        f"  full sharing     {full_total:14.6f}  = control {full_ctrl:.6f} + communication "
+        f"{full_total - full_ctrl:.6f} (all {full_elements} elements, at once)",
         "",
-        "optimal control strategy (expanded form: CIB mean over common information; observation form):",
+        "value of communication:",
+        f"  the optimal schedule saves {none_total - sol.total_cost:.6f} "
+        f"({_pct(none_total - sol.total_cost, none_total)}) against no sharing",
+        f"  and {full_total - sol.total_cost:.6f} ({_pct(full_total - sol.total_cost, full_total)}) against full "
+        "sharing;",
+        f"  free communication would lower the control cost by at most {none_total - full_ctrl:.6f} "
+        f"({_pct(none_total - full_ctrl, none_total)})",
+        "",
+        f"optimal schedule: {len(shares)} of {len(info.choice_obs)} observations shared "
+        f"(agent x label time t of Y_{{i,t}})",
     ]
-    if sol.policy is None:
-        if sol.recursion is not None:
-            lines.append(f"  (the dense tables would need about {fmt_bytes(dense_policy_bytes(info, sol.bits))}; "
-                         "the recursive form is in the --json answer, policy_recursion)")
-        else:
-            lines.append("  (not computed)")
-        return "\n".join(lines)
-    for e in policy_terms(p, sol.bits, sol.policy, info):
-        head = f"U_{{{e['agent']},{e['time']}}}"
-        lines.append(f"  {head} = {_fmt_terms(e['expanded_form'])}")
-        lines.append(f"  {'':{len(head)}} = {_fmt_terms(e['observation_form'])}   (observation form)")
+    lines += wrap_items(GRID_LEGEND.split("; "), width=width, sep="; ")
+    cells = np.vectorize(_grid_char, otypes=[object])(schedule_grid(info, sol.bits)) if p.horizon else None
+    lines += grid_lines(cells, width=width)
+    if shares:
+        items = [f"Y_{{{o.agent},{o.label_time}}} at {o.share_time}" for o in shares[:60]]
+        if len(shares) > 60:
+            items.append(f"... ({len(shares)} in all: --json)")
+        lines += ["", "  shares (observation at share time):"] + wrap_items(items, width=width, indent="    ")
+    bits = "".join(str(int(b)) for b in sol.bits) or "(none)"
+    lines.append(f"  bits: {bits}" if len(bits) + 8 <= width else
+                 f"  bits: {len(bits)} (the optimal.bits of --json, in the order of sharing_options)")
+    lines += [""] + _strategy_lines(sol, policy, width)
     return "\n".join(lines)
 
 
-def write_atomic(path: str, data) -> None:
-    """Write ``data`` (str or bytes) to ``path`` whole or not at all (temporary file + rename)."""
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".jcco-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+def _strategy_lines(sol: Solution, policy: bool, width: int) -> List[str]:
+    p, info = sol.problem, sol.info
+    forms = (["expanded and observation forms"] if sol.policy is not None else []) + \
+            (["recursive form"] if sol.recursion is not None else [])
+    if not forms:
+        return ["control strategy: not computed (--no-policy)"]
+    if not policy:
+        return [f"control strategy: {' and '.join(forms)} computed; --policy prints the gains, "
+                "--json gives every gain"]
+    out: List[str] = []
+    if sol.policy is not None:
+        out.append("optimal control strategy (expanded form: the CIB mean over the common information; "
+                   "observation form):")
+        omitted = 0
+        for e in policy_terms(p, sol.bits, sol.policy, info):
+            head = f"U_{{{e['agent']},{e['time']}}}"
+            exp, k1 = _term_strings(e["expanded_form"])
+            obs, k2 = _term_strings(e["observation_form"])
+            omitted += k1 + k2
+            out += _equation(head, exp, "", width)
+            out += _equation(" " * len(head), obs, "(observation form)", width)
+        if omitted:
+            out.append(f"  ({omitted} terms with every gain entry below {SMALL_GAIN:g} in magnitude left out; "
+                       "--json gives every gain)")
+    elif sol.recursion is not None:
+        out.append(f"  (the dense tables would need about {fmt_bytes(dense_policy_bytes(info, sol.bits))}: "
+                   "the recursive form only)")
+    if sol.recursion is not None:
+        rj = policy_recursion_json(p, sol.bits, sol.recursion, info)
+        if out:
+            out.append("")
+        out += ["optimal control strategy, recursive form:",
+                "  U_{i,h} = common gain . Theta_h + sum over agent i's private Y of gain Y~, Y~ = Y - E[Y | C_h];",
+                "  Theta_h = E[Z_h | C_h], updated by the CIB filter (its gains: --json, policy_recursion)"]
+        for tm in rj["times"]:
+            comps = ["X"] + [f"Y_{{{c['agent']},{c['time']}}}" for c in tm["estimate"][1:]]
+            out += wrap_items([f"h = {tm['time']}: Z_h = [" + "; ".join(comps) + "]"], width=width)
+            for c in tm["controls"]:
+                g = np.asarray(c["common_gain"], np.float64)
+                parts = [f"{x:+.3f}" for x in g.ravel()] if g.shape[0] == 1 else \
+                    ["[" + " ".join(f"{x:+.3f}" for x in row) + "]" for row in g]
+                priv = [f"{_fmt_gain(q['gain'])} Y~_{{{q['agent']},{q['time']}}}" for q in c["private"]]
+                head = f"  U_{{{c['agent']},{tm['time']}}}"
+                body = (["[" + parts[0]] + parts[1:-1] + [parts[-1] + "] Theta_h"]) if len(parts) > 1 else \
+                    ["[" + "".join(parts) + "] Theta_h"]
+                out += _equation(head.strip(), body + priv, "", width)
+    return out
 
 
 def dumps(obj) -> str:
@@ -209,16 +365,11 @@ def stationary_report(r: StationaryResult) -> str:
              f"optimal schedule, period {r.period} (x: shares its current observation, .: keeps it, "
              f"-: common at once by the baseline)"]
     p = r.model.period
-    head = "  phase   " + " ".join(f"{j + 1:>3}" for j in range(r.period))
-    lines.append(head)
+    cells = np.empty((pr.agents, r.period), dtype=object)
     for i in range(1, pr.agents + 1):
-        cells = []
         for j in range(r.period):
-            if r.model.delay[i - 1, j % p] == 0:
-                cells.append("  -")
-            else:
-                cells.append("  x" if i in r.schedule[j] else "  .")
-        lines.append(f"  agent {i:<2}" + " ".join(cells))
+            cells[i - 1, j] = "-" if r.model.delay[i - 1, j % p] == 0 else ("x" if i in r.schedule[j] else ".")
+    lines += grid_lines(cells, head="phase")
     lines += ["", "stationary controller, per phase: U_h = common_gain x_hat_h + sum_i private_gain_i "
                   "(agent i's private innovations)"]
     for c in r.controller:
@@ -355,3 +506,80 @@ def policy_recursion_json(problem: Problem, bits, rec: PolicyRecursion,
         "control_cost": float(rec.control_cost),
         "times": times,
     }
+
+
+# ----------------------------------------------------------------------------- jcco-frontier/1 (issue 22)
+
+FRONTIER_FORMAT = "jcco-frontier/1"
+__all__ += ["FRONTIER_FORMAT", "frontier_json", "frontier_report"]
+
+
+def _frontier_bound(value: float, lower: float, proven: bool) -> Dict[str, Any]:
+    lower = min(float(lower), float(value))
+    if proven:
+        lower = float(value)
+    return {"lower": lower, "gap": (value - lower) / abs(value) if value else 0.0, "proven_optimal": bool(proven)}
+
+
+def frontier_json(info: InfoStructure, fr, name: str = "") -> Dict[str, Any]:
+    """The ``jcco frontier --json`` answer (every key in docs/frontier.md)."""
+    def shares(bits):
+        return [o.as_dict() for b, o in zip(bits, info.options) if b]
+
+    def lam(x):
+        return None if x is None or not np.isfinite(x) else float(x)
+
+    env = []
+    for p in fr.envelope:
+        at = float(p.control_cost + p.lambda_eval * p.communication_cost)
+        b = _frontier_bound(at, p.lower, p.proven_optimal)
+        b["lambda"] = float(p.lambda_eval)
+        env.append({"lambda_from": float(p.lambda_from), "lambda_to": lam(p.lambda_to),
+                    "control_cost": float(p.control_cost), "communication_cost": float(p.communication_cost),
+                    "bits": [int(x) for x in p.bits], "shares": shares(p.bits), "bound": b})
+    return {
+        "format": FRONTIER_FORMAT,
+        "name": name,
+        "method": fr.method,
+        "exact": bool(fr.exact),
+        "sharing_options": [o.as_dict() for o in info.options],
+        "max_elements": int(fr.max_elements),
+        "no_sharing": {"control_cost": float(fr.no_sharing_control)},
+        "full_sharing": {"control_cost": float(fr.full_sharing_control)},
+        "points": [{"elements": int(p.elements), "control_cost": float(p.control_cost),
+                    "bits": [int(x) for x in p.bits], "shares": shares(p.bits),
+                    "bound": _frontier_bound(p.control_cost, p.lower, p.proven_optimal)} for p in fr.points],
+        "envelope": env,
+        "evaluations": int(fr.evaluations),
+        "seconds": float(fr.seconds),
+    }
+
+
+def _shares_text(info: InfoStructure, bits, limit: int = 60) -> str:
+    parts = [f"Y{o.agent},{o.label_time}@{o.share_time}" for b, o in zip(bits, info.options) if b]
+    text = " ".join(parts) or "(none)"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
+    """The readable tables: the Pareto points and the pieces of J*(lambda)."""
+    lines = [f"jcco frontier: {name or '(unnamed problem)'}",
+             f"  method {fr.method} ({'exact' if fr.exact else 'bounded: certified lower bounds, NOT all proven'}); "
+             f"{len(fr.points)} Pareto points, {len(fr.envelope)} envelope pieces, {fr.evaluations} evaluations, "
+             f"{fr.seconds:.2f} s",
+             f"  no sharing: control {fr.no_sharing_control:.6f}; full sharing ({fr.max_elements} elements): control "
+             f"{fr.full_sharing_control:.6f}",
+             "",
+             "Pareto frontier: least control cost with at most E shared elements",
+             f"  {'E':>5}  {'control cost':>14}  {'lower bound':>14}  schedule (Y agent,time @ share time)"]
+    for p in fr.points:
+        lo = "proven" if p.proven_optimal else f"{p.lower:14.6f}"
+        lines.append(f"  {p.elements:>5}  {p.control_cost:14.6f}  {lo:>14}  {_shares_text(info, p.bits)}")
+    lines += ["", "J*(lambda) = min over schedules of control + lambda x communication (every alpha_i times lambda)",
+              f"  {'lambda from':>12}  {'lambda to':>12}  {'control':>14}  {'comm (lambda=1)':>15}  schedule"]
+    for p in fr.envelope:
+        hi = "inf" if not np.isfinite(p.lambda_to) else f"{p.lambda_to:.6g}"
+        tag = "" if p.proven_optimal else "  (bounded)"
+        lines.append(f"  {p.lambda_from:>12.6g}  {hi:>12}  {p.control_cost:14.6f}  {p.communication_cost:15.6f}  "
+                     f"{_shares_text(info, p.bits)}{tag}")
+    return "\n".join(lines)

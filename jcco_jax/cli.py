@@ -1,16 +1,18 @@
 """The ``jcco`` command line.
 
-    jcco solve PROBLEM.json [PROBLEM.json ...] [--json] [--all-schedules] [--method auto|exhaustive|decomposition|bounded] [--prune]
-               [--time-limit SECONDS] [--gap G] [-o FILE] [--no-policy] [--chunk-size N] [--no-progress]
-               [--closed-loop]
+    jcco solve PROBLEM.json [PROBLEM.json ...] [--json] [--policy] [--plot FILE] [--alpha A] [--all-schedules]
+               [--method auto|exhaustive|decomposition|bounded] [--prune] [--time-limit SECONDS] [--gap G]
+               [-o FILE] [--no-policy] [--policy-recursion] [--chunk-size N] [--no-progress] [--closed-loop]
     jcco check PROBLEM.json
-    jcco relax PROBLEM.json [--json] [--compare] [--steps N] [--restarts R] [--learning-rate LR] [--seed S]
-               [--engine auto|riccati|decomposition] [--no-local-search] [-o FILE]
-    jcco stationary PROBLEM.json [--json] [-o FILE] [--no-prune]
+    jcco relax PROBLEM.json [--json] [--alpha A] [--compare] [--steps N] [--restarts R] [--learning-rate LR]
+               [--seed S] [--engine auto|riccati|decomposition] [--no-local-search] [--no-progress] [-o FILE]
+    jcco stationary PROBLEM.json [--json] [--alpha A] [--plot FILE] [-o FILE] [--no-prune]
     jcco experiment --out DIR [--structures ...] [--agents N] [--horizon H] [--delay D] [--alpha A ...] [--seeds 1-10]
+    jcco --version
 
-Errors are one line on standard error and a nonzero exit status (2 for a problem the
-library refuses, 1 for anything else); set JCCO_DEBUG=1 for a traceback.
+Every flag is described by ``jcco COMMAND --help`` (docs/cli.md).  Errors are one line on
+standard error and a nonzero exit status (2 for a problem the library refuses or a bad
+flag, 1 for anything else); set JCCO_DEBUG=1 for a traceback.
 """
 
 from __future__ import annotations
@@ -19,16 +21,30 @@ import argparse
 import os
 import sys
 
-__all__ = ["main"]
+__all__ = ["main", "enable_compilation_cache", "default_cache_dir", "parse_alpha", "with_alpha",
+           "require_matplotlib"]
+
+ALPHA_HELP = ("price per shared observation element, overriding the file's communication.cost_per_element: "
+              "one number for every agent (0.1) or one per agent, comma-separated (0.1,0.2,0.3)")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jcco", description="Joint communication-control strategy optimisation (LQG).")
-    sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("solve", help="optimal open-loop schedule and control strategy of a problem file")
+    version = getattr(sys.modules.get(__package__), "__version__", "unknown")
+    p.add_argument("--version", action="version", version=f"jcco {version}", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    s = sub.add_parser("solve", help="optimal open-loop schedule and control strategy of a problem file",
+                       description="The optimal open-loop communication schedule and control strategy of each "
+                                   "problem file; by default a readable report (costs, bound, value of "
+                                   "communication, the schedule as an agent x time grid).")
     s.add_argument("problem", nargs="+", help="jcco-problem/1 JSON file(s); several are solved in one process")
     s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output "
                                                        "(several files: one answer per line)")
+    s.add_argument("--policy", action="store_true",
+                   help="print the control strategy's gains in the report (the --json answer always has them)")
+    s.add_argument("--plot", metavar="FILE", help="draw the schedule (agent x time) and the cost split to this PNG "
+                                                  "(one problem file; needs matplotlib: pip install '.[plot]')")
+    s.add_argument("--alpha", metavar="A", help=ALPHA_HELP)
     s.add_argument("--all-schedules", action="store_true", help="add every schedule's costs (with --json)")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     s.add_argument("--method", choices=["auto", "exhaustive", "decomposition", "bounded"], default="auto",
@@ -46,16 +62,32 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
     s.add_argument("--policy-recursion", action="store_true",
                    help="also give the strategy in recursive form (policy_recursion: the CIB filter's gains and "
-                        "the control gains per time, O(H)); given anyway where the dense tables do not fit")
+                        "the control gains per time, O(H); printed with --policy); given anyway where the dense "
+                        "tables do not fit")
     s.add_argument("--closed-loop", action="store_true",
                    help="also solve closed-loop communication (Algorithm 1): adds a closed_loop object")
     s.add_argument("--chunk-size", type=int, default=None, help="schedules costed per compiled batch")
+    s.add_argument("--budget", default=None, metavar="K", help="at most K shared elements in all (docs/frontier.md)")
+    s.add_argument("--budget-per-step", default=None, metavar="K[,K2,...]",
+                   help="at most K (or K_h at time h: K_1,...,K_H) elements shared at each time")
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
-    c = sub.add_parser("check", help="check the paper's structural conditions for a problem file")
-    c.add_argument("problem")
-    r = sub.add_parser("relax", help="gradient search on the relaxed schedule cost, rounding, exact local search")
+    c = sub.add_parser("check", help="check the paper's structural conditions for a problem file",
+                       description="Reads a problem file (every key, shape and PSD matrix, as jcco solve does) and "
+                                   "checks the paper's conditions: Assumption 1 (information evolution), "
+                                   "Assumption 2 (useless actions unused), Assumption 3 (non-degeneracy: another "
+                                   "agent sees each action's effect one step later) and partial nestedness from "
+                                   "the dynamics and the baseline's release table; one line per "
+                                   "condition, with what fails and how to satisfy it.  Exit status 0: every "
+                                   "condition holds; 2: a condition fails or the file is invalid (jcco solve "
+                                   "refuses such a file).  The conditions: docs/conditions.md.")
+    c.add_argument("problem", help="a jcco-problem/1 JSON file")
+    r = sub.add_parser("relax", help="gradient search on the relaxed schedule cost, rounding, exact local search",
+                       description="A schedule by gradient descent on the relaxed cost J(w) (weights in [0, 1] "
+                                   "per sharing option), rounded and polished by an exact local search, with a "
+                                   "certified lower bound on the optimum.")
     r.add_argument("problem", help="a jcco-problem/1 JSON file")
     r.add_argument("--json", action="store_true", help="print the jcco-relax/1 answer on standard output")
+    r.add_argument("--alpha", metavar="A", help=ALPHA_HELP)
     r.add_argument("--compare", action="store_true", help="also solve exactly and report the relative gap")
     r.add_argument("--steps", type=int, default=200, help="optimiser steps per restart (default 200)")
     r.add_argument("--restarts", type=int, default=8, help="vmapped random restarts (default 8)")
@@ -64,26 +96,83 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--engine", choices=["auto", "riccati", "decomposition"], default="auto",
                    help="how J(w) is computed (same value): Theorem 4 scan or per-time decomposition (auto)")
     r.add_argument("--no-local-search", action="store_true", help="stop after rounding")
+    r.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     r.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
-    e = sub.add_parser("experiment", help="the paper's Section VI experiments over random seeds")
+    e = sub.add_parser("experiment", help="the paper's Section VI experiments over random seeds",
+                       description="The paper's Section VI-B study: random instances by seed, the exact optimum of "
+                                   "every structure, seed and price; results.csv, problems/ and Figures 1-2 "
+                                   "(figures need matplotlib: pip install '.[plot]', or --no-figures).")
     e.add_argument("--out", required=True, help="output folder (results.csv, problems/, figures)")
-    e.add_argument("--structures", nargs="+", default=None, help="default: all four named structures")
-    e.add_argument("--agents", type=int, default=3)
+    e.add_argument("--structures", nargs="+", default=None,
+                   help="named baselines to study (default: all four: one_step_delay one_direction_one_step_delay "
+                        "single_controller turn_based)")
+    e.add_argument("--agents", type=int, default=3, help="number of agents n (default 3)")
     e.add_argument("--horizon", type=int, default=None, help="default: 6 (single controller, turn-based) or 7")
     e.add_argument("--delay", type=int, default=2, help="single-controller delay (default 2)")
-    e.add_argument("--alpha", nargs="+", type=float, default=None, help="default: 0.05 0.1 0.2 0.5")
+    e.add_argument("--alpha", nargs="+", type=float, default=None,
+                   help="the prices per shared element to study, one configuration each (default: 0.05 0.1 0.2 0.5)")
     e.add_argument("--seeds", default="1-10", help="e.g. 1-10 or 1,3,5 (default 1-10)")
     e.add_argument("--dims", nargs=3, type=int, default=[1, 1, 1], metavar=("DX", "DY", "DU"),
                    help="state, per-agent observation and per-agent control dimensions (default 1 1 1)")
+    e.add_argument("--frontier", action="store_true",
+                   help="also write every instance's exact Pareto frontier (frontiers.csv) and frontiers.png")
     e.add_argument("--relax", action="store_true",
                    help="also run the relaxation study (gradient search vs the exact optimum): relax.csv, figures")
-    e.add_argument("--relax-steps", type=int, default=200)
-    e.add_argument("--relax-restarts", type=int, default=8)
-    e.add_argument("--no-figures", action="store_true")
-    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--relax-steps", type=int, default=200, help="optimiser steps per restart of --relax (default 200)")
+    e.add_argument("--relax-restarts", type=int, default=8, help="random restarts of --relax (default 8)")
+    e.add_argument("--no-figures", action="store_true",
+                   help="write no figures (results and problems only; no matplotlib needed)")
+    e.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     from .stationary.cli import add_parser as add_stationary
     add_stationary(sub)
+    from .frontier_cli import add_parser as add_frontier
+    add_frontier(sub)
+    p.subcommands = sub.choices          # name -> its parser (its own usage on a bad flag)
     return p
+
+
+def parse_alpha(text: str):
+    """``--alpha``: one price or one per agent, comma-separated: a tuple of floats >= 0.
+    Bad syntax, a non-finite or a negative price: one line (exit status 2)."""
+    import math
+    try:
+        values = tuple(float(x) for x in str(text).split(","))
+    except ValueError:
+        raise _Usage(f"--alpha: expected a number or one per agent separated by commas (e.g. 0.1 or "
+                     f"0.1,0.2,0.3), got {text!r}") from None
+    for x in values:
+        if not math.isfinite(x):
+            raise _Usage(f"--alpha: prices must be finite numbers, got {x}")
+        if x < 0:
+            raise _Usage(f"--alpha: prices must be >= 0, got {x:g}")
+    return values
+
+
+def _load(path):
+    from .problem import load_problem
+    return load_problem(path)
+
+
+def with_alpha(problem, alpha):
+    """``problem`` with the prices ``alpha`` (from :func:`parse_alpha`; None: unchanged).
+    One price stands for every agent; otherwise there must be one per agent."""
+    if alpha is None:
+        return problem
+    from .errors import ProblemError
+    n = problem.agents
+    if len(alpha) not in (1, n):
+        raise ProblemError(f"--alpha: expected 1 price or {n} (one per agent), got {len(alpha)}")
+    return problem._replace(alpha=tuple(float(a) for a in (alpha * n if len(alpha) == 1 else alpha)))
+
+
+def require_matplotlib(what: str = "--plot: needs", alternative: str = "") -> None:
+    """Refuse, before any work, a command that would need matplotlib where it is not installed:
+    ``"{what} matplotlib, which is not installed: pip install '.[plot]' (or {alternative})"``."""
+    try:
+        import matplotlib  # noqa: F401  (only whether it imports)
+    except ImportError:
+        raise _Usage(f"{what} matplotlib, which is not installed: pip install '.[plot]'"
+                     + (f" (or {alternative})" if alternative else "")) from None
 
 
 def _solve(args) -> int:
@@ -104,15 +193,20 @@ def _solve(args) -> int:
         raise _Usage("--time-limit: must be > 0 seconds")
     if not 0 <= args.gap < 1:
         raise _Usage("--gap: must be in [0, 1)")
+    alpha = parse_alpha(args.alpha) if args.alpha is not None else None
     many = len(args.problem) > 1
+    if args.plot:
+        if many:
+            raise _Usage("--plot: draws one problem's answer; give one problem file")
+        require_matplotlib()
     texts, status = [], 0
     for path in args.problem:
         try:
-            problem = load_problem(path)
+            problem = with_alpha(load_problem(path), alpha)
             sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
                         progress=False if args.no_progress else None, chunk_size=args.chunk_size,
                         policy=not args.no_policy, time_limit=args.time_limit, gap=args.gap,
-                        recursion=args.policy_recursion)
+                        recursion=args.policy_recursion, budget=args.budget, budget_per_step=args.budget_per_step)
             closed = None
             if args.closed_loop:
                 from .answers import closed_loop_json
@@ -135,7 +229,7 @@ def _solve(args) -> int:
             sys.stdout.write(text)
             sys.stdout.flush()
         else:
-            sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol) + "\n")
+            sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol, policy=args.policy) + "\n")
             if closed is not None:
                 dep = "depends" if closed["depends_on_common_information"] else "does not depend"
                 sys.stdout.write(f"\nclosed-loop communication (Algorithm 1, {closed['method']}): total cost "
@@ -143,13 +237,16 @@ def _solve(args) -> int:
                                  f" (open-loop optimum {closed['open_loop_total_cost']:.6f})\n")
     if args.output and texts:
         write_atomic(args.output, "".join(texts))
+    if args.plot and status == 0:
+        from .figures import plot_solution
+        plot_solution(sol, args.plot)
     return status
 
 
 def _relax(args) -> int:
     from .problem import load_problem
     from .answers import bound_json, dumps, relax_json, relax_report, write_atomic
-    from .relaxation import relax_search
+    from .relaxation.search import relax_search
     from .solve import solve
     from .structure import compile_structure
 
@@ -157,9 +254,11 @@ def _relax(args) -> int:
         raise _Usage("--steps and --restarts: must be >= 1")
     if not args.learning_rate > 0:
         raise _Usage("--learning-rate: must be > 0")
-    problem = load_problem(args.problem)
+    alpha = parse_alpha(args.alpha) if args.alpha is not None else None
+    problem = with_alpha(load_problem(args.problem), alpha)
     r = relax_search(problem, steps=args.steps, restarts=args.restarts, learning_rate=args.learning_rate,
-                     seed=args.seed, engine=args.engine, polish=not args.no_local_search)
+                     seed=args.seed, engine=args.engine, polish=not args.no_local_search,
+                     progress=not args.no_progress)      # bars on standard error, where it is a terminal
     # the bound for the relaxation's schedule: from the exact search where it is proven,
     # else from a bounded search's certified lower bound (default time limit)
     best = solve(problem, policy=False).search
@@ -193,12 +292,14 @@ def _experiment(args) -> int:
         raise _Usage("--dims: dimensions must be >= 1")
     if args.relax_steps < 1 or args.relax_restarts < 1:
         raise _Usage("--relax-steps and --relax-restarts: must be >= 1")
+    if not args.no_figures:
+        require_matplotlib("jcco experiment: the figures need", "run with --no-figures")
     t0 = time.perf_counter()
     relaxed: list = []
     rows = run_experiment(args.out, structures=args.structures or STRUCTURES, agents=args.agents,
                           horizon=args.horizon, delay=args.delay, alphas=args.alpha or PAPER_ALPHAS,
                           seeds=args.seeds, figures=not args.no_figures, dims=tuple(args.dims),
-                          progress=False if args.no_progress else None, relax=args.relax,
+                          progress=False if args.no_progress else None, relax=args.relax, frontier=args.frontier,
                           relax_options=dict(steps=args.relax_steps, restarts=args.relax_restarts),
                           relax_rows=relaxed)
     sys.stdout.write(f"{len(rows)} exact optima in {time.perf_counter() - t0:.1f} s; wrote "
@@ -214,6 +315,11 @@ def _experiment(args) -> int:
 
 
 def _check(args) -> int:
+    """One line per condition; under a failing one, the first violation, what the condition
+    means (with every agent and time involved) and a change that would satisfy it, wrapped
+    to 100 columns (docs/conditions.md)."""
+    import textwrap
+
     from .problem import load_problem
     from .structure import check_conditions
 
@@ -221,40 +327,95 @@ def _check(args) -> int:
     conds = check_conditions(problem)
     w = max(len(c.name) for c in conds)
     for c in conds:
-        sys.stdout.write(f"{c.name:<{w}}  {'holds' if c.holds else 'FAILS'}  {'' if c.holds else c.reason}\n")
-    return 0 if all(c.holds for c in conds) else 2
+        sys.stdout.write(f"{c.name:<{w}}  {'holds' if c.holds else 'FAILS'}\n")
+        if c.holds:
+            continue
+        for head, text in (("why", c.reason), ("meaning", c.explanation), ("to fix", c.fix)):
+            if text:
+                sys.stdout.write(textwrap.fill(text, 100, initial_indent=f"    {head + ':':<9}",
+                                               subsequent_indent=" " * 13, break_on_hyphens=False) + "\n")
+    failed = [c for c in conds if not c.holds]
+    sys.stdout.write(f"{len(failed)} of {len(conds)} conditions fail: jcco solve refuses this problem "
+                     "(docs/conditions.md)\n" if failed else "all conditions hold: jcco solve accepts this problem\n")
+    return 2 if failed else 0
 
 
 class _Usage(Exception):
     pass
 
 
-def _compilation_cache() -> None:
-    """Keep compiled programs between runs (``jcco`` only, never on import of the library):
-    JAX's persistent cache in $XDG_CACHE_HOME/jcco_jax/xla (default ~/.cache), unless the
-    user set JAX_COMPILATION_CACHE_DIR (then JAX uses theirs) or JCCO_NO_CACHE=1."""
-    if os.environ.get("JCCO_NO_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return
+def default_cache_dir() -> str:
+    """$XDG_CACHE_HOME/jcco_jax/xla (default ~/.cache/jcco_jax/xla)."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.path.join(base, "jcco_jax", "xla")
+    return os.path.join(base, "jcco_jax", "xla")
+
+
+def enable_compilation_cache(path=None):
+    """Opt in to JAX's persistent compilation cache, so that a new Python process reuses the
+    programs an earlier one compiled (the ``jcco`` command does this itself; the library
+    never does it on import).
+
+    Call it once, before the first solve.  It changes JAX's global configuration
+    (``jax_compilation_cache_dir``, and ``jax_persistent_cache_min_compile_time_secs`` = 0:
+    every compiled program is kept).  Measured effect: docs/performance.md.
+
+    Args:
+        path: the cache folder (created if missing); default: the ``JAX_COMPILATION_CACHE_DIR``
+            environment variable if set, else ``$XDG_CACHE_HOME/jcco_jax/xla``
+            (``~/.cache/jcco_jax/xla``).
+
+    Returns:
+        The folder used (str), or None where it cannot be created (a read-only home: JAX then
+        compiles as usual).
+
+    Example:
+        >>> import tempfile, jax, jcco_jax
+        >>> before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+        >>> folder = jcco_jax.enable_compilation_cache(tempfile.mkdtemp())
+        >>> jax.config.jax_compilation_cache_dir == folder
+        True
+        >>> jax.config.update("jax_compilation_cache_dir", before[0])       # undone, for this example
+        >>> jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+    """
+    path = os.fspath(path) if path is not None else (os.environ.get("JAX_COMPILATION_CACHE_DIR")
+                                                     or default_cache_dir())
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:
-        return                      # a read-only home: run without the cache
+        return None
     import jax
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path
+
+
+def _compilation_cache() -> None:
+    """Keep compiled programs between runs (``jcco`` only, never on import of the library):
+    :func:`enable_compilation_cache` with its default folder, unless the user set
+    JAX_COMPILATION_CACHE_DIR (then JAX uses theirs, as configured) or JCCO_NO_CACHE=1."""
+    if os.environ.get("JCCO_NO_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    enable_compilation_cache(default_cache_dir())
 
 
 def main(argv=None) -> int:
     from .errors import ProblemError
 
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:                  # a bad flag: the subcommand's own usage, not the top level's
+        parser.subcommands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     _compilation_cache()
     try:
+        if getattr(args, "alpha", None) is not None and args.command != "experiment":
+            prices = parse_alpha(args.alpha)
+            args.load = lambda path: with_alpha(_load(path), prices)
+        if getattr(args, "plot", None) and args.command != "solve":
+            require_matplotlib()
         from .stationary.cli import run as _stationary
+        from .frontier_cli import run as _frontier
         return {"solve": _solve, "check": _check, "relax": _relax, "experiment": _experiment,
-                "stationary": _stationary}[args.command](args)
+                "stationary": _stationary, "frontier": _frontier}[args.command](args)
     except ProblemError as e:
         print(f"jcco: error: {e}", file=sys.stderr)
         return 2

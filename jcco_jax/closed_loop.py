@@ -41,7 +41,7 @@ from .core.team import decomposition_tables, stage_index, stage_value_tables_jit
 from .errors import ProblemError
 from .core.filter import cib_filter, filter_step, stage_arrays
 from .problem import Problem
-from .relaxation import round_weights
+from .relaxation.rounding import round_weights
 from .core.riccati import riccati
 from .structure import InfoStructure, compile_structure, require_conditions, schedule_mask
 

@@ -200,7 +200,8 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                    horizon: Optional[int] = None, delay: int = 2, alphas: Sequence[float] = PAPER_ALPHAS,
                    seeds="1-10", figures: bool = True, progress: Optional[bool] = None,
                    dims: Sequence[int] = (1, 1, 1), relax: bool = False, relax_options: Optional[dict] = None,
-                   relax_rows: Optional[list] = None, devices: Optional[int] = None) -> List[ExperimentRow]:
+                   relax_rows: Optional[list] = None, devices: Optional[int] = None,
+                   frontier: bool = False) -> List[ExperimentRow]:
     """Exact optima for every (structure, seed, alpha); writes results.csv, problems/, figures.
 
     With ``relax`` the relaxation study runs too: for every (structure, alpha) the gradient
@@ -209,6 +210,10 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
     relax_gaps.png and relax_curves.png, and appends :class:`RelaxRow` s to ``relax_rows``.
     The seeds are split over ``devices`` local devices (default all; after
     ``jax.distributed.initialize`` every device of every process).
+    With ``frontier`` every instance's exact Pareto frontier (least control cost per number
+    of shared elements, one attaining schedule each: :func:`~jcco_jax.search.frontier.frontier_batch`,
+    vmapped over the seeds on the same stage tables) goes to frontiers.csv, and the
+    frontiers per structure to frontiers.png.
     Every file is written whole or not at all (temporary file + rename).
     """
     import sys
@@ -228,6 +233,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
     rows: List[ExperimentRow] = []
     relaxed: list = [] if relax_rows is None else relax_rows
     fig2: Dict[str, dict] = {}
+    fronts: Dict[str, tuple] = {}
     for structure in structures:
         H = horizon or PAPER_HORIZON[structure]
         keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
@@ -268,6 +274,9 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                                            dict(devices=devices, **(relax_options or {}))))
         if structure in ("one_step_delay", "one_direction_one_step_delay"):
             fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const[0]), f[0])}
+        if frontier:
+            from .search.frontier import frontier_batch
+            fronts[structure] = (H, frontier_batch(info, const, f))
         if bar is not None:
             bar.update(len(seeds))
     if bar is not None:
@@ -279,6 +288,12 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         w.writerow([r.structure, r.seed, f"{r.alpha:g}", repr(r.total_cost), repr(r.control_cost),
                     repr(r.communication_cost), r.shared_elements, r.schedule, r.problem])
     write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
+    if fronts:
+        _write_frontiers(fronts, seeds, agents, alphas[0], os.path.join(out_dir, "frontiers.csv"))
+        if figures:
+            from .figures import frontier_grid
+            frontier_grid({s: [(np.r_[b.elements, b.elements[-1] + 1], np.r_[b.control, b.control[-1]])
+                               for b in fr] for s, (_, fr) in fronts.items()}, os.path.join(out_dir, "frontiers.png"))
     if relax:
         write_relax_csv(relaxed, os.path.join(out_dir, "relax.csv"))
     if figures:
@@ -307,7 +322,7 @@ def _seed_tables(batch, layout, index, devices):
 
 
 def _relax_rows(probs, exact_rows, k, options) -> List[RelaxRow]:
-    from .relaxation import relax_search_batch
+    from .relaxation.search import relax_search_batch
     out = []
     for r, e in zip(relax_search_batch(probs, **options), exact_rows):
         gap = (r.improved_total - e.total_cost) / abs(e.total_cost)
@@ -327,4 +342,21 @@ def write_relax_csv(rows: Sequence[RelaxRow], path: str) -> None:
         w.writerow([r.structure, r.seed, f"{r.alpha:g}", r.k, repr(r.exact_total), repr(r.relaxed_total),
                     repr(r.rounded_total), repr(r.improved_total), repr(r.relative_gap), int(r.found_optimum),
                     r.rounds, r.exact_evaluations, f"{r.seconds:.4f}", r.exact_schedule, r.improved_schedule])
+    write_atomic(path, buf.getvalue())
+
+
+_FRONTIER_COLUMNS = ["structure", "seed", "elements", "control_cost", "schedule", "problem"]
+
+
+def _write_frontiers(fronts: Dict[str, tuple], seeds, agents: int, alpha: float, path: str) -> None:
+    """frontiers.csv: one row per Pareto point of every instance (``problem``: the instance's
+    file at the first alpha under problems/; ``jcco frontier`` on it gives the same points)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_FRONTIER_COLUMNS)
+    for structure, (H, fr) in fronts.items():
+        for seed, b in zip(seeds, fr):
+            for e, c, bits in zip(b.elements, b.control, b.bits):
+                w.writerow([structure, seed, int(e), repr(float(c)), "".join(str(int(x)) for x in bits),
+                            f"problems/{structure}-n{agents}-H{H}-seed{seed}-alpha{alpha:g}.json"])
     write_atomic(path, buf.getvalue())

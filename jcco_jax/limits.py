@@ -127,9 +127,11 @@ def require_exhaustive(info: InfoStructure, prune: bool = False, what: str = "--
     N = schedule_count(info, prune)
     est = exhaustive_estimate(info, prune)
     if N >= MAX_EXHAUSTIVE or est.seconds > MAX_EXHAUSTIVE_SECONDS:
+        fix = ("leave out --all-schedules (the optimum alone needs no enumeration)" if what == "--all-schedules"
+               else "use --method decomposition or bounded (or auto)")
         raise ProblemError(
             f"{what}: {N:.3e} schedules (about {_fmt_seconds(est.seconds)} at the estimated rate) cannot be "
-            "enumerated; use --method decomposition or bounded (or auto)")
+            f"enumerated; {fix}")
 
 
 def require_decomposition(info: InfoStructure) -> None:

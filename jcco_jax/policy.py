@@ -28,6 +28,7 @@ from .core.filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .core.riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask
+from .types import Arr, Float, Int
 
 __all__ = ["VariableMaps", "Policy", "variable_maps", "policy_matrices", "optimal_policy", "policy_terms",
            "PolicyRecursion", "recursion_arrays", "slot_index", "policy_recursion",
@@ -57,8 +58,8 @@ class Policy(NamedTuple):
                                 information (zero up to rounding; a diagnostic)
     """
 
-    K: np.ndarray
-    G_obs: np.ndarray
+    K: Float[Arr, "H*du H*dy+H*du"]
+    G_obs: Float[Arr, "H*du H*dy"]
     leak: float
 
 
@@ -152,7 +153,27 @@ def _info_masks(info: InfoStructure, bits):
 
 @x64
 def optimal_policy(problem: Problem, bits, info: Optional[InfoStructure] = None):
-    """The optimal strategy of schedule ``bits``: (Policy, control cost c~_0)."""
+    """The optimal strategy of schedule ``bits`` in both dense forms, with its cost.
+
+    Memory ~ H^2 (refused in one line where the tables would not fit: use
+    :func:`policy_recursion`).
+
+    Args:
+        problem: a validated problem.
+        bits: (k,) 0/1 schedule in the spec's option order.
+        info: the compiled structure, if the caller has it.
+
+    Returns:
+        (:class:`Policy` with the expanded form ``K`` and the observation form ``G_obs``
+        (U = G_obs @ Y, time-major), the optimal control cost c~_0 of the schedule).
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> policy, c0 = jcco_jax.optimal_policy(p, [1, 0, 0, 1])
+        >>> policy.G_obs.shape, round(float(c0), 3)
+        ((4, 4), 45.947)
+    """
     info = info or compile_structure(problem)
     maps = variable_maps(info)
     K, c0 = policy_matrices(as_jax(problem.params), as_jax(info.layout), as_jax(maps),
@@ -238,14 +259,14 @@ class PolicyRecursion(NamedTuple):
     the optimal expected control cost c~_0 of the schedule.
     """
 
-    estimate_prev: jax.Array
-    control_prev: jax.Array
-    observation: jax.Array
-    slot_prev: jax.Array
-    common_gain: jax.Array
-    private_gain: jax.Array
-    slot_index: jax.Array
-    control_cost: jax.Array
+    estimate_prev: Float[Arr, "H nZ nZ"]
+    control_prev: Float[Arr, "H nZ du"]
+    observation: Float[Arr, "H nZ dy"]
+    slot_prev: Float[Arr, "H nZ Ds"]
+    common_gain: Float[Arr, "H du nZ"]
+    private_gain: Float[Arr, "H du Ds"]
+    slot_index: Int[Arr, "H Ds"]
+    control_cost: Float[Arr, ""]
 
 
 def slot_index(info: InfoStructure) -> np.ndarray:
@@ -294,7 +315,26 @@ _recursion_jit = jax.jit(recursion_arrays)
 
 @x64
 def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = None) -> PolicyRecursion:
-    """The optimal strategy of schedule ``bits`` (k,) in recursive form (arrays on the host)."""
+    """The optimal strategy of schedule ``bits`` (k,) in recursive form (arrays on the host).
+
+    O(H) memory: per time the CIB filter's gains and the control gains on the common
+    estimate and on each agent's private innovations (:class:`PolicyRecursion`).
+
+    Args:
+        problem: a validated problem.
+        bits: (k,) 0/1 schedule in the spec's option order.
+        info: the compiled structure, if the caller has it.
+
+    Returns:
+        A :class:`PolicyRecursion` (NumPy arrays, shapes in its docstring).
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> rec = jcco_jax.policy_recursion(p, [1, 0, 0, 1])
+        >>> rec.common_gain.shape[0], round(float(rec.control_cost), 3)
+        (2, 45.947)
+    """
     info = info or compile_structure(problem)
     bits = np.asarray(bits, np.float64)
     if bits.shape != (info.n_options,):

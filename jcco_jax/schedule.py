@@ -10,6 +10,8 @@ the exhaustive search of :mod:`jcco_jax.search.exhaustive` enumerates.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +23,7 @@ from .core.filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .core.riccati import riccati
 from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
+from .types import Arr, Float
 
 __all__ = [
     "control_cost",
@@ -34,7 +37,8 @@ __all__ = [
 ]
 
 
-def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL, ref_var=None):
+def control_cost(params: Params, layout: Layout, weights: Float[Arr, "k"], rtol: float = RTOL,
+                 ref_var: Optional[Float[Arr, "H+1 nV"]] = None) -> Float[Arr, ""]:
     """Optimal expected control cost c~_0 of the schedule ``weights`` (shape (k,)): a scalar.
 
     Pure and jittable; vmap over ``weights`` (schedules) and/or ``params`` (instances).
@@ -47,6 +51,27 @@ def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL, re
     there is the one-sided derivative along the rank-preserving directions.
     Fractional ``weights`` with ``ref_var`` (H+1, n_V) give the relaxed cost J(w) of
     :mod:`jcco_jax.relaxation` (Gaussian channels).
+
+    Args:
+        params: the problem arrays (float64; ``as_jax(problem.params)``), optionally stacked.
+        layout: the fixed-shape structure (``compile_structure(problem).layout``).
+        weights: (k,) schedule weights, 0/1 (or in [0, 1] with ``ref_var``).
+        rtol: relative pivot tolerance of the singular eliminations.
+        ref_var: reference variances of the relaxation's channels.
+
+    Returns:
+        The scalar c~_0.
+
+    Example:
+        >>> import jax, jax.numpy as jnp, jcco_jax
+        >>> from jcco_jax._numerics import as_jax
+        >>> jax.config.update("jax_enable_x64", True)
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> info = jcco_jax.compile_structure(p)
+        >>> cost = jax.jit(jax.vmap(jcco_jax.control_cost, in_axes=(None, None, 0)))
+        >>> bits = jnp.array([[0., 0, 0, 0], [1, 0, 0, 1]])
+        >>> [round(float(c), 3) for c in cost(as_jax(p.params), as_jax(info.layout), bits)]
+        [46.41, 45.947]
     """
     stages = stage_arrays(params, layout)
     mask = schedule_mask(layout, weights)
@@ -54,7 +79,7 @@ def control_cost(params: Params, layout: Layout, weights, rtol: float = RTOL, re
     return riccati(stages, layout, filt, params.Q1[-1], rtol).c0
 
 
-def total_cost(params: Params, layout: Layout, weights, rtol: float = RTOL):
+def total_cost(params: Params, layout: Layout, weights: Float[Arr, "k"], rtol: float = RTOL) -> Float[Arr, ""]:
     """Control cost plus communication cost ``weights @ option_cost``: a scalar."""
     return control_cost(params, layout, weights, rtol) + weights @ layout.option_cost
 

@@ -60,7 +60,8 @@ AUTO_DECOMPOSITION_SECONDS = 30.0
 @x64
 def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_all: bool = False,
           progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True,
-          time_limit: Optional[float] = None, gap: float = 0.0, recursion: bool = False) -> Solution:
+          time_limit: Optional[float] = None, gap: float = 0.0, recursion: bool = False,
+          budget: Optional[int] = None, budget_per_step=None) -> Solution:
     """Check the paper's conditions, find the optimal schedule, and build the optimal policy.
 
     method: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the per-time
@@ -74,6 +75,15 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     (:func:`~jcco_jax.policy.dense_policy_fits`), and in recursive form
     (:func:`~jcco_jax.policy.policy_recursion`, O(H) memory) where they do not or with
     ``recursion``; either form's cost is checked against the search's.
+
+    ``budget`` (K: at most K shared elements in all) and ``budget_per_step`` (K, or
+    (K_1, ..., K_H): at most K_h elements shared at time h) restrict the schedules
+    (:func:`~jcco_jax.search.frontier.budget_search`, docs/frontier.md): ``decomposition``
+    is exact (the budgeted dynamic program: time O(H m 2^m (K+1) A), memory
+    O(H 2^m (K+1)) with A = max K_h + 1; a per-step budget searches every share time, as
+    sharing late can be optimal there), ``exhaustive`` enumerates (up to 2^20 schedules),
+    ``bounded`` (total budget only) gives the best feasible schedule found by Lagrangian
+    prices with its certified gap; a per-step budget past the decomposition is refused.
     """
     from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .limits import require_structure_fits
@@ -81,6 +91,16 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     require_structure_fits(problem)
     require_conditions(problem)
     info = compile_structure(problem)
+    if budget is not None or budget_per_step is not None:
+        from .search.frontier import budget_search
+        if keep_all:
+            raise ProblemError("--all-schedules: not available with --budget or --budget-per-step")
+        if prune and budget_per_step is not None:
+            raise ProblemError("--prune: not valid with --budget-per-step (sharing late can be optimal under a "
+                               "per-step budget; docs/frontier.md)")
+        search = budget_search(problem, budget=budget, budget_per_step=budget_per_step, method=method,
+                               time_limit=time_limit, info=info, check=False, progress=progress)
+        return _finish(problem, info, search, policy, recursion)
     method = choose_method(info, method)
     if keep_all:
         from .limits import require_exhaustive
@@ -97,6 +117,11 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         all_bits = np.asarray(index_to_bits(info, np.arange(schedule_count(info, prune)), prune=prune))
         ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
         search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
+    return _finish(problem, info, search, policy, recursion)
+
+
+def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy: bool, recursion: bool) -> Solution:
+    """The full-sharing reference and the policy of the search's schedule."""
     if search.full_sharing_control is None:
         full = float(schedule_costs(problem, full_sharing_bits(info)[None])[0])
         search = search._replace(full_sharing_control=full)

@@ -32,6 +32,7 @@ import numpy as np
 
 from .errors import ProblemError
 from .problem import Problem
+from .types import Arr, Float, Int
 
 __all__ = [
     "SharingOption",
@@ -83,19 +84,19 @@ class Layout(NamedTuple):
     turns a weight vector into the (H+1, n_V) measurement mask.
     """
 
-    base_mask: np.ndarray
-    opt_stage: np.ndarray
-    opt_comp: np.ndarray
-    opt_on: np.ndarray
-    sel: np.ndarray
-    free_row: np.ndarray
-    free_col: np.ndarray
-    free_on: np.ndarray
-    option_cost: np.ndarray
-    sel_idx: np.ndarray
-    sel_on: np.ndarray
-    perm: np.ndarray
-    may_measure: np.ndarray
+    base_mask: Float[Arr, "H+1 nV"]
+    opt_stage: Int[Arr, "k"]
+    opt_comp: Int[Arr, "k d"]
+    opt_on: Float[Arr, "k d"]
+    sel: Float[Arr, "H+1 nZ nV"]
+    free_row: Int[Arr, "H+1 nq"]
+    free_col: Int[Arr, "H+1 nq"]
+    free_on: Float[Arr, "H+1 nq"]
+    option_cost: Float[Arr, "k"]
+    sel_idx: Int[Arr, "H+1 nZ"]
+    sel_on: Float[Arr, "H+1 nZ"]
+    perm: Int[Arr, "H+1 nV"]
+    may_measure: Float[Arr, "H+1 nm"]
 
 
 @dataclass(frozen=True)
@@ -286,7 +287,7 @@ def compile_structure(problem: Problem) -> InfoStructure:
     )
 
 
-def schedule_mask(layout: Layout, weights):
+def schedule_mask(layout: Layout, weights: Float[Arr, "k"]) -> Float[Arr, "H+1 nV"]:
     """Measurement mask (H+1, n_V) of a schedule: the baseline plus each option's weight.
 
     weights: (k,) in [0, 1] (0/1 for an exact schedule).  Pure jnp, vmappable.  Nonzero only
@@ -303,11 +304,38 @@ def schedule_mask(layout: Layout, weights):
 
 
 class Condition(NamedTuple):
-    """One of the paper's conditions: ``holds`` or not, with the reason when it fails."""
+    """One of the paper's conditions: ``holds`` or not, with the reason when it fails.
+
+    ``reason``: one line naming the first violation (the error line of ``jcco solve``);
+    ``explanation``: what the condition asks, in plain words, with every agent and time
+    involved; ``fix``: a change to the problem that would satisfy it (both empty when the
+    condition holds).  docs/conditions.md states each condition with examples.
+    """
 
     name: str
     holds: bool
     reason: str
+    explanation: str = ""
+    fix: str = ""
+
+
+def _times_text(times) -> str:
+    """1, 2, 3, 5 -> "1-3, 5"."""
+    times = sorted(times)
+    runs, start = [], None
+    for k, t in enumerate(times):
+        if start is None:
+            start = t
+        if k + 1 == len(times) or times[k + 1] != t + 1:
+            runs.append(f"{start}" if start == t else f"{start}-{t}")
+            start = None
+    return ", ".join(runs)
+
+
+def _components_text(rows) -> str:
+    rows = [r + 1 for r in rows]
+    shown = ", ".join(str(r) for r in rows[:6]) + (", ..." if len(rows) > 6 else "")
+    return f"state component{'s' if len(rows) > 1 else ''} {shown}"
 
 
 def _fmt_release(r):
@@ -341,26 +369,54 @@ def check_conditions(problem: Problem) -> List[Condition]:
     def nz(M, scale):
         return np.max(np.abs(M), initial=0.0) > _INFLUENCE_RTOL * scale
 
-    # Assumption 3
+    # Assumption 3: every failing (agent, time), the first one in the reason
     a3 = None
+    failing = {}                                     # 0-based agent -> [1-based times h]
+    moved = {}                                       # 0-based agent -> state rows its input moves
     for h in range(1, H):
         for j in range(n):
             Bj = B[h - 1][:, cu[j]:cu[j + 1]]
             if not np.any(Bj != 0):
                 continue
             others = [k for k in range(n) if k != j]
-            scale = max(np.linalg.norm(Bj), 1e-300) * max(np.linalg.norm(E[h]), 1e-300)
-            if not others or not any(nz(E[h][cy[k]:cy[k + 1]] @ Bj, scale) for k in others):
-                who = "no other agent" if not others else "no other agent observes its effect"
-                a3 = (f"breaks Assumption 3: B_{{{j + 1},{h}}} != 0 but E_{{-{j + 1},{h + 1}}} "
-                      f"B_{{{j + 1},{h}}} = 0 ({who} at time {h + 1})")
-                break
-        if a3:
-            break
-    out.append(Condition("Assumption 3 (non-degeneracy)", a3 is None, a3 or "holds"))
+            # relative to each observer's own E (not E of all agents): an agent's units do not decide
+            if not others or not any(nz(E[h][cy[k]:cy[k + 1]] @ Bj, max(np.linalg.norm(Bj), 1e-300)
+                                        * max(np.linalg.norm(E[h][cy[k]:cy[k + 1]]), 1e-300)) for k in others):
+                failing.setdefault(j, []).append(h)
+                moved.setdefault(j, np.flatnonzero(np.any(Bj != 0, axis=1)).tolist())
+                if a3 is None:
+                    who = "no other agent" if not others else "no other agent observes its effect"
+                    a3 = (f"breaks Assumption 3: B_{{{j + 1},{h}}} != 0 but E_{{-{j + 1},{h + 1}}} "
+                          f"B_{{{j + 1},{h}}} = 0 ({who} at time {h + 1})")
+    if a3 is None:
+        out.append(Condition("Assumption 3 (non-degeneracy)", True, "holds"))
+    else:
+        where = "; ".join(f"agent {j + 1} at time{'s' if len(ts) > 1 else ''} {_times_text(ts)}"
+                          for j, ts in sorted(failing.items()))
+        explanation = (
+            "Assumption 3 asks that whenever an agent's control acts (B_{i,h} != 0, h < H), some other agent's "
+            "observation at h+1 responds to it (E_{k,h+1} B_{i,h} != 0 for some k != i). Here no other agent sees "
+            f"the effect of the control of {where}. An action nobody else observes could be used to signal through "
+            "sharing, and the optimal strategy may then be nonlinear (the paper's Lemma 3).")
+        j0 = min(failing)
+        if n == 1:
+            fix = ("with one agent there is no other agent to observe the action: add an agent that measures the "
+                   "state (or make B zero after time 1, or use H = 1)")
+        else:
+            k0 = (j0 + 1) % n
+            comp = _components_text(moved[j0])
+            fix = (f"let another agent measure a state that agent {j0 + 1}'s control moves ({comp}, the nonzero "
+                   f"rows of B_{{{j0 + 1},h}}): e.g. give agent {k0 + 1}'s E a nonzero entry in column "
+                   f"{moved[j0][0] + 1} (each agent also measuring a neighbour's state), or let agent {j0 + 1}'s "
+                   "control also move a state another agent measures; an agent that does not act at a time should "
+                   "have B = 0 there")
+            if len(failing) > 1:
+                fix += "; the same for every agent listed"
+        out.append(Condition("Assumption 3 (non-degeneracy)", False, a3, explanation, fix))
 
     # partial nestedness of the baseline
     pn = None
+    pn_detail = None
     INF = H + 1
 
     def r_of(i, t):  # 0-based agent, 1-based time
@@ -395,6 +451,7 @@ def check_conditions(problem: Problem) -> List[Condition]:
                                   f"but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s information "
                                   f"at time {t} (Y_{{{j + 1},{worst}}} becomes common "
                                   f"{_fmt_release(rel[j][worst - 1])})")
+                            pn_detail = (j, t, k, s, k2, s2, worst)
                             break
                     if pn:
                         break
@@ -405,7 +462,25 @@ def check_conditions(problem: Problem) -> List[Condition]:
                 break
         if pn:
             break
-    out.append(Condition("partial nestedness (baseline)", pn is None, pn or "holds"))
+    if pn is None:
+        out.append(Condition("partial nestedness (baseline)", True, "holds"))
+    else:
+        j, t, k, s, k2, s2, worst = pn_detail
+        late = [tp for tp in range(1, t + 1) if r_of(j, tp) > s2]
+        seen = f"agent {k + 1}'s observation at time {s}" if k != j else \
+            f"agent {j + 1}'s own observation at time {s}, which becomes common at time {s2}"
+        explanation = (
+            "Partial nestedness asks that whoever is influenced by an action knows what the actor knew when it "
+            f"acted. Agent {j + 1}'s control at time {t} reaches {seen} (through B_{{{j + 1},{t}}}, the dynamics "
+            f"and E_{{{k + 1},{s}}}), but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s observations "
+            f"at time{'s' if len(late) > 1 else ''} {_times_text(late)}: the baseline releases "
+            f"Y_{{{j + 1},{worst}}} {_fmt_release(rel[j][worst - 1])}. Without it the optimal strategy may be "
+            "nonlinear (Witsenhausen's counterexample, the paper's Lemma 1).")
+        fix = (f"release agent {j + 1}'s observations up to time {t} by time {s2} (a release time <= {s2} for "
+               + ", ".join(f"Y_{{{j + 1},{tp}}}" for tp in late)
+               + " in the baseline, e.g. the one_step_delay structure when the influence takes a step), or remove "
+               f"the influence (B_{{{j + 1},{t}}} = 0, or agent {k + 1} not measuring the state it moves)")
+        out.append(Condition("partial nestedness (baseline)", False, pn, explanation, fix))
     return out
 
 

@@ -36,7 +36,6 @@ def pytest_unconfigure(config):
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 PAPER_EXAMPLE = ROOT / "examples" / "paper_example.json"
-SHARED_EXAMPLE = ROOT.parent / "shared" / "examples" / "paper_example.json"
 
 
 @pytest.fixture(scope="session")
@@ -46,8 +45,20 @@ def paper_path():
 
 @pytest.fixture(scope="session")
 def paper():
+    """The paper example, loaded by the library; the reference reads the same file itself
+    (reference.register: its functions use their own parse of it)."""
     import jcco_jax
-    return jcco_jax.load_problem(PAPER_EXAMPLE)
+    import reference
+    p = jcco_jax.load_problem(PAPER_EXAMPLE)
+    reference.register(p, reference.parse_problem(PAPER_EXAMPLE))
+    return p
+
+
+@pytest.fixture(scope="session")
+def paper_ref():
+    """The reference's own parse of the paper example file."""
+    import reference
+    return reference.parse_problem(PAPER_EXAMPLE)
 
 
 @pytest.fixture(scope="session")

@@ -1,13 +1,57 @@
 """Random problems for the tests: every named structure, random PN release tables, vector
-dimensions, time-varying matrices and singular covariances."""
+dimensions, time-varying matrices and singular covariances.
+
+Each problem is written as a ``jcco-problem/1`` file (spelled out, every time listed) in a
+directory of the test session, then read by both sides: the library with
+``jcco_jax.load_problem``, the reference with its own parser (``reference.parse_problem``),
+and the two parses are asserted equal.  Nothing here calls the library's problem builders.
+"""
 
 from __future__ import annotations
 
+import atexit
+import hashlib
+import json
+import pathlib
+import shutil
+import tempfile
+
 import numpy as np
 
-from jcco_jax import make_problem
-from jcco_jax.problem import release_table
-from jcco_jax.problem import turn_based_controller
+import jcco_jax
+import reference as R
+
+_DIR = []
+
+
+def problem_dir() -> pathlib.Path:
+    """The session's directory of problem files (removed at exit)."""
+    if not _DIR:
+        _DIR.append(pathlib.Path(tempfile.mkdtemp(prefix="jcco-test-problems-")))
+        atexit.register(shutil.rmtree, str(_DIR[0]), True)
+    return _DIR[0]
+
+
+def write_and_load(d: dict, directory=None):
+    """Write the problem object ``d`` as a file, load it with the library and with the reference's
+    parser, assert that both read the same numbers, and register the pair (reference.register).
+    Returns the library's problem."""
+    text = json.dumps(d)
+    path = pathlib.Path(directory or problem_dir()) / (hashlib.sha1(text.encode()).hexdigest()[:16] + ".json")
+    path.write_text(text)
+    lib = jcco_jax.load_problem(path)
+    ref = R.parse_problem(path)
+    assert (lib.horizon, lib.agents, tuple(lib.obs_dims), tuple(lib.control_dims)) == \
+        (ref.horizon, ref.agents, ref.obs_dims, ref.control_dims)
+    assert tuple(lib.alpha) == ref.alpha and [list(r) for r in lib.release] == ref.release
+    for name, a, b in zip(ref.params._fields, lib.params, ref.params):
+        assert np.array_equal(np.asarray(a), b), name          # the two parses of the file agree
+    R.register(lib, ref)
+    return lib
+
+
+def _blocks(M, cuts, axis):
+    return [np.take(M, range(cuts[i], cuts[i + 1]), axis=axis).tolist() for i in range(len(cuts) - 1)]
 
 
 def _psd(rng, d, rank=None, scale=1.0):
@@ -52,13 +96,13 @@ def random_problem(rng, structure="one_step_delay", n=2, H=3, dx=1, dys=None, du
         baseline = {"structure": structure}
         if structure == "single_controller":
             baseline["delay"] = delay
-        rel = [list(r) for r in release_table(structure, H, n, delay)]
+        rel = R.spec_release(baseline, n, H)
 
         def may_control(i, h):
             if structure == "single_controller":
                 return i == 1
             if structure == "turn_based":
-                return turn_based_controller(h, n) == i
+                return (h - 1) % n + 1 == i
             return True
 
     A = rng.uniform(0.6, 1.2, size=(H, dx, dx)) / np.sqrt(dx)
@@ -88,6 +132,12 @@ def random_problem(rng, structure="one_step_delay", n=2, H=3, dx=1, dys=None, du
                 So[h, cy[i]:cy[i + 1], cy[i]:cy[i + 1]] = _psd(rng, d) + 0.5 * np.eye(d)
     Q1 = np.stack([_psd(rng, dx) + 0.5 * np.eye(dx) for _ in range(H + 1)])
     Q2 = np.stack([_psd(rng, du) + 0.5 * np.eye(du) for _ in range(H)])
-    return make_problem(A=A, B=B, E=E, Sigma_1=S1, Sigma_0=S0, Sigma_obs=So, Q1=Q1, Q2=Q2,
-                        obs_dims=dys, control_dims=dus, baseline=baseline, alpha=alpha,
-                        name=f"random {structure}")
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    d = {"format": "jcco-problem/1", "name": f"random {structure}", "horizon": H, "agents": n, "state_dim": dx,
+         "obs_dims": dys, "control_dims": dus, "A": A.tolist(),
+         "B": [_blocks(B[h], cu, 1) for h in range(H)], "E": [_blocks(E[h], cy, 0) for h in range(H)],
+         "Sigma_1": S1.tolist(), "Sigma_0": S0.tolist(),
+         "Sigma_obs": [[So[h][cy[i]:cy[i + 1], cy[i]:cy[i + 1]].tolist() for i in range(n)] for h in range(H)],
+         "Q1": Q1.tolist(), "Q2": Q2.tolist(), "baseline": baseline,
+         "communication": {"cost_per_element": alpha if np.isscalar(alpha) else [float(a) for a in alpha]}}
+    return write_and_load(d)

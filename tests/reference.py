@@ -3,10 +3,19 @@
 Under partial nestedness the optimal linear team strategy of a fixed schedule can be found
 by writing each U_{i,h} as a linear function G of the *zero-control* observations
 Y^0_{j,t} in agent i's information at h, and minimising the (convex, quadratic) expected
-cost over the gains.  Nothing here uses the library's code: only the problem's arrays and its baseline as written
-in the file (a named protocol or a release table), from which the release table, the sharing
-options and the schedules are derived here from the definitions of
-../shared/spec/problem-format.md.
+cost over the gains.  Nothing here uses the library's code, its parse included: :func:`parse_problem` reads a
+``jcco-problem/1`` file (its JSON text, with Python's ``json`` module) into a
+:class:`RefProblem` by the definitions of ../shared/spec/problem-format.md, and the release
+table, the sharing options and the schedules are derived here from the same definitions.
+:func:`file_error` decides, from the text alone, whether a file is valid (the spec's format
+and the paper's conditions: partial nestedness, Assumptions 2 and 3, as
+jcco_jax/structure.py states them), for the fuzz.
+
+Every function below takes a :class:`RefProblem`, or a library ``Problem`` that
+tests/problems.py (or the ``paper`` fixture) loaded from a file it wrote: :func:`register`
+records that object with the reference's own parse of the same file, and
+:func:`as_reference` returns it.  Only a library problem the tests built in memory (not
+from a file, e.g. ``p._replace(alpha=...)``) falls back to its own fields.
 
 Also here: :func:`policy_cost`, the exact cost of an observation-form strategy;
 :func:`closed_loop_costs`, an evaluator of *closed-loop* communication rules (messages that
@@ -19,9 +28,326 @@ randomness, a centralized Riccati recursion written here); and
 from __future__ import annotations
 
 import itertools
-from typing import NamedTuple
+import json
+import math
+import pathlib
+from fractions import Fraction
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
+
+
+# ----------------------------------------------------------------------------- the problem file, read here
+
+FORMAT = "jcco-problem/1"
+STRUCTURES = ("one_step_delay", "one_direction_one_step_delay", "single_controller", "turn_based")
+_REQUIRED = ("format", "horizon", "agents", "state_dim", "obs_dims", "control_dims", "A", "B", "E",
+             "Sigma_1", "Sigma_0", "Sigma_obs", "Q1", "Q2", "baseline", "communication")
+SYM_RTOL = 1e-9       # symmetric / PSD up to float64 rounding: 1e-9 of the largest entry
+
+
+class FileError(ValueError):
+    """The file breaks the spec (``kind`` "format") or the paper's conditions ("conditions")."""
+
+    def __init__(self, msg, kind="format"):
+        super().__init__(msg)
+        self.kind = kind
+
+
+class RefParams(NamedTuple):
+    """Joint arrays: A (H, dx, dx), B (H, dx, du), E (H, dy, dx), Sigma_1 (dx, dx), Sigma_0 (H, dx, dx),
+    Sigma_obs (H, dy, dy) block diagonal, Q1 (H+1, dx, dx), Q2 (H, du, du)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    E: np.ndarray
+    Sigma_1: np.ndarray
+    Sigma_0: np.ndarray
+    Sigma_obs: np.ndarray
+    Q1: np.ndarray
+    Q2: np.ndarray
+
+
+class RefProblem(NamedTuple):
+    """A problem as the reference reads it from the file (attribute names as the library's)."""
+
+    name: str
+    horizon: int
+    agents: int
+    state_dim: int
+    obs_dims: tuple
+    control_dims: tuple
+    baseline: dict
+    alpha: tuple
+    release: list
+    params: RefParams
+    blocks: dict          # the per-agent matrices as written: "B", "E", "Sigma_obs" -> [h][i] arrays
+
+
+def read_json(src) -> Any:
+    """The decoded JSON of a path, a JSON text or an already decoded object; NaN and
+    Infinity literals are not JSON numbers (FileError)."""
+    if isinstance(src, (dict, list)):
+        return src
+    if isinstance(src, pathlib.Path) or (isinstance(src, str) and not src.lstrip().startswith(("{", "["))):
+        src = pathlib.Path(src).read_text(encoding="utf-8")
+
+    def constant(name):
+        raise FileError(f"{name} is not a JSON number")
+    try:
+        return json.loads(src, parse_constant=constant)
+    except json.JSONDecodeError as e:
+        raise FileError(f"invalid JSON: {e.msg}") from None
+
+
+def _is_int(v):
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _depth(v):
+    return 1 + _depth(v[0]) if isinstance(v, list) and v else 0
+
+
+def _mat(v, key, r, c):
+    if not (isinstance(v, list) and len(v) == r and all(isinstance(row, list) and len(row) == c for row in v)):
+        raise FileError(f"{key}: not a {r}x{c} matrix (list of rows)")
+    for row in v:
+        for x in row:
+            if not _is_num(x) or not math.isfinite(x):
+                raise FileError(f"{key}: entry {x!r} is not a finite number")
+    return np.array(v, dtype=np.float64).reshape(r, c)
+
+
+def _sym_psd(m, key):
+    scale = float(np.abs(m).max(initial=0.0))
+    if np.abs(m - m.T).max(initial=0.0) > SYM_RTOL * scale:
+        raise FileError(f"{key}: not symmetric")
+    m = 0.5 * (m + m.T)
+    if m.size and np.linalg.eigvalsh(m).min() < -SYM_RTOL * scale:
+        raise FileError(f"{key}: not positive semidefinite")
+    return m
+
+
+def _over_time(v, key, length, per_time_depth):
+    """The per-time list of a key, or its time-invariant shorthand (one entry, depth one less)."""
+    d = _depth(v)
+    if d == per_time_depth:
+        if len(v) != length:
+            raise FileError(f"{key}: {len(v)} entries, expected {length}")
+        return list(v)
+    if d == per_time_depth - 1:
+        return [v] * length
+    raise FileError(f"{key}: nesting depth {d}, expected {per_time_depth} (or {per_time_depth - 1})")
+
+
+def _per_agent(v, key, n):
+    if not isinstance(v, list) or len(v) != n:
+        raise FileError(f"{key}: expected one matrix per agent ({n})")
+    return v
+
+
+def parse_problem(src) -> RefProblem:
+    """A :class:`RefProblem` from a problem file (path, text or decoded object), by the spec;
+    FileError (kind "format") for anything the spec does not allow.  The paper's conditions
+    are :func:`condition_error`'s."""
+    d = read_json(src)
+    if not isinstance(d, dict):
+        raise FileError("top level: not an object")
+    for k in _REQUIRED:
+        if k not in d:
+            raise FileError(f"{k}: missing")
+    for k in d:
+        if k not in _REQUIRED and k != "name":
+            raise FileError(f"{k}: not a key of the format")
+    if d["format"] != FORMAT:
+        raise FileError("format: not jcco-problem/1")
+    name = d.get("name", "")
+    if not isinstance(name, str):
+        raise FileError("name: not a string")
+    for k in ("horizon", "agents", "state_dim"):
+        if not _is_int(d[k]) or d[k] < 1:
+            raise FileError(f"{k}: not an integer >= 1")
+    H, n, dx = d["horizon"], d["agents"], d["state_dim"]
+    dims = {}
+    for k in ("obs_dims", "control_dims"):
+        v = d[k]
+        if not isinstance(v, list) or len(v) != n or not all(_is_int(x) and x >= 1 for x in v):
+            raise FileError(f"{k}: not {n} integers >= 1")
+        dims[k] = tuple(v)
+    dys, dus = dims["obs_dims"], dims["control_dims"]
+    dy, du = sum(dys), sum(dus)
+    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
+
+    A = np.stack([_mat(m, f"A[{h}]", dx, dx) for h, m in enumerate(_over_time(d["A"], "A", H, 3))])
+    B, E, So = np.zeros((H, dx, du)), np.zeros((H, dy, dx)), np.zeros((H, dy, dy))
+    blocks = {"B": [], "E": [], "Sigma_obs": []}
+    for h, per in enumerate(_over_time(d["B"], "B", H, 4)):
+        row = [_mat(m, f"B[{h}][{i}]", dx, dus[i]) for i, m in enumerate(_per_agent(per, f"B[{h}]", n))]
+        blocks["B"].append(row)
+        B[h] = np.hstack(row)
+    for h, per in enumerate(_over_time(d["E"], "E", H, 4)):
+        row = [_mat(m, f"E[{h}][{i}]", dys[i], dx) for i, m in enumerate(_per_agent(per, f"E[{h}]", n))]
+        blocks["E"].append(row)
+        E[h] = np.vstack(row)
+    for h, per in enumerate(_over_time(d["Sigma_obs"], "Sigma_obs", H, 4)):
+        row = [_sym_psd(_mat(m, f"Sigma_obs[{h}][{i}]", dys[i], dys[i]), f"Sigma_obs[{h}][{i}]")
+               for i, m in enumerate(_per_agent(per, f"Sigma_obs[{h}]", n))]
+        blocks["Sigma_obs"].append(row)
+        for i in range(n):
+            So[h, cy[i]:cy[i + 1], cy[i]:cy[i + 1]] = row[i]
+    S1 = _sym_psd(_mat(d["Sigma_1"], "Sigma_1", dx, dx), "Sigma_1")
+    S0 = np.stack([_sym_psd(_mat(m, f"Sigma_0[{h}]", dx, dx), f"Sigma_0[{h}]")
+                   for h, m in enumerate(_over_time(d["Sigma_0"], "Sigma_0", H, 3))])
+    Q1 = np.stack([_sym_psd(_mat(m, f"Q1[{h}]", dx, dx), f"Q1[{h}]")
+                   for h, m in enumerate(_over_time(d["Q1"], "Q1", H + 1, 3))])
+    Q2 = np.stack([_sym_psd(_mat(m, f"Q2[{h}]", du, du), f"Q2[{h}]")
+                   for h, m in enumerate(_over_time(d["Q2"], "Q2", H, 3))])
+
+    b = d["baseline"]
+    if not isinstance(b, dict):
+        raise FileError("baseline: not an object")
+    if "release" in b:
+        if set(b) != {"release"}:
+            raise FileError("baseline: a release table stands alone")
+        R = b["release"]
+        if not (isinstance(R, list) and len(R) == n and all(isinstance(r, list) and len(r) == H for r in R)):
+            raise FileError(f"baseline.release: not {n} lists of {H} entries")
+        for row in R:
+            for t, r in enumerate(row, start=1):
+                if r is not None and not (_is_int(r) and t <= r <= H):
+                    raise FileError(f"baseline.release: entry {r!r} for label time {t} not in {t}..{H} or null")
+        baseline = {"release": [list(r) for r in R]}
+    else:
+        s = b.get("structure")
+        if not isinstance(s, str) or s not in STRUCTURES:
+            raise FileError(f"baseline.structure: {s!r} is not a named protocol")
+        if s == "single_controller":
+            if set(b) != {"structure", "delay"} or not _is_int(b["delay"]) or b["delay"] < 2:
+                raise FileError("baseline.delay: single_controller needs an integer delay >= 2 (and nothing else)")
+        elif set(b) != {"structure"}:
+            raise FileError("baseline: unknown key")
+        baseline = dict(b)
+
+    c = d["communication"]
+    if not isinstance(c, dict) or set(c) != {"cost_per_element"}:
+        raise FileError("communication: expected exactly cost_per_element")
+    a = c["cost_per_element"]
+    a = a if isinstance(a, list) else [a] * n
+    if len(a) != n or not all(_is_num(x) and math.isfinite(x) and x >= 0 for x in a):
+        raise FileError("communication.cost_per_element: not a number >= 0 (or one per agent)")
+
+    release = spec_release(baseline, n, H)
+    return RefProblem(name=name, horizon=H, agents=n, state_dim=dx, obs_dims=dys, control_dims=dus,
+                      baseline=baseline, alpha=tuple(float(x) for x in a), release=release,
+                      params=RefParams(A, B, E, S1, S0, So, Q1, Q2), blocks=blocks)
+
+
+def condition_error(p: RefProblem) -> Optional[str]:
+    """The first of the paper's conditions that ``p`` breaks, or None; exact arithmetic on the
+    float64 entries (fractions), so "nonzero" means nonzero, with no rounding.
+
+    * declared controllers: single_controller lets only agent 1 act (B_{i,h} = 0, i >= 2);
+      turn_based only agent (h-1) mod n + 1 at h;
+    * Assumption 3: B_{j,h} != 0 (h < H) implies E_{k,h+1} B_{j,h} != 0 for some k != j;
+    * partial nestedness: if U_{j,t} (B_{j,t} != 0) influences Y_{k,s} (s > t: E_{k,s}
+      A_{s-1} ... A_{t+1} B_{j,t} != 0), then every agent other than j that holds Y_{k,s} at some
+      time (agent k from s, every agent from its release time) knows, at that time, agent j's
+      observations up to t (Y_{j,t'} released by then for t' <= t).  Assumptions 1 and 2 hold by
+      the format (release tables; useless actions enter no information).
+    """
+    H, n = p.horizon, p.agents
+    B, E, A = p.blocks["B"], p.blocks["E"], p.params.A
+    s = p.baseline.get("structure")
+
+    def F(m):
+        return [[Fraction(float(x)) for x in row] for row in np.asarray(m)]
+
+    def mul(X, Y):
+        return [[sum((X[i][k] * Y[k][j] for k in range(len(Y))), Fraction(0)) for j in range(len(Y[0]))]
+                for i in range(len(X))]
+
+    def nonzero(X):
+        return any(x != 0 for row in X for x in row)
+
+    for h in range(1, H + 1):
+        for i in range(1, n + 1):
+            ctrl = True
+            if s == "single_controller":
+                ctrl = i == 1
+            elif s == "turn_based":
+                ctrl = (h - 1) % n + 1 == i
+            if not ctrl and np.any(B[h - 1][i - 1] != 0):
+                return f"B[{h - 1}][{i - 1}]: nonzero for an agent that does not control under {s}"
+    Bf = [[F(B[h][i]) for i in range(n)] for h in range(H)]
+    Ef = [[F(E[h][i]) for i in range(n)] for h in range(H)]
+    Af = [F(A[h]) for h in range(H)]
+    for h in range(1, H):
+        for j in range(n):
+            if nonzero(Bf[h - 1][j]) and not any(nonzero(mul(Ef[h][k], Bf[h - 1][j])) for k in range(n) if k != j):
+                return f"Assumption 3: B_{{{j + 1},{h}}} != 0 but no other agent sees it at {h + 1}"
+    rel = p.release
+
+    def R(i, t):          # 1-based agent and label time; H + 1 = never
+        r = rel[i - 1][t - 1]
+        return H + 1 if r is None else r
+
+    for t in range(1, H + 1):
+        for j in range(1, n + 1):
+            M = Bf[t - 1][j - 1]
+            if not nonzero(M):
+                continue
+            known = max(R(j, tp) for tp in range(1, t + 1))   # from then on everyone knows I_{j,t}
+            for s_ in range(t + 1, H + 1):
+                for k in range(1, n + 1):
+                    if not nonzero(mul(Ef[s_ - 1][k - 1], M)):
+                        continue
+                    holders = ([s_] if k != j else []) + ([R(k, s_)] if R(k, s_) <= H and n > 1 else [])
+                    if any(known > when for when in holders):
+                        return f"not partially nested: U_{{{j},{t}}} influences Y_{{{k},{s_}}}"
+                M = mul(Af[s_ - 1], M)
+    return None
+
+
+def file_error(src) -> Optional[FileError]:
+    """None if the file is a valid problem (spec and paper conditions), else the FileError."""
+    try:
+        p = parse_problem(src)
+    except FileError as e:
+        return e
+    reason = condition_error(p)
+    return None if reason is None else FileError(reason, kind="conditions")
+
+
+# ----------------------------------------------------------------------------- library problems
+
+_REGISTERED = {}
+
+
+def register(library_problem, ref: RefProblem):
+    """Record that ``library_problem`` (the library's load of a file) is the file ``ref`` was
+    parsed from: the reference's functions then use ``ref``."""
+    _REGISTERED[id(library_problem)] = (library_problem, ref)
+
+
+def as_reference(problem) -> RefProblem:
+    """The reference's problem for ``problem`` (see the module doc)."""
+    if isinstance(problem, RefProblem):
+        return problem
+    hit = _REGISTERED.get(id(problem))
+    if hit is not None and hit[0] is problem:
+        return hit[1]
+    P = problem.params          # in-memory problem (not from a file): its own fields
+    params = RefParams(*(np.asarray(x, np.float64) for x in P))
+    baseline = dict(problem.baseline)
+    return RefProblem(name=problem.name, horizon=problem.horizon, agents=problem.agents,
+                      state_dim=problem.state_dim, obs_dims=tuple(problem.obs_dims),
+                      control_dims=tuple(problem.control_dims), baseline=baseline, alpha=tuple(problem.alpha),
+                      release=spec_release(baseline, problem.agents, problem.horizon), params=params, blocks={})
 
 
 # ----------------------------------------------------------------------------- the spec's definitions
@@ -59,6 +385,7 @@ def spec_release(baseline, n, H):
 
 def problem_release(problem):
     """The reference's release table of ``problem``, from the baseline it was written with."""
+    problem = as_reference(problem)
     return spec_release(dict(problem.baseline), problem.agents, problem.horizon)
 
 
@@ -71,6 +398,7 @@ def spec_options(release, n, H):
 
 
 def problem_options(problem):
+    problem = as_reference(problem)
     return spec_options(problem_release(problem), problem.agents, problem.horizon)
 
 
@@ -88,11 +416,13 @@ def spec_schedules(options):
 
 def prices(problem, options):
     """Price of each option: the sharing agent's alpha times the observation's dimension."""
+    problem = as_reference(problem)
     return np.array([problem.alpha[i - 1] * problem.obs_dims[i - 1] for (i, t, h) in options])
 
 
 def all_schedule_costs(problem):
     """(options, bits (N, k), control costs (N,), total costs (N,)) of every schedule, Ho-Chu."""
+    problem = as_reference(problem)
     opts = problem_options(problem)
     bits = spec_schedules(opts)
     ctrl = np.array([ho_chu(problem, shares_of(opts, b))[0] for b in bits])
@@ -128,6 +458,7 @@ def primitives(problem):
     (h = 1..H+1); the effect of the controls on the state, X_h = X^0_h + Bmap[h-1] U;
     zero-control observations Y^0 = Ymap xi; and Y = Y^0 + YB U.
     """
+    problem = as_reference(problem)
     P = problem.params
     A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
     H, dx = A.shape[0], A.shape[1]
@@ -169,6 +500,7 @@ def ho_chu(problem, shares, channels=()):
     partial nestedness its zero-control version is an information variable like Y^0).
     G_obs is then only meaningful without channels.
     """
+    problem = as_reference(problem)
     P = problem.params
     A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
     H, dx = A.shape[0], A.shape[1]
@@ -263,6 +595,7 @@ def policy_cost(problem, G_obs):
 
     Independent of the library: U = G (Y^0 + YB U)  =>  U = (I - G YB)^{-1} G Y^0.
     """
+    problem = as_reference(problem)
     P = problem.params
     H, dx = P.A.shape[0], P.A.shape[1]
     du = P.B.shape[2]
@@ -288,6 +621,7 @@ def dense_belief_covariance(problem, slots_h, common_labels, h):
     slots_h: labels (i, t) in the order of the belief vector; common_labels: labels known
     to everyone at h.
     """
+    problem = as_reference(problem)
     P = problem.params
     E = np.asarray(P.E)
     H, dx = P.A.shape[0], P.A.shape[1]
@@ -325,6 +659,7 @@ def dense_belief_covariance(problem, slots_h, common_labels, h):
 
 def centralized_riccati(problem):
     """P_h (h = 1..H+1), Lambda_h, K_h (h = 1..H), row h-1: the centralized LQR, U_h = -K_h X_h."""
+    problem = as_reference(problem)
     P = problem.params
     A, B, Q1, Q2 = (np.asarray(x) for x in (P.A, P.B, P.Q1, P.Q2))
     H = A.shape[0]
@@ -336,6 +671,27 @@ def centralized_riccati(problem):
         Pn = Q1[h] + A[h].T @ Ps[h + 1] @ (A[h] - B[h] @ K[h])
         Ps[h] = 0.5 * (Pn + Pn.T)
     return np.stack(Ps), np.stack(Lam), np.stack(K)
+
+
+def centralized_lqg_cost(problem):
+    """Optimal control cost of the centralized problem (every observation common at its own time:
+    the full-sharing schedule), by the textbook finite-horizon LQG formula
+    tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) + sum_h tr(K_h' Lambda_h K_h Sigma_{h|h}),
+    with this module's Riccati recursion and a Kalman filter written here (pseudo-inverse for
+    singular innovations)."""
+    problem = as_reference(problem)
+    P = problem.params
+    A, E, S0, So = (np.asarray(x) for x in (P.A, P.E, P.Sigma_0, P.Sigma_obs))
+    Ps, Lam, K = centralized_riccati(problem)
+    H = A.shape[0]
+    cost = float(np.trace(Ps[0] @ P.Sigma_1))
+    S = np.asarray(P.Sigma_1)                                  # Cov(X_h | Y_{1:h-1})
+    for h in range(H):
+        G = S @ E[h].T @ np.linalg.pinv(E[h] @ S @ E[h].T + So[h], hermitian=True)
+        Sf = S - G @ E[h] @ S                                  # Cov(X_h | Y_{1:h})
+        cost += float(np.trace(Ps[h + 1] @ S0[h]) + np.trace(K[h].T @ Lam[h] @ K[h] @ Sf))
+        S = A[h] @ Sf @ A[h].T + S0[h]
+    return cost
 
 
 class ClosedLoopSample(NamedTuple):
@@ -370,6 +726,7 @@ def closed_loop_costs(problem, rule, xi):
     linear in xi, and feeding the columns of a square root of Cov(xi) gives the exact expected
     cost (:func:`exact_schedule_cost`).
     """
+    problem = as_reference(problem)
     P = problem.params
     Q1, Q2 = np.asarray(P.Q1), np.asarray(P.Q2)
     n, H = problem.agents, problem.horizon
@@ -463,6 +820,7 @@ def closed_loop_costs(problem, rule, xi):
 
 def primitive_sqrt(problem):
     """L with L L' = Cov(xi): xi = z @ L.T for standard normal z."""
+    problem = as_reference(problem)
     S = primitives(problem)[0]
     w, V = np.linalg.eigh(S)
     return V * np.sqrt(np.clip(w, 0, None))
@@ -472,6 +830,7 @@ def exact_schedule_cost(problem, shared):
     """Exact expected control cost of the constant rule "share ``shared`` (options)" by
     :func:`closed_loop_costs`: its cost is a quadratic form xi' M xi, and the sum over the
     columns of a square root L of Cov(xi) is tr(L' M L) = E[xi' M xi]."""
+    problem = as_reference(problem)
     shared = tuple(sorted(shared))
     ctrl = closed_loop_costs(problem, lambda h, x, hs: ([[o for o in shared if o[2] == h]], 0),
                                 primitive_sqrt(problem).T).control

@@ -14,7 +14,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax._numerics import as_jax
-from jcco_jax.search.bounded import bounded_search
+from jcco_jax.search.bounded import bounded_search, node_bounds
 from jcco_jax.core.lqr import centralized_riccati_jit
 from jcco_jax.core.team import (decomposition_tables, max_slots, stage_index,
                                 stage_value_tables)
@@ -147,3 +147,91 @@ def test_full_sharing_is_the_centralized_lqg(kw, rng):
     want = _centralized_lqg(p)
     assert abs(r.full_sharing_control - want) <= 1e-10 * abs(want)
     assert r.full_sharing_control <= r.best_control + 1e-12 * abs(want)   # a lower bound on every schedule
+
+
+NODE_CASES = [                           # full trees of at most 2^8 leaves, every node enumerated
+    dict(structure="one_step_delay", n=3, H=2, dx=2),
+    dict(structure="single_controller", n=2, H=4, delay=3),
+    dict(structure="turn_based", n=2, H=4),
+    dict(structure="release", n=2, H=4),
+    dict(structure="single_controller", n=2, H=3, delay=2, dx=2, singular=True),
+]
+NODE_IDS = ["osd", "sc3", "tb", "release", "singular"]
+
+
+def _exact_tables(p, info):
+    """f: (H, 2^m) from the decomposition's subset-lattice tables (not the stage oracle)."""
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = centralized_riccati_jit(params)
+    _, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
+    return np.asarray(f)
+
+
+@pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)
+def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, rng):
+    """At every node of the search trees (not only the root), the bound the search prunes with
+    is at most the exact minimum over the node's schedules, enumerated with the decomposition's
+    tables, within 1e-9 relative; at the leaves it is that minimum (so a bound inflated by 1 %
+    anywhere fails here), and it is never below the full-sharing value of the node."""
+    p = _case(rng, kw, 0.05)
+    info = jcco_jax.compile_structure(p)
+    f = _exact_tables(p, info)
+    pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(info.horizon + 2)]
+    price = np.asarray(info.layout.option_cost)
+    nodes = node_bounds(p, info=info)
+    assert len(nodes) > 10
+    leaves = 0
+    for nd in nodes:
+        assert len(nd.free) <= 8
+        best = np.inf
+        for k in range(1 << len(nd.free)):
+            S = list(nd.shared) + [o for b, o in enumerate(nd.free) if k >> b & 1]
+            masks = {h: 0 for h in nd.stages}
+            for o in S:
+                opt = info.options[o]
+                for h in nd.stages:
+                    b = pos[h + 1].get((opt.agent, opt.label_time))
+                    if b is not None and h + 1 >= opt.share_time:
+                        masks[h] |= 1 << b
+            best = min(best, sum(f[h, m] for h, m in masks.items()) + price[S].sum())
+        scale = abs(best)
+        assert nd.bound <= best + 1e-9 * scale, (nd, best)
+        if not nd.free:
+            leaves += 1
+            assert abs(nd.bound - best) <= 1e-9 * scale, (nd, best)
+    assert leaves >= 2
+
+
+@pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)
+def test_raw_lower_bound_at_early_stops_against_the_optimum(kw, rng):
+    """SearchResult.lower_bound (the search's own bound, before any clamping) against the
+    decomposition's optimum, at stops that leave a small gap: it never exceeds the optimum
+    by more than 1e-12 and is within the gap target of it, so a bound 1 % too high fails."""
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    for limits in (dict(gap=2e-3), dict(gap=5e-3, batch_nodes=1), dict(max_nodes=2, batch_nodes=1)):
+        r, st = bounded_search(p, info=info, time_limit=None, progress=False, **limits)
+        assert r.lower_bound <= opt + 1e-12 * abs(opt), limits
+        if "gap" in limits:
+            assert r.lower_bound >= (1 - limits["gap"]) * r.best_total - 1e-12 * abs(opt), limits
+        if r.proven_optimal:
+            assert abs(r.lower_bound - opt) <= 1e-9 * abs(opt) and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+
+
+def test_stage_cost_is_not_supermodular():
+    """Why the search does not use sum-of-singleton bounds: f_h is not supermodular (gains do
+    not diminish) on a random one-step-delay stage; sharing one observation can raise the gain
+    of another (docs/bounded.md).  Values from the decomposition's tables."""
+    p = random_problem(np.random.default_rng(3), "one_step_delay", n=5, H=1, dx=2)
+    info = jcco_jax.compile_structure(p)
+    f = _exact_tables(p, info)[0]
+    m = len(info.slots[1])
+    worst = 0.0
+    for S in range(1 << m):
+        for j in range(m):
+            for k in range(j + 1, m):
+                if not (S >> j & 1 or S >> k & 1):
+                    worst = max(worst, f[S | 1 << j] + f[S | 1 << k] - f[S] - f[S | 1 << j | 1 << k])
+    assert worst > 1e-6 * abs(f[0])

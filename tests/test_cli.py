@@ -68,9 +68,9 @@ def test_report_and_output_file(capsys, paper_path, tmp_path):
     out_file = tmp_path / "answer.json"
     code, out, _ = run(capsys, "solve", str(paper_path), "-o", str(out_file))
     assert code == 0
-    assert "share Y_{1,1} at time 1" in out and "share Y_{2,2} at time 2" in out
+    assert "    Y_{1,1} at 1, Y_{2,2} at 2" in out.splitlines()
     assert "45.947440" in out and "46.347440" in out
-    assert "U_{2,2} = -0.079 Y_{1,1} -0.038 Y_{2,1} -0.123 U_{1,1} -0.110 U_{2,1} -0.410 Y_{2,2}" in out
+    assert "U_{2,2} =" not in out                                      # the gains only with --policy
     assert json.loads(out_file.read_text())["optimal"]["bits"] == [1, 0, 0, 1]
     assert [p.name for p in tmp_path.iterdir()] == ["answer.json"]   # no temporary left behind
 
@@ -163,3 +163,231 @@ def test_relax_errors_are_one_line(capsys, paper_path):
     for args in (["--steps", "0"], ["--learning-rate", "-1"]):
         code, out, err = run(capsys, "relax", str(paper_path), *args)
         assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and err.startswith("jcco: error:")
+
+
+# ----------------------------------------------------------------------------- issue 20: flags, messages, files
+
+def _paper_with_alpha(tmp_path, paper_dict, alpha, name="alpha.json"):
+    path = tmp_path / name
+    path.write_text(json.dumps(dict(paper_dict, communication={"cost_per_element": alpha})))
+    return path
+
+
+def test_alpha_overrides_the_file(capsys, paper_path, paper_dict, tmp_path):
+    """--alpha 0.05 gives the answer of a file that says 0.05 (one price, or one per agent)."""
+    for flag, in_file in (("0.05", 0.05), ("0.05,0.3", [0.05, 0.3])):
+        code, out, err = run(capsys, "solve", str(paper_path), "--json", "--alpha", flag)
+        assert code == 0, err
+        code, ref, _ = run(capsys, "solve", str(_paper_with_alpha(tmp_path, paper_dict, in_file)), "--json")
+        assert json.loads(out) == json.loads(ref)
+    assert json.loads(out)["optimal"]["communication_cost"] == pytest.approx(
+        sum(a * b for a, b in zip([0.05, 0.3, 0.05, 0.3], json.loads(out)["optimal"]["bits"])), abs=1e-15)
+    code, out, _ = run(capsys, "solve", str(paper_path), "--alpha", "0.05")
+    assert "  baseline one_step_delay; price alpha = 0.05 per shared element" in out.splitlines()
+
+
+@pytest.mark.parametrize("flag, line", [
+    ("-0.1", "jcco: error: --alpha: prices must be >= 0, got -0.1"),
+    ("0.1,0.2,0.3", "jcco: error: --alpha: expected 1 price or 2 (one per agent), got 3"),
+    ("cheap", "jcco: error: --alpha: expected a number or one per agent separated by commas (e.g. 0.1 or "
+              "0.1,0.2,0.3), got 'cheap'"),
+    ("nan", "jcco: error: --alpha: prices must be finite numbers, got nan"),
+])
+def test_alpha_errors_are_one_exact_line(capsys, paper_path, flag, line):
+    for command in ("solve", "stationary", "relax"):
+        code, out, err = run(capsys, command, str(paper_path), f"--alpha={flag}")
+        assert (code, out, err) == (2, "", line + "\n"), command
+
+
+def _ti_file(tmp_path, alpha=0.1):
+    """A 2-agent scalar time-invariant problem (period 1) for ``jcco stationary``."""
+    import numpy as np
+    from jcco_jax import time_invariant_problem
+    from jcco_jax.problem import problem_to_dict
+    p = time_invariant_problem(A=[[0.95]], B=[[[1.0]], [[-0.8]]], E=[[[1.1]], [[0.9]]], Sigma_0=[[0.6]],
+                               Sigma_obs=[[[1.2]], [[0.7]]], Q1=[[1.0]], Q2=np.eye(2), Sigma_1=[[1.0]],
+                               baseline={"structure": "one_step_delay"}, alpha=alpha, horizon=4)
+    path = tmp_path / f"ti-{alpha}.json"
+    path.write_text(json.dumps(problem_to_dict(p)))
+    return path
+
+
+def test_alpha_on_stationary_and_relax(capsys, tmp_path, paper_path, paper_dict):
+    code, out, err = run(capsys, "stationary", str(_ti_file(tmp_path)), "--json", "--alpha", "0.02")
+    assert code == 0, err
+    code, ref, _ = run(capsys, "stationary", str(_ti_file(tmp_path, 0.02)), "--json")
+    a, b = json.loads(out), json.loads(ref)
+    a.pop("seconds", None), b.pop("seconds", None)
+    assert a == b
+    # the relaxation with test_relax_json_and_compare's sizes (its compiled programs)
+    code, out, err = run(capsys, "relax", str(paper_path), "--json", "--alpha", "0.05", "--steps", "60",
+                         "--restarts", "4", "--no-progress")
+    assert code == 0, err
+    code, ref, _ = run(capsys, "relax", str(_paper_with_alpha(tmp_path, paper_dict, 0.05)), "--json", "--steps", "60",
+                       "--restarts", "4", "--no-progress")
+    a, b = json.loads(out), json.loads(ref)
+    for d in (a, b):
+        d.pop("seconds")
+    assert a == b
+
+
+def test_bad_flag_prints_the_subcommands_usage(capsys, paper_path):
+    for command, first in (("solve", "usage: jcco solve "), ("stationary", "usage: jcco stationary "),
+                           ("relax", "usage: jcco relax "), ("check", "usage: jcco check ")):
+        with pytest.raises(SystemExit) as e:
+            main([command, str(paper_path), "--alhpa", "0.1"])
+        assert e.value.code == 2
+        out, err = capsys.readouterr()
+        lines = err.splitlines()
+        assert out == "" and lines[0].startswith(first), err
+        assert lines[-1] == f"jcco {command}: error: unrecognized arguments: --alhpa 0.1"
+
+
+def test_version(capsys):
+    import jcco_jax
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out == f"jcco {jcco_jax.__version__}\n"
+
+
+def test_every_flag_has_help():
+    import argparse
+
+    from jcco_jax.cli import _parser
+    p = _parser()
+    missing = []
+    for name, sub in [("jcco", p)] + sorted(p.subcommands.items()):
+        for act in sub._actions:
+            if isinstance(act, (argparse._HelpAction, argparse._SubParsersAction)):
+                continue
+            if not (act.help or "").strip():
+                missing.append(f"{name} {act.option_strings or act.dest}")
+    assert not missing, missing
+    assert set(p.subcommands) >= {"solve", "check", "relax", "stationary", "experiment"}
+
+
+def test_check_help_says_what_is_checked_and_what_exit_2_means(capsys):
+    with pytest.raises(SystemExit):
+        main(["check", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for words in ("Assumption 1", "Assumption 2", "Assumption 3", "partial nestedness",
+                  "Exit status 0: every condition holds", "2: a condition fails or the file is invalid"):
+        assert words in text, words
+
+
+def test_all_schedules_advice_names_the_real_fix(capsys, tmp_path, rng):
+    from jcco_jax.problem import problem_to_dict
+    from problems import random_problem
+    p = random_problem(rng, "one_step_delay", n=2, H=32)          # 2^64 schedules, small decomposition tables
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps(problem_to_dict(p)))
+    code, out, err = run(capsys, "solve", str(path), "--json", "--all-schedules", "--method", "decomposition")
+    assert code == 2 and out == ""
+    assert err.startswith("jcco: error: --all-schedules: 1.845e+19 schedules (about ")
+    assert err.endswith("cannot be enumerated; leave out --all-schedules (the optimum alone needs no enumeration)\n")
+    assert "--method decomposition" not in err
+
+
+def _no_matplotlib(monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)           # `import matplotlib` raises ImportError
+
+
+def test_experiment_without_matplotlib_refuses_before_any_work(capsys, tmp_path, monkeypatch):
+    _no_matplotlib(monkeypatch)
+    import jcco_jax.experiment
+    monkeypatch.setattr(jcco_jax.experiment, "run_experiment", lambda *a, **k: pytest.fail("work was started"))
+    code, out, err = run(capsys, "experiment", "--out", str(tmp_path / "vi"))
+    assert (code, out) == (2, "")
+    assert err == ("jcco: error: jcco experiment: the figures need matplotlib, which is not installed: "
+                   "pip install '.[plot]' (or run with --no-figures)\n")
+    assert not (tmp_path / "vi").exists()
+
+
+def test_plot_without_matplotlib_refuses_before_any_work(capsys, paper_path, tmp_path, monkeypatch):
+    _no_matplotlib(monkeypatch)
+    import jcco_jax.problem
+    monkeypatch.setattr(jcco_jax.problem, "load_problem", lambda *a, **k: pytest.fail("work was started"))
+    for command in ("solve", "stationary"):
+        code, out, err = run(capsys, command, str(paper_path), "--plot", str(tmp_path / "s.png"))
+        assert (code, out, err) == (2, "", "jcco: error: --plot: needs matplotlib, which is not installed: "
+                                           "pip install '.[plot]'\n"), command
+
+
+def test_plot_of_several_files_is_refused(capsys, paper_path, tmp_path):
+    code, out, err = run(capsys, "solve", str(paper_path), str(paper_path), "--plot", str(tmp_path / "s.png"))
+    assert (code, out, err) == (2, "", "jcco: error: --plot: draws one problem's answer; give one problem file\n")
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o002, 0o664), (0o077, 0o600)])
+def test_files_honour_the_umask(capsys, paper_path, tmp_path, umask, mode):
+    old = os.umask(umask)
+    try:
+        code, _, _ = run(capsys, "solve", str(paper_path), "-o", str(tmp_path / "a.json"))
+        from jcco_jax.answers import write_atomic
+        write_atomic(str(tmp_path / "b.txt"), b"bytes")
+    finally:
+        os.umask(old)
+    assert code == 0
+    for name in ("a.json", "b.txt"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == mode, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.txt"]
+
+
+def test_write_atomic_is_whole_or_nothing(tmp_path):
+    from jcco_jax.answers import write_atomic
+    target = tmp_path / "x.json"
+    target.write_text("old")
+
+    class Boom(str):
+        def encode(self, *a, **k):
+            raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_atomic(str(target), Boom("new"))
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["x.json"]
+
+
+def test_enable_compilation_cache(tmp_path, monkeypatch):
+    import jax
+
+    import jcco_jax
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    try:
+        target = tmp_path / "cache" / "xla"
+        assert jcco_jax.enable_compilation_cache(target) == str(target)
+        assert target.is_dir() and jax.config.jax_compilation_cache_dir == str(target)
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+        assert jcco_jax.enable_compilation_cache() == str(tmp_path / "xdg" / "jcco_jax" / "xla")
+        (tmp_path / "file").write_text("")
+        assert jcco_jax.enable_compilation_cache(tmp_path / "file" / "x") is None     # cannot be created
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+
+
+def test_the_library_changes_nothing_at_import():
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    code = "import jax, jcco_jax; print(jax.config.jax_compilation_cache_dir, jax.config.jax_enable_x64)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["None", "False"]
+
+
+def test_relax_shows_a_progress_bar_unless_told_not_to(capsys, paper_path, monkeypatch):
+    import importlib
+    mods = [importlib.import_module(m) for m in ("jcco_jax.relaxation", "jcco_jax.relaxation.search")]
+    real, seen = mods[0].relax_search, []
+
+    def spy(*a, **k):
+        seen.append(k.get("progress"))
+        return real(*a, **k)
+
+    for m in mods:                                  # wherever the CLI imports it from
+        monkeypatch.setattr(m, "relax_search", spy)
+    for extra in ((), ("--no-progress",)):
+        code, _, err = run(capsys, "relax", str(paper_path), "--json", "--steps", "60", "--restarts", "4", *extra)
+        assert code == 0, err
+    assert seen == [True, False]

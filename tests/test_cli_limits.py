@@ -71,20 +71,26 @@ def test_time_limit_answers_with_a_certified_bound(capsys, tmp_path, rng):
     p = random_problem(rng, "turn_based", n=3, H=6, alpha=0.01)
     opt = jcco_jax.decomposition_search(p).best_total
     path = _write(tmp_path, p)
-    for extra in (["--time-limit", "1e-9"], ["--gap", "0.5"], []):
+    from jcco_jax.search.bounded import bounded_search
+    for extra, limits in ((["--time-limit", "1e-9"], dict(time_limit=1e-9)), (["--gap", "0.002"], dict(gap=0.002)),
+                          ([], {})):
         code, out, err = run(capsys, "solve", path, "--json", "--method", "bounded", "--no-policy", *extra)
         assert code == 0, err
         ans = json.loads(out)
         b, total = ans["bound"], ans["optimal"]["total_cost"]
-        assert b["lower"] <= opt + 1e-12 * opt and total >= opt - 1e-12 * opt
-        assert b["lower"] >= ans["full_sharing"]["control_cost"] - 1e-12 * opt
-        if extra[:1] == ["--time-limit"]:
-            assert not b["proven_optimal"] and b["lower"] < total     # it really stopped early
-        if extra[:1] == ["--gap"]:
-            assert b["proven_optimal"] or b["gap"] <= 0.5
-        assert b["gap"] == pytest.approx((total - b["lower"]) / total, abs=1e-15)
+        # the search's own bound, raw (before bound_json clamps it), against the exact optimum
+        raw, _ = bounded_search(p, progress=False, **{"time_limit": None, **limits})
+        assert raw.lower_bound <= opt + 1e-12 * opt and total >= opt - 1e-12 * opt
+        assert raw.lower_bound >= ans["full_sharing"]["control_cost"] - 1e-12 * opt
+        if extra[:1] == ["--time-limit"]:                           # stopped at once: a root bound
+            assert not b["proven_optimal"] and raw.lower_bound < opt * (1 - 1e-6)
+            assert abs(b["lower"] - raw.lower_bound) <= 1e-12 * opt   # the JSON's lower is that bound
+        if extra[:1] == ["--gap"]:                                  # within 0.2 %: a bound 1 % high fails
+            assert raw.lower_bound >= (1 - 0.002) * raw.best_total - 1e-12 * opt
+            assert b["proven_optimal"] or b["gap"] <= 0.002
+        assert abs(b["gap"] * total - (total - b["lower"])) <= 1e-12 * opt
         if b["proven_optimal"]:
-            assert abs(total - opt) <= 1e-9 * opt and b["gap"] == 0.0
+            assert abs(total - opt) <= 1e-9 * opt and b["gap"] == 0.0 and b["lower"] == total
     assert b["proven_optimal"]                                  # no limit: proven
     code, out, err = run(capsys, "solve", path, "--method", "bounded", "--time-limit", "1e-9")
     assert code == 0 and "lower bound" in out and "full sharing" in out

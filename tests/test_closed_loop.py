@@ -92,8 +92,9 @@ def _paired(problem, table, rules, xi):
 
     y = control + communication - martingale has the mean of the total cost (the martingale is
     the zero-mean term 2 W_{0,h}' P_{h+1}(A X_h + B U_h)); returns, per rule, the mean excess
-    D, its standard error, and the excess the open-loop costs of the realised histories predict
-    (mean over paths of J(history) - J*) with the standard error of D minus that prediction."""
+    D, its standard error, the excess the open-loop costs of the realised histories predict
+    (mean over paths of J(history) - J*), D minus that prediction with its standard error, and
+    the fraction of paths whose history is not the optimal one."""
     def y(o):
         return o.control + o.communication - o.martingale
 
@@ -105,7 +106,9 @@ def _paired(problem, table, rules, xi):
         d = y(o) - y0
         j = np.array([table.cost[frozenset(hs)] for hs in o.histories])[o.history] - table.optimum
         se = lambda v: float(v.std(ddof=1) / np.sqrt(len(v)))  # noqa: E731
-        out.append((float(d.mean()), se(d), float(j.mean()), float((d - j).mean()), se(d - j)))
+        opt = frozenset(table.best)
+        dev = float(np.mean(np.array([frozenset(hs) != opt for hs in o.histories])[o.history]))
+        out.append((float(d.mean()), se(d), float(j.mean()), float((d - j).mean()), se(d - j), dev))
     return y0, out
 
 
@@ -176,7 +179,7 @@ def test_no_closed_loop_rule_beats_the_open_loop_optimum(paper, paper_table, see
     y0, res = _paired(paper, table, [r for _, r in rules], xi)
     se0 = y0.std(ddof=1) / np.sqrt(len(y0))
     assert abs(y0.mean() - table.optimum) < BAND * se0            # the oracle attains J* (SE 0.08)
-    for (name, _), (d, se, pred, resid, se_r) in zip(rules, res):
+    for (name, _), (d, se, pred, resid, se_r, _) in zip(rules, res):
         seen.append((name, d, se, pred))
         assert d >= -BAND * se, (name, d, se)                    # never better than the optimum
         assert abs(resid) <= BAND * se_r, (name, d, pred, se_r)  # no gain from the data
@@ -198,30 +201,83 @@ def test_no_closed_loop_rule_beats_the_optimum_random_single_controller(seed):
     xi = _paths(p, RANDOM_PATHS, seed)
     m1 = tuple(o for o in table.best if o[2] == 1)
     alt1 = [(), ((2, 1, 1),)][m1 == ()]
-    rules = []
-    for c in (0.3, 1.0, 3.0):
-        rules += [threshold_rule(table, 1, c, m1, alt1), threshold_rule(table, 1, c, alt1, m1)]
-    m2 = tuple(o for o in table.best if o[2] == 2)
-    alt2 = [(), ((2, 2, 2),)][m2 == ()]
-    xs = []
+    xs = {1: [], 2: []}
 
     def record(h, x, hs):
-        if h == 2:
-            xs.append(x[:, 0])
+        xs[h].append(x[:, 0]) if h in xs else None
         return optimal_rule(table)(h, x, hs)
 
     R.closed_loop_costs(p, record, xi[:4000])
-    x2 = np.concatenate(xs)
+    x1, x2 = np.concatenate(xs[1]), np.concatenate(xs[2])
+    rules = []
+    for q in (0.1, 0.5, 0.9):         # thresholds at quantiles of |xhat| at time 1: each rule deviates
+        c = float(np.quantile(np.abs(x1), q))
+        rules += [threshold_rule(table, 1, c, m1, alt1), threshold_rule(table, 1, c, alt1, m1)]
+    m2 = tuple(o for o in table.best if o[2] == 2)
+    alt2 = [(), ((2, 2, 2),)][m2 == ()]
     # at time 2 the paired variance is larger (dropping Y_{2,2} moves the controls a lot): the
     # rules deviate on 10 % of the paths, which keeps 6 SE below the gap
     rules += [threshold_rule(table, 2, float(np.quantile(np.abs(x2), 0.9)), m2, alt2),
               threshold_rule(table, 2, float(np.quantile(x2, 0.9)), m2, alt2, signed=True)]
     _, res = _paired(p, table, rules, xi)
-    for k, (d, se, pred, resid, se_r) in enumerate(res):
+    for k, (d, se, pred, resid, se_r, dev) in enumerate(res):
+        assert 0.05 < dev < 0.95, (k, dev)                          # the rule deviates from the optimum
         assert d >= -BAND * se and abs(resid) <= BAND * se_r, (k, d, se, pred, resid, se_r)
         assert DETECT * max(se, se_r) < table.gap, (k, se, se_r, table.gap)
-    assert any(d > BAND * se for d, se, *_ in res)                # some rule is seen to be worse
-    print("\n".join(f"D={d:.5f} SE={se:.5f} open-loop excess={pr:.5f} gap={table.gap:.4f}" for d, se, pr, *_ in res))
+    # detection with asserted power: every rule's excess is above its detectable 6 SE, and every
+    # rule is seen as worse than the optimum (>= 4 SE)
+    assert all(pred > DETECT * se and d > BAND * se for d, se, pred, *_ in res), res
+    print("\n".join(f"D={d:.5f} SE={se:.5f} open-loop excess={pr:.5f} deviating={dev:.2f} gap={table.gap:.4f}"
+                    for d, se, pr, _, _, dev in res))
+
+
+def test_library_simulator_by_paired_monte_carlo(paper, paper_table, seed):
+    """The library's simulator (simulate_closed_loop: two-phase filter and Algorithm 1's controls,
+    simulated forward) in a paired Monte Carlo of its own (20,000 common paths, the oracle's
+    zero-mean martingale of the same paths as control variate): rules that deviate from the
+    optimum (always M_2 = {} instead of the best: the best/second-best gap 0.0161; drop the best
+    M_2 above the median of |xhat|; another M_1: 0.103) cost, by the library, what the open-loop
+    costs of their histories predict (4 SE), none beats J*, and those whose excess is above 6 SE
+    are seen to be worse (>= 4 SE); 6 SE is asserted below the excess of another M_1 (measured
+    6 SE = 0.018); at 20,000 paths the gap 0.0161 is not (6 SE = 0.032: the oracle's 200,000-path
+    test above resolves it)."""
+    table = paper_table
+    info = jcco_jax.compile_structure(paper)
+    xi = _paths(paper, 20_000, seed)
+    best2 = tuple(o for o in table.best if o[2] == 2)
+    m1 = [(1, 1, 1), (2, 1, 1)]
+    cont = tuple(o for o in table.continuation(m1, 2) if o[2] == 2)
+    seen = []
+
+    def record(h, x, hs):
+        seen.append(np.abs(x[:, 0])) if h == 2 else None
+        return optimal_rule(table)(h, x, hs)
+
+    R.closed_loop_costs(paper, record, xi[:4000])
+    median = float(np.median(np.concatenate(seen)))
+    rules = [("always M2 = {}", threshold_rule(table, 2, -1.0, best2, ()), False),
+             ("M2 = {} above the median", threshold_rule(table, 2, median, best2, ()), False),
+             ("another M1", threshold_rule(table, 2, -1.0, (), cont, prefix=m1), True)]
+
+    def y(rule):
+        ref = R.closed_loop_costs(paper, rule, xi)
+        lib = simulate_closed_loop(paper, _library_rule(info, rule), noise=_noise(paper, xi)).costs
+        j = np.array([table.cost[frozenset(hs)] for hs in ref.histories])[ref.history] - table.optimum
+        return lib - ref.martingale, j
+
+    y0, _ = y(optimal_rule(table))
+    assert abs(y0.mean() - table.optimum) < BAND * y0.std(ddof=1) / np.sqrt(len(y0))
+    for name, rule, power in rules:
+        yr, j = y(rule)
+        d = yr - y0
+        dm, se = d.mean(), d.std(ddof=1) / np.sqrt(len(d))
+        se_r = (d - j).std(ddof=1) / np.sqrt(len(d))
+        assert 0 < np.mean(j > 0) and abs(dm - j.mean()) <= BAND * max(se_r, 1e-12), (name, dm, j.mean(), se_r)
+        assert dm >= -BAND * se, (name, dm, se)
+        if power:
+            assert DETECT * se < j.mean(), (name, se, j.mean())
+        if j.mean() > DETECT * se:
+            assert dm > BAND * se, (name, dm, se)
 
 
 def _library_rule(info, rule):

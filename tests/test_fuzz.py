@@ -1,15 +1,27 @@
 """Property-based fuzzing of the problem file.
 
-Every mutated file is either solved, and then its answer is re-checked against the Ho-Chu
-reference (every schedule of the paper-sized problem: the optimum, the chosen schedule's cost
-and the exact cost of the returned policy), or refused with the library's own one-line error.
-A "numerical failure" refusal fails the test unless the input is extreme in the way named
-here (a finite number beyond 1e100 or a nonzero one below 1e-100 in magnitude).  Half of
-the mutations keep the file valid (rescaled matrices, perturbed entries, singular
-covariances, other prices and protocols), so that at least half of the cases are solved.
+Each mutated file is written as JSON text and read by both sides: the library
+(``jcco_jax.load_problem``, then ``solve``) and the reference's independent validity check
+(``reference.file_error``: the spec's format and the paper's conditions, computed from the
+text alone, no library code).  The reference decides what must happen:
+
+* a valid file must be solved, and the answer is re-checked against the Ho-Chu reference on
+  the reference's own parse (every schedule: the optimum, the chosen schedule's cost and the
+  exact cost of the returned policy, 1e-9 of the largest cost);
+* an invalid file must be refused with the library's one-line ``ProblemError``;
+* a valid file may be refused only with "numerical failure", and only where named here: a
+  finite entry beyond 1e100 or a nonzero one below 1e-100 in magnitude, dynamics |A| >= 1e3
+  (at most 5 % of the cases), or the known failure of the strict xfail below.
+
+Mutations: one to three of targeted kinds (rescaled matrices, sign flips, perturbed and zeroed
+entries, singular covariances, other prices, each named protocol with the other agents' B set
+to zero or left as it is) and "structural" ones (replace, scale, delete or duplicate a random
+node); every kind is asserted to yield both valid and invalid files over the run, and some
+files break the paper's conditions (not only the format).
 """
 
 import copy
+import json
 import math
 
 import numpy as np
@@ -20,7 +32,7 @@ from hypothesis import strategies as st
 import jcco_jax
 import reference as R
 from jcco_jax import ProblemError
-from jcco_jax.problem import problem_from_dict
+from problems import write_and_load
 
 EXAMPLES = 300
 EXTREME = 1e100          # a numerical failure is accepted only for inputs beyond this scale ...
@@ -42,7 +54,7 @@ _OPS = st.sampled_from(["replace", "replace", "replace", "scale", "scale", "dele
 _STRUCTURAL = st.tuples(st.just("structural"), st.lists(st.integers(0, 50), min_size=1, max_size=6), _OPS, _VALUES,
                         st.sampled_from([-1.0, 0.0, 1e-12, 1e-6, 1e6, 1e12, 1e200]))
 _FIELDS = ["A", "B", "E", "Sigma_1", "Sigma_0", "Sigma_obs", "Q1", "Q2"]
-_VALID = st.one_of(      # mutations that keep the file valid
+_VALID = st.one_of(      # targeted mutations: most keep the file valid (see _valid)
     st.tuples(st.just("scale_field"), st.sampled_from(_FIELDS), st.just(0),
               st.sampled_from([1e-12, 1e-6, 1e-3, 0.1, 0.5, 2.0, 10.0, 1e3, 1e6, 1e12])),
     st.tuples(st.just("sign_field"), st.sampled_from(["A", "B", "E"]), st.just(0), st.just(-1.0)),
@@ -52,8 +64,10 @@ _VALID = st.one_of(      # mutations that keep the file valid
               st.just(0.0)),
     st.tuples(st.just("alpha"), st.just("communication"), st.integers(0, 1),
               st.floats(0, 5, allow_nan=False)),
-    st.tuples(st.just("structure"), st.sampled_from(["one_step_delay", "one_direction_one_step_delay", "turn_based"]),
-              st.just(0), st.just(0.0)),
+    st.tuples(st.just("structure"), st.sampled_from(["one_step_delay", "one_direction_one_step_delay", "turn_based",
+                                                      "single_controller"]),
+              st.sampled_from([0, 2, 3]), st.just(0.0)),
+    st.tuples(st.just("zero_entry"), st.sampled_from(["B", "E"]), st.integers(0, 50), st.just(0.0)),
 )
 
 
@@ -106,7 +120,9 @@ def _numbers(x):
 
 
 def _valid(d, kind, field, where, value):
-    """A mutation that keeps the paper example valid (PSD stays PSD, shapes stay)."""
+    """A targeted mutation of the paper example (PSD stays PSD, shapes stay): valid on its own, except
+    a named protocol with B left as it is (where = 0: the other agents may not control) and a zeroed
+    E entry (may leave an action no other agent sees: Assumption 3)."""
     if kind == "scale_field":
         d[field] = _scale(d[field], value)
     elif kind == "sign_field":
@@ -129,14 +145,26 @@ def _valid(d, kind, field, where, value):
             d[field][h][(where // 2) % len(d[field][h])] = [[0.0]]
     elif kind == "alpha":
         d["communication"] = {"cost_per_element": value if where == 0 else [value, 2 * value]}
-    elif kind == "structure":
-        d["baseline"] = {"structure": field}
+    elif kind == "zero_entry":     # B_{i,h} = 0 (an unused action) or E_{i,h} = 0 (may break Assumption 3)
+        h = where % len(d[field])
+        d[field][h][(where // 2) % len(d[field][h])] = [[0.0]]
+    elif kind == "structure":      # where = 2, 3: the other agents' B set to zero (single controller's delay);
+        #                            where = 0: B left as it is (invalid for a declared controller)
+        d["baseline"] = {"structure": field, "delay": max(where, 2)} if field == "single_controller" else \
+            {"structure": field}
+        n = len(d["B"][0]) if where and isinstance(d.get("B"), list) and d["B"] and isinstance(d["B"][0], list) else 0
+        for h, per in enumerate(d["B"] if n else []):
+            for i in range(len(per) if isinstance(per, list) else 0):
+                ctrl = i == 0 if field == "single_controller" else (h % n == i if field == "turn_based" else True)
+                if not ctrl:
+                    per[i] = _scale(per[i], 0.0)
 
 
 def _check_against_reference(problem, sol, rtol=1e-9):
-    """The solver's answer against every schedule's Ho-Chu cost and the policy's exact cost:
-    the reported control cost is the exact cost of the returned policy, and the reported
-    optimum equals the reference's minimum over every schedule (1e-9 of the largest cost)."""
+    """The solver's answer against every schedule's Ho-Chu cost and the policy's exact cost, on
+    the reference's own parse ``problem`` of the file: the reported control cost is the exact
+    cost of the returned policy, and the reported optimum equals the reference's minimum over
+    every schedule (1e-9 of the largest cost)."""
     opts, bits, ctrl, tot = R.all_schedule_costs(problem)
     assert [tuple(o) for o in sol.info.options] == opts
     scale = max(1.0, float(np.abs(tot).max()))
@@ -152,6 +180,11 @@ def _fast_state(d):
         return max(abs(v) for v in _numbers(d["A"])) >= FAST_STATE
     except (KeyError, TypeError, ValueError):
         return False
+
+
+def _extreme(d):
+    finite = [abs(v) for v in _numbers(d) if math.isfinite(v) and v != 0]
+    return bool(finite) and (max(finite) > EXTREME or min(finite) < 1 / EXTREME)
 
 
 def _known_noise_free_fast_state(d):
@@ -171,26 +204,48 @@ def _paper_variant(paper_dict, a_scale):
     return d
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: with a noise-free observation (Sigma_obs of Y_{1,1} = 0) and A "
+KNOWN = "numerical failure: the policy's cost disagrees with the search"
+
+
+@pytest.mark.xfail(strict=True, raises=ProblemError,
+                   reason="library bug: with a noise-free observation (Sigma_obs of Y_{1,1} = 0) and A "
                    "scaled by 1e4 the Theorem 4 path and the decomposition lose 7e-8 relative accuracy (Schur "
                    "complements of a 1e8 prior variance down to O(1) in the covariance-form filter), so solve() "
-                   "refuses a valid problem with 'numerical failure: the policy's cost disagrees with the search'")
+                   f"refuses a valid problem with '{KNOWN} (check scaling)'")
 def test_noise_free_observation_of_a_fast_state(paper_dict):
-    p = problem_from_dict(_paper_variant(paper_dict, 1e4))
-    sol = jcco_jax.solve(p)
-    exact = R.policy_cost(p, sol.policy.G_obs)
+    d = _paper_variant(paper_dict, 1e4)
+    assert R.file_error(d) is None                 # the file is valid
+    p = write_and_load(d)
+    try:
+        sol = jcco_jax.solve(p)
+    except ProblemError as e:                      # only this refusal is the expected failure
+        assert str(e).startswith(KNOWN), str(e)
+        raise
+    exact = R.policy_cost(R.as_reference(p), sol.policy.G_obs)
     assert abs(sol.control_cost - exact) <= 1e-9 * exact
 
 
 def test_noise_free_observation_of_a_moderate_state_is_solved(paper_dict):
     """The same problem with A scaled by 1e2 is solved, and matches the reference."""
-    p = problem_from_dict(_paper_variant(paper_dict, 1e2))
-    _check_against_reference(p, jcco_jax.solve(p))
+    d = _paper_variant(paper_dict, 1e2)
+    assert R.file_error(d) is None
+    p = write_and_load(d)
+    _check_against_reference(R.as_reference(p), jcco_jax.solve(p))
 
 
-def test_mutated_problems_solve_or_fail_cleanly(paper_dict):
-    counts = {"solved": 0, "refused": 0, "extreme numerical failure": 0, "known numerical failure (xfail test)": 0,
-              "numerical failure, fast state (named)": 0, "solved, fast state (1e-6)": 0}
+def _kind(m):
+    """The kind of a mutation: each valid kind (the protocols one by one), and "structural" (replace, scale,
+    delete or duplicate a random node; meant to break the file, and valid where it hits a harmless node)."""
+    return f"structure:{m[1]}" if m[0] == "structure" else m[0]
+
+
+
+def test_mutated_problems_solve_or_fail_cleanly(paper_dict, tmp_path):
+    counts = {"valid, solved": 0, "invalid, refused": 0, "invalid (conditions), refused": 0,
+              "valid, extreme numerical failure": 0, "valid, known numerical failure (xfail test)": 0,
+              "valid, numerical failure, fast state (named)": 0, "valid, solved, fast state (1e-6)": 0}
+    kinds = {}                 # mutation kind -> [valid files, invalid files] it took part in
+    path = tmp_path / "mutated.json"
 
     @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
               database=None)
@@ -198,42 +253,54 @@ def test_mutated_problems_solve_or_fail_cleanly(paper_dict):
     def run(mutations):
         d = copy.deepcopy(paper_dict)
         for m in mutations:
-            if m[0] == "structural":
-                _apply(d, *m[1:])
-            else:
-                _valid(d, *m)
+            try:
+                if m[0] == "structural":
+                    _apply(d, *m[1:])
+                else:
+                    _valid(d, *m)
+            except (TypeError, KeyError, IndexError, AttributeError, ZeroDivisionError):
+                pass            # a "valid" kind after a structural change that removed its target
+        text = json.dumps(d)    # NaN and Infinity become the non-JSON literals both readers refuse
+        path.write_text(text)
+        verdict = R.file_error(text)
+        for m in mutations:
+            kinds.setdefault(_kind(m), [0, 0])[verdict is not None] += 1
         try:
-            problem = problem_from_dict(d)
-            sol = jcco_jax.solve(problem)
+            sol = jcco_jax.solve(jcco_jax.load_problem(path))
         except ProblemError as e:
             msg = str(e)
             assert msg and "\n" not in msg
-            if "numerical failure" in msg:
-                finite = [abs(v) for v in _numbers(d) if math.isfinite(v) and v != 0]
-                if _known_noise_free_fast_state(d):
-                    counts["known numerical failure (xfail test)"] += 1
-                    return
-                if _fast_state(d):
-                    counts["numerical failure, fast state (named)"] += 1
-                    return
-                assert finite and (max(finite) > EXTREME or min(finite) < 1 / EXTREME), (msg, mutations)
-                counts["extreme numerical failure"] += 1
+            if verdict is not None:
+                counts["invalid (conditions), refused" if verdict.kind == "conditions" else "invalid, refused"] += 1
+                return
+            # a valid file: refused only for a named numerical reason
+            assert "numerical failure" in msg, ("valid file refused", msg, mutations)
+            if _known_noise_free_fast_state(d):
+                counts["valid, known numerical failure (xfail test)"] += 1
+            elif _fast_state(d):
+                counts["valid, numerical failure, fast state (named)"] += 1
             else:
-                counts["refused"] += 1
+                assert _extreme(d), ("valid file refused", msg, mutations)
+                counts["valid, extreme numerical failure"] += 1
             return
+        assert verdict is None, ("invalid file solved", str(verdict), mutations)
         for v in (sol.control_cost, sol.total_cost, sol.communication_cost, sol.search.no_sharing_control):
             assert math.isfinite(v)
         assert np.all(np.isfinite(sol.policy.G_obs))
+        ref = R.parse_problem(text)
         if _fast_state(d):
-            _check_against_reference(problem, sol, rtol=1e-6)
-            counts["solved, fast state (1e-6)"] += 1
+            _check_against_reference(ref, sol, rtol=1e-6)
+            counts["valid, solved, fast state (1e-6)"] += 1
             return
-        _check_against_reference(problem, sol)
-        counts["solved"] += 1
+        _check_against_reference(ref, sol)
+        counts["valid, solved"] += 1
 
     run()
     total = sum(counts.values())
     print(counts)
-    solved = counts["solved"] + counts["solved, fast state (1e-6)"]
-    assert total >= EXAMPLES and solved >= 0.5 * total and counts["solved"] >= 0.4 * total, counts
-    assert counts["numerical failure, fast state (named)"] <= 0.05 * total, counts
+    print(kinds)
+    assert total >= EXAMPLES, counts
+    assert counts["valid, numerical failure, fast state (named)"] <= 0.05 * total, counts
+    assert counts["invalid (conditions), refused"] >= 0.02 * total, counts     # the paper's conditions are exercised
+    both = {k: v for k, v in kinds.items() if min(v) == 0}
+    assert not both, f"mutation kinds that yielded only valid or only invalid files: {both}"

@@ -4,10 +4,9 @@ import json
 
 import chex
 import numpy as np
-import pytest
 
 import jcco_jax
-from conftest import SHARED_EXAMPLE
+from conftest import ROOT
 from reference import all_schedule_costs
 
 # (variable, agent, time) -> gain, as printed in the paper (three decimals)
@@ -48,10 +47,20 @@ def test_bundled_example_is_the_papers(paper):
     assert tuple(paper.alpha) == (0.2, 0.2) and dict(paper.baseline) == {"structure": "one_step_delay"}
 
 
-def test_bundled_example_is_the_shared_one(paper_dict):
-    if not SHARED_EXAMPLE.exists():
-        pytest.skip(f"{SHARED_EXAMPLE} is not in this checkout (the bundled copy is checked above)")
-    assert json.loads(SHARED_EXAMPLE.read_text()) == paper_dict
+# the project's own copy of the reference problem of the format's specification (tests/data/README.md)
+REFERENCE_EXAMPLE = ROOT / "tests" / "data" / "paper_example.json"
+# the specification's copy, beside a checkout of the project's workspace (absent from a clone)
+SPEC_EXAMPLE = ROOT.parent / "shared" / "examples" / "paper_example.json"
+
+
+def test_bundled_example_is_the_reference_one(paper_dict):
+    """The bundled example is the reference problem, key for key; where the specification's
+    own copy is beside the checkout, the project's copy is that file byte for byte (a clone
+    without it runs the same check on the project's copy: nothing is skipped)."""
+    ref = REFERENCE_EXAMPLE.read_bytes()
+    assert json.loads(ref) == paper_dict
+    if SPEC_EXAMPLE.exists():
+        assert SPEC_EXAMPLE.read_bytes() == ref
 
 
 def test_ho_chu_reference_on_the_paper_example(paper):

@@ -3,6 +3,7 @@ the recursive form against the dense forms, Ho-Chu and Monte Carlo; the dense si
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -149,16 +150,56 @@ def _simulated_observations(p, G_obs, rng, samples):
     return out
 
 
+def _recursion_paths(p, rec, seed, samples):
+    """Per-path control costs (samples,) of the recursion on the true system; the noise depends only
+    on the seed (jcco_jax.policy.recursion_costs draws it from the key alone): common random numbers."""
+    from jcco_jax import policy as P
+    params = jax.tree.map(jnp.asarray, p.params)
+    rec = P.PolicyRecursion(*(jnp.asarray(a) for a in rec))
+    return np.asarray(_RECURSION_COSTS(params, rec, jax.random.PRNGKey(seed), samples=samples))
+
+
+PATHS = 100_000
+_RECURSION_COSTS = jax.jit(jcco_jax.policy.recursion_costs, static_argnames=("samples",))
+
+
+def test_recursion_by_paired_monte_carlo(paper, seed):
+    """The recursion simulated on the true system (jcco_jax.policy.recursion_costs), paired (common
+    random numbers, 100,000 paths) against the recursion of every other schedule of the paper example
+    and against the optimum with its private gains dropped (exact excess 1.63): each simulated difference equals the exact
+    one (tests/reference.py's policy_cost of the recursion's observation form, and the Ho-Chu costs)
+    within 4 SE, and 6 SE of every paired difference is below the difference it must see
+    (for the schedules the smallest, 0.062, between the optimum and the next one); an unpaired band
+    (4 SE = 0.51 at 100,000 paths, 1.13 at 20,000) is wider than the 0.62 spread of all 16 schedules."""
+    from jcco_jax import policy as P
+    from reference import all_schedule_costs
+    opts, all_bits, ctrl, _ = all_schedule_costs(paper)
+    k0 = [tuple(b) for b in all_bits].index((1, 0, 0, 1))
+    must = np.sort(np.abs(ctrl - ctrl[k0]))[1]                               # 0.0623
+    assert 0.06 < must < 0.07
+    rec0 = P.policy_recursion(paper, all_bits[k0])
+    c0 = _recursion_paths(paper, rec0, seed, PATHS)
+    dropped = rec0._replace(private_gain=np.zeros_like(rec0.private_gain))    # a policy term left out
+    others = [(f"schedule {k}", P.policy_recursion(paper, all_bits[k]), ctrl[k]) for k in range(len(ctrl)) if k != k0]
+    others.append(("private gains dropped", dropped, policy_cost(paper, P.recursion_gains(dropped))))
+    for what, rec, exact in others:
+        assert abs(exact - policy_cost(paper, P.recursion_gains(rec))) <= 1e-9 * exact, what
+        diff = c0 - _recursion_paths(paper, rec, seed, PATHS)
+        d, se = diff.mean(), diff.std(ddof=1) / np.sqrt(diff.size)
+        assert abs(d - (ctrl[k0] - exact)) < 4 * se, (what, d, se, ctrl[k0] - exact)
+        need = must if what.startswith("schedule") else abs(exact - ctrl[k0])   # dropped: 1.63
+        assert 6 * se < need, (what, se, need)
+    assert 6 * (c0.std(ddof=1) / np.sqrt(c0.size)) > 0.62                    # unpaired: could not tell them apart
+
+
 def test_recursion_monte_carlo_and_json(paper):
-    """The paper's optimum: Monte Carlo of the recursion on the true system within 4 standard
-    errors of c~_0 = 45.947; the JSON form lists each agent's private gains and round-trips."""
+    """The paper's optimum: the recursion's cost is c~_0 = 45.947; the JSON form lists each agent's
+    private gains and round-trips."""
     import json
     from jcco_jax import policy as P
     bits = [1, 0, 0, 1]
     rec = P.policy_recursion(paper, bits)
     assert float(rec.control_cost) == pytest.approx(45.947, abs=5e-4)
-    mean, se = P.recursion_monte_carlo(paper, rec, samples=20_000, batch=20_000)
-    assert abs(mean - 45.947) < 4 * se + 5e-4
     js = json.loads(json.dumps(jcco_jax.answers.policy_recursion_json(paper, bits, rec)))
     assert [t["time"] for t in js["times"]] == [1, 2]
     t2 = js["times"][1]

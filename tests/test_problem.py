@@ -1,4 +1,6 @@
 import copy
+import os
+import stat
 import json
 
 import chex
@@ -78,45 +80,73 @@ def _mut(d, path, value):
 
 _DELETE = object()
 
-# (mutation path, new value, expected message fragment): every one must be refused
+# (mutation path, new value, the exact line): every one must be refused, indices 1-based
 MALFORMED = [
     (("A",), _DELETE, "A: missing key"),
     (("extra",), 1, "extra: unknown key"),
-    (("format",), "jcco-problem/2", "format: expected"),
-    (("horizon",), 0, "horizon: must be >= 1"),
-    (("horizon",), 2.5, "horizon: expected an integer"),
-    (("agents",), True, "agents: expected an integer"),
-    (("state_dim",), "1", "state_dim: expected an integer"),
-    (("obs_dims",), [1], "obs_dims: expected 2"),
-    (("control_dims",), [1, 0], "control_dims: dimensions must be >= 1"),
-    (("A",), [[[1.0]]], "A: expected 2 matrices"),
-    (("A", 0), [[1.0, 2.0]], "A[0]: expected a 1x1 matrix, row 0 has 2 entries"),
-    (("A", 1), [1.0], "A[1]: expected a 1x1 matrix"),
-    (("B", 0), [[[1.0]]], "B[0]: expected 2 matrices"),
-    (("E", 1, 0), [[1.0], [2.0]], "E[1][0]: expected a 1x1 matrix, got 2 rows"),
-    (("A", 0, 0, 0), "x", "A[0]: entries must be numbers"),
-    (("A", 0, 0, 0), None, "A[0]: entries must be numbers"),
-    (("Sigma_1",), [[-1.0]], "Sigma_1: matrix is not positive semidefinite"),
-    (("Q2", 0), [[1.0, 0.5], [0.0, 1.0]], "Q2[0]: matrix is not symmetric"),
-    (("Q2", 1), [[1.0, 2.0], [2.0, 1.0]], "Q2[1]: matrix is not positive semidefinite"),
-    (("Sigma_obs", 0, 1), [[-0.5]], "Sigma_obs[0][1]: matrix is not positive semidefinite"),
-    (("Sigma_0",), [[[1.0]]], "Sigma_0: expected 2 matrices"),
-    (("Q1",), [[[1.0]], [[1.0]]], "Q1: expected 3 matrices"),
-    (("communication", "cost_per_element"), -0.1, "communication.cost_per_element: must be >= 0"),
-    (("communication", "cost_per_element"), [0.1], "communication.cost_per_element: expected 2 numbers"),
+    (("format",), "jcco-problem/2", "format: expected 'jcco-problem/1', got \"jcco-problem/2\""),
+    (("horizon",), 0, "horizon: must be >= 1, got 0"),
+    (("horizon",), 2.5, "horizon: expected an integer, got 2.5"),
+    (("agents",), True, "agents: expected an integer, got true"),
+    (("state_dim",), "1", "state_dim: expected an integer, got \"1\""),
+    (("obs_dims",), [1], "obs_dims: expected 2 integers (one per agent), got 1"),
+    (("control_dims",), [1, 0], "control_dims: dimensions must be >= 1, got 0"),
+    (("A",), [[[1.0]]], "A: expected 2 matrices (one per time, 2) or one entry for every time, got 1"),
+    (("A", 0), [[1.0, 2.0]], "A at time 1: expected a 1x1 matrix, row 1 has 2 entries"),
+    (("A", 1), [1.0], "A at time 2: expected a 1x1 matrix (a list of rows), got [1.0]"),
+    (("B", 0), [[[1.0]]], "B at time 1: expected 2 matrices (one per agent), got 1"),
+    (("E", 1, 0), [[1.0], [2.0]], "E at time 2, agent 1: expected a 1x1 matrix, got 2 rows"),
+    (("A", 0, 0, 0), "x", "A at time 1: entries must be numbers, got \"x\""),
+    (("A", 0, 0, 0), None, "A at time 1: entries must be numbers, got null"),
+    (("Sigma_1",), [[-1.0]], "Sigma_1: matrix is not positive semidefinite (smallest eigenvalue -1)"),
+    (("Q2", 0), [[1.0, 0.5], [0.0, 1.0]], "Q2 at time 1: matrix is not symmetric"),
+    (("Q2", 1), [[1.0, 2.0], [2.0, 1.0]], "Q2 at time 2: matrix is not positive semidefinite (smallest eigenvalue -1)"),
+    (("Sigma_obs", 0, 1), [[-0.5]],
+     "Sigma_obs at time 1, agent 2: matrix is not positive semidefinite (smallest eigenvalue -0.5)"),
+    (("Sigma_0",), [[[1.0]]], "Sigma_0: expected 2 matrices (one per time, 2) or one entry for every time, got 1"),
+    (("Q1",), [[[1.0]], [[1.0]]],
+     "Q1: expected 3 matrices (one per time and a terminal one, 3) or one entry for every time, got 2"),
+    (("B",), [[1.0, 0.9]], "B: expected one matrix per agent (a list of 2), or one such list per time; got a single "
+                           "matrix (split the joint matrix per agent, or build the problem with jcco_jax.from_matrices)"),
+    (("communication", "cost_per_element"), -0.1, "communication.cost_per_element: must be >= 0, got -0.1"),
+    (("communication", "cost_per_element"), [0.1],
+     "communication.cost_per_element: expected 2 numbers (one per agent), got 1"),
     (("communication",), {"price": 1}, "communication.cost_per_element: missing key"),
-    (("baseline",), {"structure": "two_step_delay"}, "baseline.structure: unknown structure 'two_step_delay'"),
-    (("baseline",), {"structure": "single_controller"}, "baseline.delay: missing key"),
-    (("baseline",), {"structure": "single_controller", "delay": 1}, "baseline.delay: must be >= 2"),
-    (("baseline",), {"release": [[2, None], [0, None]]}, "baseline.release[1][0]: release time 0 of Y_{2,1} is before"),
-    (("baseline",), {"release": [[2, 3], [2, None]]}, "baseline.release[0][1]: release time 3 of Y_{1,2} is after the horizon"),
-    (("baseline",), {"release": [[2, None]]}, "baseline.release: expected 2 lists"),
-    (("baseline",), {"release": [[2, None], [2, "x"]]}, "baseline.release[1][1]: expected an integer time or null"),
+    (("communication",), {"cost_per_elment": 1}, "communication.cost_per_elment: unknown key (did you mean "
+                                                  "'cost_per_element'?)"),
+    (("baseline",), {"structure": "two_step_delay"},
+     "baseline.structure: unknown structure 'two_step_delay'; did you mean 'one_step_delay'? (expected one of "
+     "one_step_delay, one_direction_one_step_delay, single_controller, turn_based, or a release table)"),
+    (("baseline",), {"structure": "sngle_controller", "delay": 2},
+     "baseline.structure: unknown structure 'sngle_controller'; did you mean 'single_controller'? (expected one "
+     "of one_step_delay, one_direction_one_step_delay, single_controller, turn_based, or a release table)"),
+    (("baseline",), {"structure": "centralized"},
+     "baseline.structure: unknown structure 'centralized' (expected one of one_step_delay, "
+     "one_direction_one_step_delay, single_controller, turn_based, or a release table)"),
+    (("baseline",), {"structur": "one_step_delay"},
+     "baseline: expected a 'structure' or a 'release' key (did you mean 'structure'?)"),
+    (("baseline",), "one_step_delay",
+     "baseline: expected an object, e.g. {\"structure\": \"one_step_delay\"}, got \"one_step_delay\""),
+    (("baseline",), {"structure": "single_controller"}, "baseline.delay: missing key (single_controller needs a delay d >= 2)"),
+    (("baseline",), {"structure": "single_controller", "delay": 1}, "baseline.delay: must be >= 2, got 1"),
+    (("baseline",), {"structure": "single_controller", "dealy": 2},
+     "baseline.dealy: unknown key for structure 'single_controller' (did you mean 'delay'?)"),
+    (("baseline",), {"release": [[2, None], [0, None]]},
+     "baseline.release, agent 2, label time 1: release time 0 of Y_{2,1} is before its label time 1"),
+    (("baseline",), {"release": [[2, 3], [2, None]]},
+     "baseline.release, agent 1, label time 2: release time 3 of Y_{1,2} is after the horizon H=2 (use null)"),
+    (("baseline",), {"release": [[2, None]]}, "baseline.release: expected 2 lists (one per agent), got 1"),
+    (("baseline",), {"release": [[2, None], [2]]},
+     "baseline.release, agent 2: expected 2 entries (one per label time, H), got 1"),
+    (("baseline",), {"release": [[2, None], [2, "x"]]},
+     "baseline.release, agent 2, label time 2: expected an integer time or null, got \"x\""),
     (("baseline",), {}, "baseline: expected a 'structure' or a 'release' key"),
-    (("baseline",), {"structure": "one_step_delay", "delay": 2}, "baseline.delay: unknown key"),
-    (("baseline",), {"structure": "single_controller", "delay": 2}, "B[0][1]: must be zero for structure 'single_controller'"),
-    (("baseline",), {"structure": "turn_based"}, "B[0][1]: must be zero for structure 'turn_based'"),
-    (("name",), 3, "name: expected a string"),
+    (("baseline",), {"structure": "one_step_delay", "delay": 2}, "baseline.delay: unknown key for structure 'one_step_delay'"),
+    (("baseline",), {"structure": "single_controller", "delay": 2},
+     "B at time 1, agent 2: must be zero for structure 'single_controller' (only agent 1 may control)"),
+    (("baseline",), {"structure": "turn_based"},
+     "B at time 1, agent 2: must be zero for structure 'turn_based' (only agent 1 controls at time 1)"),
+    (("name",), 3, "name: expected a string, got 3"),
 ]
 
 
@@ -124,9 +154,50 @@ MALFORMED = [
 def test_malformed_problems_are_refused(paper_dict, path, value, message):
     with pytest.raises(ProblemError) as e:
         problem_from_dict(_mut(paper_dict, path, value))
-    text = str(e.value)
-    assert message in text
-    assert "\n" not in text
+    assert str(e.value) == message
+
+
+def test_misspelt_keys_say_did_you_mean(paper_dict):
+    """A misspelt key is named as unknown, with the key it resembles, before the key it
+    leaves missing; an unknown key that resembles nothing is still reported after the
+    missing ones (as before)."""
+    d = dict(paper_dict)
+    d["comunication"] = d.pop("communication")
+    with pytest.raises(ProblemError) as e:
+        problem_from_dict(d)
+    assert str(e.value) == "comunication: unknown key (did you mean 'communication'?)"
+    d = dict(paper_dict)
+    d["sigma_obs"] = d.pop("Sigma_obs")
+    with pytest.raises(ProblemError, match=r"^sigma_obs: unknown key \(did you mean 'Sigma_obs'\?\)$"):
+        problem_from_dict(d)
+    d = dict(paper_dict, nmae="x")                   # nothing missing: the closest of every key
+    with pytest.raises(ProblemError, match=r"^nmae: unknown key \(did you mean 'name'\?\)$"):
+        problem_from_dict(d)
+    d = dict(paper_dict)
+    del d["A"]
+    d["zzz"] = 1
+    with pytest.raises(ProblemError, match=r"^A: missing key$"):
+        problem_from_dict(d)
+
+
+def test_indices_in_messages_are_one_based(paper_dict):
+    """Every time and agent a message names counts from 1, as the format does: the last time
+    and the last agent are H and n (never H-1), and a matrix's first row is row 1."""
+    d = _vector_problem_dict()                       # H = 2, n = 2, d_y = (2, 1)
+    cases = [
+        (("A", 1), [[1.0, 0.0]], "A at time 2: expected a 2x2 matrix, got 1 rows"),
+        (("B", 1, 1), [[1.0, 0.0]], "B at time 2, agent 2: expected a 2x2 matrix, got 1 rows"),
+        (("E", 1, 1), [[1.0]], "E at time 2, agent 2: expected a 1x2 matrix, row 1 has 1 entries"),
+        (("Sigma_obs", 1, 1), [[-1.0]],
+         "Sigma_obs at time 2, agent 2: matrix is not positive semidefinite (smallest eigenvalue -1)"),
+        (("Sigma_0", 1), [[1.0, 2.0], [0.0, 1.0]], "Sigma_0 at time 2: matrix is not symmetric"),
+        (("Q1", 2), [[1.0, 0.0], [0.0, -1.0]], "Q1 at time 3: matrix is not positive semidefinite (smallest eigenvalue -1)"),
+        (("Q2", 1), [[1.0, 0, 0], [0, 1.0, 0], [0, 0]], "Q2 at time 2: expected a 3x3 matrix, row 3 has 2 entries"),
+    ]
+    for path, value, message in cases:
+        with pytest.raises(ProblemError) as e:
+            problem_from_dict(_mut(d, path, value))
+        assert str(e.value) == message
 
 
 def test_malformed_files(tmp_path):
@@ -142,3 +213,92 @@ def test_malformed_files(tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(ProblemError, match="expected a JSON object"):
         jcco_jax.load_problem(bad)
+
+
+# ----------------------------------------------------------------------------- time-invariant shorthand
+
+
+def _spelled_out(d):
+    """The shorthand expanded by hand (independent of the parser): every time written out."""
+    d = copy.deepcopy(d)
+    H = d["horizon"]
+    for key, count, depth in (("A", H, 2), ("Sigma_0", H, 2), ("Q1", H + 1, 2), ("Q2", H, 2),
+                              ("B", H, 3), ("E", H, 3), ("Sigma_obs", H, 3)):
+        v, k = d[key], 0
+        x = v
+        while isinstance(x, list):
+            x, k = x[0], k + 1
+        if k == depth:
+            d[key] = [copy.deepcopy(v) for _ in range(count)]
+    return d
+
+
+def test_shorthand_means_every_time(paper_dict):
+    """One entry where a per-time list is expected stands for every time (Q1: h = 1..H+1),
+    key by key and mixed with spelled-out keys; the problem is the spelled-out one, bit for bit."""
+    d = _vector_problem_dict()
+    short = dict(d, A=d["A"][0], B=d["B"][1], Sigma_obs=d["Sigma_obs"][0], Q1=d["Q1"][0], Q2=d["Q2"][0])
+    full = _spelled_out(short)
+    assert full["A"] == [d["A"][0]] * 2 and full["B"] == [d["B"][1]] * 2 and len(full["Q1"]) == 3
+    a, b = problem_from_dict(short), problem_from_dict(full)
+    chex.assert_trees_all_equal(a.params, b.params)
+    assert a._replace(params=None) == b._replace(params=None)
+    np.testing.assert_array_equal(a.params.A[1], d["A"][0])             # time 2 is time 1's matrix
+    np.testing.assert_array_equal(a.params.Q1[2], d["Q1"][0])           # and so is the terminal cost
+    # the paper's example: only its Q2 repeats; writing it once changes nothing
+    p = problem_from_dict(dict(paper_dict, Q2=paper_dict["Q2"][0]))
+    chex.assert_trees_all_equal(p.params, problem_from_dict(paper_dict).params)
+
+
+def test_shorthand_messages_say_every_time(paper_dict):
+    for key, value, message in [
+        ("A", [[1.0, 2.0]], "A (every time): expected a 1x1 matrix, row 1 has 2 entries"),
+        ("B", [[[1.0]]], "B (every time): expected 2 matrices (one per agent), got 1"),
+        ("Sigma_obs", [[[1.0]], [[-1.0]]],
+         "Sigma_obs (every time), agent 2: matrix is not positive semidefinite (smallest eigenvalue -1)"),
+        ("Q1", [[-1.0]], "Q1 (every time): matrix is not positive semidefinite (smallest eigenvalue -1)"),
+        ("Q2", [[1.0, 0.5], [0.0, 1.0]], "Q2 (every time): matrix is not symmetric"),
+        ("A", 1.25, "A: expected a list of 2 matrices (one per time) or one entry for every time, got 1.25"),
+    ]:
+        with pytest.raises(ProblemError) as e:
+            problem_from_dict(dict(paper_dict, **{key: value}))
+        assert str(e.value) == message
+
+
+def test_compact_round_trip(rng):
+    """problem_to_dict(compact=True) writes one entry exactly for the keys that never change
+    over time, and reads back to the same problem bit for bit; the default output is the
+    spelled-out form (unchanged)."""
+    d = _vector_problem_dict()
+    d = dict(d, A=[d["A"][0]] * 2, Sigma_obs=[d["Sigma_obs"][1]] * 2, Q2=[d["Q2"][0]] * 2)
+    d["Sigma_0"] = [[[0.5, 0.1], [0.1, 0.4 + 1e-15 * k]] for k in range(2)]   # differs in the last digit
+    p = problem_from_dict(d)
+    c = problem_to_dict(p, compact=True)
+    assert c["A"] == d["A"][0] and c["Sigma_obs"] == d["Sigma_obs"][0] and c["Q2"] == d["Q2"][0]
+    assert c["Q1"] == d["Q1"][0]                                          # all three equal
+    assert c["B"] == d["B"] and c["E"] == d["E"] and c["Sigma_0"] == d["Sigma_0"]
+    back = problem_from_dict(json.loads(json.dumps(c)))
+    chex.assert_trees_all_equal(back.params, p.params)
+    assert back._replace(params=None) == p._replace(params=None)
+    full = problem_to_dict(p)
+    assert full == problem_to_dict(back) and len(full["A"]) == 2 and len(full["Q1"]) == 3
+
+
+def test_save_problem_writes_the_shorthand_atomically(paper, tmp_path):
+    path = tmp_path / "p.json"
+    old = os.umask(0o022)
+    try:
+        jcco_jax.save_problem(paper, path)
+    finally:
+        os.umask(old)
+    assert [f.name for f in tmp_path.iterdir()] == ["p.json"]             # no temporary left behind
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644                     # as open() would make it
+    d = json.loads(path.read_text())
+    assert d["Q2"] == [[1.0, 0.0], [0.0, 1.0]] and len(d["A"]) == 2       # Q2 repeats, A does not
+    chex.assert_trees_all_equal(jcco_jax.load_problem(path).params, paper.params)
+    jcco_jax.save_problem(paper, path, compact=False)
+    assert json.loads(path.read_text()) == problem_to_dict(paper)
+    with pytest.raises(ProblemError, match=r"^save_problem: expected a Problem, got dict$"):
+        jcco_jax.save_problem({}, path)
+    with pytest.raises(ProblemError, match=r"cannot write the problem file"):
+        jcco_jax.save_problem(paper, tmp_path / "no" / "such" / "dir.json")

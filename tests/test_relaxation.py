@@ -1,6 +1,8 @@
 """The relaxed cost J(w) (both engines) against exact schedule costs, the Ho-Chu optimum of
 the channel problem, finite differences; the gradient search and its guarantees."""
 
+import inspect
+import sys
 import zlib
 
 import chex
@@ -13,11 +15,11 @@ from jax.test_util import check_grads
 
 import jcco_jax
 from jcco_jax import compile_structure, exhaustive_search, relaxation as R
-from jcco_jax.schedule import index_to_bits
+from jcco_jax.relaxation import rounding
 from jcco_jax._numerics import as_jax
 from jcco_jax.schedule import control_cost, schedule_costs
 from problems import random_problem
-from reference import ho_chu, problem_options
+from reference import all_schedule_costs, ho_chu, prices, problem_options, shares_of
 
 CASES = [
     dict(structure="one_direction_one_step_delay", n=3, H=2),
@@ -51,12 +53,17 @@ def case(request):
     return p, compile_structure(p), R.relaxed_problem(p), R.relaxed_tables(p), rng
 
 
-def test_vertices_equal_exact_costs(case):
+def test_vertices_equal_the_ho_chu_optimum_of_the_schedule(case):
+    """At every 0/1 vertex both engines give the Ho-Chu optimum of that exact schedule: an
+    independent NumPy QP (tests/reference.py) on the reference's own option list and schedule
+    enumeration, not the library's control_cost (issue 24 item 6)."""
     p, info, rp, rt, _ = case
-    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
-    exact = schedule_costs(p, bits)
-    a = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))(rp, jnp.asarray(bits)))
-    d = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost_decomposition, in_axes=(None, 0)))(rt, jnp.asarray(bits)))
+    opts, bits, exact, _ = all_schedule_costs(p)
+    assert [(o.agent, o.label_time, o.share_time) for o in info.options] == opts
+    assert len(bits) == info.n_schedules
+    w = jnp.asarray(bits, jnp.float64)
+    a = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))(rp, w))
+    d = np.asarray(jax.jit(jax.vmap(R.relaxed_control_cost_decomposition, in_axes=(None, 0)))(rt, w))
     np.testing.assert_allclose(a, exact, rtol=1e-9, atol=0)
     np.testing.assert_allclose(d, exact, rtol=1e-9, atol=0)
 
@@ -89,11 +96,8 @@ def test_continuous_at_the_vertices(paper):
     """Next to every vertex (every weight eps away) J equals the Ho-Chu optimum of the channel
     problem there (1e-12), and it moves linearly in eps: |J - J(vertex)| / eps is the same at
     eps = 1e-3 and 1e-6 (1 %), and at 1e-3 it is below 1 % of J's range over the vertices."""
-    info = compile_structure(paper)
     rp = R.relaxed_problem(paper)
-    bits = np.asarray(index_to_bits(info, np.arange(info.n_schedules)))
-    exact = schedule_costs(paper, bits)
-    opts = problem_options(paper)
+    opts, bits, exact, _ = all_schedule_costs(paper)         # the vertices' Ho-Chu optima
     f = jax.jit(jax.vmap(R.relaxed_control_cost, in_axes=(None, 0)))
     slope = {}
     for eps in (1e-3, 1e-6):
@@ -116,11 +120,16 @@ def test_public_relaxed_total_cost(paper):
     chex.assert_shape(val, ())
     g = jax.grad(lambda x: jcco_jax.relaxed_total_cost(paper, x))(w)
     chex.assert_shape(g, (info.n_options,))
-    # at a vertex it is the exact total cost
+    # at a vertex it is the exact total cost (the Ho-Chu optimum plus the prices; c~_0 + 0.4 = 46.347)
     b = np.array([1, 0, 0, 1])
-    exact = schedule_costs(paper, b[None])[0] + b @ info.layout.option_cost
-    np.testing.assert_allclose(float(jcco_jax.relaxed_total_cost(paper, jnp.asarray(b, jnp.float64))), exact,
-                               rtol=1e-12)
+    opts = problem_options(paper)
+    exact = ho_chu(paper, shares_of(opts, b))[0] + b @ prices(paper, opts)
+    assert abs(exact - 46.347) < 5e-4
+    for state in (paper, R.relaxed_problem(paper), R.relaxed_tables(paper)):
+        np.testing.assert_allclose(float(jcco_jax.relaxed_total_cost(state, jnp.asarray(b, jnp.float64))), exact,
+                                   rtol=1e-12)
+    with pytest.raises(TypeError, match="expected a RelaxedProblem or RelaxedTables"):
+        jcco_jax.relaxed_total_cost(info, w)
     with pytest.raises(TypeError, match="float64"):
         jcco_jax.relaxed_total_cost(paper, jnp.zeros(4, jnp.float32))
     with pytest.raises(jcco_jax.ProblemError, match="weights: expected shape"):
@@ -180,9 +189,10 @@ def test_search_never_worse_than_its_rounding_and_finds_the_paper_optimum(paper)
     assert r.improved_total <= r.rounded_total + 1e-12
     np.testing.assert_array_equal(r.improved_bits, exact.best_bits)
     np.testing.assert_allclose(r.improved_total, exact.best_total, rtol=1e-12)
-    # the reported costs are exact costs of the reported schedules
+    # the reported costs are exact costs of the reported schedules (Ho-Chu, tests/reference.py)
+    opts = problem_options(paper)
     for bits, tot in ((r.rounded_bits, r.rounded_total), (r.improved_bits, r.improved_total)):
-        np.testing.assert_allclose(schedule_costs(paper, bits[None])[0] + bits @ info.layout.option_cost, tot,
+        np.testing.assert_allclose(ho_chu(paper, shares_of(opts, bits))[0] + bits @ prices(paper, opts), tot,
                                    rtol=1e-12)
     np.testing.assert_allclose(float(jcco_jax.relaxed_total_cost(paper, jnp.asarray(r.weights))), r.relaxed_total,
                                rtol=1e-10)
@@ -217,16 +227,16 @@ def test_local_search_reaches_a_local_optimum(rng):
     info = compile_structure(p)
     params, layout = as_jax(p.params), as_jax(info.layout)
     start = np.zeros(info.n_options, np.int64)
-    obs = R._obs_of_option(info)
+    obs = rounding.option_observation(info)
     same = obs[:, None] == obs[None, :]
     for pairs in (False, True):
         bits, tot, ctrl, rounds, evals = R.local_search(info, params, layout, start, pairs=pairs)
         assert info.is_valid_bits(bits) and rounds >= 1 and evals >= info.n_options
         assert tot <= schedule_costs(p, start[None])[0] + 1e-12
         # no single move (and with pairs, no pair of moves) improves on the result
-        nb = R._neighbours(bits, same)
+        nb = rounding.single_moves(bits, same)
         if pairs:
-            nb = np.concatenate([nb, R._pair_neighbours(nb, same, np.arange(info.n_options))])
+            nb = np.concatenate([nb, rounding.pair_moves(nb, same, np.arange(info.n_options))])
         assert all(info.is_valid_bits(b) for b in nb)
         costs = schedule_costs(p, nb) + nb @ info.layout.option_cost
         assert costs.min() >= tot - 1e-12
@@ -237,3 +247,51 @@ def test_search_rejects_bad_arguments(paper):
         R.relax_search(paper, engine="newton")
     with pytest.raises(jcco_jax.ProblemError, match="steps"):
         R.relax_search(paper, steps=0)
+
+
+def test_progress_bars_on_a_terminal_same_iterates(paper, capsys, monkeypatch):
+    """progress=True draws the bars only where standard error is a terminal; the bar's
+    segmented run gives bitwise the iterates and results of the one-program run."""
+    opt = optax.sgd(0.5)
+    plain = R.relax_search(paper, steps=6, restarts=2, optimizer=opt)
+    quiet = R.relax_search(paper, steps=6, restarts=2, optimizer=opt, progress=True)   # not a terminal
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    shown = R.relax_search(paper, steps=6, restarts=2, optimizer=opt, progress=True)
+    err = capsys.readouterr().err
+    assert "gradient search (2 restarts x 1 instances)" in err and "/6 [" in err and "local search" in err
+    for r in (quiet, shown):
+        np.testing.assert_array_equal(r.history, plain.history)
+        np.testing.assert_array_equal(r.weights, plain.weights)
+        assert (r.relaxed_total, r.improved_total) == (plain.relaxed_total, plain.improved_total)
+        np.testing.assert_array_equal(r.improved_bits, plain.improved_bits)
+
+
+def test_relax_search_signature_is_explicit():
+    """Every option is a named keyword with its default, documented, and the same for the batch."""
+    single = inspect.signature(R.relax_search).parameters
+    batch = inspect.signature(R.relax_search_batch).parameters
+    names = [n for n in single if n != "problem"]
+    assert names == [n for n in batch if n != "problems"]
+    assert all(single[n].kind is inspect.Parameter.KEYWORD_ONLY for n in names)
+    assert all(single[n].default == batch[n].default for n in names)
+    assert single["progress"].default is False and single["steps"].default == 200
+    doc = inspect.getdoc(R.relax_search)
+    for n in names:
+        assert f"    {n}:" in doc, n
+
+
+def test_package_reexports_and_docstring_examples(monkeypatch):
+    """Every name of the package's __all__ is importable from it; the examples in the docstrings
+    of the package's modules run as written."""
+    import doctest
+    import pathlib
+    from jcco_jax.relaxation import decomposition_engine, objective, riccati_engine
+    for name in R.__all__:
+        assert getattr(R, name) is not None
+    monkeypatch.chdir(pathlib.Path(__file__).resolve().parents[1])
+    failed = attempted = 0
+    for mod in (riccati_engine, decomposition_engine, objective, rounding):     # relax_search's: test_doctests
+        res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+        failed, attempted = failed + res.failed, attempted + res.attempted
+    assert failed == 0 and attempted >= 10

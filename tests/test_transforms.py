@@ -2,18 +2,18 @@
 
 Every function the README calls jittable or differentiable is evaluated by one composite
 function ``outputs(problem, x)`` (x = [weights w (k,); two scales s of the problem's
-Sigma_obs and Q2]): control_cost, total_cost, relaxed_total_cost (from a Problem: the cached
-path), relaxed_problem / relaxed_control_cost / relaxed_objective, relaxed_tables /
+Sigma_obs and Q2]): control_cost, total_cost, relaxed_total_cost (from a Problem: its state
+built on each call), relaxed_problem / relaxed_control_cost / relaxed_objective, relaxed_tables /
 relaxed_*_decomposition, the decomposition's stage_value_tables / no_sharing_basis /
 centralized_riccati, stage_arrays / cib_filter / riccati, and the policy recursion's
-arrays.  Each order of first use starts from a fresh Problem object and an empty
-relaxed-problem cache, so in that order every function and every cache is first used
-under the transformation it names.  Results must agree across orders, and with oracles
+arrays.  Each order of first use starts from a fresh Problem object, so in that order every
+function and every cache is first used under the transformation it names.  Results must agree across orders, and with oracles
 that do not depend on the order: central finite differences for the gradient, a Python
 loop for vmap, and the exact schedule cost (the paper's printed c~_0) at a vertex.
 
 Also: the caches of the package are listed (a new one fails the audit test), filled from
-inside a trace first under ``jax.checking_leaks()`` and then used outside.
+inside a trace first under ``jax.checking_leaks()`` and then used outside; the relaxation
+package keeps no module-level state at all (its engines take their state explicitly).
 """
 
 import functools
@@ -74,8 +74,7 @@ def scalar(problem, x):
 
 
 def _fresh(problem):
-    """A new Problem object with the same content and an empty relaxed-problem cache."""
-    relaxation._CACHE.clear()
+    """A new Problem object with the same content."""
     return problem._replace()
 
 
@@ -86,7 +85,7 @@ def _point(problem, shift=0.0):
 
 
 def relaxed_costs(problem, w):
-    """The stateful entry point (a Problem, cached) and the two data objects built inside the trace."""
+    """The Problem convenience (its state built per call) and the two states built inside the trace."""
     return jnp.stack([jcco_jax.relaxed_total_cost(problem, w),
                       jcco_jax.relaxed_total_cost(jcco_jax.relaxation.relaxed_problem(problem), w),
                       jcco_jax.relaxed_total_cost(jcco_jax.relaxation.relaxed_tables(problem), w)])
@@ -178,7 +177,7 @@ def test_orders_agree_and_oracles(matrix, problems):
 
 
 def test_relaxed_total_cost_orders_eager_transforms(problems):
-    """The stateful path with eager grad and vmap (the issue's failing order among them)."""
+    """The Problem convenience with eager grad and vmap (the issue's failing order among them)."""
     p1, p2 = problems
     k1, k2 = (jcco_jax.compile_structure(p).n_options for p in problems)
     w, w2 = _point(p1)[:k1], _point(p2)[:k2]
@@ -235,10 +234,6 @@ def _package_caches():
 #: The audit of issue 16: every cache of the package and why a traced call cannot leave a
 #: tracer in it.  A new cache fails test_cache_audit_is_complete until it is audited here.
 AUDITED = {
-    "jcco_jax.relaxation._CACHE": "RelaxedProblem built eagerly (ensure_compile_time_eval), checked trace-free",
-    "jcco_jax.relaxation.default_optimizer": "keys: Python ints/floats (a tracer is unhashable); optax closures",
-    "jcco_jax.relaxation._masked": "key: a function; stores a closure over it only",
-    "jcco_jax.relaxation._runner": "keys: function, optimizer, ints; stores a jit object",
     "jcco_jax.sharding._replicator": "key: a Mesh; stores a jit object",
     "jcco_jax.search.exhaustive._expand_fn": "keys: tuples of ints; stores a jit object",
     "jcco_jax.search.exhaustive._chunk_fn": "keys: tuples of ints; stores a jit object",
@@ -285,18 +280,14 @@ def test_caches_filled_inside_a_trace_are_used_outside(paper):
 
     def inside(w):
         opt = relaxation.default_optimizer(3, 0.1)
-        obj = relaxation._masked(relaxation.relaxed_objective_decomposition)
-        relaxation._runner(obj, opt, 3, False)
         _replicator(mesh)
         v = jcco_jax.relaxed_total_cost(p, replicate(w, mesh))
         return v + 0.0 * opt.init(w)[0].count
 
     with jax.checking_leaks():
         jit_value = jax.jit(inside)(w0)
-    relaxation._CACHE.clear()
     with jax.checking_leaks():
         grad_value = jax.grad(inside)(w0)
-    relaxation._CACHE.clear()
     with jax.checking_leaks():
         vmap_value = jax.vmap(inside)(jnp.stack([w0, w0]))
     for name, c in caches.items():
@@ -308,7 +299,44 @@ def test_caches_filled_inside_a_trace_are_used_outside(paper):
     assert float(jit_value) == pytest.approx(fresh, rel=1e-13)
     np.testing.assert_allclose(vmap_value, [fresh, fresh], rtol=1e-13)
     chex.assert_trees_all_close(grad_value, jax.grad(lambda w: jcco_jax.relaxed_total_cost(p, w))(w0), rtol=1e-12)
-    # the optimizer, masked objective and runner made inside the trace drive a search outside
+    # an optimizer made inside the trace drives a search outside
     r = jcco_jax.relax_search(p, steps=3, restarts=2, optimizer=relaxation.default_optimizer(3, 0.1))
     assert np.isfinite(r.improved_total) and r.improved_total >= 46.347 - 1e-3
     chex.assert_trees_all_close(replicate(w0, mesh), w0)
+
+
+def _module_state(mod):
+    """Module-level mutable containers and functools caches of ``mod`` (dunder names aside)."""
+    out = []
+    for name, obj in vars(mod).items():
+        if name.startswith("__"):
+            continue
+        if isinstance(obj, (dict, list, set, bytearray)) or (hasattr(obj, "cache_clear") and hasattr(obj, "cache_info")):
+            out.append(f"{mod.__name__}.{name}")
+    return out
+
+
+def test_relaxation_keeps_no_module_state(paper):
+    """The relaxation package holds no cache or other mutable state at module level (issue 23:
+    the engines take their state explicitly), and the Problem convenience of relaxed_total_cost
+    builds its state per call: a jit, a grad and a vmap trace of it leak no tracer, and after
+    them a fresh state gives the same value."""
+    import jcco_jax.relaxation as pkg
+    mods = [importlib.import_module(m.name) for m in pkgutil.walk_packages(pkg.__path__, "jcco_jax.relaxation.")]
+    assert {m.__name__.rsplit(".", 1)[1] for m in mods} >= {"riccati_engine", "decomposition_engine", "objective",
+                                                             "rounding", "search"}
+    assert [s for m in [pkg] + mods for s in _module_state(m)] == []
+    # the check itself finds planted state
+    planted = type(pkg)("planted")
+    planted.CACHE, planted.f = {}, functools.lru_cache(maxsize=1)(lambda x: x)
+    planted.f.__module__ = "planted"
+    assert _module_state(planted) == ["planted.CACHE", "planted.f"]
+    p, w0 = paper._replace(), jnp.full(4, 0.5)
+    with jax.checking_leaks():
+        values = [jax.jit(lambda w: jcco_jax.relaxed_total_cost(p, w))(w0),
+                  jax.grad(lambda w: jcco_jax.relaxed_total_cost(p, w))(w0),
+                  jax.vmap(lambda w: jcco_jax.relaxed_total_cost(p, w))(jnp.stack([w0, w0]))]
+    fresh = relaxation.relaxed_total_cost(relaxation.relaxed_problem(paper), w0)
+    chex.assert_trees_all_close(values[0], fresh, rtol=1e-13)
+    chex.assert_trees_all_close(values[2], jnp.stack([fresh, fresh]), rtol=1e-13)
+    chex.assert_tree_all_finite(values[1])

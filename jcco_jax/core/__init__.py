@@ -5,6 +5,7 @@
 * :mod:`.lqr` -- the centralized Riccati recursion (P_h, Lambda_h, K_h);
 * :mod:`.team` -- the static team problem of one stage, f_h(sigma), and the slot tables;
 * :mod:`.dp` -- the shortest path over per-time slot states;
+* :mod:`.budget` -- the same shortest path with total and per-step communication budgets;
 * :mod:`.digits` -- the mixed-radix numbering of schedules.
 
 Layering: the core imports only :mod:`jcco_jax.problem`, :mod:`jcco_jax.structure`,
@@ -12,6 +13,8 @@ Layering: the core imports only :mod:`jcco_jax.problem`, :mod:`jcco_jax.structur
 """
 
 from .digits import digits, digits_to_bits, radix_tables
+from .budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_shortest_path, budget_shortest_path_jit,
+                     budget_transition, reconstruct_budget_schedules, slot_weights)
 from .dp import costs_from_tables, reconstruct_schedule, shortest_path
 from .filter import (FilterResult, Stages, channel_gain, cib_filter, filter_step, measured, reference_variances,
                      stage_arrays)
@@ -23,6 +26,8 @@ from .team import (MAX_SLOTS, DecompositionTables, active_entries, decomposition
 
 __all__ = [
     "digits", "digits_to_bits", "radix_tables",
+    "AddableSlots", "addable_slots", "budget_dp_bytes", "budget_shortest_path", "budget_shortest_path_jit", "budget_transition",
+    "reconstruct_budget_schedules", "slot_weights",
     "costs_from_tables", "reconstruct_schedule", "shortest_path",
     "FilterResult", "Stages", "channel_gain", "cib_filter", "filter_step", "measured", "reference_variances",
     "stage_arrays",

@@ -7,6 +7,7 @@ baseline releases it; adding slot b at time h costs price[h, b].
 from __future__ import annotations
 
 import functools
+from typing import Tuple
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +15,7 @@ import numpy as np
 
 from ..structure import InfoStructure
 from .team import DecompositionTables
+from ..types import Arr, Float, Int
 
 __all__ = ["shortest_path", "reconstruct_schedule", "costs_from_tables"]
 
@@ -37,8 +39,21 @@ def _superset_min(V, price, m):
 
 
 @functools.partial(jax.jit, static_argnames=("m",))
-def shortest_path(f, price, nxt, real, m: int):
-    """Backward shortest path over the per-time states; returns (J - const, argmin table)."""
+def shortest_path(f: Float[Arr, "H S"], price: Float[Arr, "H m"], nxt: Int[Arr, "H m"], real: Float[Arr, "H m"],
+                  m: int) -> Tuple[Float[Arr, ""], Int[Arr, "H S"], Float[Arr, "H S"]]:
+    """Backward shortest path over the per-time slot states.
+
+    Args:
+        f: stage costs f_h(sigma) for every state sigma (a bit set over slots(h)).
+        price: the price of adding slot b at time h (inf: not allowed).
+        nxt: the bit of slot b in slots(h+1), -1 when the baseline releases it.
+        real: 1 for real slots, 0 for padding.
+        m: the number of slot bits (static).
+
+    Returns:
+        (the optimal cost-to-go from the empty state at time 1 (J - const), the argmin table
+        best[h, tau] = optimal sigma_h given the inherited state tau, the cost-to-go W[h, tau]).
+    """
     H, n = f.shape
     idx = jnp.arange(n, dtype=jnp.int64)
     bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
@@ -78,7 +93,8 @@ def reconstruct_schedule(info: InfoStructure, tab: DecompositionTables, best) ->
 
 
 @jax.jit
-def costs_from_tables(const, f, contrib, bits):
+def costs_from_tables(const: Float[Arr, ""], f: Float[Arr, "H S"], contrib: Int[Arr, "k H"],
+                      bits: Int[Arr, "batch k"]) -> Float[Arr, "batch"]:
     """Control costs of schedules from the stage tables: const (), f (H, 2^m), contrib (k, H), bits (s, k) -> (s,)."""
     sigma = bits @ contrib                                     # (m, H) state index per time
     H = f.shape[0]

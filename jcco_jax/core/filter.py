@@ -14,7 +14,7 @@ once per schedule, without any control strategy.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from .._numerics import RTOL, check_float64, sym
 from ..problem import Params
 from ..structure import Layout
+from ..types import Arr, Float
 
 __all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances", "filter_step", "channel_gain",
            "measured"]
@@ -42,11 +43,11 @@ class Stages(NamedTuple):
     Q2:   (H+1, du, du)    control cost of stage h (zero at stage 0)
     """
 
-    T: jax.Array
-    Tu: jax.Array
-    SigN: jax.Array
-    Q1: jax.Array
-    Q2: jax.Array
+    T: Float[Arr, "H+1 nV nZ"]
+    Tu: Float[Arr, "H+1 nV du"]
+    SigN: Float[Arr, "H+1 nV nV"]
+    Q1: Float[Arr, "H+1 dx dx"]
+    Q2: Float[Arr, "H+1 du du"]
 
 
 class FilterResult(NamedTuple):
@@ -58,10 +59,10 @@ class FilterResult(NamedTuple):
     G:     (H+1, n_V, n_V)  composite gain: posterior mean of V_{h+1} = prior + G (V - prior)
     """
 
-    Sigma: jax.Array
-    C: jax.Array
-    D: jax.Array
-    G: jax.Array
+    Sigma: Float[Arr, "H+1 nZ nZ"]
+    C: Float[Arr, "H+1 nZ nZ"]
+    D: Float[Arr, "H+1 nZ nZ"]
+    G: Float[Arr, "H+1 _nV _nV"]  # (H+1, 0, 0) unless the gains are asked for
 
 
 def stage_arrays(params: Params, layout: Layout) -> Stages:
@@ -176,7 +177,8 @@ def measured(layout: Layout, mask):
     return mask.at[:, :layout.may_measure.shape[-1]].multiply(layout.may_measure)
 
 
-def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float = RTOL,
+def cib_filter(stages: Stages, layout: Layout, mask: Float[Arr, "H+1 nV"], ref_var: Optional[Float[Arr, "H+1 nV"]] = None,
+               rtol: float = RTOL,
                with_gain: bool = False) -> FilterResult:
     """Run the CIB filter over stages 0..H.
 
@@ -196,7 +198,7 @@ def cib_filter(stages: Stages, layout: Layout, mask, ref_var=None, rtol: float =
     return out
 
 
-def reference_variances(stages: Stages, layout: Layout) -> jax.Array:
+def reference_variances(stages: Stages, layout: Layout) -> Float[Arr, "H+1 nV"]:
     """Unconditional variances of every V_{h+1} component under zero control: (H+1, n_V).
 
     Schedule independent; the relaxation's channel uses them as reference noise levels.

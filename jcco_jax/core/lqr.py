@@ -12,17 +12,19 @@ the stationary solver (whose periodic fixed point iterates :func:`lqr_step`).
 from __future__ import annotations
 
 import functools
+from typing import Tuple
 
 import jax
 import jax.numpy as jnp
 
 from .._numerics import RTOL, psd_solve, sym
 from ..problem import Params
+from ..types import Arr, Float
 
 __all__ = ["lqr_step", "centralized_riccati", "centralized_riccati_jit"]
 
 
-def lqr_step(P_next, xs, rtol: float = RTOL):
+def lqr_step(P_next: Float[Arr, "dx dx"], xs, rtol: float = RTOL):
     """One step of the centralized Riccati recursion: xs = (A, B, Q1, Q2) of time h and
     P_{h+1} -> (P_h, (P_h, Lambda_h, K_h)) (a ``lax.scan`` body; U_h = -K_h X_h)."""
     A, B, Q1, Q2 = xs
@@ -34,7 +36,8 @@ def lqr_step(P_next, xs, rtol: float = RTOL):
 
 
 
-def centralized_riccati(params: Params, rtol: float = RTOL):
+def centralized_riccati(params: Params, rtol: float = RTOL) -> Tuple[Float[Arr, "H+1 dx dx"], Float[Arr, "H du du"],
+                                                                   Float[Arr, "H du dx"]]:
     """P_h (h = 1..H+1), Lambda_h and K_h (h = 1..H): shapes (H+1, dx, dx), (H, du, du), (H, du, dx)."""
     H = params.A.shape[0]
     P_end = params.Q1[H]

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from .._numerics import RTOL, psd_solve, sym
 from .filter import FilterResult, Stages
 from ..structure import Layout
+from ..types import Arr, Float
 
 __all__ = ["RiccatiResult", "riccati", "riccati_step", "stage_cost", "stage_matrices", "stage_cost_constants"]
 
@@ -40,11 +41,11 @@ class RiccatiResult(NamedTuple):
     F:    (H+1, du, n_Z)      private-innovation gain (zero outside agents' own slots)
     """
 
-    c0: jax.Array
-    R: jax.Array
-    c: jax.Array
-    Ehat: jax.Array
-    F: jax.Array
+    c0: Float[Arr, ""]
+    R: Float[Arr, "H+1 nZ nZ"]
+    c: Float[Arr, "H+1"]
+    Ehat: Float[Arr, "H+1 du nZ"]
+    F: Float[Arr, "H+1 du nZ"]
 
 
 def stage_matrices(R, T, Tu, Q2, sel):
@@ -82,7 +83,8 @@ def riccati_step(carry, xs, rtol):
     return (sym(R_h), c_h), (R_h, c_h, Ehat, F)
 
 
-def riccati(stages: Stages, layout: Layout, filt: FilterResult, Q_terminal, rtol: float = RTOL) -> RiccatiResult:
+def riccati(stages: Stages, layout: Layout, filt: FilterResult, Q_terminal: Float[Arr, "dx dx"],
+            rtol: float = RTOL) -> RiccatiResult:
     """Backward recursion over stages H..0.
 
     layout: the :class:`Layout` (selections and free prescription entries); filt: the

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from typing import NamedTuple
+from typing import NamedTuple, Optional, Tuple
 
 from .._numerics import RTOL, psd_solve, sym
 from ..errors import ProblemError
@@ -22,6 +22,7 @@ from ..problem import Params
 from ..structure import InfoStructure, Layout
 from .filter import cib_filter, stage_arrays
 from .lqr import centralized_riccati
+from ..types import Arr, Float, Int
 
 __all__ = ["MAX_SLOTS", "DecompositionTables", "max_slots", "decomposition_tables", "stage_value",
            "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables",
@@ -44,12 +45,12 @@ class DecompositionTables(NamedTuple):
     contrib: (k, H) int      sigma_h += bits_o * contrib[o, h]: schedule -> per-time states
     """
 
-    comp: np.ndarray
-    comp_on: np.ndarray
-    real: np.ndarray
-    nxt: np.ndarray
-    price: np.ndarray
-    contrib: np.ndarray
+    comp: Int[Arr, "H m d"]
+    comp_on: Float[Arr, "H m d"]
+    real: Float[Arr, "H m"]
+    nxt: Int[Arr, "H m"]
+    price: Float[Arr, "H m"]
+    contrib: Optional[Int[Arr, "k H"]]
 
 
 
@@ -130,7 +131,8 @@ def stage_values_lattice(Sigma_base, ridx, sidx, s_on, Lam, K, fr, fcR, fon, rto
 
 
 
-def stage_value(Sig, Lam, K, fr, fc, fon, rtol: float = RTOL):
+def stage_value(Sig: Float[Arr, "r r"], Lam: Float[Arr, "du du"], K: Float[Arr, "du dx"], fr: Int[Arr, "nq"],
+                fc: Int[Arr, "nq"], fon: Float[Arr, "nq"], rtol: float = RTOL) -> Float[Arr, ""]:
     """f = min over block-diagonal F of E||K e_x + F e_p||^2_Lambda for e ~ N(0, Sig): a scalar.
 
     Sig: (r, r) covariance whose first dx components are e_x; fr, fc, fon: (n_q,) the free
@@ -164,7 +166,8 @@ def restricted_indices(info: InfoStructure, comp, comp_on, free):
 
 
 
-def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL):
+def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL) -> Tuple[
+        Float[Arr, ""], Float[Arr, "H nZ nZ"], Float[Arr, "H du du"], Float[Arr, "H du dx"]]:
     """What every stage problem starts from (pure): the constant tr(P_1 Sigma_1) +
     sum_h tr(P_{h+1} Sigma_{0,h}) (), the no-sharing CIB covariances of Z_h (H, n_Z, n_Z),
     and the centralized Lambda_h (H, du, du), K_h (H, du, dx)."""
@@ -175,7 +178,8 @@ def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL):
 
 
 
-def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL):
+def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL) -> Tuple[Float[Arr, ""],
+                                                                                        Float[Arr, "H S"]]:
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
     Pure and jittable; ``index`` = (ridx, sidx, s_on, fr, fcR, fon) from :func:`stage_index`.

@@ -24,7 +24,10 @@ share).  Two splits are used, equal shares and the whole price at the own time; 
 is the larger.  Every node also gives two schedules' exact costs (S = I and S = I + F) for
 the incumbent.  Nodes are expanded best-first, their stage values computed in batches by
 the jitted stage oracle (:mod:`.stage`), until every node is pruned (proven optimal), a
-time limit, or a node limit; the answer then carries the lower bound and its gap.
+time limit, or a node limit; the answer then carries the lower bound and its gap.  The
+lower bound is returned raw (never clamped to the incumbent), and the time limit is kept by
+the oracle's deadline (:class:`.stage.DeadlineReached`; popped nodes go back on the heap).
+:func:`node_bounds` lists every node's bound for the tests.
 """
 
 from __future__ import annotations
@@ -45,9 +48,9 @@ from ..schedule import schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
 from ..core.team import max_slots
 from .result import SearchResult
-from .stage import StageOracle, stage_data
+from .stage import DeadlineReached, StageOracle, stage_data
 
-__all__ = ["BoundedStats", "bounded_search", "DEFAULT_TIME_LIMIT", "MAX_NODES"]
+__all__ = ["BoundedStats", "bounded_search", "node_bounds", "NodeBound", "DEFAULT_TIME_LIMIT", "MAX_NODES"]
 
 #: Seconds a bounded search runs by default when it cannot prove optimality sooner.
 DEFAULT_TIME_LIMIT = 60.0
@@ -132,22 +135,30 @@ class _Component:
             for s, bit in tl:
                 full[s] |= bit
         self.full = tuple(full)
-        # suffix minima of the price shares per stage, for both splits: (S, K + 1)
+        # suffix minima of the price shares per stage, one table per split: (S, K + 1)
         self.minlam = []
-        splits = ("equal", "own") if any(len(tl) > 1 for tl in touch) else ("own",)
-        for split in splits:
-            tab = np.full((S, self.K + 1), np.inf)
-            for d in range(self.K - 1, -1, -1):
-                tab[:, d] = tab[:, d + 1]
-                tl = touch[d]
-                for r, (s, _) in enumerate(tl):
-                    share = price[d] / len(tl) if split == "equal" else (price[d] if r == 0 else 0.0)
-                    tab[s, d] = min(tab[s, d], share)
-            self.minlam.append(tab)
+        self.add_split([[p if r == 0 else 0.0 for r in range(len(tl))] for tl, p in zip(touch, price)])
+        if any(len(tl) > 1 for tl in touch):
+            self.add_split([[p / len(tl)] * len(tl) for tl, p in zip(touch, price)])
         self.heap: List[tuple] = []
         self.best = math.inf
         self.best_set = 0                       # bit d: the d-th variable shared
         self.closed = False
+
+    def add_split(self, shares):
+        """Another price split: shares[d][r] >= 0 the part of the d-th variable's price put on
+        the stage of touch[d][r], summing to at most its price (any such split gives a valid
+        bound); negative shares are set to 0 and a sum above the price is scaled down to it."""
+        tab = np.full((len(self.stages), self.K + 1), np.inf)
+        for d in range(self.K - 1, -1, -1):
+            tab[:, d] = tab[:, d + 1]
+            sh = np.maximum(np.asarray(shares[d], np.float64), 0.0)
+            tot = float(sh.sum())
+            if tot > self.price[d]:
+                sh = sh * (self.price[d] / tot) * (1.0 - 1e-15)
+            for (s, _), share in zip(self.touch[d], sh):
+                tab[s, d] = min(tab[s, d], float(share))
+        self.minlam.append(tab)
 
     def masks(self, chosen: int):
         I = list(self.base)
@@ -200,15 +211,16 @@ class _Engine:
                 c.best = sum(oracle.get(h, b) for h, b in zip(c.stages, c.base))
                 c.closed = True
 
-    def value(self, c, chosen: int) -> float:
+    def value(self, c, chosen: int, deadline=None) -> float:
+        """J - const of the component's schedule ``chosen`` (may raise DeadlineReached)."""
         I = c.masks(chosen)
-        self.oracle.ensure(list(zip(c.stages, I)))
+        self.oracle.ensure(list(zip(c.stages, I)), deadline)
         return sum(c.price[d] for d in _ones(chosen)) + sum(self.oracle.get(h, m) for h, m in zip(c.stages, I))
 
     def totals(self):
         ub = self.const + sum(c.best for c in self.comps)
         lo = self.const + sum(c.lower() for c in self.comps)
-        return ub, min(lo, ub)
+        return ub, lo
 
     def greedy(self, deadline):
         """Steepest single flips (add or drop) from no sharing, all components at once;
@@ -226,7 +238,10 @@ class _Engine:
                         newI[s] ^= bit
                     req += [(c.stages[s], newI[s]) for s, _ in c.touch[d]] + [(c.stages[s], I[s]) for s, _ in c.touch[d]]
                     moves.append((c, d, I, newI))
-            self.oracle.ensure(req)
+            try:
+                self.oracle.ensure(req, deadline)
+            except DeadlineReached:
+                break
             self.costed += len(moves)
             improving = {}
             for c, d, I, newI in moves:
@@ -249,26 +264,28 @@ class _Engine:
                 still.append(c)
             active = still
         for c in self.comps:
-            if c.K:
+            if c.K and self.oracle.known(zip(c.stages, c.masks(state[id(c)]))):
                 c.offer(self.value(c, state[id(c)]), state[id(c)])
 
-    def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf):
-        """Best first until every component is closed ('proven'), the gap (with ``floor``,
-        another proven lower bound on the total) is at most ``gap``, the deadline, or the
-        node limit; returns why it stopped."""
-        oracle, tol = self.oracle, self.tol
-        starts = []
-        for c in self.comps:
-            if c.K and not c.heap and not c.closed:
-                I0, U0 = c.base, c.full
-                starts.append((c, I0, U0))
-        oracle.ensure([it for c, I0, U0 in starts for it in zip(c.stages + c.stages, I0 + U0)])
+    def roots(self, deadline=None):
+        """Push each open component's root node (two values per stage, computed even past
+        the deadline, in sizes already compiled), with its two schedules as incumbents."""
+        oracle = self.oracle
+        starts = [(c, c.base, c.full) for c in self.comps if c.K and not c.heap and not c.closed]
+        oracle.ensure([it for c, I0, U0 in starts for it in zip(c.stages + c.stages, I0 + U0)], deadline, strict=False)
         for c, I0, U0 in starts:
             fI = [oracle.get(h, m) for h, m in zip(c.stages, I0)]
             fU = [oracle.get(h, m) for h, m in zip(c.stages, U0)]
             c.offer(sum(fI), 0)
             c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
             heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0))
+
+    def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf):
+        """Best first until every component is closed ('proven'), the gap (with ``floor``,
+        another proven lower bound on the total) is at most ``gap``, the deadline, or the
+        node limit; returns why it stopped."""
+        oracle, tol = self.oracle, self.tol
+        self.roots(deadline)
         last_bar = 0.0
         while True:
             open_comps = []
@@ -280,7 +297,7 @@ class _Engine:
                 if not c.closed:
                     open_comps.append(c)
             ub, lo = self.totals()
-            lo = max(lo, min(floor, ub))
+            lo = max(lo, floor)
             now = time.perf_counter()
             if bar is not None and now - last_bar > 0.2:
                 bar.set_postfix_str(f"gap {(ub - lo) / abs(ub):.2e}, {self.nodes:,} nodes")
@@ -320,7 +337,13 @@ class _Engine:
                 children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | (1 << d)))
                 children.append((c, d + 1, I, U_out, aI, chosen))
                 req += [(c.stages[s], I_in[s]) for s, _ in tl] + [(c.stages[s], U_out[s]) for s, _ in tl]
-            oracle.ensure(req)
+            try:
+                oracle.ensure(req, deadline)
+            except DeadlineReached:                    # the popped nodes go back: the bound stays proven
+                for c, node in popped:
+                    heapq.heappush(c.heap, node)
+                self.nodes -= len(popped)
+                return "time limit"
             self.costed += 2 * len(children)
             for c, d, I, U, aI, chosen in children:
                 fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
@@ -333,6 +356,84 @@ class _Engine:
                 lb = c.bound(d, fI, fU, I, U, aI)
                 if lb < c.best - tol:
                     heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen))
+
+
+def _setup(problem, info):
+    """Stage oracle, variables and components (in branching order) of a problem."""
+    H = info.horizon
+    const, data = stage_data(problem, info)
+    oracle = StageOracle(data, max_slots(info))
+    variables = _variables(info, problem.alpha)
+    full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
+
+    # root values and single-share gains (the branching order)
+    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)]
+                  + [(v.stages[0], 1 << v.bits[0]) for v in variables])
+    gain = [oracle.get(v.stages[0], 0) - oracle.get(v.stages[0], 1 << v.bits[0]) for v in variables]
+    no_share = const + sum(oracle.get(h, 0) for h in range(H))
+    full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
+    tol = _PRUNE_RTOL * max(1.0, abs(no_share))
+
+    def order(vids):
+        return sorted(vids, key=lambda j: (variables[j].stages[0], -gain[j], variables[j].option))
+
+    comps = []
+    for stages, vids in _components(H, variables):
+        loc = {h: s for s, h in enumerate(stages)}
+        vids = order(vids)
+        comps.append(_Component(stages, [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)]
+                                         for j in vids], [variables[j].price for j in vids], vids))
+    return const, oracle, variables, full_h, comps, order, no_share, full_share, tol
+
+
+class NodeBound(NamedTuple):
+    """One node of a component's search tree (:func:`node_bounds`): its component's stages
+    (0-based), the own-time options it fixes shared and not shared, those left free, and
+    its lower bound on alpha(shared options) + sum over those stages of f_h (const and the
+    other components left out)."""
+
+    stages: Tuple[int, ...]
+    shared: Tuple[int, ...]
+    unshared: Tuple[int, ...]
+    free: Tuple[int, ...]
+    bound: float
+
+
+def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_nodes: int = 4096) -> List[NodeBound]:
+    """Every node of the bounded search's trees, breadth first up to ``max_nodes`` per
+    component, with the bound the search uses there (for tests against enumeration)."""
+    info = info or compile_structure(problem)
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol = _setup(problem, info)
+    engine = _Engine(comps, oracle, const, tol, 1)
+    engine.roots()
+    out = []
+    for c in comps:
+        if not c.heap:
+            continue
+        level = [c.heap[0]]
+        count = 0
+        while level and count < max_nodes:
+            oracle.ensure([(h, m) for node in level for h, m in zip(c.stages + c.stages, node[3] + node[4])])
+            nxt = []
+            for node in level:
+                _, _, d, I, U, aI, chosen = node
+                fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
+                fU = [oracle.get(h, m) for h, m in zip(c.stages, U)]
+                lb = c.bound(d, fI, fU, I, U, aI)
+                opt = [variables[j].option for j in c.option]
+                out.append(NodeBound(tuple(c.stages), tuple(opt[k] for k in range(d) if chosen >> k & 1),
+                                     tuple(opt[k] for k in range(d) if not chosen >> k & 1), tuple(opt[d:]), lb))
+                count += 1
+                if d == c.K:
+                    continue
+                I_in, U_out = list(I), list(U)
+                for s_, bit in c.touch[d]:
+                    I_in[s_] |= bit
+                    U_out[s_] &= ~bit
+                nxt.append((None, None, d + 1, tuple(I_in), U, aI + c.price[d], chosen | (1 << d)))
+                nxt.append((None, None, d + 1, I, tuple(U_out), aI, chosen))
+            level = nxt
+    return out
 
 
 @x64
@@ -357,28 +458,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         require_conditions(problem)
     info = info or compile_structure(problem)
     H = info.horizon
-    const, data = stage_data(problem, info)
-    oracle = StageOracle(data, max_slots(info))
-    variables = _variables(info, problem.alpha)
-    full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
-
-    # root values and single-share gains (the branching order)
-    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)]
-                  + [(v.stages[0], 1 << v.bits[0]) for v in variables])
-    gain = [oracle.get(v.stages[0], 0) - oracle.get(v.stages[0], 1 << v.bits[0]) for v in variables]
-    no_share = const + sum(oracle.get(h, 0) for h in range(H))
-    full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
-    tol = _PRUNE_RTOL * max(1.0, abs(no_share))
-
-    def order(vids):
-        return sorted(vids, key=lambda j: (variables[j].stages[0], -gain[j], variables[j].option))
-
-    comps = []
-    for stages, vids in _components(H, variables):
-        loc = {h: s for s, h in enumerate(stages)}
-        vids = order(vids)
-        comps.append(_Component(stages, [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)]
-                                         for j in vids], [variables[j].price for j in vids], vids))
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol = _setup(problem, info)
     S_max = max(len(c.stages) for c in comps)
     K_max = max(c.K for c in comps)
     per_node = 200 + 2 * (S_max * 40 + 56) + K_max / 8
@@ -409,14 +489,18 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         for c in comps:                                   # the relaxation's schedule, costed exactly
             chosen = sum(1 << d for d, j in enumerate(c.option) if variables[j].option in picked)
             if c.K:
-                c.offer(engine.value(c, chosen), chosen)
-    engine.greedy(deadline)
+                try:
+                    c.offer(engine.value(c, chosen, deadline), chosen)
+                except DeadlineReached:
+                    break
+    # the greedy takes at most 30 % of what is left: the search's nodes tighten the bound
+    engine.greedy(None if deadline is None else time.perf_counter() + 0.3 * max(0.0, deadline - time.perf_counter()))
     stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor)
     if bar is not None:
         bar.close()
 
     ub, lo = engine.totals()
-    lo = max(lo, min(floor, ub))
+    lo = max(lo, floor)                   # raw: never clamped to ub (a bound above it would be a bug)
     proven = stopped == "proven"
     if proven:
         lo = ub

@@ -49,6 +49,26 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
 
     ``prune`` allows only sharing at the observation's own time (exact when prices do not
     depend on the share time, as in the problem format: docs/decomposition.md).
+
+    Cost: H x 2^m stage problems (m = the most observations private at one time, at most
+    :data:`jcco_jax.core.team.MAX_SLOTS`), three (H, 2^m) tables in memory.
+
+    Args:
+        problem: a validated problem.
+        prune: only share-at-once-or-never schedules (the same optimum, fewer states).
+        info: the compiled structure, if the caller has it.
+        check: check the paper's conditions first.
+
+    Returns:
+        A :class:`jcco_jax.search.SearchResult`; ``evaluated`` counts the schedules the
+        dynamic program covers implicitly.
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> r = jcco_jax.decomposition_search(p)
+        >>> [int(b) for b in r.best_bits], round(r.best_control, 3), round(r.best_total, 3)
+        ([1, 0, 0, 1], 45.947, 46.347)
     """
     t0 = time.perf_counter()
     if check:

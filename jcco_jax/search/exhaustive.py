@@ -239,6 +239,32 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     stage costs of the first stages are computed once per prefix of the schedule, level by
     level (see :func:`_prefix_plan`, :func:`_prefix_tables`); ``False`` runs the whole Theorem 4
     path per schedule.
+
+    Cost: one compiled program per problem shape; memory bounded by the chunk size
+    (:func:`default_chunk_size`), time linear in the number of schedules (refused in one line
+    past 2^62 schedules or an estimated day, :mod:`jcco_jax.limits`).
+
+    Args:
+        problem: a validated problem (:func:`jcco_jax.load_problem`).
+        chunk_size: schedules per compiled batch (default: from the memory budget).
+        keep_all: also return every schedule's control and total cost.
+        progress: show a progress bar (default: on a terminal, when there are several chunks).
+        info: the compiled structure, if the caller has it.
+        prune: only share-at-once-or-never schedules.
+        check: check the paper's conditions first.
+        devices: local devices to split the chunks over (default: all).
+        shared_prefixes: compute the first stages once per schedule prefix.
+
+    Returns:
+        A :class:`jcco_jax.search.SearchResult` (``best_bits`` in the spec's order,
+        ``best_total``, ``best_control``, ``no_sharing_control``, ``evaluated``, ...).
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> r = jcco_jax.exhaustive_search(p, keep_all=True)
+        >>> r.evaluated, [int(b) for b in r.best_bits], round(r.best_total, 3)
+        (16, [1, 0, 0, 1], 46.347)
     """
     t0 = time.perf_counter()
     if check:

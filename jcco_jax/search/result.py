@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
-import numpy as np
+from ..types import Arr, Float, Int
 
 __all__ = ["SearchResult"]
 
@@ -21,14 +21,14 @@ class SearchResult(NamedTuple):
     of sharing every observation at its own time (None where the search did not compute it).
     """
 
-    best_bits: np.ndarray
+    best_bits: Int[Arr, "k"]
     best_total: float
     best_control: float
     no_sharing_control: float
     evaluated: int
     method: str
-    control_costs: Optional[np.ndarray]
-    total_costs: Optional[np.ndarray]
+    control_costs: Optional[Float[Arr, "N"]]
+    total_costs: Optional[Float[Arr, "N"]]
     seconds: float
     lower_bound: Optional[float] = None
     proven_optimal: bool = True

@@ -17,7 +17,8 @@ than a Cholesky-based Schur complement, whose batched XLA kernels are slow.
 
 from __future__ import annotations
 
-from typing import Dict, Iterable, List, NamedTuple, Sequence, Tuple
+import time
+from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +29,7 @@ from ..problem import Problem
 from ..structure import InfoStructure
 from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
 
-__all__ = ["StageData", "stage_data", "stage_values", "StageOracle"]
+__all__ = ["StageData", "stage_data", "stage_values", "StageOracle", "DeadlineReached"]
 
 _TINY = float(np.finfo(np.float64).tiny)
 
@@ -107,13 +108,25 @@ _stage_values = jax.jit(stage_values)
 
 
 _SIZES = (16, 256)
+#: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
+#: first call (compilation included) seen, in seconds
+_COMPILED: Dict[tuple, float] = {}
+
+
+class DeadlineReached(Exception):
+    """Raised by :meth:`StageOracle.ensure` when its deadline would pass before the next
+    batch is done; every value computed until then stays in the memo."""
 
 
 class StageOracle:
     """Host-side memo of f_h(sigma), sigma a Python int bit set over the slots of stage h.
 
     Values are computed in padded batches of fixed sizes (one compiled program per size
-    and problem shape).  Holds only concrete arrays, built outside any trace.
+    and problem shape).  Holds only concrete arrays, built outside any trace.  With a
+    deadline, :meth:`ensure` keeps to it: it measures the first compilation and each
+    batch size's run time, compiles no new size and starts no batch that would end past
+    the deadline (falling back to sizes already compiled), and raises
+    :class:`DeadlineReached` instead.
     """
 
     def __init__(self, data: StageData, m: int):
@@ -122,6 +135,15 @@ class StageOracle:
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
         self._nbytes = (self.m + 7) // 8
+        self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
+        self._shapes = tuple(x.shape for x in data)
+
+    def _compiled(self, size: int) -> bool:
+        return (size, self._shapes) in _COMPILED
+
+    @staticmethod
+    def _compile_seconds() -> Optional[float]:
+        return max(_COMPILED.values()) if _COMPILED else None
 
     def _bits(self, masks: Sequence[int]) -> np.ndarray:
         raw = b"".join(int(s).to_bytes(self._nbytes, "little") for s in masks)
@@ -132,20 +154,52 @@ class StageOracle:
     def get(self, h: int, sigma: int) -> float:
         return self.cache[(h, sigma)]
 
-    def ensure(self, items: Iterable[Tuple[int, int]]) -> None:
-        """Compute every (h, sigma) not yet known (h 0-based)."""
+    def known(self, items: Iterable[Tuple[int, int]]) -> bool:
+        """Whether every (h, sigma) is in the memo."""
+        return all(it in self.cache for it in items)
+
+    def _size(self, n: int, deadline: Optional[float]) -> int:
+        """The batch size for n pending values: the smallest that holds them, unless it is not
+        compiled yet and compiling it would pass the deadline (then a compiled one)."""
+        want = next(s for s in _SIZES if s >= n) if n <= _SIZES[-1] else _SIZES[-1]
+        compile_s = self._compile_seconds()
+        if deadline is None or self._compiled(want) or compile_s is None:
+            return want
+        if deadline - time.perf_counter() > 1.5 * compile_s:
+            return want
+        done = [s for s in _SIZES if self._compiled(s)]
+        fits = [s for s in done if s >= n]
+        return min(fits) if fits else (max(done) if done else want)
+
+    def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
+               strict: bool = True) -> None:
+        """Compute every (h, sigma) not yet known (h 0-based); with ``deadline`` (a
+        time.perf_counter() value) raise :class:`DeadlineReached` rather than start a batch
+        that would end after it (``strict=False``: compute them all, in sizes already
+        compiled once the deadline is near)."""
         todo = list({it for it in items if it not in self.cache})
-        if not todo:
-            return
-        big = _SIZES[-1]
-        for lo in range(0, len(todo), big):
-            part = todo[lo: lo + big]
-            size = next(s for s in _SIZES if s >= len(part))
+        lo = 0
+        while lo < len(todo):
+            size = self._size(len(todo) - lo, deadline)
+            if strict and deadline is not None \
+                    and time.perf_counter() + self.run_seconds.get(size, 0.0) > deadline:
+                raise DeadlineReached()
+            part = todo[lo: lo + size]
+            lo += len(part)
             hs = np.zeros(size, np.int64)
             hs[: len(part)] = [h for h, _ in part]
             masks = np.zeros((size, self.m))
             masks[: len(part)] = self._bits([s for _, s in part])
+            t0 = time.perf_counter()
             vals = np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+            dt = time.perf_counter() - t0
+            if not self._compiled(size):
+                _COMPILED[(size, self._shapes)] = dt
+                # the first call compiles: until a run is timed, scale another size's time
+                known = [(k, t) for k, t in self.run_seconds.items() if t > 0]
+                self.run_seconds[size] = known[0][1] * size / known[0][0] if known else 0.0
+            else:
+                self.run_seconds[size] = max(dt, 0.5 * self.run_seconds.get(size, 0.0))
             self.evaluations += len(part)
             for it, v in zip(part, vals):
                 self.cache[it] = float(v)

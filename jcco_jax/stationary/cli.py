@@ -1,8 +1,9 @@
-"""``jcco stationary PROBLEM.json [--json] [-o FILE] [--no-prune]``.
+"""``jcco stationary PROBLEM.json [--json] [--alpha A] [--plot FILE] [-o FILE] [--no-prune]``.
 
 Wired into ``jcco`` (:mod:`jcco_jax.cli`, which owns the error handling: one line on
 standard error, exit status 2 for a refused problem) by ``add_parser(subparsers)`` and
-``run(args)``.
+``run(args)``.  The CLI hands ``run`` its loader as ``args.load`` (a path -> Problem that
+applies ``--alpha``, checked before any work, as is ``--plot``'s matplotlib).
 """
 
 from __future__ import annotations
@@ -14,9 +15,16 @@ __all__ = ["add_parser", "run"]
 
 def add_parser(subparsers):
     s = subparsers.add_parser(
-        "stationary", help="optimal steady-state schedule and controller of a time-invariant or periodic problem")
+        "stationary", help="optimal steady-state schedule and controller of a time-invariant or periodic problem",
+        description="The optimal steady-state (periodic) communication schedule and controller of a problem "
+                    "whose entries repeat with a period: average cost per stage, the schedule as an agent x "
+                    "phase grid, no-sharing and full-sharing averages (docs/stationary.md).")
     s.add_argument("problem", help="a jcco-problem/1 JSON file whose entries repeat with a period")
     s.add_argument("--json", action="store_true", help="print the jcco-stationary/1 answer on standard output")
+    s.add_argument("--alpha", metavar="A", help="price per shared observation element, overriding the file: one "
+                                                "number for every agent (0.1) or one per agent (0.1,0.2,0.3)")
+    s.add_argument("--plot", metavar="FILE", help="draw the periodic schedule (agent x phase) and the cost split "
+                                                  "to this PNG (needs matplotlib: pip install '.[plot]')")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     s.add_argument("--no-prune", action="store_true",
                    help="search every share time before the release, not only share-at-once (the dominance check)")
@@ -24,11 +32,12 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    from ..problem import load_problem
     from ..answers import dumps, stationary_json, stationary_report, write_atomic
+    from ..problem import load_problem
     from .solve import solve_stationary
 
-    problem = load_problem(args.problem)
+    plot = getattr(args, "plot", None)
+    problem = getattr(args, "load", load_problem)(args.problem)
     res = solve_stationary(problem, prune=not getattr(args, "no_prune", False))
     text = None
     if args.json or args.output:
@@ -36,4 +45,7 @@ def run(args) -> int:
         if args.output:
             write_atomic(args.output, text)
     sys.stdout.write(text if args.json else stationary_report(res) + "\n")
+    if plot:
+        from ..figures import plot_stationary
+        plot_stationary(res, plot)
     return 0

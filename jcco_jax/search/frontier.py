@@ -1,0 +1,641 @@
+"""The communication-control trade-off: the exact Pareto frontier, J*(lambda), budgets.
+
+* :func:`frontier` -- every Pareto point (elements, least control cost) over all open-loop
+  schedules, each with a schedule attaining it, and the lower envelope
+  J*(lambda) = min_S c(S) + lambda comm(S) with its exact breakpoints (docs/frontier.md);
+* :func:`budget_search` -- the best schedule with at most K shared elements in all and/or at
+  most K_h added at each time h.
+
+Methods: ``decomposition`` (exact: the budgeted dynamic program of :mod:`jcco_jax.core.budget`
+on the decomposition's stage tables; J*(lambda) by the parametric (Eisner-Severance)
+search, one shortest path per evaluation); ``exhaustive`` (every schedule enumerated, the
+oracle for small problems); ``bounded`` (past the decomposition's reach: Lagrangian prices
+on the bounded search, every point with a certified lower bound; per-step budgets are
+refused there); ``auto`` picks the decomposition where its tables fit.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._numerics import as_jax, x64
+from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_shortest_path_jit,
+                           reconstruct_budget_schedules, slot_weights)
+from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
+from ..core.lqr import centralized_riccati_jit
+from ..core.team import decomposition_tables, max_slots, stage_index, stage_value_tables_jit
+from ..errors import ProblemError
+from ..problem import Problem
+from ..schedule import full_sharing_bits, index_to_bits, schedule_count
+from ..structure import InfoStructure, compile_structure, require_conditions
+from .result import SearchResult
+
+__all__ = ["FrontierPoint", "EnvelopePiece", "Frontier", "frontier", "budget_search", "parse_budget_per_step",
+           "check_budget", "option_elements", "pareto_points", "parametric_envelope", "FRONTIER_METHODS",
+           "MAX_BUDGET_EXHAUSTIVE"]
+
+FRONTIER_METHODS = ("auto", "exhaustive", "decomposition", "bounded")
+#: Schedules a budgeted or frontier enumeration (``--method exhaustive``) holds at most.
+MAX_BUDGET_EXHAUSTIVE = 1 << 20
+_TOL = 1e-11          # relative: two costs closer than this are one value
+
+
+class FrontierPoint(NamedTuple):
+    """One Pareto point: least control cost with at most ``elements`` shared elements.
+
+    bits: (k,) a schedule attaining it (spec order); lower: a proven lower bound on the
+    least control cost at this element count (= control_cost where proven)."""
+
+    elements: int
+    control_cost: float
+    bits: np.ndarray
+    lower: float
+    proven_optimal: bool
+
+
+class EnvelopePiece(NamedTuple):
+    """J*(lambda) = control_cost + lambda communication_cost for lambda_from <= lambda <=
+    lambda_to (inf for the last piece); bits: the schedule optimal there; lower: a proven
+    lower bound on J* at ``lambda_eval`` (the price where the schedule was found; exact
+    methods: every lambda of the piece)."""
+
+    lambda_from: float
+    lambda_to: float
+    control_cost: float
+    communication_cost: float
+    bits: np.ndarray
+    lower: float
+    lambda_eval: float
+    proven_optimal: bool
+
+
+class Frontier(NamedTuple):
+    """points: Pareto set in ascending elements, strictly decreasing control cost;
+    envelope: pieces of J*(lambda) in ascending lambda; method; exact (every point and piece
+    proven); max_elements: elements of sharing every observation; evaluations: oracle calls
+    of the envelope search; seconds."""
+
+    points: List[FrontierPoint]
+    envelope: List[EnvelopePiece]
+    method: str
+    exact: bool
+    no_sharing_control: float
+    full_sharing_control: float
+    max_elements: int
+    evaluations: int
+    seconds: float
+
+
+# ----------------------------------------------------------------------------- input
+
+
+def check_budget(budget, what: str = "--budget") -> int:
+    """A total budget: a non-negative integer (one-line ProblemError otherwise)."""
+    if isinstance(budget, bool) or budget is None:
+        raise ProblemError(f"{what}: expected a non-negative integer number of elements, got {budget!r}")
+    try:
+        v = float(budget)
+    except (TypeError, ValueError):
+        raise ProblemError(f"{what}: expected a non-negative integer number of elements, got {budget!r}") from None
+    if not math.isfinite(v) or v != int(v) or v < 0:
+        raise ProblemError(f"{what}: expected a non-negative integer number of elements, got {budget!r}")
+    return int(v)
+
+
+def parse_budget_per_step(spec, horizon: int) -> Tuple[int, ...]:
+    """K (every step) or K_1,...,K_H (a string "3" / "1,0,2" or a number / sequence) -> H ints."""
+    if isinstance(spec, str):
+        parts = [p.strip() for p in spec.split(",")]
+        vals = []
+        for p in parts:
+            try:
+                vals.append(float(p))
+            except ValueError:
+                raise ProblemError(f"--budget-per-step: expected K or K_1,...,K_{horizon} (integers >= 0), "
+                                   f"got {spec!r}") from None
+    elif np.isscalar(spec) or isinstance(spec, (int, float)):
+        vals = [spec]
+    else:
+        vals = list(spec)
+    if len(vals) == 1:
+        vals = vals * horizon
+    if len(vals) != horizon:
+        raise ProblemError(f"--budget-per-step: {len(vals)} values for a horizon of {horizon} "
+                           f"(give one K or exactly {horizon})")
+    return tuple(check_budget(v, "--budget-per-step") for v in vals)
+
+
+def option_elements(info: InfoStructure) -> np.ndarray:
+    """(k,) int: elements d_y^i of each option."""
+    return np.array([info.obs_dims[o.agent - 1] for o in info.options], dtype=np.int64)
+
+
+def _max_elements(info: InfoStructure) -> int:
+    return int(sum(info.obs_dims[i - 1] for (i, t) in info.choice_obs))
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def pareto_points(elements, control, tol: float = _TOL) -> np.ndarray:
+    """Indices of the Pareto set of points (elements, control): ascending elements and
+    strictly decreasing control (a point counts only if it beats the previous one by more
+    than tol relative); ties broken by the first index."""
+    elements, control = np.asarray(elements), np.asarray(control)
+    order = np.lexsort((np.arange(len(control)), control, elements))
+    keep, best = [], np.inf
+    for j in order:
+        if control[j] < best - tol * max(1.0, abs(best) if np.isfinite(best) else abs(control[j])):
+            keep.append(int(j))
+            best = control[j]
+    return np.asarray(keep, dtype=np.int64)
+
+
+class _Line(NamedTuple):
+    control: float
+    comm: float
+    bits: np.ndarray
+    lower: float          # proven lower bound on J*(lam) at lam
+    lam: float
+    proven: bool
+
+
+def parametric_envelope(oracle: Callable[[float], _Line], right: _Line, max_evals: int = 100_000):
+    """Lower envelope of the lines of every schedule, J*(lambda) = min_S c(S) + lambda q(S),
+    by the parametric search of Eisner and Severance (docs/frontier.md).
+
+    oracle(lam) returns an optimal line at lam; ``right`` is the optimal line for large
+    lambda (least control among schedules with q = 0).  Returns (pieces as (line, lambda_from,
+    lambda_to)), evaluations).  Exact with an exact oracle: 2p - 1 evaluations for p pieces.
+    """
+    evals = [0]
+
+    def call(lam):
+        evals[0] += 1
+        return oracle(lam)
+
+    def val(l, lam):
+        return l.control + lam * l.comm
+
+    def tol(x):
+        return _TOL * max(1.0, abs(x))
+
+    left = call(0.0)
+    if left.comm <= right.comm + tol(right.comm) or left.control >= right.control - tol(right.control):
+        return [(right, 0.0, math.inf)], evals[0]
+    # iterative recursion: the stack holds (a, b) with a.comm > b.comm
+    out: List[Tuple[_Line, float]] = []         # (line, its right breakpoint), in ascending lambda
+    stack = [(left, right)]
+    while stack:
+        a, b = stack.pop()
+        lam = (b.control - a.control) / (a.comm - b.comm)
+        if lam <= 0.0 or evals[0] >= max_evals:
+            out.append((a, max(lam, 0.0)))
+            continue
+        l = call(lam)
+        if val(l, lam) >= val(a, lam) - tol(val(a, lam)) or l.comm >= a.comm or l.comm <= b.comm:
+            out.append((a, lam))
+            continue
+        stack.append((l, b))        # popped after (a, l): ascending order of output
+        stack.append((a, l))
+    out.append((right, math.inf))
+    pieces, lo = [], 0.0
+    for line, hi in out:
+        if hi > lo or (hi == math.inf):
+            pieces.append((line, lo, hi))
+            lo = hi
+    return pieces, evals[0]
+
+
+# ----------------------------------------------------------------------------- exact: tables
+
+
+class _Tables(NamedTuple):
+    info: InfoStructure
+    tab: object
+    const: object
+    f: object
+    weight: np.ndarray
+    m: int
+
+
+def _tables(problem: Problem, info: InfoStructure, prune: bool) -> _Tables:
+    tab = decomposition_tables(info, problem.alpha, prune)
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+    _, Lam, K = centralized_riccati_jit(params)
+    const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
+    return _Tables(info, tab, const, f, slot_weights(info, tab), tab.real.shape[1])
+
+
+def _control(T: _Tables, bits) -> np.ndarray:
+    b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, T.info.n_options))
+    return np.asarray(costs_from_tables(T.const, T.f, jnp.asarray(T.tab.contrib), b))
+
+
+def _require_dp_memory(info: InfoStructure, m: int, E: int, A: int, what: str, m_a: int = 16, copies: int = 1) -> None:
+    from ..limits import decomposition_estimate, require_memory
+    require_memory(f"{what}: the budgeted dynamic program (H = {info.horizon}, 2^{m} states, {E + 1} budget "
+                   f"levels, {A} per-step levels)", copies * budget_dp_bytes(info.horizon, m, E, A, m_a)
+                   + decomposition_estimate(info).bytes, "use a smaller budget or --method bounded")
+
+
+def _jnp_add(add: AddableSlots) -> AddableSlots:
+    return AddableSlots(*(jnp.asarray(x) for x in add))
+
+
+def _frontier_dp(T: _Tables, E: int):
+    """(c_e for e = 0..E (E+1,), code table, addable slots) by the budgeted DP with price 0
+    (pruned tables: the own-time slots are the addable ones)."""
+    H, m = T.tab.real.shape
+    add = addable_slots(T.tab, T.weight, np.zeros((H, m)))
+    per = add._replace(weight=np.zeros_like(add.weight))
+    W1, code = budget_shortest_path_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), _jnp_add(per),
+                                        jnp.asarray(add.weight), jnp.zeros(H, jnp.int64), m=m, E=E, A=1)
+    return np.asarray(T.const + W1), code, add
+
+
+def _decomposition_oracle(T: _Tables, option_cost):
+    nxt, real, price0 = jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), jnp.asarray(T.tab.price)
+
+    def oracle(lam: float) -> _Line:
+        rest, best, _ = shortest_path(T.f, price0 * lam, nxt, real, T.m)
+        bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
+        c = float(_control(T, bits)[0])
+        q = float(bits @ option_cost)
+        return _Line(c, q, bits, c + lam * q, lam, True)
+
+    def right() -> _Line:
+        p = np.where(np.asarray(T.tab.price) > 0, np.inf, T.tab.price)
+        _, best, _ = shortest_path(T.f, jnp.asarray(p), nxt, real, T.m)
+        bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
+        c = float(_control(T, bits)[0])
+        return _Line(c, float(bits @ option_cost), bits, c, math.inf, True)
+
+    return oracle, right
+
+
+def _full_no(T: _Tables) -> Tuple[float, float]:
+    H = T.info.horizon
+    full = np.array([(1 << len(T.info.slots[h])) - 1 for h in range(1, H + 1)])
+    return (float(T.const + jnp.sum(T.f[:, 0])), float(T.const + jnp.sum(T.f[jnp.arange(H), jnp.asarray(full)])))
+
+
+# ----------------------------------------------------------------------------- frontier
+
+
+def _choose(info: InfoStructure, method: str, what: str) -> str:
+    from ..limits import decomposition_estimate, require_decomposition, require_exhaustive
+    if method not in FRONTIER_METHODS:
+        raise ProblemError(f"method: expected one of {', '.join(FRONTIER_METHODS)}, got {method!r}")
+    if method == "decomposition":
+        require_decomposition(info)
+    if method == "exhaustive":
+        require_exhaustive(info, what=f"{what} with --method exhaustive")
+    if method != "auto":
+        return method
+    return "decomposition" if decomposition_estimate(info).fits and max_slots(info) <= 22 else "bounded"
+
+
+def _require_enumerable(info: InfoStructure, prune: bool, what: str) -> int:
+    N = schedule_count(info, prune)
+    if N > MAX_BUDGET_EXHAUSTIVE:
+        raise ProblemError(f"{what} with --method exhaustive: {N:,} schedules, more than the "
+                           f"{MAX_BUDGET_EXHAUSTIVE:,} a budgeted enumeration holds; use --method decomposition "
+                           "(or auto)")
+    return N
+
+
+def _enumerate(problem: Problem, info: InfoStructure, prune: bool, what: str):
+    """(bits (N, k), control (N,)) of every schedule by the exhaustive search."""
+    from .exhaustive import exhaustive_search
+    _require_enumerable(info, prune, what)
+    ex = exhaustive_search(problem, keep_all=True, progress=False, info=info, prune=prune, check=False)
+    bits = np.asarray(index_to_bits(info, np.arange(len(ex.control_costs)), prune=prune)).astype(int)
+    return bits, np.asarray(ex.control_costs), ex
+
+
+@x64
+def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[float] = None,
+             info: Optional[InfoStructure] = None, check: bool = True, progress: Optional[bool] = None) -> Frontier:
+    """The Pareto frontier of (shared elements, control cost) and J*(lambda) (docs/frontier.md).
+
+    ``decomposition`` (exact): the budgeted DP with price 0 gives the least control cost
+    c_e for every element count e = 0..E at once (E the elements of sharing everything);
+    time O(H m 2^m E), memory O(H 2^m E) (the int32 argmin table: 100 MB for 2^10 states,
+    H = 50, E = 500) on top of the stage tables; the envelope then costs 2p - 1 shortest
+    paths (p pieces), O(H m 2^m) each.  ``exhaustive``: every schedule (up to
+    :data:`MAX_BUDGET_EXHAUSTIVE`).  ``bounded``: Lagrangian prices on the bounded search,
+    ``time_limit`` (default 60 s) shared by its calls; points and pieces carry certified
+    lower bounds.  The points use share-at-once schedules (exact by dominance).
+    """
+    t0 = time.perf_counter()
+    if check:
+        require_conditions(problem)
+    info = info or compile_structure(problem)
+    method = _choose(info, method, "frontier")
+    E = _max_elements(info)
+    el = option_elements(info)
+    cost = np.asarray(info.layout.option_cost)
+    if method == "bounded":
+        return _frontier_bounded(problem, info, time_limit, progress, t0)
+    if method == "exhaustive":
+        bits, ctrl, ex = _enumerate(problem, info, True, "frontier")
+        elems = bits @ el
+        keep = pareto_points(elems, ctrl)
+        points = [FrontierPoint(int(elems[j]), float(ctrl[j]), bits[j], float(ctrl[j]), True) for j in keep]
+        comm = bits @ cost
+
+        def oracle(lam):
+            j = int(np.argmin(ctrl + lam * comm))
+            return _Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j] + lam * comm[j]), lam, True)
+
+        zero = np.where(comm <= 0, ctrl, np.inf)
+        j = int(np.argmin(zero))
+        right = _Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j]), math.inf, True)
+        no_share, full = float(ex.no_sharing_control), float(np.min(ctrl))
+        full = float(ctrl[int(np.flatnonzero((bits == full_sharing_bits(info)[None]).all(1))[0])])
+    else:
+        T = _tables(problem, info, prune=True)
+        _require_dp_memory(info, T.m, E, 1, "frontier", m_a=info.agents)
+        c, code, add = _frontier_dp(T, E)
+        keep = pareto_points(np.arange(E + 1), c)
+        allbits = reconstruct_budget_schedules(info, T.tab, add, code, add.weight, keep)
+        ctrl = _control(T, allbits)
+        points = []
+        for j, e in enumerate(keep):
+            if abs(ctrl[j] - c[e]) > 1e-9 * max(1.0, abs(c[e])) or int(allbits[j] @ el) > e:
+                raise ProblemError("frontier: internal inconsistency between the dynamic program and its schedule")
+            points.append(FrontierPoint(int(allbits[j] @ el), float(ctrl[j]), allbits[j], float(ctrl[j]), True))
+        oracle, rightf = _decomposition_oracle(T, cost)
+        right = rightf()
+        no_share, full = _full_no(T)
+    pieces, evals = parametric_envelope(oracle, right)
+    env = [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, l.control + lo * l.comm, lo, True) for l, lo, hi in pieces]
+    return Frontier(points=points, envelope=env, method=method, exact=True, no_sharing_control=no_share,
+                    full_sharing_control=full, max_elements=E, evaluations=evals, seconds=time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- bounded (Lagrangian)
+
+
+def _scaled(problem: Problem, alpha) -> Problem:
+    return problem._replace(alpha=tuple(float(a) for a in alpha))
+
+
+def _bounded_call(problem: Problem, alpha, time_limit, progress):
+    from .bounded import bounded_search
+    p = _scaled(problem, alpha)
+    res, _ = bounded_search(p, time_limit=time_limit, check=False, progress=progress)
+    lower = res.best_total if res.lower_bound is None else min(res.lower_bound, res.best_total)
+    return res, lower
+
+
+def _frontier_bounded(problem: Problem, info: InfoStructure, time_limit, progress, t0) -> Frontier:
+    """Past the decomposition: Lagrangian lines.  At a uniform price mu per element the
+    bounded search gives a schedule S_mu and L(mu) <= min_S c(S) + mu el(S); every e then has
+    c_e >= L(mu) - mu e (weak duality), and c_e >= the full-sharing control cost."""
+    from .bounded import DEFAULT_TIME_LIMIT
+    limit = DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
+    deadline = t0 + limit
+    el = option_elements(info)
+    cost = np.asarray(info.layout.option_cost)
+    n = info.agents
+    calls = max(4, min(24, 2 * _max_elements(info) + 1))
+    per = max(0.5, limit / (2 * calls))
+    found: List[Tuple[np.ndarray, float]] = []
+    duals: List[Tuple[float, float]] = []       # (mu, L(mu))
+
+    def remaining():
+        return max(0.2, min(per, deadline - time.perf_counter()))
+
+    def point_oracle(mu):
+        res, lower = _bounded_call(problem, [mu] * n, remaining(), progress)
+        e = float(res.best_bits @ el)
+        found.append((res.best_bits, res.best_control))
+        duals.append((mu, lower))
+        return _Line(res.best_control, e, res.best_bits, lower, mu, res.proven_optimal)
+
+    res0, lower0 = _bounded_call(problem, [0.0] * n, remaining(), progress)
+    no_share, full = res0.no_sharing_control, res0.full_sharing_control
+    zero = np.zeros(info.n_options, dtype=int)
+    right = _Line(no_share, 0.0, zero, no_share, math.inf, True)
+    found.append((zero, no_share))
+    parametric_envelope(point_oracle, right, max_evals=calls)
+    bits = np.array([b for b, _ in found])
+    ctrl = np.array([c for _, c in found])
+    elems = bits @ el
+    points = []
+    for j in pareto_points(elems, ctrl):
+        e = int(elems[j])
+        lo = max([full] + [L - mu * e for mu, L in duals])
+        lo = min(lo, float(ctrl[j]))
+        proven = bool(ctrl[j] - lo <= 1e-9 * max(1.0, abs(ctrl[j])))
+        points.append(FrontierPoint(e, float(ctrl[j]), bits[j], lo, proven))
+
+    def env_oracle(lam):
+        res, lower = _bounded_call(problem, [a * lam for a in problem.alpha], remaining(), progress)
+        q = float(res.best_bits @ cost)
+        return _Line(res.best_control, q, res.best_bits, lower, lam, res.proven_optimal)
+
+    pieces, evals = parametric_envelope(env_oracle, right, max_evals=calls)
+    env = [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, min(l.lower, l.control + l.lam * l.comm)
+                         if math.isfinite(l.lam) else l.control, l.lam if math.isfinite(l.lam) else lo,
+                         bool(l.proven)) for l, lo, hi in pieces]
+    exact = all(p.proven_optimal for p in points) and all(p.proven_optimal for p in env)
+    return Frontier(points=points, envelope=env, method="bounded", exact=exact, no_sharing_control=no_share,
+                    full_sharing_control=full, max_elements=_max_elements(info), evaluations=evals + len(duals) + 1,
+                    seconds=time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- budgets
+
+
+def _budget_levels(K: int, E_total: int) -> int:
+    """The DP's static budget size for a budget K: every level up to E_total where that is
+    small (one compilation serves every K), else K rounded up to a power of two."""
+    K = min(K, E_total)
+    if E_total <= 256:
+        return E_total
+    return min(E_total, 1 << max(0, (K - 1).bit_length())) if K > 0 else 0
+
+
+@x64
+def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_step=None, method: str = "auto",
+                  time_limit: Optional[float] = None, info: Optional[InfoStructure] = None, check: bool = True,
+                  progress: Optional[bool] = None) -> SearchResult:
+    """The least total cost over schedules with at most ``budget`` shared elements in all and
+    at most ``budget_per_step`` (K or (K_1..K_H)) added at each time (docs/frontier.md).
+
+    ``decomposition`` (exact): the budgeted DP, time O(H m 2^m (K+1) A), memory
+    O(H 2^m (K+1)) (A = max K_h + 1; per-step budgets search every share time: no pruning);
+    ``exhaustive``: every schedule (up to :data:`MAX_BUDGET_EXHAUSTIVE`); ``bounded`` (total
+    budget only): Lagrangian prices alpha_i + mu on the bounded search, the best feasible
+    schedule found with a certified lower bound max_mu L(mu) - mu K.
+    """
+    t0 = time.perf_counter()
+    if check:
+        require_conditions(problem)
+    info = info or compile_structure(problem)
+    H = info.horizon
+    K = None if budget is None else check_budget(budget)
+    caps = None if budget_per_step is None else parse_budget_per_step(budget_per_step, H)
+    what = "--budget" if caps is None else "--budget-per-step"
+    method = _choose(info, method, what)
+    el = option_elements(info)
+    cost = np.asarray(info.layout.option_cost)
+    stage_of = np.array([o.share_time for o in info.options], dtype=np.int64)
+
+    def feasible(bits):
+        bits = np.atleast_2d(bits)
+        ok = np.ones(len(bits), bool)
+        if K is not None:
+            ok &= bits @ el <= K
+        if caps is not None:
+            for h in range(1, H + 1):
+                ok &= bits @ (el * (stage_of == h)) <= caps[h - 1]
+        return ok
+
+    tag = ", ".join(x for x in (None if K is None else f"budget {K}",
+                                None if caps is None else "per-step budget " + ",".join(map(str, caps))) if x)
+    if method == "exhaustive":
+        bits, ctrl, ex = _enumerate(problem, info, caps is None, what)
+        tot = np.where(feasible(bits), ctrl + bits @ cost, np.inf)
+        j = int(np.argmin(tot))
+        return SearchResult(best_bits=bits[j], best_total=float(tot[j]), best_control=float(ctrl[j]),
+                            no_sharing_control=float(ex.no_sharing_control), evaluated=len(ctrl),
+                            method=f"exhaustive ({tag})", control_costs=None, total_costs=None,
+                            seconds=time.perf_counter() - t0)
+    if method == "bounded":
+        if caps is not None:
+            raise ProblemError(f"--budget-per-step: {max_slots(info)} observations may be private at one time, past "
+                               "the decomposition's reach, and the bounded search has no per-step budget (it "
+                               "searches share-at-once schedules only); no certified answer is available")
+        return _budget_bounded(problem, info, K, time_limit, progress, t0, tag)
+    prune = caps is None
+    T = _tables(problem, info, prune)
+    m = T.m
+    E = 0 if K is None else _budget_levels(K, _max_elements(info))
+    add = addable_slots(T.tab, T.weight)
+    tw = add.weight if K is not None else np.zeros_like(add.weight)
+    if caps is None:
+        A, cap, sw = 1, np.zeros(H, np.int64), np.zeros_like(add.weight)
+    else:
+        sw = add.weight
+        step_max = add.weight.sum(axis=1)
+        cap = np.minimum(np.asarray(caps, np.int64), step_max)
+        A = int(step_max.max()) + 1                  # static per structure: one compilation for every cap
+    _require_dp_memory(info, m, E, A, what, m_a=add.pos.shape[1])
+    W1, code = budget_shortest_path_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
+                                        _jnp_add(add._replace(weight=sw)), jnp.asarray(tw), jnp.asarray(cap),
+                                        m=m, E=E, A=A)
+    start = 0 if K is None else min(K, E)
+    bits = reconstruct_budget_schedules(info, T.tab, add, code, tw, np.array([start]))[0]
+    total = float(T.const + W1[start])
+    control = float(_control(T, bits)[0])
+    comm = float(bits @ cost)
+    if not feasible(bits)[0] or abs(control + comm - total) > 1e-9 * max(1.0, abs(total)):
+        raise ProblemError("budget: internal inconsistency between the dynamic program and its schedule")
+    no_share, full = _full_no(T)
+    return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
+                        evaluated=schedule_count(info, prune), method=f"decomposition ({tag})", control_costs=None,
+                        total_costs=None, seconds=time.perf_counter() - t0, full_sharing_control=full)
+
+
+def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, progress, t0, tag) -> SearchResult:
+    """Lagrangian: for mu >= 0, min_{el(S) <= K} J(S) >= min_S J(S) + mu (el(S) - K) >= L(mu) - mu K,
+    L(mu) the bounded search's certified lower bound at prices alpha_i + mu.  mu is bisected
+    on the elements of the schedules found; the best feasible one is the answer."""
+    from .bounded import DEFAULT_TIME_LIMIT
+    limit = DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
+    deadline = t0 + limit
+    el = option_elements(info)
+    cost = np.asarray(info.layout.option_cost)
+    steps = 10
+    best_bits = np.zeros(info.n_options, dtype=int)
+    best_total, lower, no_share, full = math.inf, -math.inf, None, None
+    evaluated = 0
+    lo_mu, hi_mu = 0.0, None
+    for s in range(steps):
+        mu = lo_mu if s == 0 else (2 * max(lo_mu, 1e-3) if hi_mu is None else 0.5 * (lo_mu + hi_mu))
+        left = max(0.2, (deadline - time.perf_counter()) / (steps - s))
+        res, L = _bounded_call(problem, [a + mu for a in problem.alpha], left, progress)
+        evaluated += res.evaluated
+        if no_share is None:
+            no_share, full = res.no_sharing_control, res.full_sharing_control
+            best_total = no_share            # no sharing is always within budget
+        lower = max(lower, L - mu * K)
+        e = int(res.best_bits @ el)
+        if e <= K:
+            tot = res.best_control + float(res.best_bits @ cost)
+            if tot < best_total:
+                best_total, best_bits = tot, res.best_bits
+            if s == 0 and res.proven_optimal:
+                lower = tot                  # the unconstrained optimum is feasible
+                break
+            hi_mu = mu
+        else:
+            lo_mu = mu
+        if time.perf_counter() > deadline:
+            break
+    lower = min(lower, best_total)
+    proven = best_total - lower <= 1e-9 * max(1.0, abs(best_total))
+    comm = float(best_bits @ cost)
+    return SearchResult(best_bits=best_bits, best_total=best_total, best_control=best_total - comm,
+                        no_sharing_control=no_share, evaluated=evaluated, method=f"bounded ({tag}, Lagrangian)",
+                        control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
+                        lower_bound=lower, proven_optimal=bool(proven), full_sharing_control=full)
+
+
+# ----------------------------------------------------------------------------- many instances
+
+
+class BatchFrontier(NamedTuple):
+    """One instance's Pareto points from :func:`frontier_batch`: elements (p,) int,
+    control (p,), bits (p, k) int (each attains its point)."""
+
+    elements: np.ndarray
+    control: np.ndarray
+    bits: np.ndarray
+
+
+def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
+    """Exact Pareto frontiers of S instances of one structure in one vmapped call.
+
+    const: (S,), f: (S, H, 2^m) the instances' stage tables (e.g. vmapped
+    :func:`~jcco_jax.core.team.stage_value_tables` over stacked Params).  The budgeted DP
+    (:func:`~jcco_jax.core.budget.budget_shortest_path`, price 0 on share-at-once slots)
+    runs vmapped over the instances; time O(S H m 2^m E), memory O(S H 2^m E).
+    """
+    import jax
+    tab = decomposition_tables(info, (1.0,) * info.agents, prune=True)
+    H, m = tab.real.shape
+    E = _max_elements(info)
+    _require_dp_memory(info, m, E, 1, "frontier of the instances", m_a=info.agents, copies=len(np.atleast_1d(const)))
+    w = slot_weights(info, tab)
+    add = addable_slots(tab, w, np.zeros((H, m)))
+    per = _jnp_add(add._replace(weight=np.zeros_like(add.weight)))
+    run = jax.vmap(lambda fs: budget_shortest_path_jit(fs, jnp.asarray(tab.nxt), jnp.asarray(tab.real), per,
+                                                       jnp.asarray(add.weight), jnp.zeros(H, jnp.int64),
+                                                       m=m, E=E, A=1))
+    W1, best = run(jnp.asarray(f))
+    c = np.asarray(const)[:, None] + np.asarray(W1)
+    best = np.asarray(best)
+    el = option_elements(info)
+    contrib = jnp.asarray(tab.contrib)
+    out = []
+    for s in range(c.shape[0]):
+        keep = pareto_points(np.arange(E + 1), c[s])
+        bits = reconstruct_budget_schedules(info, tab, add, best[s], add.weight, keep)
+        ctrl = np.asarray(costs_from_tables(const[s], jnp.asarray(f[s]), contrib, jnp.asarray(bits, jnp.int64)))
+        if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.maximum(1.0, np.abs(ctrl))):
+            raise ProblemError("frontier: internal inconsistency between the dynamic program and its schedule")
+        out.append(BatchFrontier(bits @ el, ctrl, bits))
+    return out
+
+
+__all__ += ["BatchFrontier", "frontier_batch"]
