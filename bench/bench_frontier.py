@@ -40,7 +40,8 @@ LARGE = [("one_step_delay", dict(n=10, H=50)), ("turn_based", dict(n=5, H=50))]
 
 def large(rows):
     print(f"{'instance':<28}{'k':>5}{'m':>4}{'E':>5}{'solve 1st':>10}{'solve warm':>11}{'front 1st':>10}"
-          f"{'front warm':>11}{'ratio warm':>11}{'ratio 1st':>10}{'points':>7}{'pieces':>7}{'DP MiB':>8}{'RSS MiB':>9}")
+          f"{'front warm':>11}{'ratio warm':>11}{'ratio 1st':>10}{'points':>7}{'pieces':>7}{'DP MiB':>8}{'RSS MiB':>9}"
+          f"{'jcco solve s':>13}{'jcco frontier s':>16}{'ratio':>6}")
     for structure, kw in LARGE:
         p = random_instance(0, structure, **kw)
         info = jcco_jax.compile_structure(p)
@@ -52,16 +53,41 @@ def large(rows):
         # the envelope at lambda = 1 is the solve's optimum
         q = [q for q in f2.envelope if q.lambda_from <= 1.0 <= q.lambda_to][0]
         assert abs(q.control_cost + q.communication_cost - s2.total_cost) <= 1e-9 * s2.total_cost
+        cli_s, cli_f = cli_times(p)
         E = f2.max_elements
-        dp = budget_dp_bytes(info.horizon, m, E) / 2 ** 20
+        dp = budget_dp_bytes(info.horizon, m, E, 1, info.agents) / 2 ** 20
         name = f"{structure} " + " ".join(f"{k}={v}" for k, v in kw.items())
         print(f"{name:<28}{info.n_options:>5}{m:>4}{E:>5}{ts1:>10.2f}{ts2:>11.2f}{tf1:>10.2f}{tf2:>11.2f}"
               f"{tf2 / ts2:>11.1f}{tf1 / ts1:>10.1f}{len(f2.points):>7}{len(f2.envelope):>7}{dp:>8.0f}"
-              f"{peak_rss_mib():>9.0f}")
+              f"{peak_rss_mib():>9.0f}{cli_s:>13.1f}{cli_f:>16.1f}{cli_f / cli_s:>6.1f}")
         rows.append(dict(case=name, k=info.n_options, m=m, E=E, solve_first_s=f"{ts1:.3f}", solve_warm_s=f"{ts2:.3f}",
                          frontier_first_s=f"{tf1:.3f}", frontier_warm_s=f"{tf2:.3f}", points=len(f2.points),
                          pieces=len(f2.envelope), evaluations=f2.evaluations, dp_mib=f"{dp:.0f}",
-                         peak_rss_mib=f"{peak_rss_mib():.0f}"))
+                         peak_rss_mib=f"{peak_rss_mib():.0f}", cli_solve_s=f"{cli_s:.2f}",
+                         cli_frontier_s=f"{cli_f:.2f}"))
+
+
+def cli_times(p):
+    """Wall seconds of ``jcco solve FILE --json --no-policy`` and ``jcco frontier FILE --json``,
+    each a fresh process without the persistent compilation cache (compilation included)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from jcco_jax.problem import problem_to_dict
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "p.json")
+        with open(path, "w") as f:
+            json.dump(problem_to_dict(p), f)
+        env = dict(os.environ, JCCO_NO_CACHE="1")
+        out = []
+        for cmd in (["solve", path, "--json", "--no-policy", "--method", "decomposition"],
+                    ["frontier", path, "--json", "--method", "decomposition"]):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "jcco_jax"] + cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+            out.append(time.perf_counter() - t)
+    return out[0], out[1]
 
 
 def grid(rows, seeds=range(1, 11)):

@@ -19,12 +19,12 @@ Nothing is changed at import (64-bit mode is enabled by the calls that take a Pr
 :func:`enable_compilation_cache` opts in to JAX's persistent compilation cache.
 """
 
-from .cli import enable_compilation_cache
+from .cache import enable_compilation_cache
 from .closed_loop import closed_loop_solve
 from .errors import ProblemError
 from .experiment import run_experiment
-from .policy import optimal_policy, policy_recursion
-from .construct import from_matrices, from_statespace, policy_gains
+from .policy import optimal_policy, policy_gains, policy_recursion
+from .construct import from_matrices, from_statespace
 from .problem import Params, Problem, load_problem, make_problem, save_problem, time_invariant_problem
 from .relaxation import relax_search, relaxed_total_cost
 from .schedule import control_cost

@@ -21,8 +21,9 @@ import argparse
 import os
 import sys
 
-__all__ = ["main", "enable_compilation_cache", "default_cache_dir", "parse_alpha", "with_alpha",
-           "require_matplotlib"]
+from .cache import default_cache_dir, enable_compilation_cache
+
+__all__ = ["main", "parse_alpha", "with_alpha", "require_matplotlib"]
 
 ALPHA_HELP = ("price per shared observation element, overriding the file's communication.cost_per_element: "
               "one number for every agent (0.1) or one per agent, comma-separated (0.1,0.2,0.3)")
@@ -342,51 +343,6 @@ def _check(args) -> int:
 
 class _Usage(Exception):
     pass
-
-
-def default_cache_dir() -> str:
-    """$XDG_CACHE_HOME/jcco_jax/xla (default ~/.cache/jcco_jax/xla)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jcco_jax", "xla")
-
-
-def enable_compilation_cache(path=None):
-    """Opt in to JAX's persistent compilation cache, so that a new Python process reuses the
-    programs an earlier one compiled (the ``jcco`` command does this itself; the library
-    never does it on import).
-
-    Call it once, before the first solve.  It changes JAX's global configuration
-    (``jax_compilation_cache_dir``, and ``jax_persistent_cache_min_compile_time_secs`` = 0:
-    every compiled program is kept).  Measured effect: docs/performance.md.
-
-    Args:
-        path: the cache folder (created if missing); default: the ``JAX_COMPILATION_CACHE_DIR``
-            environment variable if set, else ``$XDG_CACHE_HOME/jcco_jax/xla``
-            (``~/.cache/jcco_jax/xla``).
-
-    Returns:
-        The folder used (str), or None where it cannot be created (a read-only home: JAX then
-        compiles as usual).
-
-    Example:
-        >>> import tempfile, jax, jcco_jax
-        >>> before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-        >>> folder = jcco_jax.enable_compilation_cache(tempfile.mkdtemp())
-        >>> jax.config.jax_compilation_cache_dir == folder
-        True
-        >>> jax.config.update("jax_compilation_cache_dir", before[0])       # undone, for this example
-        >>> jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
-    """
-    path = os.fspath(path) if path is not None else (os.environ.get("JAX_COMPILATION_CACHE_DIR")
-                                                     or default_cache_dir())
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:
-        return None
-    import jax
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return path
 
 
 def _compilation_cache() -> None:

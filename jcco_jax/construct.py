@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import numbers
 import re
-from typing import NamedTuple, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 from .errors import ProblemError
 from .problem import Problem, make_problem
 
-__all__ = ["from_matrices", "from_statespace", "policy_gains", "ControllerGains"]
+__all__ = ["from_matrices", "from_statespace"]
 
 
 def from_matrices(
@@ -51,6 +51,27 @@ def from_matrices(
     "delay": 2}``, ``{"release": R}``); ``alpha``: price per shared observation element, one
     number or one per agent.  A vector (dx,) is taken as a column of B or a row of C where
     that is the only reading; a vector covariance is refused (write ``np.diag(v)``).
+
+    Args:
+        A, B, C, W, V, Q, R, Sigma_1: the matrices above.
+        control_dims, obs_dims: d_u^i and d_y^i per agent (the column and row split).
+        horizon: H.
+        baseline: the baseline sharing protocol.
+        alpha: price per shared observation element.
+        Q_final: the terminal state cost (default: Q).
+        name: an optional label.
+
+    Returns:
+        The validated :class:`~jcco_jax.Problem`.
+
+    Example:
+        >>> import numpy as np, jcco_jax
+        >>> p = jcco_jax.from_matrices(np.array([[0.9, 0.2], [0.1, 0.8]]), np.eye(2), np.eye(2),
+        ...                            control_dims=[1, 1], obs_dims=[1, 1], W=0.5 * np.eye(2),
+        ...                            V=np.eye(2), Q=np.eye(2), R=np.eye(2), Sigma_1=np.eye(2),
+        ...                            horizon=3, alpha=0.05)
+        >>> p.agents, p.params.B.shape, p.alpha
+        (2, (3, 2, 2), (0.05, 0.05))
     """
     try:
         Q1 = Q if Q_final is None else _with_terminal(Q, Q_final, horizon)
@@ -138,6 +159,26 @@ def from_statespace(
     the covariance of X_1.  The feedthrough D must be zero (y = C x + v) and the system
     discrete time (any sampling time).  The problem's agents order inputs and outputs as
     the groups list them; other arguments as :func:`from_matrices`.
+
+    Args:
+        sys: a discrete-time ``control.StateSpace`` with D = 0.
+        inputs, outputs: per agent, its inputs and outputs (indices from 0 or names).
+        W, V, Q, R, Sigma_1: covariances and costs in the system's own orders.
+        horizon: H.
+        baseline, alpha, Q_final, name: as :func:`from_matrices` (name: default the system's).
+
+    Returns:
+        The validated :class:`~jcco_jax.Problem`.
+
+    Example:
+        >>> import control, numpy as np, jcco_jax
+        >>> plant = control.ss([[0.9, 0.2], [0.1, 0.8]], np.eye(2), np.eye(2), 0, dt=1,
+        ...                    inputs=["u1", "u2"], outputs=["y1", "y2"])
+        >>> p = jcco_jax.from_statespace(plant, inputs=["u1", "u2"], outputs=["y1", "y2"],
+        ...                              W=0.5 * np.eye(2), V=np.eye(2), Q=np.eye(2), R=np.eye(2),
+        ...                              Sigma_1=np.eye(2), horizon=3, alpha=0.05)
+        >>> p.agents, p.obs_dims, p.control_dims
+        (2, (1, 1), (1, 1))
     """
     for attr in ("A", "B", "C", "D", "dt"):
         if not hasattr(sys, attr):
@@ -179,90 +220,3 @@ def _square(x, d: int, key: str) -> np.ndarray:
         extra = " (for independent components write np.diag(v))" if a.ndim == 1 else ""
         raise ProblemError(f"{key}: expected a {d}x{d} matrix, got shape {a.shape}{extra}")
     return a
-
-
-class ControllerGains(NamedTuple):
-    """The optimal strategy as a linear time-varying controller, h = 1..H (index h - 1):
-
-        xi_{h+1} = A[h] xi_h + B[h] y_h,      u_h = C[h] xi_h + D[h] y_h,      xi_1 = 0,
-
-    with y_h the joint observation (dy,) at time h, agents in order, and u_h the joint
-    control (du,).  The controller state xi_h = [Theta_{h-1}; s_{h-1}] holds the common
-    estimate and the observations that may still be private after time h-1 (padded to a
-    fixed size; padding stays zero).  Agent i's rows of C, D use only what agent i knows
-    (the common estimate and its own private observations), so the joint controller is
-    the decentralized optimum.  Shapes: A (H, m, m), B (H, m, dy), C (H, du, m), D (H, du, dy),
-    m = the controller order; ``control_cost`` the optimal expected control cost c~_0.
-    For time h: ``control.ss(A[h], B[h], C[h], D[h], dt)`` is the controller at that step.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    control_cost: float
-
-
-def policy_gains(solution, bits=None) -> ControllerGains:
-    """The optimal strategy of ``solution`` (a :class:`~jcco_jax.solve.Solution`), or of a
-    Problem and its schedule ``bits``, as :class:`ControllerGains` (plain NumPy arrays)."""
-    from .policy import PolicyRecursion, policy_recursion
-    from .structure import compile_structure
-
-    if isinstance(solution, Problem):
-        if bits is None:
-            raise ProblemError("bits: a Problem needs its schedule's bits (or pass the Solution of jcco_jax.solve)")
-        problem, info = solution, compile_structure(solution)
-        rec = policy_recursion(problem, bits, info)
-    elif hasattr(solution, "problem") and hasattr(solution, "bits"):
-        problem, info = solution.problem, solution.info
-        bits = solution.bits if bits is None else bits
-        rec = solution.recursion if solution.recursion is not None and bits is solution.bits else None
-        if rec is None:
-            rec = policy_recursion(problem, bits, info)
-    else:
-        raise ProblemError(f"policy_gains: expected a Solution or a Problem, got {type(solution).__name__}")
-    rec = PolicyRecursion(*(np.asarray(a) for a in rec))
-    return _state_space(rec, problem.state_dim, sum(problem.obs_dims))
-
-
-def _state_space(rec, dx: int, dy: int) -> ControllerGains:
-    """The recursion of :class:`~jcco_jax.policy.PolicyRecursion` in state-space form.
-
-    Theta_h = M_h Theta_{h-1} + Bu_h u_{h-1} + L_h y_h + Ls_h s_{h-1}; s_h = Ss_h s_{h-1} + Sy_h y_h
-    (a selection: slot c of s_h is Y_h's component or one of s_{h-1}'s); u_h = K_h [Theta_h; s_h]
-    with K_h = [E_h - F_h P, F_h], P selecting Theta's slot part.  With u_{h-1} = K_{h-1} xi_h
-    the map xi_h -> xi_{h+1} = [Theta_h; s_h] is linear in (xi_h, y_h).
-    """
-    H, du, nZ = rec.common_gain.shape
-    Ds = rec.private_gain.shape[-1]
-    m = nZ + Ds
-    P = np.zeros((Ds, nZ))
-    P[:, dx:] = np.eye(Ds)
-    K = np.concatenate([rec.common_gain - rec.private_gain @ P, rec.private_gain], axis=2)   # (H, du, m)
-    A = np.zeros((H, m, m))
-    Bm = np.zeros((H, m, dy))
-    for h in range(H):
-        # selection of s_h from (s_{h-1}, y_h): slot_index holds flat time-major observation indices
-        idx = rec.slot_index[h]
-        prev = {int(v): c for c, v in enumerate(rec.slot_index[h - 1]) if v >= 0} if h > 0 else {}
-        Ss = np.zeros((Ds, Ds))
-        Sy = np.zeros((Ds, dy))
-        for c, v in enumerate(idx):
-            if v < 0:
-                continue
-            t, off = divmod(int(v), dy)
-            if t == h:
-                Sy[c, off] = 1.0
-            else:
-                Ss[c, prev[int(v)]] = 1.0
-        Kp = K[h - 1] if h > 0 else np.zeros((du, m))
-        A[h, :nZ, :nZ] = rec.estimate_prev[h]
-        A[h, :nZ, nZ:] = rec.slot_prev[h]
-        A[h, :nZ] += rec.control_prev[h] @ Kp
-        Bm[h, :nZ] = rec.observation[h]
-        A[h, nZ:, nZ:] = Ss
-        Bm[h, nZ:] = Sy
-    C = K @ A
-    D = K @ Bm
-    return ControllerGains(A=A, B=Bm, C=C, D=D, control_cost=float(rec.control_cost))

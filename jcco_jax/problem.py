@@ -427,7 +427,24 @@ def _check_declared_controllers(p: Problem) -> None:
 
 
 def load_problem(path) -> Problem:
-    """Read and validate a ``jcco-problem/1`` file; raises :class:`ProblemError`."""
+    """Read and validate a ``jcco-problem/1`` file (docs/format.md).
+
+    Args:
+        path: the file (str or path-like).
+
+    Returns:
+        The validated :class:`Problem` (arrays in float64 NumPy).
+
+    Raises:
+        ProblemError: one line naming the key (and the 1-based agent and time) of the first
+        mistake, or the file that cannot be read.
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> p.agents, p.horizon, p.params.A.shape
+        (2, 2, (2, 1, 1))
+    """
     try:
         with open(path, "r", encoding="utf-8") as f:
             text = f.read()
@@ -497,6 +514,22 @@ def save_problem(problem: Problem, path, compact: bool = True) -> None:
     ``compact`` (default): the time-invariant shorthand for every key that does not change
     over time (``compact=False`` spells every time out); :func:`load_problem` reads either
     back to the same problem, bit for bit.
+
+    Args:
+        problem: a :class:`Problem`.
+        path: the file to write (its folder must exist).
+        compact: use the time-invariant shorthand where it applies.
+
+    Returns:
+        None.
+
+    Example:
+        >>> import os, tempfile, jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> path = os.path.join(tempfile.mkdtemp(), "copy.json")
+        >>> jcco_jax.save_problem(p, path)
+        >>> jcco_jax.load_problem(path).params.A.tolist() == p.params.A.tolist()
+        True
     """
     if not isinstance(problem, Problem):
         raise ProblemError(f"save_problem: expected a Problem, got {type(problem).__name__}")
@@ -619,6 +652,26 @@ def make_problem(
     matrix, a vector (d,) for a column of B or a row of E.  ``baseline``: a file-format object
     or a structure name; ``alpha``: a number or one per agent.  Any mistake is one
     :class:`ProblemError` line naming the argument (and the 1-based time).
+
+    Args:
+        A, B, E, Sigma_1, Sigma_0, Sigma_obs, Q1, Q2: the arrays above.
+        obs_dims, control_dims: d_y^i and d_u^i per agent.
+        baseline: ``{"structure": name, ...}``, ``{"release": table}`` or a structure name.
+        alpha: the price per shared observation element, one number or one per agent.
+        name: an optional label.
+        horizon: H, where no argument has a time axis.
+
+    Returns:
+        The validated :class:`Problem`.
+
+    Example:
+        >>> import numpy as np, jcco_jax
+        >>> p = jcco_jax.make_problem(A=0.9, B=np.eye(1, 2), E=np.ones((2, 1)), Sigma_1=1.0,
+        ...                           Sigma_0=0.5, Sigma_obs=np.eye(2), Q1=1.0, Q2=np.eye(2),
+        ...                           obs_dims=[1, 1], control_dims=[1, 1],
+        ...                           baseline="one_step_delay", alpha=0.1, horizon=3)
+        >>> p.params.B.shape, p.alpha
+        ((3, 1, 2), (0.1, 0.1))
     """
     dys = _dims_arg(obs_dims, "obs_dims")
     dus = _dims_arg(control_dims, "control_dims")
@@ -714,6 +767,26 @@ def time_invariant_problem(
     result, and ``jcco_jax.stationary`` detects its period 1.  For joint matrices (B with
     all agents' columns, a joint observation-noise covariance) use
     :func:`jcco_jax.from_matrices`.
+
+    Args:
+        A, B, E, Sigma_0, Sigma_obs, Q1, Q2, Sigma_1: the matrices above (no time axis).
+        baseline: as in a problem file, or a structure name.
+        alpha: the price per shared element, one number or one per agent.
+        horizon: H.
+        Q1_final: the terminal state cost (default: Q1).
+        name: an optional label.
+
+    Returns:
+        The validated :class:`Problem`, every time equal.
+
+    Example:
+        >>> import numpy as np, jcco_jax
+        >>> p = jcco_jax.time_invariant_problem(
+        ...     A=[[0.9]], B=[[[1.0]], [[0.5]]], E=[[[1.0]], [[1.0]]], Sigma_0=[[0.5]],
+        ...     Sigma_obs=[[[1.0]], [[2.0]]], Q1=[[1.0]], Q2=np.eye(2), Sigma_1=[[1.0]],
+        ...     baseline="one_step_delay", alpha=0.1, horizon=4)
+        >>> p.horizon, p.params.Q1.shape
+        (4, (5, 1, 1))
     """
     if not _is_int(horizon) or horizon < 1:
         raise ProblemError(f"horizon: must be an integer >= 1, got {_short(horizon)}")

@@ -169,6 +169,20 @@ def compile_structure(problem: Problem) -> InfoStructure:
     """Compile a problem's information structure into static index data and a :class:`Layout`.
 
     Does not check the paper's conditions; :func:`require_conditions` does.
+
+    Args:
+        problem: a validated problem.
+
+    Returns:
+        An :class:`InfoStructure`: the sharing options in the spec's order (``options``),
+        the slots that may be private at each time, ``n_schedules`` and the fixed-shape
+        ``layout`` (a pytree of arrays: one compiled function serves every schedule).
+
+    Example:
+        >>> import jcco_jax
+        >>> info = jcco_jax.compile_structure(jcco_jax.load_problem("examples/paper_example.json"))
+        >>> info.n_options, info.n_schedules, [tuple(o) for o in info.options][:2]
+        (4, 16, [(1, 1, 1), (2, 1, 1)])
     """
     H, n, dx = problem.horizon, problem.agents, problem.state_dim
     dys, dus = problem.obs_dims, problem.control_dims
@@ -353,6 +367,23 @@ def check_conditions(problem: Problem) -> List[Condition]:
     * Partial nestedness, from the dynamics: if U_{j,t} influences an observation in agent
       k's information at time s (E_{k',s'} A_{s'-1}..A_{t+1} B_{j,t} != 0), then agent k
       at s knows agent j's information at t.
+
+    Args:
+        problem: a validated problem.
+
+    Returns:
+        One :class:`Condition` per condition (``name``, ``holds``, ``reason``, and for one
+        that fails ``explanation`` and ``fix`` in plain words; docs/conditions.md).
+
+    Example:
+        >>> import jcco_jax
+        >>> conds = jcco_jax.check_conditions(jcco_jax.load_problem("examples/paper_example.json"))
+        >>> for c in conds:
+        ...     print(c.name, c.holds)
+        Assumption 1 (information evolution) True
+        Assumption 2 (useless actions unused) True
+        Assumption 3 (non-degeneracy) True
+        partial nestedness (baseline) True
     """
     H, n = problem.horizon, problem.agents
     P = problem.params

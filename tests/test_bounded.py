@@ -6,6 +6,8 @@ NumPy Ho-Chu reference (tests/reference.py, no library code) for the reported sc
 cost, and a NumPy centralized Kalman filter + LQR for the full-sharing cost.
 """
 
+import time
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -235,3 +237,72 @@ def test_stage_cost_is_not_supermodular():
                 if not (S >> j & 1 or S >> k & 1):
                     worst = max(worst, f[S | 1 << j] + f[S | 1 << k] - f[S] - f[S | 1 << j | 1 << k])
     assert worst > 1e-6 * abs(f[0])
+
+
+REF_CASES = [
+    dict(structure="one_step_delay", n=3, H=2, dx=2),
+    dict(structure="one_direction_one_step_delay", n=3, H=2),
+    dict(structure="single_controller", n=2, H=3, delay=2),
+    dict(structure="turn_based", n=2, H=3),
+    dict(structure="release", n=2, H=3),
+    dict(structure="one_step_delay", n=2, H=2, dx=2, dys=[2, 1], dus=[1, 2]),
+    dict(structure="single_controller", n=2, H=3, delay=2, dx=2, singular=True),
+]
+
+
+@pytest.mark.parametrize("kw", REF_CASES, ids=IDS)
+def test_proven_optimum_is_the_numpy_references_minimum(kw, rng):
+    """On every structure of the suite: the bounded search's proven optimum equals the minimum,
+    over every schedule (own-time or not), of the NumPy Ho-Chu reference's total cost, and its
+    raw lower bound equals it too."""
+    p = _case(rng, kw, 0.03)
+    info = jcco_jax.compile_structure(p)
+    assert info.n_schedules <= 600
+    _, _, _, tot = all_schedule_costs(p)
+    want = float(np.min(tot))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert r.proven_optimal and st.stopped == "proven"
+    assert abs(r.best_total - want) <= 1e-9 * abs(want)
+    assert abs(r.lower_bound - want) <= 1e-9 * abs(want)
+
+
+@pytest.mark.parametrize("kw", [NODE_CASES[1], NODE_CASES[2], NODE_CASES[3], NODE_CASES[4]],
+                         ids=["sc3", "tb", "release", "singular"])
+def test_own_time_relaxation_bound_is_its_enumerated_optimum(kw, rng):
+    """The own-time relaxation (each stage alone, its own-time observations the variables, the
+    older slots shared free) solved by the search equals its optimum enumerated from the
+    decomposition's tables (so a floor 1 % high fails), and is below the exact optimum."""
+    p = _case(rng, kw, 0.05)
+    info = jcco_jax.compile_structure(p)
+    f = _exact_tables(p, info)
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = centralized_riccati_jit(params)
+    const = float(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[0])
+    own_opts = {(o.agent, o.label_time): k for k, o in enumerate(info.options) if o.share_time == o.label_time}
+    price = np.asarray(info.layout.option_cost)
+    want = const
+    for h in range(1, info.horizon + 1):
+        own = [(b, own_opts[s]) for b, s in enumerate(info.slots[h]) if s[1] == h and s in own_opts]
+        base = (1 << len(info.slots[h])) - 1
+        for b, _ in own:
+            base &= ~(1 << b)
+        want += min(f[h - 1, base | sum(1 << own[i][0] for i in range(len(own)) if k >> i & 1)]
+                    + sum(price[own[i][1]] for i in range(len(own)) if k >> i & 1) for k in range(1 << len(own)))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert abs(st.relaxation_bound - want) <= 1e-9 * abs(want)
+    assert want <= r.best_total + 1e-12 * abs(want)
+
+
+def test_time_limit_is_kept_once_compiled(rng):
+    """A search stopped by its time limit returns within 10 % of it, with a raw bound below
+    the incumbent.  The first call (stopped at once) compiles one oracle batch size only; the
+    second must not compile the other (seconds) inside its 2 s."""
+    p = random_problem(np.random.default_rng(5), "turn_based", n=5, H=10, alpha=0.005)
+    bounded_search(p, time_limit=1e-9, progress=False)                  # the filter, one batch size
+    t0 = time.perf_counter()
+    r, st = bounded_search(p, time_limit=2.0, progress=False, batch_nodes=2)       # small batches
+    wall = time.perf_counter() - t0
+    assert st.stopped == "time limit" and not r.proven_optimal
+    assert wall <= 2.2 and r.seconds <= 2.2, wall
+    assert r.lower_bound < r.best_total

@@ -7,9 +7,10 @@ built on each call), relaxed_problem / relaxed_control_cost / relaxed_objective,
 relaxed_*_decomposition, the decomposition's stage_value_tables / no_sharing_basis /
 centralized_riccati, stage_arrays / cib_filter / riccati, and the policy recursion's
 arrays.  Each order of first use starts from a fresh Problem object, so in that order every
-function and every cache is first used under the transformation it names.  Results must agree across orders, and with oracles
-that do not depend on the order: central finite differences for the gradient, a Python
-loop for vmap, and the exact schedule cost (the paper's printed c~_0) at a vertex.
+function and every cache is first used under the transformation it names.  Results must
+agree across orders, and with oracles that do not depend on the order: central finite
+differences for the gradient, a Python loop for vmap, and the exact schedule cost (the
+paper's printed c~_0) at a vertex.
 
 Also: the caches of the package are listed (a new one fails the audit test), filled from
 inside a trace first under ``jax.checking_leaks()`` and then used outside; the relaxation
@@ -29,7 +30,6 @@ import pytest
 import jcco_jax
 from jcco_jax import relaxation
 from jcco_jax._numerics import as_jax
-from jcco_jax.search import decomposition as dec
 from problems import random_problem
 
 RTOL = 1e-11
@@ -54,8 +54,8 @@ def outputs(problem, x):
         "control_cost": jcco_jax.control_cost(params, layout, w),
         "relaxed_total_cost": jcco_jax.relaxed_total_cost(problem, w),
         "relaxed_objective_decomposition": jcco_jax.relaxation.relaxed_objective_decomposition(rt, w),
-        "no_sharing_basis": dec.no_sharing_basis(params, layout),
-        "centralized_riccati": dec.centralized_riccati(params),
+        "no_sharing_basis": jcco_jax.core.no_sharing_basis(params, layout),
+        "centralized_riccati": jcco_jax.core.centralized_riccati(params),
         "stage_arrays": stages,
         "cib_filter": filt,
         "riccati": ric,
@@ -311,7 +311,8 @@ def _module_state(mod):
     for name, obj in vars(mod).items():
         if name.startswith("__"):
             continue
-        if isinstance(obj, (dict, list, set, bytearray)) or (hasattr(obj, "cache_clear") and hasattr(obj, "cache_info")):
+        cached = hasattr(obj, "cache_clear") and hasattr(obj, "cache_info")
+        if isinstance(obj, (dict, list, set, bytearray)) or cached:
             out.append(f"{mod.__name__}.{name}")
     return out
 

@@ -81,19 +81,19 @@ def _code_dtype(m_a: int):
     return jnp.uint8 if m_a <= 8 else jnp.uint16 if m_a <= 16 else jnp.uint32
 
 
-def _shift(X, s, axis):
-    """X shifted by s >= 0 (traced) along ``axis``: Y[..., j, ...] = X[..., j - s, ...], inf below s."""
-    n = X.shape[axis]
-    j = jnp.arange(n) - s
-    Y = jnp.take(X, jnp.clip(j, 0, n - 1), axis=axis)
-    shape = [1] * X.ndim
-    shape[axis] = n
-    return jnp.where((j >= 0).reshape(shape), Y, jnp.inf)
-
-
-def _take_shift(X, s, axis):
-    n = X.shape[axis]
-    return jnp.take(X, jnp.clip(jnp.arange(n) - s, 0, n - 1), axis=axis)
+def _shift(X, s, axis, fill, smax: int):
+    """X shifted by s >= 0 (traced) along ``axis`` of static size smax + 1:
+    Y[..., j, ...] = X[..., j - s, ...], ``fill`` below s (a padded copy and a dynamic slice);
+    all ``fill`` when s > smax."""
+    if smax == 0:
+        return jnp.where(s > 0, jnp.asarray(fill, X.dtype), X)
+    pad = [(0, 0)] * X.ndim
+    pad[axis] = (smax, 0)
+    P = jnp.pad(X, pad, constant_values=fill)
+    start = [0] * X.ndim
+    start[axis] = smax - jnp.minimum(s, smax)
+    size = list(X.shape)
+    return jnp.where(s > smax, jnp.asarray(fill, X.dtype), jax.lax.dynamic_slice(P, start, size))
 
 
 def budget_transition(V, pos, weight, price, total_weight, cap, A: int):
@@ -117,8 +117,8 @@ def budget_transition(V, pos, weight, price, total_weight, cap, A: int):
         bit = jnp.left_shift(jnp.int32(1), pos[j].astype(jnp.int32))
         has = (idx & bit) != 0
         up = idx | bit
-        cand = _shift(_shift(S[up], weight[j], 1), total_weight[j], 2) + price[j]
-        cc = _take_shift(_take_shift(code[up], weight[j], 1), total_weight[j], 2) | dt(1 << j)
+        cand = _shift(_shift(S[up], weight[j], 1, jnp.inf, A - 1), total_weight[j], 2, jnp.inf, E1 - 1) + price[j]
+        cc = _shift(_shift(code[up], weight[j], 1, 0, A - 1), total_weight[j], 2, 0, E1 - 1) | dt(1 << j)
         take = (~has)[:, None, None] & (cand < S)
         S = jnp.where(take, cand, S)
         code = jnp.where(take, cc, code)
@@ -168,23 +168,24 @@ def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16) -> float:
 
 
 def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, add: AddableSlots, code,
-                                 total_weight, budgets):
+                                 total_weight, budgets, start: int = 0):
     """Bits (len(budgets), k) of the optimal paths for the starting budgets (forward pass).
 
-    code: (H, 2^m, E+1) from :func:`budget_shortest_path`; add: its :class:`AddableSlots`;
-    total_weight: (H, m_a) int; budgets: (B,) int starting budgets (elements left at time 1).
+    code: (H', 2^m, E+1) from :func:`budget_shortest_path` on times start+1..start+H' (the
+    whole horizon by default; a component of it otherwise, entered with no continuing
+    slot); add: its :class:`AddableSlots` and total_weight (H, m_a) int for the whole
+    horizon; budgets: (B,) int starting budgets (elements left at time start+1).
     """
-    code = np.asarray(code).astype(np.int64)
+    code = np.asarray(code)
     tw = np.asarray(total_weight)
     pos = np.asarray(add.pos)
-    H = info.horizon
     index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
     e = np.asarray(budgets, np.int64).copy()
     B = e.shape[0]
     bits = np.zeros((B, info.n_options), dtype=int)
     tau = np.zeros(B, np.int64)
-    for h in range(1, H + 1):
-        c = code[h - 1, tau, e]
+    for h in range(start + 1, start + code.shape[0] + 1):
+        c = code[h - 1 - start, tau, e].astype(np.int64)
         sigma = tau.copy()
         slots = info.slots[h]
         for j in range(pos.shape[1]):

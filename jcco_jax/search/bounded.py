@@ -61,13 +61,15 @@ _PRUNE_RTOL = 1e-12
 
 class BoundedStats(NamedTuple):
     """What a bounded search did: nodes expanded, stage values computed, components
-    (closed = proven), and why it stopped."""
+    (closed = proven), why it stopped, and the own-time relaxation's proven bound on the
+    total (-inf where no window overlaps; its optimum when it was solved to proof)."""
 
     nodes: int
     stage_evaluations: int
     components: int
     closed_components: int
     stopped: str
+    relaxation_bound: float = -math.inf
 
 
 class _Var(NamedTuple):
@@ -518,7 +520,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                        seconds=time.perf_counter() - t0, lower_bound=lo, proven_optimal=proven,
                        full_sharing_control=full_share)
     stats = BoundedStats(nodes=engine.nodes + relax_nodes, stage_evaluations=oracle.evaluations,
-                         components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped)
+                         components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped,
+                         relaxation_bound=floor)
     return res, stats
 
 

@@ -36,7 +36,7 @@ from ..structure import InfoStructure, compile_structure, require_conditions
 from .result import SearchResult
 
 __all__ = ["FrontierPoint", "EnvelopePiece", "Frontier", "frontier", "budget_search", "parse_budget_per_step",
-           "check_budget", "option_elements", "pareto_points", "parametric_envelope", "FRONTIER_METHODS",
+           "check_budget", "option_elements", "pareto_points", "parametric_envelope", "hull_envelope", "FRONTIER_METHODS",
            "MAX_BUDGET_EXHAUSTIVE"]
 
 FRONTIER_METHODS = ("auto", "exhaustive", "decomposition", "bounded")
@@ -212,6 +212,40 @@ def parametric_envelope(oracle: Callable[[float], _Line], right: _Line, max_eval
     return pieces, evals[0]
 
 
+def hull_envelope(lines: Sequence[_Line]):
+    """J*(lambda) from lines that contain every envelope line (e.g. the Pareto points when
+    every element costs the same): the lower convex hull of the points (comm, control),
+    slopes descending.  Returns pieces as :func:`parametric_envelope` does."""
+    L = sorted(lines, key=lambda l: (-l.comm, l.control))
+    hull: List[_Line] = []
+    for l in L:
+        if hull and abs(hull[-1].comm - l.comm) <= _TOL * max(1.0, abs(l.comm)):
+            continue                                  # same slope: the first (least control) stays
+        while hull and l.control <= hull[-1].control + _TOL * max(1.0, abs(l.control)):
+            hull.pop()                                # dominated for every lambda >= 0
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            # b is optimal somewhere iff its breakpoint with a comes before its breakpoint with l
+            lab = (b.control - a.control) / (a.comm - b.comm)
+            lbl = (l.control - b.control) / (b.comm - l.comm)
+            if lbl <= lab * (1 + _TOL) + _TOL:
+                hull.pop()
+            else:
+                break
+        hull.append(l)
+    pieces, lo = [], 0.0
+    for j, l in enumerate(hull):
+        if j + 1 < len(hull):
+            n = hull[j + 1]
+            hi = (n.control - l.control) / (l.comm - n.comm)
+        else:
+            hi = math.inf
+        if hi > lo:
+            pieces.append((l, lo, hi))
+            lo = hi
+    return pieces
+
+
 # ----------------------------------------------------------------------------- exact: tables
 
 
@@ -257,6 +291,74 @@ def _frontier_dp(T: _Tables, E: int):
     W1, code = budget_shortest_path_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), _jnp_add(per),
                                         jnp.asarray(add.weight), jnp.zeros(H, jnp.int64), m=m, E=E, A=1)
     return np.asarray(T.const + W1), code, add
+
+
+def _components(tab) -> List[Tuple[int, int]]:
+    """Maximal runs of times [a, b) linked by slots that continue (0-based): the frontier of
+    the whole is the min-plus convolution of the runs' frontiers (they share no state)."""
+    nxt, real = np.asarray(tab.nxt), np.asarray(tab.real)
+    H = nxt.shape[0]
+    out, a = [], 0
+    for h in range(H):
+        if not np.any((nxt[h] >= 0) & (real[h] > 0)):
+            out.append((a, h + 1))
+            a = h + 1
+    if a < H:
+        out.append((a, H))
+    return out
+
+
+def _frontier_components(T: _Tables, E: int):
+    """c_e, e = 0..E, by the budgeted DP on each component (vmapped over components of one
+    shape) and a min-plus convolution over the components; and ``rebuild(budgets)`` -> bits."""
+    import jax
+    H, m = T.tab.real.shape
+    add = addable_slots(T.tab, T.weight, np.zeros((H, m)))
+    zero_w = np.zeros_like(add.weight)
+    comps = _components(T.tab)
+    E_c = [int(add.weight[a:b].sum()) for a, b in comps]
+    groups: dict = {}
+    for j, (a, b) in enumerate(comps):
+        groups.setdefault((b - a, E_c[j]), []).append(j)
+    W = [None] * len(comps)
+    codes = [None] * len(comps)
+    f = jnp.asarray(T.f)
+    nxt, real = np.asarray(T.tab.nxt), np.asarray(T.tab.real)
+    for (L, Ec), js in groups.items():
+        sl = lambda x: jnp.asarray(np.stack([np.asarray(x)[comps[j][0]:comps[j][1]] for j in js]))  # noqa: E731
+        fs = jnp.stack([f[comps[j][0]:comps[j][1]] for j in js])
+        run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_jit(
+            f_, n_, r_, AddableSlots(p_, pr_, jnp.zeros_like(p_)), tw_, jnp.zeros(L, jnp.int64), m=m, E=Ec, A=1))
+        W1, code = run(fs, sl(nxt), sl(real), sl(add.pos), sl(add.price), sl(add.weight))
+        W1, code = np.asarray(W1), np.asarray(code)
+        for q, j in enumerate(js):
+            W[j], codes[j] = W1[q], code[q]
+    # min-plus convolution over the components ("at most" functions stay "at most")
+    G = np.zeros(1)
+    args = []
+    for j in range(len(comps)):
+        n_new = min(E, len(G) - 1 + E_c[j]) + 1
+        cand = np.full((n_new, E_c[j] + 1), np.inf)
+        for x in range(E_c[j] + 1):
+            e = np.arange(x, n_new)
+            cand[x:, x] = G[np.minimum(e - x, len(G) - 1)] + W[j][x]
+        arg = np.argmin(cand, axis=1)
+        G = cand[np.arange(n_new), arg]
+        args.append(arg)
+    G = np.concatenate([G, np.full(E + 1 - len(G), G[-1])]) if len(G) < E + 1 else G[:E + 1]
+
+    def rebuild(budgets):
+        e = np.minimum(np.asarray(budgets, np.int64), [len(a) - 1 for a in args][-1] if args else 0)
+        bits = np.zeros((len(e), T.info.n_options), dtype=int)
+        for j in range(len(comps) - 1, -1, -1):
+            e = np.minimum(e, len(args[j]) - 1)
+            x = args[j][e]
+            bits |= reconstruct_budget_schedules(T.info, T.tab, add._replace(weight=zero_w), codes[j], add.weight,
+                                                 x, start=comps[j][0])
+            e = e - x
+        return bits
+
+    return T.const + G, rebuild
 
 
 def _decomposition_oracle(T: _Tables, option_cost):
@@ -325,10 +427,14 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
     """The Pareto frontier of (shared elements, control cost) and J*(lambda) (docs/frontier.md).
 
     ``decomposition`` (exact): the budgeted DP with price 0 gives the least control cost
-    c_e for every element count e = 0..E at once (E the elements of sharing everything);
-    time O(H m 2^m E), memory O(H 2^m E) (the int32 argmin table: 100 MB for 2^10 states,
-    H = 50, E = 500) on top of the stage tables; the envelope then costs 2p - 1 shortest
-    paths (p pieces), O(H m 2^m) each.  ``exhaustive``: every schedule (up to
+    c_e for every element count e = 0..E at once (E the elements of sharing everything),
+    per component of times linked by continuing slots, then a min-plus convolution over the
+    components; time O(H m_a 2^m E_c) (m_a addable slots per time, E_c a component's
+    elements), memory O(H 2^m E_c) codes of 1-2 bytes on top of the stage tables (one-step
+    delay n = 10, H = 50: 50 components of E_c = 10; turn-based n = 5, H = 50: one of
+    E = 250, 2^15 states, about 400 MB).  The envelope: with one price per element the lower
+    hull of the Pareto points (no further DP); with per-agent prices 2p - 1 shortest paths
+    (p pieces), O(H m 2^m) each.  ``exhaustive``: every schedule (up to
     :data:`MAX_BUDGET_EXHAUSTIVE`).  ``bounded``: Lagrangian prices on the bounded search,
     ``time_limit`` (default 60 s) shared by its calls; points and pieces carry certified
     lower bounds.  The points use share-at-once schedules (exact by dominance).
@@ -362,9 +468,9 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
     else:
         T = _tables(problem, info, prune=True)
         _require_dp_memory(info, T.m, E, 1, "frontier", m_a=info.agents)
-        c, code, add = _frontier_dp(T, E)
+        c, rebuild = _frontier_components(T, E)
         keep = pareto_points(np.arange(E + 1), c)
-        allbits = reconstruct_budget_schedules(info, T.tab, add, code, add.weight, keep)
+        allbits = rebuild(keep)
         ctrl = _control(T, allbits)
         points = []
         for j, e in enumerate(keep):
@@ -374,10 +480,20 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         oracle, rightf = _decomposition_oracle(T, cost)
         right = rightf()
         no_share, full = _full_no(T)
+        unit = {problem.alpha[i - 1] for (i, t) in info.choice_obs}
+        if len(unit) == 1:      # one price per element: comm = alpha el, the Pareto points hold every envelope line
+            pieces = hull_envelope([_Line(q.control_cost, float(q.bits @ cost), q.bits, q.control_cost, 0.0, True)
+                                    for q in points])
+            return Frontier(points=points, envelope=_pieces(pieces), method=method, exact=True,
+                            no_sharing_control=no_share, full_sharing_control=full, max_elements=E, evaluations=0,
+                            seconds=time.perf_counter() - t0)
     pieces, evals = parametric_envelope(oracle, right)
-    env = [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, l.control + lo * l.comm, lo, True) for l, lo, hi in pieces]
-    return Frontier(points=points, envelope=env, method=method, exact=True, no_sharing_control=no_share,
+    return Frontier(points=points, envelope=_pieces(pieces), method=method, exact=True, no_sharing_control=no_share,
                     full_sharing_control=full, max_elements=E, evaluations=evals, seconds=time.perf_counter() - t0)
+
+
+def _pieces(pieces) -> List[EnvelopePiece]:
+    return [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, l.control + lo * l.comm, lo, True) for l, lo, hi in pieces]
 
 
 # ----------------------------------------------------------------------------- bounded (Lagrangian)
