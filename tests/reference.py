@@ -181,7 +181,6 @@ def parse_problem(src) -> RefProblem:
     dys, dus = dims["obs_dims"], dims["control_dims"]
     dy, du = sum(dys), sum(dus)
     cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
-    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
 
     A = np.stack([_mat(m, f"A[{h}]", dx, dx) for h, m in enumerate(_over_time(d["A"], "A", H, 3))])
     B, E, So = np.zeros((H, dx, du)), np.zeros((H, dy, dx)), np.zeros((H, dy, dy))

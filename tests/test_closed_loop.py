@@ -6,9 +6,10 @@ samples (common random numbers and a zero-mean control variate), against the ope
 optimum of the Ho-Chu reference.  The library's Algorithm 1, its closed-loop simulator, its
 two-phase beliefs and its value functions are then checked against that oracle, exactly
 where an exact evaluation exists, and the library's simulator runs a paired Monte Carlo of
-deviating rules of its own (detection power asserted: 6 SE below the excess it must see).  That the quadratic part R_h of the value functions does
-not depend on the message history is a structural fact of the recursion (R_h never reads the
-filter), asserted as such and not as evidence for the theorem.
+deviating rules of its own (detection power asserted: 6 SE below the excess it must see).
+That the quadratic part R_h of the value functions does not depend on the message history is
+a structural fact of the recursion (R_h never reads the filter), asserted as such and not as
+evidence for the theorem.
 """
 
 import json

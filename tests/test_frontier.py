@@ -277,11 +277,8 @@ def test_bad_budgets_one_line_exit_2(capsys, paper_path, tmp_path):
         assert code == 2 and len(err.strip().splitlines()) == 1 and key in err, (flags, err)
     code, out, err = _cli(capsys, "solve", str(path), "--budget", "3", "--method", "exhaustive")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--method exhaustive" in err and "2,097,152" in err
-    # past the decomposition (24 observations private at once) a per-step budget has no certified answer
-    wide = random_problem(np.random.default_rng(0), structure="single_controller", n=4, H=7, delay=6)
-    path = tmp_path / "wide.json"
-    path.write_text(json.dumps(problem_to_dict(wide)))
-    code, out, err = _cli(capsys, "solve", str(path), "--budget-per-step", "1")
+    # the bounded search (past the decomposition) has no per-step budget: refused in one line
+    code, out, err = _cli(capsys, "solve", str(paper_path), "--budget-per-step", "1", "--method", "bounded")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "no certified answer" in err, err
     with pytest.raises(Exception, match="--budget"):
         budget_search(load_problem(str(paper_path)), budget=True)

@@ -166,9 +166,9 @@ _RECURSION_COSTS = jax.jit(jcco_jax.policy.recursion_costs, static_argnames=("sa
 def test_recursion_by_paired_monte_carlo(paper, seed):
     """The recursion simulated on the true system (jcco_jax.policy.recursion_costs), paired (common
     random numbers, 100,000 paths) against the recursion of every other schedule of the paper example
-    and against the optimum with its private gains dropped (exact excess 1.63): each simulated difference equals the exact
-    one (tests/reference.py's policy_cost of the recursion's observation form, and the Ho-Chu costs)
-    within 4 SE, and 6 SE of every paired difference is below the difference it must see
+    and against the optimum with its private gains dropped (exact excess 1.63): each simulated
+    difference equals the exact one (tests/reference.py's policy_cost of the recursion's
+    observation form, and the Ho-Chu costs) within 4 SE, and 6 SE of every paired difference is below the difference it must see
     (for the schedules the smallest, 0.062, between the optimum and the next one); an unpaired band
     (4 SE = 0.51 at 100,000 paths, 1.13 at 20,000) is wider than the 0.62 spread of all 16 schedules."""
     from jcco_jax import policy as P

@@ -240,7 +240,9 @@ AUDITED = {
     "jcco_jax.experiment._seed_tables_fn": "key: device count; stores a jit object",
     "jcco_jax.figures._LABELS": "constant strings",
     "jcco_jax.experiment.PAPER_HORIZON": "constant ints",
-    "jcco_jax.limits._SUFFIX": "constant (another engineer's module: audit its use when it lands)",
+    "jcco_jax.limits._SUFFIX": "constant strings",
+    "jcco_jax.construct._NAMES": "constant strings",
+    "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes); stores measured compile seconds (floats)",
 }
 
 

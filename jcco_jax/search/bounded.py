@@ -452,6 +452,27 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     (default: :data:`MAX_NODES`, fewer where a quarter of the memory budget holds fewer);
     the result always carries the best schedule found and a proven lower bound on the
     optimal total cost.
+
+    Args:
+        problem: a validated problem (any size: stage costs are computed a batch at a time).
+        time_limit: seconds (compilation included), or None.
+        gap: stop once the certified relative gap is at most this.
+        info: the compiled structure, if the caller has it.
+        check: check the paper's conditions first.
+        progress: show a bar with the gap (default: on a terminal).
+        max_nodes: the most open nodes (memory).
+        batch_nodes: nodes whose stage costs are computed in one batch.
+
+    Returns:
+        (:class:`~jcco_jax.search.SearchResult` with ``lower_bound`` (the search's own,
+        unclamped) and ``proven_optimal``, :class:`BoundedStats` with the node counts).
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> r, stats = jcco_jax.bounded_search(p, time_limit=60)
+        >>> r.proven_optimal, [int(b) for b in r.best_bits], round(r.best_total, 3)
+        (True, [1, 0, 0, 1], 46.347)
     """
     from ..limits import memory_budget
     t0 = time.perf_counter()

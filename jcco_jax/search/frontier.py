@@ -628,9 +628,9 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
                             seconds=time.perf_counter() - t0)
     if method == "bounded":
         if caps is not None:
-            raise ProblemError(f"--budget-per-step: {max_slots(info)} observations may be private at one time, past "
-                               "the decomposition's reach, and the bounded search has no per-step budget (it "
-                               "searches share-at-once schedules only); no certified answer is available")
+            raise ProblemError(f"--budget-per-step: the bounded search (the method past the decomposition's reach; "
+                               f"here m = {max_slots(info)} observations may be private at once) has no per-step "
+                               "budget (it searches share-at-once schedules only); no certified answer is available")
         return _budget_bounded(problem, info, K, time_limit, progress, t0, tag)
     prune = caps is None
     T = _tables(problem, info, prune)
