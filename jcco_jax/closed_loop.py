@@ -303,7 +303,25 @@ def _quadratic_deviation(params, layout, schedules: np.ndarray) -> float:
 @x64
 def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_histories: int = 64,
                       seed: int = 0) -> ClosedLoopResult:
-    """Algorithm 1 for closed-loop communication (see the module docstring)."""
+    """Algorithm 1 for closed-loop communication (see the module docstring, docs/closed_loop.md).
+
+    Args:
+        problem: a validated problem (its message histories are enumerated).
+        max_histories: refuse, in one line, problems with more message histories.
+        check_histories: histories whose value functions are checked by conditional Monte Carlo.
+        seed: the seed of that check.
+
+    Returns:
+        :class:`ClosedLoopResult`: the optimal closed-loop total cost, the open-loop optimum
+        beside it, the rule (which options to send given the message history), whether it
+        depends on common information beyond the messages, and the method.
+
+    Example:
+        >>> import jcco_jax
+        >>> r = jcco_jax.closed_loop_solve(jcco_jax.load_problem("examples/paper_example.json"))
+        >>> round(r.total_cost, 3), round(r.open_loop_total, 3), r.histories
+        (46.347, 46.347, 5)
+    """
     require_conditions(problem)
     info = compile_structure(problem)
     params, layout = as_jax(problem.params), as_jax(info.layout)

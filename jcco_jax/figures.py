@@ -214,7 +214,8 @@ def make_schedule_figure(grid, costs: Sequence[tuple], title: str = "",
     ax.set_xlabel(time_label)
     ax.set_ylabel("agent i")
     shared = int((cats >= 2).sum())
-    ax.set_title((title + "\n" if title else "") + f"optimal schedule: {shared} observations shared", fontsize=10)
+    noun = "observation" if shared == 1 else "observations"
+    ax.set_title((title + "\n" if title else "") + f"optimal schedule: {shared} {noun} shared", fontsize=10)
     ax.legend(handles=[Patch(facecolor=c, edgecolor="0.4", label=lab) for lab, c in CELL_CATEGORIES], fontsize=8,
               loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     labels = [c[0] for c in costs]

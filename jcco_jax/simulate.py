@@ -80,6 +80,26 @@ def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000,
     (expanded form, as :class:`jcco_jax.policy.Policy` holds them).  The noise depends only on
     ``seed``, ``samples`` and ``batch``, not on the strategy: two strategies simulated with the
     same ones see the same paths (paired samples; ``keep_costs`` returns the per-sample costs).
+
+    Args:
+        problem: a validated problem (the true system simulated).
+        G_obs: the observation form of a linear strategy, or None.
+        K: the expanded form, or None.
+        samples: the number of paths.
+        seed: the noise seed.
+        batch: paths per compiled batch (memory).
+        keep_costs: also return every path's cost.
+
+    Returns:
+        :class:`MonteCarlo` (``mean``, ``stderr``, ``samples``, ``costs``).
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> sol = jcco_jax.solve(p)
+        >>> mc = jcco_jax.monte_carlo(p, G_obs=sol.policy.G_obs, samples=20_000)
+        >>> bool(abs(mc.mean - sol.control_cost) < 4 * mc.stderr)
+        True
     """
     H = problem.horizon
     dy, du = sum(problem.obs_dims), sum(problem.control_dims)

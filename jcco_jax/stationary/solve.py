@@ -175,6 +175,21 @@ def solve_stationary(problem: Problem, *, prune: bool = True) -> StationaryResul
     break it), checks existence, tabulates the stationary stage values of every window state
     and finds the minimum mean cycle by Howard's policy iteration; ``prune=False`` searches
     every open-loop schedule (any share time before the release), the check of dominance.
+
+    Args:
+        problem: a problem whose entries repeat with a period (e.g. time invariant).
+        prune: only share-at-once-or-never schedules (exact: docs/stationary.md).
+
+    Returns:
+        :class:`StationaryResult`: the optimal average cost per stage (total, control,
+        communication), the periodic schedule (per phase, the agents that share their current
+        observation), no-sharing and full-sharing averages, and the stationary controller.
+
+    Example:
+        >>> import jcco_jax
+        >>> r = jcco_jax.solve_stationary(jcco_jax.load_problem("examples/two_agents.json"))
+        >>> r.period, r.schedule, round(r.total_cost, 4), round(r.no_sharing.total_cost, 4)
+        (1, ((),), 2.1114, 2.1114)
     """
     t0 = time.perf_counter()
     model = periodic_model(problem)
