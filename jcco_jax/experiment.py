@@ -215,6 +215,29 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
     vmapped over the seeds on the same stage tables) goes to frontiers.csv, and the
     frontiers per structure to frontiers.png.
     Every file is written whole or not at all (temporary file + rename).
+
+    Args:
+        out_dir: the folder written (results.csv, problems/, figures).
+        structures: the baselines studied.
+        agents, horizon, delay: the instances' size (horizon default: the paper's).
+        alphas: the prices.
+        seeds: e.g. ``"1-10"`` or a list of ints.
+        figures: draw Figures 1-2 (needs matplotlib).
+        progress: show progress (default: on a terminal).
+        dims: (d_x, d_y, d_u) of the random instances.
+        relax, relax_options, relax_rows: the relaxation study.
+        devices: local devices for the seeds.
+        frontier: also every instance's frontier.
+
+    Returns:
+        One :class:`ExperimentRow` per (structure, seed, alpha).
+
+    Example:
+        >>> import tempfile, jcco_jax
+        >>> rows = jcco_jax.run_experiment(tempfile.mkdtemp(), structures=["one_step_delay"], seeds="1",
+        ...                                alphas=[0.1], figures=False, progress=False)
+        >>> len(rows), rows[0].structure
+        (1, 'one_step_delay')
     """
     import sys
     seeds = _parse_seeds(seeds)

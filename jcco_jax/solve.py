@@ -84,6 +84,33 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     sharing late can be optimal there), ``exhaustive`` enumerates (up to 2^20 schedules),
     ``bounded`` (total budget only) gives the best feasible schedule found by Lagrangian
     prices with its certified gap; a per-step budget past the decomposition is refused.
+
+    Args:
+        problem: a validated problem.
+        method: ``auto``, ``exhaustive``, ``decomposition`` or ``bounded``.
+        prune: only share-at-once-or-never schedules.
+        keep_all: keep every schedule's costs (exhaustive).
+        progress: show progress bars (default: on a terminal).
+        chunk_size: schedules per batch of the exhaustive search.
+        policy: build the optimal strategy.
+        time_limit, gap: stop rules of the bounded search.
+        recursion: give the policy in recursive form.
+        budget: at most this many shared elements in all.
+        budget_per_step: at most K (or K_h) shared elements at each time.
+
+    Returns:
+        :class:`Solution`: ``bits`` (the optimal schedule, spec order), ``control_cost``,
+        ``communication_cost``, ``total_cost``, ``search`` (the search's result with its
+        bound), ``policy`` and/or ``recursion``.
+
+    Example:
+        >>> import jcco_jax
+        >>> p = jcco_jax.load_problem("examples/paper_example.json")
+        >>> sol = jcco_jax.solve(p)
+        >>> [int(b) for b in sol.bits], round(sol.control_cost, 3), round(sol.total_cost, 3)
+        ([1, 0, 0, 1], 45.947, 46.347)
+        >>> [int(b) for b in jcco_jax.solve(p, budget=1).bits]      # at most one shared element
+        [1, 0, 0, 0]
     """
     from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .limits import require_structure_fits

@@ -438,6 +438,27 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
     :data:`MAX_BUDGET_EXHAUSTIVE`).  ``bounded``: Lagrangian prices on the bounded search,
     ``time_limit`` (default 60 s) shared by its calls; points and pieces carry certified
     lower bounds.  The points use share-at-once schedules (exact by dominance).
+
+    Args:
+        problem: a validated problem.
+        method: ``auto``, ``exhaustive``, ``decomposition`` or ``bounded``.
+        time_limit: seconds for the bounded method.
+        info: the compiled structure, if the caller has it.
+        check: check the paper's conditions first.
+        progress: show progress (default: on a terminal).
+
+    Returns:
+        :class:`Frontier`: ``points`` (ascending elements, strictly decreasing control cost,
+        each with a schedule attaining it and its bound), ``envelope`` (the pieces of
+        J*(lambda) in ascending lambda with the schedule optimal on each), ``exact``.
+
+    Example:
+        >>> import jcco_jax
+        >>> f = jcco_jax.frontier(jcco_jax.load_problem("examples/paper_example.json"))
+        >>> [(pt.elements, round(pt.control_cost, 3)) for pt in f.points]
+        [(0, 46.41), (1, 46.164), (2, 45.947), (3, 45.851), (4, 45.788)]
+        >>> [round(piece.lambda_from, 4) for piece in f.envelope]
+        [0.0, 0.3116, 0.4845, 1.0804, 1.2341]
     """
     t0 = time.perf_counter()
     if check:
