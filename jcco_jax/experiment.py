@@ -29,7 +29,7 @@ from .core.lqr import centralized_riccati_jit
 from .core.team import decomposition_tables, stage_index, stage_value_tables
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .errors import ProblemError
-from .problem import STRUCTURES, Params, Problem, make_problem, problem_to_dict, turn_based_controller
+from .problem import STRUCTURES, structure_hint, Params, Problem, make_problem, problem_to_dict, turn_based_controller
 from .answers import dumps, write_atomic
 from .structure import InfoStructure, compile_structure, require_conditions
 
@@ -244,7 +244,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
     dx, dy, du = dims
     for s in structures:
         if s not in STRUCTURES:
-            raise ProblemError(f"--structures: unknown structure {s!r} (expected {', '.join(STRUCTURES)})")
+            raise ProblemError(f"--structures: {structure_hint(s).replace(', or a release table', '')}")
     if any(a < 0 for a in alphas):
         raise ProblemError("--alpha: prices must be >= 0")
     os.makedirs(os.path.join(out_dir, "problems"), exist_ok=True)

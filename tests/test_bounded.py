@@ -44,7 +44,7 @@ def _case(rng, kw, alpha):
 @pytest.mark.parametrize("kw", CASES, ids=IDS)
 def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
     """Per structure: the stage oracle equals the decomposition's tables on every state, and
-    the bounded search proves the decomposition's optimum at three prices, its schedule
+    the bounded search proves the decomposition's optimum at two prices, its schedule
     re-costed by Ho-Chu."""
     p = _case(rng, kw, 0.1)
     info = jcco_jax.compile_structure(p)
@@ -66,7 +66,7 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
     masks = jnp.asarray(oracle._bits([s for _, s in items[:16]]))
     chex.assert_trees_all_close(np.asarray(jax.jit(stage_values)(data, hs, masks)), got[:16], rtol=1e-13)
 
-    for alpha in (0.01, 0.1, 0.4):
+    for alpha in (0.01, 0.4):          # a third price, 0.03, in test_proven_optimum_is_the_numpy_references_minimum
         p = p._replace(alpha=tuple(alpha for _ in p.alpha))
         info = jcco_jax.compile_structure(p)            # the options' prices change
         exact = jcco_jax.decomposition_search(p, info=info)

@@ -135,7 +135,9 @@ def test_vector_dimension_variant(tmp_path):
 
 def test_bad_experiment_options_are_one_line(tmp_path, capsys):
     for args, msg in ((["--seeds", "a-b"], "--seeds: expected a list"), (["--seeds", "5-1"], "--seeds: no seeds"),
-                      (["--structures", "ring"], "--structures: unknown structure 'ring'"),
+                      (["--structures", "ring"], "--structures: unknown structure 'ring' (expected one of "),
+                      (["--structures", "turn_base"], "--structures: unknown structure 'turn_base'; did you mean "
+                                                     "'turn_based'?"),
                       (["--alpha", "-1"], "--alpha: prices must be >= 0")):
         code = main(["experiment", "--out", str(tmp_path / "x"), "--no-progress", *args])
         err = capsys.readouterr().err

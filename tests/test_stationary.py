@@ -338,11 +338,11 @@ def test_existence_failures(over, msg):
 def test_non_periodic_file_is_refused_with_key_and_time():
     d = problem_to_dict(_ti_simple(horizon=4))
     d["A"][2] = [[0.5]]
-    with pytest.raises(ProblemError, match=r"^A\[2\]: differs from A\[1\] \(not periodic"):
+    with pytest.raises(ProblemError, match=r"^A at time 3: differs from A at time 2 \(not periodic"):
         solve_stationary(jcco_jax.problem.problem_from_dict(d))
     d = problem_to_dict(_ti_simple(horizon=4))
     d["E"][3][1] = [[0.3]]
-    with pytest.raises(ProblemError, match=r"^E\[3\]\[1\]: differs from E\[2\]\[1\]"):
+    with pytest.raises(ProblemError, match=r"^E at time 4, agent 2: differs from E at time 3, agent 2"):
         solve_stationary(jcco_jax.problem.problem_from_dict(d))
     # a period-2 file is accepted, with period 2
     d = problem_to_dict(_ti_simple(horizon=4, A=[[0.9]]))
@@ -351,7 +351,7 @@ def test_non_periodic_file_is_refused_with_key_and_time():
     # a release table that does not repeat
     d = problem_to_dict(_ti_simple(horizon=4))
     d["baseline"] = {"release": [[2, 3, 4, None], [3, 3, 4, None]]}
-    with pytest.raises(ProblemError, match=r"^baseline\.release\[1\]\[1\]: release delay 1 differs from 2"):
+    with pytest.raises(ProblemError, match=r"^baseline\.release, agent 2, label time 2: release delay 1 differs from 2"):
         solve_stationary(jcco_jax.problem.problem_from_dict(d))
 
 

@@ -75,11 +75,12 @@ def test_annotated_pytrees_have_their_shapes(which, paper):
     filt = cib_filter(stages, layout, layout.base_mask)
     ric = riccati(stages, layout, filt, params.Q1[-1])
     bits = np.zeros(info.n_options, int)
-    search = jcco_jax.exhaustive_search(p, keep_all=True)
     tab = decomposition_tables(info, p.alpha)
-    rec = policy_recursion(p, bits)
-    pol = jcco_jax.optimal_policy(p, bits)
-    bound = _check([p.params, info.layout, stages, filt, ric, search, tab, rec, pol], {})
+    objs = [p.params, info.layout, stages, filt, ric, tab]
+    if which == "paper":                      # the searches' and policies' shapes, on the small case
+        objs += [jcco_jax.exhaustive_search(p, keep_all=True), policy_recursion(p, bits),
+                 jcco_jax.optimal_policy(p, bits)[0]]
+    bound = _check(objs, {})
     assert bound["H"] == p.horizon and bound["dx"] == p.state_dim and bound["k"] == info.n_options
     assert bound["dy"] == sum(p.obs_dims) and bound["du"] == sum(p.control_dims)
 

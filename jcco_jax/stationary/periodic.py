@@ -60,25 +60,28 @@ def _blocks(problem: Problem):
     cu = np.concatenate([[0], np.cumsum(problem.control_dims)]).astype(int)
     cy = np.concatenate([[0], np.cumsum(problem.obs_dims)]).astype(int)
     n, H = problem.agents, problem.horizon
-    out = [("A", [[(f"A[{h}]", P.A[h])] for h in range(H)])]
-    out.append(("B", [[(f"B[{h}][{i}]", P.B[h][:, cu[i]:cu[i + 1]]) for i in range(n)] for h in range(H)]))
-    out.append(("E", [[(f"E[{h}][{i}]", P.E[h][cy[i]:cy[i + 1]]) for i in range(n)] for h in range(H)]))
-    out.append(("Sigma_0", [[(f"Sigma_0[{h}]", P.Sigma_0[h])] for h in range(H)]))
-    out.append(("Sigma_obs", [[(f"Sigma_obs[{h}][{i}]", P.Sigma_obs[h][cy[i]:cy[i + 1], cy[i]:cy[i + 1]])
+    def at(key, h, i=None):                      # 1-based times and agents, as in problem messages
+        return f"{key} at time {h + 1}" + ("" if i is None else f", agent {i + 1}")
+
+    out = [("A", [[(at("A", h), P.A[h])] for h in range(H)])]
+    out.append(("B", [[(at("B", h, i), P.B[h][:, cu[i]:cu[i + 1]]) for i in range(n)] for h in range(H)]))
+    out.append(("E", [[(at("E", h, i), P.E[h][cy[i]:cy[i + 1]]) for i in range(n)] for h in range(H)]))
+    out.append(("Sigma_0", [[(at("Sigma_0", h), P.Sigma_0[h])] for h in range(H)]))
+    out.append(("Sigma_obs", [[(at("Sigma_obs", h, i), P.Sigma_obs[h][cy[i]:cy[i + 1], cy[i]:cy[i + 1]])
                                for i in range(n)] for h in range(H)]))
-    out.append(("Q1", [[(f"Q1[{h}]", P.Q1[h])] for h in range(H)]))
-    out.append(("Q2", [[(f"Q2[{h}]", P.Q2[h])] for h in range(H)]))
+    out.append(("Q1", [[(at("Q1", h), P.Q1[h])] for h in range(H)]))
+    out.append(("Q2", [[(at("Q2", h), P.Q2[h])] for h in range(H)]))
     return out
 
 
 def _first_break(problem: Problem, p: int) -> Optional[str]:
-    """The first 'key[h]' (in time order, then key order) with entry != the one p earlier."""
+    """The first 'key at time h' (in time order, then key order) with entry != the one p earlier."""
     blocks = _blocks(problem)
     for h in range(p, problem.horizon):
         for _, per_h in blocks:
-            for (key, M), (_, M0) in zip(per_h[h], per_h[h - p]):
+            for (key, M), (key0, M0) in zip(per_h[h], per_h[h - p]):
                 if _differs(np.asarray(M), np.asarray(M0)):
-                    return f"{key}: differs from {key.split('[')[0]}[{h - p}]{key[key.index(']') + 1:]}"
+                    return f"{key}: differs from {key0}"
     structure = problem.baseline_dict.get("structure")
     if structure is None:  # a release table: the delay must repeat too (checked by _delays)
         try:
@@ -113,7 +116,7 @@ def _delays(problem: Problem, p: int) -> np.ndarray:
         for t in range(1, H + 1):
             r = rel[i][t - 1]
             q = (t - 1) % p
-            key = f"baseline.release[{i}][{t - 1}]"
+            key = f"baseline.release, agent {i + 1}, label time {t}"
             if r is None:
                 continue
             if D[i, q] < 0:
@@ -125,12 +128,12 @@ def _delays(problem: Problem, p: int) -> np.ndarray:
         for t in range(1, H + 1):
             q = (t - 1) % p
             if rel[i][t - 1] is None and D[i, q] >= 0 and t + D[i, q] <= H:
-                raise ProblemError(f"baseline.release[{i}][{t - 1}]: null, but Y_{{{i + 1},{t}}} would be released "
+                raise ProblemError(f"baseline.release, agent {i + 1}, label time {t}: null, but Y_{{{i + 1},{t}}} would be released "
                                    f"at {t + D[i, q]} <= H by the period-{p} pattern (the release table does not repeat)")
     for i in range(n):
         for q in range(p):
             if D[i, q] < 0:
-                raise ProblemError(f"baseline.release[{i}][{q}]: the release delay of agent {i + 1}'s observations "
+                raise ProblemError(f"baseline.release, agent {i + 1}, label time {q + 1}: the release delay of agent {i + 1}'s observations "
                                    f"at phase {q + 1} is not given (a stationary analysis needs every observation "
                                    f"released after a bounded delay, shown in the file)")
     return D
