@@ -32,14 +32,11 @@ def enable_compilation_cache(path=None):
         The folder used (str), or None where it cannot be created (a read-only home: JAX then
         compiles as usual).
 
-    Example:
-        >>> import tempfile, jax, jcco_jax
-        >>> before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-        >>> folder = jcco_jax.enable_compilation_cache(tempfile.mkdtemp())
-        >>> jax.config.jax_compilation_cache_dir == folder
-        True
-        >>> jax.config.update("jax_compilation_cache_dir", before[0])       # undone, for this example
-        >>> jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+    Example (it changes the process's JAX configuration, so it is not run as a doctest;
+    ``tests/test_cli.py`` runs it in a fresh process):
+        >>> import jcco_jax
+        >>> jcco_jax.enable_compilation_cache()                  # doctest: +SKIP
+        '/home/me/.cache/jcco_jax/xla'
     """
     path = os.fspath(path) if path is not None else (os.environ.get("JAX_COMPILATION_CACHE_DIR")
                                                      or default_cache_dir())

@@ -348,24 +348,26 @@ def test_write_atomic_is_whole_or_nothing(tmp_path):
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["x.json"]
 
 
-def test_enable_compilation_cache(tmp_path, monkeypatch):
-    import jax
-
-    import jcco_jax
-    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    try:
-        target = tmp_path / "cache" / "xla"
-        assert jcco_jax.enable_compilation_cache(target) == str(target)
-        assert target.is_dir() and jax.config.jax_compilation_cache_dir == str(target)
-        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
-        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
-        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-        assert jcco_jax.enable_compilation_cache() == str(tmp_path / "xdg" / "jcco_jax" / "xla")
-        (tmp_path / "file").write_text("")
-        assert jcco_jax.enable_compilation_cache(tmp_path / "file" / "x") is None     # cannot be created
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before[0])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+def test_enable_compilation_cache(tmp_path):
+    """In a fresh process (it changes JAX's global configuration, which the test workers share
+    with their own persistent cache)."""
+    code = f"""
+import os, pathlib, jax, jcco_jax
+tmp = pathlib.Path({str(tmp_path)!r})
+target = tmp / "cache" / "xla"
+assert jcco_jax.enable_compilation_cache(target) == str(target)
+assert target.is_dir() and jax.config.jax_compilation_cache_dir == str(target)
+assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+os.environ["XDG_CACHE_HOME"] = str(tmp / "xdg")
+assert jcco_jax.enable_compilation_cache() == str(tmp / "xdg" / "jcco_jax" / "xla")
+(tmp / "file").write_text("")
+assert jcco_jax.enable_compilation_cache(tmp / "file" / "x") is None     # cannot be created
+print("ok")
+"""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
 def test_the_library_changes_nothing_at_import():

@@ -387,25 +387,35 @@ def test_policy_gains_are_the_papers(paper):
 
 def test_policy_gains_closed_loop_cost_by_monte_carlo(paper):
     """The controller run on the true system (NumPy, 40,000 paths) costs the optimal control
-    cost c~_0 to within four standard errors."""
+    cost c~_0 to within four standard errors, and the no-sharing controller, run on the same
+    paths, is detected as worse (paired difference beyond 6 SE of the difference)."""
     sol = jcco_jax.solve(paper, policy=False)
-    K = jcco_jax.policy_gains(sol)
     P = paper.params
-    rng = np.random.default_rng(20)
     m, H = 40_000, paper.horizon
-    x = rng.normal(0.0, np.sqrt(P.Sigma_1[0, 0]), (m, 1))
-    xi = np.zeros((m, K.A.shape[1]))
-    cost = np.zeros(m)
-    for h in range(H):
-        noise = rng.normal(size=(m, 2)) * np.sqrt(np.diagonal(P.Sigma_obs[h]))
-        y = x @ P.E[h].T + noise
-        u = xi @ K.C[h].T + y @ K.D[h].T
-        xi = xi @ K.A[h].T + y @ K.B[h].T
-        cost += np.einsum("mi,ij,mj->m", x, P.Q1[h], x) + np.einsum("mi,ij,mj->m", u, P.Q2[h], u)
-        x = x @ P.A[h].T + u @ P.B[h].T + rng.normal(0.0, np.sqrt(P.Sigma_0[h, 0, 0]), (m, 1))
-    cost += np.einsum("mi,ij,mj->m", x, P.Q1[H], x)
+
+    def simulate(K):
+        rng = np.random.default_rng(20)                       # the same paths for every controller
+        x = rng.normal(0.0, np.sqrt(P.Sigma_1[0, 0]), (m, 1))
+        xi = np.zeros((m, K.A.shape[1]))
+        cost = np.zeros(m)
+        for h in range(H):
+            noise = rng.normal(size=(m, 2)) * np.sqrt(np.diagonal(P.Sigma_obs[h]))
+            y = x @ P.E[h].T + noise
+            u = xi @ K.C[h].T + y @ K.D[h].T
+            xi = xi @ K.A[h].T + y @ K.B[h].T
+            cost += np.einsum("mi,ij,mj->m", x, P.Q1[h], x) + np.einsum("mi,ij,mj->m", u, P.Q2[h], u)
+            x = x @ P.A[h].T + u @ P.B[h].T + rng.normal(0.0, np.sqrt(P.Sigma_0[h, 0, 0]), (m, 1))
+        return cost + np.einsum("mi,ij,mj->m", x, P.Q1[H], x)
+
+    cost = simulate(jcco_jax.policy_gains(sol))
     se = cost.std() / np.sqrt(m)
     assert abs(cost.mean() - sol.control_cost) < 4 * se, (cost.mean(), sol.control_cost, se)
+    none = simulate(jcco_jax.policy_gains(paper, np.zeros(len(sol.bits), int)))
+    d = none - cost
+    se_d = d.std() / np.sqrt(m)
+    exact = 46.41 - sol.control_cost                          # the paper's no-sharing cost 46.410
+    assert 6 * se_d < exact, (exact, se_d)                    # detectable
+    assert abs(d.mean() - exact) < 4 * se_d, (d.mean(), exact, se_d)
 
 
 # ----------------------------------------------------------------------------- what the user sees

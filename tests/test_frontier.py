@@ -227,9 +227,13 @@ def test_bounded_method_certifies_and_respects_budgets(case):
     if p.baseline_dict.get("structure") != "turn_based":
         pytest.skip("one case suffices (time)")
     fr = frontier(p, method="bounded", time_limit=4)
-    assert fr.method == "bounded"
+    assert fr.method == "bounded" and len(fr.points) >= 2
+    assert fr.points[0].elements == 0                               # no sharing is always a point
     for q in fr.points:
         exact = ctrl[el <= q.elements].min()
+        assert np.isfinite(q.lower) and q.lower > 0
+        if q.proven_optimal:
+            assert q.control_cost == pytest.approx(exact, rel=1e-9)
         assert q.lower <= exact + 1e-9 * abs(exact)
         assert q.control_cost >= exact - 1e-9 * abs(exact)
         assert q.control_cost == pytest.approx(recost(q.bits, bits, ctrl)[0], rel=1e-9)
@@ -238,7 +242,7 @@ def test_bounded_method_certifies_and_respects_budgets(case):
     for K in (1, 3):
         s = budget_search(p, budget=K, method="bounded", time_limit=2)
         exact = total[el <= K].min()
-        assert int(s.best_bits @ opt_el) <= K
+        assert int(s.best_bits @ opt_el) <= K and np.isfinite(s.lower_bound)
         assert s.lower_bound <= exact + 1e-9 * exact <= s.best_total + 2e-9 * exact
 
 

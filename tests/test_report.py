@@ -66,6 +66,7 @@ def test_default_report_of_3_agents_h20_is_narrow_with_the_grid(capsys, three_ag
     assert not any("U_{" in s for s in lines), "the policy tables only with --policy"
     code, js, _ = run(capsys, "solve", three_agents, "--json")
     ans = json.loads(js)
+    assert 0 < sum(ans["optimal"]["bits"]) < len(ans["optimal"]["bits"]), "the case must be a mixed schedule"
     assert _report_grid(out, 3) == _expected_grid(three_agents, ans)
     opt = ans["optimal"]
     assert f"  optimal total J  {opt['total_cost']:14.6f}  = control c~_0 {opt['control_cost']:.6f} + communication " \
