@@ -160,6 +160,9 @@ def _is_int(v) -> bool:
 
 
 def _is_number(v) -> bool:
+    t = type(v)
+    if t is float or t is int:          # what JSON gives: the fast path (a bool's type is bool, not int)
+        return True
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
