@@ -6,7 +6,9 @@
   (policy=False: the schedule search; the policy is not part of the frontier either) and
   one ``frontier`` (Pareto points for every element count + every breakpoint of J*(lambda)),
   each timed first (compilation included) and warm (second call), with the ratio and the
-  process's peak memory and the DP's own table estimate;
+  process's peak memory and the DP's own table estimate (the whole horizon as one DP in its
+  runs of budget levels; where the times split into components, as under one-step delay, the
+  components' tables are smaller);
 * the paper's experiment grid (4 structures x 10 seeds, Section VI-B sizes): every instance's
   frontier, with the stage tables vmapped over the seeds and the budgeted DP vmapped over
   them (``frontier_batch``), total wall time; and the same grid by ``frontier`` one instance
@@ -28,11 +30,11 @@ import numpy as np  # noqa: E402
 
 import jcco_jax  # noqa: E402
 from jcco_jax._numerics import as_jax  # noqa: E402
-from jcco_jax.core.budget import budget_dp_bytes  # noqa: E402
+from jcco_jax.core.budget import addable_slots, budget_dp_bytes, budget_segments  # noqa: E402
 from jcco_jax.core.lqr import centralized_riccati_jit  # noqa: E402
 from jcco_jax.core.team import decomposition_tables, max_slots, stage_index, stage_value_tables  # noqa: E402
 from jcco_jax.experiment import PAPER_HORIZON, random_instance, random_params  # noqa: E402
-from jcco_jax.search.frontier import frontier_batch  # noqa: E402
+from jcco_jax.search.frontier import _tables, frontier_batch  # noqa: E402
 from common import PAPER, peak_rss_mib, timed, write_csv  # noqa: E402
 
 LARGE = [("one_step_delay", dict(n=10, H=50)), ("turn_based", dict(n=5, H=50))]
@@ -55,7 +57,9 @@ def large(rows):
         assert abs(q.control_cost + q.communication_cost - s2.total_cost) <= 1e-9 * s2.total_cost
         cli_s, cli_f = cli_times(p)
         E = f2.max_elements
-        dp = budget_dp_bytes(info.horizon, m, E, 1, info.agents) / 2 ** 20
+        T = _tables(p, info, True)          # the code table of the whole horizon as one DP, in its runs
+        seg = budget_segments(addable_slots(T.tab, T.weight).weight, E)
+        dp = budget_dp_bytes(info.horizon, m, E, 1, info.agents, seg) / 2 ** 20
         name = f"{structure} " + " ".join(f"{k}={v}" for k, v in kw.items())
         print(f"{name:<28}{info.n_options:>5}{m:>4}{E:>5}{ts1:>10.2f}{ts2:>11.2f}{tf1:>10.2f}{tf2:>11.2f}"
               f"{tf2 / ts2:>11.1f}{tf1 / ts1:>10.1f}{len(f2.points):>7}{len(f2.envelope):>7}{dp:>8.0f}"

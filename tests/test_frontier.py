@@ -136,8 +136,6 @@ def test_frontier_envelope_and_budgets_against_enumeration(case):
 def test_per_step_budgets_against_enumeration(case):
     """--budget-per-step: one K for every step, a list, and combined with a total budget."""
     p, info, bits, el, ctrl, comm, opt_el = case
-    if p.baseline_dict.get("structure") not in ("turn_based", None):     # release table: no structure key
-        pytest.skip("two cases (time); the late-sharing case is below")
     total = ctrl + comm
     stage = np.array([o.share_time for o in info.options])
     per_time = np.stack([bits @ (opt_el * (stage == h)) for h in range(1, info.horizon + 1)], axis=1)
@@ -148,6 +146,50 @@ def test_per_step_budgets_against_enumeration(case):
         assert np.all(per_time[int(np.flatnonzero((bits == s.best_bits).all(1))[0])] <= caps)
         both = budget_search(p, budget_per_step=caps, budget=1)
         assert both.best_total == pytest.approx(total[ok & (el <= 1)].min(), rel=1e-9)
+
+
+def test_segmented_budget_dp_equals_the_plain_one(case):
+    """The budgeted DP in runs with fewer budget levels (core.budget.budget_segments) gives the
+    plain DP's values at every starting budget (1e-12), with and without per-step caps, and the
+    schedules read from its run tables spend at most their budget and attain those values; the
+    module's docstring examples run."""
+    import doctest
+    import jcco_jax.core.budget as cb
+    from jcco_jax.search.frontier import _tables
+    assert doctest.testmod(cb, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE).failed == 0
+    p, info, bits, el, ctrl, comm, opt_el = case
+    for prune, per_step in ((True, False), (False, True)):
+        T = _tables(p, info, prune)
+        H, m = T.tab.real.shape
+        add = cb.addable_slots(T.tab, T.weight)
+        E = int(add.weight.sum())
+        seg = cb.budget_segments(add.weight, E, max_segments=3, min_saving=0.0)
+        assert len(seg) > 1 and sum(L for L, _ in seg) == H and seg[0][1] <= E
+        assert all(a[1] >= b[1] for a, b in zip(seg, seg[1:]))
+        sw = add.weight if per_step else np.zeros_like(add.weight)
+        A = int(add.weight.sum(axis=1).max()) + 1 if per_step else 1
+        cap = np.minimum(1, add.weight.sum(axis=1)) if per_step else np.zeros(H, np.int64)
+        args = (jnp.asarray(T.f), jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
+                cb.AddableSlots(*(jnp.asarray(x) for x in add._replace(weight=sw))), jnp.asarray(add.weight),
+                jnp.asarray(cap))
+        W_plain, code_plain = cb.budget_shortest_path_jit(*args, m=m, E=E, A=A)
+        W_seg, code_seg = cb.budget_shortest_path_segmented_jit(*args, m=m, E=E, segments=seg, A=A)
+        np.testing.assert_allclose(np.asarray(W_seg), np.asarray(W_plain), rtol=1e-12, atol=0)
+        assert [c.shape[2] for c in code_seg] == [Eg + 1 for _, Eg in seg]
+        budgets = np.arange(E + 1)
+        got = cb.reconstruct_budget_schedules(info, T.tab, add, code_seg, add.weight, budgets)
+        want = cb.reconstruct_budget_schedules(info, T.tab, add, code_plain, add.weight, budgets)
+        cost = np.asarray(info.layout.option_cost)
+        total_got = recost(got, bits, ctrl) + got @ cost          # re-costed in the enumeration
+        np.testing.assert_allclose(total_got, recost(want, bits, ctrl) + want @ cost, rtol=1e-9)
+        np.testing.assert_allclose(total_got, float(T.const) + np.asarray(W_plain), rtol=1e-9)
+        assert np.all(got @ opt_el <= budgets)
+        if per_step:
+            stage = np.array([o.share_time for o in info.options])
+            assert all(np.all(got @ (opt_el * (stage == h)) <= cap[h - 1]) for h in range(1, H + 1))
+    # the frontier's own choice: the whole horizon in runs where that saves work
+    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2) == ((4, 16), (4, 8))
+    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2, min_saving=0.3) == ((8, 16),)
 
 
 def test_paper_example_against_ho_chu(paper):

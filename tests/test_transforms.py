@@ -19,7 +19,12 @@ package keeps no module-level state at all (its engines take their state explici
 
 import functools
 import importlib
+import os
+import pathlib
+import pickle
 import pkgutil
+import subprocess
+import sys
 
 import chex
 import jax
@@ -33,6 +38,7 @@ from jcco_jax._numerics import as_jax
 from problems import random_problem
 
 RTOL = 1e-11
+_HERE = pathlib.Path(__file__).resolve().parent
 
 
 def _scaled(params, s):
@@ -126,17 +132,68 @@ def _run_orders(fn, p1, p2, x, X, x2, jit_only):
     return out
 
 
-@pytest.fixture(scope="module")
-def problems(paper):
+def _problems(paper):
     return paper, random_problem(np.random.default_rng(7), "turn_based", n=2, H=3)
 
 
 @pytest.fixture(scope="module")
-def matrix(problems):
-    p1, p2 = problems
+def problems(paper):
+    return _problems(paper)
+
+
+def _matrix(p1, p2):
+    """The orders of the composite, its oracles (finite differences, a Python loop for vmap,
+    the paper's optimal vertex) computed in the same process after them."""
     x, x2 = _point(p1), _point(p2)
     X = jnp.stack([x, _point(p1, 0.05)])
-    return _run_orders(outputs, p1, p2, x, X, x2, jit_only=True), x, X
+    out = _run_orders(outputs, p1, p2, x, X, x2, jit_only=True)
+    jo = jax.jit(functools.partial(outputs, p1))
+    jf = lambda z: _reduce(jo(z))                                                   # noqa: E731
+    eps = 1e-6
+    fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
+    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
+    vertex = jo(jnp.asarray([1.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+    return {"out": out, "x": x, "X": X, "fd": fd, "loop": loop, "vertex": vertex}
+
+
+def _eager(p1, p2):
+    """The Problem convenience's orders with eager grad and vmap, and its finite differences."""
+    k1, k2 = (jcco_jax.compile_structure(p).n_options for p in (p1, p2))
+    w, w2 = _point(p1)[:k1], _point(p2)[:k2]
+    W = jnp.stack([w, w + 0.05])
+    out = _run_orders(relaxed_costs, p1, p2, w, W, w2, jit_only=False)
+    f = jax.jit(lambda z: jnp.sum(jnp.cos(0.1 * jnp.arange(3)) * relaxed_costs(p1, z)))
+    eps = 1e-6
+    fd = np.array([(f(w.at[j].add(eps)) - f(w.at[j].add(-eps))) / (2 * eps) for j in range(k1)])
+    return {"out": out, "fd": fd, "k2": k2}
+
+
+def _in_fresh_process(kind, tmp_path_factory):
+    """Run ``_matrix`` or ``_eager`` in a new Python process and return its results (NumPy).
+
+    A fresh process is what "first use under a transformation" means (no compiled program or
+    cache of the package exists yet), and it keeps the largest compilations of the suite (the
+    gradient of the whole composite) out of the long-lived test workers: there, after hundreds
+    of earlier compilations, XLA's CPU backend crashed the worker in this compilation (SIGABRT
+    serializing it for the shared persistent cache, a segmentation fault with an in-memory
+    executable cache instead) while the same code passes in a new process (docs/testing.md)."""
+    out = tmp_path_factory.mktemp(f"transforms-{kind}") / "result.pkl"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    # a persistent cache of its own (the orders compile the same programs again on fresh
+    # objects: 58 s with it, 103 s without), used by that one process only
+    env.update(JCCO_NO_CACHE="1", PYTHONPATH=os.pathsep.join([str(_HERE.parent), str(_HERE)]),
+               JAX_COMPILATION_CACHE_DIR=str(out.parent / "xla"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.1")
+    r = subprocess.run([sys.executable, str(_HERE / "test_transforms.py"), kind, str(out)],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, f"the {kind} process failed (rc {r.returncode}):\n{r.stderr[-4000:]}"
+    with open(out, "rb") as f:
+        return pickle.load(f)
+
+
+@pytest.fixture(scope="module")
+def matrix(tmp_path_factory):
+    res = _in_fresh_process("matrix", tmp_path_factory)
+    return res["out"], res["x"], res["X"], res
 
 
 def _assert_orders_agree(out):
@@ -152,22 +209,17 @@ def _assert_orders_agree(out):
 
 
 def test_orders_agree_and_oracles(matrix, problems):
-    out, x, X = matrix
+    out, x, X, res = matrix
     _assert_orders_agree(out)
     v = out["eager, then jit"][0]
     # the relaxed cost through the Problem (Theorem 4 engine) equals the decomposition engine's
     chex.assert_trees_all_close(v["relaxed_total_cost"], v["relaxed_objective_decomposition"], rtol=1e-9)
     # order-independent oracles: finite differences, a Python loop for vmap, a printed value
     paper, p2 = problems
-    jo = jax.jit(functools.partial(outputs, paper))
-    jf = lambda z: _reduce(jo(z))                                                   # noqa: E731
-    eps = 1e-6
-    fd = np.array([(jf(x.at[j].add(eps)) - jf(x.at[j].add(-eps))) / (2 * eps) for j in range(x.size)])
-    np.testing.assert_allclose(out["jit of grad"][1], fd, rtol=1e-5, atol=1e-6)
-    loop = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[jo(xi) for xi in X])
-    chex.assert_trees_all_close(out["vmap, then jit"][2], loop, rtol=RTOL, atol=1e-12)
+    np.testing.assert_allclose(out["jit of grad"][1], res["fd"], rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(out["vmap, then jit"][2], res["loop"], rtol=RTOL, atol=1e-12)
     # at the paper's optimal vertex the relaxed cost is the exact one: c~_0 = 45.947 (Section VI-A)
-    v = jo(jnp.asarray([1.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+    v = res["vertex"]
     assert abs(float(v["control_cost"]) - 45.947) < 5e-4
     assert abs(float(v["relaxed_total_cost"]) - 46.347) < 5e-4
     # the other shape: jit of grad agrees with the eager grad taken after jit
@@ -176,22 +228,16 @@ def test_orders_agree_and_oracles(matrix, problems):
     chex.assert_shape(jv2["riccati"].Ehat, (4, 2, jcco_jax.compile_structure(p2).n_Z))
 
 
-def test_relaxed_total_cost_orders_eager_transforms(problems):
+def test_relaxed_total_cost_orders_eager_transforms(tmp_path_factory):
     """The Problem convenience with eager grad and vmap (the issue's failing order among them)."""
-    p1, p2 = problems
-    k1, k2 = (jcco_jax.compile_structure(p).n_options for p in problems)
-    w, w2 = _point(p1)[:k1], _point(p2)[:k2]
-    W = jnp.stack([w, w + 0.05])
-    out = _run_orders(relaxed_costs, p1, p2, w, W, w2, jit_only=False)
+    res = _in_fresh_process("eager", tmp_path_factory)
+    out = res["out"]
     _assert_orders_agree(out)
-    v, g, _ = out["eager, then jit"][0], out["jit of grad"][1], None
+    v, g = out["eager, then jit"][0], out["jit of grad"][1]
     chex.assert_trees_all_close(v, jnp.full(3, v[0]), rtol=1e-9)          # three data kinds agree
-    f = jax.jit(lambda z: jnp.sum(jnp.cos(0.1 * jnp.arange(3)) * relaxed_costs(p1, z)))
-    eps = 1e-6
-    fd = np.array([(f(w.at[j].add(eps)) - f(w.at[j].add(-eps))) / (2 * eps) for j in range(k1)])
-    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(g, res["fd"], rtol=1e-5, atol=1e-6)
     v2, g2, _ = out["the other shape"]
-    chex.assert_shape(g2, (k2,))
+    chex.assert_shape(g2, (res["k2"],))
     chex.assert_trees_all_close(v2, jnp.full(3, v2[0]), rtol=1e-9)
 
 
@@ -343,3 +389,17 @@ def test_relaxation_keeps_no_module_state(paper):
     chex.assert_trees_all_close(values[0], fresh, rtol=1e-13)
     chex.assert_trees_all_close(values[2], jnp.stack([fresh, fresh]), rtol=1e-13)
     chex.assert_tree_all_finite(values[1])
+
+
+if __name__ == "__main__":        # the fresh process of _in_fresh_process: kind, result path
+    jax.config.update("jax_enable_x64", True)
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    kind, path = sys.argv[1], pathlib.Path(sys.argv[2])
+    ps = _problems(jcco_jax.load_problem(_HERE.parent / "examples" / "paper_example.json"))
+    result = jax.tree_util.tree_map(np.asarray, {"matrix": _matrix, "eager": _eager}[kind](*ps))
+    tmp = path.with_suffix(".part")
+    with open(tmp, "wb") as f:
+        pickle.dump(result, f)
+    tmp.replace(path)

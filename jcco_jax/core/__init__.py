@@ -13,7 +13,8 @@ Layering: the core imports only :mod:`jcco_jax.problem`, :mod:`jcco_jax.structur
 """
 
 from .digits import digits, digits_to_bits, radix_tables
-from .budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_shortest_path, budget_shortest_path_jit,
+from .budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments, budget_shortest_path,
+                     budget_shortest_path_jit, budget_shortest_path_segmented, budget_shortest_path_segmented_jit,
                      budget_transition, reconstruct_budget_schedules, slot_weights)
 from .dp import costs_from_tables, reconstruct_schedule, shortest_path
 from .filter import (FilterResult, Stages, channel_gain, cib_filter, filter_step, measured, reference_variances,
@@ -26,8 +27,9 @@ from .team import (MAX_SLOTS, DecompositionTables, active_entries, decomposition
 
 __all__ = [
     "digits", "digits_to_bits", "radix_tables",
-    "AddableSlots", "addable_slots", "budget_dp_bytes", "budget_shortest_path", "budget_shortest_path_jit", "budget_transition",
-    "reconstruct_budget_schedules", "slot_weights",
+    "AddableSlots", "addable_slots", "budget_dp_bytes", "budget_segments", "budget_shortest_path",
+    "budget_shortest_path_jit", "budget_shortest_path_segmented", "budget_shortest_path_segmented_jit",
+    "budget_transition", "reconstruct_budget_schedules", "slot_weights",
     "costs_from_tables", "reconstruct_schedule", "shortest_path",
     "FilterResult", "Stages", "channel_gain", "cib_filter", "filter_step", "measured", "reference_variances",
     "stage_arrays",

@@ -36,7 +36,8 @@ from ..structure import InfoStructure
 from .team import DecompositionTables
 
 __all__ = ["slot_weights", "AddableSlots", "addable_slots", "budget_transition", "budget_shortest_path",
-           "budget_shortest_path_jit", "reconstruct_budget_schedules", "budget_dp_bytes"]
+           "budget_shortest_path_jit", "budget_segments", "budget_shortest_path_segmented",
+           "budget_shortest_path_segmented_jit", "reconstruct_budget_schedules", "budget_dp_bytes"]
 
 
 def slot_weights(info: InfoStructure, tab: DecompositionTables) -> np.ndarray:
@@ -128,6 +129,25 @@ def budget_transition(V, pos, weight, price, total_weight, cap, A: int):
     return W, jnp.take_along_axis(code, a[:, None, :], axis=1)[:, 0, :]
 
 
+def _budget_scan(W_end, f, nxt, real, add: AddableSlots, total_weight, cap, m: int, A: int):
+    """The backward scan of :func:`budget_shortest_path` over the times of ``f`` (H', 2^m),
+    entered at its end with W_end (2^m, E1).  Returns (W (2^m, E1) at its first time,
+    code (H', 2^m, E1))."""
+    n = f.shape[1]
+    idx = jnp.arange(n, dtype=jnp.int64)
+    bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
+
+    def step(W_next, xs):
+        f_h, nxt_h, real_h, pos_h, w_h, price_h, tw_h, cap_h = xs
+        shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
+        tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
+        V = f_h[:, None] + W_next[tau]
+        return budget_transition(V, pos_h, w_h, price_h, tw_h, cap_h, A)
+
+    return jax.lax.scan(step, W_end, (f, nxt, real, add.pos, add.weight, add.price, total_weight, cap),
+                        reverse=True)
+
+
 def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int, A: int = 1):
     """Backward dynamic program over (slot state, elements left) for every budget at once.
 
@@ -139,20 +159,7 @@ def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: 
     Returns (W1 (E+1,): least cost - const from time 1 with at most e elements left,
     code (H, 2^m, E+1) uint8/16/32: the optimal additions for (h, tau, e), bit j = addable slot j).
     """
-    H, n = f.shape
-    idx = jnp.arange(n, dtype=jnp.int64)
-    bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
-
-    def step(W_next, xs):
-        f_h, nxt_h, real_h, pos_h, w_h, price_h, tw_h, cap_h = xs
-        shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
-        tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
-        V = f_h[:, None] + W_next[tau]
-        return budget_transition(V, pos_h, w_h, price_h, tw_h, cap_h, A)
-
-    W_end = jnp.zeros((n, E + 1), f.dtype)
-    W1, code = jax.lax.scan(step, W_end, (f, nxt, real, add.pos, add.weight, add.price, total_weight, cap),
-                            reverse=True)
+    W1, code = _budget_scan(jnp.zeros((f.shape[1], E + 1), f.dtype), f, nxt, real, add, total_weight, cap, m, A)
     return W1[0], code
 
 
@@ -160,11 +167,131 @@ def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: 
 budget_shortest_path_jit = jax.jit(budget_shortest_path, static_argnames=("m", "E", "A"))
 
 
-def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16) -> float:
-    """Bytes the budgeted DP holds: the code table (1-4 bytes an entry) and the working set."""
+def budget_segments(total_weight, E: int, max_segments: int = 4, min_saving: float = 0.15):
+    """Static runs of the horizon for :func:`budget_shortest_path_segmented`.
+
+    From time h on at most r_h = min(E, elements addable at times h..H) can still be spent,
+    so W_h(tau, e) = W_h(tau, r_h) for e >= r_h: a run of times needs only the budget levels
+    0..r of its first time.  The runs minimise sum_g L_g (E_g + 1) (the DP's work) over at
+    most ``max_segments`` runs; one run (the plain DP) unless that saves ``min_saving`` of it.
+
+    Args:
+        total_weight: (..., H, m_a) int elements of each addable slot counted against the
+            total budget (leading axes: several instances or components; their largest
+            remaining budget is used).
+        E: the DP's largest budget level.
+        max_segments: at most this many runs (each is a scan of its own in the compiled
+            program).
+        min_saving: the least fraction of the work the runs must save.
+
+    Returns:
+        ((L_1, E_1), ..., (L_G, E_G)): run lengths in time order (sum H) and their budget
+        levels (non-increasing, at most E).
+
+    Example:
+        >>> import numpy as np
+        >>> budget_segments(np.ones((8, 2), int), 16, max_segments=2)
+        ((4, 16), (4, 8))
+    """
+    tw = np.asarray(total_weight, np.int64)
+    tw = tw.reshape((-1,) + tw.shape[-2:])
+    H = tw.shape[1]
+    rem = np.minimum(int(E), np.cumsum(tw.sum(axis=2)[:, ::-1], axis=1)[:, ::-1].max(axis=0))   # (H,)
+    whole = ((H, int(E)),)
+    if H < 2 or max_segments < 2:
+        return whole
+    INF = np.iinfo(np.int64).max // 4
+    # cost[g, s]: least work of times s..H-1 in at most g runs; choice[g, s]: the first run's end
+    cost = np.full((max_segments + 1, H + 1), INF, np.int64)
+    choice = np.zeros((max_segments + 1, H + 1), np.int64)
+    cost[:, H] = 0
+    ends = np.arange(H + 1)
+    for g in range(1, max_segments + 1):
+        for s in range(H):
+            t = ends[s + 1:]
+            c = (t - s) * (rem[s] + 1) + cost[g - 1, t]
+            j = int(np.argmin(c))
+            cost[g, s], choice[g, s] = c[j], t[j]
+    if cost[max_segments, 0] > (1.0 - min_saving) * H * (int(E) + 1):
+        return whole
+    out, s, g = [], 0, max_segments
+    while s < H:
+        t = int(choice[g, s])
+        out.append((t - s, int(rem[s])))
+        s, g = t, g - 1
+    return tuple(out)
+
+
+def _edge_pad(W, E1: int):
+    """W (n, e1) extended to (n, E1) by its last column (``at most`` values stay constant)."""
+    return W if W.shape[1] >= E1 else jnp.concatenate([W, jnp.repeat(W[:, -1:], E1 - W.shape[1], axis=1)], axis=1)
+
+
+def budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int,
+                                   segments, A: int = 1):
+    """:func:`budget_shortest_path` in runs of times with fewer budget levels (same values).
+
+    segments: ((L_1, E_1), ...) from :func:`budget_segments` (static); run g keeps the
+    levels 0..E_g of its own times, and the value entering it from the next run is extended
+    by its last level (exact: no more than E_g elements can be spent from there on).
+
+    Args:
+        f: (H, 2^m) stage values.
+        nxt: (H, m) int continuing-slot map of the tables.
+        real: (H, m) real-slot flags.
+        add: :class:`AddableSlots` (jnp); its ``weight`` counts against the per-step caps.
+        total_weight: (H, m_a) int elements counted against the total budget.
+        cap: (H,) int per-step caps, at most A - 1.
+        m: static slot count.
+        E: static largest budget level (the result has E + 1 levels).
+        segments: static runs, as :func:`budget_segments` returns them.
+        A: static number of per-step levels.
+
+    Returns:
+        (W1 (E+1,), codes): W1 as :func:`budget_shortest_path`'s; codes a tuple with one
+        (L_g, 2^m, E_g + 1) code table per run, in time order
+        (:func:`reconstruct_budget_schedules` takes the tuple).
+
+    Example:
+        >>> import jax.numpy as jnp, numpy as np
+        >>> f = jnp.array([[1.0, 0.0], [1.0, 0.5]])                   # H = 2, one slot a time
+        >>> add = AddableSlots(jnp.zeros((2, 1), int), jnp.zeros((2, 1)), jnp.zeros((2, 1), int))
+        >>> W1, codes = budget_shortest_path_segmented(f, -jnp.ones((2, 1), int), jnp.ones((2, 1)), add,
+        ...     jnp.ones((2, 1), int), jnp.zeros(2, int), m=1, E=2, segments=((1, 2), (1, 1)))
+        >>> np.asarray(W1).tolist(), [c.shape for c in codes]
+        ([2.0, 1.0, 0.5], [(1, 2, 3), (1, 2, 2)])
+    """
+    H = f.shape[0]
+    n = f.shape[1]
+    if sum(L for L, _ in segments) != H:
+        raise ValueError(f"segments {segments} do not cover the horizon H = {H}")
+    W = jnp.zeros((n, segments[-1][1] + 1), f.dtype)
+    codes = []
+    h1 = H
+    for L, Eg in reversed(segments):
+        h0 = h1 - L
+        sl = lambda x: x[h0:h1]                                                       # noqa: E731
+        W, code = _budget_scan(_edge_pad(W, Eg + 1), sl(f), sl(nxt), sl(real),
+                               AddableSlots(sl(add.pos), sl(add.price), sl(add.weight)), sl(total_weight), sl(cap),
+                               m, A)
+        codes.insert(0, code)
+        h1 = h0
+    return _edge_pad(W, E + 1)[0], tuple(codes)
+
+
+#: :func:`budget_shortest_path_segmented` jitted (static m, E, segments, A).
+budget_shortest_path_segmented_jit = jax.jit(budget_shortest_path_segmented,
+                                             static_argnames=("m", "E", "segments", "A"))
+
+
+
+def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16, segments=None) -> float:
+    """Bytes the budgeted DP holds: the code table (1-4 bytes an entry) and the working set
+    (``segments``, as :func:`budget_segments` returns them: the code tables of the runs)."""
     n = 2.0 ** m
     code = 1 if m_a <= 8 else 2 if m_a <= 16 else 4
-    return code * H * n * (E + 1) + (8.0 * 4 + 2 * code) * n * A * (E + 1)
+    levels = H * (E + 1) if segments is None else sum(L * (Eg + 1) for L, Eg in segments)
+    return code * n * levels + (8.0 * 4 + 2 * code) * n * A * (E + 1)
 
 
 def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, add: AddableSlots, code,
@@ -173,10 +300,14 @@ def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, 
 
     code: (H', 2^m, E+1) from :func:`budget_shortest_path` on times start+1..start+H' (the
     whole horizon by default; a component of it otherwise, entered with no continuing
-    slot); add: its :class:`AddableSlots` and total_weight (H, m_a) int for the whole
-    horizon; budgets: (B,) int starting budgets (elements left at time start+1).
+    slot), or the tuple of per-run tables of :func:`budget_shortest_path_segmented` (a
+    budget above a run's levels E_g is read at E_g: the same value, and no more than E_g
+    elements are spent from there on); add: its :class:`AddableSlots` and total_weight
+    (H, m_a) int for the whole horizon; budgets: (B,) int starting budgets (elements left
+    at time start+1).
     """
-    code = np.asarray(code)
+    runs = [np.asarray(c) for c in code] if isinstance(code, (tuple, list)) else [np.asarray(code)]
+    table = [(c, j, c.shape[2] - 1) for c in runs for j in range(c.shape[0])]     # per time: (code, row, E_g)
     tw = np.asarray(total_weight)
     pos = np.asarray(add.pos)
     index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
@@ -184,8 +315,10 @@ def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, 
     B = e.shape[0]
     bits = np.zeros((B, info.n_options), dtype=int)
     tau = np.zeros(B, np.int64)
-    for h in range(start + 1, start + code.shape[0] + 1):
-        c = code[h - 1 - start, tau, e].astype(np.int64)
+    for h in range(start + 1, start + len(table) + 1):
+        c_run, row, E_g = table[h - 1 - start]
+        e = np.minimum(e, E_g)
+        c = c_run[row, tau, e].astype(np.int64)
         sigma = tau.copy()
         slots = info.slots[h]
         for j in range(pos.shape[1]):

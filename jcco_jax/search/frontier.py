@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import as_jax, x64
-from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_shortest_path_jit,
-                           reconstruct_budget_schedules, slot_weights)
+from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments,
+                           budget_shortest_path_segmented_jit, reconstruct_budget_schedules, slot_weights)
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
 from ..core.lqr import centralized_riccati_jit
 from ..core.team import decomposition_tables, max_slots, stage_index, stage_value_tables_jit
@@ -271,26 +271,16 @@ def _control(T: _Tables, bits) -> np.ndarray:
     return np.asarray(costs_from_tables(T.const, T.f, jnp.asarray(T.tab.contrib), b))
 
 
-def _require_dp_memory(info: InfoStructure, m: int, E: int, A: int, what: str, m_a: int = 16, copies: int = 1) -> None:
+def _require_dp_memory(info: InfoStructure, m: int, E: int, A: int, what: str, m_a: int = 16, copies: int = 1,
+                       segments=None) -> None:
     from ..limits import decomposition_estimate, require_memory
     require_memory(f"{what}: the budgeted dynamic program (H = {info.horizon}, 2^{m} states, {E + 1} budget "
-                   f"levels, {A} per-step levels)", copies * budget_dp_bytes(info.horizon, m, E, A, m_a)
+                   f"levels, {A} per-step levels)", copies * budget_dp_bytes(info.horizon, m, E, A, m_a, segments)
                    + decomposition_estimate(info).bytes, "use a smaller budget or --method bounded")
 
 
 def _jnp_add(add: AddableSlots) -> AddableSlots:
     return AddableSlots(*(jnp.asarray(x) for x in add))
-
-
-def _frontier_dp(T: _Tables, E: int):
-    """(c_e for e = 0..E (E+1,), code table, addable slots) by the budgeted DP with price 0
-    (pruned tables: the own-time slots are the addable ones)."""
-    H, m = T.tab.real.shape
-    add = addable_slots(T.tab, T.weight, np.zeros((H, m)))
-    per = add._replace(weight=np.zeros_like(add.weight))
-    W1, code = budget_shortest_path_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), _jnp_add(per),
-                                        jnp.asarray(add.weight), jnp.zeros(H, jnp.int64), m=m, E=E, A=1)
-    return np.asarray(T.const + W1), code, add
 
 
 def _components(tab) -> List[Tuple[int, int]]:
@@ -327,12 +317,15 @@ def _frontier_components(T: _Tables, E: int):
     for (L, Ec), js in groups.items():
         sl = lambda x: jnp.asarray(np.stack([np.asarray(x)[comps[j][0]:comps[j][1]] for j in js]))  # noqa: E731
         fs = jnp.stack([f[comps[j][0]:comps[j][1]] for j in js])
-        run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_jit(
-            f_, n_, r_, AddableSlots(p_, pr_, jnp.zeros_like(p_)), tw_, jnp.zeros(L, jnp.int64), m=m, E=Ec, A=1))
-        W1, code = run(fs, sl(nxt), sl(real), sl(add.pos), sl(add.price), sl(add.weight))
-        W1, code = np.asarray(W1), np.asarray(code)
+        tw = sl(add.weight)
+        seg = budget_segments(np.asarray(tw), Ec)       # fewer budget levels where less is left to spend
+        run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_segmented_jit(
+            f_, n_, r_, AddableSlots(p_, pr_, jnp.zeros_like(p_)), tw_, jnp.zeros(L, jnp.int64), m=m, E=Ec,
+            segments=seg, A=1))
+        W1, code = run(fs, sl(nxt), sl(real), sl(add.pos), sl(add.price), tw)
+        W1, code = np.asarray(W1), [np.asarray(c) for c in code]
         for q, j in enumerate(js):
-            W[j], codes[j] = W1[q], code[q]
+            W[j], codes[j] = W1[q], tuple(c[q] for c in code)
     # min-plus convolution over the components ("at most" functions stay "at most")
     G = np.zeros(1)
     args = []
@@ -666,10 +659,11 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
         step_max = add.weight.sum(axis=1)
         cap = np.minimum(np.asarray(caps, np.int64), step_max)
         A = int(step_max.max()) + 1                  # static per structure: one compilation for every cap
-    _require_dp_memory(info, m, E, A, what, m_a=add.pos.shape[1])
-    W1, code = budget_shortest_path_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
-                                        _jnp_add(add._replace(weight=sw)), jnp.asarray(tw), jnp.asarray(cap),
-                                        m=m, E=E, A=A)
+    seg = budget_segments(tw, E) if E > 0 else ((H, 0),)
+    _require_dp_memory(info, m, E, A, what, m_a=add.pos.shape[1], segments=seg)
+    W1, code = budget_shortest_path_segmented_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
+                                                  _jnp_add(add._replace(weight=sw)), jnp.asarray(tw),
+                                                  jnp.asarray(cap), m=m, E=E, segments=seg, A=A)
     start = 0 if K is None else min(K, E)
     bits = reconstruct_budget_schedules(info, T.tab, add, code, tw, np.array([start]))[0]
     total = float(T.const + W1[start])
@@ -745,29 +739,31 @@ def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
 
     const: (S,), f: (S, H, 2^m) the instances' stage tables (e.g. vmapped
     :func:`~jcco_jax.core.team.stage_value_tables` over stacked Params).  The budgeted DP
-    (:func:`~jcco_jax.core.budget.budget_shortest_path`, price 0 on share-at-once slots)
+    (:func:`~jcco_jax.core.budget.budget_shortest_path_segmented`, price 0 on share-at-once slots)
     runs vmapped over the instances; time O(S H m 2^m E), memory O(S H 2^m E).
     """
     import jax
     tab = decomposition_tables(info, (1.0,) * info.agents, prune=True)
     H, m = tab.real.shape
     E = _max_elements(info)
-    _require_dp_memory(info, m, E, 1, "frontier of the instances", m_a=info.agents, copies=len(np.atleast_1d(const)))
     w = slot_weights(info, tab)
     add = addable_slots(tab, w, np.zeros((H, m)))
+    seg = budget_segments(add.weight, E)
+    _require_dp_memory(info, m, E, 1, "frontier of the instances", m_a=info.agents, copies=len(np.atleast_1d(const)),
+                       segments=seg)
     per = _jnp_add(add._replace(weight=np.zeros_like(add.weight)))
-    run = jax.vmap(lambda fs: budget_shortest_path_jit(fs, jnp.asarray(tab.nxt), jnp.asarray(tab.real), per,
-                                                       jnp.asarray(add.weight), jnp.zeros(H, jnp.int64),
-                                                       m=m, E=E, A=1))
+    run = jax.vmap(lambda fs: budget_shortest_path_segmented_jit(fs, jnp.asarray(tab.nxt), jnp.asarray(tab.real), per,
+                                                                 jnp.asarray(add.weight), jnp.zeros(H, jnp.int64),
+                                                                 m=m, E=E, segments=seg, A=1))
     W1, best = run(jnp.asarray(f))
     c = np.asarray(const)[:, None] + np.asarray(W1)
-    best = np.asarray(best)
+    best = [np.asarray(b) for b in best]
     el = option_elements(info)
     contrib = jnp.asarray(tab.contrib)
     out = []
     for s in range(c.shape[0]):
         keep = pareto_points(np.arange(E + 1), c[s])
-        bits = reconstruct_budget_schedules(info, tab, add, best[s], add.weight, keep)
+        bits = reconstruct_budget_schedules(info, tab, add, tuple(b[s] for b in best), add.weight, keep)
         ctrl = np.asarray(costs_from_tables(const[s], jnp.asarray(f[s]), contrib, jnp.asarray(bits, jnp.int64)))
         if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.maximum(1.0, np.abs(ctrl))):
             raise ProblemError("frontier: internal inconsistency between the dynamic program and its schedule")
