@@ -201,8 +201,8 @@ def _alpha_text(alpha) -> str:
 
 def _dims_text(d) -> str:
     if len(set(d)) == 1:
-        return str(d[0])
-    return " ".join(str(x) for x in d) if len(d) <= 12 else f"{min(d)}..{max(d)} (per agent)"
+        return f"{d[0]} per agent"
+    return (" ".join(str(x) for x in d) if len(d) <= 12 else f"{min(d)}..{max(d)}") + " (per agent)"
 
 
 def _pct(x: float, ref: float) -> str:

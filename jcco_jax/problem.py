@@ -634,7 +634,7 @@ def _require_block_diagonal(S: np.ndarray, dys: Sequence[int], key: str, times) 
             r, c = (int(x) for x in bad[0])
             where = "" if h is None else f" at time {h}"
             raise ProblemError(
-                f"{key}{where}: not block diagonal across agents: entry ({r + 1}, {c + 1}) = {M[r, c]:.6g} correlates "
+                f"{key}{where}: not block diagonal across agents: row {r + 1}, column {c + 1} = {M[r, c]:.6g} correlates "
                 f"the observation noise of agents {owner[r] + 1} and {owner[c] + 1}; the model needs each agent's "
                 "noise independent of the others' (set the cross-agent blocks to zero)")
 

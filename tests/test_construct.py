@@ -159,7 +159,7 @@ def test_from_statespace_equals_the_hand_built_problem():
 
 STATESPACE_MISTAKES = [
     (dict(V=np.array([[1.0, 0.2, 0.0], [0.2, 2.0, 0.0], [0.0, 0.0, 1.5]])),
-     "V: not block diagonal across agents: entry (1, 2) = 0.2 correlates the observation noise of agents 1 and 2; "
+     "V: not block diagonal across agents: row 1, column 2 = 0.2 correlates the observation noise of agents 1 and 2; "
      "the model needs each agent's noise independent of the others' (set the cross-agent blocks to zero)"),
     (dict(V=np.ones(3)), "V: expected a 3x3 matrix, got shape (3,) (for independent components write np.diag(v))"),
     (dict(inputs=["u1", "u2"]), "inputs: 'u3' belongs to no agent (every signal of the system must be given to one "
@@ -213,18 +213,18 @@ def test_correlated_observation_noise_is_refused():
             "of the others' (set the cross-agent blocks to zero)")
     with pytest.raises(ProblemError) as e:
         make_problem(Sigma_obs=S, **kw)
-    assert str(e.value) == "Sigma_obs: not block diagonal across agents: entry (1, 2) = 0.2 " + tail
+    assert str(e.value) == "Sigma_obs: not block diagonal across agents: row 1, column 2 = 0.2 " + tail
     per_time = np.repeat(np.eye(3)[None], 5, 0)
     per_time[3, 2, 0] = per_time[3, 0, 2] = 0.1
     with pytest.raises(ProblemError) as e:
         make_problem(Sigma_obs=per_time, **kw)
-    assert str(e.value) == ("Sigma_obs at time 4: not block diagonal across agents: entry (1, 3) = 0.1 correlates "
+    assert str(e.value) == ("Sigma_obs at time 4: not block diagonal across agents: row 1, column 3 = 0.1 correlates "
                             "the observation noise of agents 1 and 3; the model needs each agent's noise independent "
                             "of the others' (set the cross-agent blocks to zero)")
     with pytest.raises(ProblemError) as e:
         jcco_jax.from_matrices(kw["A"], kw["B"], kw["E"], control_dims=[1, 1, 1], obs_dims=[1, 1, 1], W=np.eye(3),
                                V=S, Q=np.eye(3), R=np.eye(3), Sigma_1=np.eye(3), horizon=5)
-    assert str(e.value) == "V: not block diagonal across agents: entry (1, 2) = 0.2 " + tail
+    assert str(e.value) == "V: not block diagonal across agents: row 1, column 2 = 0.2 " + tail
     # correlation inside one agent's block is the model's (kept, not refused)
     S2 = np.array([[1.0, 0.3, 0.0], [0.3, 1.0, 0.0], [0.0, 0.0, 1.0]])
     p = make_problem(Sigma_obs=S2, **dict(kw, obs_dims=[2, 1], control_dims=[2, 1], E=np.ones((3, 3)) + np.eye(3)))

@@ -106,7 +106,7 @@ def test_paper_report_lines(capsys, paper_path):
     code, out, _ = run(capsys, "solve", paper_path)
     assert code == 0
     lines = out.splitlines()
-    for want in ["  2 agents, horizon H = 2, d_x = 1, d_y = 1, d_u = 1",
+    for want in ["  2 agents, horizon H = 2, d_x = 1, d_y = 1 per agent, d_u = 1 per agent",
                  "  baseline one_step_delay; price alpha = 0.2 per shared element",
                  "  optimal total J       46.347440  = control c~_0 45.947440 + communication 0.400000 (2 elements)",
                  "  lower bound           46.347440  (proven optimal)",

@@ -9,7 +9,7 @@
 * :mod:`.digits` -- the mixed-radix numbering of schedules.
 
 Layering: the core imports only :mod:`jcco_jax.problem`, :mod:`jcco_jax.structure`,
-:mod:`jcco_jax.errors` and :mod:`jcco_jax._numerics` (docs/architecture.md).
+:mod:`jcco_jax.errors`, :mod:`jcco_jax._numerics` and :mod:`jcco_jax.types` (docs/architecture.md).
 """
 
 from .digits import digits, digits_to_bits, radix_tables
