@@ -33,19 +33,6 @@ def pytest_unconfigure(config):
     if d:
         shutil.rmtree(d, ignore_errors=True)
 
-#: Modules with the longest tests, run first (in this order, each module's tests together):
-#: xdist hands the first tests out in two blocks and the rest as workers free up, so long tests
-#: at the end (alphabetical order put test_transforms and test_sharding there) leave one worker
-#: idle while the other finishes them.
-LONG_FIRST = ["test_transforms.py", "test_sharding.py", "test_cli_limits.py", "test_bounded.py",
-              "test_relaxation.py", "test_stationary.py", "test_experiment.py", "test_schedule.py"]
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: j for j, name in enumerate(LONG_FIRST)}
-    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))      # stable: the rest keep their order
-
-
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 PAPER_EXAMPLE = ROOT / "examples" / "paper_example.json"

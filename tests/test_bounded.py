@@ -45,7 +45,7 @@ def _case(rng, kw, alpha):
 def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
     """Per structure: the stage oracle equals the decomposition's tables on every state, and
     the bounded search proves the decomposition's optimum at two prices, its schedule
-    re-costed by Ho-Chu; stopped early at the lower price, it bounds the optimum."""
+    re-costed by Ho-Chu; stopped early at either price, it bounds the optimum."""
     p = _case(rng, kw, 0.1)
     info = jcco_jax.compile_structure(p)
     const, data = stage_data(p, info)
@@ -82,8 +82,7 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
         assert abs(hc - r.best_control) <= 1e-9 * abs(hc)
         assert abs(r.no_sharing_control - exact.no_sharing_control) <= 1e-9 * abs(exact.no_sharing_control)
         assert abs(r.full_sharing_control - exact.full_sharing_control) <= 1e-9 * abs(exact.full_sharing_control)
-        if alpha == 0.01:           # the low price: the longer search, so the stops cut it short
-            _early_stops_bound_the_optimum(p, info, exact.best_total)
+        _early_stops_bound_the_optimum(p, info, exact.best_total)
 
 
 def _early_stops_bound_the_optimum(p, info, opt):
@@ -101,6 +100,8 @@ def _early_stops_bound_the_optimum(p, info, opt):
         assert abs(cost - r.best_total) <= 1e-9 * abs(cost)
         if r.proven_optimal:
             assert abs(r.best_total - opt) <= 1e-9 * abs(opt)
+        else:                                  # a bound equal to the incumbent would be a proof
+            assert r.lower_bound < r.best_total - tol, limits
         if "gap" in limits:
             assert r.proven_optimal or r.best_total - r.lower_bound <= 0.05 * r.best_total
 

@@ -148,15 +148,39 @@ def test_per_step_budgets_against_enumeration(case):
         assert both.best_total == pytest.approx(total[ok & (el <= 1)].min(), rel=1e-9)
 
 
-def test_segmented_budget_dp_equals_the_plain_one(case):
-    """The budgeted DP in runs with fewer budget levels (core.budget.budget_segments) gives the
-    plain DP's values at every starting budget (1e-12), with and without per-step caps, and the
-    schedules read from its run tables spend at most their budget and attain those values; the
-    module's docstring examples run."""
+def test_budget_module_examples_and_segments():
+    """The docstring examples of core.budget run; budget_segments on a known profile, with
+    stacked inputs (several components: their largest remaining budget), and each run's levels
+    are the elements still addable from its first time."""
     import doctest
     import jcco_jax.core.budget as cb
-    from jcco_jax.search.frontier import _tables
     assert doctest.testmod(cb, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE).failed == 0
+    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2) == ((4, 16), (4, 8))
+    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2, min_saving=0.3) == ((8, 16),)
+    rng = np.random.default_rng(3)
+    a, b = rng.integers(0, 3, (12, 3)), rng.integers(0, 3, (12, 3))
+    rem = lambda w: np.cumsum(w.sum(axis=-1)[..., ::-1], axis=-1)[..., ::-1]          # noqa: E731
+    both = cb.budget_segments(np.stack([a, b]), 40, max_segments=3, min_saving=0.0)
+    r = np.minimum(40, np.maximum(rem(a), rem(b)))
+    starts = np.cumsum([0] + [L for L, _ in both])[:-1]
+    assert [Eg for _, Eg in both] == [int(r[s0]) for s0 in starts] and sum(L for L, _ in both) == 12
+    rmax = np.maximum(rem(a), rem(b))                      # one profile with that remaining budget
+    c = (rmax - np.append(rmax[1:], 0))[:, None]
+    assert both == cb.budget_segments(c, 40, max_segments=3, min_saving=0.0)
+    assert not np.array_equal(rem(a), rmax) and not np.array_equal(rem(b), rmax)   # the maximum of the two counts
+    one = cb.budget_segments(a, 40, max_segments=3, min_saving=0.0)
+    ra = np.minimum(40, rem(a))
+    assert [Eg for _, Eg in one] == [int(ra[s0]) for s0 in np.cumsum([0] + [L for L, _ in one])[:-1]]
+
+
+def test_segmented_budget_dp_equals_the_plain_one(case):
+    """The budgeted DP in runs with fewer budget levels (core.budget.budget_segments) gives the
+    plain DP's values at every starting budget (1e-12), with and without per-step caps and at
+    the tables' prices; at price 0 (the frontier's DP, where every level binds) its values and
+    the schedules read from its run tables equal the enumeration's least control cost with at
+    most e elements, for every e, in two and three runs."""
+    import jcco_jax.core.budget as cb
+    from jcco_jax.search.frontier import _tables
     p, info, bits, el, ctrl, comm, opt_el = case
     for prune, per_step in ((True, False), (False, True)):
         T = _tables(p, info, prune)
@@ -164,8 +188,9 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
         add = cb.addable_slots(T.tab, T.weight)
         E = int(add.weight.sum())
         seg = cb.budget_segments(add.weight, E, max_segments=3, min_saving=0.0)
-        assert len(seg) > 1 and sum(L for L, _ in seg) == H and seg[0][1] <= E
-        assert all(a[1] >= b[1] for a, b in zip(seg, seg[1:]))
+        rem = np.cumsum(add.weight.sum(axis=1)[::-1])[::-1]
+        starts = np.cumsum([0] + [L for L, _ in seg])[:-1]
+        assert len(seg) > 1 and sum(L for L, _ in seg) == H and [Eg for _, Eg in seg] == [int(rem[s0]) for s0 in starts]
         sw = add.weight if per_step else np.zeros_like(add.weight)
         A = int(add.weight.sum(axis=1).max()) + 1 if per_step else 1
         cap = np.minimum(1, add.weight.sum(axis=1)) if per_step else np.zeros(H, np.int64)
@@ -178,18 +203,29 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
         assert [c.shape[2] for c in code_seg] == [Eg + 1 for _, Eg in seg]
         budgets = np.arange(E + 1)
         got = cb.reconstruct_budget_schedules(info, T.tab, add, code_seg, add.weight, budgets)
-        want = cb.reconstruct_budget_schedules(info, T.tab, add, code_plain, add.weight, budgets)
         cost = np.asarray(info.layout.option_cost)
         total_got = recost(got, bits, ctrl) + got @ cost          # re-costed in the enumeration
-        np.testing.assert_allclose(total_got, recost(want, bits, ctrl) + want @ cost, rtol=1e-9)
         np.testing.assert_allclose(total_got, float(T.const) + np.asarray(W_plain), rtol=1e-9)
         assert np.all(got @ opt_el <= budgets)
         if per_step:
             stage = np.array([o.share_time for o in info.options])
             assert all(np.all(got @ (opt_el * (stage == h)) <= cap[h - 1]) for h in range(1, H + 1))
-    # the frontier's own choice: the whole horizon in runs where that saves work
-    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2) == ((4, 16), (4, 8))
-    assert cb.budget_segments(np.ones((8, 2), int), 16, max_segments=2, min_saving=0.3) == ((8, 16),)
+    # price 0, pruned tables (the frontier's DP): every level binds; oracle = the enumeration
+    T = _tables(p, info, True)
+    H, m = T.tab.real.shape
+    add = cb.addable_slots(T.tab, T.weight, np.zeros((H, m)))
+    E = int(add.weight.sum())
+    want = np.array([ctrl[el <= e].min() for e in range(E + 1)])
+    for runs in (2, 3):
+        seg = cb.budget_segments(add.weight, E, max_segments=runs, min_saving=0.0)
+        per = cb.AddableSlots(*(jnp.asarray(x) for x in add._replace(weight=np.zeros_like(add.weight))))
+        W_seg, code_seg = cb.budget_shortest_path_segmented_jit(
+            jnp.asarray(T.f), jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), per, jnp.asarray(add.weight),
+            jnp.zeros(H, jnp.int64), m=m, E=E, segments=seg, A=1)
+        np.testing.assert_allclose(float(T.const) + np.asarray(W_seg), want, rtol=1e-9)
+        got = cb.reconstruct_budget_schedules(info, T.tab, add, code_seg, add.weight, np.arange(E + 1))
+        np.testing.assert_allclose(recost(got, bits, ctrl), want, rtol=1e-9)
+        assert np.all(got @ opt_el <= np.arange(E + 1))
 
 
 def test_paper_example_against_ho_chu(paper):

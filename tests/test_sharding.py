@@ -14,6 +14,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 CASES = textwrap.dedent("""
     import jax, numpy as np, optax
@@ -59,17 +60,24 @@ def _cases(tmp_path):
                 PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
 
 
-def _assert_same_as_one_device(tmp_path, names):
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    """The three batches on one device in this process (computed once for the module's tests)."""
+    d = tmp_path_factory.mktemp("sharding-one")
+    (d / "sharding_cases.py").write_text(CASES)
+    sys.path.insert(0, str(d))
+    try:
+        from sharding_cases import run
+        return run(devices=1)
+    finally:
+        sys.path.remove(str(d))
+        sys.modules.pop("sharding_cases", None)
+
+
+def _assert_same_as_one_device(tmp_path, names, one):
     """Each saved result against this process's own run on one device.  The search runs the same
     program per schedule, but a 1024- and a 4096-wide batch may round the last bit differently, so
     its costs agree to 4 eps and its optimum exactly; the seeds and the relaxation bitwise."""
-    sys.path.insert(0, str(tmp_path))
-    try:
-        from sharding_cases import run
-        one = run(devices=1)
-    finally:
-        sys.path.remove(str(tmp_path))
-        sys.modules.pop("sharding_cases", None)
     eps = np.finfo(float).eps
     for name in names:
         got = np.load(tmp_path / name)
@@ -82,12 +90,12 @@ def _assert_same_as_one_device(tmp_path, names):
             np.testing.assert_array_equal(got[key], one[key])
 
 
-def test_four_devices_identical_to_one(tmp_path):
+def test_four_devices_identical_to_one(tmp_path, one_device):
     env = dict(_cases(tmp_path), XLA_FLAGS="--xla_force_host_platform_device_count=4")
     res = subprocess.run([sys.executable, "-c", FOUR_SCRIPT, str(tmp_path)], env=env, capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
-    _assert_same_as_one_device(tmp_path, ["four.npz"])
+    _assert_same_as_one_device(tmp_path, ["four.npz"], one_device)
 
 
 def test_host_cores_as_devices_sets_the_flag_once():
@@ -118,7 +126,7 @@ MULTI_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_two_processes_of_two_devices_equal_one_device(tmp_path):
+def test_two_processes_of_two_devices_equal_one_device(tmp_path, one_device):
     with socket.socket() as s:                     # a free port for the coordinator
         s.bind(("localhost", 0))
         port = str(s.getsockname()[1])
@@ -132,4 +140,4 @@ def test_two_processes_of_two_devices_equal_one_device(tmp_path):
             p.kill()
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0 and "OK" in o, e[-3000:]
-    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"])   # every process has the whole, same answer
+    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"], one_device)   # every process has the whole, same answer

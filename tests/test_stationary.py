@@ -130,6 +130,22 @@ def _growth(cost, H):
     return (cost(_periodic_file(2 * H, 0.0)) - cost(_periodic_file(H, 0.0))) / H
 
 
+def test_unroll_reproduces_the_periodic_file_at_every_time():
+    """The finite-horizon problem unrolled from a period-2 model has, at every time h, the
+    arrays of the spelled-out file at that time (phase (h - 1) mod 2; the file is loaded by both
+    sides, tests/problems.py) and its one-step-delay release table, for a longer horizon too."""
+    from jcco_jax.stationary import periodic_model
+    for H in (4, 7):
+        model = periodic_model(_periodic_file(4, 0.05))
+        got = unroll(model, H)
+        want = _periodic_file(H, 0.05)
+        for key in ("A", "B", "E", "Sigma_0", "Sigma_obs", "Q2"):
+            np.testing.assert_array_equal(np.asarray(getattr(got.params, key)), np.asarray(getattr(want.params, key)),
+                                          err_msg=key)
+        np.testing.assert_array_equal(np.asarray(got.params.Q1), np.asarray(want.params.Q1))
+        assert got.release == tuple(tuple(t + 1 if t + 1 <= H else None for t in range(1, H + 1)) for _ in range(2))
+
+
 def test_period_two_optimum_and_averages_against_the_reference():
     """A period-2 problem (A, B, E, Sigma_0, Sigma_obs all alternate) whose optimum has period 2:
     agent 2 shares its observation at phase 2 only (alpha = 0.05).  Every average against the

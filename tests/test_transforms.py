@@ -165,7 +165,8 @@ def _eager(p1, p2):
     f = jax.jit(lambda z: jnp.sum(jnp.cos(0.1 * jnp.arange(3)) * relaxed_costs(p1, z)))
     eps = 1e-6
     fd = np.array([(f(w.at[j].add(eps)) - f(w.at[j].add(-eps))) / (2 * eps) for j in range(k1)])
-    return {"out": out, "fd": fd, "k2": k2}
+    loop = jnp.stack([relaxed_costs(p1, wi) for wi in W])          # vmap's oracle: a Python loop
+    return {"out": out, "fd": fd, "k2": k2, "loop": loop}
 
 
 def _in_fresh_process(kind, tmp_path_factory):
@@ -173,12 +174,10 @@ def _in_fresh_process(kind, tmp_path_factory):
 
     A fresh process is what "first use under a transformation" means (no compiled program or
     cache of the package exists yet), and it keeps the largest compilations of the suite (the
-    gradient of the whole composite) out of the long-lived test workers: there, after hundreds
-    of earlier compilations, XLA's CPU backend crashed the worker in this compilation (SIGABRT
-    serializing it for the shared persistent cache, a segmentation fault with an in-memory
-    executable cache instead) while the same code passes in a new process (docs/testing.md)."""
+    gradient of the whole composite) out of the long-lived test workers, where XLA crashed
+    workers in several runs (docs/testing.md)."""
     out = tmp_path_factory.mktemp(f"transforms-{kind}") / "result.pkl"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") or k == "JAX_PLATFORMS"}
     # a persistent cache of its own (the orders compile the same programs again on fresh
     # objects: 58 s with it, 103 s without), used by that one process only
     env.update(JCCO_NO_CACHE="1", PYTHONPATH=os.pathsep.join([str(_HERE.parent), str(_HERE)]),
@@ -186,6 +185,7 @@ def _in_fresh_process(kind, tmp_path_factory):
     r = subprocess.run([sys.executable, str(_HERE / "test_transforms.py"), kind, str(out)],
                        capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, f"the {kind} process failed (rc {r.returncode}):\n{r.stderr[-4000:]}"
+    assert out.exists(), f"the {kind} process wrote no result:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     with open(out, "rb") as f:
         return pickle.load(f)
 
@@ -236,6 +236,7 @@ def test_relaxed_total_cost_orders_eager_transforms(tmp_path_factory):
     v, g = out["eager, then jit"][0], out["jit of grad"][1]
     chex.assert_trees_all_close(v, jnp.full(3, v[0]), rtol=1e-9)          # three data kinds agree
     np.testing.assert_allclose(g, res["fd"], rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(out["vmap, then jit"][2], res["loop"], rtol=RTOL, atol=1e-12)
     v2, g2, _ = out["the other shape"]
     chex.assert_shape(g2, (res["k2"],))
     chex.assert_trees_all_close(v2, jnp.full(3, v2[0]), rtol=1e-9)
