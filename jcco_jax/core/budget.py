@@ -224,7 +224,7 @@ def budget_segments(total_weight, E: int, max_segments: int = 4, min_saving: flo
 
 def _edge_pad(W, E1: int):
     """W (n, e1) extended to (n, E1) by its last column (``at most`` values stay constant)."""
-    return W if W.shape[1] >= E1 else jnp.concatenate([W, jnp.repeat(W[:, -1:], E1 - W.shape[1], axis=1)], axis=1)
+    return jnp.pad(W, ((0, 0), (0, max(0, E1 - W.shape[1]))), mode="edge")
 
 
 def budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int,
@@ -282,7 +282,6 @@ def budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight
 #: :func:`budget_shortest_path_segmented` jitted (static m, E, segments, A).
 budget_shortest_path_segmented_jit = jax.jit(budget_shortest_path_segmented,
                                              static_argnames=("m", "E", "segments", "A"))
-
 
 
 def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16, segments=None) -> float:

@@ -310,19 +310,23 @@ def _frontier_components(T: _Tables, E: int):
     groups: dict = {}
     for j, (a, b) in enumerate(comps):
         groups.setdefault((b - a, E_c[j]), []).append(j)
+    stack = lambda x, js: np.stack([np.asarray(x)[comps[j][0]:comps[j][1]] for j in js])     # noqa: E731
+    # fewer budget levels where less is left to spend (the group's largest remaining budget)
+    segs = {key: budget_segments(stack(add.weight, js), key[1]) for key, js in groups.items()}
+    from ..limits import decomposition_estimate, require_memory
+    need = sum(len(js) * budget_dp_bytes(L, m, Ec, 1, T.info.agents, segs[(L, Ec)]) for (L, Ec), js in groups.items())
+    require_memory(f"frontier: the budgeted dynamic programs ({len(comps)} components of times, 2^{m} states, up "
+                   f"to {max(E_c) + 1} budget levels)", need + decomposition_estimate(T.info).bytes,
+                   "use --method bounded")
     W = [None] * len(comps)
     codes = [None] * len(comps)
     f = jnp.asarray(T.f)
-    nxt, real = np.asarray(T.tab.nxt), np.asarray(T.tab.real)
     for (L, Ec), js in groups.items():
-        sl = lambda x: jnp.asarray(np.stack([np.asarray(x)[comps[j][0]:comps[j][1]] for j in js]))  # noqa: E731
-        fs = jnp.stack([f[comps[j][0]:comps[j][1]] for j in js])
-        tw = sl(add.weight)
-        seg = budget_segments(np.asarray(tw), Ec)       # fewer budget levels where less is left to spend
+        sl = lambda x: jnp.asarray(stack(x, js))                                                 # noqa: E731
         run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_segmented_jit(
             f_, n_, r_, AddableSlots(p_, pr_, jnp.zeros_like(p_)), tw_, jnp.zeros(L, jnp.int64), m=m, E=Ec,
-            segments=seg, A=1))
-        W1, code = run(fs, sl(nxt), sl(real), sl(add.pos), sl(add.price), tw)
+            segments=segs[(L, Ec)], A=1))
+        W1, code = run(sl(f), sl(T.tab.nxt), sl(T.tab.real), sl(add.pos), sl(add.price), sl(add.weight))
         W1, code = np.asarray(W1), [np.asarray(c) for c in code]
         for q, j in enumerate(js):
             W[j], codes[j] = W1[q], tuple(c[q] for c in code)
@@ -481,8 +485,7 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         full = float(ctrl[int(np.flatnonzero((bits == full_sharing_bits(info)[None]).all(1))[0])])
     else:
         T = _tables(problem, info, prune=True)
-        _require_dp_memory(info, T.m, E, 1, "frontier", m_a=info.agents)
-        c, rebuild = _frontier_components(T, E)
+        c, rebuild = _frontier_components(T, E)             # refuses in one line where the DPs do not fit
         keep = pareto_points(np.arange(E + 1), c)
         allbits = rebuild(keep)
         ctrl = _control(T, allbits)
@@ -659,7 +662,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
         step_max = add.weight.sum(axis=1)
         cap = np.minimum(np.asarray(caps, np.int64), step_max)
         A = int(step_max.max()) + 1                  # static per structure: one compilation for every cap
-    seg = budget_segments(tw, E) if E > 0 else ((H, 0),)
+    seg = budget_segments(tw, E)
     _require_dp_memory(info, m, E, A, what, m_a=add.pos.shape[1], segments=seg)
     W1, code = budget_shortest_path_segmented_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
                                                   _jnp_add(add._replace(weight=sw)), jnp.asarray(tw),
