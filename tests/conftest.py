@@ -12,11 +12,27 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
+# The suite is bound by XLA compilation: it compiles with XLA's optimisation passes off (2.2x
+# faster on this 2-core machine), and so do the subprocesses it starts, except the CLI run of
+# the paper example that test_cli.py makes as a user would (default optimisation).
+# JCCO_TEST_OPTIMIZE=1 runs the whole suite with the default optimisation (docs/testing.md).
+if os.environ.get("JCCO_TEST_OPTIMIZE") != "1":
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    jax.config.update("jax_disable_most_optimizations", True)
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import isolation  # noqa: E402  (tests/isolation.py: modules in short-lived processes)
+
+
+def pytest_addoption(parser):
+    isolation.addoption(parser)
+
 
 def pytest_configure(config):
     """One persistent XLA compilation cache per test run, made by the controlling process and
-    shared (through the environment) by the xdist workers and the CLI/sharding subprocesses: the
-    suite is bound by compilation, and the workers compile many of the same programs.  It starts
+    shared (through the environment) by the module processes (tests/isolation.py) and the
+    CLI/sharding subprocesses: the suite is bound by compilation, and the processes compile many
+    of the same programs.  It starts
     empty on every run (CI sees no cache from an earlier run) and is removed at the end."""
     if not hasattr(config, "workerinput") and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         config._jcco_cache = tempfile.mkdtemp(prefix="jcco-jax-test-xla-cache-")
@@ -26,15 +42,43 @@ def pytest_configure(config):
         jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs",
                           float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")))
+    if isolation.is_child():
+        config.pluginmanager.register(isolation.ChildReporter(config, os.environ["JCCO_TEST_CHILD_REPORTS"]),
+                                      "jcco-child-reporter")
+
+
+def pytest_collection_modifyitems(config, items):
+    if isolation.is_child():
+        isolation.child_modifyitems(config, items)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtestloop(session):
+    """With ``--workers N`` (pyproject's default: 2), the selected tests run in new processes,
+    one per module, N at a time (tests/isolation.py)."""
+    config = session.config
+    if not isolation.active(config):
+        return None
+    if session.testsfailed and not config.option.continue_on_collection_errors:
+        raise session.Interrupted(f"{session.testsfailed} error{'s' if session.testsfailed != 1 else ''} "
+                                  "during collection")
+    config._jcco_controller = isolation.Controller(config)
+    config._jcco_controller.run(session)
+    return True
+
+
+def pytest_terminal_summary(terminalreporter):
+    ctl = getattr(terminalreporter.config, "_jcco_controller", None)
+    if ctl is not None:
+        ctl.summary(terminalreporter)
 
 
 def pytest_unconfigure(config):
-    d = getattr(config, "_jcco_cache", None)
-    if d:
-        shutil.rmtree(d, ignore_errors=True)
+    for d in (getattr(config, "_jcco_cache", None), getattr(getattr(config, "_jcco_controller", None), "tmp", None)):
+        if d:
+            shutil.rmtree(d, ignore_errors=True)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
 PAPER_EXAMPLE = ROOT / "examples" / "paper_example.json"
 
 

@@ -97,11 +97,16 @@ def test_check_command(capsys, paper_path):
 
 
 def test_console_entry_point(paper_path):
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    """As a user runs it: a new process, XLA's default optimisation (the suite's own processes
+    compile with it off, tests/conftest.py), the answer against the paper's printed values."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
+    env["JAX_PLATFORMS"] = "cpu"
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", str(paper_path), "--json"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["optimal"]["bits"] == [1, 0, 0, 1]
+    opt = json.loads(r.stdout)["optimal"]
+    assert opt["bits"] == [1, 0, 0, 1]
+    assert abs(opt["control_cost"] - 45.947) < 5e-4 and abs(opt["total_cost"] - 46.347) < 5e-4   # Section VI-A
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", "/nonexistent.json"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1

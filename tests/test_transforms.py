@@ -177,7 +177,8 @@ def _in_fresh_process(kind, tmp_path_factory):
     gradient of the whole composite) out of the long-lived test workers, where XLA crashed
     workers in several runs (docs/testing.md)."""
     out = tmp_path_factory.mktemp(f"transforms-{kind}") / "result.pkl"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") or k == "JAX_PLATFORMS"}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("JAX_") or k in ("JAX_PLATFORMS", "JAX_DISABLE_MOST_OPTIMIZATIONS")}
     # a persistent cache of its own (the orders compile the same programs again on fresh
     # objects: 58 s with it, 103 s without), used by that one process only
     env.update(JCCO_NO_CACHE="1", PYTHONPATH=os.pathsep.join([str(_HERE.parent), str(_HERE)]),
