@@ -12,7 +12,9 @@
 * the paper's experiment grid (4 structures x 10 seeds, Section VI-B sizes): every instance's
   frontier, with the stage tables vmapped over the seeds and the budgeted DP vmapped over
   them (``frontier_batch``), total wall time; and the same grid by ``frontier`` one instance
-  at a time (envelope included).
+  at a time (envelope included);
+* thousands of steps: one-step delay n = 4, H = 2000 (8001 Pareto points), frontier against one
+  solve.
 Run by hand; never by CI.
 """
 
@@ -124,17 +126,36 @@ def grid(rows, seeds=range(1, 11)):
                      pieces=pieces, evaluations="", dp_mib="", peak_rss_mib=f"{peak_rss_mib():.0f}"))
 
 
+def long_horizon(rows, H=2000):
+    """Thousands of steps: one-step delay n = 4, H = 2000 (k = 8000, 8001 Pareto points, 2000
+    components of one time each): one solve and the frontier, both warm, through the API."""
+    p = random_instance(0, "one_step_delay", n=4, H=H)
+    jcco_jax.solve(p, policy=False)
+    s, ts = timed(lambda: jcco_jax.solve(p, policy=False))
+    f1, tf1 = timed(lambda: jcco_jax.frontier(p))
+    f, tf = timed(lambda: jcco_jax.frontier(p))
+    print(f"one_step_delay n=4 H={H}: solve warm {ts:.2f} s, frontier first {tf1:.1f} s, warm {tf:.1f} s "
+          f"({tf / ts:.1f}x), {len(f.points)} points, {len(f.envelope)} pieces, peak RSS {peak_rss_mib():.0f} MiB")
+    rows.append(dict(case=f"one_step_delay n=4 H={H}", k=4 * H, m="", E=f.max_elements, solve_first_s="",
+                     solve_warm_s=f"{ts:.3f}", frontier_first_s=f"{tf1:.3f}", frontier_warm_s=f"{tf:.3f}",
+                     points=len(f.points), pieces=len(f.envelope), evaluations=f.evaluations, dp_mib="",
+                     peak_rss_mib=f"{peak_rss_mib():.0f}"))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--csv", default="bench/results/frontier.csv")
     ap.add_argument("--skip-large", action="store_true")
     ap.add_argument("--skip-grid", action="store_true")
+    ap.add_argument("--skip-long", action="store_true", help="skip one-step delay n = 4, H = 2000")
     a = ap.parse_args()
     rows = []
     if not a.skip_large:
         large(rows)
     if not a.skip_grid:
         grid(rows)
+    if not a.skip_long:
+        long_horizon(rows)
     if rows:
         write_csv(a.csv, rows)
 

@@ -281,6 +281,33 @@ def test_per_step_budget_can_share_late():
     assert all(s.bits @ (opt_el * (stage == h)) <= 1 for h in (1, 2))
 
 
+@pytest.mark.parametrize("which", ["late", "turn_based"])
+def test_per_step_budget_past_the_window_has_a_certified_bound(which):
+    """The bounded per-step answer (forced with method="bounded"; it is what auto uses past
+    the decomposition): its schedule meets the per-step budget, its costs are the NumPy
+    reference's (Ho-Chu) for that schedule, and its raw lower bound is at most the per-step
+    optimum over every schedule the reference enumerates (late shares included)."""
+    p = late_sharing_problem() if which == "late" else random_problem(np.random.default_rng(5), "turn_based", n=2, H=3)
+    info = compile_structure(p)
+    H = info.horizon
+    opts, rbits, rctrl, rtot = all_schedule_costs(p)
+    r_el = np.array([p.obs_dims[i - 1] for (i, t, h) in opts])
+    r_stage = np.array([h for (i, t, h) in opts])
+    caps = [1] * H
+    ok = np.all(np.stack([rbits @ (r_el * (r_stage == h)) for h in range(1, H + 1)], axis=1) <= 1, axis=1)
+    best = rtot[ok].min()
+    b = budget_search(p, budget_per_step=caps, method="bounded", time_limit=6)
+    assert b.method.startswith("bounded (per-step budget")
+    assert [(o.agent, o.label_time, o.share_time) for o in info.options] == list(opts)   # same bit order
+    row = int(np.flatnonzero((rbits == np.asarray(b.best_bits)).all(1))[0])
+    assert ok[row]                                                           # within every step's budget
+    assert b.best_control == pytest.approx(rctrl[row], rel=1e-9) and b.best_total == pytest.approx(rtot[row], rel=1e-9)
+    assert b.lower_bound <= best * (1 + 1e-12) and best <= b.best_total * (1 + 1e-12)
+    assert b.proven_optimal == (b.best_total - b.lower_bound <= 1e-9 * b.best_total)
+    if which == "late":            # the repair moves a share to a later step: the optimum here
+        assert b.best_total == pytest.approx(best, rel=1e-9)
+
+
 def test_frontiers_of_stacked_instances_in_one_vmapped_call():
     probs = [random_problem(np.random.default_rng(s), structure="one_direction_one_step_delay", n=2, H=3)
              for s in (11, 12, 13)]
@@ -359,8 +386,11 @@ def test_bad_budgets_one_line_exit_2(capsys, paper_path, tmp_path):
         assert code == 2 and len(err.strip().splitlines()) == 1 and key in err, (flags, err)
     code, out, err = _cli(capsys, "solve", str(path), "--budget", "3", "--method", "exhaustive")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--method exhaustive" in err and "2,097,152" in err
-    # the bounded search (past the decomposition) has no per-step budget: refused in one line
-    code, out, err = _cli(capsys, "solve", str(paper_path), "--budget-per-step", "1", "--method", "bounded")
-    assert code == 2 and len(err.strip().splitlines()) == 1 and "no certified answer" in err, err
+    # past the decomposition (forced here) a per-step budget gets an answer with its bound
+    code, out, err = _cli(capsys, "solve", str(paper_path), "--budget-per-step", "1", "--method", "bounded",
+                          "--json", "--no-policy", "--time-limit", "5")
+    ans = json.loads(out)
+    assert code == 0 and ans["method"].startswith("bounded (per-step budget 1"), err
+    assert ans["bound"]["lower"] <= ans["optimal"]["total_cost"]
     with pytest.raises(Exception, match="--budget"):
         budget_search(load_problem(str(paper_path)), budget=True)

@@ -294,7 +294,7 @@ def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16, segments=
 
 
 def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, add: AddableSlots, code,
-                                 total_weight, budgets, start: int = 0):
+                                 total_weight, budgets, start: int = 0, out=None):
     """Bits (len(budgets), k) of the optimal paths for the starting budgets (forward pass).
 
     code: (H', 2^m, E+1) from :func:`budget_shortest_path` on times start+1..start+H' (the
@@ -303,7 +303,8 @@ def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, 
     budget above a run's levels E_g is read at E_g: the same value, and no more than E_g
     elements are spent from there on); add: its :class:`AddableSlots` and total_weight
     (H, m_a) int for the whole horizon; budgets: (B,) int starting budgets (elements left
-    at time start+1).
+    at time start+1); out: an int array (B, k) to set the shared options' ones in (in place;
+    a component's path touches only its own times' columns), or None for a new one.
     """
     runs = [np.asarray(c) for c in code] if isinstance(code, (tuple, list)) else [np.asarray(code)]
     table = [(c, j, c.shape[2] - 1) for c in runs for j in range(c.shape[0])]     # per time: (code, row, E_g)
@@ -312,7 +313,7 @@ def reconstruct_budget_schedules(info: InfoStructure, tab: DecompositionTables, 
     index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
     e = np.asarray(budgets, np.int64).copy()
     B = e.shape[0]
-    bits = np.zeros((B, info.n_options), dtype=int)
+    bits = np.zeros((B, info.n_options), dtype=int) if out is None else out
     tau = np.zeros(B, np.int64)
     for h in range(start + 1, start + len(table) + 1):
         c_run, row, E_g = table[h - 1 - start]

@@ -95,8 +95,13 @@ def reconstruct_schedule(info: InfoStructure, tab: DecompositionTables, best) ->
 @jax.jit
 def costs_from_tables(const: Float[Arr, ""], f: Float[Arr, "H S"], contrib: Int[Arr, "k H"],
                       bits: Int[Arr, "batch k"]) -> Float[Arr, "batch"]:
-    """Control costs of schedules from the stage tables: const (), f (H, 2^m), contrib (k, H), bits (s, k) -> (s,)."""
-    sigma = bits @ contrib                                     # (m, H) state index per time
+    """Control costs of schedules from the stage tables: const (), f (H, 2^m), contrib (k, H), bits (s, k) -> (s,).
+
+    The state indices come from a float64 product (BLAS; an int64 product has none and was
+    ~50x slower at s = k = 4000): exact, as every term is 0 or a power of two below 2^m and
+    every sum is below 2^m, far below 2^53 wherever the tables f (H, 2^m) fit in memory."""
+    f64 = jnp.float64
+    sigma = (jnp.asarray(bits, f64) @ jnp.asarray(contrib, f64)).astype(jnp.int64)   # (s, H) state per time
     H = f.shape[0]
     return const + jnp.sum(f[jnp.arange(H)[None, :], sigma], axis=1)
 

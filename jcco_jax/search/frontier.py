@@ -267,8 +267,12 @@ def _tables(problem: Problem, info: InfoStructure, prune: bool) -> _Tables:
 
 
 def _control(T: _Tables, bits) -> np.ndarray:
-    b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, T.info.n_options))
-    return np.asarray(costs_from_tables(T.const, T.f, jnp.asarray(T.tab.contrib), b))
+    """Control costs (B,) of bits (B, k), re-costed from the stage tables in chunks of rows."""
+    b = np.asarray(bits).reshape(-1, T.info.n_options)
+    contrib = jnp.asarray(T.tab.contrib)
+    step = max(1, min(len(b), (1 << 25) // max(1, b.shape[1])))       # at most 256 MiB of float64 bits a chunk
+    return np.concatenate([np.asarray(costs_from_tables(T.const, T.f, contrib, jnp.asarray(b[a:a + step], jnp.int64)))
+                           for a in range(0, len(b), step)]) if len(b) else np.zeros(0)
 
 
 def _require_dp_memory(info: InfoStructure, m: int, E: int, A: int, what: str, m_a: int = 16, copies: int = 1,
@@ -346,12 +350,12 @@ def _frontier_components(T: _Tables, E: int):
 
     def rebuild(budgets):
         e = np.minimum(np.asarray(budgets, np.int64), [len(a) - 1 for a in args][-1] if args else 0)
-        bits = np.zeros((len(e), T.info.n_options), dtype=int)
+        bits = np.zeros((len(e), T.info.n_options), dtype=np.int8)      # each component sets its own columns
         for j in range(len(comps) - 1, -1, -1):
             e = np.minimum(e, len(args[j]) - 1)
             x = args[j][e]
-            bits |= reconstruct_budget_schedules(T.info, T.tab, add._replace(weight=zero_w), codes[j], add.weight,
-                                                 x, start=comps[j][0])
+            reconstruct_budget_schedules(T.info, T.tab, add._replace(weight=zero_w), codes[j], add.weight,
+                                         x, start=comps[j][0], out=bits)
             e = e - x
         return bits
 
@@ -645,9 +649,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
                             seconds=time.perf_counter() - t0)
     if method == "bounded":
         if caps is not None:
-            raise ProblemError(f"--budget-per-step: the bounded search (the method past the decomposition's reach; "
-                               f"here m = {max_slots(info)} observations may be private at once) has no per-step "
-                               "budget (it searches share-at-once schedules only); no certified answer is available")
+            return _per_step_bounded(problem, info, K, caps, time_limit, progress, t0, tag)
         return _budget_bounded(problem, info, K, time_limit, progress, t0, tag)
     prune = caps is None
     T = _tables(problem, info, prune)
@@ -680,7 +682,8 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
                         total_costs=None, seconds=time.perf_counter() - t0, full_sharing_control=full)
 
 
-def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, progress, t0, tag) -> SearchResult:
+def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, progress, t0, tag,
+                    found: Optional[list] = None) -> SearchResult:
     """Lagrangian: for mu >= 0, min_{el(S) <= K} J(S) >= min_S J(S) + mu (el(S) - K) >= L(mu) - mu K,
     L(mu) the bounded search's certified lower bound at prices alpha_i + mu.  mu is bisected
     on the elements of the schedules found; the best feasible one is the answer."""
@@ -699,6 +702,8 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
         left = max(0.2, (deadline - time.perf_counter()) / (steps - s))
         res, L = _bounded_call(problem, [a + mu for a in problem.alpha], left, progress)
         evaluated += res.evaluated
+        if found is not None:                # every price's best schedule (the per-step repair's starts)
+            found.append(np.asarray(res.best_bits, dtype=np.int64))
         if no_share is None:
             no_share, full = res.no_sharing_control, res.full_sharing_control
             best_total = no_share            # no sharing is always within budget
@@ -723,6 +728,108 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
                         no_sharing_control=no_share, evaluated=evaluated, method=f"bounded ({tag}, Lagrangian)",
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
                         lower_bound=lower, proven_optimal=bool(proven), full_sharing_control=full)
+
+
+def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], caps, time_limit, progress, t0,
+                      tag) -> SearchResult:
+    """Per-step budgets past the decomposition (docs/frontier.md, section 4).
+
+    Lower bound: moving every late share of a per-step-feasible S to its observation's own
+    time keeps el(S) and comm(S) and does not raise c(S) (dominance), and the result has at
+    most K' = min(K, sum_h min(K_h, E_h)) elements (E_h: the elements of the options of
+    share time h): so the total-budget bound at K' (:func:`_budget_bounded`, share at once) is
+    a lower bound on the per-step optimum.  Schedule: that search's best schedule repaired to
+    the per-step budgets, time by time: where time h holds more than K_h elements, the shares
+    of least value (each one's removal re-costed exactly, one vmapped batch) are moved to a
+    later time with room where an option exists and that lowers the total, else dropped (and
+    then shares of least value dropped while a total budget K is exceeded).  Every price's
+    best schedule is repaired so, the least total kept.  The answer carries the certified
+    gap between the two (proven only where they meet)."""
+    from ..schedule import batched_control_cost
+    from .bounded import DEFAULT_TIME_LIMIT
+    limit = DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
+    H = info.horizon
+    el = option_elements(info)
+    cost = np.asarray(info.layout.option_cost)
+    stage = np.array([o.share_time for o in info.options], dtype=np.int64)
+    caps = np.asarray(caps, np.int64)
+    E_h = np.array([int(el[stage == h].sum()) for h in range(1, H + 1)], np.int64)
+    K_rel = int(np.minimum(caps, E_h).sum()) if K is None else min(int(K), int(np.minimum(caps, E_h).sum()))
+    starts: list = []
+    rel = _budget_bounded(problem, info, K_rel, 0.7 * limit, progress, t0, f"budget {K_rel}", found=starts)
+    params, layout = as_jax(problem.params), as_jax(info.layout)
+    index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(info.options)}
+
+    def costs(batch):
+        batch = np.asarray(batch, np.float64).reshape(-1, info.n_options)
+        out = []
+        for a in range(0, len(batch), 32):          # fixed chunk shapes: one compilation per problem
+            chunk = batch[a:a + 32]
+            pad = np.concatenate([chunk, np.zeros((32 - len(chunk), chunk.shape[1]))]) if len(chunk) < 32 else chunk
+            out.append(np.asarray(batched_control_cost(params, layout, jnp.asarray(pad)))[:len(chunk)])
+        return np.concatenate(out) if out else np.zeros(0)
+
+    evaluated = rel.evaluated
+
+    def repair(cur):
+        nonlocal evaluated
+        cur = cur.copy()
+        for h in range(1, H + 1):
+            on = np.flatnonzero((cur == 1) & (stage == h))
+            if int(el[on].sum()) <= caps[h - 1]:
+                continue
+            drops = np.repeat(cur[None], len(on), axis=0)
+            drops[np.arange(len(on)), on] = 0
+            loss = costs(drops) - cost[on]              # total cost without each share, less its price
+            evaluated += len(on)
+            order = on[np.argsort(loss)]                # least valuable first
+            for o in order:
+                if int(el[(cur == 1) & (stage == h)].sum()) <= caps[h - 1]:
+                    break
+                cur[o] = 0
+                i, t = info.options[o].agent, info.options[o].label_time
+                later = [index[(i, t, g)] for g in range(h + 1, H + 1) if (i, t, g) in index
+                         and int(el[(cur == 1) & (stage == g)].sum()) + el[o] <= caps[g - 1]]
+                if later:
+                    trial = np.repeat(cur[None], len(later) + 1, axis=0)
+                    trial[np.arange(1, len(later) + 1), later] = 1
+                    tot = costs(trial) + trial @ cost
+                    evaluated += len(trial)
+                    j = int(np.argmin(tot))
+                    if j > 0:
+                        cur[later[j - 1]] = 1
+        while K is not None and int(cur @ el) > K:  # and the total budget: the least valuable share off
+            on = np.flatnonzero(cur == 1)
+            drops = np.repeat(cur[None], len(on), axis=0)
+            drops[np.arange(len(on)), on] = 0
+            evaluated += len(on)
+            cur[on[int(np.argmin(costs(drops) - cost[on]))]] = 0
+        return cur
+
+    # repair the best schedule of every price the relaxation tried (the unconstrained optimum
+    # among them), keep the least total: within the per-step budgets by construction
+    deadline = t0 + limit
+    seen, best = set(), None
+    for cand in [np.asarray(rel.best_bits, dtype=np.int64)] + starts:
+        key = cand.tobytes()
+        if key in seen or (best is not None and time.perf_counter() > deadline):
+            continue
+        seen.add(key)
+        fixed = repair(cand)
+        tot = float(costs(fixed[None])[0]) + float(fixed @ cost)
+        if best is None or tot < best[0]:
+            best = (tot, fixed)
+    cur = best[1]
+    control = float(costs(cur[None])[0])
+    comm = float(cur @ cost)
+    total = control + comm
+    lower = min(float(rel.lower_bound), total)
+    proven = total - lower <= 1e-9 * max(1.0, abs(total))
+    return SearchResult(best_bits=cur, best_total=total, best_control=control, no_sharing_control=rel.no_sharing_control,
+                        evaluated=evaluated, method=f"bounded ({tag}; bound: total budget {K_rel} at once, Lagrangian; "
+                        "schedule: repaired to the per-step budget)", control_costs=None, total_costs=None,
+                        seconds=time.perf_counter() - t0, lower_bound=lower, proven_optimal=bool(proven),
+                        full_sharing_control=rel.full_sharing_control)
 
 
 # ----------------------------------------------------------------------------- many instances
