@@ -134,7 +134,10 @@ class Controller:
         self.tmp = pathlib.Path(tempfile.mkdtemp(prefix="jcco-test-run-"))
         self.serial = 0
         self.recovered: List[str] = []
-        self.by_id: Dict[str, object] = {}
+        self.replayed: set = set()          # (node id, phase) already replayed: a re-run adds no duplicate
+        self.started: set = set()
+        self.session = None
+        self.exit_deaths: List[str] = []
 
     def _job(self, items, rerun_of=None) -> _Job:
         self.serial += 1
@@ -171,11 +174,16 @@ class Controller:
                 hook = self.config.hook
                 if msg["kind"] == "start":
                     job.started = msg["data"]["nodeid"]
-                    hook.pytest_runtest_logstart(nodeid=job.started, location=tuple(msg["data"]["location"]))
+                    if job.started not in self.started:
+                        self.started.add(job.started)
+                        hook.pytest_runtest_logstart(nodeid=job.started, location=tuple(msg["data"]["location"]))
                 elif msg["kind"] == "report":
                     rep = hook.pytest_report_from_serializable(config=self.config, data=msg["data"])
                     if isinstance(rep.longrepr, list):      # a skip's (path, line, reason): JSON made it a list
                         rep.longrepr = tuple(rep.longrepr)
+                    if (rep.nodeid, rep.when) in self.replayed:     # the phase passed before the process died
+                        continue
+                    self.replayed.add((rep.nodeid, rep.when))
                     if job.rerun_of and rep.when == "call" and rep.passed:
                         self.recovered.append(f"{rep.nodeid}: {job.rerun_of}; passed when re-run in a new process")
                     hook.pytest_runtest_logreport(report=rep)
@@ -210,6 +218,14 @@ class Controller:
         if not missing and rc in (0, 1, 5):
             return
         how = f"signal {-rc}" if rc < 0 else f"exit status {rc}"
+        if not missing:                     # every test reported, then the process died (at exit)
+            self.session.testsfailed += 1
+            self.exit_deaths.append(f"{', '.join(job.modules)}: every test reported, then the process died "
+                                    f"({how}); end of its output:\n{self._tail(job)}")
+            return
+        maxfail = self.config.option.maxfail
+        if maxfail and self.session.testsfailed >= maxfail:     # stopped by -x / --maxfail, not a death
+            return
         crashed = [it for it in missing if it.nodeid == job.started] or missing[:1]
         rest = [it for it in missing if it not in crashed]
         why = f"the test process died ({how}) in {crashed[0].nodeid}"
@@ -223,6 +239,7 @@ class Controller:
             queue.insert(0, self._job(rest))
 
     def run(self, session) -> None:
+        self.session = session
         groups: Dict[str, list] = {}
         for it in session.items:
             groups.setdefault(str(it.path), []).append(it)
@@ -267,6 +284,10 @@ class Controller:
                 break
 
     def summary(self, terminalreporter) -> None:
+        if self.exit_deaths:
+            terminalreporter.section("test processes that died after their tests (counted as a failure)")
+            for line in self.exit_deaths:
+                terminalreporter.line(line)
         if self.recovered:
             terminalreporter.section("test processes that died and were re-run (docs/testing.md)")
             for line in self.recovered:

@@ -281,21 +281,30 @@ def test_per_step_budget_can_share_late():
     assert all(s.bits @ (opt_el * (stage == h)) <= 1 for h in (1, 2))
 
 
-@pytest.mark.parametrize("which", ["late", "turn_based"])
+@pytest.mark.parametrize("which", ["late", "turn_based", "last_step_binds"])
 def test_per_step_budget_past_the_window_has_a_certified_bound(which):
     """The bounded per-step answer (forced with method="bounded"; it is what auto uses past
     the decomposition): its schedule meets the per-step budget, its costs are the NumPy
     reference's (Ho-Chu) for that schedule, and its raw lower bound is at most the per-step
     optimum over every schedule the reference enumerates (late shares included)."""
-    p = late_sharing_problem() if which == "late" else random_problem(np.random.default_rng(5), "turn_based", n=2, H=3)
+    if which == "late":
+        p, caps = late_sharing_problem(), [1, 1]
+    else:     # last_step_binds: the relaxation's schedules share at the last step, where the cap is 0
+        alpha = 0.1 if which == "turn_based" else 1e-4
+        p = random_problem(np.random.default_rng(5), "turn_based", n=2, H=3, alpha=alpha)
+        caps = [1, 1, 1] if which == "turn_based" else [2, 2, 0]
     info = compile_structure(p)
     H = info.horizon
     opts, rbits, rctrl, rtot = all_schedule_costs(p)
     r_el = np.array([p.obs_dims[i - 1] for (i, t, h) in opts])
     r_stage = np.array([h for (i, t, h) in opts])
-    caps = [1] * H
-    ok = np.all(np.stack([rbits @ (r_el * (r_stage == h)) for h in range(1, H + 1)], axis=1) <= 1, axis=1)
+    ok = np.all(np.stack([rbits @ (r_el * (r_stage == h)) for h in range(1, H + 1)], axis=1) <= caps, axis=1)
     best = rtot[ok].min()
+    # the relaxation the bound is taken on: share-at-once schedules with at most K' elements
+    E_h = [int(r_el[r_stage == h].sum()) for h in range(1, H + 1)]
+    K_rel = sum(min(c, e) for c, e in zip(caps, E_h))
+    at_once = np.array([all(h == t for (i, t, h), b in zip(opts, row) if b) for row in rbits])
+    relaxed = rtot[at_once & (rbits @ r_el <= K_rel)].min()
     b = budget_search(p, budget_per_step=caps, method="bounded", time_limit=6)
     assert b.method.startswith("bounded (per-step budget")
     assert [(o.agent, o.label_time, o.share_time) for o in info.options] == list(opts)   # same bit order
@@ -303,6 +312,9 @@ def test_per_step_budget_past_the_window_has_a_certified_bound(which):
     assert ok[row]                                                           # within every step's budget
     assert b.best_control == pytest.approx(rctrl[row], rel=1e-9) and b.best_total == pytest.approx(rtot[row], rel=1e-9)
     assert b.lower_bound <= best * (1 + 1e-12) and best <= b.best_total * (1 + 1e-12)
+    # and on the relaxation it is taken on (min(L, total) <= L <= the relaxation's optimum):
+    # a bound 1 % too high, or a relaxation one element too tight, fails here on "late"
+    assert b.lower_bound <= relaxed * (1 + 1e-12), (b.lower_bound, relaxed)
     assert b.proven_optimal == (b.best_total - b.lower_bound <= 1e-9 * b.best_total)
     if which == "late":            # the repair moves a share to a later step: the optimum here
         assert b.best_total == pytest.approx(best, rel=1e-9)

@@ -319,7 +319,7 @@ def _frontier_components(T: _Tables, E: int):
     segs = {key: budget_segments(stack(add.weight, js), key[1]) for key, js in groups.items()}
     from ..limits import decomposition_estimate, require_memory
     need = sum(len(js) * budget_dp_bytes(L, m, Ec, 1, T.info.agents, segs[(L, Ec)]) for (L, Ec), js in groups.items())
-    require_memory(f"frontier: the budgeted dynamic programs ({len(comps)} components of times, 2^{m} states, up "
+    require_memory(f"frontier: the budgeted dynamic program ({len(comps)} component{'s' if len(comps) != 1 else ''} of times, 2^{m} states, up "
                    f"to {max(E_c) + 1} budget levels)", need + decomposition_estimate(T.info).bytes,
                    "use --method bounded")
     W = [None] * len(comps)
@@ -699,7 +699,8 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
     lo_mu, hi_mu = 0.0, None
     for s in range(steps):
         mu = lo_mu if s == 0 else (2 * max(lo_mu, 1e-3) if hi_mu is None else 0.5 * (lo_mu + hi_mu))
-        left = max(0.2, (deadline - time.perf_counter()) / (steps - s))
+        # the first price gets a third of the time: its slice includes the compilation
+        left = max(0.2, (deadline - time.perf_counter()) / (3 if s == 0 else steps - s))
         res, L = _bounded_call(problem, [a + mu for a in problem.alpha], left, progress)
         evaluated += res.evaluated
         if found is not None:                # every price's best schedule (the per-step repair's starts)
