@@ -124,7 +124,7 @@ class _Job:
         self.started: Optional[str] = None      # node id begun and not finished
         self.done: set = set()
         self.proc: Optional[subprocess.Popen] = None
-        self.t0 = 0.0
+        self.log_f = None
 
 
 class Controller:
@@ -158,7 +158,6 @@ class Controller:
         args += ["-p", "no:xdist"] if self.config.pluginmanager.has_plugin("xdist") else []
         args += job.modules
         job.log_f = open(job.log, "w")
-        job.t0 = time.perf_counter()
         job.proc = subprocess.Popen(args, cwd=str(self.config.invocation_params.dir), env=env,
                                     stdout=job.log_f, stderr=subprocess.STDOUT)
 

@@ -319,8 +319,9 @@ def _frontier_components(T: _Tables, E: int):
     segs = {key: budget_segments(stack(add.weight, js), key[1]) for key, js in groups.items()}
     from ..limits import decomposition_estimate, require_memory
     need = sum(len(js) * budget_dp_bytes(L, m, Ec, 1, T.info.agents, segs[(L, Ec)]) for (L, Ec), js in groups.items())
-    require_memory(f"frontier: the budgeted dynamic program ({len(comps)} component{'s' if len(comps) != 1 else ''} of times, 2^{m} states, up "
-                   f"to {max(E_c) + 1} budget levels)", need + decomposition_estimate(T.info).bytes,
+    plural = "s" if len(comps) != 1 else ""
+    require_memory(f"frontier: the budgeted dynamic program ({len(comps)} component{plural} of times, 2^{m} states, "
+                   f"up to {max(E_c) + 1} budget levels)", need + decomposition_estimate(T.info).bytes,
                    "use --method bounded")
     W = [None] * len(comps)
     codes = [None] * len(comps)
@@ -772,6 +773,14 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
 
     evaluated = rel.evaluated
 
+    def loss_without(cur, on):
+        """(len(on),) control cost of cur without each share in ``on``, less that share's price."""
+        nonlocal evaluated
+        drops = np.repeat(cur[None], len(on), axis=0)
+        drops[np.arange(len(on)), on] = 0
+        evaluated += len(on)
+        return costs(drops) - cost[on]
+
     def repair(cur):
         nonlocal evaluated
         cur = cur.copy()
@@ -779,11 +788,7 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
             on = np.flatnonzero((cur == 1) & (stage == h))
             if int(el[on].sum()) <= caps[h - 1]:
                 continue
-            drops = np.repeat(cur[None], len(on), axis=0)
-            drops[np.arange(len(on)), on] = 0
-            loss = costs(drops) - cost[on]              # total cost without each share, less its price
-            evaluated += len(on)
-            order = on[np.argsort(loss)]                # least valuable first
+            order = on[np.argsort(loss_without(cur, on))]          # least valuable first
             for o in order:
                 if int(el[(cur == 1) & (stage == h)].sum()) <= caps[h - 1]:
                     break
@@ -801,10 +806,7 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
                         cur[later[j - 1]] = 1
         while K is not None and int(cur @ el) > K:  # and the total budget: the least valuable share off
             on = np.flatnonzero(cur == 1)
-            drops = np.repeat(cur[None], len(on), axis=0)
-            drops[np.arange(len(on)), on] = 0
-            evaluated += len(on)
-            cur[on[int(np.argmin(costs(drops) - cost[on]))]] = 0
+            cur[on[int(np.argmin(loss_without(cur, on)))]] = 0
         return cur
 
     # repair the best schedule of every price the relaxation tried (the unconstrained optimum
@@ -817,11 +819,10 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
             continue
         seen.add(key)
         fixed = repair(cand)
-        tot = float(costs(fixed[None])[0]) + float(fixed @ cost)
-        if best is None or tot < best[0]:
-            best = (tot, fixed)
-    cur = best[1]
-    control = float(costs(cur[None])[0])
+        control = float(costs(fixed[None])[0])
+        if best is None or control + float(fixed @ cost) < best[0] + float(best[1] @ cost):
+            best = (control, fixed)
+    control, cur = best
     comm = float(cur @ cost)
     total = control + comm
     lower = min(float(rel.lower_bound), total)
