@@ -11,7 +11,8 @@ peak memory of this process (VmHWM).  First calls: compilation included.
 dynamics with off-diagonal coupling, d_x drawn in 1..3, one price per agent log-uniform in
 [0.005, 1], seeds S, S+1, ...), each family in its own process; prints one line per instance
 and, per family, the proven count, the worst and median certified gap, the median and worst
-search time and the family's peak memory (VmHWM of its process).
+search time and the family's peak memory (VmHWM of its process).  ``perspective`` counts the
+perspective bounds computed (docs/bounded.md).
 """
 
 import argparse
@@ -100,7 +101,8 @@ def random_family(name: str, count: int, seed: int, time_limit: float) -> None:
         times.append(r.seconds)
         proven += bool(r.proven_optimal)
         print(f"  {p.name:45s} J={r.best_total:.6f} gap={gap:.2e} proven={r.proven_optimal} "
-              f"{r.seconds:.1f} s nodes={st.nodes} stopped={st.stopped}", flush=True)
+              f"{r.seconds:.1f} s nodes={st.nodes} perspective={st.perspective_bounds} stopped={st.stopped}",
+              flush=True)
     print(f"{name:14s} proven {proven}/{count}  gap worst {max(gaps):.2e} median {np.median(gaps):.2e}  "
           f"time median {np.median(times):.1f} s worst {max(times):.1f} s (limit {time_limit:g})  "
           f"peak {peak_rss_mib():.0f} MiB", flush=True)
@@ -136,7 +138,7 @@ def main():
         print(f"{name:16s} k={info.n_options:5d} m={jcco_jax.core.team.max_slots(info):3d} "
               f"J={r.best_total:.6f} lower={r.lower_bound:.6f} gap={gap:.2e} proven={r.proven_optimal} "
               f"search {r.seconds:.1f} s (wall {time.perf_counter() - t0:.1f} s) nodes={st.nodes} "
-              f"stage values={st.stage_evaluations} comps={st.closed_components}/"
+              f"stage values={st.stage_evaluations} perspective={st.perspective_bounds} comps={st.closed_components}/"
               f"{st.components} stopped={st.stopped} peak {peak_rss_mib():.0f} MiB", flush=True)
 
 

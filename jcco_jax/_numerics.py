@@ -101,12 +101,13 @@ def as_jax(tree):
     return jax.tree_util.tree_map(conv, tree)
 
 
-def psd_solve(M, b, rtol: float = RTOL):
+def psd_solve(M, b, rtol: float = RTOL, unroll=None):
     """A solution x of M x = b for symmetric PSD M, b in range(M) (a minimiser of x'Mx/2 - b'x).
 
     M: (n, n); b: (n,) or (n, m).  Gauss-Jordan elimination in a fixed pivot order; a
     pivot below ``rtol`` times its starting diagonal is skipped and its unknown set to 0.
-    When M is singular the minimiser is not unique; the minimum value is.
+    When M is singular the minimiser is not unique; the minimum value is.  ``unroll``:
+    unroll the elimination loop (default: for n <= 32; False compiles faster).
     """
     vec = b.ndim == 1
     b2 = b[:, None] if vec else b
@@ -129,6 +130,7 @@ def psd_solve(M, b, rtol: float = RTOL):
         done = done.at[k].set(ok)
         return S, r, done
 
-    S, r, done = jax.lax.fori_loop(0, n, body, (M, b2, jnp.zeros(n, dtype=bool)), unroll=n <= 32)
+    S, r, done = jax.lax.fori_loop(0, n, body, (M, b2, jnp.zeros(n, dtype=bool)),
+                                   unroll=(n <= 32) if unroll is None else bool(unroll))
     x = jnp.where(done[:, None], r, 0.0)
     return x[:, 0] if vec else x

@@ -73,6 +73,10 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
         r, st = bounded_search(p, info=info, time_limit=None, progress=False)
         assert r.proven_optimal and st.stopped == "proven"
         assert abs(r.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total), alpha
+        if alpha == 0.01:                # with the perspective bound at every node: the same proven optimum
+            rp, stp = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
+            assert rp.proven_optimal and abs(rp.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total)
+            assert stp.perspective_bounds > 0 or kw.get("singular")
         if info.n_schedules <= 400:                      # the NumPy reference's minimum over every schedule
             _, _, _, tot = all_schedule_costs(p)
             assert abs(r.best_total - tot.min()) <= 1e-9 * abs(tot.min()), alpha
@@ -154,7 +158,7 @@ def test_full_sharing_is_the_centralized_lqg(kw, rng):
 
 
 NODE_CASES = [                           # full trees of at most 2^8 leaves, every node enumerated
-    dict(structure="one_step_delay", n=3, H=2, dx=2),
+    dict(structure="one_step_delay", n=3, H=2, dx=2, dys=[2, 1, 1], dus=[1, 2, 1]),
     dict(structure="single_controller", n=2, H=4, delay=3),
     dict(structure="turn_based", n=2, H=4),
     dict(structure="release", n=2, H=4),
@@ -172,21 +176,26 @@ def _exact_tables(p, info):
     return np.asarray(f)
 
 
+@pytest.mark.parametrize("perspective", [False, True], ids=["monotone", "perspective"])
 @pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)
-def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, rng):
+def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, perspective, rng):
     """At every node of the search trees (not only the root), the bound the search prunes with
     is at most the exact minimum over the node's schedules, enumerated with the decomposition's
     tables, within 1e-9 relative; at the leaves it is that minimum (so a bound inflated by 1 %
-    at a leaf fails here; interior nodes are checked from above only)."""
+    at a leaf fails here).  With the perspective bound: it is above the monotone bound at some
+    interior nodes, and within 1 % of the exact minimum at some of those (so a perspective
+    bound inflated by 1 % fails), except where it does not apply (singular: noise-free)."""
     p = _case(rng, kw, 0.05)
     info = jcco_jax.compile_structure(p)
     f = _exact_tables(p, info)
     pos = [{s: b for b, s in enumerate(info.slots[h])} for h in range(info.horizon + 2)]
     price = np.asarray(info.layout.option_cost)
-    nodes = node_bounds(p, info=info)
+    nodes = node_bounds(p, info=info, perspective=perspective)
+    mono = node_bounds(p, info=info) if perspective else nodes
     assert len(nodes) > 10
-    leaves = 0
-    for nd in nodes:
+    leaves = raised = close = 0
+    for nd, mo in zip(nodes, mono):
+        assert (nd.shared, nd.unshared, nd.free) == (mo.shared, mo.unshared, mo.free)
         assert len(nd.free) <= 8
         best = np.inf
         for k in range(1 << len(nd.free)):
@@ -201,10 +210,74 @@ def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, rng):
             best = min(best, sum(f[h, m] for h, m in masks.items()) + price[S].sum())
         scale = abs(best)
         assert nd.bound <= best + 1e-9 * scale, (nd, best)
+        assert nd.bound >= mo.bound - 1e-12 * scale
+        if nd.bound > mo.bound + 1e-9 * scale:
+            raised += 1
+            close += 1.01 * nd.bound > best
         if not nd.free:
             leaves += 1
             assert abs(nd.bound - best) <= 1e-9 * scale, (nd, best)
     assert leaves >= 2
+    if perspective and not kw.get("singular"):
+        assert raised >= 3, raised
+        # where no raised node is within 1 % of its minimum, the 1 % check is the kernel's
+        # (exact where every price is 0), below
+        assert close >= 1 or kw["structure"] == "one_step_delay", (raised, close)
+        _perspective_kernel_against_enumeration(p, info, f, rng)
+
+
+def _perspective_kernel_against_enumeration(p, info, f, rng):
+    """perspective_bounds (the kernel, docs/bounded.md "The perspective bound") at random
+    nodes (I shared, F free, random prices, some 0): at most min over T in F of
+    f_h(I + T) + lambda(T), enumerated from the decomposition's tables, within 1e-9
+    relative, run to convergence, stopped early at a target, and started from a random
+    point with a wrong curvature (the certificate holds at any point); with every price 0
+    it equals f_h(I + F) (the relaxation is exact there: a 1 % inflation fails).  Batches
+    of 4, the search's compiled size."""
+    from jcco_jax.search.perspective import _bounds_jit, perspective_data
+    _, data = stage_data(p, info)
+    pd = perspective_data(data)
+    m = max_slots(info)
+    shape = pd.own.shape[1:]
+    rows = []
+    for h in range(info.horizon):
+        ms = len(info.slots[h + 1])
+        for _ in range(2):
+            lab = rng.integers(0, 3, size=ms)              # 0 free, 1 shared, 2 not shared
+            if not np.any(lab == 0):
+                lab[rng.integers(ms)] = 0
+            rows.append((h, lab, rng.uniform(0, 0.2, size=ms) * (rng.random(ms) < 0.8)))
+            rows.append((h, lab, np.zeros(ms)))
+    rows = rows[: 4 * (len(rows) // 4)]
+    B = len(rows)
+    hs = np.array([r[0] for r in rows])
+    sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
+    exact, f_all = np.zeros(B), np.zeros(B)
+    for k, (h, lab, lam) in enumerate(rows):
+        ms = len(lab)
+        sh[k, :ms], fr[k, :ms], pr[k, :ms] = lab == 1, lab == 0, lam
+        I = sum(1 << b for b in range(ms) if lab[b] == 1)
+        F = [b for b in range(ms) if lab[b] == 0]
+        vals = [f[h, I | sum(1 << F[j] for j in range(len(F)) if t >> j & 1)]
+                + sum(lam[F[j]] for j in range(len(F)) if t >> j & 1) for t in range(1 << len(F))]
+        exact[k] = min(vals)
+        f_all[k] = f[h, I | sum(1 << b for b in F)]
+    inf = np.full(B, np.inf)
+    z = np.zeros((B,) + shape)
+    starts = {"converged": (inf, -inf, z, np.zeros(B)),
+              "early": (0.9 * exact, -inf, z, np.zeros(B)),
+              "random start": (inf, -inf, rng.normal(size=z.shape), np.full(B, 0.01))}
+    got = {}
+    for name, extra in starts.items():
+        out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400)[0])
+               for i in range(0, B, 4)]
+        got[name] = np.concatenate(out)
+    scale = np.abs(exact)
+    for name, g in got.items():
+        assert np.all(np.isfinite(g)), name             # it applies (noise on every observation)
+        assert np.all(g <= exact + 1e-9 * scale), (name, np.max((g - exact) / scale))
+    zero = np.array([not np.any(r[2]) for r in rows])
+    np.testing.assert_allclose(got["converged"][zero], f_all[zero], rtol=1e-7, atol=1e-12)
 
 
 @pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)

@@ -22,7 +22,9 @@ schedule S = I + T, T in F, of the node costs at least
 and then costs at least f_h(I_h + F_h) by monotonicity and pays at least the cheapest price
 share).  Two splits are used, equal shares and the whole price at the own time; the bound
 is the larger.  Every node also gives two schedules' exact costs (S = I and S = I + F) for
-the incumbent.  Nodes are expanded best-first, their stage values computed in batches by
+the incumbent.  In components of one stage with many variables the stage term is also
+bounded by the perspective relaxation of the stage's team problem (:mod:`.perspective`,
+computed when a node is popped; the larger bound is used).  Nodes are expanded best-first, their stage values computed in batches by
 the jitted stage oracle (:mod:`.stage`), until every node is pruned (proven optimal), a
 time limit, or a node limit; the answer then carries the lower bound and its gap.  The
 lower bound is returned raw (never clamped to the incumbent), and the time limit is kept by
@@ -61,8 +63,9 @@ _PRUNE_RTOL = 1e-12
 
 class BoundedStats(NamedTuple):
     """What a bounded search did: nodes expanded, stage values computed, components
-    (closed = proven), why it stopped, and the own-time relaxation's proven bound on the
-    total (-inf where no window overlaps; its optimum when it was solved to proof)."""
+    (closed = proven), why it stopped, the own-time relaxation's proven bound on the
+    total (-inf where no window overlaps; its optimum when it was solved to proof), and the
+    number of perspective bounds computed (0 where they were not used)."""
 
     nodes: int
     stage_evaluations: int
@@ -70,6 +73,7 @@ class BoundedStats(NamedTuple):
     closed_components: int
     stopped: str
     relaxation_bound: float = -math.inf
+    perspective_bounds: int = 0
 
 
 class _Var(NamedTuple):
@@ -139,6 +143,7 @@ class _Component:
         self.full = tuple(full)
         # suffix minima of the price shares per stage, one table per split: (S, K + 1)
         self.minlam = []
+        self.shares: List[Dict[Tuple[int, int], float]] = []      # per split: (stage, bit) -> share
         self.add_split([[p if r == 0 else 0.0 for r in range(len(tl))] for tl, p in zip(touch, price)])
         if any(len(tl) > 1 for tl in touch):
             self.add_split([[p / len(tl)] * len(tl) for tl, p in zip(touch, price)])
@@ -152,15 +157,31 @@ class _Component:
         the stage of touch[d][r], summing to at most its price (any such split gives a valid
         bound); negative shares are set to 0 and a sum above the price is scaled down to it."""
         tab = np.full((len(self.stages), self.K + 1), np.inf)
+        share_of: Dict[Tuple[int, int], float] = {}
         for d in range(self.K - 1, -1, -1):
             tab[:, d] = tab[:, d + 1]
             sh = np.maximum(np.asarray(shares[d], np.float64), 0.0)
             tot = float(sh.sum())
             if tot > self.price[d]:
                 sh = sh * (self.price[d] / tot) * (1.0 - 1e-15)
-            for (s, _), share in zip(self.touch[d], sh):
+            for (s, bit), share in zip(self.touch[d], sh):
                 tab[s, d] = min(tab[s, d], float(share))
+                share_of[(s, bit)] = float(share)
         self.minlam.append(tab)
+        self.shares.append(share_of)
+
+    def persp_keys(self, I, U):
+        """Per split, per local stage: the perspective oracle's key for the stage's free
+        slots at their price shares (None where no slot is free or every share is 0)."""
+        out = []
+        for share_of in self.shares:
+            row = []
+            for s, h in enumerate(self.stages):
+                free = U[s] & ~I[s]
+                prices = tuple((b, share_of[(s, 1 << b)]) for b in _ones(free))
+                row.append((h, I[s], free, prices) if free and any(p > 0 for _, p in prices) else None)
+            out.append(row)
+        return out
 
     def masks(self, chosen: int):
         I = list(self.base)
@@ -169,16 +190,22 @@ class _Component:
                 I[s] |= bit
         return I
 
-    def bound(self, d, fI, fU, I, U, alphaI):
+    def bound(self, d, fI, fU, I, U, alphaI, persp=None):
+        """The node bound: per split, alpha(I) plus per stage the monotonicity bound b_h,
+        or the perspective bound of the stage where ``persp`` (per split, per stage; -inf
+        where none) has a larger one; the largest over the splits."""
         lb = -math.inf
-        for tab in self.minlam:
+        for k, tab in enumerate(self.minlam):
             tot = alphaI
             col = tab[:, d]
             for s in range(len(fI)):
                 if I[s] == U[s]:
                     tot += fI[s]
                 else:
-                    tot += min(fI[s], fU[s] + col[s])
+                    v = min(fI[s], fU[s] + col[s])
+                    if persp is not None:
+                        v = max(v, persp[k][s])
+                    tot += v
             lb = max(lb, tot)
         return lb
 
@@ -203,8 +230,10 @@ class _Engine:
     """Greedy incumbents and best-first branch and bound over a list of components that
     share one stage oracle; ``const`` is added to every total."""
 
-    def __init__(self, comps, oracle, const, tol, batch_nodes):
+    def __init__(self, comps, oracle, const, tol, batch_nodes, persp=None):
         self.comps, self.oracle, self.const, self.tol, self.batch = comps, oracle, const, tol, batch_nodes
+        self.persp = persp                       # a PerspectiveOracle, or None (monotonicity only)
+        self.tightened = 0
         self.nodes = 0
         self.costed = 0
         self.seq = itertools.count()
@@ -280,7 +309,52 @@ class _Engine:
             fU = [oracle.get(h, m) for h, m in zip(c.stages, U0)]
             c.offer(sum(fI), 0)
             c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
-            heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0))
+            heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0, False, None))
+
+    def persp_bound(self, c, node):
+        """The node's bound with the perspective values (all in the oracle's memo)."""
+        _, _, d, I, U, aI = node[:6]
+        keys = c.persp_keys(I, U)
+        vals = [[-math.inf if k is None else self.persp.get(k) for k in row] for row in keys]
+        fI = [self.oracle.get(h, m) for h, m in zip(c.stages, I)]
+        fU = [self.oracle.get(h, m) for h, m in zip(c.stages, U)]
+        return max(node[0], c.bound(d, fI, fU, I, U, aI, vals))
+
+    def tighten(self, popped, deadline):
+        """Lazy perspective bounds: popped nodes not yet tightened get theirs (one batch);
+        each goes back on its heap with the larger bound, or is pruned.  Returns the popped
+        nodes that were already tight (to expand now).  May raise DeadlineReached."""
+        if self.persp is None:
+            return popped
+        need = [(c, nd) for c, nd in popped if not nd[7] and nd[2] < c.K and nd[3] != nd[4]]
+        if not need:
+            return popped
+        keys, goals, parents = [], {}, {}
+        for c, nd in need:
+            _, _, d, I, U, aI, _, _, pkeys = nd
+            fI = [self.oracle.get(h, m) for h, m in zip(c.stages, I)]
+            fU = [self.oracle.get(h, m) for h, m in zip(c.stages, U)]
+            for k, row in enumerate(c.persp_keys(I, U)):
+                mono = [fI[s] if I[s] == U[s] else min(fI[s], fU[s] + c.minlam[k][s, d]) for s in range(len(I))]
+                for s, key in enumerate(row):
+                    if key is None:
+                        continue
+                    # the stage's value that prunes the node with the others' monotone values
+                    target = c.best - self.tol - aI - (sum(mono) - mono[s])
+                    # one stage alone: below this the node cannot be pruned, stop there
+                    floor = target if len(c.stages) == 1 else -math.inf
+                    keys.append(key)
+                    goals[key] = (target, floor)
+                    if pkeys is not None and pkeys[k][s] is not None:
+                        parents[key] = pkeys[k][s]
+        self.persp.ensure(keys, deadline, goals, parents)
+        ready = [(c, nd) for c, nd in popped if nd[7] or nd[2] >= c.K or nd[3] == nd[4]]
+        for c, nd in need:
+            self.tightened += 1
+            lb = self.persp_bound(c, nd)
+            if lb < c.best - self.tol:
+                heapq.heappush(c.heap, (lb,) + nd[1:7] + (True, nd[8]))
+        return ready
 
     def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf):
         """Best first until every component is closed ('proven'), the gap (with ``floor``,
@@ -327,8 +401,15 @@ class _Engine:
                         popped.append((c, node))
                 if len(popped) >= self.batch:
                     break
+            try:
+                popped = self.tighten(popped, deadline)
+            except DeadlineReached:                    # the popped nodes go back: the bound stays proven
+                for c, node in popped:
+                    heapq.heappush(c.heap, node)
+                return "time limit"
             children, req = [], []
-            for c, (_, _, d, I, U, aI, chosen) in popped:
+            for c, (plb, _, d, I, U, aI, chosen, _, _) in popped:
+                pk = c.persp_keys(I, U) if self.persp is not None else None
                 self.nodes += 1
                 tl = c.touch[d]
                 I_in, U_out = list(I), list(U)
@@ -336,8 +417,8 @@ class _Engine:
                     I_in[s] |= bit
                     U_out[s] &= ~bit
                 I_in, U_out = tuple(I_in), tuple(U_out)
-                children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | (1 << d)))
-                children.append((c, d + 1, I, U_out, aI, chosen))
+                children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | (1 << d), plb, pk))
+                children.append((c, d + 1, I, U_out, aI, chosen, plb, pk))
                 req += [(c.stages[s], I_in[s]) for s, _ in tl] + [(c.stages[s], U_out[s]) for s, _ in tl]
             try:
                 oracle.ensure(req, deadline)
@@ -347,7 +428,7 @@ class _Engine:
                 self.nodes -= len(popped)
                 return "time limit"
             self.costed += 2 * len(children)
-            for c, d, I, U, aI, chosen in children:
+            for c, d, I, U, aI, chosen, plb, pk in children:
                 fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
                 c.offer(aI + sum(fI), chosen)
                 if d == c.K or I == U:
@@ -355,9 +436,9 @@ class _Engine:
                 fU = [oracle.get(h, m) for h, m in zip(c.stages, U)]
                 rest = ((1 << c.K) - 1) ^ ((1 << d) - 1)
                 c.offer(aI + sum(c.price[d:]) + sum(fU), chosen | rest)
-                lb = c.bound(d, fI, fU, I, U, aI)
+                lb = max(c.bound(d, fI, fU, I, U, aI), plb)       # a child's schedules are its parent's
                 if lb < c.best - tol:
-                    heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen))
+                    heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen, False, pk))
 
 
 def _setup(problem, info):
@@ -385,7 +466,24 @@ def _setup(problem, info):
         vids = order(vids)
         comps.append(_Component(stages, [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)]
                                          for j in vids], [variables[j].price for j in vids], vids))
-    return const, oracle, variables, full_h, comps, order, no_share, full_share, tol
+    return const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data
+
+
+#: Components of one stage with more free variables than this use the perspective bound by
+#: default (where windows overlap it did not raise the bound in 60 s, docs/bounded.md).
+PERSPECTIVE_MIN_VARIABLES = 12
+
+
+def _perspective_oracle(data, info, comps, perspective):
+    """The perspective bounds' oracle (None: monotonicity only); ``perspective`` None means
+    on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
+    variables."""
+    from .perspective import PerspectiveOracle, perspective_data
+    if perspective is None:
+        perspective = any(len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
+    if not perspective:
+        return None
+    return PerspectiveOracle(perspective_data(data), max_slots(info))
 
 
 class NodeBound(NamedTuple):
@@ -401,12 +499,16 @@ class NodeBound(NamedTuple):
     bound: float
 
 
-def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_nodes: int = 4096) -> List[NodeBound]:
+def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_nodes: int = 4096,
+                perspective: bool = False) -> List[NodeBound]:
     """Every node of the bounded search's trees, breadth first up to ``max_nodes`` per
-    component, with the bound the search uses there (for tests against enumeration)."""
+    component, with the bound the search uses there (for tests against enumeration); with
+    ``perspective``, the bound once the perspective values are in (what the search prunes
+    with when it pops the node), without the parent's bound carried down."""
     info = info or compile_structure(problem)
-    const, oracle, variables, full_h, comps, order, no_share, full_share, tol = _setup(problem, info)
-    engine = _Engine(comps, oracle, const, tol, 1)
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
+    persp = _perspective_oracle(data, info, comps, True) if perspective else None
+    engine = _Engine(comps, oracle, const, tol, 1, persp)
     engine.roots()
     out = []
     for c in comps:
@@ -418,10 +520,13 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
             oracle.ensure([(h, m) for node in level for h, m in zip(c.stages + c.stages, node[3] + node[4])])
             nxt = []
             for node in level:
-                _, _, d, I, U, aI, chosen = node
+                _, _, d, I, U, aI, chosen = node[:7]
                 fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
                 fU = [oracle.get(h, m) for h, m in zip(c.stages, U)]
                 lb = c.bound(d, fI, fU, I, U, aI)
+                if persp is not None and d < c.K and I != U:
+                    persp.ensure([k for row in c.persp_keys(I, U) for k in row if k is not None])
+                    lb = engine.persp_bound(c, (lb,) + tuple(node[1:7]))
                 opt = [variables[j].option for j in c.option]
                 out.append(NodeBound(tuple(c.stages), tuple(opt[k] for k in range(d) if chosen >> k & 1),
                                      tuple(opt[k] for k in range(d) if not chosen >> k & 1), tuple(opt[d:]), lb))
@@ -432,8 +537,8 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
                 for s_, bit in c.touch[d]:
                     I_in[s_] |= bit
                     U_out[s_] &= ~bit
-                nxt.append((None, None, d + 1, tuple(I_in), U, aI + c.price[d], chosen | (1 << d)))
-                nxt.append((None, None, d + 1, I, tuple(U_out), aI, chosen))
+                nxt.append((None, None, d + 1, tuple(I_in), U, aI + c.price[d], chosen | (1 << d), False, None))
+                nxt.append((None, None, d + 1, I, tuple(U_out), aI, chosen, False, None))
             level = nxt
     return out
 
@@ -441,7 +546,8 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
 @x64
 def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TIME_LIMIT, gap: float = 0.0,
                    info: Optional[InfoStructure] = None, check: bool = True, progress: Optional[bool] = None,
-                   max_nodes: Optional[int] = None, batch_nodes: int = 64) -> Tuple[SearchResult, BoundedStats]:
+                   max_nodes: Optional[int] = None, batch_nodes: int = 64,
+                   perspective: Optional[bool] = None) -> Tuple[SearchResult, BoundedStats]:
     """Best-first branch and bound over own-time schedules with certified bounds.
 
     Where observations stay private over several stages, the own-time relaxation is solved
@@ -462,6 +568,9 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         progress: show a bar with the gap (default: on a terminal).
         max_nodes: the most open nodes (memory).
         batch_nodes: nodes whose stage costs are computed in one batch.
+        perspective: use the perspective bound at every node (docs/bounded.md); None: in
+            components of one stage with more than :data:`PERSPECTIVE_MIN_VARIABLES`
+            variables; False: never.
 
     Returns:
         (:class:`~jcco_jax.search.SearchResult` with ``lower_bound`` (the search's own,
@@ -481,13 +590,14 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         require_conditions(problem)
     info = info or compile_structure(problem)
     H = info.horizon
-    const, oracle, variables, full_h, comps, order, no_share, full_share, tol = _setup(problem, info)
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
+    persp = _perspective_oracle(data, info, comps, perspective)
     S_max = max(len(c.stages) for c in comps)
     K_max = max(c.K for c in comps)
     per_node = 200 + 2 * (S_max * 40 + 56) + K_max / 8
     if max_nodes is None:
         max_nodes = int(min(MAX_NODES, memory_budget() / 4 / per_node))
-    engine = _Engine(comps, oracle, const, tol, batch_nodes)
+    engine = _Engine(comps, oracle, const, tol, batch_nodes, persp)
     bar = _progress_bar(progress)
 
     floor, relax_nodes = -math.inf, 0
@@ -502,7 +612,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                 own |= 1 << variables[j].bits[0]
             rcomps.append(_Component([h], [[(0, 1 << variables[j].bits[0])] for j in vids],
                                      [variables[j].price for j in vids], vids, base=[full_h[h] & ~own]))
-        relax = _Engine(rcomps, oracle, const, tol, batch_nodes)
+        relax = _Engine(rcomps, oracle, const, tol, batch_nodes, persp)
         rdeadline = None if deadline is None else t0 + 0.4 * time_limit
         relax.greedy(rdeadline)
         relax.search(rdeadline, 0.0, max_nodes, bar)
@@ -542,7 +652,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                        full_sharing_control=full_share)
     stats = BoundedStats(nodes=engine.nodes + relax_nodes, stage_evaluations=oracle.evaluations,
                          components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped,
-                         relaxation_bound=floor)
+                         relaxation_bound=floor, perspective_bounds=0 if persp is None else persp.evaluations)
     return res, stats
 
 

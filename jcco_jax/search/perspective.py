@@ -1,0 +1,377 @@
+"""The perspective relaxation of a stage's sharing problem: a node bound from the team
+problem's own structure (docs/bounded.md, "The perspective bound").
+
+For a stage h, shared slots I and free slots F, with prices lambda_b >= 0, this computes a
+*proven* lower bound on
+
+    min over T in F of  f_h(I + T) + sum_{b in T} lambda_b.
+
+f_h(I + T) is the minimum of the convex quadratic q(W) = E||K e_x + W e_z||^2_Lambda (e the
+CIB error of Z_h after I is shared) over matrices W whose entries are the owners' own ones
+and, for b in T, all of column b (sharing b lets every agent use it).  Part of q is a
+separable PSD quadratic in each free column's *gated* entries (those only sharing allows):
+nu_c w_g' S_c w_g, nu_c the part of component c's variance the state does not explain and
+S_c the Schur complement of Lambda on the gated rows.  Replacing that part by its
+perspective (divided by s_b in [0, 1], plus lambda_b s_b) gives a convex problem whose
+minimum is at most the sharing problem's.  It is solved approximately by accelerated
+proximal gradient (in the metric of those quadratics, so the proximal step is closed form),
+and the bound is the *certificate* at the last iterate: by convexity, for any point y,
+
+    min >= r(y) - <g, y> + sum_b min(0, lambda_b - g_b' M_b^{-1} g_b / 4),    g = grad r(y),
+
+valid whether or not the iterations converged (r the smooth part with the owners' entries
+minimised exactly).  Where it does not apply (Lambda singular, a free component without
+noise) the bound is -inf and the caller keeps its monotonicity bound.
+
+Shapes: H stages, n = n_Z, du controls, dx state, m slots, n_q own entries.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._numerics import RTOL, psd_solve, sym
+from ..types import Arr, Float, Int
+
+__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "ITERATIONS"]
+
+#: Most accelerated proximal-gradient iterations per bound (the certificate is valid at any).
+ITERATIONS = 400
+_BLOCK = 20
+_POWER = 30
+#: The step is 1 / (STEP_SAFETY x the power iteration's curvature estimate).
+STEP_SAFETY = 1.2
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+class PerspectiveData(NamedTuple):
+    """Node-independent per-stage data (a pytree of arrays).
+
+    Sigma (H, n, n), Lam (H, du, du), K (H, du, dx): as in :class:`.stage.StageData`.
+    Lam_inv: (H, du, du) the inverse of Lambda_h (zeros where Lambda_h is not PD).
+    lam_ok:  (H,) 1 where Lambda_h is PD (the bound applies).
+    own:     (H, du, n) 1 on the owners' entries (row, Z component).
+    col_slot:(H, n) int slot of each Z component (m for the state's and padding).
+    fr, fc, fon: (H, n_q) the own entries as lists (for the exact own-entry solve).
+    comp, comp_on: (H, m, d) the slots' components (for conditioning on I).
+    """
+
+    Sigma: Float[Arr, "H n n"]
+    Lam: Float[Arr, "H du du"]
+    K: Float[Arr, "H du dx"]
+    Lam_inv: Float[Arr, "H du du"]
+    lam_ok: Float[Arr, "H"]
+    own: Float[Arr, "H du n"]
+    col_slot: Int[Arr, "H n"]
+    fr: Int[Arr, "H nq"]
+    fc: Int[Arr, "H nq"]
+    fon: Float[Arr, "H nq"]
+    comp: Int[Arr, "H m d"]
+    comp_on: Float[Arr, "H m d"]
+
+
+def perspective_data(stage) -> PerspectiveData:
+    """Build the node-independent data from a :class:`.stage.StageData` (host side)."""
+    Sigma, Lam, K = (np.asarray(x) for x in (stage.Sigma, stage.Lam, stage.K))
+    fr, fc, fon = (np.asarray(x) for x in (stage.fr, stage.fc, stage.fon))
+    comp, comp_on = np.asarray(stage.comp), np.asarray(stage.comp_on)
+    H, n = Sigma.shape[0], Sigma.shape[-1]
+    du, m = Lam.shape[-1], comp.shape[1]
+    Lam_inv = np.zeros_like(Lam)
+    lam_ok = np.zeros(H)
+    own = np.zeros((H, du, n))
+    col_slot = np.full((H, n), m, np.int64)
+    for h in range(H):
+        L = 0.5 * (Lam[h] + Lam[h].T)
+        w, V = np.linalg.eigh(L)
+        if w.size and w[0] > 1e-10 * max(w[-1], _TINY):
+            Lam_inv[h] = (V / w) @ V.T
+            lam_ok[h] = 1.0
+        on = fon[h] > 0
+        own[h, fr[h][on], fc[h][on]] = 1.0
+        for b in range(m):
+            for c in range(comp.shape[2]):
+                if comp_on[h, b, c] > 0:
+                    col_slot[h, comp[h, b, c]] = b
+    return PerspectiveData(*(jnp.asarray(x) for x in (Sigma, Lam, K, Lam_inv, lam_ok, own, col_slot,
+                                                      fr, fc, fon, comp, comp_on)))
+
+
+def _condition(S, comps, on, rtol):
+    """Condition the covariance S (n, n) on the components comps (q,) where on (q,) is 1,
+    one scalar at a time (pivots below rtol of their start are skipped: exact if singular)."""
+    d0 = jnp.diagonal(S)
+
+    def body(q, S):
+        k = comps[q]
+        col = S[:, k]
+        piv = col[k]
+        ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
+        return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
+
+    return sym(jax.lax.fori_loop(0, comps.shape[0], body, S))
+
+
+def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
+               iterations: int, rtol: float):
+    """The certified bound for one (stage, I, F, lambda): shared, free (m,) 0/1 masks over
+    the slots of stage h, price (m,) >= 0; target, floor: scalars (iterate until the bound
+    reaches target or the relaxed objective falls below floor); Sy_start (du, n), L_start
+    (): a start (S_c y_c per column of a parent node's iterate y; S_c depends on the stage
+    only; zeros: none) and a curvature (<= 0: estimate it).  Returns (bound, -inf where it
+    does not apply; S_c y_c of the last iterate; curvature)."""
+    Sig0, Lam, K = data.Sigma[h], data.Lam[h], data.K[h]
+    Li, own, cs = data.Lam_inv[h], data.own[h], data.col_slot[h]
+    fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
+    n, dx = Sig0.shape[0], K.shape[1]
+    comps = data.comp[h].reshape(-1)
+    Sig = _condition(Sig0, comps, (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
+    # nu: the variance of each component the state does not explain, scaled so that
+    # N >= diag(nu) (N the covariance of Z given the state)
+    N = _condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
+    dN = jnp.diagonal(N)
+    real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
+    Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
+    t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
+    slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0          # (n,)
+    lam_c = jnp.concatenate([price, jnp.zeros(1, price.dtype)])[cs]
+    nu = jnp.where(slot_free & real, t * dN, 0.0)
+    gated = (1.0 - own) * slot_free[None, :]                                       # (du, n)
+    # applicable: Lambda PD, and every free component still uncertain after I (a column
+    # of W that matters) has a positive nu: a column without one (a noise-free observation)
+    # would be shared for free by the relaxation, and its certificate term is -inf
+    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    applicable = (data.lam_ok[h] > 0) & jnp.all(jnp.where(slot_free & live, real & (nu > 1e-12 * dN), True))
+    inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
+
+    Kpad = jnp.zeros((K.shape[0], n), Sig.dtype).at[:, :dx].set(K)
+    LK = Lam @ Kpad
+    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
+    X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
+
+    LamR = Lam[:, fr] * fon[None, :]                                              # (du, n_q)
+
+    def q_grad(y):
+        """q at y with the own entries minimising it exactly, and its gradient in the
+        gated entries (envelope theorem: the own entries' gradient is 0 there).  Two
+        products of size du x n x n: A = Lambda (K + y), then (A + Lambda U) Sigma."""
+        A = Lam @ (Kpad + y)
+        b = jnp.sum(A[fr] * Sig[fc], axis=1) * fon                               # own entries' gradient / 2
+        u = -(X @ b) * fon
+        LMS = (A + jnp.zeros_like(A).at[:, fc].add(LamR * u[None, :])) @ Sig    # Lambda M Sigma
+        M = Kpad + y + jnp.zeros_like(y).at[fr, fc].add(u)
+        return jnp.vdot(LMS, M), gated * (2.0 * LMS)
+
+    def minv(g):
+        """M^{-1} g per column: (1/nu_c) (Lambda^{-1})_gg g_g (the inverse of a Schur
+        complement of Lambda is the block of Lambda^{-1})."""
+        return gated * (Li @ (gated * g)) * inv_nu[None, :]
+
+    def per_slot(a):
+        """(du, n) -> per slot sums (m + 1,) of a's entries."""
+        return jax.ops.segment_sum(jnp.sum(a, axis=0), cs, num_segments=price.shape[0] + 1)
+
+    # The iterates are pairs (y, My), M y = nu_c S_c y_c per column: every step is linear in
+    # y except the radial prox, which scales each slot's block, so My is carried along and
+    # S_c is never formed.  A gradient step in the metric M:
+    #   y - tau M^{-1} (G - 2 M y) = (1 + 2 tau) y - tau M^{-1} G,   My -> (1 + 2 tau) My - tau G.
+    zero = jnp.zeros_like(Kpad)
+    _, G0 = q_grad(zero)
+
+    def hess_q(v):                                             # M^{-1} (grad q(v) - grad q(0))
+        return minv(q_grad(v)[1] - G0)
+
+    def power(_, v):
+        w = hess_q(v)
+        return w / jnp.maximum(jnp.sqrt(jnp.sum(w * w)), _TINY)
+
+    def estimate():
+        v = jax.lax.fori_loop(0, _POWER, power, gated / jnp.maximum(jnp.sqrt(jnp.sum(gated)), 1.0))
+        lam_a = jnp.sqrt(jnp.sum(hess_q(v) ** 2))              # largest eigenvalue of M^{-1} Hess q
+        return jnp.maximum(lam_a - 2.0, 1e-3 * lam_a)          # of M^{-1} Hess r, Hess r = Hess q - 2 M
+
+    # a child's curvature is at most its parent's (fewer free entries, a conditioned Sigma)
+    L = jax.lax.cond(L_start > 0, lambda: L_start / STEP_SAFETY, estimate)       # L_start: 1 / its step
+    tau0 = 1.0 / jnp.maximum(STEP_SAFETY * L, 1e-300)
+    a = jnp.sqrt(jnp.maximum(jnp.concatenate([price, jnp.zeros(1, price.dtype)]), 0.0))
+
+    def prox(y, My, tau):
+        """The radial proximal step of phi(||y_b||_M^2) per slot (phi(t) = 2 sqrt(lambda t)
+        for t <= lambda, t + lambda beyond: the perspective minimised over s_b in [0, 1])."""
+        rho = jnp.sqrt(jnp.maximum(per_slot(y * My), 0.0))
+        small = rho <= a * (1.0 + 2.0 * tau)
+        new = jnp.where(small, jnp.maximum(rho - 2.0 * tau * a, 0.0), rho / (1.0 + 2.0 * tau))
+        scale = jnp.where(rho > 0, new / jnp.where(rho > 0, rho, 1.0), 0.0)[cs][None, :]
+        return y * scale, My * scale
+
+    def step(_, carry):
+        y, My, z, Mz, tk, tau = carry
+        _, G = q_grad(z)
+        y1, My1 = prox((1.0 + 2.0 * tau) * z - tau * minv(G), (1.0 + 2.0 * tau) * Mz - tau * G, tau)
+        # adaptive restart (O'Donoghue and Candes): momentum off when it points uphill
+        restart = jnp.sum((z - y1) * (My1 - My)) > 0.0
+        tk = jnp.where(restart, 1.0, tk)
+        t1 = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
+        c = (tk - 1.0) / t1
+        return y1, My1, y1 + c * (y1 - y), My1 + c * (My1 - My), t1, tau
+
+    def values(y, My):
+        """(certificate, primal value) at the point M^{-1} My (y recomputed from My, so the
+        pair is consistent whatever rounding or a warm start did to it): a proven lower
+        bound on the relaxation's minimum, and the relaxed objective there (an upper bound
+        on that minimum); -inf and +inf where they are not finite (a diverged iterate)."""
+        My = gated * My
+        y = minv(My)
+        q, G = q_grad(y)
+        r = q - jnp.sum(y * My)
+        g = G - 2.0 * My                                       # grad r, r = q - y' M y
+        kappa = per_slot(g * minv(g))[:-1]                     # g_b' M_b^{-1} g_b per slot
+        m_b = jnp.where(free > 0, jnp.minimum(0.0, price - kappa / 4.0), 0.0)
+        t = jnp.maximum(per_slot(y * My)[:-1], 0.0)
+        phi = jnp.where(t <= price, 2.0 * jnp.sqrt(jnp.maximum(price, 0.0) * t), t + price)
+        cert = r - jnp.sum(g * y) + jnp.sum(m_b)
+        primal = r + jnp.sum(jnp.where(free > 0, phi, 0.0))
+        return jnp.where(jnp.isfinite(cert), cert, -jnp.inf), jnp.where(jnp.isfinite(primal), primal, jnp.inf)
+
+    # blocks of iterations until the certificate reaches ``target`` (the node is pruned),
+    # the relaxed objective falls below ``floor`` (it cannot be), the two meet, or the cap;
+    # a block that raises the objective (a step too long for the curvature) is undone and
+    # the step quartered
+    scale = jnp.maximum(jnp.abs(values(zero, zero)[1]), _TINY)
+
+    def more(carry):
+        k, _, _, _, _, _, _, best, primal = carry
+        open_ = (best < target) & (primal >= floor) & (primal - best > 1e-9 * scale)
+        return (k < iterations) & open_
+
+    def block(carry):
+        k, y, My, z, Mz, tk, tau, best, primal = carry
+        y1, My1, z1, Mz1, tk1, _ = jax.lax.fori_loop(0, _BLOCK, step, (y, My, z, Mz, tk, tau))
+        cert, primal1 = values(y1, My1)
+        ok = primal1 <= primal + 1e-12 * scale
+        pick = lambda new, old: jnp.where(ok, new, old)
+        return (k + _BLOCK, pick(y1, y), pick(My1, My), pick(z1, y), pick(Mz1, My), pick(tk1, 1.0),
+                pick(tau, tau / 4.0), jnp.maximum(best, cert), pick(primal1, primal))
+
+    # the start: S_c y_c of the parent's iterate on this node's gated entries (S_c depends
+    # on the stage only), and y from it (consistent by construction)
+    Mys = nu[None, :] * gated * Sy_start
+    ys = minv(Mys)
+    cert0, primal0 = values(zero, zero)
+    cert1, primal1 = values(ys, Mys)
+    use = primal1 < primal0
+    y0 = jnp.where(use, ys, zero)
+    My0 = jnp.where(use, Mys, zero)
+    carry = (jnp.zeros((), jnp.int32), y0, My0, y0, My0, jnp.ones((), Sig.dtype), tau0,
+             jnp.maximum(cert0, cert1), jnp.minimum(primal0, primal1))
+    out = jax.lax.while_loop(more, block, carry)
+    cert = out[7]
+    return jnp.where(applicable & jnp.isfinite(cert), cert, -jnp.inf), out[2] * inv_nu[None, :], 1.0 / out[6]
+
+
+def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
+                       price: Float[Arr, "B m"], target: Float[Arr, "B"], floor: Float[Arr, "B"],
+                       Sy_start: Float[Arr, "B du n"], L_start: Float[Arr, "B"],
+                       iterations: int = ITERATIONS, rtol: float = RTOL):
+    """Certified lower bounds of min_{T in F} f_h(I + T) + lambda(T) for a batch: h (B,)
+    0-based stages, shared/free (B, m) 0/1 over that stage's slots, price (B, m) >= 0;
+    each problem iterates (in blocks, up to ``iterations``) until its bound reaches
+    ``target`` (B,), its relaxed objective falls below ``floor`` (B,), or the two meet
+    (pass +inf and -inf to run to convergence); Sy_start (B, du, n) and L_start (B,) warm
+    starts (zeros: none; any values give valid bounds).  Pure and jittable (vmapped).
+    Returns (bounds (B,), -inf where the relaxation does not apply; S_c y_c of the last
+    iterates (B, du, n); curvatures (B,)), the last two to warm-start children."""
+    return jax.vmap(lambda hh, s, f, p, t, fl, S0, L0: _one_bound(data, hh, s, f, p, t, fl, S0, L0,
+                                                                  iterations, rtol))(
+        h, shared, free, price, target, floor, Sy_start, L_start)
+
+
+
+_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9,))
+_SIZES = (4, 16)
+
+
+class PerspectiveOracle:
+    """Host-side memo of perspective bounds, keyed by (stage, shared bits, free bits,
+    prices of the free slots); computed in padded batches of fixed sizes, one compiled
+    program per size.  The last iterates of recent problems are kept (at most
+    ``warm_bytes``) to start their children's.  With a deadline, :meth:`ensure` starts no
+    batch (and no compilation) that its measured times say would end past it, and raises
+    :class:`.stage.DeadlineReached` instead."""
+
+    def __init__(self, data: PerspectiveData, m: int, iterations: int = ITERATIONS, warm_bytes: float = 256e6):
+        from collections import OrderedDict
+        self.data, self.m, self.iterations = data, max(1, m), iterations
+        self.cache = {}
+        self.evaluations = 0
+        self.seconds = {}              # size -> last run time (the first includes compilation)
+        self._nbytes = (self.m + 7) // 8
+        self._shape = tuple(data.own.shape[1:])
+        self._warm = OrderedDict()
+        self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
+
+    def get(self, key) -> float:
+        return self.cache[key]
+
+    def _bits(self, masks):
+        raw = b"".join(int(s).to_bytes(self._nbytes, "little") for s in masks)
+        arr = np.unpackbits(np.frombuffer(raw, np.uint8).reshape(len(masks), self._nbytes), axis=1,
+                            bitorder="little")
+        return arr[:, : self.m].astype(np.float64)
+
+    def ensure(self, keys, deadline=None, goals=None, parents=None) -> None:
+        """Compute every key not yet known.  A key is (stage, shared bits, free bits, prices)
+        with prices a tuple of (slot, price) pairs for the free slots; ``goals`` maps a key
+        to its (target, floor) (:func:`perspective_bounds`; default: to convergence) and
+        ``parents`` a key to the key whose last iterate starts it."""
+        import time
+        from .stage import DeadlineReached
+        goals, parents = goals or {}, parents or {}
+        todo = list(dict.fromkeys(k for k in keys if k not in self.cache))
+        lo = 0
+        while lo < len(todo):
+            # every lane costs a whole problem (vmapped loops run to the slowest): the largest
+            # size that the pending problems fill, the smallest for the rest
+            left = len(todo) - lo
+            size = max([s for s in _SIZES if s <= left] or [_SIZES[0]])
+            est = self.seconds.get(size)
+            if est is None and self.seconds:                   # not compiled: the worst time seen
+                est = max(self.seconds.values())
+            if deadline is not None and time.perf_counter() + (est or 0.0) > deadline:
+                raise DeadlineReached()
+            part = todo[lo: lo + size]
+            lo += len(part)
+            hs = np.zeros(size, np.int64)
+            hs[: len(part)] = [k[0] for k in part]
+            sh = np.zeros((size, self.m))
+            fr = np.zeros((size, self.m))
+            pr = np.zeros((size, self.m))
+            tg = np.full(size, np.inf)
+            fl = np.full(size, -np.inf)
+            S0 = np.zeros((size,) + self._shape)
+            L0 = np.zeros(size)
+            sh[: len(part)] = self._bits([k[1] for k in part])
+            fr[: len(part)] = self._bits([k[2] for k in part])
+            for r, k in enumerate(part):
+                for b, v in k[3]:
+                    pr[r, b] = v
+                tg[r], fl[r] = goals.get(k, (np.inf, -np.inf))
+                w = self._warm.get(parents.get(k))
+                if w is not None:
+                    S0[r], L0[r] = w
+            t0 = time.perf_counter()
+            out = _bounds_jit(self.data, *(jnp.asarray(x) for x in (hs, sh, fr, pr, tg, fl, S0, L0)),
+                              self.iterations)
+            vals, Sys, Ls = (np.asarray(x) for x in out)
+            self.seconds[size] = time.perf_counter() - t0
+            self.evaluations += len(part)
+            for r, k in enumerate(part):
+                self.cache[k] = float(vals[r])
+                self._warm[k] = (Sys[r], float(Ls[r]))
+                while len(self._warm) > self._warm_max:
+                    self._warm.popitem(last=False)
