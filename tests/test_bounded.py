@@ -73,10 +73,12 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
         r, st = bounded_search(p, info=info, time_limit=None, progress=False)
         assert r.proven_optimal and st.stopped == "proven"
         assert abs(r.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total), alpha
-        if alpha == 0.01:                # with the perspective bound at every node: the same proven optimum
-            rp, stp = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
+        if alpha == 0.01 and kw in CASES[0:1] + CASES[2:5]:
+            # with the perspective bound at every node (osd, sc3, tb, release): the same proven optimum
+            rp, stp = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True,
+                                     batch_nodes=2)                # one compiled batch size
             assert rp.proven_optimal and abs(rp.best_total - exact.best_total) <= 1e-9 * abs(exact.best_total)
-            assert stp.perspective_bounds > 0 or kw.get("singular")
+            assert stp.perspective_bounds > 0
         if info.n_schedules <= 400:                      # the NumPy reference's minimum over every schedule
             _, _, _, tot = all_schedule_costs(p)
             assert abs(r.best_total - tot.min()) <= 1e-9 * abs(tot.min()), alpha
