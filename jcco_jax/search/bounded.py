@@ -233,7 +233,6 @@ class _Engine:
     def __init__(self, comps, oracle, const, tol, batch_nodes, persp=None):
         self.comps, self.oracle, self.const, self.tol, self.batch = comps, oracle, const, tol, batch_nodes
         self.persp = persp                       # a PerspectiveOracle, or None (monotonicity only)
-        self.tightened = 0
         self.nodes = 0
         self.costed = 0
         self.seq = itertools.count()
@@ -311,13 +310,18 @@ class _Engine:
             c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
             heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0, False, None))
 
-    def persp_bound(self, c, node):
-        """The node's bound with the perspective values (all in the oracle's memo)."""
+    def _stage_values(self, c, I, U):
+        return ([self.oracle.get(h, m) for h, m in zip(c.stages, I)],
+                [self.oracle.get(h, m) for h, m in zip(c.stages, U)])
+
+    def persp_bound(self, c, node, keys=None, fI=None, fU=None):
+        """The node's bound with the perspective values (all in the oracle's memo); keys and
+        the stage values may be passed where the caller has them."""
         _, _, d, I, U, aI = node[:6]
-        keys = c.persp_keys(I, U)
+        keys = c.persp_keys(I, U) if keys is None else keys
+        if fI is None:
+            fI, fU = self._stage_values(c, I, U)
         vals = [[-math.inf if k is None else self.persp.get(k) for k in row] for row in keys]
-        fI = [self.oracle.get(h, m) for h, m in zip(c.stages, I)]
-        fU = [self.oracle.get(h, m) for h, m in zip(c.stages, U)]
         return max(node[0], c.bound(d, fI, fU, I, U, aI, vals))
 
     def tighten(self, popped, deadline):
@@ -326,15 +330,18 @@ class _Engine:
         nodes that were already tight (to expand now).  May raise DeadlineReached."""
         if self.persp is None:
             return popped
-        need = [(c, nd) for c, nd in popped if not nd[7] and nd[2] < c.K and nd[3] != nd[4]]
+        need, ready = [], []
+        for c, nd in popped:
+            (ready if nd[7] or nd[2] >= c.K or nd[3] == nd[4] else need).append((c, nd))
         if not need:
             return popped
-        keys, goals, parents = [], {}, {}
+        keys, goals, parents, work = [], {}, {}, []
         for c, nd in need:
             _, _, d, I, U, aI, _, _, pkeys = nd
-            fI = [self.oracle.get(h, m) for h, m in zip(c.stages, I)]
-            fU = [self.oracle.get(h, m) for h, m in zip(c.stages, U)]
-            for k, row in enumerate(c.persp_keys(I, U)):
+            fI, fU = self._stage_values(c, I, U)
+            nkeys = c.persp_keys(I, U)
+            work.append((c, nd, nkeys, fI, fU))
+            for k, row in enumerate(nkeys):
                 mono = [fI[s] if I[s] == U[s] else min(fI[s], fU[s] + c.minlam[k][s, d]) for s in range(len(I))]
                 for s, key in enumerate(row):
                     if key is None:
@@ -348,10 +355,8 @@ class _Engine:
                     if pkeys is not None and pkeys[k][s] is not None:
                         parents[key] = pkeys[k][s]
         self.persp.ensure(keys, deadline, goals, parents)
-        ready = [(c, nd) for c, nd in popped if nd[7] or nd[2] >= c.K or nd[3] == nd[4]]
-        for c, nd in need:
-            self.tightened += 1
-            lb = self.persp_bound(c, nd)
+        for c, nd, nkeys, fI, fU in work:
+            lb = self.persp_bound(c, nd, nkeys, fI, fU)
             if lb < c.best - self.tol:
                 heapq.heappush(c.heap, (lb,) + nd[1:7] + (True, nd[8]))
         return ready
@@ -469,6 +474,10 @@ def _setup(problem, info):
     return const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data
 
 
+#: ``auto`` leaves the perspective bound out where one iteration's products (du n (du + n)
+#: multiply-adds, du controls, n = n_Z) exceed this (about 170 agents under one-step delay:
+#: a first batch there could outlast a time limit before it is ever timed).
+PERSPECTIVE_MAX_WORK = 1e7
 #: Components of one stage with more free variables than this use the perspective bound by
 #: default (where windows overlap it did not raise the bound in 60 s, docs/bounded.md).
 PERSPECTIVE_MIN_VARIABLES = 12
@@ -480,7 +489,9 @@ def _perspective_oracle(data, info, comps, perspective):
     variables."""
     from .perspective import PerspectiveOracle, perspective_data
     if perspective is None:
-        perspective = any(len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
+        du, n = data.Lam.shape[-1], data.Sigma.shape[-1]
+        perspective = du * n * (du + n) <= PERSPECTIVE_MAX_WORK and any(
+            len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
     if not perspective:
         return None
     return PerspectiveOracle(perspective_data(data), max_slots(info))
@@ -570,7 +581,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         batch_nodes: nodes whose stage costs are computed in one batch.
         perspective: use the perspective bound at every node (docs/bounded.md); None: in
             components of one stage with more than :data:`PERSPECTIVE_MIN_VARIABLES`
-            variables; False: never.
+            variables, up to :data:`PERSPECTIVE_MAX_WORK`; False: never.
 
     Returns:
         (:class:`~jcco_jax.search.SearchResult` with ``lower_bound`` (the search's own,

@@ -28,6 +28,7 @@ Shapes: H stages, n = n_Z, du controls, dx state, m slots, n_q own entries.
 
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
 import jax
@@ -35,9 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, psd_solve, sym
+from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
-__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "ITERATIONS"]
+__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS"]
 
 #: Most accelerated proximal-gradient iterations per bound (the certificate is valid at any).
 ITERATIONS = 400
@@ -101,21 +103,6 @@ def perspective_data(stage) -> PerspectiveData:
                                                       fr, fc, fon, comp, comp_on)))
 
 
-def _condition(S, comps, on, rtol):
-    """Condition the covariance S (n, n) on the components comps (q,) where on (q,) is 1,
-    one scalar at a time (pivots below rtol of their start are skipped: exact if singular)."""
-    d0 = jnp.diagonal(S)
-
-    def body(q, S):
-        k = comps[q]
-        col = S[:, k]
-        piv = col[k]
-        ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
-        return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
-
-    return sym(jax.lax.fori_loop(0, comps.shape[0], body, S))
-
-
 def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
                iterations: int, rtol: float):
     """The certified bound for one (stage, I, F, lambda): shared, free (m,) 0/1 masks over
@@ -128,11 +115,10 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
     Li, own, cs = data.Lam_inv[h], data.own[h], data.col_slot[h]
     fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
     n, dx = Sig0.shape[0], K.shape[1]
-    comps = data.comp[h].reshape(-1)
-    Sig = _condition(Sig0, comps, (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
+    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
     # nu: the variance of each component the state does not explain, scaled so that
     # N >= diag(nu) (N the covariance of Z given the state)
-    N = _condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
+    N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
     dN = jnp.diagonal(N)
     real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
     sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
@@ -310,7 +296,6 @@ class PerspectiveOracle:
         self.cache = {}
         self.evaluations = 0
         self.seconds = {}              # size -> last run time (the first includes compilation)
-        self._nbytes = (self.m + 7) // 8
         self._shape = tuple(data.own.shape[1:])
         self._warm = OrderedDict()
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
@@ -318,19 +303,11 @@ class PerspectiveOracle:
     def get(self, key) -> float:
         return self.cache[key]
 
-    def _bits(self, masks):
-        raw = b"".join(int(s).to_bytes(self._nbytes, "little") for s in masks)
-        arr = np.unpackbits(np.frombuffer(raw, np.uint8).reshape(len(masks), self._nbytes), axis=1,
-                            bitorder="little")
-        return arr[:, : self.m].astype(np.float64)
-
     def ensure(self, keys, deadline=None, goals=None, parents=None) -> None:
         """Compute every key not yet known.  A key is (stage, shared bits, free bits, prices)
         with prices a tuple of (slot, price) pairs for the free slots; ``goals`` maps a key
         to its (target, floor) (:func:`perspective_bounds`; default: to convergence) and
         ``parents`` a key to the key whose last iterate starts it."""
-        import time
-        from .stage import DeadlineReached
         goals, parents = goals or {}, parents or {}
         todo = list(dict.fromkeys(k for k in keys if k not in self.cache))
         lo = 0
@@ -355,8 +332,8 @@ class PerspectiveOracle:
             fl = np.full(size, -np.inf)
             S0 = np.zeros((size,) + self._shape)
             L0 = np.zeros(size)
-            sh[: len(part)] = self._bits([k[1] for k in part])
-            fr[: len(part)] = self._bits([k[2] for k in part])
+            sh[: len(part)] = mask_bits([k[1] for k in part], self.m)
+            fr[: len(part)] = mask_bits([k[2] for k in part], self.m)
             for r, k in enumerate(part):
                 for b, v in k[3]:
                     pr[r, b] = v

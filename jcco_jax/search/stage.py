@@ -29,7 +29,8 @@ from ..problem import Problem
 from ..structure import InfoStructure
 from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
 
-__all__ = ["StageData", "stage_data", "stage_values", "StageOracle", "DeadlineReached"]
+__all__ = ["StageData", "stage_data", "stage_values", "StageOracle", "DeadlineReached", "condition",
+           "conditioned_sigma", "mask_bits"]
 
 _TINY = float(np.finfo(np.float64).tiny)
 
@@ -78,14 +79,11 @@ def _component_mask(data: StageData, h, mask):
     return jnp.zeros(n, on.dtype).at[data.comp[h].reshape(-1)].max(on)
 
 
-def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
-    """f_h(mask): condition Sigma_h on the shared slots' components, one scalar at a time
-    (a pivot below ``rtol`` of its starting variance is skipped: already known, exact for
-    singular covariances), then solve the stage problem (psd_solve)."""
-    Sig = data.Sigma[h]
-    comps = data.comp[h].reshape(-1)
-    on = (mask[:, None] * data.comp_on[h]).reshape(-1)
-    d0 = jnp.diagonal(Sig)
+def condition(S, comps, on, rtol: float = RTOL):
+    """S (n, n) conditioned on its components comps (q,) where on (q,) is 1, one scalar at a
+    time (a pivot below ``rtol`` of its starting variance is skipped: already known, exact
+    for singular covariances); symmetric."""
+    d0 = jnp.diagonal(S)
 
     def body(q, S):
         k = comps[q]
@@ -94,7 +92,27 @@ def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
         ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
         return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
 
-    C = sym(jax.lax.fori_loop(0, comps.shape[0], body, Sig))
+    return sym(jax.lax.fori_loop(0, comps.shape[0], body, S))
+
+
+def conditioned_sigma(data: StageData, h, mask, rtol: float = RTOL):
+    """Sigma_h conditioned on the components of the slots in mask (m,) 0/1: (n, n)."""
+    on = (mask[:, None] * data.comp_on[h]).reshape(-1)
+    return condition(data.Sigma[h], data.comp[h].reshape(-1), on, rtol)
+
+
+def mask_bits(masks: Sequence[int], m: int) -> np.ndarray:
+    """Python int bit sets -> (len(masks), m) float 0/1 rows (bit b in column b)."""
+    nbytes = (max(1, m) + 7) // 8
+    raw = b"".join(int(s).to_bytes(nbytes, "little") for s in masks)
+    arr = np.unpackbits(np.frombuffer(raw, np.uint8).reshape(len(masks), nbytes), axis=1, bitorder="little")
+    return arr[:, :m].astype(np.float64)
+
+
+def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
+    """f_h(mask): Sigma_h conditioned on the shared slots (:func:`conditioned_sigma`), then
+    the stage problem solved (psd_solve)."""
+    C = conditioned_sigma(data, h, mask, rtol)
     return stage_value(C, data.Lam[h], data.K[h], data.fr[h], data.fc[h], data.fon[h], rtol)
 
 
@@ -134,7 +152,6 @@ class StageOracle:
         self.m = max(1, m)
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
-        self._nbytes = (self.m + 7) // 8
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
         self._shapes = tuple(x.shape for x in data)
 
@@ -146,10 +163,7 @@ class StageOracle:
         return max(_COMPILED.values()) if _COMPILED else None
 
     def _bits(self, masks: Sequence[int]) -> np.ndarray:
-        raw = b"".join(int(s).to_bytes(self._nbytes, "little") for s in masks)
-        arr = np.unpackbits(np.frombuffer(raw, np.uint8).reshape(len(masks), self._nbytes), axis=1,
-                            bitorder="little")
-        return arr[:, : self.m].astype(np.float64)
+        return mask_bits(masks, self.m)
 
     def get(self, h: int, sigma: int) -> float:
         return self.cache[(h, sigma)]
