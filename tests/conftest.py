@@ -12,16 +12,17 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# The suite is bound by XLA compilation: it compiles with XLA's optimisation passes off (2.2x
-# faster on this 2-core machine), and so do the subprocesses it starts, except the CLI run of
-# the paper example that test_cli.py makes as a user would (default optimisation).
-# JCCO_TEST_OPTIMIZE=1 runs the whole suite with the default optimisation (docs/testing.md).
-if os.environ.get("JCCO_TEST_OPTIMIZE") != "1":
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
-    jax.config.update("jax_disable_most_optimizations", True)
-
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import compile_settings  # noqa: E402
 import isolation  # noqa: E402  (tests/isolation.py: modules in short-lived processes)
+
+# The suite is bound by XLA compilation: it compiles with XLA's optimisation passes off and
+# XLA's older CPU emitters (tests/compile_settings.py), and so do the subprocesses it starts,
+# except those that run as a user would (compile_settings.user_env).  JCCO_TEST_OPTIMIZE=1
+# runs the whole suite with XLA's defaults (docs/testing.md).
+compile_settings.apply()
+if os.environ.get("JCCO_TEST_OPTIMIZE") != "1":
+    jax.config.update("jax_disable_most_optimizations", True)
 
 
 def pytest_addoption(parser):

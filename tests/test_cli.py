@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+import compile_settings
 from jcco_jax.cli import main
 
 SPEC_TOP_KEYS = {"format", "sharing_options", "optimal", "no_sharing", "method", "schedules_evaluated"}
@@ -97,9 +98,9 @@ def test_check_command(capsys, paper_path):
 
 
 def test_console_entry_point(paper_path):
-    """As a user runs it: a new process, XLA's default optimisation (the suite's own processes
-    compile with it off, tests/conftest.py), the answer against the paper's printed values."""
-    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
+    """As a user runs it: a new process, XLA's default compilation (the suite's own processes
+    compile otherwise, tests/compile_settings.py), the answer against the paper's printed values."""
+    env = compile_settings.user_env()
     env["JAX_PLATFORMS"] = "cpu"
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", str(paper_path), "--json"],
                        capture_output=True, text=True, env=env, timeout=300)

@@ -2,6 +2,9 @@
 the channel problem, finite differences; the gradient search and its guarantees."""
 
 import inspect
+import os
+import pickle
+import subprocess
 import sys
 import zlib
 
@@ -12,6 +15,8 @@ import numpy as np
 import optax
 import pytest
 from jax.test_util import check_grads
+
+import compile_settings
 
 import jcco_jax
 from jcco_jax import compile_structure, exhaustive_search, relaxation as R
@@ -249,9 +254,40 @@ def test_search_rejects_bad_arguments(paper):
         R.relax_search(paper, steps=0)
 
 
-def test_progress_bars_on_a_terminal_same_iterates(paper, capsys, monkeypatch):
+_BITWISE_SCRIPT = """
+import io, pickle, sys
+import jax, optax, jcco_jax
+from jcco_jax import relaxation as R
+jax.config.update("jax_enable_x64", True)
+p = jcco_jax.load_problem(sys.argv[1])
+plain = R.relax_search(p, steps=6, restarts=2, optimizer=optax.sgd(0.5))
+class Tty(io.StringIO):
+    def isatty(self):
+        return True
+sys.stderr = Tty()
+shown = R.relax_search(p, steps=6, restarts=2, optimizer=optax.sgd(0.5), progress=True)
+drawn = sys.stderr.getvalue()
+sys.stderr = sys.__stderr__
+pickle.dump({"drawn": drawn, "plain": plain._asdict(), "shown": shown._asdict()}, sys.stdout.buffer)
+"""
+
+
+def _same_results(r, plain, exact):
+    """The iterates and results of ``r`` and ``plain``: bitwise, or to 1e-14 relative."""
+    check = (np.testing.assert_array_equal if exact else
+             lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-14, atol=0))
+    check(r.history, plain.history)
+    check(r.weights, plain.weights)
+    check([r.relaxed_total, r.improved_total], [plain.relaxed_total, plain.improved_total])
+    np.testing.assert_array_equal(r.improved_bits, plain.improved_bits)
+
+
+def test_progress_bars_on_a_terminal_same_iterates(paper, paper_path, capsys, monkeypatch):
     """progress=True draws the bars only where standard error is a terminal; the bar's
-    segmented run gives bitwise the iterates and results of the one-program run."""
+    segmented run gives the iterates and results of the one-program run: bitwise where both
+    compile as a user's do (a process with XLA's default settings), to 1e-14 under the
+    suite's compile settings (tests/compile_settings.py), where the two programs round
+    differently."""
     opt = optax.sgd(0.5)
     plain = R.relax_search(paper, steps=6, restarts=2, optimizer=opt)
     quiet = R.relax_search(paper, steps=6, restarts=2, optimizer=opt, progress=True)   # not a terminal
@@ -260,11 +296,17 @@ def test_progress_bars_on_a_terminal_same_iterates(paper, capsys, monkeypatch):
     shown = R.relax_search(paper, steps=6, restarts=2, optimizer=opt, progress=True)
     err = capsys.readouterr().err
     assert "gradient search (2 restarts x 1 instances)" in err and "/6 [" in err and "local search" in err
-    for r in (quiet, shown):
-        np.testing.assert_array_equal(r.history, plain.history)
-        np.testing.assert_array_equal(r.weights, plain.weights)
-        assert (r.relaxed_total, r.improved_total) == (plain.relaxed_total, plain.improved_total)
-        np.testing.assert_array_equal(r.improved_bits, plain.improved_bits)
+    _same_results(quiet, plain, exact=True)             # the same program
+    _same_results(shown, plain, exact=compile_settings.user_env() == dict(os.environ))
+    if compile_settings.user_env() != dict(os.environ):
+        r = subprocess.run([sys.executable, "-c", _BITWISE_SCRIPT, str(paper_path)], capture_output=True,
+                           env=dict(compile_settings.user_env(), JAX_PLATFORMS="cpu"), timeout=600)
+        assert r.returncode == 0, r.stderr.decode()[-3000:]
+        out = pickle.loads(r.stdout)
+        assert "/6 [" in out["drawn"] and "local search" in out["drawn"]
+        RR = type(plain)
+        _same_results(RR(**out["shown"]), RR(**out["plain"]), exact=True)
+        _same_results(RR(**out["plain"]), plain, exact=False)
 
 
 def test_relax_search_signature_is_explicit():

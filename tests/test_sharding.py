@@ -5,7 +5,9 @@ a 4096-schedule batch may vectorise differently) and seeds (the experiment's sta
 bitwise identical) and the relaxation's instances (one optax search per instance, split over the
 devices, bitwise identical) are checked with 4 host devices in one process, and again with 2
 processes of 2 devices each (``jax.distributed`` over gloo, as on several hosts); both against
-one device in the test's own process (``CASES``, written once)."""
+one device (``devices=1``) in the four-device process (``CASES``, written once).  The
+subprocesses compile with XLA's default CPU emitters (tests/compile_settings.py): the suite's
+older emitters round a batch of 4 and a batch of 1 per device differently in the last bit."""
 
 import os
 import socket
@@ -15,6 +17,8 @@ import textwrap
 
 import numpy as np
 import pytest
+
+from compile_settings import default_emitters, with_flags
 
 CASES = textwrap.dedent("""
     import jax, numpy as np, optax
@@ -50,28 +54,29 @@ FOUR_SCRIPT = textwrap.dedent("""
     assert device_mesh() is not None and device_mesh(1) is None
     from sharding_cases import run
     np.savez(sys.argv[1] + "/four.npz", **run(devices=None))
+    np.savez(sys.argv[1] + "/one.npz", **run(devices=1))
     print("OK")
 """)
 
 
-def _cases(tmp_path):
+def _env(tmp_path, devices):
+    """The subprocesses' environment: the cases on the path, ``devices`` host devices, the
+    suite's flags but XLA's default emitters."""
     (tmp_path / "sharding_cases.py").write_text(CASES)
-    return dict(os.environ, JAX_PLATFORMS="cpu",
-                PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    return with_flags(default_emitters(env), f"--xla_force_host_platform_device_count={devices}")
 
 
 @pytest.fixture(scope="module")
-def one_device(tmp_path_factory):
-    """The three batches on one device in this process (computed once for the module's tests)."""
-    d = tmp_path_factory.mktemp("sharding-one")
-    (d / "sharding_cases.py").write_text(CASES)
-    sys.path.insert(0, str(d))
-    try:
-        from sharding_cases import run
-        return run(devices=1)
-    finally:
-        sys.path.remove(str(d))
-        sys.modules.pop("sharding_cases", None)
+def four_devices(tmp_path_factory):
+    """The three batches on 4 devices and on one device, in one four-device process (run once
+    for the module's tests): the directory of four.npz and one.npz."""
+    d = tmp_path_factory.mktemp("sharding-four")
+    res = subprocess.run([sys.executable, "-c", FOUR_SCRIPT, str(d)], env=_env(d, 4), capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
+    return d
 
 
 def _assert_same_as_one_device(tmp_path, names, one):
@@ -90,12 +95,8 @@ def _assert_same_as_one_device(tmp_path, names, one):
             np.testing.assert_array_equal(got[key], one[key])
 
 
-def test_four_devices_identical_to_one(tmp_path, one_device):
-    env = dict(_cases(tmp_path), XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    res = subprocess.run([sys.executable, "-c", FOUR_SCRIPT, str(tmp_path)], env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
-    _assert_same_as_one_device(tmp_path, ["four.npz"], one_device)
+def test_four_devices_identical_to_one(four_devices):
+    _assert_same_as_one_device(four_devices, ["four.npz"], np.load(four_devices / "one.npz"))
 
 
 def test_host_cores_as_devices_sets_the_flag_once():
@@ -126,11 +127,11 @@ MULTI_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_two_processes_of_two_devices_equal_one_device(tmp_path, one_device):
+def test_two_processes_of_two_devices_equal_one_device(tmp_path, four_devices):
     with socket.socket() as s:                     # a free port for the coordinator
         s.bind(("localhost", 0))
         port = str(s.getsockname()[1])
-    env = dict(_cases(tmp_path), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env(tmp_path, 2)
     procs = [subprocess.Popen([sys.executable, "-c", MULTI_SCRIPT, str(i), port, str(tmp_path)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
     try:
@@ -140,4 +141,4 @@ def test_two_processes_of_two_devices_equal_one_device(tmp_path, one_device):
             p.kill()
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0 and "OK" in o, e[-3000:]
-    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"], one_device)   # every process has the whole, same answer
+    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"], np.load(four_devices / "one.npz"))   # every process has the whole, same answer
