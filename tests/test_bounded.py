@@ -383,3 +383,35 @@ def test_time_limit_is_kept_once_compiled(rng):
     assert st.stopped == "time limit" and not r.proven_optimal
     assert wall <= 3.0 and r.seconds <= 3.0, wall
     assert r.lower_bound < r.best_total
+
+
+def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng):
+    """The branching order's single-share gains stop at the setup's deadline (the root values
+    are always computed; variables left without a gain are ordered by option), and the stage
+    oracle's CPU batch cap (sizes from the covariance and Hessian bytes) changes no value."""
+    from jcco_jax.search import stage
+    from jcco_jax.search.bounded import _setup
+    p = random_problem(rng, "one_step_delay", n=5, H=3, alpha=0.05)
+    info = jcco_jax.compile_structure(p)
+    H = info.horizon
+    _, oracle, variables, _, comps, *_ = _setup(p, info, deadline=time.perf_counter() - 1.0)
+    assert oracle.evaluations == 2 * H                     # f_h(no sharing), f_h(all shared)
+    for c in comps:
+        opts = [variables[j].option for j in c.option]
+        assert opts == sorted(opts)
+    _, full, variables, _, comps, *_ = _setup(p, info)
+    assert full.evaluations == 2 * H + len(variables)
+    gains = {j: full.get(variables[j].stages[0], 0) - full.get(variables[j].stages[0], 1 << variables[j].bits[0])
+             for j in range(len(variables))}
+    for c in comps:                                         # largest single-share gain first
+        g = [gains[j] for j in c.option]
+        assert g == sorted(g, reverse=True)
+    # the cap: (16, 256) for small stages, one size of 8 at n = 300 (1.45 MB a problem)
+    small = stage.StageData(*[jnp.zeros(s) for s in [(1, 12, 12), (1, 5, 5), (1, 5, 2), (1, 5), (1, 5), (1, 5),
+                                                     (1, 5, 1), (1, 5, 1)]])
+    big = small._replace(Sigma=jnp.zeros((1, 302, 302)), fr=jnp.zeros((1, 300)))
+    assert stage.batch_sizes(small) == (16, 256) and stage.batch_sizes(big) == (8,)
+    items = [(h, s) for h in range(H) for s in range(1 << len(info.slots[h + 1]))]
+    capped = StageOracle(full.data, full.m)
+    capped.sizes = (2,)
+    np.testing.assert_allclose(capped.values(items), full.values(items), rtol=1e-13, atol=0)

@@ -446,18 +446,24 @@ class _Engine:
                     heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen, False, pk))
 
 
-def _setup(problem, info):
-    """Stage oracle, variables and components (in branching order) of a problem."""
+def _setup(problem, info, deadline=None):
+    """Stage oracle, variables and components (in branching order) of a problem.  The
+    single-share gains that order the branching are computed until ``deadline``; variables
+    left without one come last, in option order."""
     H = info.horizon
     const, data = stage_data(problem, info)
     oracle = StageOracle(data, max_slots(info))
     variables = _variables(info, problem.alpha)
     full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
 
-    # root values and single-share gains (the branching order)
-    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)]
-                  + [(v.stages[0], 1 << v.bits[0]) for v in variables])
-    gain = [oracle.get(v.stages[0], 0) - oracle.get(v.stages[0], 1 << v.bits[0]) for v in variables]
+    # root values (always: the bound needs them), then single-share gains (the branching order)
+    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)])
+    singles = [(v.stages[0], 1 << v.bits[0]) for v in variables]
+    try:
+        oracle.ensure(sorted(set(singles)), deadline)
+    except DeadlineReached:
+        pass
+    gain = [oracle.get(h, 0) - oracle.get(h, m) if (h, m) in oracle.cache else -math.inf for h, m in singles]
     no_share = const + sum(oracle.get(h, 0) for h in range(H))
     full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
     tol = _PRUNE_RTOL * max(1.0, abs(no_share))
@@ -601,7 +607,10 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         require_conditions(problem)
     info = info or compile_structure(problem)
     H = info.horizon
-    const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
+    # the branching order's gains take at most a quarter of the limit (at n = 300 they are
+    # 600 stage values, about 8 s on this 2-core machine)
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(
+        problem, info, None if deadline is None else t0 + 0.25 * time_limit)
     persp = _perspective_oracle(data, info, comps, perspective)
     S_max = max(len(c.stages) for c in comps)
     K_max = max(c.K for c in comps)

@@ -126,9 +126,30 @@ _stage_values = jax.jit(stage_values)
 
 
 _SIZES = (16, 256)
+#: On the CPU, a batch's conditioned covariances and stage Hessians are kept within about
+#: this many bytes (L3-sized): past it the vmapped eliminations are bound by memory traffic
+#: (one-step delay n = 300: 11 ms a value in batches of 8, 33 ms in batches of 32; n = 100:
+#: 0.57 ms in batches of 64, 1.54 ms in batches of 256).
+CPU_BATCH_BYTES = 12 * 2 ** 20
 #: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
 #: first call (compilation included) seen, in seconds
 _COMPILED: Dict[tuple, float] = {}
+
+
+def batch_sizes(data: StageData) -> Tuple[int, ...]:
+    """The oracle's batch sizes for ``data``: (16, 256), capped on the CPU at the largest
+    power of two whose batch keeps its (n, n) covariances and (n_q, n_q) Hessians within
+    :data:`CPU_BATCH_BYTES`."""
+    n, nq = data.Sigma.shape[-1], data.fr.shape[-1]
+    try:
+        on_cpu = all(d.platform == "cpu" for d in data.Sigma.devices())
+    except AttributeError:                         # not a concrete array
+        on_cpu = jax.default_backend() == "cpu"
+    if not on_cpu:
+        return _SIZES
+    per_item = 8 * (n * n + nq * nq)
+    cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
+    return tuple(sorted({min(s, cap) for s in _SIZES}))
 
 
 class DeadlineReached(Exception):
@@ -154,6 +175,8 @@ class StageOracle:
         self.evaluations = 0
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
         self._shapes = tuple(x.shape for x in data)
+        self.sizes = batch_sizes(data)
+
 
     def _compiled(self, size: int) -> bool:
         return (size, self._shapes) in _COMPILED
@@ -175,13 +198,14 @@ class StageOracle:
     def _size(self, n: int, deadline: Optional[float]) -> int:
         """The batch size for n pending values: the smallest that holds them, unless it is not
         compiled yet and compiling it would pass the deadline (then a compiled one)."""
-        want = next(s for s in _SIZES if s >= n) if n <= _SIZES[-1] else _SIZES[-1]
+        sizes = self.sizes
+        want = next(s for s in sizes if s >= n) if n <= sizes[-1] else sizes[-1]
         compile_s = self._compile_seconds()
         if deadline is None or self._compiled(want) or compile_s is None:
             return want
         if deadline - time.perf_counter() > 1.5 * compile_s:
             return want
-        done = [s for s in _SIZES if self._compiled(s)]
+        done = [s for s in sizes if self._compiled(s)]
         fits = [s for s in done if s >= n]
         return min(fits) if fits else (max(done) if done else want)
 
