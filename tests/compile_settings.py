@@ -45,6 +45,11 @@ def apply() -> None:
         os.environ["XLA_FLAGS"] = trial
 
 
+def older_emitters(env=None) -> bool:
+    """Whether ``env`` (default: this process's) compiles with the older emitters."""
+    return FAST_FLAG in (os.environ if env is None else env).get("XLA_FLAGS", "").split()
+
+
 def with_flags(env: dict, extra: str) -> dict:
     """``env`` with ``extra`` appended to its XLA_FLAGS (the suite's flags kept)."""
     out = dict(env)

@@ -48,6 +48,15 @@ def pytest_configure(config):
                                       "jcco-child-reporter")
 
 
+def pytest_report_header(config):
+    """How this run compiles (tests/compile_settings.py), so that a probe that failed shows."""
+    if os.environ.get("JCCO_TEST_OPTIMIZE") == "1":
+        return "jcco compile settings: XLA's defaults (JCCO_TEST_OPTIMIZE=1)"
+    older = "older CPU emitters" if compile_settings.older_emitters() else \
+        "XLA's default CPU emitters (the older-emitters flag was refused by this XLA)"
+    return f"jcco compile settings: optimisation passes off, {older}"
+
+
 def pytest_collection_modifyitems(config, items):
     if isolation.is_child():
         isolation.child_modifyitems(config, items)

@@ -385,13 +385,27 @@ def test_time_limit_is_kept_once_compiled(rng):
     assert r.lower_bound < r.best_total
 
 
-def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng):
-    """The branching order's single-share gains stop at the setup's deadline (the root values
-    are always computed; variables left without a gain are ordered by option), and the stage
-    oracle's CPU batch cap (sizes from the covariance and Hessian bytes) changes no value."""
-    from jcco_jax.search import stage
+def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch):
+    """The branching order's single-share gains stop at the setup's deadline, a quarter of
+    the search's limit (the root values are always computed; variables left without a gain
+    are ordered by option), and the stage oracle's CPU batch cap (sizes from the covariance
+    and Hessian bytes) changes no value."""
+    from jcco_jax.search import bounded, stage
     from jcco_jax.search.bounded import _setup
     p = random_problem(rng, "one_step_delay", n=5, H=3, alpha=0.05)
+    seen = []
+
+    def recording(problem, info, deadline=None):
+        seen.append((time.perf_counter(), deadline))
+        return _setup(problem, info, deadline)
+
+    monkeypatch.setattr(bounded, "_setup", recording)
+    t0 = time.perf_counter()
+    bounded_search(p, time_limit=40.0, progress=False)
+    bounded_search(p, time_limit=None, progress=False)
+    monkeypatch.undo()
+    (t_call, d40), (_, dnone) = seen
+    assert dnone is None and t0 < d40 - 10.0 <= t_call      # t0 + 10 s: a quarter of 40 s
     info = jcco_jax.compile_structure(p)
     H = info.horizon
     _, oracle, variables, _, comps, *_ = _setup(p, info, deadline=time.perf_counter() - 1.0)
@@ -407,10 +421,12 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng):
         g = [gains[j] for j in c.option]
         assert g == sorted(g, reverse=True)
     # the cap: (16, 256) for small stages, one size of 8 at n = 300 (1.45 MB a problem)
-    small = stage.StageData(*[jnp.zeros(s) for s in [(1, 12, 12), (1, 5, 5), (1, 5, 2), (1, 5), (1, 5), (1, 5),
-                                                     (1, 5, 1), (1, 5, 1)]])
-    big = small._replace(Sigma=jnp.zeros((1, 302, 302)), fr=jnp.zeros((1, 300)))
+    cpu = jax.devices("cpu")[0]
+    small = stage.StageData(*[jax.device_put(jnp.zeros(s), cpu) for s in [(1, 12, 12), (1, 5, 5), (1, 5, 2), (1, 5),
+                                                                          (1, 5), (1, 5), (1, 5, 1), (1, 5, 1)]])
+    big = small._replace(Sigma=jax.device_put(jnp.zeros((1, 302, 302)), cpu), fr=jax.device_put(jnp.zeros((1, 300)), cpu))
     assert stage.batch_sizes(small) == (16, 256) and stage.batch_sizes(big) == (8,)
+    assert full.sizes == stage.batch_sizes(full.data)
     items = [(h, s) for h in range(H) for s in range(1 << len(info.slots[h + 1]))]
     capped = StageOracle(full.data, full.m)
     capped.sizes = (2,)

@@ -256,19 +256,22 @@ def test_search_rejects_bad_arguments(paper):
 
 _BITWISE_SCRIPT = """
 import io, pickle, sys
-import jax, optax, jcco_jax
+import jax, numpy as np, optax, jcco_jax
 from jcco_jax import relaxation as R
 jax.config.update("jax_enable_x64", True)
 p = jcco_jax.load_problem(sys.argv[1])
-plain = R.relax_search(p, steps=6, restarts=2, optimizer=optax.sgd(0.5))
+opt = optax.sgd(0.5, momentum=0.9)
+plain = R.relax_search(p, steps=6, restarts=2, optimizer=opt)
 class Tty(io.StringIO):
     def isatty(self):
         return True
 sys.stderr = Tty()
-shown = R.relax_search(p, steps=6, restarts=2, optimizer=optax.sgd(0.5), progress=True)
+shown = R.relax_search(p, steps=6, restarts=2, optimizer=opt, progress=True)
 drawn = sys.stderr.getvalue()
 sys.stderr = sys.__stderr__
-pickle.dump({"drawn": drawn, "plain": plain._asdict(), "shown": shown._asdict()}, sys.stdout.buffer)
+as_np = lambda r: {k: np.asarray(v) if hasattr(v, "shape") else v for k, v in r._asdict().items()}
+with open(sys.argv[2], "wb") as f:
+    pickle.dump({"drawn": drawn, "plain": as_np(plain), "shown": as_np(shown)}, f)
 """
 
 
@@ -282,13 +285,14 @@ def _same_results(r, plain, exact):
     np.testing.assert_array_equal(r.improved_bits, plain.improved_bits)
 
 
-def test_progress_bars_on_a_terminal_same_iterates(paper, paper_path, capsys, monkeypatch):
+def test_progress_bars_on_a_terminal_same_iterates(paper, paper_path, capsys, monkeypatch, tmp_path):
     """progress=True draws the bars only where standard error is a terminal; the bar's
-    segmented run gives the iterates and results of the one-program run: bitwise where both
-    compile as a user's do (a process with XLA's default settings), to 1e-14 under the
-    suite's compile settings (tests/compile_settings.py), where the two programs round
-    differently."""
-    opt = optax.sgd(0.5)
+    segmented run (the optimizer's state, momentum here, carried from segment to segment)
+    gives the iterates and results of the one-program run: bitwise where both compile with
+    XLA's default emitters (in a process with the user's default settings when this one has
+    the suite's older emitters), to 1e-14 under those (tests/compile_settings.py), where the
+    two programs round differently."""
+    opt = optax.sgd(0.5, momentum=0.9)
     plain = R.relax_search(paper, steps=6, restarts=2, optimizer=opt)
     quiet = R.relax_search(paper, steps=6, restarts=2, optimizer=opt, progress=True)   # not a terminal
     assert capsys.readouterr().err == ""
@@ -297,12 +301,16 @@ def test_progress_bars_on_a_terminal_same_iterates(paper, paper_path, capsys, mo
     err = capsys.readouterr().err
     assert "gradient search (2 restarts x 1 instances)" in err and "/6 [" in err and "local search" in err
     _same_results(quiet, plain, exact=True)             # the same program
-    _same_results(shown, plain, exact=compile_settings.user_env() == dict(os.environ))
-    if compile_settings.user_env() != dict(os.environ):
-        r = subprocess.run([sys.executable, "-c", _BITWISE_SCRIPT, str(paper_path)], capture_output=True,
-                           env=dict(compile_settings.user_env(), JAX_PLATFORMS="cpu"), timeout=600)
-        assert r.returncode == 0, r.stderr.decode()[-3000:]
-        out = pickle.loads(r.stdout)
+    older = compile_settings.older_emitters()
+    _same_results(shown, plain, exact=not older)
+    if older:
+        out_file = tmp_path / "bitwise.pkl"
+        r = subprocess.run([sys.executable, "-c", _BITWISE_SCRIPT, str(paper_path), str(out_file)],
+                           capture_output=True, text=True, env=dict(compile_settings.user_env(), JAX_PLATFORMS="cpu"),
+                           timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        with open(out_file, "rb") as f:
+            out = pickle.load(f)
         assert "/6 [" in out["drawn"] and "local search" in out["drawn"]
         RR = type(plain)
         _same_results(RR(**out["shown"]), RR(**out["plain"]), exact=True)

@@ -5,9 +5,10 @@ a 4096-schedule batch may vectorise differently) and seeds (the experiment's sta
 bitwise identical) and the relaxation's instances (one optax search per instance, split over the
 devices, bitwise identical) are checked with 4 host devices in one process, and again with 2
 processes of 2 devices each (``jax.distributed`` over gloo, as on several hosts); both against
-one device (``devices=1``) in the four-device process (``CASES``, written once).  The
-subprocesses compile with XLA's default CPU emitters (tests/compile_settings.py): the suite's
-older emitters round a batch of 4 and a batch of 1 per device differently in the last bit."""
+a process with one device (``CASES``, written once).  Every one of these processes compiles
+with XLA's default CPU emitters (tests/compile_settings.py: the suite's older emitters round a
+batch of 4 and a batch of 1 per device differently in the last bit), so the one-device run is
+a process of its own, started beside the four-device one."""
 
 import os
 import socket
@@ -54,6 +55,14 @@ FOUR_SCRIPT = textwrap.dedent("""
     assert device_mesh() is not None and device_mesh(1) is None
     from sharding_cases import run
     np.savez(sys.argv[1] + "/four.npz", **run(devices=None))
+    print("OK")
+""")
+
+ONE_SCRIPT = textwrap.dedent("""
+    import sys, jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    assert jax.local_device_count() == 1, jax.local_devices()
+    from sharding_cases import run
     np.savez(sys.argv[1] + "/one.npz", **run(devices=1))
     print("OK")
 """)
@@ -70,17 +79,23 @@ def _env(tmp_path, devices):
 
 @pytest.fixture(scope="module")
 def four_devices(tmp_path_factory):
-    """The three batches on 4 devices and on one device, in one four-device process (run once
-    for the module's tests): the directory of four.npz and one.npz."""
+    """The three batches in a four-device process and in a one-device process, the two run at
+    once (once for the module's tests): the directory of four.npz and one.npz."""
     d = tmp_path_factory.mktemp("sharding-four")
-    res = subprocess.run([sys.executable, "-c", FOUR_SCRIPT, str(d)], env=_env(d, 4), capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(d)], env=_env(d, count), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for script, count in ((FOUR_SCRIPT, 4), (ONE_SCRIPT, 1))]
+    try:
+        outs = [p.communicate(timeout=600) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0 and "OK" in o, e[-3000:]
     return d
 
 
 def _assert_same_as_one_device(tmp_path, names, one):
-    """Each saved result against this process's own run on one device.  The search runs the same
+    """Each saved result against the one-device process's.  The search runs the same
     program per schedule, but a 1024- and a 4096-wide batch may round the last bit differently, so
     its costs agree to 4 eps and its optimum exactly; the seeds and the relaxation bitwise."""
     eps = np.finfo(float).eps
