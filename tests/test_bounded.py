@@ -427,6 +427,8 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
     big = small._replace(Sigma=jax.device_put(jnp.zeros((1, 302, 302)), cpu), fr=jax.device_put(jnp.zeros((1, 300)), cpu))
     assert stage.batch_sizes(small) == (16, 256) and stage.batch_sizes(big) == (8,)
     assert full.sizes == stage.batch_sizes(full.data)
+    from jcco_jax.search.perspective import PerspectiveOracle, perspective_data
+    assert PerspectiveOracle(perspective_data(full.data), full.m).sizes == (4,)   # one size on the CPU
     items = [(h, s) for h in range(H) for s in range(1 << len(info.slots[h + 1]))]
     capped = StageOracle(full.data, full.m)
     capped.sizes = (2,)

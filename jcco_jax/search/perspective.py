@@ -280,6 +280,20 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
 
 _bounds_jit = jax.jit(perspective_bounds, static_argnums=(9,))
 _SIZES = (4, 16)
+#: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
+#: each size is another compilation (about 4 s at n = 100).  One-step delay n = 100, H = 10,
+#: one price 0.005 for all, d_x = 3, seeds 11 and 15, fresh processes: 52.0 s and not proven
+#: at 60 s with (4, 16); 39.4 s and 39.7 s with (4,); 59.4 s and not proven with (16,).
+_CPU_SIZES = (4,)
+
+
+def batch_sizes(data: PerspectiveData):
+    """The oracle's batch sizes: :data:`_CPU_SIZES` where the data are on the CPU, else (4, 16)."""
+    try:
+        on_cpu = all(d.platform == "cpu" for d in data.Sigma.devices())
+    except AttributeError:                         # not a concrete array
+        on_cpu = jax.default_backend() == "cpu"
+    return _CPU_SIZES if on_cpu else _SIZES
 
 
 class PerspectiveOracle:
@@ -297,6 +311,7 @@ class PerspectiveOracle:
         self.evaluations = 0
         self.seconds = {}              # size -> last run time (the first includes compilation)
         self._shape = tuple(data.own.shape[1:])
+        self.sizes = batch_sizes(data)
         self._warm = OrderedDict()
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
 
@@ -315,7 +330,7 @@ class PerspectiveOracle:
             # every lane costs a whole problem (vmapped loops run to the slowest): the largest
             # size that the pending problems fill, the smallest for the rest
             left = len(todo) - lo
-            size = max([s for s in _SIZES if s <= left] or [_SIZES[0]])
+            size = max([s for s in self.sizes if s <= left] or [self.sizes[0]])
             est = self.seconds.get(size)
             if est is None and self.seconds:                   # not compiled: the worst time seen
                 est = max(self.seconds.values())
