@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete", "available_memory_bytes"]
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete", "on_cpu", "available_memory_bytes"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
 RTOL = 5e4 * float(np.finfo(np.float64).eps)
@@ -59,6 +59,15 @@ def concrete(x):
         return np.asarray(x)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         return None
+
+
+def on_cpu(x) -> bool:
+    """Whether the array ``x`` lives on CPU devices (the default backend's answer for an
+    array that is not concrete)."""
+    try:
+        return all(d.platform == "cpu" for d in x.devices())
+    except AttributeError:
+        return jax.default_backend() == "cpu"
 
 
 def available_memory_bytes():

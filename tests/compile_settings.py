@@ -19,18 +19,26 @@ import os
 import subprocess
 import sys
 
+import jax
+
 FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _PROBED = "JCCO_TEST_FAST_FLAG_PROBED"
 
 
+def _defaults_asked() -> bool:
+    return os.environ.get("JCCO_TEST_OPTIMIZE") == "1"
+
+
 def apply() -> None:
-    """Set the suite's compile settings in this process's environment (before any backend
-    starts); a no-op with ``JCCO_TEST_OPTIMIZE=1``."""
-    if os.environ.get("JCCO_TEST_OPTIMIZE") == "1":
+    """Set the suite's compile settings in this process (its environment, for the
+    subprocesses, and jax's config) before any backend starts; a no-op with
+    ``JCCO_TEST_OPTIMIZE=1``."""
+    if _defaults_asked():
         return
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    jax.config.update("jax_disable_most_optimizations", True)
     flags = os.environ.get("XLA_FLAGS", "")
-    if FAST_FLAG in flags.split() or os.environ.get(_PROBED):
+    if older_emitters() or os.environ.get(_PROBED):
         return
     os.environ[_PROBED] = "1"                       # probed once per run, by the first process
     trial = (flags + " " + FAST_FLAG).strip()
@@ -48,6 +56,15 @@ def apply() -> None:
 def older_emitters(env=None) -> bool:
     """Whether ``env`` (default: this process's) compiles with the older emitters."""
     return FAST_FLAG in (os.environ if env is None else env).get("XLA_FLAGS", "").split()
+
+
+def describe() -> str:
+    """One line: how this process compiles (a probe that failed shows here)."""
+    if _defaults_asked():
+        return "jcco compile settings: XLA's defaults (JCCO_TEST_OPTIMIZE=1)"
+    older = "older CPU emitters" if older_emitters() else \
+        "XLA's default CPU emitters (the older-emitters flag was refused by this XLA)"
+    return f"jcco compile settings: optimisation passes off, {older}"
 
 
 def with_flags(env: dict, extra: str) -> dict:

@@ -21,8 +21,6 @@ import isolation  # noqa: E402  (tests/isolation.py: modules in short-lived proc
 # except those that run as a user would (compile_settings.user_env).  JCCO_TEST_OPTIMIZE=1
 # runs the whole suite with XLA's defaults (docs/testing.md).
 compile_settings.apply()
-if os.environ.get("JCCO_TEST_OPTIMIZE") != "1":
-    jax.config.update("jax_disable_most_optimizations", True)
 
 
 def pytest_addoption(parser):
@@ -50,11 +48,7 @@ def pytest_configure(config):
 
 def pytest_report_header(config):
     """How this run compiles (tests/compile_settings.py), so that a probe that failed shows."""
-    if os.environ.get("JCCO_TEST_OPTIMIZE") == "1":
-        return "jcco compile settings: XLA's defaults (JCCO_TEST_OPTIMIZE=1)"
-    older = "older CPU emitters" if compile_settings.older_emitters() else \
-        "XLA's default CPU emitters (the older-emitters flag was refused by this XLA)"
-    return f"jcco compile settings: optimisation passes off, {older}"
+    return compile_settings.describe()
 
 
 def pytest_collection_modifyitems(config, items):

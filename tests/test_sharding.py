@@ -77,20 +77,25 @@ def _env(tmp_path, devices):
     return with_flags(default_emitters(env), f"--xla_force_host_platform_device_count={devices}")
 
 
-@pytest.fixture(scope="module")
-def four_devices(tmp_path_factory):
-    """The three batches in a four-device process and in a one-device process, the two run at
-    once (once for the module's tests): the directory of four.npz and one.npz."""
-    d = tmp_path_factory.mktemp("sharding-four")
-    procs = [subprocess.Popen([sys.executable, "-c", script, str(d)], env=_env(d, count), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for script, count in ((FOUR_SCRIPT, 4), (ONE_SCRIPT, 1))]
+def _run_at_once(runs, timeout):
+    """Start every (args, env) of ``runs`` at once; each must exit 0 and print OK."""
+    procs = [subprocess.Popen([sys.executable, "-c"] + args, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for args, env in runs]
     try:
-        outs = [p.communicate(timeout=600) for p in procs]
+        outs = [p.communicate(timeout=timeout) for p in procs]
     finally:
         for p in procs:
             p.kill()
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0 and "OK" in o, e[-3000:]
+
+
+@pytest.fixture(scope="module")
+def device_runs(tmp_path_factory):
+    """The three batches in a four-device process and in a one-device process, the two run at
+    once (once for the module's tests): the directory of four.npz and one.npz."""
+    d = tmp_path_factory.mktemp("sharding-four")
+    _run_at_once([([FOUR_SCRIPT, str(d)], _env(d, 4)), ([ONE_SCRIPT, str(d)], _env(d, 1))], timeout=600)
     return d
 
 
@@ -110,8 +115,8 @@ def _assert_same_as_one_device(tmp_path, names, one):
             np.testing.assert_array_equal(got[key], one[key])
 
 
-def test_four_devices_identical_to_one(four_devices):
-    _assert_same_as_one_device(four_devices, ["four.npz"], np.load(four_devices / "one.npz"))
+def test_four_devices_identical_to_one(device_runs):
+    _assert_same_as_one_device(device_runs, ["four.npz"], np.load(device_runs / "one.npz"))
 
 
 def test_host_cores_as_devices_sets_the_flag_once():
@@ -142,18 +147,11 @@ MULTI_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_two_processes_of_two_devices_equal_one_device(tmp_path, four_devices):
+def test_two_processes_of_two_devices_equal_one_device(tmp_path, device_runs):
     with socket.socket() as s:                     # a free port for the coordinator
         s.bind(("localhost", 0))
         port = str(s.getsockname()[1])
     env = _env(tmp_path, 2)
-    procs = [subprocess.Popen([sys.executable, "-c", MULTI_SCRIPT, str(i), port, str(tmp_path)], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
-    try:
-        outs = [p.communicate(timeout=420) for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
-    for p, (o, e) in zip(procs, outs):
-        assert p.returncode == 0 and "OK" in o, e[-3000:]
-    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"], np.load(four_devices / "one.npz"))   # every process has the whole, same answer
+    _run_at_once([([MULTI_SCRIPT, str(i), port, str(tmp_path)], env) for i in (0, 1)], timeout=420)
+    # every process has the whole, same answer
+    _assert_same_as_one_device(tmp_path, ["0.npz", "1.npz"], np.load(device_runs / "one.npz"))

@@ -463,7 +463,7 @@ def _setup(problem, info, deadline=None):
         oracle.ensure(sorted(set(singles)), deadline)
     except DeadlineReached:
         pass
-    gain = [oracle.get(h, 0) - oracle.get(h, m) if (h, m) in oracle.cache else -math.inf for h, m in singles]
+    gain = [oracle.get(h, 0) - oracle.get(h, m) if oracle.known([(h, m)]) else -math.inf for h, m in singles]
     no_share = const + sum(oracle.get(h, 0) for h in range(H))
     full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
     tol = _PRUNE_RTOL * max(1.0, abs(no_share))

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, psd_solve, sym
+from .._numerics import RTOL, on_cpu, psd_solve, sym
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
@@ -289,11 +289,7 @@ _CPU_SIZES = (4,)
 
 def batch_sizes(data: PerspectiveData):
     """The oracle's batch sizes: :data:`_CPU_SIZES` where the data are on the CPU, else (4, 16)."""
-    try:
-        on_cpu = all(d.platform == "cpu" for d in data.Sigma.devices())
-    except AttributeError:                         # not a concrete array
-        on_cpu = jax.default_backend() == "cpu"
-    return _CPU_SIZES if on_cpu else _SIZES
+    return _CPU_SIZES if on_cpu(data.Sigma) else _SIZES
 
 
 class PerspectiveOracle:

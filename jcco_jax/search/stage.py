@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, as_jax, sym
+from .._numerics import RTOL, as_jax, on_cpu, sym
 from ..problem import Problem
 from ..structure import InfoStructure
 from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
@@ -140,13 +140,9 @@ def batch_sizes(data: StageData) -> Tuple[int, ...]:
     """The oracle's batch sizes for ``data``: (16, 256), capped on the CPU at the largest
     power of two whose batch keeps its (n, n) covariances and (n_q, n_q) Hessians within
     :data:`CPU_BATCH_BYTES`."""
-    n, nq = data.Sigma.shape[-1], data.fr.shape[-1]
-    try:
-        on_cpu = all(d.platform == "cpu" for d in data.Sigma.devices())
-    except AttributeError:                         # not a concrete array
-        on_cpu = jax.default_backend() == "cpu"
-    if not on_cpu:
+    if not on_cpu(data.Sigma):
         return _SIZES
+    n, nq = data.Sigma.shape[-1], data.fr.shape[-1]
     per_item = 8 * (n * n + nq * nq)
     cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
     return tuple(sorted({min(s, cap) for s in _SIZES}))
@@ -176,7 +172,6 @@ class StageOracle:
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
         self._shapes = tuple(x.shape for x in data)
         self.sizes = batch_sizes(data)
-
 
     def _compiled(self, size: int) -> bool:
         return (size, self._shapes) in _COMPILED
