@@ -51,8 +51,10 @@ from ..structure import InfoStructure, compile_structure, require_conditions
 from ..core.team import max_slots
 from .result import SearchResult
 from .stage import DeadlineReached, StageOracle, stage_data
+from . import window_dual as wd
 
-__all__ = ["BoundedStats", "bounded_search", "node_bounds", "NodeBound", "DEFAULT_TIME_LIMIT", "MAX_NODES"]
+__all__ = ["BoundedStats", "bounded_search", "node_bounds", "NodeBound", "DEFAULT_TIME_LIMIT", "MAX_NODES",
+           "WindowDual", "window_dual"]
 
 #: Seconds a bounded search runs by default when it cannot prove optimality sooner.
 DEFAULT_TIME_LIMIT = 60.0
@@ -64,8 +66,10 @@ _PRUNE_RTOL = 1e-12
 class BoundedStats(NamedTuple):
     """What a bounded search did: nodes expanded, stage values computed, components
     (closed = proven), why it stopped, the own-time relaxation's proven bound on the
-    total (-inf where no window overlaps; its optimum when it was solved to proof), and the
-    number of perspective bounds computed (0 where they were not used)."""
+    total (-inf where no window overlaps; its optimum when it was solved to proof), the
+    number of perspective bounds computed (0 where they were not used), and the window
+    dual's proven bound and its subgradient iterations (-inf and 0 where it did not run;
+    docs/bounded.md)."""
 
     nodes: int
     stage_evaluations: int
@@ -74,6 +78,8 @@ class BoundedStats(NamedTuple):
     stopped: str
     relaxation_bound: float = -math.inf
     perspective_bounds: int = 0
+    window_bound: float = -math.inf
+    dual_iterations: int = 0
 
 
 class _Var(NamedTuple):
@@ -503,6 +509,112 @@ def _perspective_oracle(data, info, comps, perspective):
     return PerspectiveOracle(perspective_data(data), max_slots(info))
 
 
+#: Open nodes a window-dual stage search holds at most; past it its proven bound is used.
+DUAL_STAGE_NODES = 20_000
+
+
+def _stage_solver(oracle, full_h, tol, batch_nodes, max_open=DUAL_STAGE_NODES):
+    """The window dual's stage minimisation (:func:`.window_dual.dual_value`): a one-stage
+    search over the priced slots with the rest of the stage shared free, started from the
+    warm set; returns (proven lower bound, best value, best set's bits with the free slots,
+    closed)."""
+
+    def solve(h, prices, warm, deadline):
+        pos = sorted(prices)
+        base = full_h[h]
+        for b in pos:
+            base &= ~(1 << b)
+        c = _Component([h], [[(0, 1 << b)] for b in pos], [prices[b] for b in pos], pos, base=[base])
+        eng = _Engine([c], oracle, 0.0, tol, batch_nodes)
+        if not c.K:
+            return c.best, c.best, base, True
+        w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
+        try:
+            c.offer(eng.value(c, w, deadline), w)
+            eng.search(deadline, 0.0, max_open)
+        except DeadlineReached:
+            return -math.inf, math.inf, base, False
+        return eng.totals()[1], c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), c.closed
+
+    return solve
+
+
+def _marginal(oracle, full_h):
+    """marginal(h, b): the rise of f_h when slot b alone is withheld from full sharing."""
+    return lambda h, b: oracle.get(h, full_h[h] & ~(1 << b)) - oracle.get(h, full_h[h])
+
+
+def _windows(variables, oracle, full_h, size, deadline=None):
+    """The window dual's variables (:class:`.window_dual.Window`), their supports chosen by
+    each slot's marginal value at full sharing (one stage value per later slot; may raise
+    DeadlineReached)."""
+    later = [(h, full_h[h] & ~(1 << b)) for v in variables for h, b in zip(v.stages[1:], v.bits[1:])]
+    oracle.ensure(sorted(set(later)), deadline)
+    sup = wd.support([v.stages for v in variables], [v.bits for v in variables], _marginal(oracle, full_h), size)
+    return [wd.Window(v.price, v.stages, v.bits, m) for v, m in zip(variables, sup)]
+
+
+class WindowDual(NamedTuple):
+    """The window dual's answer (:func:`window_dual`): its proven lower bound on the optimal
+    total cost, the split reached ({(own-time option, 0-based stage): share}, shares > 0
+    only), the subgradient iterations and the stage searches that stopped before proof."""
+
+    bound: float
+    split: Dict[Tuple[int, int], float]
+    iterations: int
+    open_stages: int
+
+
+def _split_dict(variables, split):
+    return {(v.option, h): float(x) for v, lam in zip(variables, split) for h, x in zip(v.stages, lam) if x > 0}
+
+
+@x64
+def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
+                split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = wd.MAX_ITERATIONS,
+                support_size: int = wd.SUPPORT_SIZE, time_limit: Optional[float] = None) -> WindowDual:
+    """The window dual's lower bound on the optimal total cost (docs/bounded.md).
+
+    With ``split`` ({(own-time option, 0-based stage of its window): share >= 0}, each
+    option's shares summing to its price; missing entries are 0) and ``iterations=1``, the
+    bound L(split) itself; otherwise the subgradient ascent from ``split`` (default: every
+    price at its own time, the own-time relaxation), its target the greedy schedule's cost.
+    Shares off the support are kept where given; the ascent moves shares on the support
+    (own time and the ``support_size`` slots per stage that matter most) and the given ones.
+
+    Raises:
+        ProblemError: a share negative, outside the option's window, or shares not summing
+            to the option's price (relative 1e-9).
+    """
+    info = info or compile_structure(problem)
+    const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
+    t0 = time.perf_counter()
+    deadline = None if time_limit is None else t0 + time_limit
+    windows = _windows(variables, oracle, full_h, support_size)
+    start = None
+    if split is not None:
+        where = {(v.option, h): (j, r) for j, v in enumerate(variables) for r, h in enumerate(v.stages)}
+        start = [np.zeros(len(v.stages)) for v in variables]
+        for key, x in split.items():
+            if key not in where:
+                raise ProblemError(f"window_dual: split key {key} is not (own-time option, stage of its window)")
+            if not x >= 0:
+                raise ProblemError(f"window_dual: split share {key} = {x} is negative")
+            j, r = where[key]
+            start[j][r] = float(x)
+        for j, v in enumerate(variables):
+            if abs(start[j].sum() - v.price) > 1e-9 * max(v.price, 1e-300):
+                raise ProblemError(f"window_dual: the shares of option {v.option} sum to {start[j].sum()!r}, "
+                                   f"not its price {v.price!r}")
+        windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, start)]
+    engine = _Engine(comps, oracle, const, tol, 64)
+    if iterations > 1:
+        engine.greedy(deadline)
+    res = wd.ascend(windows, info.horizon, const, _stage_solver(oracle, full_h, tol, 64),
+                    lambda: engine.totals()[0], deadline, tol, iterations, split=start)
+    return WindowDual(res.bound, _split_dict(variables, res.split), res.iterations, res.open_stages)
+
+
 class NodeBound(NamedTuple):
     """One node of a component's search tree (:func:`node_bounds`): its component's stages
     (0-based), the own-time options it fixes shared and not shared, those left free, and
@@ -621,7 +733,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     bar = _progress_bar(progress)
 
     floor, relax_nodes = -math.inf, 0
-    if any(len(v.stages) > 1 for v in variables):
+    overlap = any(len(v.stages) > 1 for v in variables)
+    if overlap:
         # the own-time relaxation: stage h alone, its own-time observations as the variables,
         # the older slots shared free (docs/bounded.md); a proven lower bound and a candidate
         rcomps = []
@@ -633,7 +746,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
             rcomps.append(_Component([h], [[(0, 1 << variables[j].bits[0])] for j in vids],
                                      [variables[j].price for j in vids], vids, base=[full_h[h] & ~own]))
         relax = _Engine(rcomps, oracle, const, tol, batch_nodes, persp)
-        rdeadline = None if deadline is None else t0 + 0.4 * time_limit
+        rdeadline = None if deadline is None else t0 + 0.25 * time_limit
         relax.greedy(rdeadline)
         relax.search(rdeadline, 0.0, max_nodes, bar)
         floor = relax.totals()[1]
@@ -648,6 +761,43 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                     break
     # the greedy takes at most 30 % of what is left: the search's nodes tighten the bound
     engine.greedy(None if deadline is None else time.perf_counter() + 0.3 * max(0.0, deadline - time.perf_counter()))
+    relax_floor, dual = floor, wd.DualResult(-math.inf, [], 0, 0)
+    if overlap:
+        # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
+        ddeadline = None if deadline is None else t0 + 0.8 * time_limit
+        target = max(gap * abs(engine.totals()[0]), tol * len(comps))
+        if floor < engine.totals()[0] - target:
+            def offer(sets, best):                        # each iteration's own-time choices, costed
+                x = [sets[v.stages[0]] >> v.bits[0] & 1 for v in variables]
+                for c in comps:
+                    if c.K:
+                        chosen = sum(1 << d for d, j in enumerate(c.option) if x[j])
+                        try:
+                            c.offer(engine.value(c, chosen, ddeadline), chosen)
+                        except DeadlineReached:
+                            break
+                if bar is not None:
+                    ub = engine.totals()[0]
+                    bar.set_postfix_str(f"window dual, gap {(ub - max(floor, best)) / abs(ub):.2e}")
+                    bar.update(0)
+            solver = _stage_solver(oracle, full_h, tol, batch_nodes)
+            try:
+                windows = _windows(variables, oracle, full_h, wd.SUPPORT_SIZE, ddeadline)
+            except DeadlineReached:
+                windows = None
+            while windows is not None:
+                got = wd.ascend(windows, H, const, solver, lambda: engine.totals()[0], ddeadline, target,
+                                on_sets=offer, split=dual.split if dual.iterations else None)
+                dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations)
+                floor = max(floor, dual.bound)
+                if (got.sets is None or floor >= engine.totals()[0] - target
+                        or (ddeadline is not None and time.perf_counter() > ddeadline)):
+                    break
+                # the ascent has stopped: support the inconsistent slots that matter most
+                wider = wd.grow(windows, got.sets, _marginal(oracle, full_h), wd.GROW_SIZE)
+                if all((a.support == b.support).all() for a, b in zip(wider, windows)):
+                    break
+                windows = wider
     stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor)
     if bar is not None:
         bar.close()
@@ -672,7 +822,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                        full_sharing_control=full_share)
     stats = BoundedStats(nodes=engine.nodes + relax_nodes, stage_evaluations=oracle.evaluations,
                          components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped,
-                         relaxation_bound=floor, perspective_bounds=0 if persp is None else persp.evaluations)
+                         relaxation_bound=relax_floor, perspective_bounds=0 if persp is None else persp.evaluations,
+                         window_bound=dual.bound, dual_iterations=dual.iterations)
     return res, stats
 
 

@@ -1,0 +1,185 @@
+"""The window dual (docs/bounded.md, "The window dual"): a Lagrangian lower bound where
+observations stay private over several stages.
+
+Oracles: the decomposition's subset-lattice tables (not the stage oracle) enumerate the
+dual's value at a split (every stage's minimum over its priced slots, the rest shared
+free) and the exact optimum (the decomposition's dynamic program); the windows and prices
+are read from the compiled structure here, not from the search's variables.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import jcco_jax
+from jcco_jax._numerics import as_jax
+from jcco_jax.core.lqr import centralized_riccati_jit
+from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.errors import ProblemError
+from jcco_jax.search import window_dual as wd
+from jcco_jax.search.bounded import bounded_search, window_dual
+from test_bounded import NODE_CASES, _case, _exact_tables
+
+CASES = NODE_CASES[1:] + [dict(structure="single_controller", n=3, H=6, delay=4),
+                          dict(structure="turn_based", n=3, H=5, dx=2)]
+IDS = ["sc3", "tb", "release", "singular", "sc-d4", "tb3"]
+
+
+def _const(p, info):
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = centralized_riccati_jit(params)
+    return float(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[0])
+
+
+def _windows(info):
+    """{own-time option: [0-based stages of its window]} read from the structure's slots."""
+    out = {}
+    for k, o in enumerate(info.options):
+        if o.share_time == o.label_time:
+            st = [h - 1 for h in range(1, info.horizon + 1) if (o.agent, o.label_time) in info.slots[h]]
+            if st:
+                out[k] = st
+    return out
+
+
+def _enumerated(info, f, const, split):
+    """L(split) by enumeration: per stage, min over subsets T of the priced slots P of
+    f(T + the other slots) + the shares of T."""
+    total = const
+    for h in range(1, info.horizon + 1):
+        slots = info.slots[h]
+        priced = {}
+        for (k, s), x in split.items():
+            if s == h - 1 and x > 0:
+                o = info.options[k]
+                priced[slots.index((o.agent, o.label_time))] = x
+        bl = sorted(priced)
+        Z = ((1 << len(slots)) - 1) & ~sum(1 << b for b in bl)
+        total += min(f[h - 1, Z | sum(1 << bl[i] for i in range(len(bl)) if T >> i & 1)]
+                     + sum(priced[bl[i]] for i in range(len(bl)) if T >> i & 1) for T in range(1 << len(bl)))
+    return total
+
+
+def _random_split(info, rng):
+    price = np.asarray(info.layout.option_cost)
+    split = {}
+    for k, st in _windows(info).items():
+        w = rng.exponential(size=len(st)) * (rng.random(len(st)) < 0.6)
+        w[rng.integers(len(st))] += 0.1
+        w = price[k] * w / w.sum()
+        split.update({(k, s): float(x) for s, x in zip(st, w) if x > 0})
+    return split
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_window_dual_at_a_split_is_its_enumerated_value(kw, rng):
+    """L(split) at random splits equals its enumeration from the decomposition's tables
+    (1e-9 relative; a value 1 % high, or free slots not shared, fails) and is below the
+    exact optimum; the own-time split gives the own-time relaxation's optimum."""
+    p = _case(rng, kw, 0.05)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    price = np.asarray(info.layout.option_cost)
+    own = {(k, st[0]): float(price[k]) for k, st in _windows(info).items()}
+    for split in [own] + [_random_split(info, rng) for _ in range(3)]:
+        got = window_dual(p, info=info, split=split, iterations=1)
+        want = _enumerated(info, f, const, split)
+        assert got.iterations == 1 and got.open_stages == 0
+        assert abs(got.bound - want) <= 1e-9 * abs(want), (got.bound, want)
+        assert got.bound <= opt + 1e-12 * abs(opt)
+        assert {k: v for k, v in got.split.items()} == pytest.approx(split, rel=1e-15)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert abs(st.relaxation_bound - _enumerated(info, f, const, own)) <= 1e-9 * abs(opt)
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_window_dual_ascent_is_a_proof_at_its_split(kw, rng):
+    """The ascent's bound is L at the split it reports (enumerated), that split is valid
+    (shares >= 0 on the option's window, summing to its price), and the bound lies between
+    the own-time relaxation's optimum and the exact optimum.  bounded_search's raw bound is
+    at least the dual's and at most the optimum when its tree is stopped at once."""
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    price = np.asarray(info.layout.option_cost)
+    win = _windows(info)
+    own = _enumerated(info, f, const, {(k, st[0]): float(price[k]) for k, st in win.items()})
+    got = window_dual(p, info=info)
+    sums = {}
+    for (k, s), x in got.split.items():
+        assert k in win and s in win[k] and x > 0
+        sums[k] = sums.get(k, 0.0) + x
+    assert sums.keys() == win.keys()
+    for k, v in sums.items():
+        assert abs(v - price[k]) <= 1e-12 * price[k]
+    want = _enumerated(info, f, const, got.split)
+    assert abs(got.bound - want) <= 1e-9 * abs(want)
+    assert own - 1e-9 * abs(opt) <= got.bound <= opt + 1e-12 * abs(opt)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1)
+    assert st.dual_iterations > 0 or st.relaxation_bound >= r.best_total - 1e-9 * abs(opt)
+    assert r.lower_bound <= opt + 1e-12 * abs(opt)
+    if st.dual_iterations:
+        assert r.lower_bound >= st.window_bound and st.window_bound <= opt + 1e-12 * abs(opt)
+
+
+def test_window_dual_closes_what_the_own_time_relaxation_leaves():
+    """Where the own-time relaxation leaves a gap (a single controller, delay 4, H = 8), the
+    ascent closes most of it: a bound that only reported the own-time value fails here."""
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    price = np.asarray(info.layout.option_cost)
+    own = window_dual(p, info=info, split={(k, st[0]): float(price[k]) for k, st in _windows(info).items()},
+                      iterations=1).bound
+    got = window_dual(p, info=info).bound
+    assert opt - own > 1e-5 * opt                       # a gap to close
+    assert got <= opt + 1e-12 * abs(opt)
+    assert opt - got <= 0.05 * (opt - own), (own, got, opt)
+
+
+def test_window_dual_refuses_a_bad_split(rng):
+    """A share off the option's window, a negative share or shares not summing to the price:
+    one ProblemError naming it."""
+    p = _case(rng, NODE_CASES[1], 0.05)
+    info = jcco_jax.compile_structure(p)
+    win = _windows(info)
+    price = np.asarray(info.layout.option_cost)
+    good = {(k, st[0]): float(price[k]) for k, st in win.items()}
+    k0 = next(iter(win))
+    with pytest.raises(ProblemError, match="not \\(own-time option, stage of its window\\)"):
+        window_dual(p, info=info, split={**good, (k0, info.horizon + 3): 0.0}, iterations=1)
+    with pytest.raises(ProblemError, match="negative"):
+        window_dual(p, info=info, split={**good, (k0, win[k0][0]): -1.0}, iterations=1)
+    with pytest.raises(ProblemError, match=f"shares of option {k0} sum to"):
+        window_dual(p, info=info, split={**good, (k0, win[k0][0]): 2.0 * price[k0]}, iterations=1)
+
+
+def test_projection_and_support_rules(rng):
+    """project_split is the Euclidean projection on {y >= 0 on the mask, sum = price}: no
+    random feasible point is nearer; support keeps the own time and the largest positive
+    marginals per stage; grow adds only slots whose own-time copy is not shared."""
+    for _ in range(50):
+        n = int(rng.integers(1, 7))
+        x = rng.normal(size=n)
+        mask = rng.random(n) < 0.7
+        mask[0] = True
+        price = float(rng.uniform(0.01, 2.0))
+        y = wd.project_split(x, price, mask)
+        assert np.all(y >= 0) and np.all(y[~mask] == 0) and math.isclose(y.sum(), price, rel_tol=1e-12)
+        for _ in range(20):
+            z = np.zeros(n)
+            z[mask] = rng.dirichlet(np.ones(mask.sum())) * price
+            assert np.linalg.norm(y[mask] - x[mask]) <= np.linalg.norm(z[mask] - x[mask]) + 1e-12
+    stages = [(0, 1, 2), (1, 2), (2,), (0, 1, 2)]
+    bits = [(0, 0, 0), (1, 1), (2,), (3, 3, 3)]
+    marg = {(1, 0): 0.5, (2, 0): 0.1, (2, 1): 0.3, (1, 3): 0.0, (2, 3): 0.2}
+    sup = wd.support(stages, bits, lambda h, b: marg[(h, b)], size=1)
+    assert [list(m) for m in sup] == [[True, True, False], [True, True], [True], [True, False, False]]
+    windows = [wd.Window(1.0, s, b, m) for s, b, m in zip(stages, bits, sup)]
+    wider = wd.grow(windows, [0b0001, 0b0000, 0b0000], lambda h, b: marg[(h, b)], size=2)
+    # variable 0 is shared at its own time (stage 0, bit 0): left as it is
+    assert [list(w.support) for w in wider] == [[True, True, False], [True, True], [True], [True, False, True]]
