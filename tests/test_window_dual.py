@@ -8,6 +8,7 @@ are read from the compiled structure here, not from the search's variables.
 """
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from jcco_jax._numerics import as_jax
 from jcco_jax.core.lqr import centralized_riccati_jit
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.errors import ProblemError
-from jcco_jax.search import window_dual as wd
+from jcco_jax.search import bounded, lagrangian as lag
 from jcco_jax.search.bounded import bounded_search, window_dual
 from test_bounded import NODE_CASES, _case, _exact_tables
 
@@ -88,7 +89,7 @@ def test_window_dual_at_a_split_is_its_enumerated_value(kw, rng):
         got = window_dual(p, info=info, split=split, iterations=1)
         want = _enumerated(info, f, const, split)
         assert got.iterations == 1 and got.open_stages == 0
-        assert abs(got.bound - want) <= 1e-9 * abs(want), (got.bound, want)
+        assert abs(got.bound - want) <= 1e-11 * abs(want), (got.bound, want)
         assert got.bound <= opt + 1e-12 * abs(opt)
         assert {k: v for k, v in got.split.items()} == pytest.approx(split, rel=1e-15)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False)
@@ -117,7 +118,7 @@ def test_window_dual_ascent_is_a_proof_at_its_split(kw, rng):
     for k, v in sums.items():
         assert abs(v - price[k]) <= 1e-12 * price[k]
     want = _enumerated(info, f, const, got.split)
-    assert abs(got.bound - want) <= 1e-9 * abs(want)
+    assert abs(got.bound - want) <= 1e-11 * abs(want)
     assert own - 1e-9 * abs(opt) <= got.bound <= opt + 1e-12 * abs(opt)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1)
     assert st.dual_iterations > 0 or st.relaxation_bound >= r.best_total - 1e-9 * abs(opt)
@@ -150,10 +151,11 @@ def test_window_dual_refuses_a_bad_split(rng):
     price = np.asarray(info.layout.option_cost)
     good = {(k, st[0]): float(price[k]) for k, st in win.items()}
     k0 = next(iter(win))
-    with pytest.raises(ProblemError, match="not \\(own-time option, stage of its window\\)"):
+    with pytest.raises(ProblemError, match=f"split key \\({k0}, {info.horizon + 3}\\) is not \\(own-time option"):
         window_dual(p, info=info, split={**good, (k0, info.horizon + 3): 0.0}, iterations=1)
-    with pytest.raises(ProblemError, match="negative"):
-        window_dual(p, info=info, split={**good, (k0, win[k0][0]): -1.0}, iterations=1)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ProblemError, match=f"share \\({k0}, {win[k0][0]}\\) = .* is not a finite number >= 0"):
+            window_dual(p, info=info, split={**good, (k0, win[k0][0]): bad}, iterations=1)
     with pytest.raises(ProblemError, match=f"shares of option {k0} sum to"):
         window_dual(p, info=info, split={**good, (k0, win[k0][0]): 2.0 * price[k0]}, iterations=1)
 
@@ -168,18 +170,102 @@ def test_projection_and_support_rules(rng):
         mask = rng.random(n) < 0.7
         mask[0] = True
         price = float(rng.uniform(0.01, 2.0))
-        y = wd.project_split(x, price, mask)
+        y = lag.project_split(x, price, mask)
         assert np.all(y >= 0) and np.all(y[~mask] == 0) and math.isclose(y.sum(), price, rel_tol=1e-12)
-        for _ in range(20):
-            z = np.zeros(n)
-            z[mask] = rng.dirichlet(np.ones(mask.sum())) * price
-            assert np.linalg.norm(y[mask] - x[mask]) <= np.linalg.norm(z[mask] - x[mask]) + 1e-12
+        assert y.sum() <= price
+        # optimality (KKT): one tau with y = x - tau where y > 0 and x <= tau where y = 0
+        pos = mask & (y > 0)
+        tau = float(np.mean(x[pos] - y[pos]))
+        np.testing.assert_allclose(x[pos] - y[pos], tau, rtol=0, atol=1e-12)
+        assert np.all(x[mask & (y == 0)] <= tau + 1e-12)
+    for price in (1e-17, 1e-20, 0.0):            # below the rounding of x: still a split of the price
+        y = lag.project_split(np.array([1.0, -1.0, 0.5]), price, np.array([True, True, True]))
+        assert np.all(y >= 0) and y.sum() <= price and math.isclose(y.sum(), price, rel_tol=1e-12, abs_tol=0)
     stages = [(0, 1, 2), (1, 2), (2,), (0, 1, 2)]
     bits = [(0, 0, 0), (1, 1), (2,), (3, 3, 3)]
     marg = {(1, 0): 0.5, (2, 0): 0.1, (2, 1): 0.3, (1, 3): 0.0, (2, 3): 0.2}
-    sup = wd.support(stages, bits, lambda h, b: marg[(h, b)], size=1)
+    sup = lag.support(stages, bits, lambda h, b: marg[(h, b)], size=1)
     assert [list(m) for m in sup] == [[True, True, False], [True, True], [True], [True, False, False]]
-    windows = [wd.Window(1.0, s, b, m) for s, b, m in zip(stages, bits, sup)]
-    wider = wd.grow(windows, [0b0001, 0b0000, 0b0000], lambda h, b: marg[(h, b)], size=2)
+    windows = [lag.Window(1.0, s, b, m) for s, b, m in zip(stages, bits, sup)]
+    wider = lag.grow(windows, [0b0001, 0b0000, 0b0000], lambda h, b: marg[(h, b)], size=2)
     # variable 0 is shared at its own time (stage 0, bit 0): left as it is
     assert [list(w.support) for w in wider] == [[True, True, False], [True, True], [True], [True, False, True]]
+
+
+@pytest.mark.parametrize("kw", [CASES[0], CASES[4]], ids=["sc3", "sc-d4"])
+def test_stage_searches_stopped_early_and_support_growth_stay_proofs(kw, rng, monkeypatch):
+    """With every one-stage search stopped at its root (node limit 0), the value at a split is
+    at most its enumeration and some stages are reported open; from the own-time support
+    alone the ascent grows its support, and its bound is still the enumerated value at the
+    split it reports, below the optimum."""
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    split = _random_split(info, rng)
+    monkeypatch.setattr(bounded, "DUAL_STAGE_NODES", 0)
+    got = window_dual(p, info=info, split=split, iterations=1)
+    want = _enumerated(info, f, const, split)
+    assert got.open_stages > 0
+    assert got.bound <= want + 1e-11 * abs(want)
+    assert window_dual(p, info=info).bound <= opt + 1e-12 * abs(opt)
+    monkeypatch.undo()
+    # growth: from the own-time support alone, on a problem whose own-time relaxation has a gap
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    grown = []
+    real_grow = lag.grow
+
+    def counting(*a, **k):
+        out = real_grow(*a, **k)
+        grown.append(sum(int(w.support.sum()) for w in out) - sum(int(w.support.sum()) for w in a[0]))
+        return out
+
+    monkeypatch.setattr(lag, "grow", counting)
+    got = window_dual(p, info=info, support_size=0)
+    assert grown and grown[0] > 0, grown
+    want = _enumerated(info, f, const, got.split)
+    assert abs(got.bound - want) <= 1e-11 * abs(want)
+    assert got.bound <= opt + 1e-12 * abs(opt)
+
+
+def test_deadlines_of_the_dual(rng, monkeypatch):
+    """dual_value gives up (None) once the deadline passes between stages; ascend keeps the
+    best complete iteration and uses a stage's proven lower bound where its search stopped
+    (closed False); bounded_search runs the dual until 80 % of its limit."""
+    windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
+               lag.Window(0.5, (1,), (1,), np.array([True]))]
+
+    def slow(h, prices, warm, deadline):
+        time.sleep(0.05)
+        return 1.0, 1.0, 0, True
+
+    assert lag.dual_value(windows, [np.array([1.0, 0.0]), np.array([0.5])], 2, 0.0, slow,
+                          deadline=time.perf_counter() + 0.01) is None
+    calls = []
+
+    def open_stage(h, prices, warm, deadline):           # lower 2 below best 3: the lower is used
+        calls.append(dict(prices))
+        return 2.0, 3.0, 0, False
+
+    r = lag.ascend(windows, 2, 10.0, open_stage, lambda: 20.0, max_iterations=3)
+    assert r.bound == 14.0 and r.open_stages == 2 and r.iterations == 3
+    assert calls[0] == {0: 1.0} and calls[1] == {1: 0.5}          # the own-time split first
+    r = lag.ascend(windows, 2, 10.0, slow, lambda: 20.0, deadline=time.perf_counter() - 1.0)
+    assert r.bound == -math.inf and r.iterations == 0
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    seen = []
+    real = bounded._run_dual
+
+    def recording(*a, **k):
+        seen.append((time.perf_counter(), a[8]))
+        return real(*a, **k)
+
+    monkeypatch.setattr(bounded, "_run_dual", recording)
+    t0 = time.perf_counter()
+    r, st = bounded_search(p, time_limit=40.0, progress=False)
+    (t_call, deadline), = seen
+    assert t0 < deadline - 32.0 <= t_call                   # t0 + 80 % of 40 s
+    assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound

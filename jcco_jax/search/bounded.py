@@ -29,6 +29,7 @@ the jitted stage oracle (:mod:`.stage`), until every node is pruned (proven opti
 time limit, or a node limit; the answer then carries the lower bound and its gap.  The
 lower bound is returned raw (never clamped to the incumbent), and the time limit is kept by
 the oracle's deadline (:class:`.stage.DeadlineReached`; popped nodes go back on the heap).
+Where windows overlap, the window dual (:mod:`.lagrangian`) gives a floor under the bound.
 :func:`node_bounds` lists every node's bound for the tests.
 """
 
@@ -51,7 +52,7 @@ from ..structure import InfoStructure, compile_structure, require_conditions
 from ..core.team import max_slots
 from .result import SearchResult
 from .stage import DeadlineReached, StageOracle, stage_data
-from . import window_dual as wd
+from . import lagrangian as lag
 
 __all__ = ["BoundedStats", "bounded_search", "node_bounds", "NodeBound", "DEFAULT_TIME_LIMIT", "MAX_NODES",
            "WindowDual", "window_dual"]
@@ -509,15 +510,17 @@ def _perspective_oracle(data, info, comps, perspective):
     return PerspectiveOracle(perspective_data(data), max_slots(info))
 
 
-#: Open nodes a window-dual stage search holds at most; past it its proven bound is used.
+#: Open nodes a window-dual stage search holds at most; past it its proven bound is used
+#: (read at each call).
 DUAL_STAGE_NODES = 20_000
 
 
-def _stage_solver(oracle, full_h, tol, batch_nodes, max_open=DUAL_STAGE_NODES):
-    """The window dual's stage minimisation (:func:`.window_dual.dual_value`): a one-stage
+def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
+    """The window dual's stage minimisation (:func:`.lagrangian.dual_value`): a one-stage
     search over the priced slots with the rest of the stage shared free, started from the
     warm set; returns (proven lower bound, best value, best set's bits with the free slots,
-    closed)."""
+    closed).  ``tol`` is the prune tolerance of each stage (the caller's divided by the
+    stages); ``counter[0]`` counts the nodes expanded."""
 
     def solve(h, prices, warm, deadline):
         pos = sorted(prices)
@@ -531,10 +534,12 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, max_open=DUAL_STAGE_NODES):
         w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
         try:
             c.offer(eng.value(c, w, deadline), w)
-            eng.search(deadline, 0.0, max_open)
+            stopped = eng.search(deadline, 0.0, DUAL_STAGE_NODES if max_open is None else max_open)
         except DeadlineReached:
             return -math.inf, math.inf, base, False
-        return eng.totals()[1], c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), c.closed
+        finally:
+            counter[0] += eng.nodes
+        return eng.totals()[1], c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), stopped == "proven"
 
     return solve
 
@@ -545,19 +550,48 @@ def _marginal(oracle, full_h):
 
 
 def _windows(variables, oracle, full_h, size, deadline=None):
-    """The window dual's variables (:class:`.window_dual.Window`), their supports chosen by
+    """The window dual's variables (:class:`.lagrangian.Window`), their supports chosen by
     each slot's marginal value at full sharing (one stage value per later slot; may raise
     DeadlineReached)."""
     later = [(h, full_h[h] & ~(1 << b)) for v in variables for h, b in zip(v.stages[1:], v.bits[1:])]
     oracle.ensure(sorted(set(later)), deadline)
-    sup = wd.support([v.stages for v in variables], [v.bits for v in variables], _marginal(oracle, full_h), size)
-    return [wd.Window(v.price, v.stages, v.bits, m) for v, m in zip(variables, sup)]
+    sup = lag.support([v.stages for v in variables], [v.bits for v in variables], _marginal(oracle, full_h), size)
+    return [lag.Window(v.price, v.stages, v.bits, m) for v, m in zip(variables, sup)]
+
+
+def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, deadline, target, *, split=None,
+              support_size=lag.SUPPORT_SIZE, max_iterations=lag.MAX_ITERATIONS, on_sets=None):
+    """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
+    one), and each time it stops short of ``upper() - target``, the support grown where the
+    relaxation is inconsistent and the ascent resumed from the best split, while the
+    iterations (at most ``max_iterations`` in all) and the deadline last.  Returns
+    (:class:`.lagrangian.DualResult` with the iterations summed, nodes expanded); raises
+    DeadlineReached if the supports' stage values do not fit before the deadline."""
+    counter = [0]
+    solver = _stage_solver(oracle, full_h, tol / max(1, H), batch_nodes, counter)
+    windows = _windows(variables, oracle, full_h, support_size, deadline)
+    if split is not None:
+        windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
+    dual = lag.DualResult(-math.inf, split, 0, 0)
+    while dual.iterations < max_iterations:
+        got = lag.ascend(windows, H, const, solver, upper, deadline, target, max_iterations - dual.iterations,
+                         on_sets, split=dual.split)
+        dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations)
+        if (got.sets is None or dual.bound >= upper() - target
+                or (deadline is not None and time.perf_counter() > deadline)):
+            break
+        wider = lag.grow(windows, got.sets, _marginal(oracle, full_h), lag.GROW_SIZE)
+        if all((a.support == b.support).all() for a, b in zip(wider, windows)):
+            break
+        windows = wider
+    return dual, counter[0]
 
 
 class WindowDual(NamedTuple):
     """The window dual's answer (:func:`window_dual`): its proven lower bound on the optimal
     total cost, the split reached ({(own-time option, 0-based stage): share}, shares > 0
-    only), the subgradient iterations and the stage searches that stopped before proof."""
+    only), the subgradient iterations and the stage searches that stopped before proof at
+    that split."""
 
     bound: float
     split: Dict[Tuple[int, int], float]
@@ -569,49 +603,56 @@ def _split_dict(variables, split):
     return {(v.option, h): float(x) for v, lam in zip(variables, split) for h, x in zip(v.stages, lam) if x > 0}
 
 
+def _given_split(variables, split):
+    """Per variable, the shares over its window from {(option, stage): share}; raises
+    ProblemError naming the first bad entry.  Shares summing above the price (by at most
+    1e-9 relative) are scaled down to it (a sum at most the price keeps the bound valid)."""
+    where = {(v.option, h): (j, r) for j, v in enumerate(variables) for r, h in enumerate(v.stages)}
+    out = [np.zeros(len(v.stages)) for v in variables]
+    for key, x in split.items():
+        if key not in where:
+            raise ProblemError(f"window_dual: split key {key!r} is not (own-time option, stage of its window)")
+        if not (isinstance(x, (int, float, np.floating, np.integer)) and x >= 0 and math.isfinite(x)):
+            raise ProblemError(f"window_dual: split share {key!r} = {x!r} is not a finite number >= 0")
+        j, r = where[key]
+        out[j][r] = float(x)
+    for j, v in enumerate(variables):
+        tot = float(out[j].sum())
+        if abs(tot - v.price) > 1e-9 * max(v.price, 1e-300):
+            raise ProblemError(f"window_dual: the shares of option {v.option} sum to {tot!r}, not its price {v.price!r}")
+        if tot > v.price:
+            out[j] *= v.price / tot
+    return out
+
+
 @x64
 def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
-                split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = wd.MAX_ITERATIONS,
-                support_size: int = wd.SUPPORT_SIZE, time_limit: Optional[float] = None) -> WindowDual:
-    """The window dual's lower bound on the optimal total cost (docs/bounded.md).
+                split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = lag.MAX_ITERATIONS,
+                support_size: int = lag.SUPPORT_SIZE, time_limit: Optional[float] = None) -> WindowDual:
+    """The window dual's lower bound on the optimal total cost, as :func:`bounded_search`
+    computes it (docs/bounded.md).
 
     With ``split`` ({(own-time option, 0-based stage of its window): share >= 0}, each
     option's shares summing to its price; missing entries are 0) and ``iterations=1``, the
-    bound L(split) itself; otherwise the subgradient ascent from ``split`` (default: every
-    price at its own time, the own-time relaxation), its target the greedy schedule's cost.
-    Shares off the support are kept where given; the ascent moves shares on the support
-    (own time and the ``support_size`` slots per stage that matter most) and the given ones.
+    bound L(split) itself; otherwise the ascent from ``split`` (default: every price at its
+    own time, the own-time relaxation), its target the greedy schedule's cost, with the
+    support (own time and the ``support_size`` slots per stage that matter most, and the
+    given shares) grown each time it stops.  ``time_limit``: seconds for the ascent (the
+    setup's stage values are computed first).
 
     Raises:
-        ProblemError: a share negative, outside the option's window, or shares not summing
-            to the option's price (relative 1e-9).
+        ProblemError: a share negative or not finite, outside the option's window, or shares
+            not summing to the option's price (relative 1e-9).
     """
     info = info or compile_structure(problem)
     const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
-    t0 = time.perf_counter()
-    deadline = None if time_limit is None else t0 + time_limit
-    windows = _windows(variables, oracle, full_h, support_size)
-    start = None
-    if split is not None:
-        where = {(v.option, h): (j, r) for j, v in enumerate(variables) for r, h in enumerate(v.stages)}
-        start = [np.zeros(len(v.stages)) for v in variables]
-        for key, x in split.items():
-            if key not in where:
-                raise ProblemError(f"window_dual: split key {key} is not (own-time option, stage of its window)")
-            if not x >= 0:
-                raise ProblemError(f"window_dual: split share {key} = {x} is negative")
-            j, r = where[key]
-            start[j][r] = float(x)
-        for j, v in enumerate(variables):
-            if abs(start[j].sum() - v.price) > 1e-9 * max(v.price, 1e-300):
-                raise ProblemError(f"window_dual: the shares of option {v.option} sum to {start[j].sum()!r}, "
-                                   f"not its price {v.price!r}")
-        windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, start)]
+    start = None if split is None else _given_split(variables, split)
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
     engine = _Engine(comps, oracle, const, tol, 64)
     if iterations > 1:
         engine.greedy(deadline)
-    res = wd.ascend(windows, info.horizon, const, _stage_solver(oracle, full_h, tol, 64),
-                    lambda: engine.totals()[0], deadline, tol, iterations, split=start)
+    res, _ = _run_dual(variables, oracle, full_h, info.horizon, const, tol, 64, lambda: engine.totals()[0],
+                       deadline, tol, split=start, support_size=support_size, max_iterations=iterations)
     return WindowDual(res.bound, _split_dict(variables, res.split), res.iterations, res.open_stages)
 
 
@@ -680,8 +721,10 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     """Best-first branch and bound over own-time schedules with certified bounds.
 
     Where observations stay private over several stages, the own-time relaxation is solved
-    first (docs/bounded.md): its optimum is a proven lower bound, often within a small
-    fraction of a percent, and its schedule a candidate.  Stops when optimality is proven
+    first and then raised by the window dual (docs/bounded.md): a Lagrangian split of each
+    observation's price over the stages of its window, whose value is a proven lower bound
+    (measured: within 1e-4 on single controller n = 4, delay 9 and turn-based n = 8, H = 24,
+    where the tree alone stays near 1e-3), its iterations' schedules candidates.  Stops when optimality is proven
     (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
     after ``time_limit`` seconds (None: no limit), or when ``max_nodes`` nodes are open
     (default: :data:`MAX_NODES`, fewer where a quarter of the memory budget holds fewer);
@@ -761,7 +804,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                     break
     # the greedy takes at most 30 % of what is left: the search's nodes tighten the bound
     engine.greedy(None if deadline is None else time.perf_counter() + 0.3 * max(0.0, deadline - time.perf_counter()))
-    relax_floor, dual = floor, wd.DualResult(-math.inf, [], 0, 0)
+    relax_floor, dual, dual_nodes = floor, lag.DualResult(-math.inf, [], 0, 0), 0
     if overlap:
         # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
         ddeadline = None if deadline is None else t0 + 0.8 * time_limit
@@ -780,24 +823,12 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                     ub = engine.totals()[0]
                     bar.set_postfix_str(f"window dual, gap {(ub - max(floor, best)) / abs(ub):.2e}")
                     bar.update(0)
-            solver = _stage_solver(oracle, full_h, tol, batch_nodes)
             try:
-                windows = _windows(variables, oracle, full_h, wd.SUPPORT_SIZE, ddeadline)
+                dual, dual_nodes = _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes,
+                                             lambda: engine.totals()[0], ddeadline, target, on_sets=offer)
             except DeadlineReached:
-                windows = None
-            while windows is not None:
-                got = wd.ascend(windows, H, const, solver, lambda: engine.totals()[0], ddeadline, target,
-                                on_sets=offer, split=dual.split if dual.iterations else None)
-                dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations)
-                floor = max(floor, dual.bound)
-                if (got.sets is None or floor >= engine.totals()[0] - target
-                        or (ddeadline is not None and time.perf_counter() > ddeadline)):
-                    break
-                # the ascent has stopped: support the inconsistent slots that matter most
-                wider = wd.grow(windows, got.sets, _marginal(oracle, full_h), wd.GROW_SIZE)
-                if all((a.support == b.support).all() for a, b in zip(wider, windows)):
-                    break
-                windows = wider
+                pass
+            floor = max(floor, dual.bound)
     stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor)
     if bar is not None:
         bar.close()
@@ -820,7 +851,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                        evaluated=evaluated, method="bounded", control_costs=None, total_costs=None,
                        seconds=time.perf_counter() - t0, lower_bound=lo, proven_optimal=proven,
                        full_sharing_control=full_share)
-    stats = BoundedStats(nodes=engine.nodes + relax_nodes, stage_evaluations=oracle.evaluations,
+    stats = BoundedStats(nodes=engine.nodes + relax_nodes + dual_nodes, stage_evaluations=oracle.evaluations,
                          components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped,
                          relaxation_bound=relax_floor, perspective_bounds=0 if persp is None else persp.evaluations,
                          window_bound=dual.bound, dual_iterations=dual.iterations)

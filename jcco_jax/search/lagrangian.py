@@ -1,14 +1,15 @@
-"""The window dual: a Lagrangian lower bound where observations stay private over several
-stages (docs/bounded.md, "The window dual").
+"""The window dual's Lagrangian ascent: a lower bound where observations stay private over
+several stages (docs/bounded.md, "The window dual"; run by :func:`.bounded.window_dual` and
+:func:`.bounded.bounded_search`).
 
 An own-time schedule S pays alpha_j once for observation j, but j is a slot of every stage
 of its window W_j.  Split the price over a *support* Sigma_j in W_j (always holding the own
 time): lambda_{j,h} >= 0, sum_{h in Sigma_j} lambda_{j,h} = alpha_j.  With P_h the slots
-priced above 0 at stage h and Z_h the other slots of h (shared free),
+priced above 0 at stage h and G_h the other slots of h (shared free),
 
-    J(S) >= L(lambda) = const + sum_h min over T in P_h of [ f_h(T + Z_h) + lambda_h(T) ]
+    J(S) >= L(lambda) = const + sum_h min over T in P_h of [ f_h(T + G_h) + lambda_h(T) ]
 
-(monotonicity adds Z_h; each stage then minimises alone).  The own-time relaxation is
+(monotonicity adds G_h; each stage then minimises alone).  The own-time relaxation is
 L at lambda_{j,t} = alpha_j.  Here L is raised by projected subgradient ascent: a stage's
 minimiser T_h is a supergradient of its term (1 on the slots in T_h), projected on the
 split's constraints per observation, with Polyak steps toward the best schedule's cost.
@@ -110,8 +111,17 @@ def project_split(x: np.ndarray, price: float, mask: np.ndarray) -> np.ndarray:
     v = np.asarray(x, np.float64)[mask]
     u = np.sort(v)[::-1]
     css = np.cumsum(u) - price
-    k = np.nonzero(u - css / np.arange(1, len(u) + 1) > 0)[0][-1]
+    ok = np.nonzero(u - css / np.arange(1, len(u) + 1) > 0)[0]
+    if not len(ok):                          # a price below the rounding of x: all of it on the largest
+        out = np.zeros(len(v))
+        out[int(np.argmax(v))] = price
+        y[mask] = out
+        return y
+    k = ok[-1]
     y[mask] = np.maximum(v - css[k] / (k + 1), 0.0)
+    s = y.sum()
+    if s > price:                            # rounding: a split summing above the price is not a bound
+        y *= price / s
     return y
 
 
@@ -131,7 +141,7 @@ StageSolve = Callable[[int, Dict[int, float], int, Optional[float]], Tuple[float
 def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None):
     """L(split) and the stages' minimisers: ``solve(h, prices, warm_bits, deadline)`` returns
     (proven lower bound, best value, best priced set's bits, closed) of
-    min over T in P_h of f_h(T + Z_h) + lambda_h(T).  Returns (L, sets, open stages), or None
+    min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages), or None
     where the deadline passed before every stage was solved."""
     prices = stage_prices(windows, split, H)
     total, sets, open_ = const, [], 0
