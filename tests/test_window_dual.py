@@ -89,7 +89,7 @@ def test_window_dual_at_a_split_is_its_enumerated_value(kw, rng):
         got = window_dual(p, info=info, split=split, iterations=1)
         want = _enumerated(info, f, const, split)
         assert got.iterations == 1 and got.open_stages == 0
-        assert abs(got.bound - want) <= 1e-11 * abs(want), (got.bound, want)
+        assert abs(got.bound - want) <= 1e-10 * abs(want), (got.bound, want)
         assert got.bound <= opt + 1e-12 * abs(opt)
         assert {k: v for k, v in got.split.items()} == pytest.approx(split, rel=1e-15)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False)
@@ -118,7 +118,7 @@ def test_window_dual_ascent_is_a_proof_at_its_split(kw, rng):
     for k, v in sums.items():
         assert abs(v - price[k]) <= 1e-12 * price[k]
     want = _enumerated(info, f, const, got.split)
-    assert abs(got.bound - want) <= 1e-11 * abs(want)
+    assert abs(got.bound - want) <= 1e-10 * abs(want)
     assert own - 1e-9 * abs(opt) <= got.bound <= opt + 1e-12 * abs(opt)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1)
     assert st.dual_iterations > 0 or st.relaxation_bound >= r.best_total - 1e-9 * abs(opt)
@@ -207,7 +207,7 @@ def test_stage_searches_stopped_early_and_support_growth_stay_proofs(kw, rng, mo
     got = window_dual(p, info=info, split=split, iterations=1)
     want = _enumerated(info, f, const, split)
     assert got.open_stages > 0
-    assert got.bound <= want + 1e-11 * abs(want)
+    assert got.bound <= want + 1e-10 * abs(want)
     assert window_dual(p, info=info).bound <= opt + 1e-12 * abs(opt)
     monkeypatch.undo()
     # growth: from the own-time support alone, on a problem whose own-time relaxation has a gap
@@ -227,7 +227,7 @@ def test_stage_searches_stopped_early_and_support_growth_stay_proofs(kw, rng, mo
     got = window_dual(p, info=info, support_size=0)
     assert grown and grown[0] > 0, grown
     want = _enumerated(info, f, const, got.split)
-    assert abs(got.bound - want) <= 1e-11 * abs(want)
+    assert abs(got.bound - want) <= 1e-10 * abs(want)
     assert got.bound <= opt + 1e-12 * abs(opt)
 
 

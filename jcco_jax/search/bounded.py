@@ -368,10 +368,11 @@ class _Engine:
                 heapq.heappush(c.heap, (lb,) + nd[1:7] + (True, nd[8]))
         return ready
 
-    def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf):
+    def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf, floor_slack=0.0):
         """Best first until every component is closed ('proven'), the gap (with ``floor``,
-        another proven lower bound on the total) is at most ``gap``, the deadline, or the
-        node limit; returns why it stopped."""
+        another proven lower bound on the total, ``floor_slack`` below what its own
+        tolerances allow) is at most ``gap``, the deadline, or the node limit; returns why
+        it stopped."""
         oracle, tol = self.oracle, self.tol
         self.roots(deadline)
         last_bar = 0.0
@@ -393,7 +394,7 @@ class _Engine:
                 last_bar = now
             if not open_comps:
                 return "proven"
-            if ub - lo <= self.tol * len(self.comps):
+            if ub - lo <= self.tol * len(self.comps) or ub - floor <= self.tol * len(self.comps) + floor_slack:
                 return "proven"
             if gap > 0 and (ub - lo) <= gap * abs(ub):
                 return "gap"
@@ -519,8 +520,9 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
     """The window dual's stage minimisation (:func:`.lagrangian.dual_value`): a one-stage
     search over the priced slots with the rest of the stage shared free, started from the
     warm set; returns (proven lower bound, best value, best set's bits with the free slots,
-    closed).  ``tol`` is the prune tolerance of each stage (the caller's divided by the
-    stages); ``counter[0]`` counts the nodes expanded."""
+    closed).  ``tol`` is the prune tolerance; the lower bound returned is the search's less
+    ``tol`` (a node within it of the best was pruned); ``counter[0]`` counts the nodes
+    expanded."""
 
     def solve(h, prices, warm, deadline):
         pos = sorted(prices)
@@ -530,7 +532,7 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
         c = _Component([h], [[(0, 1 << b)] for b in pos], [prices[b] for b in pos], pos, base=[base])
         eng = _Engine([c], oracle, 0.0, tol, batch_nodes)
         if not c.K:
-            return c.best, c.best, base, True
+            return c.best, c.best, base, True            # no variable: exact
         w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
         try:
             c.offer(eng.value(c, w, deadline), w)
@@ -539,7 +541,8 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
             return -math.inf, math.inf, base, False
         finally:
             counter[0] += eng.nodes
-        return eng.totals()[1], c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), stopped == "proven"
+        # less the prune tolerance: nodes within it of the best were pruned, so the minimum may be that lower
+        return eng.totals()[1] - tol, c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), stopped == "proven"
 
     return solve
 
@@ -568,7 +571,7 @@ def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, dead
     (:class:`.lagrangian.DualResult` with the iterations summed, nodes expanded); raises
     DeadlineReached if the supports' stage values do not fit before the deadline."""
     counter = [0]
-    solver = _stage_solver(oracle, full_h, tol / max(1, H), batch_nodes, counter)
+    solver = _stage_solver(oracle, full_h, tol, batch_nodes, counter)
     windows = _windows(variables, oracle, full_h, support_size, deadline)
     if split is not None:
         windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
@@ -652,7 +655,8 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     if iterations > 1:
         engine.greedy(deadline)
     res, _ = _run_dual(variables, oracle, full_h, info.horizon, const, tol, 64, lambda: engine.totals()[0],
-                       deadline, tol, split=start, support_size=support_size, max_iterations=iterations)
+                       deadline, tol * (1 + info.horizon), split=start, support_size=support_size,
+                       max_iterations=iterations)
     return WindowDual(res.bound, _split_dict(variables, res.split), res.iterations, res.open_stages)
 
 
@@ -808,7 +812,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     if overlap:
         # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
         ddeadline = None if deadline is None else t0 + 0.8 * time_limit
-        target = max(gap * abs(engine.totals()[0]), tol * len(comps))
+        target = max(gap * abs(engine.totals()[0]), tol * (len(comps) + H))
         if floor < engine.totals()[0] - target:
             def offer(sets, best):                        # each iteration's own-time choices, costed
                 x = [sets[v.stages[0]] >> v.bits[0] & 1 for v in variables]
@@ -829,7 +833,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
             except DeadlineReached:
                 pass
             floor = max(floor, dual.bound)
-    stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor)
+    # the dual's stage values are each less their prune tolerance: H tol below the others
+    stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor, floor_slack=tol * H if dual.iterations else 0.0)
     if bar is not None:
         bar.close()
 

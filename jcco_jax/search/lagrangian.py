@@ -35,8 +35,9 @@ __all__ = ["Window", "DualResult", "support", "grow", "project_split", "stage_pr
 #: ones whose sharing matters most at that stage (measured: 8 closed the gap of single
 #: controller n = 4, delay 9, H = 24 to 1.4e-5 in 2 s; every slot priced, 3e-5 in 95 s).
 SUPPORT_SIZE = 8
-#: Slots per stage added to the support each time the ascent stops (:func:`grow`).
-GROW_SIZE = 4
+#: Slots per stage added to the support each time the ascent stops (:func:`grow`; 4 made the
+#: stage searches of turn-based n = 8 slow: seed 3 gap 1.4e-4 at 60 s, 5.6e-5 with 2).
+GROW_SIZE = 2
 #: Subgradient steps at most.
 MAX_ITERATIONS = 200
 
