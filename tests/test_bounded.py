@@ -375,7 +375,8 @@ def test_time_limit_is_kept_once_compiled(rng):
     """A search stopped by its time limit returns within 50 % of it (a loaded CI machine), with a raw bound below
     the incumbent.  The first call (stopped at once) compiles one oracle batch size only; the
     second must not compile the other (seconds) inside its 2 s."""
-    p = random_problem(np.random.default_rng(5), "turn_based", n=5, H=10, alpha=0.005)
+    # n = 8, H = 16: the window dual proves n = 5, H = 10 in 0.4 s; this one has gap 2.5e-3 at 2 s
+    p = random_problem(np.random.default_rng(5), "turn_based", n=8, H=16, alpha=0.005)
     bounded_search(p, time_limit=1e-9, progress=False)                  # the filter, one batch size
     t0 = time.perf_counter()
     r, st = bounded_search(p, time_limit=2.0, progress=False, batch_nodes=2)       # small batches

@@ -70,6 +70,8 @@ def test_not_partially_nested_is_refused(rng):
         jcco_jax.structure.require_conditions(p)
     with pytest.raises(ProblemError, match="not partially nested"):
         jcco_jax.exhaustive_search(p)
+    with pytest.raises(ProblemError, match="not partially nested"):
+        jcco_jax.search.window_dual(p)
 
 
 def test_assumption_3_is_refused(rng):

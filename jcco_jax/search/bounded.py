@@ -516,7 +516,7 @@ def _perspective_oracle(data, info, comps, perspective):
 DUAL_STAGE_NODES = 20_000
 
 
-def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
+def _stage_solver(oracle, full_h, tol, batch_nodes, counter):
     """The window dual's stage minimisation (:func:`.lagrangian.dual_value`): a one-stage
     search over the priced slots with the rest of the stage shared free, started from the
     warm set; returns (proven lower bound, best value, best set's bits with the free slots,
@@ -536,7 +536,7 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter, max_open=None):
         w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
         try:
             c.offer(eng.value(c, w, deadline), w)
-            stopped = eng.search(deadline, 0.0, DUAL_STAGE_NODES if max_open is None else max_open)
+            stopped = eng.search(deadline, 0.0, DUAL_STAGE_NODES)
         except DeadlineReached:
             return -math.inf, math.inf, base, False
         finally:
@@ -631,7 +631,8 @@ def _given_split(variables, split):
 @x64
 def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
                 split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = lag.MAX_ITERATIONS,
-                support_size: int = lag.SUPPORT_SIZE, time_limit: Optional[float] = None) -> WindowDual:
+                support_size: int = lag.SUPPORT_SIZE, time_limit: Optional[float] = None,
+                check: bool = True) -> WindowDual:
     """The window dual's lower bound on the optimal total cost, as :func:`bounded_search`
     computes it (docs/bounded.md).
 
@@ -643,10 +644,16 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     given shares) grown each time it stops.  ``time_limit``: seconds for the ascent (the
     setup's stage values are computed first).
 
+    Host-side (a search over stage values computed by the jitted stage oracle): not for use
+    under ``jit``, ``grad`` or ``vmap``.
+
     Raises:
         ProblemError: a share negative or not finite, outside the option's window, or shares
-            not summing to the option's price (relative 1e-9).
+            not summing to the option's price (relative 1e-9); with ``check``, the paper's
+            conditions (as :func:`bounded_search`).
     """
+    if check:
+        require_conditions(problem)
     info = info or compile_structure(problem)
     const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data = _setup(problem, info)
     start = None if split is None else _given_split(variables, split)
@@ -728,8 +735,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     first and then raised by the window dual (docs/bounded.md): a Lagrangian split of each
     observation's price over the stages of its window, whose value is a proven lower bound
     (measured: within 1e-4 on single controller n = 4, delay 9 and turn-based n = 8, H = 24,
-    where the tree alone stays near 1e-3), its iterations' schedules candidates.  Stops when optimality is proven
-    (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
+    where the tree alone stays near 1e-3), its iterations' schedules candidates.  Stops when
+    optimality is proven (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
     after ``time_limit`` seconds (None: no limit), or when ``max_nodes`` nodes are open
     (default: :data:`MAX_NODES`, fewer where a quarter of the memory budget holds fewer);
     the result always carries the best schedule found and a proven lower bound on the

@@ -65,23 +65,27 @@ class DualResult(NamedTuple):
     sets: Optional[List[int]] = None
 
 
+def _top_per_stage(candidates: Dict[int, List[Tuple[float, int, int]]], size: int, sup: List[np.ndarray]):
+    """Per stage, support the ``size`` candidates (marginal, variable, window position) with
+    the largest positive marginal (ties: lower variable first); ``sup`` is changed."""
+    for items in candidates.values():
+        items.sort(key=lambda x: (-x[0], x[1]))
+        for gain, j, r in items[:size]:
+            if gain > 0:
+                sup[j][r] = True
+    return sup
+
+
 def support(stages: Sequence[Tuple[int, ...]], bits: Sequence[Tuple[int, ...]], marginal: Callable[[int, int], float],
             size: int = SUPPORT_SIZE) -> List[np.ndarray]:
     """Per variable, the stages of its window that get a share: its own time, and every later
     stage h where its slot is among the ``size`` with the largest positive ``marginal(h, bit)``
     (the rise of f_h when that slot alone is withheld from full sharing)."""
-    out = [np.zeros(len(st), bool) for st in stages]
-    per_stage: Dict[int, List[Tuple[float, int, int]]] = {}
+    candidates: Dict[int, List[Tuple[float, int, int]]] = {}
     for j, (st, bt) in enumerate(zip(stages, bits)):
-        out[j][0] = True
         for r in range(1, len(st)):
-            per_stage.setdefault(st[r], []).append((marginal(st[r], bt[r]), j, r))
-    for h, items in per_stage.items():
-        items.sort(key=lambda x: (-x[0], x[1]))
-        for gain, j, r in items[:size]:
-            if gain > 0:
-                out[j][r] = True
-    return out
+            candidates.setdefault(st[r], []).append((marginal(st[r], bt[r]), j, r))
+    return _top_per_stage(candidates, size, [np.eye(1, len(st), dtype=bool)[0] for st in stages])
 
 
 def grow(windows: Sequence[Window], sets: Sequence[int], marginal: Callable[[int, int], float],
@@ -90,19 +94,14 @@ def grow(windows: Sequence[Window], sets: Sequence[int], marginal: Callable[[int
     not consistent (the observation is not shared at its own time by that stage's minimiser,
     yet shared free at a later stage off the support), the ones with the largest positive
     ``marginal(h, bit)`` first."""
-    per_stage: Dict[int, List[Tuple[float, int, int]]] = {}
+    candidates: Dict[int, List[Tuple[float, int, int]]] = {}
     for j, w in enumerate(windows):
         if sets[w.stages[0]] >> w.bits[0] & 1:
             continue
         for r in range(1, len(w.stages)):
             if not w.support[r]:
-                per_stage.setdefault(w.stages[r], []).append((marginal(w.stages[r], w.bits[r]), j, r))
-    sup = [w.support.copy() for w in windows]
-    for items in per_stage.values():
-        items.sort(key=lambda x: (-x[0], x[1]))
-        for gain, j, r in items[:size]:
-            if gain > 0:
-                sup[j][r] = True
+                candidates.setdefault(w.stages[r], []).append((marginal(w.stages[r], w.bits[r]), j, r))
+    sup = _top_per_stage(candidates, size, [w.support.copy() for w in windows])
     return [w._replace(support=m) for w, m in zip(windows, sup)]
 
 
@@ -141,8 +140,8 @@ StageSolve = Callable[[int, Dict[int, float], int, Optional[float]], Tuple[float
 
 def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None):
     """L(split) and the stages' minimisers: ``solve(h, prices, warm_bits, deadline)`` returns
-    (proven lower bound, best value, best priced set's bits, closed) of
-    min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages), or None
+    (proven lower bound, best value, the best set's bits (the free slots G_h may be included),
+    closed) of min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages), or None
     where the deadline passed before every stage was solved."""
     prices = stage_prices(windows, split, H)
     total, sets, open_ = const, [], 0
