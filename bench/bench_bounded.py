@@ -53,11 +53,12 @@ RANDOM_FAMILIES = {
 }
 
 
-def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int = 2, dx=None):
+def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int = 2, dx=None, price=None):
     """A random instance unlike the bench's: A with off-diagonal coupling (spectral radius
     drawn in 0.8..1.1), d_x drawn in 1..3 unless given, B, E normal (B zero where the
     structure lets an agent not act), observation noise variances in 0.2..2, one price per
-    agent log-uniform in [0.005, 1]."""
+    agent log-uniform in [0.005, 1] (drawn, then replaced by ``price`` for every agent if
+    given: the same system)."""
     rng = np.random.default_rng(10_000 + seed)
     dx = int(rng.integers(1, 4)) if dx is None else dx
     A = np.empty((H, dx, dx))
@@ -86,15 +87,19 @@ def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int
         Q1=np.stack([psd(dx, 0.5) for _ in range(H + 1)]), Q2=np.stack([np.diag(rng.uniform(0.5, 1.5, size=n))
                                                                          for _ in range(H)]),
         obs_dims=[1] * n, control_dims=[1] * n, baseline=baseline,
-        alpha=[float(x) for x in np.exp(rng.uniform(np.log(0.005), np.log(1.0), size=n))],
-        name=f"random {structure} n={n} H={H} dx={dx} seed={seed}")
+        alpha=[float(x) if price is None else float(price)
+               for x in np.exp(rng.uniform(np.log(0.005), np.log(1.0), size=n))],
+        name=f"random {structure} n={n} H={H} dx={dx} seed={seed}" + ("" if price is None else f" price={price:g}"))
 
 
-def random_family(name: str, count: int, seed: int, time_limit: float) -> None:
+def random_family(name: str, count: int, seed: int, time_limit: float, price=None, dx=None) -> None:
     """One family's instances (in this process) and its summary line."""
     gaps, times, proven = [], [], 0
     for k in range(count):
-        p = random_family_instance(seed + k, **RANDOM_FAMILIES[name])
+        kw = dict(RANDOM_FAMILIES[name], price=price)
+        if dx is not None:
+            kw["dx"] = dx
+        p = random_family_instance(seed + k, **kw)
         r, st = bounded_search(p, time_limit=time_limit, progress=False)
         gap = 0.0 if r.proven_optimal else (r.best_total - r.lower_bound) / r.best_total
         gaps.append(gap)
@@ -115,17 +120,21 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--alpha", type=float, default=0.1)
     ap.add_argument("--random", type=int, default=0, metavar="N", help="N random instances per family")
+    ap.add_argument("--price", type=float, default=None, help="random instances: one price for every agent")
+    ap.add_argument("--dx", type=int, default=None, help="random instances: the state's dimension")
     ap.add_argument("--family", default=None, help=argparse.SUPPRESS)    # one family, in this process
     a = ap.parse_args()
     if a.family:
-        random_family(a.family, a.random, a.seed, a.time_limit)
+        random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx)
         return
     if a.random:
         for name in RANDOM_FAMILIES:
             if a.only and name not in a.only:
                 continue
+            extra = (["--price", str(a.price)] if a.price is not None else []) + \
+                (["--dx", str(a.dx)] if a.dx is not None else [])
             subprocess.run([sys.executable, __file__, "--random", str(a.random), "--family", name,
-                            "--seed", str(a.seed), "--time-limit", str(a.time_limit)], check=True)
+                            "--seed", str(a.seed), "--time-limit", str(a.time_limit)] + extra, check=True)
         return
     for name, kw in FAMILIES.items():
         if a.only and name not in a.only:

@@ -225,7 +225,10 @@ def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, perspective, rng)
         # where no raised node is within 1 % of its minimum, the 1 % check is the kernel's
         # (exact where every price is 0), below
         assert close >= 1 or kw["structure"] == "one_step_delay", (raised, close)
-        _perspective_kernel_against_enumeration(p, info, f, rng)
+        diag = _perspective_kernel_against_enumeration(p, info, f, rng)
+        # N = Cov(Z | X) is diagonal at some stages of sc3, tb and release (where the two nu
+        # must agree) and not at the others (osd's two-component observation is correlated)
+        assert diag.any() != (kw["structure"] == "one_step_delay"), diag
 
 
 def _perspective_kernel_against_enumeration(p, info, f, rng):
@@ -234,8 +237,10 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
     f_h(I + T) + lambda(T), enumerated from the decomposition's tables, within 1e-9
     relative, run to convergence, stopped early at a target, and started from a random
     point with a wrong curvature (the certificate holds at any point); with every price 0
-    it equals f_h(I + F) (the relaxation is exact there: a 1 % inflation fails).  Batches
-    of 4, the search's compiled size."""
+    it equals f_h(I + F) (the relaxation is exact there: a 1 % inflation fails); each with
+    nu from the node's eigenvalue and from the stage's nu0, which agree where the stage's
+    N = Cov(Z | X) is diagonal (returned: those rows).  Batches of 4, the search's compiled
+    size."""
     from jcco_jax.search.perspective import _bounds_jit, perspective_data
     _, data = stage_data(p, info)
     pd = perspective_data(data)
@@ -270,16 +275,22 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
               "early": (0.9 * exact, -inf, z, np.zeros(B)),
               "random start": (inf, -inf, rng.normal(size=z.shape), np.full(B, 0.01))}
     got = {}
-    for name, extra in starts.items():
-        out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400)[0])
-               for i in range(0, B, 4)]
-        got[name] = np.concatenate(out)
+    for per_node in (True, False):             # nu from each node's eigenvalue, or the stage's nu0
+        for name, extra in starts.items():
+            out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400,
+                                          per_node_nu=per_node)[0]) for i in range(0, B, 4)]
+            got[name, per_node] = np.concatenate(out)
     scale = np.abs(exact)
     for name, g in got.items():
         assert np.all(np.isfinite(g)), name             # it applies (noise on every observation)
         assert np.all(g <= exact + 1e-9 * scale), (name, np.max((g - exact) / scale))
     zero = np.array([not np.any(r[2]) for r in rows])
-    np.testing.assert_allclose(got["converged"][zero], f_all[zero], rtol=1e-7, atol=1e-12)
+    for per_node in (True, False):
+        np.testing.assert_allclose(got["converged", per_node][zero], f_all[zero], rtol=1e-7, atol=1e-12)
+    # where the stage's N = Cov(Z | X) is diagonal the stage's nu0 is the per-node nu: the same bounds
+    diag = np.asarray(pd.n0_diag)[hs] > 0
+    np.testing.assert_allclose(got["converged", False][diag], got["converged", True][diag], rtol=1e-6)
+    return diag
 
 
 @pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)
@@ -434,3 +445,85 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
     capped = StageOracle(full.data, full.m)
     capped.sizes = (2,)
     np.testing.assert_allclose(capped.values(items), full.values(items), rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("kw", [CASES[2], CASES[3]], ids=["sc3", "tb"])
+def test_exclusion_chain_children_partition_the_node(kw, rng):
+    """The children of a node expanded with an exclusion chain of any width (the node
+    sharing v_r and none of v_d..v_{r-1}, for r in the chain, and the node sharing none of
+    them) hold each of the node's schedules exactly once, their masks are those of the
+    schedules they hold (rebuilt here from the variables' windows), and the chain's node
+    doubles its width up to the cap.  Enumerated over every node of a depth and 16 random
+    choices at widths 1..K."""
+    from jcco_jax.search.bounded import _setup
+    p = _case(rng, kw, 0.05)
+    info = jcco_jax.compile_structure(p)
+    _, _, variables, full_h, comps, *_ = _setup(p, info)
+    c = max(comps, key=lambda c: c.K)
+    K = c.K
+    assert K >= 6
+
+    loc = {h: s for s, h in enumerate(c.stages)}
+
+    def masks(bits):                      # the stage masks of the schedule ``bits``, from the windows
+        m = [0] * len(c.stages)
+        for d in range(K):
+            if bits >> d & 1:
+                v = variables[c.option[d]]
+                for h, b in zip(v.stages, v.bits):
+                    m[loc[h]] |= 1 << b
+        return tuple(m)
+
+    checked = 0
+    for d in range(K):
+        for chosen in rng.choice(1 << d, size=min(16, 1 << d), replace=False):
+            chosen = int(chosen)
+            free = ((1 << K) - 1) ^ ((1 << d) - 1)
+            I, U = masks(chosen), masks(chosen | free)
+            aI = sum(c.price[k] for k in range(d) if chosen >> k & 1)
+            parent = {chosen | t for t in range(1 << K) if t & ((1 << d) - 1) == 0}
+            for width in range(1, K - d + 2):
+                kids = c.expand(d, I, U, aI, chosen, width, chain=8)
+                seen = []
+                for dd, Ik, Uk, aIk, ch, w in kids:
+                    kfree = ((1 << K) - 1) ^ ((1 << dd) - 1)
+                    assert ch & kfree == 0 and ch & ((1 << d) - 1) == chosen
+                    assert (Ik, Uk) == (masks(ch), masks(ch | kfree))
+                    assert abs(aIk - sum(c.price[k] for k in range(dd) if ch >> k & 1)) <= 1e-15
+                    seen += [ch | t for t in range(1 << K) if t & ((1 << dd) - 1) == 0]
+                assert len(seen) == len(set(seen)) and set(seen) == parent, (d, width)
+                assert len(kids) == min(width, K - d) + 1
+                assert [k[5] for k in kids] == [1] * (len(kids) - 1) + [min(2 * width, 8)]
+                checked += 1
+    assert checked > 50
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_exclusion_chains_prove_the_optimum_with_the_monotone_bound(kw, rng):
+    """With exclusion chains (width up to 8) in every component and the monotone bound only,
+    the search proves the decomposition's optimum on every structure (the chains are used
+    with the perspective bound by default: tested at two prices above, and here without it)."""
+    from jcco_jax.search.bounded import _Engine, _setup
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    exact = jcco_jax.decomposition_search(p, info=info)
+    from jcco_jax.search.bounded import _Component
+    const, oracle, _, _, comps, _, _, _, tol, _ = _setup(p, info)
+    engine = _Engine(comps, oracle, const, tol, 4, None, chain=8)
+    assert engine.chain == 8
+    widths = []
+    expand = _Component.expand
+
+    def recording(self, d, I, U, aI, chosen, width=1, chain=1):
+        widths.append(width)
+        return expand(self, d, I, U, aI, chosen, width, chain)
+
+    _Component.expand = recording
+    try:
+        assert engine.search(None, 0.0, 10 ** 6) == "proven"
+    finally:
+        _Component.expand = expand
+    ub, _ = engine.totals()
+    assert abs(ub - exact.best_total) <= 1e-9 * abs(exact.best_total)
+    if max(c.K for c in comps) >= 6:                     # trees deep enough to chain
+        assert max(widths) > 1, widths

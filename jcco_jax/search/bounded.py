@@ -25,7 +25,10 @@ is the larger.  Every node also gives two schedules' exact costs (S = I and S = 
 the incumbent.  In components of one stage with many variables the stage term is also
 bounded by the perspective relaxation of the stage's team problem (:mod:`.perspective`,
 computed when a node is popped; the larger bound is used).  Nodes are expanded best-first, their stage values computed in batches by
-the jitted stage oracle (:mod:`.stage`), until every node is pruned (proven optimal), a
+the jitted stage oracle (:mod:`.stage`); with the perspective bound, a node reached by
+excluding is expanded along an *exclusion chain* (:meth:`_Component.expand`: the children
+sharing one of its next w variables and the node sharing none, w doubling), so the bounds
+of a long chain are computed in batches rather than one level at a time; until every node is pruned (proven optimal), a
 time limit, or a node limit; the answer then carries the lower bound and its gap.  The
 lower bound is returned raw (never clamped to the incumbent), and the time limit is kept by
 the oracle's deadline (:class:`.stage.DeadlineReached`; popped nodes go back on the heap).
@@ -62,6 +65,10 @@ DEFAULT_TIME_LIMIT = 60.0
 #: Open nodes held at most (about 0.5 kB each); past it the search stops with its bound.
 MAX_NODES = 2_000_000
 _PRUNE_RTOL = 1e-12
+#: Where the perspective bound is used, an exclusion child is expanded into up to twice its
+#: parent's chain (1, 2, 4, ... up to this): the children that share one of the next
+#: variables, and the node that shares none of them (docs/bounded.md, "The search").
+CHAIN_MAX = 32
 
 
 class BoundedStats(NamedTuple):
@@ -216,6 +223,24 @@ class _Component:
             lb = max(lb, tot)
         return lb
 
+    def expand(self, d, I, U, aI, chosen, width=1, chain=1):
+        """The children of the node at depth d (masks I, U, price alpha(I) = aI, bits
+        ``chosen``): for r = d .. d + width - 1, the node sharing v_r and none of v_d..v_{r-1};
+        then the node sharing none of v_d..v_{d+width-1}.  Their schedule sets partition
+        the node's (width 1: the binary tree's two children; every child is a node of the
+        binary tree).  Returns (depth, I, U, alpha(I), chosen, width) per child; the last,
+        the exclusion chain's, has width min(2 width, chain), the others 1."""
+        kids = []
+        for r in range(d, min(d + max(1, width), self.K)):
+            I_in, U_out = list(I), list(U)
+            for s, bit in self.touch[r]:
+                I_in[s] |= bit
+                U_out[s] &= ~bit
+            kids.append((r + 1, tuple(I_in), U, aI + self.price[r], chosen | (1 << r), 1))
+            U = tuple(U_out)
+        kids.append((min(d + max(1, width), self.K), I, U, aI, chosen, min(2 * max(1, width), chain)))
+        return kids
+
     def lower(self):
         if self.closed or not self.heap:
             return self.best
@@ -237,9 +262,11 @@ class _Engine:
     """Greedy incumbents and best-first branch and bound over a list of components that
     share one stage oracle; ``const`` is added to every total."""
 
-    def __init__(self, comps, oracle, const, tol, batch_nodes, persp=None):
+    def __init__(self, comps, oracle, const, tol, batch_nodes, persp=None, chain=None):
         self.comps, self.oracle, self.const, self.tol, self.batch = comps, oracle, const, tol, batch_nodes
         self.persp = persp                       # a PerspectiveOracle, or None (monotonicity only)
+        # the longest exclusion chain expanded at once (1: the binary tree)
+        self.chain = max(1, int(chain if chain is not None else (CHAIN_MAX if persp is not None else 1)))
         self.nodes = 0
         self.costed = 0
         self.seq = itertools.count()
@@ -315,7 +342,7 @@ class _Engine:
             fU = [oracle.get(h, m) for h, m in zip(c.stages, U0)]
             c.offer(sum(fI), 0)
             c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
-            heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0, False, None))
+            heapq.heappush(c.heap, (c.bound(0, fI, fU, I0, U0, 0.0), next(self.seq), 0, I0, U0, 0.0, 0, False, None, 1))
 
     def _stage_values(self, c, I, U):
         return ([self.oracle.get(h, m) for h, m in zip(c.stages, I)],
@@ -344,7 +371,7 @@ class _Engine:
             return popped
         keys, goals, parents, work = [], {}, {}, []
         for c, nd in need:
-            _, _, d, I, U, aI, _, _, pkeys = nd
+            _, _, d, I, U, aI, _, _, pkeys, _ = nd
             fI, fU = self._stage_values(c, I, U)
             nkeys = c.persp_keys(I, U)
             work.append((c, nd, nkeys, fI, fU))
@@ -365,7 +392,7 @@ class _Engine:
         for c, nd, nkeys, fI, fU in work:
             lb = self.persp_bound(c, nd, nkeys, fI, fU)
             if lb < c.best - self.tol:
-                heapq.heappush(c.heap, (lb,) + nd[1:7] + (True, nd[8]))
+                heapq.heappush(c.heap, (lb,) + nd[1:7] + (True,) + nd[8:])
         return ready
 
     def search(self, deadline, gap, max_nodes, bar=None, floor=-math.inf, floor_slack=0.0):
@@ -421,18 +448,15 @@ class _Engine:
                     heapq.heappush(c.heap, node)
                 return "time limit"
             children, req = [], []
-            for c, (plb, _, d, I, U, aI, chosen, _, _) in popped:
+            for c, node in popped:
+                plb, _, d, I, U, aI, chosen = node[:7]
+                width = node[9]
                 pk = c.persp_keys(I, U) if self.persp is not None else None
                 self.nodes += 1
-                tl = c.touch[d]
-                I_in, U_out = list(I), list(U)
-                for s, bit in tl:
-                    I_in[s] |= bit
-                    U_out[s] &= ~bit
-                I_in, U_out = tuple(I_in), tuple(U_out)
-                children.append((c, d + 1, I_in, U, aI + c.price[d], chosen | (1 << d), plb, pk))
-                children.append((c, d + 1, I, U_out, aI, chosen, plb, pk))
-                req += [(c.stages[s], I_in[s]) for s, _ in tl] + [(c.stages[s], U_out[s]) for s, _ in tl]
+                for kid in c.expand(d, I, U, aI, chosen, width, self.chain):
+                    children.append((c,) + kid[:5] + (plb, pk, kid[5]))
+                    req += [(c.stages[s], m) for s in range(len(c.stages)) for m in (kid[1][s], kid[2][s])
+                            if m != I[s] and m != U[s]]
             try:
                 oracle.ensure(req, deadline)
             except DeadlineReached:                    # the popped nodes go back: the bound stays proven
@@ -441,7 +465,7 @@ class _Engine:
                 self.nodes -= len(popped)
                 return "time limit"
             self.costed += 2 * len(children)
-            for c, d, I, U, aI, chosen, plb, pk in children:
+            for c, d, I, U, aI, chosen, plb, pk, width in children:
                 fI = [oracle.get(h, m) for h, m in zip(c.stages, I)]
                 c.offer(aI + sum(fI), chosen)
                 if d == c.K or I == U:
@@ -451,7 +475,7 @@ class _Engine:
                 c.offer(aI + sum(c.price[d:]) + sum(fU), chosen | rest)
                 lb = max(c.bound(d, fI, fU, I, U, aI), plb)       # a child's schedules are its parent's
                 if lb < c.best - tol:
-                    heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen, False, pk))
+                    heapq.heappush(c.heap, (lb, next(self.seq), d, I, U, aI, chosen, False, pk, width))
 
 
 def _setup(problem, info, deadline=None):
@@ -714,12 +738,7 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
                 count += 1
                 if d == c.K:
                     continue
-                I_in, U_out = list(I), list(U)
-                for s_, bit in c.touch[d]:
-                    I_in[s_] |= bit
-                    U_out[s_] &= ~bit
-                nxt.append((None, None, d + 1, tuple(I_in), U, aI + c.price[d], chosen | (1 << d), False, None))
-                nxt.append((None, None, d + 1, I, tuple(U_out), aI, chosen, False, None))
+                nxt += [(None, None) + kid[:5] for kid in c.expand(d, I, U, aI, chosen)]
             level = nxt
     return out
 

@@ -60,6 +60,11 @@ class PerspectiveData(NamedTuple):
     col_slot:(H, n) int slot of each Z component (m for the state's and padding).
     fr, fc, fon: (H, n_q) the own entries as lists (for the exact own-entry solve).
     comp, comp_on: (H, m, d) the slots' components (for conditioning on I).
+    nu0:     (H, n) t_h diag(N_h), N_h = Cov(Z_h | X_h) with no slot shared and t_h the least
+             eigenvalue of N_h scaled to unit diagonal (0 on the state's and noise-free
+             components): N_h >= diag(nu0_h), and so is N_h conditioned on any shared slots.
+    n0_diag: (H,) 1 where N_h is diagonal within 1e-9 (scaled; there t_h ~ 1 and nu0 is as
+             strong as the per-node eigenvalue, see :func:`perspective_bounds`).
     """
 
     Sigma: Float[Arr, "H n n"]
@@ -74,6 +79,8 @@ class PerspectiveData(NamedTuple):
     fon: Float[Arr, "H nq"]
     comp: Int[Arr, "H m d"]
     comp_on: Float[Arr, "H m d"]
+    nu0: Float[Arr, "H n"]
+    n0_diag: Float[Arr, "H"]
 
 
 def perspective_data(stage) -> PerspectiveData:
@@ -87,7 +94,22 @@ def perspective_data(stage) -> PerspectiveData:
     lam_ok = np.zeros(H)
     own = np.zeros((H, du, n))
     col_slot = np.full((H, n), m, np.int64)
+    nu0 = np.zeros((H, n))
+    n0_diag = np.ones(H)
+    dx = K.shape[-1]
     for h in range(H):
+        # the separable part's variances, once per stage (an eigenvalue per bound cost as
+        # much as the rest of a warm-started bound's setup): N >= t diag(N) for N = Cov(Z | X)
+        N = np.asarray(condition(jnp.asarray(Sigma[h]), jnp.arange(dx), jnp.ones(dx), RTOL))
+        dN = np.diagonal(N)
+        real = dN > RTOL * np.maximum(np.diagonal(Sigma[h]), _TINY) + _TINY
+        real[:dx] = False
+        if real.any():
+            sd = np.sqrt(dN[real])
+            Nn = N[np.ix_(real, real)] / sd[:, None] / sd[None, :]
+            t = float(np.clip(np.linalg.eigvalsh(0.5 * (Nn + Nn.T))[0], 0.0, 1.0)) * (1.0 - 1e-9)
+            nu0[h, real] = t * dN[real]
+            n0_diag[h] = float(np.max(np.abs(Nn - np.diag(np.diagonal(Nn))), initial=0.0) <= 1e-9)
         L = 0.5 * (Lam[h] + Lam[h].T)
         w, V = np.linalg.eigh(L)
         if w.size and w[0] > 1e-10 * max(w[-1], _TINY):
@@ -100,11 +122,11 @@ def perspective_data(stage) -> PerspectiveData:
                 if comp_on[h, b, c] > 0:
                     col_slot[h, comp[h, b, c]] = b
     return PerspectiveData(*(jnp.asarray(x) for x in (Sigma, Lam, K, Lam_inv, lam_ok, own, col_slot,
-                                                      fr, fc, fon, comp, comp_on)))
+                                                      fr, fc, fon, comp, comp_on, nu0, n0_diag)))
 
 
 def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
-               iterations: int, rtol: float):
+               iterations: int, rtol: float, per_node_nu: bool = True):
     """The certified bound for one (stage, I, F, lambda): shared, free (m,) 0/1 masks over
     the slots of stage h, price (m,) >= 0; target, floor: scalars (iterate until the bound
     reaches target or the relaxed objective falls below floor); Sy_start (du, n), L_start
@@ -116,17 +138,22 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
     fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
     n, dx = Sig0.shape[0], K.shape[1]
     Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
-    # nu: the variance of each component the state does not explain, scaled so that
-    # N >= diag(nu) (N the covariance of Z given the state)
+    # nu: a part of each free component's variance the state does not explain, with
+    # N >= diag(nu) (N the covariance of Z given the state and I)
     N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
     dN = jnp.diagonal(N)
     real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
-    sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
-    Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
-    t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
     slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0          # (n,)
-    lam_c = jnp.concatenate([price, jnp.zeros(1, price.dtype)])[cs]
-    nu = jnp.where(slot_free & real, t * dN, 0.0)
+    if per_node_nu:
+        # t diag(N), t the least eigenvalue of N scaled to unit diagonal
+        sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
+        Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
+        t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
+        nu = jnp.where(slot_free & real, t * dN, 0.0)
+    else:
+        # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
+        # v' diag(nu0) v (w on I's components), no eigenvalue per node
+        nu = jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0)
     gated = (1.0 - own) * slot_free[None, :]                                       # (du, n)
     # applicable: Lambda PD, and every free component still uncertain after I (a column
     # of W that matters) has a positive nu: a column without one (a noise-free observation)
@@ -176,13 +203,16 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
         w = hess_q(v)
         return w / jnp.maximum(jnp.sqrt(jnp.sum(w * w)), _TINY)
 
-    def estimate():
-        v = jax.lax.fori_loop(0, _POWER, power, gated / jnp.maximum(jnp.sqrt(jnp.sum(gated)), 1.0))
+    def estimate(count):
+        # a loop whose trip count is a value, not a cond: under vmap a cond runs both
+        # branches, and the power iteration is most of a warm-started bound's cost
+        v = jax.lax.fori_loop(0, count, power, gated / jnp.maximum(jnp.sqrt(jnp.sum(gated)), 1.0))
         lam_a = jnp.sqrt(jnp.sum(hess_q(v) ** 2))              # largest eigenvalue of M^{-1} Hess q
         return jnp.maximum(lam_a - 2.0, 1e-3 * lam_a)          # of M^{-1} Hess r, Hess r = Hess q - 2 M
 
     # a child's curvature is at most its parent's (fewer free entries, a conditioned Sigma)
-    L = jax.lax.cond(L_start > 0, lambda: L_start / STEP_SAFETY, estimate)       # L_start: 1 / its step
+    warm = L_start > 0
+    L = jnp.where(warm, L_start / STEP_SAFETY, estimate(jnp.where(warm, 0, _POWER)))   # L_start: 1 / its step
     tau0 = 1.0 / jnp.maximum(STEP_SAFETY * L, 1e-300)
     a = jnp.sqrt(jnp.maximum(jnp.concatenate([price, jnp.zeros(1, price.dtype)]), 0.0))
 
@@ -263,22 +293,25 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
 def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
                        price: Float[Arr, "B m"], target: Float[Arr, "B"], floor: Float[Arr, "B"],
                        Sy_start: Float[Arr, "B du n"], L_start: Float[Arr, "B"],
-                       iterations: int = ITERATIONS, rtol: float = RTOL):
+                       iterations: int = ITERATIONS, rtol: float = RTOL, per_node_nu: bool = True):
     """Certified lower bounds of min_{T in F} f_h(I + T) + lambda(T) for a batch: h (B,)
     0-based stages, shared/free (B, m) 0/1 over that stage's slots, price (B, m) >= 0;
     each problem iterates (in blocks, up to ``iterations``) until its bound reaches
     ``target`` (B,), its relaxed objective falls below ``floor`` (B,), or the two meet
     (pass +inf and -inf to run to convergence); Sy_start (B, du, n) and L_start (B,) warm
-    starts (zeros: none; any values give valid bounds).  Pure and jittable (vmapped).
+    starts (zeros: none; any values give valid bounds).  ``per_node_nu`` (static): the
+    separable part's nu from the least eigenvalue of each node's N (True), or the stage's
+    ``nu0`` (False: no eigenvalue per node; as strong where N is diagonal, weaker where it
+    is not; both valid).  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the relaxation does not apply; S_c y_c of the last
     iterates (B, du, n); curvatures (B,)), the last two to warm-start children."""
     return jax.vmap(lambda hh, s, f, p, t, fl, S0, L0: _one_bound(data, hh, s, f, p, t, fl, S0, L0,
-                                                                  iterations, rtol))(
+                                                                  iterations, rtol, per_node_nu))(
         h, shared, free, price, target, floor, Sy_start, L_start)
 
 
 
-_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9,))
+_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9, 11), static_argnames=("iterations", "per_node_nu"))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
 #: each size is another compilation (about 4 s at n = 100).  One-step delay n = 100, H = 10,
@@ -308,6 +341,9 @@ class PerspectiveOracle:
         self.seconds = {}              # size -> last run time (the first includes compilation)
         self._shape = tuple(data.own.shape[1:])
         self.sizes = batch_sizes(data)
+        # the per-node eigenvalue only where some stage's N is not diagonal (there it is the
+        # stronger bound; where every N is, the stage's nu0 is the same and costs nothing)
+        self.per_node_nu = not bool(np.all(np.asarray(data.n0_diag) > 0))
         self._warm = OrderedDict()
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
 
@@ -354,7 +390,7 @@ class PerspectiveOracle:
                     S0[r], L0[r] = w
             t0 = time.perf_counter()
             out = _bounds_jit(self.data, *(jnp.asarray(x) for x in (hs, sh, fr, pr, tg, fl, S0, L0)),
-                              self.iterations)
+                              self.iterations, per_node_nu=self.per_node_nu)
             vals, Sys, Ls = (np.asarray(x) for x in out)
             self.seconds[size] = time.perf_counter() - t0
             self.evaluations += len(part)
