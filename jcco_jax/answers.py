@@ -199,6 +199,21 @@ def _alpha_text(alpha) -> str:
     return f"prices alpha from {min(alpha):g} to {max(alpha):g} per shared element (one per agent)"
 
 
+def _count_text(n: int) -> str:
+    """A count for people: digits grouped up to 10^15, else 1.072e+301, with 2^k where it is
+    a power of two (every schedule of k options)."""
+    n = int(n)
+    if n < 10 ** 15:
+        text = f"{n:,}"
+    else:
+        digits = str(n)                          # beyond a float's range too (2^k, k > 1023)
+        m, e = (int(digits[:5]) + 5) // 10, len(digits) - 1
+        if m == 10_000:
+            m, e = 1000, e + 1
+        text = f"{m // 1000}.{m % 1000:03d}e+{e}"
+    return text + (f" (2^{n.bit_length() - 1})" if n > 1024 and n & (n - 1) == 0 else "")
+
+
 def _dims_text(d) -> str:
     if len(set(d)) == 1:
         return f"{d[0]} per agent"
@@ -233,7 +248,7 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
         f"d_u = {_dims_text(p.control_dims)}",
         f"  baseline {bname}; {_alpha_text(p.alpha)}",
-        f"  sharing options k = {info.n_options}; schedules covered: {sol.search.evaluated:,} "
+        f"  sharing options k = {info.n_options}; schedules covered: {_count_text(sol.search.evaluated)} "
         f"({sol.search.method}, {sol.search.seconds:.2f} s)",
         "",
         "costs:",

@@ -474,6 +474,12 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
                     m[loc[h]] |= 1 << b
         return tuple(m)
 
+    def schedules(prefix, depth):          # every schedule fixing the bits below depth to prefix's
+        out = [prefix]
+        for k in range(depth, K):
+            out += [x | 1 << k for x in out]
+        return out
+
     checked = 0
     for d in range(K):
         for chosen in rng.choice(1 << d, size=min(16, 1 << d), replace=False):
@@ -481,7 +487,7 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
             free = ((1 << K) - 1) ^ ((1 << d) - 1)
             I, U = masks(chosen), masks(chosen | free)
             aI = sum(c.price[k] for k in range(d) if chosen >> k & 1)
-            parent = {chosen | t for t in range(1 << K) if t & ((1 << d) - 1) == 0}
+            parent = set(schedules(chosen, d))
             for width in range(1, K - d + 2):
                 kids = c.expand(d, I, U, aI, chosen, width, chain=8)
                 seen = []
@@ -490,7 +496,7 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
                     assert ch & kfree == 0 and ch & ((1 << d) - 1) == chosen
                     assert (Ik, Uk) == (masks(ch), masks(ch | kfree))
                     assert abs(aIk - sum(c.price[k] for k in range(dd) if ch >> k & 1)) <= 1e-15
-                    seen += [ch | t for t in range(1 << K) if t & ((1 << dd) - 1) == 0]
+                    seen += schedules(ch, dd)
                 assert len(seen) == len(set(seen)) and set(seen) == parent, (d, width)
                 assert len(kids) == min(width, K - d) + 1
                 assert [k[5] for k in kids] == [1] * (len(kids) - 1) + [min(2 * width, 8)]

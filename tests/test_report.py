@@ -178,3 +178,16 @@ def test_docs_cite_no_path_outside_the_repository_and_links_resolve():
                 assert (ROOT / page).parent.joinpath(target).exists(), f"{page}: {target}"
     assert "You and K. Zhang, *Joint Communication-Control Strategy Optimization with" in \
         " ".join((ROOT / "README.md").read_text().split("\n"))
+
+
+def test_counts_are_readable_at_any_size():
+    """Schedule counts: digits grouped below 10^15, else 4 significant digits (against
+    Python's float formatting where a float holds the count), with 2^k for powers of two."""
+    from jcco_jax.answers import _count_text
+    assert _count_text(3) == "3" and _count_text(1234) == "1,234"
+    assert _count_text(2 ** 40) == f"{2 ** 40:,} (2^40)"
+    for n in (10 ** 15, 2 ** 1000, 99_995 * 10 ** 20, 123_456_789 * 10 ** 30 + 1, 3 ** 500):
+        want = f"{float(n):.3e}"
+        assert _count_text(n).split(" ")[0] == want, n
+    assert _count_text(2 ** 1000).endswith("(2^1000)")
+    assert _count_text(2 ** 3000) == "1.230e+903 (2^3000)"            # past a float's range

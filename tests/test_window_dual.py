@@ -143,8 +143,8 @@ def test_window_dual_closes_what_the_own_time_relaxation_leaves():
 
 
 def test_window_dual_refuses_a_bad_split(rng):
-    """A share off the option's window, a negative share or shares not summing to the price:
-    one ProblemError naming it."""
+    """A share off the option's window, a negative, NaN, boolean or string share, or shares
+    not summing to the price: one ProblemError naming it."""
     p = _case(rng, NODE_CASES[1], 0.05)
     info = jcco_jax.compile_structure(p)
     win = _windows(info)
@@ -153,7 +153,7 @@ def test_window_dual_refuses_a_bad_split(rng):
     k0 = next(iter(win))
     with pytest.raises(ProblemError, match=f"split key \\({k0}, {info.horizon + 3}\\) is not \\(own-time option"):
         window_dual(p, info=info, split={**good, (k0, info.horizon + 3): 0.0}, iterations=1)
-    for bad in (-1.0, float("nan")):
+    for bad in (-1.0, float("nan"), True, "0.1"):
         with pytest.raises(ProblemError, match=f"share \\({k0}, {win[k0][0]}\\) = .* is not a finite number >= 0"):
             window_dual(p, info=info, split={**good, (k0, win[k0][0]): bad}, iterations=1)
     with pytest.raises(ProblemError, match=f"shares of option {k0} sum to"):

@@ -281,6 +281,17 @@ class _Engine:
         self.oracle.ensure(list(zip(c.stages, I)), deadline)
         return sum(c.price[d] for d in _ones(chosen)) + sum(self.oracle.get(h, m) for h, m in zip(c.stages, I))
 
+    def offer_schedule(self, shared, deadline=None) -> None:
+        """Offer each component its part of the schedule sharing the variables ``shared``
+        (indices into the variables), costed exactly, until the deadline."""
+        for c in self.comps:
+            if c.K:
+                chosen = sum(1 << d for d, j in enumerate(c.option) if j in shared)
+                try:
+                    c.offer(self.value(c, chosen, deadline), chosen)
+                except DeadlineReached:
+                    return
+
     def totals(self):
         ub = self.const + sum(c.best for c in self.comps)
         lo = self.const + sum(c.lower() for c in self.comps)
@@ -639,7 +650,8 @@ def _given_split(variables, split):
     for key, x in split.items():
         if key not in where:
             raise ProblemError(f"window_dual: split key {key!r} is not (own-time option, stage of its window)")
-        if not (isinstance(x, (int, float, np.floating, np.integer)) and x >= 0 and math.isfinite(x)):
+        if isinstance(x, bool) or not (isinstance(x, (int, float, np.floating, np.integer))
+                                       and x >= 0 and math.isfinite(x)):
             raise ProblemError(f"window_dual: split share {key!r} = {x!r} is not a finite number >= 0")
         j, r = where[key]
         out[j][r] = float(x)
@@ -824,14 +836,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         relax.search(rdeadline, 0.0, max_nodes, bar)
         floor = relax.totals()[1]
         relax_nodes = relax.nodes
-        picked = {variables[j].option for c in rcomps for d, j in enumerate(c.option) if c.best_set >> d & 1}
-        for c in comps:                                   # the relaxation's schedule, costed exactly
-            chosen = sum(1 << d for d, j in enumerate(c.option) if variables[j].option in picked)
-            if c.K:
-                try:
-                    c.offer(engine.value(c, chosen, deadline), chosen)
-                except DeadlineReached:
-                    break
+        # the relaxation's schedule, costed exactly
+        engine.offer_schedule({j for c in rcomps for d, j in enumerate(c.option) if c.best_set >> d & 1}, deadline)
     # the greedy takes at most 30 % of what is left: the search's nodes tighten the bound
     engine.greedy(None if deadline is None else time.perf_counter() + 0.3 * max(0.0, deadline - time.perf_counter()))
     relax_floor, dual, dual_nodes = floor, lag.DualResult(-math.inf, [], 0, 0), 0
@@ -841,14 +847,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         target = max(gap * abs(engine.totals()[0]), tol * (len(comps) + H))
         if floor < engine.totals()[0] - target:
             def offer(sets, best):                        # each iteration's own-time choices, costed
-                x = [sets[v.stages[0]] >> v.bits[0] & 1 for v in variables]
-                for c in comps:
-                    if c.K:
-                        chosen = sum(1 << d for d, j in enumerate(c.option) if x[j])
-                        try:
-                            c.offer(engine.value(c, chosen, ddeadline), chosen)
-                        except DeadlineReached:
-                            break
+                engine.offer_schedule({j for j, v in enumerate(variables) if sets[v.stages[0]] >> v.bits[0] & 1},
+                                      ddeadline)
                 if bar is not None:
                     ub = engine.totals()[0]
                     bar.set_postfix_str(f"window dual, gap {(ub - max(floor, best)) / abs(ub):.2e}")

@@ -28,6 +28,7 @@ Shapes: H stages, n = n_Z, du controls, dx state, m slots, n_q own entries.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, on_cpu, psd_solve, sym
+from .._numerics import RTOL, on_cpu, psd_solve, sym, x64
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
@@ -83,6 +84,13 @@ class PerspectiveData(NamedTuple):
     n0_diag: Float[Arr, "H"]
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _given_state(Sigma: Float[Arr, "H n n"], dx: int) -> Float[Arr, "H n n"]:
+    """Each Sigma_h conditioned on its first dx components (the state's)."""
+    return jax.vmap(lambda S: condition(S, jnp.arange(dx), jnp.ones(dx), RTOL))(Sigma)
+
+
+@x64
 def perspective_data(stage) -> PerspectiveData:
     """Build the node-independent data from a :class:`.stage.StageData` (host side)."""
     Sigma, Lam, K = (np.asarray(x) for x in (stage.Sigma, stage.Lam, stage.K))
@@ -97,10 +105,12 @@ def perspective_data(stage) -> PerspectiveData:
     nu0 = np.zeros((H, n))
     n0_diag = np.ones(H)
     dx = K.shape[-1]
+    # the separable part's variances, once per stage (an eigenvalue per bound cost as much
+    # as the rest of a warm-started bound's setup): N >= t diag(N) for N = Cov(Z | X), every
+    # stage's N in one vmapped call (one compilation whatever H)
+    N_all = np.asarray(_given_state(jnp.asarray(Sigma), dx))
     for h in range(H):
-        # the separable part's variances, once per stage (an eigenvalue per bound cost as
-        # much as the rest of a warm-started bound's setup): N >= t diag(N) for N = Cov(Z | X)
-        N = np.asarray(condition(jnp.asarray(Sigma[h]), jnp.arange(dx), jnp.ones(dx), RTOL))
+        N = N_all[h]
         dN = np.diagonal(N)
         real = dN > RTOL * np.maximum(np.diagonal(Sigma[h]), _TINY) + _TINY
         real[:dx] = False
