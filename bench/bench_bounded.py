@@ -106,7 +106,8 @@ def random_family(name: str, count: int, seed: int, time_limit: float, price=Non
         times.append(r.seconds)
         proven += bool(r.proven_optimal)
         print(f"  {p.name:45s} J={r.best_total:.6f} gap={gap:.2e} proven={r.proven_optimal} "
-              f"{r.seconds:.1f} s nodes={st.nodes} perspective={st.perspective_bounds} stopped={st.stopped}",
+              f"{r.seconds:.1f} s nodes={st.nodes} perspective={st.perspective_bounds} dual tree={st.dual_tree_nodes} "
+              f"stopped={st.stopped}",
               flush=True)
     print(f"{name:14s} proven {proven}/{count}  gap worst {max(gaps):.2e} median {np.median(gaps):.2e}  "
           f"time median {np.median(times):.1f} s worst {max(times):.1f} s (limit {time_limit:g})  "

@@ -269,3 +269,166 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     (t_call, deadline), = seen
     assert t0 < deadline - 32.0 <= t_call                   # t0 + 80 % of 40 s
     assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound
+
+
+def _own_time_costs(p, info, f, const):
+    """{frozenset of own-time options: J} for every own-time schedule, from the
+    decomposition's tables and the structure's slots (not the search's variables)."""
+    price = np.asarray(info.layout.option_cost)
+    win = _windows(info)
+    opts = sorted(win)
+    bit = {(k, s): info.slots[s + 1].index((info.options[k].agent, info.options[k].label_time))
+           for k, st in win.items() for s in st}
+    out = {}
+    for code in range(1 << len(opts)):
+        S = [k for i, k in enumerate(opts) if code >> i & 1]
+        masks = [0] * info.horizon
+        for k in S:
+            for s in win[k]:
+                masks[s] |= 1 << bit[(k, s)]
+        out[frozenset(S)] = const + float(sum(price[k] for k in S)) + sum(f[h, m] for h, m in enumerate(masks))
+    return out
+
+
+def _tree_parts(p, info, split):
+    """The dual tree's inputs from the search's internals: windows and shares per variable
+    (from a {(option, stage): share} split), the stage solver and the stage values."""
+    const, oracle, variables, full_h, comps, order, *_, tol, data = bounded._setup(p, info)
+    shares = bounded._given_split(variables, split)
+    windows = [lag.Window(v.price, v.stages, v.bits, x > 0) for v, x in zip(variables, shares)]
+    solve = bounded._stage_solver(oracle, full_h, tol, 64, [0])
+
+    def values(items):
+        oracle.ensure(items)
+        return [oracle.get(h, m) for h, m in items]
+
+    return const, variables, windows, shares, solve, values, tol
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_dual_tree_bound_is_below_each_nodes_exact_minimum(kw, rng):
+    """At random nodes (observations shared, never shared, free) and random splits, the dual
+    tree's bound is at most the exact minimum over the node's own-time schedules
+    (enumerated from the decomposition's tables) within 1e-9 relative, and is the exact cost
+    where no observation is free; every node the tree expands (children computed by its
+    shortcuts, not from scratch) is below its exact minimum too, and at its leaves within
+    H + 1 tolerances of it (so a child's bound 1 % high fails)."""
+    p = _case(rng, kw, 0.05)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    costs = _own_time_costs(p, info, f, const)
+    price = np.asarray(info.layout.option_cost)
+    own = {(k, st[0]): float(price[k]) for k, st in _windows(info).items()}
+    for split in [own, _random_split(info, rng), _random_split(info, rng)]:
+        c0, variables, windows, shares, solve, values, tol = _tree_parts(p, info, split)
+        assert abs(c0 - const) <= 1e-12 * abs(const)
+        opt_of = lambda IN, OUT: min(J for S, J in costs.items() if IN <= S and not (S & OUT))
+        opts = [v.option for v in variables]
+        scale = max(abs(J) for J in costs.values())
+        draws = [np.ones(len(variables), int), np.full(len(variables), 2), rng.integers(1, 3, size=len(variables))]
+        for r in draws + [rng.integers(0, 3, size=len(variables)) for _ in range(12)]:   # 0 free, 1 shared, 2 never
+            IN = frozenset(j for j in range(len(variables)) if r[j] == 1)
+            OUT = frozenset(j for j in range(len(variables)) if r[j] == 2)
+            L, vals, sets = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)
+            want = opt_of(frozenset(opts[j] for j in IN), frozenset(opts[j] for j in OUT))
+            assert L <= want + 1e-9 * scale, (L, want)
+            if not (r == 0).any():
+                assert abs(L - want) <= (info.horizon + 1) * tol + 1e-12 * scale, (L, want)
+        seen = []
+        got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: math.inf, values,
+                         on_node=lambda IN, OUT, sets, L: seen.append((IN, OUT, L)), max_nodes=60)
+        assert len(seen) > 1
+        for IN, OUT, L in seen:
+            want = opt_of(frozenset(opts[j] for j in IN), frozenset(opts[j] for j in OUT))
+            assert L <= want + 1e-9 * scale, (IN, OUT, L, want)
+            # the shortcuts' bound is the node's own (every stage search closes here): an
+            # interior node's bound 1 % off fails
+            fresh = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)[0]
+            assert abs(L - fresh) <= 2 * (info.horizon + 1) * tol + 1e-9 * scale, (IN, OUT, L, fresh)
+        opt = min(costs.values())
+        assert got.bound <= opt + 1e-9 * scale
+        # pruning at the optimum: the tree closes, its bound within its tolerances of it
+        target = (info.horizon + 1) * tol
+        got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, values, target=target)
+        assert got.closed and got.open == 0
+        assert opt - target - 1e-12 * scale <= got.bound <= opt + 1e-9 * scale, (got.bound, opt)
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_dual_tree_proves_the_optimum_after_a_short_dual(kw, rng, monkeypatch):
+    """With the ascent cut to one iteration, bounded_search's dual tree raises the floor and
+    the search proves the decomposition's optimum; where the dual left a gap the tree ran
+    (singular, sc-d4 and tb3; on the others the own-time relaxation closed it and no dual
+    ran), and its bound is between the dual's and the optimum; with the tree stopped at
+    once the raw bound stays below the optimum."""
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    real = bounded._run_dual
+    monkeypatch.setattr(bounded, "_run_dual", lambda *a, **k: real(*a, **{**k, "max_iterations": 1}))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    assert st.dual_iterations <= 1
+    if st.dual_iterations and st.window_bound < opt - 1e-9 * abs(opt):     # the dual left a gap: the tree ran
+        assert st.dual_tree_nodes > 0
+    if st.dual_tree_nodes:
+        assert st.window_bound - 1e-12 * abs(opt) <= st.dual_tree_bound <= opt + 1e-12 * abs(opt)
+
+    real_branch = lag.branch
+    monkeypatch.setattr(lag, "branch", lambda *a, **k: real_branch(*a, **{**k, "max_nodes": 1}))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1)
+    assert r.lower_bound <= opt + 1e-12 * abs(opt)
+
+
+
+def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
+    """On a problem whose one-iteration dual leaves a gap, the tree expands nodes and its
+    bound is above the dual's (a tree that did nothing fails here)."""
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    real = bounded._run_dual
+    monkeypatch.setattr(bounded, "_run_dual", lambda *a, **k: real(*a, **{**k, "max_iterations": 1}))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert st.dual_tree_nodes > 0
+    assert st.window_bound < opt - 1e-6 * abs(opt)
+    assert st.dual_tree_bound <= opt + 1e-12 * abs(opt)
+    assert st.dual_tree_bound > st.window_bound + 0.5 * (opt - st.window_bound), (st.window_bound, st.dual_tree_bound, opt)
+
+
+def test_dual_tree_stopped_anywhere_keeps_a_proof(rng):
+    """A stage solver that gives up (the deadline) after k calls, for every k, and stage
+    values that give up: the tree's bound stays between nothing and the optimum (a node
+    lost from the heap, or a stage's give-up taken as a value, fails)."""
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = min(_own_time_costs(p, info, f, const).values())
+    price = np.asarray(info.layout.option_cost)
+    own = {(k, st[0]): float(price[k]) for k, st in _windows(info).items()}
+    c0, variables, windows, shares, solve, values, tol = _tree_parts(p, info, own)
+    full = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, values, target=(info.horizon + 1) * tol)
+    root = lag.node_value(windows, shares, info.horizon, c0, solve)[0]
+    assert full.closed and root < opt - 1e-6 * abs(opt)
+    calls = []
+
+    def counted(*a, **k):
+        calls.append(1)
+        return solve(*a, **k)
+
+    lag.branch(windows, shares, info.horizon, c0, counted, lambda: opt, values, target=(info.horizon + 1) * tol)
+    for k in sorted(set(np.linspace(info.horizon, len(calls), 12).astype(int))):
+        n = [0]
+
+        def gives_up(*a, **kw):
+            n[0] += 1
+            return (-math.inf, math.inf, 0, False) if n[0] > k else solve(*a, **kw)
+
+        got = lag.branch(windows, shares, info.horizon, c0, gives_up, lambda: opt, values,
+                         target=(info.horizon + 1) * tol)
+        assert root - 1e-9 * abs(opt) <= got.bound <= opt + 1e-9 * abs(opt), (k, got, root, opt)
+        assert not got.closed or k >= len(calls)
+    got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, lambda items: None,
+                     target=(info.horizon + 1) * tol)
+    assert got.nodes == 0 and abs(got.bound - root) <= 1e-9 * abs(opt)

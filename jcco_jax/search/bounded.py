@@ -32,7 +32,9 @@ of a long chain are computed in batches rather than one level at a time; until e
 time limit, or a node limit; the answer then carries the lower bound and its gap.  The
 lower bound is returned raw (never clamped to the incumbent), and the time limit is kept by
 the oracle's deadline (:class:`.stage.DeadlineReached`; popped nodes go back on the heap).
-Where windows overlap, the window dual (:mod:`.lagrangian`) gives a floor under the bound.
+Where windows overlap, the window dual (:mod:`.lagrangian`) gives a floor under the bound,
+raised by the dual tree (:func:`.lagrangian.branch`: branching on the observations its
+stages' minimisers disagree on, at the dual's split) until the time limit.
 :func:`node_bounds` lists every node's bound for the tests.
 """
 
@@ -76,8 +78,8 @@ class BoundedStats(NamedTuple):
     (closed = proven), why it stopped, the own-time relaxation's proven bound on the
     total (-inf where no window overlaps; its optimum when it was solved to proof), the
     number of perspective bounds computed (0 where they were not used), and the window
-    dual's proven bound and its subgradient iterations (-inf and 0 where it did not run;
-    docs/bounded.md)."""
+    dual's proven bound and its subgradient iterations, and the dual tree's nodes and
+    proven bound (-inf and 0 where they did not run; docs/bounded.md)."""
 
     nodes: int
     stage_evaluations: int
@@ -88,6 +90,8 @@ class BoundedStats(NamedTuple):
     perspective_bounds: int = 0
     window_bound: float = -math.inf
     dual_iterations: int = 0
+    dual_tree_nodes: int = 0
+    dual_tree_bound: float = -math.inf
 
 
 class _Var(NamedTuple):
@@ -552,19 +556,27 @@ DUAL_STAGE_NODES = 20_000
 
 
 def _stage_solver(oracle, full_h, tol, batch_nodes, counter):
-    """The window dual's stage minimisation (:func:`.lagrangian.dual_value`): a one-stage
+    """The window dual's stage minimisation (:func:`.lagrangian.dual_value`, and the dual
+    tree's, :func:`.lagrangian.branch`): a one-stage
     search over the priced slots with the rest of the stage shared free, started from the
     warm set; returns (proven lower bound, best value, best set's bits with the free slots,
     closed).  ``tol`` is the prune tolerance; the lower bound returned is the search's less
     ``tol`` (a node within it of the best was pruned); ``counter[0]`` counts the nodes
-    expanded."""
+    expanded.  ``exclude``: slot bits never shared (the dual tree's excluded observations)."""
 
-    def solve(h, prices, warm, deadline):
+    def solve(h, prices, warm, deadline, exclude=0):
+        if deadline is not None and time.perf_counter() > deadline:
+            return -math.inf, math.inf, 0, False
         pos = sorted(prices)
-        base = full_h[h]
+        base = full_h[h] & ~exclude
         for b in pos:
             base &= ~(1 << b)
         c = _Component([h], [[(0, 1 << b)] for b in pos], [prices[b] for b in pos], pos, base=[base])
+        if not c.K:                                      # (with exclusions the base may be new)
+            try:
+                oracle.ensure([(h, base)], deadline)
+            except DeadlineReached:
+                return -math.inf, math.inf, base, False
         eng = _Engine([c], oracle, 0.0, tol, batch_nodes)
         if not c.K:
             return c.best, c.best, base, True            # no variable: exact
@@ -623,6 +635,30 @@ def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, dead
             break
         windows = wider
     return dual, counter[0]
+
+
+def _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes, upper, deadline, target, dual, on_schedule):
+    """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
+    own-time choices (with its shared observations) go to ``on_schedule``.  Returns
+    (:class:`.lagrangian.BranchResult`, stage-search nodes expanded)."""
+    counter = [0]
+    solver = _stage_solver(oracle, full_h, tol, batch_nodes, counter)
+    windows = [lag.Window(v.price, v.stages, v.bits, (np.asarray(x) > 0) | (np.arange(len(x)) == 0))
+               for v, x in zip(variables, dual.split)]
+
+    def on_node(IN, OUT, sets, bound):
+        on_schedule(set(IN) | {j for j, v in enumerate(variables)
+                               if j not in OUT and sets[v.stages[0]] >> v.bits[0] & 1})
+
+    def values(items):
+        try:
+            oracle.ensure(items, deadline)
+        except DeadlineReached:
+            return None
+        return [oracle.get(h, m) for h, m in items]
+
+    got = lag.branch(windows, dual.split, H, const, solver, upper, values, deadline, target, on_node, root=dual.terms)
+    return got, counter[0]
 
 
 class WindowDual(NamedTuple):
@@ -766,7 +802,9 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     first and then raised by the window dual (docs/bounded.md): a Lagrangian split of each
     observation's price over the stages of its window, whose value is a proven lower bound
     (measured: within 1e-4 on single controller n = 4, delay 9 and turn-based n = 8, H = 24,
-    where the tree alone stays near 1e-3), its iterations' schedules candidates.  Stops when
+    where the tree alone stays near 1e-3), its iterations' schedules candidates, until 80 %
+    of the limit; then the dual tree (branching on the observations the dual's stages
+    disagree on, :func:`.lagrangian.branch`) until 95 %, and the tree search the rest.  Stops when
     optimality is proven (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
     after ``time_limit`` seconds (None: no limit), or when ``max_nodes`` nodes are open
     (default: :data:`MAX_NODES`, fewer where a quarter of the memory budget holds fewer);
@@ -841,24 +879,45 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     # the greedy takes at most 30 % of what is left: the search's nodes tighten the bound
     engine.greedy(None if deadline is None else time.perf_counter() + 0.3 * max(0.0, deadline - time.perf_counter()))
     relax_floor, dual, dual_nodes = floor, lag.DualResult(-math.inf, [], 0, 0), 0
+    branch_nodes, branch_bound = 0, -math.inf
     if overlap:
         # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
         ddeadline = None if deadline is None else t0 + 0.8 * time_limit
         target = max(gap * abs(engine.totals()[0]), tol * (len(comps) + H))
+
+        def show(label, lower):
+            if bar is not None:
+                ub = engine.totals()[0]
+                bar.set_postfix_str(f"{label}, gap {(ub - lower) / abs(ub):.2e}")
+                bar.update(0)
+
         if floor < engine.totals()[0] - target:
             def offer(sets, best):                        # each iteration's own-time choices, costed
                 engine.offer_schedule({j for j, v in enumerate(variables) if sets[v.stages[0]] >> v.bits[0] & 1},
                                       ddeadline)
-                if bar is not None:
-                    ub = engine.totals()[0]
-                    bar.set_postfix_str(f"window dual, gap {(ub - max(floor, best)) / abs(ub):.2e}")
-                    bar.update(0)
+                show("window dual", max(floor, best))
             try:
                 dual, dual_nodes = _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes,
                                              lambda: engine.totals()[0], ddeadline, target, on_sets=offer)
             except DeadlineReached:
                 pass
             floor = max(floor, dual.bound)
+        if dual.iterations and floor < engine.totals()[0] - target:
+            # the dual tree at the dual's split raises the floor until 95 % of the limit (the
+            # tree search gets the rest) or its node limit
+            tdeadline = None if deadline is None else t0 + 0.95 * time_limit
+
+            def offer_branch(shared):
+                engine.offer_schedule(shared, tdeadline)
+                show("dual tree", floor)
+            try:
+                tree, tree_nodes = _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes,
+                                               lambda: engine.totals()[0], tdeadline, target, dual, offer_branch)
+                dual_nodes += tree_nodes
+                branch_nodes, branch_bound = tree.nodes, tree.bound
+                floor = max(floor, tree.bound)
+            except DeadlineReached:
+                pass
     # the dual's stage values are each less their prune tolerance: H tol below the others
     stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor, floor_slack=tol * H if dual.iterations else 0.0)
     if bar is not None:
@@ -885,7 +944,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     stats = BoundedStats(nodes=engine.nodes + relax_nodes + dual_nodes, stage_evaluations=oracle.evaluations,
                          components=len(comps), closed_components=sum(c.closed for c in comps), stopped=stopped,
                          relaxation_bound=relax_floor, perspective_bounds=0 if persp is None else persp.evaluations,
-                         window_bound=dual.bound, dual_iterations=dual.iterations)
+                         window_bound=dual.bound, dual_iterations=dual.iterations,
+                         dual_tree_nodes=branch_nodes, dual_tree_bound=branch_bound)
     return res, stats
 
 

@@ -22,14 +22,16 @@ j, arrays over the r = 0 .. |W_j| - 1 stages of its window (r = 0 the own time).
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 import time
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["Window", "DualResult", "support", "grow", "project_split", "stage_prices", "dual_value", "ascend",
-           "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS"]
+__all__ = ["Window", "DualResult", "BranchResult", "support", "grow", "project_split", "stage_prices", "dual_value",
+           "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
 #: ones whose sharing matters most at that stage (measured: 8 closed the gap of single
@@ -40,6 +42,11 @@ SUPPORT_SIZE = 8
 GROW_SIZE = 2
 #: Subgradient steps at most.
 MAX_ITERATIONS = 200
+#: Inconsistent observations whose two children are computed before the dual tree branches
+#: (strong branching; the one whose children's rises have the largest product is taken).
+BRANCH_CANDIDATES = 3
+#: Nodes the dual tree expands at most (its open nodes are at most one more).
+BRANCH_NODES = 2_000
 
 
 class Window(NamedTuple):
@@ -55,14 +62,16 @@ class Window(NamedTuple):
 class DualResult(NamedTuple):
     """The best bound found (const included; -inf if no iteration was complete), its split
     (per variable, shares over the window), the iterations run, the stage searches that
-    stopped before proof at the best split (their bounds were used) and the last
-    iteration's stage minimisers (bits per stage, free slots included; None if none ran)."""
+    stopped before proof at the best split (their bounds were used), the last
+    iteration's stage minimisers (bits per stage, free slots included; None if none ran)
+    and the best split's (per-stage proven terms, per-stage minimisers)."""
 
     bound: float
     split: List[np.ndarray]
     iterations: int
     open_stages: int
     sets: Optional[List[int]] = None
+    terms: Optional[Tuple[List[float], List[int]]] = None
 
 
 def _top_per_stage(candidates: Dict[int, List[Tuple[float, int, int]]], size: int, sup: List[np.ndarray]):
@@ -135,16 +144,20 @@ def stage_prices(windows: Sequence[Window], split: Sequence[np.ndarray], H: int)
     return out
 
 
-StageSolve = Callable[[int, Dict[int, float], int, Optional[float]], Tuple[float, float, int, bool]]
+#: ``solve(h, prices, warm_bits, deadline, exclude=0)``: (proven lower bound, best value, the
+#: best set's bits (the free slots G_h included), closed) of min over T in P_h of
+#: f_h(T + G_h) + lambda_h(T), where P_h are the slots in ``prices`` and G_h every other slot
+#: of stage h not in the bit mask ``exclude`` (never shared).
+StageSolve = Callable[..., Tuple[float, float, int, bool]]
 
 
 def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None):
     """L(split) and the stages' minimisers: ``solve(h, prices, warm_bits, deadline)`` returns
     (proven lower bound, best value, the best set's bits (the free slots G_h may be included),
-    closed) of min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages), or None
-    where the deadline passed before every stage was solved."""
+    closed) of min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages,
+    per-stage lower bounds), or None where the deadline passed before every stage was solved."""
     prices = stage_prices(windows, split, H)
-    total, sets, open_ = const, [], 0
+    total, sets, open_, vals = const, [], 0, []
     for h in range(H):
         if deadline is not None and time.perf_counter() > deadline:
             return None
@@ -153,8 +166,9 @@ def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=
             return None
         total += lo
         sets.append(chosen)
+        vals.append(lo)
         open_ += not closed
-    return total, sets, open_
+    return total, sets, open_, vals
 
 
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
@@ -168,17 +182,17 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     schedules) and the best bound so far."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
-    best, best_lam, open_best = -math.inf, [x.copy() for x in lam], 0
+    best, best_lam, open_best, terms = -math.inf, [x.copy() for x in lam], 0, None
     warm, scale, stall, it, sets = None, 1.0, 0, 0, None
     while it < max_iterations:
         got = dual_value(windows, lam, H, const, solve, warm, deadline)
         if got is None:
             break
         it += 1
-        L, sets, open_ = got
+        L, sets, open_, vals = got
         warm = sets
         if L > best + 1e-15 * abs(L):
-            best, best_lam, open_best, stall = L, [x.copy() for x in lam], open_, 0
+            best, best_lam, open_best, stall, terms = L, [x.copy() for x in lam], open_, 0, (vals, sets)
         else:
             stall += 1
             if stall >= 3:
@@ -206,4 +220,198 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         step = scale * max(room, target, 1e-12 * abs(L)) / norm
         lam = [project_split(x + step * d, w.price, w.support) if d.any() else x
                for w, x, d in zip(windows, lam, dirs)]
-    return DualResult(best, best_lam, it, open_best, sets)
+    return DualResult(best, best_lam, it, open_best, sets, terms)
+
+
+class BranchResult(NamedTuple):
+    """The dual tree's answer (:func:`branch`): its proven lower bound on the total (const
+    included; the least bound of the nodes open or pruned), the nodes expanded, the nodes
+    left open, and whether every node was pruned (then the bound is within ``target`` of
+    the best schedule's cost)."""
+
+    bound: float
+    nodes: int
+    open: int
+    closed: bool
+
+
+def _stage_terms(windows, split, H):
+    """Per stage {bit: (variable, share)} over the whole window (shares 0 included)."""
+    at: List[Dict[int, Tuple[int, float]]] = [dict() for _ in range(H)]
+    for j, (w, lam) in enumerate(zip(windows, split)):
+        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
+            at[h][b] = (j, float(lam[r]))
+    return at
+
+
+def _node_stage(at_h, h, IN, OUT, solve, warm, deadline):
+    """Stage h's term at the node (IN shared, OUT never shared): the free observations'
+    slots priced at their shares, IN's and unpriced ones shared free, OUT's excluded."""
+    prices, exclude = {}, 0
+    for b, (j, x) in at_h.items():
+        if j in OUT:
+            exclude |= 1 << b
+        elif j not in IN and x > 0:
+            prices[b] = x
+    lo, _, chosen, _ = solve(h, prices, warm, deadline, exclude=exclude)
+    return lo, chosen
+
+
+def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=frozenset(), warm=None,
+               deadline=None):
+    """The dual tree's bound at the node sharing the observations IN and never OUT (indices
+    into ``windows``), computed stage by stage: const + alpha(IN) + sum_h min over T in P_h
+    of f_h(T + G_h) + lambda_h(T), P_h the free observations' priced slots, G_h IN's slots
+    and the free ones priced 0, OUT's slots excluded (docs/bounded.md, "The dual tree").
+    Returns (bound, per-stage terms, per-stage minimisers), or None past the deadline."""
+    at = _stage_terms(windows, split, H)
+    vals, sets = [], []
+    for h in range(H):
+        if deadline is not None and time.perf_counter() > deadline:
+            return None
+        lo, chosen = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
+        if not math.isfinite(lo):
+            return None
+        vals.append(lo)
+        sets.append(chosen)
+    return const + sum(windows[j].price for j in IN) + sum(vals), vals, sets
+
+
+def _inconsistent(windows, split, IN, OUT, sets, values, cap):
+    """Free observations whose slot the stages' minimisers share at some stage of the window
+    and not at another, scored by the product of their children's estimated rises (each at
+    most ``cap``): a child's stage term is at most the parent's minimiser with the slot
+    flipped, so the "share" child rises at most sum over the stages not sharing it of
+    lambda + f(S + b) - f(S), the "never" child at most sum over those sharing it of
+    f(S - b) - f(S) - lambda.  ``values(items)`` gives f_h at (h, bits) pairs (None: the
+    deadline).  Returns [(score, j)], best first, or None."""
+    cand, items = [], []
+    for j, (w, lam) in enumerate(zip(windows, split)):
+        if j in IN or j in OUT:
+            continue
+        inside = [sets[h] >> b & 1 for h, b in zip(w.stages, w.bits)]
+        if 0 < sum(inside) < len(inside):
+            cand.append((j, inside))
+            items += [(h, sets[h]) for h in w.stages] + [(h, sets[h] ^ (1 << b)) for h, b in zip(w.stages, w.bits)]
+    if not cand:
+        return []
+    got = values(items)
+    if got is None:
+        return None
+    f = dict(zip(items, got))
+    out = []
+    for j, inside in cand:
+        w, lam = windows[j], split[j]
+        up_in = up_out = 0.0
+        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
+            flip = f[(h, sets[h] ^ (1 << b))] - f[(h, sets[h])]
+            if inside[r]:
+                up_out += flip - max(float(lam[r]), 0.0)
+            else:
+                up_in += max(float(lam[r]), 0.0) + flip
+        out.append((max(min(up_in, cap), 0.0) * max(min(up_out, cap), 0.0), j))
+    out.sort(key=lambda x: (-x[0], x[1]))
+    return out
+
+
+def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageSolve, upper: Callable[[], float],
+           values: Callable[[List[Tuple[int, int]]], Optional[List[float]]],
+           deadline: Optional[float] = None, target: float = 0.0,
+           on_node: Optional[Callable[[frozenset, frozenset, List[int], float], None]] = None,
+           candidates: int = BRANCH_CANDIDATES, root=None, max_nodes: Optional[int] = None) -> BranchResult:
+    """Best-first branch and bound on the dual at a fixed split (docs/bounded.md, "The dual
+    tree").  A node shares the observations IN and never OUT; its bound is
+    :func:`node_value`.  The node is split on an observation its stages' minimisers treat
+    inconsistently (``values(items)``: the stage values f_h at (h, bits), None past the
+    deadline): of the first ``candidates`` by the product of their children's estimated
+    rises (:func:`_inconsistent`), both children are computed and the one whose children's
+    rises have the largest product is taken, a pruned child's rise counted up to the prune
+    level (strong branching).  A child re-solves only the stages of the observation's
+    window where the parent's minimiser disagrees with it: at a stage whose minimiser
+    shares the slot, the "share" child's term is the parent's less the slot's share (any
+    stage's is at least that); at one whose minimiser does not, the "never" child's term
+    is the parent's (its minimum is over fewer sets).  Nodes whose bound is at least
+    ``upper() - target`` are pruned; ``on_node(IN, OUT, sets, bound)`` gets each node
+    expanded (for candidate schedules).  ``root``: the root's (per-stage terms, per-stage
+    minimisers) at this split, where known (:attr:`DualResult.terms`).  Stops when every
+    node is pruned, at the deadline or after ``max_nodes`` nodes (default
+    :data:`BRANCH_NODES`, read at each call); the bound is a proof in every case."""
+    at = _stage_terms(windows, split, H)
+    seq = itertools.count()
+    if root is None:
+        got = node_value(windows, split, H, const, solve, deadline=deadline)
+        if got is None:
+            return BranchResult(-math.inf, 0, 0, False)
+        root = got[1:]
+    root = (const + sum(root[0]), list(root[0]), list(root[1]))
+    heap = [(root[0], next(seq), frozenset(), frozenset(), 0.0, list(root[1]), list(root[2]))]
+    pruned, nodes = math.inf, 0
+    max_nodes = BRANCH_NODES if max_nodes is None else max_nodes
+
+    def child(j, share, IN, OUT, aI, vals, sets):
+        w = windows[j]
+        IN2, OUT2 = (IN | {j}, OUT) if share else (IN, OUT | {j})
+        vals2, sets2 = list(vals), list(sets)
+        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            inside = sets[h] >> b & 1
+            if share and inside:          # the parent's minimiser is the child's, less the share
+                vals2[h] = vals[h] - max(float(split[j][r]), 0.0)
+                continue
+            if not share and not inside:  # the parent's minimiser is feasible and optimal
+                continue
+            warm = sets[h] | (1 << b) if share else sets[h] & ~(1 << b)
+            lo, chosen = _node_stage(at[h], h, IN2, OUT2, solve, warm, deadline)
+            if not math.isfinite(lo):
+                return None
+            vals2[h], sets2[h] = lo, chosen
+        aI2 = aI + (w.price if share else 0.0)
+        return const + aI2 + sum(vals2), next(seq), IN2, OUT2, aI2, vals2, sets2
+
+    while heap:
+        ub = upper()
+        while heap and heap[0][0] >= ub - target:
+            pruned = min(pruned, heapq.heappop(heap)[0])
+        if not heap or nodes >= max_nodes or (deadline is not None and time.perf_counter() > deadline):
+            break
+        node = heapq.heappop(heap)
+        L, _, IN, OUT, aI, vals, sets = node
+        if on_node is not None:
+            on_node(IN, OUT, sets, L)
+            if L >= upper() - target:     # its schedule (or another) was the better one
+                pruned = min(pruned, L)
+                continue
+        cands = _inconsistent(windows, split, IN, OUT, sets, values, max(ub - target - L, 0.0))
+        if cands is None:                 # the deadline: the node goes back, the bound stays proven
+            heapq.heappush(heap, node)
+            break
+        if not cands:                     # consistent (or every observation fixed): branch on a free one
+            cands = [(0.0, j) for j in range(len(windows)) if j not in IN and j not in OUT]
+            if not cands:                 # a leaf: its one schedule costs at least L
+                pruned = min(pruned, L)
+                continue
+        best, cap = None, upper() - target
+        for _, j in cands[:max(1, candidates)]:
+            kids = (child(j, True, IN, OUT, aI, vals, sets), child(j, False, IN, OUT, aI, vals, sets))
+            if kids[0] is None or kids[1] is None:
+                best = None
+                break
+            # the product of the children's rises, a pruned child's counted up to the cap
+            rise = [max(min(k[0], cap) - L, 1e-6 * max(cap - L, 1e-300)) for k in kids]
+            score = rise[0] * rise[1]
+            if best is None or score > best[0]:
+                best = (score, kids)
+        if best is None:                  # the deadline: the node goes back, the bound stays proven
+            heapq.heappush(heap, node)
+            break
+        nodes += 1
+        for kid in best[1]:
+            # a child's schedules are its parent's: its bound is at least the parent's
+            kid = (max(kid[0], L),) + kid[1:]
+            if kid[0] >= cap:
+                pruned = min(pruned, kid[0])
+            else:
+                heapq.heappush(heap, kid)
+    bound = min([pruned] + ([heap[0][0]] if heap else []))
+    return BranchResult(bound, nodes, len(heap), not heap)
