@@ -148,7 +148,8 @@ def main():
         print(f"{name:16s} k={info.n_options:5d} m={jcco_jax.core.team.max_slots(info):3d} "
               f"J={r.best_total:.6f} lower={r.lower_bound:.6f} gap={gap:.2e} proven={r.proven_optimal} "
               f"search {r.seconds:.1f} s (wall {time.perf_counter() - t0:.1f} s) nodes={st.nodes} "
-              f"stage values={st.stage_evaluations} perspective={st.perspective_bounds} comps={st.closed_components}/"
+              f"stage values={st.stage_evaluations} perspective={st.perspective_bounds} dual tree={st.dual_tree_nodes} "
+              f"comps={st.closed_components}/"
               f"{st.components} stopped={st.stopped} peak {peak_rss_mib():.0f} MiB", flush=True)
 
 

@@ -432,3 +432,30 @@ def test_dual_tree_stopped_anywhere_keeps_a_proof(rng):
     got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, lambda items: None,
                      target=(info.horizon + 1) * tol)
     assert got.nodes == 0 and abs(got.bound - root) <= 1e-9 * abs(opt)
+
+
+def test_ascent_stops_when_its_rise_slows():
+    """ascend's progress rule (k, fraction): a bound that stops rising stops the ascent after
+    k + 1 iterations, marked stalled; one that closes half its gap each iteration runs on;
+    without the rule the flat bound runs until its step has shrunk (not stalled)."""
+    windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
+               lag.Window(0.5, (1,), (1,), np.array([True]))]
+
+    def flat(h, prices, warm, deadline):
+        return 1.0, 1.0, 0, True
+
+    r = lag.ascend(windows, 2, 10.0, flat, lambda: 20.0, progress=(4, 0.1))
+    assert r.stalled and r.iterations == 5 and r.bound == 12.0
+    r = lag.ascend(windows, 2, 10.0, flat, lambda: 20.0)
+    assert not r.stalled and r.iterations > 10
+    calls = [0]
+
+    def halving(h, prices, warm, deadline):              # L = 10 + 10 (1 - 2^-it)
+        calls[0] += 1
+        it = (calls[0] + 1) // 2
+        own = it % 2                                     # stage 0 or stage 1 shares: a step
+        return 5.0 * (1 - 0.5 ** it), 5.0, (1 - own) if h else own, True
+
+    r = lag.ascend(windows, 2, 10.0, halving, lambda: 20.0, progress=(4, 0.1), max_iterations=12,
+                   split=[np.array([0.5, 0.5]), np.array([0.5])])
+    assert not r.stalled and r.iterations == 12

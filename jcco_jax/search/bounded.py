@@ -550,6 +550,14 @@ def _perspective_oracle(data, info, comps, perspective):
     return PerspectiveOracle(perspective_data(data), max_slots(info))
 
 
+#: bounded_search stops the window dual (and its support's growth) once its last k = 8
+#: iterations raised the bound by less than 10 % of the gap 8 iterations before, and gives
+#: the time to the dual tree (docs/bounded.md, "The dual tree").
+DUAL_PROGRESS = (8, 0.1)
+#: The window dual runs until this share of bounded_search's time limit at most, the dual
+#: tree until :data:`DUAL_TREE_SHARE`, the tree search the rest.
+DUAL_SHARE = 0.8
+DUAL_TREE_SHARE = 0.95
 #: Open nodes a window-dual stage search holds at most; past it its proven bound is used
 #: (read at each call).
 DUAL_STAGE_NODES = 20_000
@@ -610,11 +618,13 @@ def _windows(variables, oracle, full_h, size, deadline=None):
 
 
 def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, deadline, target, *, split=None,
-              support_size=lag.SUPPORT_SIZE, max_iterations=lag.MAX_ITERATIONS, on_sets=None):
+              support_size=lag.SUPPORT_SIZE, max_iterations=lag.MAX_ITERATIONS, on_sets=None, progress=None):
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent and the ascent resumed from the best split, while the
-    iterations (at most ``max_iterations`` in all) and the deadline last.  Returns
+    iterations (at most ``max_iterations`` in all) and the deadline last, and until the
+    ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
+    time).  Returns
     (:class:`.lagrangian.DualResult` with the iterations summed, nodes expanded); raises
     DeadlineReached if the supports' stage values do not fit before the deadline."""
     counter = [0]
@@ -625,9 +635,9 @@ def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, dead
     dual = lag.DualResult(-math.inf, split, 0, 0)
     while dual.iterations < max_iterations:
         got = lag.ascend(windows, H, const, solver, upper, deadline, target, max_iterations - dual.iterations,
-                         on_sets, split=dual.split)
+                         on_sets, split=dual.split, progress=progress)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations)
-        if (got.sets is None or dual.bound >= upper() - target
+        if (got.sets is None or got.stalled or dual.bound >= upper() - target
                 or (deadline is not None and time.perf_counter() > deadline)):
             break
         wider = lag.grow(windows, got.sets, _marginal(oracle, full_h), lag.GROW_SIZE)
@@ -803,7 +813,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     observation's price over the stages of its window, whose value is a proven lower bound
     (measured: within 1e-4 on single controller n = 4, delay 9 and turn-based n = 8, H = 24,
     where the tree alone stays near 1e-3), its iterations' schedules candidates, until 80 %
-    of the limit; then the dual tree (branching on the observations the dual's stages
+    of the limit or until its rise slows (:data:`DUAL_PROGRESS`); then the dual tree (branching on the observations the dual's stages
     disagree on, :func:`.lagrangian.branch`) until 95 %, and the tree search the rest.  Stops when
     optimality is proven (``proven_optimal``), when the relative gap (total - lower) / total is at most ``gap``,
     after ``time_limit`` seconds (None: no limit), or when ``max_nodes`` nodes are open
@@ -882,7 +892,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     branch_nodes, branch_bound = 0, -math.inf
     if overlap:
         # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
-        ddeadline = None if deadline is None else t0 + 0.8 * time_limit
+        ddeadline = None if deadline is None else t0 + DUAL_SHARE * time_limit
         target = max(gap * abs(engine.totals()[0]), tol * (len(comps) + H))
 
         def show(label, lower):
@@ -898,14 +908,15 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                 show("window dual", max(floor, best))
             try:
                 dual, dual_nodes = _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes,
-                                             lambda: engine.totals()[0], ddeadline, target, on_sets=offer)
+                                             lambda: engine.totals()[0], ddeadline, target, on_sets=offer,
+                                             progress=DUAL_PROGRESS)
             except DeadlineReached:
                 pass
             floor = max(floor, dual.bound)
         if dual.iterations and floor < engine.totals()[0] - target:
             # the dual tree at the dual's split raises the floor until 95 % of the limit (the
             # tree search gets the rest) or its node limit
-            tdeadline = None if deadline is None else t0 + 0.95 * time_limit
+            tdeadline = None if deadline is None else t0 + DUAL_TREE_SHARE * time_limit
 
             def offer_branch(shared):
                 engine.offer_schedule(shared, tdeadline)

@@ -63,8 +63,9 @@ class DualResult(NamedTuple):
     """The best bound found (const included; -inf if no iteration was complete), its split
     (per variable, shares over the window), the iterations run, the stage searches that
     stopped before proof at the best split (their bounds were used), the last
-    iteration's stage minimisers (bits per stage, free slots included; None if none ran)
-    and the best split's (per-stage proven terms, per-stage minimisers)."""
+    iteration's stage minimisers (bits per stage, free slots included; None if none ran),
+    the best split's (per-stage proven terms, per-stage minimisers), and whether the ascent
+    stopped by its ``progress`` rule (:func:`ascend`)."""
 
     bound: float
     split: List[np.ndarray]
@@ -72,6 +73,7 @@ class DualResult(NamedTuple):
     open_stages: int
     sets: Optional[List[int]] = None
     terms: Optional[Tuple[List[float], List[int]]] = None
+    stalled: bool = False
 
 
 def _top_per_stage(candidates: Dict[int, List[Tuple[float, int, int]]], size: int, sup: List[np.ndarray]):
@@ -173,17 +175,21 @@ def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=
 
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
            deadline: Optional[float] = None, target: float = 0.0, max_iterations: int = MAX_ITERATIONS,
-           on_sets: Optional[Callable[[List[int], float], None]] = None, split=None) -> DualResult:
+           on_sets: Optional[Callable[[List[int], float], None]] = None, split=None,
+           progress: Optional[Tuple[int, float]] = None) -> DualResult:
     """Projected subgradient ascent on L from ``split`` (default: each price at its own time,
     the own-time relaxation).  ``upper()`` is the best schedule's cost (the Polyak target);
     stops once L >= upper() - target, when the steps have shrunk 1000-fold without a better
     L, at a zero supergradient (no step can raise L), after ``max_iterations`` or at the
     deadline.  ``on_sets(sets, best)`` gets each iteration's stage minimisers (for candidate
-    schedules) and the best bound so far."""
+    schedules) and the best bound so far.  ``progress`` = (k, fraction): also stop once the
+    last k iterations raised the bound by less than that fraction of the gap k iterations
+    ago (``stalled`` in the result: the bound's rise has slowed)."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     best, best_lam, open_best, terms = -math.inf, [x.copy() for x in lam], 0, None
     warm, scale, stall, it, sets = None, 1.0, 0, 0, None
+    history, stalled = [], False
     while it < max_iterations:
         got = dual_value(windows, lam, H, const, solve, warm, deadline)
         if got is None:
@@ -200,8 +206,14 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         if on_sets is not None:
             on_sets(sets, best)
         ub = upper()
+        history.append(best)
         if best >= ub - target or scale < 1e-3 or max_iterations <= it:
             break
+        if progress is not None and len(history) > progress[0] and math.isfinite(history[-1 - progress[0]]):
+            then = history[-1 - progress[0]]
+            if best - then < progress[1] * (ub - then):
+                stalled = True
+                break
         # the supergradient: 1 where the stage's minimiser shares the slot (priced slots) or
         # would share it free (slots on the support priced 0 are shared free: 1 too)
         dirs, norm = [], 0.0
@@ -220,7 +232,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         step = scale * max(room, target, 1e-12 * abs(L)) / norm
         lam = [project_split(x + step * d, w.price, w.support) if d.any() else x
                for w, x, d in zip(windows, lam, dirs)]
-    return DualResult(best, best_lam, it, open_best, sets, terms)
+    return DualResult(best, best_lam, it, open_best, sets, terms, stalled)
 
 
 class BranchResult(NamedTuple):
