@@ -459,3 +459,53 @@ def test_ascent_stops_when_its_rise_slows():
     r = lag.ascend(windows, 2, 10.0, halving, lambda: 20.0, progress=(4, 0.1), max_iterations=12,
                    split=[np.array([0.5, 0.5]), np.array([0.5])])
     assert not r.stalled and r.iterations == 12
+
+
+def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
+    """A bound that closes 9.5 % of its gap every 4 iterations stalls under (4, 0.1); one that
+    closes 10.5 % runs on (the fraction, and the gap it is taken of, the one 4 iterations
+    before, are pinned); with no finite schedule cost it never stalls; bounded_search
+    passes DUAL_PROGRESS, and a stalled ascent ends the dual without growing its support."""
+    windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
+               lag.Window(0.5, (1,), (1,), np.array([True]))]
+    start = [np.array([0.5, 0.5]), np.array([0.5])]
+    for closed, stalls in ((0.095, True), (0.105, False)):
+        r4 = (1 - closed) ** 0.25                        # gap after it iterations: 8 r4^it
+        calls = [0]
+
+        def shrinking(h, prices, warm, deadline):
+            calls[0] += 1
+            it = (calls[0] - 1) // 2
+            own = it % 2
+            return (10.0 - 8.0 * r4 ** it) / 2, 5.0, (1 - own) if h else own, True
+
+        r = lag.ascend(windows, 2, 10.0, shrinking, lambda: 20.0, progress=(4, 0.1), max_iterations=14, split=start)
+        assert r.stalled == stalls and r.iterations == (5 if stalls else 14), (closed, r.iterations)
+    # no finite schedule cost: never stalled
+    calls = [0]
+
+    def flat(h, prices, warm, deadline):
+        calls[0] += 1
+        own = ((calls[0] - 1) // 2) % 2
+        return 1.0, 1.0, (1 - own) if h else own, True
+
+    r = lag.ascend(windows, 2, 10.0, flat, lambda: math.inf, progress=(4, 0.1), max_iterations=9, split=start)
+    assert not r.stalled and r.iterations == 9
+    # the search's wiring
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    seen, grown = [], []
+    real_run, real_ascend = bounded._run_dual, lag.ascend
+
+    def recording(*a, **k):
+        seen.append(k.get("progress"))
+        return real_run(*a, **k)
+
+    def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
+        return real_ascend(windows, H, const, solve, upper, deadline, target, 2, *a, **k)._replace(stalled=True)
+
+    monkeypatch.setattr(bounded, "_run_dual", recording)
+    monkeypatch.setattr(lag, "ascend", stalled)
+    monkeypatch.setattr(lag, "grow", lambda *a, **k: grown.append(1))
+    r, st = bounded_search(p, time_limit=None, progress=False)
+    assert seen == [bounded.DUAL_PROGRESS] and not grown and st.dual_iterations == 2
+    assert r.proven_optimal

@@ -551,8 +551,8 @@ def _perspective_oracle(data, info, comps, perspective):
 
 
 #: bounded_search stops the window dual (and its support's growth) once its last k = 8
-#: iterations raised the bound by less than 10 % of the gap 8 iterations before, and gives
-#: the time to the dual tree (docs/bounded.md, "The dual tree").
+#: iterations raised the bound by less than 10 % of the best schedule's cost less the bound
+#: 8 iterations before, and gives the time to the dual tree (docs/bounded.md, "The dual tree").
 DUAL_PROGRESS = (8, 0.1)
 #: The window dual runs until this share of bounded_search's time limit at most, the dual
 #: tree until :data:`DUAL_TREE_SHARE`, the tree search the rest.
@@ -636,7 +636,8 @@ def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, dead
     while dual.iterations < max_iterations:
         got = lag.ascend(windows, H, const, solver, upper, deadline, target, max_iterations - dual.iterations,
                          on_sets, split=dual.split, progress=progress)
-        dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations)
+        dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
+                                                                  stalled=got.stalled)
         if (got.sets is None or got.stalled or dual.bound >= upper() - target
                 or (deadline is not None and time.perf_counter() > deadline)):
             break

@@ -183,8 +183,9 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     L, at a zero supergradient (no step can raise L), after ``max_iterations`` or at the
     deadline.  ``on_sets(sets, best)`` gets each iteration's stage minimisers (for candidate
     schedules) and the best bound so far.  ``progress`` = (k, fraction): also stop once the
-    last k iterations raised the bound by less than that fraction of the gap k iterations
-    ago (``stalled`` in the result: the bound's rise has slowed)."""
+    last k iterations raised the bound by less than that fraction of the best schedule's
+    cost (now) less the bound k iterations ago (``stalled`` in the result: the bound's rise
+    has slowed; never while there is no finite schedule cost)."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     best, best_lam, open_best, terms = -math.inf, [x.copy() for x in lam], 0, None
@@ -209,7 +210,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         history.append(best)
         if best >= ub - target or scale < 1e-3 or max_iterations <= it:
             break
-        if progress is not None and len(history) > progress[0] and math.isfinite(history[-1 - progress[0]]):
+        if progress is not None and len(history) > progress[0] and math.isfinite(ub):
             then = history[-1 - progress[0]]
             if best - then < progress[1] * (ub - then):
                 stalled = True
