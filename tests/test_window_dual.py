@@ -238,7 +238,7 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]
 
-    def slow(h, prices, warm, deadline):
+    def slow(h, prices, warm, deadline, exclude=0):
         time.sleep(0.05)
         return 1.0, 1.0, 0, True
 
@@ -246,7 +246,7 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
                           deadline=time.perf_counter() + 0.01) is None
     calls = []
 
-    def open_stage(h, prices, warm, deadline):           # lower 2 below best 3: the lower is used
+    def open_stage(h, prices, warm, deadline, exclude=0):           # lower 2 below best 3: the lower is used
         calls.append(dict(prices))
         return 2.0, 3.0, 0, False
 
@@ -329,7 +329,7 @@ def test_dual_tree_bound_is_below_each_nodes_exact_minimum(kw, rng):
         for r in draws + [rng.integers(0, 3, size=len(variables)) for _ in range(12)]:   # 0 free, 1 shared, 2 never
             IN = frozenset(j for j in range(len(variables)) if r[j] == 1)
             OUT = frozenset(j for j in range(len(variables)) if r[j] == 2)
-            L, vals, sets = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)
+            L, vals, sets, _ = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)
             want = opt_of(frozenset(opts[j] for j in IN), frozenset(opts[j] for j in OUT))
             assert L <= want + 1e-9 * scale, (L, want)
             if not (r == 0).any():
@@ -441,7 +441,7 @@ def test_ascent_stops_when_its_rise_slows():
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]
 
-    def flat(h, prices, warm, deadline):
+    def flat(h, prices, warm, deadline, exclude=0):
         return 1.0, 1.0, 0, True
 
     r = lag.ascend(windows, 2, 10.0, flat, lambda: 20.0, progress=(4, 0.1))
@@ -450,7 +450,7 @@ def test_ascent_stops_when_its_rise_slows():
     assert not r.stalled and r.iterations > 10
     calls = [0]
 
-    def halving(h, prices, warm, deadline):              # L = 10 + 10 (1 - 2^-it)
+    def halving(h, prices, warm, deadline, exclude=0):              # L = 10 + 10 (1 - 2^-it)
         calls[0] += 1
         it = (calls[0] + 1) // 2
         own = it % 2                                     # stage 0 or stage 1 shares: a step
@@ -473,7 +473,7 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
         r4 = (1 - closed) ** 0.25                        # gap after it iterations: 8 r4^it
         calls = [0]
 
-        def shrinking(h, prices, warm, deadline):
+        def shrinking(h, prices, warm, deadline, exclude=0):
             calls[0] += 1
             it = (calls[0] - 1) // 2
             own = it % 2
@@ -484,7 +484,7 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     # no finite schedule cost: never stalled
     calls = [0]
 
-    def flat(h, prices, warm, deadline):
+    def flat(h, prices, warm, deadline, exclude=0):
         calls[0] += 1
         own = ((calls[0] - 1) // 2) % 2
         return 1.0, 1.0, (1 - own) if h else own, True

@@ -579,15 +579,14 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter):
         base = full_h[h] & ~exclude
         for b in pos:
             base &= ~(1 << b)
-        c = _Component([h], [[(0, 1 << b)] for b in pos], [prices[b] for b in pos], pos, base=[base])
-        if not c.K:                                      # (with exclusions the base may be new)
+        if not pos:                                      # no variable: exact (with exclusions, maybe new)
             try:
                 oracle.ensure([(h, base)], deadline)
             except DeadlineReached:
                 return -math.inf, math.inf, base, False
+            return oracle.get(h, base), oracle.get(h, base), base, True
+        c = _Component([h], [[(0, 1 << b)] for b in pos], [prices[b] for b in pos], pos, base=[base])
         eng = _Engine([c], oracle, 0.0, tol, batch_nodes)
-        if not c.K:
-            return c.best, c.best, base, True            # no variable: exact
         w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
         try:
             c.offer(eng.value(c, w, deadline), w)
@@ -648,6 +647,11 @@ def _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes, upper, dead
     return dual, counter[0]
 
 
+def _own_time_choices(variables, sets):
+    """The variables (indices) whose own-time slot the stages' minimisers ``sets`` share."""
+    return {j for j, v in enumerate(variables) if sets[v.stages[0]] >> v.bits[0] & 1}
+
+
 def _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes, upper, deadline, target, dual, on_schedule):
     """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
     own-time choices (with its shared observations) go to ``on_schedule``.  Returns
@@ -658,8 +662,7 @@ def _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes, upper, de
                for v, x in zip(variables, dual.split)]
 
     def on_node(IN, OUT, sets, bound):
-        on_schedule(set(IN) | {j for j, v in enumerate(variables)
-                               if j not in OUT and sets[v.stages[0]] >> v.bits[0] & 1})
+        on_schedule(set(IN) | (_own_time_choices(variables, sets) - OUT))
 
     def values(items):
         try:
@@ -892,7 +895,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     relax_floor, dual, dual_nodes = floor, lag.DualResult(-math.inf, [], 0, 0), 0
     branch_nodes, branch_bound = 0, -math.inf
     if overlap:
-        # the window dual (docs/bounded.md) raises the floor, until 80 % of the limit
+        # the window dual (docs/bounded.md) raises the floor, until DUAL_SHARE of the limit
         ddeadline = None if deadline is None else t0 + DUAL_SHARE * time_limit
         target = max(gap * abs(engine.totals()[0]), tol * (len(comps) + H))
 
@@ -904,8 +907,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
 
         if floor < engine.totals()[0] - target:
             def offer(sets, best):                        # each iteration's own-time choices, costed
-                engine.offer_schedule({j for j, v in enumerate(variables) if sets[v.stages[0]] >> v.bits[0] & 1},
-                                      ddeadline)
+                engine.offer_schedule(_own_time_choices(variables, sets), ddeadline)
                 show("window dual", max(floor, best))
             try:
                 dual, dual_nodes = _run_dual(variables, oracle, full_h, H, const, tol, batch_nodes,
@@ -915,21 +917,19 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
                 pass
             floor = max(floor, dual.bound)
         if dual.iterations and floor < engine.totals()[0] - target:
-            # the dual tree at the dual's split raises the floor until 95 % of the limit (the
-            # tree search gets the rest) or its node limit
+            # the dual tree at the dual's split raises the floor until DUAL_TREE_SHARE of the
+            # limit (the tree search gets the rest) or its node limit
             tdeadline = None if deadline is None else t0 + DUAL_TREE_SHARE * time_limit
 
             def offer_branch(shared):
                 engine.offer_schedule(shared, tdeadline)
                 show("dual tree", floor)
-            try:
-                tree, tree_nodes = _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes,
-                                               lambda: engine.totals()[0], tdeadline, target, dual, offer_branch)
-                dual_nodes += tree_nodes
-                branch_nodes, branch_bound = tree.nodes, tree.bound
-                floor = max(floor, tree.bound)
-            except DeadlineReached:
-                pass
+            # (every deadline inside is caught there: the tree returns its proven bound)
+            tree, tree_nodes = _run_branch(variables, oracle, full_h, H, const, tol, batch_nodes,
+                                           lambda: engine.totals()[0], tdeadline, target, dual, offer_branch)
+            dual_nodes += tree_nodes
+            branch_nodes, branch_bound = tree.nodes, tree.bound
+            floor = max(floor, tree.bound)
     # the dual's stage values are each less their prune tolerance: H tol below the others
     stopped = engine.search(deadline, gap, max_nodes, bar, floor=floor, floor_slack=tol * H if dual.iterations else 0.0)
     if bar is not None:

@@ -30,7 +30,7 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["Window", "DualResult", "BranchResult", "support", "grow", "project_split", "stage_prices", "dual_value",
+__all__ = ["Window", "DualResult", "BranchResult", "support", "grow", "project_split", "dual_value",
            "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
@@ -136,16 +136,6 @@ def project_split(x: np.ndarray, price: float, mask: np.ndarray) -> np.ndarray:
     return y
 
 
-def stage_prices(windows: Sequence[Window], split: Sequence[np.ndarray], H: int) -> List[Dict[int, float]]:
-    """Per stage, the slots priced above 0 there: {bit: share}."""
-    out: List[Dict[int, float]] = [dict() for _ in range(H)]
-    for w, lam in zip(windows, split):
-        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
-            if lam[r] > 0:
-                out[h][b] = float(lam[r])
-    return out
-
-
 #: ``solve(h, prices, warm_bits, deadline, exclude=0)``: (proven lower bound, best value, the
 #: best set's bits (the free slots G_h included), closed) of min over T in P_h of
 #: f_h(T + G_h) + lambda_h(T), where P_h are the slots in ``prices`` and G_h every other slot
@@ -154,23 +144,10 @@ StageSolve = Callable[..., Tuple[float, float, int, bool]]
 
 
 def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None):
-    """L(split) and the stages' minimisers: ``solve(h, prices, warm_bits, deadline)`` returns
-    (proven lower bound, best value, the best set's bits (the free slots G_h may be included),
-    closed) of min over T in P_h of f_h(T + G_h) + lambda_h(T).  Returns (L, sets, open stages,
-    per-stage lower bounds), or None where the deadline passed before every stage was solved."""
-    prices = stage_prices(windows, split, H)
-    total, sets, open_, vals = const, [], 0, []
-    for h in range(H):
-        if deadline is not None and time.perf_counter() > deadline:
-            return None
-        lo, _, chosen, closed = solve(h, prices[h], 0 if warm is None else warm[h], deadline)
-        if not math.isfinite(lo):
-            return None
-        total += lo
-        sets.append(chosen)
-        vals.append(lo)
-        open_ += not closed
-    return total, sets, open_, vals
+    """L(split) and the stages' minimisers: :func:`node_value` at the root (nothing fixed).
+    Returns (L, per-stage lower bounds, per-stage minimisers, stages whose search stopped
+    before proof), or None where the deadline passed before every stage was solved."""
+    return node_value(windows, split, H, const, solve, warm=warm, deadline=deadline)
 
 
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
@@ -196,7 +173,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         if got is None:
             break
         it += 1
-        L, sets, open_, vals = got
+        L, vals, sets, open_ = got
         warm = sets
         if L > best + 1e-15 * abs(L):
             best, best_lam, open_best, stall, terms = L, [x.copy() for x in lam], open_, 0, (vals, sets)
@@ -259,15 +236,15 @@ def _stage_terms(windows, split, H):
 
 def _node_stage(at_h, h, IN, OUT, solve, warm, deadline):
     """Stage h's term at the node (IN shared, OUT never shared): the free observations'
-    slots priced at their shares, IN's and unpriced ones shared free, OUT's excluded."""
+    slots priced at their shares, IN's and unpriced ones shared free, OUT's excluded.
+    Returns ``solve``'s (lower bound, best value, minimiser's bits, closed)."""
     prices, exclude = {}, 0
     for b, (j, x) in at_h.items():
         if j in OUT:
             exclude |= 1 << b
         elif j not in IN and x > 0:
             prices[b] = x
-    lo, _, chosen, _ = solve(h, prices, warm, deadline, exclude=exclude)
-    return lo, chosen
+    return solve(h, prices, warm, deadline, exclude=exclude)
 
 
 def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=frozenset(), warm=None,
@@ -276,18 +253,20 @@ def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=
     into ``windows``), computed stage by stage: const + alpha(IN) + sum_h min over T in P_h
     of f_h(T + G_h) + lambda_h(T), P_h the free observations' priced slots, G_h IN's slots
     and the free ones priced 0, OUT's slots excluded (docs/bounded.md, "The dual tree").
-    Returns (bound, per-stage terms, per-stage minimisers), or None past the deadline."""
+    Returns (bound, per-stage terms, per-stage minimisers, stages whose search stopped
+    before proof; their proven bounds are the terms), or None past the deadline."""
     at = _stage_terms(windows, split, H)
-    vals, sets = [], []
+    vals, sets, open_ = [], [], 0
     for h in range(H):
         if deadline is not None and time.perf_counter() > deadline:
             return None
-        lo, chosen = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
+        lo, _, chosen, closed = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
         if not math.isfinite(lo):
             return None
         vals.append(lo)
         sets.append(chosen)
-    return const + sum(windows[j].price for j in IN) + sum(vals), vals, sets
+        open_ += not closed
+    return const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_
 
 
 def _inconsistent(windows, split, IN, OUT, sets, values, cap):
@@ -355,7 +334,7 @@ def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageS
         got = node_value(windows, split, H, const, solve, deadline=deadline)
         if got is None:
             return BranchResult(-math.inf, 0, 0, False)
-        root = got[1:]
+        root = got[1:3]
     root = (const + sum(root[0]), list(root[0]), list(root[1]))
     heap = [(root[0], next(seq), frozenset(), frozenset(), 0.0, list(root[1]), list(root[2]))]
     pruned, nodes = math.inf, 0
@@ -375,7 +354,7 @@ def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageS
             if not share and not inside:  # the parent's minimiser is feasible and optimal
                 continue
             warm = sets[h] | (1 << b) if share else sets[h] & ~(1 << b)
-            lo, chosen = _node_stage(at[h], h, IN2, OUT2, solve, warm, deadline)
+            lo, _, chosen, _ = _node_stage(at[h], h, IN2, OUT2, solve, warm, deadline)
             if not math.isfinite(lo):
                 return None
             vals2[h], sets2[h] = lo, chosen
