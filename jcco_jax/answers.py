@@ -12,6 +12,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from . import certificate as cert
 from ._io import write_atomic          # whole or nothing, honouring the umask (one implementation)
 from .limits import fmt_bytes
 from .policy import PolicyRecursion, dense_policy_bytes, policy_terms
@@ -24,7 +25,7 @@ from .relaxation import RelaxResult
 from .stationary.solve import Averages, StationaryResult
 from .structure import InfoStructure, compile_structure
 
-__all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "solution_json", "solution_report",
+__all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
            "policy_recursion_json", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
            "wrap_items", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
@@ -44,11 +45,19 @@ def bound_json(search: SearchResult, total: Optional[float] = None) -> Dict[str,
     the bound is reported for (default: the search's own best)."""
     total = search.best_total if total is None else float(total)
     lower = search.best_total if search.lower_bound is None else search.lower_bound
-    lower = min(lower, total)
-    proven = bool(search.proven_optimal and total <= search.best_total + 1e-12 * max(1.0, abs(total)))
-    if proven:
-        lower = total
-    return {"lower": lower, "gap": (total - lower) / abs(total) if total else 0.0, "proven_optimal": proven}
+    return certificate_json(lower, total)
+
+
+def certificate_json(lower: float, value: float) -> Dict[str, Any]:
+    """``{"lower", "gap", "proven_optimal"}`` of a value and a proven lower bound on its
+    optimum, by the one rule of :mod:`jcco_jax.certificate`: the lower bound printed is the
+    guaranteed one (no larger than the value: min(lower, value) is as valid), and
+    ``proven_optimal`` says whether it meets the printed value."""
+    value = float(value)
+    lower = min(float(lower), value)
+    if not np.isfinite(lower):              # no bound (JSON has no infinity): said as null
+        return {"lower": None, "gap": None, "proven_optimal": False}
+    return {"lower": lower, "gap": cert.relative_gap(lower, value), "proven_optimal": cert.proven(lower, value)}
 
 
 def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
@@ -220,6 +229,13 @@ def _dims_text(d) -> str:
     return (" ".join(str(x) for x in d) if len(d) <= 12 else f"{min(d)}..{max(d)}") + " (per agent)"
 
 
+def _cost_text(x: float, scale: float, width: int = 0) -> str:
+    """A cost in the problem's own unit: six decimals where the problem's costs are between
+    1e-2 and 1e8, else seven significant digits (a cost of 4.6e-12 is not 0.000000)."""
+    text = f"{x:.6f}" if 1e-2 <= scale < 1e8 or scale == 0 else f"{x:.6e}"
+    return f"{text:>{width}}" if width else text
+
+
 def _pct(x: float, ref: float) -> str:
     return f"{x / abs(ref):.2%}" if ref else "-"
 
@@ -243,6 +259,12 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
     full_total = full_sharing_total(sol)
     none_total = sol.search.no_sharing_control
     full_ctrl = sol.search.full_sharing_control
+    scale = cert.magnitude(none_total, sol.total_cost)
+
+    def num(x, w=0):                       # costs in the problem's own unit (fixed or exponent)
+        return _cost_text(x, scale, w)
+
+    lower = "none" if bound["lower"] is None else num(bound["lower"], 14)
     lines = [
         f"problem: {p.name or '(unnamed)'}",
         f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
@@ -252,21 +274,22 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         f"({sol.search.method}, {sol.search.seconds:.2f} s)",
         "",
         "costs:",
-        f"  optimal total J  {sol.total_cost:14.6f}  = control c~_0 {sol.control_cost:.6f} + communication "
-        f"{sol.communication_cost:.6f} ({elements} elements)",
-        f"  lower bound      {bound['lower']:14.6f}  "
+        f"  optimal total J  {num(sol.total_cost, 14)}  = control c~_0 {num(sol.control_cost)} + communication "
+        f"{num(sol.communication_cost)} ({elements} elements)",
+        f"  lower bound      {lower:>14}  "
         + ("(proven optimal)" if bound["proven_optimal"]
-           else f"(NOT proven optimal: certified gap {bound['gap']:.3%})"),
-        f"  no sharing       {none_total:14.6f}  (control only)",
-        f"  full sharing     {full_total:14.6f}  = control {full_ctrl:.6f} + communication "
-        f"{full_total - full_ctrl:.6f} (all {full_elements} elements, at once)",
+           else "(NOT proven optimal: best found; certified gap "
+           + ("unknown)" if bound["gap"] is None else f"{bound['gap']:.3%})")),
+        f"  no sharing       {num(none_total, 14)}  (control only)",
+        f"  full sharing     {num(full_total, 14)}  = control {num(full_ctrl)} + communication "
+        f"{num(full_total - full_ctrl)} (all {full_elements} elements, at once)",
         "",
         "value of communication:",
-        f"  the optimal schedule saves {none_total - sol.total_cost:.6f} "
+        f"  the optimal schedule saves {num(none_total - sol.total_cost)} "
         f"({_pct(none_total - sol.total_cost, none_total)}) against no sharing",
-        f"  and {full_total - sol.total_cost:.6f} ({_pct(full_total - sol.total_cost, full_total)}) against full "
+        f"  and {num(full_total - sol.total_cost)} ({_pct(full_total - sol.total_cost, full_total)}) against full "
         "sharing;",
-        f"  free communication would lower the control cost by at most {none_total - full_ctrl:.6f} "
+        f"  free communication would lower the control cost by at most {num(none_total - full_ctrl)} "
         f"({_pct(none_total - full_ctrl, none_total)})",
         "",
         f"optimal schedule: {len(shares)} of {len(info.choice_obs)} observations shared "
@@ -530,10 +553,10 @@ __all__ += ["FRONTIER_FORMAT", "frontier_json", "frontier_report"]
 
 
 def _frontier_bound(value: float, lower: float, proven: bool) -> Dict[str, Any]:
-    lower = min(float(lower), float(value))
-    if proven:
-        lower = float(value)
-    return {"lower": lower, "gap": (value - lower) / abs(value) if value else 0.0, "proven_optimal": bool(proven)}
+    """A point's or piece's certificate: the engine's flag, which the rule must confirm."""
+    out = certificate_json(lower, value)
+    out["proven_optimal"] = bool(proven) and out["proven_optimal"]
+    return out
 
 
 def frontier_json(info: InfoStructure, fr, name: str = "") -> Dict[str, Any]:
@@ -549,6 +572,8 @@ def frontier_json(info: InfoStructure, fr, name: str = "") -> Dict[str, Any]:
         at = float(p.control_cost + p.lambda_eval * p.communication_cost)
         b = _frontier_bound(at, p.lower, p.proven_optimal)
         b["lambda"] = float(p.lambda_eval)
+        # the bound at the piece's right end (the last piece: on J*'s limit), null where none
+        b["lower_to"] = float(p.lower_to) if np.isfinite(p.lower_to) else None
         env.append({"lambda_from": float(p.lambda_from), "lambda_to": lam(p.lambda_to),
                     "control_cost": float(p.control_cost), "communication_cost": float(p.communication_cost),
                     "bits": [int(x) for x in p.bits], "shares": shares(p.bits), "bound": b})
@@ -557,6 +582,7 @@ def frontier_json(info: InfoStructure, fr, name: str = "") -> Dict[str, Any]:
         "name": name,
         "method": fr.method,
         "exact": bool(fr.exact),
+        "points_complete": bool(fr.points_complete),
         "sharing_options": [o.as_dict() for o in info.options],
         "max_elements": int(fr.max_elements),
         "no_sharing": {"control_cost": float(fr.no_sharing_control)},
@@ -588,13 +614,13 @@ def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
              "Pareto frontier: least control cost with at most E shared elements",
              f"  {'E':>5}  {'control cost':>14}  {'lower bound':>14}  schedule (Y agent,time @ share time)"]
     for p in fr.points:
-        lo = "proven" if p.proven_optimal else f"{p.lower:14.6f}"
+        lo = "proven" if p.proven_optimal else (f"{p.lower:14.6f}" if np.isfinite(p.lower) else "none")
         lines.append(f"  {p.elements:>5}  {p.control_cost:14.6f}  {lo:>14}  {_shares_text(info, p.bits)}")
     lines += ["", "J*(lambda) = min over schedules of control + lambda x communication (every alpha_i times lambda)",
               f"  {'lambda from':>12}  {'lambda to':>12}  {'control':>14}  {'comm (lambda=1)':>15}  schedule"]
     for p in fr.envelope:
         hi = "inf" if not np.isfinite(p.lambda_to) else f"{p.lambda_to:.6g}"
-        tag = "" if p.proven_optimal else "  (bounded)"
+        tag = "" if p.proven_optimal else "  (NOT proven: best found)"
         lines.append(f"  {p.lambda_from:>12.6g}  {hi:>12}  {p.control_cost:14.6f}  {p.communication_cost:15.6f}  "
                      f"{_shares_text(info, p.bits)}{tag}")
     return "\n".join(lines)

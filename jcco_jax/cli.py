@@ -275,9 +275,12 @@ def _relax(args) -> int:
     if args.json:
         sys.stdout.write(text)
     else:
-        tag = "proven optimal" if bound["proven_optimal"] else f"certified gap {bound['gap']:.3%}"
-        sys.stdout.write(relax_report(problem, info, r, exact) + f"\nlower bound on the optimum: "
-                         f"{bound['lower']:.6f} ({tag})\n")
+        if bound["lower"] is None:
+            tail = "none (best found)"
+        else:
+            tag = "proven optimal" if bound["proven_optimal"] else f"best found; certified gap {bound['gap']:.3%}"
+            tail = f"{bound['lower']:.10g} ({tag})"
+        sys.stdout.write(relax_report(problem, info, r, exact) + f"\nlower bound on the optimum: {tail}\n")
     return 0
 
 

@@ -6,6 +6,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from . import certificate as cert
 from ._numerics import x64
 from .errors import ProblemError
 from .policy import Policy, PolicyRecursion, dense_policy_fits, optimal_policy, policy_recursion
@@ -135,6 +136,7 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     if method == "exhaustive":
         search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
                                    info=info, prune=prune, check=False)
+        _second_opinion(problem, info, search)
     elif method == "bounded":
         search, _ = bounded_search(problem, info=info, check=False, progress=progress, gap=gap,
                                    time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
@@ -145,6 +147,23 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
         search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
     return _finish(problem, info, search, policy, recursion)
+
+
+def _second_opinion(problem: Problem, info: InfoStructure, search: SearchResult) -> None:
+    """An exhaustive answer is exact only as far as its Theorem 4 costs are: where the
+    decomposition fits, it re-costs the schedule by its own route, and a disagreement beyond
+    a tenth of the certificate's tolerance is refused (near-singular covariances cost the
+    covariance-form filter digits), never printed as a proof."""
+    from .limits import decomposition_estimate
+    from .search.decomposition import decomposition_costs
+    if not decomposition_estimate(info).fits:
+        return
+    other = float(decomposition_costs(problem, search.best_bits[None], info=info, check=False)[0])
+    if abs(other - search.best_control) > 0.1 * cert.GAP_RTOL * cert.magnitude(other, search.best_control):
+        rel = abs(other - search.best_control) / cert.magnitude(other, search.best_control)
+        raise ProblemError(f"numerical failure: the exhaustive search's cost of its schedule and the decomposition's "
+                           f"differ by {rel:.1e} relative, more than the proof allows (near-singular covariances?); "
+                           "try method='decomposition'")
 
 
 def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy: bool, recursion: bool) -> Solution:
@@ -165,7 +184,7 @@ def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy:
         rec = policy_recursion(problem, bits, info=info)
         costs.append(float(rec.control_cost))
     for c0 in costs:
-        if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * max(1.0, abs(c0)):
+        if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * cert.magnitude(c0, search.best_control):
             raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
     return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                     communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec)

@@ -397,8 +397,14 @@ def check_conditions(problem: Problem) -> List[Condition]:
         Condition("Assumption 2 (useless actions unused)", True, "actions with B = 0 never enter any information"),
     ]
 
-    def nz(M, scale):
-        return np.max(np.abs(M), initial=0.0) > _INFLUENCE_RTOL * scale
+    def influences(Ek, M):
+        """Whether Ek @ M != 0 relative to |Ek| |M|, each scaled to a largest entry of 1
+        first (entries near overflow or subnormal decide nothing about influence)."""
+        a, b = np.max(np.abs(Ek), initial=0.0), np.max(np.abs(M), initial=0.0)
+        if a == 0 or b == 0:
+            return False
+        Es, Ms = Ek / a, M / b
+        return np.max(np.abs(Es @ Ms), initial=0.0) > _INFLUENCE_RTOL * np.linalg.norm(Es) * np.linalg.norm(Ms)
 
     # Assumption 3: every failing (agent, time), the first one in the reason
     a3 = None
@@ -411,8 +417,7 @@ def check_conditions(problem: Problem) -> List[Condition]:
                 continue
             others = [k for k in range(n) if k != j]
             # relative to each observer's own E (not E of all agents): an agent's units do not decide
-            if not others or not any(nz(E[h][cy[k]:cy[k + 1]] @ Bj, max(np.linalg.norm(Bj), 1e-300)
-                                        * max(np.linalg.norm(E[h][cy[k]:cy[k + 1]]), 1e-300)) for k in others):
+            if not others or not any(influences(E[h][cy[k]:cy[k + 1]], Bj) for k in others):
                 failing.setdefault(j, []).append(h)
                 moved.setdefault(j, np.flatnonzero(np.any(Bj != 0, axis=1)).tolist())
                 if a3 is None:
@@ -465,12 +470,11 @@ def check_conditions(problem: Problem) -> List[Condition]:
             # PN can only fail at times s < need (agent k != j at s, or everyone at the release
             # time R(j, s) >= s of one of agent j's own later observations)
             for s in range(t + 1, min(need, H + 1)):
-                scale_m = np.linalg.norm(M)
-                if scale_m == 0:
+                if not np.any(M != 0):
                     break
                 for k in range(n):
                     Ek = E[s - 1][cy[k]:cy[k + 1]]
-                    if not nz(Ek @ M, max(np.linalg.norm(Ek), 1e-300) * scale_m):
+                    if not influences(Ek, M):
                         continue
                     # Y_{k,s} is in agent k's information from s, everyone's from its release
                     knowers = [] if k == j else [(k, s)]
@@ -488,7 +492,7 @@ def check_conditions(problem: Problem) -> List[Condition]:
                         break
                 if pn:
                     break
-                M = A[s - 1] @ M
+                M = A[s - 1] @ (M / np.max(np.abs(M)))      # rescaled: a fast A never overflows it
             if pn:
                 break
         if pn:

@@ -18,7 +18,8 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 #: The layers, lowest first (docs/architecture.md).  A module may import modules of its own
 #: layer or below.  Patterns: a module name, or a package followed by ".*".
 LAYERS = [
-    ("base", ["jcco_jax.errors", "jcco_jax._numerics", "jcco_jax._io", "jcco_jax.types", "jcco_jax.cache"]),
+    ("base", ["jcco_jax.errors", "jcco_jax._numerics", "jcco_jax._io", "jcco_jax.types", "jcco_jax.cache",
+              "jcco_jax.certificate"]),
     ("problem", ["jcco_jax.problem", "jcco_jax.construct"]),
     ("structure", ["jcco_jax.structure"]),
     ("core", ["jcco_jax.core", "jcco_jax.core.*"]),

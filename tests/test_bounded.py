@@ -382,19 +382,109 @@ def test_own_time_relaxation_bound_is_its_enumerated_optimum(kw, rng):
     assert want <= r.best_total + 1e-12 * abs(want)
 
 
-def test_time_limit_is_kept_once_compiled(rng):
-    """A search stopped by its time limit returns within 50 % of it (a loaded CI machine), with a raw bound below
-    the incumbent.  The first call (stopped at once) compiles one oracle batch size only; the
-    second must not compile the other (seconds) inside its 2 s."""
-    # n = 8, H = 16: the window dual proves n = 5, H = 10 in 0.4 s; this one has gap 2.5e-3 at 2 s
-    p = random_problem(np.random.default_rng(5), "turn_based", n=8, H=16, alpha=0.005)
-    bounded_search(p, time_limit=1e-9, progress=False)                  # the filter, one batch size
-    t0 = time.perf_counter()
-    r, st = bounded_search(p, time_limit=2.0, progress=False, batch_nodes=2)       # small batches
-    wall = time.perf_counter() - t0
-    assert st.stopped == "time limit" and not r.proven_optimal
-    assert wall <= 3.0 and r.seconds <= 3.0, wall
-    assert r.lower_bound < r.best_total
+class _Clock:
+    """A fake ``time`` for the search modules: ``perf_counter`` advances ``tick`` seconds per
+    call and, on call ``jump_after + 1``, jumps 1e6 s ahead (past any deadline); the rest of
+    the ``time`` module as it is.  What a search does then depends on how often it reads the
+    clock, not on how fast the machine runs."""
+
+    def __init__(self, tick=0.0, jump_after=None):
+        self.calls, self.now, self.tick, self.jump_after = 0, 1000.0, tick, jump_after
+
+    def perf_counter(self):
+        self.calls += 1
+        if self.calls == (self.jump_after or -1) + 1:
+            self.now += 1e6
+        self.now += self.tick
+        return self.now
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+def _use_clock(monkeypatch, clock):
+    """The search modules read ``clock``; the oracle's record of compile seconds is this
+    call's own copy (fake seconds never reach the other tests)."""
+    from jcco_jax.search import bounded, lagrangian, perspective, stage
+    for mod in (bounded, stage, lagrangian, perspective):
+        monkeypatch.setattr(mod, "time", clock)
+    monkeypatch.setattr(stage, "_COMPILED", dict(stage._COMPILED))
+
+
+def _clocked_search(monkeypatch, p, clock, **kw):
+    with monkeypatch.context() as m:
+        _use_clock(m, clock)
+        return bounded_search(p, progress=False, **kw)
+
+
+def test_time_limit_is_kept_on_an_injected_clock(monkeypatch):
+    """The time limit through a fake clock (no wall-clock assertion, the same under any load).
+    A clock that jumps past the deadline after k reads, for k from the first read after the
+    start to the middle of the tree search: the search stops with "time limit", its lower
+    bound at most the decomposition's optimum and its incumbent at least it (the exact cost of
+    its schedule), and the same k gives the same answer (bits, bounds, nodes).  A clock of
+    0.02 s a read with a 1 s limit (the search needs 83 reads to prove this problem): it
+    stops with "time limit" within five reads of the limit (measured: three), having used it
+    (seconds in the clock's time in (1, 1.1]); at 0.005 s a read it proves the optimum inside
+    the limit."""
+    p = random_problem(np.random.default_rng(5), "turn_based", n=3, H=5, alpha=0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    tol = 1e-9 * abs(opt)
+    bounded_search(p, info=info, time_limit=None, progress=False)     # compiled (real compile seconds recorded)
+    gaps = []
+    for k in (1, 2, 3, 5, 8, 13, 21, 34, 55):
+        r, st = _clocked_search(monkeypatch, p, _Clock(jump_after=k), info=info, time_limit=10.0)
+        assert st.stopped == "time limit" and not r.proven_optimal, k
+        assert r.lower_bound <= opt + tol and r.best_total >= opt - tol, (k, r.lower_bound, r.best_total, opt)
+        exact = float(jcco_jax.schedule.schedule_costs(p, np.asarray(r.best_bits)[None])[0]) \
+            + float(r.best_bits @ info.layout.option_cost)
+        assert abs(exact - r.best_total) <= tol, (k, exact, r.best_total)
+        again, st2 = _clocked_search(monkeypatch, p, _Clock(jump_after=k), info=info, time_limit=10.0)
+        assert (again.best_total, again.lower_bound, st2.nodes, st2.stopped) == (r.best_total, r.lower_bound,
+                                                                                 st.nodes, st.stopped), k
+        np.testing.assert_array_equal(again.best_bits, r.best_bits)
+        gaps.append(r.best_total - r.lower_bound)
+    assert gaps[0] > 1e-3 * opt and gaps[-1] < gaps[0]          # a later deadline: a tighter bound
+    clock = _Clock(tick=0.02)
+    r, st = _clocked_search(monkeypatch, p, clock, info=info, time_limit=1.0)
+    assert st.stopped == "time limit" and 1.0 < r.seconds <= 1.0 + 5 * 0.02 + 1e-9, r.seconds
+    assert r.lower_bound <= opt + tol <= r.best_total + 2 * tol
+    r, st = _clocked_search(monkeypatch, p, _Clock(tick=0.005), info=info, time_limit=1.0)
+    assert st.stopped == "proven" and r.seconds < 1.0 and abs(r.best_total - opt) <= tol
+
+
+def test_stage_oracle_keeps_its_deadline_on_an_injected_clock(monkeypatch):
+    """The oracle's two deadline rules, in the fake clock's time: it starts no batch whose
+    measured run time would end past the deadline (DeadlineReached, nothing computed), and it
+    compiles no new batch size with less than 1.5 compile times left (a compiled size
+    instead): the search keeps its limit once one size is compiled."""
+    from jcco_jax.search import stage
+    from jcco_jax.search.stage import DeadlineReached
+    p = random_problem(np.random.default_rng(5), "turn_based", n=3, H=5, alpha=0.02)
+    info = jcco_jax.compile_structure(p)
+    _, data = stage_data(p, info)
+    clock = _Clock()
+    _use_clock(monkeypatch, clock)
+    oracle = StageOracle(data, max_slots(info))
+    small, large = oracle.sizes
+    items = [(h, s) for h in range(info.horizon) for s in range(1 << len(info.slots[h + 1]))]
+    assert len(items) > small
+    shapes = tuple(x.shape for x in data)
+    stage._COMPILED.clear()
+    stage._COMPILED[(small, shapes)] = 5.0                     # the small size compiled, in 5 s
+    now = clock.now
+    assert oracle._size(len(items), now + 7.4) == small         # 7.4 s left < 1.5 x 5 s: no new size
+    assert oracle._size(len(items), now + 7.6) == large
+    assert oracle._size(3, now + 0.1) == small
+    oracle.run_seconds[small] = 0.5                            # a batch of the small size takes 0.5 s
+    with pytest.raises(DeadlineReached):
+        oracle.ensure(items[:3], deadline=clock.now + 0.4)
+    assert oracle.evaluations == 0 and not oracle.cache
+    oracle.ensure(items[:3], deadline=clock.now + 0.6)
+    assert oracle.evaluations == 3
+    oracle.ensure(items, deadline=clock.now + 7.4)               # every value, in batches of the small size
+    assert oracle.known(items) and (large, shapes) not in stage._COMPILED
 
 
 def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch):

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from jcco_jax import certificate as cert
 import jcco_jax
 from jcco_jax.cli import main
 from jcco_jax.problem import problem_to_dict
@@ -51,7 +52,8 @@ def test_auto_chooses_bounded_where_the_tables_do_not_fit(capsys, tmp_path, rng,
     assert code == 0 and err == ""
     ans = json.loads(out)
     assert ans["method"] == "bounded"
-    assert ans["bound"]["proven_optimal"] and ans["bound"]["gap"] == 0.0
+    # proven by the rule of docs/certificates.md: the printed bound within 1e-9 of the total
+    assert ans["bound"]["proven_optimal"] and 0.0 <= ans["bound"]["gap"] <= cert.GAP_RTOL
     assert abs(ans["optimal"]["total_cost"] - exact.best_total) <= 1e-9 * exact.best_total
     # the dense policy does not fit either: the recursive form instead, its cost (Theorem 4's
     # filter and recursion, checked inside solve) the optimum
@@ -90,7 +92,10 @@ def test_time_limit_answers_with_a_certified_bound(capsys, tmp_path, rng):
             assert b["proven_optimal"] or b["gap"] <= 0.002
         assert abs(b["gap"] * total - (total - b["lower"])) <= 1e-12 * opt
         if b["proven_optimal"]:
-            assert abs(total - opt) <= 1e-9 * opt and b["gap"] == 0.0 and b["lower"] == total
+            # proven means the printed bound meets the printed total under the one rule, and
+            # that bound is the search's guaranteed one (below the optimum), not the total
+            assert abs(total - opt) <= 1e-9 * opt and 0.0 <= b["gap"] <= cert.GAP_RTOL
+            assert b["lower"] <= opt + 1e-12 * opt and cert.proven(b["lower"], total)
     assert b["proven_optimal"]                                  # no limit: proven
     code, out, err = run(capsys, "solve", path, "--method", "bounded", "--time-limit", "1e-9")
     assert code == 0 and "lower bound" in out and "full sharing" in out

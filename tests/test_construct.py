@@ -231,6 +231,50 @@ def test_correlated_observation_noise_is_refused():
     np.testing.assert_array_equal(p.params.Sigma_obs[4], S2)
 
 
+@pytest.mark.parametrize("scale", [1.0, 1e6, 1e-6])
+def test_small_cross_agent_noise_is_refused_at_the_rounding_tolerance(scale):
+    """The tolerance of the block-diagonal check is the one of the PSD checks (docs/format.md:
+    1e-9 of the largest entry of the matrix at that time), not more: a cross-agent entry of
+    1e-4, 1e-6 or 2e-9 of the scale is refused in one line naming the key, the time and the
+    entry; one at float-rounding level (1e-15) or just inside the tolerance (5e-10) is accepted
+    and dropped (the problem holds only the per-agent blocks).  A check tolerating 1e-3 of the
+    scale, or 1e-8, fails here."""
+    kw = dict(A=0.9 * np.eye(3), B=np.eye(3), E=np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0], [1.0, 0.0, 1.0]]),
+              Sigma_1=np.eye(3), Sigma_0=np.eye(3), Q1=np.eye(3), Q2=np.eye(3), obs_dims=[1, 1, 1],
+              control_dims=[1, 1, 1], baseline="one_step_delay", alpha=0.1, horizon=4)
+
+    def noise(rel, at=None):
+        S = scale * np.diag([1.0, 0.5, 0.25])           # the largest entry is `scale`
+        if at is None:
+            S[0, 2] = S[2, 0] = rel * scale
+            return S
+        S = np.repeat(S[None], 4, 0)
+        S[at - 1, 1, 2] = S[at - 1, 2, 1] = rel * scale
+        return S
+
+    for rel in (1e-4, 1e-6, 2e-9):
+        tail = (" correlates the observation noise of agents {} and {}; the model needs each agent's noise "
+                "independent of the others' (set the cross-agent blocks to zero)")
+        with pytest.raises(ProblemError) as e:
+            make_problem(Sigma_obs=noise(rel), **kw)
+        assert str(e.value) == (f"Sigma_obs: not block diagonal across agents: row 1, column 3 = {rel * scale:.6g}"
+                                + tail.format(1, 3)), (rel, str(e.value))
+        with pytest.raises(ProblemError) as e:
+            make_problem(Sigma_obs=noise(rel, at=3), **kw)
+        assert str(e.value) == (f"Sigma_obs at time 3: not block diagonal across agents: row 2, column 3 = "
+                                f"{rel * scale:.6g}" + tail.format(2, 3)), (rel, str(e.value))
+        with pytest.raises(ProblemError) as e:
+            jcco_jax.from_matrices(kw["A"], kw["B"], kw["E"], control_dims=[1, 1, 1], obs_dims=[1, 1, 1],
+                                   W=np.eye(3), V=noise(rel), Q=np.eye(3), R=np.eye(3), Sigma_1=np.eye(3), horizon=4)
+        assert str(e.value).startswith(f"V: not block diagonal across agents: row 1, column 3 = {rel * scale:.6g} ")
+        assert "\n" not in str(e.value)
+    for rel in (1e-15, 5e-10):
+        for S in (noise(rel), noise(rel, at=3)):
+            p = make_problem(Sigma_obs=S, **kw)
+            kept = np.diag([1.0, 0.5, 0.25]) * scale
+            np.testing.assert_array_equal(np.asarray(p.params.Sigma_obs), np.repeat(kept[None], 4, 0))
+
+
 def test_issue_habits_are_handled_or_refused_in_one_line():
     """The python-control habits of issue 20: a joint B, a 1-D column of B, make_problem with
     no time axis; each gives the same problem as the careful form or one line saying what to do."""

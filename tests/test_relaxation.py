@@ -205,6 +205,29 @@ def test_search_never_worse_than_its_rounding_and_finds_the_paper_optimum(paper)
     assert r.history[:, -1].min() <= r.history[:, 0].min()
 
 
+def test_one_sgd_step_moves_the_logits_by_minus_lr_times_the_gradient(paper):
+    """The optax loop feeds the optimizer the gradient of the relaxed total cost in the logits,
+    unscaled: one plain sgd step from restart 0's start (w = 1/2, theta = 0), with every
+    option free (prune=False), lands at theta_1 = -lr * grad, the gradient taken independently
+    by central finite differences of ``jcco_jax.relaxed_total_cost`` (the Theorem 4 engine,
+    the search runs the decomposition's) composed with the sigmoid.  Asserted to 1e-6 of the
+    step (measured: 1e-7); a gradient scaled by 1.01, or a step of the wrong sign, fails."""
+    lr = 0.5
+    r = R.relax_search(paper, steps=1, restarts=1, optimizer=optax.sgd(lr), prune=False, polish=False)
+    rp = R.relaxed_problem(paper)
+    k = len(r.weights)
+
+    def total(theta):
+        return float(jcco_jax.relaxed_total_cost(rp, jax.nn.sigmoid(jnp.asarray(theta, jnp.float64))))
+
+    eps = 1e-5
+    grad = np.array([(total(eps * e) - total(-eps * e)) / (2 * eps) for e in np.eye(k)])
+    assert np.abs(grad).min() > 1e-3                        # every option moves (the check sees each one)
+    theta1 = np.log(r.weights) - np.log1p(-r.weights)       # the logits after the step
+    np.testing.assert_allclose(r.history[0, 0], total(np.zeros(k)), rtol=1e-12)   # the value before it
+    np.testing.assert_allclose(theta1, -lr * grad, rtol=1e-6)
+
+
 def test_search_any_optax_optimizer_and_batch_equals_single():
     probs = [random_problem(np.random.default_rng(s), "turn_based", n=2, H=3, alpha=0.05) for s in range(2)]
     opt = optax.sgd(0.5)

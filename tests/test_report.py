@@ -161,8 +161,11 @@ def test_readme_is_short_and_its_own_system_snippets_are_the_tested_example():
     example = (ROOT / "examples" / "own_system.py").read_text()
     blocks = [b.split("\n", 1)[1].strip() + "\n" for b in example.split("# --- ")[1:]]   # run by test_construct
     assert _python_blocks(readme) == blocks
-    assert "pip install . && jcco solve examples/paper_example.json\npip install '.[test]' && python -m pytest" \
-        in readme
+    assert "pip install . && jcco solve examples/paper_example.json\n" \
+        "pip install '.[test]' -c constraints-test.txt && python -m pytest" in readme
+    # the README's test command is the one CI runs (.ci/run installs with the same constraints)
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "pip install --quiet '.[test]' -c constraints-test.txt" in ci and "python -m pytest" in ci
     for extra in ("'.[plot]'", "'.[control]'", "'.[test]'"):
         assert extra in readme, extra
 

@@ -12,6 +12,7 @@ from typing import Optional
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate as cert
 from ..schedule import batched_control_cost
 from ..structure import InfoStructure
 
@@ -131,7 +132,7 @@ def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optio
             tot = c + nb @ option_cost
             evals += nb.shape[0]
             j = int(np.argmin(tot))
-            if tot[j] < best - 1e-12 * max(1.0, abs(best)):
+            if tot[j] < best - cert.tie_tolerance(best, rtol=1e-12):
                 bits, best, ctrl, improved = nb[j], float(tot[j]), float(c[j]), True
                 break
         rounds += 1

@@ -49,6 +49,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from .. import certificate as cert
 from .._numerics import x64
 from ..errors import ProblemError
 from ..problem import Problem
@@ -66,7 +67,6 @@ __all__ = ["BoundedStats", "bounded_search", "node_bounds", "NodeBound", "DEFAUL
 DEFAULT_TIME_LIMIT = 60.0
 #: Open nodes held at most (about 0.5 kB each); past it the search stops with its bound.
 MAX_NODES = 2_000_000
-_PRUNE_RTOL = 1e-12
 #: Where the perspective bound is used, an exclusion child is expanded into up to twice its
 #: parent's chain (1, 2, 4, ... up to this): the children that share one of the next
 #: variables, and the node that shares none of them (docs/bounded.md, "The search").
@@ -245,10 +245,14 @@ class _Component:
         kids.append((min(d + max(1, width), self.K), I, U, aI, chosen, min(2 * max(1, width), chain)))
         return kids
 
-    def lower(self):
+    def lower(self, tol: float = 0.0):
+        """A proven lower bound on the component's least cost: nodes with a bound within
+        ``tol`` of the best were pruned, so a component with variables is only known to be
+        at least its best less ``tol`` (docs/certificates.md)."""
+        floor = self.best - tol if self.K else self.best
         if self.closed or not self.heap:
-            return self.best
-        return min(self.best, self.heap[0][0])
+            return floor
+        return min(floor, self.heap[0][0])
 
     def offer(self, value, chosen):
         if value < self.best:
@@ -298,7 +302,7 @@ class _Engine:
 
     def totals(self):
         ub = self.const + sum(c.best for c in self.comps)
-        lo = self.const + sum(c.lower() for c in self.comps)
+        lo = self.const + sum(c.lower(self.tol) for c in self.comps)
         return ub, lo
 
     def greedy(self, deadline):
@@ -306,7 +310,7 @@ class _Engine:
         flips whose windows are disjoint are taken in the same round (their changes add)."""
         state = {id(c): 0 for c in self.comps}
         active = [c for c in self.comps if c.K]
-        eps = 1e-14 * max(1.0, abs(self.const))
+        eps = 1e-2 * self.tol                  # a flip improves by more than rounding (scale-free)
         while active and (deadline is None or time.perf_counter() < deadline):
             req, moves = [], []
             for c in active:
@@ -444,7 +448,7 @@ class _Engine:
                 return "time limit"
             if sum(len(c.heap) for c in self.comps) > max_nodes:
                 return "node limit"
-            open_comps.sort(key=lambda c: c.lower() - c.best)       # widest gap first
+            open_comps.sort(key=lambda c: c.lower(tol) - c.best)    # widest gap first
             per = max(1, self.batch // len(open_comps))
             popped = []
             for c in open_comps:
@@ -513,7 +517,6 @@ def _setup(problem, info, deadline=None):
     gain = [oracle.get(h, 0) - oracle.get(h, m) if oracle.known([(h, m)]) else -math.inf for h, m in singles]
     no_share = const + sum(oracle.get(h, 0) for h in range(H))
     full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
-    tol = _PRUNE_RTOL * max(1.0, abs(no_share))
 
     def order(vids):
         return sorted(vids, key=lambda j: (variables[j].stages[0], -gain[j], variables[j].option))
@@ -524,7 +527,16 @@ def _setup(problem, info, deadline=None):
         vids = order(vids)
         comps.append(_Component(stages, [[(loc[h], 1 << b) for h, b in zip(variables[j].stages, variables[j].bits)]
                                          for j in vids], [variables[j].price for j in vids], vids))
-    return const, oracle, variables, full_h, comps, order, no_share, full_share, tol, data
+    return const, oracle, variables, full_h, comps, order, no_share, full_share, _tolerance(no_share, full_share,
+                                                                                            len(comps) + 2 * H + 1), data
+
+
+def _tolerance(no_share: float, full_share: float, terms: int) -> float:
+    """The prune tolerance: PRUNE_RTOL of the no-sharing cost (the problem's scale), and
+    small enough that ``terms`` of them (one per component and per dual stage, each pruned
+    within it) stay inside half the certificate's gap at any total (every total is at least
+    the full-sharing control cost), so that a search that closes is proven by the rule."""
+    return min(cert.prune_tolerance(no_share), 0.5 * cert.GAP_RTOL * cert.magnitude(full_share) / terms)
 
 
 #: ``auto`` leaves the perspective bound out where one iteration's products (du n (du + n)
@@ -595,8 +607,9 @@ def _stage_solver(oracle, full_h, tol, batch_nodes, counter):
             return -math.inf, math.inf, base, False
         finally:
             counter[0] += eng.nodes
-        # less the prune tolerance: nodes within it of the best were pruned, so the minimum may be that lower
-        return eng.totals()[1] - tol, c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), stopped == "proven"
+        # the component's lower bound is its best less the prune tolerance where it closed
+        # (nodes within it of the best were pruned, so the minimum may be that lower)
+        return eng.totals()[1], c.best, base | sum(1 << pos[d] for d in _ones(c.best_set)), stopped == "proven"
 
     return solve
 
@@ -937,9 +950,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
 
     ub, lo = engine.totals()
     lo = max(lo, floor)                   # raw: never clamped to ub (a bound above it would be a bug)
-    proven = stopped == "proven"
-    if proven:
-        lo = ub
+    # proven where the search closed and its guaranteed bound meets the cost (docs/certificates.md)
+    proven = stopped == "proven" and cert.proven(lo, ub)
     bits = np.zeros(info.n_options, dtype=int)
     for c in comps:
         for d in _ones(c.best_set):

@@ -29,6 +29,7 @@ from typing import Optional
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.digits import radix_tables
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
@@ -89,8 +90,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     comm = float(bits @ info.layout.option_cost)
     if not all(np.isfinite(v) for v in (total, control, no_share)):
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
-    if abs(control + comm - total) > 1e-9 * max(1.0, abs(total)):
-        raise ProblemError("decomposition: internal inconsistency between the path and its schedule")
+    if abs(control + comm - total) > 1e-9 * cert.magnitude(total, control):
+        raise ProblemError("numerical failure: the decomposition's path and its schedule disagree (check the problem's scaling)")
     n_sched = int(np.prod(radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
                         evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),

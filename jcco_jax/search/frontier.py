@@ -23,6 +23,7 @@ from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments,
                            budget_shortest_path_segmented_jit, reconstruct_budget_schedules, slot_weights)
@@ -33,16 +34,18 @@ from ..errors import ProblemError
 from ..problem import Problem
 from ..schedule import full_sharing_bits, index_to_bits, schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
+from .envelope import Line, Piece, certified_envelope, hull_envelope, pareto_points, piece_proven
 from .result import SearchResult
 
 __all__ = ["FrontierPoint", "EnvelopePiece", "Frontier", "frontier", "budget_search", "parse_budget_per_step",
-           "check_budget", "option_elements", "pareto_points", "parametric_envelope", "hull_envelope", "FRONTIER_METHODS",
+           "check_budget", "option_elements", "pareto_points", "hull_envelope", "FRONTIER_METHODS",
            "MAX_BUDGET_EXHAUSTIVE"]
 
 FRONTIER_METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 #: Schedules a budgeted or frontier enumeration (``--method exhaustive``) holds at most.
 MAX_BUDGET_EXHAUSTIVE = 1 << 20
-_TOL = 1e-11          # relative: two costs closer than this are one value
+#: Prices a bounded budget search tries at most (bisection: float64 has no more to resolve)
+_MAX_PRICES = 64
 
 
 class FrontierPoint(NamedTuple):
@@ -61,8 +64,9 @@ class FrontierPoint(NamedTuple):
 class EnvelopePiece(NamedTuple):
     """J*(lambda) = control_cost + lambda communication_cost for lambda_from <= lambda <=
     lambda_to (inf for the last piece); bits: the schedule optimal there; lower: a proven
-    lower bound on J* at ``lambda_eval`` (the price where the schedule was found; exact
-    methods: every lambda of the piece)."""
+    lower bound on J* at ``lambda_eval`` (= lambda_from); lower_to: one at lambda_to (the
+    last piece: on J*'s limit); proven_optimal: J* is this line over the whole piece (both
+    ends proven, :func:`~jcco_jax.search.envelope.piece_proven`)."""
 
     lambda_from: float
     lambda_to: float
@@ -72,13 +76,16 @@ class EnvelopePiece(NamedTuple):
     lower: float
     lambda_eval: float
     proven_optimal: bool
+    lower_to: float = -math.inf
 
 
 class Frontier(NamedTuple):
     """points: Pareto set in ascending elements, strictly decreasing control cost;
     envelope: pieces of J*(lambda) in ascending lambda; method; exact (every point and piece
-    proven); max_elements: elements of sharing every observation; evaluations: oracle calls
-    of the envelope search; seconds."""
+    proven, and the points complete); max_elements: elements of sharing every observation;
+    evaluations: oracle calls (the bounded method: distinct bounded searches); seconds;
+    points_complete: every element count between two points is proven to have the first's
+    least control cost (no Pareto point missing)."""
 
     points: List[FrontierPoint]
     envelope: List[EnvelopePiece]
@@ -89,6 +96,7 @@ class Frontier(NamedTuple):
     max_elements: int
     evaluations: int
     seconds: float
+    points_complete: bool = True
 
 
 # ----------------------------------------------------------------------------- input
@@ -137,113 +145,6 @@ def option_elements(info: InfoStructure) -> np.ndarray:
 
 def _max_elements(info: InfoStructure) -> int:
     return int(sum(info.obs_dims[i - 1] for (i, t) in info.choice_obs))
-
-
-# ----------------------------------------------------------------------------- pure helpers
-
-
-def pareto_points(elements, control, tol: float = _TOL) -> np.ndarray:
-    """Indices of the Pareto set of points (elements, control): ascending elements and
-    strictly decreasing control (a point counts only if it beats the previous one by more
-    than tol relative); ties broken by the first index."""
-    elements, control = np.asarray(elements), np.asarray(control)
-    order = np.lexsort((np.arange(len(control)), control, elements))
-    keep, best = [], np.inf
-    for j in order:
-        if control[j] < best - tol * max(1.0, abs(best) if np.isfinite(best) else abs(control[j])):
-            keep.append(int(j))
-            best = control[j]
-    return np.asarray(keep, dtype=np.int64)
-
-
-class _Line(NamedTuple):
-    control: float
-    comm: float
-    bits: np.ndarray
-    lower: float          # proven lower bound on J*(lam) at lam
-    lam: float
-    proven: bool
-
-
-def parametric_envelope(oracle: Callable[[float], _Line], right: _Line, max_evals: int = 100_000):
-    """Lower envelope of the lines of every schedule, J*(lambda) = min_S c(S) + lambda q(S),
-    by the parametric search of Eisner and Severance (docs/frontier.md).
-
-    oracle(lam) returns an optimal line at lam; ``right`` is the optimal line for large
-    lambda (least control among schedules with q = 0).  Returns (pieces as (line, lambda_from,
-    lambda_to)), evaluations).  Exact with an exact oracle: 2p - 1 evaluations for p pieces.
-    """
-    evals = [0]
-
-    def call(lam):
-        evals[0] += 1
-        return oracle(lam)
-
-    def val(l, lam):
-        return l.control + lam * l.comm
-
-    def tol(x):
-        return _TOL * max(1.0, abs(x))
-
-    left = call(0.0)
-    if left.comm <= right.comm + tol(right.comm) or left.control >= right.control - tol(right.control):
-        return [(right, 0.0, math.inf)], evals[0]
-    # iterative recursion: the stack holds (a, b) with a.comm > b.comm
-    out: List[Tuple[_Line, float]] = []         # (line, its right breakpoint), in ascending lambda
-    stack = [(left, right)]
-    while stack:
-        a, b = stack.pop()
-        lam = (b.control - a.control) / (a.comm - b.comm)
-        if lam <= 0.0 or evals[0] >= max_evals:
-            out.append((a, max(lam, 0.0)))
-            continue
-        l = call(lam)
-        if val(l, lam) >= val(a, lam) - tol(val(a, lam)) or l.comm >= a.comm or l.comm <= b.comm:
-            out.append((a, lam))
-            continue
-        stack.append((l, b))        # popped after (a, l): ascending order of output
-        stack.append((a, l))
-    out.append((right, math.inf))
-    pieces, lo = [], 0.0
-    for line, hi in out:
-        if hi > lo or (hi == math.inf):
-            pieces.append((line, lo, hi))
-            lo = hi
-    return pieces, evals[0]
-
-
-def hull_envelope(lines: Sequence[_Line]):
-    """J*(lambda) from lines that contain every envelope line (e.g. the Pareto points when
-    every element costs the same): the lower convex hull of the points (comm, control),
-    slopes descending.  Returns pieces as :func:`parametric_envelope` does."""
-    L = sorted(lines, key=lambda l: (-l.comm, l.control))
-    hull: List[_Line] = []
-    for l in L:
-        if hull and abs(hull[-1].comm - l.comm) <= _TOL * max(1.0, abs(l.comm)):
-            continue                                  # same slope: the first (least control) stays
-        while hull and l.control <= hull[-1].control + _TOL * max(1.0, abs(l.control)):
-            hull.pop()                                # dominated for every lambda >= 0
-        while len(hull) >= 2:
-            a, b = hull[-2], hull[-1]
-            # b is optimal somewhere iff its breakpoint with a comes before its breakpoint with l
-            lab = (b.control - a.control) / (a.comm - b.comm)
-            lbl = (l.control - b.control) / (b.comm - l.comm)
-            if lbl <= lab * (1 + _TOL) + _TOL:
-                hull.pop()
-            else:
-                break
-        hull.append(l)
-    pieces, lo = [], 0.0
-    for j, l in enumerate(hull):
-        if j + 1 < len(hull):
-            n = hull[j + 1]
-            hi = (n.control - l.control) / (l.comm - n.comm)
-        else:
-            hi = math.inf
-        if hi > lo:
-            pieces.append((l, lo, hi))
-            lo = hi
-    return pieces
 
 
 # ----------------------------------------------------------------------------- exact: tables
@@ -366,19 +267,19 @@ def _frontier_components(T: _Tables, E: int):
 def _decomposition_oracle(T: _Tables, option_cost):
     nxt, real, price0 = jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), jnp.asarray(T.tab.price)
 
-    def oracle(lam: float) -> _Line:
+    def oracle(lam: float) -> Line:
         rest, best, _ = shortest_path(T.f, price0 * lam, nxt, real, T.m)
         bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
         c = float(_control(T, bits)[0])
         q = float(bits @ option_cost)
-        return _Line(c, q, bits, c + lam * q, lam, True)
+        return Line(c, q, bits, c + lam * q, lam)
 
-    def right() -> _Line:
+    def right() -> Line:
         p = np.where(np.asarray(T.tab.price) > 0, np.inf, T.tab.price)
         _, best, _ = shortest_path(T.f, jnp.asarray(p), nxt, real, T.m)
         bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
         c = float(_control(T, bits)[0])
-        return _Line(c, float(bits @ option_cost), bits, c, math.inf, True)
+        return Line(c, float(bits @ option_cost), bits, c, math.inf)
 
     return oracle, right
 
@@ -481,12 +382,12 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
 
         def oracle(lam):
             j = int(np.argmin(ctrl + lam * comm))
-            return _Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j] + lam * comm[j]), lam, True)
+            return Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j] + lam * comm[j]), lam)
 
         zero = np.where(comm <= 0, ctrl, np.inf)
         j = int(np.argmin(zero))
-        right = _Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j]), math.inf, True)
-        no_share, full = float(ex.no_sharing_control), float(np.min(ctrl))
+        right = Line(float(ctrl[j]), float(comm[j]), bits[j], float(ctrl[j]), math.inf)
+        no_share = float(ex.no_sharing_control)
         full = float(ctrl[int(np.flatnonzero((bits == full_sharing_bits(info)[None]).all(1))[0])])
     else:
         T = _tables(problem, info, prune=True)
@@ -496,26 +397,32 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         ctrl = _control(T, allbits)
         points = []
         for j, e in enumerate(keep):
-            if abs(ctrl[j] - c[e]) > 1e-9 * max(1.0, abs(c[e])) or int(allbits[j] @ el) > e:
-                raise ProblemError("frontier: internal inconsistency between the dynamic program and its schedule")
+            if abs(ctrl[j] - c[e]) > 1e-9 * cert.magnitude(c[e], ctrl[j]) or int(allbits[j] @ el) > e:
+                raise ProblemError("numerical failure: the frontier's dynamic program and its schedule disagree "
+                                   "(check the problem's scaling)")
             points.append(FrontierPoint(int(allbits[j] @ el), float(ctrl[j]), allbits[j], float(ctrl[j]), True))
         oracle, rightf = _decomposition_oracle(T, cost)
         right = rightf()
         no_share, full = _full_no(T)
         unit = {problem.alpha[i - 1] for (i, t) in info.choice_obs}
         if len(unit) == 1:      # one price per element: comm = alpha el, the Pareto points hold every envelope line
-            pieces = hull_envelope([_Line(q.control_cost, float(q.bits @ cost), q.bits, q.control_cost, 0.0, True)
+            pieces = hull_envelope([Line(q.control_cost, float(q.bits @ cost), q.bits, q.control_cost, 0.0)
                                     for q in points])
-            return Frontier(points=points, envelope=_pieces(pieces), method=method, exact=True,
-                            no_sharing_control=no_share, full_sharing_control=full, max_elements=E, evaluations=0,
-                            seconds=time.perf_counter() - t0)
-    pieces, evals = parametric_envelope(oracle, right)
-    return Frontier(points=points, envelope=_pieces(pieces), method=method, exact=True, no_sharing_control=no_share,
+            return _exact_frontier(points, pieces, method, no_share, full, E, 0, t0)
+    pieces, evals = certified_envelope(oracle, right)
+    return _exact_frontier(points, pieces, method, no_share, full, E, evals, t0)
+
+
+def _exact_frontier(points, pieces, method, no_share, full, E, evals, t0) -> Frontier:
+    env = _pieces(pieces)
+    exact = all(p.proven_optimal for p in points) and all(p.proven_optimal for p in env)
+    return Frontier(points=points, envelope=env, method=method, exact=exact, no_sharing_control=no_share,
                     full_sharing_control=full, max_elements=E, evaluations=evals, seconds=time.perf_counter() - t0)
 
 
-def _pieces(pieces) -> List[EnvelopePiece]:
-    return [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, l.control + lo * l.comm, lo, True) for l, lo, hi in pieces]
+def _pieces(pieces: Sequence[Piece]) -> List[EnvelopePiece]:
+    return [EnvelopePiece(p.lo, p.hi, p.line.control, p.line.comm, p.line.bits, p.lower_lo, p.lo, piece_proven(p),
+                          p.lower_hi) for p in pieces]
 
 
 # ----------------------------------------------------------------------------- bounded (Lagrangian)
@@ -534,60 +441,96 @@ def _bounded_call(problem: Problem, alpha, time_limit, progress):
 
 
 def _frontier_bounded(problem: Problem, info: InfoStructure, time_limit, progress, t0) -> Frontier:
-    """Past the decomposition: Lagrangian lines.  At a uniform price mu per element the
-    bounded search gives a schedule S_mu and L(mu) <= min_S c(S) + mu el(S); every e then has
-    c_e >= L(mu) - mu e (weak duality), and c_e >= the full-sharing control cost."""
+    """Past the decomposition: Lagrangian lines from the bounded search (docs/frontier.md).
+
+    Points: at a uniform price mu per element the bounded search gives a schedule and a
+    proven L(mu) <= min_S c(S) + mu el(S), so every element count e has c_e >= L(mu) - mu e
+    (weak duality), c_e >= the full-sharing control cost and c_e >= c_e' for e' > e; the
+    prices are chosen by the parametric search over mu.  A point is proven where its bound
+    meets its cost, and the points are complete where every e between two points is.
+    Envelope: the certified parametric search (:func:`~.envelope.certified_envelope`) at
+    prices lambda alpha_i; its right end is the least control among schedules of no
+    communication cost, found and bounded by a bounded search in which every priced
+    observation costs more than sharing can save.  Both run until the time limit: what is
+    not proven then is said so (``exact`` false), never closed silently."""
     from .bounded import DEFAULT_TIME_LIMIT
     limit = DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
     deadline = t0 + limit
+    E = _max_elements(info)
     el = option_elements(info)
     cost = np.asarray(info.layout.option_cost)
     n = info.agents
-    calls = max(4, min(24, 2 * _max_elements(info) + 1))
-    per = max(0.5, limit / (2 * calls))
-    found: List[Tuple[np.ndarray, float]] = []
-    duals: List[Tuple[float, float]] = []       # (mu, L(mu))
+    per = max(0.5, limit / (2 * max(4, min(24, 2 * E + 1))))     # one search's share of the limit
+    memo: dict = {}
 
-    def remaining():
-        return max(0.2, min(per, deadline - time.perf_counter()))
+    def search(alpha):
+        key = tuple(float(a) for a in alpha)
+        if key not in memo:
+            memo[key] = _bounded_call(problem, key, max(0.2, min(per, deadline - time.perf_counter())), progress)
+        return memo[key]
 
-    def point_oracle(mu):
-        res, lower = _bounded_call(problem, [mu] * n, remaining(), progress)
-        e = float(res.best_bits @ el)
-        found.append((res.best_bits, res.best_control))
-        duals.append((mu, lower))
-        return _Line(res.best_control, e, res.best_bits, lower, mu, res.proven_optimal)
-
-    res0, lower0 = _bounded_call(problem, [0.0] * n, remaining(), progress)
+    res0, _ = search([0.0] * n)
     no_share, full = res0.no_sharing_control, res0.full_sharing_control
     zero = np.zeros(info.n_options, dtype=int)
-    right = _Line(no_share, 0.0, zero, no_share, math.inf, True)
-    found.append((zero, no_share))
-    parametric_envelope(point_oracle, right, max_evals=calls)
+    half = t0 + 0.5 * limit
+    points, complete = _bounded_points(search, info, no_share, full, E, el, lambda: time.perf_counter() >= half)
+
+    def env_oracle(lam):
+        res, lower = search([a * lam for a in problem.alpha])
+        return Line(res.best_control, float(res.best_bits @ cost), res.best_bits, lower, lam)
+
+    right = Line(no_share, 0.0, zero, no_share, math.inf)
+    free = [a == 0 for a in problem.alpha]
+    if any(free[i - 1] for (i, t) in info.choice_obs) and no_share > full:
+        # every priced element costs more than all sharing can save: the optimum there is
+        # the least control over the schedules of no communication cost, with a proven bound
+        M = 2.0 * (no_share - full)
+        res, lower = search([0.0 if f else M for f in free])
+        if float(res.best_bits @ cost) == 0:
+            right = Line(res.best_control, 0.0, res.best_bits, lower, math.inf)
+        else:
+            right = right._replace(lower=lower)
+    pieces, _ = certified_envelope(env_oracle, right, lambda: time.perf_counter() >= deadline)
+    env = _pieces(pieces)
+    exact = complete and all(p.proven_optimal for p in points) and all(p.proven_optimal for p in env)
+    return Frontier(points=points, envelope=env, method="bounded", exact=exact, no_sharing_control=no_share,
+                    full_sharing_control=full, max_elements=E, evaluations=len(memo),
+                    seconds=time.perf_counter() - t0, points_complete=complete)
+
+
+def _bounded_points(search, info: InfoStructure, no_share: float, full: float, E: int, el, expired):
+    """The Pareto points from the bounded searches at uniform prices per element, each with
+    its weak-duality bound; and whether they are complete (every element count proven)."""
+    n = info.agents
+    zero = np.zeros(info.n_options, dtype=int)
+    found: List[Tuple[np.ndarray, float]] = [(zero, no_share)]
+    duals: List[Tuple[float, float]] = []       # (mu, L(mu))
+
+    def oracle(mu):
+        res, lower = search([mu] * n)
+        found.append((np.asarray(res.best_bits), res.best_control))
+        duals.append((mu, lower))
+        return Line(res.best_control, float(res.best_bits @ el), res.best_bits, lower, mu)
+
+    # no element shared: no sharing, exactly (its cost is computed, not bounded)
+    certified_envelope(oracle, Line(no_share, 0.0, zero, no_share, math.inf), expired)
     bits = np.array([b for b, _ in found])
     ctrl = np.array([c for _, c in found])
     elems = bits @ el
-    points = []
-    for j in pareto_points(elems, ctrl):
-        e = int(elems[j])
-        lo = max([full] + [L - mu * e for mu, L in duals])
-        lo = min(lo, float(ctrl[j]))
-        proven = bool(ctrl[j] - lo <= 1e-9 * max(1.0, abs(ctrl[j])))
-        points.append(FrontierPoint(e, float(ctrl[j]), bits[j], lo, proven))
-
-    def env_oracle(lam):
-        res, lower = _bounded_call(problem, [a * lam for a in problem.alpha], remaining(), progress)
-        q = float(res.best_bits @ cost)
-        return _Line(res.best_control, q, res.best_bits, lower, lam, res.proven_optimal)
-
-    pieces, evals = parametric_envelope(env_oracle, right, max_evals=calls)
-    env = [EnvelopePiece(lo, hi, l.control, l.comm, l.bits, min(l.lower, l.control + l.lam * l.comm)
-                         if math.isfinite(l.lam) else l.control, l.lam if math.isfinite(l.lam) else lo,
-                         bool(l.proven)) for l, lo, hi in pieces]
-    exact = all(p.proven_optimal for p in points) and all(p.proven_optimal for p in env)
-    return Frontier(points=points, envelope=env, method="bounded", exact=exact, no_sharing_control=no_share,
-                    full_sharing_control=full, max_elements=_max_elements(info), evaluations=evals + len(duals) + 1,
-                    seconds=time.perf_counter() - t0)
+    e = np.arange(E + 1)
+    lb = np.full(E + 1, full, dtype=np.float64)            # c_e >= c_E = the full-sharing control
+    for mu, L in duals:
+        lb = np.maximum(lb, L - mu * e)
+    lb[0] = max(lb[0], no_share)                            # c_0: no sharing, exact
+    lb = np.maximum.accumulate(lb[::-1])[::-1]              # c_e >= c_e' for e' > e
+    keep = pareto_points(elems, ctrl)
+    points, complete = [], True
+    for q, j in enumerate(keep):
+        k = int(elems[j])
+        nxt = int(elems[keep[q + 1]]) if q + 1 < len(keep) else E + 1
+        points.append(FrontierPoint(k, float(ctrl[j]), bits[j], float(lb[k]), cert.proven(lb[k], ctrl[j])))
+        complete &= all(cert.proven(lb[x], ctrl[j]) for x in range(k, nxt))
+    return points, bool(complete)
 
 
 # ----------------------------------------------------------------------------- budgets
@@ -675,8 +618,9 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
     total = float(T.const + W1[start])
     control = float(_control(T, bits)[0])
     comm = float(bits @ cost)
-    if not feasible(bits)[0] or abs(control + comm - total) > 1e-9 * max(1.0, abs(total)):
-        raise ProblemError("budget: internal inconsistency between the dynamic program and its schedule")
+    if not feasible(bits)[0] or abs(control + comm - total) > 1e-9 * cert.magnitude(total, control):
+        raise ProblemError("numerical failure: the budgeted dynamic program and its schedule disagree "
+                           "(check the problem's scaling)")
     no_share, full = _full_no(T)
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
                         evaluated=schedule_count(info, prune), method=f"decomposition ({tag})", control_costs=None,
@@ -693,15 +637,15 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
     deadline = t0 + limit
     el = option_elements(info)
     cost = np.asarray(info.layout.option_cost)
-    steps = 10
     best_bits = np.zeros(info.n_options, dtype=int)
     best_total, lower, no_share, full = math.inf, -math.inf, None, None
     evaluated = 0
     lo_mu, hi_mu = 0.0, None
-    for s in range(steps):
-        mu = lo_mu if s == 0 else (2 * max(lo_mu, 1e-3) if hi_mu is None else 0.5 * (lo_mu + hi_mu))
-        # the first price gets a third of the time: its slice includes the compilation
-        left = max(0.2, (deadline - time.perf_counter()) / (3 if s == 0 else steps - s))
+    for s in range(_MAX_PRICES):
+        # the first price gets a third of the time (its slice includes the compilation), each
+        # later one a quarter of what is left
+        left = max(0.2, (deadline - time.perf_counter()) / (3 if s == 0 else 4))
+        mu = lo_mu if s == 0 else 0.5 * (lo_mu + hi_mu)
         res, L = _bounded_call(problem, [a + mu for a in problem.alpha], left, progress)
         evaluated += res.evaluated
         if found is not None:                # every price's best schedule (the per-step repair's starts)
@@ -709,22 +653,22 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
         if no_share is None:
             no_share, full = res.no_sharing_control, res.full_sharing_control
             best_total = no_share            # no sharing is always within budget
+            # past this price per element no schedule shares anything (no element saves more)
+            hi_mu = 2.0 * max(no_share - full, 0.0)
         lower = max(lower, L - mu * K)
         e = int(res.best_bits @ el)
         if e <= K:
             tot = res.best_control + float(res.best_bits @ cost)
             if tot < best_total:
                 best_total, best_bits = tot, res.best_bits
-            if s == 0 and res.proven_optimal:
-                lower = tot                  # the unconstrained optimum is feasible
-                break
             hi_mu = mu
         else:
             lo_mu = mu
-        if time.perf_counter() > deadline:
+        if cert.proven(min(lower, best_total), best_total) or time.perf_counter() > deadline \
+                or hi_mu - lo_mu <= cert.TIE_RTOL * hi_mu:
             break
     lower = min(lower, best_total)
-    proven = best_total - lower <= 1e-9 * max(1.0, abs(best_total))
+    proven = cert.proven(lower, best_total)
     comm = float(best_bits @ cost)
     return SearchResult(best_bits=best_bits, best_total=best_total, best_control=best_total - comm,
                         no_sharing_control=no_share, evaluated=evaluated, method=f"bounded ({tag}, Lagrangian)",
@@ -826,7 +770,7 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
     comm = float(cur @ cost)
     total = control + comm
     lower = min(float(rel.lower_bound), total)
-    proven = total - lower <= 1e-9 * max(1.0, abs(total))
+    proven = cert.proven(lower, total)
     return SearchResult(best_bits=cur, best_total=total, best_control=control, no_sharing_control=rel.no_sharing_control,
                         evaluated=evaluated, method=f"bounded ({tag}; bound: total budget {K_rel} at once, Lagrangian; "
                         "schedule: repaired to the per-step budget)", control_costs=None, total_costs=None,
@@ -877,8 +821,9 @@ def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
         keep = pareto_points(np.arange(E + 1), c[s])
         bits = reconstruct_budget_schedules(info, tab, add, tuple(b[s] for b in best), add.weight, keep)
         ctrl = np.asarray(costs_from_tables(const[s], jnp.asarray(f[s]), contrib, jnp.asarray(bits, jnp.int64)))
-        if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.maximum(1.0, np.abs(ctrl))):
-            raise ProblemError("frontier: internal inconsistency between the dynamic program and its schedule")
+        if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.abs(ctrl)):
+            raise ProblemError("numerical failure: the frontier's dynamic program and its schedule disagree "
+                               "(check the problem's scaling)")
         out.append(BatchFrontier(bits @ el, ctrl, bits))
     return out
 

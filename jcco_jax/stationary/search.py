@@ -183,7 +183,7 @@ def howard(succ, w, max_iter: int = 10_000) -> CycleResult:
     has = np.isfinite(w).any(1)
     pi = np.argmin(w, axis=1)
     finite = w[np.isfinite(w)]
-    tol = 1e-12 * (1.0 + (float(np.max(np.abs(finite))) if finite.size else 0.0))
+    tol = 1e-12 * (float(np.max(np.abs(finite))) if finite.size else 0.0)      # relative: scale-free
     for it in range(1, max_iter + 1):
         nxt = succ[rows, pi]
         wv = np.where(has, w[rows, pi], 0.0)

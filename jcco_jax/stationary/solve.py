@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate as cert
 from .._numerics import RTOL, psd_solve, x64
 from ..errors import ProblemError
 from ..problem import Params, Problem
@@ -143,7 +144,7 @@ def _stage_values(Sigma, Lam, K, index):
 def _check_converged(arr) -> None:
     for what, r, sc in (("control Riccati equation", arr["res_P"], arr["scale_P"]),
                         ("CIB filter", arr["res_S"], arr["scale_S"])):
-        if not np.isfinite(r) or not np.isfinite(sc) or r > 1e-8 * max(1.0, float(sc)):
+        if not np.isfinite(r) or not np.isfinite(sc) or r > 1e-8 * cert.magnitude(sc):
             raise ProblemError(f"{what}: the stationary iteration does not converge to a finite solution "
                                f"(residual {float(r):.3g}; check the problem's scaling)")
 
@@ -232,15 +233,15 @@ def solve_stationary(problem: Problem, *, prune: bool = True) -> StationaryResul
     full = [int(sum(1 << b for b in range(m) if tab.real[j, b])) for j in range(p)]
     full_comm = float(np.mean([sum(tab.price[j, b] for b in range(m) if tab.new[j, b]) for j in range(p)]))
     full_sh = _averages(const, [f[j, full[j]] for j in range(p)], full_comm)
-    if abs(total - (const + cyc.value)) > 1e-9 * max(1.0, abs(total)):
-        raise ProblemError("stationary: internal inconsistency between the cycle and its schedule")
+    if abs(total - (const + cyc.value)) > 1e-9 * cert.magnitude(total, control):
+        raise ProblemError("numerical failure: the stationary cycle and its schedule disagree (check the problem's scaling)")
     # the controller of the optimal schedule (its own stationary filter: a second, independent route)
     plan, static = build_plan(model, schedule)
     arr = {k: np.asarray(v) for k, v in _controller_arrays(pj, plan).items()}
     _check_converged(arr)
     control2 = float(np.mean(arr["const"] + arr["val"]))
-    if abs(control2 - control) > 1e-8 * max(1.0, abs(control)):
-        raise ProblemError(f"stationary: internal inconsistency, the schedule's own filter gives {control2!r} "
+    if abs(control2 - control) > 1e-8 * cert.magnitude(control, control2):
+        raise ProblemError(f"numerical failure: the stationary schedule's own filter gives {control2!r} "
                            f"and the window-state tables {control!r}")
     controller = _controller(static, arr, schedule, problem)
     states = int(sum(1 << int(tab.real[j].sum()) for j in range(p)))
@@ -266,7 +267,7 @@ def _controller(static: PlanStatic, arr, schedule, problem: Problem):
         private = []
         for i in range(1, problem.agents + 1):
             cols = [c for c in range(info.state_dim, nz)
-                    if zl[c].startswith(f"Y{i}(") and Sig[c, c] > 1e-12 * max(1.0, float(np.max(np.diag(Sig))))]
+                    if zl[c].startswith(f"Y{i}(") and Sig[c, c] > 1e-12 * float(np.max(np.diag(Sig)))]
             if not cols:
                 continue
             private.append({"agent": i, "innovations": [zl[c] for c in cols],
