@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .programs import entry
 from ._numerics import RTOL, as_jax, x64
 from .core.dp import reconstruct_schedule, shortest_path
 from .core.lqr import centralized_riccati_jit
@@ -300,6 +301,7 @@ def _quadratic_deviation(params, layout, schedules: np.ndarray) -> float:
     return float(np.abs(Rs - Rs[:1]).max() / max(np.abs(Rs).max(), 1e-300))
 
 
+@entry
 @x64
 def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_histories: int = 64,
                       seed: int = 0) -> ClosedLoopResult:

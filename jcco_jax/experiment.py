@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .programs import entry, register_cache
 from . import certificate as cert
 from ._numerics import as_jax, x64
 from .core.dp import reconstruct_schedule, shortest_path
@@ -196,6 +197,7 @@ def _parse_seeds(spec) -> List[int]:
     return out
 
 
+@entry
 @x64
 def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents: int = 3,
                    horizon: Optional[int] = None, delay: int = 2, alphas: Sequence[float] = PAPER_ALPHAS,
@@ -335,6 +337,9 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
 def _seed_tables_fn(devices):
     f = jax.vmap(stage_value_tables, in_axes=(0, None, None))
     return jax.jit(sharded_batch_map(f, device_mesh(devices), (True, False, False)))
+
+
+register_cache(_seed_tables_fn.cache_clear)       # its jitted functions go with JAX's caches (jcco_jax.programs)
 
 
 def _seed_tables(batch, layout, index, devices):

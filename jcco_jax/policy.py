@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .programs import entry
 from ._numerics import RTOL, as_jax, x64
 from .errors import ProblemError
 from .core.filter import cib_filter, stage_arrays
@@ -151,6 +152,7 @@ def _info_masks(info: InfoStructure, bits):
     return exp, obs
 
 
+@entry
 @x64
 def optimal_policy(problem: Problem, bits, info: Optional[InfoStructure] = None):
     """The optimal strategy of schedule ``bits`` in both dense forms, with its cost.
@@ -313,6 +315,7 @@ def recursion_arrays(params: Params, layout: Layout, weights, slot_idx, rtol: fl
 _recursion_jit = jax.jit(recursion_arrays)
 
 
+@entry
 @x64
 def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = None) -> PolicyRecursion:
     """The optimal strategy of schedule ``bits`` (k,) in recursive form (arrays on the host).

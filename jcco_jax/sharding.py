@@ -32,6 +32,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from .programs import register_cache
+
 try:  # public since JAX 0.6
     from jax import shard_map as _shard_map
 except ImportError:  # pragma: no cover - older JAX
@@ -130,6 +132,9 @@ def _replicator(mesh: Mesh):
     processes."""
     from jax.sharding import NamedSharding
     return jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))
+
+
+register_cache(_replicator.cache_clear)       # its jitted functions go with JAX's caches (jcco_jax.programs)
 
 
 def to_host(tree):

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .programs import entry
 from ._numerics import as_jax, x64
 from .problem import Params, Problem
 
@@ -71,6 +72,7 @@ def simulate_costs(params: Params, Gy, Gu, key, samples: int):
 _simulate = jax.jit(simulate_costs, static_argnames=("samples",))
 
 
+@entry
 @x64
 def monte_carlo(problem: Problem, G_obs=None, K=None, *, samples: int = 100_000, seed: int = 0,
                 batch: int = 50_000, keep_costs: bool = False) -> MonteCarlo:

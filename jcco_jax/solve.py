@@ -6,6 +6,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from .programs import entry
 from . import certificate as cert
 from ._numerics import x64
 from .errors import ProblemError
@@ -58,6 +59,7 @@ def choose_method(info: InfoStructure, method: str = "auto") -> str:
 AUTO_DECOMPOSITION_SECONDS = 30.0
 
 
+@entry
 @x64
 def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_all: bool = False,
           progress: Optional[bool] = None, chunk_size: Optional[int] = None, policy: bool = True,

@@ -5,7 +5,7 @@ by writing each U_{i,h} as a linear function G of the *zero-control* observation
 Y^0_{j,t} in agent i's information at h, and minimising the (convex, quadratic) expected
 cost over the gains.  Nothing here uses the library's code, its parse included: :func:`parse_problem` reads a
 ``jcco-problem/1`` file (its JSON text, with Python's ``json`` module) into a
-:class:`RefProblem` by the definitions of ../shared/spec/problem-format.md, and the release
+:class:`RefProblem` by the definitions of docs/format.md (the format contract), and the release
 table, the sharing options and the schedules are derived here from the same definitions.
 :func:`file_error` decides, from the text alone, whether a file is valid (the spec's format
 and the paper's conditions: partial nestedness, Assumptions 2 and 3, as

@@ -51,6 +51,10 @@ SAMPLE = [
     ("odosd-n3-H2", "ties", 0, BOUNDED, ()),
     ("tb-n3-H3", "breakpoint", 0, BOUNDED + ("bounded_search:time1e-3", "bounded_search:nodes8",
                                              "bounded_search:perspective"), ()),      # 3,456 schedules
+    # found by bench/audit_certificates.py --seed 7 with every node bound 1 % too high: the
+    # relaxation's floor then rises above the optimum (each proven optimum alone does not show it)
+    ("tb-n3-H2", "ties", 7000077, ("solve:bounded", "bounded_search:default"), ()),
+    ("rel-n3-H2-vec", "uniform", 7000212, ("solve:bounded", "bounded_search:no-perspective"), ()),
 ]
 
 

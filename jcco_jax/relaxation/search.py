@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..programs import entry
 from .._numerics import as_jax, x64
 from ..errors import ProblemError
 from ..problem import Problem
@@ -226,6 +227,7 @@ _reference_jit = jax.jit(reference_data)
 _tables_jit = jax.jit(tables)
 
 
+@entry
 @x64
 def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restarts: int = 8,
                        optimizer: Optional[optax.GradientTransformation] = None, learning_rate: float = 0.2,
@@ -319,6 +321,7 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     return out
 
 
+@entry
 def relax_search(problem: Problem, *, steps: int = 200, restarts: int = 8,
                  optimizer: Optional[optax.GradientTransformation] = None, learning_rate: float = 0.2,
                  seed: int = 0, engine: str = "auto", polish: bool = True, prune: bool = True,

@@ -49,6 +49,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from ..programs import entry
 from .. import certificate as cert
 from .._numerics import x64
 from ..errors import ProblemError
@@ -727,6 +728,7 @@ def _given_split(variables, split):
     return out
 
 
+@entry
 @x64
 def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
                 split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = lag.MAX_ITERATIONS,
@@ -779,6 +781,7 @@ class NodeBound(NamedTuple):
     bound: float
 
 
+@entry
 def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_nodes: int = 4096,
                 perspective: bool = False) -> List[NodeBound]:
     """Every node of the bounded search's trees, breadth first up to ``max_nodes`` per
@@ -818,6 +821,7 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
     return out
 
 
+@entry
 @x64
 def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TIME_LIMIT, gap: float = 0.0,
                    info: Optional[InfoStructure] = None, check: bool = True, progress: Optional[bool] = None,

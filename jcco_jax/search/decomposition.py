@@ -29,6 +29,7 @@ from typing import Optional
 import jax.numpy as jnp
 import numpy as np
 
+from ..programs import entry
 from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.digits import radix_tables
@@ -43,6 +44,7 @@ from .result import SearchResult
 __all__ = ["decomposition_search", "decomposition_costs"]
 
 
+@entry
 @x64
 def decomposition_search(problem: Problem, *, prune: bool = False, info: Optional[InfoStructure] = None,
                          check: bool = True) -> SearchResult:
@@ -99,6 +101,7 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
                         full_sharing_control=full_share)
 
 
+@entry
 @x64
 def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = None,
                         check: bool = True) -> np.ndarray:

@@ -22,7 +22,7 @@ Pure NumPy on floats (no JAX); tolerances from :mod:`jcco_jax.certificate`.
 from __future__ import annotations
 
 import math
-from typing import Callable, List, NamedTuple, Optional, Sequence
+from typing import Callable, List, NamedTuple, Sequence
 
 import numpy as np
 

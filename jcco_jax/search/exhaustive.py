@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..programs import entry, register_cache
 from .._numerics import RTOL, as_jax, x64
 from ..errors import ProblemError
 from ..core.digits import digits, digits_to_bits, radix_tables
@@ -155,6 +156,9 @@ def _expand_fn(opt_choice: tuple, opt_digit: tuple, chunk: int, rtol: float = RT
     return jax.jit(expand, donate_argnums=(7,))
 
 
+register_cache(_expand_fn.cache_clear)       # its jitted functions go with JAX's caches (jcco_jax.programs)
+
+
 def _prefix_tables(info: InfoStructure, tables, plan, xs, layout, mesh):
     """(Sigma_{L+1}, partial cost) of every level-L prefix, (P', n_Z, n_Z) and (P',) with
     P' >= P (padding), built level by level from stage 0 (:func:`_expand_fn`), in batches of
@@ -220,6 +224,10 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
     return run, chunk
 
 
+register_cache(_chunk_fn.cache_clear)       # its jitted functions go with JAX's caches (jcco_jax.programs)
+
+
+@entry
 @x64
 def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, keep_all: bool = False,
                       progress: Optional[bool] = None, info: Optional[InfoStructure] = None,

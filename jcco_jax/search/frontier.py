@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import jax.numpy as jnp
 import numpy as np
 
+from ..programs import entry
 from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments,
@@ -324,6 +325,7 @@ def _enumerate(problem: Problem, info: InfoStructure, prune: bool, what: str):
     return bits, np.asarray(ex.control_costs), ex
 
 
+@entry
 @x64
 def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[float] = None,
              info: Optional[InfoStructure] = None, check: bool = True, progress: Optional[bool] = None) -> Frontier:
@@ -545,6 +547,7 @@ def _budget_levels(K: int, E_total: int) -> int:
     return min(E_total, 1 << max(0, (K - 1).bit_length())) if K > 0 else 0
 
 
+@entry
 @x64
 def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_step=None, method: str = "auto",
                   time_limit: Optional[float] = None, info: Optional[InfoStructure] = None, check: bool = True,

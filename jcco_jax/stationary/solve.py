@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..programs import entry
 from .. import certificate as cert
 from .._numerics import RTOL, psd_solve, x64
 from ..errors import ProblemError
@@ -168,6 +169,7 @@ def _averages(const, f_vals, comm) -> Averages:
     return Averages(total_cost=c + comm, control_cost=c, communication_cost=comm)
 
 
+@entry
 @x64
 def solve_stationary(problem: Problem, *, prune: bool = True) -> StationaryResult:
     """The optimal steady-state schedule and controller of a periodic problem (one call).

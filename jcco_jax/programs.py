@@ -1,0 +1,166 @@
+"""The process's compiled programs, bounded: a process that solves for a day stays up.
+
+Every problem size compiles its own XLA programs (about 26 for a solve), and on the CPU each
+holds about 35 memory mappings of its own for as long as it lives; JAX keeps every program it
+compiled.  Linux refuses a process more than ``vm.max_map_count`` mappings (65,530 by
+default), and past it LLVM's next allocation fails ("Cannot allocate memory") and the
+process dies, with memory to spare: a notebook or an experiment loop over varied problems
+died after about 55 sizes (docs/performance.md, "A long-lived process").
+
+So each top-level call of the library (:func:`entry`: ``solve``, the searches, the frontier,
+the policy, ...) first checks how many programs were compiled since the caches were last
+cleared, and the process's mappings; past :data:`PROGRAM_LIMIT` programs or
+:data:`MAP_SHARE` of ``vm.max_map_count`` it calls ``jax.clear_caches()`` (and clears the
+library's own caches of compiled functions), which releases the programs and their
+mappings.  The cost: a size solved before compiles again (as in a new process; with the
+persistent compilation cache, a load).  ``jax.clear_caches()`` clears the caller's own
+jitted functions too, which then compile again on their next call.
+
+Programs are counted by a ``jax.monitoring`` listener registered on the first call (never at
+import).  :func:`stats` reports the counts; :func:`set_program_limit` changes the limit
+(None: never clear).
+"""
+
+from __future__ import annotations
+
+import functools
+import gc
+import threading
+from typing import Callable, List, NamedTuple, Optional
+
+__all__ = ["PROGRAM_LIMIT", "MAP_SHARE", "ProgramStats", "entry", "keep_room", "stats", "set_program_limit",
+           "register_cache", "memory_maps", "max_map_count"]
+
+#: programs compiled since the last clear past which the caches are cleared (about 21,000
+#: mappings on the CPU: a third of Linux's default limit)
+PROGRAM_LIMIT = 600
+#: share of ``vm.max_map_count`` past which the caches are cleared whatever the count
+MAP_SHARE = 0.5
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+class ProgramStats(NamedTuple):
+    """compiled: programs compiled by this process since the first library call; live: since
+    the last clear (an upper bound on those alive); clears: times the caches were cleared;
+    maps: the process's memory mappings now (-1 where /proc is not readable); max_maps:
+    vm.max_map_count (-1 where unknown); limit: the program limit in force (None: none)."""
+
+    compiled: int
+    live: int
+    clears: int
+    maps: int
+    max_maps: int
+    limit: Optional[int]
+
+
+class _State:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.listening = False
+        self.compiled = 0
+        self.at_clear = 0
+        self.clears = 0
+        self.limit: Optional[int] = PROGRAM_LIMIT
+        self.caches: List[Callable[[], None]] = []
+        self.local = threading.local()
+
+
+_STATE = _State()
+
+
+def _on_event(name: str, _seconds: float, **_kw) -> None:
+    if name == _COMPILE_EVENT:
+        _STATE.compiled += 1
+
+
+def _listen() -> None:
+    if _STATE.listening:
+        return
+    with _STATE.lock:
+        if not _STATE.listening:
+            import jax.monitoring
+            jax.monitoring.register_event_duration_secs_listener(_on_event)
+            _STATE.listening = True
+
+
+def memory_maps() -> int:
+    """The process's memory mappings (lines of /proc/self/maps), -1 where unreadable."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 20), b""))
+    except OSError:
+        return -1
+
+
+@functools.lru_cache(maxsize=1)
+def max_map_count() -> int:
+    """vm.max_map_count, -1 where unknown (not Linux)."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return -1
+
+
+def register_cache(clear: Callable[[], None]) -> None:
+    """A cache of the library's own that holds compiled functions (its ``cache_clear``):
+    cleared with JAX's."""
+    _STATE.caches.append(clear)
+
+
+def set_program_limit(limit: Optional[int]) -> Optional[int]:
+    """Programs compiled since the last clear past which the caches are cleared (None: never;
+    then only :data:`MAP_SHARE` of the mapping limit still clears).  Returns the old limit."""
+    if limit is not None and (isinstance(limit, bool) or int(limit) != limit or limit < 1):
+        raise ValueError(f"limit: expected a positive integer or None, got {limit!r}")
+    old, _STATE.limit = _STATE.limit, None if limit is None else int(limit)
+    return old
+
+
+def stats() -> ProgramStats:
+    """How many programs this process compiled, how many since the last clear, the clears,
+    and the mappings against their limit."""
+    _listen()
+    return ProgramStats(_STATE.compiled, _STATE.compiled - _STATE.at_clear, _STATE.clears, memory_maps(),
+                        max_map_count(), _STATE.limit)
+
+
+def keep_room() -> bool:
+    """Clear JAX's caches (and the library's) where the programs compiled since the last clear
+    or the mappings are past their limits; returns whether it cleared."""
+    _listen()
+    live = _STATE.compiled - _STATE.at_clear
+    over = _STATE.limit is not None and live >= _STATE.limit
+    if not over and live > 0:
+        top = max_map_count()
+        over = top > 0 and memory_maps() >= MAP_SHARE * top
+    if not over:
+        return False
+    import jax
+    for clear in _STATE.caches:
+        clear()
+    jax.clear_caches()
+    gc.collect()
+    _STATE.at_clear = _STATE.compiled
+    _STATE.clears += 1
+    return True
+
+
+def entry(fn):
+    """Mark a top-level library call: the outermost one in a thread keeps room first
+    (:func:`keep_room`; never while a call of the library is running, so a solve never
+    clears the programs it is using)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        local = _STATE.local
+        depth = getattr(local, "depth", 0)
+        if depth == 0:
+            keep_room()
+        local.depth = depth + 1
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            local.depth = depth
+
+    return wrapper
