@@ -8,7 +8,8 @@ solves prints: solves, wall time, programs compiled (all, and since the library 
 cleared JAX's caches), clears, memory mappings (of vm.max_map_count) and resident memory.
 
     python bench/long_lived.py --solves 300                      # the library's default bound
-    python bench/long_lived.py --solves 300 --limit none         # never clear (the old behaviour)
+    python bench/long_lived.py --solves 300 --limit none         # clear only near the mapping limit
+    python bench/long_lived.py --solves 300 --unbounded          # never clear (the old behaviour)
     python bench/long_lived.py --solves 300 --cache /tmp/jcco-xla # with the persistent cache
 """
 
@@ -87,8 +88,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-dx", type=int, default=4)
     ap.add_argument("--time-limit", type=float, default=2.0, help="of each bounded search")
     ap.add_argument("--show-refusals", action="store_true")
+    ap.add_argument("--unbounded", action="store_true", help="never clear (the library before the bound)")
     args = ap.parse_args(argv)
-    if args.limit != "default":
+    if args.unbounded:                       # the behaviour before jcco_jax.programs: never clear
+        programs.set_program_limit(None)
+        programs.MAP_SHARE = float("inf")
+    elif args.limit != "default":
         programs.set_program_limit(None if args.limit == "none" else int(args.limit))
     if args.cache:
         jcco_jax.enable_compilation_cache(args.cache)
@@ -96,7 +101,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     block, refused = [], 0
     st = programs.stats()
-    print(f"long-lived process: {args.solves} solves, program limit {st.limit}, cache {args.cache or 'off'}, "
+    print(f"long-lived process: {args.solves} solves, program limit {st.limit}, map share {programs.MAP_SHARE}, "
+          f"cache {args.cache or 'off'}, "
           f"vm.max_map_count {st.max_maps}", flush=True)
     print(f"{'solves':>7} {'wall s':>8} {'s/solve':>8} {'compiled':>9} {'live':>6} {'clears':>6} {'maps':>7} "
           f"{'RSS MB':>7} {'refused':>7}", flush=True)

@@ -604,23 +604,30 @@ def _shares_text(info: InfoStructure, bits, limit: int = 60) -> str:
 
 def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
     """The readable tables: the Pareto points and the pieces of J*(lambda)."""
+    scale = cert.magnitude(fr.no_sharing_control, fr.full_sharing_control)
+
+    def num(x, w=0):
+        return _cost_text(x, scale, w)
+
     lines = [f"jcco frontier: {name or '(unnamed problem)'}",
              f"  method {fr.method} ({'exact' if fr.exact else 'bounded: certified lower bounds, NOT all proven'}); "
              f"{len(fr.points)} Pareto points, {len(fr.envelope)} envelope pieces, {fr.evaluations} evaluations, "
              f"{fr.seconds:.2f} s",
-             f"  no sharing: control {fr.no_sharing_control:.6f}; full sharing ({fr.max_elements} elements): control "
-             f"{fr.full_sharing_control:.6f}",
+             f"  no sharing: control {num(fr.no_sharing_control)}; full sharing ({fr.max_elements} elements): control "
+             f"{num(fr.full_sharing_control)}",
+             *([] if fr.points_complete else ["  points NOT complete: a Pareto point may be missing between two "
+                                              "listed ones (their bounds do not meet)"]),
              "",
              "Pareto frontier: least control cost with at most E shared elements",
              f"  {'E':>5}  {'control cost':>14}  {'lower bound':>14}  schedule (Y agent,time @ share time)"]
     for p in fr.points:
-        lo = "proven" if p.proven_optimal else (f"{p.lower:14.6f}" if np.isfinite(p.lower) else "none")
-        lines.append(f"  {p.elements:>5}  {p.control_cost:14.6f}  {lo:>14}  {_shares_text(info, p.bits)}")
+        lo = "proven" if p.proven_optimal else (num(p.lower, 14) if np.isfinite(p.lower) else "none")
+        lines.append(f"  {p.elements:>5}  {num(p.control_cost, 14)}  {lo:>14}  {_shares_text(info, p.bits)}")
     lines += ["", "J*(lambda) = min over schedules of control + lambda x communication (every alpha_i times lambda)",
               f"  {'lambda from':>12}  {'lambda to':>12}  {'control':>14}  {'comm (lambda=1)':>15}  schedule"]
     for p in fr.envelope:
         hi = "inf" if not np.isfinite(p.lambda_to) else f"{p.lambda_to:.6g}"
         tag = "" if p.proven_optimal else "  (NOT proven: best found)"
-        lines.append(f"  {p.lambda_from:>12.6g}  {hi:>12}  {p.control_cost:14.6f}  {p.communication_cost:15.6f}  "
+        lines.append(f"  {p.lambda_from:>12.6g}  {hi:>12}  {num(p.control_cost, 14)}  {num(p.communication_cost, 15)}  "
                      f"{_shares_text(info, p.bits)}{tag}")
     return "\n".join(lines)

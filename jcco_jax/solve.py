@@ -13,7 +13,7 @@ from .errors import ProblemError
 from .policy import Policy, PolicyRecursion, dense_policy_fits, optimal_policy, policy_recursion
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
-from .search.exhaustive import SearchResult, exhaustive_search
+from .search.exhaustive import SearchResult, exhaustive_search, second_opinion
 from .structure import InfoStructure, compile_structure, require_conditions
 
 __all__ = ["Solution", "solve", "choose_method", "METHODS"]
@@ -55,6 +55,8 @@ def choose_method(info: InfoStructure, method: str = "auto") -> str:
     return "decomposition" if est.fits and est.seconds <= AUTO_DECOMPOSITION_SECONDS else "bounded"
 
 
+#: exhaustive answers with at most this many schedules have every cost re-costed by the decomposition
+SECOND_OPINION_ALL = 1 << 16
 #: ``auto`` prefers the bounded search where the decomposition's estimated time is longer.
 AUTO_DECOMPOSITION_SECONDS = 30.0
 
@@ -136,9 +138,16 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         from .limits import require_exhaustive
         require_exhaustive(info, prune=prune, what="--all-schedules")
     if method == "exhaustive":
-        search = exhaustive_search(problem, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
+        few = schedule_count(info, prune) <= SECOND_OPINION_ALL
+        search = exhaustive_search(problem, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
                                    info=info, prune=prune, check=False)
-        _second_opinion(problem, info, search)
+        if few:       # every schedule re-costed (an over-costed optimum shows too), else the winner
+            all_bits = np.asarray(index_to_bits(info, np.arange(len(search.control_costs)), prune=prune))
+            second_opinion(problem, info, all_bits, search.control_costs)
+            if not keep_all:
+                search = search._replace(control_costs=None, total_costs=None)
+        else:
+            second_opinion(problem, info, search.best_bits[None], [search.best_control])
     elif method == "bounded":
         search, _ = bounded_search(problem, info=info, check=False, progress=progress, gap=gap,
                                    time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
@@ -149,23 +158,6 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
         search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
     return _finish(problem, info, search, policy, recursion)
-
-
-def _second_opinion(problem: Problem, info: InfoStructure, search: SearchResult) -> None:
-    """An exhaustive answer is exact only as far as its Theorem 4 costs are: where the
-    decomposition fits, it re-costs the schedule by its own route, and a disagreement beyond
-    a tenth of the certificate's tolerance is refused (near-singular covariances cost the
-    covariance-form filter digits), never printed as a proof."""
-    from .limits import decomposition_estimate
-    from .search.decomposition import decomposition_costs
-    if not decomposition_estimate(info).fits:
-        return
-    other = float(decomposition_costs(problem, search.best_bits[None], info=info, check=False)[0])
-    if abs(other - search.best_control) > 0.1 * cert.GAP_RTOL * cert.magnitude(other, search.best_control):
-        rel = abs(other - search.best_control) / cert.magnitude(other, search.best_control)
-        raise ProblemError(f"numerical failure: the exhaustive search's cost of its schedule and the decomposition's "
-                           f"differ by {rel:.1e} relative, more than the proof allows (near-singular covariances?); "
-                           "try method='decomposition'")
 
 
 def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy: bool, recursion: bool) -> Solution:

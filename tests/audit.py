@@ -954,7 +954,10 @@ ENGINES = (
 #: engines run only when asked for (the relaxation compiles its gradient programs: slow)
 EXTRA_ENGINES = ("relax",)
 #: engines whose answer does not depend on the clock (compared across units)
-DETERMINISTIC = tuple(e for e in ENGINES if "time" not in e)
+DETERMINISTIC = tuple(e for e in ENGINES if "time" not in e
+                      # these split a time limit into slices of about a second per bounded search:
+                      # a recompile under load (after a cache clear) may change what one slice proves
+                      and e not in ("frontier:bounded", "budget:bounded", "per_step:bounded"))
 
 
 def check_units(audit: Audit, base: Case, scaled: Case, engine: str, a, b):

@@ -14,7 +14,6 @@ jax.config.update("jax_enable_x64", True)
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import compile_settings  # noqa: E402
-import isolation  # noqa: E402  (tests/isolation.py: modules in short-lived processes)
 
 # The suite is bound by XLA compilation: it compiles with XLA's optimisation passes off and
 # XLA's older CPU emitters (tests/compile_settings.py), and so do the subprocesses it starts,
@@ -23,27 +22,23 @@ import isolation  # noqa: E402  (tests/isolation.py: modules in short-lived proc
 compile_settings.apply()
 
 
-def pytest_addoption(parser):
-    isolation.addoption(parser)
-
-
 def pytest_configure(config):
     """One persistent XLA compilation cache per test run, made by the controlling process and
-    shared (through the environment) by the module processes (tests/isolation.py) and the
-    CLI/sharding subprocesses: the suite is bound by compilation, and the processes compile many
-    of the same programs.  It starts
-    empty on every run (CI sees no cache from an earlier run) and is removed at the end."""
+    shared (through the environment) by the xdist workers and the CLI/sharding subprocesses:
+    the suite is bound by compilation, and the processes compile many of the same programs.
+    Its writes are whole or nothing (jcco_jax.cache.atomic_cache_writes: two workers never
+    read half an entry).  It starts empty on every run (CI sees no cache from an earlier run)
+    and is removed at the end."""
     if not hasattr(config, "workerinput") and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         config._jcco_cache = tempfile.mkdtemp(prefix="jcco-jax-test-xla-cache-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = config._jcco_cache
         os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
     if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        from jcco_jax.cache import atomic_cache_writes
         jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs",
                           float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")))
-    if isolation.is_child():
-        config.pluginmanager.register(isolation.ChildReporter(config, os.environ["JCCO_TEST_CHILD_REPORTS"]),
-                                      "jcco-child-reporter")
+        atomic_cache_writes()
 
 
 def pytest_report_header(config):
@@ -51,36 +46,20 @@ def pytest_report_header(config):
     return compile_settings.describe()
 
 
-def pytest_collection_modifyitems(config, items):
-    if isolation.is_child():
-        isolation.child_modifyitems(config, items)
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_runtestloop(session):
-    """With ``--workers N`` (pyproject's default: 2), the selected tests run in new processes,
-    one per module, N at a time (tests/isolation.py)."""
-    config = session.config
-    if not isolation.active(config):
-        return None
-    if session.testsfailed and not config.option.continue_on_collection_errors:
-        raise session.Interrupted(f"{session.testsfailed} error{'s' if session.testsfailed != 1 else ''} "
-                                  "during collection")
-    config._jcco_controller = isolation.Controller(config)
-    config._jcco_controller.run(session)
-    return True
-
-
-def pytest_terminal_summary(terminalreporter):
-    ctl = getattr(terminalreporter.config, "_jcco_controller", None)
-    if ctl is not None:
-        ctl.summary(terminalreporter)
-
-
 def pytest_unconfigure(config):
-    for d in (getattr(config, "_jcco_cache", None), getattr(getattr(config, "_jcco_controller", None), "tmp", None)):
-        if d:
-            shutil.rmtree(d, ignore_errors=True)
+    d = getattr(config, "_jcco_cache", None)
+    if d:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _bounded_programs():
+    """The suite's workers are long-lived processes like a user's: the library bounds their
+    compiled programs at each of its calls (jcco_jax.programs); tests that compile the core's
+    kernels directly are bounded here, between modules."""
+    from jcco_jax import programs
+    programs.keep_room()
+    yield
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER_EXAMPLE = ROOT / "examples" / "paper_example.json"

@@ -375,7 +375,7 @@ EXPLICIT = [
 
 
 COUNTS = ("valid, solved", "invalid, refused", "invalid (conditions), refused", "valid, extreme numerical failure",
-          "valid, known numerical failure (xfail test)", "known Assumption 3 misjudgement (xfail test)",
+          "valid, known numerical failure (xfail test)",
           "valid, numerical failure, fast state (not well scaled)", "valid, solved, fast state (1e-6)",
           "valid, solved, fast state, well scaled (1e-6)", "valid, solved, cost beyond 1e50 (reference inconclusive)")
 

@@ -57,12 +57,18 @@ def test_new_sizes_in_one_process_keep_programs_and_mappings_bounded(small_limit
 
 
 def test_a_nested_call_never_clears_what_its_caller_uses(small_limit):
-    """keep_room runs at the outermost library call only: a solve whose searches call the
-    library's other entries compiles past the limit without clearing mid-way."""
-    programs.keep_room()
-    clears = programs.stats().clears
-    jcco_jax.solve(_problem(4, 2, 99), method="exhaustive", policy=True)     # nested: exhaustive, decomposition
-    assert programs.stats().clears == clears
+    """keep_room runs only where no library call is running: with a limit of one program, a
+    solve whose searches call the library's other entries (the exhaustive search, the
+    decomposition's second opinion, the policy) compiles many programs and clears none of
+    them mid-way; the next call clears."""
+    programs.set_program_limit(1)
+    assert programs.keep_room() or programs.stats().live == 0
+    before = programs.stats()
+    jcco_jax.solve(_problem(4, 2, 99), method="exhaustive", policy=True)
+    after = programs.stats()
+    assert after.compiled - before.compiled >= 2 and after.clears == before.clears
+    jcco_jax.solve(_problem(4, 2, 99), method="exhaustive", policy=True)
+    assert programs.stats().clears == after.clears + 1
 
 
 def test_program_limit_is_checked():

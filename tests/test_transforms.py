@@ -174,8 +174,7 @@ def _in_fresh_process(kind, tmp_path_factory):
 
     A fresh process is what "first use under a transformation" means (no compiled program or
     cache of the package exists yet), and it keeps the largest compilations of the suite (the
-    gradient of the whole composite) out of the long-lived test workers, where XLA crashed
-    workers in several runs (docs/testing.md)."""
+    gradient of the whole composite) out of the test workers."""
     out = tmp_path_factory.mktemp(f"transforms-{kind}") / "result.pkl"
     env = {k: v for k, v in os.environ.items()
            if not k.startswith("JAX_") or k in ("JAX_PLATFORMS", "JAX_DISABLE_MOST_OPTIMIZATIONS")}
@@ -290,6 +289,7 @@ AUDITED = {
     "jcco_jax.experiment.PAPER_HORIZON": "constant ints",
     "jcco_jax.limits._SUFFIX": "constant strings",
     "jcco_jax.construct._NAMES": "constant strings",
+    "jcco_jax.programs.max_map_count": "no arguments; stores an int read from /proc",
     "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes); stores measured compile seconds (floats)",
 }
 

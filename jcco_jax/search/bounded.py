@@ -954,8 +954,9 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
 
     ub, lo = engine.totals()
     lo = max(lo, floor)                   # raw: never clamped to ub (a bound above it would be a bug)
-    # proven where the search closed and its guaranteed bound meets the cost (docs/certificates.md)
-    proven = stopped == "proven" and cert.proven(lo, ub)
+    # proven where its guaranteed bound meets the cost (docs/certificates.md): the one rule, as
+    # the answers print it, whatever stopped the search
+    proven = cert.proven(lo, ub)
     bits = np.zeros(info.n_options, dtype=int)
     for c in comps:
         for d in _ones(c.best_set):

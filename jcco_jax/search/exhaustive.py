@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate as cert
 from ..programs import entry, register_cache
 from .._numerics import RTOL, as_jax, x64
 from ..errors import ProblemError
@@ -29,7 +30,7 @@ from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_ma
 from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
 from .result import SearchResult
 
-__all__ = ["SearchResult", "exhaustive_search", "default_chunk_size"]
+__all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk_size"]
 
 
 def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None) -> int:
@@ -336,3 +337,26 @@ def _progress(n_chunks, chunk, N, progress):
         return None
     from tqdm import tqdm
     return tqdm(total=N, unit="sched", unit_scale=True, desc="schedules", file=sys.stderr, leave=False)
+
+
+def second_opinion(problem: Problem, info: InfoStructure, bits, control) -> None:
+    """An exhaustive answer is exact only as far as its Theorem 4 costs are: where the
+    decomposition fits, it re-costs the schedules ``bits`` (m, k) by its own route, and a
+    disagreement with ``control`` (m,) beyond a tenth of the certificate's tolerance is a
+    one-line refusal (near-singular covariances cost the covariance-form filter digits),
+    never printed as a proof."""
+    from ..limits import decomposition_estimate
+    from .decomposition import decomposition_costs
+    if not decomposition_estimate(info).fits:
+        return
+    control = np.asarray(control, dtype=np.float64).reshape(-1)
+    other = np.asarray(decomposition_costs(problem, np.asarray(bits).reshape(len(control), -1), info=info,
+                                           check=False))
+    scale = np.maximum(np.abs(other), np.abs(control))
+    diff = np.abs(other - control)
+    if np.all(diff <= 0.1 * cert.GAP_RTOL * scale):
+        return
+    rel = float(np.max(diff / np.where(scale > 0, scale, 1.0)))
+    raise ProblemError(f"numerical failure: the exhaustive search's costs and the decomposition's differ by "
+                       f"{rel:.1e} relative, more than the proof allows (near-singular covariances?); "
+                       "try method='decomposition'")

@@ -35,6 +35,7 @@ from ..errors import ProblemError
 from ..problem import Problem
 from ..schedule import full_sharing_bits, index_to_bits, schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
+from .exhaustive import second_opinion
 from .envelope import Line, Piece, certified_envelope, hull_envelope, pareto_points, piece_proven
 from .result import SearchResult
 
@@ -268,19 +269,26 @@ def _frontier_components(T: _Tables, E: int):
 def _decomposition_oracle(T: _Tables, option_cost):
     nxt, real, price0 = jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), jnp.asarray(T.tab.price)
 
+    def checked(minimum: float, value: float) -> float:
+        """The DP's minimum is the bound; its schedule must re-cost to it (else refused)."""
+        if not abs(value - minimum) <= 0.1 * cert.GAP_RTOL * cert.magnitude(value, minimum):
+            raise ProblemError("numerical failure: the frontier's shortest path and its schedule disagree "
+                               "(check the problem's scaling)")
+        return minimum
+
     def oracle(lam: float) -> Line:
         rest, best, _ = shortest_path(T.f, price0 * lam, nxt, real, T.m)
         bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
         c = float(_control(T, bits)[0])
         q = float(bits @ option_cost)
-        return Line(c, q, bits, c + lam * q, lam)
+        return Line(c, q, bits, checked(float(T.const + rest), c + lam * q), lam)
 
     def right() -> Line:
         p = np.where(np.asarray(T.tab.price) > 0, np.inf, T.tab.price)
-        _, best, _ = shortest_path(T.f, jnp.asarray(p), nxt, real, T.m)
+        rest, best, _ = shortest_path(T.f, jnp.asarray(p), nxt, real, T.m)
         bits = reconstruct_schedule(T.info, T.tab, np.asarray(best))
         c = float(_control(T, bits)[0])
-        return Line(c, float(bits @ option_cost), bits, c, math.inf)
+        return Line(c, float(bits @ option_cost), bits, checked(float(T.const + rest), c), math.inf)
 
     return oracle, right
 
@@ -322,6 +330,7 @@ def _enumerate(problem: Problem, info: InfoStructure, prune: bool, what: str):
     _require_enumerable(info, prune, what)
     ex = exhaustive_search(problem, keep_all=True, progress=False, info=info, prune=prune, check=False)
     bits = np.asarray(index_to_bits(info, np.arange(len(ex.control_costs)), prune=prune)).astype(int)
+    second_opinion(problem, info, bits, np.asarray(ex.control_costs))
     return bits, np.asarray(ex.control_costs), ex
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, as_jax, on_cpu, sym
+from ..programs import register_cache
 from ..problem import Problem
 from ..structure import InfoStructure
 from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
@@ -134,6 +135,7 @@ CPU_BATCH_BYTES = 12 * 2 ** 20
 #: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
 #: first call (compilation included) seen, in seconds
 _COMPILED: Dict[tuple, float] = {}
+register_cache(_COMPILED.clear)       # compiled no more once JAX's caches are cleared (jcco_jax.programs)
 
 
 def batch_sizes(data: StageData) -> Tuple[int, ...]:
