@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import jcco_jax
+from jcco_jax import certificate as cert
 from jcco_jax._numerics import as_jax
 from jcco_jax.search.bounded import bounded_search, node_bounds
 from jcco_jax.core.lqr import centralized_riccati_jit
@@ -435,7 +436,11 @@ def test_time_limit_is_kept_on_an_injected_clock(monkeypatch):
     gaps = []
     for k in (1, 2, 3, 5, 8, 13, 21, 34, 55):
         r, st = _clocked_search(monkeypatch, p, _Clock(jump_after=k), info=info, time_limit=10.0)
-        assert st.stopped == "time limit" and not r.proven_optimal, k
+        assert st.stopped == "time limit", k
+        # proven by the one rule (docs/certificates.md) wherever the bound met the cost before
+        # the deadline, whatever stopped the search; and then the cost is the optimum
+        assert r.proven_optimal == cert.proven(r.lower_bound, r.best_total), k
+        assert not r.proven_optimal or abs(r.best_total - opt) <= tol, (k, r.best_total, opt)
         assert r.lower_bound <= opt + tol and r.best_total >= opt - tol, (k, r.lower_bound, r.best_total, opt)
         exact = float(jcco_jax.schedule.schedule_costs(p, np.asarray(r.best_bits)[None])[0]) \
             + float(r.best_bits @ info.layout.option_cost)
