@@ -405,11 +405,13 @@ class _Clock:
 
 def _use_clock(monkeypatch, clock):
     """The search modules read ``clock``; the oracle's record of compile seconds is this
-    call's own copy (fake seconds never reach the other tests)."""
+    call's own copy (fake seconds never reach the other tests), every size compiled so far
+    recorded at 1 ms of the clock's time: what the warm-up's compilation took on this
+    machine, under this load, decides nothing."""
     from jcco_jax.search import bounded, lagrangian, perspective, stage
     for mod in (bounded, stage, lagrangian, perspective):
         monkeypatch.setattr(mod, "time", clock)
-    monkeypatch.setattr(stage, "_COMPILED", dict(stage._COMPILED))
+    monkeypatch.setattr(stage, "_COMPILED", dict.fromkeys(stage._COMPILED, 1e-3))
 
 
 def _clocked_search(monkeypatch, p, clock, **kw):
