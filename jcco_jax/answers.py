@@ -52,12 +52,14 @@ def certificate_json(lower: float, value: float) -> Dict[str, Any]:
     """``{"lower", "gap", "proven_optimal"}`` of a value and a proven lower bound on its
     optimum, by the one rule of :mod:`jcco_jax.certificate`: the lower bound printed is the
     guaranteed one (no larger than the value: min(lower, value) is as valid), and
-    ``proven_optimal`` says whether it meets the printed value."""
+    ``proven_optimal`` says whether it meets the printed value.  JSON has no infinity: a
+    bound that is not finite, or a relative gap that is not (a value of 0), is null."""
     value = float(value)
     lower = min(float(lower), value)
     if not np.isfinite(lower):              # no bound (JSON has no infinity): said as null
         return {"lower": None, "gap": None, "proven_optimal": False}
-    return {"lower": lower, "gap": cert.relative_gap(lower, value), "proven_optimal": cert.proven(lower, value)}
+    gap = cert.relative_gap(lower, value)           # inf only at a cost of 0 with a bound below it
+    return {"lower": lower, "gap": gap if np.isfinite(gap) else None, "proven_optimal": cert.proven(lower, value)}
 
 
 def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["GAP_RTOL", "PRUNE_RTOL", "TIE_RTOL", "proven", "relative_gap", "prune_tolerance", "tie_tolerance",
-           "magnitude"]
+__all__ = ["GAP_RTOL", "PRUNE_RTOL", "TIE_RTOL", "AGREE_RTOL", "proven", "relative_gap", "prune_tolerance",
+           "tie_tolerance", "magnitude", "agree"]
 
 #: relative optimality tolerance: a cost is proven optimal when cost - lower <= GAP_RTOL |cost|
 GAP_RTOL = 1e-9
@@ -32,6 +32,8 @@ GAP_RTOL = 1e-9
 PRUNE_RTOL = 1e-12
 #: two costs closer than this (relative to the larger magnitude) are one value (ties, Pareto steps)
 TIE_RTOL = 1e-11
+#: two computations of one cost that differ by more than this (relative) are a numerical failure
+AGREE_RTOL = 1e-9
 
 
 def magnitude(*values: float) -> float:
@@ -72,3 +74,10 @@ def prune_tolerance(scale: float, rtol: float = PRUNE_RTOL) -> float:
 def tie_tolerance(*values: float, rtol: float = TIE_RTOL) -> float:
     """Two values closer than this are one value: rtol times their largest magnitude."""
     return rtol * magnitude(*values)
+
+
+def agree(x: float, y: float, rtol: float = AGREE_RTOL) -> bool:
+    """Whether two computations of one cost agree: both finite and |x - y| <= rtol of their
+    magnitude (a disagreement is a "numerical failure" refusal, never a printed number)."""
+    x, y = float(x), float(y)
+    return math.isfinite(x) and math.isfinite(y) and abs(x - y) <= rtol * magnitude(x, y)

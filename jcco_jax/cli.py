@@ -278,7 +278,8 @@ def _relax(args) -> int:
         if bound["lower"] is None:
             tail = "none (best found)"
         else:
-            tag = "proven optimal" if bound["proven_optimal"] else f"best found; certified gap {bound['gap']:.3%}"
+            gap = "unknown" if bound["gap"] is None else f"{bound['gap']:.3%}"
+            tag = "proven optimal" if bound["proven_optimal"] else f"best found; certified gap {gap}"
             tail = f"{bound['lower']:.10g} ({tag})"
         sys.stdout.write(relax_report(problem, info, r, exact) + f"\nlower bound on the optimum: {tail}\n")
     return 0

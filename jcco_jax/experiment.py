@@ -285,7 +285,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                 control = float(const[si] + f[si][np.arange(H_), sigma].sum())
                 shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))
                 comm = float(a * shared)
-                if abs(control + comm - (const[si] + rest[si])) > 1e-9 * cert.magnitude(control, control + comm):
+                if not cert.agree(control + comm, const[si] + rest[si]):
                     raise ProblemError("numerical failure: the experiment's dynamic program and its schedule disagree")
                 rel = os.path.join("problems", f"{structure}-n{agents}-H{H}-seed{seed}-alpha{a:g}.json")
                 prob = _problem(jax.tree_util.tree_map(lambda x: x[si], batch), structure, agents, delay, a,

@@ -178,7 +178,7 @@ def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy:
         rec = policy_recursion(problem, bits, info=info)
         costs.append(float(rec.control_cost))
     for c0 in costs:
-        if not np.isfinite(c0) or abs(c0 - search.best_control) > 1e-9 * cert.magnitude(c0, search.best_control):
+        if not cert.agree(c0, search.best_control):
             raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
     return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                     communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec)

@@ -159,26 +159,7 @@ def shape_dict(shape: Shape, seed: int, *, ties: bool = False, singular: bool = 
     cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
     cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
     s = shape.structure
-    if s == "release":
-        rel = [list(r) for r in shape.release]
-        baseline = {"release": rel}
-        INF = H + 1
-
-        def may_control(i, h):
-            if h == H:
-                return True
-            return max((INF if rel[i - 1][t - 1] is None else rel[i - 1][t - 1]) for t in range(1, h + 1)) <= h + 1
-    else:
-        baseline = {"structure": s}
-        if s == "single_controller":
-            baseline["delay"] = shape.delay
-
-        def may_control(i, h):
-            if s == "single_controller":
-                return i == 1
-            if s == "turn_based":
-                return (h - 1) % n + 1 == i
-            return True
+    baseline, may_control = P.baseline_and_controllers(s, n, H, delay=shape.delay, release=shape.release)
     first = 1 if s in ("single_controller", "one_direction_one_step_delay") else 0   # agents [first:] identical
     A = rng.uniform(0.6, 1.2, size=(H, dx, dx)) / np.sqrt(dx)
     B = rng.uniform(0.5, 1.2, size=(H, dx, du)) * rng.choice([-1, 1], size=(H, dx, du))

@@ -72,6 +72,32 @@ def random_pn_release(rng, n, H):
     return rows
 
 
+def baseline_and_controllers(structure, n, H, *, delay=2, release=None):
+    """(the file's ``baseline`` object, may_control(i, h)): whether agent i (1-based) may act
+    at h (1-based) under the paper's conditions -- the controller alone, the agent whose turn
+    it is, or for a release table an agent whose information at h is all common at h+1."""
+    if structure == "release":
+        rel = [list(r) for r in release]
+        INF = H + 1
+
+        def may_control(i, h):
+            if h == H:
+                return True
+            return max((INF if rel[i - 1][t - 1] is None else rel[i - 1][t - 1]) for t in range(1, h + 1)) <= h + 1
+        return {"release": rel}, may_control
+    baseline = {"structure": structure}
+    if structure == "single_controller":
+        baseline["delay"] = delay
+
+    def may_control(i, h):
+        if structure == "single_controller":
+            return i == 1
+        if structure == "turn_based":
+            return (h - 1) % n + 1 == i
+        return True
+    return baseline, may_control
+
+
 def random_problem(rng, structure="one_step_delay", n=2, H=3, dx=1, dys=None, dus=None, *,
                    delay=2, release=None, singular=False, alpha=0.1):
     """A random problem satisfying the paper's conditions.
@@ -83,27 +109,9 @@ def random_problem(rng, structure="one_step_delay", n=2, H=3, dx=1, dys=None, du
     dus = list(dus or [1] * n)
     dy, du = sum(dys), sum(dus)
     cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
-    if structure == "release":
-        rel = release if release is not None else random_pn_release(rng, n, H)
-        baseline = {"release": rel}
-        INF = H + 1
-
-        def may_control(i, h):  # 1-based
-            if h == H:
-                return True
-            return max((INF if rel[i - 1][t - 1] is None else rel[i - 1][t - 1]) for t in range(1, h + 1)) <= h + 1
-    else:
-        baseline = {"structure": structure}
-        if structure == "single_controller":
-            baseline["delay"] = delay
-        rel = R.spec_release(baseline, n, H)
-
-        def may_control(i, h):
-            if structure == "single_controller":
-                return i == 1
-            if structure == "turn_based":
-                return (h - 1) % n + 1 == i
-            return True
+    if structure == "release" and release is None:
+        release = random_pn_release(rng, n, H)
+    baseline, may_control = baseline_and_controllers(structure, n, H, delay=delay, release=release)
 
     A = rng.uniform(0.6, 1.2, size=(H, dx, dx)) / np.sqrt(dx)
     B = rng.uniform(0.5, 1.2, size=(H, dx, du)) * rng.choice([-1, 1], size=(H, dx, du))

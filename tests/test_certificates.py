@@ -271,3 +271,23 @@ def test_exhaustive_search_refuses_where_its_costs_lose_the_proof_s_digits():
         assert abs(sol.total_cost - truth) <= 1e-10 * truth, (sol.total_cost, truth)
     sol = jcco_jax.solve(c.problem, method="decomposition", policy=False)
     assert abs(sol.total_cost - truth) <= 1e-12 * truth, (sol.total_cost, truth)
+
+
+def test_the_rule_is_scale_free_and_says_null_where_json_cannot():
+    """jcco_jax/certificate.py against its definition (cost - lower <= 1e-9 |cost|) at costs
+    from 1e-13 to 1e13, and the JSON certificate's nulls (no infinity in JSON)."""
+    from jcco_jax import certificate as cert
+    from jcco_jax.answers import certificate_json, dumps
+    for s in (1e-13, 1e-5, 1.0, 1e5, 1e13):
+        cost = 46.347 * s
+        assert cert.proven(cost - 0.9e-9 * cost, cost) and not cert.proven(cost - 1.1e-9 * cost, cost)
+        assert cert.relative_gap(0.5 * cost, cost) == pytest.approx(0.5, rel=1e-15)
+        assert cert.prune_tolerance(cost) == pytest.approx(1e-12 * cost, rel=1e-15)
+        b = certificate_json(cost * (1 - 2e-3), cost)
+        assert b["proven_optimal"] is False and b["gap"] == pytest.approx(2e-3, rel=1e-9)
+    assert cert.proven(0.0, 0.0) and not cert.proven(-1e-300, 0.0)
+    assert not cert.proven(float("-inf"), 1.0) and not cert.proven(float("nan"), 1.0)
+    for lower, value in ((float("-inf"), 1.0), (-1.0, 0.0)):
+        b = certificate_json(lower, value)
+        assert b["gap"] is None and b["proven_optimal"] is False
+        dumps(b)                                     # valid JSON: no Infinity, no NaN

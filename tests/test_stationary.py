@@ -406,3 +406,23 @@ def test_cli_json_report_and_output(tmp_path, capsys):
     assert jcco_main(["stationary", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jcco: error: (A, B) is not stabilizable") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("s", [1e-13, 1e13])
+def test_stationary_answer_is_the_same_in_any_cost_unit(s):
+    """Q1, Q2 and the price times s: the same periodic schedule, every cost times s (1e-12).
+    The iterations' stopping rule was relative to max(1, |P|): at s = 1e-13 the Riccati fixed
+    point stopped at 1e-2 relative and the solve was refused as not converging."""
+    import numpy as np
+    A = np.array([[0.9, 0.2, 0.0], [0.1, 0.8, 0.2], [0.0, 0.1, 0.9]])
+    C = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.5], [0.5, 0.0, 1.0]])
+
+    def problem(k):
+        return jcco_jax.from_matrices(A, np.eye(3), C, control_dims=[1] * 3, obs_dims=[1] * 3, W=0.5 * np.eye(3),
+                                      V=np.diag([1.0, 2.0, 1.0]), Q=k * np.eye(3), R=k * np.eye(3),
+                                      Sigma_1=np.eye(3), horizon=6, alpha=0.05 * k)
+    one, other = jcco_jax.solve_stationary(problem(1.0)), jcco_jax.solve_stationary(problem(s))
+    assert other.schedule == one.schedule and other.period == one.period
+    for a, b in ((other.total_cost, one.total_cost), (other.control_cost, one.control_cost),
+                 (other.no_sharing.total_cost, one.no_sharing.total_cost)):
+        assert abs(a / s - b) <= 1e-12 * abs(b), (a / s, b)

@@ -92,7 +92,7 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     comm = float(bits @ info.layout.option_cost)
     if not all(np.isfinite(v) for v in (total, control, no_share)):
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
-    if abs(control + comm - total) > 1e-9 * cert.magnitude(total, control):
+    if not cert.agree(control + comm, total):
         raise ProblemError("numerical failure: the decomposition's path and its schedule disagree (check the problem's scaling)")
     n_sched = int(np.prod(radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,

@@ -271,7 +271,7 @@ def _decomposition_oracle(T: _Tables, option_cost):
 
     def checked(minimum: float, value: float) -> float:
         """The DP's minimum is the bound; its schedule must re-cost to it (else refused)."""
-        if not abs(value - minimum) <= 0.1 * cert.GAP_RTOL * cert.magnitude(value, minimum):
+        if not cert.agree(value, minimum, 0.1 * cert.GAP_RTOL):
             raise ProblemError("numerical failure: the frontier's shortest path and its schedule disagree "
                                "(check the problem's scaling)")
         return minimum
@@ -408,7 +408,7 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         ctrl = _control(T, allbits)
         points = []
         for j, e in enumerate(keep):
-            if abs(ctrl[j] - c[e]) > 1e-9 * cert.magnitude(c[e], ctrl[j]) or int(allbits[j] @ el) > e:
+            if not cert.agree(ctrl[j], c[e]) or int(allbits[j] @ el) > e:
                 raise ProblemError("numerical failure: the frontier's dynamic program and its schedule disagree "
                                    "(check the problem's scaling)")
             points.append(FrontierPoint(int(allbits[j] @ el), float(ctrl[j]), allbits[j], float(ctrl[j]), True))
@@ -630,7 +630,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
     total = float(T.const + W1[start])
     control = float(_control(T, bits)[0])
     comm = float(bits @ cost)
-    if not feasible(bits)[0] or abs(control + comm - total) > 1e-9 * cert.magnitude(total, control):
+    if not feasible(bits)[0] or not cert.agree(control + comm, total):
         raise ProblemError("numerical failure: the budgeted dynamic program and its schedule disagree "
                            "(check the problem's scaling)")
     no_share, full = _full_no(T)

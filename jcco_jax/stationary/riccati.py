@@ -31,10 +31,12 @@ TOL = 1e-15
 
 
 def _dist(x, y):
+    """The relative change between two iterates, scale-free (a floor of 1 here stopped a
+    Riccati fixed point of costs in units of 1e-13 at 1e-2 relative): 0 where both are 0."""
     xs, ys = jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y)
     num = sum(jnp.max(jnp.abs(a - b)) for a, b in zip(xs, ys))
-    den = 1.0 + sum(jnp.max(jnp.abs(a)) for a in xs)
-    return num / den
+    den = sum(jnp.maximum(jnp.max(jnp.abs(a)), jnp.max(jnp.abs(b))) for a, b in zip(xs, ys))
+    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
 
 
 def _iterate(g, x0, max_iter, tol):

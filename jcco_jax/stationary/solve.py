@@ -235,14 +235,14 @@ def solve_stationary(problem: Problem, *, prune: bool = True) -> StationaryResul
     full = [int(sum(1 << b for b in range(m) if tab.real[j, b])) for j in range(p)]
     full_comm = float(np.mean([sum(tab.price[j, b] for b in range(m) if tab.new[j, b]) for j in range(p)]))
     full_sh = _averages(const, [f[j, full[j]] for j in range(p)], full_comm)
-    if abs(total - (const + cyc.value)) > 1e-9 * cert.magnitude(total, control):
+    if not cert.agree(total, const + cyc.value):
         raise ProblemError("numerical failure: the stationary cycle and its schedule disagree (check the problem's scaling)")
     # the controller of the optimal schedule (its own stationary filter: a second, independent route)
     plan, static = build_plan(model, schedule)
     arr = {k: np.asarray(v) for k, v in _controller_arrays(pj, plan).items()}
     _check_converged(arr)
     control2 = float(np.mean(arr["const"] + arr["val"]))
-    if abs(control2 - control) > 1e-8 * cert.magnitude(control, control2):
+    if not cert.agree(control2, control, 1e-8):
         raise ProblemError(f"numerical failure: the stationary schedule's own filter gives {control2!r} "
                            f"and the window-state tables {control!r}")
     controller = _controller(static, arr, schedule, problem)
