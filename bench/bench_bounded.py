@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jcco_jax  # noqa: E402
+from jcco_jax.certificate import relative_gap  # noqa: E402
 import jcco_jax.core.team  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
 from jcco_jax.problem import turn_based_controller  # noqa: E402
@@ -101,7 +102,7 @@ def random_family(name: str, count: int, seed: int, time_limit: float, price=Non
             kw["dx"] = dx
         p = random_family_instance(seed + k, **kw)
         r, st = bounded_search(p, time_limit=time_limit, progress=False)
-        gap = 0.0 if r.proven_optimal else (r.best_total - r.lower_bound) / r.best_total
+        gap = relative_gap(r.lower_bound, r.best_total)        # the certified gap, proven or not
         gaps.append(gap)
         times.append(r.seconds)
         proven += bool(r.proven_optimal)
@@ -144,7 +145,7 @@ def main():
         p = random_instance(a.seed, alpha=a.alpha, **kw)
         info = jcco_jax.compile_structure(p)
         r, st = bounded_search(p, info=info, time_limit=a.time_limit, progress=False)
-        gap = (r.best_total - r.lower_bound) / r.best_total
+        gap = relative_gap(r.lower_bound, r.best_total)
         print(f"{name:16s} k={info.n_options:5d} m={jcco_jax.core.team.max_slots(info):3d} "
               f"J={r.best_total:.6f} lower={r.lower_bound:.6f} gap={gap:.2e} proven={r.proven_optimal} "
               f"search {r.seconds:.1f} s (wall {time.perf_counter() - t0:.1f} s) nodes={st.nodes} "
