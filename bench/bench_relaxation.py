@@ -63,10 +63,10 @@ def main():
             grad_ms = 1e3 * (time.perf_counter() - t)
             name = f"{structure} n={kw['n']} H={kw['H']}"
             print(f"{name:<40}{info.n_options:>6}{engine:>15}{t1:>9.2f}{t2:>9.2f}{t_ex:>9.2f}"
-                  f"{ex.method.split()[0]:>14}{gap:>10.2e}{grad_ms:>9.2f}")
+                  f"{ex.method.value:>14}{gap:>10.2e}{grad_ms:>9.2f}")
             rows.append(dict(instance=name, k=info.n_options, engine=engine, first_s=t1, warm_s=t2, exact_s=t_ex,
                              grad_ms=grad_ms,
-                             exact_method=ex.method, exact_total=ex.best_total, relaxed_total=r2.relaxed_total,
+                             exact_method=ex.method_text, exact_total=ex.best_total, relaxed_total=r2.relaxed_total,
                              rounded_total=r2.rounded_total, improved_total=r2.improved_total, gap=gap,
                              local_search_rounds=r2.rounds, exact_evaluations=r2.evaluations))
     write_csv(a.csv, rows)

@@ -80,7 +80,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
                        "control_cost": sol.search.no_sharing_control},
         "full_sharing": {"total_cost": full_sharing_total(sol), "control_cost": sol.search.full_sharing_control},
         "bound": bound_json(sol.search),
-        "method": sol.search.method,
+        "method": sol.search.method_text,
         "schedules_evaluated": int(sol.search.evaluated),
     }
     if sol.recursion is not None:
@@ -88,7 +88,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
     if all_schedules:
         if sol.search.control_costs is None:
             raise ValueError("solve(keep_all=True) is needed for all_schedules")
-        prune = sol.search.method.endswith("(pruned)")
+        prune = sol.search.pruned
         bits = np.asarray(index_to_bits(info, np.arange(len(sol.search.control_costs)), prune=prune)).astype(int)
         out["schedules"] = [
             {"bits": b.tolist(), "control_cost": float(c), "total_cost": float(t)}
@@ -273,7 +273,7 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         f"d_u = {_dims_text(p.control_dims)}",
         f"  baseline {bname}; {_alpha_text(p.alpha)}",
         f"  sharing options k = {info.n_options}; schedules covered: {_count_text(sol.search.evaluated)} "
-        f"({sol.search.method}, {sol.search.seconds:.2f} s)",
+        f"({sol.search.method_text}, {sol.search.seconds:.2f} s)",
         "",
         "costs:",
         f"  optimal total J  {num(sol.total_cost, 14)}  = control c~_0 {num(sol.control_cost)} + communication "
@@ -440,7 +440,7 @@ def relax_json(info: InfoStructure, r: RelaxResult, exact=None) -> dict:
     }
     if exact is not None:
         out["exact_optimum"] = {"bits": [int(b) for b in exact.best_bits], "total_cost": exact.best_total,
-                                "method": exact.method}
+                                "method": exact.method_text}
         out["relative_gap"] = (r.improved_total - exact.best_total) / abs(exact.best_total)
     return out
 
@@ -460,7 +460,7 @@ def relax_report(problem: Problem, info: InfoStructure, r: RelaxResult, exact=No
     ]
     if exact is not None:
         gap = (r.improved_total - exact.best_total) / abs(exact.best_total)
-        lines.append(f"exact optimum ({exact.method:<13})  {exact.best_total:14.6f}   bits {bits(exact.best_bits)}")
+        lines.append(f"exact optimum ({exact.method_text:<13})  {exact.best_total:14.6f}   bits {bits(exact.best_bits)}")
         lines.append(f"relative gap                     {gap:14.3e}")
     shares = [o for b, o in zip(r.improved_bits, info.options) if b]
     lines += ["", "schedule found:"]

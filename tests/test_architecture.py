@@ -21,7 +21,7 @@ LAYERS = [
     ("base", ["jcco_jax.errors", "jcco_jax._numerics", "jcco_jax._io", "jcco_jax.types", "jcco_jax.cache",
               "jcco_jax.certificate", "jcco_jax.programs"]),
     ("problem", ["jcco_jax.problem", "jcco_jax.construct"]),
-    ("structure", ["jcco_jax.structure"]),
+    ("structure", ["jcco_jax.structure", "jcco_jax.prepared"]),
     ("core", ["jcco_jax.core", "jcco_jax.core.*"]),
     ("support", ["jcco_jax.schedule", "jcco_jax.limits", "jcco_jax.sharding", "jcco_jax.simulate"]),
     ("engines", ["jcco_jax.search", "jcco_jax.search.*", "jcco_jax.policy", "jcco_jax.relaxation",

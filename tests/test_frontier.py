@@ -18,6 +18,7 @@ import pytest
 from jcco_jax import compile_structure, exhaustive_search, frontier, load_problem, make_problem, solve
 from jcco_jax._numerics import as_jax
 from jcco_jax.cli import main
+from jcco_jax.search.result import Method
 from jcco_jax.core.lqr import centralized_riccati_jit
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.problem import problem_to_dict
@@ -276,7 +277,7 @@ def test_per_step_budget_can_share_late():
     own_time = total[ok & ~(bits @ late > 0)].min()
     assert own_time > best + 1e-4                 # every optimum shares after the label time (gap 4e-4)
     s = solve(p, budget_per_step=1, policy=False)
-    assert s.total_cost == pytest.approx(best, rel=1e-9) and s.search.method.startswith("decomposition")
+    assert s.total_cost == pytest.approx(best, rel=1e-9) and s.search.method is Method.DECOMPOSITION
     assert (s.bits @ late) == 1
     assert all(s.bits @ (opt_el * (stage == h)) <= 1 for h in (1, 2))
 
@@ -306,7 +307,7 @@ def test_per_step_budget_past_the_window_has_a_certified_bound(which):
     at_once = np.array([all(h == t for (i, t, h), b in zip(opts, row) if b) for row in rbits])
     relaxed = rtot[at_once & (rbits @ r_el <= K_rel)].min()
     b = budget_search(p, budget_per_step=caps, method="bounded", time_limit=6)
-    assert b.method.startswith("bounded (per-step budget")
+    assert b.method is Method.BOUNDED and b.detail.startswith("(per-step budget")
     assert [(o.agent, o.label_time, o.share_time) for o in info.options] == list(opts)   # same bit order
     row = int(np.flatnonzero((rbits == np.asarray(b.best_bits)).all(1))[0])
     assert ok[row]                                                           # within every step's budget

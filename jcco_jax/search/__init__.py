@@ -14,8 +14,8 @@ schedule costing of :mod:`jcco_jax.schedule` and the layers below it, never the 
 from ..core.team import MAX_SLOTS
 from .decomposition import decomposition_costs, decomposition_search
 from .exhaustive import default_chunk_size, exhaustive_search
-from .result import SearchResult
+from .result import Method, SearchResult, StopReason
 from .bounded import BoundedStats, WindowDual, bounded_search, window_dual
 
-__all__ = ["SearchResult", "exhaustive_search", "default_chunk_size", "decomposition_search", "decomposition_costs",
+__all__ = ["Method", "SearchResult", "StopReason", "exhaustive_search", "default_chunk_size", "decomposition_search", "decomposition_costs",
            "MAX_SLOTS", "bounded_search", "BoundedStats", "window_dual", "WindowDual"]

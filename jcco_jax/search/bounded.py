@@ -57,7 +57,7 @@ from ..problem import Problem
 from ..schedule import schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
 from ..core.team import max_slots
-from .result import SearchResult
+from .result import Method, SearchResult, StopReason
 from .stage import DeadlineReached, StageOracle, stage_data
 from . import lagrangian as lag
 
@@ -967,7 +967,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
     evaluated = schedule_count(info) if proven else engine.costed
     res = SearchResult(best_bits=bits, best_total=ub, best_control=control, no_sharing_control=no_share,
-                       evaluated=evaluated, method="bounded", control_costs=None, total_costs=None,
+                       evaluated=evaluated, method=Method.BOUNDED, stopped=StopReason(stopped), control_costs=None, total_costs=None,
                        seconds=time.perf_counter() - t0, lower_bound=lo, proven_optimal=proven,
                        full_sharing_control=full_share)
     stats = BoundedStats(nodes=engine.nodes + relax_nodes + dual_nodes, stage_evaluations=oracle.evaluations,

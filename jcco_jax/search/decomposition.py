@@ -39,7 +39,7 @@ from ..core.team import decomposition_tables, stage_index, stage_value_tables_ji
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure, compile_structure, require_conditions
-from .result import SearchResult
+from .result import Method, SearchResult, StopReason
 
 __all__ = ["decomposition_search", "decomposition_costs"]
 
@@ -96,7 +96,7 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
         raise ProblemError("numerical failure: the decomposition's path and its schedule disagree (check the problem's scaling)")
     n_sched = int(np.prod(radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
-                        evaluated=n_sched, method="decomposition" + (" (pruned)" if prune else ""),
+                        evaluated=n_sched, method=Method.DECOMPOSITION, pruned=bool(prune),
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
                         full_sharing_control=full_share)
 

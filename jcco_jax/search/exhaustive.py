@@ -28,7 +28,7 @@ from ..core.riccati import stage_cost, stage_cost_constants
 from ..schedule import control_cost
 from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
 from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
-from .result import SearchResult
+from .result import Method, SearchResult, StopReason
 
 __all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk_size"]
 
@@ -325,7 +325,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
         raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
     return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
-                        no_sharing_control=no_share, evaluated=N, method="exhaustive" + (" (pruned)" if prune else ""),
+                        no_sharing_control=no_share, evaluated=N, method=Method.EXHAUSTIVE, pruned=bool(prune),
                         control_costs=ctrl_all, total_costs=tot_all, seconds=time.perf_counter() - t0)
 
 

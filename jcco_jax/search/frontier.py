@@ -37,7 +37,7 @@ from ..schedule import full_sharing_bits, index_to_bits, schedule_count
 from ..structure import InfoStructure, compile_structure, require_conditions
 from .exhaustive import second_opinion
 from .envelope import Line, Piece, certified_envelope, hull_envelope, pareto_points, piece_proven
-from .result import SearchResult
+from .result import Method, SearchResult, StopReason
 
 __all__ = ["FrontierPoint", "EnvelopePiece", "Frontier", "frontier", "budget_search", "parse_budget_per_step",
            "check_budget", "option_elements", "pareto_points", "hull_envelope", "FRONTIER_METHODS",
@@ -601,7 +601,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
         j = int(np.argmin(tot))
         return SearchResult(best_bits=bits[j], best_total=float(tot[j]), best_control=float(ctrl[j]),
                             no_sharing_control=float(ex.no_sharing_control), evaluated=len(ctrl),
-                            method=f"exhaustive ({tag})", control_costs=None, total_costs=None,
+                            method=Method.EXHAUSTIVE, detail=f"({tag})", control_costs=None, total_costs=None,
                             seconds=time.perf_counter() - t0)
     if method == "bounded":
         if caps is not None:
@@ -635,7 +635,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
                            "(check the problem's scaling)")
     no_share, full = _full_no(T)
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
-                        evaluated=schedule_count(info, prune), method=f"decomposition ({tag})", control_costs=None,
+                        evaluated=schedule_count(info, prune), method=Method.DECOMPOSITION, detail=f"({tag})", control_costs=None,
                         total_costs=None, seconds=time.perf_counter() - t0, full_sharing_control=full)
 
 
@@ -683,7 +683,7 @@ def _budget_bounded(problem: Problem, info: InfoStructure, K: int, time_limit, p
     proven = cert.proven(lower, best_total)
     comm = float(best_bits @ cost)
     return SearchResult(best_bits=best_bits, best_total=best_total, best_control=best_total - comm,
-                        no_sharing_control=no_share, evaluated=evaluated, method=f"bounded ({tag}, Lagrangian)",
+                        no_sharing_control=no_share, evaluated=evaluated, method=Method.BOUNDED, detail=f"({tag}, Lagrangian)",
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
                         lower_bound=lower, proven_optimal=bool(proven), full_sharing_control=full)
 
@@ -784,8 +784,8 @@ def _per_step_bounded(problem: Problem, info: InfoStructure, K: Optional[int], c
     lower = min(float(rel.lower_bound), total)
     proven = cert.proven(lower, total)
     return SearchResult(best_bits=cur, best_total=total, best_control=control, no_sharing_control=rel.no_sharing_control,
-                        evaluated=evaluated, method=f"bounded ({tag}; bound: total budget {K_rel} at once, Lagrangian; "
-                        "schedule: repaired to the per-step budget)", control_costs=None, total_costs=None,
+                        evaluated=evaluated, method=Method.BOUNDED,
+                        detail=f"({tag}; bound: total budget {K_rel} at once, Lagrangian; schedule: repaired to the per-step budget)", control_costs=None, total_costs=None,
                         seconds=time.perf_counter() - t0, lower_bound=lower, proven_optimal=bool(proven),
                         full_sharing_control=rel.full_sharing_control)
 

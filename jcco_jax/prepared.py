@@ -1,0 +1,80 @@
+"""One preparation per solve: a problem checked, its structure compiled and its arrays on the device.
+
+Every engine takes a :class:`Compiled` (or a :class:`~jcco_jax.problem.Problem`, which it
+prepares itself): the paper's conditions are checked once, the information structure is
+compiled once, the parameter and layout arrays are converted to float64 JAX arrays once,
+and the per-agent offsets into the joint observation and control vectors are built once.
+A solve, a frontier or an experiment prepares once and hands the same :class:`Compiled` to
+each engine it runs (docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Union
+
+import numpy as np
+
+from ._numerics import as_jax, x64
+from .problem import Params, Problem
+from .structure import InfoStructure, Layout, compile_structure, require_conditions
+from .types import Arr, Int
+
+__all__ = ["Compiled", "prepare", "prepared"]
+
+
+class Compiled(NamedTuple):
+    """A problem ready for the engines.
+
+    problem:         the validated problem (NumPy arrays)
+    info:            its compiled information structure
+    params:          ``problem.params`` as float64 JAX arrays
+    layout:          ``info.layout`` as JAX arrays (integer index arrays kept integer)
+    obs_offsets:     (n+1,) int: agent i's observation is Y[obs_offsets[i]:obs_offsets[i+1]]
+    control_offsets: (n+1,) int: agent i's control is U[control_offsets[i]:control_offsets[i+1]]
+    checked:         whether the paper's conditions were checked (and hold)
+
+    Not a pytree to trace: pass ``params`` and ``layout`` to jitted functions.
+    """
+
+    problem: Problem
+    info: InfoStructure
+    params: Params
+    layout: Layout
+    obs_offsets: Int[Arr, "n+1"]
+    control_offsets: Int[Arr, "n+1"]
+    checked: bool
+
+
+def _offsets(dims) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(dims)]).astype(int)
+
+
+@x64
+def prepare(problem: Problem, *, check: bool = True, info: InfoStructure = None) -> Compiled:
+    """Check the paper's conditions (with ``check``), compile the structure (unless ``info``,
+    the problem's own compiled structure, is given) and convert the arrays.
+
+    Raises:
+        ProblemError: with ``check``, the first condition that fails (partial nestedness,
+            Assumption 2 or 3), naming it and how to fix it.
+    """
+    if isinstance(problem, Compiled):
+        return prepared(problem, check=check)
+    if check:
+        require_conditions(problem)
+    info = compile_structure(problem) if info is None else info
+    return Compiled(problem=problem, info=info, params=as_jax(problem.params), layout=as_jax(info.layout),
+                    obs_offsets=_offsets(problem.obs_dims), control_offsets=_offsets(problem.control_dims),
+                    checked=bool(check))
+
+
+def prepared(problem: Union[Problem, Compiled], *, check: bool = True, info: InfoStructure = None) -> Compiled:
+    """``problem`` as a :class:`Compiled`: prepared now if it is a :class:`Problem`, returned
+    as it is if it is already compiled (its conditions checked now where ``check`` asks and
+    they were not)."""
+    if not isinstance(problem, Compiled):
+        return prepare(problem, check=check, info=info)
+    if check and not problem.checked:
+        require_conditions(problem.problem)
+        return problem._replace(checked=True)
+    return problem
