@@ -1,4 +1,4 @@
-"""The certificate audit at scale (issue 33): every "proven" and "exact" the solver prints is true.
+"""The certificate audit at scale (docs/certificates.md): every "proven" and "exact" the solver prints is true.
 
     python bench/audit_certificates.py [--instances 10000] [--seed 0] [--shapes a,b] [--kinds a,b]
                                        [--engines a,b] [--units 0.3] [--xla-defaults] [--show 20]

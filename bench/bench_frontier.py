@@ -1,4 +1,4 @@
-"""Scale of the exact frontier (issue 22): the whole frontier against one solve of the same problem.
+"""Scale of the exact frontier (docs/frontier.md): the whole frontier against one solve of the same problem.
 
     python bench/bench_frontier.py [--csv bench/results/frontier.csv] [--skip-large] [--skip-grid]
 

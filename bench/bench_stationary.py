@@ -1,4 +1,4 @@
-"""Scale of `jcco stationary` (first call included, compilation and all), issue 15:
+"""Scale of `jcco stationary` (first call included, compilation and all; docs/stationary.md):
 
     python bench/bench_stationary.py            # all three cases
     python bench/bench_stationary.py one_step   # one of: one_step, single, turn

@@ -160,8 +160,9 @@ def _keep_room_locked() -> bool:
 
 def _trim_heap() -> None:
     """Give the freed programs' heap back to the system (glibc's malloc_trim; elsewhere
-    nothing): without it the resident memory stays at its high-water mark (measured: 640 MB
-    after a clear, 265 MB after the trim, flat over 24 solves)."""
+    nothing): glibc keeps freed heap pages mapped, so without it a clear frees programs but the
+    resident memory stays at its high-water mark (measured: docs/performance.md, "A long-lived
+    process")."""
     try:
         import ctypes
         ctypes.CDLL("libc.so.6").malloc_trim(0)

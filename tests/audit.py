@@ -1,4 +1,4 @@
-"""The certificate audit (issue 33): every "proven" and "exact" the solver prints is true.
+"""The certificate audit: every "proven" and "exact" the solver prints is true.
 
 A plain module (not a test file), used by ``tests/test_certificates.py`` (a fixed, seeded CI
 slice) and ``bench/audit_certificates.py`` (10,000 instances, by hand).
@@ -52,7 +52,7 @@ import jcco_jax
 import problems as P
 import reference as R
 
-try:                                       # the one rule for certificates (issue 33)
+try:                                       # the one rule for certificates (docs/certificates.md)
     from jcco_jax.certificate import GAP_RTOL
 except ImportError:                        # pragma: no cover - older trees
     GAP_RTOL = 1e-9

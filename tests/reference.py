@@ -354,7 +354,7 @@ def as_reference(problem) -> RefProblem:
 
 def spec_release(baseline, n, H):
     """Release table (n lists of H entries: 1-based time at which Y_{i,t} becomes common, or None)
-    of a baseline object as the spec defines it (problem-format.md, "baseline")."""
+    of a baseline object as the spec defines it (docs/format.md, "`baseline`")."""
     if "release" in baseline:
         return [list(r) for r in baseline["release"]]
     s = baseline["structure"]

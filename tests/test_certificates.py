@@ -1,4 +1,4 @@
-"""Every "proven" and "exact" the solver prints is true (issue 33): the CI slice of the
+"""Every "proven" and "exact" the solver prints is true: the CI slice of the
 certificate audit (tests/audit.py; the 10,000-instance run is bench/audit_certificates.py).
 
 The truth is the NumPy reference's brute force over every schedule (tests/reference.py, no
@@ -29,7 +29,7 @@ BOUNDED = ("solve:bounded", "bounded_search:time0", "bounded_search:gap0.5", "fr
            "frontier:bounded", "frontier:bounded-time1e-3", "budget:bounded")
 
 # (shape, kind, seed, engines, scales): every kind, every engine and every unit at least once
-# (the paper's shape with every engine; the file takes about 45 s on a 2-core machine, compilation included)
+# (the paper's shape with every engine; the file took about 45 s, compilation included, 2026-12-23, 2-core x86_64 CPU)
 SAMPLE = [
     ("paper", "plain", 0, ALL, SCALES),
     ("paper", "free", 0, ALL, (1e-13, 1e13)),

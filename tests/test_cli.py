@@ -171,7 +171,7 @@ def test_relax_errors_are_one_line(capsys, paper_path):
         assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and err.startswith("jcco: error:")
 
 
-# ----------------------------------------------------------------------------- issue 20: flags, messages, files
+# ----------------------------------------------------------------------------- a user's flags, messages, files
 
 def _paper_with_alpha(tmp_path, paper_dict, alpha, name="alpha.json"):
     path = tmp_path / name

@@ -1,4 +1,4 @@
-"""Every valid problem gets an answer or a one-line refusal (issue 14/16): the method
+"""Every valid problem gets an answer or a one-line refusal: the method
 choice, the refusals by estimate, time limits with certified bounds, and a structural fuzz
 through `jcco solve`.  Oracles: the decomposition's exact optimum (computed separately)."""
 

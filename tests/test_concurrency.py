@@ -1,4 +1,4 @@
-"""Concurrent use is safe (issue 34): two ``jcco`` processes with one cache folder and one
+"""Concurrent use is safe: two ``jcco`` processes with one cache folder and one
 ``-o`` target corrupt neither, and a process killed mid-write leaves the previous file whole.
 """
 

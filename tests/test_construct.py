@@ -1,5 +1,5 @@
 """Your own system in: the constructors (NumPy, python-control), the time-invariant shorthand,
-the optimal gains back as arrays, and the messages a user sees for each mistake of issue 20.
+the optimal gains back as arrays, and the messages a user sees for each mistake a newcomer makes.
 
 Independent references: the problem written out by hand in the file format (per agent, per
 time), the paper's printed gains, a NumPy Monte Carlo of the returned controller on the true
@@ -203,7 +203,7 @@ def test_from_statespace_refuses_continuous_time_and_feedthrough():
 
 
 def test_correlated_observation_noise_is_refused():
-    """Issue 20's silent data loss: a joint covariance correlating two agents' noise is refused
+    """No silent data loss: a joint covariance correlating two agents' noise is refused
     (make_problem and from_matrices; a constant and a per-time one), never truncated."""
     S = np.eye(3) + 0.2 * (np.ones((3, 3)) - np.eye(3))
     kw = dict(A=0.9 * np.eye(3), B=np.eye(3), E=np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0], [1.0, 0.0, 1.0]]),
@@ -276,7 +276,7 @@ def test_small_cross_agent_noise_is_refused_at_the_rounding_tolerance(scale):
 
 
 def test_issue_habits_are_handled_or_refused_in_one_line():
-    """The python-control habits of issue 20: a joint B, a 1-D column of B, make_problem with
+    """A python-control user's habits: a joint B, a 1-D column of B, make_problem with
     no time axis; each gives the same problem as the careful form or one line saying what to do."""
     A = 0.9 * np.eye(3)
     E = [np.array([[1.0, 1.0, 0.0]]), np.array([[0.0, 1.0, 1.0]]), np.array([[1.0, 0.0, 1.0]])]
@@ -466,7 +466,7 @@ def test_policy_gains_closed_loop_cost_by_monte_carlo(paper):
 
 
 def test_mistakes_through_the_command_line(capsys, tmp_path):
-    """Each mistake of issue 20's list in a file, as `jcco solve` and `jcco check` print it."""
+    """Each mistake of the tests above in a file, as `jcco solve` and `jcco check` print it."""
     good = json.loads(TWO_AGENTS.read_text())
     cases = [
         (dict(good, comunication=good["communication"]), "communication",
@@ -493,7 +493,7 @@ def test_mistakes_through_the_command_line(capsys, tmp_path):
 
 
 def _own_state_problem(H=3, E=np.eye(3)):
-    """Issue 20's natural system: each agent measures and moves its own state."""
+    """A newcomer's natural system: each agent measures and moves its own state."""
     return jcco_jax.from_matrices(0.9 * np.eye(3), np.eye(3), E, control_dims=[1, 1, 1], obs_dims=[1, 1, 1],
                                   W=np.eye(3), V=np.eye(3), Q=np.eye(3), R=np.eye(3), Sigma_1=np.eye(3), horizon=H,
                                   alpha=0.1)

@@ -1,4 +1,4 @@
-"""A long-lived process stays bounded (jcco_jax/programs.py, issue 34): many solves of new
+"""A long-lived process stays bounded (jcco_jax/programs.py): many solves of new
 sizes in one process keep the compiled programs and the memory mappings under their limit.
 
 The measured run at scale (thousands of solves, with and without the persistent cache) is

@@ -61,7 +61,7 @@ def case(request):
 def test_vertices_equal_the_ho_chu_optimum_of_the_schedule(case):
     """At every 0/1 vertex both engines give the Ho-Chu optimum of that exact schedule: an
     independent NumPy QP (tests/reference.py) on the reference's own option list and schedule
-    enumeration, not the library's control_cost (issue 24 item 6)."""
+    enumeration, not the library's control_cost."""
     p, info, rp, rt, _ = case
     opts, bits, exact, _ = all_schedule_costs(p)
     assert [(o.agent, o.label_time, o.share_time) for o in info.options] == opts

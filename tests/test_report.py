@@ -1,4 +1,4 @@
-"""`jcco solve`'s readable report (issue 20, item 5), through the command as a user calls it.
+"""`jcco solve`'s readable report, through the command as a user calls it.
 
 Oracles: the `--json` answer of the same run (its sharing options, bits, costs and gains,
 whose values are checked elsewhere against the paper and the NumPy reference) and the
@@ -172,15 +172,27 @@ def test_readme_is_short_and_its_own_system_snippets_are_the_tested_example():
 
 def test_docs_cite_no_path_outside_the_repository_and_links_resolve():
     import re
-    pages = ["README.md"] + [f"docs/{p}.md" for p in ("cli", "api", "performance", "devices", "numerics")]
+    pages = ["README.md"] + sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md"))
+    assert "docs/README.md" in pages and "docs/testing.md" in pages
     for page in pages:
         text = (ROOT / page).read_text()
         assert "../shared" not in text and "kappa" not in text, page
+        assert not re.search(r"\bissue \d", text, flags=re.I), f"{page}: names an issue number, not the thing"
         for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text):
             if not target.startswith("http"):
                 assert (ROOT / page).parent.joinpath(target).exists(), f"{page}: {target}"
     assert "You and K. Zhang, *Joint Communication-Control Strategy Optimization with" in \
         " ".join((ROOT / "README.md").read_text().split("\n"))
+
+
+def test_docs_index_lists_every_document():
+    """docs/README.md, the newcomer's index, links every document of docs/, and the README links it."""
+    import re
+    index = (ROOT / "docs" / "README.md").read_text()
+    linked = set(re.findall(r"\]\(([^)#/]+\.md)(?:#[^)]*)?\)", index))
+    pages = {p.name for p in (ROOT / "docs").glob("*.md")} - {"README.md"}
+    assert pages <= linked, sorted(pages - linked)
+    assert "](docs/README.md)" in (ROOT / "README.md").read_text()
 
 
 def test_counts_are_readable_at_any_size():

@@ -1,4 +1,4 @@
-"""The public pure functions compose with jit, grad and vmap in any order of first use (issue 16).
+"""The public pure functions compose with jit, grad and vmap in any order of first use.
 
 Every function the README calls jittable or differentiable is evaluated by one composite
 function ``outputs(problem, x)`` (x = [weights w (k,); two scales s of the problem's
@@ -278,7 +278,7 @@ def _package_caches():
     return found
 
 
-#: The audit of issue 16: every cache of the package and why a traced call cannot leave a
+#: The cache audit: every cache of the package and why a traced call cannot leave a
 #: tracer in it.  A new cache fails test_cache_audit_is_complete until it is audited here.
 AUDITED = {
     "jcco_jax.sharding._replicator": "key: a Mesh; stores a jit object",
@@ -368,8 +368,8 @@ def _module_state(mod):
 
 
 def test_relaxation_keeps_no_module_state(paper):
-    """The relaxation package holds no cache or other mutable state at module level (issue 23:
-    the engines take their state explicitly), and the Problem convenience of relaxed_total_cost
+    """The relaxation package holds no cache or other mutable state at module level (the
+    engines take their state explicitly), and the Problem convenience of relaxed_total_cost
     builds its state per call: a jit, a grad and a vmap trace of it leak no tracer, and after
     them a fresh state gives the same value."""
     import jcco_jax.relaxation as pkg

@@ -97,9 +97,10 @@ def costs_from_tables(const: Float[Arr, ""], f: Float[Arr, "H S"], contrib: Int[
                       bits: Int[Arr, "batch k"]) -> Float[Arr, "batch"]:
     """Control costs of schedules from the stage tables: const (), f (H, 2^m), contrib (k, H), bits (s, k) -> (s,).
 
-    The state indices come from a float64 product (BLAS; an int64 product has none and was
-    ~50x slower at s = k = 4000): exact, as every term is 0 or a power of two below 2^m and
-    every sum is below 2^m, far below 2^53 wherever the tables f (H, 2^m) fit in memory."""
+    The state indices come from a float64 product, because BLAS has kernels for it and none
+    for int64, and a wide batch of schedules is one large matrix product (measured:
+    docs/performance.md).  Exact, as every term is 0 or a power of two below 2^m and every
+    sum is below 2^m, far below 2^53 wherever the tables f (H, 2^m) fit in memory."""
     f64 = jnp.float64
     sigma = (jnp.asarray(bits, f64) @ jnp.asarray(contrib, f64)).astype(jnp.int64)   # (s, H) state per time
     H = f.shape[0]

@@ -42,8 +42,9 @@ def relaxed_total_cost(state: Union[RelaxedState, Problem], weights) -> jax.Arra
             path) or a :class:`RelaxedTables` (:func:`relaxed_tables`, the per-time
             decomposition); the two give the same value (1e-9).  A :class:`Problem` is
             accepted as a convenience: its :class:`RelaxedProblem` is then built on every
-            call (about 10 ms for the paper example; concrete even under a trace, and
-            nothing is kept), so build the state yourself when you call this repeatedly.
+            call (NumPy work repeated per call, outside any trace, so concrete even under one,
+            and nothing is kept: no cache at module level), so build the state yourself when
+            you call this repeatedly.
         weights: (k,) float64 weights, one per sharing option in the spec's order.
 
     Returns:
