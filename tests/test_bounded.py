@@ -408,8 +408,9 @@ def _use_clock(monkeypatch, clock):
     call's own copy (fake seconds never reach the other tests), every size compiled so far
     recorded at 1 ms of the clock's time: what the warm-up's compilation took on this
     machine, under this load, decides nothing."""
-    from jcco_jax.search import bounded, lagrangian, perspective, stage
-    for mod in (bounded, stage, lagrangian, perspective):
+    from jcco_jax.search import lagrangian, perspective, stage
+    from jcco_jax.search.bounded import clock as bclock
+    for mod in (bclock, stage, lagrangian, perspective):
         monkeypatch.setattr(mod, "time", clock)
     monkeypatch.setattr(stage, "_COMPILED", dict.fromkeys(stage._COMPILED, 1e-3))
 
@@ -499,8 +500,9 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
     the search's limit (the root values are always computed; variables left without a gain
     are ordered by option), and the stage oracle's CPU batch cap (sizes from the covariance
     and Hessian bytes) changes no value."""
-    from jcco_jax.search import bounded, stage
-    from jcco_jax.search.bounded import _setup
+    from jcco_jax.search import stage
+    from jcco_jax.search.bounded import engine
+    from jcco_jax.search.bounded.setup import setup as _setup
     p = random_problem(rng, "one_step_delay", n=5, H=3, alpha=0.05)
     seen = []
 
@@ -508,7 +510,7 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
         seen.append((time.perf_counter(), deadline))
         return _setup(problem, info, deadline)
 
-    monkeypatch.setattr(bounded, "_setup", recording)
+    monkeypatch.setattr(engine, "setup", recording)
     t0 = time.perf_counter()
     bounded_search(p, time_limit=40.0, progress=False)
     bounded_search(p, time_limit=None, progress=False)
@@ -517,12 +519,14 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
     assert dnone is None and t0 < d40 - 10.0 <= t_call      # t0 + 10 s: a quarter of 40 s
     info = jcco_jax.compile_structure(p)
     H = info.horizon
-    _, oracle, variables, _, comps, *_ = _setup(p, info, deadline=time.perf_counter() - 1.0)
+    early = _setup(p, info, deadline=time.perf_counter() - 1.0)
+    oracle, variables, comps = early.oracle, early.variables, early.comps
     assert oracle.evaluations == 2 * H                     # f_h(no sharing), f_h(all shared)
     for c in comps:
         opts = [variables[j].option for j in c.option]
         assert opts == sorted(opts)
-    _, full, variables, _, comps, *_ = _setup(p, info)
+    later = _setup(p, info)
+    full, variables, comps = later.oracle, later.variables, later.comps
     assert full.evaluations == 2 * H + len(variables)
     gains = {j: full.get(variables[j].stages[0], 0) - full.get(variables[j].stages[0], 1 << variables[j].bits[0])
              for j in range(len(variables))}
@@ -552,10 +556,12 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
     schedules they hold (rebuilt here from the variables' windows), and the chain's node
     doubles its width up to the cap.  Enumerated over every node of a depth and 16 random
     choices at widths 1..K."""
-    from jcco_jax.search.bounded import _setup
+    from jcco_jax.search.bounded.node import Node
+    from jcco_jax.search.bounded.setup import setup
     p = _case(rng, kw, 0.05)
     info = jcco_jax.compile_structure(p)
-    _, _, variables, full_h, comps, *_ = _setup(p, info)
+    s = setup(p, info)
+    variables, comps = s.variables, s.comps
     c = max(comps, key=lambda c: c.K)
     K = c.K
     assert K >= 6
@@ -586,9 +592,9 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
             aI = sum(c.price[k] for k in range(d) if chosen >> k & 1)
             parent = set(schedules(chosen, d))
             for width in range(1, K - d + 2):
-                kids = c.expand(d, I, U, aI, chosen, width, chain=8)
+                kids = c.expand(Node(0.0, 0, d, I, U, aI, chosen, width=width), chain=8)
                 seen = []
-                for dd, Ik, Uk, aIk, ch, w in kids:
+                for dd, Ik, Uk, aIk, ch in ((k.depth, k.shared, k.upper, k.price, k.chosen) for k in kids):
                     kfree = ((1 << K) - 1) ^ ((1 << dd) - 1)
                     assert ch & kfree == 0 and ch & ((1 << d) - 1) == chosen
                     assert (Ik, Uk) == (masks(ch), masks(ch | kfree))
@@ -596,7 +602,7 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
                     seen += schedules(ch, dd)
                 assert len(seen) == len(set(seen)) and set(seen) == parent, (d, width)
                 assert len(kids) == min(width, K - d) + 1
-                assert [k[5] for k in kids] == [1] * (len(kids) - 1) + [min(2 * width, 8)]
+                assert [k.width for k in kids] == [1] * (len(kids) - 1) + [min(2 * width, 8)]
                 checked += 1
     assert checked > 50
 
@@ -606,26 +612,28 @@ def test_exclusion_chains_prove_the_optimum_with_the_monotone_bound(kw, rng):
     """With exclusion chains (width up to 8) in every component and the monotone bound only,
     the search proves the decomposition's optimum on every structure (the chains are used
     with the perspective bound by default: tested at two prices above, and here without it)."""
-    from jcco_jax.search.bounded import _Engine, _setup
+    from jcco_jax.search.bounded.component import Component
+    from jcco_jax.search.bounded.setup import setup
+    from jcco_jax.search.bounded.tree import Tree
     p = _case(rng, kw, 0.02)
     info = jcco_jax.compile_structure(p)
     exact = jcco_jax.decomposition_search(p, info=info)
-    from jcco_jax.search.bounded import _Component
-    const, oracle, _, _, comps, _, _, _, tol, _ = _setup(p, info)
-    engine = _Engine(comps, oracle, const, tol, 4, None, chain=8)
+    s = setup(p, info)
+    comps = s.comps
+    engine = Tree(comps, s.oracle, s.const, s.tol, 4, None, chain=8)
     assert engine.chain == 8
     widths = []
-    expand = _Component.expand
+    expand = Component.expand
 
-    def recording(self, d, I, U, aI, chosen, width=1, chain=1):
-        widths.append(width)
-        return expand(self, d, I, U, aI, chosen, width, chain)
+    def recording(self, node, chain=1):
+        widths.append(node.width)
+        return expand(self, node, chain)
 
-    _Component.expand = recording
+    Component.expand = recording
     try:
         assert engine.search(None, 0.0, 10 ** 6) == "proven"
     finally:
-        _Component.expand = expand
+        Component.expand = expand
     ub, _ = engine.totals()
     assert abs(ub - exact.best_total) <= 1e-9 * abs(exact.best_total)
     if max(c.K for c in comps) >= 6:                     # trees deep enough to chain

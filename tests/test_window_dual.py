@@ -19,7 +19,9 @@ from jcco_jax.core.lqr import centralized_riccati_jit
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.errors import ProblemError
 from jcco_jax.search import bounded, lagrangian as lag
-from jcco_jax.search.bounded import bounded_search, window_dual
+from jcco_jax.search.bounded import Settings, bounded_search, window_dual
+from jcco_jax.search.bounded import dual as bdual, phases as bphases
+from jcco_jax.search.bounded.setup import setup as bsetup
 from test_bounded import NODE_CASES, _case, _exact_tables
 
 CASES = NODE_CASES[1:] + [dict(structure="single_controller", n=3, H=6, delay=4),
@@ -203,8 +205,7 @@ def test_stage_searches_stopped_early_and_support_growth_stay_proofs(kw, rng, mo
     f, const = _exact_tables(p, info), _const(p, info)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     split = _random_split(info, rng)
-    monkeypatch.setattr(bounded, "DUAL_STAGE_NODES", 0)
-    got = window_dual(p, info=info, split=split, iterations=1)
+    got = window_dual(p, info=info, split=split, iterations=1, settings=Settings(dual_stage_nodes=0))
     want = _enumerated(info, f, const, split)
     assert got.open_stages > 0
     assert got.bound <= want + 1e-10 * abs(want)
@@ -257,13 +258,13 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     assert r.bound == -math.inf and r.iterations == 0
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     seen = []
-    real = bounded._run_dual
+    real = bphases.run_dual
 
-    def recording(*a, **k):
-        seen.append((time.perf_counter(), a[8]))
-        return real(*a, **k)
+    def recording(s, upper, deadline, *a, **k):
+        seen.append((time.perf_counter(), deadline))
+        return real(s, upper, deadline, *a, **k)
 
-    monkeypatch.setattr(bounded, "_run_dual", recording)
+    monkeypatch.setattr(bphases, "run_dual", recording)
     t0 = time.perf_counter()
     r, st = bounded_search(p, time_limit=40.0, progress=False)
     (t_call, deadline), = seen
@@ -293,10 +294,11 @@ def _own_time_costs(p, info, f, const):
 def _tree_parts(p, info, split):
     """The dual tree's inputs from the search's internals: windows and shares per variable
     (from a {(option, stage): share} split), the stage solver and the stage values."""
-    const, oracle, variables, full_h, comps, order, *_, tol, data = bounded._setup(p, info)
-    shares = bounded._given_split(variables, split)
+    s = bsetup(p, info)
+    const, oracle, variables, tol = s.const, s.oracle, s.variables, s.tol
+    shares = bdual.given_split(variables, split)
     windows = [lag.Window(v.price, v.stages, v.bits, x > 0) for v, x in zip(variables, shares)]
-    solve = bounded._stage_solver(oracle, full_h, tol, 64, [0])
+    solve = bdual.stage_solver(s, 64, [0], bounded.DUAL_STAGE_NODES)
 
     def values(items):
         oracle.ensure(items)
@@ -364,9 +366,7 @@ def test_dual_tree_proves_the_optimum_after_a_short_dual(kw, rng, monkeypatch):
     p = _case(rng, kw, 0.02)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
-    real = bounded._run_dual
-    monkeypatch.setattr(bounded, "_run_dual", lambda *a, **k: real(*a, **{**k, "max_iterations": 1}))
-    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=1))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
     assert st.dual_iterations <= 1
     if st.dual_iterations and st.window_bound < opt - 1e-9 * abs(opt):     # the dual left a gap: the tree ran
@@ -374,9 +374,8 @@ def test_dual_tree_proves_the_optimum_after_a_short_dual(kw, rng, monkeypatch):
     if st.dual_tree_nodes:
         assert st.window_bound - 1e-12 * abs(opt) <= st.dual_tree_bound <= opt + 1e-12 * abs(opt)
 
-    real_branch = lag.branch
-    monkeypatch.setattr(lag, "branch", lambda *a, **k: real_branch(*a, **{**k, "max_nodes": 1}))
-    r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, max_nodes=1, batch_nodes=1,
+                           settings=Settings(dual_iterations=1, dual_tree_nodes=1))
     assert r.lower_bound <= opt + 1e-12 * abs(opt)
 
 
@@ -387,9 +386,7 @@ def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
-    real = bounded._run_dual
-    monkeypatch.setattr(bounded, "_run_dual", lambda *a, **k: real(*a, **{**k, "max_iterations": 1}))
-    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=1))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
     assert st.dual_tree_nodes > 0
     assert st.window_bound < opt - 1e-6 * abs(opt)
@@ -494,7 +491,7 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     # the search's wiring
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     seen, grown = [], []
-    real_run, real_ascend = bounded._run_dual, lag.ascend
+    real_run, real_ascend = bphases.run_dual, lag.ascend
 
     def recording(*a, **k):
         seen.append(k.get("progress"))
@@ -503,7 +500,7 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
         return real_ascend(windows, H, const, solve, upper, deadline, target, 2, *a, **k)._replace(stalled=True)
 
-    monkeypatch.setattr(bounded, "_run_dual", recording)
+    monkeypatch.setattr(bphases, "run_dual", recording)
     monkeypatch.setattr(lag, "ascend", stalled)
     monkeypatch.setattr(lag, "grow", lambda *a, **k: grown.append(1))
     r, st = bounded_search(p, time_limit=None, progress=False)

@@ -1,0 +1,209 @@
+"""The window dual and the dual tree, wired to the stage oracle (docs/bounded.md).
+
+Where observations stay private over several stages, a Lagrangian split of each
+observation's price over the stages of its window gives a proven lower bound
+(:mod:`..lagrangian`): each stage is minimised alone, by a one-stage search
+(:func:`stage_solver`) over the priced slots with the rest of the stage shared free.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
+
+from ...errors import ProblemError
+from .. import lagrangian as lag
+from ..result import StopReason
+from ..stage import DeadlineReached
+from .clock import passed
+from .component import single_stage
+from .setup import Setup
+from .tree import Tree
+from .variables import Variable, ones
+
+__all__ = ["StageSolution", "stage_solver", "run_dual", "run_branch", "own_time_choices", "split_dict",
+           "given_split", "WindowDual"]
+
+
+class StageSolution(NamedTuple):
+    """A one-stage minimisation: its proven lower bound, the best value found, the best
+    set's bits (free slots included) and whether the search closed."""
+
+    lower: float
+    best: float
+    bits: int
+    closed: bool
+
+
+def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int):
+    """The window dual's stage minimisation (:func:`.lagrangian.dual_value`, and the dual
+    tree's, :func:`.lagrangian.branch`): ``solve(h, prices, warm, deadline, exclude=0)``
+    searches stage h over the priced slots (``prices``: {slot bit: price}) with the rest of
+    the stage shared free, started from the warm set, and returns a :class:`StageSolution`;
+    its lower bound is the search's less the prune tolerance where it closed (a node within
+    it of the best was pruned).  ``exclude``: slot bits never shared (the dual tree's
+    excluded observations); ``counter[0]`` counts the nodes expanded; ``max_nodes``: open
+    nodes at most (past it the search's proven bound is used)."""
+    oracle, tol = s.oracle, s.tol
+
+    def solve(h, prices, warm, deadline, exclude=0):
+        if passed(deadline):
+            return StageSolution(-math.inf, math.inf, 0, False)
+        pos = sorted(prices)
+        base = s.full_h[h] & ~exclude
+        for b in pos:
+            base &= ~(1 << b)
+        if not pos:                                      # no variable: exact (with exclusions, maybe new)
+            try:
+                oracle.ensure([(h, base)], deadline)
+            except DeadlineReached:
+                return StageSolution(-math.inf, math.inf, base, False)
+            return StageSolution(oracle.get(h, base), oracle.get(h, base), base, True)
+        c = single_stage(h, pos, [prices[b] for b in pos], pos, base)
+        tree = Tree([c], oracle, 0.0, tol, batch_nodes)
+        w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
+        try:
+            c.offer(tree.value(c, w, deadline), w)
+            stopped = tree.search(deadline, 0.0, max_nodes)
+        except DeadlineReached:
+            return StageSolution(-math.inf, math.inf, base, False)
+        finally:
+            counter[0] += tree.nodes
+        return StageSolution(tree.totals().lower, c.best, base | sum(1 << pos[d] for d in ones(c.best_set)),
+                             stopped is StopReason.PROVEN)
+
+    return solve
+
+
+def _marginal(s: Setup):
+    """marginal(h, b): the rise of f_h when slot b alone is withheld from full sharing."""
+    return lambda h, b: s.oracle.get(h, s.full_h[h] & ~(1 << b)) - s.oracle.get(h, s.full_h[h])
+
+
+def _windows(s: Setup, size: int, deadline=None) -> List[lag.Window]:
+    """The window dual's variables (:class:`.lagrangian.Window`), their supports chosen by
+    each slot's marginal value at full sharing (one stage value per later slot; may raise
+    DeadlineReached)."""
+    later = [(h, s.full_h[h] & ~(1 << b)) for v in s.variables for h, b in zip(v.stages[1:], v.bits[1:])]
+    s.oracle.ensure(sorted(set(later)), deadline)
+    sup = lag.support([v.stages for v in s.variables], [v.bits for v in s.variables], _marginal(s), size)
+    return [lag.Window(v.price, v.stages, v.bits, m) for v, m in zip(s.variables, sup)]
+
+
+class DualRun(NamedTuple):
+    """The window dual's answer (:class:`.lagrangian.DualResult`, iterations summed) and the
+    stage-search nodes it expanded."""
+
+    dual: lag.DualResult
+    nodes: int
+
+
+def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
+             split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
+             stage_nodes: int = 20_000, on_sets=None, progress=None) -> DualRun:
+    """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
+    one), and each time it stops short of ``upper() - target``, the support grown where the
+    relaxation is inconsistent and the ascent resumed from the best split, while the
+    iterations (at most ``max_iterations`` in all) and the deadline last, and until the
+    ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
+    time).  Raises DeadlineReached if the supports' stage values do not fit before the
+    deadline."""
+    counter = [0]
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes)
+    windows = _windows(s, support_size, deadline)
+    if split is not None:
+        windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
+    dual = lag.DualResult(-math.inf, split, 0, 0)
+    while dual.iterations < max_iterations:
+        got = lag.ascend(windows, len(s.full_h), s.const, solver, upper, deadline, target,
+                         max_iterations - dual.iterations, on_sets, split=dual.split, progress=progress)
+        dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
+                                                                  stalled=got.stalled)
+        if got.sets is None or got.stalled or dual.bound >= upper() - target or passed(deadline):
+            break
+        wider = lag.grow(windows, got.sets, _marginal(s), lag.GROW_SIZE)
+        if all((a.support == b.support).all() for a, b in zip(wider, windows)):
+            break
+        windows = wider
+    return DualRun(dual, counter[0])
+
+
+def own_time_choices(vs: List[Variable], sets) -> set:
+    """The variables (indices) whose own-time slot the stages' minimisers ``sets`` share."""
+    return {j for j, v in enumerate(vs) if sets[v.stages[0]] >> v.bits[0] & 1}
+
+
+class BranchRun(NamedTuple):
+    """The dual tree's answer (:class:`.lagrangian.BranchResult`) and the stage-search nodes
+    it expanded."""
+
+    tree: lag.BranchResult
+    nodes: int
+
+
+def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, on_schedule, *,
+               batch_nodes: int = 64, stage_nodes: int = 20_000, max_nodes: Optional[int] = None) -> BranchRun:
+    """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
+    own-time choices (with its shared observations) go to ``on_schedule``.  Every deadline
+    inside is caught there: the tree returns its proven bound."""
+    counter = [0]
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes)
+    windows = [lag.Window(v.price, v.stages, v.bits, (np.asarray(x) > 0) | (np.arange(len(x)) == 0))
+               for v, x in zip(s.variables, dual.split)]
+
+    def on_node(IN, OUT, sets, bound):
+        on_schedule(set(IN) | (own_time_choices(s.variables, sets) - OUT))
+
+    def values(items):
+        try:
+            s.oracle.ensure(items, deadline)
+        except DeadlineReached:
+            return None
+        return [s.oracle.get(h, m) for h, m in items]
+
+    extra = {} if max_nodes is None else {"max_nodes": max_nodes}
+    got = lag.branch(windows, dual.split, len(s.full_h), s.const, solver, upper, values, deadline, target, on_node,
+                     root=dual.terms, **extra)
+    return BranchRun(got, counter[0])
+
+
+class WindowDual(NamedTuple):
+    """The window dual's answer (:func:`~jcco_jax.search.bounded.window_dual`): its proven
+    lower bound on the optimal total cost, the split reached ({(own-time option, 0-based
+    stage): share}, shares > 0 only), the subgradient iterations and the stage searches that
+    stopped before proof at that split."""
+
+    bound: float
+    split: Dict[Tuple[int, int], float]
+    iterations: int
+    open_stages: int
+
+
+def split_dict(vs: List[Variable], split) -> Dict[Tuple[int, int], float]:
+    """A split (per variable, shares over its window) as {(option, stage): share > 0}."""
+    return {(v.option, h): float(x) for v, lam in zip(vs, split) for h, x in zip(v.stages, lam) if x > 0}
+
+
+def given_split(vs: List[Variable], split: Dict[Tuple[int, int], float]) -> List[np.ndarray]:
+    """Per variable, the shares over its window from {(option, stage): share}; raises
+    ProblemError naming the first bad entry.  Shares summing above the price (by at most
+    1e-9 relative) are scaled down to it (a sum at most the price keeps the bound valid)."""
+    where = {(v.option, h): (j, r) for j, v in enumerate(vs) for r, h in enumerate(v.stages)}
+    out = [np.zeros(len(v.stages)) for v in vs]
+    for key, x in split.items():
+        if key not in where:
+            raise ProblemError(f"window_dual: split key {key!r} is not (own-time option, stage of its window)")
+        if isinstance(x, bool) or not (isinstance(x, (int, float, np.floating, np.integer))
+                                       and x >= 0 and math.isfinite(x)):
+            raise ProblemError(f"window_dual: split share {key!r} = {x!r} is not a finite number >= 0")
+        j, r = where[key]
+        out[j][r] = float(x)
+    for j, v in enumerate(vs):
+        tot = float(out[j].sum())
+        if abs(tot - v.price) > 1e-9 * max(v.price, 1e-300):
+            raise ProblemError(f"window_dual: the shares of option {v.option} sum to {tot!r}, not its price {v.price!r}")
+        if tot > v.price:
+            out[j] *= v.price / tot
+    return out

@@ -1,0 +1,177 @@
+"""The phases of a bounded search, and the table the engine runs them from.
+
+A phase is a function ``(context, clock) -> Floor``: it may improve the incumbent (the
+context's tree) and returns a proven lower bound on the optimal total with what it did.
+The engine (:mod:`.engine`) runs :data:`PHASES` in order; each entry names the phase, when
+it applies, and the time share (a :class:`~.settings.Settings` field) by which it stops.
+To add a phase, write its function (here or in a module of its own) and add a row.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Dict, List, NamedTuple, Optional
+
+from .. import lagrangian as lag
+from ..stage import DeadlineReached
+from .clock import Clock
+from .component import single_stage
+from .dual import own_time_choices, run_branch, run_dual
+from .settings import Settings
+from .setup import Setup, branching_order
+from .tree import Tree
+
+__all__ = ["Floor", "State", "Context", "Phase", "PHASES", "target"]
+
+
+class Floor(NamedTuple):
+    """What a phase proved: a lower bound on the optimal total (-inf: none), the nodes it
+    expanded, how far below its own prune tolerances the bound may sit (``slack``: the
+    window dual's stage values are each less their tolerance) and the phase's own answer
+    (``detail``: a :class:`.lagrangian.DualResult`, a :class:`.lagrangian.BranchResult`, the
+    tree search's :class:`~..result.StopReason`, or None)."""
+
+    bound: float = -math.inf
+    nodes: int = 0
+    slack: float = 0.0
+    detail: Any = None
+
+
+class State(NamedTuple):
+    """The engine's state between phases: the best proven floor, its slack, and each phase's
+    :class:`Floor` by name (phases that did not run are absent)."""
+
+    floor: float = -math.inf
+    slack: float = 0.0
+    floors: Dict[str, Floor] = {}
+
+    def add(self, name: str, f: Floor) -> "State":
+        return State(max(self.floor, f.bound), max(self.slack, f.slack), {**self.floors, name: f})
+
+
+class Context(NamedTuple):
+    """What every phase reads: the setup, the main tree (its incumbent and nodes), the
+    perspective oracle (or None), the settings, the requested gap, the node limit, the nodes
+    per batch, the progress line and the engine's state."""
+
+    setup: Setup
+    tree: Tree
+    persp: Any
+    settings: Settings
+    gap: float
+    max_nodes: int
+    batch_nodes: int
+    progress: Any
+    state: State
+
+    @property
+    def upper(self) -> float:
+        """The incumbent's total."""
+        return self.tree.totals().upper
+
+    @property
+    def overlap(self) -> bool:
+        """Whether some observation may stay private over several stages."""
+        return any(len(v.stages) > 1 for v in self.setup.variables)
+
+
+def target(ctx: Context) -> float:
+    """How close below the incumbent a floor must come to stop the dual phases."""
+    return max(ctx.gap * abs(ctx.upper), ctx.setup.tol * (len(ctx.setup.comps) + len(ctx.setup.full_h)))
+
+
+def relaxation(ctx: Context, clock: Clock) -> Floor:
+    """The own-time relaxation (where windows overlap): stage h alone, its own-time
+    observations the variables, the older slots shared free (docs/bounded.md); its bound is
+    proven and its schedule, costed exactly, a candidate."""
+    s = ctx.setup
+    rcomps = []
+    for h in range(len(s.full_h)):
+        vids = branching_order(s.variables, s.gain, [j for j, v in enumerate(s.variables) if v.stages[0] == h])
+        own = sum(1 << s.variables[j].bits[0] for j in vids)
+        rcomps.append(single_stage(h, [s.variables[j].bits[0] for j in vids], [s.variables[j].price for j in vids],
+                                   vids, s.full_h[h] & ~own))
+    relax = Tree(rcomps, s.oracle, s.const, s.tol, ctx.batch_nodes, ctx.persp)
+    relax.greedy(clock.deadline)
+    relax.search(clock.deadline, 0.0, ctx.max_nodes, ctx.progress.search)
+    ctx.tree.offer_schedule(relax.shared_variables(), clock.end)
+    return Floor(relax.totals().lower, relax.nodes)
+
+
+def greedy(ctx: Context, clock: Clock) -> Floor:
+    """Steepest single flips from no sharing: an incumbent for the bounds to prune with."""
+    ctx.tree.greedy(clock.deadline)
+    return Floor()
+
+
+def window_dual(ctx: Context, clock: Clock) -> Floor:
+    """The window dual (docs/bounded.md) raises the floor; each iteration's own-time choices
+    are costed as candidates."""
+    s, progress, floor = ctx.setup, ctx.progress, ctx.state.floor
+
+    def offer(sets, best):
+        ctx.tree.offer_schedule(own_time_choices(s.variables, sets), clock.deadline)
+        progress.phase("window dual", ctx.upper, max(floor, best))
+
+    st = ctx.settings
+    try:
+        run = run_dual(s, lambda: ctx.upper, clock.deadline, target(ctx), batch_nodes=ctx.batch_nodes,
+                       support_size=st.support_size, max_iterations=st.dual_iterations,
+                       stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress)
+    except DeadlineReached:
+        return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
+    slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0
+    return Floor(run.dual.bound, run.nodes, slack, run.dual)
+
+
+def dual_tree(ctx: Context, clock: Clock) -> Floor:
+    """The dual tree at the window dual's split (:func:`.lagrangian.branch`): branching on the
+    observations the dual's stages disagree on raises the floor; each node's schedule is a
+    candidate.  Its stage values, like the dual's, are each less their prune tolerance."""
+    s, floor = ctx.setup, ctx.state.floor
+
+    def offer(shared):
+        ctx.tree.offer_schedule(shared, clock.deadline)
+        ctx.progress.phase("dual tree", ctx.upper, floor)
+
+    run = run_branch(s, lambda: ctx.upper, clock.deadline, target(ctx), ctx.state.floors["window dual"].detail,
+                     offer, batch_nodes=ctx.batch_nodes, stage_nodes=ctx.settings.dual_stage_nodes,
+                     max_nodes=ctx.settings.dual_tree_nodes)
+    return Floor(run.tree.bound, run.nodes, s.tol * len(s.full_h), run.tree)
+
+
+def tree_search(ctx: Context, clock: Clock) -> Floor:
+    """Best-first branch and bound over the components, pruned with the floor so far; its
+    detail is why it stopped."""
+    stopped = ctx.tree.search(clock.deadline, ctx.gap, ctx.max_nodes, ctx.progress.search,
+                              floor=ctx.state.floor, floor_slack=ctx.state.slack)
+    return Floor(ctx.tree.totals().lower, ctx.tree.nodes, detail=stopped)
+
+
+def _open(ctx: Context) -> bool:
+    """The floor is still below the incumbent by more than the dual's target."""
+    return ctx.state.floor < ctx.upper - target(ctx)
+
+
+class Phase(NamedTuple):
+    """A row of the table: the phase's name, its function, when it applies, the
+    :class:`~.settings.Settings` field of its time share, and whether that share is of the
+    time left (else of the limit, from the start)."""
+
+    name: str
+    run: Callable[[Context, Clock], Floor]
+    applies: Callable[[Context], bool]
+    share: Optional[str]
+    of_rest: bool = False
+
+
+#: The phases in the order the engine runs them (docs/bounded.md, "The phases").
+PHASES: List[Phase] = [
+    Phase("relaxation", relaxation, lambda ctx: ctx.overlap, "relaxation_share"),
+    Phase("greedy", greedy, lambda ctx: True, "greedy_share", of_rest=True),
+    Phase("window dual", window_dual, lambda ctx: ctx.overlap and _open(ctx), "dual_share"),
+    Phase("dual tree", dual_tree,
+          lambda ctx: "window dual" in ctx.state.floors and ctx.state.floors["window dual"].detail.iterations > 0
+          and _open(ctx), "dual_tree_share"),
+    Phase("tree search", tree_search, lambda ctx: True, None),
+]

@@ -1,0 +1,67 @@
+"""What a bounded search may spend: limits, time shares and the phases' own settings.
+
+Every number that decides *when* a phase of :func:`~jcco_jax.search.bounded.bounded_search`
+stops is here, in one place.  A phase's time share is the part of the time limit, counted
+from the search's start, by which it must have stopped (docs/bounded.md, "The phases").
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Tuple
+
+from .. import lagrangian as lag
+
+__all__ = ["DEFAULT_TIME_LIMIT", "MAX_NODES", "CHAIN_MAX", "PERSPECTIVE_MAX_WORK", "PERSPECTIVE_MIN_VARIABLES",
+           "DUAL_PROGRESS", "DUAL_STAGE_NODES", "Settings"]
+
+#: Seconds a bounded search runs by default when it cannot prove optimality sooner.
+DEFAULT_TIME_LIMIT = 60.0
+#: Open nodes held at most (about 0.5 kB each); past it the search stops with its bound.
+MAX_NODES = 2_000_000
+#: Where the perspective bound is used, an exclusion child is expanded into up to twice its
+#: parent's chain (1, 2, 4, ... up to this): the children that share one of the next
+#: variables, and the node that shares none of them (docs/bounded.md, "The search").
+CHAIN_MAX = 32
+#: ``perspective=None`` leaves the perspective bound out where one iteration's products
+#: (du n (du + n) multiply-adds, du controls, n = n_Z) exceed this: its first batch could
+#: outlast a time limit before it is ever timed.
+PERSPECTIVE_MAX_WORK = 1e7
+#: Components of one stage with more free variables than this use the perspective bound by
+#: default (where windows overlap it does not raise the bound in time, docs/bounded.md).
+PERSPECTIVE_MIN_VARIABLES = 12
+#: The window dual stops (and its support stops growing) once its last k = 8 iterations
+#: raised the bound by less than 10 % of the gap 8 iterations before; the dual tree then
+#: gets the time (docs/bounded.md, "The dual tree").
+DUAL_PROGRESS = (8, 0.1)
+#: Open nodes a window-dual stage search holds at most; past it its proven bound is used.
+DUAL_STAGE_NODES = 20_000
+
+
+class Settings(NamedTuple):
+    """The bounded search's settings (every field has the default the search uses).
+
+    setup_share:      the branching order's single-share gains stop by this share of the limit
+    relaxation_share: the own-time relaxation (where windows overlap) stops by this share
+    greedy_share:     the greedy incumbent takes at most this share of the time *left*
+    dual_share:       the window dual stops by this share of the limit
+    dual_tree_share:  the dual tree stops by this share; the tree search gets the rest
+    dual_progress:    (k, fraction): the window dual's stall rule (:data:`DUAL_PROGRESS`)
+    dual_iterations:  the window dual's subgradient iterations at most, in all
+    dual_stage_nodes: open nodes of one window-dual stage search at most
+    support_size:     the window dual's first support: slots per stage besides the own time
+    dual_tree_nodes:  the dual tree's nodes at most (None: :data:`.lagrangian.BRANCH_NODES`)
+    chain:            the longest exclusion chain (None: :data:`CHAIN_MAX` with the
+                      perspective bound, 1 without)
+    """
+
+    setup_share: float = 0.25
+    relaxation_share: float = 0.25
+    greedy_share: float = 0.3
+    dual_share: float = 0.8
+    dual_tree_share: float = 0.95
+    dual_progress: Tuple[int, float] = DUAL_PROGRESS
+    dual_iterations: int = lag.MAX_ITERATIONS
+    dual_stage_nodes: int = DUAL_STAGE_NODES
+    support_size: int = lag.SUPPORT_SIZE
+    dual_tree_nodes: Optional[int] = None
+    chain: Optional[int] = None

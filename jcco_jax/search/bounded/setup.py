@@ -1,0 +1,100 @@
+"""What every phase of a bounded search starts from: the stage oracle, the variables in
+branching order, the components, the two reference costs and the prune tolerance."""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, List, NamedTuple, Optional, Sequence
+
+from ... import certificate as cert
+from ...core.team import max_slots
+from ...structure import InfoStructure
+from ..stage import DeadlineReached, StageData, StageOracle, stage_data
+from .component import Component
+from .settings import PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
+from .variables import Variable, components, variables
+
+__all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "branching_order"]
+
+
+class Setup(NamedTuple):
+    """const: the schedule-independent part of every total; oracle: the stage oracle
+    (f_h at a slot mask); variables: the own-time options; full_h: per stage, the mask of
+    every slot shared; comps: the components, each in branching order; gain: per variable,
+    its single-share gain f_h(none) - f_h(it alone) at its own time (-inf where it was not
+    computed in time); no_share, full_share: the totals of sharing nothing and of every
+    observation at its own time, without communication cost; tol: the prune tolerance;
+    data: the oracle's stage data."""
+
+    const: float
+    oracle: StageOracle
+    variables: List[Variable]
+    full_h: List[int]
+    comps: List[Component]
+    gain: List[float]
+    no_share: float
+    full_share: float
+    tol: float
+    data: StageData
+
+
+def branching_order(s_variables: Sequence[Variable], gain: Sequence[float], vids) -> List[int]:
+    """Variables (indices) in branching order: by own time, largest single-share gain first,
+    then by option."""
+    return sorted(vids, key=lambda j: (s_variables[j].stages[0], -gain[j], s_variables[j].option))
+
+
+def _gains(oracle: StageOracle, vs: List[Variable], deadline) -> List[float]:
+    """Each variable's single-share gain at its own time, computed until ``deadline``."""
+    singles = [(v.stages[0], 1 << v.bits[0]) for v in vs]
+    try:
+        oracle.ensure(sorted(set(singles)), deadline)
+    except DeadlineReached:
+        pass
+    return [oracle.get(h, 0) - oracle.get(h, m) if oracle.known([(h, m)]) else -math.inf for h, m in singles]
+
+
+def setup(problem, info: InfoStructure, deadline: Optional[float] = None) -> Setup:
+    """The stage oracle, variables and components (in branching order) of a problem.  The
+    single-share gains that order the branching are computed until ``deadline``; variables
+    left without one come last, in option order."""
+    H = info.horizon
+    const, data = stage_data(problem, info)
+    oracle = StageOracle(data, max_slots(info))
+    vs = variables(info, problem.alpha)
+    full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
+    # root values (always: the bound needs them), then single-share gains (the branching order)
+    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)])
+    gain = _gains(oracle, vs, deadline)
+    no_share = const + sum(oracle.get(h, 0) for h in range(H))
+    full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
+    comps = []
+    for part in components(H, vs):
+        loc = {h: s for s, h in enumerate(part.stages)}
+        vids = branching_order(vs, gain, part.variables)
+        comps.append(Component(part.stages, [[(loc[h], 1 << b) for h, b in zip(vs[j].stages, vs[j].bits)]
+                                             for j in vids], [vs[j].price for j in vids], vids))
+    tol = tolerance(no_share, full_share, len(comps) + 2 * H + 1)
+    return Setup(const, oracle, vs, full_h, comps, gain, no_share, full_share, tol, data)
+
+
+def tolerance(no_share: float, full_share: float, terms: int) -> float:
+    """The prune tolerance: PRUNE_RTOL of the no-sharing cost (the problem's scale), and
+    small enough that ``terms`` of them (one per component and per dual stage, each pruned
+    within it) stay inside half the certificate's gap at any total (every total is at least
+    the full-sharing control cost), so that a search that closes is proven by the rule."""
+    return min(cert.prune_tolerance(no_share), 0.5 * cert.GAP_RTOL * cert.magnitude(full_share) / terms)
+
+
+def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Component], perspective: Optional[bool]):
+    """The perspective bounds' oracle (None: monotonicity only); ``perspective`` None means
+    on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
+    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`."""
+    from ..perspective import PerspectiveOracle, perspective_data
+    if perspective is None:
+        du, n = data.Lam.shape[-1], data.Sigma.shape[-1]
+        perspective = du * n * (du + n) <= PERSPECTIVE_MAX_WORK and any(
+            len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
+    if not perspective:
+        return None
+    return PerspectiveOracle(perspective_data(data), max_slots(info))
