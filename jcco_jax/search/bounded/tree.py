@@ -51,6 +51,16 @@ class _Flip(NamedTuple):
     needs: list
 
 
+class _Tightening(NamedTuple):
+    """A popped node waiting for its perspective bound, with its keys and stage values."""
+
+    comp: Component
+    node: Node
+    keys: list
+    fI: List[float]
+    fU: List[float]
+
+
 class Tree:
     """The components' search: ``const`` is added to every total, ``tol`` is the prune
     tolerance, ``batch`` the nodes expanded per oracle batch, ``persp`` a perspective oracle
@@ -58,8 +68,8 @@ class Tree:
 
     def __init__(self, comps: List[Component], oracle, const: float, tol: float, batch_nodes: int, persp=None,
                  chain: Optional[int] = None):
-        self.comps, self.oracle, self.const, self.tol, self.batch = comps, oracle, const, tol, batch_nodes
-        self.persp = persp
+        self.comps, self.oracle, self.persp = comps, oracle, persp
+        self.const, self.tol, self.batch = const, tol, batch_nodes
         self.chain = max(1, int(chain if chain is not None else (CHAIN_MAX if persp is not None else 1)))
         self.nodes = 0
         self.costed = 0
@@ -198,13 +208,13 @@ class Tree:
         for c, nd in need:
             fI, fU = self.stage_values(c, nd.shared), self.stage_values(c, nd.upper)
             nkeys = c.persp_keys(nd.shared, nd.upper)
-            work.append((c, nd, nkeys, fI, fU))
+            work.append(_Tightening(c, nd, nkeys, fI, fU))
             self._goals(c, nd, nkeys, fI, fU, keys, goals, parents)
         self.persp.ensure(keys, deadline, goals, parents)
-        for c, nd, nkeys, fI, fU in work:
-            lb = self.persp_bound(c, nd, nkeys, fI, fU)
-            if lb < c.best - self.tol:
-                heapq.heappush(c.heap, nd._replace(bound=lb, tight=True))
+        for w in work:
+            lb = self.persp_bound(w.comp, w.node, w.keys, w.fI, w.fU)
+            if lb < w.comp.best - self.tol:
+                heapq.heappush(w.comp.heap, w.node._replace(bound=lb, tight=True))
         return ready
 
     def _goals(self, c, nd, nkeys, fI, fU, keys, goals, parents) -> None:
