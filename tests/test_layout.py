@@ -1,0 +1,130 @@
+"""The measures of a house a newcomer can change (docs/architecture.md), checked on the source
+and on real calls:
+
+* no function in ``jcco_jax/search/`` longer than 60 lines;
+* no tuple of more than 4 fields unpacked by position anywhere in the package (named
+  fields instead: a NamedTuple);
+* no string outside the CLI that names a command-line flag (the library speaks in its
+  arguments' names; the CLI translates);
+* one preparation per call: ``compile_structure`` entered once by a solve, a frontier or
+  a budget search, whatever the method.
+"""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import re
+import sys
+
+import numpy as np
+import pytest
+
+import jcco_jax
+
+PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
+EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "paper_example.json"
+MAX_LINES = 60
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+")
+
+
+def _trees(root: pathlib.Path):
+    for path in sorted(root.rglob("*.py")):
+        yield path, ast.parse(path.read_text(), str(path))
+
+
+def _long_functions(root: pathlib.Path):
+    return [f"{p.relative_to(PKG.parent)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for p, tree in _trees(root) for n in ast.walk(tree)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > MAX_LINES]
+
+
+def _long_unpackings(root: pathlib.Path):
+    out = []
+    for p, tree in _trees(root):
+        for n in ast.walk(tree):
+            targets = n.targets if isinstance(n, ast.Assign) else [n.target] if isinstance(n, (ast.For, ast.comprehension)) else []
+            out += [f"{p.relative_to(PKG.parent)}:{t.lineno} ({len(t.elts)} names)" for t in targets
+                    if isinstance(t, (ast.Tuple, ast.List)) and len(t.elts) > 4]
+    return out
+
+
+def _cli(path: pathlib.Path) -> bool:
+    rel = path.relative_to(PKG)
+    return rel.parts[0] == "cli" or rel.name in ("cli.py", "frontier_cli.py", "__main__.py")
+
+
+def _flag_strings(root: pathlib.Path):
+    return [f"{p.relative_to(PKG.parent)}:{n.lineno} {FLAG.findall(n.value)}" for p, tree in _trees(root)
+            if not _cli(p) for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and FLAG.search(n.value)]
+
+
+def test_search_functions_fit_on_a_screen():
+    bad = _long_functions(PKG / "search")
+    assert not bad, f"functions in search/ longer than {MAX_LINES} lines:\n" + "\n".join(bad)
+
+
+def test_no_long_tuple_is_read_by_position():
+    bad = _long_unpackings(PKG)
+    assert not bad, "tuples of more than 4 fields unpacked by position (use named fields):\n" + "\n".join(bad)
+
+
+def test_library_strings_name_no_flag():
+    bad = _flag_strings(PKG)
+    assert not bad, "library strings naming a command-line flag (name the argument; the CLI translates):\n" + \
+        "\n".join(bad)
+
+
+@pytest.mark.parametrize("rule", ["long", "tuple", "flag"])
+def test_the_measures_can_fail(rule, tmp_path):
+    """Each measure flags a planted violation in a copy of a module."""
+    body = {"long": "def f():\n" + "    x = 1\n" * MAX_LINES + "    return x\n",
+            "tuple": "a, b, c, d, e = range(5)\n",
+            "flag": "MESSAGE = 'pass --budget 3'\n"}[rule]
+    (tmp_path / "planted.py").write_text(body)
+    check = {"long": _long_functions, "tuple": _long_unpackings, "flag": _flag_strings}[rule]
+    global PKG
+    real = PKG
+    PKG = tmp_path
+    try:
+        assert check(tmp_path)
+    finally:
+        PKG = real
+
+
+@pytest.fixture
+def compile_count(monkeypatch):
+    """Counts every entry into ``compile_structure``, however a module imported it."""
+    from jcco_jax import structure
+    real = structure.compile_structure
+    calls = []
+
+    def counting(problem):
+        calls.append(problem.name)
+        return real(problem)
+
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("jcco_jax") and getattr(mod, "compile_structure", None) is real:
+            monkeypatch.setattr(mod, "compile_structure", counting)
+    return calls
+
+
+@pytest.mark.parametrize("method", ["exhaustive", "decomposition", "bounded"])
+def test_one_preparation_per_solve(method, compile_count):
+    p = jcco_jax.load_problem(EXAMPLE)
+    sol = jcco_jax.solve(p, method=method)
+    assert sol.search.best_total > 0
+    assert len(compile_count) == 1, compile_count
+
+
+@pytest.mark.parametrize("method", ["decomposition", "bounded"])
+def test_one_preparation_per_frontier_and_budget(method, compile_count):
+    p = jcco_jax.load_problem(EXAMPLE)
+    fr = jcco_jax.frontier(p, method=method, time_limit=20)
+    assert len(fr.points) >= 1
+    assert len(compile_count) == 1, compile_count
+    compile_count.clear()
+    r = jcco_jax.budget_search(p, budget=1, method=method, time_limit=20)
+    assert np.isfinite(r.best_total)
+    assert len(compile_count) == 1, compile_count
