@@ -10,7 +10,8 @@ each engine it runs (docs/architecture.md).
 
 from __future__ import annotations
 
-from typing import NamedTuple, Union
+import dataclasses
+from typing import NamedTuple, Sequence, Union
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from .problem import Params, Problem
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 from .types import Arr, Int
 
-__all__ = ["Compiled", "prepare", "prepared"]
+__all__ = ["Compiled", "prepare", "prepared", "reprice"]
 
 
 class Compiled(NamedTuple):
@@ -78,3 +79,24 @@ def prepared(problem: Union[Problem, Compiled], *, check: bool = True, info: Inf
         require_conditions(problem.problem)
         return problem._replace(checked=True)
     return problem
+
+
+@x64
+def reprice(c: Compiled, alpha: Sequence[float]) -> Compiled:
+    """The same problem at other prices per shared element (``alpha``: one per agent, >= 0).
+
+    The prices enter the structure only through ``layout.option_cost`` (alpha_i d_y^i per
+    option); the rest of the preparation (structure, conditions, arrays) is reused.
+
+    Raises:
+        ProblemError: ``alpha`` not one finite number >= 0 per agent.
+    """
+    from .errors import ProblemError
+    a = np.asarray(alpha, dtype=np.float64)
+    if a.shape != (c.problem.agents,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise ProblemError(f"alpha: expected {c.problem.agents} finite prices >= 0, got {list(np.ravel(a))}")
+    dys = np.asarray(c.problem.obs_dims, dtype=np.float64)
+    cost = np.array([a[o.agent - 1] * dys[o.agent - 1] for o in c.info.options], dtype=np.float64).reshape(-1)
+    info = dataclasses.replace(c.info, layout=c.info.layout._replace(option_cost=cost))
+    problem = c.problem._replace(alpha=tuple(float(x) for x in a))
+    return c._replace(problem=problem, info=info, layout=c.layout._replace(option_cost=as_jax(cost)))

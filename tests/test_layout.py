@@ -125,6 +125,7 @@ def test_one_preparation_per_frontier_and_budget(method, compile_count):
     assert len(fr.points) >= 1
     assert len(compile_count) == 1, compile_count
     compile_count.clear()
-    r = jcco_jax.budget_search(p, budget=1, method=method, time_limit=20)
+    from jcco_jax.search.frontier import budget_search
+    r = budget_search(p, budget=1, method=method, time_limit=20)
     assert np.isfinite(r.best_total)
     assert len(compile_count) == 1, compile_count
