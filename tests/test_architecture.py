@@ -20,7 +20,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 LAYERS = [
     ("base", ["jcco_jax.errors", "jcco_jax._numerics", "jcco_jax._io", "jcco_jax.types", "jcco_jax.cache",
               "jcco_jax.certificate", "jcco_jax.programs"]),
-    ("problem", ["jcco_jax.problem", "jcco_jax.construct"]),
+    ("problem", ["jcco_jax.problem", "jcco_jax.problem.*", "jcco_jax.construct"]),
     ("structure", ["jcco_jax.structure", "jcco_jax.prepared"]),
     ("core", ["jcco_jax.core", "jcco_jax.core.*"]),
     ("support", ["jcco_jax.schedule", "jcco_jax.limits", "jcco_jax.sharding", "jcco_jax.simulate"]),

@@ -171,7 +171,8 @@ STATESPACE_MISTAKES = [
     (dict(inputs="u1"), "inputs: expected one entry per agent (a list; an entry: an index, a name or a list of "
                         "them), got str"),
     (dict(horizon=0), "horizon: must be an integer >= 1, got 0"),
-    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2)"),
+    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                        "the state dimension is 3, from A of shape (3, 3)"),
 ]
 
 
@@ -308,20 +309,24 @@ def test_issue_habits_are_handled_or_refused_in_one_line():
 
 
 CONSTRUCTOR_MISTAKES = [
-    (dict(B=np.ones((3, 2))), "B: expected a 3x3 matrix, got shape (3, 2)"),
-    (dict(B=np.ones(3)), "B: expected a 3x3 matrix, got shape (3,)"),
-    (dict(C=np.ones((2, 3))), "C: expected a 3x3 matrix, got shape (2, 3)"),
+    (dict(B=np.ones((3, 2))), "B: expected a 3x3 matrix, got shape (3, 2): 2 columns, but control_dims [1, 1, 1] "
+                              "sum to 3"),
+    (dict(B=np.ones(3)), "B: expected a 3x3 matrix, got shape (3,): rows: the state dimension is 3, from A of shape (3, 3); "
+                         "columns: control_dims [1, 1, 1] sum to 3"),
+    (dict(C=np.ones((2, 3))), "C: expected a 3x3 matrix, got shape (2, 3): 2 rows, but obs_dims [1, 1, 1] sum to 3"),
     (dict(V=np.ones(3)), "V: expected a 3x3 covariance matrix, got a vector of shape (3,) "
                          "(for independent components write np.diag(v))"),
     (dict(V=-np.eye(3)), "V (every time), agent 1: matrix is not positive semidefinite (smallest eigenvalue -1)"),
-    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2)"),
+    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                        "the state dimension is 3, from A of shape (3, 3)"),
     (dict(A=np.ones((3, 2))), "A: expected a square matrix, or one per time (H, dx, dx), got shape (3, 2)"),
     (dict(A=np.ones((2, 3, 3, 3))), "A: expected a square matrix, or one per time (H, dx, dx), got shape (2, 3, 3, 3)"),
     (dict(A=[[1.0, 0.0], [0.0]]), "A: expected an array of numbers, got [[1.0, 0.0], [0.0]]"),
     (dict(A=np.full((3, 3), np.nan)), "A: entries must be finite"),
     (dict(Q=np.eye(3) + np.eye(3, k=1)), "Q (every time): matrix is not symmetric"),
     (dict(Q=np.eye(3) - 2), "Q (every time): matrix is not positive semidefinite (smallest eigenvalue -5)"),
-    (dict(control_dims=[1, 1, 2]), "B: expected a 3x4 matrix, got shape (3, 3)"),
+    (dict(control_dims=[1, 1, 2]), "B: expected a 3x4 matrix, got shape (3, 3): 3 columns, but control_dims "
+                                   "[1, 1, 2] sum to 4"),
     (dict(control_dims=[1, 1]), "control_dims: expected 3 integers (one per agent, as obs_dims), got 2"),
     (dict(obs_dims=[1, 0, 2]), "obs_dims: expected one integer >= 1 per agent, got [1, 0, 2]"),
     (dict(obs_dims="abc"), "obs_dims: expected one integer >= 1 per agent, got ['a', 'b', 'c']"),
