@@ -595,3 +595,29 @@ def test_own_system_snippets_run_as_written(tmp_path, monkeypatch, capsys):
     pc = control_globals["problem"]
     chex.assert_trees_all_equal(pc.params, saved.params)                     # the same plant both ways
     assert pc.name == "chain" and control_globals["K"].A.shape[0] == 6
+
+
+def test_a_shape_mistake_names_both_sides_of_the_disagreement():
+    """A mistyped 3x3 A (the system has 2 states): the message on B says that its rows
+    disagree with the state dimension, and that the state dimension came from A."""
+    kw = dict(control_dims=[1, 1], obs_dims=[1, 1], W=np.eye(2), V=np.eye(2), Q=np.eye(2), R=np.eye(2),
+              Sigma_1=np.eye(2), horizon=3)
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.from_matrices(0.9 * np.eye(3), np.eye(2), np.eye(2), **kw)
+    assert str(e.value) == ("B: expected a 3x2 matrix, got shape (2, 2): 2 rows, but the state dimension is 3, "
+                            "from A of shape (3, 3)")
+    with pytest.raises(ProblemError) as e:                       # the per-time form names the time too
+        jcco_jax.from_matrices(np.repeat(0.9 * np.eye(2)[None], 3, 0), np.eye(2), np.ones((3, 2)), **kw)
+    assert str(e.value) == "C: expected a 2x2 matrix, got shape (3, 2): 3 rows, but obs_dims [1, 1] sum to 2"
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.time_invariant_problem(A=0.9 * np.eye(3), B=[np.ones((2, 1)), np.ones((3, 1))], E=[np.ones(3)] * 2,
+                                        Sigma_0=np.eye(3), Sigma_obs=[1.0, 1.0], Q1=np.eye(3), Q2=np.eye(2),
+                                        Sigma_1=np.eye(3), baseline="one_step_delay", alpha=0.1, horizon=3)
+    assert str(e.value) == ("B, agent 1: expected a 3xd matrix, got shape (2, 1): 2 rows, but the state "
+                            "dimension is 3, from A of shape (3, 3)")
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.time_invariant_problem(A=0.9 * np.eye(2), B=[np.ones((2, 1))] * 2, E=[np.ones((2, 2)), np.ones(2)],
+                                        Sigma_0=np.eye(2), Sigma_obs=[1.0, np.eye(2)], Q1=np.eye(2), Q2=np.eye(3),
+                                        Sigma_1=np.eye(2), baseline="one_step_delay", alpha=0.1, horizon=3)
+    assert str(e.value) == ("Sigma_obs, agent 2: expected a 1x1 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                            "d_y^2 is 1, the rows of E, agent 2")

@@ -200,6 +200,36 @@ def test_indices_in_messages_are_one_based(paper_dict):
         assert str(e.value) == message
 
 
+def test_a_non_finite_number_names_the_file_and_its_key(tmp_path):
+    """A NaN or Infinity in a file: the file, the literal and the key path of the first one."""
+    p = jcco_jax.load_problem("examples/paper_example.json")
+    d = problem_to_dict(p)
+    d["A"][1] = [[float("nan")]]
+    d["Q2"][0][0][0] = float("-inf")
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps(d))
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.load_problem(f)
+    assert str(e.value) == (f"{f}: non-finite number NaN is not allowed in a problem file (at A[1][0][0]; "
+                            "list indices from 0, as in the JSON)")
+    d = problem_to_dict(p)
+    d["baseline"] = {"structure": "one_step_delay", "delay": float("inf")}
+    f.write_text(json.dumps(d))
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.load_problem(f)
+    assert str(e.value) == (f"{f}: non-finite number Infinity is not allowed in a problem file (at "
+                            "baseline.delay; list indices from 0, as in the JSON)")
+    f.write_text("NaN")
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.load_problem(f)
+    assert str(e.value).endswith("non-finite number NaN is not allowed in a problem file (at the top level; "
+                                 "list indices from 0, as in the JSON)")
+    f.write_text('{"horizon": NaN, ')                  # no JSON even with NaN: no key path, still the literal
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.load_problem(f)
+    assert str(e.value) == f"{f}: non-finite number NaN is not allowed in a problem file"
+
+
 def test_malformed_files(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "jcco-problem/1",')

@@ -332,11 +332,7 @@ def time_invariant_problem(
     """
     H = _horizon_arg(horizon)
     Bs, Es, Ss = _per_agent_args(B, E, Sigma_obs)
-    Am = _array(A, "A")
-    dx = _Dim(1, "the state dimension is 1, from A (a scalar)") if Am.ndim == 0 else \
-        _Dim(int(Am.shape[0]), f"the state dimension is {int(Am.shape[0])}, from A of shape {_shape_text(Am.shape)}")
-    square = _Dim(dx.size, "A must be square")
-    Am = _as_matrix(Am, "A", square, square)
+    Am, dx = _one_dynamics(A)
     Bs = [_agent_matrix(b, f"B, agent {i}", rows=dx, vector="column") for i, b in enumerate(Bs, start=1)]
     Es = [_agent_matrix(e, f"E, agent {i}", cols=dx, vector="row") for i, e in enumerate(Es, start=1)]
     Ss = [_agent_matrix(s, f"Sigma_obs, agent {i}", rows=_obs_dim(Es, i), cols=_obs_dim(Es, i))
@@ -357,6 +353,17 @@ def time_invariant_problem(
         "baseline": _baseline_arg(baseline), "communication": {"cost_per_element": _alpha_arg(alpha)},
     }
     return problem_from_dict(d)
+
+
+def _one_dynamics(A) -> Tuple[np.ndarray, _Dim]:
+    """time_invariant_problem's A (dx x dx) and dx, from its rows."""
+    a = _array(A, "A")
+    if a.ndim == 0:
+        dx = _Dim(1, "the state dimension is 1, from A (a scalar)")
+    else:
+        dx = _Dim(int(a.shape[0]), f"the state dimension is {int(a.shape[0])}, from A of shape {_shape_text(a.shape)}")
+    square = _Dim(dx.size, "A must be square")
+    return _as_matrix(a, "A", square, square), dx
 
 
 def _per_agent_args(B, E, Sigma_obs):
