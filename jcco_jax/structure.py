@@ -186,22 +186,50 @@ def compile_structure(problem: Problem) -> InfoStructure:
     """
     H, n, dx = problem.horizon, problem.agents, problem.state_dim
     dys, dus = problem.obs_dims, problem.control_dims
-    dy = sum(dys)
-    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
-    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
     rel = problem.release
     B = np.asarray(problem.params.B)
+    cu = _offsets(dus)
     useful = tuple(tuple(bool(np.any(B[h, :, cu[i]:cu[i + 1]] != 0)) for i in range(n)) for h in range(H))
-
     options = _options(rel, H, n)
+    choice_obs, choice_options = _choices(options)
+    slots, slot_pos, D_s = _slots(rel, H, n, dys)
+    n_Z, n_V = dx + D_s, dx + sum(dys) + D_s
+    base_mask, sel = _stage_maps(rel, H, n, dx, dys, slot_pos, n_Z, n_V)
+    opt_stage, opt_comp, opt_on, option_cost, measurable = _option_arrays(
+        options, base_mask, dx, dys, slot_pos, np.asarray(problem.alpha))
+    free_row, free_col, free_on = _free_entries(H, dx, dys, cu, slot_pos)
+    perm, may_measure = _measurable_first(measurable, base_mask, sel)
+    inv = np.argsort(perm, axis=1)
+    opt_comp = inv[opt_stage[:, None], opt_comp] * (opt_on > 0)
+    layout = Layout(base_mask=base_mask, opt_stage=opt_stage, opt_comp=opt_comp, opt_on=opt_on, sel=sel, free_row=free_row,
+                    free_col=free_col, free_on=free_on, option_cost=option_cost, sel_idx=np.argmax(sel, axis=2).astype(np.int64),
+                    sel_on=sel.sum(axis=2), perm=perm, may_measure=may_measure)
+    return InfoStructure(
+        horizon=H, agents=n, state_dim=dx, obs_dims=tuple(dys), control_dims=tuple(dus), release=rel,
+        useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,
+        slots=tuple(slots), n_Z=n_Z, n_V=n_V, n_q=free_row.shape[1], layout=layout,
+    )
+
+
+def _offsets(sizes) -> np.ndarray:
+    """[0, s_1, s_1 + s_2, ...]: where each agent's block starts."""
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+
+
+def _choices(options):
+    """The observations that have options, and their option indices by share time."""
     by_obs = {}
     for k, o in enumerate(options):
         by_obs.setdefault((o.agent, o.label_time), []).append(k)
     choice_obs = tuple(sorted(by_obs))
-    choice_options = tuple(tuple(sorted(by_obs[q], key=lambda k: options[k].share_time)) for q in choice_obs)
+    return choice_obs, tuple(tuple(sorted(by_obs[q], key=lambda k: options[k].share_time)) for q in choice_obs)
 
-    # slots[h]: observations that may be private at h^+, h = 0..H+1 (empty at 0 and H+1)
-    # built from each observation's window t..R(i,t)-1: work proportional to the slots
+
+def _slots(rel, H: int, n: int, dys):
+    """slots[h]: the observations that may be private at h^+, h = 0..H+1 (empty at 0 and
+    H+1); slot_pos[h][(i, t)]: the offset of Y_{i,t} within the slot part of Z_h; the
+    largest slot part.  Built from each observation's window t..R(i,t)-1: work
+    proportional to the slots."""
     windows = [[] for _ in range(H + 2)]
     for i in range(1, n + 1):
         for t in range(1, H + 1):
@@ -209,7 +237,7 @@ def compile_structure(problem: Problem) -> InfoStructure:
             for h in range(t, H + 1 if r is None else min(r, H + 1)):
                 windows[h].append((i, t))
     slots = [()] + [tuple(sorted(windows[h])) for h in range(1, H + 1)] + [()]
-    slot_pos = []  # slot_pos[h][(i, t)] = offset within the slot part of Z_h
+    slot_pos = []
     D_s = 0
     for h in range(H + 2):
         pos, off = {}, 0
@@ -218,13 +246,16 @@ def compile_structure(problem: Problem) -> InfoStructure:
             off += dys[i - 1]
         slot_pos.append(pos)
         D_s = max(D_s, off)
-    n_Z = dx + D_s
-    n_V = dx + dy + D_s
-    yoff, soff = dx, dx + dy  # offsets of the Y_{h+1} block and the old-slot block in V
+    return slots, slot_pos, D_s
 
+
+def _stage_maps(rel, H: int, n: int, dx: int, dys, slot_pos, n_Z: int, n_V: int):
+    """Per stage h (V_{h+1} -> Z_{h+1}): the baseline's measurement mask and the selection."""
+    cy = _offsets(dys)
+    yoff, soff = dx, dx + sum(dys)  # offsets of the Y_{h+1} block and the old-slot block in V
     base_mask = np.zeros((H + 1, n_V))
     sel = np.zeros((H + 1, n_Z, n_V))
-    for h in range(H + 1):  # stage h: V_{h+1} -> Z_{h+1}
+    for h in range(H + 1):
         if h == H:
             base_mask[h, :dx] = 1.0  # X_{H+1} is measured to close the recursion
         else:
@@ -239,13 +270,18 @@ def compile_structure(problem: Problem) -> InfoStructure:
             src = yoff + cy[i - 1] if t == h + 1 else soff + slot_pos[h][(i, t)]
             for c in range(dys[i - 1]):
                 sel[h, dx + p + c, src + c] = 1.0
+    return base_mask, sel
 
-    k = len(options)
-    dmax = max(dys)
+
+def _option_arrays(options, base_mask, dx: int, dys, slot_pos, alpha):
+    """Each option's stage, the components of V it makes common, its cost; and which
+    components of each V_{h+1} some schedule may measure."""
+    cy = _offsets(dys)
+    yoff, soff = dx, dx + sum(dys)
+    k, dmax = len(options), max(dys)
     opt_stage = np.zeros(k, dtype=np.int64)
     opt_comp = np.zeros((k, dmax), dtype=np.int64)
     opt_on = np.zeros((k, dmax))
-    alpha = np.asarray(problem.alpha)
     option_cost = np.zeros(k)
     measurable = base_mask > 0                                          # (H+1, n_V)
     for o_idx, o in enumerate(options):
@@ -257,8 +293,11 @@ def compile_structure(problem: Problem) -> InfoStructure:
         opt_on[o_idx, : dys[i - 1]] = 1.0
         measurable[h, start: start + dys[i - 1]] = True
         option_cost[o_idx] = alpha[i - 1] * dys[i - 1]
+    return opt_stage, opt_comp, opt_on, option_cost, measurable
 
-    # free prescription entries: agent i's control rows x agent i's slot components of Z_h
+
+def _free_entries(H: int, dx: int, dys, cu, slot_pos):
+    """The free prescription entries: agent i's control rows x agent i's slot components of Z_h."""
     free = []
     for h in range(H + 1):
         entries = []
@@ -275,30 +314,24 @@ def compile_structure(problem: Problem) -> InfoStructure:
     for h, entries in enumerate(free):
         for q, (r, c) in enumerate(entries):
             free_row[h, q], free_col[h, q], free_on[h, q] = r, c, 1.0
+    return free_row, free_col, free_on
 
-    # Order the components of each V_{h+1} so that those some schedule may measure come
-    # first: the conditioning loop then runs over static positions 0..n_m-1.
+
+def _measurable_first(measurable, base_mask, sel):
+    """Order the components of each V_{h+1} so that those some schedule may measure come
+    first (the conditioning loop then runs over static positions 0..n_m-1); permutes
+    ``base_mask`` and ``sel`` in place and returns the order and the may-measure mask."""
+    H1, n_V = base_mask.shape
     n_m = max(1, int(measurable.sum(axis=1).max()))
-    perm = np.zeros((H + 1, n_V), dtype=np.int64)
-    may_measure = np.zeros((H + 1, n_m))
-    for h in range(H + 1):
+    perm = np.zeros((H1, n_V), dtype=np.int64)
+    may_measure = np.zeros((H1, n_m))
+    for h in range(H1):
         on = np.flatnonzero(measurable[h])
         perm[h] = np.concatenate([on, np.flatnonzero(~measurable[h])])
         may_measure[h, : len(on)] = 1.0
         base_mask[h] = base_mask[h][perm[h]]
         sel[h] = sel[h][:, perm[h]]
-    inv = np.argsort(perm, axis=1)
-    opt_comp = inv[opt_stage[:, None], opt_comp] * (opt_on > 0)
-    sel_on = sel.sum(axis=2)
-    sel_idx = np.argmax(sel, axis=2).astype(np.int64)
-    layout = Layout(base_mask=base_mask, opt_stage=opt_stage, opt_comp=opt_comp, opt_on=opt_on, sel=sel, free_row=free_row,
-                    free_col=free_col, free_on=free_on, option_cost=option_cost, sel_idx=sel_idx, sel_on=sel_on,
-                    perm=perm, may_measure=may_measure)
-    return InfoStructure(
-        horizon=H, agents=n, state_dim=dx, obs_dims=tuple(dys), control_dims=tuple(dus), release=rel,
-        useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,
-        slots=tuple(slots), n_Z=n_Z, n_V=n_V, n_q=n_q, layout=layout,
-    )
+    return perm, may_measure
 
 
 def schedule_mask(layout: Layout, weights: Float[Arr, "k"]) -> Float[Arr, "H+1 nV"]:
@@ -385,138 +418,189 @@ def check_conditions(problem: Problem) -> List[Condition]:
         Assumption 3 (non-degeneracy) True
         partial nestedness (baseline) True
     """
-    H, n = problem.horizon, problem.agents
+    facts = _facts(problem)
+    return [rule(facts) for rule in RULES]
+
+
+class _Facts(NamedTuple):
+    """What the rules read of a problem: sizes, block offsets, release table, A, B, E."""
+
+    H: int
+    n: int
+    cy: np.ndarray
+    cu: np.ndarray
+    rel: Tuple[Tuple[Optional[int], ...], ...]
+    A: np.ndarray
+    B: np.ndarray
+    E: np.ndarray
+
+    def B_of(self, j: int, h: int) -> np.ndarray:
+        """B_{j+1,h} (0-based agent, 1-based time)."""
+        return self.B[h - 1][:, self.cu[j]:self.cu[j + 1]]
+
+    def E_of(self, k: int, s: int) -> np.ndarray:
+        """E_{k+1,s} (0-based agent, 1-based time)."""
+        return self.E[s - 1][self.cy[k]:self.cy[k + 1]]
+
+    def release_of(self, i: int, t: int) -> int:
+        """R(i+1, t), H + 1 for never (0-based agent, 1-based time)."""
+        r = self.rel[i][t - 1]
+        return self.H + 1 if r is None else r
+
+
+def _facts(problem: Problem) -> _Facts:
     P = problem.params
-    dys, dus = problem.obs_dims, problem.control_dims
-    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
-    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
-    rel = problem.release
-    A, B, E = (np.asarray(x) for x in (P.A, P.B, P.E))
-    out = [
-        Condition("Assumption 1 (information evolution)", True, "release-table protocol: information only grows"),
-        Condition("Assumption 2 (useless actions unused)", True, "actions with B = 0 never enter any information"),
-    ]
+    return _Facts(H=problem.horizon, n=problem.agents, cy=_offsets(problem.obs_dims), cu=_offsets(problem.control_dims),
+                  rel=problem.release, A=np.asarray(P.A), B=np.asarray(P.B), E=np.asarray(P.E))
 
-    def influences(Ek, M):
-        """Whether Ek @ M != 0 relative to |Ek| |M|, each scaled to a largest entry of 1
-        first (entries near overflow or subnormal decide nothing about influence)."""
-        a, b = np.max(np.abs(Ek), initial=0.0), np.max(np.abs(M), initial=0.0)
-        if a == 0 or b == 0:
-            return False
-        Es, Ms = Ek / a, M / b
-        return np.max(np.abs(Es @ Ms), initial=0.0) > _INFLUENCE_RTOL * np.linalg.norm(Es) * np.linalg.norm(Ms)
 
-    # Assumption 3: every failing (agent, time), the first one in the reason
-    a3 = None
-    failing = {}                                     # 0-based agent -> [1-based times h]
-    moved = {}                                       # 0-based agent -> state rows its input moves
-    for h in range(1, H):
-        for j in range(n):
-            Bj = B[h - 1][:, cu[j]:cu[j + 1]]
+def _influences(Ek, M) -> bool:
+    """Whether Ek @ M != 0 relative to |Ek| |M|, each scaled to a largest entry of 1
+    first (entries near overflow or subnormal decide nothing about influence)."""
+    a, b = np.max(np.abs(Ek), initial=0.0), np.max(np.abs(M), initial=0.0)
+    if a == 0 or b == 0:
+        return False
+    Es, Ms = Ek / a, M / b
+    return np.max(np.abs(Es @ Ms), initial=0.0) > _INFLUENCE_RTOL * np.linalg.norm(Es) * np.linalg.norm(Ms)
+
+
+# --- the rules, in the order check_conditions reports them
+
+
+def _assumption_1(f: _Facts) -> Condition:
+    """Holds by construction of the release-table format: information only grows."""
+    return Condition("Assumption 1 (information evolution)", True, "release-table protocol: information only grows")
+
+
+def _assumption_2(f: _Facts) -> Condition:
+    """Holds by construction: an action with B_{i,h} = 0 never enters anyone's information."""
+    return Condition("Assumption 2 (useless actions unused)", True, "actions with B = 0 never enter any information")
+
+
+def _assumption_3(f: _Facts) -> Condition:
+    """B_{i,h} != 0 implies E_{-i,h+1} B_{i,h} != 0 for h < H; the reason names the first
+    failing (agent, time), the explanation every one."""
+    name = "Assumption 3 (non-degeneracy)"
+    failing, moved, reason = _a3_failures(f)
+    if reason is None:
+        return Condition(name, True, "holds")
+    where = "; ".join(f"agent {j + 1} at time{'s' if len(ts) > 1 else ''} {_times_text(ts)}"
+                      for j, ts in sorted(failing.items()))
+    explanation = (
+        "Assumption 3 asks that whenever an agent's control acts (B_{i,h} != 0, h < H), some other agent's "
+        "observation at h+1 responds to it (E_{k,h+1} B_{i,h} != 0 for some k != i). Here no other agent sees "
+        f"the effect of the control of {where}. An action nobody else observes could be used to signal through "
+        "sharing, and the optimal strategy may then be nonlinear (the paper's Lemma 3).")
+    return Condition(name, False, reason, explanation, _a3_fix(f.n, failing, moved))
+
+
+def _a3_failures(f: _Facts):
+    """0-based agent -> [1-based failing times h]; agent -> the state rows its input moves;
+    the reason line of the first failure (None when the assumption holds)."""
+    failing, moved, reason = {}, {}, None
+    for h in range(1, f.H):
+        for j in range(f.n):
+            Bj = f.B_of(j, h)
             if not np.any(Bj != 0):
                 continue
-            others = [k for k in range(n) if k != j]
+            others = [k for k in range(f.n) if k != j]
             # relative to each observer's own E (not E of all agents): an agent's units do not decide
-            if not others or not any(influences(E[h][cy[k]:cy[k + 1]], Bj) for k in others):
+            if not others or not any(_influences(f.E_of(k, h + 1), Bj) for k in others):
                 failing.setdefault(j, []).append(h)
                 moved.setdefault(j, np.flatnonzero(np.any(Bj != 0, axis=1)).tolist())
-                if a3 is None:
+                if reason is None:
                     who = "no other agent" if not others else "no other agent observes its effect"
-                    a3 = (f"breaks Assumption 3: B_{{{j + 1},{h}}} != 0 but E_{{-{j + 1},{h + 1}}} "
-                          f"B_{{{j + 1},{h}}} = 0 ({who} at time {h + 1})")
-    if a3 is None:
-        out.append(Condition("Assumption 3 (non-degeneracy)", True, "holds"))
-    else:
-        where = "; ".join(f"agent {j + 1} at time{'s' if len(ts) > 1 else ''} {_times_text(ts)}"
-                          for j, ts in sorted(failing.items()))
-        explanation = (
-            "Assumption 3 asks that whenever an agent's control acts (B_{i,h} != 0, h < H), some other agent's "
-            "observation at h+1 responds to it (E_{k,h+1} B_{i,h} != 0 for some k != i). Here no other agent sees "
-            f"the effect of the control of {where}. An action nobody else observes could be used to signal through "
-            "sharing, and the optimal strategy may then be nonlinear (the paper's Lemma 3).")
-        j0 = min(failing)
-        if n == 1:
-            fix = ("with one agent there is no other agent to observe the action: add an agent that measures the "
-                   "state (or make B zero after time 1, or use H = 1)")
-        else:
-            k0 = (j0 + 1) % n
-            comp = _components_text(moved[j0])
-            fix = (f"let another agent measure a state that agent {j0 + 1}'s control moves ({comp}, the nonzero "
-                   f"rows of B_{{{j0 + 1},h}}): e.g. give agent {k0 + 1}'s E a nonzero entry in column "
-                   f"{moved[j0][0] + 1} (each agent also measuring a neighbour's state), or let agent {j0 + 1}'s "
-                   "control also move a state another agent measures; an agent that does not act at a time should "
-                   "have B = 0 there")
-            if len(failing) > 1:
-                fix += "; the same for every agent listed"
-        out.append(Condition("Assumption 3 (non-degeneracy)", False, a3, explanation, fix))
+                    reason = (f"breaks Assumption 3: B_{{{j + 1},{h}}} != 0 but E_{{-{j + 1},{h + 1}}} "
+                              f"B_{{{j + 1},{h}}} = 0 ({who} at time {h + 1})")
+    return failing, moved, reason
 
-    # partial nestedness of the baseline
-    pn = None
-    pn_detail = None
-    INF = H + 1
 
-    def r_of(i, t):  # 0-based agent, 1-based time
-        r = rel[i][t - 1]
-        return INF if r is None else r
+def _a3_fix(n: int, failing: dict, moved: dict) -> str:
+    if n == 1:
+        return ("with one agent there is no other agent to observe the action: add an agent that measures the "
+                "state (or make B zero after time 1, or use H = 1)")
+    j0 = min(failing)
+    k0 = (j0 + 1) % n
+    comp = _components_text(moved[j0])
+    fix = (f"let another agent measure a state that agent {j0 + 1}'s control moves ({comp}, the nonzero "
+           f"rows of B_{{{j0 + 1},h}}): e.g. give agent {k0 + 1}'s E a nonzero entry in column "
+           f"{moved[j0][0] + 1} (each agent also measuring a neighbour's state), or let agent {j0 + 1}'s "
+           "control also move a state another agent measures; an agent that does not act at a time should "
+           "have B = 0 there")
+    if len(failing) > 1:
+        fix += "; the same for every agent listed"
+    return fix
 
-    for t in range(1, H):
-        for j in range(n):
-            Bj = B[t - 1][:, cu[j]:cu[j + 1]]
+
+def _partial_nestedness(f: _Facts) -> Condition:
+    """If U_{j,t} influences an observation in agent k's information at time s, then agent
+    k at s knows agent j's information at t (of the baseline)."""
+    name = "partial nestedness (baseline)"
+    found = _pn_violation(f)
+    if found is None:
+        return Condition(name, True, "holds")
+    j, t, k, s, k2, s2, worst = found
+    rel = f.rel
+    reason = (f"not partially nested: U_{{{j + 1},{t}}} influences Y_{{{k + 1},{s}}}, "
+              f"but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s information "
+              f"at time {t} (Y_{{{j + 1},{worst}}} becomes common "
+              f"{_fmt_release(rel[j][worst - 1])})")
+    late = [tp for tp in range(1, t + 1) if f.release_of(j, tp) > s2]
+    seen = f"agent {k + 1}'s observation at time {s}" if k != j else \
+        f"agent {j + 1}'s own observation at time {s}, which becomes common at time {s2}"
+    explanation = (
+        "Partial nestedness asks that whoever is influenced by an action knows what the actor knew when it "
+        f"acted. Agent {j + 1}'s control at time {t} reaches {seen} (through B_{{{j + 1},{t}}}, the dynamics "
+        f"and E_{{{k + 1},{s}}}), but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s observations "
+        f"at time{'s' if len(late) > 1 else ''} {_times_text(late)}: the baseline releases "
+        f"Y_{{{j + 1},{worst}}} {_fmt_release(rel[j][worst - 1])}. Without it the optimal strategy may be "
+        "nonlinear (Witsenhausen's counterexample, the paper's Lemma 1).")
+    fix = (f"release agent {j + 1}'s observations up to time {t} by time {s2} (a release time <= {s2} for "
+           + ", ".join(f"Y_{{{j + 1},{tp}}}" for tp in late)
+           + " in the baseline, e.g. the one_step_delay structure when the influence takes a step), or remove "
+           f"the influence (B_{{{j + 1},{t}}} = 0, or agent {k + 1} not measuring the state it moves)")
+    return Condition(name, False, reason, explanation, fix)
+
+
+def _pn_violation(f: _Facts):
+    """The first (j, t, k, s, k2, s2, worst) (0-based agents, 1-based times): U_{j,t}
+    influences Y_{k,s}, which agent k2 knows at s2 before all of I_{j,t} is common (worst:
+    the time of agent j's observation released last); None when partially nested."""
+    for t in range(1, f.H):
+        for j in range(f.n):
+            Bj = f.B_of(j, t)
             if not np.any(Bj != 0):
                 continue
-            need = max(r_of(j, tp) for tp in range(1, t + 1))  # when all of I_{j,t} is common
-            worst = max(range(1, t + 1), key=lambda tp: r_of(j, tp))
+            need = max(f.release_of(j, tp) for tp in range(1, t + 1))  # when all of I_{j,t} is common
+            worst = max(range(1, t + 1), key=lambda tp: f.release_of(j, tp))
             M = Bj.copy()
             # PN can only fail at times s < need (agent k != j at s, or everyone at the release
             # time R(j, s) >= s of one of agent j's own later observations)
-            for s in range(t + 1, min(need, H + 1)):
+            for s in range(t + 1, min(need, f.H + 1)):
                 if not np.any(M != 0):
                     break
-                for k in range(n):
-                    Ek = E[s - 1][cy[k]:cy[k + 1]]
-                    if not influences(Ek, M):
+                for k in range(f.n):
+                    if not _influences(f.E_of(k, s), M):
                         continue
-                    # Y_{k,s} is in agent k's information from s, everyone's from its release
-                    knowers = [] if k == j else [(k, s)]
-                    if r_of(k, s) <= H and n > 1:
-                        knowers.append((next(x for x in range(n) if x != j), r_of(k, s)))
-                    for (k2, s2) in knowers:
+                    for (k2, s2) in _knowers(f, j, k, s):
                         if need > s2:
-                            pn = (f"not partially nested: U_{{{j + 1},{t}}} influences Y_{{{k + 1},{s}}}, "
-                                  f"but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s information "
-                                  f"at time {t} (Y_{{{j + 1},{worst}}} becomes common "
-                                  f"{_fmt_release(rel[j][worst - 1])})")
-                            pn_detail = (j, t, k, s, k2, s2, worst)
-                            break
-                    if pn:
-                        break
-                if pn:
-                    break
-                M = A[s - 1] @ (M / np.max(np.abs(M)))      # rescaled: a fast A never overflows it
-            if pn:
-                break
-        if pn:
-            break
-    if pn is None:
-        out.append(Condition("partial nestedness (baseline)", True, "holds"))
-    else:
-        j, t, k, s, k2, s2, worst = pn_detail
-        late = [tp for tp in range(1, t + 1) if r_of(j, tp) > s2]
-        seen = f"agent {k + 1}'s observation at time {s}" if k != j else \
-            f"agent {j + 1}'s own observation at time {s}, which becomes common at time {s2}"
-        explanation = (
-            "Partial nestedness asks that whoever is influenced by an action knows what the actor knew when it "
-            f"acted. Agent {j + 1}'s control at time {t} reaches {seen} (through B_{{{j + 1},{t}}}, the dynamics "
-            f"and E_{{{k + 1},{s}}}), but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s observations "
-            f"at time{'s' if len(late) > 1 else ''} {_times_text(late)}: the baseline releases "
-            f"Y_{{{j + 1},{worst}}} {_fmt_release(rel[j][worst - 1])}. Without it the optimal strategy may be "
-            "nonlinear (Witsenhausen's counterexample, the paper's Lemma 1).")
-        fix = (f"release agent {j + 1}'s observations up to time {t} by time {s2} (a release time <= {s2} for "
-               + ", ".join(f"Y_{{{j + 1},{tp}}}" for tp in late)
-               + " in the baseline, e.g. the one_step_delay structure when the influence takes a step), or remove "
-               f"the influence (B_{{{j + 1},{t}}} = 0, or agent {k + 1} not measuring the state it moves)")
-        out.append(Condition("partial nestedness (baseline)", False, pn, explanation, fix))
+                            return j, t, k, s, k2, s2, worst
+                M = f.A[s - 1] @ (M / np.max(np.abs(M)))      # rescaled: a fast A never overflows it
+    return None
+
+
+def _knowers(f: _Facts, j: int, k: int, s: int):
+    """Who knows Y_{k,s} and from when: agent k from s (unless k is the actor j), and
+    everyone (the first agent other than j stands for them) from its release."""
+    out = [] if k == j else [(k, s)]
+    if f.release_of(k, s) <= f.H and f.n > 1:
+        out.append((next(x for x in range(f.n) if x != j), f.release_of(k, s)))
     return out
+
+
+#: The paper's conditions, in the order :func:`check_conditions` reports them: each takes
+#: the problem's facts and returns its :class:`Condition` with the reason.
+RULES = (_assumption_1, _assumption_2, _assumption_3, _partial_nestedness)
 
 
 def require_conditions(problem: Problem) -> None:
