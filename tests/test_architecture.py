@@ -24,7 +24,7 @@ LAYERS = [
     ("structure", ["jcco_jax.structure", "jcco_jax.prepared"]),
     ("core", ["jcco_jax.core", "jcco_jax.core.*"]),
     ("support", ["jcco_jax.schedule", "jcco_jax.limits", "jcco_jax.sharding", "jcco_jax.simulate"]),
-    ("engines", ["jcco_jax.search", "jcco_jax.search.*", "jcco_jax.policy", "jcco_jax.relaxation",
+    ("engines", ["jcco_jax.search", "jcco_jax.search.*", "jcco_jax.policy", "jcco_jax.policy.*", "jcco_jax.relaxation",
                  "jcco_jax.relaxation.*", "jcco_jax.closed_loop", "jcco_jax.stationary", "jcco_jax.stationary.*",
                  "jcco_jax.solve"]),
     ("answers", ["jcco_jax.answers", "jcco_jax.figures", "jcco_jax.experiment"]),

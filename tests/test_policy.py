@@ -227,8 +227,8 @@ def test_dense_size_counts(rng, case):
         terms = jcco_jax.policy.policy_terms(p, bits, pol)
         n_terms = sum(len(e[f]) for e in terms for f in ("observation_form", "expanded_form"))
         n_entries = sum(np.size(t["gain"]) for e in terms for f in ("observation_form", "expanded_form") for t in e[f])
-        assert P._term_counts(info, bits) == (n_terms, n_entries)
-    assert P._term_counts(info) == P._term_counts(info, early)
+        assert P.size._term_counts(info, bits) == (n_terms, n_entries)
+    assert P.size._term_counts(info) == P.size._term_counts(info, early)
     assert P.dense_policy_bytes(info) >= P.dense_policy_bytes(info, np.zeros(info.n_options, int))
 
 
@@ -244,7 +244,7 @@ def test_dense_refusal_is_one_line(monkeypatch):
     with pytest.raises(jcco_jax.ProblemError) as e:
         P.require_dense_policy_fits(info)
     msg = str(e.value)
-    assert "\n" not in msg and "--no-policy" in msg and "GB" in msg and "1.1 GB available" in msg
+    assert "\n" not in msg and "policy=False" in msg and "GB" in msg and "1.1 GB available" in msg
     monkeypatch.setenv("JCCO_MEMORY_LIMIT", "1T")
     assert P.dense_policy_fits(info) and P.require_dense_policy_fits(info) == est
     assert P.recursion_bytes(info) < 10**7

@@ -1,0 +1,54 @@
+"""The JSON form of the dense strategy: the spec's ``policy`` list of terms."""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from ..problem import Problem
+from ..structure import InfoStructure, compile_structure
+from .dense import Policy, info_masks, u_index, y_index
+
+__all__ = ['policy_terms']
+
+
+def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStructure] = None) -> List[Dict]:
+    """The spec's ``policy`` list: one entry per agent and time with both forms as terms.
+
+    Each form lists every variable of the agent's information in that form, ordered by
+    (time, Y before U, agent), with its gain (a d_u^i x dim matrix, possibly zero).
+    """
+    info = info or compile_structure(problem)
+    H, n = info.horizon, info.agents
+    du = sum(info.control_dims)
+    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
+    exp, obs = info_masks(info, bits)
+    out = []
+    for h in range(1, H + 1):
+        for i in range(1, n + 1):
+            rows = slice((h - 1) * du + cu[i - 1], (h - 1) * du + cu[i])
+
+            def terms(mask, M, with_u):
+                res = []
+                keys = []
+                for t in range(1, h + 1):
+                    for j in range(1, n + 1):
+                        y0 = y_index(info, j, t)
+                        if mask[y0]:
+                            keys.append((t, 0, j, "Y", y0, info.obs_dims[j - 1]))
+                        if with_u:
+                            u0 = u_index(info, j, t)
+                            if mask[u0]:
+                                keys.append((t, 1, j, "U", u0, info.control_dims[j - 1]))
+                for (t, _, j, var, c0, dim) in sorted(keys):
+                    res.append({"variable": var, "agent": j, "time": t,
+                                "gain": M[rows, c0:c0 + dim].tolist()})
+                return res
+
+            out.append({
+                "agent": i, "time": h,
+                "observation_form": terms(obs[(i, h)], policy.G_obs, False),
+                "expanded_form": terms(exp[(i, h)], policy.K, True),
+            })
+    return out
