@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 import jcco_jax  # noqa: E402
 from jcco_jax._numerics import as_jax  # noqa: E402
 from jcco_jax.core.budget import addable_slots, budget_dp_bytes, budget_segments  # noqa: E402
-from jcco_jax.core.lqr import centralized_riccati_jit  # noqa: E402
+from jcco_jax.core.lqr import centralized_riccati  # noqa: E402
 from jcco_jax.core.team import decomposition_tables, max_slots, stage_index, stage_value_tables  # noqa: E402
 from jcco_jax.experiment import PAPER_HORIZON, random_instance, random_params  # noqa: E402
 from jcco_jax.search.frontier import _tables, frontier_batch  # noqa: E402
@@ -106,7 +106,7 @@ def grid(rows, seeds=range(1, 11)):
         first = random_instance(seeds[0], structure)
         info = jcco_jax.compile_structure(first)
         tab = decomposition_tables(info, first.alpha)
-        _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
+        _, Lam, K = jax.vmap(centralized_riccati)(batch)
         const, f = jax.jit(jax.vmap(stage_value_tables, in_axes=(0, None, None)))(batch, as_jax(info.layout),
                                                                                   stage_index(info, tab, Lam, K))
         out = frontier_batch(info, np.asarray(const), np.asarray(f))

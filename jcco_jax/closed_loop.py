@@ -37,8 +37,8 @@ import numpy as np
 from .programs import entry
 from ._numerics import RTOL, as_jax, x64
 from .core.dp import reconstruct_schedule, shortest_path
-from .core.lqr import centralized_riccati_jit
-from .core.team import decomposition_tables, stage_index, stage_value_tables_jit
+from .core.lqr import centralized_riccati
+from .core.team import decomposition_tables, stage_index, stage_value_tables
 from .errors import ProblemError
 from .core.filter import cib_filter, filter_step, stage_arrays
 from .problem import Problem
@@ -328,8 +328,8 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
     info = compile_structure(problem)
     params, layout = as_jax(problem.params), as_jax(info.layout)
     tab = decomposition_tables(info, problem.alpha)
-    _, Lam, K = centralized_riccati_jit(params)
-    const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
+    _, Lam, K = centralized_riccati(params)
+    const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     const, f = float(const), np.asarray(f)
     # the open-loop optimum for comparison: the shortest path over sigma-states, same tables
     rest, best, _ = shortest_path(jnp.asarray(f), jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real),

@@ -27,7 +27,7 @@ from .programs import entry, register_cache
 from . import certificate as cert
 from ._numerics import as_jax, x64
 from .core.dp import reconstruct_schedule, shortest_path
-from .core.lqr import centralized_riccati_jit
+from .core.lqr import centralized_riccati
 from .core.team import decomposition_tables, stage_index, stage_value_tables
 from .sharding import device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
 from .errors import ProblemError
@@ -270,7 +270,7 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         info = compile_structure(first)
         tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
         layout = as_jax(info.layout)
-        _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
+        _, Lam, K = jax.vmap(centralized_riccati)(batch)
         index = stage_index(info, tab, Lam, K)                                   # union over seeds
         const, f = _seed_tables(batch, layout, index, devices)       # NumPy (S,), (S, H, 2^m)
         H_, m = tab.real.shape

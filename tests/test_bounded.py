@@ -18,7 +18,7 @@ import jcco_jax
 from jcco_jax import certificate as cert
 from jcco_jax._numerics import as_jax
 from jcco_jax.search.bounded import bounded_search, node_bounds
-from jcco_jax.core.lqr import centralized_riccati_jit
+from jcco_jax.core.lqr import centralized_riccati as lqr_riccati
 from jcco_jax.core.team import (decomposition_tables, max_slots, stage_index,
                                 stage_value_tables)
 from jcco_jax.search.stage import StageOracle, stage_data, stage_values
@@ -53,7 +53,7 @@ def test_bounded_equals_decomposition_and_ho_chu(kw, rng):
     oracle = StageOracle(data, max_slots(info))
     tab = decomposition_tables(info, p.alpha)
     params = as_jax(p.params)
-    _, Lam, K = centralized_riccati_jit(params)
+    _, Lam, K = lqr_riccati(params)
     c2, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
     f = np.asarray(f)
     items = [(h, s) for h in range(info.horizon) for s in range(1 << len(info.slots[h + 1]))]
@@ -174,7 +174,7 @@ def _exact_tables(p, info):
     """f: (H, 2^m) from the decomposition's subset-lattice tables (not the stage oracle)."""
     tab = decomposition_tables(info, p.alpha)
     params = as_jax(p.params)
-    _, Lam, K = centralized_riccati_jit(params)
+    _, Lam, K = lqr_riccati(params)
     _, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
     return np.asarray(f)
 
@@ -366,7 +366,7 @@ def test_own_time_relaxation_bound_is_its_enumerated_optimum(kw, rng):
     f = _exact_tables(p, info)
     tab = decomposition_tables(info, p.alpha)
     params = as_jax(p.params)
-    _, Lam, K = centralized_riccati_jit(params)
+    _, Lam, K = lqr_riccati(params)
     const = float(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[0])
     own_opts = {(o.agent, o.label_time): k for k, o in enumerate(info.options) if o.share_time == o.label_time}
     price = np.asarray(info.layout.option_cost)

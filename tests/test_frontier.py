@@ -19,7 +19,7 @@ from jcco_jax import compile_structure, exhaustive_search, frontier, load_proble
 from jcco_jax._numerics import as_jax
 from jcco_jax.cli import main
 from jcco_jax.search.result import Method
-from jcco_jax.core.lqr import centralized_riccati_jit
+from jcco_jax.core.lqr import centralized_riccati
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.problem import problem_to_dict
 from jcco_jax.schedule import index_to_bits
@@ -198,8 +198,8 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
         args = (jnp.asarray(T.f), jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
                 cb.AddableSlots(*(jnp.asarray(x) for x in add._replace(weight=sw))), jnp.asarray(add.weight),
                 jnp.asarray(cap))
-        W_plain, code_plain = cb.budget_shortest_path_jit(*args, m=m, E=E, A=A)
-        W_seg, code_seg = cb.budget_shortest_path_segmented_jit(*args, m=m, E=E, segments=seg, A=A)
+        W_plain, code_plain = cb.budget_shortest_path(*args, m=m, E=E, A=A)
+        W_seg, code_seg = cb.budget_shortest_path_segmented(*args, m=m, E=E, segments=seg, A=A)
         np.testing.assert_allclose(np.asarray(W_seg), np.asarray(W_plain), rtol=1e-12, atol=0)
         assert [c.shape[2] for c in code_seg] == [Eg + 1 for _, Eg in seg]
         budgets = np.arange(E + 1)
@@ -220,7 +220,7 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
     for runs in (2, 3):
         seg = cb.budget_segments(add.weight, E, max_segments=runs, min_saving=0.0)
         per = cb.AddableSlots(*(jnp.asarray(x) for x in add._replace(weight=np.zeros_like(add.weight))))
-        W_seg, code_seg = cb.budget_shortest_path_segmented_jit(
+        W_seg, code_seg = cb.budget_shortest_path_segmented(
             jnp.asarray(T.f), jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real), per, jnp.asarray(add.weight),
             jnp.zeros(H, jnp.int64), m=m, E=E, segments=seg, A=1)
         np.testing.assert_allclose(float(T.const) + np.asarray(W_seg), want, rtol=1e-9)
@@ -327,7 +327,7 @@ def test_frontiers_of_stacked_instances_in_one_vmapped_call():
     info = compile_structure(probs[0])
     tab = decomposition_tables(info, probs[0].alpha)
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *[p.params for p in probs])
-    _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
+    _, Lam, K = jax.vmap(centralized_riccati)(batch)
     const, f = jax.vmap(stage_value_tables, in_axes=(0, None, None))(batch, as_jax(info.layout),
                                                                       stage_index(info, tab, Lam, K))
     out = frontier_batch(info, np.asarray(const), np.asarray(f))

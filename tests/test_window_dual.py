@@ -15,7 +15,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax._numerics import as_jax
-from jcco_jax.core.lqr import centralized_riccati_jit
+from jcco_jax.core.lqr import centralized_riccati
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.errors import ProblemError
 from jcco_jax.search import bounded, lagrangian as lag
@@ -30,7 +30,7 @@ IDS = ["sc3", "tb", "release", "singular", "sc-d4", "tb3"]
 def _const(p, info):
     tab = decomposition_tables(info, p.alpha)
     params = as_jax(p.params)
-    _, Lam, K = centralized_riccati_jit(params)
+    _, Lam, K = centralized_riccati(params)
     return float(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[0])
 
 

@@ -14,28 +14,28 @@ Layering: the core imports only :mod:`jcco_jax.problem`, :mod:`jcco_jax.structur
 
 from .digits import digits, digits_to_bits, radix_tables
 from .budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments, budget_shortest_path,
-                     budget_shortest_path_jit, budget_shortest_path_segmented, budget_shortest_path_segmented_jit,
+                     budget_shortest_path_segmented,
                      budget_transition, reconstruct_budget_schedules, slot_weights)
 from .dp import costs_from_tables, reconstruct_schedule, shortest_path
 from .filter import (FilterResult, Stages, channel_gain, cib_filter, filter_step, measured, reference_variances,
                      stage_arrays)
-from .lqr import centralized_riccati, centralized_riccati_jit, lqr_step
+from .lqr import centralized_riccati, lqr_step
 from .riccati import RiccatiResult, riccati, riccati_step, stage_cost, stage_cost_constants, stage_matrices
 from .team import (MAX_SLOTS, DecompositionTables, active_entries, decomposition_tables, max_slots, no_sharing_basis,
-                   restricted_indices, stage_index, stage_value, stage_value_tables, stage_value_tables_jit,
+                   restricted_indices, stage_index, stage_value, stage_value_tables,
                    stage_values_lattice)
 
 __all__ = [
     "digits", "digits_to_bits", "radix_tables",
     "AddableSlots", "addable_slots", "budget_dp_bytes", "budget_segments", "budget_shortest_path",
-    "budget_shortest_path_jit", "budget_shortest_path_segmented", "budget_shortest_path_segmented_jit",
+    "budget_shortest_path_segmented",
     "budget_transition", "reconstruct_budget_schedules", "slot_weights",
     "costs_from_tables", "reconstruct_schedule", "shortest_path",
     "FilterResult", "Stages", "channel_gain", "cib_filter", "filter_step", "measured", "reference_variances",
     "stage_arrays",
-    "centralized_riccati", "centralized_riccati_jit", "lqr_step",
+    "centralized_riccati", "lqr_step",
     "RiccatiResult", "riccati", "riccati_step", "stage_cost", "stage_cost_constants", "stage_matrices",
     "MAX_SLOTS", "DecompositionTables", "active_entries", "decomposition_tables", "max_slots", "no_sharing_basis",
-    "restricted_indices", "stage_index", "stage_value", "stage_value_tables", "stage_value_tables_jit",
+    "restricted_indices", "stage_index", "stage_value", "stage_value_tables",
     "stage_values_lattice",
 ]

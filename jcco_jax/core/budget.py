@@ -36,8 +36,7 @@ from ..structure import InfoStructure
 from .team import DecompositionTables
 
 __all__ = ["slot_weights", "AddableSlots", "addable_slots", "budget_transition", "budget_shortest_path",
-           "budget_shortest_path_jit", "budget_segments", "budget_shortest_path_segmented",
-           "budget_shortest_path_segmented_jit", "reconstruct_budget_schedules", "budget_dp_bytes"]
+           "budget_segments", "budget_shortest_path_segmented", "reconstruct_budget_schedules", "budget_dp_bytes"]
 
 
 def slot_weights(info: InfoStructure, tab: DecompositionTables) -> np.ndarray:
@@ -148,7 +147,7 @@ def _budget_scan(W_end, f, nxt, real, add: AddableSlots, total_weight, cap, m: i
                         reverse=True)
 
 
-def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int, A: int = 1):
+def _budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int, A: int = 1):
     """Backward dynamic program over (slot state, elements left) for every budget at once.
 
     f: (H, 2^m) stage values; nxt, real: (H, m) of
@@ -163,8 +162,8 @@ def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: 
     return W1[0], code
 
 
-#: :func:`budget_shortest_path` jitted (static m, E, A); vmap it over f for many instances.
-budget_shortest_path_jit = jax.jit(budget_shortest_path, static_argnames=("m", "E", "A"))
+#: Jitted (static m, E, A); vmap it over f for many instances.
+budget_shortest_path = jax.jit(_budget_shortest_path, static_argnames=("m", "E", "A"))
 
 
 def budget_segments(total_weight, E: int, max_segments: int = 4, min_saving: float = 0.15):
@@ -227,8 +226,8 @@ def _edge_pad(W, E1: int):
     return jnp.pad(W, ((0, 0), (0, max(0, E1 - W.shape[1]))), mode="edge")
 
 
-def budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int,
-                                   segments, A: int = 1):
+def _budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int,
+                                    segments, A: int = 1):
     """:func:`budget_shortest_path` in runs of times with fewer budget levels (same values).
 
     segments: ((L_1, E_1), ...) from :func:`budget_segments` (static); run g keeps the
@@ -279,9 +278,9 @@ def budget_shortest_path_segmented(f, nxt, real, add: AddableSlots, total_weight
     return _edge_pad(W, E + 1)[0], tuple(codes)
 
 
-#: :func:`budget_shortest_path_segmented` jitted (static m, E, segments, A).
-budget_shortest_path_segmented_jit = jax.jit(budget_shortest_path_segmented,
-                                             static_argnames=("m", "E", "segments", "A"))
+#: Jitted (static m, E, segments, A).
+budget_shortest_path_segmented = jax.jit(_budget_shortest_path_segmented,
+                                         static_argnames=("m", "E", "segments", "A"))
 
 
 def budget_dp_bytes(H: int, m: int, E: int, A: int = 1, m_a: int = 16, segments=None) -> float:

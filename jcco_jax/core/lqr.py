@@ -21,7 +21,7 @@ from .._numerics import RTOL, psd_solve, sym
 from ..problem import Params
 from ..types import Arr, Float
 
-__all__ = ["lqr_step", "centralized_riccati", "centralized_riccati_jit"]
+__all__ = ["lqr_step", "centralized_riccati"]
 
 
 def lqr_step(P_next: Float[Arr, "dx dx"], xs, rtol: float = RTOL):
@@ -36,8 +36,8 @@ def lqr_step(P_next: Float[Arr, "dx dx"], xs, rtol: float = RTOL):
 
 
 
-def centralized_riccati(params: Params, rtol: float = RTOL) -> Tuple[Float[Arr, "H+1 dx dx"], Float[Arr, "H du du"],
-                                                                   Float[Arr, "H du dx"]]:
+def _centralized_riccati(params: Params, rtol: float = RTOL) -> Tuple[Float[Arr, "H+1 dx dx"], Float[Arr, "H du du"],
+                                                                    Float[Arr, "H du dx"]]:
     """P_h (h = 1..H+1), Lambda_h and K_h (h = 1..H): shapes (H+1, dx, dx), (H, du, du), (H, du, dx)."""
     H = params.A.shape[0]
     P_end = params.Q1[H]
@@ -47,5 +47,6 @@ def centralized_riccati(params: Params, rtol: float = RTOL) -> Tuple[Float[Arr, 
 
 
 
-#: :func:`centralized_riccati` jitted once for every caller (one compile cache).
-centralized_riccati_jit = jax.jit(centralized_riccati)
+#: Jitted once for every caller (one compile cache; ``rtol`` static, so a caller inside a
+#: trace passes its tolerance as a constant, as the plain function did).
+centralized_riccati = jax.jit(_centralized_riccati, static_argnames=("rtol",))

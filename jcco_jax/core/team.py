@@ -26,7 +26,7 @@ from ..types import Arr, Float, Int
 
 __all__ = ["MAX_SLOTS", "DecompositionTables", "max_slots", "decomposition_tables", "stage_value",
            "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables",
-           "stage_value_tables_jit", "stage_index", "active_entries"]
+           "stage_index", "active_entries"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
 MAX_SLOTS = 22
@@ -171,15 +171,15 @@ def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL) -> Tupl
     """What every stage problem starts from (pure): the constant tr(P_1 Sigma_1) +
     sum_h tr(P_{h+1} Sigma_{0,h}) (), the no-sharing CIB covariances of Z_h (H, n_Z, n_Z),
     and the centralized Lambda_h (H, du, du), K_h (H, du, dx)."""
-    P, Lam, K = centralized_riccati(params, rtol)
+    P, Lam, K = centralized_riccati(params, rtol=rtol)
     filt = cib_filter(stage_arrays(params, layout), layout, layout.base_mask, rtol=rtol)
     const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
     return const, filt.Sigma[1:], Lam, K
 
 
 
-def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL) -> Tuple[Float[Arr, ""],
-                                                                                        Float[Arr, "H S"]]:
+def _stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL) -> Tuple[Float[Arr, ""],
+                                                                                         Float[Arr, "H S"]]:
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
     Pure and jittable; ``index`` = (ridx, sidx, s_on, fr, fcR, fon) from :func:`stage_index`.
@@ -192,8 +192,8 @@ def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL
 
 
 
-#: :func:`stage_value_tables` jitted once for every caller.
-stage_value_tables_jit = jax.jit(stage_value_tables)
+#: Jitted once for every caller (one compile cache; ``rtol`` static).
+stage_value_tables = jax.jit(_stage_value_tables, static_argnames=("rtol",))
 
 
 def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):

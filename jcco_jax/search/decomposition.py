@@ -34,8 +34,8 @@ from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.digits import radix_tables
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
-from ..core.lqr import centralized_riccati_jit
-from ..core.team import decomposition_tables, stage_index, stage_value_tables_jit
+from ..core.lqr import centralized_riccati
+from ..core.team import decomposition_tables, stage_index, stage_value_tables
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure, compile_structure, require_conditions
@@ -80,8 +80,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     tab = decomposition_tables(info, problem.alpha, prune)
     H, m = tab.real.shape
     params, layout = as_jax(problem.params), as_jax(info.layout)
-    _, Lam, K = centralized_riccati_jit(params)
-    const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
+    _, Lam, K = centralized_riccati(params)
+    const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     best_rest, best, _ = shortest_path(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
     bits = reconstruct_schedule(info, tab, np.asarray(best))
     total = float(const + best_rest)
@@ -111,7 +111,7 @@ def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = 
     info = info or compile_structure(problem)
     tab = decomposition_tables(info, problem.alpha)
     params = as_jax(problem.params)
-    _, Lam, K = centralized_riccati_jit(params)
-    const, f = stage_value_tables_jit(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
+    _, Lam, K = centralized_riccati(params)
+    const, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
     b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, info.n_options))
     return np.asarray(costs_from_tables(const, f, jnp.asarray(tab.contrib), b))

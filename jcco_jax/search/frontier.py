@@ -27,10 +27,10 @@ from ..programs import entry
 from .. import certificate as cert
 from .._numerics import as_jax, x64
 from ..core.budget import (AddableSlots, addable_slots, budget_dp_bytes, budget_segments,
-                           budget_shortest_path_segmented_jit, reconstruct_budget_schedules, slot_weights)
+                           budget_shortest_path_segmented, reconstruct_budget_schedules, slot_weights)
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
-from ..core.lqr import centralized_riccati_jit
-from ..core.team import decomposition_tables, max_slots, stage_index, stage_value_tables_jit
+from ..core.lqr import centralized_riccati
+from ..core.team import decomposition_tables, max_slots, stage_index, stage_value_tables
 from ..errors import ProblemError
 from ..problem import Problem
 from ..schedule import full_sharing_bits, index_to_bits, schedule_count
@@ -164,8 +164,8 @@ class _Tables(NamedTuple):
 def _tables(problem: Problem, info: InfoStructure, prune: bool) -> _Tables:
     tab = decomposition_tables(info, problem.alpha, prune)
     params, layout = as_jax(problem.params), as_jax(info.layout)
-    _, Lam, K = centralized_riccati_jit(params)
-    const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
+    _, Lam, K = centralized_riccati(params)
+    const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     return _Tables(info, tab, const, f, slot_weights(info, tab), tab.real.shape[1])
 
 
@@ -231,7 +231,7 @@ def _frontier_components(T: _Tables, E: int):
     f = jnp.asarray(T.f)
     for (L, Ec), js in groups.items():
         sl = lambda x: jnp.asarray(stack(x, js))                                                 # noqa: E731
-        run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_segmented_jit(
+        run = jax.vmap(lambda f_, n_, r_, p_, pr_, tw_: budget_shortest_path_segmented(
             f_, n_, r_, AddableSlots(p_, pr_, jnp.zeros_like(p_)), tw_, jnp.zeros(L, jnp.int64), m=m, E=Ec,
             segments=segs[(L, Ec)], A=1))
         W1, code = run(sl(f), sl(T.tab.nxt), sl(T.tab.real), sl(add.pos), sl(add.price), sl(add.weight))
@@ -622,7 +622,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
         A = int(step_max.max()) + 1                  # static per structure: one compilation for every cap
     seg = budget_segments(tw, E)
     _require_dp_memory(info, m, E, A, what, m_a=add.pos.shape[1], segments=seg)
-    W1, code = budget_shortest_path_segmented_jit(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
+    W1, code = budget_shortest_path_segmented(T.f, jnp.asarray(T.tab.nxt), jnp.asarray(T.tab.real),
                                                   _jnp_add(add._replace(weight=sw)), jnp.asarray(tw),
                                                   jnp.asarray(cap), m=m, E=E, segments=seg, A=A)
     start = 0 if K is None else min(K, E)
@@ -820,7 +820,7 @@ def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
     _require_dp_memory(info, m, E, 1, "frontier of the instances", m_a=info.agents, copies=len(np.atleast_1d(const)),
                        segments=seg)
     per = _jnp_add(add._replace(weight=np.zeros_like(add.weight)))
-    run = jax.vmap(lambda fs: budget_shortest_path_segmented_jit(fs, jnp.asarray(tab.nxt), jnp.asarray(tab.real), per,
+    run = jax.vmap(lambda fs: budget_shortest_path_segmented(fs, jnp.asarray(tab.nxt), jnp.asarray(tab.real), per,
                                                                  jnp.asarray(add.weight), jnp.zeros(H, jnp.int64),
                                                                  m=m, E=E, segments=seg, A=1))
     W1, best = run(jnp.asarray(f))
