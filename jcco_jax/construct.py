@@ -180,15 +180,7 @@ def from_statespace(
         >>> p.agents, p.obs_dims, p.control_dims
         (2, (1, 1), (1, 1))
     """
-    for attr in ("A", "B", "C", "D", "dt"):
-        if not hasattr(sys, attr):
-            raise ProblemError(f"sys: expected a control.StateSpace, got {type(sys).__name__}")
-    dt = sys.dt
-    if dt is None or dt is False or (not isinstance(dt, bool) and dt == 0):
-        raise ProblemError("sys: a continuous-time system; discretize it first (control.c2d(sys, Ts))")
-    A, B, Cm, D = (np.asarray(getattr(sys, k), np.float64) for k in ("A", "B", "C", "D"))
-    if D.size and np.any(D != 0):
-        raise ProblemError("sys: the feedthrough D is nonzero; the model measures y = C x + v (D = 0)")
+    A, B, Cm = _discrete_system(sys)
     nu, ny = B.shape[1], Cm.shape[0]
     in_labels = list(getattr(sys, "input_labels", [f"u[{k}]" for k in range(nu)]))
     out_labels = list(getattr(sys, "output_labels", [f"y[{k}]" for k in range(ny)]))
@@ -207,6 +199,20 @@ def from_statespace(
         A, B[:, pin], Cm[pout, :], control_dims=[len(g) for g in gin], obs_dims=[len(g) for g in gout],
         W=W, V=Vm[np.ix_(pout, pout)], Q=Q, R=Rm[np.ix_(pin, pin)], Sigma_1=Sigma_1, horizon=horizon,
         baseline=baseline, alpha=alpha, Q_final=Q_final, name=name)
+
+
+def _discrete_system(sys):
+    """(A, B, C) of a discrete-time state-space system without feedthrough."""
+    for attr in ("A", "B", "C", "D", "dt"):
+        if not hasattr(sys, attr):
+            raise ProblemError(f"sys: expected a control.StateSpace, got {type(sys).__name__}")
+    dt = sys.dt
+    if dt is None or dt is False or (not isinstance(dt, bool) and dt == 0):
+        raise ProblemError("sys: a continuous-time system; discretize it first (control.c2d(sys, Ts))")
+    A, B, Cm, D = (np.asarray(getattr(sys, k), np.float64) for k in ("A", "B", "C", "D"))
+    if D.size and np.any(D != 0):
+        raise ProblemError("sys: the feedthrough D is nonzero; the model measures y = C x + v (D = 0)")
+    return A, B, Cm
 
 
 def _square(x, d: int, key: str) -> np.ndarray:
