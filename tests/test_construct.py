@@ -171,7 +171,8 @@ STATESPACE_MISTAKES = [
     (dict(inputs="u1"), "inputs: expected one entry per agent (a list; an entry: an index, a name or a list of "
                         "them), got str"),
     (dict(horizon=0), "horizon: must be an integer >= 1, got 0"),
-    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2)"),
+    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                        "the state dimension is 3, from A of shape (3, 3)"),
 ]
 
 
@@ -308,20 +309,24 @@ def test_issue_habits_are_handled_or_refused_in_one_line():
 
 
 CONSTRUCTOR_MISTAKES = [
-    (dict(B=np.ones((3, 2))), "B: expected a 3x3 matrix, got shape (3, 2)"),
-    (dict(B=np.ones(3)), "B: expected a 3x3 matrix, got shape (3,)"),
-    (dict(C=np.ones((2, 3))), "C: expected a 3x3 matrix, got shape (2, 3)"),
+    (dict(B=np.ones((3, 2))), "B: expected a 3x3 matrix, got shape (3, 2): 2 columns, but control_dims [1, 1, 1] "
+                              "sum to 3"),
+    (dict(B=np.ones(3)), "B: expected a 3x3 matrix, got shape (3,): rows: the state dimension is 3, from A of shape (3, 3); "
+                         "columns: control_dims [1, 1, 1] sum to 3"),
+    (dict(C=np.ones((2, 3))), "C: expected a 3x3 matrix, got shape (2, 3): 2 rows, but obs_dims [1, 1, 1] sum to 3"),
     (dict(V=np.ones(3)), "V: expected a 3x3 covariance matrix, got a vector of shape (3,) "
                          "(for independent components write np.diag(v))"),
     (dict(V=-np.eye(3)), "V (every time), agent 1: matrix is not positive semidefinite (smallest eigenvalue -1)"),
-    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2)"),
+    (dict(W=np.eye(2)), "W: expected a 3x3 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                        "the state dimension is 3, from A of shape (3, 3)"),
     (dict(A=np.ones((3, 2))), "A: expected a square matrix, or one per time (H, dx, dx), got shape (3, 2)"),
     (dict(A=np.ones((2, 3, 3, 3))), "A: expected a square matrix, or one per time (H, dx, dx), got shape (2, 3, 3, 3)"),
     (dict(A=[[1.0, 0.0], [0.0]]), "A: expected an array of numbers, got [[1.0, 0.0], [0.0]]"),
     (dict(A=np.full((3, 3), np.nan)), "A: entries must be finite"),
     (dict(Q=np.eye(3) + np.eye(3, k=1)), "Q (every time): matrix is not symmetric"),
     (dict(Q=np.eye(3) - 2), "Q (every time): matrix is not positive semidefinite (smallest eigenvalue -5)"),
-    (dict(control_dims=[1, 1, 2]), "B: expected a 3x4 matrix, got shape (3, 3)"),
+    (dict(control_dims=[1, 1, 2]), "B: expected a 3x4 matrix, got shape (3, 3): 3 columns, but control_dims "
+                                   "[1, 1, 2] sum to 4"),
     (dict(control_dims=[1, 1]), "control_dims: expected 3 integers (one per agent, as obs_dims), got 2"),
     (dict(obs_dims=[1, 0, 2]), "obs_dims: expected one integer >= 1 per agent, got [1, 0, 2]"),
     (dict(obs_dims="abc"), "obs_dims: expected one integer >= 1 per agent, got ['a', 'b', 'c']"),
@@ -590,3 +595,29 @@ def test_own_system_snippets_run_as_written(tmp_path, monkeypatch, capsys):
     pc = control_globals["problem"]
     chex.assert_trees_all_equal(pc.params, saved.params)                     # the same plant both ways
     assert pc.name == "chain" and control_globals["K"].A.shape[0] == 6
+
+
+def test_a_shape_mistake_names_both_sides_of_the_disagreement():
+    """A mistyped 3x3 A (the system has 2 states): the message on B says that its rows
+    disagree with the state dimension, and that the state dimension came from A."""
+    kw = dict(control_dims=[1, 1], obs_dims=[1, 1], W=np.eye(2), V=np.eye(2), Q=np.eye(2), R=np.eye(2),
+              Sigma_1=np.eye(2), horizon=3)
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.from_matrices(0.9 * np.eye(3), np.eye(2), np.eye(2), **kw)
+    assert str(e.value) == ("B: expected a 3x2 matrix, got shape (2, 2): 2 rows, but the state dimension is 3, "
+                            "from A of shape (3, 3)")
+    with pytest.raises(ProblemError) as e:                       # the per-time form names the time too
+        jcco_jax.from_matrices(np.repeat(0.9 * np.eye(2)[None], 3, 0), np.eye(2), np.ones((3, 2)), **kw)
+    assert str(e.value) == "C: expected a 2x2 matrix, got shape (3, 2): 3 rows, but obs_dims [1, 1] sum to 2"
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.time_invariant_problem(A=0.9 * np.eye(3), B=[np.ones((2, 1)), np.ones((3, 1))], E=[np.ones(3)] * 2,
+                                        Sigma_0=np.eye(3), Sigma_obs=[1.0, 1.0], Q1=np.eye(3), Q2=np.eye(2),
+                                        Sigma_1=np.eye(3), baseline="one_step_delay", alpha=0.1, horizon=3)
+    assert str(e.value) == ("B, agent 1: expected a 3xd matrix, got shape (2, 1): 2 rows, but the state "
+                            "dimension is 3, from A of shape (3, 3)")
+    with pytest.raises(ProblemError) as e:
+        jcco_jax.time_invariant_problem(A=0.9 * np.eye(2), B=[np.ones((2, 1))] * 2, E=[np.ones((2, 2)), np.ones(2)],
+                                        Sigma_0=np.eye(2), Sigma_obs=[1.0, np.eye(2)], Q1=np.eye(2), Q2=np.eye(3),
+                                        Sigma_1=np.eye(2), baseline="one_step_delay", alpha=0.1, horizon=3)
+    assert str(e.value) == ("Sigma_obs, agent 2: expected a 1x1 matrix, got shape (2, 2): 2 rows and 2 columns, but "
+                            "d_y^2 is 1, the rows of E, agent 2")
