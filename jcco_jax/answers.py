@@ -8,7 +8,7 @@ docs/format.md), ``jcco-stationary/1`` (docs/stationary.md), ``jcco-relax/1``.
 from __future__ import annotations
 
 import json
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .structure import InfoStructure, compile_structure
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
            "policy_recursion_json", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
-           "wrap_items", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
+           "wrap_items", "Hints", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
 
 SOLUTION_FORMAT = "jcco-solution/1"
 STATIONARY_FORMAT = "jcco-stationary/1"
@@ -63,7 +63,8 @@ def certificate_json(lower: float, value: float) -> Dict[str, Any]:
 
 
 def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
-    """The spec's ``jcco solve --json`` answer."""
+    """The spec's ``jcco-solution/1`` answer (docs/format.md); ``all_schedules``: every
+    schedule's costs too (needs ``solve(keep_all=True)``)."""
     info = sol.info
     out = {
         "format": SOLUTION_FORMAT,
@@ -242,21 +243,48 @@ def _pct(x: float, ref: float) -> str:
     return f"{x / abs(ref):.2%}" if ref else "-"
 
 
-def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WIDTH) -> str:
-    """The readable report of ``jcco solve``: problem summary, costs and bound, the value of
-    communication, the schedule as an agent x time grid (:func:`schedule_grid`) and, with
-    ``policy``, the strategy's gains (both dense forms where computed, terms below
-    :data:`SMALL_GAIN` left out; the recursive form where computed).  No line is wider than
-    ``width`` (except a single term longer than a line)."""
+class Hints(NamedTuple):
+    """Where the readable report points its reader for more, in the caller's words.  The
+    defaults name the library's calls; the ``jcco`` command passes its flags
+    (:data:`jcco_jax.cli.translate.CLI_HINTS`)."""
+
+    full_answer: str = "solution_json()"          #: every gain and every bit
+    gains: str = "solution_report(policy=True)"   #: the strategy's gains printed in the report
+    no_policy: str = "solve(policy=False)"        #: how the strategy came to be skipped
+
+
+def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WIDTH,
+                    hints: Hints = Hints()) -> str:
+    """The readable report of a :class:`~jcco_jax.solve.Solution`: problem summary, costs and
+    bound, the value of communication, the schedule as an agent x time grid
+    (:func:`schedule_grid`) and, with ``policy``, the strategy's gains (both dense forms
+    where computed, terms below :data:`SMALL_GAIN` left out; the recursive form where
+    computed).  No line is wider than ``width`` (except a single term longer than a line).
+    ``hints``: how the reader asks for more (:class:`Hints`; the CLI passes its flags)."""
     p, info = sol.problem, sol.info
     base = p.baseline_dict
     bname = base.get("structure", "release table")
     if "delay" in base:
         bname += f" (delay {base['delay']})"
-    shares = [o for b, o in zip(sol.bits, info.options) if b]
-    elements = sum(info.obs_dims[o.agent - 1] for o in shares)
-    full_bits = full_sharing_bits(info)
-    full_elements = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(full_bits, info.options) if b))
+    lines = [
+        f"problem: {p.name or '(unnamed)'}",
+        f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
+        f"d_u = {_dims_text(p.control_dims)}",
+        f"  baseline {bname}; {_alpha_text(p.alpha)}",
+        f"  sharing options k = {info.n_options}; schedules covered: {_count_text(sol.search.evaluated)} "
+        f"({sol.search.method_text}, {sol.search.seconds:.2f} s)",
+        "",
+    ]
+    lines += _cost_lines(sol) + [""] + _schedule_lines(sol, width, hints)
+    lines += [""] + _strategy_lines(sol, policy, width, hints)
+    return "\n".join(lines)
+
+
+def _cost_lines(sol: Solution) -> List[str]:
+    """The report's costs, bound and value of communication."""
+    info = sol.info
+    elements = sum(info.obs_dims[o.agent - 1] for b, o in zip(sol.bits, info.options) if b)
+    full_elements = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(full_sharing_bits(info), info.options) if b))
     bound = bound_json(sol.search)
     full_total = full_sharing_total(sol)
     none_total = sol.search.no_sharing_control
@@ -267,14 +295,7 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         return _cost_text(x, scale, w)
 
     lower = "none" if bound["lower"] is None else num(bound["lower"], 14)
-    lines = [
-        f"problem: {p.name or '(unnamed)'}",
-        f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
-        f"d_u = {_dims_text(p.control_dims)}",
-        f"  baseline {bname}; {_alpha_text(p.alpha)}",
-        f"  sharing options k = {info.n_options}; schedules covered: {_count_text(sol.search.evaluated)} "
-        f"({sol.search.method_text}, {sol.search.seconds:.2f} s)",
-        "",
+    return [
         "costs:",
         f"  optimal total J  {num(sol.total_cost, 14)}  = control c~_0 {num(sol.control_cost)} + communication "
         f"{num(sol.communication_cost)} ({elements} elements)",
@@ -293,34 +314,38 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         "sharing;",
         f"  free communication would lower the control cost by at most {num(none_total - full_ctrl)} "
         f"({_pct(none_total - full_ctrl, none_total)})",
-        "",
-        f"optimal schedule: {len(shares)} of {len(info.choice_obs)} observations shared "
-        f"(agent x label time t of Y_{{i,t}})",
     ]
+
+
+def _schedule_lines(sol: Solution, width: int, hints: Hints) -> List[str]:
+    """The report's optimal schedule: the agent x time grid, the shares and the bits."""
+    info = sol.info
+    shares = [o for b, o in zip(sol.bits, info.options) if b]
+    lines = [f"optimal schedule: {len(shares)} of {len(info.choice_obs)} observations shared "
+             f"(agent x label time t of Y_{{i,t}})"]
     lines += wrap_items(GRID_LEGEND.split("; "), width=width, sep="; ")
-    cells = np.vectorize(_grid_char, otypes=[object])(schedule_grid(info, sol.bits)) if p.horizon else None
+    cells = np.vectorize(_grid_char, otypes=[object])(schedule_grid(info, sol.bits)) if sol.problem.horizon else None
     lines += grid_lines(cells, width=width)
     if shares:
         items = [f"Y_{{{o.agent},{o.label_time}}} at {o.share_time}" for o in shares[:60]]
         if len(shares) > 60:
-            items.append(f"... ({len(shares)} in all: --json)")
+            items.append(f"... ({len(shares)} in all: {hints.full_answer})")
         lines += ["", "  shares (observation at share time):"] + wrap_items(items, width=width, indent="    ")
     bits = "".join(str(int(b)) for b in sol.bits) or "(none)"
     lines.append(f"  bits: {bits}" if len(bits) + 8 <= width else
-                 f"  bits: {len(bits)} (the optimal.bits of --json, in the order of sharing_options)")
-    lines += [""] + _strategy_lines(sol, policy, width)
-    return "\n".join(lines)
+                 f"  bits: {len(bits)} (the optimal.bits of {hints.full_answer}, in the order of sharing_options)")
+    return lines
 
 
-def _strategy_lines(sol: Solution, policy: bool, width: int) -> List[str]:
+def _strategy_lines(sol: Solution, policy: bool, width: int, hints: Hints) -> List[str]:
     p, info = sol.problem, sol.info
     forms = (["expanded and observation forms"] if sol.policy is not None else []) + \
             (["recursive form"] if sol.recursion is not None else [])
     if not forms:
-        return ["control strategy: not computed (--no-policy)"]
+        return [f"control strategy: not computed ({hints.no_policy})"]
     if not policy:
-        return [f"control strategy: {' and '.join(forms)} computed; --policy prints the gains, "
-                "--json gives every gain"]
+        return [f"control strategy: {' and '.join(forms)} computed; {hints.gains} prints the gains, "
+                f"{hints.full_answer} gives every gain"]
     out: List[str] = []
     if sol.policy is not None:
         out.append("optimal control strategy (expanded form: the CIB mean over the common information; "
@@ -335,7 +360,7 @@ def _strategy_lines(sol: Solution, policy: bool, width: int) -> List[str]:
             out += _equation(" " * len(head), obs, "(observation form)", width)
         if omitted:
             out.append(f"  ({omitted} terms with every gain entry below {SMALL_GAIN:g} in magnitude left out; "
-                       "--json gives every gain)")
+                       f"{hints.full_answer} gives every gain)")
     elif sol.recursion is not None:
         out.append(f"  (the dense tables would need about {fmt_bytes(dense_policy_bytes(info, sol.bits))}: "
                    "the recursive form only)")
@@ -345,7 +370,8 @@ def _strategy_lines(sol: Solution, policy: bool, width: int) -> List[str]:
             out.append("")
         out += ["optimal control strategy, recursive form:",
                 "  U_{i,h} = common gain . Theta_h + sum over agent i's private Y of gain Y~, Y~ = Y - E[Y | C_h];",
-                "  Theta_h = E[Z_h | C_h], updated by the CIB filter (its gains: --json, policy_recursion)"]
+                f"  Theta_h = E[Z_h | C_h], updated by the CIB filter (its gains: {hints.full_answer}, "
+                "policy_recursion)"]
         for tm in rj["times"]:
             comps = ["X"] + [f"Y_{{{c['agent']},{c['time']}}}" for c in tm["estimate"][1:]]
             out += wrap_items([f"h = {tm['time']}: Z_h = [" + "; ".join(comps) + "]"], width=width)
@@ -424,7 +450,7 @@ def stationary_report(r: StationaryResult) -> str:
 
 
 def relax_json(info: InfoStructure, r: RelaxResult, exact=None) -> dict:
-    """The ``jcco relax --json`` answer; ``exact`` (a SearchResult) adds the comparison."""
+    """The ``jcco-relax/1`` answer; ``exact`` (a SearchResult) adds the comparison."""
     out = {
         "format": RELAX_FORMAT,
         "sharing_options": [o.as_dict() for o in info.options],
@@ -470,7 +496,7 @@ def relax_report(problem: Problem, info: InfoStructure, r: RelaxResult, exact=No
 
 
 def closed_loop_json(info: InfoStructure, r: ClosedLoopResult, max_entries: int = 512) -> dict:
-    """The ``closed_loop`` object of ``jcco solve --closed-loop``."""
+    """The ``closed_loop`` object of a ``jcco-solution/1`` answer (:func:`~jcco_jax.closed_loop.closed_loop_solve`)."""
     entries = sorted(r.rule.items(), key=lambda kv: (kv[0][0], len(kv[0][1]), kv[0][1]))
     return {
         "total_cost": r.total_cost,
@@ -562,7 +588,7 @@ def _frontier_bound(value: float, lower: float, proven: bool) -> Dict[str, Any]:
 
 
 def frontier_json(info: InfoStructure, fr, name: str = "") -> Dict[str, Any]:
-    """The ``jcco frontier --json`` answer (every key in docs/frontier.md)."""
+    """The ``jcco-frontier/1`` answer (every key in docs/frontier.md)."""
     def shares(bits):
         return [o.as_dict() for b, o in zip(bits, info.options) if b]
 

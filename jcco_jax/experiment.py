@@ -191,9 +191,9 @@ def _parse_seeds(spec) -> List[int]:
             else:
                 out.append(int(part))
     except ValueError:
-        raise ProblemError(f"--seeds: expected a list like 1-10 or 1,3,5, got {spec!r}") from None
+        raise ProblemError(f"seeds=: expected a list like 1-10 or 1,3,5, got {spec!r}") from None
     if not out:
-        raise ProblemError(f"--seeds: no seeds in {spec!r}")
+        raise ProblemError(f"seeds=: no seeds in {spec!r}")
     return out
 
 
@@ -207,17 +207,9 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
                    frontier: bool = False) -> List[ExperimentRow]:
     """Exact optima for every (structure, seed, alpha); writes results.csv, problems/, figures.
 
-    With ``relax`` the relaxation study runs too: for every (structure, alpha) the gradient
-    search of :func:`relax_search_batch` (vmapped over the seeds; ``relax_options`` are its
-    keyword arguments) is compared with the exact optimum; writes relax.csv,
-    relax_gaps.png and relax_curves.png, and appends :class:`RelaxRow` s to ``relax_rows``.
     The seeds are split over ``devices`` local devices (default all; after
-    ``jax.distributed.initialize`` every device of every process).
-    With ``frontier`` every instance's exact Pareto frontier (least control cost per number
-    of shared elements, one attaining schedule each: :func:`~jcco_jax.search.frontier.frontier_batch`,
-    vmapped over the seeds on the same stage tables) goes to frontiers.csv, and the
-    frontiers per structure to frontiers.png.
-    Every file is written whole or not at all (temporary file + rename).
+    ``jax.distributed.initialize`` every device of every process).  Every file is written
+    whole or not at all (temporary file + rename).
 
     Args:
         out_dir: the folder written (results.csv, problems/, figures).
@@ -228,9 +220,14 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         figures: draw Figures 1-2 (needs matplotlib).
         progress: show progress (default: on a terminal).
         dims: (d_x, d_y, d_u) of the random instances.
-        relax, relax_options, relax_rows: the relaxation study.
+        relax, relax_options, relax_rows: the relaxation study: for every (structure, alpha)
+            the gradient search of :func:`relax_search_batch` (vmapped over the seeds;
+            ``relax_options``: its keyword arguments) against the exact optimum; writes
+            relax.csv, relax_gaps.png, relax_curves.png; appends :class:`RelaxRow` s to ``relax_rows``.
         devices: local devices for the seeds.
-        frontier: also every instance's frontier.
+        frontier: also every instance's exact Pareto frontier (least control cost per number of
+            shared elements: :func:`~jcco_jax.search.frontier.frontier_batch`, vmapped over the
+            seeds on the same stage tables) to frontiers.csv, per structure to frontiers.png.
 
     Returns:
         One :class:`ExperimentRow` per (structure, seed, alpha).
@@ -242,95 +239,154 @@ def run_experiment(out_dir: str, structures: Sequence[str] = STRUCTURES, agents:
         >>> len(rows), rows[0].structure
         (1, 'one_step_delay')
     """
-    import sys
     seeds = _parse_seeds(seeds)
-    dx, dy, du = dims
-    for s in structures:
-        if s not in STRUCTURES:
-            raise ProblemError(f"--structures: {structure_hint(s).replace(', or a release table', '')}")
-    if any(a < 0 for a in alphas):
-        raise ProblemError("--alpha: prices must be >= 0")
+    _check_names(structures, alphas)
     os.makedirs(os.path.join(out_dir, "problems"), exist_ok=True)
-    show = sys.stderr.isatty() if progress is None else progress
-    bar = None
-    if show:
-        from tqdm import tqdm
-        bar = tqdm(total=len(structures) * len(seeds), desc="instances", file=sys.stderr, leave=False)
-    rows: List[ExperimentRow] = []
-    relaxed: list = [] if relax_rows is None else relax_rows
-    fig2: Dict[str, dict] = {}
-    fronts: Dict[str, tuple] = {}
+    bar = _progress_bar(progress, len(structures) * len(seeds))
+    out = _Outputs([], [] if relax_rows is None else relax_rows, {}, {})
+    relax_kw = dict(devices=devices, **(relax_options or {})) if relax else None
     for structure in structures:
-        H = horizon or PAPER_HORIZON[structure]
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-        batch = _random_params_batch(keys, structure, agents, H, dx, dy, du)      # seeds stacked
-        first = _problem(jax.tree_util.tree_map(lambda a: a[0], batch), structure, agents, delay, alphas[0],
-                         "", dy, du)
-        require_conditions(first)
-        info = compile_structure(first)
-        tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
-        layout = as_jax(info.layout)
-        _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
-        index = stage_index(info, tab, Lam, K)                                   # union over seeds
-        const, f = _seed_tables(batch, layout, index, devices)       # NumPy (S,), (S, H, 2^m)
-        H_, m = tab.real.shape
-        for a in alphas:
-            alpha_probs, alpha_rows = [], []
-            price = jnp.asarray(tab.price) * a
-            rest, best, _ = jax.vmap(lambda fs: shortest_path(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(f)
-            rest, best = np.asarray(rest), np.asarray(best)
-            for si, seed in enumerate(seeds):
-                bits = reconstruct_schedule(info, tab, best[si])
-                sigma = bits @ tab.contrib
-                control = float(const[si] + f[si][np.arange(H_), sigma].sum())
-                shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))
-                comm = float(a * shared)
-                if not cert.agree(control + comm, const[si] + rest[si]):
-                    raise ProblemError("numerical failure: the experiment's dynamic program and its schedule disagree")
-                rel = os.path.join("problems", f"{structure}-n{agents}-H{H}-seed{seed}-alpha{a:g}.json")
-                prob = _problem(jax.tree_util.tree_map(lambda x: x[si], batch), structure, agents, delay, a,
-                                f"{structure} n={agents} H={H} seed={seed} alpha={a:g}", dy, du)
-                write_atomic(os.path.join(out_dir, rel), dumps(problem_to_dict(prob)))
-                rows.append(ExperimentRow(structure, seed, float(a), control + comm, control, comm, shared,
-                                          "".join(str(int(b)) for b in bits), rel))
-                alpha_probs.append(prob)
-                alpha_rows.append(rows[-1])
-            if relax:
-                relaxed.extend(_relax_rows(alpha_probs, alpha_rows, info.n_options,
-                                           dict(devices=devices, **(relax_options or {}))))
-        if structure in ("one_step_delay", "one_direction_one_step_delay"):
-            fig2[structure] = {"seed": seeds[0], "by_count": best_cost_by_count(info, tab, float(const[0]), f[0])}
-        if frontier:
-            from .search.frontier import frontier_batch
-            fronts[structure] = (H, frontier_batch(info, const, f))
+        t = _structure_tables(structure, agents, horizon or PAPER_HORIZON[structure], delay, alphas[0], seeds,
+                              dims, devices)
+        _study(out_dir, t, alphas, seeds, relax_kw, frontier, out)
         if bar is not None:
             bar.update(len(seeds))
     if bar is not None:
         bar.close()
+    _write_outputs(out_dir, out, structures, alphas, seeds, agents, relax, figures)
+    return out.rows
+
+
+def _check_names(structures: Sequence[str], alphas: Sequence[float]) -> None:
+    for s in structures:
+        if s not in STRUCTURES:
+            raise ProblemError(f"structures=: {structure_hint(s).replace(', or a release table', '')}")
+    if any(a < 0 for a in alphas):
+        raise ProblemError("alphas=: prices must be >= 0")
+
+
+def _progress_bar(progress: Optional[bool], total: int):
+    """A tqdm bar on standard error (default: where it is a terminal), or None."""
+    import sys
+    if not (sys.stderr.isatty() if progress is None else progress):
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc="instances", file=sys.stderr, leave=False)
+
+
+class _Outputs(NamedTuple):
+    """What the experiment collects for its files: rows, relaxation rows, Figure 2's data and
+    the frontiers (structure -> (H, frontiers))."""
+
+    rows: List[ExperimentRow]
+    relaxed: list
+    fig2: Dict[str, dict]
+    fronts: Dict[str, tuple]
+
+
+class _Tables(NamedTuple):
+    """One structure's instances (seeds stacked) and their stage tables at unit prices."""
+
+    structure: str
+    agents: int
+    H: int
+    delay: int
+    dims: tuple
+    batch: Params
+    info: InfoStructure
+    tab: object
+    const: np.ndarray        # (S,)
+    f: np.ndarray            # (S, H, 2^m)
+
+
+def _structure_tables(structure: str, agents: int, H: int, delay: int, alpha: float, seeds, dims,
+                      devices) -> _Tables:
+    dx, dy, du = dims
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    batch = _random_params_batch(keys, structure, agents, H, dx, dy, du)      # seeds stacked
+    first = _problem(jax.tree_util.tree_map(lambda a: a[0], batch), structure, agents, delay, alpha, "", dy, du)
+    require_conditions(first)
+    info = compile_structure(first)
+    tab = decomposition_tables(info, (1.0,) * agents)                         # unit prices
+    layout = as_jax(info.layout)
+    _, Lam, K = jax.vmap(centralized_riccati_jit)(batch)
+    index = stage_index(info, tab, Lam, K)                                   # union over seeds
+    const, f = _seed_tables(batch, layout, index, devices)
+    return _Tables(structure, agents, H, delay, tuple(dims), batch, info, tab, const, f)
+
+
+def _study(out_dir: str, t: _Tables, alphas, seeds, relax_kw: Optional[dict], frontier: bool,
+           out: _Outputs) -> None:
+    """Every alpha's optima of one structure (and the relaxation study), Figure 2's data and
+    the frontiers, collected in ``out``; each instance's problem file written."""
+    for a in alphas:
+        probs, rows = _alpha_rows(out_dir, t, a, seeds)
+        out.rows.extend(rows)
+        if relax_kw is not None:
+            out.relaxed.extend(_relax_rows(probs, rows, t.info.n_options, relax_kw))
+    if t.structure in ("one_step_delay", "one_direction_one_step_delay"):
+        out.fig2[t.structure] = {"seed": seeds[0], "by_count": best_cost_by_count(t.info, t.tab, float(t.const[0]),
+                                                                                  t.f[0])}
+    if frontier:
+        from .search.frontier import frontier_batch
+        out.fronts[t.structure] = (t.H, frontier_batch(t.info, t.const, t.f))
+
+
+def _alpha_rows(out_dir: str, t: _Tables, a: float, seeds):
+    """(problems, rows) of every seed at price ``a``: the shortest path on the stage tables,
+    checked against its schedule's cost; each instance's problem file written."""
+    info, tab, H_, m = t.info, t.tab, t.tab.real.shape[0], t.tab.real.shape[1]
+    _, dy, du = t.dims
+    price = jnp.asarray(tab.price) * a
+    rest, best, _ = jax.vmap(lambda fs: shortest_path(fs, price, jnp.asarray(tab.nxt), jnp.asarray(tab.real), m))(t.f)
+    rest, best = np.asarray(rest), np.asarray(best)
+    probs, rows = [], []
+    for si, seed in enumerate(seeds):
+        bits = reconstruct_schedule(info, tab, best[si])
+        sigma = bits @ tab.contrib
+        control = float(t.const[si] + t.f[si][np.arange(H_), sigma].sum())
+        shared = int(sum(info.obs_dims[o.agent - 1] for b, o in zip(bits, info.options) if b))
+        comm = float(a * shared)
+        if not cert.agree(control + comm, t.const[si] + rest[si]):
+            raise ProblemError("numerical failure: the experiment's dynamic program and its schedule disagree")
+        name = f"{t.structure}-n{t.agents}-H{t.H}-seed{seed}-alpha{a:g}"
+        rel = os.path.join("problems", f"{name}.json")
+        prob = _problem(jax.tree_util.tree_map(lambda x: x[si], t.batch), t.structure, t.agents, t.delay, a,
+                        f"{t.structure} n={t.agents} H={t.H} seed={seed} alpha={a:g}", dy, du)
+        write_atomic(os.path.join(out_dir, rel), dumps(problem_to_dict(prob)))
+        rows.append(ExperimentRow(t.structure, seed, float(a), control + comm, control, comm, shared,
+                                  "".join(str(int(b)) for b in bits), rel))
+        probs.append(prob)
+    return probs, rows
+
+
+def _write_outputs(out_dir: str, out: _Outputs, structures, alphas, seeds, agents: int, relax: bool,
+                   figures: bool) -> None:
+    """results.csv, frontiers.csv, relax.csv and the figures."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(_CSV_COLUMNS)
-    for r in rows:
+    for r in out.rows:
         w.writerow([r.structure, r.seed, f"{r.alpha:g}", repr(r.total_cost), repr(r.control_cost),
                     repr(r.communication_cost), r.shared_elements, r.schedule, r.problem])
     write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
-    if fronts:
-        _write_frontiers(fronts, seeds, agents, alphas[0], os.path.join(out_dir, "frontiers.csv"))
+    if out.fronts:
+        _write_frontiers(out.fronts, seeds, agents, alphas[0], os.path.join(out_dir, "frontiers.csv"))
         if figures:
             from .figures import frontier_grid
             frontier_grid({s: [(np.r_[b.elements, b.elements[-1] + 1], np.r_[b.control, b.control[-1]])
-                               for b in fr] for s, (_, fr) in fronts.items()}, os.path.join(out_dir, "frontiers.png"))
+                               for b in fr] for s, (_, fr) in out.fronts.items()},
+                          os.path.join(out_dir, "frontiers.png"))
     if relax:
-        write_relax_csv(relaxed, os.path.join(out_dir, "relax.csv"))
+        write_relax_csv(out.relaxed, os.path.join(out_dir, "relax.csv"))
     if figures:
         from .figures import figure1, figure2, relax_curves, relax_gaps
-        figure1(rows, os.path.join(out_dir, "figure1.png"), structures, alphas)
-        if fig2:
-            figure2(fig2, os.path.join(out_dir, "figure2.png"))
+        figure1(out.rows, os.path.join(out_dir, "figure1.png"), structures, alphas)
+        if out.fig2:
+            figure2(out.fig2, os.path.join(out_dir, "figure2.png"))
         if relax:
-            relax_gaps(relaxed, os.path.join(out_dir, "relax_gaps.png"))
-            relax_curves(relaxed, os.path.join(out_dir, "relax_curves.png"))
-    return rows
+            relax_gaps(out.relaxed, os.path.join(out_dir, "relax_gaps.png"))
+            relax_curves(out.relaxed, os.path.join(out_dir, "relax_curves.png"))
 
 
 @functools.lru_cache(maxsize=8)

@@ -1,6 +1,7 @@
 """Figures (matplotlib's object API: no global state; matplotlib is imported only when a
-figure is drawn): the paper's Figures 1 and 2 from an experiment, the relaxation study, and
-the schedule and cost split of ``jcco solve --plot`` / ``jcco stationary --plot``."""
+figure is drawn): the paper's Figures 1 and 2 from an experiment, the relaxation study, the
+schedule and cost split of a solution (:func:`plot_solution`) or a stationary result
+(:func:`plot_stationary`), and the trade-off curves of a frontier."""
 
 from __future__ import annotations
 
@@ -153,7 +154,7 @@ def relax_curves(rows, path: str, count: int = 4) -> None:
     _save(fig, path)
 
 
-# ----------------------------------------------------------------------------- jcco solve / stationary --plot
+# ----------------------------------------------------------------------------- a solution's or stationary result's schedule
 
 #: schedule cell categories drawn by :func:`make_schedule_figure`, in order: (label, colour)
 CELL_CATEGORIES = (("common at once by the baseline (nothing to decide)", "#9e9e9e"),
@@ -218,6 +219,13 @@ def make_schedule_figure(grid, costs: Sequence[tuple], title: str = "",
     ax.set_title((title + "\n" if title else "") + f"optimal schedule: {shared} {noun} shared", fontsize=10)
     ax.legend(handles=[Patch(facecolor=c, edgecolor="0.4", label=lab) for lab, c in CELL_CATEGORIES], fontsize=8,
               loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    _draw_costs(axc, costs, bound)
+    return fig, cats
+
+
+def _draw_costs(axc, costs: Sequence[tuple], bound: Optional[float]) -> None:
+    """The cost split of :func:`make_schedule_figure`: one stacked bar per ``(label, control,
+    communication)``, the bound dashed where it is below the first (the optimum)."""
     labels = [c[0] for c in costs]
     ctrl = np.array([c[1] for c in costs], dtype=float)
     comm = np.array([c[2] for c in costs], dtype=float)
@@ -238,7 +246,6 @@ def make_schedule_figure(grid, costs: Sequence[tuple], title: str = "",
     axc.set_xlabel("cost (cost units; axis starts at 90% of the least control cost)")
     axc.set_title("cost split: control + communication", fontsize=10)
     axc.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-    return fig, cats
 
 
 def _release_labels(release, n: int) -> List[str]:

@@ -1,9 +1,11 @@
 """What a search or a table would cost, estimated before it is built, and one-line refusals.
 
 Every estimate here is an estimate (stated as such in the messages): bytes from the array
-shapes the computation allocates, seconds from rates measured on this project's 2-core CPU
-machine (README, Performance; an accelerator is assumed 50x faster for the exhaustive
-search).  The memory budget is 75% of the memory the operating system reports available
+shapes the computation allocates, seconds from per-operation rates calibrated by the
+benchmarks on a CPU (README, Performance; an accelerator is assumed 50x faster for the
+exhaustive search), so that a refusal errs only on runs that would take hours.  A refusal
+names what to change as the API's arguments (``method='bounded'``); the CLI prints those
+as its flags.  The memory budget is 75% of the memory the operating system reports available
 (``MemAvailable``, or the container's limit), or ``JCCO_MEMORY_LIMIT`` (bytes, or with a K/M/G suffix) where set.
 """
 
@@ -101,7 +103,8 @@ def require_structure_fits(problem) -> None:
 def decomposition_estimate(info: InfoStructure) -> Estimate:
     """The decomposition's tables: H x 2^m stage problems; the subset-lattice build holds
     about 3 x 2^b covariances of size (r + (m - b) d)^2 at level b, and the dynamic program
-    three (H, 2^m) tables.  Time: 1e-8 s x H x 2^m x r^2 (79 s measured for m = 20, H = 4)."""
+    three (H, 2^m) tables.  Time: 1e-8 s x H x 2^m x r^2 (the rate calibrated by
+    bench/bench_scaling.py)."""
     m = max_slots(info)
     d = max(info.obs_dims)
     r = info.state_dim + m * d
@@ -113,8 +116,8 @@ def decomposition_estimate(info: InfoStructure) -> Estimate:
 
 
 def exhaustive_estimate(info: InfoStructure, prune: bool = False) -> Estimate:
-    """N schedules at 1.5e-6 s x H x (n_V / 7)^2.5 each on the CPU (bench_scaling: 7.2 us at
-    H = 4, n_V = 7); 50x faster on an accelerator.  Memory is bounded by the chunking."""
+    """N schedules at 1.5e-6 s x H x (n_V / 7)^2.5 each on the CPU (the rate calibrated by
+    bench/bench_scaling.py); 50x faster on an accelerator.  Memory is bounded by the chunking."""
     N = schedule_count(info, prune)
     per = 1.5e-6 * info.horizon * (info.n_V / 7.0) ** 2.5
     if jax.default_backend() != "cpu":
@@ -122,13 +125,13 @@ def exhaustive_estimate(info: InfoStructure, prune: bool = False) -> Estimate:
     return Estimate(0.0, float(N) * per, True)
 
 
-def require_exhaustive(info: InfoStructure, prune: bool = False, what: str = "--method exhaustive") -> None:
-    """Refuse, in one line, an enumeration that cannot finish (count or time)."""
+def require_exhaustive(info: InfoStructure, prune: bool = False, what: str = "method='exhaustive'",
+                       fix: str = "use method='decomposition' or 'bounded' (or 'auto')") -> None:
+    """Refuse, in one line, an enumeration that cannot finish (count or time): ``what`` names
+    the call that asked for it, ``fix`` what to change (both in the API's terms)."""
     N = schedule_count(info, prune)
     est = exhaustive_estimate(info, prune)
     if N >= MAX_EXHAUSTIVE or est.seconds > MAX_EXHAUSTIVE_SECONDS:
-        fix = ("leave out --all-schedules (the optimum alone needs no enumeration)" if what == "--all-schedules"
-               else "use --method decomposition or bounded (or auto)")
         raise ProblemError(
             f"{what}: {N:.3e} schedules (about {_fmt_seconds(est.seconds)} at the estimated rate) cannot be "
             f"enumerated; {fix}")
@@ -139,9 +142,9 @@ def require_decomposition(info: InfoStructure) -> None:
     est = decomposition_estimate(info)
     if not est.fits:
         raise ProblemError(
-            f"--method decomposition: {max_slots(info)} observations may be private at one time; its tables "
+            f"method='decomposition': {max_slots(info)} observations may be private at one time; its tables "
             f"need about {fmt_bytes(est.bytes)}, more than the {fmt_bytes(memory_budget())} available; "
-            "use --method bounded (or auto)")
+            "use method='bounded' (or 'auto')")
 
 
 def require_memory(what: str, nbytes: float, hint: str) -> None:

@@ -48,12 +48,11 @@ AXIS = "batch"
 def host_cores_as_devices(environ: MutableMapping[str, str] = os.environ, cores: Optional[int] = None) -> bool:
     """Opt-in, for scripts, before JAX starts its CPU backend: ask XLA for one host device per
     usable core, so that the sharded batches are split over the cores of a CPU-only machine.
-    Measured on the project's 2-core machine (bench/bench_exhaustive.py --host-devices): the
-    whole-path-per-schedule search ran 1.13-1.65x faster, the default shared-prefix search
-    hardly (11.7 s against 12.3 s, within run-to-run variation), so nothing calls it by
-    default.  Leaves a device count the user set in ``XLA_FLAGS`` alone; no effect once a
-    backend is running.
-    Returns whether it set the flag."""
+    Nothing calls it by default: the default shared-prefix exhaustive search already keeps
+    the cores busy within one device, so splitting gains little there (only the
+    whole-path-per-schedule search gains clearly; bench/bench_exhaustive.py compares both).
+    Leaves a device count the user set in ``XLA_FLAGS`` alone; no effect once a backend is
+    running.  Returns whether it set XLA's device-count option."""
     flags = environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:
         return False

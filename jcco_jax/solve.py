@@ -44,7 +44,7 @@ def choose_method(info: InfoStructure, method: str = "auto") -> str:
     that cannot finish is refused in one line (:mod:`jcco_jax.limits`)."""
     from .limits import decomposition_estimate, require_decomposition, require_exhaustive
     if method not in METHODS:
-        raise ProblemError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+        raise ProblemError(f"method={method!r}: expected one of {', '.join(map(repr, METHODS))}")
     if method == "exhaustive":
         require_exhaustive(info)
     elif method == "decomposition":
@@ -69,39 +69,28 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
           budget: Optional[int] = None, budget_per_step=None) -> Solution:
     """Check the paper's conditions, find the optimal schedule, and build the optimal policy.
 
-    method: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the per-time
-    dynamic program, docs/decomposition.md), ``bounded`` (branch and bound with a certified
-    lower bound, docs/bounded.md) or ``auto``; ``prune``: only schedules that share each
-    observation at its own time or never (exact); ``keep_all``: every schedule's costs;
-    ``policy=False`` skips the strategy (for huge problems); ``time_limit`` (seconds; the
-    bounded search only, default :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) and
-    ``gap`` (relative) stop a bounded search early with its certified bound.  The policy
+    The methods: ``exhaustive`` (Theorem 4 on every schedule), ``decomposition`` (the
+    per-time dynamic program, docs/decomposition.md), ``bounded`` (branch and bound with a
+    certified lower bound, docs/bounded.md) or ``auto`` (:func:`choose_method`).  The policy
     is given in the spec's dense form where its tables fit half the memory budget
-    (:func:`~jcco_jax.policy.dense_policy_fits`), and in recursive form
+    (:func:`~jcco_jax.policy.dense_policy_fits`), in recursive form
     (:func:`~jcco_jax.policy.policy_recursion`, O(H) memory) where they do not or with
-    ``recursion``; either form's cost is checked against the search's.
-
-    ``budget`` (K: at most K shared elements in all) and ``budget_per_step`` (K, or
-    (K_1, ..., K_H): at most K_h elements shared at time h) restrict the schedules
-    (:func:`~jcco_jax.search.frontier.budget_search`, docs/frontier.md): ``decomposition``
-    is exact (the budgeted dynamic program: time O(H m 2^m (K+1) A), memory
-    O(H 2^m (K+1)) with A = max K_h + 1; a per-step budget searches every share time, as
-    sharing late can be optimal there), ``exhaustive`` enumerates (up to 2^20 schedules),
-    ``bounded`` (total budget only) gives the best feasible schedule found by Lagrangian
-    prices with its certified gap; a per-step budget past the decomposition is refused.
+    ``recursion``; either form's cost is checked against the search's.  A budget restricts
+    the schedules (:func:`~jcco_jax.search.frontier.budget_search`, docs/frontier.md).
 
     Args:
         problem: a validated problem.
         method: ``auto``, ``exhaustive``, ``decomposition`` or ``bounded``.
-        prune: only share-at-once-or-never schedules.
-        keep_all: keep every schedule's costs (exhaustive).
+        prune: only schedules that share each observation at its own time or never (exact).
+        keep_all: keep every schedule's costs.
         progress: show progress bars (default: on a terminal).
         chunk_size: schedules per batch of the exhaustive search.
-        policy: build the optimal strategy.
-        time_limit, gap: stop rules of the bounded search.
-        recursion: give the policy in recursive form.
+        policy: build the optimal strategy (False: skip it, for huge problems).
+        time_limit, gap: stop a bounded search after ``time_limit`` seconds (default
+            :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) or at relative gap ``gap``.
+        recursion: give the policy in recursive form too.
         budget: at most this many shared elements in all.
-        budget_per_step: at most K (or K_h) shared elements at each time.
+        budget_per_step: at most K (or K_h, one per time) shared elements at each time.
 
     Returns:
         :class:`Solution`: ``bits`` (the optimal schedule, spec order), ``control_cost``,
@@ -117,37 +106,48 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         >>> [int(b) for b in jcco_jax.solve(p, budget=1).bits]      # at most one shared element
         [1, 0, 0, 0]
     """
-    from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .limits import require_structure_fits
-    from .search.decomposition import decomposition_costs, decomposition_search
     require_structure_fits(problem)
     require_conditions(problem)
     info = compile_structure(problem)
     if budget is not None or budget_per_step is not None:
-        from .search.frontier import budget_search
-        if keep_all:
-            raise ProblemError("--all-schedules: not available with --budget or --budget-per-step")
-        if prune and budget_per_step is not None:
-            raise ProblemError("--prune: not valid with --budget-per-step (sharing late can be optimal under a "
-                               "per-step budget; docs/frontier.md)")
-        search = budget_search(problem, budget=budget, budget_per_step=budget_per_step, method=method,
-                               time_limit=time_limit, info=info, check=False, progress=progress)
-        return _finish(problem, info, search, policy, recursion)
-    method = choose_method(info, method)
+        search = _budgeted(problem, info, budget, budget_per_step, method, prune, keep_all, time_limit, progress)
+    else:
+        search = _search(problem, info, choose_method(info, method), prune, keep_all, progress, chunk_size,
+                         time_limit, gap)
+    return _finish(problem, info, search, policy, recursion)
+
+
+def _budgeted(problem: Problem, info: InfoStructure, budget, budget_per_step, method: str, prune: bool,
+              keep_all: bool, time_limit, progress) -> SearchResult:
+    """The budgeted search: ``decomposition`` exact (the budgeted dynamic program: time
+    O(H m 2^m (K+1) A), memory O(H 2^m (K+1)) with A = max K_h + 1; a per-step budget
+    searches every share time, as sharing late can be optimal there), ``exhaustive``
+    enumerates (up to 2^20 schedules), ``bounded`` (total budget only) gives the best
+    feasible schedule found by Lagrangian prices with its certified gap; a per-step budget
+    past the decomposition is refused."""
+    from .search.frontier import budget_search
+    if keep_all:
+        raise ProblemError("keep_all=True: not available with budget= or budget_per_step=")
+    if prune and budget_per_step is not None:
+        raise ProblemError("prune=True: not valid with budget_per_step= (sharing late can be optimal under a "
+                           "per-step budget; docs/frontier.md)")
+    return budget_search(problem, budget=budget, budget_per_step=budget_per_step, method=method,
+                         time_limit=time_limit, info=info, check=False, progress=progress)
+
+
+def _search(problem: Problem, info: InfoStructure, method: str, prune: bool, keep_all: bool, progress,
+            chunk_size, time_limit, gap) -> SearchResult:
+    """The optimal schedule by ``method`` (already chosen); with ``keep_all`` every
+    schedule's costs (in the exhaustive search's order)."""
+    from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
+    from .search.decomposition import decomposition_costs, decomposition_search
     if keep_all:
         from .limits import require_exhaustive
-        require_exhaustive(info, prune=prune, what="--all-schedules")
+        require_exhaustive(info, prune=prune, what="keep_all=True",
+                           fix="leave out keep_all=True (the optimum alone needs no enumeration)")
     if method == "exhaustive":
-        few = schedule_count(info, prune) <= SECOND_OPINION_ALL
-        search = exhaustive_search(problem, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
-                                   info=info, prune=prune, check=False)
-        if few:       # every schedule re-costed (an over-costed optimum shows too), else the winner
-            all_bits = np.asarray(index_to_bits(info, np.arange(len(search.control_costs)), prune=prune))
-            second_opinion(problem, info, all_bits, search.control_costs)
-            if not keep_all:
-                search = search._replace(control_costs=None, total_costs=None)
-        else:
-            second_opinion(problem, info, search.best_bits[None], [search.best_control])
+        search = _exhaustive(problem, info, prune, keep_all, progress, chunk_size)
     elif method == "bounded":
         search, _ = bounded_search(problem, info=info, check=False, progress=progress, gap=gap,
                                    time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
@@ -157,7 +157,24 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         all_bits = np.asarray(index_to_bits(info, np.arange(schedule_count(info, prune)), prune=prune))
         ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
         search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
-    return _finish(problem, info, search, policy, recursion)
+    return search
+
+
+def _exhaustive(problem: Problem, info: InfoStructure, prune: bool, keep_all: bool, progress,
+                chunk_size) -> SearchResult:
+    """The enumeration, every cost re-costed by the decomposition where there are at most
+    :data:`SECOND_OPINION_ALL` schedules (an over-costed optimum shows too), else the winner."""
+    few = schedule_count(info, prune) <= SECOND_OPINION_ALL
+    search = exhaustive_search(problem, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
+                               info=info, prune=prune, check=False)
+    if few:
+        all_bits = np.asarray(index_to_bits(info, np.arange(len(search.control_costs)), prune=prune))
+        second_opinion(problem, info, all_bits, search.control_costs)
+        if not keep_all:
+            search = search._replace(control_costs=None, total_costs=None)
+    else:
+        second_opinion(problem, info, search.best_bits[None], [search.best_control])
+    return search
 
 
 def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy: bool, recursion: bool) -> Solution:

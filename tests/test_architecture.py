@@ -28,11 +28,12 @@ LAYERS = [
                  "jcco_jax.relaxation.*", "jcco_jax.closed_loop", "jcco_jax.stationary", "jcco_jax.stationary.*",
                  "jcco_jax.solve"]),
     ("answers", ["jcco_jax.answers", "jcco_jax.figures", "jcco_jax.experiment"]),
-    ("cli", ["jcco_jax.cli", "jcco_jax.stationary.cli", "jcco_jax.frontier_cli", "jcco_jax.__main__", "jcco_jax"]),
+    ("cli", ["jcco_jax.cli", "jcco_jax.cli.*", "jcco_jax.__main__", "jcco_jax"]),
 ]
 
 #: Modules allowed to import jcco_jax.answers (output is formatted only above the engines).
-ANSWER_USERS = {"jcco_jax", "jcco_jax.cli", "jcco_jax.stationary.cli", "jcco_jax.frontier_cli", "jcco_jax.figures",
+ANSWER_USERS = {"jcco_jax", "jcco_jax.cli", "jcco_jax.cli.commands", "jcco_jax.cli.stationary", "jcco_jax.cli.frontier",
+                "jcco_jax.cli.translate", "jcco_jax.figures",
                 "jcco_jax.experiment", "jcco_jax.answers"}
 
 

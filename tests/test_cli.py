@@ -2,12 +2,14 @@
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
 import pytest
 
 import compile_settings
+import jcco_jax
 from jcco_jax.cli import main
 
 SPEC_TOP_KEYS = {"format", "sharing_options", "optimal", "no_sharing", "method", "schedules_evaluated"}
@@ -238,15 +240,39 @@ def test_alpha_on_stationary_and_relax(capsys, tmp_path, paper_path, paper_dict)
 
 
 def test_bad_flag_prints_the_subcommands_usage(capsys, paper_path):
+    """A flag close to none of the command's: the subcommand's usage and argparse's error."""
     for command, first in (("solve", "usage: jcco solve "), ("stationary", "usage: jcco stationary "),
                            ("relax", "usage: jcco relax "), ("check", "usage: jcco check ")):
         with pytest.raises(SystemExit) as e:
-            main([command, str(paper_path), "--alhpa", "0.1"])
+            main([command, str(paper_path), "--qqqq", "0.1"])
         assert e.value.code == 2
         out, err = capsys.readouterr()
         lines = err.splitlines()
         assert out == "" and lines[0].startswith(first), err
-        assert lines[-1] == f"jcco {command}: error: unrecognized arguments: --alhpa 0.1"
+        assert lines[-1] == f"jcco {command}: error: unrecognized arguments: --qqqq 0.1"
+
+
+@pytest.mark.parametrize("args, line", [
+    (["solve", "P", "--time-limt", "5"],
+     "jcco solve: error: unrecognized arguments: --time-limt 5 (did you mean --time-limit?)"),
+    (["solve", "P", "--time-limt=5"], "jcco solve: error: unrecognized arguments: --time-limt=5 (did you mean "
+                                      "--time-limit?)"),
+    (["solve", "P", "--alhpa", "0.1", "--polcy"], "jcco solve: error: unrecognized arguments: --alhpa 0.1 --polcy "
+                                                  "(did you mean --alpha for --alhpa, --policy for --polcy?)"),
+    (["stationary", "P", "--no-prnue"], "jcco stationary: error: unrecognized arguments: --no-prnue (did you mean "
+                                        "--no-prune?)"),
+    (["frontier", "P", "--jsno"], "jcco frontier: error: unrecognized arguments: --jsno (did you mean --json?)"),
+    (["slove", "P"], "jcco: error: argument COMMAND: invalid choice: 'slove' (did you mean solve?)"),
+    (["solve", "P", "--method", "decompositon"],
+     "jcco solve: error: argument --method: invalid choice: 'decompositon' (did you mean decomposition?)"),
+    (["--verison"], "jcco: error: unrecognized arguments: --verison (did you mean --version?)"),
+])
+def test_a_mistyped_flag_or_command_names_the_closest_one(capsys, paper_path, args, line):
+    """One line, exit status 2, before any work: the closest valid flag, choice or subcommand."""
+    with pytest.raises(SystemExit) as e:
+        main([str(paper_path) if a == "P" else a for a in args])
+    out, err = capsys.readouterr()
+    assert (e.value.code, out, err) == (2, "", line + "\n")
 
 
 def test_version(capsys):
@@ -260,8 +286,8 @@ def test_version(capsys):
 def test_every_flag_has_help():
     import argparse
 
-    from jcco_jax.cli import _parser
-    p = _parser()
+    from jcco_jax.cli import build_parser
+    p = build_parser()
     missing = []
     for name, sub in [("jcco", p)] + sorted(p.subcommands.items()):
         for act in sub._actions:
@@ -399,3 +425,89 @@ def test_relax_shows_a_progress_bar_unless_told_not_to(capsys, paper_path, monke
         code, _, err = run(capsys, "relax", str(paper_path), "--json", "--steps", "60", "--restarts", "4", *extra)
         assert code == 0, err
     assert seen == [True, False]
+
+
+# ----------------------------------------------------------------------------- API terms in the library, flags in the CLI
+
+def test_to_flags_translates_the_api_arguments():
+    from jcco_jax.cli.translate import to_flags
+    cases = {
+        "keep_all=True: not available with budget= or budget_per_step=":
+            "--all-schedules: not available with --budget or --budget-per-step",
+        "prune=True: not valid with budget_per_step= (sharing late can be optimal)":
+            "--prune: not valid with --budget-per-step (sharing late can be optimal)",
+        "method='exhaustive': 2 schedules; use method='decomposition' or 'bounded' (or 'auto')":
+            "--method exhaustive: 2 schedules; use --method decomposition or bounded (or auto)",
+        "budget=3 with method='exhaustive': too many": "--budget 3 with --method exhaustive: too many",
+        "rerun with policy=False (the recursive form)": "rerun with --no-policy (the recursive form)",
+        "seeds=: no seeds in '5-1'": "--seeds: no seeds in '5-1'",
+        "alphas=: prices must be >= 0": "--alpha: prices must be >= 0",
+        "time_limit=: must be > 0": "--time-limit: must be > 0",
+        "stationary: prune=False searches every share time": "stationary: --no-prune searches every share time",
+        # left alone: the problem's fields, calls, longer names, switches without a flag
+        "alpha: expected 2 prices": "alpha: expected 2 prices",
+        "solve(keep_all=True) is needed": "solve(keep_all=True) is needed",
+        "sol.method='x' and my_budget=3": "sol.method='x' and my_budget=3",
+        "policy=True is the default": "policy=True is the default",
+        "A at time 5, agent 1: not PSD": "A at time 5, agent 1: not PSD",
+    }
+    for api, cli in cases.items():
+        assert to_flags(api) == cli, api
+
+
+def test_every_translated_flag_is_a_flag_of_jcco():
+    from jcco_jax.cli import build_parser
+    from jcco_jax.cli.translate import SWITCHES, VALUED
+    p = build_parser()
+    flags = {f for sub in p.subcommands.values() for f in sub.flags()}
+    assert set(VALUED.values()) | set(SWITCHES.values()) <= flags, \
+        (set(VALUED.values()) | set(SWITCHES.values())) - flags
+
+
+def test_the_library_speaks_api_terms_and_the_cli_flags(capsys, paper_path):
+    """The same refusal: from the library in argument names, from `jcco solve` in flags."""
+    p = jcco_jax.load_problem(paper_path)
+    for kw, api, flags in (
+            (dict(keep_all=True, budget=1), "keep_all=True: not available with budget= or budget_per_step=",
+             ["--all-schedules", "--budget", "1"]),
+            (dict(prune=True, budget_per_step=1), "prune=True: not valid with budget_per_step= (sharing late",
+             ["--prune", "--budget-per-step", "1"])):
+        with pytest.raises(jcco_jax.ProblemError) as e:
+            jcco_jax.solve(p, **kw)
+        assert str(e.value).startswith(api) and "--" not in str(e.value), str(e.value)
+        code, out, err = run(capsys, "solve", str(paper_path), *flags)
+        assert code == 2 and out == "" and err.count("\n") == 1
+        assert err.startswith("jcco: error: " + api.replace("keep_all=True", "--all-schedules")
+                              .replace("prune=True", "--prune").replace("budget_per_step=", "--budget-per-step")
+                              .replace("budget=", "--budget")), err
+    with pytest.raises(jcco_jax.ProblemError, match=r"^method='fast': expected one of 'auto', 'exhaustive'"):
+        jcco_jax.solve(p, method="fast")
+
+
+_PENDING = {"jcco_jax/policy.py", "jcco_jax/search/frontier.py"}       # converted by their owners
+
+
+def _library_modules():
+    root = pathlib.Path(jcco_jax.__file__).parent
+    return [pytest.param(path, marks=pytest.mark.xfail(reason="its owner converts it", strict=False))
+            if str(path.relative_to(root.parent)) in _PENDING else path
+            for path in sorted(root.rglob("*.py")) if "cli" not in path.relative_to(root).parts]
+
+
+@pytest.mark.parametrize("path", _library_modules(), ids=lambda p: p.name)
+def test_no_library_string_names_a_flag_of_jcco(path):
+    """Outside jcco_jax/cli, no string (message, docstring) names a flag of the `jcco` command
+    (XLA's own options, ``--xla_...``, are not the command's)."""
+    import ast
+    import re
+
+    from jcco_jax.cli import build_parser
+    p = build_parser()
+    flags = {f for sub in [p, *p.subcommands.values()] for f in sub.flags() if f.startswith("--")}
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*[a-z]", node.value)) & flags
+            if named:
+                bad.append(f"{path.name}:{node.lineno}: {sorted(named)}")
+    assert not bad, bad

@@ -2,13 +2,16 @@
 
 The exact communication-control trade-off (docs/frontier.md): the Pareto points (shared
 elements, least control cost) and the pieces of J*(lambda).  Wired into ``jcco``
-(:mod:`jcco_jax.cli`, which owns the error handling: one line on standard error, exit
+(:func:`jcco_jax.cli.main`, which owns the error handling: one line on standard error, exit
 status 2 for a refused problem) by ``add_parser(subparsers)`` and ``run(args)``.
 """
 
 from __future__ import annotations
 
 import sys
+
+from .commands import UsageError
+from .parser import METHODS
 
 __all__ = ["add_parser", "run"]
 
@@ -21,7 +24,7 @@ def add_parser(subparsers):
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
     s.add_argument("--plot", metavar="FILE", help="draw both curves (PNG): control cost against elements, "
                                                   "J*(lambda) with its breakpoints")
-    s.add_argument("--method", choices=["auto", "exhaustive", "decomposition", "bounded"], default="auto",
+    s.add_argument("--method", choices=METHODS, default="auto",
                    help="decomposition: the budgeted dynamic program (exact); exhaustive: every schedule "
                         "(small problems); bounded: Lagrangian prices on the bounded search, certified bounds; "
                         "auto (default): the decomposition where it fits, else bounded")
@@ -32,15 +35,14 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    from .answers import dumps, frontier_json, frontier_report, write_atomic
-    from .errors import ProblemError
-    from .limits import require_structure_fits
-    from .problem import load_problem
-    from .search.frontier import frontier
-    from .structure import compile_structure, require_conditions
+    from ..answers import dumps, frontier_json, frontier_report, write_atomic
+    from ..limits import require_structure_fits
+    from ..problem import load_problem
+    from ..search.frontier import frontier
+    from ..structure import compile_structure, require_conditions
 
     if args.time_limit is not None and not args.time_limit > 0:
-        raise ProblemError("--time-limit: must be > 0 seconds")
+        raise UsageError("--time-limit: must be > 0 seconds")
     problem = load_problem(args.problem)
     require_structure_fits(problem)
     require_conditions(problem)
@@ -53,7 +55,7 @@ def run(args) -> int:
         if args.output:
             write_atomic(args.output, text)
     if args.plot:
-        from .figures import plot_frontier
+        from ..figures import plot_frontier
         plot_frontier(fr, args.plot, problem.name)
     sys.stdout.write(text if args.json else frontier_report(info, fr, problem.name) + "\n")
     return 0

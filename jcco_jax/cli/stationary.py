@@ -1,6 +1,6 @@
 """``jcco stationary PROBLEM.json [--json] [--alpha A] [--plot FILE] [-o FILE] [--no-prune]``.
 
-Wired into ``jcco`` (:mod:`jcco_jax.cli`, which owns the error handling: one line on
+Wired into ``jcco`` (:func:`jcco_jax.cli.main`, which owns the error handling: one line on
 standard error, exit status 2 for a refused problem) by ``add_parser(subparsers)`` and
 ``run(args)``.  The CLI hands ``run`` its loader as ``args.load`` (a path -> Problem that
 applies ``--alpha``, checked before any work, as is ``--plot``'s matplotlib).
@@ -34,7 +34,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     from ..answers import dumps, stationary_json, stationary_report, write_atomic
     from ..problem import load_problem
-    from .solve import solve_stationary
+    from ..stationary.solve import solve_stationary
 
     plot = getattr(args, "plot", None)
     problem = getattr(args, "load", load_problem)(args.problem)
