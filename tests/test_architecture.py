@@ -3,7 +3,9 @@
 * no module imports another module's underscore name;
 * no import cycles between modules (every import counts, also those inside functions);
 * every import points down the layers: problem -> structure -> core -> engines -> answers -> CLI;
-* the computing modules never import :mod:`jcco_jax.answers`.
+* the computing modules never import :mod:`jcco_jax.answers`;
+* :mod:`jcco_jax.answers` imports only layers below its own (not the figures or the
+  experiment beside it, which build on it).
 """
 
 from __future__ import annotations
@@ -164,14 +166,22 @@ def test_answers_only_above_the_engines():
     assert not bad, f"computing modules importing jcco_jax.answers: {bad}"
 
 
-@pytest.mark.parametrize("rule", ["private", "cycle", "layer"])
+def test_answers_imports_only_layers_below_it():
+    g = _graph()
+    own = _layer("jcco_jax.answers")
+    bad = [t for t in sorted(g["jcco_jax.answers"]) if _layer(t) >= own]
+    assert not bad, f"jcco_jax.answers imports its own layer or above: {bad}"
+
+
+@pytest.mark.parametrize("rule", ["private", "cycle", "layer", "answers"])
 def test_the_checks_can_fail(rule, monkeypatch):
     """Each check above flags a planted violation (so a vacuous walk cannot pass)."""
-    fake = PKG / "core" / "team.py"
-    src = {"private": "from ..search.exhaustive import _prefix_plan\n",
-           "cycle": "from ..solve import solve\n",
-           "layer": "from ..answers import dumps\n"}[rule]
-    real = MODULES["jcco_jax.core.team"]
+    module, src = {"private": ("jcco_jax.core.team", "from ..search.exhaustive import _prefix_plan\n"),
+                   "cycle": ("jcco_jax.core.team", "from ..solve import solve\n"),
+                   "layer": ("jcco_jax.core.team", "from ..answers import dumps\n"),
+                   "answers": ("jcco_jax.answers", "from .figures import plot_solution\n")}[rule]
+    real = MODULES[module]
+    fake = real[0]
 
     text = fake.read_text() + "\n" + src
     orig = pathlib.Path.read_text
@@ -183,6 +193,6 @@ def test_the_checks_can_fail(rule, monkeypatch):
 
     monkeypatch.setattr(pathlib.Path, "read_text", read_text)
     check = {"private": test_no_private_names_across_modules, "cycle": test_no_import_cycles,
-             "layer": test_imports_point_down_the_layers}[rule]
+             "layer": test_imports_point_down_the_layers, "answers": test_answers_imports_only_layers_below_it}[rule]
     with pytest.raises(AssertionError):
         check()

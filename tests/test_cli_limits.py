@@ -167,3 +167,29 @@ def test_several_files_in_one_process(capsys, tmp_path, rng, paper_path):
     code, out, err = run(capsys, "solve", paper_path, bad, "--json")
     assert code == 2 and len(out.splitlines()) == 1
     assert len(err.strip().splitlines()) == 1 and str(bad) in err and "internal" not in err
+
+
+def test_the_library_refuses_in_api_terms(rng, monkeypatch):
+    """The refusals of jcco_jax.limits name the API's arguments (the CLI prints its flags:
+    the tests above); no flag of the command line."""
+    from jcco_jax.limits import require_decomposition, require_exhaustive
+    p = random_problem(rng, "one_step_delay", n=64, H=1)        # 2^64 schedules
+    info = jcco_jax.compile_structure(p)
+    for kw, head, fix in ((dict(), "method='exhaustive': 1.845e+19 schedules",
+                           "use method='decomposition' or 'bounded' (or 'auto')"),
+                          (dict(what="keep_all=True", fix="leave out keep_all=True"), "keep_all=True: 1.845e+19",
+                           "leave out keep_all=True")):
+        with pytest.raises(jcco_jax.ProblemError) as e:
+            require_exhaustive(info, **kw)
+        msg = str(e.value)
+        assert msg.startswith(head) and msg.endswith(fix) and "--" not in msg, msg
+    with pytest.raises(jcco_jax.ProblemError) as e:
+        jcco_jax.solve(p, keep_all=True, policy=False)
+    assert str(e.value).startswith("keep_all=True: 1.845e+19 schedules") and "--" not in str(e.value)
+    q = random_problem(rng, "single_controller", n=3, H=6, delay=4, alpha=0.05)
+    monkeypatch.setenv("JCCO_MEMORY_LIMIT", "250K")              # the decomposition's tables do not fit
+    with pytest.raises(jcco_jax.ProblemError) as e:
+        require_decomposition(jcco_jax.compile_structure(q))
+    msg = str(e.value)
+    assert msg.startswith("method='decomposition': ") and msg.endswith("use method='bounded' (or 'auto')"), msg
+    assert "--" not in msg

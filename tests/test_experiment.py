@@ -15,6 +15,7 @@ from jcco_jax.cli import main
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
 from jcco_jax.experiment import best_cost_by_count, random_instance, run_experiment, _random_params_batch
 from jcco_jax._numerics import as_jax
+from jcco_jax.errors import ProblemError
 
 
 def test_instances_follow_section_vi_b():
@@ -142,6 +143,18 @@ def test_bad_experiment_options_are_one_line(tmp_path, capsys):
         code = main(["experiment", "--out", str(tmp_path / "x"), "--no-progress", *args])
         err = capsys.readouterr().err
         assert code == 2 and err.startswith("jcco: error: " + msg) and err.count("\n") == 1
+
+
+def test_bad_experiment_arguments_are_named_as_the_api_names_them(tmp_path):
+    """run_experiment's refusals name its own arguments (the CLI above prints the flags)."""
+    for kw, msg in ((dict(seeds="a-b"), "seeds=: expected a list like 1-10 or 1,3,5, got 'a-b'"),
+                    (dict(seeds="5-1"), "seeds=: no seeds in '5-1'"),
+                    (dict(structures=["turn_base"]), "structures=: unknown structure 'turn_base'; did you mean "
+                                                     "'turn_based'?"),
+                    (dict(alphas=[-1.0]), "alphas=: prices must be >= 0")):
+        with pytest.raises(ProblemError) as e:
+            run_experiment(str(tmp_path / "x"), figures=False, progress=False, **kw)
+        assert str(e.value).startswith(msg) and "--" not in str(e.value), str(e.value)
 
 
 def test_relaxation_study(tmp_path, capsys):

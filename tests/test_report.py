@@ -194,3 +194,20 @@ def test_counts_are_readable_at_any_size():
         assert _count_text(n).split(" ")[0] == want, n
     assert _count_text(2 ** 1000).endswith("(2^1000)")
     assert _count_text(2 ** 3000) == "1.230e+903 (2^3000)"            # past a float's range
+
+
+def test_the_library_report_points_to_api_calls_and_jcco_to_flags(capsys, paper_path):
+    """solution_report's pointers to more output are its caller's words (answers.Hints): the
+    library's calls by default, the flags from `jcco solve`."""
+    import jcco_jax
+    from jcco_jax.answers import Hints, solution_report
+    p = jcco_jax.load_problem(paper_path)
+    text = solution_report(jcco_jax.solve(p))
+    assert ("control strategy: expanded and observation forms computed; solution_report(policy=True) prints the "
+            "gains, solution_json() gives every gain") in text.splitlines()
+    assert "--" not in text
+    bare = jcco_jax.solve(p, policy=False)
+    assert solution_report(bare).splitlines()[-1] == "control strategy: not computed (solve(policy=False))"
+    assert solution_report(bare, hints=Hints(no_policy="--no-policy")).endswith("not computed (--no-policy)")
+    code, out, _ = run(capsys, "solve", paper_path, "--no-policy")
+    assert code == 0 and out.splitlines()[-1] == "control strategy: not computed (--no-policy)"
