@@ -427,7 +427,7 @@ def test_relax_shows_a_progress_bar_unless_told_not_to(capsys, paper_path, monke
     assert seen == [True, False]
 
 
-# ----------------------------------------------------------------------------- API terms in the library, flags in the CLI
+# ------------------------------------------------------------------------ API terms in the library, flags in the CLI
 
 def test_to_flags_translates_the_api_arguments():
     from jcco_jax.cli.translate import to_flags

@@ -196,7 +196,8 @@ def run_relax(args) -> int:
     if args.json:
         sys.stdout.write(text)
     else:
-        sys.stdout.write(relax_report(problem, info, r, exact) + f"\nlower bound on the optimum: {_bound_tail(bound)}\n")
+        sys.stdout.write(relax_report(problem, info, r, exact)
+                         + f"\nlower bound on the optimum: {_bound_tail(bound)}\n")
     return 0
 
 
