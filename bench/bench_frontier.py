@@ -36,7 +36,7 @@ from jcco_jax.core.budget import addable_slots, budget_dp_bytes, budget_segments
 from jcco_jax.core.lqr import centralized_riccati_jit  # noqa: E402
 from jcco_jax.core.team import decomposition_tables, max_slots, stage_index, stage_value_tables  # noqa: E402
 from jcco_jax.experiment import PAPER_HORIZON, random_instance, random_params  # noqa: E402
-from jcco_jax.search.frontier import _tables, frontier_batch  # noqa: E402
+from jcco_jax.search.frontier import frontier_batch, stage_tables as _tables  # noqa: E402
 from common import PAPER, peak_rss_mib, timed, write_csv  # noqa: E402
 
 LARGE = [("one_step_delay", dict(n=10, H=50)), ("turn_based", dict(n=5, H=50))]

@@ -181,10 +181,10 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
     the schedules read from its run tables equal the enumeration's least control cost with at
     most e elements, for every e, in two and three runs."""
     import jcco_jax.core.budget as cb
-    from jcco_jax.search.frontier import _tables
+    from jcco_jax.search.frontier import stage_tables
     p, info, bits, el, ctrl, comm, opt_el = case
     for prune, per_step in ((True, False), (False, True)):
-        T = _tables(p, info, prune)
+        T = stage_tables(p, info, prune)
         H, m = T.tab.real.shape
         add = cb.addable_slots(T.tab, T.weight)
         E = int(add.weight.sum())
@@ -212,7 +212,7 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
             stage = np.array([o.share_time for o in info.options])
             assert all(np.all(got @ (opt_el * (stage == h)) <= cap[h - 1]) for h in range(1, H + 1))
     # price 0, pruned tables (the frontier's DP): every level binds; oracle = the enumeration
-    T = _tables(p, info, True)
+    T = stage_tables(p, info, True)
     H, m = T.tab.real.shape
     add = cb.addable_slots(T.tab, T.weight, np.zeros((H, m)))
     E = int(add.weight.sum())
@@ -405,5 +405,5 @@ def test_bad_budgets_one_line_exit_2(capsys, paper_path, tmp_path):
     ans = json.loads(out)
     assert code == 0 and ans["method"].startswith("bounded (per-step budget 1"), err
     assert ans["bound"]["lower"] <= ans["optimal"]["total_cost"]
-    with pytest.raises(Exception, match="--budget"):
+    with pytest.raises(Exception, match="budget="):
         budget_search(load_problem(str(paper_path)), budget=True)

@@ -16,19 +16,25 @@ at its lambda: a breakpoint is certified where that bound meets the two lines' v
 and a piece is proven where both its ends are.  A deadline leaves the breakpoints not yet
 asked unproven (their bound -inf), never silently closed.
 
+The frontier's step functions live here too: c_e = min { c(S) : el(S) <= e } is "at most"
+(non-increasing in e), the min-plus convolution of such functions is one again
+(:func:`min_plus_convolve`, for parts that share no state), and Lagrangian lines
+L(mu) <= min_S c(S) + mu el(S) bound it from below by weak duality (:func:`dual_bounds`).
+
 Pure NumPy on floats (no JAX); tolerances from :mod:`jcco_jax.certificate`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable, List, NamedTuple, Sequence
+from typing import Callable, Iterable, List, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
 from .. import certificate as cert
 
-__all__ = ["Line", "Piece", "pareto_points", "hull_envelope", "certified_envelope", "piece_proven"]
+__all__ = ["Line", "Piece", "pareto_points", "hull_envelope", "certified_envelope", "piece_proven",
+           "min_plus_convolve", "dual_bounds"]
 
 
 class Line(NamedTuple):
@@ -163,3 +169,37 @@ def certified_envelope(oracle: Callable[[float], Line], right: Line, expired: Ca
         else:                               # no width: both bounds hold at the same lambda
             lower_lo = max(lower_lo, lower_hi)
     return pieces, calls[0]
+
+
+def min_plus_convolve(parts: Sequence[np.ndarray], E: int) -> Tuple[np.ndarray, List[np.ndarray]]:
+    """F(e) = min over e_1 + ... + e_C <= e of sum_c F_c(e_c), e = 0..E, of "at most"
+    functions F_c (part c: F_c[x], x = 0..len - 1); F is "at most" too (its last value
+    repeated past the parts' total).  Returns (F (E+1,), args): args[c][e] the x part c
+    spends where parts 0..c spend at most e in all, to split a total back from the last part."""
+    G = np.zeros(1)
+    args = []
+    for W in parts:
+        E_c = len(W) - 1
+        n_new = min(E, len(G) - 1 + E_c) + 1
+        cand = np.full((n_new, E_c + 1), np.inf)
+        for x in range(E_c + 1):
+            e = np.arange(x, n_new)
+            cand[x:, x] = G[np.minimum(e - x, len(G) - 1)] + W[x]
+        arg = np.argmin(cand, axis=1)
+        G = cand[np.arange(n_new), arg]
+        args.append(arg)
+    G = np.concatenate([G, np.full(E + 1 - len(G), G[-1])]) if len(G) < E + 1 else G[:E + 1]
+    return G, args
+
+
+def dual_bounds(duals: Iterable[Tuple[float, float]], E: int, floor: float, first: float) -> np.ndarray:
+    """Lower bounds (E+1,) on an "at most" frontier c_e, e = 0..E: from each Lagrangian line
+    (mu, L) with L <= min_S c(S) + mu el(S), c_e >= L - mu e (weak duality); c_e >= ``floor``
+    (c_E, e.g. the full-sharing control) everywhere; c_0 >= ``first`` (known exactly); and
+    c_e >= c_e' for e' > e (non-increasing)."""
+    e = np.arange(E + 1)
+    lb = np.full(E + 1, floor, dtype=np.float64)
+    for mu, L in duals:
+        lb = np.maximum(lb, L - mu * e)
+    lb[0] = max(lb[0], first)
+    return np.maximum.accumulate(lb[::-1])[::-1]
