@@ -64,5 +64,5 @@ def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
         if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.abs(ctrl)):
             raise ProblemError("numerical failure: the frontier's dynamic program and its schedule disagree "
                                "(check the problem's scaling)")
-        out.append(BatchFrontier(bits @ el, ctrl, bits))
+        out.append(BatchFrontier(elements=bits @ el, control=ctrl, bits=bits))
     return out

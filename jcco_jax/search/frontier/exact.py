@@ -98,7 +98,7 @@ def _component_dps(T: Tables, add: AddableSlots) -> _Runs:
         W1, code = np.asarray(W1), [np.asarray(c) for c in code]
         for q, j in enumerate(js):
             W[j], codes[j] = W1[q], tuple(c[q] for c in code)
-    return _Runs(comps, E_c, W, codes)
+    return _Runs(comps=comps, E_c=E_c, W=W, codes=codes)
 
 
 class ComponentFrontier(NamedTuple):
@@ -128,7 +128,7 @@ def frontier_costs(T: Tables, E: int) -> ComponentFrontier:
             e = e - x
         return bits
 
-    return ComponentFrontier(T.const + G, rebuild)
+    return ComponentFrontier(costs=T.const + G, rebuild=rebuild)
 
 
 def exact_points(T: Tables, setup: Setup, keep: np.ndarray, costs: np.ndarray,
@@ -229,4 +229,4 @@ def budget_optimum(T: Tables, setup: Setup) -> BudgetOptimum:
                                                   jnp.asarray(cap), m=m, E=E, segments=seg, A=A)
     start = 0 if K is None else min(K, E)
     bits = reconstruct_budget_schedules(info, T.tab, add, code, tw, np.array([start]))[0]
-    return BudgetOptimum(bits, float(T.const + W1[start]))
+    return BudgetOptimum(bits=bits, total=float(T.const + W1[start]))

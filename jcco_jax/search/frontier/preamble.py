@@ -127,8 +127,8 @@ def prepare(problem: Problem, method: str, info: Optional[InfoStructure], check:
     what = "frontier" if not budgets else "budget=" if caps is None else "budget_per_step="
     method = _choose(info, method, what)
     share_time = np.array([o.share_time for o in info.options], dtype=np.int64)
-    return Setup(t0, info, what, method, K, caps, option_elements(info), np.asarray(info.layout.option_cost),
-                 share_time, max_elements(info))
+    return Setup(t0=t0, info=info, what=what, method=method, budget=K, caps=caps, elements=option_elements(info),
+                 cost=np.asarray(info.layout.option_cost), share_time=share_time, max_elements=max_elements(info))
 
 
 # ----------------------------------------------------------------------------- stage tables
@@ -151,7 +151,7 @@ def stage_tables(problem: Problem, info: InfoStructure, prune: bool) -> Tables:
     params, layout = as_jax(problem.params), as_jax(info.layout)
     _, Lam, K = centralized_riccati_jit(params)
     const, f = stage_value_tables_jit(params, layout, stage_index(info, tab, Lam, K))
-    return Tables(info, tab, const, f, slot_weights(info, tab), tab.real.shape[1])
+    return Tables(info=info, tab=tab, const=const, f=f, weight=slot_weights(info, tab), m=tab.real.shape[1])
 
 
 def recost(T: Tables, bits) -> np.ndarray:
@@ -186,4 +186,4 @@ def enumerate_schedules(problem: Problem, info: InfoStructure, prune: bool, what
     ex = exhaustive_search(problem, keep_all=True, progress=False, info=info, prune=prune, check=False)
     bits = np.asarray(index_to_bits(info, np.arange(len(ex.control_costs)), prune=prune)).astype(int)
     second_opinion(problem, info, bits, np.asarray(ex.control_costs))
-    return Enumeration(bits, np.asarray(ex.control_costs), ex)
+    return Enumeration(bits=bits, control=np.asarray(ex.control_costs), search=ex)
