@@ -1,5 +1,5 @@
 """Many instances of one structure: their exact frontiers in one vmapped call (used by
-``jcco experiment --frontier``)."""
+:func:`~jcco_jax.experiment.run_experiment` with ``frontier=True``)."""
 
 from __future__ import annotations
 

@@ -38,8 +38,9 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
     hull of the Pareto points (no further DP); with per-agent prices 2p - 1 shortest paths
     (p pieces), O(H m 2^m) each.  ``exhaustive``: every schedule (up to
     :data:`MAX_BUDGET_EXHAUSTIVE`).  ``bounded``: Lagrangian prices on the bounded search,
-    ``time_limit`` (default 60 s) shared by its calls; points and pieces carry certified
-    lower bounds.  The points use share-at-once schedules (exact by dominance).
+    ``time_limit`` (default :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) shared by
+    its calls; points and pieces carry certified lower bounds.  The points use share-at-once
+    schedules (exact by dominance).
 
     Args:
         problem: a validated problem.
