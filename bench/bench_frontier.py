@@ -36,6 +36,7 @@ from jcco_jax.core.budget import addable_slots, budget_dp_bytes, budget_segments
 from jcco_jax.core.lqr import centralized_riccati  # noqa: E402
 from jcco_jax.core.team import decomposition_tables, max_slots, stage_index, stage_value_tables  # noqa: E402
 from jcco_jax.experiment import PAPER_HORIZON, random_instance, random_params  # noqa: E402
+from jcco_jax.prepared import prepare  # noqa: E402
 from jcco_jax.search.frontier import frontier_batch, stage_tables as _tables  # noqa: E402
 from common import PAPER, peak_rss_mib, timed, write_csv  # noqa: E402
 
@@ -59,7 +60,7 @@ def large(rows):
         assert abs(q.control_cost + q.communication_cost - s2.total_cost) <= 1e-9 * s2.total_cost
         cli_s, cli_f = cli_times(p)
         E = f2.max_elements
-        T = _tables(p, info, True)          # the code table of the whole horizon as one DP, in its runs
+        T = _tables(prepare(p, check=False, info=info), True)          # the code table of the whole horizon as one DP, in its runs
         seg = budget_segments(addable_slots(T.tab, T.weight).weight, E)
         dp = budget_dp_bytes(info.horizon, m, E, 1, info.agents, seg) / 2 ** 20
         name = f"{structure} " + " ".join(f"{k}={v}" for k, v in kw.items())

@@ -24,6 +24,7 @@ from .closed_loop import ClosedLoopResult
 from .relaxation import RelaxResult
 from .stationary.solve import Averages, StationaryResult
 from .structure import InfoStructure, compile_structure
+from .prepared import prepared
 
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
@@ -527,7 +528,8 @@ def policy_recursion_json(problem: Problem, bits, rec: PolicyRecursion,
     "agent", "time", "gain"}]}]}]}``; ``private`` lists the agent's own observations that
     are still private at h under the schedule, with the gain on Y - E[Y | C_h].
     """
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=False, info=info)
+    problem, info = c.problem, c.info
     H, dx, n = info.horizon, info.state_dim, info.agents
     dys = info.obs_dims
     cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)

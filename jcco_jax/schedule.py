@@ -16,13 +16,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import RTOL, as_jax, concrete, x64
+from ._numerics import RTOL, concrete, x64
 from .errors import ProblemError
 from .core.digits import digits_to_bits, radix_tables
 from .core.filter import cib_filter, stage_arrays
 from .problem import Params, Problem
 from .core.riccati import riccati
-from .structure import InfoStructure, Layout, compile_structure, schedule_mask, require_conditions
+from .prepared import prepared
+from .structure import InfoStructure, Layout, schedule_mask
 from .types import Arr, Float
 
 __all__ = [
@@ -89,11 +90,11 @@ batched_control_cost = jax.jit(jax.vmap(control_cost, in_axes=(None, None, 0)))
 
 @x64
 def schedule_costs(problem: Problem, bits) -> np.ndarray:
-    """Control costs of the schedules ``bits`` (shape (m, k) of 0/1): (m,) float64."""
-    info = compile_structure(problem)
-    require_conditions(problem)
-    bits = np.asarray(bits, dtype=np.float64).reshape(-1, info.n_options)
-    return np.asarray(batched_control_cost(as_jax(problem.params), as_jax(info.layout), jnp.asarray(bits)))
+    """Control costs of the schedules ``bits`` (shape (m, k) of 0/1): (m,) float64.
+    ``problem``: a problem (its conditions checked) or a :class:`~jcco_jax.prepared.Compiled`."""
+    c = prepared(problem)
+    bits = np.asarray(bits, dtype=np.float64).reshape(-1, c.info.n_options)
+    return np.asarray(batched_control_cost(c.params, c.layout, jnp.asarray(bits)))
 
 
 # ----------------------------------------------------------------------------- enumeration

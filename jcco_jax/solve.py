@@ -14,7 +14,8 @@ from .policy import Policy, PolicyRecursion, dense_policy_fits, optimal_policy, 
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
 from .search.exhaustive import SearchResult, exhaustive_search, second_opinion
-from .structure import InfoStructure, compile_structure, require_conditions
+from .prepared import Compiled, prepare
+from .structure import InfoStructure
 
 __all__ = ["Solution", "solve", "choose_method", "METHODS"]
 
@@ -108,18 +109,16 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
     """
     from .limits import require_structure_fits
     require_structure_fits(problem)
-    require_conditions(problem)
-    info = compile_structure(problem)
+    c = prepare(problem)
     if budget is not None or budget_per_step is not None:
-        search = _budgeted(problem, info, budget, budget_per_step, method, prune, keep_all, time_limit, progress)
+        search = _budgeted(c, budget, budget_per_step, method, prune, keep_all, time_limit, progress)
     else:
-        search = _search(problem, info, choose_method(info, method), prune, keep_all, progress, chunk_size,
-                         time_limit, gap)
-    return _finish(problem, info, search, policy, recursion)
+        search = _search(c, choose_method(c.info, method), prune, keep_all, progress, chunk_size, time_limit, gap)
+    return _finish(c, search, policy, recursion)
 
 
-def _budgeted(problem: Problem, info: InfoStructure, budget, budget_per_step, method: str, prune: bool,
-              keep_all: bool, time_limit, progress) -> SearchResult:
+def _budgeted(c: Compiled, budget, budget_per_step, method: str, prune: bool, keep_all: bool, time_limit,
+              progress) -> SearchResult:
     """The budgeted search: ``decomposition`` exact (the budgeted dynamic program: time
     O(H m 2^m (K+1) A), memory O(H 2^m (K+1)) with A = max K_h + 1; a per-step budget
     searches every share time, as sharing late can be optimal there), ``exhaustive``
@@ -132,14 +131,15 @@ def _budgeted(problem: Problem, info: InfoStructure, budget, budget_per_step, me
     if prune and budget_per_step is not None:
         raise ProblemError("prune=True: not valid with budget_per_step= (sharing late can be optimal under a "
                            "per-step budget; docs/frontier.md)")
-    return budget_search(problem, budget=budget, budget_per_step=budget_per_step, method=method,
-                         time_limit=time_limit, info=info, check=False, progress=progress)
+    return budget_search(c, budget=budget, budget_per_step=budget_per_step, method=method,
+                         time_limit=time_limit, check=False, progress=progress)
 
 
-def _search(problem: Problem, info: InfoStructure, method: str, prune: bool, keep_all: bool, progress,
-            chunk_size, time_limit, gap) -> SearchResult:
+def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chunk_size, time_limit,
+            gap) -> SearchResult:
     """The optimal schedule by ``method`` (already chosen); with ``keep_all`` every
     schedule's costs (in the exhaustive search's order)."""
+    problem, info = c.problem, c.info
     from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .search.decomposition import decomposition_costs, decomposition_search
     if keep_all:
@@ -147,9 +147,9 @@ def _search(problem: Problem, info: InfoStructure, method: str, prune: bool, kee
         require_exhaustive(info, prune=prune, what="keep_all=True",
                            fix="leave out keep_all=True (the optimum alone needs no enumeration)")
     if method == "exhaustive":
-        search = _exhaustive(problem, info, prune, keep_all, progress, chunk_size)
+        search = _exhaustive(c, prune, keep_all, progress, chunk_size)
     elif method == "bounded":
-        search, _ = bounded_search(problem, info=info, check=False, progress=progress, gap=gap,
+        search, _ = bounded_search(c, check=False, progress=progress, gap=gap,
                                    time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
     else:
         search = decomposition_search(problem, prune=prune, info=info, check=False)
@@ -160,10 +160,10 @@ def _search(problem: Problem, info: InfoStructure, method: str, prune: bool, kee
     return search
 
 
-def _exhaustive(problem: Problem, info: InfoStructure, prune: bool, keep_all: bool, progress,
-                chunk_size) -> SearchResult:
+def _exhaustive(c: Compiled, prune: bool, keep_all: bool, progress, chunk_size) -> SearchResult:
     """The enumeration, every cost re-costed by the decomposition where there are at most
     :data:`SECOND_OPINION_ALL` schedules (an over-costed optimum shows too), else the winner."""
+    problem, info = c.problem, c.info
     few = schedule_count(info, prune) <= SECOND_OPINION_ALL
     search = exhaustive_search(problem, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
                                info=info, prune=prune, check=False)
@@ -177,10 +177,11 @@ def _exhaustive(problem: Problem, info: InfoStructure, prune: bool, keep_all: bo
     return search
 
 
-def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy: bool, recursion: bool) -> Solution:
+def _finish(c: Compiled, search: SearchResult, policy: bool, recursion: bool) -> Solution:
     """The full-sharing reference and the policy of the search's schedule."""
+    problem, info = c.problem, c.info
     if search.full_sharing_control is None:
-        full = float(schedule_costs(problem, full_sharing_bits(info)[None])[0])
+        full = float(schedule_costs(c, full_sharing_bits(info)[None])[0])
         search = search._replace(full_sharing_control=full)
     bits = search.best_bits
     comm = float(bits @ info.layout.option_cost)
@@ -189,10 +190,10 @@ def _finish(problem: Problem, info: InfoStructure, search: SearchResult, policy:
                         communication_cost=comm, total_cost=search.best_control + comm, policy=None)
     dense, rec, costs = None, None, []
     if dense_policy_fits(info, bits):
-        dense, c0 = optimal_policy(problem, bits, info=info)
+        dense, c0 = optimal_policy(c, bits)
         costs.append(c0)
     if recursion or dense is None:
-        rec = policy_recursion(problem, bits, info=info)
+        rec = policy_recursion(c, bits)
         costs.append(float(rec.control_cost))
     for c0 in costs:
         if not cert.agree(c0, search.best_control):

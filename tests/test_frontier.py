@@ -18,6 +18,7 @@ import pytest
 from jcco_jax import compile_structure, exhaustive_search, frontier, load_problem, make_problem, solve
 from jcco_jax._numerics import as_jax
 from jcco_jax.cli import main
+from jcco_jax.prepared import prepare
 from jcco_jax.search.result import Method
 from jcco_jax.core.lqr import centralized_riccati
 from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
@@ -184,7 +185,7 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
     from jcco_jax.search.frontier import stage_tables
     p, info, bits, el, ctrl, comm, opt_el = case
     for prune, per_step in ((True, False), (False, True)):
-        T = stage_tables(p, info, prune)
+        T = stage_tables(prepare(p, check=False, info=info), prune)
         H, m = T.tab.real.shape
         add = cb.addable_slots(T.tab, T.weight)
         E = int(add.weight.sum())
@@ -212,7 +213,7 @@ def test_segmented_budget_dp_equals_the_plain_one(case):
             stage = np.array([o.share_time for o in info.options])
             assert all(np.all(got @ (opt_el * (stage == h)) <= cap[h - 1]) for h in range(1, H + 1))
     # price 0, pruned tables (the frontier's DP): every level binds; oracle = the enumeration
-    T = stage_tables(p, info, True)
+    T = stage_tables(prepare(p, check=False, info=info), True)
     H, m = T.tab.real.shape
     add = cb.addable_slots(T.tab, T.weight, np.zeros((H, m)))
     E = int(add.weight.sum())

@@ -24,6 +24,7 @@ from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
 from ..core.riccati import riccati
 from ..structure import InfoStructure, Layout, compile_structure, schedule_mask
+from ..prepared import prepared
 from ..types import Arr, Float
 
 __all__ = ['VariableMaps', 'Policy', 'y_index', 'u_index', 'variable_maps', 'policy_matrices', 'info_masks', 'optimal_policy']
@@ -168,9 +169,10 @@ def optimal_policy(problem: Problem, bits, info: Optional[InfoStructure] = None)
         >>> policy.G_obs.shape, round(float(c0), 3)
         ((4, 4), 45.947)
     """
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=False, info=info)
+    problem, info = c.problem, c.info
     maps = variable_maps(info)
-    K, c0 = policy_matrices(as_jax(problem.params), as_jax(info.layout), as_jax(maps),
+    K, c0 = policy_matrices(c.params, c.layout, as_jax(maps),
                             jnp.asarray(np.asarray(bits, np.float64)))
     H, dy, du = info.horizon, sum(info.obs_dims), sum(info.control_dims)
     K = np.asarray(K).reshape(H * du, H * dy + H * du)

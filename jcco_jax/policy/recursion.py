@@ -21,6 +21,7 @@ from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
 from ..core.riccati import riccati
 from ..structure import InfoStructure, Layout, compile_structure, schedule_mask
+from ..prepared import prepared
 from ..types import Arr, Float, Int
 
 __all__ = ['PolicyRecursion', 'slot_index', 'recursion_arrays', 'policy_recursion', 'recursion_controls', 'batch_controls', 'recursion_gains']
@@ -126,12 +127,13 @@ def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = Non
         >>> rec.common_gain.shape[0], round(float(rec.control_cost), 3)
         (2, 45.947)
     """
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=False, info=info)
+    problem, info = c.problem, c.info
     bits = np.asarray(bits, np.float64)
     if bits.shape != (info.n_options,):
         raise ProblemError(f"bits: expected {info.n_options} entries, got shape {bits.shape}")
     sl = slot_index(info)
-    rec = PolicyRecursion(*(np.asarray(a) for a in _recursion_jit(as_jax(problem.params), as_jax(info.layout),
+    rec = PolicyRecursion(*(np.asarray(a) for a in _recursion_jit(c.params, c.layout,
                                                                    jnp.asarray(bits), jnp.asarray(sl))))
     # a slot already common at h has zero conditional variance, so its private gain is not
     # determined (the solver may leave a meaningless finite value there); it acts on a zero

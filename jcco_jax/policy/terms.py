@@ -8,6 +8,7 @@ import numpy as np
 
 from ..problem import Problem
 from ..structure import InfoStructure, compile_structure
+from ..prepared import prepared
 from .dense import Policy, info_masks, u_index, y_index
 
 __all__ = ['policy_terms']
@@ -19,7 +20,8 @@ def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStru
     Each form lists every variable of the agent's information in that form, ordered by
     (time, Y before U, agent), with its gain (a d_u^i x dim matrix, possibly zero).
     """
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=False, info=info)
+    problem, info = c.problem, c.info
     H, n = info.horizon, info.agents
     du = sum(info.control_dims)
     cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ... import certificate as cert
-from ..._numerics import as_jax, x64
+from ..._numerics import x64
 from ...errors import ProblemError
 from ...problem import Problem
 from ...programs import entry
@@ -42,6 +42,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
     schedule found with a certified lower bound max_mu L(mu) - mu K.
     """
     setup = prepare(problem, method, info, check, budgets=True, budget=budget, budget_per_step=budget_per_step)
+    problem = setup.compiled
     K, caps = setup.budget, setup.caps
     tag = ", ".join(x for x in (None if K is None else f"budget {K}",
                                 None if caps is None else "per-step budget " + ",".join(map(str, caps))) if x)
@@ -69,7 +70,7 @@ def _feasible(setup: Setup, bits) -> np.ndarray:
 
 def _budget_exhaustive(problem: Problem, setup: Setup, tag: str) -> SearchResult:
     """Every schedule enumerated (per-step budgets: every share time, no pruning)."""
-    en = enumerate_schedules(problem, setup.info, setup.caps is None, setup.what)
+    en = enumerate_schedules(problem, setup.caps is None, setup.what)
     tot = np.where(_feasible(setup, en.bits), en.control + en.bits @ setup.cost, np.inf)
     j = int(np.argmin(tot))
     return SearchResult(best_bits=en.bits[j], best_total=float(tot[j]), best_control=float(en.control[j]),
@@ -81,7 +82,7 @@ def _budget_exhaustive(problem: Problem, setup: Setup, tag: str) -> SearchResult
 def _budget_decomposition(problem: Problem, setup: Setup, tag: str) -> SearchResult:
     """The budgeted DP (exact), its schedule re-costed and checked against its value."""
     prune = setup.caps is None
-    T = stage_tables(problem, setup.info, prune)
+    T = stage_tables(problem, prune)
     opt = budget_optimum(T, setup)
     control = float(recost(T, opt.bits)[0])
     comm = float(opt.bits @ setup.cost)
@@ -106,7 +107,7 @@ class _Repair:
 
     def __init__(self, problem: Problem, setup: Setup, caps: np.ndarray, evaluated: int):
         self.info, self.setup, self.caps, self.evaluated = setup.info, setup, caps, evaluated
-        self.params, self.layout = as_jax(problem.params), as_jax(setup.info.layout)
+        self.params, self.layout = problem.params, problem.layout
         self.index = {(o.agent, o.label_time, o.share_time): k for k, o in enumerate(setup.info.options)}
 
     def costs(self, batch) -> np.ndarray:

@@ -15,7 +15,6 @@ from typing import NamedTuple, Optional, Tuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..._numerics import as_jax
 from ...core.budget import slot_weights
 from ...core.dp import costs_from_tables
 from ...core.lqr import centralized_riccati
@@ -23,7 +22,8 @@ from ...core.team import decomposition_tables, max_slots, stage_index, stage_val
 from ...errors import ProblemError
 from ...problem import Problem
 from ...schedule import index_to_bits, schedule_count
-from ...structure import InfoStructure, compile_structure, require_conditions
+from ...structure import InfoStructure
+from ...prepared import Compiled, prepared
 from ..exhaustive import second_opinion
 
 __all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "prepare", "check_budget", "parse_budget_per_step",
@@ -103,7 +103,7 @@ class Setup(NamedTuple):
     (k,) per option (elements d_y^i, price alpha_i d_y^i, share time h); max_elements: E."""
 
     t0: float
-    info: InfoStructure
+    compiled: Compiled
     what: str
     method: str
     budget: Optional[int]
@@ -113,21 +113,24 @@ class Setup(NamedTuple):
     share_time: np.ndarray
     max_elements: int
 
+    @property
+    def info(self) -> InfoStructure:
+        return self.compiled.info
+
 
 def prepare(problem: Problem, method: str, info: Optional[InfoStructure], check: bool, *, budgets: bool = False,
             budget=None, budget_per_step=None) -> Setup:
     """The preamble: conditions (``check``), structure, budgets parsed (``budgets``: a budget
     search), the method chosen (``auto`` resolved; refusals in one line)."""
     t0 = time.perf_counter()
-    if check:
-        require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=check, info=info)
+    info = c.info
     K = None if budget is None else check_budget(budget)
     caps = None if budget_per_step is None else parse_budget_per_step(budget_per_step, info.horizon)
     what = "frontier" if not budgets else "budget=" if caps is None else "budget_per_step="
     method = _choose(info, method, what)
     share_time = np.array([o.share_time for o in info.options], dtype=np.int64)
-    return Setup(t0=t0, info=info, what=what, method=method, budget=K, caps=caps, elements=option_elements(info),
+    return Setup(t0=t0, compiled=c, what=what, method=method, budget=K, caps=caps, elements=option_elements(info),
                  cost=np.asarray(info.layout.option_cost), share_time=share_time, max_elements=max_elements(info))
 
 
@@ -146,11 +149,12 @@ class Tables(NamedTuple):
     m: int
 
 
-def stage_tables(problem: Problem, info: InfoStructure, prune: bool) -> Tables:
-    tab = decomposition_tables(info, problem.alpha, prune)
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-    _, Lam, K = centralized_riccati(params)
-    const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
+def stage_tables(c: Compiled, prune: bool) -> Tables:
+    """The decomposition's tables of a prepared problem."""
+    info = c.info
+    tab = decomposition_tables(info, c.problem.alpha, prune)
+    _, Lam, K = centralized_riccati(c.params)
+    const, f = stage_value_tables(c.params, c.layout, stage_index(info, tab, Lam, K))
     return Tables(info=info, tab=tab, const=const, f=f, weight=slot_weights(info, tab), m=tab.real.shape[1])
 
 
@@ -175,8 +179,9 @@ class Enumeration(NamedTuple):
     search: object
 
 
-def enumerate_schedules(problem: Problem, info: InfoStructure, prune: bool, what: str) -> Enumeration:
+def enumerate_schedules(c: Compiled, prune: bool, what: str) -> Enumeration:
     """Every schedule by the exhaustive search (at most :data:`MAX_BUDGET_EXHAUSTIVE`)."""
+    problem, info = c.problem, c.info
     from ..exhaustive import exhaustive_search
     N = schedule_count(info, prune)
     if N > MAX_BUDGET_EXHAUSTIVE:

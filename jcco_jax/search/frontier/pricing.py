@@ -13,7 +13,7 @@ from typing import Callable, List, Optional, Tuple
 import numpy as np
 
 from ... import certificate as cert
-from ...problem import Problem
+from ...prepared import Compiled, reprice
 from ..envelope import Line, certified_envelope, dual_bounds, pareto_points
 from ..result import Method, SearchResult
 from .preamble import Setup
@@ -31,11 +31,10 @@ def bounded_limit(time_limit: Optional[float]) -> float:
     return DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
 
 
-def bounded_call(problem: Problem, alpha, time_limit, progress) -> Tuple[SearchResult, float]:
+def bounded_call(problem: Compiled, alpha, time_limit, progress) -> Tuple[SearchResult, float]:
     """The bounded search at prices ``alpha``: its result and a proven lower bound on its optimum."""
     from ..bounded import bounded_search
-    p = problem._replace(alpha=tuple(float(a) for a in alpha))
-    res, _ = bounded_search(p, time_limit=time_limit, check=False, progress=progress)
+    res, _ = bounded_search(reprice(problem, alpha), time_limit=time_limit, check=False, progress=progress)
     lower = res.best_total if res.lower_bound is None else min(res.lower_bound, res.best_total)
     return res, lower
 
@@ -43,7 +42,7 @@ def bounded_call(problem: Problem, alpha, time_limit, progress) -> Tuple[SearchR
 # ----------------------------------------------------------------------------- the frontier
 
 
-def frontier_bounded(problem: Problem, setup: Setup, time_limit, progress) -> Frontier:
+def frontier_bounded(problem: Compiled, setup: Setup, time_limit, progress) -> Frontier:
     """Past the decomposition: Lagrangian lines from the bounded search (docs/frontier.md).
 
     Points: :func:`_bounded_points`.  Envelope: the certified parametric search
@@ -68,7 +67,7 @@ def frontier_bounded(problem: Problem, setup: Setup, time_limit, progress) -> Fr
     points, complete = _bounded_points(search, setup, no_share, full, lambda: time.perf_counter() >= half)
 
     def env_oracle(lam):
-        res, lower = search([a * lam for a in problem.alpha])
+        res, lower = search([a * lam for a in problem.problem.alpha])
         return Line(res.best_control, float(res.best_bits @ setup.cost), res.best_bits, lower, lam)
 
     right = _right_end(search, problem, setup, no_share, full)
@@ -77,13 +76,13 @@ def frontier_bounded(problem: Problem, setup: Setup, time_limit, progress) -> Fr
                   t0=t0, complete=complete)
 
 
-def _right_end(search, problem: Problem, setup: Setup, no_share: float, full: float) -> Line:
+def _right_end(search, problem: Compiled, setup: Setup, no_share: float, full: float) -> Line:
     """The envelope for large lambda: the least control among schedules of no communication
     cost, with a proven bound.  Without free agents that is no sharing; with them, a bounded
     search in which every priced element costs more than all sharing can save."""
     info = setup.info
     right = Line(no_share, 0.0, np.zeros(info.n_options, dtype=int), no_share, math.inf)
-    free = [a == 0 for a in problem.alpha]
+    free = [a == 0 for a in problem.problem.alpha]
     if any(free[i - 1] for (i, t) in info.choice_obs) and no_share > full:
         M = 2.0 * (no_share - full)
         res, lower = search([0.0 if f else M for f in free])
@@ -133,7 +132,7 @@ def _bounded_points(search, setup: Setup, no_share: float, full: float,
 # ----------------------------------------------------------------------------- a total budget
 
 
-def budget_bounded(problem: Problem, setup: Setup, K: int, time_limit, progress, tag: str,
+def budget_bounded(problem: Compiled, setup: Setup, K: int, time_limit, progress, tag: str,
                    found: Optional[list] = None) -> SearchResult:
     """Lagrangian: for mu >= 0, min_{el(S) <= K} J(S) >= min_S J(S) + mu (el(S) - K) >= L(mu) - mu K,
     L(mu) the bounded search's certified lower bound at prices alpha_i + mu.  mu is bisected
@@ -150,7 +149,7 @@ def budget_bounded(problem: Problem, setup: Setup, K: int, time_limit, progress,
         # later one a quarter of what is left
         left = max(0.2, (deadline - time.perf_counter()) / (3 if s == 0 else 4))
         mu = lo_mu if s == 0 else 0.5 * (lo_mu + hi_mu)
-        res, L = bounded_call(problem, [a + mu for a in problem.alpha], left, progress)
+        res, L = bounded_call(problem, [a + mu for a in problem.problem.alpha], left, progress)
         evaluated += res.evaluated
         if found is not None:
             found.append(np.asarray(res.best_bits, dtype=np.int64))

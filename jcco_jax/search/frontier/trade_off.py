@@ -64,6 +64,7 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         [0.0, 0.3116, 0.4845, 1.0804, 1.2341]
     """
     setup = prepare(problem, method, info, check)
+    problem = setup.compiled
     if setup.method == "bounded":
         return frontier_bounded(problem, setup, time_limit, progress)
     if setup.method == "exhaustive":
@@ -75,7 +76,7 @@ def _frontier_exhaustive(problem: Problem, setup: Setup) -> Frontier:
     """Every schedule enumerated: its Pareto set, and the envelope by the parametric search
     over the enumerated lines (an exact oracle)."""
     info = setup.info
-    en = enumerate_schedules(problem, info, True, "frontier")
+    en = enumerate_schedules(problem, True, "frontier")
     bits, ctrl = en.bits, en.control
     elems = bits @ setup.elements
     points = [FrontierPoint(elements=int(elems[j]), control_cost=float(ctrl[j]), bits=bits[j], lower=float(ctrl[j]),
@@ -99,13 +100,13 @@ def _frontier_decomposition(problem: Problem, setup: Setup) -> Frontier:
     points where every element costs the same, else the parametric search with the
     decomposition's shortest path as its exact oracle."""
     info, E = setup.info, setup.max_elements
-    T = stage_tables(problem, info, prune=True)
+    T = stage_tables(problem, prune=True)
     fc = frontier_costs(T, E)             # refuses in one line where the DPs do not fit
     points = exact_points(T, setup, pareto_points(np.arange(E + 1), fc.costs), fc.costs, fc.rebuild)
     oracle, rightf = decomposition_oracle(T, setup.cost)
     right = rightf()
     no_share, full = end_costs(T)
-    if len({problem.alpha[i - 1] for (i, t) in info.choice_obs}) == 1:
+    if len({problem.problem.alpha[i - 1] for (i, t) in info.choice_obs}) == 1:
         # one price per element: comm = alpha el, the Pareto points hold every envelope line
         pieces = hull_envelope([Line(q.control_cost, float(q.bits @ setup.cost), q.bits, q.control_cost, 0.0)
                                 for q in points])
