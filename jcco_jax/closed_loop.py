@@ -40,7 +40,7 @@ from .core.dp import reconstruct_schedule, shortest_path
 from .core.lqr import centralized_riccati_jit
 from .core.team import decomposition_tables, stage_index, stage_value_tables_jit
 from .errors import ProblemError
-from .core.filter import cib_filter, filter_step, stage_arrays
+from .core.filter import StepInputs, cib_filter, filter_step, stage_arrays
 from .problem import Problem
 from .relaxation.rounding import round_weights
 from .core.riccati import riccati
@@ -93,6 +93,42 @@ class TwoPhaseBeliefs(NamedTuple):
     Sigma_plus: jax.Array
 
 
+class _PassInputs(NamedTuple):
+    """Per-stage inputs of the two-phase covariance pass (leading axis H+1 when scanned).
+
+    T: (n_V, n_Z), SigN: (n_V, n_V) the stage matrices; idx: (n_Z,) int, on: (n_Z,) the
+    selection of Z_{s+1}; mask_minus: (n_V,) the baseline components (C_{(s+1)^-});
+    mask_plus: (n_V,) the baseline and the schedule's messages (C_{(s+1)^+}); ref: (n_V,)
+    channel reference variances (ones: every weight here is 0 or 1).
+    """
+
+    T: jax.Array
+    SigN: jax.Array
+    idx: jax.Array
+    on: jax.Array
+    mask_minus: jax.Array
+    mask_plus: jax.Array
+    ref: jax.Array
+
+
+class _MeanInputs(NamedTuple):
+    """Per-stage inputs of the two-phase mean pass of one data path (leading axis H+1 when scanned).
+
+    T: (n_V, n_Z), Tu: (n_V, du) the stage matrices; G_minus, G_plus: (n_V, n_V) the gains
+    of the h^- and h^+ conditionings; idx: (n_Z,) int, on: (n_Z,) the selection of Z_{s+1};
+    v: (n_V,) realised V_{s+1}; u: (du,) the actions of stage s.
+    """
+
+    T: jax.Array
+    Tu: jax.Array
+    G_minus: jax.Array
+    G_plus: jax.Array
+    idx: jax.Array
+    on: jax.Array
+    v: jax.Array
+    u: jax.Array
+
+
 def _two_phase_pass(stages, layout, bits, rtol: float = RTOL):
     """Covariance pass of the two-phase filter for one message history ``bits`` (k,): pure.
 
@@ -108,15 +144,15 @@ def _two_phase_pass(stages, layout, bits, rtol: float = RTOL):
     ones = jnp.ones_like(plus)
 
     def step(Sigma, xs):
-        T, SigN, idx, on, m_minus, m_plus, ref = xs
-        S_m, out_m = filter_step(Sigma, (T, SigN, idx, on, m_minus, ref), n_m, True, rtol)
-        S_p, out_p = filter_step(Sigma, (T, SigN, idx, on, m_plus, ref), n_m, True, rtol)
+        shared = dict(T=xs.T, SigN=xs.SigN, idx=xs.idx, on=xs.on, ref=xs.ref)
+        S_m, out_m = filter_step(Sigma, StepInputs(mask=xs.mask_minus, **shared), n_m, True, rtol)
+        S_p, out_p = filter_step(Sigma, StepInputs(mask=xs.mask_plus, **shared), n_m, True, rtol)
         return S_p, (S_m, out_m.G, out_p)
 
     n_Z = layout.sel.shape[1]
-    _, (S_m, G_m, filt) = jax.lax.scan(step, jnp.zeros((n_Z, n_Z), stages.T.dtype),
-                                       (stages.T, stages.SigN, layout.sel_idx, layout.sel_on,
-                                        jnp.asarray(layout.base_mask), plus, ones))
+    xs = _PassInputs(T=stages.T, SigN=stages.SigN, idx=layout.sel_idx, on=layout.sel_on,
+                     mask_minus=jnp.asarray(layout.base_mask), mask_plus=plus, ref=ones)
+    _, (S_m, G_m, filt) = jax.lax.scan(step, jnp.zeros((n_Z, n_Z), stages.T.dtype), xs)
     return S_m, G_m, filt
 
 
@@ -127,14 +163,14 @@ def _two_phase_means(stages, layout, G_minus, G_plus, V, U):
     anything); U: (H+1, du) the actions of stage s (zero at stage 0), known to all at s+1.
     """
     def step(Theta, xs):
-        T, Tu, G_m, G_p, idx, on, v, u = xs
-        prior = T @ Theta + Tu @ u
-        th_m = (prior + G_m @ (v - prior))[idx] * on
-        th_p = (prior + G_p @ (v - prior))[idx] * on
+        prior = xs.T @ Theta + xs.Tu @ xs.u
+        th_m = (prior + xs.G_minus @ (xs.v - prior))[xs.idx] * xs.on
+        th_p = (prior + xs.G_plus @ (xs.v - prior))[xs.idx] * xs.on
         return th_p, (th_m, th_p)
 
-    _, out = jax.lax.scan(step, jnp.zeros(layout.sel.shape[1], stages.T.dtype),
-                          (stages.T, stages.Tu, G_minus, G_plus, layout.sel_idx, layout.sel_on, V, U))
+    xs = _MeanInputs(T=stages.T, Tu=stages.Tu, G_minus=G_minus, G_plus=G_plus, idx=layout.sel_idx,
+                     on=layout.sel_on, v=V, u=U)
+    _, out = jax.lax.scan(step, jnp.zeros(layout.sel.shape[1], stages.T.dtype), xs)
     return out
 
 
@@ -430,8 +466,7 @@ def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_
     """
     require_conditions(problem)
     info = compile_structure(problem)
-    P = problem.params
-    A, B, E, Q1, Q2 = (np.asarray(x, np.float64) for x in (P.A, P.B, P.E, P.Q1, P.Q2))
+    P = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), problem.params)
     H, dx, k = info.horizon, info.state_dim, info.n_options
     dy, du = sum(info.obs_dims), sum(info.control_dims)
     cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
@@ -479,7 +514,7 @@ def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_
         return np.concatenate([Y[ix].reshape(len(ix), -1), U[ix].reshape(len(ix), -1)], axis=1)
 
     for h in range(1, H + 1):
-        Y[:, h - 1] = x @ E[h - 1].T + Wo[:, h - 1]
+        Y[:, h - 1] = x @ P.E[h - 1].T + Wo[:, h - 1]
         new_hist = list(hist)
         for hs, ix in groups():               # h^-: the rule sees E[X_h | C_{h^-}]
             xm = data(ix) @ maps(hs)[0][:, h - 1, :dx]
@@ -499,8 +534,8 @@ def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_
             m = Z.shape[1]
             U[ix, h - 1] = th[:, :m] @ vf.Ehat[h - 1][:, :m].T + (Z - th[:, :m]) @ vf.F[h - 1][:, :m].T
         u = U[:, h - 1]
-        cost += np.einsum("si,ij,sj->s", x, Q1[h - 1], x) + np.einsum("si,ij,sj->s", u, Q2[h - 1], u)
-        x = x @ A[h - 1].T + u @ B[h - 1].T + W0[:, h - 1]
-    cost += np.einsum("si,ij,sj->s", x, Q1[H], x) + comm
+        cost += np.einsum("si,ij,sj->s", x, P.Q1[h - 1], x) + np.einsum("si,ij,sj->s", u, P.Q2[h - 1], u)
+        x = x @ P.A[h - 1].T + u @ P.B[h - 1].T + W0[:, h - 1]
+    cost += np.einsum("si,ij,sj->s", x, P.Q1[H], x) + comm
     return MonteCarloRule(mean=float(cost.mean()), stderr=float(cost.std(ddof=1) / np.sqrt(samples)),
                           communication=float(comm.mean()), samples=samples, costs=cost)

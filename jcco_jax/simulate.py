@@ -35,6 +35,26 @@ def _sqrt_psd(S):
     return V * jnp.sqrt(jnp.clip(w, 0.0))[..., None, :]
 
 
+class _SimStep(NamedTuple):
+    """The per-time inputs of one path's scan (leading axis H when scanned).
+
+    h: () int the time index (0-based); A: (dx, dx), B: (dx, du), E: (dy, dx), Q1: (dx, dx),
+    Q2: (du, du) the system and costs of time h; w0: (dx,), wo: (dy,) the path's process and
+    observation noises; Gy: (du, H dy), Gu: (du, H du) the strategy's gains of time h.
+    """
+
+    h: jax.Array
+    A: jax.Array
+    B: jax.Array
+    E: jax.Array
+    Q1: jax.Array
+    Q2: jax.Array
+    w0: jax.Array
+    wo: jax.Array
+    Gy: jax.Array
+    Gu: jax.Array
+
+
 def simulate_costs(params: Params, Gy, Gu, key, samples: int):
     """Total control cost of ``samples`` independent runs: (samples,).
 
@@ -53,16 +73,15 @@ def simulate_costs(params: Params, Gy, Gu, key, samples: int):
 
         def step(carry, xs):
             x, yh, uh, cost = carry
-            h, A_h, B_h, E_h, Q1, Q2, w0_h, wo_h, Gy_h, Gu_h = xs
-            y = E_h @ x + wo_h
-            yh = jax.lax.dynamic_update_slice(yh, y, (h * dy,))
-            u = Gy_h @ yh + Gu_h @ uh
-            uh = jax.lax.dynamic_update_slice(uh, u, (h * du,))
-            cost = cost + x @ Q1 @ x + u @ Q2 @ u
-            return (A_h @ x + B_h @ u + w0_h, yh, uh, cost), None
+            y = xs.E @ x + xs.wo
+            yh = jax.lax.dynamic_update_slice(yh, y, (xs.h * dy,))
+            u = xs.Gy @ yh + xs.Gu @ uh
+            uh = jax.lax.dynamic_update_slice(uh, u, (xs.h * du,))
+            cost = cost + x @ xs.Q1 @ x + u @ xs.Q2 @ u
+            return (xs.A @ x + xs.B @ u + xs.w0, yh, uh, cost), None
 
         init = (x, jnp.zeros(H * dy), jnp.zeros(H * du), jnp.zeros(()))
-        xs = (jnp.arange(H), A, B, E, params.Q1[:H], params.Q2, w0, wo, Gy, Gu)
+        xs = _SimStep(h=jnp.arange(H), A=A, B=B, E=E, Q1=params.Q1[:H], Q2=params.Q2, w0=w0, wo=wo, Gy=Gy, Gu=Gu)
         (xT, _, _, cost), _ = jax.lax.scan(step, init, xs)
         return cost + xT @ params.Q1[H] @ xT
 

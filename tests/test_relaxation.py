@@ -258,8 +258,9 @@ def test_local_search_reaches_a_local_optimum(rng):
     obs = rounding.option_observation(info)
     same = obs[:, None] == obs[None, :]
     for pairs in (False, True):
-        bits, tot, ctrl, rounds, evals = R.local_search(info, params, layout, start, pairs=pairs)
-        assert info.is_valid_bits(bits) and rounds >= 1 and evals >= info.n_options
+        ls = R.local_search(info, params, layout, start, pairs=pairs)
+        bits, tot = ls.bits, ls.total_cost
+        assert info.is_valid_bits(bits) and ls.rounds >= 1 and ls.evaluations >= info.n_options
         assert tot <= schedule_costs(p, start[None])[0] + 1e-12
         # no single move (and with pairs, no pair of moves) improves on the result
         nb = rounding.single_moves(bits, same)

@@ -129,6 +129,22 @@ def budget_transition(V, pos, weight, price, total_weight, cap, A: int):
     return W, jnp.take_along_axis(code, a[:, None, :], axis=1)[:, 0, :]
 
 
+class _BudgetStep(NamedTuple):
+    """The per-time inputs of :func:`_budget_scan`'s step (leading axis H' when scanned).
+
+    f: (2^m,) stage values; nxt, real: (m,) of the tables; pos, weight, price: (m_a,) of
+    :class:`AddableSlots`; total_weight: (m_a,) int; cap: () int per-step cap."""
+
+    f: jax.Array
+    nxt: jax.Array
+    real: jax.Array
+    pos: jax.Array
+    weight: jax.Array
+    price: jax.Array
+    total_weight: jax.Array
+    cap: jax.Array
+
+
 def _budget_scan(W_end, f, nxt, real, add: AddableSlots, total_weight, cap, m: int, A: int):
     """The backward scan of :func:`budget_shortest_path` over the times of ``f`` (H', 2^m),
     entered at its end with W_end (2^m, E1).  Returns (W (2^m, E1) at its first time,
@@ -138,14 +154,14 @@ def _budget_scan(W_end, f, nxt, real, add: AddableSlots, total_weight, cap, m: i
     bits = (idx[:, None] >> jnp.arange(m, dtype=jnp.int64)[None, :]) & 1          # (n, m)
 
     def step(W_next, xs):
-        f_h, nxt_h, real_h, pos_h, w_h, price_h, tw_h, cap_h = xs
-        shift = jnp.where(nxt_h >= 0, jnp.int64(1) << jnp.maximum(nxt_h, 0), 0)
-        tau = jnp.sum(bits * shift[None, :] * real_h[None, :].astype(jnp.int64), axis=1)
-        V = f_h[:, None] + W_next[tau]
-        return budget_transition(V, pos_h, w_h, price_h, tw_h, cap_h, A)
+        shift = jnp.where(xs.nxt >= 0, jnp.int64(1) << jnp.maximum(xs.nxt, 0), 0)
+        tau = jnp.sum(bits * shift[None, :] * xs.real[None, :].astype(jnp.int64), axis=1)
+        V = xs.f[:, None] + W_next[tau]
+        return budget_transition(V, xs.pos, xs.weight, xs.price, xs.total_weight, xs.cap, A)
 
-    return jax.lax.scan(step, W_end, (f, nxt, real, add.pos, add.weight, add.price, total_weight, cap),
-                        reverse=True)
+    xs = _BudgetStep(f=f, nxt=nxt, real=real, pos=add.pos, weight=add.weight, price=add.price,
+                     total_weight=total_weight, cap=cap)
+    return jax.lax.scan(step, W_end, xs, reverse=True)
 
 
 def budget_shortest_path(f, nxt, real, add: AddableSlots, total_weight, cap, m: int, E: int, A: int = 1):

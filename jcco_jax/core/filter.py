@@ -24,8 +24,8 @@ from ..problem import Params
 from ..structure import Layout
 from ..types import Arr, Float
 
-__all__ = ["Stages", "FilterResult", "stage_arrays", "cib_filter", "reference_variances", "filter_step", "channel_gain",
-           "measured"]
+__all__ = ["Stages", "FilterResult", "StepInputs", "stage_arrays", "cib_filter", "reference_variances", "filter_step",
+           "channel_gain", "measured"]
 
 _TINY = float(jnp.finfo(jnp.float64).tiny)
 UNROLL = 8
@@ -63,6 +63,26 @@ class FilterResult(NamedTuple):
     C: Float[Arr, "H+1 nZ nZ"]
     D: Float[Arr, "H+1 nZ nZ"]
     G: Float[Arr, "H+1 _nV _nV"]  # (H+1, 0, 0) unless the gains are asked for
+
+
+class StepInputs(NamedTuple):
+    """The per-stage inputs of :func:`filter_step` (the ``xs`` of the filter's scan; each field
+    has a leading stage axis H+1 when scanned, none inside one step).
+
+    T:    (n_V, n_Z)  stage matrix: V_{h+1} = T Z_h + Tu U_h + N_h
+    SigN: (n_V, n_V)  covariance of N_h
+    idx:  (n_Z,) int  the layout's selection of Z_{h+1} from V_{h+1} (``Layout.sel_idx``)
+    on:   (n_Z,)      1 where that selection is a real component (``Layout.sel_on``)
+    mask: (n_V,)      measurement weights in [0, 1] (1 = becomes common exactly)
+    ref:  (n_V,)      channel reference variances (used where 0 < mask < 1)
+    """
+
+    T: Arr
+    SigN: Arr
+    idx: Arr
+    on: Arr
+    mask: Arr
+    ref: Arr
 
 
 def stage_arrays(params: Params, layout: Layout) -> Stages:
@@ -163,13 +183,16 @@ def _select(M, idx, on):
 
 
 def filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
-    """One stage: prior of V_{h+1}, conditioning, selection of Z_{h+1}."""
-    T, SigN, idx, on, mask, ref = xs
-    Sigma_V = _predict(Sigma, T, SigN)
-    Sigma_post, X, G = _condition_on(Sigma_V, mask, ref, n_m, T @ Sigma, with_gain, rtol)
-    Sigma_next = sym(_select(Sigma_post, idx, on))
-    D = sym(_select(Sigma_V - Sigma_post, idx, on))
-    return Sigma_next, FilterResult(Sigma=Sigma, C=X[idx] * on[:, None], D=D, G=G)
+    """One stage: prior of V_{h+1}, conditioning, selection of Z_{h+1}.
+
+    xs: :class:`StepInputs` (a plain sequence in its field order is accepted too, for callers
+    written before it had names)."""
+    xs = StepInputs(*xs)
+    Sigma_V = _predict(Sigma, xs.T, xs.SigN)
+    Sigma_post, X, G = _condition_on(Sigma_V, xs.mask, xs.ref, n_m, xs.T @ Sigma, with_gain, rtol)
+    Sigma_next = sym(_select(Sigma_post, xs.idx, xs.on))
+    D = sym(_select(Sigma_V - Sigma_post, xs.idx, xs.on))
+    return Sigma_next, FilterResult(Sigma=Sigma, C=X[xs.idx] * xs.on[:, None], D=D, G=G)
 
 
 def measured(layout: Layout, mask):
@@ -194,7 +217,8 @@ def cib_filter(stages: Stages, layout: Layout, mask: Float[Arr, "H+1 nV"], ref_v
     mask = measured(layout, mask)
     Sigma0 = jnp.zeros((n_Z, n_Z), dtype=stages.T.dtype)
     step = functools.partial(filter_step, n_m=n_m, with_gain=with_gain, rtol=rtol)
-    _, out = jax.lax.scan(step, Sigma0, (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, mask, ref_var))
+    _, out = jax.lax.scan(step, Sigma0, StepInputs(T=stages.T, SigN=stages.SigN, idx=layout.sel_idx,
+                                                   on=layout.sel_on, mask=mask, ref=ref_var))
     return out
 
 

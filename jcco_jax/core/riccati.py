@@ -28,7 +28,8 @@ from .filter import FilterResult, Stages
 from ..structure import Layout
 from ..types import Arr, Float
 
-__all__ = ["RiccatiResult", "riccati", "riccati_step", "stage_cost", "stage_matrices", "stage_cost_constants"]
+__all__ = ["RiccatiResult", "RiccatiInputs", "riccati", "riccati_step", "stage_cost", "stage_matrices",
+           "stage_cost_constants"]
 
 
 class RiccatiResult(NamedTuple):
@@ -46,6 +47,36 @@ class RiccatiResult(NamedTuple):
     c: Float[Arr, "H+1"]
     Ehat: Float[Arr, "H+1 du nZ"]
     F: Float[Arr, "H+1 du nZ"]
+
+
+class RiccatiInputs(NamedTuple):
+    """The per-stage inputs of :func:`riccati_step` (the ``xs`` of the backward scan; each
+    field has a leading stage axis H+1 when scanned, none inside one step).
+
+    T:     (n_V, n_Z)  stage matrices of :class:`~jcco_jax.core.filter.Stages`
+    Tu:    (n_V, du)
+    Q1:    (dx, dx)    state cost of the stage
+    Q2:    (du, du)    control cost of the stage
+    sel:   (n_Z, n_V)  the layout's selection of Z_{h+1} from V_{h+1}
+    Sigma: (n_Z, n_Z)  the filter's Sigma, C and D of the stage (:class:`FilterResult`)
+    C:     (n_Z, n_Z)
+    D:     (n_Z, n_Z)
+    fr:    (n_q,) int  free prescription entries: rows (``Layout.free_row``),
+    fc:    (n_q,) int  columns (``Layout.free_col``)
+    fon:   (n_q,)      and 1 where the entry is real (``Layout.free_on``)
+    """
+
+    T: Arr
+    Tu: Arr
+    Q1: Arr
+    Q2: Arr
+    sel: Arr
+    Sigma: Arr
+    C: Arr
+    D: Arr
+    fr: Arr
+    fc: Arr
+    fon: Arr
 
 
 def stage_matrices(R, T, Tu, Q2, sel):
@@ -70,15 +101,19 @@ def stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol):
 
 
 def riccati_step(carry, xs, rtol):
+    """One backward stage: (R_{h+1}, c_{h+1}) -> (R_h, c_h), and (R_h, c_h, Ehat_h, F_h).
+
+    xs: :class:`RiccatiInputs` (a plain sequence in its field order is accepted too, for
+    callers written before it had names)."""
     R, c = carry
-    T, Tu, Q1, Q2, sel, Sigma, C, D, fr, fc, fon = xs
-    dx = Q1.shape[0]
-    L1, L2, RL1, Lam = stage_matrices(R, T, Tu, Q2, sel)
+    xs = RiccatiInputs(*xs)
+    dx = xs.Q1.shape[0]
+    L1, L2, RL1, Lam = stage_matrices(R, xs.T, xs.Tu, xs.Q2, xs.sel)
     Ehat = psd_solve(Lam, -(RL1.T @ L2), rtol)
     Acl = L2 + L1 @ Ehat
-    R_h = (Acl.T @ R @ Acl + Ehat.T @ Q2 @ Ehat).at[:dx, :dx].add(Q1)
-    term, f = stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol)
-    F = jnp.zeros_like(Ehat).at[fr, fc].add(f * fon)
+    R_h = (Acl.T @ R @ Acl + Ehat.T @ xs.Q2 @ Ehat).at[:dx, :dx].add(xs.Q1)
+    term, f = stage_cost(R, RL1, Lam, xs.Q1, xs.Sigma, xs.C, xs.D, xs.fr, xs.fc, xs.fon, rtol)
+    F = jnp.zeros_like(Ehat).at[xs.fr, xs.fc].add(f * xs.fon)
     c_h = term + c
     return (sym(R_h), c_h), (R_h, c_h, Ehat, F)
 
@@ -94,8 +129,8 @@ def riccati(stages: Stages, layout: Layout, filt: FilterResult, Q_terminal: Floa
     n_Z = sel.shape[1]
     dx = Q_terminal.shape[0]
     R_end = jnp.zeros((n_Z, n_Z), dtype=Q_terminal.dtype).at[:dx, :dx].set(Q_terminal)
-    xs = (stages.T, stages.Tu, stages.Q1, stages.Q2, sel, filt.Sigma, filt.C, filt.D,
-          layout.free_row, layout.free_col, layout.free_on)
+    xs = RiccatiInputs(T=stages.T, Tu=stages.Tu, Q1=stages.Q1, Q2=stages.Q2, sel=sel, Sigma=filt.Sigma,
+                       C=filt.C, D=filt.D, fr=layout.free_row, fc=layout.free_col, fon=layout.free_on)
     (_, c0), (R, c, Ehat, F) = jax.lax.scan(
         lambda carry, x: riccati_step(carry, x, rtol), (R_end, jnp.zeros((), Q_terminal.dtype)), xs,
         reverse=True)

@@ -178,15 +178,35 @@ def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL) -> Tupl
 
 
 
+class StageIndex(NamedTuple):
+    """Index arrays of every time's stage problem (:func:`stage_index`; jnp, n_q free entries).
+
+    ridx: (H, r) int       Z_h components of the restricted problem (X, then the slots it needs)
+    sidx: (H, m, d) int    Z_h components of each slot's elements (n_Z: padding)
+    s_on: (H, m, d)        1 for real slot elements
+    fr:   (H, n_q) int     free prescription entries: rows,
+    fcR:  (H, n_q) int     columns as positions in the restricted problem,
+    fon:  (H, n_q)         and 1 where the entry is real
+    """
+
+    ridx: jax.Array
+    sidx: jax.Array
+    s_on: jax.Array
+    fr: jax.Array
+    fcR: jax.Array
+    fon: jax.Array
+
+
 def stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTOL) -> Tuple[Float[Arr, ""],
                                                                                         Float[Arr, "H S"]]:
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
-    Pure and jittable; ``index`` = (ridx, sidx, s_on, fr, fcR, fon) from :func:`stage_index`.
+    Pure and jittable; ``index``: the :class:`StageIndex` of :func:`stage_index` (a plain
+    sequence in its field order is accepted too).
     """
     const, Sigma, Lam, K = no_sharing_basis(params, layout, rtol)
-    ridx, sidx, s_on, fr, fcR, fon = index
-    xs = (Sigma, ridx, sidx, s_on, Lam, K, fr, fcR, fon)
+    ix = StageIndex(*index)
+    xs = (Sigma, ix.ridx, ix.sidx, ix.s_on, Lam, K, ix.fr, ix.fcR, ix.fon)
     f = jax.lax.map(lambda x: stage_values_lattice(*x, rtol), xs)
     return const, f
 
@@ -197,7 +217,7 @@ stage_value_tables_jit = jax.jit(stage_value_tables)
 
 
 def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):
-    """Index arrays for :func:`stage_value_tables` (jnp); Lams, Ks (optional, one or a
+    """The :class:`StageIndex` for :func:`stage_value_tables` (jnp); Lams, Ks (optional, one or a
     batch of instances) let :func:`active_entries` drop exactly decoupled agents."""
     lay = info.layout
     if Lams is None:
@@ -205,7 +225,8 @@ def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=N
     else:
         free = active_entries(lay, info.control_dims, Lams, Ks)
     ridx, sidx, fcR = restricted_indices(info, tab.comp, tab.comp_on, free)
-    return tuple(jnp.asarray(x) for x in (ridx, sidx, tab.comp_on, free[0], fcR, free[2]))
+    return StageIndex(ridx=jnp.asarray(ridx), sidx=jnp.asarray(sidx), s_on=jnp.asarray(tab.comp_on),
+                      fr=jnp.asarray(free[0]), fcR=jnp.asarray(fcR), fon=jnp.asarray(free[2]))
 
 
 

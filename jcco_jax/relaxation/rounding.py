@@ -7,7 +7,7 @@ start.  Host-side NumPy around batched device calls; k is the number of sharing 
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +16,23 @@ from .. import certificate as cert
 from ..schedule import batched_control_cost
 from ..structure import InfoStructure
 
-__all__ = ["round_weights", "local_search", "option_observation", "single_moves", "pair_moves", "batch_size",
-           "exact_control_costs"]
+__all__ = ["round_weights", "local_search", "LocalSearchResult", "option_observation", "single_moves", "pair_moves",
+           "batch_size", "exact_control_costs"]
+
+
+class LocalSearchResult(NamedTuple):
+    """What :func:`local_search` found.
+
+    bits: (k,) int64 the final schedule; total_cost: its control + communication cost;
+    control_cost: its control cost; rounds: the rounds run; evaluations: the neighbouring
+    schedules costed exactly (the start not counted).
+    """
+
+    bits: np.ndarray
+    total_cost: float
+    control_cost: float
+    rounds: int
+    evaluations: int
 
 
 def option_observation(info: InfoStructure) -> np.ndarray:
@@ -92,7 +107,8 @@ def exact_control_costs(params, layout, bits, size: int) -> np.ndarray:
 
 
 def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optional[int] = None,
-                 chunk: Optional[int] = None, allowed=None, pairs="auto", start_control: Optional[float] = None):
+                 chunk: Optional[int] = None, allowed=None, pairs="auto",
+                 start_control: Optional[float] = None) -> LocalSearchResult:
     """Best-improvement descent, every schedule costed exactly (Theorem 4).
 
     Moves: single moves (share an observation at another allowed time, or stop sharing it),
@@ -108,7 +124,8 @@ def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optio
         start_control: the control cost of ``bits`` when the caller already has it.
 
     Returns:
-        (bits (k,), total_cost, control_cost, rounds, evaluations); never worse than ``bits``.
+        :class:`LocalSearchResult` (bits (k,), total_cost, control_cost, rounds, evaluations);
+        never worse than ``bits``.
     """
     option_cost = np.asarray(layout.option_cost)
     obs = option_observation(info)
@@ -138,4 +155,4 @@ def local_search(info: InfoStructure, params, layout, bits, *, max_rounds: Optio
         rounds += 1
         if not improved:
             break
-    return bits, best, ctrl, rounds, evals
+    return LocalSearchResult(bits=bits, total_cost=best, control_cost=ctrl, rounds=rounds, evaluations=evals)

@@ -35,7 +35,7 @@ from ..sharding import default_devices, device_mesh, pad_batch, pad_to_multiple,
 from ..structure import compile_structure, require_conditions
 from .decomposition_engine import measurement_index, tables
 from .riccati_engine import RelaxedProblem, reference_data
-from .rounding import batch_size, exact_control_costs, local_search, round_weights
+from .rounding import LocalSearchResult, batch_size, exact_control_costs, local_search, round_weights
 
 __all__ = ["ENGINES", "RelaxResult", "default_optimizer", "optimize_logits", "relax_search", "relax_search_batch"]
 
@@ -302,18 +302,19 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
         j = int(np.argmin(tot))
         rb, rt = rounded[j], float(tot[j])
         if polish:
-            ib, it, ic, rounds, evals = local_search(inf, params[s], layouts[s], rb, max_rounds=max_rounds,
-                                                     allowed=allowed, pairs=pairs, start_control=ctrl[j])
+            ls = local_search(inf, params[s], layouts[s], rb, max_rounds=max_rounds, allowed=allowed, pairs=pairs,
+                              start_control=ctrl[j])
         else:
-            ib, it, ic, rounds, evals = rb, rt, float(ctrl[j]), 0, 0
-        if not all(np.isfinite(v) for v in (rt, it, *finals[s])):
+            ls = LocalSearchResult(bits=rb, total_cost=rt, control_cost=float(ctrl[j]), rounds=0, evaluations=0)
+        if not all(np.isfinite(v) for v in (rt, ls.total_cost, *finals[s])):
             raise ProblemError("numerical failure: a relaxed or exact cost is not finite (check the problem's scaling)")
         b = int(np.argmin(finals[s]))
         out.append(RelaxResult(weights=W[s, b], relaxed_total=float(finals[s, b]), rounded_bits=rb, rounded_total=rt,
-                               improved_bits=np.asarray(ib, np.int64), improved_total=float(it),
-                               improved_control=float(ic), history=hist[s], restart_totals=finals[s],
-                               rounds=rounds, evaluations=evals + len(rounded), steps=steps, restarts=restarts,
-                               engine=engine, seconds=t_relax / len(problems) + time.perf_counter() - t1))
+                               improved_bits=np.asarray(ls.bits, np.int64), improved_total=float(ls.total_cost),
+                               improved_control=float(ls.control_cost), history=hist[s], restart_totals=finals[s],
+                               rounds=ls.rounds, evaluations=ls.evaluations + len(rounded), steps=steps,
+                               restarts=restarts, engine=engine,
+                               seconds=t_relax / len(problems) + time.perf_counter() - t1))
         if bar is not None:
             bar.update(1)
     if bar is not None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .._numerics import RTOL
 from ..errors import ProblemError
-from ..core.filter import FilterResult, filter_step, stage_arrays
+from ..core.filter import FilterResult, StepInputs, filter_step, stage_arrays
 from ..problem import Params
 from ..structure import InfoStructure, Layout, compile_structure
 from .periodic import PeriodicModel, unroll
@@ -128,11 +128,10 @@ def unrolled_params(params: Params, phase) -> Params:
                   Sigma_0=params.Sigma_0[t], Sigma_obs=params.Sigma_obs[t], Q1=params.Q1[phase], Q2=params.Q2[t])
 
 
-def _period_map(arrays, Sigma, n_m, rtol):
-    T, SigN, idx, on, mask = arrays
+def _period_map(arrays: StepInputs, Sigma, n_m, rtol):
+    """The composed filter map of one schedule period (arrays: :class:`StepInputs` (L, ...))."""
     step = functools.partial(filter_step, n_m=n_m, with_gain=False, rtol=rtol)
-    ref = jnp.ones_like(mask)
-    S, _ = jax.lax.scan(step, Sigma, (T, SigN, idx, on, mask, ref))
+    S, _ = jax.lax.scan(step, Sigma, arrays)
     return S
 
 
@@ -152,13 +151,14 @@ def stationary_filter_residual(params: Params, plan: StationaryPlan, rtol: float
     lay = plan.layout
     st = stage_arrays(unrolled_params(params, plan.phase), lay)
     s = plan.stages
-    arrays = (st.T[s], st.SigN[s], lay.sel_idx[s], lay.sel_on[s], plan.mask)
+    arrays = StepInputs(T=st.T[s], SigN=st.SigN[s], idx=lay.sel_idx[s], on=lay.sel_on[s], mask=plan.mask,
+                        ref=jnp.ones_like(plan.mask))
     n_m = lay.may_measure.shape[-1]
     n_Z = lay.sel.shape[1]
     Sigma0 = jnp.zeros((n_Z, n_Z), st.T.dtype)
     Sig = fixed_point(lambda a, S: _period_map(a, S, n_m, rtol), arrays, Sigma0)
     step = functools.partial(filter_step, n_m=n_m, with_gain=True, rtol=rtol)
-    last, out = jax.lax.scan(step, Sig, arrays + (jnp.ones_like(plan.mask),))
+    last, out = jax.lax.scan(step, Sig, arrays)
     return out, jnp.max(jnp.abs(last - Sig))
 
 

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.team import active_entries, restricted_indices
+from ..core.team import StageIndex, active_entries, restricted_indices
 from .filter import PlanStatic
 
 __all__ = ["WindowTables", "window_tables", "stage_index", "window_graph", "howard", "karp", "CycleResult",
@@ -81,14 +81,16 @@ def window_tables(static: PlanStatic, alpha, max_slots: int = MAX_WINDOW_SLOTS) 
 
 
 def stage_index(static: PlanStatic, tab: WindowTables, Lam, K, control_dims):
-    """Index arrays for :func:`jcco_jax.core.team.stage_values_lattice`, per phase."""
+    """Index arrays for :func:`jcco_jax.core.team.stage_values_lattice`, per phase: a
+    :class:`~jcco_jax.core.team.StageIndex` with leading axis L (the plan's period) for H."""
     lay, h0, L = static.info.layout, static.h0, static.period
     cut = slice(h0 - 1, h0 + L)                       # active_entries reads free_*[j + 1]
     lay_cut = lay._replace(free_row=np.asarray(lay.free_row)[cut], free_col=np.asarray(lay.free_col)[cut],
                            free_on=np.asarray(lay.free_on)[cut])
     free = active_entries(lay_cut, control_dims, np.asarray(Lam)[None], np.asarray(K)[None])
     ridx, sidx, fcR = restricted_indices(static.info, tab.comp, tab.comp_on, free)
-    return tuple(jnp.asarray(x) for x in (ridx, sidx, tab.comp_on, free[0], fcR, free[2]))
+    return StageIndex(ridx=jnp.asarray(ridx), sidx=jnp.asarray(sidx), s_on=jnp.asarray(tab.comp_on),
+                      fr=jnp.asarray(free[0]), fcR=jnp.asarray(fcR), fon=jnp.asarray(free[2]))
 
 
 # ----------------------------------------------------------------------------- the graph

@@ -29,14 +29,29 @@ class StationaryMonteCarlo(NamedTuple):
     per_chain: np.ndarray
 
 
-def _run(key, arr, params, steps: int, burn_in: int, use_private: bool, common_scale: float):
-    T, Tu, G, K, F = arr["T"], arr["Tu"], arr["G"], arr["K"], arr["F"]
-    sel_idx, sel_on, perm = arr["sel_idx"], arr["sel_on"], arr["perm"]
-    A, B, E, S0h, Soh, Q1, Q2 = params
-    L = T.shape[0]
-    p = A.shape[0]
-    n_Z = T.shape[2]
-    dx, dy = A.shape[1], E.shape[1]
+class _TrueSystem(NamedTuple):
+    """One period of the true system's arrays (time axis p), noises as square roots.
+
+    A: (p, dx, dx), B: (p, dx, du), E: (p, dy, dx); S0h: (p, dx, dx) and Soh: (p, dy, dy)
+    square roots of Sigma_0 and Sigma_obs; Q1: (p, dx, dx), Q2: (p, du, du).
+    """
+
+    A: jax.Array
+    B: jax.Array
+    E: jax.Array
+    S0h: jax.Array
+    Soh: jax.Array
+    Q1: jax.Array
+    Q2: jax.Array
+
+
+def _run(key, arr, params: _TrueSystem, steps: int, burn_in: int, use_private: bool, common_scale: float):
+    """Average control cost per stage of one chain; arr: the controller's arrays by name (per
+    stage j of the schedule period L), params: the true system."""
+    L = arr["T"].shape[0]
+    p = params.A.shape[0]
+    n_Z = arr["T"].shape[2]
+    dx, dy = params.A.shape[1], params.E.shape[1]
 
     def step(carry, k):
         Z, Zh, key = carry
@@ -45,18 +60,18 @@ def _run(key, arr, params, steps: int, burn_in: int, use_private: bool, common_s
         key, k1, k2 = jax.random.split(key, 3)
         x = Z[:dx]
         e = Z - Zh
-        U = -common_scale * K[j] @ Zh[:dx] + (F[j] @ e if use_private else 0.0)
-        cost = x @ Q1[q] @ x + U @ Q2[q] @ U
+        U = -common_scale * arr["K"][j] @ Zh[:dx] + (arr["F"][j] @ e if use_private else 0.0)
+        cost = x @ params.Q1[q] @ x + U @ params.Q2[q] @ U
         # the true system
-        xn = A[q] @ x + B[q] @ U + S0h[q] @ jax.random.normal(k1, (dx,))
+        xn = params.A[q] @ x + params.B[q] @ U + params.S0h[q] @ jax.random.normal(k1, (dx,))
         qn = (k + 1) % p
-        yn = E[qn] @ xn + Soh[qn] @ jax.random.normal(k2, (dy,))
-        V = jnp.concatenate([xn, yn, Z[dx:]])[perm[j]]
+        yn = params.E[qn] @ xn + params.Soh[qn] @ jax.random.normal(k2, (dy,))
+        V = jnp.concatenate([xn, yn, Z[dx:]])[arr["perm"][j]]
         # the CIB mean (stationary gains)
-        prior = T[j] @ Zh + Tu[j] @ U
-        post = prior + G[j] @ (V - prior)
-        Zn = V[sel_idx[j]] * sel_on[j]
-        Zhn = post[sel_idx[j]] * sel_on[j]
+        prior = arr["T"][j] @ Zh + arr["Tu"][j] @ U
+        post = prior + arr["G"][j] @ (V - prior)
+        Zn = V[arr["sel_idx"][j]] * arr["sel_on"][j]
+        Zhn = post[arr["sel_idx"][j]] * arr["sel_on"][j]
         return (Zn, Zhn, key), cost
 
     Z0 = jnp.zeros(n_Z)
@@ -75,8 +90,9 @@ def simulate_stationary(result, *, chains: int = 32, steps: int = 4000, burn_in:
     """
     P = result.model.params
     arr = {k: jnp.asarray(result.arrays[k]) for k in ("T", "Tu", "G", "K", "F", "sel_idx", "sel_on", "perm")}
-    params = tuple(jnp.asarray(x) for x in (P.A, P.B, P.E, psd_sqrt(np.asarray(P.Sigma_0)),
-                                            psd_sqrt(np.asarray(P.Sigma_obs)), P.Q1, P.Q2))
+    params = _TrueSystem(A=jnp.asarray(P.A), B=jnp.asarray(P.B), E=jnp.asarray(P.E),
+                         S0h=jnp.asarray(psd_sqrt(np.asarray(P.Sigma_0))),
+                         Soh=jnp.asarray(psd_sqrt(np.asarray(P.Sigma_obs))), Q1=jnp.asarray(P.Q1), Q2=jnp.asarray(P.Q2))
     L = int(arr["T"].shape[0])
     burn_in = int(np.ceil(burn_in / L) * L)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)

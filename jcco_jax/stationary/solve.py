@@ -18,10 +18,10 @@ from ..structure import require_conditions
 from .filter import (PlanStatic, StationaryPlan, build_plan, stationary_filter_residual, unrolled_params, v_labels,
                      z_labels)
 from .periodic import PeriodicModel, periodic_model, unroll
-from .riccati import check_detectable, check_stabilizable, periodic_riccati, psd_sqrt
+from .riccati import PeriodicRiccati, check_detectable, check_stabilizable, periodic_riccati, psd_sqrt
 from ..core.team import stage_values_lattice
 from .search import howard, stage_index, window_graph, window_tables
-from ..core.filter import stage_arrays
+from ..core.filter import FilterResult, stage_arrays
 
 __all__ = ["StationaryResult", "Averages", "solve_stationary", "stationary_cost", "stationary_plan",
            "periodic_params", "check_stationary"]
@@ -90,7 +90,26 @@ def _stage_gain(Sig, Lam, K, fr, fc, fon, rtol: float = RTOL):
     return val, F
 
 
-def _parts(params: Params, plan: StationaryPlan, rtol: float = RTOL, with_residual: bool = False):
+class _Parts(NamedTuple):
+    """The stationary pieces of a periodic schedule, per stage j of its period L.
+
+    const: (L,)           tr(P_{q+1} Sigma_0,q), the centralized part of the stage cost
+    val:   (L,)           the stage problem's value (the private-information part)
+    F:     (L, du, n_Z)   its optimal private-innovation gain
+    filt:  :class:`FilterResult` (L, ...) of the stationary CIB filter
+    ric:   :class:`PeriodicRiccati` of the control Riccati equation
+    res_S: ()             the filter fixed point's residual
+    """
+
+    const: jax.Array
+    val: jax.Array
+    F: jax.Array
+    filt: FilterResult
+    ric: PeriodicRiccati
+    res_S: jax.Array
+
+
+def _parts(params: Params, plan: StationaryPlan, rtol: float = RTOL) -> _Parts:
     filt, res_S = stationary_filter_residual(params, plan, rtol)
     ric = periodic_riccati(params.A, params.B, params.Q1, params.Q2, rtol)
     L = plan.stages.shape[0]
@@ -101,9 +120,7 @@ def _parts(params: Params, plan: StationaryPlan, rtol: float = RTOL, with_residu
     const = jnp.einsum("jab,jab->j", ric.P[(q + 1) % p], params.Sigma_0[q])
     val, F = jax.vmap(lambda S, La, K, a, b, c: _stage_gain(S, La, K, a, b, c, rtol))(
         filt.Sigma, ric.Lam[q], ric.K[q], lay.free_row[s], lay.free_col[s], lay.free_on[s])
-    if with_residual:
-        return const, val, F, filt, ric, res_S
-    return const, val, F, filt, ric
+    return _Parts(const=const, val=val, F=F, filt=filt, ric=ric, res_S=res_S)
 
 
 def stationary_cost(params: Params, plan: StationaryPlan, rtol: float = RTOL):
@@ -115,8 +132,8 @@ def stationary_cost(params: Params, plan: StationaryPlan, rtol: float = RTOL):
     reverse-mode gradients in ``params`` come from the implicit function theorem at the
     fixed points of the control Riccati equation and of the CIB filter.
     """
-    const, val, _, _, _ = _parts(params, plan, rtol)
-    return jnp.mean(const + val) + plan.price
+    parts = _parts(params, plan, rtol)
+    return jnp.mean(parts.const + parts.val) + plan.price
 
 
 _stationary_cost = jax.jit(stationary_cost)
@@ -124,22 +141,24 @@ _stationary_cost = jax.jit(stationary_cost)
 
 @jax.jit
 def _controller_arrays(params: Params, plan: StationaryPlan):
-    const, val, F, filt, ric, res_S = _parts(params, plan, with_residual=True)
+    parts = _parts(params, plan)
+    ric, filt = parts.ric, parts.filt
     lay = plan.layout
     st = stage_arrays(unrolled_params(params, plan.phase), lay)
     s = plan.stages
     p = params.A.shape[0]
     q = jnp.arange(s.shape[0]) % p
-    return dict(const=const, val=val, F=F, K=ric.K[q], Lam=ric.Lam[q], P=ric.P, Sigma=filt.Sigma, G=filt.G,
-                T=st.T[s], Tu=st.Tu[s], sel_idx=lay.sel_idx[s], sel_on=lay.sel_on[s], perm=lay.perm[s],
-                mask=plan.mask, res_P=ric.residual, res_S=res_S,
+    return dict(const=parts.const, val=parts.val, F=parts.F, K=ric.K[q], Lam=ric.Lam[q], P=ric.P, Sigma=filt.Sigma,
+                G=filt.G, T=st.T[s], Tu=st.Tu[s], sel_idx=lay.sel_idx[s], sel_on=lay.sel_on[s], perm=lay.perm[s],
+                mask=plan.mask, res_P=ric.residual, res_S=parts.res_S,
                 scale_P=jnp.max(jnp.abs(ric.P)), scale_S=jnp.max(jnp.abs(filt.Sigma)))
 
 
 @jax.jit
 def _stage_values(Sigma, Lam, K, index):
-    ridx, sidx, s_on, fr, fcR, fon = index
-    return jax.lax.map(lambda x: stage_values_lattice(*x, RTOL), (Sigma, ridx, sidx, s_on, Lam, K, fr, fcR, fon))
+    """f (L, 2^m) of every phase's window states; index: the :class:`StageIndex` of :func:`stage_index`."""
+    xs = (Sigma, index.ridx, index.sidx, index.s_on, Lam, K, index.fr, index.fcR, index.fon)
+    return jax.lax.map(lambda x: stage_values_lattice(*x, RTOL), xs)
 
 
 def _check_converged(arr) -> None:
