@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from typing import Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -35,9 +35,8 @@ __all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk
 
 def default_chunk_size(info: InfoStructure, budget_bytes: Optional[float] = None) -> int:
     """Schedules per chunk so that the per-chunk working set stays within ``budget_bytes``
-    (default 256 MB on CPU, 1 GB on an accelerator),
-    at most 4096 on CPU (on the project's CPU, chunks of 1024-4096 ran 14-30% faster than
-    65,536: a cache-resident working set) and 2^18 on an accelerator (which needs wide batches)."""
+    (default 256 MB on CPU, 1 GB on an accelerator), at most 4096 on CPU (a cache-resident
+    working set) and 2^18 on an accelerator (which needs wide batches)."""
     cpu = jax.default_backend() == "cpu"
     budget_bytes = budget_bytes or (256e6 if cpu else 1e9)
     per = 8 * (info.horizon + 1) * (3 * info.n_Z ** 2 + 4 * info.n_V ** 2 + info.n_q ** 2 + info.n_options)
@@ -91,34 +90,52 @@ def _prefix_plan(info: InfoStructure, tables, budget_bytes: float = 64e6, min_sc
     return best
 
 
+class _StageInputs(NamedTuple):
+    """The schedule-free inputs of one stage of the Theorem 4 path (each with a leading
+    H+1 axis where stacked over the stages): the filter step's T, SigN and selection
+    sel_idx, sel_on (:func:`jcco_jax.core.filter.filter_step`), and the stage cost's R_next
+    (R_{h+1}), RL1, Lam, Q1 and free prescription entries free_row, free_col, free_on
+    (:func:`jcco_jax.core.riccati.stage_cost`)."""
+
+    T: jnp.ndarray
+    SigN: jnp.ndarray
+    sel_idx: jnp.ndarray
+    sel_on: jnp.ndarray
+    R_next: jnp.ndarray
+    RL1: jnp.ndarray
+    Lam: jnp.ndarray
+    Q1: jnp.ndarray
+    free_row: jnp.ndarray
+    free_col: jnp.ndarray
+    free_on: jnp.ndarray
+
+
 def _cost_step(Sigma, xs, n_m: int, rtol: float):
-    """One stage of the Theorem 4 path: filter step and the stage's cost term."""
-    T, SigN, idx, on, mask, ref, R_next, RL1, Lam, Q1, fr, fc, fon = xs
-    Sigma_next, out = filter_step(Sigma, (T, SigN, idx, on, mask, ref), n_m, False, rtol)
-    term, _ = stage_cost(R_next, RL1, Lam, Q1, out.Sigma, out.C, out.D, fr, fc, fon, rtol)
+    """One stage of the Theorem 4 path from Sigma (n_Z, n_Z): filter step and the stage's
+    cost term.  xs = (:class:`_StageInputs` of the stage, its mask (n_V,))."""
+    x, mask = xs
+    filt = (x.T, x.SigN, x.sel_idx, x.sel_on, mask, jnp.ones_like(mask))
+    Sigma_next, out = filter_step(Sigma, filt, n_m, False, rtol)
+    term, _ = stage_cost(x.R_next, x.RL1, x.Lam, x.Q1, out.Sigma, out.C, out.D,
+                         x.free_row, x.free_col, x.free_on, rtol)
     return Sigma_next, term
 
 
 @functools.partial(jax.jit, static_argnames="rtol")
-def _stage_xs(params, layout, rtol: float = RTOL):
+def _stage_xs(params, layout, rtol: float = RTOL) -> _StageInputs:
     """Per-stage inputs of :func:`_cost_step` except the mask (H+1 leading), schedule free:
     computed once per search and passed to the prefix and chunk programs."""
     stages = stage_arrays(params, layout)
     R_next, RL1, Lam = stage_cost_constants(stages, layout, params.Q1[-1], rtol)
-    return (stages.T, stages.SigN, layout.sel_idx, layout.sel_on, R_next, RL1, Lam, stages.Q1,
-            layout.free_row, layout.free_col, layout.free_on)
+    return _StageInputs(T=stages.T, SigN=stages.SigN, sel_idx=layout.sel_idx, sel_on=layout.sel_on,
+                       R_next=R_next, RL1=RL1, Lam=Lam, Q1=stages.Q1, free_row=layout.free_row,
+                       free_col=layout.free_col, free_on=layout.free_on)
 
 
-def _with_mask(x, mask):
-    """:func:`_cost_step` inputs of one stage from the schedule-free ones and the mask."""
-    T, SigN, idx, on, R_next, RL1, Lam, Q1, fr, fc, fon = x
-    return (T, SigN, idx, on, mask, jnp.ones_like(mask), R_next, RL1, Lam, Q1, fr, fc, fon)
-
-
-def _run_stages(xs, lo: int, hi: int, Sigma, mask, n_m: int, rtol: float):
+def _run_stages(xs: _StageInputs, lo: int, hi: int, Sigma, mask, n_m: int, rtol: float):
     """Stages lo..hi-1 from Sigma for one schedule's mask (H+1, n_V): (Sigma_hi, sum of terms)."""
     step = functools.partial(_cost_step, n_m=n_m, rtol=rtol)
-    Sigma, terms = jax.lax.scan(step, Sigma, _with_mask(tuple(x[lo:hi] for x in xs), mask[lo:hi]))
+    Sigma, terms = jax.lax.scan(step, Sigma, (jax.tree.map(lambda a: a[lo:hi], xs), mask[lo:hi]))
     return Sigma, jnp.sum(terms)
 
 
@@ -143,11 +160,11 @@ def _expand_fn(opt_choice: tuple, opt_digit: tuple, chunk: int, rtol: float = RT
         idx = jnp.minimum(start + jnp.arange(chunk, dtype=jnp.int64), size - 1)
         pid = _parent_index(digits(idx, radices), parent_radices)
         bits = digits_to_bits(idx, radices, opt_choice, opt_digit)
-        x = tuple(a[j] for a in xs)
+        x = jax.tree.map(lambda a: a[j], xs)
 
         def one(b, p):
             mask = schedule_mask(layout, b)[j]
-            Sigma, term = _cost_step(parent[0][p], _with_mask(x, mask), n_m, rtol)
+            Sigma, term = _cost_step(parent[0][p], (x, mask), n_m, rtol)
             return Sigma, parent[1][p] + term
 
         Sigma, cost = jax.vmap(one)(bits, pid)
@@ -181,6 +198,20 @@ def _prefix_tables(info: InfoStructure, tables, plan, xs, layout, mesh):
     return src
 
 
+class _ChunkCosts(NamedTuple):
+    """One chunk's answer (:func:`_chunk_fn`): every schedule's control and total cost
+    (chunk,) (past the last schedule: padding), the chunk's least total (inf past the last
+    schedule), its schedule index and control cost, and the control cost of the chunk's
+    first schedule (scalars)."""
+
+    control: jnp.ndarray
+    total: jnp.ndarray
+    best_total: jnp.ndarray
+    best_index: jnp.ndarray
+    best_control: jnp.ndarray
+    first_control: jnp.ndarray
+
+
 @functools.lru_cache(maxsize=64)
 def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, devices: Optional[int] = None,
               plan: Optional[tuple] = None):
@@ -188,7 +219,8 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
     layout and the prefix tables are arguments.  The chunk's schedules are split over the
     local devices (``devices``: how many; None = all).  With ``plan`` = (L, prefix radices)
     each schedule runs stages L+1..H from its prefix's tables; without, the whole path
-    (:func:`control_cost`).  Returns (run, chunk), the chunk a multiple of the devices."""
+    (:func:`control_cost`).  Returns (run, chunk), the chunk a multiple of the devices;
+    ``run`` returns :class:`_ChunkCosts`."""
     total = int(np.prod(radices, dtype=object)) if radices else 1
     mesh = device_mesh(devices)
     chunk = pad_to_multiple(chunk, mesh)
@@ -220,7 +252,7 @@ def _chunk_fn(radices: tuple, opt_choice: tuple, opt_digit: tuple, chunk: int, d
         valid = idx < total
         tot_masked = jnp.where(valid, tot, jnp.inf)
         j = jnp.argmin(tot_masked)
-        return ctrl, tot, tot_masked[j], idx[j], ctrl[j], ctrl[0]
+        return _ChunkCosts(ctrl, tot, tot_masked[j], idx[j], ctrl[j], ctrl[0])
 
     return run, chunk
 
@@ -279,20 +311,71 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     if check:
         require_conditions(problem)
     info = info or compile_structure(problem)
+    plan = _plan(problem, info, prune, chunk_size, devices, shared_prefixes)
+    best = _sweep(plan, keep_all, progress)
+    best_bits = digits_to_bits(best.index, *plan.tables, xp=np).astype(int)
+    if not (np.isfinite(best.total) and np.isfinite(best.control) and np.isfinite(best.no_sharing)):
+        raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
+    return SearchResult(best_bits=best_bits, best_total=best.total, best_control=best.control,
+                        no_sharing_control=best.no_sharing, evaluated=plan.N, method=Method.EXHAUSTIVE,
+                        pruned=bool(prune), control_costs=best.control_costs, total_costs=best.total_costs,
+                        seconds=time.perf_counter() - t0)
+
+
+class _Plan(NamedTuple):
+    """What an exhaustive search runs: the radix tables (radices, option choice, option
+    digit; :func:`jcco_jax.core.digits.radix_tables`), the N schedules, the compiled chunk
+    program ``run`` (:func:`_chunk_fn`) and its chunk size, and its inputs: params,
+    per-stage inputs xs (:class:`_StageInputs`, or () without shared prefixes), layout, and
+    the prefix tables pre = (Sigma (P', n_Z, n_Z), partial cost (P',))."""
+
+    tables: tuple
+    N: int
+    run: Callable
+    chunk: int
+    params: object
+    xs: object
+    layout: object
+    pre: tuple
+
+
+def _plan(problem: Problem, info: InfoStructure, prune: bool, chunk_size: Optional[int], devices: Optional[int],
+          shared_prefixes: bool) -> _Plan:
+    """The chunk program, its inputs and the prefix tables of one search (built here)."""
     tables = radix_tables(info, prune)
     N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
     key = tuple(tuple(int(x) for x in a) for a in tables)
-    plan = _prefix_plan(info, key) if shared_prefixes else None
-    run, chunk = _chunk_fn(*key, chunk, devices, plan)
+    prefix = _prefix_plan(info, key) if shared_prefixes else None
+    run, chunk = _chunk_fn(*key, chunk, devices, prefix)
     params, layout = as_jax(problem.params), as_jax(info.layout)
-    if plan is None:
+    if prefix is None:
         xs, pre = (), (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
     else:
         mesh = device_mesh(devices)
         xs, layout = replicate((_stage_xs(params, layout), layout), mesh)
-        pre = _prefix_tables(info, key, plan, xs, layout, mesh)
+        pre = _prefix_tables(info, key, prefix, xs, layout, mesh)
+    return _Plan(tables, N, run, chunk, params, xs, layout, pre)
+
+
+class _Best(NamedTuple):
+    """The sweep's answer: the least total cost, its schedule index and control cost, the
+    no-sharing schedule's control cost, and every schedule's control and total costs (N,)
+    where kept (else None)."""
+
+    total: float
+    index: int
+    control: float
+    no_sharing: float
+    control_costs: Optional[np.ndarray]
+    total_costs: Optional[np.ndarray]
+
+
+def _sweep(plan: _Plan, keep_all: bool, progress: Optional[bool]) -> _Best:
+    """Every chunk of ``plan`` run in order (each dispatched while the previous one is read
+    back); ties go to the smaller schedule index."""
+    N, chunk = plan.N, plan.chunk
     n_chunks = -(-N // chunk)
     ctrl_all = np.empty(N) if keep_all else None
     tot_all = np.empty(N) if keep_all else None
@@ -300,36 +383,34 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     bar = _progress(n_chunks, chunk, N, progress)
 
     def launch(c):        # asynchronous dispatch: returns at once, the device computes
-        return run(params, xs, layout, jnp.asarray(c * chunk, dtype=jnp.int64), *pre) if c < n_chunks else None
+        if c >= n_chunks:
+            return None
+        return plan.run(plan.params, plan.xs, plan.layout, jnp.asarray(c * chunk, dtype=jnp.int64), *plan.pre)
 
     pending = launch(0)
     for c in range(n_chunks):
         start = c * chunk
         out, pending = pending, launch(c + 1)      # the next chunk runs while this one is read back
-        ctrl, tot, val, idx, val_ctrl, first = out
-        val = float(val)
+        val = float(out.best_total)
         if c == 0:
-            no_share = float(first)                 # schedule 0: no sharing
+            no_share = float(out.first_control)     # schedule 0: no sharing
         if val < best_val:
-            best_val, best_idx, best_ctrl = val, int(idx), float(val_ctrl)
+            best_val, best_idx, best_ctrl = val, int(out.best_index), float(out.best_control)
         if keep_all:
             m = min(chunk, N - start)
-            ctrl, tot = to_host((ctrl, tot))
+            ctrl, tot = to_host((out.control, out.total))
             ctrl_all[start:start + m] = ctrl[:m]
             tot_all[start:start + m] = tot[:m]
         if bar is not None:
             bar.update(min(chunk, N - start))
     if bar is not None:
         bar.close()
-    best_bits = digits_to_bits(best_idx, *tables, xp=np).astype(int)
-    if not (np.isfinite(best_val) and np.isfinite(best_ctrl) and np.isfinite(no_share)):
-        raise ProblemError("numerical failure: a schedule cost is not finite (check the problem's scaling)")
-    return SearchResult(best_bits=best_bits, best_total=best_val, best_control=best_ctrl,
-                        no_sharing_control=no_share, evaluated=N, method=Method.EXHAUSTIVE, pruned=bool(prune),
-                        control_costs=ctrl_all, total_costs=tot_all, seconds=time.perf_counter() - t0)
+    return _Best(best_val, best_idx, best_ctrl, no_share, ctrl_all, tot_all)
 
 
 def _progress(n_chunks, chunk, N, progress):
+    """A tqdm bar over the N schedules on standard error, or None (``progress`` None: when
+    there are several chunks and stderr is a terminal)."""
     import sys
     if progress is None:
         progress = n_chunks > 1 and sys.stderr.isatty()

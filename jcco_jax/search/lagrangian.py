@@ -34,11 +34,11 @@ __all__ = ["Window", "DualResult", "BranchResult", "support", "grow", "project_s
            "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
-#: ones whose sharing matters most at that stage (measured: 8 closed the gap of single
-#: controller n = 4, delay 9, H = 24 to 1.4e-5 in 2 s; every slot priced, 3e-5 in 95 s).
+#: ones whose sharing matters most at that stage (pricing every slot makes the one-stage
+#: searches hard; docs/bounded.md, "The window dual").
 SUPPORT_SIZE = 8
-#: Slots per stage added to the support each time the ascent stops (:func:`grow`; 4 made the
-#: stage searches of turn-based n = 8 slow: seed 3 gap 1.4e-4 at 60 s, 5.6e-5 with 2).
+#: Slots per stage added to the support each time the ascent stops (:func:`grow`; each one
+#: added is another priced slot in that stage's search).
 GROW_SIZE = 2
 #: Subgradient steps at most.
 MAX_ITERATIONS = 200

@@ -131,8 +131,226 @@ def perspective_data(stage) -> PerspectiveData:
             for c in range(comp.shape[2]):
                 if comp_on[h, b, c] > 0:
                     col_slot[h, comp[h, b, c]] = b
-    return PerspectiveData(*(jnp.asarray(x) for x in (Sigma, Lam, K, Lam_inv, lam_ok, own, col_slot,
-                                                      fr, fc, fon, comp, comp_on, nu0, n0_diag)))
+    arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
+                  fr=fr, fc=fc, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag)
+    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()})
+
+
+class _Relaxation(NamedTuple):
+    """One node's relaxed problem, the arrays its iterations read (du controls, n = n_Z,
+    n_q own entries, m slots)."""
+
+    Lam: Float[Arr, "du du"]          # Lambda_h
+    Li: Float[Arr, "du du"]           # Lambda_h^{-1} (zeros where Lambda_h is not PD)
+    Kpad: Float[Arr, "du n"]          # K_h, zero on the components past the state's
+    Sig: Float[Arr, "n n"]            # Sigma_h conditioned on the shared slots I
+    fr: Int[Arr, "nq"]                # the own entries: rows,
+    fc: Int[Arr, "nq"]                # Z columns,
+    fon: Float[Arr, "nq"]             # 1 where real
+    X: Float[Arr, "nq nq"]            # the own entries' solution map (inverse Hessian)
+    LamR: Float[Arr, "du nq"]         # Lambda's columns of the own entries' rows
+    gated: Float[Arr, "du n"]         # 1 on the entries only sharing allows (free slots' columns)
+    inv_nu: Float[Arr, "n"]           # 1 / nu_c (0 where nu_c = 0)
+    col_slot: Int[Arr, "n"]           # slot of each component (m: none)
+    price: Float[Arr, "m"]            # lambda_b
+    free: Float[Arr, "m"]             # 1 on the free slots F
+    root: Float[Arr, "m1"]            # sqrt(lambda_b), (m + 1,): 0 for the slot "none"
+
+
+class _Apg(NamedTuple):
+    """Accelerated proximal-gradient state: the iterate y and M y, the extrapolated point z
+    and M z (each (du, n)), the momentum weight tk and the step tau (scalars)."""
+
+    y: Float[Arr, "du n"]
+    My: Float[Arr, "du n"]
+    z: Float[Arr, "du n"]
+    Mz: Float[Arr, "du n"]
+    tk: Float[Arr, ""]
+    tau: Float[Arr, ""]
+
+
+class _Blocks(NamedTuple):
+    """The block loop's state: iterations run k, the iterations' state, the best
+    certificate so far and the relaxed objective at the iterate (scalars)."""
+
+    k: Int[Arr, ""]
+    apg: _Apg
+    best: Float[Arr, ""]
+    primal: Float[Arr, ""]
+
+
+def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, per_node_nu: bool):
+    """nu (n,): a part of each free component's variance the state does not explain, with
+    N >= diag(nu) (N the covariance of Z given the state and I, from Sig (n, n)); also
+    N's diagonal dN (n,) and real (n,), where it is above rounding of Sig0's (n, n)."""
+    n, dx = Sig0.shape[0], data.K.shape[-1]
+    N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
+    dN = jnp.diagonal(N)
+    real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    if per_node_nu:
+        # t diag(N), t the least eigenvalue of N scaled to unit diagonal
+        sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
+        Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
+        t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
+        return jnp.where(slot_free & real, t * dN, 0.0), dN, real
+    # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
+    # v' diag(nu0) v (w on I's components), no eigenvalue per node
+    return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0), dN, real
+
+
+def _relaxation(data: PerspectiveData, h, shared, free, price, rtol: float, per_node_nu: bool):
+    """The node's :class:`_Relaxation` (shared, free, price (m,)), its nu (n,), and whether
+    the bound applies (a bool scalar)."""
+    Sig0, Lam, K, cs = data.Sigma[h], data.Lam[h], data.K[h], data.col_slot[h]
+    fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
+    n, dx = Sig0.shape[0], K.shape[1]
+    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
+    slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0          # (n,)
+    nu, dN, real = _separable_nu(data, h, Sig0, Sig, slot_free, rtol, per_node_nu)
+    gated = (1.0 - data.own[h]) * slot_free[None, :]                               # (du, n)
+    # applicable: Lambda PD, and every free component still uncertain after I (a column
+    # of W that matters) has a positive nu: a column without one (a noise-free observation)
+    # would be shared for free by the relaxation, and its certificate term is -inf
+    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    applicable = (data.lam_ok[h] > 0) & jnp.all(jnp.where(slot_free & live, real & (nu > 1e-12 * dN), True))
+    inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
+    Kpad = jnp.zeros((K.shape[0], n), Sig.dtype).at[:, :dx].set(K)
+    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
+    X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
+    LamR = Lam[:, fr] * fon[None, :]                                              # (du, n_q)
+    root = jnp.sqrt(jnp.maximum(jnp.concatenate([price, jnp.zeros(1, price.dtype)]), 0.0))
+    rx = _Relaxation(Lam=Lam, Li=data.Lam_inv[h], Kpad=Kpad, Sig=Sig, fr=fr, fc=fc, fon=fon, X=X, LamR=LamR,
+                     gated=gated, inv_nu=inv_nu, col_slot=cs, price=price, free=free, root=root)
+    return rx, nu, applicable
+
+
+def _q_grad(rx: _Relaxation, y):
+    """q at y (du, n) with the own entries minimising it exactly, and its gradient (du, n)
+    in the gated entries (envelope theorem: the own entries' gradient is 0 there).  Two
+    products of size du x n x n: A = Lambda (K + y), then (A + Lambda U) Sigma."""
+    fr, fc, fon = rx.fr, rx.fc, rx.fon
+    A = rx.Lam @ (rx.Kpad + y)
+    b = jnp.sum(A[fr] * rx.Sig[fc], axis=1) * fon                             # own entries' gradient / 2
+    u = -(rx.X @ b) * fon
+    LMS = (A + jnp.zeros_like(A).at[:, fc].add(rx.LamR * u[None, :])) @ rx.Sig   # Lambda M Sigma
+    M = rx.Kpad + y + jnp.zeros_like(y).at[fr, fc].add(u)
+    return jnp.vdot(LMS, M), rx.gated * (2.0 * LMS)
+
+
+def _minv(rx: _Relaxation, g):
+    """M^{-1} g per column of g (du, n): (1/nu_c) (Lambda^{-1})_gg g_g (the inverse of a
+    Schur complement of Lambda is the block of Lambda^{-1})."""
+    return rx.gated * (rx.Li @ (rx.gated * g)) * rx.inv_nu[None, :]
+
+
+def _per_slot(rx: _Relaxation, a):
+    """(du, n) -> per slot sums (m + 1,) of a's entries (the last: components of no slot)."""
+    return jax.ops.segment_sum(jnp.sum(a, axis=0), rx.col_slot, num_segments=rx.price.shape[0] + 1)
+
+
+def _first_step(rx: _Relaxation, L_start):
+    """The first step tau (a scalar): 1 / (STEP_SAFETY x the curvature), the curvature
+    L_start where it is > 0 (a parent's: a child's curvature is at most its parent's, with
+    fewer free entries and a conditioned Sigma), else a power iteration's estimate of the
+    largest eigenvalue of M^{-1} Hess r."""
+    zero = jnp.zeros_like(rx.Kpad)
+    _, G0 = _q_grad(rx, zero)
+
+    def hess_q(v):                                             # M^{-1} (grad q(v) - grad q(0))
+        return _minv(rx, _q_grad(rx, v)[1] - G0)
+
+    def power(_, v):
+        w = hess_q(v)
+        return w / jnp.maximum(jnp.sqrt(jnp.sum(w * w)), _TINY)
+
+    def estimate(count):
+        # a loop whose trip count is a value, not a cond: under vmap a cond runs both
+        # branches, and the power iteration is most of a warm-started bound's cost
+        v = jax.lax.fori_loop(0, count, power, rx.gated / jnp.maximum(jnp.sqrt(jnp.sum(rx.gated)), 1.0))
+        lam_a = jnp.sqrt(jnp.sum(hess_q(v) ** 2))              # largest eigenvalue of M^{-1} Hess q
+        return jnp.maximum(lam_a - 2.0, 1e-3 * lam_a)          # of M^{-1} Hess r, Hess r = Hess q - 2 M
+
+    warm = L_start > 0
+    L = jnp.where(warm, L_start / STEP_SAFETY, estimate(jnp.where(warm, 0, _POWER)))   # L_start: 1 / its step
+    return 1.0 / jnp.maximum(STEP_SAFETY * L, 1e-300)
+
+
+def _prox(rx: _Relaxation, y, My, tau):
+    """The radial proximal step of phi(||y_b||_M^2) per slot on (y, My) (each (du, n);
+    phi(t) = 2 sqrt(lambda t) for t <= lambda, t + lambda beyond: the perspective minimised
+    over s_b in [0, 1])."""
+    a = rx.root
+    rho = jnp.sqrt(jnp.maximum(_per_slot(rx, y * My), 0.0))
+    small = rho <= a * (1.0 + 2.0 * tau)
+    new = jnp.where(small, jnp.maximum(rho - 2.0 * tau * a, 0.0), rho / (1.0 + 2.0 * tau))
+    scale = jnp.where(rho > 0, new / jnp.where(rho > 0, rho, 1.0), 0.0)[rx.col_slot][None, :]
+    return y * scale, My * scale
+
+
+def _apg_step(rx: _Relaxation, s: _Apg) -> _Apg:
+    """One accelerated proximal-gradient iteration.  The iterates are pairs (y, My),
+    M y = nu_c S_c y_c per column: every step is linear in y except the radial prox, which
+    scales each slot's block, so My is carried along and S_c is never formed.  A gradient
+    step in the metric M:
+    y - tau M^{-1} (G - 2 M y) = (1 + 2 tau) y - tau M^{-1} G,   My -> (1 + 2 tau) My - tau G."""
+    y, My, z, Mz, tk, tau = s
+    _, G = _q_grad(rx, z)
+    y1, My1 = _prox(rx, (1.0 + 2.0 * tau) * z - tau * _minv(rx, G), (1.0 + 2.0 * tau) * Mz - tau * G, tau)
+    # adaptive restart (O'Donoghue and Candes): momentum off when it points uphill
+    restart = jnp.sum((z - y1) * (My1 - My)) > 0.0
+    tk = jnp.where(restart, 1.0, tk)
+    t1 = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
+    c = (tk - 1.0) / t1
+    return _Apg(y1, My1, y1 + c * (y1 - y), My1 + c * (My1 - My), t1, tau)
+
+
+def _values(rx: _Relaxation, y, My):
+    """(certificate, primal value) at the point M^{-1} My (y, My (du, n); y recomputed
+    from My, so the pair is consistent whatever rounding or a warm start did to it): a
+    proven lower bound on the relaxation's minimum, and the relaxed objective there (an
+    upper bound on that minimum); -inf and +inf where they are not finite (a diverged
+    iterate)."""
+    free, price = rx.free, rx.price
+    My = rx.gated * My
+    y = _minv(rx, My)
+    q, G = _q_grad(rx, y)
+    r = q - jnp.sum(y * My)
+    g = G - 2.0 * My                                       # grad r, r = q - y' M y
+    kappa = _per_slot(rx, g * _minv(rx, g))[:-1]           # g_b' M_b^{-1} g_b per slot
+    m_b = jnp.where(free > 0, jnp.minimum(0.0, price - kappa / 4.0), 0.0)
+    t = jnp.maximum(_per_slot(rx, y * My)[:-1], 0.0)
+    phi = jnp.where(t <= price, 2.0 * jnp.sqrt(jnp.maximum(price, 0.0) * t), t + price)
+    cert = r - jnp.sum(g * y) + jnp.sum(m_b)
+    primal = r + jnp.sum(jnp.where(free > 0, phi, 0.0))
+    return jnp.where(jnp.isfinite(cert), cert, -jnp.inf), jnp.where(jnp.isfinite(primal), primal, jnp.inf)
+
+
+def _block(rx: _Relaxation, scale, s: _Blocks) -> _Blocks:
+    """_BLOCK iterations; a block that raises the objective (a step too long for the
+    curvature) is undone and the step quartered."""
+    y, My, _, _, tk, tau = s.apg
+    y1, My1, z1, Mz1, tk1, _ = jax.lax.fori_loop(0, _BLOCK, lambda _, a: _apg_step(rx, a), s.apg)
+    cert, primal1 = _values(rx, y1, My1)
+    ok = primal1 <= s.primal + 1e-12 * scale
+    pick = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+    apg = _Apg(pick(y1, y), pick(My1, My), pick(z1, y), pick(Mz1, My), pick(tk1, 1.0), pick(tau, tau / 4.0))
+    return _Blocks(s.k + _BLOCK, apg, jnp.maximum(s.best, cert), pick(primal1, s.primal))
+
+
+def _start(rx: _Relaxation, nu, Sy_start, tau0, at_zero) -> _Blocks:
+    """The block loop's first state: from S_c y_c of the parent's iterate (Sy_start (du, n),
+    on this node's gated entries; S_c depends on the stage only), y from it (consistent by
+    construction), or from 0 where that is better; ``at_zero`` the (certificate, primal) at 0."""
+    zero = jnp.zeros_like(rx.Kpad)
+    Mys = nu[None, :] * rx.gated * Sy_start
+    ys = _minv(rx, Mys)
+    cert0, primal0 = at_zero
+    cert1, primal1 = _values(rx, ys, Mys)
+    use = primal1 < primal0
+    y0 = jnp.where(use, ys, zero)
+    My0 = jnp.where(use, Mys, zero)
+    apg = _Apg(y0, My0, y0, My0, jnp.ones((), rx.Sig.dtype), tau0)
+    return _Blocks(jnp.zeros((), jnp.int32), apg, jnp.maximum(cert0, cert1), jnp.minimum(primal0, primal1))
 
 
 def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
@@ -143,161 +361,21 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
     (): a start (S_c y_c per column of a parent node's iterate y; S_c depends on the stage
     only; zeros: none) and a curvature (<= 0: estimate it).  Returns (bound, -inf where it
     does not apply; S_c y_c of the last iterate; curvature)."""
-    Sig0, Lam, K = data.Sigma[h], data.Lam[h], data.K[h]
-    Li, own, cs = data.Lam_inv[h], data.own[h], data.col_slot[h]
-    fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
-    n, dx = Sig0.shape[0], K.shape[1]
-    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
-    # nu: a part of each free component's variance the state does not explain, with
-    # N >= diag(nu) (N the covariance of Z given the state and I)
-    N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
-    dN = jnp.diagonal(N)
-    real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
-    slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0          # (n,)
-    if per_node_nu:
-        # t diag(N), t the least eigenvalue of N scaled to unit diagonal
-        sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
-        Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
-        t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
-        nu = jnp.where(slot_free & real, t * dN, 0.0)
-    else:
-        # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
-        # v' diag(nu0) v (w on I's components), no eigenvalue per node
-        nu = jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0)
-    gated = (1.0 - own) * slot_free[None, :]                                       # (du, n)
-    # applicable: Lambda PD, and every free component still uncertain after I (a column
-    # of W that matters) has a positive nu: a column without one (a noise-free observation)
-    # would be shared for free by the relaxation, and its certificate term is -inf
-    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
-    applicable = (data.lam_ok[h] > 0) & jnp.all(jnp.where(slot_free & live, real & (nu > 1e-12 * dN), True))
-    inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
+    rx, nu, applicable = _relaxation(data, h, shared, free, price, rtol, per_node_nu)
+    tau0 = _first_step(rx, L_start)
+    zero = jnp.zeros_like(rx.Kpad)
+    at_zero = _values(rx, zero, zero)
+    scale = jnp.maximum(jnp.abs(at_zero[1]), _TINY)
 
-    Kpad = jnp.zeros((K.shape[0], n), Sig.dtype).at[:, :dx].set(K)
-    LK = Lam @ Kpad
-    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
-    X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
+    def more(s: _Blocks):
+        # blocks of iterations until the certificate reaches ``target`` (the node is pruned),
+        # the relaxed objective falls below ``floor`` (it cannot be), the two meet, or the cap
+        open_ = (s.best < target) & (s.primal >= floor) & (s.primal - s.best > 1e-9 * scale)
+        return (s.k < iterations) & open_
 
-    LamR = Lam[:, fr] * fon[None, :]                                              # (du, n_q)
-
-    def q_grad(y):
-        """q at y with the own entries minimising it exactly, and its gradient in the
-        gated entries (envelope theorem: the own entries' gradient is 0 there).  Two
-        products of size du x n x n: A = Lambda (K + y), then (A + Lambda U) Sigma."""
-        A = Lam @ (Kpad + y)
-        b = jnp.sum(A[fr] * Sig[fc], axis=1) * fon                               # own entries' gradient / 2
-        u = -(X @ b) * fon
-        LMS = (A + jnp.zeros_like(A).at[:, fc].add(LamR * u[None, :])) @ Sig    # Lambda M Sigma
-        M = Kpad + y + jnp.zeros_like(y).at[fr, fc].add(u)
-        return jnp.vdot(LMS, M), gated * (2.0 * LMS)
-
-    def minv(g):
-        """M^{-1} g per column: (1/nu_c) (Lambda^{-1})_gg g_g (the inverse of a Schur
-        complement of Lambda is the block of Lambda^{-1})."""
-        return gated * (Li @ (gated * g)) * inv_nu[None, :]
-
-    def per_slot(a):
-        """(du, n) -> per slot sums (m + 1,) of a's entries."""
-        return jax.ops.segment_sum(jnp.sum(a, axis=0), cs, num_segments=price.shape[0] + 1)
-
-    # The iterates are pairs (y, My), M y = nu_c S_c y_c per column: every step is linear in
-    # y except the radial prox, which scales each slot's block, so My is carried along and
-    # S_c is never formed.  A gradient step in the metric M:
-    #   y - tau M^{-1} (G - 2 M y) = (1 + 2 tau) y - tau M^{-1} G,   My -> (1 + 2 tau) My - tau G.
-    zero = jnp.zeros_like(Kpad)
-    _, G0 = q_grad(zero)
-
-    def hess_q(v):                                             # M^{-1} (grad q(v) - grad q(0))
-        return minv(q_grad(v)[1] - G0)
-
-    def power(_, v):
-        w = hess_q(v)
-        return w / jnp.maximum(jnp.sqrt(jnp.sum(w * w)), _TINY)
-
-    def estimate(count):
-        # a loop whose trip count is a value, not a cond: under vmap a cond runs both
-        # branches, and the power iteration is most of a warm-started bound's cost
-        v = jax.lax.fori_loop(0, count, power, gated / jnp.maximum(jnp.sqrt(jnp.sum(gated)), 1.0))
-        lam_a = jnp.sqrt(jnp.sum(hess_q(v) ** 2))              # largest eigenvalue of M^{-1} Hess q
-        return jnp.maximum(lam_a - 2.0, 1e-3 * lam_a)          # of M^{-1} Hess r, Hess r = Hess q - 2 M
-
-    # a child's curvature is at most its parent's (fewer free entries, a conditioned Sigma)
-    warm = L_start > 0
-    L = jnp.where(warm, L_start / STEP_SAFETY, estimate(jnp.where(warm, 0, _POWER)))   # L_start: 1 / its step
-    tau0 = 1.0 / jnp.maximum(STEP_SAFETY * L, 1e-300)
-    a = jnp.sqrt(jnp.maximum(jnp.concatenate([price, jnp.zeros(1, price.dtype)]), 0.0))
-
-    def prox(y, My, tau):
-        """The radial proximal step of phi(||y_b||_M^2) per slot (phi(t) = 2 sqrt(lambda t)
-        for t <= lambda, t + lambda beyond: the perspective minimised over s_b in [0, 1])."""
-        rho = jnp.sqrt(jnp.maximum(per_slot(y * My), 0.0))
-        small = rho <= a * (1.0 + 2.0 * tau)
-        new = jnp.where(small, jnp.maximum(rho - 2.0 * tau * a, 0.0), rho / (1.0 + 2.0 * tau))
-        scale = jnp.where(rho > 0, new / jnp.where(rho > 0, rho, 1.0), 0.0)[cs][None, :]
-        return y * scale, My * scale
-
-    def step(_, carry):
-        y, My, z, Mz, tk, tau = carry
-        _, G = q_grad(z)
-        y1, My1 = prox((1.0 + 2.0 * tau) * z - tau * minv(G), (1.0 + 2.0 * tau) * Mz - tau * G, tau)
-        # adaptive restart (O'Donoghue and Candes): momentum off when it points uphill
-        restart = jnp.sum((z - y1) * (My1 - My)) > 0.0
-        tk = jnp.where(restart, 1.0, tk)
-        t1 = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
-        c = (tk - 1.0) / t1
-        return y1, My1, y1 + c * (y1 - y), My1 + c * (My1 - My), t1, tau
-
-    def values(y, My):
-        """(certificate, primal value) at the point M^{-1} My (y recomputed from My, so the
-        pair is consistent whatever rounding or a warm start did to it): a proven lower
-        bound on the relaxation's minimum, and the relaxed objective there (an upper bound
-        on that minimum); -inf and +inf where they are not finite (a diverged iterate)."""
-        My = gated * My
-        y = minv(My)
-        q, G = q_grad(y)
-        r = q - jnp.sum(y * My)
-        g = G - 2.0 * My                                       # grad r, r = q - y' M y
-        kappa = per_slot(g * minv(g))[:-1]                     # g_b' M_b^{-1} g_b per slot
-        m_b = jnp.where(free > 0, jnp.minimum(0.0, price - kappa / 4.0), 0.0)
-        t = jnp.maximum(per_slot(y * My)[:-1], 0.0)
-        phi = jnp.where(t <= price, 2.0 * jnp.sqrt(jnp.maximum(price, 0.0) * t), t + price)
-        cert = r - jnp.sum(g * y) + jnp.sum(m_b)
-        primal = r + jnp.sum(jnp.where(free > 0, phi, 0.0))
-        return jnp.where(jnp.isfinite(cert), cert, -jnp.inf), jnp.where(jnp.isfinite(primal), primal, jnp.inf)
-
-    # blocks of iterations until the certificate reaches ``target`` (the node is pruned),
-    # the relaxed objective falls below ``floor`` (it cannot be), the two meet, or the cap;
-    # a block that raises the objective (a step too long for the curvature) is undone and
-    # the step quartered
-    scale = jnp.maximum(jnp.abs(values(zero, zero)[1]), _TINY)
-
-    def more(carry):
-        k, _, _, _, _, _, _, best, primal = carry
-        open_ = (best < target) & (primal >= floor) & (primal - best > 1e-9 * scale)
-        return (k < iterations) & open_
-
-    def block(carry):
-        k, y, My, z, Mz, tk, tau, best, primal = carry
-        y1, My1, z1, Mz1, tk1, _ = jax.lax.fori_loop(0, _BLOCK, step, (y, My, z, Mz, tk, tau))
-        cert, primal1 = values(y1, My1)
-        ok = primal1 <= primal + 1e-12 * scale
-        pick = lambda new, old: jnp.where(ok, new, old)
-        return (k + _BLOCK, pick(y1, y), pick(My1, My), pick(z1, y), pick(Mz1, My), pick(tk1, 1.0),
-                pick(tau, tau / 4.0), jnp.maximum(best, cert), pick(primal1, primal))
-
-    # the start: S_c y_c of the parent's iterate on this node's gated entries (S_c depends
-    # on the stage only), and y from it (consistent by construction)
-    Mys = nu[None, :] * gated * Sy_start
-    ys = minv(Mys)
-    cert0, primal0 = values(zero, zero)
-    cert1, primal1 = values(ys, Mys)
-    use = primal1 < primal0
-    y0 = jnp.where(use, ys, zero)
-    My0 = jnp.where(use, Mys, zero)
-    carry = (jnp.zeros((), jnp.int32), y0, My0, y0, My0, jnp.ones((), Sig.dtype), tau0,
-             jnp.maximum(cert0, cert1), jnp.minimum(primal0, primal1))
-    out = jax.lax.while_loop(more, block, carry)
-    cert = out[7]
-    return jnp.where(applicable & jnp.isfinite(cert), cert, -jnp.inf), out[2] * inv_nu[None, :], 1.0 / out[6]
+    out = jax.lax.while_loop(more, lambda s: _block(rx, scale, s), _start(rx, nu, Sy_start, tau0, at_zero))
+    bound = jnp.where(applicable & jnp.isfinite(out.best), out.best, -jnp.inf)
+    return bound, out.apg.My * rx.inv_nu[None, :], 1.0 / out.apg.tau
 
 
 def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
@@ -324,9 +402,7 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
 _bounds_jit = jax.jit(perspective_bounds, static_argnums=(9, 11), static_argnames=("iterations", "per_node_nu"))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
-#: each size is another compilation (about 4 s at n = 100).  One-step delay n = 100, H = 10,
-#: one price 0.005 for all, d_x = 3, seeds 11 and 15, fresh processes: 52.0 s and not proven
-#: at 60 s with (4, 16); 39.4 s and 39.7 s with (4,); 59.4 s and not proven with (16,).
+#: each size is another compilation, which a CPU's few lanes do not repay (docs/bounded.md).
 _CPU_SIZES = (4,)
 
 

@@ -11,8 +11,8 @@ conditioned on the shared slots' components and the stage problem solved on the 
 
 Conditioning is sequential (one scalar component at a time, skipping a pivot below
 ``rtol`` of its starting variance, as :func:`jcco_jax._numerics.psd_solve` does), so singular
-covariances (noise-free or duplicated observations) are exact; on this CPU it ran 25x faster
-than a Cholesky-based Schur complement, whose batched XLA kernels are slow.
+covariances (noise-free or duplicated observations) are exact; it also avoids a
+Cholesky-based Schur complement, whose batched XLA kernels are slow on the CPU.
 """
 
 from __future__ import annotations
@@ -129,8 +129,7 @@ _stage_values = jax.jit(stage_values)
 _SIZES = (16, 256)
 #: On the CPU, a batch's conditioned covariances and stage Hessians are kept within about
 #: this many bytes (L3-sized): past it the vmapped eliminations are bound by memory traffic
-#: (one-step delay n = 300: 11 ms a value in batches of 8, 33 ms in batches of 32; n = 100:
-#: 0.57 ms in batches of 64, 1.54 ms in batches of 256).
+#: (docs/bounded.md, "Batch sizes on the CPU").
 CPU_BATCH_BYTES = 12 * 2 ** 20
 #: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
 #: first call (compilation included) seen, in seconds
