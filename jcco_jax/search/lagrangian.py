@@ -26,11 +26,11 @@ import heapq
 import itertools
 import math
 import time
-from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["Window", "DualResult", "BranchResult", "support", "grow", "project_split", "dual_value",
+__all__ = ["Window", "DualResult", "BranchResult", "NodeValue", "support", "grow", "project_split", "dual_value",
            "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
@@ -143,11 +143,95 @@ def project_split(x: np.ndarray, price: float, mask: np.ndarray) -> np.ndarray:
 StageSolve = Callable[..., Tuple[float, float, int, bool]]
 
 
-def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None):
+class NodeValue(NamedTuple):
+    """A node's bound (:func:`node_value`, :func:`dual_value`): the bound (const included),
+    the per-stage terms (proven lower bounds), the per-stage minimisers (bits, free slots
+    included) and the number of stages whose search stopped before proof."""
+
+    bound: float
+    terms: List[float]
+    sets: List[int]
+    open_stages: int
+
+
+def _past(deadline: Optional[float]) -> bool:
+    """Whether the deadline (a time.perf_counter() value, or None: none) has passed."""
+    return deadline is not None and time.perf_counter() > deadline
+
+
+def dual_value(windows, split, H, const, solve: StageSolve, warm=None, deadline=None) -> Optional[NodeValue]:
     """L(split) and the stages' minimisers: :func:`node_value` at the root (nothing fixed).
-    Returns (L, per-stage lower bounds, per-stage minimisers, stages whose search stopped
-    before proof), or None where the deadline passed before every stage was solved."""
+    Returns a :class:`NodeValue` (L, per-stage lower bounds, per-stage minimisers, stages
+    whose search stopped before proof), or None where the deadline passed before every
+    stage was solved."""
     return node_value(windows, split, H, const, solve, warm=warm, deadline=deadline)
+
+
+class _Ascent(NamedTuple):
+    """The ascent's record so far: the best bound, its split (per variable), its stages
+    stopped before proof and its (per-stage terms, per-stage minimisers); the step's scale
+    and the iterations since the bound last rose (reset at each halving)."""
+
+    best: float
+    split: List[np.ndarray]
+    open_stages: int
+    terms: Optional[Tuple[List[float], List[int]]]
+    scale: float
+    stall: int
+
+
+def _record(state: _Ascent, got: NodeValue, lam: List[np.ndarray]) -> _Ascent:
+    """The record after an iteration at split ``lam`` that reached ``got``: a better bound is
+    kept (with a copy of its split); three iterations without one halve the step."""
+    L = got.bound
+    if L > state.best + 1e-15 * abs(L):
+        return _Ascent(L, [x.copy() for x in lam], got.open_stages, (got.terms, got.sets), state.scale, 0)
+    if state.stall + 1 >= 3:
+        return state._replace(scale=state.scale / 2, stall=0)
+    return state._replace(stall=state.stall + 1)
+
+
+def _supergradient(windows: Sequence[Window], lam: List[np.ndarray], sets: List[int]):
+    """Per variable, the supergradient of L (1 where the stage's minimiser shares the slot
+    among the priced ones, or would share it free: slots on the support priced 0 are
+    shared free, 1 too) projected on its split's constraint (sum 0 over the support), as
+    an array over its window; and the squared norm of them all."""
+    dirs, norm = [], 0.0
+    for w, x in zip(windows, lam):
+        g = np.zeros(len(w.stages))
+        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
+            if w.support[r]:
+                g[r] = 1.0 if (x[r] <= 0 or sets[h] >> b & 1) else 0.0
+        m = w.support
+        d = np.where(m, g - g[m].mean(), 0.0)
+        dirs.append(d)
+        norm += float(d @ d)
+    return dirs, norm
+
+
+def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[int], scale: float, L: float,
+                 ub: float, target: float) -> Optional[List[np.ndarray]]:
+    """The next split: a step toward the best schedule's cost ``ub`` (Polyak's, times
+    ``scale``) along the supergradient at ``lam`` (where L was reached), projected per
+    variable; None at a zero supergradient (no step can raise L)."""
+    dirs, norm = _supergradient(windows, lam, sets)
+    if norm == 0.0:
+        return None
+    room = ub - L if math.isfinite(ub) else 1e-3 * abs(L)
+    step = scale * max(room, target, 1e-12 * abs(L)) / norm
+    return [project_split(x + step * d, w.price, w.support) if d.any() else x
+            for w, x, d in zip(windows, lam, dirs)]
+
+
+def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: float) -> bool:
+    """The ``progress`` = (k, fraction) rule of :func:`ascend` on the best bounds so far
+    (``history``, one per iteration): the last k iterations raised the bound by less than
+    that fraction of ``ub`` less the bound k iterations ago (never where ``ub`` is not
+    finite)."""
+    if progress is None or len(history) <= progress[0] or not math.isfinite(ub):
+        return False
+    then = history[-1 - progress[0]]
+    return history[-1] - then < progress[1] * (ub - then)
 
 
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
@@ -165,52 +249,28 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     has slowed; never while there is no finite schedule cost)."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
-    best, best_lam, open_best, terms = -math.inf, [x.copy() for x in lam], 0, None
-    warm, scale, stall, it, sets = None, 1.0, 0, 0, None
-    history, stalled = [], False
+    state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0, 0)
+    it, sets, history, stalled = 0, None, [], False
     while it < max_iterations:
-        got = dual_value(windows, lam, H, const, solve, warm, deadline)
+        got = dual_value(windows, lam, H, const, solve, sets, deadline)    # warm: the last minimisers
         if got is None:
             break
         it += 1
-        L, vals, sets, open_ = got
-        warm = sets
-        if L > best + 1e-15 * abs(L):
-            best, best_lam, open_best, stall, terms = L, [x.copy() for x in lam], open_, 0, (vals, sets)
-        else:
-            stall += 1
-            if stall >= 3:
-                scale, stall = scale / 2, 0
+        sets = got.sets
+        state = _record(state, got, lam)
         if on_sets is not None:
-            on_sets(sets, best)
+            on_sets(sets, state.best)
         ub = upper()
-        history.append(best)
-        if best >= ub - target or scale < 1e-3 or max_iterations <= it:
+        history.append(state.best)
+        if state.best >= ub - target or state.scale < 1e-3 or max_iterations <= it:
             break
-        if progress is not None and len(history) > progress[0] and math.isfinite(ub):
-            then = history[-1 - progress[0]]
-            if best - then < progress[1] * (ub - then):
-                stalled = True
-                break
-        # the supergradient: 1 where the stage's minimiser shares the slot (priced slots) or
-        # would share it free (slots on the support priced 0 are shared free: 1 too)
-        dirs, norm = [], 0.0
-        for w, x in zip(windows, lam):
-            g = np.zeros(len(w.stages))
-            for r, (h, b) in enumerate(zip(w.stages, w.bits)):
-                if w.support[r]:
-                    g[r] = 1.0 if (x[r] <= 0 or sets[h] >> b & 1) else 0.0
-            m = w.support
-            d = np.where(m, g - g[m].mean(), 0.0)
-            dirs.append(d)
-            norm += float(d @ d)
-        if norm == 0.0:
+        if _slowed(history, progress, ub):
+            stalled = True
             break
-        room = ub - L if math.isfinite(ub) else 1e-3 * abs(L)
-        step = scale * max(room, target, 1e-12 * abs(L)) / norm
-        lam = [project_split(x + step * d, w.price, w.support) if d.any() else x
-               for w, x, d in zip(windows, lam, dirs)]
-    return DualResult(best, best_lam, it, open_best, sets, terms, stalled)
+        lam = _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target)
+        if lam is None:
+            break
+    return DualResult(state.best, state.split, it, state.open_stages, sets, state.terms, stalled)
 
 
 class BranchResult(NamedTuple):
@@ -248,17 +308,18 @@ def _node_stage(at_h, h, IN, OUT, solve, warm, deadline):
 
 
 def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=frozenset(), warm=None,
-               deadline=None):
+               deadline=None) -> Optional[NodeValue]:
     """The dual tree's bound at the node sharing the observations IN and never OUT (indices
     into ``windows``), computed stage by stage: const + alpha(IN) + sum_h min over T in P_h
     of f_h(T + G_h) + lambda_h(T), P_h the free observations' priced slots, G_h IN's slots
     and the free ones priced 0, OUT's slots excluded (docs/bounded.md, "The dual tree").
-    Returns (bound, per-stage terms, per-stage minimisers, stages whose search stopped
-    before proof; their proven bounds are the terms), or None past the deadline."""
+    Returns a :class:`NodeValue` (bound, per-stage terms, per-stage minimisers, stages whose
+    search stopped before proof; their proven bounds are the terms), or None past the
+    deadline."""
     at = _stage_terms(windows, split, H)
     vals, sets, open_ = [], [], 0
     for h in range(H):
-        if deadline is not None and time.perf_counter() > deadline:
+        if _past(deadline):
             return None
         lo, _, chosen, closed = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
         if not math.isfinite(lo):
@@ -266,7 +327,7 @@ def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=
         vals.append(lo)
         sets.append(chosen)
         open_ += not closed
-    return const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_
+    return NodeValue(const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_)
 
 
 def _inconsistent(windows, split, IN, OUT, sets, values, cap):
@@ -306,6 +367,109 @@ def _inconsistent(windows, split, IN, OUT, sets, values, cap):
     return out
 
 
+class _Node(NamedTuple):
+    """A dual tree node, ordered by its bound (then by creation, ``seq``): the bound, the
+    observations shared (IN) and never shared (OUT), alpha(IN), and the per-stage terms
+    and minimisers (bits) at the node."""
+
+    bound: float
+    seq: int
+    IN: frozenset
+    OUT: frozenset
+    alpha_in: float
+    terms: List[float]
+    sets: List[int]
+
+
+class _Tree(NamedTuple):
+    """What every node of one dual tree shares: the windows, the split, its per-stage
+    {bit: (variable, share)} (:func:`_stage_terms`), const, the stage solver, the deadline
+    and the counter of nodes created."""
+
+    windows: Sequence[Window]
+    split: Sequence[np.ndarray]
+    at: List[Dict[int, Tuple[int, float]]]
+    const: float
+    solve: StageSolve
+    deadline: Optional[float]
+    seq: Iterator[int]
+
+
+def _root(tree: _Tree, H: int, root) -> Optional[_Node]:
+    """The root node from ``root`` = (per-stage terms, per-stage minimisers), computed
+    (:func:`node_value`) where None; None past the deadline."""
+    if root is None:
+        got = node_value(tree.windows, tree.split, H, tree.const, tree.solve, deadline=tree.deadline)
+        if got is None:
+            return None
+        root = (got.terms, got.sets)
+    terms, sets = root
+    return _Node(tree.const + sum(terms), next(tree.seq), frozenset(), frozenset(), 0.0, list(terms), list(sets))
+
+
+def _child(tree: _Tree, node: _Node, j: int, share: bool) -> Optional[_Node]:
+    """The child of ``node`` sharing observation j (``share``) or never sharing it; only the
+    stages of j's window where the parent's minimiser disagrees with the child are solved
+    again (:func:`branch`).  None past the deadline."""
+    w = tree.windows[j]
+    IN2, OUT2 = (node.IN | {j}, node.OUT) if share else (node.IN, node.OUT | {j})
+    vals2, sets2 = list(node.terms), list(node.sets)
+    for r, (h, b) in enumerate(zip(w.stages, w.bits)):
+        if _past(tree.deadline):
+            return None
+        inside = node.sets[h] >> b & 1
+        if share and inside:          # the parent's minimiser is the child's, less the share
+            vals2[h] = node.terms[h] - max(float(tree.split[j][r]), 0.0)
+            continue
+        if not share and not inside:  # the parent's minimiser is feasible and optimal
+            continue
+        warm = node.sets[h] | (1 << b) if share else node.sets[h] & ~(1 << b)
+        lo, _, chosen, _ = _node_stage(tree.at[h], h, IN2, OUT2, tree.solve, warm, tree.deadline)
+        if not math.isfinite(lo):
+            return None
+        vals2[h], sets2[h] = lo, chosen
+    aI2 = node.alpha_in + (w.price if share else 0.0)
+    return _Node(tree.const + aI2 + sum(vals2), next(tree.seq), IN2, OUT2, aI2, vals2, sets2)
+
+
+def _strong_branch(tree: _Tree, node: _Node, cands: List[Tuple[float, int]], cap: float):
+    """Of the candidate observations (score, j), both children of each, and the pair whose
+    rises over the node's bound have the largest product (a pruned child's rise counted up
+    to ``cap``, the prune level); None past the deadline."""
+    best, L = None, node.bound
+    for _, j in cands:
+        kids = (_child(tree, node, j, True), _child(tree, node, j, False))
+        if kids[0] is None or kids[1] is None:
+            return None
+        rise = [max(min(k.bound, cap) - L, 1e-6 * max(cap - L, 1e-300)) for k in kids]
+        score = rise[0] * rise[1]
+        if best is None or score > best[0]:
+            best = (score, kids)
+    return best[1]
+
+
+def _expand(tree: _Tree, node: _Node, upper, target, values, on_node, candidates: int, ub: float):
+    """The node's two children (:func:`_strong_branch`) and the prune level ``upper() -
+    target`` they were chosen at; ((), None) where the node closes at its bound (its
+    schedule, or another, was the better one, or it is a leaf); None past the deadline.
+    ``ub``: upper() when the node was popped."""
+    L = node.bound
+    if on_node is not None:
+        on_node(node.IN, node.OUT, node.sets, L)
+        if L >= upper() - target:     # its schedule (or another) was the better one
+            return (), None
+    cands = _inconsistent(tree.windows, tree.split, node.IN, node.OUT, node.sets, values, max(ub - target - L, 0.0))
+    if cands is None:
+        return None
+    if not cands:                     # consistent (or every observation fixed): branch on a free one
+        cands = [(0.0, j) for j in range(len(tree.windows)) if j not in node.IN and j not in node.OUT]
+        if not cands:                 # a leaf: its one schedule costs at least L
+            return (), None
+    cap = upper() - target
+    kids = _strong_branch(tree, node, cands[:max(1, candidates)], cap)
+    return None if kids is None else (kids, cap)
+
+
 def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageSolve, upper: Callable[[], float],
            values: Callable[[List[Tuple[int, int]]], Optional[List[float]]],
            deadline: Optional[float] = None, target: float = 0.0,
@@ -328,82 +492,34 @@ def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageS
     minimisers) at this split, where known (:attr:`DualResult.terms`).  Stops when every
     node is pruned, at the deadline or after ``max_nodes`` nodes (default
     :data:`BRANCH_NODES`, read at each call); the bound is a proof in every case."""
-    at = _stage_terms(windows, split, H)
-    seq = itertools.count()
-    if root is None:
-        got = node_value(windows, split, H, const, solve, deadline=deadline)
-        if got is None:
-            return BranchResult(-math.inf, 0, 0, False)
-        root = got[1:3]
-    root = (const + sum(root[0]), list(root[0]), list(root[1]))
-    heap = [(root[0], next(seq), frozenset(), frozenset(), 0.0, list(root[1]), list(root[2]))]
-    pruned, nodes = math.inf, 0
+    tree = _Tree(windows, split, _stage_terms(windows, split, H), const, solve, deadline, itertools.count())
+    start = _root(tree, H, root)
+    if start is None:
+        return BranchResult(-math.inf, 0, 0, False)
+    heap, pruned, nodes = [start], math.inf, 0
     max_nodes = BRANCH_NODES if max_nodes is None else max_nodes
-
-    def child(j, share, IN, OUT, aI, vals, sets):
-        w = windows[j]
-        IN2, OUT2 = (IN | {j}, OUT) if share else (IN, OUT | {j})
-        vals2, sets2 = list(vals), list(sets)
-        for r, (h, b) in enumerate(zip(w.stages, w.bits)):
-            if deadline is not None and time.perf_counter() > deadline:
-                return None
-            inside = sets[h] >> b & 1
-            if share and inside:          # the parent's minimiser is the child's, less the share
-                vals2[h] = vals[h] - max(float(split[j][r]), 0.0)
-                continue
-            if not share and not inside:  # the parent's minimiser is feasible and optimal
-                continue
-            warm = sets[h] | (1 << b) if share else sets[h] & ~(1 << b)
-            lo, _, chosen, _ = _node_stage(at[h], h, IN2, OUT2, solve, warm, deadline)
-            if not math.isfinite(lo):
-                return None
-            vals2[h], sets2[h] = lo, chosen
-        aI2 = aI + (w.price if share else 0.0)
-        return const + aI2 + sum(vals2), next(seq), IN2, OUT2, aI2, vals2, sets2
-
     while heap:
         ub = upper()
-        while heap and heap[0][0] >= ub - target:
-            pruned = min(pruned, heapq.heappop(heap)[0])
-        if not heap or nodes >= max_nodes or (deadline is not None and time.perf_counter() > deadline):
+        while heap and heap[0].bound >= ub - target:
+            pruned = min(pruned, heapq.heappop(heap).bound)
+        if not heap or nodes >= max_nodes or _past(deadline):
             break
         node = heapq.heappop(heap)
-        L, _, IN, OUT, aI, vals, sets = node
-        if on_node is not None:
-            on_node(IN, OUT, sets, L)
-            if L >= upper() - target:     # its schedule (or another) was the better one
-                pruned = min(pruned, L)
-                continue
-        cands = _inconsistent(windows, split, IN, OUT, sets, values, max(ub - target - L, 0.0))
-        if cands is None:                 # the deadline: the node goes back, the bound stays proven
+        got = _expand(tree, node, upper, target, values, on_node, candidates, ub)
+        if got is None:                   # the deadline: the node goes back, the bound stays proven
             heapq.heappush(heap, node)
             break
-        if not cands:                     # consistent (or every observation fixed): branch on a free one
-            cands = [(0.0, j) for j in range(len(windows)) if j not in IN and j not in OUT]
-            if not cands:                 # a leaf: its one schedule costs at least L
-                pruned = min(pruned, L)
-                continue
-        best, cap = None, upper() - target
-        for _, j in cands[:max(1, candidates)]:
-            kids = (child(j, True, IN, OUT, aI, vals, sets), child(j, False, IN, OUT, aI, vals, sets))
-            if kids[0] is None or kids[1] is None:
-                best = None
-                break
-            # the product of the children's rises, a pruned child's counted up to the cap
-            rise = [max(min(k[0], cap) - L, 1e-6 * max(cap - L, 1e-300)) for k in kids]
-            score = rise[0] * rise[1]
-            if best is None or score > best[0]:
-                best = (score, kids)
-        if best is None:                  # the deadline: the node goes back, the bound stays proven
-            heapq.heappush(heap, node)
-            break
+        kids, cap = got
+        if not kids:                      # closed at its bound
+            pruned = min(pruned, node.bound)
+            continue
         nodes += 1
-        for kid in best[1]:
+        for kid in kids:
             # a child's schedules are its parent's: its bound is at least the parent's
-            kid = (max(kid[0], L),) + kid[1:]
-            if kid[0] >= cap:
-                pruned = min(pruned, kid[0])
+            kid = kid._replace(bound=max(kid.bound, node.bound))
+            if kid.bound >= cap:
+                pruned = min(pruned, kid.bound)
             else:
                 heapq.heappush(heap, kid)
-    bound = min([pruned] + ([heap[0][0]] if heap else []))
+    bound = min([pruned] + ([heap[0].bound] if heap else []))
     return BranchResult(bound, nodes, len(heap), not heap)
