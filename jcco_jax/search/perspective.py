@@ -411,6 +411,21 @@ def batch_sizes(data: PerspectiveData):
     return _CPU_SIZES if on_cpu(data.Sigma) else _SIZES
 
 
+class _Batch(NamedTuple):
+    """One padded batch of B problems, the arguments of :func:`perspective_bounds` after
+    ``data`` (host arrays): h (B,), shared, free, price (B, m), target, floor (B,),
+    Sy_start (B, du, n), L_start (B,)."""
+
+    h: np.ndarray
+    shared: np.ndarray
+    free: np.ndarray
+    price: np.ndarray
+    target: np.ndarray
+    floor: np.ndarray
+    Sy_start: np.ndarray
+    L_start: np.ndarray
+
+
 class PerspectiveOracle:
     """Host-side memo of perspective bounds, keyed by (stage, shared bits, free bits,
     prices of the free slots); computed in padded batches of fixed sizes, one compiled
@@ -436,6 +451,25 @@ class PerspectiveOracle:
     def get(self, key) -> float:
         return self.cache[key]
 
+    def _batch(self, part, size: int, goals, parents) -> _Batch:
+        """The inputs of :func:`perspective_bounds` for the keys ``part`` padded to ``size``
+        problems (padding: stage 0, nothing shared or free, run to convergence)."""
+        n, m = len(part), self.m
+        b = _Batch(h=np.zeros(size, np.int64), shared=np.zeros((size, m)), free=np.zeros((size, m)),
+                   price=np.zeros((size, m)), target=np.full(size, np.inf), floor=np.full(size, -np.inf),
+                   Sy_start=np.zeros((size,) + self._shape), L_start=np.zeros(size))
+        b.h[:n] = [k[0] for k in part]
+        b.shared[:n] = mask_bits([k[1] for k in part], m)
+        b.free[:n] = mask_bits([k[2] for k in part], m)
+        for r, k in enumerate(part):
+            for slot, v in k[3]:
+                b.price[r, slot] = v
+            b.target[r], b.floor[r] = goals.get(k, (np.inf, -np.inf))
+            w = self._warm.get(parents.get(k))
+            if w is not None:
+                b.Sy_start[r], b.L_start[r] = w
+        return b
+
     def ensure(self, keys, deadline=None, goals=None, parents=None) -> None:
         """Compute every key not yet known.  A key is (stage, shared bits, free bits, prices)
         with prices a tuple of (slot, price) pairs for the free slots; ``goals`` maps a key
@@ -456,27 +490,10 @@ class PerspectiveOracle:
                 raise DeadlineReached()
             part = todo[lo: lo + size]
             lo += len(part)
-            hs = np.zeros(size, np.int64)
-            hs[: len(part)] = [k[0] for k in part]
-            sh = np.zeros((size, self.m))
-            fr = np.zeros((size, self.m))
-            pr = np.zeros((size, self.m))
-            tg = np.full(size, np.inf)
-            fl = np.full(size, -np.inf)
-            S0 = np.zeros((size,) + self._shape)
-            L0 = np.zeros(size)
-            sh[: len(part)] = mask_bits([k[1] for k in part], self.m)
-            fr[: len(part)] = mask_bits([k[2] for k in part], self.m)
-            for r, k in enumerate(part):
-                for b, v in k[3]:
-                    pr[r, b] = v
-                tg[r], fl[r] = goals.get(k, (np.inf, -np.inf))
-                w = self._warm.get(parents.get(k))
-                if w is not None:
-                    S0[r], L0[r] = w
+            batch = self._batch(part, size, goals, parents)
             t0 = time.perf_counter()
-            out = _bounds_jit(self.data, *(jnp.asarray(x) for x in (hs, sh, fr, pr, tg, fl, S0, L0)),
-                              self.iterations, per_node_nu=self.per_node_nu)
+            out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
+                              per_node_nu=self.per_node_nu)
             vals, Sys, Ls = (np.asarray(x) for x in out)
             self.seconds[size] = time.perf_counter() - t0
             self.evaluations += len(part)
