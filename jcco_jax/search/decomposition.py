@@ -39,7 +39,7 @@ from ..core.team import decomposition_tables, stage_index, stage_value_tables_ji
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure, compile_structure, require_conditions
-from .result import Method, SearchResult, StopReason
+from .result import Method, SearchResult
 
 __all__ = ["decomposition_search", "decomposition_costs"]
 

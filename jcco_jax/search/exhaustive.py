@@ -28,7 +28,7 @@ from ..core.riccati import stage_cost, stage_cost_constants
 from ..schedule import control_cost
 from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
 from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
-from .result import Method, SearchResult, StopReason
+from .result import Method, SearchResult
 
 __all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk_size"]
 

@@ -154,7 +154,7 @@ class _Relaxation(NamedTuple):
     col_slot: Int[Arr, "n"]           # slot of each component (m: none)
     price: Float[Arr, "m"]            # lambda_b
     free: Float[Arr, "m"]             # 1 on the free slots F
-    root: Float[Arr, "m1"]            # sqrt(lambda_b), (m + 1,): 0 for the slot "none"
+    root: Float[Arr, "m+1"]           # sqrt(lambda_b); 0 for the slot "none"
 
 
 class _Apg(NamedTuple):
@@ -199,8 +199,9 @@ def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, p
 
 
 def _relaxation(data: PerspectiveData, h, shared, free, price, rtol: float, per_node_nu: bool):
-    """The node's :class:`_Relaxation` (shared, free, price (m,)), its nu (n,), and whether
-    the bound applies (a bool scalar)."""
+    """The node's :class:`_Relaxation` at stage h (a scalar) with shared, free (m,) 0/1 and
+    price (m,); its nu (n,) (:func:`_separable_nu`); and whether the bound applies (a bool
+    scalar)."""
     Sig0, Lam, K, cs = data.Sigma[h], data.Lam[h], data.K[h], data.col_slot[h]
     fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
     n, dx = Sig0.shape[0], K.shape[1]
@@ -293,15 +294,15 @@ def _apg_step(rx: _Relaxation, s: _Apg) -> _Apg:
     scales each slot's block, so My is carried along and S_c is never formed.  A gradient
     step in the metric M:
     y - tau M^{-1} (G - 2 M y) = (1 + 2 tau) y - tau M^{-1} G,   My -> (1 + 2 tau) My - tau G."""
-    y, My, z, Mz, tk, tau = s
-    _, G = _q_grad(rx, z)
-    y1, My1 = _prox(rx, (1.0 + 2.0 * tau) * z - tau * _minv(rx, G), (1.0 + 2.0 * tau) * Mz - tau * G, tau)
+    tau = s.tau
+    _, G = _q_grad(rx, s.z)
+    y1, My1 = _prox(rx, (1.0 + 2.0 * tau) * s.z - tau * _minv(rx, G), (1.0 + 2.0 * tau) * s.Mz - tau * G, tau)
     # adaptive restart (O'Donoghue and Candes): momentum off when it points uphill
-    restart = jnp.sum((z - y1) * (My1 - My)) > 0.0
-    tk = jnp.where(restart, 1.0, tk)
+    restart = jnp.sum((s.z - y1) * (My1 - s.My)) > 0.0
+    tk = jnp.where(restart, 1.0, s.tk)
     t1 = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
     c = (tk - 1.0) / t1
-    return _Apg(y1, My1, y1 + c * (y1 - y), My1 + c * (My1 - My), t1, tau)
+    return _Apg(y=y1, My=My1, z=y1 + c * (y1 - s.y), Mz=My1 + c * (My1 - s.My), tk=t1, tau=tau)
 
 
 def _values(rx: _Relaxation, y, My):
@@ -328,13 +329,14 @@ def _values(rx: _Relaxation, y, My):
 def _block(rx: _Relaxation, scale, s: _Blocks) -> _Blocks:
     """_BLOCK iterations; a block that raises the objective (a step too long for the
     curvature) is undone and the step quartered."""
-    y, My, _, _, tk, tau = s.apg
-    y1, My1, z1, Mz1, tk1, _ = jax.lax.fori_loop(0, _BLOCK, lambda _, a: _apg_step(rx, a), s.apg)
-    cert, primal1 = _values(rx, y1, My1)
+    old = s.apg
+    new = jax.lax.fori_loop(0, _BLOCK, lambda _, a: _apg_step(rx, a), old)
+    cert, primal1 = _values(rx, new.y, new.My)
     ok = primal1 <= s.primal + 1e-12 * scale
-    pick = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-    apg = _Apg(pick(y1, y), pick(My1, My), pick(z1, y), pick(Mz1, My), pick(tk1, 1.0), pick(tau, tau / 4.0))
-    return _Blocks(s.k + _BLOCK, apg, jnp.maximum(s.best, cert), pick(primal1, s.primal))
+    pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+    apg = _Apg(y=pick(new.y, old.y), My=pick(new.My, old.My), z=pick(new.z, old.y), Mz=pick(new.Mz, old.My),
+               tk=pick(new.tk, 1.0), tau=pick(old.tau, old.tau / 4.0))
+    return _Blocks(k=s.k + _BLOCK, apg=apg, best=jnp.maximum(s.best, cert), primal=pick(primal1, s.primal))
 
 
 def _start(rx: _Relaxation, nu, Sy_start, tau0, at_zero) -> _Blocks:
@@ -349,8 +351,9 @@ def _start(rx: _Relaxation, nu, Sy_start, tau0, at_zero) -> _Blocks:
     use = primal1 < primal0
     y0 = jnp.where(use, ys, zero)
     My0 = jnp.where(use, Mys, zero)
-    apg = _Apg(y0, My0, y0, My0, jnp.ones((), rx.Sig.dtype), tau0)
-    return _Blocks(jnp.zeros((), jnp.int32), apg, jnp.maximum(cert0, cert1), jnp.minimum(primal0, primal1))
+    apg = _Apg(y=y0, My=My0, z=y0, Mz=My0, tk=jnp.ones((), rx.Sig.dtype), tau=tau0)
+    return _Blocks(k=jnp.zeros((), jnp.int32), apg=apg, best=jnp.maximum(cert0, cert1),
+                   primal=jnp.minimum(primal0, primal1))
 
 
 def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
