@@ -44,7 +44,8 @@ from .core.filter import StepInputs, cib_filter, filter_step, stage_arrays
 from .problem import Problem
 from .relaxation.rounding import round_weights
 from .core.riccati import riccati
-from .structure import InfoStructure, compile_structure, require_conditions, schedule_mask
+from .structure import InfoStructure, schedule_mask
+from .prepared import prepared
 
 __all__ = ["ClosedLoopResult", "closed_loop_solve", "simulate_closed_loop", "MonteCarloRule",
            "TwoPhaseBeliefs", "two_phase_beliefs", "ValueFunctions", "value_functions",
@@ -292,8 +293,8 @@ def value_functions(problem: Problem, bits) -> ValueFunctions:
 
 def _histories(problem: Problem, bits, where: str):
     """(info, float64 (m, k) bits) after the paper's conditions and one-line checks of ``bits``."""
-    require_conditions(problem)
-    info = compile_structure(problem)
+    c = prepared(problem)
+    problem, info = c.problem, c.info
     b = np.asarray(bits, np.float64)
     if b.ndim not in (1, 2) or b.shape[-1] != info.n_options:
         raise ProblemError(f"{where}: bits must be ({info.n_options},) or (m, {info.n_options}); got {b.shape}")
@@ -360,8 +361,8 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
         >>> round(r.total_cost, 3), round(r.open_loop_total, 3), r.histories
         (46.347, 46.347, 5)
     """
-    require_conditions(problem)
-    info = compile_structure(problem)
+    c = prepared(problem)
+    problem, info = c.problem, c.info
     params, layout = as_jax(problem.params), as_jax(info.layout)
     tab = decomposition_tables(info, problem.alpha)
     _, Lam, K = centralized_riccati(params)
@@ -464,8 +465,8 @@ def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_
     F_h (Z_h - Theta_{h^+}).  ``noise``: optional (X_1 (s, dx), W_0 (s, H, dx), W_obs (s, H, dy))
     samples to use instead of drawing ``samples`` of them from ``seed`` (common random numbers).
     """
-    require_conditions(problem)
-    info = compile_structure(problem)
+    c = prepared(problem)
+    problem, info = c.problem, c.info
     P = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), problem.params)
     H, dx, k = info.horizon, info.state_dim, info.n_options
     dy, du = sum(info.obs_dims), sum(info.control_dims)

@@ -139,7 +139,7 @@ def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chu
             gap) -> SearchResult:
     """The optimal schedule by ``method`` (already chosen); with ``keep_all`` every
     schedule's costs (in the exhaustive search's order)."""
-    problem, info = c.problem, c.info
+    info = c.info
     from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
     from .search.decomposition import decomposition_costs, decomposition_search
     if keep_all:
@@ -152,10 +152,10 @@ def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chu
         search, _ = bounded_search(c, check=False, progress=progress, gap=gap,
                                    time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
     else:
-        search = decomposition_search(problem, prune=prune, info=info, check=False)
+        search = decomposition_search(c, prune=prune, check=False)
     if keep_all and search.control_costs is None:  # every schedule's cost by the decomposition (exhaustive order)
         all_bits = np.asarray(index_to_bits(info, np.arange(schedule_count(info, prune)), prune=prune))
-        ctrl = decomposition_costs(problem, all_bits, info=info, check=False)
+        ctrl = decomposition_costs(c, all_bits, check=False)
         search = search._replace(control_costs=ctrl, total_costs=ctrl + all_bits @ info.layout.option_cost)
     return search
 
@@ -165,8 +165,8 @@ def _exhaustive(c: Compiled, prune: bool, keep_all: bool, progress, chunk_size) 
     :data:`SECOND_OPINION_ALL` schedules (an over-costed optimum shows too), else the winner."""
     problem, info = c.problem, c.info
     few = schedule_count(info, prune) <= SECOND_OPINION_ALL
-    search = exhaustive_search(problem, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
-                               info=info, prune=prune, check=False)
+    search = exhaustive_search(c, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
+                               prune=prune, check=False)
     if few:
         all_bits = np.asarray(index_to_bits(info, np.arange(len(search.control_costs)), prune=prune))
         second_opinion(problem, info, all_bits, search.control_costs)

@@ -25,7 +25,8 @@ from .._numerics import RTOL, as_jax, sym, x64
 from ..core.filter import channel_gain
 from ..core.team import no_sharing_basis, stage_value
 from ..problem import Params, Problem
-from ..structure import InfoStructure, Layout, compile_structure, require_conditions
+from ..structure import InfoStructure, Layout
+from ..prepared import prepared
 from .riccati_engine import concrete_tree, reference_data
 
 __all__ = ["RelaxedTables", "measurement_index", "tables", "relaxed_tables", "relaxed_control_cost_decomposition",
@@ -187,8 +188,8 @@ def relaxed_tables(problem: Problem, info: Optional[InfoStructure] = None) -> Re
         ...     print(round(float(relaxed_total_cost(rt, jax.numpy.array([1.0, 0.0, 0.0, 1.0]))), 3))
         46.347
     """
-    require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, info=info)
+    problem, info = c.problem, c.info
     with jax.ensure_compile_time_eval():
         params, layout = as_jax(problem.params), as_jax(info.layout)
         idx = tuple(jnp.asarray(x) for x in measurement_index(info))

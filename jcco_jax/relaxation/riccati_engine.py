@@ -20,7 +20,8 @@ from .._numerics import RTOL, as_jax, x64
 from ..core.filter import reference_variances, stage_arrays
 from ..problem import Params, Problem
 from ..schedule import control_cost
-from ..structure import InfoStructure, Layout, compile_structure, require_conditions
+from ..structure import InfoStructure, Layout
+from ..prepared import prepared
 
 __all__ = ["RelaxedProblem", "reference_data", "relaxed_problem", "relaxed_control_cost", "relaxed_objective",
            "concrete_tree"]
@@ -116,8 +117,8 @@ def relaxed_problem(problem: Problem, info: Optional[InfoStructure] = None) -> R
         ...     print(round(float(J(jax.numpy.array([1.0, 0.0, 0.0, 1.0]))), 3))
         46.347
     """
-    require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, info=info)
+    problem, info = c.problem, c.info
     with jax.ensure_compile_time_eval():
         params, layout = as_jax(problem.params), as_jax(info.layout)
         rp = RelaxedProblem(params=params, layout=layout, ref_var=_reference_jit(params, layout))

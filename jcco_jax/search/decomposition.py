@@ -38,7 +38,8 @@ from ..core.lqr import centralized_riccati
 from ..core.team import decomposition_tables, stage_index, stage_value_tables
 from ..errors import ProblemError
 from ..problem import Problem
-from ..structure import InfoStructure, compile_structure, require_conditions
+from ..structure import InfoStructure
+from ..prepared import prepared
 from .result import Method, SearchResult
 
 __all__ = ["decomposition_search", "decomposition_costs"]
@@ -74,9 +75,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
         ([1, 0, 0, 1], 45.947, 46.347)
     """
     t0 = time.perf_counter()
-    if check:
-        require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=check, info=info)
+    problem, info = c.problem, c.info
     tab = decomposition_tables(info, problem.alpha, prune)
     H, m = tab.real.shape
     params, layout = as_jax(problem.params), as_jax(info.layout)
@@ -106,9 +106,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
 def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = None,
                         check: bool = True) -> np.ndarray:
     """Control cost of each schedule in ``bits`` (m, k) by the decomposition: (m,)."""
-    if check:
-        require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=check, info=info)
+    problem, info = c.problem, c.info
     tab = decomposition_tables(info, problem.alpha)
     params = as_jax(problem.params)
     _, Lam, K = centralized_riccati(params)

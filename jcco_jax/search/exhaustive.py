@@ -27,7 +27,8 @@ from ..problem import Problem
 from ..core.riccati import stage_cost, stage_cost_constants
 from ..schedule import control_cost
 from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
-from ..structure import InfoStructure, compile_structure, require_conditions, schedule_mask
+from ..structure import InfoStructure, schedule_mask
+from ..prepared import prepared
 from .result import Method, SearchResult
 
 __all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk_size"]
@@ -308,9 +309,8 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
         (16, [1, 0, 0, 1], 46.347)
     """
     t0 = time.perf_counter()
-    if check:
-        require_conditions(problem)
-    info = info or compile_structure(problem)
+    c = prepared(problem, check=check, info=info)
+    problem, info = c.problem, c.info
     plan = _plan(problem, info, prune, chunk_size, devices, shared_prefixes)
     best = _sweep(plan, keep_all, progress)
     best_bits = digits_to_bits(best.index, *plan.tables, xp=np).astype(int)

@@ -188,7 +188,7 @@ def enumerate_schedules(c: Compiled, prune: bool, what: str) -> Enumeration:
         raise ProblemError(f"{what} with method='exhaustive': {N:,} schedules, more than the "
                            f"{MAX_BUDGET_EXHAUSTIVE:,} a budgeted enumeration holds; pass method='decomposition' "
                            "(or 'auto')")
-    ex = exhaustive_search(problem, keep_all=True, progress=False, info=info, prune=prune, check=False)
+    ex = exhaustive_search(c, keep_all=True, progress=False, prune=prune, check=False)
     bits = np.asarray(index_to_bits(info, np.arange(len(ex.control_costs)), prune=prune)).astype(int)
     second_opinion(problem, info, bits, np.asarray(ex.control_costs))
     return Enumeration(bits=bits, control=np.asarray(ex.control_costs), search=ex)
