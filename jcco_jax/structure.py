@@ -32,7 +32,7 @@ import numpy as np
 
 from .errors import ProblemError
 from .problem import Problem
-from .types import Arr, Float, Int
+from .types import Arr, Float, Int, Shaped
 
 __all__ = [
     "SharingOption",
@@ -195,14 +195,14 @@ def compile_structure(problem: Problem) -> InfoStructure:
     slots, slot_pos, D_s = _slots(rel, H, n, dys)
     n_Z, n_V = dx + D_s, dx + sum(dys) + D_s
     base_mask, sel = _stage_maps(rel, H, n, dx, dys, slot_pos, n_Z, n_V)
-    opt_stage, opt_comp, opt_on, option_cost, measurable = _option_arrays(
-        options, base_mask, dx, dys, slot_pos, np.asarray(problem.alpha))
+    opts = _option_arrays(options, base_mask, dx, dys, slot_pos, np.asarray(problem.alpha))
     free_row, free_col, free_on = _free_entries(H, dx, dys, cu, slot_pos)
-    perm, may_measure = _measurable_first(measurable, base_mask, sel)
+    perm, may_measure = _measurable_first(opts.measurable, base_mask, sel)
     inv = np.argsort(perm, axis=1)
-    opt_comp = inv[opt_stage[:, None], opt_comp] * (opt_on > 0)
-    layout = Layout(base_mask=base_mask, opt_stage=opt_stage, opt_comp=opt_comp, opt_on=opt_on, sel=sel, free_row=free_row,
-                    free_col=free_col, free_on=free_on, option_cost=option_cost, sel_idx=np.argmax(sel, axis=2).astype(np.int64),
+    opt_comp = inv[opts.opt_stage[:, None], opts.opt_comp] * (opts.opt_on > 0)
+    layout = Layout(base_mask=base_mask, opt_stage=opts.opt_stage, opt_comp=opt_comp, opt_on=opts.opt_on, sel=sel,
+                    free_row=free_row, free_col=free_col, free_on=free_on, option_cost=opts.option_cost,
+                    sel_idx=np.argmax(sel, axis=2).astype(np.int64),
                     sel_on=sel.sum(axis=2), perm=perm, may_measure=may_measure)
     return InfoStructure(
         horizon=H, agents=n, state_dim=dx, obs_dims=tuple(dys), control_dims=tuple(dus), release=rel,
@@ -273,9 +273,26 @@ def _stage_maps(rel, H: int, n: int, dx: int, dys, slot_pos, n_Z: int, n_V: int)
     return base_mask, sel
 
 
-def _option_arrays(options, base_mask, dx: int, dys, slot_pos, alpha):
+class _OptionArrays(NamedTuple):
+    """What :func:`_option_arrays` returns (V in the unpermuted order; k options, d = max d_y).
+
+    opt_stage:   (k,) int        stage (share time - 1) at which option o measures
+    opt_comp:    (k, d) int      the components of V it makes common (unpermuted)
+    opt_on:      (k, d)          1 for real components
+    option_cost: (k,)            alpha_i * d_y^i
+    measurable:  (H+1, n_V) bool the components some schedule (or the baseline) may measure
+    """
+
+    opt_stage: Int[Arr, "k"]
+    opt_comp: Int[Arr, "k d"]
+    opt_on: Float[Arr, "k d"]
+    option_cost: Float[Arr, "k"]
+    measurable: Shaped[Arr, "H+1 nV"]
+
+
+def _option_arrays(options, base_mask, dx: int, dys, slot_pos, alpha) -> _OptionArrays:
     """Each option's stage, the components of V it makes common, its cost; and which
-    components of each V_{h+1} some schedule may measure."""
+    components of each V_{h+1} some schedule may measure (an :class:`_OptionArrays`)."""
     cy = _offsets(dys)
     yoff, soff = dx, dx + sum(dys)
     k, dmax = len(options), max(dys)
@@ -293,7 +310,8 @@ def _option_arrays(options, base_mask, dx: int, dys, slot_pos, alpha):
         opt_on[o_idx, : dys[i - 1]] = 1.0
         measurable[h, start: start + dys[i - 1]] = True
         option_cost[o_idx] = alpha[i - 1] * dys[i - 1]
-    return opt_stage, opt_comp, opt_on, option_cost, measurable
+    return _OptionArrays(opt_stage=opt_stage, opt_comp=opt_comp, opt_on=opt_on, option_cost=option_cost,
+                         measurable=measurable)
 
 
 def _free_entries(H: int, dx: int, dys, cu, slot_pos):
@@ -539,7 +557,8 @@ def _partial_nestedness(f: _Facts) -> Condition:
     found = _pn_violation(f)
     if found is None:
         return Condition(name, True, "holds")
-    j, t, k, s, k2, s2, worst = found
+    j, t, k, s = found.actor, found.time, found.influenced, found.influenced_time
+    k2, s2, worst = found.knower, found.known_time, found.worst
     rel = f.rel
     reason = (f"not partially nested: U_{{{j + 1},{t}}} influences Y_{{{k + 1},{s}}}, "
               f"but agent {k2 + 1} at time {s2} does not know agent {j + 1}'s information "
@@ -562,10 +581,25 @@ def _partial_nestedness(f: _Facts) -> Condition:
     return Condition(name, False, reason, explanation, fix)
 
 
-def _pn_violation(f: _Facts):
-    """The first (j, t, k, s, k2, s2, worst) (0-based agents, 1-based times): U_{j,t}
-    influences Y_{k,s}, which agent k2 knows at s2 before all of I_{j,t} is common (worst:
-    the time of agent j's observation released last); None when partially nested."""
+class _PNViolation(NamedTuple):
+    """A violation of partial nestedness (0-based agents, 1-based times): U_{actor,time}
+    influences Y_{influenced,influenced_time}, which agent ``knower`` knows at ``known_time``
+    before all of I_{actor,time} is common; ``worst``: the time of the actor's observation
+    released last."""
+
+    actor: int
+    time: int
+    influenced: int
+    influenced_time: int
+    knower: int
+    known_time: int
+    worst: int
+
+
+def _pn_violation(f: _Facts) -> Optional[_PNViolation]:
+    """The first :class:`_PNViolation` (0-based agents, 1-based times): U_{j,t} influences
+    Y_{k,s}, which agent k2 knows at s2 before all of I_{j,t} is common (worst: the time of
+    agent j's observation released last); None when partially nested."""
     for t in range(1, f.H):
         for j in range(f.n):
             Bj = f.B_of(j, t)
@@ -584,7 +618,8 @@ def _pn_violation(f: _Facts):
                         continue
                     for (k2, s2) in _knowers(f, j, k, s):
                         if need > s2:
-                            return j, t, k, s, k2, s2, worst
+                            return _PNViolation(actor=j, time=t, influenced=k, influenced_time=s, knower=k2,
+                                                known_time=s2, worst=worst)
                 M = f.A[s - 1] @ (M / np.max(np.abs(M)))      # rescaled: a fast A never overflows it
     return None
 

@@ -92,6 +92,25 @@ def variable_maps(info: InfoStructure) -> VariableMaps:
     return VariableMaps(JV=JV, JZ=JZ, JU=JU)
 
 
+class _PsiStage(NamedTuple):
+    """One stage of the scan of :func:`policy_matrices` (leading axis H+1 when stacked).
+
+    T:   (n_V, n_Z)   V_{h+1} from Theta_h (stage_arrays' T, permuted V order)
+    Tu:  (n_V, du)    V_{h+1} from U_h
+    G:   (n_V, n_V)   the filter's gain
+    sel: (n_Z, n_V)   selection V_{h+1} -> Z_{h+1}
+    JV:  (n_V, N)     V_{h+1} on the variables
+    JU:  (du, N)      U_h on the variables
+    """
+
+    T: Float[Arr, "nV nZ"]
+    Tu: Float[Arr, "nV du"]
+    G: Float[Arr, "nV nV"]
+    sel: Float[Arr, "nZ nV"]
+    JV: Float[Arr, "nV N"]
+    JU: Float[Arr, "du N"]
+
+
 @jax.jit
 def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights, rtol: float = RTOL):
     """Expanded-form coefficients of U_h on all variables, stages 1..H: (H, du, N), and c~_0."""
@@ -101,15 +120,15 @@ def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights,
     ric = riccati(stages, layout, filt, params.Q1[-1], rtol)
     n_V = layout.sel.shape[2]
 
-    def step(Psi, xs):
-        T, Tu, G, sel, JV, JU = xs
-        I_G = jnp.eye(n_V) - G
-        Psi_next = sel @ (I_G @ (T @ Psi + Tu @ JU) + G @ JV)
+    def step(Psi, st: _PsiStage):
+        I_G = jnp.eye(n_V) - st.G
+        Psi_next = st.sel @ (I_G @ (st.T @ Psi + st.Tu @ st.JU) + st.G @ st.JV)
         return Psi_next, Psi
 
     N = maps.JV.shape[-1]
     Psi0 = jnp.zeros((layout.sel.shape[1], N))
-    _, Psi = jax.lax.scan(step, Psi0, (stages.T, stages.Tu, filt.G, layout.sel, maps.JV, maps.JU))
+    _, Psi = jax.lax.scan(step, Psi0, _PsiStage(T=stages.T, Tu=stages.Tu, G=filt.G, sel=layout.sel,
+                                                     JV=maps.JV, JU=maps.JU))
     # Psi[h]: Theta_h as a function of the variables, h = 0..H
     K = jnp.einsum("hrz,hzn->hrn", ric.Ehat - ric.F, Psi) + jnp.einsum("hrz,hzn->hrn", ric.F, maps.JZ)
     return K[1:], ric.c0

@@ -2,15 +2,65 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import as_jax, x64
 from ..problem import Params, Problem
+from ..types import Arr, Float, Int, Shaped
 from .recursion import PolicyRecursion
 
 __all__ = ['recursion_costs', 'recursion_monte_carlo']
+
+
+class _PathState(NamedTuple):
+    """The carry of one Monte Carlo path (one time step to the next).
+
+    x:     (dx,)         true state X_h
+    theta: (n_Z,)        common estimate Theta_{h-1}
+    u:     (du,)         control U_{h-1}
+    s:     (D_s,)        slot values s_{h-1}
+    hist:  (H dy + 1,)   observations so far, time-major (last entry: padding, 0)
+    cost:  ()            control cost so far
+    """
+
+    x: Float[Arr, "dx"]
+    theta: Float[Arr, "nZ"]
+    u: Float[Arr, "du"]
+    s: Float[Arr, "Ds"]
+    hist: Float[Arr, "_hist"]
+    cost: Float[Arr, ""]
+
+
+class _PathStage(NamedTuple):
+    """One stage h (0-based) of a Monte Carlo path (leading axis H when stacked): the
+    system's and the recursion's arrays at h (see :class:`PolicyRecursion`).
+
+    h: () int;  key: the stage's PRNG key;  A: (dx, dx);  B: (dx, du);  E: (dy, dx);
+    Q1: (dx, dx);  Q2: (du, du);  L0, Lo: square roots of Sigma_0 (dx, dx), Sigma_obs (dy, dy);
+    estimate_prev: (n_Z, n_Z);  control_prev: (n_Z, du);  observation: (n_Z, dy);
+    slot_prev: (n_Z, D_s);  common_gain: (du, n_Z);  private_gain: (du, D_s);  slot_index: (D_s,) int
+    """
+
+    h: Int[Arr, ""]
+    key: Shaped[Arr, "..."]
+    A: Float[Arr, "dx dx"]
+    B: Float[Arr, "dx du"]
+    E: Float[Arr, "dy dx"]
+    Q1: Float[Arr, "dx dx"]
+    Q2: Float[Arr, "du du"]
+    L0: Float[Arr, "dx dx"]
+    Lo: Float[Arr, "dy dy"]
+    estimate_prev: Float[Arr, "nZ nZ"]
+    control_prev: Float[Arr, "nZ du"]
+    observation: Float[Arr, "nZ dy"]
+    slot_prev: Float[Arr, "nZ Ds"]
+    common_gain: Float[Arr, "du nZ"]
+    private_gain: Float[Arr, "du Ds"]
+    slot_index: Int[Arr, "Ds"]
 
 
 def _sqrt_psd(S):
@@ -35,25 +85,26 @@ def recursion_costs(params: Params, rec: PolicyRecursion, key, samples: int):
         k1, k0, ko = jax.random.split(k, 3)
         x = L1 @ jax.random.normal(k1, (dx,))
 
-        def step(carry, xs):
-            x, theta, u, s, hist, cost = carry
-            h, kh, A_h, B_h, E_h, Q1, Q2, L0_h, Lo_h, Ap, Bp, Ly, Ls, Eh, Fp, idx = xs
-            ka, kb = jax.random.split(kh)
-            y = E_h @ x + Lo_h @ jax.random.normal(kb, (dy,))
-            hist = jax.lax.dynamic_update_slice(hist, y, (h * dy,))
-            theta = Ap @ theta + Bp @ u + Ly @ y + Ls @ s
-            s = hist[idx]
-            u = Eh @ theta + Fp @ (s - theta[dx:])
-            cost = cost + x @ Q1 @ x + u @ Q2 @ u
-            x = A_h @ x + B_h @ u + L0_h @ jax.random.normal(ka, (dx,))
-            return (x, theta, u, s, hist, cost), None
+        def step(c: _PathState, st: _PathStage):
+            ka, kb = jax.random.split(st.key)
+            x = c.x
+            y = st.E @ x + st.Lo @ jax.random.normal(kb, (dy,))
+            hist = jax.lax.dynamic_update_slice(c.hist, y, (st.h * dy,))
+            theta = st.estimate_prev @ c.theta + st.control_prev @ c.u + st.observation @ y + st.slot_prev @ c.s
+            s = hist[st.slot_index]
+            u = st.common_gain @ theta + st.private_gain @ (s - theta[dx:])
+            cost = c.cost + x @ st.Q1 @ x + u @ st.Q2 @ u
+            x = st.A @ x + st.B @ u + st.L0 @ jax.random.normal(ka, (dx,))
+            return _PathState(x=x, theta=theta, u=u, s=s, hist=hist, cost=cost), None
 
-        init = (x, jnp.zeros(n_Z), jnp.zeros(du), jnp.zeros(D_s), jnp.zeros(H * dy + 1), jnp.zeros(()))
-        xs = (jnp.arange(H), jax.random.split(jax.random.fold_in(k0, 1), H), A, B, E, params.Q1[:H], params.Q2,
-              L0, Lo, rec.estimate_prev, rec.control_prev, rec.observation, rec.slot_prev, rec.common_gain,
-              rec.private_gain, rec.slot_index)
-        (xT, *_, cost), _ = jax.lax.scan(step, init, xs)
-        return cost + xT @ params.Q1[H] @ xT
+        init = _PathState(x=x, theta=jnp.zeros(n_Z), u=jnp.zeros(du), s=jnp.zeros(D_s), hist=jnp.zeros(H * dy + 1),
+                          cost=jnp.zeros(()))
+        xs = _PathStage(h=jnp.arange(H), key=jax.random.split(jax.random.fold_in(k0, 1), H), A=A, B=B, E=E,
+                        Q1=params.Q1[:H], Q2=params.Q2, L0=L0, Lo=Lo, estimate_prev=rec.estimate_prev,
+                        control_prev=rec.control_prev, observation=rec.observation, slot_prev=rec.slot_prev,
+                        common_gain=rec.common_gain, private_gain=rec.private_gain, slot_index=rec.slot_index)
+        last, _ = jax.lax.scan(step, init, xs)
+        return last.cost + last.x @ params.Q1[H] @ last.x
 
     return jax.vmap(one)(jax.random.split(key, samples))
 

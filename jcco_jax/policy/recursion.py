@@ -152,6 +152,25 @@ def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = Non
     return rec._replace(private_gain=F)
 
 
+class _ControlStage(NamedTuple):
+    """One stage h of the scan of :func:`recursion_controls` (leading axis H when stacked):
+    the recursion's arrays at h (see :class:`PolicyRecursion`) and the observation.
+
+    estimate_prev: (n_Z, n_Z)   control_prev: (n_Z, du)   observation: (n_Z, dy)
+    slot_prev:     (n_Z, D_s)   common_gain:  (du, n_Z)   private_gain: (du, D_s)
+    slot_index:    (D_s,) int   y:            (dy,)
+    """
+
+    estimate_prev: Float[Arr, "nZ nZ"]
+    control_prev: Float[Arr, "nZ du"]
+    observation: Float[Arr, "nZ dy"]
+    slot_prev: Float[Arr, "nZ Ds"]
+    common_gain: Float[Arr, "du nZ"]
+    private_gain: Float[Arr, "du Ds"]
+    slot_index: Int[Arr, "Ds"]
+    y: Float[Arr, "dy"]
+
+
 def recursion_controls(rec: PolicyRecursion, Y):
     """Controls U (H, du) of the recursion on one observation path Y (H, dy) (pure, jittable).
 
@@ -162,18 +181,18 @@ def recursion_controls(rec: PolicyRecursion, Y):
     dx = n_Z - rec.private_gain.shape[-1]
     flat = jnp.concatenate([jnp.ravel(Y), jnp.zeros((1,), Y.dtype)])     # index -1: padding -> 0
 
-    def step(carry, xs):
+    def step(carry, st: _ControlStage):
         theta, u, s = carry
-        Ap, Bp, Ly, Ls, Eh, Fp, idx, y = xs
-        theta = Ap @ theta + Bp @ u + Ly @ y + Ls @ s
-        s = flat[idx]
-        u = Eh @ theta + Fp @ (s - theta[dx:])
+        theta = st.estimate_prev @ theta + st.control_prev @ u + st.observation @ st.y + st.slot_prev @ s
+        s = flat[st.slot_index]
+        u = st.common_gain @ theta + st.private_gain @ (s - theta[dx:])
         return (theta, u, s), u
 
     D_s = rec.private_gain.shape[-1]
     init = (jnp.zeros(n_Z, Y.dtype), jnp.zeros(du, Y.dtype), jnp.zeros(D_s, Y.dtype))
-    xs = (rec.estimate_prev, rec.control_prev, rec.observation, rec.slot_prev, rec.common_gain, rec.private_gain,
-          rec.slot_index, Y)
+    xs = _ControlStage(estimate_prev=rec.estimate_prev, control_prev=rec.control_prev, observation=rec.observation,
+                       slot_prev=rec.slot_prev, common_gain=rec.common_gain, private_gain=rec.private_gain,
+                       slot_index=rec.slot_index, y=Y)
     return jax.lax.scan(step, init, xs)[1]
 
 

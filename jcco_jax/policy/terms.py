@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
 
@@ -12,6 +12,17 @@ from ..prepared import prepared
 from .dense import Policy, info_masks, u_index, y_index
 
 __all__ = ['policy_terms']
+
+
+class _TermKey(NamedTuple):
+    """One variable of a form, in the terms' order when sorted: (time, Y before U, agent)."""
+
+    time: int
+    order: int          # 0 for Y, 1 for U
+    agent: int
+    variable: str       # "Y" or "U"
+    column: int         # its first column in the form's gain matrix
+    dim: int            # its dimension
 
 
 def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStructure] = None) -> List[Dict]:
@@ -38,14 +49,14 @@ def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStru
                     for j in range(1, n + 1):
                         y0 = y_index(info, j, t)
                         if mask[y0]:
-                            keys.append((t, 0, j, "Y", y0, info.obs_dims[j - 1]))
+                            keys.append(_TermKey(t, 0, j, "Y", y0, info.obs_dims[j - 1]))
                         if with_u:
                             u0 = u_index(info, j, t)
                             if mask[u0]:
-                                keys.append((t, 1, j, "U", u0, info.control_dims[j - 1]))
-                for (t, _, j, var, c0, dim) in sorted(keys):
-                    res.append({"variable": var, "agent": j, "time": t,
-                                "gain": M[rows, c0:c0 + dim].tolist()})
+                                keys.append(_TermKey(t, 1, j, "U", u0, info.control_dims[j - 1]))
+                for key in sorted(keys):
+                    res.append({"variable": key.variable, "agent": key.agent, "time": key.time,
+                                "gain": M[rows, key.column:key.column + key.dim].tolist()})
                 return res
 
             out.append({
