@@ -25,7 +25,7 @@ import jcco_jax
 PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "paper_example.json"
 MAX_LINES = 60
-FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+")
+X
 
 
 def _trees(root: pathlib.Path):
