@@ -25,7 +25,8 @@ import jcco_jax
 PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "paper_example.json"
 MAX_LINES = 60
-X
+#: a command-line flag (XLA's own options, --xla_..., are not ours)
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+(?![\w])")
 
 
 def _trees(root: pathlib.Path):
