@@ -484,14 +484,9 @@ def test_the_library_speaks_api_terms_and_the_cli_flags(capsys, paper_path):
         jcco_jax.solve(p, method="fast")
 
 
-_PENDING = {"jcco_jax/policy.py", "jcco_jax/search/frontier.py"}       # converted by their owners
-
-
 def _library_modules():
     root = pathlib.Path(jcco_jax.__file__).parent
-    return [pytest.param(path, marks=pytest.mark.xfail(reason="its owner converts it", strict=False))
-            if str(path.relative_to(root.parent)) in _PENDING else path
-            for path in sorted(root.rglob("*.py")) if "cli" not in path.relative_to(root).parts]
+    return [path for path in sorted(root.rglob("*.py")) if "cli" not in path.relative_to(root).parts]
 
 
 @pytest.mark.parametrize("path", _library_modules(), ids=lambda p: p.name)

@@ -26,7 +26,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "paper_example.json"
 MAX_LINES = 60
 #: a command-line flag (XLA's own options, --xla_..., are not ours)
-FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+(?![\w])")
+FLAG = re.compile(r"(?<![\w-])--(?!xla_)[a-z][a-z0-9_-]*[a-z0-9](?![\w])")
 
 
 def _trees(root: pathlib.Path):
@@ -44,15 +44,22 @@ def _long_unpackings(root: pathlib.Path):
     out = []
     for p, tree in _trees(root):
         for n in ast.walk(tree):
-            targets = n.targets if isinstance(n, ast.Assign) else [n.target] if isinstance(n, (ast.For, ast.comprehension)) else []
-            out += [f"{p.relative_to(PKG.parent)}:{t.lineno} ({len(t.elts)} names)" for t in targets
-                    if isinstance(t, (ast.Tuple, ast.List)) and len(t.elts) > 4]
+            if isinstance(n, ast.Assign):
+                targets = n.targets
+            elif isinstance(n, (ast.For, ast.AsyncFor, ast.comprehension)):
+                targets = [n.target]
+            elif isinstance(n, (ast.With, ast.AsyncWith)):
+                targets = [i.optional_vars for i in n.items if i.optional_vars is not None]
+            else:
+                targets = []
+            out += [f"{p.relative_to(PKG.parent)}:{t.lineno} ({len(t.elts)} names)" for top in targets
+                    for t in ast.walk(top) if isinstance(t, (ast.Tuple, ast.List)) and len(t.elts) > 4]
     return out
 
 
 def _cli(path: pathlib.Path) -> bool:
     rel = path.relative_to(PKG)
-    return rel.parts[0] == "cli" or rel.name in ("cli.py", "frontier_cli.py", "__main__.py")
+    return rel.parts[0] == "cli" or rel.parts == ("__main__.py",)
 
 
 def _flag_strings(root: pathlib.Path):
@@ -81,8 +88,8 @@ def test_library_strings_name_no_flag():
 def test_the_measures_can_fail(rule, tmp_path):
     """Each measure flags a planted violation in a copy of a module."""
     body = {"long": "def f():\n" + "    x = 1\n" * MAX_LINES + "    return x\n",
-            "tuple": "a, b, c, d, e = range(5)\n",
-            "flag": "MESSAGE = 'pass --budget 3'\n"}[rule]
+            "tuple": "with f() as (a, (b, c, d, e, g)):\n    pass\n",
+            "flag": "MESSAGE = 'pass --l2-norm 3'\n"}[rule]
     (tmp_path / "planted.py").write_text(body)
     check = {"long": _long_functions, "tuple": _long_unpackings, "flag": _flag_strings}[rule]
     global PKG
@@ -105,13 +112,16 @@ def compile_count(monkeypatch):
         calls.append(problem.name)
         return real(problem)
 
+    counting.real = real
     for name, mod in list(sys.modules.items()):
-        if name.startswith("jcco_jax") and getattr(mod, "compile_structure", None) is real:
+        bound = getattr(mod, "compile_structure", None) if name.startswith("jcco_jax") else None
+        # a module first imported under an earlier test's wrapper holds that wrapper
+        if bound is real or getattr(bound, "real", None) is real:
             monkeypatch.setattr(mod, "compile_structure", counting)
     return calls
 
 
-@pytest.mark.parametrize("method", ["exhaustive", "decomposition", "bounded"])
+@pytest.mark.parametrize("method", ["auto", "exhaustive", "decomposition", "bounded"])
 def test_one_preparation_per_solve(method, compile_count):
     p = jcco_jax.load_problem(EXAMPLE)
     sol = jcco_jax.solve(p, method=method)
@@ -119,7 +129,7 @@ def test_one_preparation_per_solve(method, compile_count):
     assert len(compile_count) == 1, compile_count
 
 
-@pytest.mark.parametrize("method", ["decomposition", "bounded"])
+@pytest.mark.parametrize("method", ["auto", "exhaustive", "decomposition", "bounded"])
 def test_one_preparation_per_frontier_and_budget(method, compile_count):
     p = jcco_jax.load_problem(EXAMPLE)
     fr = jcco_jax.frontier(p, method=method, time_limit=20)

@@ -290,6 +290,8 @@ AUDITED = {
     "jcco_jax.limits._SUFFIX": "constant strings",
     "jcco_jax.construct._NAMES": "constant strings",
     "jcco_jax.programs.max_map_count": "no arguments; stores an int read from /proc",
+    "jcco_jax.cli.translate.SWITCHES": "constant strings (API argument and value -> flag)",
+    "jcco_jax.cli.translate.VALUED": "constant strings (API argument -> flag)",
     "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes); stores measured compile seconds (floats)",
 }
 
