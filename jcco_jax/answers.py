@@ -23,7 +23,7 @@ from .solve import Solution
 from .closed_loop import ClosedLoopResult
 from .relaxation import RelaxResult
 from .stationary.solve import Averages, StationaryResult
-from .structure import InfoStructure, compile_structure
+from .structure import InfoStructure
 from .prepared import prepared
 
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",

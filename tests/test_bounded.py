@@ -506,7 +506,7 @@ def test_setup_keeps_its_deadline_and_the_oracle_its_batch_cap(rng, monkeypatch)
     p = random_problem(rng, "one_step_delay", n=5, H=3, alpha=0.05)
     seen = []
 
-    def recording(problem, info, deadline=None):
+    def recording(problem, info=None, deadline=None):
         seen.append((time.perf_counter(), deadline))
         return _setup(problem, info, deadline)
 

@@ -23,7 +23,7 @@ from .._numerics import RTOL, as_jax, x64
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
 from ..core.riccati import riccati
-from ..structure import InfoStructure, Layout, compile_structure, schedule_mask
+from ..structure import InfoStructure, Layout, schedule_mask
 from ..prepared import prepared
 from ..types import Arr, Float
 

@@ -11,7 +11,7 @@ import numpy as np
 from .._numerics import as_jax, x64
 from ..problem import Params, Problem
 from ..types import Arr, Float, Int, Shaped
-from .recursion import PolicyRecursion
+from .recursion import PolicyRecursion, RecursionStage, recursion_stages, recursion_step
 
 __all__ = ['recursion_costs', 'recursion_monte_carlo']
 
@@ -41,8 +41,7 @@ class _PathStage(NamedTuple):
 
     h: () int;  key: the stage's PRNG key;  A: (dx, dx);  B: (dx, du);  E: (dy, dx);
     Q1: (dx, dx);  Q2: (du, du);  L0, Lo: square roots of Sigma_0 (dx, dx), Sigma_obs (dy, dy);
-    estimate_prev: (n_Z, n_Z);  control_prev: (n_Z, du);  observation: (n_Z, dy);
-    slot_prev: (n_Z, D_s);  common_gain: (du, n_Z);  private_gain: (du, D_s);  slot_index: (D_s,) int
+    rec: the recursion's arrays at h (:class:`~.recursion.RecursionStage`)
     """
 
     h: Int[Arr, ""]
@@ -54,13 +53,7 @@ class _PathStage(NamedTuple):
     Q2: Float[Arr, "du du"]
     L0: Float[Arr, "dx dx"]
     Lo: Float[Arr, "dy dy"]
-    estimate_prev: Float[Arr, "nZ nZ"]
-    control_prev: Float[Arr, "nZ du"]
-    observation: Float[Arr, "nZ dy"]
-    slot_prev: Float[Arr, "nZ Ds"]
-    common_gain: Float[Arr, "du nZ"]
-    private_gain: Float[Arr, "du Ds"]
-    slot_index: Int[Arr, "Ds"]
+    rec: RecursionStage
 
 
 def _sqrt_psd(S):
@@ -90,9 +83,7 @@ def recursion_costs(params: Params, rec: PolicyRecursion, key, samples: int):
             x = c.x
             y = st.E @ x + st.Lo @ jax.random.normal(kb, (dy,))
             hist = jax.lax.dynamic_update_slice(c.hist, y, (st.h * dy,))
-            theta = st.estimate_prev @ c.theta + st.control_prev @ c.u + st.observation @ y + st.slot_prev @ c.s
-            s = hist[st.slot_index]
-            u = st.common_gain @ theta + st.private_gain @ (s - theta[dx:])
+            theta, u, s = recursion_step(st.rec, c.theta, c.u, c.s, y, hist, dx)
             cost = c.cost + x @ st.Q1 @ x + u @ st.Q2 @ u
             x = st.A @ x + st.B @ u + st.L0 @ jax.random.normal(ka, (dx,))
             return _PathState(x=x, theta=theta, u=u, s=s, hist=hist, cost=cost), None
@@ -100,9 +91,7 @@ def recursion_costs(params: Params, rec: PolicyRecursion, key, samples: int):
         init = _PathState(x=x, theta=jnp.zeros(n_Z), u=jnp.zeros(du), s=jnp.zeros(D_s), hist=jnp.zeros(H * dy + 1),
                           cost=jnp.zeros(()))
         xs = _PathStage(h=jnp.arange(H), key=jax.random.split(jax.random.fold_in(k0, 1), H), A=A, B=B, E=E,
-                        Q1=params.Q1[:H], Q2=params.Q2, L0=L0, Lo=Lo, estimate_prev=rec.estimate_prev,
-                        control_prev=rec.control_prev, observation=rec.observation, slot_prev=rec.slot_prev,
-                        common_gain=rec.common_gain, private_gain=rec.private_gain, slot_index=rec.slot_index)
+                        Q1=params.Q1[:H], Q2=params.Q2, L0=L0, Lo=Lo, rec=recursion_stages(rec))
         last, _ = jax.lax.scan(step, init, xs)
         return last.cost + last.x @ params.Q1[H] @ last.x
 

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..programs import entry
-from .._numerics import RTOL, as_jax, x64
+from .._numerics import RTOL, x64
 from ..errors import ProblemError
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
 from ..core.riccati import riccati
-from ..structure import InfoStructure, Layout, compile_structure, schedule_mask
+from ..structure import InfoStructure, Layout, schedule_mask
 from ..prepared import prepared
 from ..types import Arr, Float, Int
 
@@ -152,14 +152,11 @@ def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = Non
     return rec._replace(private_gain=F)
 
 
-class _ControlStage(NamedTuple):
-    """One stage h of the scan of :func:`recursion_controls` (leading axis H when stacked):
-    the recursion's arrays at h (see :class:`PolicyRecursion`) and the observation.
-
-    estimate_prev: (n_Z, n_Z)   control_prev: (n_Z, du)   observation: (n_Z, dy)
-    slot_prev:     (n_Z, D_s)   common_gain:  (du, n_Z)   private_gain: (du, D_s)
-    slot_index:    (D_s,) int   y:            (dy,)
-    """
+class RecursionStage(NamedTuple):
+    """The recursion's arrays at one stage h (leading axis H when stacked; see
+    :class:`PolicyRecursion`): estimate_prev (n_Z, n_Z), control_prev (n_Z, du),
+    observation (n_Z, dy), slot_prev (n_Z, D_s), common_gain (du, n_Z), private_gain
+    (du, D_s), slot_index (D_s,) int."""
 
     estimate_prev: Float[Arr, "nZ nZ"]
     control_prev: Float[Arr, "nZ du"]
@@ -168,6 +165,31 @@ class _ControlStage(NamedTuple):
     common_gain: Float[Arr, "du nZ"]
     private_gain: Float[Arr, "du Ds"]
     slot_index: Int[Arr, "Ds"]
+
+
+def recursion_stages(rec: PolicyRecursion) -> RecursionStage:
+    """The per-stage arrays of a recursion (stacked over H), for a ``lax.scan``."""
+    return RecursionStage(estimate_prev=rec.estimate_prev, control_prev=rec.control_prev, observation=rec.observation,
+                          slot_prev=rec.slot_prev, common_gain=rec.common_gain, private_gain=rec.private_gain,
+                          slot_index=rec.slot_index)
+
+
+def recursion_step(st: RecursionStage, theta, u, s, y, observed, dx: int):
+    """One step of the recursion: the common estimate theta_h (n_Z,) from theta_{h-1}, the
+    last controls u (du,), the last slot values s (D_s,) and Y_h = ``y`` (dy,); the slot
+    values s_h read from ``observed`` (every observation so far, time-major, index -1 the
+    padding 0); the controls u_h.  Returns (theta_h, u_h, s_h)."""
+    theta = st.estimate_prev @ theta + st.control_prev @ u + st.observation @ y + st.slot_prev @ s
+    s = observed[st.slot_index]
+    u = st.common_gain @ theta + st.private_gain @ (s - theta[dx:])
+    return theta, u, s
+
+
+class _ControlStage(NamedTuple):
+    """One stage of the scan of :func:`recursion_controls`: the recursion's arrays at h and
+    the observation Y_h (dy,)."""
+
+    rec: RecursionStage
     y: Float[Arr, "dy"]
 
 
@@ -182,18 +204,12 @@ def recursion_controls(rec: PolicyRecursion, Y):
     flat = jnp.concatenate([jnp.ravel(Y), jnp.zeros((1,), Y.dtype)])     # index -1: padding -> 0
 
     def step(carry, st: _ControlStage):
-        theta, u, s = carry
-        theta = st.estimate_prev @ theta + st.control_prev @ u + st.observation @ st.y + st.slot_prev @ s
-        s = flat[st.slot_index]
-        u = st.common_gain @ theta + st.private_gain @ (s - theta[dx:])
+        theta, u, s = recursion_step(st.rec, *carry, st.y, flat, dx)
         return (theta, u, s), u
 
     D_s = rec.private_gain.shape[-1]
     init = (jnp.zeros(n_Z, Y.dtype), jnp.zeros(du, Y.dtype), jnp.zeros(D_s, Y.dtype))
-    xs = _ControlStage(estimate_prev=rec.estimate_prev, control_prev=rec.control_prev, observation=rec.observation,
-                       slot_prev=rec.slot_prev, common_gain=rec.common_gain, private_gain=rec.private_gain,
-                       slot_index=rec.slot_index, y=Y)
-    return jax.lax.scan(step, init, xs)[1]
+    return jax.lax.scan(step, init, _ControlStage(recursion_stages(rec), Y))[1]
 
 
 _controls_batch = jax.jit(jax.vmap(recursion_controls, in_axes=(None, 0)))

@@ -7,7 +7,7 @@ from typing import Dict, List, NamedTuple, Optional
 import numpy as np
 
 from ..problem import Problem
-from ..structure import InfoStructure, compile_structure
+from ..structure import InfoStructure
 from ..prepared import prepared
 from .dense import Policy, info_masks, u_index, y_index
 

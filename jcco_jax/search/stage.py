@@ -18,14 +18,15 @@ Cholesky-based Schur complement, whose batched XLA kernels are slow on the CPU.
 from __future__ import annotations
 
 import time
-from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, as_jax, on_cpu, sym
+from .._numerics import RTOL, on_cpu, sym
 from ..programs import register_cache
+from ..prepared import Compiled, prepared
 from ..problem import Problem
 from ..structure import InfoStructure
 from ..core.team import active_entries, decomposition_tables, no_sharing_basis, stage_value
@@ -59,14 +60,16 @@ class StageData(NamedTuple):
 _basis = jax.jit(no_sharing_basis)
 
 
-def stage_data(problem: Problem, info: InfoStructure):
-    """(const, StageData) of a problem: one no-sharing filter run and one Riccati pass.
+def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] = None):
+    """(const, StageData) of a problem (or a :class:`~jcco_jax.prepared.Compiled`): one
+    no-sharing filter run and one Riccati pass.
 
     const = tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) (a float).  Call it outside any
     trace (it builds index tables on the host)."""
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-    const, Sigma, Lam, K = _basis(params, layout)
-    tab = decomposition_tables(info, problem.alpha, limit=False)
+    c = prepared(problem, check=False, info=info)
+    info = c.info
+    const, Sigma, Lam, K = _basis(c.params, c.layout)
+    tab = decomposition_tables(info, c.problem.alpha, limit=False)
     fr, fc, fon = active_entries(info.layout, info.control_dims, np.asarray(Lam), np.asarray(K))
     data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=jnp.asarray(fr), fc=jnp.asarray(fc), fon=jnp.asarray(fon),
                      comp=jnp.asarray(tab.comp), comp_on=jnp.asarray(tab.comp_on))

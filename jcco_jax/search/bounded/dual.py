@@ -19,6 +19,7 @@ from ..result import StopReason
 from ..stage import DeadlineReached
 from .clock import passed
 from .component import single_stage
+from .settings import DUAL_STAGE_NODES
 from .setup import Setup
 from .tree import Tree
 from .variables import Variable, ones
@@ -102,7 +103,7 @@ class DualRun(NamedTuple):
 
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
-             stage_nodes: int = 20_000, on_sets=None, progress=None) -> DualRun:
+             stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent and the ascent resumed from the best split, while the
@@ -144,7 +145,7 @@ class BranchRun(NamedTuple):
 
 
 def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, on_schedule, *,
-               batch_nodes: int = 64, stage_nodes: int = 20_000, max_nodes: Optional[int] = None) -> BranchRun:
+               batch_nodes: int = 64, stage_nodes: int = DUAL_STAGE_NODES, max_nodes: Optional[int] = None) -> BranchRun:
     """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
     own-time choices (with its shared observations) go to ``on_schedule``.  Every deadline
     inside is caught there: the tree returns its proven bound."""

@@ -161,7 +161,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     """
     clock = Clock.started(time_limit)
     c = prepared(problem, check=check, info=info)
-    s = setup(c.problem, c.info, clock.at(settings.setup_share))
+    s = setup(c, deadline=clock.at(settings.setup_share))
     persp = perspective_oracle(s.data, c.info, s.comps, perspective)
     tree = Tree(s.comps, s.oracle, s.const, s.tol, batch_nodes, persp, settings.chain)
     bar = Progress(progress)

@@ -47,7 +47,7 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
             conditions (as :func:`~jcco_jax.search.bounded.bounded_search`).
     """
     c = prepared(problem, check=check, info=info)
-    s = setup(c.problem, c.info)
+    s = setup(c)
     start = None if split is None else given_split(s.variables, split)
     deadline = Clock.started(time_limit).deadline
     tree = Tree(s.comps, s.oracle, s.const, s.tol, 64)
@@ -80,7 +80,7 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
     ``perspective``, the bound once the perspective values are in (what the search prunes
     with when it pops the node), without the parent's bound carried down."""
     c = prepared(problem, check=False, info=info)
-    s = setup(c.problem, c.info)
+    s = setup(c)
     persp = perspective_oracle(s.data, c.info, s.comps, True) if perspective else None
     tree = Tree(s.comps, s.oracle, s.const, s.tol, 1, persp)
     tree.roots()

@@ -4,10 +4,11 @@ branching order, the components, the two reference costs and the prune tolerance
 from __future__ import annotations
 
 import math
-from typing import Callable, List, NamedTuple, Optional, Sequence
+from typing import List, NamedTuple, Optional, Sequence
 
 from ... import certificate as cert
 from ...core.team import max_slots
+from ...prepared import prepared
 from ...structure import InfoStructure
 from ..stage import DeadlineReached, StageData, StageOracle, stage_data
 from .component import Component
@@ -54,14 +55,15 @@ def _gains(oracle: StageOracle, vs: List[Variable], deadline) -> List[float]:
     return [oracle.get(h, 0) - oracle.get(h, m) if oracle.known([(h, m)]) else -math.inf for h, m in singles]
 
 
-def setup(problem, info: InfoStructure, deadline: Optional[float] = None) -> Setup:
-    """The stage oracle, variables and components (in branching order) of a problem.  The
-    single-share gains that order the branching are computed until ``deadline``; variables
-    left without one come last, in option order."""
-    H = info.horizon
-    const, data = stage_data(problem, info)
+def setup(problem, info: Optional[InfoStructure] = None, deadline: Optional[float] = None) -> Setup:
+    """The stage oracle, variables and components (in branching order) of a problem (or a
+    :class:`~jcco_jax.prepared.Compiled`).  The single-share gains that order the branching
+    are computed until ``deadline``; variables left without one come last, in option order."""
+    c = prepared(problem, check=False, info=info)
+    info, H = c.info, c.info.horizon
+    const, data = stage_data(c)
     oracle = StageOracle(data, max_slots(info))
-    vs = variables(info, problem.alpha)
+    vs = variables(info, c.problem.alpha)
     full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
     # root values (always: the bound needs them), then single-share gains (the branching order)
     oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)])
