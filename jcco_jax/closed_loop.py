@@ -208,7 +208,8 @@ def two_phase_beliefs(problem: Problem, bits, Y=None, U=None) -> TwoPhaseBeliefs
     """
     from .policy import variable_maps
 
-    info, b = _histories(problem, bits, "two_phase_beliefs")
+    c, b = _histories(problem, bits, "two_phase_beliefs")
+    info = c.info
     H, dy, du = info.horizon, sum(info.obs_dims), sum(info.control_dims)
     single_b = np.ndim(bits) == 1
     Y = np.zeros((H, dy)) if Y is None else np.asarray(Y, np.float64)
@@ -224,7 +225,7 @@ def two_phase_beliefs(problem: Problem, bits, Y=None, U=None) -> TwoPhaseBeliefs
     lead = (len(b), -1) if paired else (-1,)
     Y, U = jnp.asarray(Y.reshape(lead + (H * dy,))), jnp.asarray(U.reshape(lead + (H * du,)))
     run = _two_phase_paired if paired else _two_phase_batch
-    out = run(as_jax(problem.params), as_jax(info.layout), as_jax(variable_maps(info)), jnp.asarray(b), Y, U)
+    out = run(c.params, c.layout, as_jax(variable_maps(info)), jnp.asarray(b), Y, U)
     out = TwoPhaseBeliefs(*(np.asarray(x) for x in out))
     if single_s:
         out = out._replace(Theta_minus=out.Theta_minus[:, 0], Theta_plus=out.Theta_plus[:, 0])
@@ -283,8 +284,9 @@ def value_functions(problem: Problem, bits) -> ValueFunctions:
     mean's second moment: E[Theta_+' R Theta_+ | C_{h^-}] = Theta_-' R Theta_- +
     tr R (Sigma_- - Sigma_+).)
     """
-    info, b = _histories(problem, bits, "value_functions")
-    out = _value_functions_batch(as_jax(problem.params), as_jax(info.layout),
+    c, b = _histories(problem, bits, "value_functions")
+    info = c.info
+    out = _value_functions_batch(c.params, c.layout,
                                  jnp.asarray([o.share_time for o in info.options], jnp.int64),
                                  jnp.asarray(info.layout.option_cost), jnp.asarray(b))
     out = ValueFunctions(*(np.asarray(x) for x in out))
@@ -292,16 +294,17 @@ def value_functions(problem: Problem, bits) -> ValueFunctions:
 
 
 def _histories(problem: Problem, bits, where: str):
-    """(info, float64 (m, k) bits) after the paper's conditions and one-line checks of ``bits``."""
+    """(the prepared problem, float64 (m, k) bits) after the paper's conditions and one-line
+    checks of ``bits``."""
     c = prepared(problem)
-    problem, info = c.problem, c.info
+    info = c.info
     b = np.asarray(bits, np.float64)
     if b.ndim not in (1, 2) or b.shape[-1] != info.n_options:
         raise ProblemError(f"{where}: bits must be ({info.n_options},) or (m, {info.n_options}); got {b.shape}")
     b = b.reshape(-1, info.n_options)
     if not np.isin(b, (0.0, 1.0)).all() or not all(info.is_valid_bits(r) for r in b):
         raise ProblemError(f"{where}: bits must be 0/1 message histories sharing each observation at most once")
-    return info, b
+    return c, b
 
 
 def continuation(info: InfoStructure, r: "ClosedLoopResult", h: int, history: History) -> np.ndarray:
@@ -363,7 +366,7 @@ def closed_loop_solve(problem: Problem, *, max_histories: int = 200_000, check_h
     """
     c = prepared(problem)
     problem, info = c.problem, c.info
-    params, layout = as_jax(problem.params), as_jax(info.layout)
+    params, layout = c.params, c.layout
     tab = decomposition_tables(info, problem.alpha)
     _, Lam, K = centralized_riccati(params)
     const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))

@@ -163,17 +163,17 @@ def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chu
 def _exhaustive(c: Compiled, prune: bool, keep_all: bool, progress, chunk_size) -> SearchResult:
     """The enumeration, every cost re-costed by the decomposition where there are at most
     :data:`SECOND_OPINION_ALL` schedules (an over-costed optimum shows too), else the winner."""
-    problem, info = c.problem, c.info
+    info = c.info
     few = schedule_count(info, prune) <= SECOND_OPINION_ALL
     search = exhaustive_search(c, keep_all=keep_all or few, progress=progress, chunk_size=chunk_size,
                                prune=prune, check=False)
     if few:
         all_bits = np.asarray(index_to_bits(info, np.arange(len(search.control_costs)), prune=prune))
-        second_opinion(problem, info, all_bits, search.control_costs)
+        second_opinion(c, info, all_bits, search.control_costs)
         if not keep_all:
             search = search._replace(control_costs=None, total_costs=None)
     else:
-        second_opinion(problem, info, search.best_bits[None], [search.best_control])
+        second_opinion(c, info, search.best_bits[None], [search.best_control])
     return search
 
 

@@ -407,3 +407,27 @@ if __name__ == "__main__":        # the fresh process of _in_fresh_process: kind
     with open(tmp, "wb") as f:
         pickle.dump(result, f)
     tmp.replace(path)
+
+
+def test_public_kernels_take_a_traced_tolerance_and_compile_once(paper):
+    """The jitted public kernels (one name each, no ``*_jit`` twin) trace ``rtol`` like the
+    arrays: a caller inside ``jit`` may pass its own, and three tolerances share one
+    compiled program; the values match the eager call's."""
+    from jcco_jax.core import team
+    from jcco_jax.core.lqr import centralized_riccati
+    from jcco_jax.prepared import prepare
+    c = prepare(paper)
+    eager = team.no_sharing_basis(c.params, c.layout, 1e-9)
+    traced = jax.jit(team.no_sharing_basis)(c.params, c.layout, 1e-9)       # rtol a tracer inside
+    np.testing.assert_allclose(float(traced[0]), float(eager[0]), rtol=1e-14)
+    before = centralized_riccati._cache_size()
+    for r in (1e-9, 1e-10, jnp.float64(1e-11)):
+        assert centralized_riccati(c.params, rtol=r)[1].dtype == jnp.float64
+    assert centralized_riccati._cache_size() - before <= 1
+    tab = team.decomposition_tables(c.info, paper.alpha)
+    _, Lam, K = centralized_riccati(c.params)
+    ix = team.stage_index(c.info, tab, Lam, K)
+    before = team.stage_value_tables._cache_size()
+    for r in (1e-9, 1e-10):
+        team.stage_value_tables(c.params, c.layout, ix, r)
+    assert team.stage_value_tables._cache_size() - before <= 1

@@ -47,6 +47,6 @@ def _centralized_riccati(params: Params, rtol: float = RTOL) -> Tuple[Float[Arr,
 
 
 
-#: Jitted once for every caller (one compile cache; ``rtol`` static, so a caller inside a
-#: trace passes its tolerance as a constant, as the plain function did).
-centralized_riccati = jax.jit(_centralized_riccati, static_argnames=("rtol",))
+#: Jitted once for every caller (one compile cache; ``rtol`` traced like the arrays, so
+#: a caller inside a trace may pass its own and other tolerances compile nothing new).
+centralized_riccati = jax.jit(_centralized_riccati)

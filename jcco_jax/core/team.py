@@ -212,8 +212,8 @@ def _stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTO
 
 
 
-#: Jitted once for every caller (one compile cache; ``rtol`` static).
-stage_value_tables = jax.jit(_stage_value_tables, static_argnames=("rtol",))
+#: Jitted once for every caller (one compile cache; ``rtol`` traced like the arrays).
+stage_value_tables = jax.jit(_stage_value_tables)
 
 
 def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):

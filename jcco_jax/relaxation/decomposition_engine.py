@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, as_jax, sym, x64
+from .._numerics import RTOL, sym, x64
 from ..core.filter import channel_gain
 from ..core.team import no_sharing_basis, stage_value
 from ..problem import Params, Problem
@@ -188,10 +188,10 @@ def relaxed_tables(problem: Problem, info: Optional[InfoStructure] = None) -> Re
         ...     print(round(float(relaxed_total_cost(rt, jax.numpy.array([1.0, 0.0, 0.0, 1.0]))), 3))
         46.347
     """
-    c = prepared(problem, info=info)
-    problem, info = c.problem, c.info
-    with jax.ensure_compile_time_eval():
-        params, layout = as_jax(problem.params), as_jax(info.layout)
+    with jax.ensure_compile_time_eval():          # constants even where the first call is traced
+        c = prepared(problem, info=info)
+        problem, info = c.problem, c.info
+        params, layout = c.params, c.layout
         idx = tuple(jnp.asarray(x) for x in measurement_index(info))
         rt = _tables_jit(params, layout, _reference_jit(params, layout), *idx)
     return concrete_tree(rt, "relaxed_tables")

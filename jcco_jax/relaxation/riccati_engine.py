@@ -16,7 +16,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from .._numerics import RTOL, as_jax, x64
+from .._numerics import RTOL, x64
 from ..core.filter import reference_variances, stage_arrays
 from ..problem import Params, Problem
 from ..schedule import control_cost
@@ -117,9 +117,9 @@ def relaxed_problem(problem: Problem, info: Optional[InfoStructure] = None) -> R
         ...     print(round(float(J(jax.numpy.array([1.0, 0.0, 0.0, 1.0]))), 3))
         46.347
     """
-    c = prepared(problem, info=info)
-    problem, info = c.problem, c.info
-    with jax.ensure_compile_time_eval():
-        params, layout = as_jax(problem.params), as_jax(info.layout)
+    with jax.ensure_compile_time_eval():          # constants even where the first call is traced
+        c = prepared(problem, info=info)
+        problem, info = c.problem, c.info
+        params, layout = c.params, c.layout
         rp = RelaxedProblem(params=params, layout=layout, ref_var=_reference_jit(params, layout))
     return concrete_tree(rp, "relaxed_problem")

@@ -24,25 +24,43 @@ Work: H x 2^m stage problems, m = max_h |slots(h)|, instead of 2^k schedules.
 from __future__ import annotations
 
 import time
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 import numpy as np
 
 from ..programs import entry
 from .. import certificate as cert
-from .._numerics import as_jax, x64
-from ..core.digits import radix_tables
+from .._numerics import x64
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
 from ..core.lqr import centralized_riccati
 from ..core.team import decomposition_tables, stage_index, stage_value_tables
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure
-from ..prepared import prepared
+from ..prepared import Compiled, prepared
+from ..schedule import schedule_count
 from .result import Method, SearchResult
 
-__all__ = ["decomposition_search", "decomposition_costs"]
+
+class StageTables(NamedTuple):
+    """The decomposition's tables of a problem: ``tab`` (:func:`~jcco_jax.core.team.decomposition_tables`),
+    ``const`` () and ``f`` (H, 2^m) (:func:`~jcco_jax.core.team.stage_value_tables`)."""
+
+    tab: object
+    const: object
+    f: object
+
+
+def stage_tables(c: Compiled, prune: bool = False) -> StageTables:
+    """The decomposition's tables of a prepared problem: the slot tables, the centralized
+    Riccati pass and every stage's team value f_h(sigma)."""
+    tab = decomposition_tables(c.info, c.problem.alpha, prune)
+    _, Lam, K = centralized_riccati(c.params)
+    const, f = stage_value_tables(c.params, c.layout, stage_index(c.info, tab, Lam, K))
+    return StageTables(tab, const, f)
+
+__all__ = ["decomposition_search", "decomposition_costs", "StageTables", "stage_tables"]
 
 
 @entry
@@ -76,12 +94,9 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     """
     t0 = time.perf_counter()
     c = prepared(problem, check=check, info=info)
-    problem, info = c.problem, c.info
-    tab = decomposition_tables(info, problem.alpha, prune)
+    info = c.info
+    tab, const, f = stage_tables(c, prune)
     H, m = tab.real.shape
-    params, layout = as_jax(problem.params), as_jax(info.layout)
-    _, Lam, K = centralized_riccati(params)
-    const, f = stage_value_tables(params, layout, stage_index(info, tab, Lam, K))
     best_rest, best, _ = shortest_path(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
     bits = reconstruct_schedule(info, tab, np.asarray(best))
     total = float(const + best_rest)
@@ -94,9 +109,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
     if not cert.agree(control + comm, total):
         raise ProblemError("numerical failure: the decomposition's path and its schedule disagree (check the problem's scaling)")
-    n_sched = int(np.prod(radix_tables(info, prune)[0], dtype=object))
     return SearchResult(best_bits=bits, best_total=control + comm, best_control=control, no_sharing_control=no_share,
-                        evaluated=n_sched, method=Method.DECOMPOSITION, pruned=bool(prune),
+                        evaluated=schedule_count(info, prune), method=Method.DECOMPOSITION, pruned=bool(prune),
                         control_costs=None, total_costs=None, seconds=time.perf_counter() - t0,
                         full_sharing_control=full_share)
 
@@ -107,10 +121,6 @@ def decomposition_costs(problem: Problem, bits, info: Optional[InfoStructure] = 
                         check: bool = True) -> np.ndarray:
     """Control cost of each schedule in ``bits`` (m, k) by the decomposition: (m,)."""
     c = prepared(problem, check=check, info=info)
-    problem, info = c.problem, c.info
-    tab = decomposition_tables(info, problem.alpha)
-    params = as_jax(problem.params)
-    _, Lam, K = centralized_riccati(params)
-    const, f = stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))
-    b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, info.n_options))
+    tab, const, f = stage_tables(c)
+    b = jnp.asarray(np.asarray(bits, dtype=np.int64).reshape(-1, c.info.n_options))
     return np.asarray(costs_from_tables(const, f, jnp.asarray(tab.contrib), b))

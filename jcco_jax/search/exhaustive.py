@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from typing import Callable, NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -19,16 +19,16 @@ import numpy as np
 
 from .. import certificate as cert
 from ..programs import entry, register_cache
-from .._numerics import RTOL, as_jax, x64
+from .._numerics import RTOL, x64
 from ..errors import ProblemError
 from ..core.digits import digits, digits_to_bits, radix_tables
 from ..core.filter import filter_step, stage_arrays
 from ..problem import Problem
 from ..core.riccati import stage_cost, stage_cost_constants
-from ..schedule import control_cost
+from ..schedule import control_cost, schedule_count
 from ..sharding import device_mesh, pad_to_multiple, replicate, sharded_batch_map, to_host
 from ..structure import InfoStructure, schedule_mask
-from ..prepared import prepared
+from ..prepared import Compiled, prepared
 from .result import Method, SearchResult
 
 __all__ = ["second_opinion", "SearchResult", "exhaustive_search", "default_chunk_size"]
@@ -310,8 +310,7 @@ def exhaustive_search(problem: Problem, *, chunk_size: Optional[int] = None, kee
     """
     t0 = time.perf_counter()
     c = prepared(problem, check=check, info=info)
-    problem, info = c.problem, c.info
-    plan = _plan(problem, info, prune, chunk_size, devices, shared_prefixes)
+    plan = _plan(c, prune, chunk_size, devices, shared_prefixes)
     best = _sweep(plan, keep_all, progress)
     best_bits = digits_to_bits(best.index, *plan.tables, xp=np).astype(int)
     if not (np.isfinite(best.total) and np.isfinite(best.control) and np.isfinite(best.no_sharing)):
@@ -339,17 +338,18 @@ class _Plan(NamedTuple):
     pre: tuple
 
 
-def _plan(problem: Problem, info: InfoStructure, prune: bool, chunk_size: Optional[int], devices: Optional[int],
+def _plan(c: Compiled, prune: bool, chunk_size: Optional[int], devices: Optional[int],
           shared_prefixes: bool) -> _Plan:
     """The chunk program, its inputs and the prefix tables of one search (built here)."""
+    info = c.info
     tables = radix_tables(info, prune)
-    N = int(np.prod(tables[0], dtype=object)) if len(tables[0]) else 1
+    N = schedule_count(info, prune)
     chunk = min(chunk_size or default_chunk_size(info), N)
     chunk = max(chunk, 1)
     key = tuple(tuple(int(x) for x in a) for a in tables)
     prefix = _prefix_plan(info, key) if shared_prefixes else None
     run, chunk = _chunk_fn(*key, chunk, devices, prefix)
-    params, layout = as_jax(problem.params), as_jax(info.layout)
+    params, layout = c.params, c.layout
     if prefix is None:
         xs, pre = (), (jnp.zeros((1, info.n_Z, info.n_Z)), jnp.zeros(1))
     else:
@@ -420,7 +420,7 @@ def _progress(n_chunks, chunk, N, progress):
     return tqdm(total=N, unit="sched", unit_scale=True, desc="schedules", file=sys.stderr, leave=False)
 
 
-def second_opinion(problem: Problem, info: InfoStructure, bits, control) -> None:
+def second_opinion(problem: Union[Problem, Compiled], info: InfoStructure, bits, control) -> None:
     """An exhaustive answer is exact only as far as its Theorem 4 costs are: where the
     decomposition fits, it re-costs the schedules ``bits`` (m, k) by its own route, and a
     disagreement with ``control`` (m,) beyond a tenth of the certificate's tolerance is a

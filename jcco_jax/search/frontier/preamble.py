@@ -17,13 +17,13 @@ import numpy as np
 
 from ...core.budget import slot_weights
 from ...core.dp import costs_from_tables
-from ...core.lqr import centralized_riccati
-from ...core.team import decomposition_tables, max_slots, stage_index, stage_value_tables
+from ...core.team import max_slots
 from ...errors import ProblemError
 from ...problem import Problem
 from ...schedule import index_to_bits, schedule_count
 from ...structure import InfoStructure
 from ...prepared import Compiled, prepared
+from ..decomposition import stage_tables as decomposition_stage_tables
 from ..exhaustive import second_opinion
 
 __all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "prepare", "check_budget", "parse_budget_per_step",
@@ -138,8 +138,9 @@ def prepare(problem: Problem, method: str, info: Optional[InfoStructure], check:
 
 
 class Tables(NamedTuple):
-    """The decomposition's tables of one problem: tab (team.decomposition_tables), const and
-    f (the stage value tables), weight (slot_weights), m (slots per time)."""
+    """The decomposition's tables of one problem (:func:`..decomposition.stage_tables`: tab,
+    const, f) with what the budgeted programs add: weight (slot_weights), m (slots per
+    time) and contrib (the tab's contributions as a JAX array, for :func:`recost`)."""
 
     info: InfoStructure
     tab: object
@@ -147,21 +148,20 @@ class Tables(NamedTuple):
     f: object
     weight: np.ndarray
     m: int
+    contrib: object
 
 
 def stage_tables(c: Compiled, prune: bool) -> Tables:
-    """The decomposition's tables of a prepared problem."""
-    info = c.info
-    tab = decomposition_tables(info, c.problem.alpha, prune)
-    _, Lam, K = centralized_riccati(c.params)
-    const, f = stage_value_tables(c.params, c.layout, stage_index(info, tab, Lam, K))
-    return Tables(info=info, tab=tab, const=const, f=f, weight=slot_weights(info, tab), m=tab.real.shape[1])
+    """The decomposition's tables of a prepared problem, for the frontier and budgets."""
+    tab, const, f = decomposition_stage_tables(c, prune)
+    return Tables(info=c.info, tab=tab, const=const, f=f, weight=slot_weights(c.info, tab), m=tab.real.shape[1],
+                  contrib=jnp.asarray(tab.contrib))
 
 
 def recost(T: Tables, bits) -> np.ndarray:
     """Control costs (B,) of bits (B, k), re-costed from the stage tables in chunks of rows."""
     b = np.asarray(bits).reshape(-1, T.info.n_options)
-    contrib = jnp.asarray(T.tab.contrib)
+    contrib = T.contrib
     step = max(1, min(len(b), (1 << 25) // max(1, b.shape[1])))       # at most 256 MiB of float64 bits a chunk
     return np.concatenate([np.asarray(costs_from_tables(T.const, T.f, contrib, jnp.asarray(b[a:a + step], jnp.int64)))
                            for a in range(0, len(b), step)]) if len(b) else np.zeros(0)
@@ -181,7 +181,7 @@ class Enumeration(NamedTuple):
 
 def enumerate_schedules(c: Compiled, prune: bool, what: str) -> Enumeration:
     """Every schedule by the exhaustive search (at most :data:`MAX_BUDGET_EXHAUSTIVE`)."""
-    problem, info = c.problem, c.info
+    info = c.info
     from ..exhaustive import exhaustive_search
     N = schedule_count(info, prune)
     if N > MAX_BUDGET_EXHAUSTIVE:
@@ -190,5 +190,5 @@ def enumerate_schedules(c: Compiled, prune: bool, what: str) -> Enumeration:
                            "(or 'auto')")
     ex = exhaustive_search(c, keep_all=True, progress=False, prune=prune, check=False)
     bits = np.asarray(index_to_bits(info, np.arange(len(ex.control_costs)), prune=prune)).astype(int)
-    second_opinion(problem, info, bits, np.asarray(ex.control_costs))
+    second_opinion(c, info, bits, np.asarray(ex.control_costs))
     return Enumeration(bits=bits, control=np.asarray(ex.control_costs), search=ex)
