@@ -272,7 +272,8 @@ def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WID
         f"  {p.agents} agents, horizon H = {p.horizon}, d_x = {p.state_dim}, d_y = {_dims_text(p.obs_dims)}, "
         f"d_u = {_dims_text(p.control_dims)}",
         f"  baseline {bname}; {_alpha_text(p.alpha)}",
-        f"  sharing options k = {info.n_options}; schedules covered: {_count_text(sol.search.evaluated)} "
+        f"  sharing options k = {info.n_options}; "
+        f"schedules {'covered' if sol.search.proven_optimal else 'priced exactly'}: {_count_text(sol.search.evaluated)} "
         f"({sol.search.method_text}, {sol.search.seconds:.2f} s)",
         "",
     ]
@@ -296,20 +297,20 @@ def _cost_lines(sol: Solution) -> List[str]:
         return _cost_text(x, scale, w)
 
     lower = "none" if bound["lower"] is None else num(bound["lower"], 14)
+    proven = bound["proven_optimal"]
     return [
         "costs:",
-        f"  optimal total J  {num(sol.total_cost, 14)}  = control c~_0 {num(sol.control_cost)} + communication "
+        f"  {'optimal total J' if proven else 'best found J':<15}  {num(sol.total_cost, 14)}  = control c~_0 {num(sol.control_cost)} + communication "
         f"{num(sol.communication_cost)} ({elements} elements)",
         f"  lower bound      {lower:>14}  "
-        + ("(proven optimal)" if bound["proven_optimal"]
-           else "(NOT proven optimal: best found; certified gap "
-           + ("unknown)" if bound["gap"] is None else f"{bound['gap']:.3%})")),
+        + ("(proven optimal)" if proven
+           else f"(NOT proven optimal: best found; {gap_text(bound)})"),
         f"  no sharing       {num(none_total, 14)}  (control only)",
         f"  full sharing     {num(full_total, 14)}  = control {num(full_ctrl)} + communication "
         f"{num(full_total - full_ctrl)} (all {full_elements} elements, at once)",
         "",
         "value of communication:",
-        f"  the optimal schedule saves {num(none_total - sol.total_cost)} "
+        f"  the {'optimal' if proven else 'best found'} schedule saves {num(none_total - sol.total_cost)} "
         f"({_pct(none_total - sol.total_cost, none_total)}) against no sharing",
         f"  and {num(full_total - sol.total_cost)} ({_pct(full_total - sol.total_cost, full_total)}) against full "
         "sharing;",
@@ -319,10 +320,12 @@ def _cost_lines(sol: Solution) -> List[str]:
 
 
 def _schedule_lines(sol: Solution, width: int, hints: Hints) -> List[str]:
-    """The report's optimal schedule: the agent x time grid, the shares and the bits."""
+    """The report's optimal schedule (or the best found, said so): the agent x time grid, the
+    shares and the bits."""
     info = sol.info
     shares = [o for b, o in zip(sol.bits, info.options) if b]
-    lines = [f"optimal schedule: {len(shares)} of {len(info.choice_obs)} observations shared "
+    head = "optimal schedule" if bound_json(sol.search)["proven_optimal"] else "best schedule found (NOT proven optimal)"
+    lines = [f"{head}: {len(shares)} of {len(info.choice_obs)} observations shared "
              f"(agent x label time t of Y_{{i,t}})"]
     lines += wrap_items(GRID_LEGEND.split("; "), width=width, sep="; ")
     cells = np.vectorize(_grid_char, otypes=[object])(schedule_grid(info, sol.bits)) if sol.problem.horizon else None
@@ -582,6 +585,11 @@ FRONTIER_FORMAT = "jcco-frontier/1"
 __all__ += ["FRONTIER_FORMAT", "frontier_json", "frontier_report"]
 
 
+def gap_text(bound: Dict[str, Any]) -> str:
+    """``certified gap 1.234%`` of a :func:`certificate_json` (``unknown`` where there is none)."""
+    return "certified gap " + ("unknown" if bound["gap"] is None else f"{bound['gap']:.3%}")
+
+
 def _frontier_bound(value: float, lower: float, proven: bool) -> Dict[str, Any]:
     """A point's or piece's certificate: the engine's flag, which the rule must confirm."""
     out = certificate_json(lower, value)
@@ -639,9 +647,13 @@ def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
     def num(x, w=0):
         return _cost_text(x, scale, w)
 
+    every = all(p.proven_optimal for p in list(fr.points) + list(fr.envelope))
+    status = "exact" if fr.exact else ("bounded: every listed point and piece proven, the points not complete" if every
+                                       else "bounded: certified lower bounds, NOT all proven")
+    searches = f"{fr.evaluations} bounded searches, " if fr.evaluations else ""
     lines = [f"jcco frontier: {name or '(unnamed problem)'}",
-             f"  method {fr.method} ({'exact' if fr.exact else 'bounded: certified lower bounds, NOT all proven'}); "
-             f"{len(fr.points)} Pareto points, {len(fr.envelope)} envelope pieces, {fr.evaluations} evaluations, "
+             f"  method {fr.method} ({status}); "
+             f"{len(fr.points)} Pareto points, {len(fr.envelope)} envelope pieces, {searches}"
              f"{fr.seconds:.2f} s",
              f"  no sharing: control {num(fr.no_sharing_control)}; full sharing ({fr.max_elements} elements): control "
              f"{num(fr.full_sharing_control)}",
@@ -657,7 +669,7 @@ def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
               f"  {'lambda from':>12}  {'lambda to':>12}  {'control':>14}  {'comm (lambda=1)':>15}  schedule"]
     for p in fr.envelope:
         hi = "inf" if not np.isfinite(p.lambda_to) else f"{p.lambda_to:.6g}"
-        tag = "" if p.proven_optimal else "  (NOT proven: best found)"
+        tag = "" if p.proven_optimal else f"  (NOT proven: best found; {gap_text(_frontier_bound(p.control_cost + p.lambda_eval * p.communication_cost, p.lower, False))})"
         lines.append(f"  {p.lambda_from:>12.6g}  {hi:>12}  {num(p.control_cost, 14)}  {num(p.communication_cost, 15)}  "
                      f"{_shares_text(info, p.bits)}{tag}")
     return "\n".join(lines)

@@ -11,14 +11,13 @@ as its flags.  The memory budget is 75% of the memory the operating system repor
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import jax
-import numpy as np
 
-from ._numerics import available_memory_bytes
 from .errors import ProblemError
+from .memory import fmt_bytes, memory_budget, require_memory
+from .prepared import require_structure_fits, structure_sizes
 from .schedule import schedule_count
 from .core.team import max_slots
 from .structure import InfoStructure
@@ -30,7 +29,6 @@ __all__ = ["Estimate", "memory_budget", "structure_sizes", "require_structure_fi
 MAX_EXHAUSTIVE = 2 ** 62
 #: exhaustive search: refused when its estimated time is longer than a day
 MAX_EXHAUSTIVE_SECONDS = 86400.0
-_SUFFIX = {"K": 2 ** 10, "M": 2 ** 20, "G": 2 ** 30, "T": 2 ** 40}
 
 
 class Estimate(NamedTuple):
@@ -41,27 +39,6 @@ class Estimate(NamedTuple):
     fits: bool
 
 
-def memory_budget() -> float:
-    """Bytes a computation may use: JCCO_MEMORY_LIMIT, else 75% of what this process can
-    still allocate (MemAvailable, or the container's limit where smaller)."""
-    env = os.environ.get("JCCO_MEMORY_LIMIT", "").strip().upper()
-    if env:
-        try:
-            return float(env[:-1]) * _SUFFIX[env[-1]] if env[-1] in _SUFFIX else float(env)
-        except ValueError:
-            raise ProblemError(f"JCCO_MEMORY_LIMIT: expected bytes such as 4G, got {env!r}") from None
-    avail = available_memory_bytes()
-    avail = 8 * 2 ** 30 if avail is None else avail
-    return 0.75 * avail
-
-
-def fmt_bytes(b: float) -> str:
-    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
-        if b >= size:
-            return f"{b / size:.1f} {unit}"
-    return f"{b / 1e3:.0f} kB"
-
-
 def _fmt_seconds(s: float) -> str:
     if s >= 86400 * 365:
         return f"{s / (86400 * 365):.2g} years"
@@ -70,34 +47,6 @@ def _fmt_seconds(s: float) -> str:
     if s >= 3600:
         return f"{s / 3600:.2g} hours"
     return f"{s:.0f} s"
-
-
-def structure_sizes(problem) -> tuple:
-    """(n_Z, n_V, slot entries summed over time) of a problem, in O(n H) without building
-    its structure: each Y_{i,t} is a slot of Z_h for t <= h < R(i,t)."""
-    H, dys = problem.horizon, problem.obs_dims
-    diff = np.zeros(H + 2, dtype=np.int64)
-    for i, rel in enumerate(problem.release):
-        for t, r in enumerate(rel, start=1):
-            end = H if r is None else min(r - 1, H)
-            if end >= t:
-                diff[t] += dys[i]
-                diff[end + 1] -= dys[i]
-    per_h = np.cumsum(diff)
-    D_s = int(per_h.max()) if H else 0
-    dx = problem.state_dim
-    return dx + D_s, dx + sum(dys) + D_s, int(per_h.sum())
-
-
-def require_structure_fits(problem) -> None:
-    """Refuse, in one line, a problem whose stage arrays would not fit in memory: the
-    layout's selection (H+1, n_Z, n_V), the stage matrices and the filter's and Riccati
-    recursion's per-stage covariances, about 8 x (H+1) x (n_Z n_V + 4 n_V^2 + 4 n_Z^2) bytes,
-    twice over for temporaries."""
-    n_Z, n_V, _ = structure_sizes(problem)
-    nbytes = 2 * 8.0 * (problem.horizon + 1) * (n_Z * n_V + 4 * n_V ** 2 + 4 * n_Z ** 2)
-    require_memory(f"the CIB filter of this problem (H = {problem.horizon}, n_Z = {n_Z}, n_V = {n_V})", nbytes,
-                   "reduce the horizon, the agents or the dimensions, or the baseline's delays")
 
 
 def decomposition_estimate(info: InfoStructure) -> Estimate:
@@ -145,11 +94,3 @@ def require_decomposition(info: InfoStructure) -> None:
             f"method='decomposition': {max_slots(info)} observations may be private at one time; its tables "
             f"need about {fmt_bytes(est.bytes)}, more than the {fmt_bytes(memory_budget())} available; "
             "use method='bounded' (or 'auto')")
-
-
-def require_memory(what: str, nbytes: float, hint: str) -> None:
-    """Refuse, in one line, an allocation estimated above the budget."""
-    budget = memory_budget()
-    if nbytes > budget:
-        raise ProblemError(f"{what} needs about {fmt_bytes(nbytes)}, more than the {fmt_bytes(budget)} "
-                           f"available; {hint}")

@@ -16,11 +16,12 @@ from typing import NamedTuple, Sequence, Union
 import numpy as np
 
 from ._numerics import as_jax, x64
+from .memory import require_memory
 from .problem import Params, Problem
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
 from .types import Arr, Int
 
-__all__ = ["Compiled", "prepare", "prepared", "reprice"]
+__all__ = ["Compiled", "prepare", "prepared", "reprice", "structure_sizes", "require_structure_fits"]
 
 
 class Compiled(NamedTuple):
@@ -50,17 +51,48 @@ def _offsets(dims) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(dims)]).astype(int)
 
 
+def structure_sizes(problem) -> tuple:
+    """(n_Z, n_V, slot entries summed over time) of a problem, in O(n H) without building
+    its structure: each Y_{i,t} is a slot of Z_h for t <= h < R(i,t)."""
+    H, dys = problem.horizon, problem.obs_dims
+    diff = np.zeros(H + 2, dtype=np.int64)
+    for i, rel in enumerate(problem.release):
+        for t, r in enumerate(rel, start=1):
+            end = H if r is None else min(r - 1, H)
+            if end >= t:
+                diff[t] += dys[i]
+                diff[end + 1] -= dys[i]
+    per_h = np.cumsum(diff)
+    D_s = int(per_h.max()) if H else 0
+    dx = problem.state_dim
+    return dx + D_s, dx + sum(dys) + D_s, int(per_h.sum())
+
+
+def require_structure_fits(problem) -> None:
+    """Refuse, in one line, a problem whose stage arrays would not fit in memory: the
+    layout's selection (H+1, n_Z, n_V), the stage matrices and the filter's and Riccati
+    recursion's per-stage covariances, about 8 x (H+1) x (n_Z n_V + 4 n_V^2 + 4 n_Z^2) bytes,
+    twice over for temporaries."""
+    n_Z, n_V, _ = structure_sizes(problem)
+    nbytes = 2 * 8.0 * (problem.horizon + 1) * (n_Z * n_V + 4 * n_V ** 2 + 4 * n_Z ** 2)
+    require_memory(f"the CIB filter of this problem (H = {problem.horizon}, n_Z = {n_Z}, n_V = {n_V})", nbytes,
+                   "reduce the horizon, the agents or the dimensions, or the baseline's delays")
+
+
 @x64
 def prepare(problem: Problem, *, check: bool = True, info: InfoStructure = None) -> Compiled:
     """Check the paper's conditions (with ``check``), compile the structure (unless ``info``,
     the problem's own compiled structure, is given) and convert the arrays.
 
     Raises:
-        ProblemError: with ``check``, the first condition that fails (partial nestedness,
-            Assumption 2 or 3), naming it and how to fix it.
+        ProblemError: the structure's arrays would not fit the memory budget
+            (:func:`require_structure_fits`); with ``check``, the first condition that fails
+            (partial nestedness, Assumption 2 or 3), naming it and how to fix it.
     """
     if isinstance(problem, Compiled):
         return prepared(problem, check=check)
+    if info is None:
+        require_structure_fits(problem)
     if check:
         require_conditions(problem)
     info = compile_structure(problem) if info is None else info

@@ -14,7 +14,7 @@ from .policy import Policy, PolicyRecursion, dense_policy_fits, optimal_policy, 
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
 from .search.exhaustive import SearchResult, exhaustive_search, second_opinion
-from .prepared import Compiled, prepare
+from .prepared import Compiled, prepared
 from .structure import InfoStructure
 
 __all__ = ["Solution", "solve", "choose_method", "METHODS"]
@@ -22,7 +22,8 @@ __all__ = ["Solution", "solve", "choose_method", "METHODS"]
 
 
 class Solution(NamedTuple):
-    """The optimal open-loop schedule of a problem with its optimal control strategy."""
+    """The optimal open-loop schedule of a problem with its optimal control strategy
+    (``compiled``: the preparation the solve used, for the calls that follow it)."""
 
     problem: Problem
     info: InfoStructure
@@ -33,6 +34,7 @@ class Solution(NamedTuple):
     total_cost: float
     policy: Optional[Policy]
     recursion: Optional[PolicyRecursion] = None
+    compiled: Optional[Compiled] = None
 
 
 METHODS = ("auto", "exhaustive", "decomposition", "bounded")
@@ -107,9 +109,7 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         >>> [int(b) for b in jcco_jax.solve(p, budget=1).bits]      # at most one shared element
         [1, 0, 0, 0]
     """
-    from .limits import require_structure_fits
-    require_structure_fits(problem)
-    c = prepare(problem)
+    c = prepared(problem)
     if budget is not None or budget_per_step is not None:
         search = _budgeted(c, budget, budget_per_step, method, prune, keep_all, time_limit, progress)
     else:
@@ -187,7 +187,7 @@ def _finish(c: Compiled, search: SearchResult, policy: bool, recursion: bool) ->
     comm = float(bits @ info.layout.option_cost)
     if not policy:
         return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
-                        communication_cost=comm, total_cost=search.best_control + comm, policy=None)
+                        communication_cost=comm, total_cost=search.best_control + comm, policy=None, compiled=c)
     dense, rec, costs = None, None, []
     if dense_policy_fits(info, bits):
         dense, c0 = optimal_policy(c, bits)
@@ -199,4 +199,5 @@ def _finish(c: Compiled, search: SearchResult, policy: bool, recursion: bool) ->
         if not cert.agree(c0, search.best_control):
             raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")
     return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
-                    communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec)
+                    communication_cost=comm, total_cost=search.best_control + comm, policy=dense, recursion=rec,
+                    compiled=c)

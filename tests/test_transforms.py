@@ -287,7 +287,7 @@ AUDITED = {
     "jcco_jax.experiment._seed_tables_fn": "key: device count; stores a jit object",
     "jcco_jax.figures._LABELS": "constant strings",
     "jcco_jax.experiment.PAPER_HORIZON": "constant ints",
-    "jcco_jax.limits._SUFFIX": "constant strings",
+    "jcco_jax.memory._SUFFIX": "constant strings",
     "jcco_jax.construct._NAMES": "constant strings",
     "jcco_jax.programs.max_map_count": "no arguments; stores an int read from /proc",
     "jcco_jax.cli.translate.SWITCHES": "constant strings (API argument and value -> flag)",

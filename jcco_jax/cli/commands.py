@@ -90,7 +90,7 @@ def _solve_file(path, args, alpha):
         return sol, None
     from ..answers import closed_loop_json
     from ..closed_loop import closed_loop_solve
-    return sol, closed_loop_json(sol.info, closed_loop_solve(problem))
+    return sol, closed_loop_json(sol.info, closed_loop_solve(sol.compiled))
 
 
 def _closed_loop_line(closed) -> str:
@@ -169,8 +169,8 @@ def run_relax(args) -> int:
     from ..problem import load_problem
     from ..answers import bound_json, dumps, relax_json, relax_report, write_atomic
     from ..relaxation.search import relax_search
+    from ..prepared import prepare
     from ..solve import solve
-    from ..structure import compile_structure
 
     if args.steps < 1 or args.restarts < 1:
         raise UsageError("--steps and --restarts: must be >= 1")
@@ -178,14 +178,15 @@ def run_relax(args) -> int:
         raise UsageError("--learning-rate: must be > 0")
     alpha = parse_alpha(args.alpha) if args.alpha is not None else None
     problem = with_alpha(load_problem(args.problem), alpha)
-    r = relax_search(problem, steps=args.steps, restarts=args.restarts, learning_rate=args.learning_rate,
+    c = prepare(problem)
+    r = relax_search(c, steps=args.steps, restarts=args.restarts, learning_rate=args.learning_rate,
                      seed=args.seed, engine=args.engine, polish=not args.no_local_search,
                      progress=not args.no_progress)      # bars on standard error, where it is a terminal
     # the bound for the relaxation's schedule: from the exact search where it is proven,
     # else from a bounded search's certified lower bound (default time limit)
-    best = solve(problem, policy=False).search
+    best = solve(c, policy=False).search
     exact = best if args.compare else None
-    info = compile_structure(problem)
+    info = c.info
     bound = bound_json(best, total=r.improved_total)
     if args.json or args.output:
         ans = relax_json(info, r, exact)

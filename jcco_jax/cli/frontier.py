@@ -36,19 +36,16 @@ def add_parser(subparsers):
 
 def run(args) -> int:
     from ..answers import dumps, frontier_json, frontier_report, write_atomic
-    from ..limits import require_structure_fits
+    from ..prepared import prepare
     from ..problem import load_problem
     from ..search.frontier import frontier
-    from ..structure import compile_structure, require_conditions
 
     if args.time_limit is not None and not args.time_limit > 0:
         raise UsageError("--time-limit: must be > 0 seconds")
     problem = load_problem(args.problem)
-    require_structure_fits(problem)
-    require_conditions(problem)
-    info = compile_structure(problem)
-    fr = frontier(problem, method=args.method, time_limit=args.time_limit, info=info, check=False,
-                  progress=False if args.no_progress else None)
+    c = prepare(problem)
+    info = c.info
+    fr = frontier(c, method=args.method, time_limit=args.time_limit, progress=False if args.no_progress else None)
     text = None
     if args.json or args.output:
         text = dumps(frontier_json(info, fr, problem.name))

@@ -28,11 +28,11 @@ import numpy as np
 import optax
 
 from ..programs import entry
-from .._numerics import as_jax, x64
+from .._numerics import x64
 from ..errors import ProblemError
 from ..problem import Problem
 from ..sharding import default_devices, device_mesh, pad_batch, pad_to_multiple, sharded_batch_map, to_host
-from ..structure import compile_structure, require_conditions
+from ..prepared import prepared
 from .decomposition_engine import measurement_index, tables
 from .riccati_engine import RelaxedProblem, reference_data
 from .rounding import LocalSearchResult, batch_size, exact_control_costs, local_search, round_weights
@@ -260,18 +260,17 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     problems = list(problems)
     if not problems:
         raise ProblemError("relax: no problems given")
-    infos = []
-    for p in problems:
-        require_conditions(p)
-        infos.append(compile_structure(p))
-    info = infos[0]
-    for p, inf in zip(problems, infos):
+    compiled = [prepared(p) for p in problems]
+    info = compiled[0].info
+    for c in compiled:
+        inf = c.info
         if (inf.slots, inf.options, inf.obs_dims, inf.control_dims) != (info.slots, info.options, info.obs_dims,
                                                                          info.control_dims):
-            raise ProblemError(f"relax: problem {p.name!r} has a different information structure from the first")
+            raise ProblemError(f"relax: problem {c.problem.name!r} has a different information structure from the first")
+    problems = [c.problem for c in compiled]
     k = info.n_options
-    layouts = [as_jax(inf.layout) for inf in infos]
-    params = [as_jax(p.params) for p in problems]
+    layouts = [c.layout for c in compiled]
+    params = [c.params for c in compiled]
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     P, L = stack(params), stack(layouts)
     ref = jax.vmap(_reference_jit)(P, L)
@@ -294,7 +293,7 @@ def relax_search_batch(problems: Sequence[Problem], *, steps: int = 200, restart
     t_relax = time.perf_counter() - t0
     bar = _bar(n, "local search" if polish else "rounding", "instance", progress)
     out = []
-    for s, (p, inf) in enumerate(zip(problems, infos)):
+    for s, (p, inf) in enumerate((c.problem, c.info) for c in compiled):
         t1 = time.perf_counter()
         rounded = np.unique(round_weights(info, W[s]), axis=0)
         ctrl = exact_control_costs(params[s], layouts[s], rounded, batch_size(k))
