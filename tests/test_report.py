@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+import jcco_jax
 from jcco_jax.cli import main
 from jcco_jax.experiment import random_instance
 from jcco_jax.problem import problem_to_dict
@@ -223,3 +224,44 @@ def test_the_library_report_points_to_api_calls_and_jcco_to_flags(capsys, paper_
     assert solution_report(bare, hints=Hints(no_policy="--no-policy")).endswith("not computed (--no-policy)")
     code, out, _ = run(capsys, "solve", paper_path, "--no-policy")
     assert code == 0 and out.splitlines()[-1] == "control strategy: not computed (--no-policy)"
+
+
+def test_an_answer_not_proven_says_best_found_everywhere(paper):
+    """A solution whose bound does not meet its cost (the certificate rule, on the printed
+    numbers) is never called optimal: the costs say "best found" with the certified gap
+    (1 % here, by construction), the schedule is "best schedule found (NOT proven
+    optimal)", and the count is of schedules priced, not covered."""
+    from jcco_jax.answers import solution_report
+    sol = jcco_jax.solve(paper)
+    lines = solution_report(sol).splitlines()
+    assert any(s.startswith("  optimal total J") for s in lines) and "optimal schedule: 2 of 4 observations shared " \
+        "(agent x label time t of Y_{i,t})" in lines
+    cut = sol._replace(search=sol.search._replace(lower_bound=0.99 * sol.total_cost, proven_optimal=False))
+    text = solution_report(cut)
+    lines = text.splitlines()
+    assert "optimal" not in text.replace("NOT proven optimal", "").replace("optimal control strategy", "") \
+        .replace("the optimal.bits", ""), text
+    assert any(s.startswith("  best found J") and s.endswith("(2 elements)") for s in lines), lines
+    assert any("(NOT proven optimal: best found; certified gap 1.000%)" in s for s in lines), lines
+    assert any(s.startswith("best schedule found (NOT proven optimal): 2 of 4") for s in lines), lines
+    assert any("schedules priced exactly:" in s for s in lines) and not any("covered" in s for s in lines)
+
+
+def test_a_frontier_piece_not_proven_gives_its_gap(paper):
+    """The text frontier of a bounded run gives each unproven piece's certified gap (the
+    JSON's, from the same rule), and the header tells an incomplete but fully proven list
+    from one with unproven rows."""
+    from jcco_jax.answers import frontier_json, frontier_report
+    info = jcco_jax.compile_structure(paper)
+    fr = jcco_jax.frontier(paper, method="decomposition")
+    piece = fr.envelope[0]
+    at = piece.control_cost + piece.lambda_eval * piece.communication_cost
+    cut = fr._replace(exact=False, envelope=[piece._replace(lower=0.98 * at, proven_optimal=False)] + fr.envelope[1:])
+    text = frontier_report(info, cut, "p")
+    assert "(NOT proven: best found; certified gap 2.000%)" in text, text
+    assert frontier_json(info, cut)["envelope"][0]["bound"]["gap"] == pytest.approx(0.02, rel=1e-12)
+    assert "NOT all proven" in text
+    complete = fr._replace(exact=False, points_complete=False)
+    head = frontier_report(info, complete, "p").splitlines()[1]
+    assert "every listed point and piece proven, the points not complete" in head, head
+    assert "bounded searches" not in head                  # the exact frontier ran none
