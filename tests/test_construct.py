@@ -336,7 +336,9 @@ CONSTRUCTOR_MISTAKES = [
                                      "table)"),
     (dict(baseline=3), "baseline: expected a structure name or an object such as {'structure': "
                        "'one_step_delay'}, got int"),
-    (dict(alpha="cheap"), "alpha: expected a number or one number per agent, got \"cheap\""),
+    (dict(alpha="cheap"), "alpha: expected a finite number >= 0 or one per agent, got \"cheap\""),
+    (dict(alpha=None), "alpha: expected a finite number >= 0 or one per agent, got null"),
+    (dict(alpha=-0.5), "alpha: expected a finite number >= 0 or one per agent, got -0.5"),
     (dict(alpha=[0.1, 0.2]), "communication.cost_per_element: expected 3 numbers (one per agent), got 2"),
     (dict(horizon=2.5), "horizon: must be an integer >= 1, got 2.5"),
     (dict(Q_final=np.eye(2)), "Q_final: expected the shape of Q (3, 3), got (2, 2)"),

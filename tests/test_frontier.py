@@ -13,6 +13,8 @@ import zlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import jcco_jax
 import pytest
 
 from jcco_jax import compile_structure, exhaustive_search, frontier, load_problem, make_problem, solve
@@ -408,3 +410,19 @@ def test_bad_budgets_one_line_exit_2(capsys, paper_path, tmp_path):
     assert ans["bound"]["lower"] <= ans["optimal"]["total_cost"]
     with pytest.raises(Exception, match="budget="):
         budget_search(load_problem(str(paper_path)), budget=True)
+
+
+def test_budget_arguments_of_every_type_get_one_line(paper):
+    """A 0-d array is a K for every step; a ragged or 2-d spec, a budget too large for a
+    float and a budget search with no budget at all are one-line refusals naming the
+    argument (never a TypeError or OverflowError, nor a silent unconstrained optimum)."""
+    from jcco_jax.search.frontier import budget_search
+    a = budget_search(paper, budget_per_step=np.array(1), method="decomposition")
+    b = budget_search(paper, budget_per_step=1, method="decomposition")
+    assert a.best_total == b.best_total and list(a.best_bits) == list(b.best_bits)
+    for kw, msg in [(dict(budget_per_step=[[1, 2]]), r"^budget_per_step= must be K or K_1,...,K_2"),
+                    (dict(budget_per_step=[1, [2]]), r"^budget_per_step= must be K or K_1,...,K_2"),
+                    (dict(budget=10 ** 400), r"^budget= must be a non-negative integer number of elements, got 1000"),
+                    (dict(), r"^budget_search: give budget= .* or budget_per_step=")]:
+        with pytest.raises(jcco_jax.ProblemError, match=msg):
+            budget_search(paper, **kw)

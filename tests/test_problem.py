@@ -332,3 +332,34 @@ def test_save_problem_writes_the_shorthand_atomically(paper, tmp_path):
         jcco_jax.save_problem({}, path)
     with pytest.raises(ProblemError, match=r"cannot write the problem file"):
         jcco_jax.save_problem(paper, tmp_path / "no" / "such" / "dir.json")
+
+
+def test_inputs_that_used_to_end_in_a_traceback_get_one_line(paper, tmp_path):
+    """An integer too large for a float (a matrix entry, a price), a file that is not UTF-8,
+    a horizon whose one-entry-for-every-time shorthand would not fit in memory, and a
+    symmetric matrix near the largest float: one ProblemError line naming the key, never a
+    Python error or an inf."""
+    d = problem_to_dict(paper)
+    big = copy.deepcopy(d)
+    big["Sigma_1"] = [[10 ** 400]]
+    with pytest.raises(ProblemError, match=r"^Sigma_1: entries must be finite, got 1000"):
+        problem_from_dict(big)
+    big = copy.deepcopy(d)
+    big["communication"]["cost_per_element"] = 10 ** 400
+    with pytest.raises(ProblemError, match=r"^communication.cost_per_element: expected a finite number"):
+        problem_from_dict(big)
+    path = tmp_path / "latin1.json"
+    path.write_bytes(b"\xff\xfe{}")
+    with pytest.raises(ProblemError, match=r"latin1.json: not UTF-8 text"):
+        jcco_jax.load_problem(str(path))
+    long = copy.deepcopy(d)
+    long["horizon"] = 10 ** 9
+    for k in ("A", "B", "E", "Sigma_0", "Sigma_obs", "Q1", "Q2"):
+        long[k] = long[k][0]
+    long["baseline"] = {"structure": "one_step_delay"}
+    with pytest.raises(ProblemError, match=r"^the problem's matrices \(H = 1000000000, .*reduce the horizon"):
+        problem_from_dict(long)
+    near = copy.deepcopy(d)
+    near["Q2"] = [[[1e308, 0.0], [0.0, 1e308]]] * 2
+    p = problem_from_dict(near)
+    assert np.all(np.isfinite(p.params.Q2)) and p.params.Q2.max() == 1e308

@@ -17,7 +17,7 @@ from .._io import write_atomic
 from ..errors import ProblemError
 from .params import Params, Problem
 from .validate import (check_declared_controllers, dims, int_key, matrix, over_time, parse_baseline,
-                       parse_communication, per_agent, psd, short, suggest)
+                       parse_communication, per_agent, psd, require_params_fit, short, suggest)
 
 __all__ = ["FORMAT", "problem_from_dict", "problem_to_dict", "load_problem", "save_problem"]
 
@@ -78,6 +78,7 @@ def _check_keys(d) -> None:
 def _params(d: dict, H: int, n: int, dx: int, dys, dus) -> Params:
     """The file's matrices, per agent blocks put together, checked key by key in file order."""
     dy, du = sum(dys), sum(dus)
+    require_params_fit(H, dx, dy, du)
     cu = np.concatenate([[0], np.cumsum(dus)])
     cy = np.concatenate([[0], np.cumsum(dys)])
     A = np.stack([matrix(m, k, dx, dx) for k, m in over_time(d["A"], "A", H, False, n)])
@@ -127,6 +128,8 @@ def load_problem(path) -> Problem:
             text = f.read()
     except OSError as e:
         raise ProblemError(f"{path}: cannot read the problem file ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise ProblemError(f"{path}: not UTF-8 text (byte {e.start}); a problem file is JSON in UTF-8") from None
     try:
         d = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as e:

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import ProblemError
 from .file_format import FORMAT, problem_from_dict
 from .params import Problem
-from .validate import PSD_RTOL, is_int, short
+from .validate import PSD_RTOL, is_int, require_params_fit, short
 
 __all__ = ["make_problem", "time_invariant_problem"]
 
@@ -33,6 +33,8 @@ class _Dim(NamedTuple):
 
 def _array(x, key: str) -> np.ndarray:
     """A float64 array of finite numbers, or one line naming ``key``."""
+    if x is None or isinstance(x, (bool, str)):
+        raise ProblemError(f"{key}: expected an array of numbers, got {short(x)}")
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError):
@@ -123,13 +125,19 @@ def _baseline_arg(baseline):
 
 
 def _alpha_arg(alpha):
-    if isinstance(alpha, numbers.Real) and not isinstance(alpha, bool):
-        return float(alpha)
+    """alpha: a price >= 0, or one per agent (a flat sequence), checked here so that the
+    message names the argument (the file format's checks name its key)."""
+    bad = ProblemError(f"alpha: expected a finite number >= 0 or one per agent, got {short(alpha)}")
+    if alpha is None or isinstance(alpha, (bool, str)):
+        raise bad
     try:
         a = np.asarray(alpha, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ProblemError(f"alpha: expected a number or one number per agent, got {short(alpha)}") from None
-    return float(a) if a.ndim == 0 else [float(x) for x in a.ravel()]
+    except (TypeError, ValueError, OverflowError):
+        raise bad from None
+    if a.ndim > 1 or not np.all(np.isfinite(a)) or np.any(a < 0) \
+            or (a.ndim == 1 and any(isinstance(x, bool) for x in alpha)):
+        raise bad
+    return float(a) if a.ndim == 0 else [float(x) for x in a]
 
 
 def _horizon_arg(horizon) -> int:
@@ -280,6 +288,7 @@ def make_problem(
     dx = _state_dim(arrs["A"])
     axes = {k: _time_axis(arrs[k], k, 2) for k in _TIMED}
     H = _horizon_of(axes, horizon)
+    require_params_fit(H, dx.size, sum(dys), sum(dus))
     dy = _Dim(sum(dys), f"obs_dims {list(dys)} sum to {sum(dys)}")
     du = _Dim(sum(dus), f"control_dims {list(dus)} sum to {sum(dus)}")
     mats = _joint_matrices(arrs, axes, dx, dy, du)
@@ -339,6 +348,7 @@ def time_invariant_problem(
           for i, s in enumerate(Ss, start=1)]
     du = _Dim(sum(b.shape[1] for b in Bs), f"d_u is {sum(b.shape[1] for b in Bs)}, the columns of B summed over "
               "the agents")
+    require_params_fit(H, dx.size, sum(e.shape[0] for e in Es), du.size)
 
     def m(x, key, size):
         return _as_matrix(_array(x, key), key, size, size, True).tolist()

@@ -17,6 +17,7 @@ from typing import Tuple
 import numpy as np
 
 from ..errors import ProblemError
+from ..memory import require_memory
 from .params import Problem
 from .release import STRUCTURES, release_table, structure_hint, turn_based_controller
 
@@ -83,6 +84,23 @@ def depth(v) -> int:
     return d
 
 
+def finite(x) -> bool:
+    """Whether a number is finite (an integer too large for a float is not)."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
+def require_params_fit(H: int, dx: int, dy: int, du: int) -> None:
+    """Refuse, in one line, a problem whose matrices alone (A, B, E, the covariances and the
+    weights, every time, float64, twice over for the checks' copies) would not fit the memory
+    budget: before a one-entry-for-every-time shorthand is expanded."""
+    per_time = dx * dx + dx * du + dy * dx + dx * dx + dy * dy + 2 * dx * dx + du * du
+    require_memory(f"the problem's matrices (H = {H}, d_x = {dx}, d_y = {dy}, d_u = {du})",
+                   2 * 8.0 * (H + 1) * per_time, "reduce the horizon or the dimensions")
+
+
 def matrix(v, key: str, rows: int, cols: int) -> np.ndarray:
     """A rows x cols matrix given as a list of rows of finite numbers."""
     if not isinstance(v, list) or (rows > 0 and not all(isinstance(r, list) for r in v)):
@@ -95,8 +113,8 @@ def matrix(v, key: str, rows: int, cols: int) -> np.ndarray:
         for x in row:
             if not is_number(x):
                 raise ProblemError(f"{key}: entries must be numbers, got {short(x)}")
-            if not math.isfinite(x):
-                raise ProblemError(f"{key}: entries must be finite, got {x!r}")
+            if not finite(x):
+                raise ProblemError(f"{key}: entries must be finite, got {short(x)}")
     return np.asarray(v, dtype=np.float64).reshape(rows, cols)
 
 
@@ -105,7 +123,7 @@ def psd(m: np.ndarray, key: str) -> np.ndarray:
     scale = max(float(np.max(np.abs(m))) if m.size else 0.0, np.finfo(np.float64).tiny)
     if np.max(np.abs(m - m.T), initial=0.0) > PSD_RTOL * scale:
         raise ProblemError(f"{key}: matrix is not symmetric")
-    m = 0.5 * (m + m.T)
+    m = 0.5 * m + 0.5 * m.T                           # no overflow near the largest float
     if m.size:
         lo = float(np.min(np.linalg.eigvalsh(m)))
         if lo < -PSD_RTOL * scale:
@@ -234,7 +252,7 @@ def parse_communication(c, n: int) -> Tuple[float, ...]:
     if isinstance(a, list) and len(a) != n:
         raise ProblemError(f"communication.cost_per_element: expected {n} numbers (one per agent), got {len(a)}")
     for x in values:
-        if not is_number(x) or not math.isfinite(x):
+        if not is_number(x) or not finite(x):
             raise ProblemError(f"communication.cost_per_element: expected a finite number, got {short(x)}")
         if x < 0:
             raise ProblemError(f"communication.cost_per_element: must be >= 0, got {x}")

@@ -12,6 +12,7 @@ from ...core.budget import (addable_slots, budget_segments, budget_shortest_path
                             reconstruct_budget_schedules, slot_weights)
 from ...core.dp import costs_from_tables
 from ...core.team import decomposition_tables
+from ... import certificate as cert
 from ...errors import ProblemError
 from ...structure import InfoStructure
 from ..envelope import pareto_points
@@ -61,7 +62,7 @@ def frontier_batch(info: InfoStructure, const, f) -> List[BatchFrontier]:
         keep = pareto_points(np.arange(E + 1), c[s])
         bits = reconstruct_budget_schedules(info, tab, add, tuple(b[s] for b in best), add.weight, keep)
         ctrl = np.asarray(costs_from_tables(const[s], jnp.asarray(f[s]), contrib, jnp.asarray(bits, jnp.int64)))
-        if np.any(np.abs(ctrl - c[s][keep]) > 1e-9 * np.abs(ctrl)):
+        if not all(cert.agree(a, b) for a, b in zip(ctrl, c[s][keep])):
             raise ProblemError("numerical failure: the frontier's dynamic program and its schedule disagree "
                                "(check the problem's scaling)")
         out.append(BatchFrontier(elements=bits @ el, control=ctrl, bits=bits))

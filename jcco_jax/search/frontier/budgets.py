@@ -41,6 +41,9 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
     budget only): Lagrangian prices alpha_i + mu on the bounded search, the best feasible
     schedule found with a certified lower bound max_mu L(mu) - mu K.
     """
+    if budget is None and budget_per_step is None:
+        raise ProblemError("budget_search: give budget= (elements in all) or budget_per_step= (elements per "
+                           "step), or both; without either, solve() or frontier() answers")
     setup = prepare(problem, method, info, check, budgets=True, budget=budget, budget_per_step=budget_per_step)
     problem = setup.compiled
     K, caps = setup.budget, setup.caps

@@ -39,12 +39,13 @@ MAX_BUDGET_EXHAUSTIVE = 1 << 20
 
 def check_budget(budget, what: str = "budget=") -> int:
     """A total budget: a non-negative integer (one-line ProblemError otherwise)."""
-    msg = f"{what} must be a non-negative integer number of elements, got {budget!r}"
+    shown = repr(budget) if len(repr(budget)) <= 40 else repr(budget)[:37] + "..."
+    msg = f"{what} must be a non-negative integer number of elements, got {shown}"
     if isinstance(budget, bool) or budget is None:
         raise ProblemError(msg)
     try:
         v = float(budget)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ProblemError(msg) from None
     if not math.isfinite(v) or v != int(v) or v < 0:
         raise ProblemError(msg)
@@ -61,10 +62,14 @@ def parse_budget_per_step(spec, horizon: int) -> Tuple[int, ...]:
             except ValueError:
                 raise ProblemError(f"budget_per_step= must be K or K_1,...,K_{horizon} (integers >= 0), "
                                    f"got {spec!r}") from None
-    elif np.isscalar(spec) or isinstance(spec, (int, float)):
-        vals = [spec]
     else:
-        vals = list(spec)
+        try:
+            ndim = np.ndim(spec)
+        except ValueError:                                   # ragged nesting
+            ndim = -1
+        if ndim not in (0, 1):
+            raise ProblemError(f"budget_per_step= must be K or K_1,...,K_{horizon} (integers >= 0), got {spec!r}")
+        vals = [spec] if ndim == 0 else list(spec)
     if len(vals) == 1:
         vals = vals * horizon
     if len(vals) != horizon:
