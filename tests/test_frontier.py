@@ -13,9 +13,9 @@ import zlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jcco_jax
-import pytest
 
 from jcco_jax import compile_structure, exhaustive_search, frontier, load_problem, make_problem, solve
 from jcco_jax._numerics import as_jax

@@ -185,9 +185,7 @@ def _select(M, idx, on):
 def filter_step(Sigma, xs, n_m: int, with_gain: bool, rtol: float):
     """One stage: prior of V_{h+1}, conditioning, selection of Z_{h+1}.
 
-    xs: :class:`StepInputs` (a plain sequence in its field order is accepted too, for callers
-    written before it had names)."""
-    xs = StepInputs(*xs)
+    xs: :class:`StepInputs`."""
     Sigma_V = _predict(Sigma, xs.T, xs.SigN)
     Sigma_post, X, G = _condition_on(Sigma_V, xs.mask, xs.ref, n_m, xs.T @ Sigma, with_gain, rtol)
     Sigma_next = sym(_select(Sigma_post, xs.idx, xs.on))

@@ -103,10 +103,8 @@ def stage_cost(R, RL1, Lam, Q1, Sigma, C, D, fr, fc, fon, rtol):
 def riccati_step(carry, xs, rtol):
     """One backward stage: (R_{h+1}, c_{h+1}) -> (R_h, c_h), and (R_h, c_h, Ehat_h, F_h).
 
-    xs: :class:`RiccatiInputs` (a plain sequence in its field order is accepted too, for
-    callers written before it had names)."""
+    xs: :class:`RiccatiInputs`."""
     R, c = carry
-    xs = RiccatiInputs(*xs)
     dx = xs.Q1.shape[0]
     L1, L2, RL1, Lam = stage_matrices(R, xs.T, xs.Tu, xs.Q2, xs.sel)
     Ehat = psd_solve(Lam, -(RL1.T @ L2), rtol)

@@ -26,7 +26,7 @@ from ..types import Arr, Float, Int
 
 __all__ = ["MAX_SLOTS", "DecompositionTables", "max_slots", "decomposition_tables", "stage_value",
            "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables",
-           "stage_index", "active_entries"]
+           "stage_index", "StageIndex", "active_entries"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
 MAX_SLOTS = 22
@@ -201,11 +201,10 @@ def _stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTO
                                                                                          Float[Arr, "H S"]]:
     """The constant tr(P_1 Sigma_1) + sum_h tr(P_{h+1} Sigma_{0,h}) and f: (H, 2^m).
 
-    Pure and jittable; ``index``: the :class:`StageIndex` of :func:`stage_index` (a plain
-    sequence in its field order is accepted too).
+    Pure and jittable; ``index``: the :class:`StageIndex` of :func:`stage_index`.
     """
     const, Sigma, Lam, K = no_sharing_basis(params, layout, rtol)
-    ix = StageIndex(*index)
+    ix: StageIndex = index
     xs = (Sigma, ix.ridx, ix.sidx, ix.s_on, Lam, K, ix.fr, ix.fcR, ix.fon)
     f = jax.lax.map(lambda x: stage_values_lattice(*x, rtol), xs)
     return const, f

@@ -22,7 +22,7 @@ from ..programs import entry, register_cache
 from .._numerics import RTOL, x64
 from ..errors import ProblemError
 from ..core.digits import digits, digits_to_bits, radix_tables
-from ..core.filter import filter_step, stage_arrays
+from ..core.filter import StepInputs, filter_step, stage_arrays
 from ..problem import Problem
 from ..core.riccati import stage_cost, stage_cost_constants
 from ..schedule import control_cost, schedule_count
@@ -115,7 +115,7 @@ def _cost_step(Sigma, xs, n_m: int, rtol: float):
     """One stage of the Theorem 4 path from Sigma (n_Z, n_Z): filter step and the stage's
     cost term.  xs = (:class:`_StageInputs` of the stage, its mask (n_V,))."""
     x, mask = xs
-    filt = (x.T, x.SigN, x.sel_idx, x.sel_on, mask, jnp.ones_like(mask))
+    filt = StepInputs(T=x.T, SigN=x.SigN, idx=x.sel_idx, on=x.sel_on, mask=mask, ref=jnp.ones_like(mask))
     Sigma_next, out = filter_step(Sigma, filt, n_m, False, rtol)
     term, _ = stage_cost(x.R_next, x.RL1, x.Lam, x.Q1, out.Sigma, out.C, out.D,
                          x.free_row, x.free_col, x.free_on, rtol)
