@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "concrete", "on_cpu", "available_memory_bytes"]
+__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "block_offsets", "concrete", "on_cpu",
+           "available_memory_bytes"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
 RTOL = 5e4 * float(np.finfo(np.float64).eps)
@@ -100,6 +101,12 @@ def available_memory_bytes():
         except (ValueError, OSError, AttributeError):
             return None
     return min(vals)
+
+
+def block_offsets(sizes) -> np.ndarray:
+    """[0, s_1, s_1 + s_2, ...] (int): where each agent's block of a joint vector starts
+    (agent i's entries are ``[o[i], o[i + 1])``)."""
+    return np.concatenate([[0], np.cumsum(np.asarray(sizes, dtype=np.int64))]).astype(int)
 
 
 def as_jax(tree):

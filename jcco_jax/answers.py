@@ -12,6 +12,7 @@ from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ._numerics import block_offsets
 from . import certificate as cert
 from ._io import write_atomic          # whole or nothing, honouring the umask (one implementation)
 from .limits import fmt_bytes
@@ -535,7 +536,7 @@ def policy_recursion_json(problem: Problem, bits, rec: PolicyRecursion,
     problem, info = c.problem, c.info
     H, dx, n = info.horizon, info.state_dim, info.agents
     dys = info.obs_dims
-    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
+    cu = block_offsets(info.control_dims)
     ct = info.common_time(np.asarray(bits))
     rec = PolicyRecursion(*(np.asarray(a) for a in rec))
 

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .programs import entry
-from ._numerics import RTOL, as_jax, x64
+from ._numerics import RTOL, as_jax, block_offsets, x64
 from .core.dp import reconstruct_schedule, shortest_path
 from .core.lqr import centralized_riccati
 from .core.team import decomposition_tables, stage_index, stage_value_tables
@@ -473,7 +473,7 @@ def simulate_closed_loop(problem: Problem, rule: Callable, *, samples: int = 20_
     P = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), problem.params)
     H, dx, k = info.horizon, info.state_dim, info.n_options
     dy, du = sum(info.obs_dims), sum(info.control_dims)
-    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    cy = block_offsets(info.obs_dims)
     if noise is None:
         rng = np.random.default_rng(seed)
         X1 = rng.standard_normal((samples, dx)) @ _sqrt_psd(np.asarray(P.Sigma_1)).T

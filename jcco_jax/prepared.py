@@ -15,7 +15,7 @@ from typing import NamedTuple, Sequence, Union
 
 import numpy as np
 
-from ._numerics import as_jax, x64
+from ._numerics import as_jax, block_offsets, x64
 from .memory import require_memory
 from .problem import Params, Problem
 from .structure import InfoStructure, Layout, compile_structure, require_conditions
@@ -45,10 +45,6 @@ class Compiled(NamedTuple):
     obs_offsets: Int[Arr, "n+1"]
     control_offsets: Int[Arr, "n+1"]
     checked: bool
-
-
-def _offsets(dims) -> np.ndarray:
-    return np.concatenate([[0], np.cumsum(dims)]).astype(int)
 
 
 def structure_sizes(problem) -> tuple:
@@ -97,7 +93,7 @@ def prepare(problem: Problem, *, check: bool = True, info: InfoStructure = None)
         require_conditions(problem)
     info = compile_structure(problem) if info is None else info
     return Compiled(problem=problem, info=info, params=as_jax(problem.params), layout=as_jax(info.layout),
-                    obs_offsets=_offsets(problem.obs_dims), control_offsets=_offsets(problem.control_dims),
+                    obs_offsets=block_offsets(problem.obs_dims), control_offsets=block_offsets(problem.control_dims),
                     checked=bool(check))
 
 

@@ -30,6 +30,7 @@ from typing import List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from ._numerics import block_offsets
 from .errors import ProblemError
 from .problem import Problem
 from .types import Arr, Float, Int, Shaped
@@ -188,7 +189,7 @@ def compile_structure(problem: Problem) -> InfoStructure:
     dys, dus = problem.obs_dims, problem.control_dims
     rel = problem.release
     B = np.asarray(problem.params.B)
-    cu = _offsets(dus)
+    cu = block_offsets(dus)
     useful = tuple(tuple(bool(np.any(B[h, :, cu[i]:cu[i + 1]] != 0)) for i in range(n)) for h in range(H))
     options = _options(rel, H, n)
     choice_obs, choice_options = _choices(options)
@@ -209,11 +210,6 @@ def compile_structure(problem: Problem) -> InfoStructure:
         useful=useful, options=options, choice_obs=choice_obs, choice_options=choice_options,
         slots=tuple(slots), n_Z=n_Z, n_V=n_V, n_q=free_row.shape[1], layout=layout,
     )
-
-
-def _offsets(sizes) -> np.ndarray:
-    """[0, s_1, s_1 + s_2, ...]: where each agent's block starts."""
-    return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
 
 
 def _choices(options):
@@ -251,7 +247,7 @@ def _slots(rel, H: int, n: int, dys):
 
 def _stage_maps(rel, H: int, n: int, dx: int, dys, slot_pos, n_Z: int, n_V: int):
     """Per stage h (V_{h+1} -> Z_{h+1}): the baseline's measurement mask and the selection."""
-    cy = _offsets(dys)
+    cy = block_offsets(dys)
     yoff, soff = dx, dx + sum(dys)  # offsets of the Y_{h+1} block and the old-slot block in V
     base_mask = np.zeros((H + 1, n_V))
     sel = np.zeros((H + 1, n_Z, n_V))
@@ -293,7 +289,7 @@ class _OptionArrays(NamedTuple):
 def _option_arrays(options, base_mask, dx: int, dys, slot_pos, alpha) -> _OptionArrays:
     """Each option's stage, the components of V it makes common, its cost; and which
     components of each V_{h+1} some schedule may measure (an :class:`_OptionArrays`)."""
-    cy = _offsets(dys)
+    cy = block_offsets(dys)
     yoff, soff = dx, dx + sum(dys)
     k, dmax = len(options), max(dys)
     opt_stage = np.zeros(k, dtype=np.int64)
@@ -468,8 +464,8 @@ class _Facts(NamedTuple):
 
 def _facts(problem: Problem) -> _Facts:
     P = problem.params
-    return _Facts(H=problem.horizon, n=problem.agents, cy=_offsets(problem.obs_dims), cu=_offsets(problem.control_dims),
-                  rel=problem.release, A=np.asarray(P.A), B=np.asarray(P.B), E=np.asarray(P.E))
+    return _Facts(H=problem.horizon, n=problem.agents, cy=block_offsets(problem.obs_dims),
+                  cu=block_offsets(problem.control_dims), rel=problem.release, A=np.asarray(P.A), B=np.asarray(P.B), E=np.asarray(P.E))
 
 
 def _influences(Ek, M) -> bool:

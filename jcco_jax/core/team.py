@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from typing import NamedTuple, Optional, Tuple
 
-from .._numerics import RTOL, psd_solve, sym
+from .._numerics import RTOL, block_offsets, psd_solve, sym
 from ..errors import ProblemError
 from ..problem import Params
 from ..structure import InfoStructure, Layout
@@ -241,7 +241,7 @@ def active_entries(layout: Layout, control_dims, Lams, Ks):
     Lams, Ks = np.asarray(Lams), np.asarray(Ks)
     Lams = Lams.reshape((-1,) + Lams.shape[-3:])
     Ks = Ks.reshape((-1,) + Ks.shape[-3:])
-    cu = np.concatenate([[0], np.cumsum(control_dims)]).astype(int)
+    cu = block_offsets(control_dims)
     agent_of_row = np.repeat(np.arange(len(control_dims)), control_dims)
     H = Lams.shape[1]
     LK = np.einsum("shij,shjk->shik", Lams, Ks)

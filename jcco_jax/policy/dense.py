@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..programs import entry
-from .._numerics import RTOL, as_jax, x64
+from .._numerics import RTOL, as_jax, block_offsets, x64
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
 from ..core.riccati import riccati
@@ -199,7 +199,7 @@ def optimal_policy(problem: Problem, bits, info: Optional[InfoStructure] = None)
     G_obs = np.linalg.solve(np.eye(H * du) - K_U, K_Y)
     exp, obs = info_masks(info, bits)
     leak = 0.0
-    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
+    cu = block_offsets(info.control_dims)
     for (i, h), m in exp.items():
         rows = slice((h - 1) * du + cu[i - 1], (h - 1) * du + cu[i])
         leak = max(leak, float(np.max(np.abs(K[rows][:, ~m]), initial=0.0)),

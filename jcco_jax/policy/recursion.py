@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..programs import entry
-from .._numerics import RTOL, x64
+from .._numerics import RTOL, block_offsets, x64
 from ..errors import ProblemError
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
@@ -65,7 +65,7 @@ def slot_index(info: InfoStructure) -> np.ndarray:
     H, dx = info.horizon, info.state_dim
     D_s = info.n_Z - dx
     dy = sum(info.obs_dims)
-    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    cy = block_offsets(info.obs_dims)
     out = -np.ones((H, D_s), np.int64)
     for h in range(1, H + 1):
         off = 0
@@ -140,7 +140,7 @@ def policy_recursion(problem: Problem, bits, info: Optional[InfoStructure] = Non
     # innovation, and is set to 0 so that private_gain acts on private information only
     ct = info.common_time(bits)
     dy = sum(info.obs_dims)
-    cy = np.concatenate([[0], np.cumsum(info.obs_dims)]).astype(int)
+    cy = block_offsets(info.obs_dims)
     F = rec.private_gain.copy()
     for h in range(1, info.horizon + 1):
         for c in np.flatnonzero(sl[h - 1] >= 0):

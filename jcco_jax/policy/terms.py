@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Dict, List, NamedTuple, Optional
 
-import numpy as np
 
+from .._numerics import block_offsets
 from ..problem import Problem
 from ..structure import InfoStructure
 from ..prepared import prepared
@@ -35,7 +35,7 @@ def policy_terms(problem: Problem, bits, policy: Policy, info: Optional[InfoStru
     problem, info = c.problem, c.info
     H, n = info.horizon, info.agents
     du = sum(info.control_dims)
-    cu = np.concatenate([[0], np.cumsum(info.control_dims)]).astype(int)
+    cu = block_offsets(info.control_dims)
     exp, obs = info_masks(info, bits)
     out = []
     for h in range(1, H + 1):

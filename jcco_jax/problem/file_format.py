@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from .._numerics import block_offsets
 from .._io import write_atomic
 from ..errors import ProblemError
 from .params import Params, Problem
@@ -79,8 +80,8 @@ def _params(d: dict, H: int, n: int, dx: int, dys, dus) -> Params:
     """The file's matrices, per agent blocks put together, checked key by key in file order."""
     dy, du = sum(dys), sum(dus)
     require_params_fit(H, dx, dy, du)
-    cu = np.concatenate([[0], np.cumsum(dus)])
-    cy = np.concatenate([[0], np.cumsum(dys)])
+    cu = block_offsets(dus)
+    cy = block_offsets(dys)
     A = np.stack([matrix(m, k, dx, dx) for k, m in over_time(d["A"], "A", H, False, n)])
     B = np.zeros((H, dx, du))
     E = np.zeros((H, dy, dx))
@@ -193,8 +194,8 @@ def problem_to_dict(p: Problem, compact: bool = False) -> dict:
     """
     P = p.params
     H, n = p.horizon, p.agents
-    cu = np.concatenate([[0], np.cumsum(p.control_dims)])
-    cy = np.concatenate([[0], np.cumsum(p.obs_dims)])
+    cu = block_offsets(p.control_dims)
+    cy = block_offsets(p.obs_dims)
     m = lambda a: np.asarray(a, dtype=np.float64).tolist()  # noqa: E731
     base = p.baseline_dict
     baseline = {"release": [list(r) for r in p.release]} if "release" in base else dict(base)

@@ -13,6 +13,7 @@ from typing import Dict, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .._numerics import block_offsets
 from ..errors import ProblemError
 from .file_format import FORMAT, problem_from_dict
 from .params import Problem
@@ -222,8 +223,8 @@ def _joint_matrices(arrs, axes, dx: _Dim, dy: _Dim, du: _Dim) -> dict:
 def _file_dict(mats: dict, dys, dus, H: int, name: str, baseline, alpha) -> dict:
     """The ``jcco-problem/1`` object of joint matrices (per-agent blocks cut out)."""
     n, dx = len(dys), int(mats["Sigma_1"].shape[0])
-    cu = np.concatenate([[0], np.cumsum(dus)]).astype(int)
-    cy = np.concatenate([[0], np.cumsum(dys)]).astype(int)
+    cu = block_offsets(dus)
+    cy = block_offsets(dys)
 
     def each(k, f):
         x = mats[k]

@@ -16,6 +16,7 @@ from typing import Tuple
 
 import numpy as np
 
+from .._numerics import block_offsets
 from ..errors import ProblemError
 from ..memory import require_memory
 from .params import Problem
@@ -264,7 +265,7 @@ def check_declared_controllers(p: Problem) -> None:
     s = p.baseline_dict.get("structure")
     if s not in ("single_controller", "turn_based"):
         return
-    cu = np.concatenate([[0], np.cumsum(p.control_dims)])
+    cu = block_offsets(p.control_dims)
     for h in range(p.horizon):
         for i in range(p.agents):
             ctrl = (i == 0) if s == "single_controller" else (turn_based_controller(h + 1, p.agents) == i + 1)

@@ -21,6 +21,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from .._numerics import block_offsets
 from ..errors import ProblemError
 from ..problem import Params, Problem
 
@@ -57,8 +58,8 @@ def _differs(a, b) -> bool:
 def _blocks(problem: Problem):
     """(key, list over h of per-block matrices) for every time-indexed entry, named as in files."""
     P = problem.params
-    cu = np.concatenate([[0], np.cumsum(problem.control_dims)]).astype(int)
-    cy = np.concatenate([[0], np.cumsum(problem.obs_dims)]).astype(int)
+    cu = block_offsets(problem.control_dims)
+    cy = block_offsets(problem.obs_dims)
     n, H = problem.agents, problem.horizon
     def at(key, h, i=None):                      # 1-based times and agents, as in problem messages
         return f"{key} at time {h + 1}" + ("" if i is None else f", agent {i + 1}")

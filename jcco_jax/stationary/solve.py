@@ -11,7 +11,7 @@ import numpy as np
 
 from ..programs import entry
 from .. import certificate as cert
-from .._numerics import RTOL, psd_solve, x64
+from .._numerics import RTOL, block_offsets, psd_solve, x64
 from ..errors import ProblemError
 from ..problem import Params, Problem
 from ..structure import require_conditions
@@ -277,7 +277,7 @@ def solve_stationary(problem: Problem, *, prune: bool = True) -> StationaryResul
 
 def _controller(static: PlanStatic, arr, schedule, problem: Problem):
     info, h0 = static.info, static.h0
-    cu = np.concatenate([[0], np.cumsum(problem.control_dims)]).astype(int)
+    cu = block_offsets(problem.control_dims)
     out = []
     for j in range(static.period):
         h = h0 + j
