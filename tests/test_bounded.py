@@ -638,3 +638,27 @@ def test_exclusion_chains_prove_the_optimum_with_the_monotone_bound(kw, rng):
     assert abs(ub - exact.best_total) <= 1e-9 * abs(exact.best_total)
     if max(c.K for c in comps) >= 6:                     # trees deep enough to chain
         assert max(widths) > 1, widths
+
+
+def test_perspective_eigenvalue_floor_is_below_the_true_one():
+    """The separable part of the perspective bound scales N's diagonal by a number at most
+    N's least eigenvalue (unit diagonal).  Where that eigenvalue is near rounding, a relative
+    margin alone can leave the computed one above the truth; the floor subtracts the
+    eigensolver's backward error first.  Exact matrices: [[1, 1-d], [1-d, 1]] (least
+    eigenvalue d) and the n x n matrix (1-d) 11' + d I (least eigenvalue d), built so that
+    the stored matrix's least eigenvalue is known exactly.  (No case here breaks the old
+    relative margin alone: LAPACK is more accurate than its bound; the floor keeps the
+    bound proven where it is not.)"""
+    import jax.numpy as jnp
+    from jcco_jax.search.perspective import _least_eigenvalue_below
+    eps = np.finfo(np.float64).eps
+    for n in (2, 50, 300):
+        for d in (0.5, 1e-3, 1e-9, 1e-13, 1e-16, 0.0):
+            off = 1.0 - d                       # the stored off-diagonal; 1 - off is exact (Sterbenz)
+            N = off * np.ones((n, n)) + (1.0 - off) * np.eye(n)
+            least = 1.0 - off                   # the stored matrix's least eigenvalue, exactly
+            for xp, w in ((np, np.linalg.eigvalsh(N)), (jnp, jnp.linalg.eigvalsh(jnp.asarray(N)))):
+                t = float(_least_eigenvalue_below(w, xp=xp))
+                assert 0.0 <= t <= least, (n, d, t)
+                # and no lower than the backward error asks
+                assert t >= least * (1 - 1e-6) - 16 * n * n * eps, (n, d, t)

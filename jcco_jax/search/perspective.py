@@ -84,6 +84,16 @@ class PerspectiveData(NamedTuple):
     n0_diag: Float[Arr, "H"]
 
 
+def _least_eigenvalue_below(w, xp=np):
+    """A number at most the least eigenvalue of a unit-diagonal PSD matrix, from its computed
+    eigenvalues ``w`` (ascending): the computed least one less the symmetric eigensolver's
+    backward error (a few n eps times the largest), then a relative margin; clipped to [0, 1].
+    (A relative margin alone is too small where the least eigenvalue is near rounding.)"""
+    n = w.shape[-1]
+    err = 8.0 * n * float(np.finfo(np.float64).eps) * xp.maximum(w[-1], 0.0)
+    return xp.clip(w[0] - err, 0.0, 1.0) * (1.0 - 1e-9)
+
+
 @functools.partial(jax.jit, static_argnums=1)
 def _given_state(Sigma: Float[Arr, "H n n"], dx: int) -> Float[Arr, "H n n"]:
     """Each Sigma_h conditioned on its first dx components (the state's)."""
@@ -117,7 +127,7 @@ def perspective_data(stage) -> PerspectiveData:
         if real.any():
             sd = np.sqrt(dN[real])
             Nn = N[np.ix_(real, real)] / sd[:, None] / sd[None, :]
-            t = float(np.clip(np.linalg.eigvalsh(0.5 * (Nn + Nn.T))[0], 0.0, 1.0)) * (1.0 - 1e-9)
+            t = _least_eigenvalue_below(np.linalg.eigvalsh(0.5 * (Nn + Nn.T)), xp=np)
             nu0[h, real] = t * dN[real]
             n0_diag[h] = float(np.max(np.abs(Nn - np.diag(np.diagonal(Nn))), initial=0.0) <= 1e-9)
         L = 0.5 * (Lam[h] + Lam[h].T)
@@ -191,7 +201,7 @@ def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, p
         # t diag(N), t the least eigenvalue of N scaled to unit diagonal
         sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
         Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
-        t = jnp.clip(jnp.linalg.eigvalsh(sym(Nn))[0], 0.0, 1.0) * (1.0 - 1e-9)
+        t = _least_eigenvalue_below(jnp.linalg.eigvalsh(sym(Nn)), xp=jnp)
         return jnp.where(slot_free & real, t * dN, 0.0), dN, real
     # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
     # v' diag(nu0) v (w on I's components), no eigenvalue per node
