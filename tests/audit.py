@@ -113,10 +113,6 @@ def _rng(*key) -> np.random.Generator:
     return np.random.default_rng(zlib.crc32(json.dumps(key, default=str).encode()))
 
 
-def _psd(rng, d, rank=None, scale=1.0):
-    return P._psd(rng, d, rank=rank, scale=scale)
-
-
 def _near_singular(rng, d, scale=1.0):
     """A covariance with one eigenvalue 1e-9 of the largest (d = 1: a variance of 1e-9)."""
     if d == 1:
@@ -169,7 +165,7 @@ def shape_dict(shape: Shape, seed: int, *, ties: bool = False, singular: bool = 
         for i in range(n):
             d_ = dys[i]
             near = singular and rng.random() < 0.7
-            blocks[h][i] = _near_singular(rng, d_) if near else _psd(rng, d_) + 0.5 * np.eye(d_)
+            blocks[h][i] = _near_singular(rng, d_) if near else P._psd(rng, d_) + 0.5 * np.eye(d_)
     if ties:
         for h in range(H):
             for i in range(first + 1, n):
@@ -182,12 +178,12 @@ def shape_dict(shape: Shape, seed: int, *, ties: bool = False, singular: bool = 
                 B[h - 1][:, cu[i - 1]:cu[i]] = 0.0
     if singular:
         S1 = _near_singular(rng, dx, 2.0)
-        S0 = np.stack([_near_singular(rng, dx) if rng.random() < 0.5 else _psd(rng, dx) + 0.3 * np.eye(dx)
+        S0 = np.stack([_near_singular(rng, dx) if rng.random() < 0.5 else P._psd(rng, dx) + 0.3 * np.eye(dx)
                        for _ in range(H)])
     else:
-        S1 = _psd(rng, dx, scale=2.0) + 0.5 * np.eye(dx)
-        S0 = np.stack([_psd(rng, dx) + 0.3 * np.eye(dx) for _ in range(H)])
-    Q1 = np.stack([_psd(rng, dx) + 0.5 * np.eye(dx) for _ in range(H + 1)])
+        S1 = P._psd(rng, dx, scale=2.0) + 0.5 * np.eye(dx)
+        S0 = np.stack([P._psd(rng, dx) + 0.3 * np.eye(dx) for _ in range(H)])
+    Q1 = np.stack([P._psd(rng, dx) + 0.5 * np.eye(dx) for _ in range(H + 1)])
     if ties:        # Q2 invariant under permuting the identical agents (scalar controls: a I + b 11')
         Q2 = []
         for h in range(H):
@@ -198,7 +194,7 @@ def shape_dict(shape: Shape, seed: int, *, ties: bool = False, singular: bool = 
             Q2.append(M)
         Q2 = np.stack(Q2)
     else:
-        Q2 = np.stack([_psd(rng, du) + 0.5 * np.eye(du) for _ in range(H)])
+        Q2 = np.stack([P._psd(rng, du) + 0.5 * np.eye(du) for _ in range(H)])
     return {"format": "jcco-problem/1", "name": f"audit {shape.name} seed {seed}", "horizon": H, "agents": n,
             "state_dim": dx, "obs_dims": dys, "control_dims": dus, "A": A.tolist(),
             "B": [P._blocks(B[h], cu, 1) for h in range(H)], "E": [P._blocks(E[h], cy, 0) for h in range(H)],
@@ -255,7 +251,6 @@ class Truth:
         full_row = self._rows.get(own.tobytes())
         self.full_ctrl = None if full_row is None else float(self.ctrl[full_row])
         self.no_ctrl = float(self.ctrl[self._rows[np.zeros(len(self.opts), np.int8).tobytes()]])
-        self.scale = max(abs(float(self.ctrl.max())), 1e-300)
         self.pareto = np.array([self.ctrl[self.el <= e].min() for e in range(self.E + 1)])
         zero = self.comm == 0.0
         self.J_inf = float(self.ctrl[zero].min())
@@ -338,7 +333,7 @@ class SeparableTruth:
         assert ref.baseline.get("structure") == "one_step_delay"
         self.ref = ref
         self.opts = R.problem_options(ref)
-        n, H = ref.agents, ref.horizon
+        H = ref.horizon
         self.price = R.prices(ref, self.opts).astype(float)
         dims = np.array([ref.obs_dims[i - 1] for (i, t, h) in self.opts])
         self.E = int(dims.sum())
@@ -372,7 +367,6 @@ class SeparableTruth:
             F = np.array([min(F[min(a, len(F) - 1)] + f[k - a] for a in range(max(0, k - len(f) + 1), k + 1))
                           for k in range(len(F) + len(f) - 1)])
         self.pareto = self.c0 + F
-        self.scale = abs(self.c0)
 
     def _masks(self, b):
         return [sum(int(b[k]) << j for j, k in enumerate(idx)) for idx in self.groups]
@@ -417,15 +411,9 @@ class Case(NamedTuple):
 _TRUTH_CACHE: Dict[str, Tuple] = {}
 
 
-def _load(d: dict):
-    p = P.write_and_load(d)
-    return p
-
-
 def _ctrl_of(d: dict, p):
     """(opts, bits, ctrl) of the problem file's matrices (prices do not matter), cached by the
     file's text without its prices."""
-    key = dict(d)
     key = {k: v for k, v in d.items() if k not in ("communication", "name")}
     h = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()
     hit = _TRUTH_CACHE.get(h)
@@ -442,7 +430,7 @@ def _ctrl_of(d: dict, p):
 def kind_prices(kind: str, rng, truth0: Truth) -> np.ndarray:
     """Per-agent prices (per element) of a kind, from the price-free brute force ``truth0``."""
     n = truth0.ref.agents
-    ctrl, el = truth0.ctrl, truth0.el
+    ctrl = truth0.ctrl
     gap = max(float(ctrl.max() - ctrl.min()), 1e-300)       # the value of sharing everything
     E = max(truth0.E, 1)
     cbar = float(np.mean(ctrl))
@@ -480,14 +468,14 @@ def make_case(shape: str, kind: str, seed: int, scale: float = 1.0) -> Case:
     price-free brute force at scale 1, then every cost times ``scale``."""
     sh = SHAPES[shape]
     d0 = shape_dict(sh, seed, ties=kind == "ties" and sh.symmetric, singular=kind == "singular")
-    p0 = _load(d0)
+    p0 = P.write_and_load(d0)
     opts, bits, ctrl = _ctrl_of(d0, p0)
     truth0 = Truth(p0, ctrl, opts, bits)
     alpha = kind_prices(kind, _rng("prices", shape, kind, seed), truth0)
     d = with_prices(d0, alpha)
     if scale != 1.0:
         d = scaled_dict(d, scale)
-    p = _load(d)
+    p = P.write_and_load(d)
     opts, bits, ctrl = _ctrl_of(d, p)
     truth = Truth(p, ctrl, opts, bits)
     info = jcco_jax.compile_structure(p)
@@ -501,7 +489,7 @@ def make_case(shape: str, kind: str, seed: int, scale: float = 1.0) -> Case:
 def case_from_dict(d: dict, shape="custom", kind="custom", seed=0, scale=1.0, separable=False) -> Case:
     """A case of a given problem object; ``separable``: the truth of :class:`SeparableTruth`
     (one-step delay past the brute force)."""
-    p = _load(d)
+    p = P.write_and_load(d)
     if separable:
         truth = SeparableTruth(p)
     else:
@@ -682,7 +670,7 @@ class _Checker:
                      f"{what}: the report proves {_fmt(sol.total_cost)}, the truth {_fmt(truth)}")
 
     # -- the frontier
-    def frontier(self, what: str, fr, exact_method: bool):
+    def frontier(self, what: str, fr):
         t = self.t
         E = t.E
         pts = list(fr.points)
@@ -862,7 +850,7 @@ def run_engine(audit: Audit, case: Case, engine: str, rng=None, json_too: bool =
             method, _, tl = arg.partition("-time")
             fr = jcco_jax.frontier(p, method=method, progress=False,
                                    time_limit=float(tl) if tl else (30.0 if method == "bounded" else None))
-            ck.frontier(engine, fr, method != "bounded")
+            ck.frontier(engine, fr)
             if json_too:
                 ck.frontier_json(engine, fr)
             out.append(("frontier", None, {"points": [(q.elements, q.control_cost) for q in fr.points],

@@ -101,7 +101,7 @@ def _paper(prices=None, scale=1.0):
 
 def _check_frontier(case, fr, engine):
     au = A.Audit()
-    A._Checker(au, case, engine).frontier(engine, fr, False)
+    A._Checker(au, case, engine).frontier(engine, fr)
     A._Checker(au, case, engine).frontier_json(engine, fr)
     return au
 
@@ -238,21 +238,21 @@ def test_the_checker_sees_planted_errors():
     assert "cost=schedule's" in props(lambda ck: ck.search("off", res._replace(best_control=res.best_control
                                                                                * (1 + 1e-7)), opt))
     fr = jcco_jax.frontier(c.problem, method="decomposition")
-    assert props(lambda ck: ck.frontier("true", fr, True)) == set()
+    assert props(lambda ck: ck.frontier("true", fr)) == set()
     assert len(fr.points) > 2 and len(fr.envelope) > 1
     missing = fr._replace(points=fr.points[:1] + fr.points[2:])
-    assert "exact=>frontier" in props(lambda ck: ck.frontier("missing point", missing, True))
+    assert "exact=>frontier" in props(lambda ck: ck.frontier("missing point", missing))
     a, b = fr.envelope[0], fr.envelope[1]
     merged = fr._replace(envelope=[a._replace(lambda_to=b.lambda_to)] + list(fr.envelope[2:]))
-    assert "proven=>optimal" in props(lambda ck: ck.frontier("past its breakpoint", merged, True))
+    assert "proven=>optimal" in props(lambda ck: ck.frontier("past its breakpoint", merged))
     last = fr.envelope[-1]
     assert t.J_inf < t.no_ctrl                              # agent 1 shares for free
     wrong = last._replace(control_cost=t.no_ctrl, communication_cost=0.0, bits=zero, lower=t.no_ctrl)
     assert {"proven=>optimal", "lower<=truth"} <= props(
-        lambda ck: ck.frontier("no sharing last", fr._replace(envelope=list(fr.envelope[:-1]) + [wrong]), True))
+        lambda ck: ck.frontier("no sharing last", fr._replace(envelope=list(fr.envelope[:-1]) + [wrong])))
     high = last._replace(lower=t.J(last.lambda_eval) * (1 + 1e-8))
     assert "lower<=truth" in props(
-        lambda ck: ck.frontier("high piece", fr._replace(envelope=list(fr.envelope[:-1]) + [high]), True))
+        lambda ck: ck.frontier("high piece", fr._replace(envelope=list(fr.envelope[:-1]) + [high])))
 
 
 def test_exhaustive_search_refuses_where_its_costs_lose_the_proof_s_digits():

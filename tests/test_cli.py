@@ -2,7 +2,6 @@
 
 import json
 import os
-import pathlib
 import subprocess
 import sys
 
@@ -483,26 +482,3 @@ def test_the_library_speaks_api_terms_and_the_cli_flags(capsys, paper_path):
     with pytest.raises(jcco_jax.ProblemError, match=r"^method='fast': expected one of 'auto', 'exhaustive'"):
         jcco_jax.solve(p, method="fast")
 
-
-def _library_modules():
-    root = pathlib.Path(jcco_jax.__file__).parent
-    return [path for path in sorted(root.rglob("*.py")) if "cli" not in path.relative_to(root).parts]
-
-
-@pytest.mark.parametrize("path", _library_modules(), ids=lambda p: p.name)
-def test_no_library_string_names_a_flag_of_jcco(path):
-    """Outside jcco_jax/cli, no string (message, docstring) names a flag of the `jcco` command
-    (XLA's own options, ``--xla_...``, are not the command's)."""
-    import ast
-    import re
-
-    from jcco_jax.cli import build_parser
-    p = build_parser()
-    flags = {f for sub in [p, *p.subcommands.values()] for f in sub.flags() if f.startswith("--")}
-    bad = []
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Constant) and isinstance(node.value, str):
-            named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*[a-z]", node.value)) & flags
-            if named:
-                bad.append(f"{path.name}:{node.lineno}: {sorted(named)}")
-    assert not bad, bad

@@ -29,11 +29,14 @@ def small_limit():
 
 
 def test_new_sizes_in_one_process_keep_programs_and_mappings_bounded(small_limit):
+    # start from empty caches, so that the sizes below compile again whatever ran before
+    programs.set_program_limit(1)
     programs.keep_room()
+    programs.set_program_limit(LIMIT)
     start = programs.stats()
     assert start.maps > 0 and start.max_maps > 0           # Linux: /proc is readable
     per_call, maps_seen = 0, []
-    sizes = [(n, H) for H in (2, 3, 4, 5, 6) for n in (2, 3)]  # ten sizes never solved before here
+    sizes = [(n, H) for H in (2, 3, 4, 5, 6) for n in (2, 3)]  # ten sizes, every one compiled afresh
     for k, (n, H) in enumerate(sizes):
         before = programs.stats().compiled
         sol = jcco_jax.solve(_problem(n, H, k), policy=False)

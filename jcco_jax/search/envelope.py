@@ -78,8 +78,11 @@ def pareto_points(elements, control, rtol: float = cert.TIE_RTOL) -> np.ndarray:
     than rtol of their magnitude); ties broken by the first index."""
     elements, control = np.asarray(elements), np.asarray(control)
     order = np.lexsort((np.arange(len(control)), control, elements))
+    # only the first (least control) of each element count can be kept: one look per count
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = elements[order][1:] != elements[order][:-1]
     keep, best = [], np.inf
-    for j in order:
+    for j in order[first]:
         if control[j] < best - cert.tie_tolerance(best, control[j], rtol=rtol):
             keep.append(int(j))
             best = control[j]

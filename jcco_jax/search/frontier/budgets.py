@@ -21,7 +21,7 @@ from ...schedule import schedule_count
 from ...structure import InfoStructure
 from ..result import Method, SearchResult
 from .exact import budget_optimum, end_costs
-from .preamble import Setup, enumerate_schedules, prepare, recost, stage_tables
+from .preamble import Setup, enumerate_schedules, preamble, recost, stage_tables
 from .pricing import bounded_limit, budget_bounded
 
 __all__ = ["budget_search"]
@@ -44,7 +44,7 @@ def budget_search(problem: Problem, *, budget: Optional[int] = None, budget_per_
     if budget is None and budget_per_step is None:
         raise ProblemError("budget_search: give budget= (elements in all) or budget_per_step= (elements per "
                            "step), or both; without either, solve() or frontier() answers")
-    setup = prepare(problem, method, info, check, budgets=True, budget=budget, budget_per_step=budget_per_step)
+    setup = preamble(problem, method, info, check, budgets=True, budget=budget, budget_per_step=budget_per_step)
     problem = setup.compiled
     K, caps = setup.budget, setup.caps
     tag = ", ".join(x for x in (None if K is None else f"budget {K}",

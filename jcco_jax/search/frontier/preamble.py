@@ -26,7 +26,7 @@ from ...prepared import Compiled, prepared
 from ..decomposition import stage_tables as decomposition_stage_tables
 from ..exhaustive import second_opinion
 
-__all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "prepare", "check_budget", "parse_budget_per_step",
+__all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "preamble", "check_budget", "parse_budget_per_step",
            "option_elements", "max_elements", "Tables", "stage_tables", "recost", "Enumeration", "enumerate_schedules"]
 
 FRONTIER_METHODS = ("auto", "exhaustive", "decomposition", "bounded")
@@ -123,7 +123,7 @@ class Setup(NamedTuple):
         return self.compiled.info
 
 
-def prepare(problem: Problem, method: str, info: Optional[InfoStructure], check: bool, *, budgets: bool = False,
+def preamble(problem: Problem, method: str, info: Optional[InfoStructure], check: bool, *, budgets: bool = False,
             budget=None, budget_per_step=None) -> Setup:
     """The preamble: conditions (``check``), structure, budgets parsed (``budgets``: a budget
     search), the method chosen (``auto`` resolved; refusals in one line)."""

@@ -15,7 +15,7 @@ from ...schedule import full_sharing_bits
 from ...structure import InfoStructure
 from ..envelope import Line, certified_envelope, hull_envelope, pareto_points
 from .exact import decomposition_oracle, end_costs, exact_points, frontier_costs
-from .preamble import Setup, enumerate_schedules, prepare, stage_tables
+from .preamble import Setup, enumerate_schedules, preamble, stage_tables
 from .pricing import frontier_bounded
 from .result import Frontier, FrontierPoint, finish
 
@@ -63,7 +63,7 @@ def frontier(problem: Problem, *, method: str = "auto", time_limit: Optional[flo
         >>> [round(piece.lambda_from, 4) for piece in f.envelope]
         [0.0, 0.3116, 0.4845, 1.0804, 1.2341]
     """
-    setup = prepare(problem, method, info, check)
+    setup = preamble(problem, method, info, check)
     problem = setup.compiled
     if setup.method == "bounded":
         return frontier_bounded(problem, setup, time_limit, progress)
@@ -104,7 +104,6 @@ def _frontier_decomposition(problem: Problem, setup: Setup) -> Frontier:
     fc = frontier_costs(T, E)             # refuses in one line where the DPs do not fit
     points = exact_points(T, setup, pareto_points(np.arange(E + 1), fc.costs), fc.costs, fc.rebuild)
     oracle, rightf = decomposition_oracle(T, setup.cost)
-    right = rightf()
     no_share, full = end_costs(T)
     if len({problem.problem.alpha[i - 1] for (i, t) in info.choice_obs}) == 1:
         # one price per element: comm = alpha el, the Pareto points hold every envelope line
@@ -112,6 +111,6 @@ def _frontier_decomposition(problem: Problem, setup: Setup) -> Frontier:
                                 for q in points])
         evals = 0
     else:
-        pieces, evals = certified_envelope(oracle, right)
+        pieces, evals = certified_envelope(oracle, rightf())
     return finish(points, pieces, method=setup.method, no_share=no_share, full=full, E=E, evaluations=evals,
                   t0=setup.t0)
