@@ -291,3 +291,46 @@ def test_the_rule_is_scale_free_and_says_null_where_json_cannot():
         b = certificate_json(lower, value)
         assert b["gap"] is None and b["proven_optimal"] is False
         dumps(b)                                     # valid JSON: no Infinity, no NaN
+
+
+def test_the_units_and_json_checks_see_planted_errors(monkeypatch):
+    """The audit's units check and its JSON checks are not vacuous: an answer in units x1e6
+    whose proof status flips, whose schedule costs other than s times the first's, or whose
+    bound is not s times the first's, and a JSON bound above the optimum or a JSON gap that
+    is not the printed numbers' gap, are each seen under their property; the true answers
+    pass."""
+    import jcco_jax.answers as answers
+    s = 1e6
+    base = _paper([0.0, 0.2])
+    d = json.loads(A.PAPER.read_text())
+    d["communication"] = {"cost_per_element": [0.0, 0.2]}
+    scaled = A.case_from_dict(A.scaled_dict(d, s), "paper", "planted", scale=s)
+
+    def units(b_rows):
+        au = A.Audit()
+        res = jcco_jax.solve(base.problem, method="decomposition", policy=False).search
+        a = [("solve", res.best_bits, res.best_total, res.lower_bound, res.proven_optimal)]
+        A.check_units(au, base, scaled, "planted", a, b_rows(res))
+        return {v.prop for v in au.violations}
+
+    assert units(lambda r: [("solve", r.best_bits, r.best_total * s, None, True)]) == set()
+    assert "units: same proof status" in units(lambda r: [("solve", r.best_bits, r.best_total * s, None, False)])
+    other = 1 - np.asarray(jcco_jax.solve(base.problem, policy=False).bits)
+    assert "units: same schedule cost" in units(lambda r: [("solve", other, r.best_total * s, None, True)])
+    assert "units: bound times s" in units(lambda r: [("solve", r.best_bits, r.best_total * s,
+                                                        0.99 * r.best_total * s, True)])
+    res = jcco_jax.solve(base.problem, method="decomposition", policy=False).search
+    opt = base.truth.opt()
+
+    def json_props():
+        au = A.Audit()
+        A._Checker(au, base, "planted").bound_json("json", res, opt)
+        return {v.prop for v in au.violations}
+
+    assert json_props() == set()
+    real = answers.bound_json
+    monkeypatch.setattr(answers, "bound_json", lambda r, total=None: {**real(r), "lower": opt * (1 + 1e-8)})
+    assert "json lower<=truth" in json_props()
+    monkeypatch.setattr(answers, "bound_json", lambda r, total=None: {**real(r), "lower": 0.99 * opt, "gap": 0.5,
+                                                                      "proven_optimal": False})
+    assert "json gap" in json_props()
