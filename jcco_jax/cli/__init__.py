@@ -53,11 +53,7 @@ def build_parser() -> Parser:
 
 def _run(args) -> int:
     from . import commands, frontier, stationary
-    from ..problem import load_problem
 
-    if getattr(args, "alpha", None) is not None and args.command != "experiment":
-        prices = parse_alpha(args.alpha)
-        args.load = lambda path: with_alpha(load_problem(path), prices)
     if getattr(args, "plot", None) and args.command != "solve":
         require_matplotlib()
     return {"solve": commands.run_solve, "check": commands.run_check, "relax": commands.run_relax,

@@ -2,13 +2,15 @@
 
 Wired into ``jcco`` (:func:`jcco_jax.cli.main`, which owns the error handling: one line on
 standard error, exit status 2 for a refused problem) by ``add_parser(subparsers)`` and
-``run(args)``.  The CLI hands ``run`` its loader as ``args.load`` (a path -> Problem that
-applies ``--alpha``, checked before any work, as is ``--plot``'s matplotlib).
+``run(args)``; ``--alpha`` is applied as in ``jcco solve`` (:func:`.commands.with_alpha`).
 """
 
 from __future__ import annotations
 
 import sys
+
+from .commands import parse_alpha, with_alpha
+from .parser import ALPHA_HELP
 
 __all__ = ["add_parser", "run"]
 
@@ -21,8 +23,7 @@ def add_parser(subparsers):
                     "phase grid, no-sharing and full-sharing averages (docs/stationary.md).")
     s.add_argument("problem", help="a jcco-problem/1 JSON file whose entries repeat with a period")
     s.add_argument("--json", action="store_true", help="print the jcco-stationary/1 answer on standard output")
-    s.add_argument("--alpha", metavar="A", help="price per shared observation element, overriding the file: one "
-                                                "number for every agent (0.1) or one per agent (0.1,0.2,0.3)")
+    s.add_argument("--alpha", metavar="A", help=ALPHA_HELP)
     s.add_argument("--plot", metavar="FILE", help="draw the periodic schedule (agent x phase) and the cost split "
                                                   "to this PNG (needs matplotlib: pip install '.[plot]')")
     s.add_argument("-o", "--output", help="also write the JSON answer to this file (whole or not at all)")
@@ -37,7 +38,8 @@ def run(args) -> int:
     from ..stationary.solve import solve_stationary
 
     plot = getattr(args, "plot", None)
-    problem = getattr(args, "load", load_problem)(args.problem)
+    prices = None if args.alpha is None else parse_alpha(args.alpha)     # a bad price before any work
+    problem = with_alpha(load_problem(args.problem), prices)
     res = solve_stationary(problem, prune=not getattr(args, "no_prune", False))
     text = None
     if args.json or args.output:
