@@ -10,8 +10,11 @@ module's ``time`` to run a search on a fake clock.
 
 from __future__ import annotations
 
+import numbers
 import time
 from typing import NamedTuple, Optional
+
+from ...errors import ProblemError
 
 __all__ = ["Clock", "now", "passed"]
 
@@ -36,7 +39,14 @@ class Clock(NamedTuple):
 
     @classmethod
     def started(cls, limit: Optional[float]) -> "Clock":
-        """A clock started now, its deadline the end of the limit."""
+        """A clock started now, its deadline the end of the limit.
+
+        Raises:
+            ProblemError: ``limit`` neither None nor a number of seconds > 0.
+        """
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Real)
+                                  or not limit > 0 or limit != limit):
+            raise ProblemError(f"time_limit={limit!r}: expected seconds > 0, or None for no limit")
         t0 = now()
         return cls(t0, limit, None if limit is None else t0 + limit)
 

@@ -28,7 +28,11 @@ MAX_PRICES = 64
 def bounded_limit(time_limit: Optional[float]) -> float:
     """The time limit in seconds (the bounded search's default where None)."""
     from ..bounded import DEFAULT_TIME_LIMIT
-    return DEFAULT_TIME_LIMIT if time_limit is None else float(time_limit)
+    from ..bounded.clock import Clock
+    if time_limit is None:
+        return DEFAULT_TIME_LIMIT
+    Clock.started(time_limit)                   # refuses a limit that is not seconds > 0
+    return float(time_limit)
 
 
 def bounded_call(problem: Compiled, alpha, time_limit, progress) -> Tuple[SearchResult, float]:
