@@ -665,16 +665,16 @@ def test_perspective_eigenvalue_floor_is_below_the_true_one():
 
 
 def test_a_time_limit_that_is_not_seconds_is_one_line(paper):
-    """time_limit <= 0, NaN or not a number: one ProblemError naming the argument, from the
+    """time_limit < 0, NaN or not a number: one ProblemError naming the argument, from the
     bounded search and from the frontier and budgets that run it (never a search that stops
     at once and prints its root bound); NumPy numbers > 0 are seconds."""
     from jcco_jax.search.frontier import budget_search
     calls = [lambda t: jcco_jax.bounded_search(paper, time_limit=t, progress=False),
              lambda t: jcco_jax.frontier(paper, method="bounded", time_limit=t, progress=False),
              lambda t: budget_search(paper, budget=1, method="bounded", time_limit=t)]
-    for bad in (0, -1.0, float("nan"), "60", True):
+    for bad in (-1e-9, -1.0, float("nan"), "60", True):
         for call in calls:
-            with pytest.raises(jcco_jax.ProblemError, match=r"^time_limit=.*: expected seconds > 0, or None"):
+            with pytest.raises(jcco_jax.ProblemError, match=r"^time_limit=.*: expected seconds >= 0 \(0: the setup's bound at once\), or None"):
                 call(bad)
     r, _ = jcco_jax.bounded_search(paper, time_limit=np.int64(30), progress=False)
     assert r.proven_optimal

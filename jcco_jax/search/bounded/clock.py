@@ -42,11 +42,12 @@ class Clock(NamedTuple):
         """A clock started now, its deadline the end of the limit.
 
         Raises:
-            ProblemError: ``limit`` neither None nor a number of seconds > 0.
+            ProblemError: ``limit`` neither None nor a number of seconds >= 0.
         """
         if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Real)
-                                  or not limit > 0 or limit != limit):
-            raise ProblemError(f"time_limit={limit!r}: expected seconds > 0, or None for no limit")
+                                  or not limit >= 0):
+            raise ProblemError(f"time_limit={limit!r}: expected seconds >= 0 (0: the setup's bound at once), "
+                               "or None for no limit")
         t0 = now()
         return cls(t0, limit, None if limit is None else t0 + limit)
 

@@ -31,7 +31,7 @@ def bounded_limit(time_limit: Optional[float]) -> float:
     from ..bounded.clock import Clock
     if time_limit is None:
         return DEFAULT_TIME_LIMIT
-    Clock.started(time_limit)                   # refuses a limit that is not seconds > 0
+    Clock.started(time_limit)                   # refuses a limit that is not seconds >= 0
     return float(time_limit)
 
 
