@@ -649,8 +649,8 @@ def frontier_report(info: InfoStructure, fr, name: str = "") -> str:
         return _cost_text(x, scale, w)
 
     every = all(p.proven_optimal for p in list(fr.points) + list(fr.envelope))
-    status = "exact" if fr.exact else ("bounded: every listed point and piece proven, the points not complete" if every
-                                       else "bounded: certified lower bounds, NOT all proven")
+    status = "exact" if fr.exact else ("every listed point and piece proven, the points not complete" if every
+                                       else "certified lower bounds, NOT all proven")
     searches = f"{fr.evaluations} bounded searches, " if fr.evaluations else ""
     lines = [f"jcco frontier: {name or '(unnamed problem)'}",
              f"  method {fr.method} ({status}); "

@@ -101,6 +101,7 @@ class Tree:
                     c.offer(self.value(c, chosen, deadline), chosen)
                 except DeadlineReached:
                     return
+                self.costed += 1
 
     def totals(self) -> Totals:
         return Totals(self.const + sum(c.best for c in self.comps),
@@ -180,6 +181,7 @@ class Tree:
             fI, fU = self.stage_values(c, c.base), self.stage_values(c, c.full)
             c.offer(sum(fI), 0)
             c.offer(sum(c.price) + sum(fU), (1 << c.K) - 1)
+            self.costed += 2
             root = c.root()
             heapq.heappush(c.heap, root._replace(bound=c.bound(0, fI, fU, c.base, c.full, 0.0), seq=next(self.seq)))
 
