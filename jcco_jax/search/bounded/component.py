@@ -99,11 +99,15 @@ class Component:
         or the perspective bound of the stage where ``persp`` (per split, per stage; -inf
         where none) has a larger one; the largest over the splits."""
         lb = -math.inf
-        for k in range(len(self.minlam)):
+        for k, tab in enumerate(self.minlam):          # the hot loop of the search: kept inline
+            col = tab[:, d]
             tot = alphaI
             for s in range(len(fI)):
-                v = self.stage_bound(k, d, s, fI[s], fU[s], I, U)
-                tot += v if persp is None or I[s] == U[s] else max(v, persp[k][s])
+                if I[s] == U[s]:
+                    tot += fI[s]
+                else:
+                    v = min(fI[s], fU[s] + col[s])
+                    tot += v if persp is None else max(v, persp[k][s])
             lb = max(lb, tot)
         return lb
 

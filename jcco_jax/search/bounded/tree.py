@@ -21,7 +21,7 @@ from ..result import StopReason
 from ..stage import DeadlineReached
 from .clock import now
 from .component import Component
-from .node import Child, Node
+from .node import Node
 from .settings import CHAIN_MAX
 from .variables import ones
 
@@ -319,18 +319,16 @@ class Tree:
         self.oracle.ensure(req, deadline)
         self.nodes += len(popped)
         self.costed += 2 * len(children)
+        get, tol, seq = self.oracle.get, self.tol, self.seq     # the search's innermost loop: locals
         for c, kid, parent_bound, pk in children:
-            self._push(c, kid, parent_bound, pk)
-
-    def _push(self, c: Component, kid: Child, parent_bound: float, pk) -> None:
-        fI = self.stage_values(c, kid.shared)
-        c.offer(kid.price + sum(fI), kid.chosen)
-        if kid.depth == c.K or kid.shared == kid.upper:
-            return
-        fU = self.stage_values(c, kid.upper)
-        rest = ((1 << c.K) - 1) ^ ((1 << kid.depth) - 1)
-        c.offer(kid.price + sum(c.price[kid.depth:]) + sum(fU), kid.chosen | rest)
-        lb = max(c.bound(kid.depth, fI, fU, kid.shared, kid.upper, kid.price), parent_bound)
-        if lb < c.best - self.tol:
-            heapq.heappush(c.heap, Node(lb, next(self.seq), kid.depth, kid.shared, kid.upper, kid.price, kid.chosen,
-                                        False, pk, kid.width))
+            I, U, depth = kid.shared, kid.upper, kid.depth
+            fI = [get(h, m) for h, m in zip(c.stages, I)]
+            c.offer(kid.price + sum(fI), kid.chosen)
+            if depth == c.K or I == U:
+                continue
+            fU = [get(h, m) for h, m in zip(c.stages, U)]
+            rest = ((1 << c.K) - 1) ^ ((1 << depth) - 1)
+            c.offer(kid.price + sum(c.price[depth:]) + sum(fU), kid.chosen | rest)
+            lb = max(c.bound(depth, fI, fU, I, U, kid.price), parent_bound)   # a child's schedules are its parent's
+            if lb < c.best - tol:
+                heapq.heappush(c.heap, Node(lb, next(seq), depth, I, U, kid.price, kid.chosen, False, pk, kid.width))
