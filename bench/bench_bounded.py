@@ -54,6 +54,20 @@ RANDOM_FAMILIES = {
 }
 
 
+#: the next scale (60 s limit, a 2-core CPU): one-step delay proven at n = 300, H = 4 and
+#: n = 100, H = 10, d_x = 4; the rest proven or within 0.01 %
+SCALE_FAMILIES = {
+    "osd-n300-H4": dict(structure="one_step_delay", n=300, H=4),
+    "osd-n100-H10-dx4": dict(structure="one_step_delay", n=100, H=10, dx=4),
+    "osd-n1000-H2": dict(structure="one_step_delay", n=1000, H=2),
+    "sc-n60-d6-H12": dict(structure="single_controller", n=60, H=12, delay=6),
+    "sc-n12-d4-H60": dict(structure="single_controller", n=12, H=60, delay=4),
+    "tb-n16-H48": dict(structure="turn_based", n=16, H=48),
+    "tb-n12-H36-dx2": dict(structure="turn_based", n=12, H=36, dx=2),
+}
+FAMILY_SETS = {"random": RANDOM_FAMILIES, "scale": SCALE_FAMILIES}
+
+
 def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int = 2, dx=None, price=None):
     """A random instance unlike the bench's: A with off-diagonal coupling (spectral radius
     drawn in 0.8..1.1), d_x drawn in 1..3 unless given, B, E normal (B zero where the
@@ -94,14 +108,18 @@ def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int
 
 
 def random_family(name: str, count: int, seed: int, time_limit: float, price=None, dx=None) -> None:
-    """One family's instances (in this process) and its summary line."""
+    """One family's instances (in this process) and its summary line; the time is the
+    call's wall time (preparation and compilation included), the limit's measure."""
     gaps, times, proven = [], [], 0
+    families = {**RANDOM_FAMILIES, **SCALE_FAMILIES}
     for k in range(count):
-        kw = dict(RANDOM_FAMILIES[name], price=price)
+        kw = dict(families[name], price=price)
         if dx is not None:
             kw["dx"] = dx
         p = random_family_instance(seed + k, **kw)
+        t0 = time.perf_counter()
         r, st = bounded_search(p, time_limit=time_limit, progress=False)
+        r = r._replace(seconds=time.perf_counter() - t0)
         gap = relative_gap(r.lower_bound, r.best_total)        # the certified gap, proven or not
         gaps.append(gap)
         times.append(r.seconds)
@@ -124,13 +142,14 @@ def main():
     ap.add_argument("--random", type=int, default=0, metavar="N", help="N random instances per family")
     ap.add_argument("--price", type=float, default=None, help="random instances: one price for every agent")
     ap.add_argument("--dx", type=int, default=None, help="random instances: the state's dimension")
+    ap.add_argument("--set", default="random", choices=sorted(FAMILY_SETS), help="which families --random runs")
     ap.add_argument("--family", default=None, help=argparse.SUPPRESS)    # one family, in this process
     a = ap.parse_args()
     if a.family:
         random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx)
         return
     if a.random:
-        for name in RANDOM_FAMILIES:
+        for name in FAMILY_SETS[a.set]:
             if a.only and name not in a.only:
                 continue
             extra = (["--price", str(a.price)] if a.price is not None else []) + \
