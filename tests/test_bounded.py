@@ -113,6 +113,62 @@ def _early_stops_bound_the_optimum(p, info, opt):
             assert r.proven_optimal or r.best_total - r.lower_bound <= 0.05 * r.best_total
 
 
+def _force_small(monkeypatch):
+    """The stage oracle's small problems at every size (by default only where Z_h has at
+    least 128 components, docs/bounded.md, "Stage values of one-stage searches")."""
+    from jcco_jax.search import stage
+    monkeypatch.setattr(stage, "REDUCED_MIN", 2)
+    monkeypatch.setattr(stage, "REDUCED_SHARE", 100.0)
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
+    """The oracle's small problems, forced on at these sizes, against the decomposition's
+    tables (another code path and conditioning order): every set between a random base and
+    base + var of every stage from its reduced problem (Sigma_h conditioned on the base once,
+    restricted to the state, the free columns and var's components; every (base, var) where
+    an observation is noise-free), every set from Sigma_h
+    restricted to what it shares (the sparse path), to 1e-12; and the precision estimates
+    (ranking only) of the sets sharing all but one or two slots to 1e-9, left out where
+    Sigma_h is singular (noise-free observations)."""
+    _force_small(monkeypatch)
+    p = _case(rng, kw, 0.1)
+    info = jcco_jax.compile_structure(p)
+    const, data = stage_data(p, info)
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = lqr_riccati(params)
+    f = np.asarray(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[1])
+    scale = np.max(np.abs(f))
+    m = max_slots(info)
+    for h in range(info.horizon):
+        k = len(info.slots[h + 1])
+        full = (1 << k) - 1
+        specs = [(v, b) for v in range(1 << k) for b in range(1 << k) if not b & v] if kw.get("singular") else \
+            [(v, int(rng.integers(0, 1 << k)) & ~v) for v in rng.integers(0, 1 << k, 3).tolist()]
+        for var, base in specs:           # singular: every (var, base), a slot known from others on either side
+            sets = [base | t for t in range(1 << k) if not t & ~var]
+            oracle = StageOracle(data, m)
+            oracle.view({h: (base, var)}).ensure([(h, x) for x in sets])
+            assert oracle._reduced and all(r is not None for r in oracle._reduced.values())
+            got = np.array([oracle.get(h, x) for x in sets])
+            np.testing.assert_allclose(got, f[h, sets], rtol=0, atol=1e-12 * scale)
+        sparse = StageOracle(data, m)
+        got = sparse.values([(h, x) for x in range(1 << k)])
+        assert not sparse._reduced and sparse.evaluations == 1 << k
+        np.testing.assert_allclose(got, f[h, : 1 << k], rtol=0, atol=1e-12 * scale)
+        near = [full] + [full & ~(1 << b) for b in range(k)] + [full & ~(3 << b) for b in range(k - 1)]
+        est = StageOracle(data, m).estimates([(h, x) for x in near])
+        if kw.get("singular"):
+            continue
+        assert len(est) == len(near)
+        for x in near:
+            assert abs(est[(h, x)] - f[h, x]) <= 1e-9 * scale, (h, x)
+    if kw.get("singular"):              # a noise-free observation: its Sigma_h is not positive definite
+        est = StageOracle(data, m).estimates([(h, (1 << len(info.slots[h + 1])) - 1) for h in range(info.horizon)])
+        assert len(est) < info.horizon
+
+
 def test_stage_values_never_rise_with_sharing(rng):
     """Monotonicity (docs/bounded.md), on random chains of subsets of a problem with more
     slots than the tables are built for in the tests (m = 12)."""

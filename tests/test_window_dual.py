@@ -22,7 +22,7 @@ from jcco_jax.search import bounded, lagrangian as lag
 from jcco_jax.search.bounded import Settings, bounded_search, window_dual
 from jcco_jax.search.bounded import dual as bdual, phases as bphases
 from jcco_jax.search.bounded.setup import setup as bsetup
-from test_bounded import NODE_CASES, _case, _exact_tables
+from test_bounded import NODE_CASES, _case, _exact_tables, _force_small
 
 CASES = NODE_CASES[1:] + [dict(structure="single_controller", n=3, H=6, delay=4),
                           dict(structure="turn_based", n=3, H=5, dx=2)]
@@ -300,7 +300,7 @@ def _tree_parts(p, info, split):
     windows = [lag.Window(v.price, v.stages, v.bits, x > 0) for v, x in zip(variables, shares)]
     solve = bdual.stage_solver(s, 64, [0], bounded.DUAL_STAGE_NODES)
 
-    def values(items):
+    def values(items, stages=None):
         oracle.ensure(items)
         return [oracle.get(h, m) for h, m in items]
 
@@ -380,6 +380,30 @@ def test_dual_tree_proves_the_optimum_after_a_short_dual(kw, rng, monkeypatch):
 
 
 
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_small_problems_and_the_relaxations_iteration_keep_the_proofs(kw, rng, monkeypatch):
+    """With the stage oracle's small problems forced on (the one-stage searches' values from
+    their reduced problems, the support's and the dual tree's estimates from the precision),
+    the search proves the decomposition's optimum.  The window dual's first iteration is the
+    own-time relaxation's searches (docs/bounded.md): with one iteration the dual's bound is
+    the relaxation's exactly, at most L at the own-time split (enumerated from the tables)
+    and within the stages' tolerances of it (a term 1 % high fails)."""
+    _force_small(monkeypatch)
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    f, const = _exact_tables(p, info), _const(p, info)
+    price = np.asarray(info.layout.option_cost)
+    own = _enumerated(info, f, const, {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=1))
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert own - 1e-9 * abs(opt) <= st.relaxation_bound <= own + 1e-12 * abs(opt)
+    if st.dual_iterations:
+        assert st.dual_iterations == 1 and st.window_bound == st.relaxation_bound, (st.window_bound, own)
+
+
 def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
     """On a problem whose one-iteration dual leaves a gap, the tree expands nodes and its
     bound is above the dual's (a tree that did nothing fails here)."""
@@ -426,7 +450,7 @@ def test_dual_tree_stopped_anywhere_keeps_a_proof(rng):
                          target=(info.horizon + 1) * tol)
         assert root - 1e-9 * abs(opt) <= got.bound <= opt + 1e-9 * abs(opt), (k, got, root, opt)
         assert not got.closed or k >= len(calls)
-    got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, lambda items: None,
+    got = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, lambda items, stages=None: None,
                      target=(info.horizon + 1) * tol)
     assert got.nodes == 0 and abs(got.bound - root) <= 1e-9 * abs(opt)
 

@@ -132,17 +132,18 @@ def stage_values_lattice(Sigma_base, ridx, sidx, s_on, Lam, K, fr, fcR, fon, rto
 
 
 def stage_value(Sig: Float[Arr, "r r"], Lam: Float[Arr, "du du"], K: Float[Arr, "du dx"], fr: Int[Arr, "nq"],
-                fc: Int[Arr, "nq"], fon: Float[Arr, "nq"], rtol: float = RTOL) -> Float[Arr, ""]:
+                fc: Int[Arr, "nq"], fon: Float[Arr, "nq"], rtol: float = RTOL, unroll=None) -> Float[Arr, ""]:
     """f = min over block-diagonal F of E||K e_x + F e_p||^2_Lambda for e ~ N(0, Sig): a scalar.
 
     Sig: (r, r) covariance whose first dx components are e_x; fr, fc, fon: (n_q,) the free
-    entries F[fr, fc] (fc indexes Sig); Lam: (du, du); K: (du, dx).
+    entries F[fr, fc] (fc indexes Sig); Lam: (du, du); K: (du, dx).  ``unroll``: that of
+    :func:`~jcco_jax._numerics.psd_solve` (the same value; only the compilation differs).
     """
     dx = K.shape[1]
     LK = Lam @ K
     Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
     bq = jnp.sum(LK[fr] * Sig[:dx, fc].T, axis=1) * fon
-    f = psd_solve(Hq, -bq, rtol)
+    f = psd_solve(Hq, -bq, rtol, unroll)
     return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
 
 

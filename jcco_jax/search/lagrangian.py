@@ -237,7 +237,7 @@ def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: flo
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
            deadline: Optional[float] = None, target: float = 0.0, max_iterations: int = MAX_ITERATIONS,
            on_sets: Optional[Callable[[List[int], float], None]] = None, split=None,
-           progress: Optional[Tuple[int, float]] = None) -> DualResult:
+           progress: Optional[Tuple[int, float]] = None, first: Optional[NodeValue] = None) -> DualResult:
     """Projected subgradient ascent on L from ``split`` (default: each price at its own time,
     the own-time relaxation).  ``upper()`` is the best schedule's cost (the Polyak target);
     stops once L >= upper() - target, when the steps have shrunk 1000-fold without a better
@@ -246,13 +246,19 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     schedules) and the best bound so far.  ``progress`` = (k, fraction): also stop once the
     last k iterations raised the bound by less than that fraction of the best schedule's
     cost (now) less the bound k iterations ago (``stalled`` in the result: the bound's rise
-    has slowed; never while there is no finite schedule cost)."""
+    has slowed; never while there is no finite schedule cost).  ``first``: L at the starting
+    split where the caller has it (a :class:`NodeValue` whose terms are proven lower bounds
+    of the stages' minima there, e.g. the own-time relaxation's searches): the first
+    iteration takes it instead of solving the stages again."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0, 0)
     it, sets, history, stalled = 0, None, [], False
     while it < max_iterations:
-        got = dual_value(windows, lam, H, const, solve, sets, deadline)    # warm: the last minimisers
+        if it == 0 and first is not None:
+            got = first
+        else:
+            got = dual_value(windows, lam, H, const, solve, sets, deadline)    # warm: the last minimisers
         if got is None:
             break
         it += 1
@@ -294,16 +300,23 @@ def _stage_terms(windows, split, H):
     return at
 
 
-def _node_stage(at_h, h, IN, OUT, solve, warm, deadline):
-    """Stage h's term at the node (IN shared, OUT never shared): the free observations'
-    slots priced at their shares, IN's and unpriced ones shared free, OUT's excluded.
-    Returns ``solve``'s (lower bound, best value, minimiser's bits, closed)."""
+def _node_prices(at_h, IN, OUT):
+    """Stage h at the node (IN shared, OUT never shared): ({slot bit: share} of the free
+    observations priced above 0, the bits of OUT's slots)."""
     prices, exclude = {}, 0
     for b, (j, x) in at_h.items():
         if j in OUT:
             exclude |= 1 << b
         elif j not in IN and x > 0:
             prices[b] = x
+    return prices, exclude
+
+
+def _node_stage(at_h, h, IN, OUT, solve, warm, deadline):
+    """Stage h's term at the node (IN shared, OUT never shared): the free observations'
+    slots priced at their shares, IN's and unpriced ones shared free, OUT's excluded.
+    Returns ``solve``'s (lower bound, best value, minimiser's bits, closed)."""
+    prices, exclude = _node_prices(at_h, IN, OUT)
     return solve(h, prices, warm, deadline, exclude=exclude)
 
 
@@ -330,14 +343,16 @@ def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=
     return NodeValue(const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_)
 
 
-def _inconsistent(windows, split, IN, OUT, sets, values, cap):
+def _inconsistent(windows, split, IN, OUT, sets, values, cap, at=None):
     """Free observations whose slot the stages' minimisers share at some stage of the window
     and not at another, scored by the product of their children's estimated rises (each at
     most ``cap``): a child's stage term is at most the parent's minimiser with the slot
     flipped, so the "share" child rises at most sum over the stages not sharing it of
     lambda + f(S + b) - f(S), the "never" child at most sum over those sharing it of
-    f(S - b) - f(S) - lambda.  ``values(items)`` gives f_h at (h, bits) pairs (None: the
-    deadline).  Returns [(score, j)], best first, or None."""
+    f(S - b) - f(S) - lambda.  ``values(items, stages)`` gives f_h at (h, bits) pairs (None:
+    the deadline); ``stages`` ({h: (excluded bits, priced bits)} at the node, from ``at``,
+    the split's :func:`_stage_terms`; None without it) says which sets the node's stage
+    searches range over.  Returns [(score, j)], best first, or None."""
     cand, items = [], []
     for j, (w, lam) in enumerate(zip(windows, split)):
         if j in IN or j in OUT:
@@ -348,7 +363,14 @@ def _inconsistent(windows, split, IN, OUT, sets, values, cap):
             items += [(h, sets[h]) for h in w.stages] + [(h, sets[h] ^ (1 << b)) for h, b in zip(w.stages, w.bits)]
     if not cand:
         return []
-    got = values(items)
+    stages = None
+    if at is not None:
+        stages = {}
+        for h, _ in items:
+            if h not in stages:
+                prices, exclude = _node_prices(at[h], IN, OUT)
+                stages[h] = (exclude, sum(1 << b for b in prices))
+    got = values(items, stages)
     if got is None:
         return None
     f = dict(zip(items, got))
@@ -458,7 +480,8 @@ def _expand(tree: _Tree, node: _Node, upper, target, values, on_node, candidates
         on_node(node.IN, node.OUT, node.sets, L)
         if L >= upper() - target:     # its schedule (or another) was the better one
             return (), None
-    cands = _inconsistent(tree.windows, tree.split, node.IN, node.OUT, node.sets, values, max(ub - target - L, 0.0))
+    cands = _inconsistent(tree.windows, tree.split, node.IN, node.OUT, node.sets, values, max(ub - target - L, 0.0),
+                          tree.at)
     if cands is None:
         return None
     if not cands:                     # consistent (or every observation fixed): branch on a free one
@@ -471,15 +494,16 @@ def _expand(tree: _Tree, node: _Node, upper, target, values, on_node, candidates
 
 
 def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageSolve, upper: Callable[[], float],
-           values: Callable[[List[Tuple[int, int]]], Optional[List[float]]],
+           values: Callable[..., Optional[List[float]]],
            deadline: Optional[float] = None, target: float = 0.0,
            on_node: Optional[Callable[[frozenset, frozenset, List[int], float], None]] = None,
            candidates: int = BRANCH_CANDIDATES, root=None, max_nodes: Optional[int] = None) -> BranchResult:
     """Best-first branch and bound on the dual at a fixed split (docs/bounded.md, "The dual
     tree").  A node shares the observations IN and never OUT; its bound is
     :func:`node_value`.  The node is split on an observation its stages' minimisers treat
-    inconsistently (``values(items)``: the stage values f_h at (h, bits), None past the
-    deadline): of the first ``candidates`` by the product of their children's estimated
+    inconsistently (``values(items, stages)``: the stage values f_h at (h, bits), None past
+    the deadline; ``stages``: {h: (excluded bits, priced bits)} at the node, a hint for how
+    to compute them): of the first ``candidates`` by the product of their children's estimated
     rises (:func:`_inconsistent`), both children are computed and the one whose children's
     rises have the largest product is taken, a pruned child's rise counted up to the prune
     level (strong branching).  A child re-solves only the stages of the observation's

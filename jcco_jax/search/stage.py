@@ -83,11 +83,13 @@ def _component_mask(data: StageData, h, mask):
     return jnp.zeros(n, on.dtype).at[data.comp[h].reshape(-1)].max(on)
 
 
-def condition(S, comps, on, rtol: float = RTOL):
+def condition(S, comps, on, rtol: float = RTOL, d0=None):
     """S (n, n) conditioned on its components comps (q,) where on (q,) is 1, one scalar at a
     time (a pivot below ``rtol`` of its starting variance is skipped: already known, exact
-    for singular covariances); symmetric."""
-    d0 = jnp.diagonal(S)
+    for singular covariances); symmetric.  ``d0`` (n,): the starting variances (default S's
+    diagonal; a matrix already conditioned on other components passes the variances it
+    started from, so that the skip rule is the one-pass rule)."""
+    d0 = jnp.diagonal(S) if d0 is None else d0
 
     def body(q, S):
         k = comps[q]
@@ -113,11 +115,18 @@ def mask_bits(masks: Sequence[int], m: int) -> np.ndarray:
     return arr[:, :m].astype(np.float64)
 
 
+def _unroll(data: StageData) -> bool:
+    """Whether the oracle's programs unroll the stage problem's elimination: only for at most
+    8 free entries (16 unrolled took 4.3-4.7 s to compile on a 2-core CPU, 1.6-1.9 s rolled,
+    the same run time)."""
+    return data.fr.shape[-1] <= 8
+
+
 def _stage_value_at(data: StageData, h, mask, rtol: float = RTOL):
     """f_h(mask): Sigma_h conditioned on the shared slots (:func:`conditioned_sigma`), then
     the stage problem solved (psd_solve)."""
     C = conditioned_sigma(data, h, mask, rtol)
-    return stage_value(C, data.Lam[h], data.K[h], data.fr[h], data.fc[h], data.fon[h], rtol)
+    return stage_value(C, data.Lam[h], data.K[h], data.fr[h], data.fc[h], data.fon[h], rtol, _unroll(data))
 
 
 def stage_values(data: StageData, h, mask):
@@ -127,6 +136,110 @@ def stage_values(data: StageData, h, mask):
 
 
 _stage_values = jax.jit(stage_values)
+
+
+def _reduced_value(data: StageData, h, C, d0, pos, on, fcR, rtol: float = RTOL):
+    """f_h from a reduced covariance: C (r, r) is Sigma_h conditioned on a fixed slot set
+    G, restricted to the state, the free columns and the components of the variable slots;
+    d0 (r,) Sigma_h's variances there; the variable components at positions pos (q,) are
+    conditioned on where on (q,) is 1; fcR (n_q,) the free columns' positions in C."""
+    S = condition(C, pos, on, rtol, d0=d0)
+    return stage_value(S, data.Lam[h], data.K[h], data.fr[h], fcR, data.fon[h], rtol, _unroll(data))
+
+
+@jax.jit
+def _precision(S):
+    """inv(S) for S (n, n) positive definite, by its Cholesky factor (NaN where S is not)."""
+    n = S.shape[0]
+    L = jnp.linalg.cholesky(S)
+    Li = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=S.dtype), lower=True)
+    return Li.T @ Li
+
+
+#: Components left unshared at most in a set :meth:`StageOracle.estimates` computes.
+_ESTIMATE_MAX = 64
+
+
+def _ones(x: int):
+    """The positions of the set bits of ``x``, lowest first."""
+    while x:
+        low = x & -x
+        yield low.bit_length() - 1
+        x ^= low
+
+
+_conditioned_batch = jax.jit(jax.vmap(conditioned_sigma, in_axes=(None, 0, 0)))
+_reduced_values = jax.jit(jax.vmap(_reduced_value, in_axes=(None, 0, 0, 0, 0, 0, 0)))
+
+
+#: The small problems' least padded size (each size is another compilation), and the
+#: largest share of Z_h's components they may keep (past it the one-pass program is used).
+REDUCED_MIN = 64
+REDUCED_SHARE = 0.5
+
+
+def _reduced_size(r: int) -> int:
+    """The reduced covariances' padded size for r components: a power of two, at least
+    :data:`REDUCED_MIN`."""
+    return max(REDUCED_MIN, 1 << max(0, int(r - 1).bit_length()))
+
+
+def _smaller(r: int, n: int) -> bool:
+    """Whether a small problem of padded size r pays against Z_h's n components."""
+    return r <= REDUCED_SHARE * n
+
+
+class _Reduced:
+    """One stage's reduced problem (docs/bounded.md, "Stage values of one-stage searches"):
+    stage h with the slots ``base`` shared and the slots ``var`` variable.  ``idx``: the
+    components kept (the state, the free columns, the variable slots' components; n pads),
+    ``pos``/``bit``: per variable component its position in ``idx`` and its slot bit
+    (padding: position 0, bit -1), ``fcR``: the free columns' positions; ``C`` (r, r) is
+    Sigma_h conditioned on base there (None until computed)."""
+
+    __slots__ = ("h", "base", "var", "idx", "d0", "pos", "bit", "fcR", "C", "full")
+
+    def __init__(self, data_np, h: int, base: int, var: int, n: int, dx: int):
+        comp, comp_on, fc, fon, diag = (x[h] for x in data_np)
+        keep = list(range(dx))
+        at = {k: k for k in keep}
+        for c, o in zip(fc, fon):
+            if o > 0 and int(c) not in at:
+                at[int(c)] = len(keep)
+                keep.append(int(c))
+        pos, bit = [], []
+        b, rest = 0, var
+        while rest:
+            if rest & 1:
+                for k, o in zip(comp[b], comp_on[b]):
+                    if o > 0:
+                        if int(k) not in at:
+                            at[int(k)] = len(keep)
+                            keep.append(int(k))
+                        pos.append(at[int(k)])
+                        bit.append(b)
+            rest >>= 1
+            b += 1
+        r = _reduced_size(max(len(keep), len(pos)))
+        self.h, self.base, self.var = h, base, var
+        self.idx = np.array(keep + [n] * (r - len(keep)), np.int64)
+        self.d0 = np.concatenate([diag[keep], np.zeros(r - len(keep))])
+        self.pos = np.array(pos + [0] * (r - len(pos)), np.int64)
+        self.bit = np.array(bit + [-1] * (r - len(pos)), np.int64)
+        self.fcR = np.array([at[int(c)] if o > 0 else 0 for c, o in zip(fc, fon)], np.int64)
+        self.C = None
+        self.full = False                     # every variable component conditioned on (a sparse set)
+
+    @property
+    def r(self) -> int:
+        return len(self.idx)
+
+    def on(self, sigmas: Sequence[int], m: int) -> np.ndarray:
+        """Per set sigma (base <= sigma <= base + var), 0/1 over the variable components."""
+        if self.full:
+            return np.broadcast_to((self.bit >= 0).astype(np.float64), (len(sigmas), len(self.bit)))
+        bits = mask_bits(sigmas, m + 1)                 # column m: 0, for the padding's bit -1
+        return bits[:, self.bit]
 
 
 _SIZES = (16, 256)
@@ -150,6 +263,13 @@ def batch_sizes(data: StageData) -> Tuple[int, ...]:
     per_item = 8 * (n * n + nq * nq)
     cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
     return tuple(sorted({min(s, cap) for s in _SIZES}))
+
+
+#: Reduced problems (:meth:`StageOracle.view`) an oracle keeps at most (oldest dropped first).
+_MAX_RECORDS = 1024
+#: The reduced program's one batch size on the CPU (a batch of 64 at r = 64 takes about
+#: 0.6 ms, one of 256 about 3 ms: the cost per value is flat from 64 on).
+_REDUCED_CPU_SIZE = 64
 
 
 class DeadlineReached(Exception):
@@ -176,6 +296,22 @@ class StageOracle:
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
         self._shapes = tuple(x.shape for x in data)
         self.sizes = batch_sizes(data)
+        self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
+        self._reduced_seconds: Dict[tuple, Dict[int, float]] = {}    # (program, r) -> {size: run time}
+        self._np = None
+        self._small = None
+        self._sig = None
+        self._precision: Dict[int, Optional[tuple]] = {}    # h -> (J_h, slots, first, layout) or None
+        #: small problems where they are smaller (reduced records and sparse sets); False:
+        #: every value by the one-pass program (the tests' reference)
+        self.small = True
+
+    def _data_np(self):
+        if self._np is None:
+            d = self.data
+            self._np = (np.asarray(d.comp), np.asarray(d.comp_on), np.asarray(d.fc), np.asarray(d.fon),
+                        np.asarray(jnp.diagonal(d.Sigma, axis1=-2, axis2=-1)))
+        return self._np
 
     def _compiled(self, size: int) -> bool:
         return (size, self._shapes) in _COMPILED
@@ -194,53 +330,306 @@ class StageOracle:
         """Whether every (h, sigma) is in the memo."""
         return all(it in self.cache for it in items)
 
-    def _size(self, n: int, deadline: Optional[float]) -> int:
+    def _size(self, n: int, deadline: Optional[float], sizes=None, key=None) -> int:
         """The batch size for n pending values: the smallest that holds them, unless it is not
-        compiled yet and compiling it would pass the deadline (then a compiled one)."""
-        sizes = self.sizes
-        want = next(s for s in sizes if s >= n) if n <= sizes[-1] else sizes[-1]
+        compiled yet and compiling it would pass the deadline (then a compiled one).
+        ``sizes``/``key(size)``: another program's sizes and compile key (default: this
+        oracle's)."""
+        sizes = self.sizes if sizes is None else sizes
+        compiled = (lambda z: self._compiled(z)) if key is None else (lambda z: key(z) in _COMPILED)
+        want = next(z for z in sizes if z >= n) if n <= sizes[-1] else sizes[-1]
         compile_s = self._compile_seconds()
-        if deadline is None or self._compiled(want) or compile_s is None:
+        if deadline is None or compiled(want) or compile_s is None:
             return want
         if deadline - time.perf_counter() > 1.5 * compile_s:
             return want
-        done = [s for s in sizes if self._compiled(s)]
-        fits = [s for s in done if s >= n]
+        done = [z for z in sizes if compiled(z)]
+        fits = [z for z in done if z >= n]
         return min(fits) if fits else (max(done) if done else want)
 
-    def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
-               strict: bool = True) -> None:
-        """Compute every (h, sigma) not yet known (h 0-based); with ``deadline`` (a
-        time.perf_counter() value) raise :class:`DeadlineReached` rather than start a batch
-        that would end after it (``strict=False``: compute them all, in sizes already
-        compiled once the deadline is near)."""
-        todo = list({it for it in items if it not in self.cache})
+    def _batches(self, todo: list, deadline, strict: bool, sizes, key, seconds: Dict, run, store: bool = True) -> None:
+        """Compute ``todo`` in padded batches: ``run(part, size)`` gives the values of a batch
+        (``key(size)``: its compile key in :data:`_COMPILED`, ``seconds``: its run times by
+        size), keeping to ``deadline`` as :meth:`ensure` does; ``store``: the values are
+        stage values (counted, and kept in the memo)."""
         lo = 0
         while lo < len(todo):
-            size = self._size(len(todo) - lo, deadline)
+            size = self._size(len(todo) - lo, deadline, sizes, key)
             if strict and deadline is not None \
-                    and time.perf_counter() + self.run_seconds.get(size, 0.0) > deadline:
+                    and time.perf_counter() + seconds.get(size, 0.0) > deadline:
                 raise DeadlineReached()
             part = todo[lo: lo + size]
             lo += len(part)
-            hs = np.zeros(size, np.int64)
-            hs[: len(part)] = [h for h, _ in part]
-            masks = np.zeros((size, self.m))
-            masks[: len(part)] = self._bits([s for _, s in part])
             t0 = time.perf_counter()
-            vals = np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+            vals = run(part, size)
             dt = time.perf_counter() - t0
-            if not self._compiled(size):
-                _COMPILED[(size, self._shapes)] = dt
+            if key(size) not in _COMPILED:
+                _COMPILED[key(size)] = dt
                 # the first call compiles: until a run is timed, scale another size's time
-                known = [(k, t) for k, t in self.run_seconds.items() if t > 0]
-                self.run_seconds[size] = known[0][1] * size / known[0][0] if known else 0.0
+                known = [(k, t) for k, t in seconds.items() if t > 0]
+                seconds[size] = known[0][1] * size / known[0][0] if known else 0.0
             else:
-                self.run_seconds[size] = max(dt, 0.5 * self.run_seconds.get(size, 0.0))
-            self.evaluations += len(part)
-            for it, v in zip(part, vals):
-                self.cache[it] = float(v)
+                seconds[size] = max(dt, 0.5 * seconds.get(size, 0.0))
+            if store:
+                self.evaluations += len(part)
+                for it, v in zip(part, vals):
+                    self.cache[it] = float(v)
+
+    def _run(self, part, size):
+        hs = np.zeros(size, np.int64)
+        hs[: len(part)] = [h for h, _ in part]
+        masks = np.zeros((size, self.m))
+        masks[: len(part)] = self._bits([s for _, s in part])
+        return np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+
+    def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
+               strict: bool = True, reduced: Optional[Dict[int, Tuple[int, int]]] = None) -> None:
+        """Compute every (h, sigma) not yet known (h 0-based); with ``deadline`` (a
+        time.perf_counter() value) raise :class:`DeadlineReached` rather than start a batch
+        that would end after it (``strict=False``: compute them all, in sizes already
+        compiled once the deadline is near).  ``reduced``: {h: (base, var)}: the sets sigma of
+        stage h with base <= sigma <= base + var are computed from Sigma_h conditioned on base
+        once, restricted to what the stage problem and var's slots read (:meth:`view`)."""
+        todo = list({it for it in items if it not in self.cache})
+        if todo and self.small:
+            todo = self._ensure_reduced(todo, reduced, deadline, strict)
+        self._batches(todo, deadline, strict, self.sizes, lambda z: (z, self._shapes), self.run_seconds, self._run)
+
+    def view(self, reduced: Dict[int, Tuple[int, int]]) -> "OracleView":
+        """This oracle for a search whose stage h sets all lie between base and base + var
+        (``reduced``: {h: (base, var)}; docs/bounded.md, "Stage values of one-stage
+        searches"): the same memo, its values computed from reduced covariances."""
+        return OracleView(self, reduced)
+
+    def _record(self, h: int, base: int, var: int) -> Optional[_Reduced]:
+        """The reduced problem of stage h at (base, var), or None where it would not be
+        smaller than Z_h."""
+        key = (h, base, var)
+        if key not in self._reduced:
+            if len(self._reduced) >= _MAX_RECORDS:
+                self._reduced.pop(next(iter(self._reduced)))         # the oldest (a record in use stays alive)
+            n, dx = self.data.Sigma.shape[-1], self.data.K.shape[-1]
+            rec = _Reduced(self._data_np(), h, base, var, n, dx)
+            self._reduced[key] = rec if _smaller(rec.r, n) else None
+        return self._reduced[key]
+
+    def _sizes_for(self, r: int) -> Tuple[int, ...]:
+        """The reduced program's batch sizes at r components: off the CPU (16, 256); on it one
+        size, :data:`_REDUCED_CPU_SIZE` within :data:`CPU_BATCH_BYTES` (one compilation)."""
+        if not on_cpu(self.data.Sigma):
+            return _SIZES
+        per_item = 8 * (r * r + self.data.fr.shape[-1] ** 2)
+        cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
+        return (min(_REDUCED_CPU_SIZE, cap),)
+
+    def _ensure_reduced(self, todo, reduced, deadline, strict) -> list:
+        """Compute the items of ``todo`` that a small problem covers: those a reduced record
+        (``reduced``: {h: (base, var)}) holds, from its C (computed first), and those whose
+        shared slots are few, from Sigma_h restricted to the state, the free columns and
+        their components (:meth:`_sparse`); by padded size r.  Returns the others."""
+        rest, groups = [], {}
+        n = self.data.Sigma.shape[-1]
+        for h, sg in todo:
+            spec = reduced.get(h) if reduced else None
+            if spec is not None:
+                base, var = spec
+                if sg & base == base and not sg & ~(base | var):
+                    rec = self._record(h, base, var)
+                    if rec is not None:
+                        groups.setdefault(rec.r, []).append((rec, (h, sg)))
+                        continue
+            sparse = self._sparse(h, sg, n)
+            if sparse is not None:
+                groups.setdefault(sparse.r, []).append((sparse, (h, sg)))
+            else:
+                rest.append((h, sg))
+        for r, work in sorted(groups.items()):
+            recs = list({id(rec): rec for rec, _ in work if rec.C is None}.values())
+            if recs:
+                self._restrict(recs, r, deadline, strict)
+            owner = {it: rec for rec, it in work}
+            self._batches(list(owner), deadline, strict, self._sizes_for(r),
+                          lambda z, r=r: ("reduced", r, z, self._shapes),
+                          self._reduced_seconds.setdefault(("reduced", r), {}), self._reduced_run(owner, r))
+        return rest
+
+    def _sparse(self, h: int, sg: int, n: int) -> Optional[_Reduced]:
+        """f_h(sg) as a small problem where sg shares few slots: a record with base 0 and
+        var sg (every variable component conditioned on), C = Sigma_h restricted; None where
+        its padded size would exceed half of Z_h's."""
+        if self._small is None:
+            comp_on, fc, fon = self._data_np()[1:4]
+            nf = [len({int(c) for c, o in zip(fc[k], fon[k]) if o > 0}) for k in range(len(fc))]
+            self._small = (nf, int(comp_on.shape[-1]), self.data.K.shape[-1])
+        nf, d, dx = self._small
+        if not _smaller(_reduced_size(dx + nf[h] + d * bin(sg).count("1")), n):
+            return None
+        rec = _Reduced(self._data_np(), h, 0, sg, n, dx)
+        if not _smaller(rec.r, n):
+            return None
+        rec.C = self._sigma_np(h)[np.ix_(rec.idx, rec.idx)]
+        rec.full = True
+        return rec
+
+    def estimates(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None
+                  ) -> Dict[Tuple[int, int], float]:
+        """f_h(sigma) for sets sigma that share nearly every slot of stage h, from the
+        precision J_h of Z_h's components: Cov(Z_h | sigma) is 0 but on U, the components of
+        no slot of sigma (the state among them), where it is inv(J_h restricted to U); one
+        small inverse and one small stage problem a set.  Exact in exact arithmetic where
+        Sigma_h is positive definite; its rounding grows with Sigma_h's condition, so these
+        values only rank (the window dual's support, the dual tree's branching estimates)
+        and are never stored in the memo nor used in a bound.  The items it leaves out
+        (Sigma_h not positive definite, U above :data:`_ESTIMATE_MAX` components, or Z_h too
+        small to gain) are for :meth:`ensure`.  May raise DeadlineReached."""
+        n = self.data.Sigma.shape[-1]
+        groups: Dict[Tuple[int, int], list] = {}
+        for h, sg in set(items):
+            st = self._precision_of(h, n, deadline)
+            if st is None:
+                continue
+            J, slot_comps, first, layout = st
+            U = list(first)
+            for b in _ones(sum(1 << b for b in slot_comps) & ~sg):
+                U += slot_comps[b]
+            if len(U) > _ESTIMATE_MAX:
+                continue
+            groups.setdefault((layout.r, max(8, 1 << max(0, len(U) - 1).bit_length())), []).append((h, sg, U))
+        out: Dict[Tuple[int, int], float] = {}
+        for (r, a), work in groups.items():
+            M = np.broadcast_to(np.eye(a), (len(work), a, a)).copy()
+            Rmap = np.full((len(work), r), a, np.int64)
+            for row, (h, sg, U) in enumerate(work):
+                J, _, _, layout = self._precision[h]
+                M[row, : len(U), : len(U)] = J[np.ix_(U, U)]
+                at = {k: i for i, k in enumerate(U)}
+                for i, k in enumerate(layout.idx):
+                    if int(k) in at:
+                        Rmap[row, i] = at[int(k)]
+            cov = np.linalg.inv(M)
+            covp = np.zeros((len(work), a + 1, a + 1))
+            covp[:, :a, :a] = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+            C = covp[np.arange(len(work))[:, None, None], Rmap[:, :, None], Rmap[:, None, :]]
+            keys = [(h, sg) for h, sg, _ in work]
+            at_key = {k: i for i, k in enumerate(keys)}
+
+            def run(part, size, C=C, at_key=at_key, r=r):
+                sel = [at_key[k] for k in part]
+                hs = np.zeros(size, np.int64)
+                hs[: len(part)] = [k[0] for k in part]
+                Cb = np.zeros((size, r, r))
+                Cb[: len(part)] = C[sel]
+                lay = [self._precision[k[0]][3] for k in part] + [self._precision[part[0][0]][3]] * (size - len(part))
+                vals = np.asarray(_reduced_values(
+                    self.data, jnp.asarray(hs), jnp.asarray(Cb), jnp.asarray(np.stack([x.d0 for x in lay])),
+                    jnp.asarray(np.stack([x.pos for x in lay])), jnp.zeros((size, r)),
+                    jnp.asarray(np.stack([x.fcR for x in lay]))))[: len(part)]
+                out.update({k: float(v) for k, v in zip(part, vals)})
+                return vals
+
+            self._batches(keys, deadline, True, self._sizes_for(r), lambda z, r=r: ("reduced", r, z, self._shapes),
+                          self._reduced_seconds.setdefault(("reduced", r), {}), run, store=False)
+        return out
+
+    def _precision_of(self, h: int, n: int, deadline):
+        """Stage h's (J_h on the host, {slot: its components}, the state and the components
+        of no slot, the layout of the state and the free columns), or None where Sigma_h is
+        not positive definite on its components or the layout is not smaller than Z_h."""
+        if h not in self._precision:
+            comp, comp_on = self._data_np()[:2]
+            dx = self.data.K.shape[-1]
+            layout = _Reduced(self._data_np(), h, 0, 0, n, dx)
+            if not _smaller(layout.r, n):
+                self._precision[h] = None
+                return None
+            slot_comps = {b: [int(k) for k, o in zip(comp[h][b], comp_on[h][b]) if o > 0] for b in range(self.m)}
+            slot_comps = {b: ks for b, ks in slot_comps.items() if ks}
+            in_slot = {k for ks in slot_comps.values() for k in ks}
+            real = set(range(dx)) | in_slot
+            first = list(range(dx)) + [k for k in sorted(real) if k >= dx and k not in in_slot]
+            pad = [k for k in range(n) if k not in real]        # identity there: J is that of the real part
+            if deadline is not None and time.perf_counter() > deadline:
+                raise DeadlineReached()
+            S = self._sigma_np(h)[:n, :n].copy()
+            S[pad, :] = 0.0
+            S[:, pad] = 0.0
+            S[pad, pad] = 1.0
+            J = np.asarray(_precision(jnp.asarray(S)))
+            self._precision[h] = (J, slot_comps, first, layout) if np.all(np.isfinite(J)) else None
+        return self._precision[h]
+
+    def _sigma_np(self, h: int) -> np.ndarray:
+        """Sigma_h on the host with a zero row and column at index n (padding)."""
+        if self._sig is None:
+            S = np.asarray(self.data.Sigma)
+            self._sig = np.zeros((S.shape[0], S.shape[1] + 1, S.shape[2] + 1))
+            self._sig[:, :-1, :-1] = S
+        return self._sig[h]
+
+    def _restrict(self, recs: List[_Reduced], r: int, deadline, strict) -> None:
+        """Each record's C: Sigma_h conditioned on its base (as for a stage value), restricted
+        to its components, in batches of this oracle's smallest size (the same deadline rules;
+        not counted as values)."""
+        n = self.data.Sigma.shape[-1]
+
+        def run(part, size):
+            hs = np.zeros(size, np.int64)
+            hs[: len(part)] = [rec.h for rec in part]
+            masks = np.zeros((size, self.m))
+            masks[: len(part)] = self._bits([rec.base for rec in part])
+            C = np.asarray(_conditioned_batch(self.data, jnp.asarray(hs), jnp.asarray(masks)))
+            pad = np.zeros((n + 1, n + 1))
+            for rec, c in zip(part, C):
+                pad[:n, :n] = c
+                rec.C = pad[np.ix_(rec.idx, rec.idx)]
+            return None
+
+        self._batches(list(recs), deadline, strict, self.sizes[:1], lambda z: ("restrict", z, self._shapes),
+                      self._reduced_seconds.setdefault(("restrict",), {}), run, store=False)
+
+    def _reduced_run(self, owner, r: int):
+        def run(part, size):
+            hs = np.zeros(size, np.int64)
+            C = np.zeros((size, r, r))
+            d0 = np.zeros((size, r))
+            pos = np.zeros((size, r), np.int64)
+            on = np.zeros((size, r))
+            fcR = np.zeros((size, self.data.fr.shape[-1]), np.int64)
+            for k, it in enumerate(part):
+                rec = owner[it]
+                hs[k], C[k], d0[k], pos[k], fcR[k] = rec.h, rec.C, rec.d0, rec.pos, rec.fcR
+            by_rec: Dict[int, List[int]] = {}
+            for k, it in enumerate(part):
+                by_rec.setdefault(id(owner[it]), []).append(k)
+            for ks in by_rec.values():
+                rec = owner[part[ks[0]]]
+                on[ks] = rec.on([part[k][1] for k in ks], self.m)
+            return np.asarray(_reduced_values(self.data, jnp.asarray(hs), jnp.asarray(C), jnp.asarray(d0),
+                                              jnp.asarray(pos), jnp.asarray(on), jnp.asarray(fcR)))[: len(part)]
+        return run
 
     def values(self, items: List[Tuple[int, int]]) -> np.ndarray:
         self.ensure(items)
         return np.array([self.cache[it] for it in items])
+
+
+class OracleView:
+    """A :class:`StageOracle` seen by one search whose stage sets lie between a fixed base and
+    base + var per stage (:meth:`StageOracle.view`): ``ensure`` computes them from reduced
+    covariances; the memo, ``get`` and ``known`` are the oracle's."""
+
+    def __init__(self, oracle: StageOracle, reduced: Dict[int, Tuple[int, int]]):
+        self.oracle, self.reduced = oracle, dict(reduced)
+
+    def ensure(self, items, deadline=None, strict: bool = True) -> None:
+        self.oracle.ensure(items, deadline, strict, reduced=self.reduced)
+
+    def get(self, h: int, sigma: int) -> float:
+        return self.oracle.cache[(h, sigma)]
+
+    def known(self, items) -> bool:
+        return self.oracle.known(items)
+
+    def values(self, items):
+        self.ensure(items)
+        return np.array([self.oracle.cache[it] for it in items])

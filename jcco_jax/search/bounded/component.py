@@ -156,3 +156,19 @@ def single_stage(h: int, bits: Sequence[int], prices: Sequence[float], option, b
     """A component of the one stage h whose variables are the slots ``bits`` at ``prices``,
     every slot of ``base`` shared at every node."""
     return Component([h], [[(0, 1 << b)] for b in bits], list(prices), option, base=[base])
+
+
+def stage_order(oracle, h: int, base: int, bits: Sequence[int], deadline=None) -> List[int]:
+    """The slots ``bits`` of a one-stage search at stage h (the slots ``base`` shared at every
+    node) in branching order: the largest f(base) - f(base + b) + f(U - b) - f(U) first, U
+    = base + every slot of ``bits`` (what sharing b alone gains plus what withholding b
+    alone loses; ties by bit).  2 |bits| + 2 stage values (may raise DeadlineReached).  Any
+    order is a valid search (docs/bounded.md, "Stage values of one-stage searches")."""
+    U = base
+    for b in bits:
+        U |= 1 << b
+    items = [(h, base), (h, U)] + [(h, base | 1 << b) for b in bits] + [(h, U & ~(1 << b)) for b in bits]
+    oracle.ensure(items, deadline)
+    f0, fU = oracle.get(h, base), oracle.get(h, U)
+    score = {b: f0 - oracle.get(h, base | 1 << b) + oracle.get(h, U & ~(1 << b)) - fU for b in bits}
+    return sorted(bits, key=lambda b: (-score[b], b))

@@ -18,13 +18,13 @@ from .. import lagrangian as lag
 from ..result import StopReason
 from ..stage import DeadlineReached
 from .clock import passed
-from .component import single_stage
+from .component import single_stage, stage_order
 from .settings import DUAL_STAGE_NODES
 from .setup import Setup
 from .tree import Tree
 from .variables import Variable, ones
 
-__all__ = ["StageSolution", "stage_solver", "run_dual", "run_branch", "own_time_choices", "split_dict",
+__all__ = ["StageSolution", "stage_solver", "run_dual", "relaxation_value", "run_branch", "own_time_choices", "split_dict",
            "given_split", "WindowDual"]
 
 
@@ -62,35 +62,53 @@ def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int)
             except DeadlineReached:
                 return StageSolution(-math.inf, math.inf, base, False)
             return StageSolution(oracle.get(h, base), oracle.get(h, base), base, True)
-        c = single_stage(h, pos, [prices[b] for b in pos], pos, base)
-        tree = Tree([c], oracle, 0.0, tol, batch_nodes)
-        w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
+        view = oracle.view({h: (base, sum(1 << b for b in pos))})
+        tree = None
         try:
+            pos = stage_order(view, h, base, pos, deadline)
+            c = single_stage(h, pos, [prices[b] for b in pos], pos, base)
+            tree = Tree([c], view, 0.0, tol, batch_nodes)
+            w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
             c.offer(tree.value(c, w, deadline), w)
             stopped = tree.search(deadline, 0.0, max_nodes)
         except DeadlineReached:
             return StageSolution(-math.inf, math.inf, base, False)
         finally:
-            counter[0] += tree.nodes
+            counter[0] += 0 if tree is None else tree.nodes
         return StageSolution(tree.totals().lower, c.best, base | sum(1 << pos[d] for d in ones(c.best_set)),
                              stopped is StopReason.PROVEN)
 
     return solve
 
 
-def _marginal(s: Setup):
-    """marginal(h, b): the rise of f_h when slot b alone is withheld from full sharing."""
-    return lambda h, b: s.oracle.get(h, s.full_h[h] & ~(1 << b)) - s.oracle.get(h, s.full_h[h])
+def _marginal(s: Setup, deadline=None):
+    """marginal(h, b): the rise of f_h when slot b alone is withheld from full sharing, for
+    every later slot of every window (they rank the slots: the support, :func:`.lagrangian.
+    support` and :func:`.lagrangian.grow`; no bound reads them).  Where Z_h is large they
+    come from Sigma_h's precision (:meth:`..stage.StageOracle.estimates`, one small problem a
+    slot), else one stage value a slot (may raise DeadlineReached)."""
+    later: Dict[int, set] = {}
+    for v in s.variables:
+        for h, b in zip(v.stages[1:], v.bits[1:]):
+            later.setdefault(h, set()).add(b)
+    items = [(h, s.full_h[h] & ~(1 << b)) for h, bits in sorted(later.items()) for b in sorted(bits)]
+    fast = s.oracle.estimates(items, deadline)
+    s.oracle.ensure([it for it in items if it not in fast], deadline)
+
+    def marginal(h, b):
+        key = (h, s.full_h[h] & ~(1 << b))
+        return (fast[key] if key in fast else s.oracle.get(*key)) - s.oracle.get(h, s.full_h[h])
+
+    return marginal
 
 
-def _windows(s: Setup, size: int, deadline=None) -> List[lag.Window]:
+def _windows(s: Setup, size: int, deadline=None):
     """The window dual's variables (:class:`.lagrangian.Window`), their supports chosen by
-    each slot's marginal value at full sharing (one stage value per later slot; may raise
-    DeadlineReached)."""
-    later = [(h, s.full_h[h] & ~(1 << b)) for v in s.variables for h, b in zip(v.stages[1:], v.bits[1:])]
-    s.oracle.ensure(sorted(set(later)), deadline)
-    sup = lag.support([v.stages for v in s.variables], [v.bits for v in s.variables], _marginal(s), size)
-    return [lag.Window(v.price, v.stages, v.bits, m) for v, m in zip(s.variables, sup)]
+    each slot's marginal value at full sharing (:func:`_marginal`), and that marginal (may
+    raise DeadlineReached)."""
+    marginal = _marginal(s, deadline)
+    sup = lag.support([v.stages for v in s.variables], [v.bits for v in s.variables], marginal, size)
+    return [lag.Window(v.price, v.stages, v.bits, m) for v, m in zip(s.variables, sup)], marginal
 
 
 class DualRun(NamedTuple):
@@ -103,32 +121,52 @@ class DualRun(NamedTuple):
 
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
-             stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None) -> DualRun:
+             stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
+             first: Optional[lag.NodeValue] = None) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent and the ascent resumed from the best split, while the
     iterations (at most ``max_iterations`` in all) and the deadline last, and until the
     ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
-    time).  Raises DeadlineReached if the supports' stage values do not fit before the
-    deadline."""
+    time).  ``first``: L at the own-time split (the own-time relaxation's per-stage proven
+    bounds and minimisers, :func:`relaxation_value`), taken as the first iteration where
+    ``split`` is None.  Raises DeadlineReached if the supports' stage values do not fit
+    before the deadline."""
     counter = [0]
     solver = stage_solver(s, batch_nodes, counter, stage_nodes)
-    windows = _windows(s, support_size, deadline)
+    windows, marginal = _windows(s, support_size, deadline)
     if split is not None:
         windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
     dual = lag.DualResult(-math.inf, split, 0, 0)
     while dual.iterations < max_iterations:
         got = lag.ascend(windows, len(s.full_h), s.const, solver, upper, deadline, target,
-                         max_iterations - dual.iterations, on_sets, split=dual.split, progress=progress)
+                         max_iterations - dual.iterations, on_sets, split=dual.split, progress=progress,
+                         first=first if split is None and not dual.iterations else None)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
                                                                   stalled=got.stalled)
         if got.sets is None or got.stalled or dual.bound >= upper() - target or passed(deadline):
             break
-        wider = lag.grow(windows, got.sets, _marginal(s), lag.GROW_SIZE)
+        wider = lag.grow(windows, got.sets, marginal, lag.GROW_SIZE)
         if all((a.support == b.support).all() for a, b in zip(wider, windows)):
             break
         windows = wider
     return DualRun(dual, counter[0])
+
+
+def relaxation_value(s: Setup, comps, tol: float) -> lag.NodeValue:
+    """The own-time relaxation's searches (``comps``: one single-stage component per stage,
+    stage h's own-time observations its variables, the rest of stage h shared free) as the
+    window dual's value at the own-time split: per stage, the search's proven lower bound
+    (its incumbent less ``tol`` once closed) and its best set's bits (free slots included).
+    Each term bounds that stage's g_h there (docs/bounded.md, "The window dual": a slot
+    priced 0 and a slot shared free give the same minimum)."""
+    terms, sets, open_ = [], [], 0
+    for h, c in enumerate(comps):
+        assert c.stages == [h]
+        terms.append(c.lower(tol))
+        sets.append(c.masks(c.best_set)[0])
+        open_ += not c.closed
+    return lag.NodeValue(s.const + sum(terms), terms, sets, open_)
 
 
 def own_time_choices(vs: List[Variable], sets) -> set:
@@ -157,12 +195,21 @@ def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, o
     def on_node(IN, OUT, sets, bound):
         on_schedule(set(IN) | (own_time_choices(s.variables, sets) - OUT))
 
-    def values(items):
+    def values(items, stages=None):
+        # only the branching estimates read these: the node's stage sets lie between its stage
+        # searches' base and base + priced slots (reduced problems); a set off them that shares
+        # nearly every slot is estimated from Sigma_h's precision (never a bound)
+        reduced = {} if stages is None else {h: (s.full_h[h] & ~ex & ~pr, pr) for h, (ex, pr) in stages.items()}
+        inside = [(h, m) for h, m in items if h in reduced and m & reduced[h][0] == reduced[h][0]
+                  and not m & ~(reduced[h][0] | reduced[h][1])]
         try:
-            s.oracle.ensure(items, deadline)
+            s.oracle.ensure(inside, deadline, reduced=reduced)
+            rest = [it for it in items if it not in s.oracle.cache]
+            est = s.oracle.estimates(rest, deadline)
+            s.oracle.ensure([it for it in rest if it not in est], deadline)
         except DeadlineReached:
             return None
-        return [s.oracle.get(h, m) for h, m in items]
+        return [est[it] if it in est else s.oracle.get(*it) for it in items]
 
     extra = {} if max_nodes is None else {"max_nodes": max_nodes}
     got = lag.branch(windows, dual.split, len(s.full_h), s.const, solver, upper, values, deadline, target, on_node,

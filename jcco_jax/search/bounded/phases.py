@@ -15,8 +15,8 @@ from typing import Any, Callable, Dict, List, NamedTuple, Optional
 from .. import lagrangian as lag
 from ..stage import DeadlineReached
 from .clock import Clock
-from .component import single_stage
-from .dual import own_time_choices, run_branch, run_dual
+from .component import single_stage, stage_order
+from .dual import own_time_choices, relaxation_value, run_branch, run_dual
 from .settings import Settings
 from .setup import Setup, branching_order
 from .tree import Tree
@@ -85,22 +85,41 @@ def relaxation(ctx: Context, clock: Clock) -> Floor:
     observations the variables, the older slots shared free (docs/bounded.md); its bound is
     proven and its schedule, costed exactly, a candidate."""
     s = ctx.setup
-    rcomps = []
-    for h in range(len(s.full_h)):
-        vids = branching_order(s.variables, s.gain, [j for j, v in enumerate(s.variables) if v.stages[0] == h])
-        own = sum(1 << s.variables[j].bits[0] for j in vids)
-        rcomps.append(single_stage(h, [s.variables[j].bits[0] for j in vids], [s.variables[j].price for j in vids],
-                                   vids, s.full_h[h] & ~own))
-    relax = Tree(rcomps, s.oracle, s.const, s.tol, ctx.batch_nodes, ctx.persp)
+    H = len(s.full_h)
+    own_vars = [branching_order(s.variables, s.gain, [j for j, v in enumerate(s.variables) if v.stages[0] == h])
+                for h in range(H)]
+    reduced = {}
+    for h in range(H):
+        own = sum(1 << s.variables[j].bits[0] for j in own_vars[h])
+        reduced[h] = (s.full_h[h] & ~own, own)
+    view = s.oracle.view(reduced)
+    try:                                  # each stage's own order (docs/bounded.md): 2 K_h + 2 values a stage
+        view.ensure([it for h in range(H) for it in _order_items(h, *reduced[h])], clock.deadline)
+        for h in range(H):
+            var_of = {s.variables[j].bits[0]: j for j in own_vars[h]}
+            own_vars[h] = [var_of[b] for b in stage_order(view, h, reduced[h][0], list(var_of))]
+    except DeadlineReached:
+        pass                              # the setup's order (by the single-share gains)
+    rcomps = [single_stage(h, [s.variables[j].bits[0] for j in own_vars[h]], [s.variables[j].price for j in own_vars[h]],
+                           own_vars[h], reduced[h][0]) for h in range(H)]
+    relax = Tree(rcomps, view, s.const, s.tol, ctx.batch_nodes, ctx.persp)
     relax.greedy(clock.deadline)
     relax.search(clock.deadline, 0.0, ctx.max_nodes, ctx.progress.search)
     ctx.tree.offer_schedule(relax.shared_variables(), clock.end)
-    return Floor(relax.totals().lower, relax.nodes)
+    return Floor(relax.totals().lower, relax.nodes, detail=relaxation_value(s, rcomps, s.tol))
+
+
+def _order_items(h: int, base: int, var: int) -> list:
+    """The stage values :func:`.component.stage_order` reads for stage h's search."""
+    U = base | var
+    bits = [b for b in range(var.bit_length()) if var >> b & 1]
+    return [(h, base), (h, U)] + [(h, base | 1 << b) for b in bits] + [(h, U & ~(1 << b)) for b in bits]
 
 
 def greedy(ctx: Context, clock: Clock) -> Floor:
-    """Steepest single flips from no sharing: an incumbent for the bounds to prune with."""
-    ctx.tree.greedy(clock.deadline)
+    """Steepest single flips from the incumbent (the own-time relaxation's schedule, where it
+    ran; else from no sharing): an incumbent for the bounds to prune with."""
+    ctx.tree.greedy(clock.deadline, from_best=True)
     return Floor()
 
 
@@ -114,10 +133,12 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
         progress.phase("window dual", ctx.upper, max(floor, best))
 
     st = ctx.settings
+    relax = ctx.state.floors.get("relaxation")
     try:
         run = run_dual(s, lambda: ctx.upper, clock.deadline, target(ctx), batch_nodes=ctx.batch_nodes,
                        support_size=st.support_size, max_iterations=st.dual_iterations,
-                       stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress)
+                       stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
+                       first=None if relax is None else relax.detail)
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0

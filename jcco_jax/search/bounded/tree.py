@@ -113,10 +113,11 @@ class Tree:
 
     # ------------------------------------------------------------------ the greedy incumbent
 
-    def greedy(self, deadline) -> None:
-        """Steepest single flips (add or drop) from no sharing, all components at once;
-        flips whose windows are disjoint are taken in the same round (their changes add)."""
-        state = {id(c): 0 for c in self.comps}
+    def greedy(self, deadline, from_best: bool = False) -> None:
+        """Steepest single flips (add or drop) from no sharing (``from_best``: from each
+        component's incumbent, where it has one), all components at once; flips whose windows
+        are disjoint are taken in the same round (their changes add)."""
+        state = {id(c): c.best_set if from_best and math.isfinite(c.best) else 0 for c in self.comps}
         active = [c for c in self.comps if c.K]
         while active and (deadline is None or now() < deadline):
             moves = self._flips(active, state)
