@@ -36,7 +36,7 @@ __all__ = ["Window", "DualResult", "BranchResult", "NodeValue", "support", "grow
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
 #: ones whose sharing matters most at that stage (pricing every slot makes the one-stage
 #: searches hard; docs/bounded.md, "The window dual").
-SUPPORT_SIZE = 8
+SUPPORT_SIZE = 16
 #: Slots per stage added to the support each time the ascent stops (:func:`grow`; each one
 #: added is another priced slot in that stage's search).
 GROW_SIZE = 2

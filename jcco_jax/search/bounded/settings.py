@@ -55,7 +55,7 @@ class Settings(NamedTuple):
     """
 
     setup_share: float = 0.25
-    relaxation_share: float = 0.25
+    relaxation_share: float = 0.5
     greedy_share: float = 0.3
     dual_share: float = 0.8
     dual_tree_share: float = 0.95
