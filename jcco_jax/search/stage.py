@@ -265,8 +265,9 @@ def batch_sizes(data: StageData) -> Tuple[int, ...]:
     return tuple(sorted({min(s, cap) for s in _SIZES}))
 
 
-#: Reduced problems (:meth:`StageOracle.view`) an oracle keeps at most (oldest dropped first).
-_MAX_RECORDS = 1024
+#: Bytes of reduced covariances (:meth:`StageOracle.view`) an oracle keeps at most (the
+#: oldest dropped first): 1,024 of 64 x 64, 256 of 128 x 128.
+_RECORD_BYTES = 32 * 2 ** 20
 #: The reduced program's one batch size on the CPU (a batch of 64 at r = 64 takes about
 #: 0.6 ms, one of 256 about 3 ms: the cost per value is flat from 64 on).
 _REDUCED_CPU_SIZE = 64
@@ -297,6 +298,7 @@ class StageOracle:
         self._shapes = tuple(x.shape for x in data)
         self.sizes = batch_sizes(data)
         self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
+        self._reduced_bytes = 0
         self._reduced_seconds: Dict[tuple, Dict[int, float]] = {}    # (program, r) -> {size: run time}
         self._np = None
         self._small = None
@@ -406,11 +408,15 @@ class StageOracle:
         smaller than Z_h."""
         key = (h, base, var)
         if key not in self._reduced:
-            if len(self._reduced) >= _MAX_RECORDS:
-                self._reduced.pop(next(iter(self._reduced)))         # the oldest (a record in use stays alive)
             n, dx = self.data.Sigma.shape[-1], self.data.K.shape[-1]
             rec = _Reduced(self._data_np(), h, base, var, n, dx)
-            self._reduced[key] = rec if _smaller(rec.r, n) else None
+            if not _smaller(rec.r, n):
+                rec = None
+            self._reduced_bytes += 0 if rec is None else 8 * rec.r * rec.r
+            while self._reduced and self._reduced_bytes > _RECORD_BYTES:    # the oldest first (one in use stays alive)
+                old = self._reduced.pop(next(iter(self._reduced)))
+                self._reduced_bytes -= 0 if old is None else 8 * old.r * old.r
+            self._reduced[key] = rec
         return self._reduced[key]
 
     def _sizes_for(self, r: int) -> Tuple[int, ...]:
