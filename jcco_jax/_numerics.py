@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "psd_solve", "sym", "check_float64", "x64", "as_jax", "block_offsets", "concrete", "on_cpu",
+__all__ = ["RTOL", "BLOCKED_MIN", "psd_solve", "elimination_panel", "block_size", "blocks_of", "sym", "check_float64", "x64", "as_jax", "block_offsets", "concrete", "on_cpu",
            "available_memory_bytes"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
@@ -117,17 +117,88 @@ def as_jax(tree):
     return jax.tree_util.tree_map(conv, tree)
 
 
+#: matrices of at least this order are eliminated in blocks (:func:`elimination_panel`)
+BLOCKED_MIN = 128
+
+
+def block_size(n: int) -> int:
+    """The block of a blocked elimination of order n: 32 below 512, else 64."""
+    return 32 if n < 512 else 64
+
+
+def elimination_panel(SC, ks, pivot):
+    """The product of b elementary eliminations M_j = I + u_j e_{k_j}' (j = 0..b-1, in
+    order) as I + U E', E = [e_{k_0} ... e_{k_{b-1}}]: returns (U (n, b), ok (b,)).
+
+    SC: (n, b) the columns ks (b,) of the matrix S before the first; ``pivot(j, col)`` ->
+    (u_j (n,), ok) from column k_j of M_{j-1} ... M_0 S (computed here as
+    SC[:, j] + U SC[ks, j], O(n b)).  Then M_{b-1} ... M_0 S = S + U S[ks] is one
+    matrix product (BLAS 3) where b rank-1 updates of S would each stream all of it.
+    Exact algebra: (I + u e_k')(I + U E') = I + (U + u (U[k] + e_j')) E' as e_k = E e_j
+    (repeated ks included)."""
+    n, b = SC.shape
+    eye = jnp.eye(b, dtype=SC.dtype)
+
+    def step(j, carry):
+        U, oks = carry
+        col = SC[:, j] + U @ SC[ks, j]
+        u, ok = pivot(j, col)
+        return U + jnp.outer(u, U[ks[j]] + eye[j]), oks.at[j].set(ok)
+
+    return jax.lax.fori_loop(0, b, step, (jnp.zeros((n, b), SC.dtype), jnp.zeros(b, bool)))
+
+
+def blocks_of(n: int, b: int):
+    """(n_pad, (n_pad // b, b) int indices 0..n_pad-1): an order padded to a multiple of b."""
+    n_pad = -(-n // b) * b
+    return n_pad, jnp.arange(n_pad).reshape(-1, b)
+
+
+def _psd_solve_blocked(M, b2, rtol: float):
+    """:func:`psd_solve`'s Gauss-Jordan elimination, the same pivots in the same order with
+    the same skip rule, b pivots at a time (:func:`elimination_panel`)."""
+    n = M.shape[0]
+    n_pad, ks_all = blocks_of(n, block_size(n))
+    S = jnp.zeros((n_pad, n_pad), M.dtype).at[:n, :n].set(M)     # padding: pivots 0, skipped
+    r = jnp.zeros((n_pad, b2.shape[1]), M.dtype).at[:n].set(b2)
+    d0 = jnp.diagonal(S)
+
+    def block(i, carry):
+        S, r, done = carry
+        ks = ks_all[i]
+
+        def pivot(j, col):
+            k = ks[j]
+            p = col[k]
+            ok = p > rtol * d0[k] + _TINY
+            ps = jnp.where(ok, p, 1.0)
+            u = (-col / ps).at[k].set(1.0 / ps - 1.0)      # rows i != k: minus col_i row; row k: / p
+            return jnp.where(ok, u, 0.0), ok
+
+        U, ok = elimination_panel(S[:, ks], ks, pivot)
+        return S + U @ S[ks], r + U @ r[ks], done.at[ks].set(ok)
+
+    S, r, done = jax.lax.fori_loop(0, ks_all.shape[0], block, (S, r, jnp.zeros(n_pad, bool)))
+    return jnp.where(done[:, None], r, 0.0)[:n]
+
+
 def psd_solve(M, b, rtol: float = RTOL, unroll=None):
     """A solution x of M x = b for symmetric PSD M, b in range(M) (a minimiser of x'Mx/2 - b'x).
 
     M: (n, n); b: (n,) or (n, m).  Gauss-Jordan elimination in a fixed pivot order; a
     pivot below ``rtol`` times its starting diagonal is skipped and its unknown set to 0.
     When M is singular the minimiser is not unique; the minimum value is.  ``unroll``:
-    unroll the elimination loop (default: for n <= 32; False compiles faster).
+    unroll the elimination loop (default: for n <= 32; False compiles faster).  From
+    n = :data:`BLOCKED_MIN` on (unless ``unroll``) the same elimination runs in blocks
+    (:func:`elimination_panel`): each pivot's rank-1 update of the whole matrix was bound
+    by memory traffic there (docs/numerics.md).
     """
     vec = b.ndim == 1
     b2 = b[:, None] if vec else b
     n = M.shape[0]
+    if n >= BLOCKED_MIN and not unroll:
+        x = _psd_solve_blocked(M, b2, rtol)
+        return x[:, 0] if vec else x
     d0 = jnp.diagonal(M)
     eye = jnp.eye(n, dtype=M.dtype)
 

@@ -19,7 +19,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from .._numerics import RTOL, check_float64, sym
+from .._numerics import BLOCKED_MIN, RTOL, block_size, check_float64, elimination_panel, sym
 from ..problem import Params
 from ..structure import Layout
 from ..types import Arr, Float
@@ -170,11 +170,46 @@ def _condition_on(Sigma_V, weights, ref_var, n_m: int, TS=None, with_gain=False,
     if n_m <= MAX_UNROLLED:
         for k in range(n_m):  # static positions: plain slices, fused by XLA
             S, X, G = one(k, S, X, G)
+    elif n >= BLOCKED_MIN:  # the same updates, a block of components at a time (BLAS 3)
+        S, X, G = _condition_blocked(S, X, G, TS, weights, ref_var, n_m, rtol)
     else:  # a loop: the program (and its compile time) stays the same size for any n_m
         S, X, G = jax.lax.fori_loop(0, n_m, lambda k, c: one(k, *c), (S, X, G))
     if G is None:
         G = jnp.zeros((n, 0), Sigma_V.dtype)
     return sym(S), X, G
+
+
+def _condition_blocked(S, X, G, TS, weights, ref_var, n_m: int, rtol: float):
+    """:func:`_condition_on`'s updates, b components at a time
+    (:func:`~jcco_jax._numerics.elimination_panel`).  Component k's update is
+    M_k = I - g e_k' on S (S - g S[k]), on X - TS (X + g (TS[k] - X[k]) - TS = M_k (X - TS))
+    and on G - I (G + g e_k' - g G[k] - I = M_k (G - I)), so one product per block
+    applies the block's b updates to each."""
+    n = S.shape[0]
+    d0 = jnp.diagonal(S)
+    b = block_size(n)
+    blocks = -(-n_m // b)
+    pad = blocks * b - n_m                     # padding components: weight 0, no update
+    w = jnp.concatenate([weights[:n_m], jnp.zeros(pad, weights.dtype)])
+    ref = jnp.concatenate([ref_var[:n_m], jnp.ones(pad, ref_var.dtype)])
+    ks_all = jnp.minimum(jnp.arange(blocks * b), n - 1).reshape(blocks, b)
+    Xd = None if X is None else X - TS
+    Gd = None if G is None else G - jnp.eye(n, dtype=S.dtype)
+
+    def block(i, carry):
+        S, Xd, Gd = carry
+        ks, wi, ri = ks_all[i], w[i * b + jnp.arange(b)], ref[i * b + jnp.arange(b)]
+
+        def pivot(j, col):
+            g = channel_gain(col, col[ks[j]], d0[ks[j]], wi[j], ri[j], rtol)
+            return -g, True
+
+        U, _ = elimination_panel(S[:, ks], ks, pivot)
+        return (S + U @ S[ks], None if Xd is None else Xd + U @ Xd[ks],
+                None if Gd is None else Gd + U @ Gd[ks])
+
+    S, Xd, Gd = jax.lax.fori_loop(0, blocks, block, (S, Xd, Gd))
+    return S, None if Xd is None else Xd + TS, None if Gd is None else Gd + jnp.eye(n, dtype=S.dtype)
 
 
 def _select(M, idx, on):

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, on_cpu, sym
+from .._numerics import BLOCKED_MIN, RTOL, block_size, blocks_of, elimination_panel, on_cpu, sym
 from ..programs import register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
@@ -86,8 +86,11 @@ def _component_mask(data: StageData, h, mask):
 def condition(S, comps, on, rtol: float = RTOL):
     """S (n, n) conditioned on its components comps (q,) where on (q,) is 1, one scalar at a
     time (a pivot below ``rtol`` of its starting variance is skipped: already known, exact
-    for singular covariances); symmetric."""
+    for singular covariances); symmetric.  From n = :data:`~jcco_jax._numerics.BLOCKED_MIN`
+    on the same pivots run in blocks (:func:`~jcco_jax._numerics.elimination_panel`)."""
     d0 = jnp.diagonal(S)
+    if S.shape[0] >= BLOCKED_MIN:
+        return _known_zeroed(_condition_blocked(S, comps, on, rtol), d0, rtol)
 
     def body(q, S):
         k = comps[q]
@@ -96,7 +99,45 @@ def condition(S, comps, on, rtol: float = RTOL):
         ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
         return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
 
-    return sym(jax.lax.fori_loop(0, comps.shape[0], body, S))
+    return _known_zeroed(sym(jax.lax.fori_loop(0, comps.shape[0], body, S)), d0, rtol)
+
+
+def _known_zeroed(C, d0, rtol: float):
+    """C with the rows and columns of components now known set to 0: those whose variance
+    fell to ``rtol`` of its starting value d0 or below (0 in exact arithmetic; what is
+    left is rounding, which the stage problem's own pivot rule, relative to C's diagonal,
+    would take for information)."""
+    live = jnp.diagonal(C) > rtol * d0 + _TINY
+    return C * (live[:, None] & live[None, :])
+
+
+def _condition_blocked(S, comps, on, rtol: float):
+    """:func:`condition` b pivots at a time: M_q = I - col e_k' / piv (S - col col' / piv).
+    The components switched on are moved to the front in their order (a stable sort: the
+    same pivots in the same order) and only their blocks run, so a few shared slots cost a
+    few pivots, not one per slot."""
+    q = comps.shape[0]
+    b = block_size(S.shape[0])
+    q_pad, pos = blocks_of(q, b)
+    first = jnp.argsort(on <= 0, stable=True)
+    comps = jnp.zeros(q_pad, comps.dtype).at[:q].set(comps[first])
+    on = jnp.zeros(q_pad, on.dtype).at[:q].set(on[first])            # padding: switched off
+    d0 = jnp.diagonal(S)
+
+    def block(i, S):
+        ks, ons = comps[pos[i]], on[pos[i]]
+
+        def pivot(j, col):
+            k = ks[j]
+            piv = col[k]
+            ok = (ons[j] > 0) & (piv > rtol * d0[k] + _TINY)
+            return jnp.where(ok, -col / jnp.where(ok, piv, 1.0), 0.0), ok
+
+        U, _ = elimination_panel(S[:, ks], ks, pivot)
+        return S + U @ S[ks]
+
+    blocks = (jnp.sum(on > 0) + b - 1) // b
+    return sym(jax.lax.fori_loop(0, blocks, block, S))
 
 
 def conditioned_sigma(data: StageData, h, mask, rtol: float = RTOL):

@@ -1,0 +1,138 @@
+"""The blocked eliminations (``jcco_jax._numerics.elimination_panel``): from order
+``BLOCKED_MIN`` on, psd_solve, the stage oracle's conditioning and the CIB filter's update
+run b pivots at a time.  Checked against NumPy's pseudo-inverse (an independent oracle) and
+against the one-pivot-at-a-time loops they replace, on singular, duplicated and ill-scaled
+matrices, values and gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jcco_jax._numerics as nm
+import jcco_jax.core.filter as filt
+import jcco_jax.search.stage as stage
+
+N = 140            # above BLOCKED_MIN, and not a multiple of the block (padding)
+
+
+def _unblocked(monkeypatch):
+    for mod in (nm, filt, stage):
+        monkeypatch.setattr(mod, "BLOCKED_MIN", 10 ** 9)
+
+
+def _psd(rng, n, rank, scale=1.0):
+    G = rng.normal(size=(n, rank)) * np.exp(scale * rng.normal(size=(n, 1)))
+    M = G @ G.T
+    M[3], M[:, 3] = M[5], M[5]              # a duplicated row and column ...
+    M[3, 3] = M[5, 5]
+    M[7], M[:, 7] = 0.0, 0.0                # ... and a zero one
+    return M
+
+
+@pytest.mark.parametrize("rank,scale", [(N, 0.0), (N - 25, 0.0), (N, 2.0), (60, 1.0)])
+def test_blocked_psd_solve_minimises(rng, rank, scale, monkeypatch):
+    assert N >= nm.BLOCKED_MIN
+    M = _psd(rng, N, rank, scale)
+    b = M @ rng.normal(size=(N, 2))         # in the range of M
+    x = np.asarray(jax.jit(nm.psd_solve)(jnp.asarray(M), jnp.asarray(b)))
+    val = lambda x: np.trace(x.T @ M @ x) / 2 - np.trace(b.T @ x)
+    ref = np.linalg.pinv(M, rcond=1e-12) @ b
+    assert abs(val(x) - val(ref)) <= 1e-9 * abs(val(ref))
+    _unblocked(monkeypatch)
+    x1 = np.asarray(jax.jit(lambda M, b: nm.psd_solve(M, b))(jnp.asarray(M), jnp.asarray(b)))
+    assert abs(val(x) - val(x1)) <= 1e-11 * abs(val(ref))
+
+
+def _schur(S, ks):
+    ks = sorted(set(ks))
+    P = S[:, ks]
+    return S - P @ np.linalg.pinv(S[np.ix_(ks, ks)], rcond=1e-12, hermitian=True) @ P.T
+
+
+def test_blocked_condition_is_gaussian_conditioning(rng, monkeypatch):
+    S = _psd(rng, N, N - 10)
+    comps = rng.integers(0, N, size=90)
+    comps[:4] = [3, 5, 7, 11]               # duplicate, its copy, the zero row
+    comps[50] = comps[49]                    # a component twice
+    on = (rng.uniform(size=90) < 0.7).astype(float)
+    on[:4] = 1.0
+    C = np.asarray(jax.jit(stage.condition)(jnp.asarray(S), jnp.asarray(comps), jnp.asarray(on)))
+    ref = _schur(S, [int(k) for k, o in zip(comps, on) if o])
+    assert np.max(np.abs(C - ref)) <= 1e-9 * np.max(np.abs(S))
+    _unblocked(monkeypatch)
+    C1 = np.asarray(jax.jit(lambda *a: stage.condition(*a))(jnp.asarray(S), jnp.asarray(comps), jnp.asarray(on)))
+    assert np.max(np.abs(C - C1)) <= 1e-11 * np.max(np.abs(S))
+
+
+def _filter_update(S, TS, w, ref, n_m):
+    Sp, X, G = filt._condition_on(S, w, ref, n_m, TS, with_gain=True)
+    return Sp, X, G
+
+
+def test_blocked_filter_update_values_and_gradients(rng, monkeypatch):
+    n, n_m = N + 10, N                       # components from n_m on are never measured
+    S = _psd(rng, n, n - 5)
+    TS = rng.normal(size=(n, 30))
+    w = rng.uniform(size=n)
+    w[:10] = 1.0
+    w[10:20] = 0.0
+    ref = rng.uniform(0.5, 2.0, size=n)
+    args = [jnp.asarray(a) for a in (S, TS, w, ref)]
+
+    def loss(w, S, TS, ref):
+        Sp, X, G = _filter_update(S, TS, w, ref, n_m)
+        return jnp.sum(Sp * S) + jnp.sum(X * TS) + jnp.sum(G)
+
+    def run():
+        f = jax.jit(lambda S, TS, w, ref: _filter_update(S, TS, w, ref, n_m))
+        out = [np.asarray(o) for o in f(*args)]
+        grad = np.asarray(jax.jit(jax.grad(loss))(args[2], args[0], args[1], args[3]))
+        return out, grad
+
+    (Sp, X, G), g = run()
+    # exact measurements (weight 1) condition like NumPy's Schur complement where the rest are 0
+    w01 = (w > 0.5).astype(float)
+    Sp01 = np.asarray(jax.jit(lambda S, w: filt._condition_on(S, w, args[3], n_m)[0])(args[0], jnp.asarray(w01)))
+    ref01 = _schur(S, [k for k in range(n_m) if w01[k]])
+    assert np.max(np.abs(Sp01 - ref01)) <= 1e-9 * np.max(np.abs(S))
+    _unblocked(monkeypatch)
+    (Sp1, X1, G1), g1 = run()
+    for a, b in ((Sp, Sp1), (X, X1), (G, G1), (g, g1)):
+        assert np.max(np.abs(a - b)) <= 1e-10 * max(np.max(np.abs(b)), 1e-300)
+    assert np.max(np.abs(g)) > 0
+
+
+def _reference_stage_value(data, h, mask):
+    """f_h(mask) in NumPy: Sigma_h conditioned on the shared slots' components by a
+    pseudo-inverse Schur complement, then the stage problem by a pseudo-inverse."""
+    S = np.asarray(data.Sigma[h])
+    comp, on = np.asarray(data.comp[h]), np.asarray(data.comp_on[h])
+    ks = sorted({int(c) for b in range(len(mask)) if mask[b] for c, o in zip(comp[b], on[b]) if o})
+    if ks:
+        P = S[:, ks]
+        S = S - P @ np.linalg.pinv(S[np.ix_(ks, ks)], rcond=1e-10, hermitian=True) @ P.T
+    Lam, K = np.asarray(data.Lam[h]), np.asarray(data.K[h])
+    fr, fc, fon = (np.asarray(x[h]) for x in (data.fr, data.fc, data.fon))
+    dx = K.shape[1]
+    Hq = Lam[np.ix_(fr, fr)] * np.outer(fon, fon) * S[np.ix_(fc, fc)]
+    bq = np.sum((Lam @ K)[fr] * S[:dx, fc].T, axis=1) * fon
+    f = -np.linalg.pinv(Hq, rcond=1e-10, hermitian=True) @ bq
+    return float(np.vdot(Lam @ K @ S[:dx, :dx], K) + f @ Hq @ f + 2 * bq @ f)
+
+
+@pytest.mark.parametrize("n", [40, N])
+def test_stage_values_of_dense_masks_against_numpy(rng, n):
+    """Stage values where most slots are shared (the blocked conditioning's rounding in the
+    known components' rows, taken for information by the stage problem's pivot rule, gave
+    values like -8409 for 0.0186 before those rows were zeroed)."""
+    from problems import random_problem
+    p = random_problem(rng, "one_step_delay", n=n, H=2, dx=3)
+    _, data = stage.stage_data(p)
+    m = data.comp.shape[1]
+    masks = (rng.uniform(size=(24, m)) < rng.uniform(0.2, 0.95, size=(24, 1))).astype(float)
+    hs = np.arange(24) % 2
+    v = np.asarray(jax.jit(stage.stage_values)(data, jnp.asarray(hs), jnp.asarray(masks)))
+    ref = np.array([_reference_stage_value(data, h, mk) for h, mk in zip(hs, masks)])
+    assert np.all(ref > 0)
+    np.testing.assert_allclose(v, ref, rtol=1e-7)
