@@ -8,6 +8,7 @@ docs/format.md), ``jcco-stationary/1`` (docs/stationary.md), ``jcco-relax/1``.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
@@ -16,7 +17,9 @@ from ._numerics import block_offsets
 from . import certificate as cert
 from ._io import write_atomic          # whole or nothing, honouring the umask (one implementation)
 from .limits import fmt_bytes
-from .policy import PolicyRecursion, dense_policy_bytes, policy_terms
+from .errors import ProblemError
+from .policy import (CompactController, PolicyRecursion, compact_controller, dense_policy_bytes,
+                     policy_json_bytes, policy_term_counts, policy_terms)
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits
 from .search.result import SearchResult
@@ -29,7 +32,7 @@ from .prepared import prepared
 
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
-           "policy_recursion_json", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
+           "policy_recursion_json", "controller_json", "FULL_POLICY_MAX_BYTES", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
            "wrap_items", "Hints", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
 
 SOLUTION_FORMAT = "jcco-solution/1"
@@ -64,9 +67,33 @@ def certificate_json(lower: float, value: float) -> Dict[str, Any]:
     return {"lower": lower, "gap": gap if np.isfinite(gap) else None, "proven_optimal": cert.proven(lower, value)}
 
 
-def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
+class Hints(NamedTuple):
+    """Where the readable report points its reader for more, in the caller's words.  The
+    defaults name the library's calls; the ``jcco`` command passes its flags
+    (:data:`jcco_jax.cli.translate.CLI_HINTS`)."""
+
+    full_answer: str = "solution_json()"          #: every gain and every bit
+    gains: str = "solution_report(policy=True)"   #: the strategy's gains printed in the report
+    no_policy: str = "solve(policy=False)"        #: how the strategy came to be skipped
+    full_policy: str = "solution_json(full_policy=True)"   #: the full policy of a large answer
+
+
+#: the answer's ``policy`` list is written in full by default where its estimated JSON size
+#: (:func:`~jcco_jax.policy.policy_json_bytes`) is at most this many bytes; a larger one is
+#: null, with ``policy_omitted`` and the same strategy as ``controller`` (docs/format.md)
+FULL_POLICY_MAX_BYTES = 100_000
+
+
+def solution_json(sol: Solution, all_schedules: bool = False, full_policy: Optional[bool] = None,
+                  hints: Hints = Hints()) -> Dict[str, Any]:
     """The spec's ``jcco-solution/1`` answer (docs/format.md); ``all_schedules``: every
-    schedule's costs too (needs ``solve(keep_all=True)``)."""
+    schedule's costs too (needs ``solve(keep_all=True)``).
+
+    ``full_policy``: None (default) writes the ``policy`` list where its estimated size is at
+    most :data:`FULL_POLICY_MAX_BYTES`, else ``policy`` null, ``policy_omitted`` (why, and how
+    to get it) and ``controller`` (:func:`controller_json`: the same strategy, compact); True
+    always writes the list (as before the threshold); False always the controller.
+    ``hints``: how the reader asks for the full policy (the CLI passes its flags)."""
     info = sol.info
     out = {
         "format": SOLUTION_FORMAT,
@@ -77,7 +104,7 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
             "total_cost": sol.total_cost,
             "control_cost": sol.control_cost,
             "communication_cost": sol.communication_cost,
-            "policy": None if sol.policy is None else policy_terms(sol.problem, sol.bits, sol.policy, info),
+            **_policy_fields(sol, full_policy, hints),
         },
         "no_sharing": {"total_cost": sol.search.no_sharing_control,
                        "control_cost": sol.search.no_sharing_control},
@@ -89,15 +116,83 @@ def solution_json(sol: Solution, all_schedules: bool = False) -> Dict[str, Any]:
     if sol.recursion is not None:
         out["policy_recursion"] = policy_recursion_json(sol.problem, sol.bits, sol.recursion, info)
     if all_schedules:
-        if sol.search.control_costs is None:
-            raise ValueError("solve(keep_all=True) is needed for all_schedules")
-        prune = sol.search.pruned
-        bits = np.asarray(index_to_bits(info, np.arange(len(sol.search.control_costs)), prune=prune)).astype(int)
-        out["schedules"] = [
-            {"bits": b.tolist(), "control_cost": float(c), "total_cost": float(t)}
-            for b, c, t in zip(bits, sol.search.control_costs, sol.search.total_costs)
-        ]
+        out["schedules"] = _schedules_json(sol)
     return out
+
+
+def _schedules_json(sol: Solution) -> List[Dict[str, Any]]:
+    """Every schedule's ``{"bits", "control_cost", "total_cost"}`` (``solve(keep_all=True)``)."""
+    if sol.search.control_costs is None:
+        raise ValueError("solve(keep_all=True) is needed for all_schedules")
+    bits = np.asarray(index_to_bits(sol.info, np.arange(len(sol.search.control_costs)),
+                                    prune=sol.search.pruned)).astype(int)
+    return [{"bits": b.tolist(), "control_cost": float(c), "total_cost": float(t)}
+            for b, c, t in zip(bits, sol.search.control_costs, sol.search.total_costs)]
+
+
+def policy_is_small(sol: Solution) -> bool:
+    """Whether the solution's ``policy`` list is built and within :data:`FULL_POLICY_MAX_BYTES`
+    (estimated from its counts, without building it)."""
+    return sol.policy is not None and policy_json_bytes(sol.info, sol.bits) <= FULL_POLICY_MAX_BYTES
+
+
+def _policy_fields(sol: Solution, full_policy: Optional[bool], hints: Hints) -> Dict[str, Any]:
+    """``policy`` and, where it is left out, ``policy_omitted`` and ``controller``; where the
+    controller cannot be built, the policy as before and ``controller_unavailable``."""
+    if sol.policy is None and sol.recursion is None:              # not computed: solve(policy=False)
+        return {"policy": None}
+    if full_policy or (full_policy is None and policy_is_small(sol)):
+        return {"policy": _full_policy(sol)}
+    try:
+        controller = controller_json(compact_controller(sol))
+    except ProblemError as e:
+        instead = "see policy_recursion" if sol.policy is None else "the full policy is given instead"
+        return {"policy": _full_policy(sol),
+                "controller_unavailable": f"the state-space controller could not be built ({e}); {instead}"}
+    return {"policy": None, "policy_omitted": _omitted_text(sol, hints), "controller": controller}
+
+
+def _full_policy(sol: Solution) -> Optional[List[Dict]]:
+    """The spec's ``policy`` list, null where the dense forms were not computed."""
+    return None if sol.policy is None else policy_terms(sol.problem, sol.bits, sol.policy, sol.info)
+
+
+def _omitted_text(sol: Solution, hints: Hints) -> str:
+    """``policy_omitted``: how large the full policy would be and how to get it."""
+    if sol.policy is None:
+        return (f"the dense policy tables would need about {fmt_bytes(dense_policy_bytes(sol.info, sol.bits))} "
+                "of memory, more than is available: not computed; controller and policy_recursion give the "
+                "same strategy")
+    c = policy_term_counts(sol.info, sol.bits)
+    return (f"the full policy (observation_form and expanded_form of every agent and time) has {c.terms:,} terms "
+            f"with {c.entries:,} gain entries, about {fmt_bytes(policy_json_bytes(sol.info, sol.bits))} of JSON, "
+            f"over the {fmt_bytes(FULL_POLICY_MAX_BYTES)} written by default: {hints.full_policy} gives it; "
+            "controller is the same strategy")
+
+
+#: what ``controller`` means, written into it
+CONTROLLER_DEFINITION = (
+    "for h = 1..H (times[h-1]): xi_{h+1} = A xi_h + B y_h, u_h = C xi_h + D y_h, xi_1 empty; "
+    "y_h = [Y_{1,h}; ...; Y_{n,h}] (observation_dim), u_h = [U_{1,h}; ...; U_{n,h}] (control_dim); "
+    "xi_h has one component per name in state (m_h of them): E[X_t], E[Y_{i,t}] the estimates given the "
+    "common information at t = h-1, Y~_{i,t} = Y_{i,t} - E[Y_{i,t} | C_t] agent i's private innovation, (k) "
+    "a vector's component k; A is m_{h+1} x m_h (m_{H+1} = 0), B m_{h+1} x observation_dim, C control_dim x "
+    "m_h, D control_dim x observation_dim (a matrix with no rows is [], reshape by these sizes); agent i's rows "
+    "of C and D read only common estimates, its own innovations and what it knows at h")
+
+
+def controller_json(cc: CompactController) -> Dict[str, Any]:
+    """The ``controller`` of a ``jcco-solution/1`` answer: :func:`~jcco_jax.policy.compact_controller`
+    as ``{"definition", "observation_dim", "control_dim", "control_cost", "times": [{"time",
+    "state", "A", "B", "C", "D"}]}``."""
+    du, dy = cc.steps[0].D.shape if cc.steps else (0, 0)
+    return {
+        "definition": CONTROLLER_DEFINITION,
+        "observation_dim": int(dy), "control_dim": int(du),
+        "control_cost": float(cc.control_cost),
+        "times": [{"time": s.time, "state": list(s.state), "A": _mat(s.A), "B": _mat(s.B), "C": _mat(s.C),
+                   "D": _mat(s.D)} for s in cc.steps],
+    }
 
 
 #: the report's line width (a terminal's): every line of the default report fits
@@ -245,16 +340,6 @@ def _pct(x: float, ref: float) -> str:
     return f"{x / abs(ref):.2%}" if ref else "-"
 
 
-class Hints(NamedTuple):
-    """Where the readable report points its reader for more, in the caller's words.  The
-    defaults name the library's calls; the ``jcco`` command passes its flags
-    (:data:`jcco_jax.cli.translate.CLI_HINTS`)."""
-
-    full_answer: str = "solution_json()"          #: every gain and every bit
-    gains: str = "solution_report(policy=True)"   #: the strategy's gains printed in the report
-    no_policy: str = "solve(policy=False)"        #: how the strategy came to be skipped
-
-
 def solution_report(sol: Solution, policy: bool = False, width: int = REPORT_WIDTH,
                     hints: Hints = Hints()) -> str:
     """The readable report of a :class:`~jcco_jax.solve.Solution`: problem summary, costs and
@@ -351,6 +436,7 @@ def _strategy_lines(sol: Solution, policy: bool, width: int, hints: Hints) -> Li
     if not policy:
         return [f"control strategy: {' and '.join(forms)} computed; {hints.gains} prints the gains, "
                 f"{hints.full_answer} gives every gain"]
+    every = hints.full_answer if policy_is_small(sol) else hints.full_policy    # the dense terms' every gain
     out: List[str] = []
     if sol.policy is not None:
         out.append("optimal control strategy (expanded form: the CIB mean over the common information; "
@@ -365,7 +451,7 @@ def _strategy_lines(sol: Solution, policy: bool, width: int, hints: Hints) -> Li
             out += _equation(" " * len(head), obs, "(observation form)", width)
         if omitted:
             out.append(f"  ({omitted} terms with every gain entry below {SMALL_GAIN:g} in magnitude left out; "
-                       f"{hints.full_answer} gives every gain)")
+                       f"{every} gives every gain)")
     elif sol.recursion is not None:
         out.append(f"  (the dense tables would need about {fmt_bytes(dense_policy_bytes(info, sol.bits))}: "
                    "the recursive form only)")
@@ -393,7 +479,35 @@ def _strategy_lines(sol: Solution, policy: bool, width: int, hints: Hints) -> Li
 
 
 def dumps(obj) -> str:
-    return json.dumps(obj, indent=1, allow_nan=False) + "\n"
+    """Indented JSON (indent 1) and a newline; in an answer's ``optimal.controller`` each list
+    of numbers or names (a matrix row, a time's state) on one line."""
+    rows: List[list] = []
+    text = json.dumps(_mark_controller_rows(obj, rows), indent=1, allow_nan=False)
+    if rows:
+        text = _ROW_MARK.sub(lambda m: json.dumps(rows[int(m.group(1))], separators=(",", ":"), allow_nan=False),
+                             text)
+    return text + "\n"
+
+
+_ROW_MARK = re.compile(r'"\\u0000row (\d+)\\u0000"')
+
+
+def _mark_controller_rows(obj, rows: List[list]):
+    """``obj`` with every flat list under ``optimal.controller`` replaced by a marker string
+    (its index in ``rows``); ``obj`` itself where there is no controller."""
+    opt = obj.get("optimal") if isinstance(obj, dict) else None
+    if not isinstance(opt, dict) or not isinstance(opt.get("controller"), dict):
+        return obj
+
+    def mark(x):
+        if isinstance(x, dict):
+            return {k: mark(v) for k, v in x.items()}
+        if isinstance(x, list) and not any(isinstance(v, (list, dict)) for v in x):
+            rows.append(x)
+            return f"\x00row {len(rows) - 1}\x00"
+        return [mark(v) for v in x] if isinstance(x, list) else x
+
+    return {**obj, "optimal": {**opt, "controller": mark(opt["controller"])}}
 
 
 def stationary_json(r: StationaryResult) -> Dict[str, Any]:

@@ -1,16 +1,23 @@
 """The `jcco` command line and the spec's `jcco solve --json` contract."""
 
+import contextlib
+import importlib.util
+import io
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import compile_settings
 import jcco_jax
 from jcco_jax.cli import main
+from jcco_jax.cli.translate import CLI_HINTS
 
+EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 SPEC_TOP_KEYS = {"format", "sharing_options", "optimal", "no_sharing", "method", "schedules_evaluated"}
 
 
@@ -482,3 +489,243 @@ def test_the_library_speaks_api_terms_and_the_cli_flags(capsys, paper_path):
     with pytest.raises(jcco_jax.ProblemError, match=r"^method='fast': expected one of 'auto', 'exhaustive'"):
         jcco_jax.solve(p, method="fast")
 
+
+
+# ------------------------------------------------------------------------ a large policy: the compact controller
+
+SPEC_OPTIMAL_KEYS = {"bits", "shares", "total_cost", "control_cost", "communication_cost", "policy"}
+
+
+def _platoon(cars, horizon):
+    """examples/platoon.py's problem (the issue's 4-car platoon: d_x = 8, H = 30, 120 options)."""
+    spec = importlib.util.spec_from_file_location("platoon_example", EXAMPLES / "platoon.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.platoon(cars, horizon)
+
+
+@pytest.fixture(scope="module")
+def platoon4(tmp_path_factory):
+    """The 4-car platoon's file, solution and `jcco solve` answers: default --json (stdout and
+    -o FILE) and --full-policy."""
+    d = tmp_path_factory.mktemp("platoon")
+    problem = _platoon(4, 30)
+    jcco_jax.save_problem(problem, d / "p4.json")
+    texts = {}
+    for name, extra in (("default", ["-o", str(d / "out.json")]), ("full", ["--full-policy"])):
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            assert main(["solve", str(d / "p4.json"), "--json", "--no-progress", *extra]) == 0
+        texts[name] = buf.getvalue()
+    texts["file"] = (d / "out.json").read_text()
+    return problem, texts
+
+
+def _step_matrices(ctrl, h):
+    """A, B, C, D of the answer's `controller` at time h + 1 (index h), plain NumPy, reshaped by
+    the sizes the answer states (a matrix with no rows is written [])."""
+    dy, du, times = ctrl["observation_dim"], ctrl["control_dim"], ctrl["times"]
+    m, m_next = len(times[h]["state"]), len(times[h + 1]["state"]) if h + 1 < len(times) else 0
+    tm = times[h]
+    return (np.array(tm["A"], float).reshape(m_next, m), np.array(tm["B"], float).reshape(m_next, dy),
+            np.array(tm["C"], float).reshape(du, m), np.array(tm["D"], float).reshape(du, dy))
+
+
+def _controls_of_controller(ctrl, Y):
+    """U (paths, H, du) of the answer's `controller` on observation paths Y (paths, H, dy)."""
+    xi, U = np.zeros((Y.shape[0], 0)), []
+    for h in range(len(ctrl["times"])):
+        A, B, C, D = _step_matrices(ctrl, h)
+        U.append(xi @ C.T + Y[:, h] @ D.T)
+        xi = xi @ A.T + Y[:, h] @ B.T
+    return np.stack(U, axis=1)
+
+
+def _controls_of_observation_form(policy, Y, obs_dims, control_dims):
+    """U (paths, H, du) of the full policy's observation_form terms: U_{i,h} = sum gain Y_{j,t}."""
+    cy, cu = np.cumsum([0, *obs_dims]), np.cumsum([0, *control_dims])
+    U = np.zeros(Y.shape[:2] + (cu[-1],))
+    for e in policy:
+        i, h = e["agent"], e["time"]
+        for t in e["observation_form"]:
+            assert t["variable"] == "Y"
+            y = Y[:, t["time"] - 1, cy[t["agent"] - 1]:cy[t["agent"]]]
+            U[:, h - 1, cu[i - 1]:cu[i]] += y @ np.array(t["gain"], float).T
+    return U
+
+
+def test_a_small_policy_is_written_in_full_as_before(capsys, paper_path):
+    """The paper example and examples/two_agents.json: the default answer is the --full-policy
+    one (the answer of before the threshold), byte for byte, with the spec's keys only."""
+    for path in (paper_path, paper_path.parent / "two_agents.json"):
+        p = jcco_jax.load_problem(path)
+        _, default, _ = run(capsys, "solve", str(path), "--json")
+        _, full, _ = run(capsys, "solve", str(path), "--json", "--full-policy")
+        assert default == full
+        opt = json.loads(default)["optimal"]
+        assert set(opt) == SPEC_OPTIMAL_KEYS and len(opt["policy"]) == p.agents * p.horizon
+
+
+def test_the_policy_size_is_estimated_without_building_it(paper):
+    """policy_json_bytes (counts only) within 10 % of the policy list as the answer writes it
+    (indented under optimal), on gains of one entry and of four; the threshold keeps the paper
+    example whole."""
+    from jcco_jax.answers import FULL_POLICY_MAX_BYTES, dumps
+    from jcco_jax.policy import policy_json_bytes
+    from problems import random_problem
+    cases = [paper, jcco_jax.load_problem(EXAMPLES / "two_agents.json"),
+             random_problem(np.random.default_rng(3), "one_step_delay", n=2, H=6, dx=3, dys=[2, 2], dus=[2, 2])]
+    for p in cases:
+        sol = jcco_jax.solve(p, progress=False)
+        pol = jcco_jax.policy.policy_terms(p, sol.bits, sol.policy, sol.info)
+        real = len(dumps({"optimal": {"policy": pol}})) - len(dumps({"optimal": {"policy": None}}))
+        est = policy_json_bytes(sol.info, sol.bits)
+        assert abs(est - real) <= 0.1 * real, (p.name, est, real)
+    assert policy_json_bytes(jcco_jax.solve(paper).info, [1, 0, 0, 1]) < FULL_POLICY_MAX_BYTES / 20
+
+
+def test_a_large_policy_is_left_out_for_the_controller(platoon4):
+    """The 4-car platoon (3.1 MB with the full policy): the default answer, on standard output
+    and in -o FILE alike, has policy null, policy_omitted naming the flag, and the controller,
+    in under 200 kB; --full-policy gives the spec's policy list, the one policy_terms builds."""
+    problem, texts = platoon4
+    assert texts["default"] == texts["file"]
+    assert len(texts["default"].encode()) < 200_000 and len(texts["full"].encode()) > 2_000_000
+    ans, full = json.loads(texts["default"]), json.loads(texts["full"])
+    opt = ans["optimal"]
+    assert set(opt) == SPEC_OPTIMAL_KEYS | {"policy_omitted", "controller"} and opt["policy"] is None
+    assert "21,474 terms" in opt["policy_omitted"] and "--json --full-policy gives it" in opt["policy_omitted"]
+    ctrl = opt["controller"]
+    assert set(ctrl) == {"definition", "observation_dim", "control_dim", "control_cost", "times"}
+    assert (ctrl["observation_dim"], ctrl["control_dim"]) == (4, 4) and len(ctrl["times"]) == 30
+    assert abs(ctrl["control_cost"] - opt["control_cost"]) <= 1e-9 * opt["control_cost"]
+    assert [tm["time"] for tm in ctrl["times"]] == list(range(1, 31)) and ctrl["times"][0]["state"] == []
+    # --full-policy: the answer of before, its policy the list of the library's policy_terms
+    assert set(full["optimal"]) == SPEC_OPTIMAL_KEYS
+    assert {k: v for k, v in ans.items() if k != "optimal"} == {k: v for k, v in full.items() if k != "optimal"}
+    sol = jcco_jax.solve(problem, progress=False)
+    assert full["optimal"]["bits"] == opt["bits"] == [int(b) for b in sol.bits]
+    assert full["optimal"]["policy"] == jcco_jax.policy.policy_terms(problem, sol.bits, sol.policy, sol.info)
+
+
+def test_the_default_answer_does_not_build_the_large_policy(platoon4, monkeypatch):
+    """The size is decided from counts: the policy list is never built for the default answer."""
+    import jcco_jax.answers as answers
+    problem, texts = platoon4
+    sol = jcco_jax.solve(problem, progress=False)
+    monkeypatch.setattr(answers, "policy_terms", lambda *a, **k: pytest.fail("the full policy was built"))
+    assert answers.dumps(answers.solution_json(sol, hints=CLI_HINTS)) == texts["default"]
+
+
+def test_the_controller_gives_the_observation_forms_controls(platoon4, paper):
+    """On random observation paths, the controller of the answer (NumPy on its numbers) gives
+    the controls of the full policy's observation_form terms: the platoon's default answer
+    against its --full-policy one, and the paper example's controller (full_policy=False)."""
+    from jcco_jax.answers import solution_json
+    problem, texts = platoon4
+    sol = jcco_jax.solve(paper)
+    cases = [(json.loads(texts["default"])["optimal"]["controller"],
+              json.loads(texts["full"])["optimal"]["policy"], problem),
+             (solution_json(sol, full_policy=False)["optimal"]["controller"],
+              solution_json(sol)["optimal"]["policy"], paper)]
+    rng = np.random.default_rng(36)
+    for ctrl, policy, p in cases:
+        Y = rng.normal(size=(5, p.horizon, sum(p.obs_dims)))
+        got = _controls_of_controller(ctrl, Y)
+        want = _controls_of_observation_form(policy, Y, p.obs_dims, p.control_dims)
+        assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max(), np.abs(got - want).max()
+
+
+def test_the_controllers_monte_carlo_cost_is_the_control_cost(platoon4):
+    """The platoon's answer controller run on the true system (NumPy, 20,000 paths) costs the
+    reported control_cost to within four standard errors; against the no-sharing schedule's
+    controller on the same paths, the paired difference is the exact one (1126.808 - the
+    optimum, the search's no_sharing cost) to within four of its much smaller standard errors."""
+    from jcco_jax.answers import controller_json
+    problem, texts = platoon4
+    ans = json.loads(texts["default"])
+    opt = ans["optimal"]
+    none = json.loads(json.dumps(controller_json(jcco_jax.policy.compact_controller(
+        problem, np.zeros(len(opt["bits"]), int)))))
+    P = jax_free(problem.params)
+    m, H = 20_000, problem.horizon
+
+    def simulate(ctrl):
+        rng = np.random.default_rng(7)                        # the same paths for both controllers
+        x = rng.normal(size=(m, problem.state_dim)) @ np.linalg.cholesky(P.Sigma_1).T
+        xi, cost = np.zeros((m, 0)), np.zeros(m)
+        for h in range(H):
+            y = x @ P.E[h].T + rng.normal(size=(m, P.E.shape[1])) @ np.linalg.cholesky(P.Sigma_obs[h]).T
+            A, B, C, D = _step_matrices(ctrl, h)
+            u = xi @ C.T + y @ D.T
+            xi = xi @ A.T + y @ B.T
+            cost += np.einsum("mi,ij,mj->m", x, P.Q1[h], x) + np.einsum("mi,ij,mj->m", u, P.Q2[h], u)
+            x = x @ P.A[h].T + u @ P.B[h].T + rng.normal(size=x.shape) @ np.linalg.cholesky(P.Sigma_0[h]).T
+        return cost + np.einsum("mi,ij,mj->m", x, P.Q1[H], x)
+
+    cost = simulate(opt["controller"])
+    se = cost.std() / np.sqrt(m)
+    assert abs(cost.mean() - opt["control_cost"]) < 4 * se, (cost.mean(), opt["control_cost"], se)
+    d = simulate(none) - cost
+    se_d = d.std() / np.sqrt(m)
+    exact = ans["no_sharing"]["control_cost"] - opt["control_cost"]
+    assert abs(none["control_cost"] - ans["no_sharing"]["control_cost"]) <= 1e-9 * exact
+    assert 6 * se_d < exact and abs(d.mean() - exact) < 4 * se_d, (d.mean(), exact, se_d)
+
+
+def jax_free(params):
+    """A problem's Params as NumPy arrays."""
+    return type(params)(*(np.asarray(a, float) for a in params))
+
+
+def test_a_controller_that_cannot_be_built_leaves_the_full_policy(paper, monkeypatch):
+    """Where the compact controller fails, the answer keeps the full policy and says why."""
+    import jcco_jax.answers as answers
+    sol = jcco_jax.solve(paper)
+    whole = answers.solution_json(sol)["optimal"]
+
+    def fail(*a, **k):
+        raise jcco_jax.ProblemError("planted failure")
+
+    monkeypatch.setattr(answers, "compact_controller", fail)
+    opt = answers.solution_json(sol, full_policy=False)["optimal"]
+    assert set(opt) == SPEC_OPTIMAL_KEYS | {"controller_unavailable"} and opt["policy"] == whole["policy"]
+    assert opt["controller_unavailable"] == ("the state-space controller could not be built (planted failure); "
+                                             "the full policy is given instead")
+
+
+def test_full_policy_flag_is_refused_with_no_policy(capsys, paper_path):
+    code, out, err = run(capsys, "solve", str(paper_path), "--json", "--full-policy", "--no-policy")
+    assert code == 2 and out == ""
+    assert err == "jcco: error: --full-policy: not with --no-policy (which skips the control strategy)\n"
+    from jcco_jax.cli.translate import to_flags
+    assert to_flags("full_policy=True gives it") == "--full-policy gives it"
+
+
+def test_each_agents_controls_read_only_what_it_knows(platoon4):
+    """The controller's meaning: agent i's rows of C read the common estimates E[.], its own
+    innovations Y~_{i,t} and others' only once common; its rows of D another agent's Y_{j,h}
+    only where that is common at h (shared at h)."""
+    import re
+    problem, texts = platoon4
+    opt = json.loads(texts["default"])["optimal"]
+    common = jcco_jax.solve(problem, progress=False).info.common_time(np.asarray(opt["bits"]))
+    known = lambda i, j, t, h: j == i or (common[(j, t)] is not None and common[(j, t)] <= h)  # noqa: E731
+    seen = 0
+    for h, tm in enumerate(opt["controller"]["times"]):
+        _, _, C, D = _step_matrices(opt["controller"], h)
+        tol = 1e-12 * max(np.abs(C).max(initial=0), np.abs(D).max())
+        for c, name in enumerate(tm["state"]):
+            m = re.fullmatch(r"Y~_\{(\d+),(\d+)\}", name)
+            assert m or name.startswith("E["), name
+            for i in range(1, 5):
+                if m and not known(i, int(m[1]), int(m[2]), h + 1):
+                    assert abs(C[i - 1, c]) <= tol, (h + 1, i, name)
+        for i in range(1, 5):
+            for j in range(1, 5):
+                if not known(i, j, h + 1, h + 1):
+                    assert abs(D[i - 1, j - 1]) <= tol, (h + 1, i, j)
+                    seen += 1
+                elif i == j:
+                    assert abs(D[i - 1, j - 1]) > tol, (h + 1, i)          # its own observation: used
+    assert seen > 100                        # a one-step delay: Y_{j,h} not shared at h is private

@@ -88,13 +88,14 @@ def test_policy_report_is_narrow_and_says_what_it_leaves_out(capsys, three_agent
     assert code == 0
     lines = out.splitlines()
     assert max(len(s) for s in lines) <= WIDTH, max(lines, key=len)
-    code, js, _ = run(capsys, "solve", three_agents, "--json", "--policy-recursion")
+    # a policy over the default's size (about 600 kB): its every gain with --full-policy
+    code, js, _ = run(capsys, "solve", three_agents, "--json", "--policy-recursion", "--full-policy")
     ans = json.loads(js)
     small = sum(all(abs(g) < 5e-4 for row in t["gain"] for g in row)
                 for e in ans["optimal"]["policy"] for t in e["expanded_form"] + e["observation_form"])
     assert small > 0
-    assert f"  ({small} terms with every gain entry below 0.0005 in magnitude left out; --json gives every gain)" \
-        in lines
+    assert f"  ({small} terms with every gain entry below 0.0005 in magnitude left out; --json --full-policy gives " \
+           "every gain)" in lines
     # the recursive form: one line per agent and time, its numbers the answer's gains
     last = ans["policy_recursion"]["times"][-1]
     c = last["controls"][0]

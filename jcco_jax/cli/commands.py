@@ -70,6 +70,8 @@ def _check_solve_flags(args) -> None:
         raise UsageError("--time-limit: must be > 0 seconds")
     if not 0 <= args.gap < 1:
         raise UsageError("--gap: must be in [0, 1)")
+    if args.full_policy and args.no_policy:
+        raise UsageError("--full-policy: not with --no-policy (which skips the control strategy)")
     if args.plot:
         if len(args.problem) > 1:
             raise UsageError("--plot: draws one problem's answer; give one problem file")
@@ -107,7 +109,8 @@ def _write_solution(path, sol, closed, args, many: bool):
     from ..answers import dumps, solution_json, solution_report
     text = None
     if args.json or args.output:
-        ans = solution_json(sol, all_schedules=args.all_schedules)
+        ans = solution_json(sol, all_schedules=args.all_schedules, full_policy=True if args.full_policy else None,
+                            hints=CLI_HINTS)
         if closed is not None:
             ans["closed_loop"] = closed
         text = json.dumps(ans, allow_nan=False) + "\n" if many else dumps(ans)

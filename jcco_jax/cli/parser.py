@@ -78,7 +78,8 @@ def _add_solve(sub) -> None:
     s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output "
                                                        "(several files: one answer per line)")
     s.add_argument("--policy", action="store_true",
-                   help="print the control strategy's gains in the report (the --json answer always has them)")
+                   help="print the control strategy's gains in the report (the --json answer always has them: the "
+                        "full policy where small, else the same strategy as a state-space controller)")
     s.add_argument("--plot", metavar="FILE", help="draw the schedule (agent x time) and the cost split to this PNG "
                                                   "(one problem file; needs matplotlib: pip install '.[plot]')")
     s.add_argument("--alpha", metavar="A", help=ALPHA_HELP)
@@ -97,6 +98,10 @@ def _add_solve(sub) -> None:
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
+    s.add_argument("--full-policy", action="store_true",
+                   help="with --json or -o: give the full policy (observation and expanded forms of every agent and "
+                        "time) however large; by default it is given where its JSON is at most about 100 kB, the "
+                        "compact controller otherwise (docs/format.md)")
     s.add_argument("--policy-recursion", action="store_true",
                    help="also give the strategy in recursive form (policy_recursion: the CIB filter's gains and "
                         "the control gains per time, O(H); printed with --policy); given anyway where the dense "

@@ -44,6 +44,7 @@ SWITCHES: Dict[Tuple[str, str], str] = {
     ("keep_all", "True"): "--all-schedules", ("keep_all", None): "--all-schedules",
     ("prune", "True"): "--prune", ("prune", "False"): "--no-prune", ("prune", None): "--prune",
     ("policy", "False"): "--no-policy", ("policy", None): "--no-policy",
+    ("full_policy", "True"): "--full-policy", ("full_policy", None): "--full-policy",
     ("recursion", "True"): "--policy-recursion", ("recursion", None): "--policy-recursion",
     ("progress", "False"): "--no-progress",
     ("polish", "False"): "--no-local-search",
@@ -52,7 +53,7 @@ SWITCHES: Dict[Tuple[str, str], str] = {
 }
 
 #: the report's pointers to more output, as the ``jcco solve`` user asks for it
-CLI_HINTS = Hints(full_answer="--json", gains="--policy", no_policy="--no-policy")
+CLI_HINTS = Hints(full_answer="--json", gains="--policy", no_policy="--no-policy", full_policy="--json --full-policy")
 
 _NAMES = sorted({*VALUED, *(name for name, _ in SWITCHES)}, key=len, reverse=True)
 _QUOTED = r"'[^']*'|\"[^\"]*\""

@@ -1,8 +1,10 @@
-"""The optimal strategy as a linear time-varying controller in state-space form."""
+"""The optimal strategy as a linear time-varying controller in state-space form: padded to a
+fixed order (:func:`policy_gains`) or with only the components that matter
+(:func:`compact_controller`, the ``controller`` of a large answer)."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Tuple
 
 import numpy as np
 
@@ -11,7 +13,7 @@ from ..problem import Problem
 from ..structure import compile_structure
 from .recursion import PolicyRecursion, policy_recursion
 
-__all__ = ['ControllerGains', 'policy_gains']
+__all__ = ['ControllerGains', 'policy_gains', 'ControllerStep', 'CompactController', 'compact_controller']
 
 
 class ControllerGains(NamedTuple):
@@ -55,6 +57,21 @@ def policy_gains(solution, bits=None) -> ControllerGains:
         >>> K.D.shape[0], round(K.control_cost, 3)
         (2, 45.947)
     """
+    st = _strategy_of(solution, bits)
+    return _controller_state_space(st.rec, st.problem.state_dim, sum(st.problem.obs_dims))
+
+
+class _Strategy(NamedTuple):
+    """What a controller is built from: the problem, its structure, the schedule, the recursion."""
+
+    problem: Problem
+    info: object
+    bits: np.ndarray
+    rec: PolicyRecursion
+
+
+def _strategy_of(solution, bits=None) -> _Strategy:
+    """The recursion (NumPy arrays) of a Solution, or of a Problem and ``bits``."""
     if isinstance(solution, Problem):
         if bits is None:
             raise ProblemError("bits: a Problem needs its schedule's bits (or pass the Solution of jcco_jax.solve)")
@@ -68,8 +85,8 @@ def policy_gains(solution, bits=None) -> ControllerGains:
             rec = policy_recursion(problem, bits, info)
     else:
         raise ProblemError(f"policy_gains: expected a Solution or a Problem, got {type(solution).__name__}")
-    rec = PolicyRecursion(*(np.asarray(a) for a in rec))
-    return _controller_state_space(rec, problem.state_dim, sum(problem.obs_dims))
+    return _Strategy(problem=problem, info=info, bits=np.asarray(bits),
+                     rec=PolicyRecursion(*(np.asarray(a) for a in rec)))
 
 
 def _controller_state_space(rec, dx: int, dy: int) -> ControllerGains:
@@ -112,3 +129,132 @@ def _controller_state_space(rec, dx: int, dy: int) -> ControllerGains:
     C = K @ A
     D = K @ Bm
     return ControllerGains(A=A, B=Bm, C=C, D=D, control_cost=float(rec.control_cost))
+
+
+class ControllerStep(NamedTuple):
+    """The compact controller at one time h (:func:`compact_controller`):
+
+        xi_{h+1} = A xi_h + B y_h,      u_h = C xi_h + D y_h,
+
+    xi_h with m_h components named by ``state`` (m_1 = 0: xi_1 is empty), y_h the joint
+    observation (dy,) and u_h the joint control (du,).  Shapes: A (m_{h+1}, m_h), B (m_{h+1}, dy),
+    C (du, m_h), D (du, dy); m_{H+1} = 0.
+    """
+
+    time: int
+    state: Tuple[str, ...]
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+
+class CompactController(NamedTuple):
+    """The optimal strategy as a time-varying controller of varying order, one
+    :class:`ControllerStep` per time h = 1..H, and its control cost c~_0."""
+
+    steps: Tuple[ControllerStep, ...]
+    control_cost: float
+
+
+def compact_controller(solution, bits=None) -> CompactController:
+    """The controller of :func:`policy_gains` with the state in innovation coordinates and
+    every component that never matters removed.
+
+    xi_h = [Theta_{h-1}; Y~_{h-1}]: the common estimate E[Z_{h-1} | C_{h-1}] of the state and of
+    the observations that may still be private, then those observations' innovations
+    Y~ = Y - E[Y | C_{h-1}] (agent i's own private information).  A component is removed
+    where it is always zero (its rows of A and B at h-1 are zero on the components kept) or
+    never read (its columns of C at h and of A at h into kept components are zero), by exact
+    zeros only, so the map from observations to controls is that of :func:`policy_gains` (to
+    rounding: the change of coordinates, and the innovation of an observation already common,
+    zero in exact arithmetic, whose rows are set to zero).
+    Agent i's rows of C and D read only common estimates, its own innovations and what it
+    observes or is told at h.  ``state`` names each component: ``E[X_t](k)``, ``E[Y_{i,t}]``
+    (the estimates given C_t, t = h - 1) and ``Y~_{i,t}``, with ``(k)`` the component of a
+    vector of more than one element.
+
+    Args:
+        solution: a Solution of :func:`jcco_jax.solve`, or a Problem (then ``bits`` is needed).
+        bits: (k,) 0/1 schedule (default: the solution's own).
+
+    Returns:
+        :class:`CompactController`: one :class:`ControllerStep` per time and the control cost.
+
+    Example:
+        >>> import jcco_jax
+        >>> sol = jcco_jax.solve(jcco_jax.load_problem("examples/paper_example.json"))
+        >>> steps = jcco_jax.policy.compact_controller(sol).steps
+        >>> [s.state for s in steps], steps[1].D.shape
+        ([(), ('E[X_1]', 'Y~_{2,1}')], (2, 2))
+    """
+    st = _strategy_of(solution, bits)
+    problem, info = st.problem, st.info
+    g = _controller_state_space(st.rec, problem.state_dim, sum(problem.obs_dims))
+    A, B, C = _innovation_form(g, problem.state_dim)
+    _zero_common_innovations(A, B, info, st.bits)
+    keep = _needed_components(A, B, C)
+    steps = []
+    for h in range(problem.horizon):
+        a, b = np.flatnonzero(keep[h]), np.flatnonzero(keep[h + 1])
+        names = _state_names(info, h + 1, A.shape[-1])
+        steps.append(ControllerStep(time=h + 1, state=tuple(names[c] for c in a), A=A[h][np.ix_(b, a)],
+                                    B=B[h][b], C=C[h][:, a], D=g.D[h]))
+    return CompactController(steps=tuple(steps), control_cost=g.control_cost)
+
+
+def _innovation_form(g: ControllerGains, dx: int):
+    """(A, B, C) of ``g`` in the coordinates [Theta; s - Theta's slot part] (D is unchanged):
+    a change by a 0/+-1 matrix, so a column pair that cancels exactly becomes an exact zero."""
+    m = g.A.shape[-1]
+    Ds = (m - dx) // 2
+    nZ = dx + Ds
+    T, Ti = np.eye(m), np.eye(m)
+    T[nZ:, dx:nZ] = -np.eye(Ds)
+    Ti[nZ:, dx:nZ] = np.eye(Ds)
+    return T @ g.A @ Ti, T @ g.B, g.C @ Ti
+
+
+def _zero_common_innovations(A, B, info, bits) -> None:
+    """Zero, in place, the rows of A[h-1], B[h-1] that give the innovation Y~_{i,t} in xi_{h+1}
+    of an observation common at h (shared or released by then): zero in exact arithmetic (its
+    conditional variance is 0), the rows' entries rounding noise."""
+    common = info.common_time(bits)
+    nZ = info.state_dim + (A.shape[-1] - info.state_dim) // 2
+    for h in range(1, info.horizon + 1):
+        off = nZ
+        for (i, t) in info.slots[h]:
+            d = info.obs_dims[i - 1]
+            if common[(i, t)] is not None and common[(i, t)] <= h:
+                A[h - 1, off:off + d] = 0.0
+                B[h - 1, off:off + d] = 0.0
+            off += d
+
+
+def _needed_components(A, B, C):
+    """Per time h = 1..H+1 (index h - 1), which components of xi_h can be nonzero and are read."""
+    H, m, _ = A.shape
+    reach = [np.zeros(m, bool)]                                     # xi_1 = 0
+    for h in range(H):
+        reach.append((A[h][:, reach[h]] != 0).any(axis=1) | (B[h] != 0).any(axis=1))
+    live = [np.zeros(m, bool)]                                      # xi_{H+1} is read by nothing
+    for h in range(H - 1, -1, -1):
+        live.insert(0, (C[h] != 0).any(axis=0) | (A[h][live[0]] != 0).any(axis=0))
+    return [r & k for r, k in zip(reach, live)]
+
+
+def _state_names(info, h: int, m: int):
+    """Names of the m (padded) components of xi_h = [Theta_{h-1}; Y~_{h-1}]."""
+    t, dx = h - 1, info.state_dim
+    Ds = (m - dx) // 2
+    slots = [(f"{{{i},{s}}}", _part(info.obs_dims[i - 1], k)) for (i, s) in info.slots[t]
+             for k in range(info.obs_dims[i - 1])]
+    slots += [None] * (Ds - len(slots))
+    est = [f"E[X_{t}]" + _part(dx, k) for k in range(dx)]
+    est += ["padding" if c is None else f"E[Y_{c[0]}]{c[1]}" for c in slots]
+    return est + ["padding" if c is None else f"Y~_{c[0]}{c[1]}" for c in slots]
+
+
+def _part(d: int, k: int) -> str:
+    """``(k)``, 1-based, for a component of a vector of d > 1 elements; "" for a scalar."""
+    return f"({k + 1})" if d > 1 else ""

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..structure import InfoStructure
 
-__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits']
+__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits',
+           'PolicyCounts', 'policy_term_counts', 'policy_json_bytes']
 
 
 #: Bytes per term of the spec's policy list: growth of the peak RSS of optimal_policy +
@@ -53,6 +56,34 @@ def _term_counts(info: InfoStructure, bits=None):
     obs_el = common_el[None, :] + own_h * dys[:, None]                   # (n, H) observation elements
     entries = int(np.sum(dus[:, None] * (2 * obs_el + act_el[None, :])))
     return terms, entries
+
+
+class PolicyCounts(NamedTuple):
+    """The size of the spec's ``policy`` list: its terms (both forms, every agent and time) and
+    the entries of their gain matrices."""
+
+    terms: int
+    entries: int
+
+
+#: JSON bytes per term and per gain entry of the ``policy`` list as ``jcco solve --json``
+#: writes it (indent 1): fitted on the paper example, the 4-car platoon and a problem with
+#: 2 x 2 gains (145 bytes per term of one entry, 261 per term of four)
+_TERM_JSON_BYTES = 107
+_ENTRY_JSON_BYTES = 39
+
+
+def policy_term_counts(info: InfoStructure, bits) -> PolicyCounts:
+    """The exact size of schedule ``bits``' ``policy`` list, counted in O(n H) without building it."""
+    terms, entries = _term_counts(info, bits)
+    return PolicyCounts(terms=terms, entries=entries)
+
+
+def policy_json_bytes(info: InfoStructure, bits) -> int:
+    """Estimated bytes of the ``policy`` list's indented JSON text (within about 10 %):
+    107 per term + 39 per gain entry, from :func:`policy_term_counts`."""
+    c = policy_term_counts(info, bits)
+    return c.terms * _TERM_JSON_BYTES + c.entries * _ENTRY_JSON_BYTES
 
 
 def dense_policy_bytes(info: InfoStructure, bits=None) -> int:
