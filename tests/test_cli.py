@@ -620,56 +620,61 @@ def test_the_default_answer_does_not_build_the_large_policy(platoon4, monkeypatc
 def test_the_controller_gives_the_observation_forms_controls(platoon4, paper):
     """On random observation paths, the controller of the answer (NumPy on its numbers) gives
     the controls of the full policy's observation_form terms: the platoon's default answer
-    against its --full-policy one, and the paper example's controller (full_policy=False)."""
-    from jcco_jax.answers import solution_json
+    against its --full-policy one, the paper example's controller (full_policy=False), and a
+    single controller (delay 2) sharing nothing, whose state carries private observations
+    that no control reads until they are released."""
+    from jcco_jax.answers import controller_json, solution_json
+    from problems import random_problem
     problem, texts = platoon4
     sol = jcco_jax.solve(paper)
+    single = random_problem(np.random.default_rng(0), "single_controller", n=3, H=7, delay=2)
+    none = np.zeros(len(jcco_jax.structure.compile_structure(single).options), int)
     cases = [(json.loads(texts["default"])["optimal"]["controller"],
               json.loads(texts["full"])["optimal"]["policy"], problem),
              (solution_json(sol, full_policy=False)["optimal"]["controller"],
-              solution_json(sol)["optimal"]["policy"], paper)]
+              solution_json(sol)["optimal"]["policy"], paper),
+             (controller_json(jcco_jax.policy.compact_controller(single, none)),
+              jcco_jax.policy.policy_terms(single, none, jcco_jax.optimal_policy(single, none)[0]), single)]
     rng = np.random.default_rng(36)
     for ctrl, policy, p in cases:
         Y = rng.normal(size=(5, p.horizon, sum(p.obs_dims)))
         got = _controls_of_controller(ctrl, Y)
         want = _controls_of_observation_form(policy, Y, p.obs_dims, p.control_dims)
-        assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max(), np.abs(got - want).max()
+        assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max(), (p.name, np.abs(got - want).max())
 
 
 def test_the_controllers_monte_carlo_cost_is_the_control_cost(platoon4):
     """The platoon's answer controller run on the true system (NumPy, 20,000 paths) costs the
     reported control_cost to within four standard errors; against the no-sharing schedule's
-    controller on the same paths, the paired difference is the exact one (1126.808 - the
-    optimum, the search's no_sharing cost) to within four of its much smaller standard errors."""
-    from jcco_jax.answers import controller_json
+    controller (policy_gains' padded arrays, not the answer's form) on the same paths, the
+    paired difference is the exact one (the search's no_sharing cost 1126.808 - the optimum)
+    to within four of its much smaller standard errors (0.14 on a difference of 19.3)."""
     problem, texts = platoon4
     ans = json.loads(texts["default"])
     opt = ans["optimal"]
-    none = json.loads(json.dumps(controller_json(jcco_jax.policy.compact_controller(
-        problem, np.zeros(len(opt["bits"]), int)))))
+    K = jcco_jax.policy_gains(problem, np.zeros(len(opt["bits"]), int))
     P = jax_free(problem.params)
     m, H = 20_000, problem.horizon
 
-    def simulate(ctrl):
+    def simulate(step, order):
         rng = np.random.default_rng(7)                        # the same paths for both controllers
         x = rng.normal(size=(m, problem.state_dim)) @ np.linalg.cholesky(P.Sigma_1).T
-        xi, cost = np.zeros((m, 0)), np.zeros(m)
+        xi, cost = np.zeros((m, order)), np.zeros(m)
         for h in range(H):
             y = x @ P.E[h].T + rng.normal(size=(m, P.E.shape[1])) @ np.linalg.cholesky(P.Sigma_obs[h]).T
-            A, B, C, D = _step_matrices(ctrl, h)
+            A, B, C, D = step(h)
             u = xi @ C.T + y @ D.T
             xi = xi @ A.T + y @ B.T
             cost += np.einsum("mi,ij,mj->m", x, P.Q1[h], x) + np.einsum("mi,ij,mj->m", u, P.Q2[h], u)
             x = x @ P.A[h].T + u @ P.B[h].T + rng.normal(size=x.shape) @ np.linalg.cholesky(P.Sigma_0[h]).T
         return cost + np.einsum("mi,ij,mj->m", x, P.Q1[H], x)
 
-    cost = simulate(opt["controller"])
+    cost = simulate(lambda h: _step_matrices(opt["controller"], h), 0)
     se = cost.std() / np.sqrt(m)
     assert abs(cost.mean() - opt["control_cost"]) < 4 * se, (cost.mean(), opt["control_cost"], se)
-    d = simulate(none) - cost
+    d = simulate(lambda h: (K.A[h], K.B[h], K.C[h], K.D[h]), K.A.shape[1]) - cost
     se_d = d.std() / np.sqrt(m)
     exact = ans["no_sharing"]["control_cost"] - opt["control_cost"]
-    assert abs(none["control_cost"] - ans["no_sharing"]["control_cost"]) <= 1e-9 * exact
     assert 6 * se_d < exact and abs(d.mean() - exact) < 4 * se_d, (d.mean(), exact, se_d)
 
 
