@@ -59,6 +59,9 @@ def test_auto_chooses_bounded_where_the_tables_do_not_fit(capsys, tmp_path, rng,
     # filter and recursion, checked inside solve) the optimum
     assert ans["optimal"]["policy"] is None
     assert abs(ans["policy_recursion"]["control_cost"] - ans["optimal"]["control_cost"]) <= 1e-9 * exact.best_total
+    # said so, and the same strategy as the compact controller too
+    assert "would need about" in ans["optimal"]["policy_omitted"] and "not computed" in ans["optimal"]["policy_omitted"]
+    assert abs(ans["optimal"]["controller"]["control_cost"] - ans["optimal"]["control_cost"]) <= 1e-9 * exact.best_total
     code, out, err = run(capsys, "solve", path, "--json", "--method", "decomposition")
     _one_line_refusal(code, out, err, "--method decomposition", "tables need about", "--method bounded")
     monkeypatch.setenv("JCCO_MEMORY_LIMIT", "20K")               # not even the filter's arrays
