@@ -68,9 +68,9 @@ def certificate_json(lower: float, value: float) -> Dict[str, Any]:
 
 
 class Hints(NamedTuple):
-    """Where the readable report points its reader for more, in the caller's words.  The
-    defaults name the library's calls; the ``jcco`` command passes its flags
-    (:data:`jcco_jax.cli.translate.CLI_HINTS`)."""
+    """Where the readable report (and a large answer's ``policy_omitted``) points its reader for
+    more, in the caller's words.  The defaults name the library's calls; the ``jcco`` command
+    passes its flags (:data:`jcco_jax.cli.translate.CLI_HINTS`)."""
 
     full_answer: str = "solution_json()"          #: every gain and every bit
     gains: str = "solution_report(policy=True)"   #: the strategy's gains printed in the report
