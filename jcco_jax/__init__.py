@@ -15,25 +15,62 @@ module (the layers are in docs/architecture.md):
 * beyond one open-loop schedule: :func:`relax_search`, :func:`closed_loop_solve`,
   :func:`solve_stationary`, :func:`run_experiment`.
 
-Nothing is changed at import (64-bit mode is enabled by the calls that take a Problem);
-:func:`enable_compilation_cache` opts in to JAX's persistent compilation cache.
+Nothing is changed at import, and nothing is imported until it is used (``import jcco_jax``
+loads no JAX; each name loads its module on first use); 64-bit mode is enabled by the calls
+that take a Problem; :func:`enable_compilation_cache` opts in to JAX's persistent
+compilation cache.
 """
 
-from .cache import enable_compilation_cache
-from .closed_loop import closed_loop_solve
-from .errors import ProblemError
-from .experiment import run_experiment
-from .policy import optimal_policy, policy_gains, policy_recursion
-from .construct import from_matrices, from_statespace
-from .problem import Params, Problem, load_problem, make_problem, save_problem, time_invariant_problem
-from .relaxation import relax_search, relaxed_total_cost
-from .schedule import control_cost
-from .search import bounded_search, decomposition_search, exhaustive_search
-from .search.frontier import frontier
-from .simulate import monte_carlo
-from .solve import Solution, solve
-from .stationary import solve_stationary
-from .structure import check_conditions, compile_structure
+# (private names: a submodule's import binds its own name here, as jcco_jax.types does)
+import importlib as _importlib
+import sys as _sys
+from types import ModuleType as _ModuleType
+
+#: every name of ``__all__`` -> the module that defines it, imported on first use (PEP 562):
+#: ``import jcco_jax`` imports no JAX, so ``jcco`` starts its clock and its messages before
+#: JAX is loaded (docs/cli.md, "Time limits")
+_HOMES = {
+    "enable_compilation_cache": ".cache", "closed_loop_solve": ".closed_loop", "ProblemError": ".errors",
+    "run_experiment": ".experiment", "optimal_policy": ".policy", "policy_gains": ".policy",
+    "policy_recursion": ".policy", "from_matrices": ".construct", "from_statespace": ".construct",
+    "Params": ".problem", "Problem": ".problem", "load_problem": ".problem", "make_problem": ".problem",
+    "save_problem": ".problem", "time_invariant_problem": ".problem", "relax_search": ".relaxation",
+    "relaxed_total_cost": ".relaxation", "control_cost": ".schedule", "bounded_search": ".search",
+    "decomposition_search": ".search", "exhaustive_search": ".search", "frontier": ".search.frontier",
+    "monte_carlo": ".simulate", "Solution": ".solve", "solve": ".solve", "solve_stationary": ".stationary",
+    "check_conditions": ".structure", "compile_structure": ".structure",
+}
+
+
+def __getattr__(name):
+    """A name of ``__all__`` from its module, or a submodule (``jcco_jax.schedule``), on first use."""
+    if name in _HOMES:
+        value = getattr(_importlib.import_module(_HOMES[name], __name__), name)
+        globals()[name] = value
+        return value
+    try:
+        return _importlib.import_module(f".{name}", __name__)
+    except ModuleNotFoundError as e:
+        if e.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOMES))
+
+
+class _Package(_ModuleType):
+    """The package's module: a submodule named like one of its names (``jcco_jax.solve``, the
+    module of :func:`solve`) never replaces that name when it is imported."""
+
+    def __setattr__(self, name, value):
+        if name in _HOMES and isinstance(value, _ModuleType) and value.__name__ == f"{__name__}.{name}":
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Package
 
 __version__ = "0.1.0"
 

@@ -16,9 +16,13 @@ mappings.  The cost: a size solved before compiles again (as in a new process; w
 persistent compilation cache, a load).  ``jax.clear_caches()`` clears the caller's own
 jitted functions too, which then compile again on their next call.
 
-Programs are counted by a ``jax.monitoring`` listener registered on the first call (never at
-import).  :func:`stats` reports the counts; :func:`set_program_limit` changes the limit
-(None: never clear).
+Programs are counted by ``jax.monitoring`` listeners registered on the first call (never at
+import): every program compiled or read from the persistent compilation cache (JAX's
+``/jax/core/compile/backend_compile_duration``), those read from the cache
+(``/jax/compilation_cache/cache_hits``) and the seconds spent compiling.  :func:`stats`
+reports the counts; :func:`set_program_limit` changes the limit (None: never clear);
+:class:`CompileWatch` measures the compilation inside a stretch of work (the time-limited
+solve separates a program's compilation from its run this way).
 """
 
 from __future__ import annotations
@@ -28,8 +32,8 @@ import gc
 import threading
 from typing import Callable, List, NamedTuple, Optional
 
-__all__ = ["PROGRAM_LIMIT", "MAP_SHARE", "ProgramStats", "entry", "keep_room", "stats", "set_program_limit",
-           "register_cache", "memory_maps", "max_map_count"]
+__all__ = ["PROGRAM_LIMIT", "MAP_SHARE", "ProgramStats", "CompileWatch", "entry", "keep_room", "stats",
+           "set_program_limit", "register_cache", "memory_maps", "max_map_count", "COMPILE_EVENTS"]
 
 #: programs compiled since the last clear past which the caches are cleared (about 21,000
 #: mappings on the CPU: a third of Linux's default limit)
@@ -37,13 +41,21 @@ PROGRAM_LIMIT = 600
 #: share of ``vm.max_map_count`` past which the caches are cleared whatever the count
 MAP_SHARE = 0.5
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
+#: the stages of making a program (tracing, lowering, XLA's compilation or the persistent
+#: cache's read): their time spans are what :class:`CompileWatch` adds up
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  _COMPILE_EVENT)
 
 
 class ProgramStats(NamedTuple):
     """compiled: programs compiled by this process since the first library call; live: since
     the last clear (an upper bound on those alive); clears: times the caches were cleared;
     maps: the process's memory mappings now (-1 where /proc is not readable); max_maps:
-    vm.max_map_count (-1 where unknown); limit: the program limit in force (None: none)."""
+    vm.max_map_count (-1 where unknown); limit: the program limit in force (None: none);
+    cache_hits: of the programs compiled, those read from the persistent compilation cache;
+    compile_seconds: the seconds XLA spent on them (reads from the cache included)."""
 
     compiled: int
     live: int
@@ -51,6 +63,8 @@ class ProgramStats(NamedTuple):
     maps: int
     max_maps: int
     limit: Optional[int]
+    cache_hits: int = 0
+    compile_seconds: float = 0.0
 
 
 class _State:
@@ -58,6 +72,9 @@ class _State:
         self.lock = threading.RLock()      # the compile listener may fire inside a clear
         self.listening = False
         self.compiled = 0
+        self.cache_hits = 0
+        self.compile_seconds = 0.0
+        self.watches: List["CompileWatch"] = []      # the watches open now (each collects spans)
         self.at_clear = 0
         self.clears = 0
         self.limit: Optional[int] = PROGRAM_LIMIT
@@ -69,10 +86,28 @@ class _State:
 _STATE = _State()
 
 
-def _on_event(name: str, _seconds: float, **_kw) -> None:
+def _on_event(name: str, seconds: float, **_kw) -> None:
     if name == _COMPILE_EVENT:
         with _STATE.lock:
             _STATE.compiled += 1
+            _STATE.compile_seconds += seconds
+    elif name == _SAVED_EVENT and _STATE.watches:
+        with _STATE.lock:
+            for w in _STATE.watches:
+                w.saved += max(0.0, seconds)
+
+
+def _on_count(name: str, **_kw) -> None:
+    if name == _CACHE_HIT_EVENT:
+        with _STATE.lock:
+            _STATE.cache_hits += 1
+
+
+def _on_span(name: str, start: float, end: float, **_kw) -> None:
+    if _STATE.watches and name in COMPILE_EVENTS:
+        with _STATE.lock:
+            for w in _STATE.watches:
+                w.spans.append((start, end))
 
 
 def _listen() -> None:
@@ -82,7 +117,40 @@ def _listen() -> None:
     with _STATE.lock:
         if not _STATE.listening:
             jax.monitoring.register_event_duration_secs_listener(_on_event)
+            jax.monitoring.register_event_listener(_on_count)
+            jax.monitoring.register_event_time_span_listener(_on_span)
             _STATE.listening = True
+
+
+class CompileWatch:
+    """``with CompileWatch() as w: ...``: ``w.seconds`` is the wall time the work inside spent
+    making programs (tracing, lowering, compiling or reading the persistent cache: the union
+    of their time spans, so a program traced inside another counts once); ``w.saved`` the
+    compilation seconds the persistent cache saved it (what JAX recorded when it compiled
+    the programs it read: what compiling them here would have cost)."""
+
+    def __init__(self):
+        self.spans: List[tuple] = []
+        self.saved = 0.0
+
+    def __enter__(self) -> "CompileWatch":
+        _listen()
+        with _STATE.lock:
+            _STATE.watches.append(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with _STATE.lock:
+            _STATE.watches.remove(self)
+
+    @property
+    def seconds(self) -> float:
+        total, end = 0.0, float("-inf")
+        for a, b in sorted(self.spans):
+            if b > end:
+                total += b - max(a, end)
+                end = b
+        return total
 
 
 def memory_maps() -> int:
@@ -124,7 +192,8 @@ def stats() -> ProgramStats:
     and the mappings against their limit."""
     _listen()
     return ProgramStats(_STATE.compiled, _STATE.compiled - _STATE.at_clear, _STATE.clears, memory_maps(),
-                        max_map_count(), _STATE.limit)
+                        max_map_count(), _STATE.limit, cache_hits=_STATE.cache_hits,
+                        compile_seconds=_STATE.compile_seconds)
 
 
 def keep_room() -> bool:

@@ -2,23 +2,25 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .programs import entry
+from .programs import CompileWatch, entry
 from . import certificate as cert
 from ._numerics import x64
 from .errors import ProblemError
 from .policy import Policy, PolicyRecursion, dense_policy_fits, optimal_policy, policy_recursion
 from .problem import Problem
 from .schedule import full_sharing_bits, index_to_bits, schedule_costs, schedule_count
+from .search.bounded.clock import Clock, now
 from .search.exhaustive import SearchResult, exhaustive_search, second_opinion
 from .prepared import Compiled, prepared
+from .status import Status
 from .structure import InfoStructure
 
-__all__ = ["Solution", "solve", "choose_method", "METHODS"]
-
+__all__ = ["Solution", "solve", "choose_method", "METHODS", "Finish", "warm_finish", "search_seconds",
+           "FINISH_SAFETY", "FINISH_MARGIN"]
 
 
 class Solution(NamedTuple):
@@ -40,11 +42,13 @@ class Solution(NamedTuple):
 METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 
 
-def choose_method(info: InfoStructure, method: str = "auto") -> str:
+def choose_method(info: InfoStructure, method: str = "auto", seconds: Optional[float] = None) -> str:
     """``auto``: the decomposition (exact whenever the paper's conditions hold) where its
-    tables fit this machine's memory and its estimated time is short, else the bounded
-    search (exact where it proves optimality, else a certified gap).  An explicit method
-    that cannot finish is refused in one line (:mod:`jcco_jax.limits`)."""
+    tables fit this machine's memory and its estimated time is short (at most
+    :data:`AUTO_DECOMPOSITION_SECONDS`, and at most ``seconds``, the time a caller's limit
+    leaves, where given), else the bounded search (exact where it proves optimality, else a
+    certified gap).  An explicit method that cannot finish is refused in one line
+    (:mod:`jcco_jax.limits`)."""
     from .limits import decomposition_estimate, require_decomposition, require_exhaustive
     if method not in METHODS:
         raise ProblemError(f"method={method!r}: expected one of {', '.join(map(repr, METHODS))}")
@@ -55,13 +59,30 @@ def choose_method(info: InfoStructure, method: str = "auto") -> str:
     if method != "auto":
         return method
     est = decomposition_estimate(info)
-    return "decomposition" if est.fits and est.seconds <= AUTO_DECOMPOSITION_SECONDS else "bounded"
+    short = AUTO_DECOMPOSITION_SECONDS if seconds is None else min(AUTO_DECOMPOSITION_SECONDS, seconds)
+    return "decomposition" if est.fits and est.seconds <= short else "bounded"
 
 
 #: exhaustive answers with at most this many schedules have every cost re-costed by the decomposition
 SECOND_OPINION_ALL = 1 << 16
 #: ``auto`` prefers the bounded search where the decomposition's estimated time is longer.
 AUTO_DECOMPOSITION_SECONDS = 30.0
+#: a time-limited solve keeps this many times its policy's measured run time at the end of
+#: the limit, plus :data:`FINISH_MARGIN` seconds (the answer's assembly and checks)
+FINISH_SAFETY = 1.5
+FINISH_MARGIN = 0.05
+
+
+class Finish(NamedTuple):
+    """What the end of a time-limited solve keeps for itself (docs/bounded.md, "The time
+    limit is kept").  warm: the seconds the warm-up took (compiling and running, once, the
+    policy's programs on the no-sharing schedule); run: of these, the run's (the warm-up less
+    its tracing and compilation); reserve: the seconds kept at the end of the limit for the
+    final policy, ``FINISH_SAFETY * run + FINISH_MARGIN``."""
+
+    warm: float
+    run: float
+    reserve: float
 
 
 @entry
@@ -86,11 +107,21 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         method: ``auto``, ``exhaustive``, ``decomposition`` or ``bounded``.
         prune: only schedules that share each observation at its own time or never (exact).
         keep_all: keep every schedule's costs.
-        progress: show progress bars (default: on a terminal).
+        progress: say on standard error what is happening (preparing, the programs being
+            compiled, then the search's progress bar; default: where it is a terminal).
         chunk_size: schedules per batch of the exhaustive search.
         policy: build the optimal strategy (False: skip it, for huge problems).
-        time_limit, gap: stop a bounded search after ``time_limit`` seconds (default
-            :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) or at relative gap ``gap``.
+        time_limit, gap: where a bounded search runs (plain or budgeted), the whole call
+            answers within ``time_limit`` seconds (default
+            :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`), the preparation, the
+            full-sharing reference and the policy included: the policy's programs are
+            compiled and timed first (:func:`warm_finish`) and the search gets what is left
+            (:func:`search_seconds`); it also stops at certified relative gap ``gap``.  With
+            a limit, ``auto`` picks the decomposition only where its estimated time fits
+            what is left; the decomposition and the enumeration are exact and not stopped.
+            A limit below the unavoidable setup (preparation, compilation) is overrun by
+            it: the answer then comes as soon as that is done, with the setup's certified
+            bound (docs/bounded.md, "The time limit is kept").
         recursion: give the policy in recursive form too.
         budget: at most this many shared elements in all.
         budget_per_step: at most K (or K_h, one per time) shared elements at each time.
@@ -109,12 +140,87 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         >>> [int(b) for b in jcco_jax.solve(p, budget=1).bits]      # at most one shared element
         [1, 0, 0, 0]
     """
-    c = prepared(problem)
-    if budget is not None or budget_per_step is not None:
-        search = _budgeted(c, budget, budget_per_step, method, prune, keep_all, time_limit, progress)
+    start = now()
+    limit = None if time_limit is None else Clock.started(time_limit).limit    # refused here if not seconds >= 0
+    status = Status(progress).watch()
+    try:
+        status.say("preparing: checking the conditions, compiling the structure")
+        c = prepared(problem)
+        budgeted = budget is not None or budget_per_step is not None
+        if budgeted:
+            _budget_arguments(keep_all, prune, budget_per_step)
+        chosen = _method(c, method, budgeted, budget_per_step, limit, start)
+        left = _search_limit(c, chosen, limit, start, policy, recursion, status)
+        status.say(f"searching ({chosen})")
+        if budgeted:
+            search = _budgeted(c, budget, budget_per_step, method, prune, keep_all, left, progress)
+        else:
+            search = _search(c, chosen, prune, keep_all, progress, chunk_size, left, gap)
+        status.watch().say("building the policy" if policy else "finishing")
+        return _finish(c, search, policy, recursion)
+    finally:
+        status.close()
+
+
+def _method(c: Compiled, method: str, budgeted: bool, budget_per_step, limit, start: float) -> str:
+    """The search that will run (``auto`` resolved; the time left, where limited, counts)."""
+    if budgeted:
+        from .search.frontier.preamble import frontier_method
+        return frontier_method(c.info, method, "budget=" if budget_per_step is None else "budget_per_step=")
+    return choose_method(c.info, method, None if limit is None else max(0.0, limit - (now() - start)))
+
+
+def _search_limit(c: Compiled, chosen: str, limit, start: float, policy: bool, recursion: bool,
+                  status: Status) -> Optional[float]:
+    """The seconds the bounded search may take (None where another method runs: those are
+    exact and not stopped): what the limit (default
+    :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) leaves after the time spent so far
+    and the finish's reserve (:func:`warm_finish`, run now)."""
+    if chosen != "bounded":
+        return limit
+    from .search.bounded import DEFAULT_TIME_LIMIT
+    finish = warm_finish(c, policy, recursion, status)
+    return search_seconds(DEFAULT_TIME_LIMIT if limit is None else limit, start, finish)
+
+
+def search_seconds(limit: float, start: float, finish: Finish) -> float:
+    """The search's share of a whole-call limit: ``limit`` less the time since ``start`` and
+    the finish's reserve; 0 at least (the bounded search then answers with its setup's
+    certified bound at once)."""
+    return max(0.0, limit - (now() - start) - finish.reserve)
+
+
+def warm_finish(c: Compiled, policy: bool, recursion: bool, status: Optional[Status] = None) -> Finish:
+    """Compile and run, once, the programs the final policy will run, on the no-sharing
+    schedule (one compiled program serves every schedule of a problem), and time it: the
+    run's seconds decide the finish's reserve (:class:`Finish`)."""
+    t0 = now()
+    if policy:
+        if status is not None:
+            status.say("preparing the policy (its programs compiled and timed before the search)")
+        with CompileWatch() as w:
+            _policy_forms(c, np.zeros(c.info.n_options, dtype=int), recursion, warm=True)
+        spent = now() - t0
+        run = max(0.0, spent - w.seconds)
     else:
-        search = _search(c, choose_method(c.info, method), prune, keep_all, progress, chunk_size, time_limit, gap)
-    return _finish(c, search, policy, recursion)
+        spent = run = 0.0
+    return Finish(warm=spent, run=run, reserve=FINISH_SAFETY * run + FINISH_MARGIN)
+
+
+def _forms(info: InfoStructure, bits, recursion: bool, warm: bool) -> Tuple[bool, bool]:
+    """(dense, recursive): the policy's forms for ``bits``.  The dense forms where their tables
+    fit, the recursive form with ``recursion`` or where they do not; for the warm-up (bits of
+    no sharing, the smallest tables), every form some schedule could need."""
+    dense = dense_policy_fits(info, bits)
+    return dense, recursion or not (dense_policy_fits(info, None) if warm else dense)
+
+
+def _policy_forms(c: Compiled, bits, recursion: bool, warm: bool = False):
+    """(dense policy and its cost or None, recursive policy or None) of schedule ``bits``."""
+    want_dense, want_rec = _forms(c.info, bits, recursion, warm)
+    dense = optimal_policy(c, bits) if want_dense else None
+    rec = policy_recursion(c, bits) if want_rec else None
+    return dense, rec
 
 
 def _budgeted(c: Compiled, budget, budget_per_step, method: str, prune: bool, keep_all: bool, time_limit,
@@ -126,21 +232,27 @@ def _budgeted(c: Compiled, budget, budget_per_step, method: str, prune: bool, ke
     feasible schedule found by Lagrangian prices with its certified gap; a per-step budget
     past the decomposition is refused."""
     from .search.frontier import budget_search
+    _budget_arguments(keep_all, prune, budget_per_step)
+    return budget_search(c, budget=budget, budget_per_step=budget_per_step, method=method,
+                         time_limit=time_limit, check=False, progress=progress)
+
+
+def _budget_arguments(keep_all: bool, prune: bool, budget_per_step) -> None:
+    """Refuse the arguments a budget search does not take (one line)."""
     if keep_all:
         raise ProblemError("keep_all=True: not available with budget= or budget_per_step=")
     if prune and budget_per_step is not None:
         raise ProblemError("prune=True: not valid with budget_per_step= (sharing late can be optimal under a "
                            "per-step budget; docs/frontier.md)")
-    return budget_search(c, budget=budget, budget_per_step=budget_per_step, method=method,
-                         time_limit=time_limit, check=False, progress=progress)
 
 
 def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chunk_size, time_limit,
             gap) -> SearchResult:
-    """The optimal schedule by ``method`` (already chosen); with ``keep_all`` every
-    schedule's costs (in the exhaustive search's order)."""
+    """The optimal schedule by ``method`` (already chosen; ``time_limit``: the bounded
+    search's seconds); with ``keep_all`` every schedule's costs (in the exhaustive search's
+    order)."""
     info = c.info
-    from .search.bounded import DEFAULT_TIME_LIMIT, bounded_search
+    from .search.bounded import bounded_search
     from .search.decomposition import decomposition_costs, decomposition_search
     if keep_all:
         from .limits import require_exhaustive
@@ -149,8 +261,7 @@ def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chu
     if method == "exhaustive":
         search = _exhaustive(c, prune, keep_all, progress, chunk_size)
     elif method == "bounded":
-        search, _ = bounded_search(c, check=False, progress=progress, gap=gap,
-                                   time_limit=DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
+        search, _ = bounded_search(c, check=False, progress=progress, gap=gap, time_limit=time_limit)
     else:
         search = decomposition_search(c, prune=prune, check=False)
     if keep_all and search.control_costs is None:  # every schedule's cost by the decomposition (exhaustive order)
@@ -188,13 +299,9 @@ def _finish(c: Compiled, search: SearchResult, policy: bool, recursion: bool) ->
     if not policy:
         return Solution(problem=problem, info=info, search=search, bits=bits, control_cost=search.best_control,
                         communication_cost=comm, total_cost=search.best_control + comm, policy=None, compiled=c)
-    dense, rec, costs = None, None, []
-    if dense_policy_fits(info, bits):
-        dense, c0 = optimal_policy(c, bits)
-        costs.append(c0)
-    if recursion or dense is None:
-        rec = policy_recursion(c, bits)
-        costs.append(float(rec.control_cost))
+    dense_c0, rec = _policy_forms(c, bits, recursion)
+    dense = None if dense_c0 is None else dense_c0[0]
+    costs = ([] if dense_c0 is None else [dense_c0[1]]) + ([] if rec is None else [float(rec.control_cost)])
     for c0 in costs:
         if not cert.agree(c0, search.best_control):
             raise ProblemError("numerical failure: the policy's cost disagrees with the search (check scaling)")

@@ -21,7 +21,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "jcco_jax"
 #: layer or below.  Patterns: a module name, or a package followed by ".*".
 LAYERS = [
     ("base", ["jcco_jax.errors", "jcco_jax._numerics", "jcco_jax._io", "jcco_jax.types", "jcco_jax.cache",
-              "jcco_jax.certificate", "jcco_jax.programs", "jcco_jax.memory"]),
+              "jcco_jax.certificate", "jcco_jax.programs", "jcco_jax.memory", "jcco_jax.status"]),
     ("problem", ["jcco_jax.problem", "jcco_jax.problem.*", "jcco_jax.construct"]),
     ("structure", ["jcco_jax.structure", "jcco_jax.prepared"]),
     ("core", ["jcco_jax.core", "jcco_jax.core.*"]),

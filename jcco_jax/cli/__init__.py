@@ -12,7 +12,10 @@
     jcco experiment --out DIR [--structures ...] [--agents N] [--horizon H] [--delay D] [--alpha A ...] [--seeds 1-10]
     jcco --version
 
-Every flag is described by ``jcco COMMAND --help`` (docs/cli.md).  Errors are one line on
+Every flag is described by ``jcco COMMAND --help`` (docs/cli.md).  ``jcco solve``'s time
+limit counts from the start of :func:`main`, before JAX is imported (docs/cli.md, "Time
+limits"); ``--verbose`` (or JCCO_VERBOSE=1, any command) ends with one line on standard
+error: the programs compiled and how many of them were read from the persistent cache.  Errors are one line on
 standard error and a nonzero exit status (2 for a problem the library refuses or a bad
 flag, 1 for anything else); set JCCO_DEBUG=1 for a traceback.  The library words its
 refusals in the API's terms (``method='bounded'``); this package prints them in flags
@@ -28,6 +31,7 @@ import os
 import sys
 
 from ..cache import default_cache_dir, enable_compilation_cache
+from . import commands as _commands
 from .commands import UsageError, parse_alpha, require_matplotlib, with_alpha
 from .parser import Parser
 from .translate import to_flags
@@ -61,9 +65,32 @@ def _run(args) -> int:
             "frontier": frontier.run}[args.command](args)
 
 
+def _starting(args):
+    """The first words of a ``jcco solve`` whose progress is on (standard error a terminal,
+    no ``--no-progress``), said before JAX is imported; returns that status line (off for
+    the other commands)."""
+    from ..status import Status
+    status = Status(None if args.command == "solve" and not args.no_progress else False)
+    status.say("starting: importing JAX, reading and checking the problem")
+    return status
+
+
+def _verbose(args) -> bool:
+    return bool(getattr(args, "verbose", False) or os.environ.get("JCCO_VERBOSE"))
+
+
+def _compile_line() -> str:
+    """``jcco: compiled N programs (M read from the persistent cache), S s compiling``."""
+    from ..programs import stats
+    st = stats()
+    return (f"jcco: compiled {st.compiled} programs ({st.cache_hits} read from the persistent cache), "
+            f"{st.compile_seconds:.2f} s compiling")
+
+
 def main(argv=None) -> int:
     """``jcco``: parse ``argv`` (default: the process's arguments), run the subcommand, return
     its exit status; a refused problem or flag is one line on standard error (status 2)."""
+    started = _commands.now()                  # jcco solve's time limit counts from here
     from ..errors import ProblemError
 
     parser = build_parser()
@@ -73,9 +100,17 @@ def main(argv=None) -> int:
     args, extra = parser.parse_known_args(argv)
     if extra:                  # a bad flag: the subcommand's own refusal (the closest flag), not the top level's
         parser.subcommands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
-    _compilation_cache()
+    args.started = started
+    status = _starting(args)
     try:
-        return _run(args)
+        _compilation_cache()
+        if _verbose(args):
+            from ..programs import stats
+            stats()                            # counts from here: the listeners registered
+        try:
+            return _run(args)
+        finally:
+            status.close()
     except ProblemError as e:
         print(f"jcco: error: {to_flags(str(e))}", file=sys.stderr)
         return 2
@@ -90,3 +125,6 @@ def main(argv=None) -> int:
             raise
         print(f"jcco: internal error: {type(e).__name__}: {e}".splitlines()[0], file=sys.stderr)
         return 1
+    finally:
+        if _verbose(args):
+            print(_compile_line(), file=sys.stderr)

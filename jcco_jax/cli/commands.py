@@ -12,11 +12,25 @@ from __future__ import annotations
 import math
 import os
 import sys
+import time
 
-from .translate import CLI_HINTS, to_flags
+from .translate import to_flags
 
 __all__ = ["UsageError", "parse_alpha", "with_alpha", "require_matplotlib", "run_solve", "run_check",
-           "run_relax", "run_experiment"]
+           "run_relax", "run_experiment", "now", "solve_seconds", "answer_seconds", "EXIT_SECONDS",
+           "JSON_SECONDS_PER_TERM"]
+
+#: seconds ``jcco solve`` keeps at the end of its time limit for the report and the process's
+#: exit (Python's shutdown with JAX loaded: 0.1-0.2 s measured, docs/performance.md)
+EXIT_SECONDS = 0.25
+#: and per term of the JSON answer's policy (building and writing the spec's ``policy`` list:
+#: 14-28 us measured on the 2-core CPU of docs/performance.md), with ``--json`` or ``-o``
+JSON_SECONDS_PER_TERM = 30e-6
+
+
+def now() -> float:
+    """The command's clock (``time.perf_counter()``, as the library's deadlines count)."""
+    return time.perf_counter()
 
 
 class UsageError(Exception):
@@ -76,15 +90,35 @@ def _check_solve_flags(args) -> None:
         require_matplotlib()
 
 
-def _solve_file(path, args, alpha):
-    """(solution, closed_loop object or None) of one problem file."""
+def answer_seconds(info, args) -> float:
+    """The seconds kept at the end of the limit for what follows the solve: the report (or
+    the JSON answer, :data:`JSON_SECONDS_PER_TERM` per term of the largest policy any
+    schedule has) and the exit, :data:`EXIT_SECONDS`."""
+    from ..policy.size import term_counts
+    json_out = (args.json or args.output) and not args.no_policy
+    return EXIT_SECONDS + (JSON_SECONDS_PER_TERM * term_counts(info)[0] if json_out else 0.0)
+
+
+def solve_seconds(args, started: float, info) -> float:
+    """The library's time limit for one file: ``--time-limit`` (default the bounded search's,
+    60 s) counted from ``started`` (the command's start for the first file, the file's own
+    start for the next), less what follows the solve (:func:`answer_seconds`); 0 at least."""
+    from ..search.bounded import DEFAULT_TIME_LIMIT
+    limit = DEFAULT_TIME_LIMIT if args.time_limit is None else args.time_limit
+    return max(0.0, limit - (now() - started) - answer_seconds(info, args))
+
+
+def _solve_file(path, args, alpha, started: float):
+    """(solution, closed_loop object or None) of one problem file, its time limit counted
+    from ``started``."""
+    from ..prepared import prepare
     from ..problem import load_problem
     from ..solve import solve
 
-    problem = with_alpha(load_problem(path), alpha)
-    sol = solve(problem, method=args.method, prune=args.prune, keep_all=args.all_schedules,
+    c = prepare(with_alpha(load_problem(path), alpha))
+    sol = solve(c, method=args.method, prune=args.prune, keep_all=args.all_schedules,
                 progress=False if args.no_progress else None, chunk_size=args.chunk_size,
-                policy=not args.no_policy, time_limit=args.time_limit, gap=args.gap,
+                policy=not args.no_policy, time_limit=solve_seconds(args, started, c.info), gap=args.gap,
                 recursion=args.policy_recursion, budget=args.budget, budget_per_step=args.budget_per_step)
     if not args.closed_loop:
         return sol, None
@@ -105,6 +139,7 @@ def _write_solution(path, sol, closed, args, many: bool):
     import json
 
     from ..answers import dumps, solution_json, solution_report
+    from . import translate
     text = None
     if args.json or args.output:
         ans = solution_json(sol, all_schedules=args.all_schedules)
@@ -115,7 +150,7 @@ def _write_solution(path, sol, closed, args, many: bool):
         sys.stdout.write(text)
         sys.stdout.flush()
     else:
-        sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol, policy=args.policy, hints=CLI_HINTS)
+        sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol, policy=args.policy, hints=translate.CLI_HINTS)
                          + "\n")
         if closed is not None:
             sys.stdout.write(_closed_loop_line(closed))
@@ -134,9 +169,11 @@ def run_solve(args) -> int:
     alpha = parse_alpha(args.alpha) if args.alpha is not None else None
     many = len(args.problem) > 1
     texts, status, sol = [], 0, None
+    started = getattr(args, "started", None)
     for path in args.problem:
+        t0, started = now() if started is None else started, None     # later files: from their own start
         try:
-            sol, closed = _solve_file(path, args, alpha)
+            sol, closed = _solve_file(path, args, alpha, t0)
         except ProblemError as e:
             if not many:
                 raise

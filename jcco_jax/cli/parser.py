@@ -90,8 +90,9 @@ def _add_solve(sub) -> None:
                         "bounded: branch and bound with a certified lower bound (any size); "
                         "auto (default): the decomposition where its tables fit, else bounded")
     s.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="stop a bounded search after this long with its best schedule and certified bound "
-                        "(default 60)")
+                   help="answer within this long, counted from the command's start (default 60): a bounded "
+                        "search gets what the preparation, the policy and the output leave, and answers with "
+                        "its best schedule and certified bound")
     s.add_argument("--gap", type=float, default=0.0,
                    help="stop a bounded search once its certified relative gap is at most this (default 0: prove)")
     s.add_argument("--prune", action="store_true",
@@ -107,7 +108,12 @@ def _add_solve(sub) -> None:
     s.add_argument("--budget", default=None, metavar="K", help="at most K shared elements in all (docs/frontier.md)")
     s.add_argument("--budget-per-step", default=None, metavar="K[,K2,...]",
                    help="at most K (or K_h at time h: K_1,...,K_H) elements shared at each time")
-    s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
+    s.add_argument("--no-progress", action="store_true",
+                   help="say nothing on standard error while working (default: on a terminal, what is "
+                        "happening and a progress bar)")
+    s.add_argument("--verbose", action="store_true",
+                   help="end with one line on standard error: the programs compiled and how many were read "
+                        "from the persistent cache (also JCCO_VERBOSE=1, any command)")
 
 
 def _add_check(sub) -> None:

@@ -19,9 +19,7 @@ from __future__ import annotations
 import re
 from typing import Dict, Tuple
 
-from ..answers import Hints
-
-__all__ = ["VALUED", "SWITCHES", "CLI_HINTS", "to_flags", "flag_of"]
+__all__ = ["VALUED", "SWITCHES", "CLI_HINTS", "CLI_HINT_WORDS", "to_flags", "flag_of"]
 
 #: API argument -> the flag that takes its value (``method='bounded'`` -> ``--method bounded``).
 #: One table for every command: an argument has the same flag wherever it appears.
@@ -51,8 +49,17 @@ SWITCHES: Dict[Tuple[str, str], str] = {
     ("relax", "True"): "--relax", ("frontier", "True"): "--frontier",
 }
 
-#: the report's pointers to more output, as the ``jcco solve`` user asks for it
-CLI_HINTS = Hints(full_answer="--json", gains="--policy", no_policy="--no-policy")
+#: the report's pointers to more output, as the ``jcco solve`` user asks for them (the fields
+#: of :class:`~jcco_jax.answers.Hints`; ``CLI_HINTS`` is that Hints, built on first use so that
+#: importing the CLI imports no JAX)
+CLI_HINT_WORDS: Dict[str, str] = {"full_answer": "--json", "gains": "--policy", "no_policy": "--no-policy"}
+
+
+def __getattr__(name):
+    if name == "CLI_HINTS":
+        from ..answers import Hints
+        return Hints(**CLI_HINT_WORDS)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 _NAMES = sorted({*VALUED, *(name for name, _ in SWITCHES)}, key=len, reverse=True)
 _QUOTED = r"'[^']*'|\"[^\"]*\""

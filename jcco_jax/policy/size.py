@@ -6,7 +6,7 @@ import numpy as np
 
 from ..structure import InfoStructure
 
-__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits']
+__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits', 'term_counts']
 
 
 #: Bytes per term of the spec's policy list: growth of the peak RSS of optimal_policy +
@@ -53,6 +53,12 @@ def _term_counts(info: InfoStructure, bits=None):
     obs_el = common_el[None, :] + own_h * dys[:, None]                   # (n, H) observation elements
     entries = int(np.sum(dus[:, None] * (2 * obs_el + act_el[None, :])))
     return terms, entries
+
+
+def term_counts(info: InfoStructure, bits=None):
+    """(terms, gain entries) of the spec's ``policy`` list (the JSON answer's), in O(n H):
+    exact for ``bits``; without, the most over every schedule."""
+    return _term_counts(info, bits)
 
 
 def dense_policy_bytes(info: InfoStructure, bits=None) -> int:

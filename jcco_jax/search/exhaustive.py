@@ -417,6 +417,8 @@ def _progress(n_chunks, chunk, N, progress):
     if not progress:
         return None
     from tqdm import tqdm
+    from ..status import pause_all
+    pause_all()                                  # a status line (jcco_jax.status) gives the line to the bar
     return tqdm(total=N, unit="sched", unit_scale=True, desc="schedules", file=sys.stderr, leave=False)
 
 

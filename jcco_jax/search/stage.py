@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, on_cpu, sym
-from ..programs import register_cache
+from ..programs import CompileWatch, register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
 from ..structure import InfoStructure
@@ -135,7 +135,7 @@ _SIZES = (16, 256)
 #: (docs/bounded.md, "Batch sizes on the CPU").
 CPU_BATCH_BYTES = 12 * 2 ** 20
 #: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
-#: first call (compilation included) seen, in seconds
+#: first call seen, in seconds (its compilation included, or what the persistent cache saved it)
 _COMPILED: Dict[tuple, float] = {}
 register_cache(_COMPILED.clear)       # compiled no more once JAX's caches are cleared (jcco_jax.programs)
 
@@ -150,6 +150,21 @@ def batch_sizes(data: StageData) -> Tuple[int, ...]:
     per_item = 8 * (n * n + nq * nq)
     cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
     return tuple(sorted({min(s, cap) for s in _SIZES}))
+
+
+class _NoWatch:
+    """A :class:`~jcco_jax.programs.CompileWatch` stand-in for calls that compile nothing."""
+
+    saved = 0.0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+_NO_WATCH = _NoWatch()
 
 
 class DeadlineReached(Exception):
@@ -227,11 +242,15 @@ class StageOracle:
             hs[: len(part)] = [h for h, _ in part]
             masks = np.zeros((size, self.m))
             masks[: len(part)] = self._bits([s for _, s in part])
+            first = not self._compiled(size)
             t0 = time.perf_counter()
-            vals = np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+            with CompileWatch() if first else _NO_WATCH as watch:
+                vals = np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
             dt = time.perf_counter() - t0
-            if not self._compiled(size):
-                _COMPILED[(size, self._shapes)] = dt
+            if first:
+                # read from the persistent cache, a first call is fast; compiling another size
+                # costs what JAX saved here (its recorded compile time)
+                _COMPILED[(size, self._shapes)] = dt + watch.saved
                 # the first call compiles: until a run is timed, scale another size's time
                 known = [(k, t) for k, t in self.run_seconds.items() if t > 0]
                 self.run_seconds[size] = known[0][1] * size / known[0][0] if known else 0.0

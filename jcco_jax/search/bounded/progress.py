@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from typing import Optional
 
+from ...status import pause_all
+
 __all__ = ["Progress"]
 
 
@@ -18,6 +20,7 @@ class Progress:
         self.bar = None
         if enabled:
             from tqdm import tqdm
+            pause_all()                          # a status line (jcco_jax.status) gives the line to the bar
             self.bar = tqdm(total=None, desc="bounded search", file=sys.stderr, leave=False,
                             bar_format="{desc}: {postfix} [{elapsed}]")
 

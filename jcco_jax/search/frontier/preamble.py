@@ -26,8 +26,9 @@ from ...prepared import Compiled, prepared
 from ..decomposition import stage_tables as decomposition_stage_tables
 from ..exhaustive import second_opinion
 
-__all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "preamble", "check_budget", "parse_budget_per_step",
-           "option_elements", "max_elements", "Tables", "stage_tables", "recost", "Enumeration", "enumerate_schedules"]
+__all__ = ["FRONTIER_METHODS", "MAX_BUDGET_EXHAUSTIVE", "Setup", "preamble", "frontier_method", "check_budget",
+           "parse_budget_per_step", "option_elements", "max_elements", "Tables", "stage_tables", "recost",
+           "Enumeration", "enumerate_schedules"]
 
 FRONTIER_METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 #: Schedules a budgeted or frontier enumeration (``method="exhaustive"``) holds at most.
@@ -88,7 +89,10 @@ def max_elements(info: InfoStructure) -> int:
     return int(sum(info.obs_dims[i - 1] for (i, t) in info.choice_obs))
 
 
-def _choose(info: InfoStructure, method: str, what: str) -> str:
+def frontier_method(info: InfoStructure, method: str, what: str) -> str:
+    """The method a frontier or a budget search (``what``: the argument its refusals name)
+    runs: ``method``, or ``auto`` resolved (the decomposition where its tables fit and at most
+    22 observations are private at once, else the bounded search)."""
     from ...limits import decomposition_estimate, require_decomposition, require_exhaustive
     if method not in FRONTIER_METHODS:
         raise ProblemError(f"method= must be one of {', '.join(FRONTIER_METHODS)}, got {method!r}")
@@ -133,7 +137,7 @@ def preamble(problem: Problem, method: str, info: Optional[InfoStructure], check
     K = None if budget is None else check_budget(budget)
     caps = None if budget_per_step is None else parse_budget_per_step(budget_per_step, info.horizon)
     what = "frontier" if not budgets else "budget=" if caps is None else "budget_per_step="
-    method = _choose(info, method, what)
+    method = frontier_method(info, method, what)
     share_time = np.array([o.share_time for o in info.options], dtype=np.int64)
     return Setup(t0=t0, compiled=c, what=what, method=method, budget=K, caps=caps, elements=option_elements(info),
                  cost=np.asarray(info.layout.option_cost), share_time=share_time, max_elements=max_elements(info))
