@@ -23,9 +23,10 @@ __all__ = ["UsageError", "parse_alpha", "with_alpha", "require_matplotlib", "run
 #: seconds ``jcco solve`` keeps at the end of its time limit for the report and the process's
 #: exit (Python's shutdown with JAX loaded: 0.1-0.2 s measured, docs/performance.md)
 EXIT_SECONDS = 0.25
-#: and per term of the JSON answer's policy (building and writing the spec's ``policy`` list:
-#: 14-28 us measured on the 2-core CPU of docs/performance.md), with ``--json`` or ``-o``
-JSON_SECONDS_PER_TERM = 30e-6
+#: and per term of the JSON answer's policy, with ``--json`` or ``-o`` (building and writing
+#: the answer: 4-6 us of CPU per term measured on the 2-core CPU of docs/performance.md;
+#: twice that kept)
+JSON_SECONDS_PER_TERM = 10e-6
 
 
 def now() -> float:
