@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -482,3 +483,64 @@ def test_the_library_speaks_api_terms_and_the_cli_flags(capsys, paper_path):
     with pytest.raises(jcco_jax.ProblemError, match=r"^method='fast': expected one of 'auto', 'exhaustive'"):
         jcco_jax.solve(p, method="fast")
 
+
+
+# ------------------------------------------------------------------------ start-up, the JSON text, the cache's use
+
+def test_importing_the_package_or_the_cli_loads_no_jax():
+    """``import jcco_jax`` and the CLI's modules load no JAX (jcco starts its clock and says its
+    first words before JAX is imported); each public name loads its module on first use, and
+    importing the module ``jcco_jax.solve`` leaves ``jcco_jax.solve`` the function."""
+    code = ("import sys, jcco_jax, jcco_jax.cli\n"
+            "assert 'jax' not in sys.modules, 'jax imported'\n"
+            "from jcco_jax.solve import choose_method\n"
+            "assert callable(jcco_jax.solve) and jcco_jax.solve.__name__ == 'solve'\n"
+            "assert all(hasattr(jcco_jax, n) for n in jcco_jax.__all__) and 'solve' in dir(jcco_jax)\n"
+            "assert jcco_jax.schedule.schedule_costs\n"
+            "print('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_dumps_indents_as_json_does_down_to_the_compact_depth(capsys, paper_path, monkeypatch):
+    """The answers' JSON text: json.dumps(indent=1)'s lines above answers.COMPACT_DEPTH, each
+    container that deep on one line (the policy's terms: a line each); the same JSON value;
+    no NaN."""
+    from jcco_jax import answers
+    obj = {"a": [1, 2.5, "é", None, True], "b": {"c": {"d": {"e": {"f": [[1.0, 2.0]], "g": {}}}}}, "h": [],
+           7: {"x": [[[[["deep"]]]]]}}
+    text = answers.dumps(obj)
+    assert json.loads(text) == json.loads(json.dumps(obj))
+    assert '     "f": [[1.0, 2.0]],' in text.splitlines() and '     [["deep"]]' in text.splitlines()
+    with monkeypatch.context() as m:
+        m.setattr(answers, "COMPACT_DEPTH", 99)
+        assert answers.dumps(obj) == json.dumps(obj, indent=1) + "\n"
+    with pytest.raises(ValueError):
+        answers.dumps({"a": {"b": [float("nan")]}})
+    code, out, _ = run(capsys, "solve", str(paper_path), "--json")
+    terms = [line.strip().rstrip(",") for line in out.splitlines() if line.lstrip().startswith('{"variable"')]
+    ans = json.loads(out)
+    assert code == 0 and len(terms) == sum(len(e["observation_form"]) + len(e["expanded_form"])
+                                           for e in ans["optimal"]["policy"]) > 0
+    assert all(set(json.loads(t)) == {"variable", "agent", "time", "gain"} for t in terms)
+
+
+def test_verbose_counts_programs_and_the_persistent_cache_serves_a_second_run(paper_path, tmp_path):
+    """As a user runs it twice (a new process each, XLA's defaults, a cache folder of its own):
+    ``--verbose`` ends standard error with one line; the first run compiles every program
+    (none read from the cache), the second reads every one of them from the cache."""
+    env = {k: v for k, v in compile_settings.user_env().items() if not k.startswith("JAX_PERSISTENT_CACHE")
+           and k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAX_PLATFORMS="cpu", XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    counts = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", str(paper_path), "--json", "--verbose"],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0 and json.loads(r.stdout)["optimal"]["bits"] == [1, 0, 0, 1], r.stderr
+        last = r.stderr.splitlines()[-1]
+        m = re.fullmatch(r"jcco: compiled (\d+) programs \((\d+) read from the persistent cache\), "
+                         r"[0-9.]+ s compiling", last)
+        assert m, last
+        counts.append((int(m[1]), int(m[2])))
+    (n1, hits1), (n2, hits2) = counts
+    assert n1 > 5 and hits1 == 0 and n2 == n1 and hits2 == n2, counts

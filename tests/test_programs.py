@@ -82,3 +82,29 @@ def test_program_limit_is_checked():
     assert programs.stats().limit is None
     programs.set_program_limit(old)
     assert programs.stats().limit == old
+
+
+def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
+    """CompileWatch adds up the union of the compilation stages' time spans (a program traced
+    inside another's trace counts once; other events not at all) and the seconds the
+    persistent cache saved; stats() counts the cache's hits and the programs compiled."""
+    import jax
+    import jax.monitoring as m
+    trace, lower, backend = programs.COMPILE_EVENTS
+    before = programs.stats()
+    with programs.CompileWatch() as w:
+        m.record_event_time_span(trace, 10.0, 12.0)
+        m.record_event_time_span(trace, 10.5, 11.0)             # inside the first
+        m.record_event_time_span(backend, 11.5, 13.0)           # overlapping it
+        m.record_event_time_span(lower, 20.0, 20.5)
+        m.record_event_time_span("/jax/not/a/compilation", 30.0, 40.0)
+        m.record_event_duration_secs("/jax/compilation_cache/compile_time_saved_sec", 2.5)
+        m.record_event("/jax/compilation_cache/cache_hits")
+    m.record_event_time_span(trace, 50.0, 60.0)                 # after the watch
+    assert w.seconds == pytest.approx(3.5) and w.saved == 2.5
+    assert programs.stats().cache_hits == before.cache_hits + 1
+    with programs.CompileWatch() as real:
+        jax.jit(lambda x: x * 3.0 - 1.0)(np.arange(7.0))       # a new program
+    after = programs.stats()
+    assert real.seconds > 0 and after.compiled == before.compiled + 1
+    assert after.compile_seconds > before.compile_seconds

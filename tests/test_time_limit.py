@@ -276,3 +276,32 @@ def test_auto_keeps_to_the_time_left(paper):
     assert choose_method(info, "auto") == choose_method(info, "auto", 10.0) == "decomposition"
     assert choose_method(info, "auto", 0.0) == "bounded"
     assert choose_method(info, "decomposition", 0.0) == "decomposition"
+
+
+def test_a_cached_first_call_counts_what_compiling_costs(monkeypatch):
+    """The stage oracle's record of a batch size's first call adds what the persistent cache
+    saved it (JAX's recorded compile time): a first call read from the cache in no time still
+    keeps a new size from being compiled close to a deadline."""
+    from jcco_jax.core.team import max_slots
+    from jcco_jax.search import stage
+
+    class Watch:
+        seconds, saved = 0.0, 5.0
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+    p = _problem()
+    info = jcco_jax.compile_structure(p)
+    _, data = stage.stage_data(p, info)
+    monkeypatch.setattr(stage, "CompileWatch", Watch)
+    monkeypatch.setattr(stage, "_COMPILED", {})
+    oracle = stage.StageOracle(data, max_slots(info))
+    small, large = oracle.sizes
+    oracle.ensure([(0, 0), (0, 1)])
+    shapes = tuple(x.shape for x in data)
+    assert stage._COMPILED[(small, shapes)] >= 5.0
+    assert oracle._size(large, time.perf_counter() + 7.0) == small       # 7 s < 1.5 x 5 s: no new size
