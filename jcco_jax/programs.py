@@ -33,7 +33,8 @@ import threading
 from typing import Callable, List, NamedTuple, Optional
 
 __all__ = ["PROGRAM_LIMIT", "MAP_SHARE", "ProgramStats", "CompileWatch", "entry", "keep_room", "stats",
-           "set_program_limit", "register_cache", "memory_maps", "max_map_count", "COMPILE_EVENTS"]
+           "set_program_limit", "register_cache", "memory_maps", "max_map_count", "COMPILE_EVENTS", "one_shot_jit",
+           "ONE_SHOT_OPTIONS"]
 
 #: programs compiled since the last clear past which the caches are cleared (about 21,000
 #: mappings on the CPU: a third of Linux's default limit)
@@ -237,6 +238,34 @@ def _trim_heap() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):
         pass
+
+
+#: XLA's options for the programs a solve runs once, whose compilation is most of their cost
+#: (the policy's two forms, the bounded search's filter): XLA's older CPU emitters compile
+#: them in 40-60 % less CPU time and run them as fast (docs/performance.md, "First and warm
+#: runs"); the programs the searches run many times keep XLA's defaults
+ONE_SHOT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def one_shot_jit(fn, **jit_kwargs):
+    """``jax.jit(fn)`` compiled with :data:`ONE_SHOT_OPTIONS`; where this XLA does not know
+    them ("No such compile option"), with XLA's defaults from then on."""
+    import jax
+    fast, plain = jax.jit(fn, compiler_options=ONE_SHOT_OPTIONS, **jit_kwargs), jax.jit(fn, **jit_kwargs)
+    use = [fast]
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if use[0] is fast:
+            try:
+                return fast(*args, **kwargs)
+            except Exception as e:              # JAX's runtime error; the message says which
+                if "No such compile option" not in str(e):
+                    raise
+                use[0] = plain
+        return plain(*args, **kwargs)
+
+    return call
 
 
 def entry(fn):

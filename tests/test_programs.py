@@ -108,3 +108,23 @@ def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
     after = programs.stats()
     assert real.seconds > 0 and after.compiled == before.compiled + 1
     assert after.compile_seconds > before.compile_seconds
+
+
+def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
+    """A program compiled with the one-shot options (the policy's dense forms) gives what XLA's
+    defaults give, to rounding; where XLA does not know an option, the defaults serve."""
+    import jax
+    from jcco_jax._numerics import as_jax
+    from jcco_jax.policy import dense
+    from jcco_jax.prepared import prepare
+    c = prepare(_problem(3, 4, 2))
+    args = (c.params, c.layout, as_jax(dense.variable_maps(c.info)), jax.numpy.ones(c.info.n_options))
+    with jax.enable_x64(True):
+        K, c0 = dense.policy_matrices(*args)
+        K_ref, c0_ref = jax.jit(dense.policy_matrices.__wrapped__)(*args)
+        np.testing.assert_allclose(np.asarray(K), np.asarray(K_ref), rtol=1e-12, atol=1e-12)
+        assert abs(float(c0) - float(c0_ref)) <= 1e-12 * abs(float(c0_ref))
+    monkeypatch.setitem(programs.ONE_SHOT_OPTIONS, "xla_cpu_no_such_option", False)
+    f = programs.one_shot_jit(lambda x: 2.0 * x + 1.0)
+    np.testing.assert_array_equal(np.asarray(f(np.arange(3.0))), [1.0, 3.0, 5.0])
+    np.testing.assert_array_equal(np.asarray(f(np.arange(2.0))), [1.0, 3.0])

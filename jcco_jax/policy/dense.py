@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..programs import entry
+from ..programs import entry, one_shot_jit
 from .._numerics import RTOL, as_jax, block_offsets, x64
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
@@ -111,7 +111,6 @@ class _PsiStage(NamedTuple):
     JU: Float[Arr, "du N"]
 
 
-@jax.jit
 def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights, rtol: float = RTOL):
     """Expanded-form coefficients of U_h on all variables, stages 1..H: (H, du, N), and c~_0."""
     stages = stage_arrays(params, layout)
@@ -132,6 +131,9 @@ def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights,
     # Psi[h]: Theta_h as a function of the variables, h = 0..H
     K = jnp.einsum("hrz,hzn->hrn", ric.Ehat - ric.F, Psi) + jnp.einsum("hrz,hzn->hrn", ric.F, maps.JZ)
     return K[1:], ric.c0
+
+
+policy_matrices = one_shot_jit(policy_matrices)      # one run per solve: compiled for a fast compile
 
 
 def info_masks(info: InfoStructure, bits):

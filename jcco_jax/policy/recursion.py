@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..programs import entry
+from ..programs import entry, one_shot_jit
 from .._numerics import RTOL, block_offsets, x64
 from ..errors import ProblemError
 from ..core.filter import cib_filter, stage_arrays
@@ -101,7 +101,7 @@ def recursion_arrays(params: Params, layout: Layout, weights, slot_idx, rtol: fl
                            slot_index=jnp.asarray(slot_idx), control_cost=ric.c0)
 
 
-_recursion_jit = jax.jit(recursion_arrays)
+_recursion_jit = one_shot_jit(recursion_arrays)     # one run per solve: compiled for a fast compile
 
 
 @entry

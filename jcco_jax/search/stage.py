@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, on_cpu, sym
-from ..programs import CompileWatch, register_cache
+from ..programs import CompileWatch, one_shot_jit, register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
 from ..structure import InfoStructure
@@ -57,7 +57,7 @@ class StageData(NamedTuple):
     comp_on: jnp.ndarray
 
 
-_basis = jax.jit(no_sharing_basis)
+_basis = one_shot_jit(no_sharing_basis)          # one run per search: compiled for a fast compile
 
 
 def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] = None):
