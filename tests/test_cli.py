@@ -101,7 +101,9 @@ def test_check_command(capsys, paper_path):
 
 def test_console_entry_point(paper_path):
     """As a user runs it: a new process, XLA's default compilation (the suite's own processes
-    compile otherwise, tests/compile_settings.py), the answer against the paper's printed values."""
+    compile otherwise, tests/compile_settings.py), the answer against the paper's printed values;
+    the process ends at once after its answer (jcco_jax.cli.run), its output flushed and its
+    exit status kept."""
     env = compile_settings.user_env()
     env["JAX_PLATFORMS"] = "cpu"
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", str(paper_path), "--json"],
@@ -110,6 +112,10 @@ def test_console_entry_point(paper_path):
     opt = json.loads(r.stdout)["optimal"]
     assert opt["bits"] == [1, 0, 0, 1]
     assert abs(opt["control_cost"] - 45.947) < 5e-4 and abs(opt["total_cost"] - 46.347) < 5e-4   # Section VI-A
+    buffered = {k: v for k, v in env.items() if k != "PYTHONUNBUFFERED"}
+    r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", str(paper_path)],      # the report, unflushed
+                       capture_output=True, text=True, env=buffered, timeout=300)     # until the exit flushes it
+    assert r.returncode == 0 and "proven optimal" in r.stdout and r.stdout.endswith("\n"), r.stderr
     r = subprocess.run([sys.executable, "-m", "jcco_jax", "solve", "/nonexistent.json"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1

@@ -27,6 +27,7 @@ experiment), :mod:`.stationary` and :mod:`.frontier` (those subcommands), :mod:`
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 
@@ -36,7 +37,7 @@ from .commands import UsageError, parse_alpha, require_matplotlib, with_alpha
 from .parser import Parser
 from .translate import to_flags
 
-__all__ = ["main", "parse_alpha", "with_alpha", "require_matplotlib", "build_parser", "to_flags"]
+__all__ = ["main", "run", "parse_alpha", "with_alpha", "require_matplotlib", "build_parser", "to_flags"]
 
 
 def _compilation_cache() -> None:
@@ -128,3 +129,22 @@ def main(argv=None) -> int:
     finally:
         if _verbose(args):
             print(_compile_line(), file=sys.stderr)
+
+
+def run() -> None:
+    """The ``jcco`` command as a process (the console script, ``python -m jcco_jax``):
+    :func:`main`, then the process ends at once with its status: standard output and error
+    flushed and the exit handlers run (JAX's own included), Python's teardown of the
+    interpreter's objects skipped (0.1-0.4 s with JAX loaded, measured: docs/performance.md),
+    since nothing is left to do after the answer."""
+    status = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):          # a closed pipe: nothing more can be said
+            pass
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)
+    if run_handlers is None:                   # pragma: no cover - not CPython: the usual exit
+        sys.exit(status)
+    run_handlers()
+    os._exit(status)
