@@ -242,7 +242,7 @@ def _trim_heap() -> None:
 
 #: XLA's options for the programs a solve runs once, whose compilation is most of their cost
 #: (the policy's two forms, the bounded search's filter): XLA's older CPU emitters compile
-#: them in 40-60 % less CPU time and run them as fast (docs/performance.md, "First and warm
+#: them in 35-60 % less CPU time and run them as fast or faster (docs/performance.md, "First and warm
 #: runs"); the programs the searches run many times keep XLA's defaults
 ONE_SHOT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 

@@ -20,8 +20,8 @@ __all__ = ["UsageError", "parse_alpha", "with_alpha", "require_matplotlib", "run
            "run_relax", "run_experiment", "now", "solve_seconds", "answer_seconds", "EXIT_SECONDS",
            "JSON_SECONDS_PER_TERM"]
 
-#: seconds ``jcco solve`` keeps at the end of its time limit for the report and the process's
-#: exit (Python's shutdown with JAX loaded: 0.1-0.2 s measured, docs/performance.md)
+#: seconds ``jcco solve`` keeps at the end of its time limit for the report, Python's start
+#: before ``main()`` (about 0.1 s) and the process's exit (:func:`jcco_jax.cli.run`: at once)
 EXIT_SECONDS = 0.25
 #: and per term of the JSON answer's policy, with ``--json`` or ``-o`` (building and writing
 #: the answer: 4-6 us of CPU per term measured on the 2-core CPU of docs/performance.md;
