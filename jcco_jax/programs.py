@@ -248,14 +248,17 @@ ONE_SHOT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 def one_shot_jit(fn, **jit_kwargs):
-    """``jax.jit(fn)`` compiled with :data:`ONE_SHOT_OPTIONS`; where this XLA does not know
-    them ("No such compile option"), with XLA's defaults from then on."""
+    """``jax.jit(fn)`` compiled with :data:`ONE_SHOT_OPTIONS` (CPU options: on the CPU
+    backend only); where this XLA does not know them ("No such compile option"), with XLA's
+    defaults from then on."""
     import jax
     fast, plain = jax.jit(fn, compiler_options=ONE_SHOT_OPTIONS, **jit_kwargs), jax.jit(fn, **jit_kwargs)
-    use = [fast]
+    use = [None]
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
+        if use[0] is None:
+            use[0] = fast if jax.default_backend() == "cpu" else plain
         if use[0] is fast:
             try:
                 return fast(*args, **kwargs)
