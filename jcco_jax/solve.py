@@ -113,15 +113,11 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         policy: build the optimal strategy (False: skip it, for huge problems).
         time_limit, gap: where a bounded search runs (plain or budgeted), the whole call
             answers within ``time_limit`` seconds (default
-            :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`), the preparation, the
-            full-sharing reference and the policy included: the policy's programs are
-            compiled and timed first (:func:`warm_finish`) and the search gets what is left
-            (:func:`search_seconds`); it also stops at certified relative gap ``gap``.  With
-            a limit, ``auto`` picks the decomposition only where its estimated time fits
-            what is left; the decomposition and the enumeration are exact and not stopped.
-            A limit below the unavoidable setup (preparation, compilation) is overrun by
-            it: the answer then comes as soon as that is done, with the setup's certified
-            bound (docs/bounded.md, "The time limit is kept").
+            :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`): the search gets what the
+            preparation and the policy leave (:func:`warm_finish`, :func:`search_seconds`;
+            docs/bounded.md, "The time limit is kept"), or stops at certified relative gap
+            ``gap``.  The exact methods are not stopped; ``auto`` picks the decomposition
+            only where its estimated time fits what is left.
         recursion: give the policy in recursive form too.
         budget: at most this many shared elements in all.
         budget_per_step: at most K (or K_h, one per time) shared elements at each time.
@@ -140,26 +136,49 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
         >>> [int(b) for b in jcco_jax.solve(p, budget=1).bits]      # at most one shared element
         [1, 0, 0, 0]
     """
+    call = _Call(method=method, prune=prune, keep_all=keep_all, progress=progress, chunk_size=chunk_size,
+                 policy=policy, gap=gap, recursion=recursion, budget=budget, budget_per_step=budget_per_step)
     start = now()
     limit = None if time_limit is None else Clock.started(time_limit).limit    # refused here if not seconds >= 0
     status = Status(progress).watch()
     try:
-        status.say("preparing: checking the conditions, compiling the structure")
-        c = prepared(problem)
-        budgeted = budget is not None or budget_per_step is not None
-        if budgeted:
-            _budget_arguments(keep_all, prune, budget_per_step)
-        chosen = _method(c, method, budgeted, budget_per_step, limit, start)
-        left = _search_limit(c, chosen, limit, start, policy, recursion, status)
-        status.say(f"searching ({chosen})")
-        if budgeted:
-            search = _budgeted(c, budget, budget_per_step, method, prune, keep_all, left, progress)
-        else:
-            search = _search(c, chosen, prune, keep_all, progress, chunk_size, left, gap)
-        status.watch().say("building the policy" if policy else "finishing")
-        return _finish(c, search, policy, recursion)
+        return _answer(problem, call, start, limit, status)
     finally:
         status.close()
+
+
+class _Call(NamedTuple):
+    """What a :func:`solve` call asked for (its arguments but the problem and the limit)."""
+
+    method: str
+    prune: bool
+    keep_all: bool
+    progress: Optional[bool]
+    chunk_size: Optional[int]
+    policy: bool
+    gap: float
+    recursion: bool
+    budget: Optional[int]
+    budget_per_step: object
+
+
+def _answer(problem, call: _Call, start: float, limit: Optional[float], status: Status) -> Solution:
+    """The solve after its clock started: prepare, choose, warm the finish, search, finish."""
+    status.say("preparing: checking the conditions, compiling the structure")
+    c = prepared(problem)
+    budgeted = call.budget is not None or call.budget_per_step is not None
+    if budgeted:
+        _budget_arguments(call.keep_all, call.prune, call.budget_per_step)
+    chosen = _method(c, call.method, budgeted, call.budget_per_step, limit, start)
+    left = _search_limit(c, chosen, limit, start, call.policy, call.recursion, status)
+    status.say(f"searching ({chosen})")
+    if budgeted:
+        search = _budgeted(c, call.budget, call.budget_per_step, call.method, call.prune, call.keep_all, left,
+                           call.progress)
+    else:
+        search = _search(c, chosen, call.prune, call.keep_all, call.progress, call.chunk_size, left, call.gap)
+    status.watch().say("building the policy" if call.policy else "finishing")
+    return _finish(c, search, call.policy, call.recursion)
 
 
 def _method(c: Compiled, method: str, budgeted: bool, budget_per_step, limit, start: float) -> str:
