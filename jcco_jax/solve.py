@@ -164,7 +164,8 @@ class _Call(NamedTuple):
 
 def _answer(problem, call: _Call, start: float, limit: Optional[float], status: Status) -> Solution:
     """The solve after its clock started: prepare, choose, warm the finish, search, finish."""
-    status.say("preparing: checking the conditions, compiling the structure")
+    if not isinstance(problem, Compiled):
+        status.say("preparing: checking the conditions, compiling the structure")
     c = prepared(problem)
     budgeted = call.budget is not None or call.budget_per_step is not None
     if budgeted:

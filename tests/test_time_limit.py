@@ -222,8 +222,8 @@ def test_progress_on_standard_error_only_where_it_is_on(capsys, monkeypatch, pap
     code = main(["solve", str(paper_path), "--json"])
     out, err = capsys.readouterr()
     assert code == 0 and json.loads(out)["optimal"]["bits"] == [1, 0, 0, 1] and "\x1b" not in out
-    for words in ("\r\x1b[Kstarting", "\r\x1b[Kpreparing", "\r\x1b[Ksearching (decomposition)",
-                  "\r\x1b[Kbuilding the policy"):
+    for words in ("\r\x1b[Kstarting: importing JAX, reading and checking the problem",
+                  "\r\x1b[Ksearching (decomposition)", "\r\x1b[Kbuilding the policy"):
         assert words in err, (words, err)
     assert err.endswith("\r\x1b[K")                       # the line cleared at the end
     code = main(["solve", str(paper_path), "--json", "--no-progress"])
