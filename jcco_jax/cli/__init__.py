@@ -2,7 +2,7 @@
 
     jcco solve PROBLEM.json [PROBLEM.json ...] [--json] [--policy] [--plot FILE] [--alpha A] [--all-schedules]
                [--method auto|exhaustive|decomposition|bounded] [--prune] [--time-limit SECONDS] [--gap G]
-               [-o FILE] [--no-policy] [--policy-recursion] [--chunk-size N] [--no-progress] [--closed-loop]
+               [-o FILE] [--no-policy] [--policy-recursion] [--chunk-size N] [--no-progress] [--verbose] [--closed-loop]
                [--budget K] [--budget-per-step K[,K2,...]]
     jcco check PROBLEM.json
     jcco relax PROBLEM.json [--json] [--alpha A] [--compare] [--steps N] [--restarts R] [--learning-rate LR]
@@ -15,8 +15,9 @@
 Every flag is described by ``jcco COMMAND --help`` (docs/cli.md).  ``jcco solve``'s time
 limit counts from the start of :func:`main`, before JAX is imported (docs/cli.md, "Time
 limits"); ``--verbose`` (or JCCO_VERBOSE=1, any command) ends with one line on standard
-error: the programs compiled and how many of them were read from the persistent cache.  Errors are one line on
-standard error and a nonzero exit status (2 for a problem the library refuses or a bad
+error: the programs compiled and how many of them were read from the persistent cache;
+:func:`run` is the command as a process (it ends at once after the answer).  Errors are one
+line on standard error and a nonzero exit status (2 for a problem the library refuses or a bad
 flag, 1 for anything else); set JCCO_DEBUG=1 for a traceback.  The library words its
 refusals in the API's terms (``method='bounded'``); this package prints them in flags
 (``--method bounded``) through the one table of :mod:`jcco_jax.cli.translate`.

@@ -151,8 +151,8 @@ def _write_solution(path, sol, closed, args, many: bool):
         sys.stdout.write(text)
         sys.stdout.flush()
     else:
-        sys.stdout.write((f"== {path}\n" if many else "") + solution_report(sol, policy=args.policy, hints=translate.CLI_HINTS)
-                         + "\n")
+        report = solution_report(sol, policy=args.policy, hints=translate.CLI_HINTS)
+        sys.stdout.write((f"== {path}\n" if many else "") + report + "\n")
         if closed is not None:
             sys.stdout.write(_closed_loop_line(closed))
     return text
