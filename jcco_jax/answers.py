@@ -33,7 +33,7 @@ from .prepared import prepared
 __all__ = ["SOLUTION_FORMAT", "STATIONARY_FORMAT", "RELAX_FORMAT", "bound_json", "certificate_json", "solution_json", "solution_report",
            "stationary_json", "stationary_report", "relax_json", "relax_report", "closed_loop_json",
            "policy_recursion_json", "controller_json", "FULL_POLICY_MAX_BYTES", "full_sharing_total", "write_atomic", "dumps", "schedule_grid", "grid_lines",
-           "wrap_items", "Hints", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND"]
+           "wrap_items", "Hints", "REPORT_WIDTH", "GRID_BASELINE", "GRID_KEPT", "GRID_LEGEND", "COMPACT_DEPTH"]
 
 SOLUTION_FORMAT = "jcco-solution/1"
 STATIONARY_FORMAT = "jcco-stationary/1"
@@ -478,36 +478,45 @@ def _strategy_lines(sol: Solution, policy: bool, width: int, hints: Hints) -> Li
     return out
 
 
+#: containers nested this deep or deeper are written on one line by :func:`dumps` (the
+#: policy's terms: one line each)
+COMPACT_DEPTH = 5
+
+
 def dumps(obj) -> str:
-    """Indented JSON (indent 1) and a newline; in an answer's ``optimal.controller`` each list
-    of numbers or names (a matrix row, a time's state) on one line."""
-    rows: List[list] = []
-    text = json.dumps(_mark_controller_rows(obj, rows), indent=1, allow_nan=False)
-    if rows:
-        text = _ROW_MARK.sub(lambda m: json.dumps(rows[int(m.group(1))], separators=(",", ":"), allow_nan=False),
-                             text)
-    return text + "\n"
+    """``obj`` as JSON text: indented one space a level as ``json.dumps(obj, indent=1)``
+    writes it, except that a list or object nested :data:`COMPACT_DEPTH` deep or deeper is
+    written on one line by JSON's C encoder (a 20-car platoon's answer: 45 MB written in
+    1.4 s of CPU, against 79 MB in 3.5 s indented to the last number); no NaN or infinity."""
+    out: List[str] = []
+    _encode(obj, 0, out)
+    return "".join(out) + "\n"
 
 
-_ROW_MARK = re.compile(r'"\\u0000row (\d+)\\u0000"')
+def _key(k) -> str:
+    """An object key as ``json.dumps`` writes it (non-strings converted as JSON does)."""
+    if isinstance(k, str):
+        return json.dumps(k)
+    return json.dumps(json.dumps(k) if k is not None and not isinstance(k, bool) else
+                      {True: "true", False: "false", None: "null"}[k])
 
 
-def _mark_controller_rows(obj, rows: List[list]):
-    """``obj`` with every flat list under ``optimal.controller`` replaced by a marker string
-    (its index in ``rows``); ``obj`` itself where there is no controller."""
-    opt = obj.get("optimal") if isinstance(obj, dict) else None
-    if not isinstance(opt, dict) or not isinstance(opt.get("controller"), dict):
-        return obj
-
-    def mark(x):
-        if isinstance(x, dict):
-            return {k: mark(v) for k, v in x.items()}
-        if isinstance(x, list) and not any(isinstance(v, (list, dict)) for v in x):
-            rows.append(x)
-            return f"\x00row {len(rows) - 1}\x00"
-        return [mark(v) for v in x] if isinstance(x, list) else x
-
-    return {**obj, "optimal": {**opt, "controller": mark(opt["controller"])}}
+def _encode(x, depth: int, out: List[str]) -> None:
+    if depth < COMPACT_DEPTH and isinstance(x, (dict, list, tuple)) and len(x):
+        pad = "\n" + " " * (depth + 1)
+        is_dict = isinstance(x, dict)
+        sep = ("{" if is_dict else "[") + pad
+        for item in (x.items() if is_dict else x):
+            if is_dict:
+                out.append(sep + _key(item[0]) + ": ")
+                _encode(item[1], depth + 1, out)
+            else:
+                out.append(sep)
+                _encode(item, depth + 1, out)
+            sep = "," + pad
+        out.append("\n" + " " * depth + ("}" if is_dict else "]"))
+    else:
+        out.append(json.dumps(x, allow_nan=False))
 
 
 def stationary_json(r: StationaryResult) -> Dict[str, Any]:

@@ -9,7 +9,7 @@ import numpy as np
 from ..structure import InfoStructure
 
 __all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits',
-           'PolicyCounts', 'policy_term_counts', 'policy_json_bytes']
+           'PolicyCounts', 'policy_term_counts', 'policy_json_bytes', 'term_counts']
 
 
 #: Bytes per term of the spec's policy list: growth of the peak RSS of optimal_policy +
@@ -84,6 +84,12 @@ def policy_json_bytes(info: InfoStructure, bits) -> int:
     107 per term + 39 per gain entry, from :func:`policy_term_counts`."""
     c = policy_term_counts(info, bits)
     return c.terms * _TERM_JSON_BYTES + c.entries * _ENTRY_JSON_BYTES
+
+
+def term_counts(info: InfoStructure, bits=None):
+    """(terms, gain entries) of the spec's ``policy`` list (the JSON answer's), in O(n H):
+    exact for ``bits``; without, the most over every schedule."""
+    return _term_counts(info, bits)
 
 
 def dense_policy_bytes(info: InfoStructure, bits=None) -> int:
