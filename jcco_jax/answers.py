@@ -8,7 +8,6 @@ docs/format.md), ``jcco-stationary/1`` (docs/stationary.md), ``jcco-relax/1``.
 from __future__ import annotations
 
 import json
-import re
 from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np

@@ -597,7 +597,7 @@ def test_a_large_policy_is_left_out_for_the_controller(platoon4):
     in under 200 kB; --full-policy gives the spec's policy list, the one policy_terms builds."""
     problem, texts = platoon4
     assert texts["default"] == texts["file"]
-    assert len(texts["default"].encode()) < 200_000 and len(texts["full"].encode()) > 2_000_000
+    assert len(texts["default"].encode()) < 200_000 and len(texts["full"].encode()) > 1_500_000
     ans, full = json.loads(texts["default"]), json.loads(texts["full"])
     opt = ans["optimal"]
     assert set(opt) == SPEC_OPTIMAL_KEYS | {"policy_omitted", "controller"} and opt["policy"] is None

@@ -291,6 +291,9 @@ AUDITED = {
     "jcco_jax.construct._NAMES": "constant strings",
     "jcco_jax.programs.max_map_count": "no arguments; stores an int read from /proc",
     "jcco_jax.cli.translate.SWITCHES": "constant strings (API argument and value -> flag)",
+    "jcco_jax.cli.translate.CLI_HINT_WORDS": "constant strings (a report's pointer -> flags)",
+    "jcco_jax.programs.ONE_SHOT_OPTIONS": "constant XLA option names and values",
+    "jcco_jax.status.PROGRAMS": "constant strings (a program's name -> what the status line says)",
     "jcco_jax.cli.translate.VALUED": "constant strings (API argument -> flag)",
     "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes); stores measured compile seconds (floats)",
 }

@@ -146,7 +146,7 @@ def _write_solution(path, sol, closed, args, many: bool):
     text = None
     if args.json or args.output:
         ans = solution_json(sol, all_schedules=args.all_schedules, full_policy=True if args.full_policy else None,
-                            hints=CLI_HINTS)
+                            hints=translate.CLI_HINTS)
         if closed is not None:
             ans["closed_loop"] = closed
         text = json.dumps(ans, allow_nan=False) + "\n" if many else dumps(ans)

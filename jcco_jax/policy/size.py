@@ -66,11 +66,13 @@ class PolicyCounts(NamedTuple):
     entries: int
 
 
-#: JSON bytes per term and per gain entry of the ``policy`` list as ``jcco solve --json``
-#: writes it (indent 1): fitted on the paper example, the 4-car platoon and a problem with
-#: 2 x 2 gains (145 bytes per term of one entry, 261 per term of four)
-_TERM_JSON_BYTES = 107
-_ENTRY_JSON_BYTES = 39
+#: JSON bytes per term, per gain entry and per (agent, time) entry of the ``policy`` list as
+#: ``jcco solve --json`` writes it (``answers.dumps``: a term on one line): fitted on the
+#: paper example, examples/two_agents.json, a problem with 2 x 2 gains and two platoons
+#: (within 7 % on each)
+_TERM_JSON_BYTES = 57
+_ENTRY_JSON_BYTES = 25
+_AGENT_TIME_JSON_BYTES = 40
 
 
 def policy_term_counts(info: InfoStructure, bits) -> PolicyCounts:
@@ -80,10 +82,11 @@ def policy_term_counts(info: InfoStructure, bits) -> PolicyCounts:
 
 
 def policy_json_bytes(info: InfoStructure, bits) -> int:
-    """Estimated bytes of the ``policy`` list's indented JSON text (within about 10 %):
-    107 per term + 39 per gain entry, from :func:`policy_term_counts`."""
+    """Estimated bytes of the ``policy`` list's JSON text (within about 10 %): 57 per term,
+    25 per gain entry (:func:`policy_term_counts`) and 40 per agent and time."""
     c = policy_term_counts(info, bits)
-    return c.terms * _TERM_JSON_BYTES + c.entries * _ENTRY_JSON_BYTES
+    return (c.terms * _TERM_JSON_BYTES + c.entries * _ENTRY_JSON_BYTES
+            + info.agents * info.horizon * _AGENT_TIME_JSON_BYTES)
 
 
 def term_counts(info: InfoStructure, bits=None):
