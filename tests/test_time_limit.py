@@ -305,3 +305,25 @@ def test_a_cached_first_call_counts_what_compiling_costs(monkeypatch):
     shapes = tuple(x.shape for x in data)
     assert stage._COMPILED[(small, shapes)] >= 5.0
     assert oracle._size(large, time.perf_counter() + 7.0) == small       # 7 s < 1.5 x 5 s: no new size
+
+
+def test_the_json_reserve_counts_the_policy_that_is_written():
+    """--json keeps time for the policy it will write: the largest one in full with
+    --full-policy, at most the default threshold's worth without (a larger one is left out
+    for its controller)."""
+    import argparse
+    import pathlib
+    import runpy
+    from jcco_jax.answers import FULL_POLICY_MAX_BYTES
+    from jcco_jax.cli import commands
+    from jcco_jax.policy.size import term_counts
+    from jcco_jax.prepared import prepare
+    platoon = runpy.run_path(str(pathlib.Path(__file__).resolve().parents[1] / "examples" / "platoon.py"))["platoon"]
+    info = prepare(platoon(4, 30)).info
+    terms = term_counts(info)[0]
+    assert terms > FULL_POLICY_MAX_BYTES // 50
+    args = dict(json=True, output=None, no_policy=False)
+    full = commands.answer_seconds(info, argparse.Namespace(full_policy=True, **args))
+    default = commands.answer_seconds(info, argparse.Namespace(full_policy=False, **args))
+    assert full == pytest.approx(commands.EXIT_SECONDS + commands.JSON_SECONDS_PER_TERM * terms)
+    assert default == pytest.approx(commands.EXIT_SECONDS + commands.JSON_SECONDS_PER_TERM * (FULL_POLICY_MAX_BYTES // 50))

@@ -96,10 +96,15 @@ def _check_solve_flags(args) -> None:
 def answer_seconds(info, args) -> float:
     """The seconds kept at the end of the limit for what follows the solve: the report (or
     the JSON answer, :data:`JSON_SECONDS_PER_TERM` per term of the largest policy any
-    schedule has) and the exit, :data:`EXIT_SECONDS`."""
+    schedule has, or of the largest written in full by default: one of at most
+    ``FULL_POLICY_MAX_BYTES``) and the exit, :data:`EXIT_SECONDS`."""
+    from ..answers import FULL_POLICY_MAX_BYTES
     from ..policy.size import term_counts
     json_out = (args.json or args.output) and not args.no_policy
-    return EXIT_SECONDS + (JSON_SECONDS_PER_TERM * term_counts(info)[0] if json_out else 0.0)
+    terms = term_counts(info)[0]
+    if not args.full_policy:            # a larger policy is left out for its controller (docs/format.md)
+        terms = min(terms, FULL_POLICY_MAX_BYTES // 50)
+    return EXIT_SECONDS + (JSON_SECONDS_PER_TERM * terms if json_out else 0.0)
 
 
 def solve_seconds(args, started: float, info) -> float:
