@@ -295,7 +295,7 @@ AUDITED = {
     "jcco_jax.programs.ONE_SHOT_OPTIONS": "constant XLA option names and values",
     "jcco_jax.status.PROGRAMS": "constant strings (a program's name -> what the status line says)",
     "jcco_jax.cli.translate.VALUED": "constant strings (API argument -> flag)",
-    "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes); stores measured compile seconds (floats)",
+    "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes), or a program name, ints and such a shape tuple; stores measured compile seconds (floats)",
 }
 
 
