@@ -18,6 +18,14 @@ def timed(fn):
     return out, time.perf_counter() - t
 
 
+def timed_cpu(fn):
+    """(fn(), wall seconds, CPU seconds of this process): on a shared machine the wall time
+    inflates with the other jobs' load, the CPU time much less."""
+    t, c = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t, time.process_time() - c
+
+
 def write_csv(path: str, rows) -> None:
     """rows: a list of dicts with the same keys."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

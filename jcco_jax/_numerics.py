@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RTOL", "BLOCKED_MIN", "psd_solve", "elimination_panel", "block_size", "blocks_of", "sym", "check_float64", "x64", "as_jax", "block_offsets", "concrete", "on_cpu",
+__all__ = ["RTOL", "BLOCKED_MIN", "psd_solve", "elimination_panel", "block_size", "blocks_of", "sym", "check_float64", "x64", "as_jax", "block_offsets", "concrete", "on_cpu", "to_device",
            "available_memory_bytes"]
 
 #: Relative pivot tolerance, tied to float64: about 5e4 machine epsilons (1.1e-11).
@@ -113,8 +113,16 @@ def as_jax(tree):
     """numpy pytree -> jax arrays: floats as float64, integer index arrays kept integer."""
     def conv(a):
         a = np.asarray(a)
-        return jnp.asarray(a, dtype=jnp.int64 if np.issubdtype(a.dtype, np.integer) else jnp.float64)
+        return to_device(a, np.int64 if np.issubdtype(a.dtype, np.integer) else np.float64)
     return jax.tree_util.tree_map(conv, tree)
+
+
+def to_device(a, dtype) -> jax.Array:
+    """A private copy of ``a`` as a ``dtype`` jax array on the default device (uncommitted,
+    like ``jnp.asarray``).  ``jnp.asarray`` of a NumPy array compiles a small program per
+    shape (about 35 ms each on the first call); a transfer compiles nothing.  The copy is
+    the transfer's own, as the transfer may read it after this returns."""
+    return jax.device_put(np.array(a, dtype=dtype, copy=True))
 
 
 #: matrices of at least this order are eliminated in blocks (:func:`elimination_panel`)

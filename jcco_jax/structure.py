@@ -596,13 +596,13 @@ def _pn_violation(f: _Facts) -> Optional[_PNViolation]:
     """The first :class:`_PNViolation` (0-based agents, 1-based times): U_{j,t} influences
     Y_{k,s}, which agent k2 knows at s2 before all of I_{j,t} is common (worst: the time of
     agent j's observation released last); None when partially nested."""
+    latest = [_latest_release(f, j) for j in range(f.n)]
     for t in range(1, f.H):
         for j in range(f.n):
             Bj = f.B_of(j, t)
             if not np.any(Bj != 0):
                 continue
-            need = max(f.release_of(j, tp) for tp in range(1, t + 1))  # when all of I_{j,t} is common
-            worst = max(range(1, t + 1), key=lambda tp: f.release_of(j, tp))
+            need, worst = latest[j][t - 1]      # when all of I_{j,t} is common; the time released last
             M = Bj.copy()
             # PN can only fail at times s < need (agent k != j at s, or everyone at the release
             # time R(j, s) >= s of one of agent j's own later observations)
@@ -618,6 +618,18 @@ def _pn_violation(f: _Facts) -> Optional[_PNViolation]:
                                                 known_time=s2, worst=worst)
                 M = f.A[s - 1] @ (M / np.max(np.abs(M)))      # rescaled: a fast A never overflows it
     return None
+
+
+def _latest_release(f: _Facts, j: int):
+    """[(max R(j, tp) over tp <= t, the first tp attaining it) for t = 1..H] (0-based agent):
+    prefix maxima in one pass, not one scan per t."""
+    out, need, worst = [], -1, 0
+    for tp in range(1, f.H + 1):
+        r = f.release_of(j, tp)
+        if r > need:
+            need, worst = r, tp
+        out.append((need, worst))
+    return out
 
 
 def _knowers(f: _Facts, j: int, k: int, s: int):

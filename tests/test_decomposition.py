@@ -3,6 +3,8 @@
 import zlib
 
 import chex
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -10,7 +12,9 @@ import jcco_jax
 from jcco_jax import compile_structure, decomposition_search, exhaustive_search
 from jcco_jax.search import decomposition_costs
 from jcco_jax.schedule import index_to_bits
-from jcco_jax.core.team import decomposition_tables, stage_index, stage_value_tables
+from jcco_jax.core.dp import shortest_path
+from jcco_jax.core.team import (decomposition_tables, no_sharing_basis, stage_index, stage_value, stage_value_tables,
+                                stage_values_lattice)
 from jcco_jax._numerics import as_jax
 from problems import random_pn_release, random_problem
 from reference import ho_chu, prices, problem_options, shares_of
@@ -87,3 +91,80 @@ def test_paper_example(paper):
     d = decomposition_search(paper)
     assert d.best_bits.tolist() == [1, 0, 0, 1]
     assert round(d.best_control, 3) == 45.947 and round(d.best_total, 3) == 46.347
+
+
+def _superset_min_by_gathers(V, price, m):
+    """The superset-min transform as it was written before the reshape (a gather per level)."""
+    idx = np.arange(V.shape[0])
+    W, best = V.copy(), idx.copy()
+    for b in range(m):
+        up, has = idx | (1 << b), (idx >> b & 1) == 1
+        cand = W[up] + price[b]
+        take = ~has & (cand < W)
+        W, best = np.where(take, cand, W), np.where(take, best[up], best)
+    return W, best
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_superset_min_of_the_dynamic_program(rng, ties):
+    """The DP's cost-to-go and argmin tables equal, bit for bit, a backward pass with the
+    gather formulation (ties included: integer costs make many, and the first minimum found
+    must be kept), and W equals the minimum over every superset (to rounding)."""
+    H, m = 4, 5
+    n = 1 << m
+    f = rng.integers(0, 4, (H, n)).astype(float) if ties else rng.standard_normal((H, n))
+    price = rng.integers(0, 3, (H, m)).astype(float) if ties else rng.uniform(0, 0.5, (H, m))
+    price[rng.random((H, m)) < 0.2] = np.inf                   # slots that may not be added
+    nxt = np.array([rng.permutation(np.r_[np.arange(m - 1), -1]) for _ in range(H)])
+    real = np.ones((H, m))
+    rest, best, W = (np.asarray(x) for x in shortest_path(jnp.asarray(f), jnp.asarray(price), jnp.asarray(nxt),
+                                                          jnp.asarray(real), m))
+    W_next = np.zeros(n)
+    bits = (np.arange(n)[:, None] >> np.arange(m)) & 1
+    for h in reversed(range(H)):
+        tau = bits @ np.where(nxt[h] >= 0, 1 << np.maximum(nxt[h], 0), 0)
+        V = f[h] + W_next[tau]
+        W_ref, best_ref = _superset_min_by_gathers(V, price[h], m)
+        assert np.array_equal(W[h], W_ref) and np.array_equal(best[h], best_ref), h
+        brute = [min(V[s] + price[h][bits[s] > bits[t]].sum() for s in range(n) if s & t == t) for t in range(n)]
+        np.testing.assert_allclose(W_ref, np.array(brute), rtol=1e-14, atol=1e-14)   # prices summed in another order
+        W_next = W_ref
+    assert rest == W_next[0]
+
+
+def _conditioned(S, J):
+    """Cov S conditioned on its components J (exact Gaussian conditioning, pseudo-inverse)."""
+    if not J:
+        return S
+    return S - S[:, J] @ np.linalg.pinv(S[np.ix_(J, J)], rcond=1e-13, hermitian=True) @ S[J, :]
+
+
+@pytest.mark.parametrize("case", [dict(structure="turn_based", n=2, H=3, dx=2, dys=[2, 1], dus=[1, 2]),
+                                  dict(structure="one_step_delay", n=3, H=3, dx=1, dys=[1, 2, 1], dus=[2, 1, 1])],
+                         ids=lambda c: c["structure"])
+def test_lattice_equals_conditioning_each_state(case):
+    """stage_values_lattice (the states built on the subset lattice, the stage problem's
+    columns copied once per free entry, the slots conditioned last first) against each
+    state's covariance conditioned directly on its shared slots and priced by stage_value
+    (the free entries' columns gathered): every state of every time."""
+    rng = np.random.default_rng(zlib.crc32(case["structure"].encode()))
+    p = random_problem(rng, **case)
+    info = compile_structure(p)
+    tab = decomposition_tables(info, p.alpha)
+    params, layout = as_jax(p.params), as_jax(info.layout)
+    _, Sigma, Lam, K = (np.asarray(x) for x in jax.jit(no_sharing_basis)(params, layout))
+    ix = stage_index(info, tab, Lam, K)
+    H, m, d = tab.comp.shape
+    assert m >= 3 and d == 2                                   # several slots, vector observations
+    for h in range(H):
+        args = (Sigma[h], ix.ridx[h], ix.sidx[h], ix.s_on[h], Lam[h], K[h], ix.fr[h], ix.fcR[h], ix.fon[h])
+        got = np.asarray(stage_values_lattice(*args, 1e-11))
+        n_Z = Sigma.shape[1]
+        ref = []
+        for sigma in range(1 << m):
+            J = [int(tab.comp[h, b, c]) for b in range(m) for c in range(d) if sigma >> b & 1 and tab.comp_on[h, b, c]]
+            S = np.zeros((n_Z + 1, n_Z + 1))
+            S[:n_Z, :n_Z] = _conditioned(Sigma[h], J)
+            R = np.asarray(ix.ridx[h])
+            ref.append(float(stage_value(jnp.asarray(S[np.ix_(R, R)]), Lam[h], K[h], ix.fr[h], ix.fcR[h], ix.fon[h])))
+        chex.assert_trees_all_close(got, np.array(ref), rtol=1e-9, atol=1e-12)

@@ -11,7 +11,7 @@ import pytest
 import jcco_jax
 from jcco_jax import programs
 
-LIMIT = 60
+LIMIT = 16      # a solve of these sizes compiles about 6 programs (2026-12-24), so ten sizes clear 3 times
 
 
 def _problem(n: int, H: int, seed: int):

@@ -224,3 +224,18 @@ def test_release_tables_and_options_follow_the_spec(rng, structure, n, H, kw):
         for (i, t, h) in problem_options(p):
             counts[(i, t)] = counts.get((i, t), 1) + 1
         assert info.n_schedules == int(np.prod(list(counts.values())))
+
+
+def test_latest_release_is_the_prefix_maximum(rng):
+    """The partial-nestedness check's (when all of I_{j,t} is common, the observation
+    released last), from prefix maxima: equal to the maximum over tp <= t and its first
+    argument, on random release tables with observations never released."""
+    from jcco_jax.structure import _Facts, _latest_release
+    H, n = 9, 3
+    rel = tuple(tuple(None if rng.random() < 0.2 else int(rng.integers(t, H + 2)) for t in range(1, H + 1))
+                for _ in range(n))
+    f = _Facts(H=H, n=n, cy=None, cu=None, rel=rel, A=None, B=None, E=None)
+    for j in range(n):
+        want = [(max(f.release_of(j, tp) for tp in range(1, t + 1)),
+                 max(range(1, t + 1), key=lambda tp: f.release_of(j, tp))) for t in range(1, H + 1)]
+        assert _latest_release(f, j) == want, (j, rel[j])

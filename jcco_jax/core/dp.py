@@ -21,19 +21,19 @@ __all__ = ["shortest_path", "reconstruct_schedule", "costs_from_tables"]
 
 
 def _superset_min(V, price, m):
-    """W(tau) = min over sigma >= tau of V(sigma) + price(sigma - tau), and its argmin."""
+    """W(tau) = min over sigma >= tau of V(sigma) + price(sigma - tau), and its argmin.
+
+    Level b pairs each state without bit b (``lo``) with the same state plus bit b (``hi``)
+    by a reshape to (2^(m-b-1), 2, 2^b): no gather, which XLA's CPU backend runs slowly
+    (with a gather per level: 16 ms per time at m = 15, now 0.4 ms; docs/performance.md)."""
     n = V.shape[0]
-    idx = jnp.arange(n, dtype=jnp.int64)
-    best = idx
-    W = V
+    W, best = V, jnp.arange(n, dtype=jnp.int64)
     for b in range(m):
-        bit = jnp.int64(1) << b
-        has = (idx & bit) != 0
-        up = idx | bit
-        cand = W[up] + price[b]
-        take = (~has) & (cand < W)
-        W = jnp.where(take, cand, W)
-        best = jnp.where(take, best[up], best)
+        Wr, Br = W.reshape(n >> (b + 1), 2, 1 << b), best.reshape(n >> (b + 1), 2, 1 << b)
+        cand = Wr[:, 1] + price[b]
+        take = cand < Wr[:, 0]
+        W = jnp.stack([jnp.where(take, cand, Wr[:, 0]), Wr[:, 1]], axis=1).reshape(n)
+        best = jnp.stack([jnp.where(take, Br[:, 1], Br[:, 0]), Br[:, 1]], axis=1).reshape(n)
     return W, best
 
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from typing import NamedTuple, Optional, Tuple
 
-from .._numerics import RTOL, block_offsets, psd_solve, sym
+from .._numerics import RTOL, block_offsets, psd_solve, sym, to_device
 from ..errors import ProblemError
 from ..problem import Params
 from ..structure import InfoStructure, Layout
@@ -25,7 +25,7 @@ from .lqr import centralized_riccati
 from ..types import Arr, Float, Int
 
 __all__ = ["MAX_SLOTS", "DecompositionTables", "max_slots", "decomposition_tables", "stage_value",
-           "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables",
+           "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables", "stage_value_tables_given",
            "stage_index", "StageIndex", "active_entries"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
@@ -90,10 +90,11 @@ def decomposition_tables(info: InfoStructure, alpha, prune: bool = False, limit:
         return DecompositionTables(comp=comp, comp_on=comp_on, real=real, nxt=nxt, price=price, contrib=None)
     contrib = np.zeros((info.n_options, H), np.int64)
     for o, (i, t, s) in enumerate(info.options):
-        for h in range(s, H + 1):
+        for h in range(s, H + 1):       # slot (i, t) is a slot of t..R(i,t)-1: stop at its release
             b = pos[h].get((i, t))
-            if b is not None:
-                contrib[o, h - 1] = 1 << b
+            if b is None:
+                break
+            contrib[o, h - 1] = 1 << b
     return DecompositionTables(comp=comp, comp_on=comp_on, real=real, nxt=nxt, price=price, contrib=contrib)
 
 
@@ -102,32 +103,40 @@ def stage_values_lattice(Sigma_base, ridx, sidx, s_on, Lam, K, fr, fcR, fon, rto
     """f_h(sigma) for all 2^m states sigma of one time: (2^m,).
 
     The states are built on the subset lattice: level b conditions the states without
-    slot b on slot b.  Each level carries only the covariance of R (X and the slots the
-    stage problem needs, ``ridx``) and of the slots not yet decided (``sidx[b:]``), so the
-    matrices shrink as the number of states grows.  A slot in R appears twice; conditioning
-    on its copy zeroes both (exact Gaussian conditioning of duplicated variables).
-    Index n_Z points at an appended zero row (padding).
+    slot b on slot b.  Each level carries only the covariance of the stage problem's
+    variables (X, then one copy of the column of each free entry: ``ridx[fcR]``) and of the
+    slots not yet decided, last slot first, so that slot b is the trailing block at level b
+    and is dropped by a slice.  Conditioning is entrywise (entry (i, j) from (i, j), (i, k),
+    (k, j), (k, k)), so the copies and the order change no value.  A slot in the problem
+    appears twice; conditioning on its copy zeroes both (exact Gaussian conditioning of
+    duplicated variables).  Index n_Z points at an appended zero row (padding).
     """
     n_Z = Sigma_base.shape[0]
     m, d = sidx.shape
-    r = ridx.shape[0]
+    dx = K.shape[1]
     Sp = jnp.zeros((n_Z + 1, n_Z + 1), Sigma_base.dtype).at[:n_Z, :n_Z].set(Sigma_base)
-    idx = jnp.concatenate([ridx, sidx.reshape(-1)])
-    S = Sp[idx][:, idx][None]                                    # (1, r + m d, r + m d)
+    idx = jnp.concatenate([ridx[:dx], ridx[fcR], sidx[::-1].reshape(-1)])
+    S = Sp[idx][:, idx][None]                                    # (1, D, D)
     for b in range(m):
-        C = S
-        d0 = jnp.diagonal(S, axis1=1, axis2=2)
-        for c in range(d):
-            k = r + c
-            col = C[:, :, k]                                     # (states, D)
-            piv = col[:, k]
-            ok = (s_on[b, c] > 0) & (piv > rtol * d0[:, k] + _TINY)
-            g = jnp.where(ok[:, None], col / jnp.where(ok, piv, 1.0)[:, None], 0.0)
-            C = C - g[:, :, None] * col[:, None, :]
-        S = jnp.concatenate([S, sym(C)])
-        keep = np.r_[0:r, r + d: S.shape[1]]                     # drop slot b's block
-        S = S[:, keep][:, :, keep]
-    return jax.vmap(lambda Sig: stage_value(Sig, Lam, K, fr, fcR, fon, rtol))(S)
+        S = jnp.concatenate([S, _condition_on_last(S, s_on[b], rtol)])[:, :-d, :-d]
+    return jax.vmap(lambda Sig: _team_value(Sig[:dx, :dx], Sig[:dx, dx:], Sig[dx:, dx:], Lam, K, fr, fon, rtol))(S)
+
+
+def _condition_on_last(S, on, rtol):
+    """The states S (states, D, D) conditioned on their trailing d = len(on) components
+    (those with ``on``), one pivot at a time; a pivot below rtol times its starting
+    diagonal is skipped."""
+    D, d = S.shape[1], on.shape[0]
+    d0 = jnp.diagonal(S, axis1=1, axis2=2)
+    C = S
+    for c in range(d):
+        k = D - d + c
+        col = C[:, :, k]                                         # (states, D)
+        piv = col[:, k]
+        ok = (on[c] > 0) & (piv > rtol * d0[:, k] + _TINY)
+        g = jnp.where(ok[:, None], col / jnp.where(ok, piv, 1.0)[:, None], 0.0)
+        C = C - g[:, :, None] * col[:, None, :]
+    return sym(C)
 
 
 
@@ -139,11 +148,17 @@ def stage_value(Sig: Float[Arr, "r r"], Lam: Float[Arr, "du du"], K: Float[Arr, 
     entries F[fr, fc] (fc indexes Sig); Lam: (du, du); K: (du, dx).
     """
     dx = K.shape[1]
+    return _team_value(Sig[:dx, :dx], Sig[:dx, fc], Sig[fc][:, fc], Lam, K, fr, fon, rtol)
+
+
+def _team_value(Sxx, Sxq, Sqq, Lam, K, fr, fon, rtol):
+    """:func:`stage_value` from the covariance blocks of e_x (dx, dx), of e_x with the free
+    entries' columns (dx, n_q) and of those columns (n_q, n_q)."""
     LK = Lam @ K
-    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
-    bq = jnp.sum(LK[fr] * Sig[:dx, fc].T, axis=1) * fon
+    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sqq
+    bq = jnp.sum(LK[fr] * Sxq.T, axis=1) * fon
     f = psd_solve(Hq, -bq, rtol)
-    return jnp.vdot(LK @ Sig[:dx, :dx], K) + f @ Hq @ f + 2.0 * bq @ f
+    return jnp.vdot(LK @ Sxx, K) + f @ Hq @ f + 2.0 * bq @ f
 
 
 
@@ -172,9 +187,14 @@ def no_sharing_basis(params: Params, layout: Layout, rtol: float = RTOL) -> Tupl
     sum_h tr(P_{h+1} Sigma_{0,h}) (), the no-sharing CIB covariances of Z_h (H, n_Z, n_Z),
     and the centralized Lambda_h (H, du, du), K_h (H, du, dx)."""
     P, Lam, K = centralized_riccati(params, rtol=rtol)
+    return _basis_given(params, layout, P, rtol) + (Lam, K)
+
+
+def _basis_given(params: Params, layout: Layout, P, rtol: float = RTOL):
+    """:func:`no_sharing_basis`'s constant and covariances, given the Riccati solution P."""
     filt = cib_filter(stage_arrays(params, layout), layout, layout.base_mask, rtol=rtol)
     const = jnp.vdot(P[0], params.Sigma_1) + jnp.sum(jnp.einsum("hij,hij->h", P[1:], params.Sigma_0))
-    return const, filt.Sigma[1:], Lam, K
+    return const, filt.Sigma[1:]
 
 
 
@@ -203,7 +223,14 @@ def _stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTO
 
     Pure and jittable; ``index``: the :class:`StageIndex` of :func:`stage_index`.
     """
-    const, Sigma, Lam, K = no_sharing_basis(params, layout, rtol)
+    return _stage_value_tables_given(params, layout, index, centralized_riccati(params, rtol=rtol), rtol)
+
+
+def _stage_value_tables_given(params: Params, layout: Layout, index, riccati, rtol: float = RTOL):
+    """:func:`stage_value_tables` given ``riccati`` = (P, Lam, K) of
+    :func:`~jcco_jax.core.lqr.centralized_riccati` (of the same params and rtol)."""
+    P, Lam, K = riccati
+    const, Sigma = _basis_given(params, layout, P, rtol)
     ix: StageIndex = index
     xs = (Sigma, ix.ridx, ix.sidx, ix.s_on, Lam, K, ix.fr, ix.fcR, ix.fon)
     f = jax.lax.map(lambda x: stage_values_lattice(*x, rtol), xs)
@@ -213,6 +240,8 @@ def _stage_value_tables(params: Params, layout: Layout, index, rtol: float = RTO
 
 #: Jitted once for every caller (one compile cache; ``rtol`` traced like the arrays).
 stage_value_tables = jax.jit(_stage_value_tables)
+#: The same, for a caller that has run the Riccati pass (its program compiles without it).
+stage_value_tables_given = jax.jit(_stage_value_tables_given)
 
 
 def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):
@@ -224,8 +253,9 @@ def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=N
     else:
         free = active_entries(lay, info.control_dims, Lams, Ks)
     ridx, sidx, fcR = restricted_indices(info, tab.comp, tab.comp_on, free)
-    return StageIndex(ridx=jnp.asarray(ridx), sidx=jnp.asarray(sidx), s_on=jnp.asarray(tab.comp_on),
-                      fr=jnp.asarray(free[0]), fcR=jnp.asarray(fcR), fon=jnp.asarray(free[2]))
+    i64, f64 = np.int64, np.float64
+    return StageIndex(ridx=to_device(ridx, i64), sidx=to_device(sidx, i64), s_on=to_device(tab.comp_on, f64),
+                      fr=to_device(free[0], i64), fcR=to_device(fcR, i64), fon=to_device(free[2], f64))
 
 
 

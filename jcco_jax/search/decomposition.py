@@ -26,15 +26,16 @@ from __future__ import annotations
 import time
 from typing import NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..programs import entry
 from .. import certificate as cert
-from .._numerics import x64
+from .._numerics import to_device, x64
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
 from ..core.lqr import centralized_riccati
-from ..core.team import decomposition_tables, stage_index, stage_value_tables
+from ..core.team import decomposition_tables, stage_index, stage_value_tables_given
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure
@@ -56,11 +57,23 @@ def stage_tables(c: Compiled, prune: bool = False) -> StageTables:
     """The decomposition's tables of a prepared problem: the slot tables, the centralized
     Riccati pass and every stage's team value f_h(sigma)."""
     tab = decomposition_tables(c.info, c.problem.alpha, prune)
-    _, Lam, K = centralized_riccati(c.params)
-    const, f = stage_value_tables(c.params, c.layout, stage_index(c.info, tab, Lam, K))
+    riccati = centralized_riccati(c.params)
+    const, f = stage_value_tables_given(c.params, c.layout, stage_index(c.info, tab, *riccati[1:]), riccati)
     return StageTables(tab, const, f)
 
 __all__ = ["decomposition_search", "decomposition_costs", "StageTables", "stage_tables"]
+
+
+def _schedule_states(tab, bits) -> np.ndarray:
+    """sigma_h of the schedule ``bits`` (k,): (1, H) int, the sum of its options' ``contrib``
+    rows (exact integers; what :func:`~jcco_jax.core.dp.costs_from_tables` computes)."""
+    return np.asarray(tab.contrib)[np.asarray(bits) != 0].sum(axis=0, dtype=np.int64)[None]
+
+
+@jax.jit
+def _extreme_values(f, full):
+    """f_h of the empty and of the full state (``full``: (H,) int): two (H,) vectors."""
+    return f[:, 0], f[jnp.arange(f.shape[0]), full]
 
 
 @entry
@@ -97,13 +110,16 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     info = c.info
     tab, const, f = stage_tables(c, prune)
     H, m = tab.real.shape
-    best_rest, best, _ = shortest_path(f, jnp.asarray(tab.price), jnp.asarray(tab.nxt), jnp.asarray(tab.real), m)
+    best_rest, best, _ = shortest_path(f, to_device(tab.price, np.float64), to_device(tab.nxt, np.int64),
+                                       to_device(tab.real, np.float64), m)
     bits = reconstruct_schedule(info, tab, np.asarray(best))
-    total = float(const + best_rest)
-    control = float(costs_from_tables(const, f, jnp.asarray(tab.contrib), jnp.asarray(bits[None], jnp.int64))[0])
-    no_share = float(const + jnp.sum(f[:, 0]))
+    total = float(const) + float(best_rest)
     full = np.array([(1 << len(info.slots[h])) - 1 for h in range(1, H + 1)])
-    full_share = float(const + jnp.sum(f[jnp.arange(H), jnp.asarray(full)]))
+    # the schedule as one option whose contrib is its states: the same sums as before, without
+    # the (k, H) table's transfer; the sums below as the eager ones before (bit for bit)
+    one = to_device(np.ones((1, 1)), np.int64)
+    control = float(costs_from_tables(const, f, to_device(_schedule_states(tab, bits), np.int64), one)[0])
+    no_share, full_share = (float(const) + float(jnp.sum(v)) for v in _extreme_values(f, to_device(full, np.int64)))
     comm = float(bits @ info.layout.option_cost)
     if not all(np.isfinite(v) for v in (total, control, no_share)):
         raise ProblemError("numerical failure: a stage cost is not finite (check the problem's scaling)")
