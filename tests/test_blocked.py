@@ -39,6 +39,7 @@ def test_blocked_psd_solve_minimises(rng, rank, scale, monkeypatch):
     val = lambda x: np.trace(x.T @ M @ x) / 2 - np.trace(b.T @ x)
     ref = np.linalg.pinv(M, rcond=1e-12) @ b
     assert abs(val(x) - val(ref)) <= 1e-9 * abs(val(ref))
+    assert np.linalg.norm(M @ x - b) <= 1e-8 * np.linalg.norm(b)         # the solution itself, not only its value
     _unblocked(monkeypatch)
     x1 = np.asarray(jax.jit(lambda M, b: nm.psd_solve(M, b))(jnp.asarray(M), jnp.asarray(b)))
     assert abs(val(x) - val(x1)) <= 1e-11 * abs(val(ref))

@@ -530,3 +530,33 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     r, st = bounded_search(p, time_limit=None, progress=False)
     assert seen == [bounded.DUAL_PROGRESS] and not grown and st.dual_iterations == 2
     assert r.proven_optimal
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_wrong_estimates_only_reorder_the_search(kw, rng, monkeypatch):
+    """The stage oracle's precision estimates only rank (the support, the dual tree's
+    branching): made wrong by up to +-50 % of the stage values' scale, with the small problems
+    forced on, every bound stays at most the decomposition's optimum and a proof is still of
+    the optimum (an estimate stored in the memo or read by a bound fails here)."""
+    from jcco_jax.search import stage as stage_mod
+    _force_small(monkeypatch)
+    real = stage_mod.StageOracle.estimates
+    noise = np.random.default_rng(5)
+    called = []
+
+    def wrong(self, items, deadline=None):
+        out = real(self, items, deadline)
+        called.append(len(out))
+        return {k: v * (1.0 + noise.uniform(-0.5, 0.5)) for k, v in out.items()}
+
+    monkeypatch.setattr(stage_mod.StageOracle, "estimates", wrong)
+    p = _case(rng, kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    for settings in (Settings(), Settings(dual_iterations=1)):
+        r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=settings)
+        for b in (r.lower_bound, st.relaxation_bound, st.window_bound, st.dual_tree_bound):
+            assert b <= opt + 1e-12 * abs(opt), (b, opt)
+        assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    if not sum(called):      # the bounds above held; but no estimate applied to change them
+        pytest.skip("no estimate applies here (Sigma_h not positive definite, or Z_h too small)")

@@ -241,7 +241,8 @@ class _Reduced:
     __slots__ = ("h", "base", "var", "idx", "d0", "pos", "bit", "fcR", "C", "full")
 
     def __init__(self, data_np, h: int, base: int, var: int, n: int, dx: int):
-        comp, comp_on, fc, fon, diag = (x[h] for x in data_np)
+        comp, comp_on, fc, fon = (x[h] for x in data_np[:4])
+        diag = data_np[4][h]
         keep = list(range(dx))
         at = {k: k for k in keep}
         for c, o in zip(fc, fon):
@@ -657,7 +658,8 @@ class StageOracle:
             fcR = np.zeros((size, self.data.fr.shape[-1]), np.int64)
             for k, it in enumerate(part):
                 rec = owner[it]
-                hs[k], C[k], d0[k], pos[k], fcR[k] = rec.h, rec.C, rec.d0, rec.pos, rec.fcR
+                hs[k], C[k], d0[k] = rec.h, rec.C, rec.d0
+                pos[k], fcR[k] = rec.pos, rec.fcR
             by_rec: Dict[int, List[int]] = {}
             for k, it in enumerate(part):
                 by_rec.setdefault(id(owner[it]), []).append(k)
