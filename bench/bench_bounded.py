@@ -1,7 +1,7 @@
 """The bounded search (branch and bound with certified bounds) past the decomposition's reach.
 
     python bench/bench_bounded.py [--time-limit 60] [--only NAME ...]
-    python bench/bench_bounded.py --random N [--time-limit 60] [--only NAME ...] [--seed S]
+    python bench/bench_bounded.py --random N [--time-limit 60] [--only NAME ...] [--seed S] [--set random|scale]
 
 Default: Section VI-B random instances (seed 1, alpha 0.1 unless named); prints, per family,
 the time to proof or the gap reached at the time limit, nodes, stage values computed and the
@@ -11,7 +11,9 @@ peak memory of this process (VmHWM).  First calls: compilation included.
 dynamics with off-diagonal coupling, d_x drawn in 1..3, one price per agent log-uniform in
 [0.005, 1], seeds S, S+1, ...), each family in its own process; prints one line per instance
 and, per family, the proven count, the worst and median certified gap, the median and worst
-search time and the family's peak memory (VmHWM of its process).  ``perspective`` counts the
+search time and the family's peak memory (VmHWM of its process); ``--set scale``: the seven
+families of the next scale (one-step delay n = 300 and 1000, single controller n = 60 and
+H = 60, turn-based 16 x 48 and 12 x 36) instead, timed from the call.  ``perspective`` counts the
 perspective bounds computed (docs/bounded.md).
 """
 
