@@ -11,7 +11,7 @@ import pytest
 import jcco_jax
 from jcco_jax import programs
 
-LIMIT = 60
+LIMIT = 16      # a solve of these sizes compiles about 6 programs (2026-12-24), so ten sizes clear 3 times
 
 
 def _problem(n: int, H: int, seed: int):
@@ -82,3 +82,49 @@ def test_program_limit_is_checked():
     assert programs.stats().limit is None
     programs.set_program_limit(old)
     assert programs.stats().limit == old
+
+
+def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
+    """CompileWatch adds up the union of the compilation stages' time spans (a program traced
+    inside another's trace counts once; other events not at all) and the seconds the
+    persistent cache saved; stats() counts the cache's hits and the programs compiled."""
+    import jax
+    import jax.monitoring as m
+    trace, lower, backend = programs.COMPILE_EVENTS
+    before = programs.stats()
+    with programs.CompileWatch() as w:
+        m.record_event_time_span(trace, 10.0, 12.0)
+        m.record_event_time_span(trace, 10.5, 11.0)             # inside the first
+        m.record_event_time_span(backend, 11.5, 13.0)           # overlapping it
+        m.record_event_time_span(lower, 20.0, 20.5)
+        m.record_event_time_span("/jax/not/a/compilation", 30.0, 40.0)
+        m.record_event_duration_secs("/jax/compilation_cache/compile_time_saved_sec", 2.5)
+        m.record_event("/jax/compilation_cache/cache_hits")
+    m.record_event_time_span(trace, 50.0, 60.0)                 # after the watch
+    assert w.seconds == pytest.approx(3.5) and w.saved == 2.5
+    assert programs.stats().cache_hits == before.cache_hits + 1
+    with programs.CompileWatch() as real:
+        jax.jit(lambda x: x * 3.0 - 1.0)(np.arange(7.0))       # a new program
+    after = programs.stats()
+    assert real.seconds > 0 and after.compiled == before.compiled + 1
+    assert after.compile_seconds > before.compile_seconds
+
+
+def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
+    """A program compiled with the one-shot options (the policy's dense forms) gives what XLA's
+    defaults give, to rounding; where XLA does not know an option, the defaults serve."""
+    import jax
+    from jcco_jax._numerics import as_jax
+    from jcco_jax.policy import dense
+    from jcco_jax.prepared import prepare
+    c = prepare(_problem(3, 4, 2))
+    args = (c.params, c.layout, as_jax(dense.variable_maps(c.info)), jax.numpy.ones(c.info.n_options))
+    with jax.enable_x64(True):
+        K, c0 = dense.policy_matrices(*args)
+        K_ref, c0_ref = jax.jit(dense.policy_matrices.__wrapped__)(*args)
+        np.testing.assert_allclose(np.asarray(K), np.asarray(K_ref), rtol=1e-12, atol=1e-12)
+        assert abs(float(c0) - float(c0_ref)) <= 1e-12 * abs(float(c0_ref))
+    monkeypatch.setitem(programs.ONE_SHOT_OPTIONS, "xla_cpu_no_such_option", False)
+    f = programs.one_shot_jit(lambda x: 2.0 * x + 1.0)
+    np.testing.assert_array_equal(np.asarray(f(np.arange(3.0))), [1.0, 3.0, 5.0])
+    np.testing.assert_array_equal(np.asarray(f(np.arange(2.0))), [1.0, 3.0])

@@ -78,7 +78,8 @@ def _add_solve(sub) -> None:
     s.add_argument("--json", action="store_true", help="print the jcco-solution/1 answer on standard output "
                                                        "(several files: one answer per line)")
     s.add_argument("--policy", action="store_true",
-                   help="print the control strategy's gains in the report (the --json answer always has them)")
+                   help="print the control strategy's gains in the report (the --json answer always has them: the "
+                        "full policy where small, else the same strategy as a state-space controller)")
     s.add_argument("--plot", metavar="FILE", help="draw the schedule (agent x time) and the cost split to this PNG "
                                                   "(one problem file; needs matplotlib: pip install '.[plot]')")
     s.add_argument("--alpha", metavar="A", help=ALPHA_HELP)
@@ -90,13 +91,18 @@ def _add_solve(sub) -> None:
                         "bounded: branch and bound with a certified lower bound (any size); "
                         "auto (default): the decomposition where its tables fit, else bounded")
     s.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="stop a bounded search after this long with its best schedule and certified bound "
-                        "(default 60)")
+                   help="answer within this long, counted from the command's start (default 60): a bounded "
+                        "search gets what the preparation, the policy and the output leave, and answers with "
+                        "its best schedule and certified bound")
     s.add_argument("--gap", type=float, default=0.0,
                    help="stop a bounded search once its certified relative gap is at most this (default 0: prove)")
     s.add_argument("--prune", action="store_true",
                    help="only schedules that share each observation at its own time or never (exact)")
     s.add_argument("--no-policy", action="store_true", help="skip the control strategy (huge problems)")
+    s.add_argument("--full-policy", action="store_true",
+                   help="with --json or -o: give the full policy (observation and expanded forms of every agent and "
+                        "time) however large; by default it is given where its JSON is at most about 100 kB, the "
+                        "compact controller otherwise (docs/format.md)")
     s.add_argument("--policy-recursion", action="store_true",
                    help="also give the strategy in recursive form (policy_recursion: the CIB filter's gains and "
                         "the control gains per time, O(H); printed with --policy); given anyway where the dense "
@@ -107,7 +113,12 @@ def _add_solve(sub) -> None:
     s.add_argument("--budget", default=None, metavar="K", help="at most K shared elements in all (docs/frontier.md)")
     s.add_argument("--budget-per-step", default=None, metavar="K[,K2,...]",
                    help="at most K (or K_h at time h: K_1,...,K_H) elements shared at each time")
-    s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
+    s.add_argument("--no-progress", action="store_true",
+                   help="say nothing on standard error while working (default: on a terminal, what is "
+                        "happening and a progress bar)")
+    s.add_argument("--verbose", action="store_true",
+                   help="end with one line on standard error: the programs compiled and how many were read "
+                        "from the persistent cache (also JCCO_VERBOSE=1, any command)")
 
 
 def _add_check(sub) -> None:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..structure import InfoStructure
 
-__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits']
+__all__ = ['dense_policy_bytes', 'recursion_bytes', 'dense_policy_fits', 'require_dense_policy_fits',
+           'PolicyCounts', 'policy_term_counts', 'policy_json_bytes', 'term_counts']
 
 
 #: Bytes per term of the spec's policy list: growth of the peak RSS of optimal_policy +
@@ -53,6 +56,43 @@ def _term_counts(info: InfoStructure, bits=None):
     obs_el = common_el[None, :] + own_h * dys[:, None]                   # (n, H) observation elements
     entries = int(np.sum(dus[:, None] * (2 * obs_el + act_el[None, :])))
     return terms, entries
+
+
+class PolicyCounts(NamedTuple):
+    """The size of the spec's ``policy`` list: its terms (both forms, every agent and time) and
+    the entries of their gain matrices."""
+
+    terms: int
+    entries: int
+
+
+#: JSON bytes per term, per gain entry and per (agent, time) entry of the ``policy`` list as
+#: ``jcco solve --json`` writes it (``answers.dumps``: a term on one line): fitted on the
+#: paper example, examples/two_agents.json, a problem with 2 x 2 gains and two platoons
+#: (within 7 % on each)
+_TERM_JSON_BYTES = 57
+_ENTRY_JSON_BYTES = 25
+_AGENT_TIME_JSON_BYTES = 40
+
+
+def policy_term_counts(info: InfoStructure, bits) -> PolicyCounts:
+    """The exact size of schedule ``bits``' ``policy`` list, counted in O(n H) without building it."""
+    terms, entries = _term_counts(info, bits)
+    return PolicyCounts(terms=terms, entries=entries)
+
+
+def policy_json_bytes(info: InfoStructure, bits) -> int:
+    """Estimated bytes of the ``policy`` list's JSON text (within about 10 %): 57 per term,
+    25 per gain entry (:func:`policy_term_counts`) and 40 per agent and time."""
+    c = policy_term_counts(info, bits)
+    return (c.terms * _TERM_JSON_BYTES + c.entries * _ENTRY_JSON_BYTES
+            + info.agents * info.horizon * _AGENT_TIME_JSON_BYTES)
+
+
+def term_counts(info: InfoStructure, bits=None):
+    """(terms, gain entries) of the spec's ``policy`` list (the JSON answer's), in O(n H):
+    exact for ``bits``; without, the most over every schedule."""
+    return _term_counts(info, bits)
 
 
 def dense_policy_bytes(info: InfoStructure, bits=None) -> int:

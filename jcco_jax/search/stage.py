@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, on_cpu, sym
-from ..programs import register_cache
+from .._numerics import BLOCKED_MIN, RTOL, block_size, blocks_of, elimination_panel, on_cpu, sym
+from ..programs import CompileWatch, one_shot_jit, register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
 from ..structure import InfoStructure
@@ -57,7 +57,7 @@ class StageData(NamedTuple):
     comp_on: jnp.ndarray
 
 
-_basis = jax.jit(no_sharing_basis)
+_basis = one_shot_jit(no_sharing_basis)          # one run per search: compiled for a fast compile
 
 
 def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] = None):
@@ -88,8 +88,12 @@ def condition(S, comps, on, rtol: float = RTOL, d0=None):
     time (a pivot below ``rtol`` of its starting variance is skipped: already known, exact
     for singular covariances); symmetric.  ``d0`` (n,): the starting variances (default S's
     diagonal; a matrix already conditioned on other components passes the variances it
-    started from, so that the skip rule is the one-pass rule)."""
+    started from, so that the skip rule is the one-pass rule).  From n =
+    :data:`~jcco_jax._numerics.BLOCKED_MIN` on the same pivots run in blocks
+    (:func:`~jcco_jax._numerics.elimination_panel`)."""
     d0 = jnp.diagonal(S) if d0 is None else d0
+    if S.shape[0] >= BLOCKED_MIN:
+        return _known_zeroed(_condition_blocked(S, comps, on, rtol, d0), d0, rtol)
 
     def body(q, S):
         k = comps[q]
@@ -98,7 +102,44 @@ def condition(S, comps, on, rtol: float = RTOL, d0=None):
         ok = (on[q] > 0) & (piv > rtol * d0[k] + _TINY)
         return jnp.where(ok, S - jnp.outer(col, col) / jnp.where(ok, piv, 1.0), S)
 
-    return sym(jax.lax.fori_loop(0, comps.shape[0], body, S))
+    return _known_zeroed(sym(jax.lax.fori_loop(0, comps.shape[0], body, S)), d0, rtol)
+
+
+def _known_zeroed(C, d0, rtol: float):
+    """C with the rows and columns of components now known set to 0: those whose variance
+    fell to ``rtol`` of its starting value d0 or below (0 in exact arithmetic; what is
+    left is rounding, which the stage problem's own pivot rule, relative to C's diagonal,
+    would take for information)."""
+    live = jnp.diagonal(C) > rtol * d0 + _TINY
+    return C * (live[:, None] & live[None, :])
+
+
+def _condition_blocked(S, comps, on, rtol: float, d0):
+    """:func:`condition` b pivots at a time: M_q = I - col e_k' / piv (S - col col' / piv).
+    The components switched on are moved to the front in their order (a stable sort: the
+    same pivots in the same order) and only their blocks run, so a few shared slots cost a
+    few pivots, not one per slot."""
+    q = comps.shape[0]
+    b = block_size(S.shape[0])
+    q_pad, pos = blocks_of(q, b)
+    first = jnp.argsort(on <= 0, stable=True)
+    comps = jnp.zeros(q_pad, comps.dtype).at[:q].set(comps[first])
+    on = jnp.zeros(q_pad, on.dtype).at[:q].set(on[first])            # padding: switched off
+
+    def block(i, S):
+        ks, ons = comps[pos[i]], on[pos[i]]
+
+        def pivot(j, col):
+            k = ks[j]
+            piv = col[k]
+            ok = (ons[j] > 0) & (piv > rtol * d0[k] + _TINY)
+            return jnp.where(ok, -col / jnp.where(ok, piv, 1.0), 0.0), ok
+
+        U, _ = elimination_panel(S[:, ks], ks, pivot)
+        return S + U @ S[ks]
+
+    blocks = (jnp.sum(on > 0) + b - 1) // b
+    return sym(jax.lax.fori_loop(0, blocks, block, S))
 
 
 def conditioned_sigma(data: StageData, h, mask, rtol: float = RTOL):
@@ -200,7 +241,8 @@ class _Reduced:
     __slots__ = ("h", "base", "var", "idx", "d0", "pos", "bit", "fcR", "C", "full")
 
     def __init__(self, data_np, h: int, base: int, var: int, n: int, dx: int):
-        comp, comp_on, fc, fon, diag = (x[h] for x in data_np)
+        comp, comp_on, fc, fon = (x[h] for x in data_np[:4])
+        diag = data_np[4][h]
         keep = list(range(dx))
         at = {k: k for k in keep}
         for c, o in zip(fc, fon):
@@ -248,7 +290,7 @@ _SIZES = (16, 256)
 #: (docs/bounded.md, "Batch sizes on the CPU").
 CPU_BATCH_BYTES = 12 * 2 ** 20
 #: (batch size, shapes of the StageData arrays) compiled in this process, and the longest
-#: first call (compilation included) seen, in seconds
+#: first call seen, in seconds (its compilation included, or what the persistent cache saved it)
 _COMPILED: Dict[tuple, float] = {}
 register_cache(_COMPILED.clear)       # compiled no more once JAX's caches are cleared (jcco_jax.programs)
 
@@ -263,6 +305,21 @@ def batch_sizes(data: StageData) -> Tuple[int, ...]:
     per_item = 8 * (n * n + nq * nq)
     cap = 1 << max(0, int(np.floor(np.log2(max(1.0, CPU_BATCH_BYTES / per_item)))))
     return tuple(sorted({min(s, cap) for s in _SIZES}))
+
+
+class _NoWatch:
+    """A :class:`~jcco_jax.programs.CompileWatch` stand-in for calls that compile nothing."""
+
+    saved = 0.0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+_NO_WATCH = _NoWatch()
 
 
 #: Bytes of reduced covariances (:meth:`StageOracle.view`) an oracle keeps at most (the
@@ -362,11 +419,15 @@ class StageOracle:
                 raise DeadlineReached()
             part = todo[lo: lo + size]
             lo += len(part)
+            first = key(size) not in _COMPILED
             t0 = time.perf_counter()
-            vals = run(part, size)
+            with CompileWatch() if first else _NO_WATCH as watch:
+                vals = run(part, size)
             dt = time.perf_counter() - t0
-            if key(size) not in _COMPILED:
-                _COMPILED[key(size)] = dt
+            if first:
+                # read from the persistent cache, a first call is fast; compiling another size
+                # costs what JAX saved here (its recorded compile time)
+                _COMPILED[key(size)] = dt + watch.saved
                 # the first call compiles: until a run is timed, scale another size's time
                 known = [(k, t) for k, t in seconds.items() if t > 0]
                 seconds[size] = known[0][1] * size / known[0][0] if known else 0.0
@@ -603,7 +664,8 @@ class StageOracle:
             fcR = np.zeros((size, self.data.fr.shape[-1]), np.int64)
             for k, it in enumerate(part):
                 rec = owner[it]
-                hs[k], C[k], d0[k], pos[k], fcR[k] = rec.h, rec.C, rec.d0, rec.pos, rec.fcR
+                hs[k], C[k], d0[k] = rec.h, rec.C, rec.d0
+                pos[k], fcR[k] = rec.pos, rec.fcR
             by_rec: Dict[int, List[int]] = {}
             for k, it in enumerate(part):
                 by_rec.setdefault(id(owner[it]), []).append(k)
