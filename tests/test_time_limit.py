@@ -102,6 +102,20 @@ def test_the_search_gets_what_the_finish_leaves(clock, searches, monkeypatch):
         jcco_jax.solve(p, method="bounded", time_limit=-1, progress=False)
 
 
+def _fake_watch(seconds: float, saved: float):
+    """A CompileWatch stand-in class: compiling took ``seconds``, the cache saved ``saved``."""
+
+    class Watch:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+    Watch.seconds, Watch.saved = seconds, saved
+    return Watch
+
+
 def test_the_warm_up_times_the_run_apart_from_the_compilation(clock, monkeypatch):
     """warm_finish: the warm-up's clock time less its compilation (CompileWatch) is the run,
     the reserve 1.5 x the run + 0.05 s; nothing to warm without a policy.  On a real problem,
@@ -110,14 +124,7 @@ def test_the_warm_up_times_the_run_apart_from_the_compilation(clock, monkeypatch
     from jcco_jax import programs
     from jcco_jax.prepared import prepare
 
-    class Watch:
-        seconds, saved = 0.3, 0.0
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return None
+    Watch = _fake_watch(seconds=0.3, saved=0.0)
 
     def forms(c, bits, recursion, warm=False):
         clock.now += 1.0
@@ -285,14 +292,7 @@ def test_a_cached_first_call_counts_what_compiling_costs(monkeypatch):
     from jcco_jax.core.team import max_slots
     from jcco_jax.search import stage
 
-    class Watch:
-        seconds, saved = 0.0, 5.0
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return None
+    Watch = _fake_watch(seconds=0.0, saved=5.0)
 
     p = _problem()
     info = jcco_jax.compile_structure(p)
