@@ -30,17 +30,19 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, on_cpu, psd_solve, sym, x64
+from .lowrank import LowRankData, LowRankOps, lowrank_ops
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
-__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS"]
+__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS",
+           "stage_values_structured", "structured_values_jit"]
 
 #: Most accelerated proximal-gradient iterations per bound (the certificate is valid at any).
 ITERATIONS = 400
@@ -66,6 +68,8 @@ class PerspectiveData(NamedTuple):
              components): N_h >= diag(nu0_h), and so is N_h conditioned on any shared slots.
     n0_diag: (H,) 1 where N_h is diagonal within 1e-9 (scaled; there t_h ~ 1 and nu0 is as
              strong as the per-node eigenvalue, see :func:`perspective_bounds`).
+    lowrank: the stages' structured form (:mod:`.lowrank`), or None: the dense oracle.
+             With it, Lam_inv is not formed (zeros) and nu0 is D~.
     """
 
     Sigma: Float[Arr, "H n n"]
@@ -82,6 +86,7 @@ class PerspectiveData(NamedTuple):
     comp_on: Float[Arr, "H m d"]
     nu0: Float[Arr, "H n"]
     n0_diag: Float[Arr, "H"]
+    lowrank: Optional[LowRankData] = None
 
 
 def _least_eigenvalue_below(w, xp=np):
@@ -100,24 +105,14 @@ def _given_state(Sigma: Float[Arr, "H n n"], dx: int) -> Float[Arr, "H n n"]:
     return jax.vmap(lambda S: condition(S, jnp.arange(dx), jnp.ones(dx), RTOL))(Sigma)
 
 
-@x64
-def perspective_data(stage) -> PerspectiveData:
-    """Build the node-independent data from a :class:`.stage.StageData` (host side)."""
-    Sigma, Lam, K = (np.asarray(x) for x in (stage.Sigma, stage.Lam, stage.K))
-    fr, fc, fon = (np.asarray(x) for x in (stage.fr, stage.fc, stage.fon))
-    comp, comp_on = np.asarray(stage.comp), np.asarray(stage.comp_on)
-    H, n = Sigma.shape[0], Sigma.shape[-1]
-    du, m = Lam.shape[-1], comp.shape[1]
-    Lam_inv = np.zeros_like(Lam)
-    lam_ok = np.zeros(H)
-    own = np.zeros((H, du, n))
-    col_slot = np.full((H, n), m, np.int64)
-    nu0 = np.zeros((H, n))
-    n0_diag = np.ones(H)
-    dx = K.shape[-1]
-    # the separable part's variances, once per stage (an eigenvalue per bound cost as much
-    # as the rest of a warm-started bound's setup): N >= t diag(N) for N = Cov(Z | X), every
-    # stage's N in one vmapped call (one compilation whatever H)
+def _dense_stage_parts(Sigma, Lam, dx: int):
+    """(Lam_inv, lam_ok, nu0, n0_diag) of the dense oracle: Lambda_h's inverse where it is
+    PD, and the separable part's variances t_h diag(N_h), every stage's N_h in one vmapped
+    call (one compilation whatever H; an eigenvalue per bound cost as much as the rest of a
+    warm-started bound's setup)."""
+    H, n, du = Sigma.shape[0], Sigma.shape[-1], Lam.shape[-1]
+    Lam_inv, lam_ok = np.zeros_like(Lam), np.zeros(H)
+    nu0, n0_diag = np.zeros((H, n)), np.ones(H)
     N_all = np.asarray(_given_state(jnp.asarray(Sigma), dx))
     for h in range(H):
         N = N_all[h]
@@ -130,35 +125,83 @@ def perspective_data(stage) -> PerspectiveData:
             t = _least_eigenvalue_below(np.linalg.eigvalsh(0.5 * (Nn + Nn.T)), xp=np)
             nu0[h, real] = t * dN[real]
             n0_diag[h] = float(np.max(np.abs(Nn - np.diag(np.diagonal(Nn))), initial=0.0) <= 1e-9)
-        L = 0.5 * (Lam[h] + Lam[h].T)
-        w, V = np.linalg.eigh(L)
+        w, V = np.linalg.eigh(0.5 * (Lam[h] + Lam[h].T))
         if w.size and w[0] > 1e-10 * max(w[-1], _TINY):
             Lam_inv[h] = (V / w) @ V.T
             lam_ok[h] = 1.0
+    return Lam_inv, lam_ok, nu0, n0_diag
+
+
+@x64
+def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> PerspectiveData:
+    """Build the node-independent data from a :class:`.stage.StageData` (host side);
+    ``lowrank`` (:func:`.lowrank.lowrank_data` of the same stages): use the structured
+    operators, and skip the dense O(n^3) per-stage work."""
+    Sigma, Lam, K = (np.asarray(x) for x in (stage.Sigma, stage.Lam, stage.K))
+    fr, fc, fon = (np.asarray(x) for x in (stage.fr, stage.fc, stage.fon))
+    comp, comp_on = np.asarray(stage.comp), np.asarray(stage.comp_on)
+    H, n = Sigma.shape[0], Sigma.shape[-1]
+    du, m = Lam.shape[-1], comp.shape[1]
+    if lowrank is None:
+        Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(Sigma, Lam, K.shape[-1])
+    else:       # Lambda~ is PD by construction (Q2~'s blocks checked); N~ = D~ is diagonal
+        Lam_inv, lam_ok = np.zeros((H, 1, 1)), np.ones(H)
+        nu0, n0_diag = np.asarray(lowrank.d), np.ones(H)
+    own = np.zeros((H, du, n))
+    col_slot = np.full((H, n), m, np.int64)
+    for h in range(H):
         on = fon[h] > 0
         own[h, fr[h][on], fc[h][on]] = 1.0
-        for b in range(m):
-            for c in range(comp.shape[2]):
-                if comp_on[h, b, c] > 0:
-                    col_slot[h, comp[h, b, c]] = b
+        real = comp_on[h] > 0
+        col_slot[h, comp[h][real]] = np.nonzero(real)[0]
     arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
                   fr=fr, fc=fc, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag)
-    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()})
+    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()}, lowrank=lowrank)
+
+
+class _DenseOps(NamedTuple):
+    """One node's operators in dense form (the interface of :class:`.lowrank.LowRankOps`):
+    Lambda_h (du, du), its inverse Li, Sigma_h conditioned on the shared slots Sig (n, n),
+    the own entries fr, fc (nq,), the own entries' solution map X (nq, nq) and Lambda's
+    columns of their rows LamR (du, nq)."""
+
+    Lam: Float[Arr, "du du"]
+    Li: Float[Arr, "du du"]
+    Sig: Float[Arr, "n n"]
+    fr: Int[Arr, "nq"]
+    fc: Int[Arr, "nq"]
+    X: Float[Arr, "nq nq"]
+    LamR: Float[Arr, "du nq"]
+
+    def lam(self, Y):
+        return self.Lam @ Y
+
+    def lam_inv(self, Y):
+        return self.Li @ Y
+
+    def sig(self, Y):
+        return Y @ self.Sig
+
+    def own_rhs(self, A):
+        return jnp.sum(A[self.fr] * self.Sig[self.fc], axis=1)
+
+    def own_solve(self, b):
+        return self.X @ b
+
+    def lam_own(self, u, n: int):
+        return jnp.zeros((self.Lam.shape[0], n), u.dtype).at[:, self.fc].add(self.LamR * u[None, :])
 
 
 class _Relaxation(NamedTuple):
     """One node's relaxed problem, the arrays its iterations read (du controls, n = n_Z,
-    n_q own entries, m slots)."""
+    n_q own entries, m slots); ``ops`` multiplies by Lambda_h, its inverse and the node's
+    conditioned Sigma_h, and solves for the own entries (dense or structured)."""
 
-    Lam: Float[Arr, "du du"]          # Lambda_h
-    Li: Float[Arr, "du du"]           # Lambda_h^{-1} (zeros where Lambda_h is not PD)
+    ops: object                       # _DenseOps or LowRankOps
     Kpad: Float[Arr, "du n"]          # K_h, zero on the components past the state's
-    Sig: Float[Arr, "n n"]            # Sigma_h conditioned on the shared slots I
     fr: Int[Arr, "nq"]                # the own entries: rows,
     fc: Int[Arr, "nq"]                # Z columns,
     fon: Float[Arr, "nq"]             # 1 where real
-    X: Float[Arr, "nq nq"]            # the own entries' solution map (inverse Hessian)
-    LamR: Float[Arr, "du nq"]         # Lambda's columns of the own entries' rows
     gated: Float[Arr, "du n"]         # 1 on the entries only sharing allows (free slots' columns)
     inv_nu: Float[Arr, "n"]           # 1 / nu_c (0 where nu_c = 0)
     col_slot: Int[Arr, "n"]           # slot of each component (m: none)
@@ -208,42 +251,74 @@ def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, p
     return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0), dN, real
 
 
+def _applicable(data: PerspectiveData, h, slot_free, live, real, nu, dN):
+    """Whether the bound applies (a bool scalar): Lambda PD, and every free component
+    still uncertain after I (a column of W that matters) has a positive nu: a column
+    without one (a noise-free observation) would be shared for free by the relaxation, and
+    its certificate term is -inf."""
+    return (data.lam_ok[h] > 0) & jnp.all(jnp.where(slot_free & live, real & (nu > 1e-12 * dN), True))
+
+
+def _dense_parts(data: PerspectiveData, h, shared, slot_free, rtol: float, per_node_nu: bool):
+    """(ops, nu, applicable) of the dense oracle at stage h."""
+    Sig0, Lam = data.Sigma[h], data.Lam[h]
+    fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
+    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
+    nu, dN, real = _separable_nu(data, h, Sig0, Sig, slot_free, rtol, per_node_nu)
+    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
+    X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
+    ops = _DenseOps(Lam=Lam, Li=data.Lam_inv[h], Sig=Sig, fr=fr, fc=fc, X=X, LamR=Lam[:, fr] * fon[None, :])
+    return ops, nu, _applicable(data, h, slot_free, live, real, nu, dN)
+
+
+def _lowrank_parts(data: PerspectiveData, h, shared, slot_free, rtol: float):
+    """(ops, nu, applicable) of the structured oracle at stage h: N~ = D~ conditioned on
+    the shared components is diagonal, so nu is its diagonal on the free components."""
+    n = data.Sigma.shape[-1]
+    J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
+        (shared[:, None] * data.comp_on[h]).reshape(-1))
+    known = rtol * jnp.maximum(jnp.diagonal(data.Sigma[h]), _TINY) + _TINY
+    ops: LowRankOps = lowrank_ops(data.lowrank, h, J, known, data.fr[h], data.fc[h], data.fon[h])
+    live = jnp.sum(ops.Gn * ops.Gn, axis=1) + ops.dn > known
+    real = ops.dn > known
+    nu = jnp.where(slot_free & real, ops.dn, 0.0)
+    return ops, nu, _applicable(data, h, slot_free, live, real, nu, ops.dn)
+
+
 def _relaxation(data: PerspectiveData, h, shared, free, price, rtol: float, per_node_nu: bool):
     """The node's :class:`_Relaxation` at stage h (a scalar) with shared, free (m,) 0/1 and
     price (m,); its nu (n,) (:func:`_separable_nu`); and whether the bound applies (a bool
     scalar)."""
-    Sig0, Lam, K, cs = data.Sigma[h], data.Lam[h], data.K[h], data.col_slot[h]
-    fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
-    n, dx = Sig0.shape[0], K.shape[1]
-    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
+    K, cs = data.K[h], data.col_slot[h]
+    n, dx = data.Sigma.shape[-1], K.shape[1]
     slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0          # (n,)
-    nu, dN, real = _separable_nu(data, h, Sig0, Sig, slot_free, rtol, per_node_nu)
+    if data.lowrank is None:
+        ops, nu, applicable = _dense_parts(data, h, shared, slot_free, rtol, per_node_nu)
+    else:
+        ops, nu, applicable = _lowrank_parts(data, h, shared, slot_free, rtol)
     gated = (1.0 - data.own[h]) * slot_free[None, :]                               # (du, n)
-    # applicable: Lambda PD, and every free component still uncertain after I (a column
-    # of W that matters) has a positive nu: a column without one (a noise-free observation)
-    # would be shared for free by the relaxation, and its certificate term is -inf
-    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
-    applicable = (data.lam_ok[h] > 0) & jnp.all(jnp.where(slot_free & live, real & (nu > 1e-12 * dN), True))
     inv_nu = jnp.where(nu > 0, 1.0 / jnp.where(nu > 0, nu, 1.0), 0.0)
-    Kpad = jnp.zeros((K.shape[0], n), Sig.dtype).at[:, :dx].set(K)
-    Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
-    X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
-    LamR = Lam[:, fr] * fon[None, :]                                              # (du, n_q)
+    Kpad = jnp.zeros((K.shape[0], n), K.dtype).at[:, :dx].set(K)
     root = jnp.sqrt(jnp.maximum(jnp.concatenate([price, jnp.zeros(1, price.dtype)]), 0.0))
-    rx = _Relaxation(Lam=Lam, Li=data.Lam_inv[h], Kpad=Kpad, Sig=Sig, fr=fr, fc=fc, fon=fon, X=X, LamR=LamR,
-                     gated=gated, inv_nu=inv_nu, col_slot=cs, price=price, free=free, root=root)
+    rx = _Relaxation(ops=ops, Kpad=Kpad, fr=data.fr[h], fc=data.fc[h], fon=data.fon[h], gated=gated,
+                     inv_nu=inv_nu, col_slot=cs, price=price, free=free, root=root)
     return rx, nu, applicable
 
 
 def _q_grad(rx: _Relaxation, y):
     """q at y (du, n) with the own entries minimising it exactly, and its gradient (du, n)
-    in the gated entries (envelope theorem: the own entries' gradient is 0 there).  Two
-    products of size du x n x n: A = Lambda (K + y), then (A + Lambda U) Sigma."""
-    fr, fc, fon = rx.fr, rx.fc, rx.fon
-    A = rx.Lam @ (rx.Kpad + y)
-    b = jnp.sum(A[fr] * rx.Sig[fc], axis=1) * fon                             # own entries' gradient / 2
-    u = -(rx.X @ b) * fon
-    LMS = (A + jnp.zeros_like(A).at[:, fc].add(rx.LamR * u[None, :])) @ rx.Sig   # Lambda M Sigma
+    in the gated entries (envelope theorem: the own entries' gradient is 0 there): with
+    A = Lambda (K + y), the own entries u solve their normal equations, then
+    (A + Lambda U) Sigma, U the own entries placed in a (du, n) matrix."""
+    ops, fr, fc, fon = rx.ops, rx.fr, rx.fc, rx.fon
+    if isinstance(ops, LowRankOps):
+        return ops.q_grad(rx.Kpad, y, rx.gated)
+    n = y.shape[1]
+    A = ops.lam(rx.Kpad + y)
+    b = ops.own_rhs(A) * fon                                                  # own entries' gradient / 2
+    u = -ops.own_solve(b) * fon
+    LMS = ops.sig(A + ops.lam_own(u, n))                                      # Lambda M Sigma
     M = rx.Kpad + y + jnp.zeros_like(y).at[fr, fc].add(u)
     return jnp.vdot(LMS, M), rx.gated * (2.0 * LMS)
 
@@ -251,7 +326,7 @@ def _q_grad(rx: _Relaxation, y):
 def _minv(rx: _Relaxation, g):
     """M^{-1} g per column of g (du, n): (1/nu_c) (Lambda^{-1})_gg g_g (the inverse of a
     Schur complement of Lambda is the block of Lambda^{-1})."""
-    return rx.gated * (rx.Li @ (rx.gated * g)) * rx.inv_nu[None, :]
+    return rx.gated * rx.ops.lam_inv(rx.gated * g) * rx.inv_nu[None, :]
 
 
 def _per_slot(rx: _Relaxation, a):
@@ -361,7 +436,7 @@ def _start(rx: _Relaxation, nu, Sy_start, tau0, at_zero) -> _Blocks:
     use = primal1 < primal0
     y0 = jnp.where(use, ys, zero)
     My0 = jnp.where(use, Mys, zero)
-    apg = _Apg(y=y0, My=My0, z=y0, Mz=My0, tk=jnp.ones((), rx.Sig.dtype), tau=tau0)
+    apg = _Apg(y=y0, My=My0, z=y0, Mz=My0, tk=jnp.ones((), rx.Kpad.dtype), tau=tau0)
     return _Blocks(k=jnp.zeros((), jnp.int32), apg=apg, best=jnp.maximum(cert0, cert1),
                    primal=jnp.minimum(primal0, primal1))
 
@@ -412,16 +487,40 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
 
 
 
+def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float[Arr, "B m"]) -> Float[Arr, "B"]:
+    """f_h for a batch from the structured operators (``data.lowrank`` not None): h (B,)
+    0-based stages, mask (B, m) 0/1 the shared slots; the relaxed problem with nothing free
+    is the stage problem, so f_h(I) is q at y = 0 with the own entries optimal,
+    O(du n (b + r)) instead of the dense conditioning's O(n^3).  The stage costs of the
+    structured problem (:mod:`.lowrank`): the problem's own where :func:`.lowrank.exact`.
+    Pure and jittable (vmapped)."""
+    def one(hh, mm):
+        zero = jnp.zeros_like(mm)
+        rx, _, _ = _relaxation(data, hh, mm, zero, zero, RTOL, False)
+        return _q_grad(rx, jnp.zeros_like(rx.Kpad))[0]
+    return jax.vmap(one)(h, mask)
+
+
+structured_values_jit = jax.jit(stage_values_structured)
+
+
 _bounds_jit = jax.jit(perspective_bounds, static_argnums=(9, 11), static_argnames=("iterations", "per_node_nu"))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
 #: each size is another compilation, which a CPU's few lanes do not repay (docs/bounded.md).
 _CPU_SIZES = (4,)
+#: The structured operators on the CPU: one problem a call.  Their lanes cost in proportion
+#: (memory-bound passes, nothing shared between lanes), so a batch only adds its padding
+#: and its slowest lane's iterations (docs/bounded.md).
+_CPU_STRUCTURED_SIZES = (1,)
 
 
 def batch_sizes(data: PerspectiveData):
-    """The oracle's batch sizes: :data:`_CPU_SIZES` where the data are on the CPU, else (4, 16)."""
-    return _CPU_SIZES if on_cpu(data.Sigma) else _SIZES
+    """The oracle's batch sizes: :data:`_CPU_SIZES` (:data:`_CPU_STRUCTURED_SIZES` with the
+    structured operators) where the data are on the CPU, else (4, 16)."""
+    if not on_cpu(data.Sigma):
+        return _SIZES
+    return _CPU_SIZES if data.lowrank is None else _CPU_STRUCTURED_SIZES
 
 
 class _Batch(NamedTuple):

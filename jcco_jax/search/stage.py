@@ -346,13 +346,16 @@ class StageOracle:
     :class:`DeadlineReached` instead.
     """
 
-    def __init__(self, data: StageData, m: int):
+    def __init__(self, data: StageData, m: int, program=None):
         self.data = data
         self.m = max(1, m)
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
-        self._shapes = tuple(x.shape for x in data)
+        #: program(h (B,), masks (B, m)) -> (B,): another program for f_h (the structured
+        #: one, docs/bounded.md); None: :func:`stage_values`
+        self.program = program
+        self._shapes = tuple(x.shape for x in data) + (() if program is None else ("structured",))
         self.sizes = batch_sizes(data)
         self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
         self._reduced_bytes = 0
@@ -362,8 +365,8 @@ class StageOracle:
         self._sig = None
         self._precision: Dict[int, Optional[tuple]] = {}    # h -> (J_h, slots, first, layout) or None
         #: small problems where they are smaller (reduced records and sparse sets); False:
-        #: every value by the one-pass program (the tests' reference)
-        self.small = True
+        #: every value by the one-pass program (the tests' reference); never with ``program``
+        self.small = program is None
 
     def _data_np(self):
         if self._np is None:
@@ -443,7 +446,8 @@ class StageOracle:
         hs[: len(part)] = [h for h, _ in part]
         masks = np.zeros((size, self.m))
         masks[: len(part)] = self._bits([s for _, s in part])
-        return np.asarray(_stage_values(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+        run = _stage_values if self.program is None else (lambda _, h, m: self.program(h, m))
+        return np.asarray(run(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
 
     def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
                strict: bool = True, reduced: Optional[Dict[int, Tuple[int, int]]] = None) -> None:

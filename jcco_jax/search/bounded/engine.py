@@ -162,7 +162,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     clock = Clock.started(time_limit)
     c = prepared(problem, check=check, info=info)
     s = setup(c, deadline=clock.at(settings.setup_share))
-    persp = perspective_oracle(s.data, c.info, s.comps, perspective)
+    persp = perspective_oracle(s.data, c.info, s.comps, perspective, s.structured)
     tree = Tree(s.comps, s.oracle, s.const, s.tol, batch_nodes, persp, settings.chain)
     bar = Progress(progress)
     ctx = Context(s, tree, persp, settings, gap, _max_nodes(s.comps, max_nodes), batch_nodes, bar, State())

@@ -81,7 +81,7 @@ def node_bounds(problem: Problem, info: Optional[InfoStructure] = None, max_node
     with when it pops the node), without the parent's bound carried down."""
     c = prepared(problem, check=False, info=info)
     s = setup(c)
-    persp = perspective_oracle(s.data, c.info, s.comps, True) if perspective else None
+    persp = perspective_oracle(s.data, c.info, s.comps, True, s.structured) if perspective else None
     tree = Tree(s.comps, s.oracle, s.const, s.tol, 1, persp)
     tree.roots()
     out = []

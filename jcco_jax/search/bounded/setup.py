@@ -15,7 +15,7 @@ from .component import Component
 from .settings import PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
 from .variables import Variable, components, variables
 
-__all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "branching_order"]
+__all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "structured_data", "branching_order"]
 
 
 class Setup(NamedTuple):
@@ -25,7 +25,8 @@ class Setup(NamedTuple):
     its single-share gain f_h(none) - f_h(it alone) at its own time (-inf where it was not
     computed in time); no_share, full_share: the totals of sharing nothing and of every
     observation at its own time, without communication cost; tol: the prune tolerance;
-    data: the oracle's stage data."""
+    data: the oracle's stage data; structured: the perspective data with the stages'
+    structured form (:func:`structured_data`), or None."""
 
     const: float
     oracle: StageOracle
@@ -37,6 +38,7 @@ class Setup(NamedTuple):
     full_share: float
     tol: float
     data: StageData
+    structured: Optional[object] = None
 
 
 def branching_order(s_variables: Sequence[Variable], gain: Sequence[float], vids) -> List[int]:
@@ -62,7 +64,8 @@ def setup(problem, info: Optional[InfoStructure] = None, deadline: Optional[floa
     c = prepared(problem, check=False, info=info)
     info, H = c.info, c.info.horizon
     const, data = stage_data(c)
-    oracle = StageOracle(data, max_slots(info))
+    structured = structured_data(data, info, c.problem)
+    oracle = StageOracle(data, max_slots(info), program=_structured_values(structured))
     vs = variables(info, c.problem.alpha)
     full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
     # root values (always: the bound needs them), then single-share gains (the branching order)
@@ -77,7 +80,7 @@ def setup(problem, info: Optional[InfoStructure] = None, deadline: Optional[floa
         comps.append(Component(part.stages, [[(loc[h], 1 << b) for h, b in zip(vs[j].stages, vs[j].bits)]
                                              for j in vids], [vs[j].price for j in vids], vids))
     tol = tolerance(no_share, full_share, len(comps) + 2 * H + 1)
-    return Setup(const, oracle, vs, full_h, comps, gain, no_share, full_share, tol, data)
+    return Setup(const, oracle, vs, full_h, comps, gain, no_share, full_share, tol, data, structured)
 
 
 def tolerance(no_share: float, full_share: float, terms: int) -> float:
@@ -88,15 +91,52 @@ def tolerance(no_share: float, full_share: float, terms: int) -> float:
     return min(cert.prune_tolerance(no_share), 0.5 * cert.GAP_RTOL * cert.magnitude(full_share) / terms)
 
 
-def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Component], perspective: Optional[bool]):
+def _dense_work(data: StageData) -> float:
+    du, n = data.Lam.shape[-1], data.Sigma.shape[-1]
+    return float(du) * n * (du + n)
+
+
+def _structured_work(data: StageData, info: InfoStructure) -> float:
+    from ..lowrank import iteration_work
+    return iteration_work(data.Lam.shape[-1], data.Sigma.shape[-1], data.K.shape[-1], max(info.control_dims, default=1))
+
+
+def structured_data(data: StageData, info: InfoStructure, problem):
+    """The perspective data with the stages' structured form (:mod:`..lowrank`) where every
+    stage has it and its operators do less than the dense work; else None."""
+    from ..lowrank import lowrank_data
+    from ..perspective import perspective_data
+    if problem is None or not _structured_work(data, info) < _dense_work(data):
+        return None
+    lr = lowrank_data(data.Sigma, data.Lam, data.fr, data.fc, data.fon, problem.params.Q2, problem.params.B,
+                      info.control_dims)
+    return None if lr is None else perspective_data(data, lr)
+
+
+def _structured_values(structured):
+    """The stage oracle's program from the structured data where that is the problem itself
+    (:func:`..lowrank.exact`: a structured stage cost is then a true one, fit for incumbents),
+    else None (the dense program)."""
+    from ..lowrank import exact
+    from ..perspective import structured_values_jit
+    if structured is None or not exact(structured.lowrank):
+        return None
+    return lambda h, masks: structured_values_jit(structured, h, masks)
+
+
+def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Component], perspective: Optional[bool],
+                       structured=None):
     """The perspective bounds' oracle (None: monotonicity only); ``perspective`` None means
     on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
-    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`."""
+    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`.
+    ``structured``: :func:`structured_data`'s (the structured operators), or None (dense)."""
     from ..perspective import PerspectiveOracle, perspective_data
+    if perspective is False:
+        return None
+    work = _dense_work(data) if structured is None else _structured_work(data, info)
     if perspective is None:
-        du, n = data.Lam.shape[-1], data.Sigma.shape[-1]
-        perspective = du * n * (du + n) <= PERSPECTIVE_MAX_WORK and any(
+        perspective = work <= PERSPECTIVE_MAX_WORK and any(
             len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
     if not perspective:
         return None
-    return PerspectiveOracle(perspective_data(data), max_slots(info))
+    return PerspectiveOracle(perspective_data(data) if structured is None else structured, max_slots(info))
