@@ -2,7 +2,9 @@
 ``BLOCKED_MIN`` on, psd_solve, the stage oracle's conditioning and the CIB filter's update
 run b pivots at a time.  Checked against NumPy's pseudo-inverse (an independent oracle) and
 against the one-pivot-at-a-time loops they replace, on singular, duplicated and ill-scaled
-matrices, values and gradients."""
+matrices, values and gradients.  Each comparison also asserts which path ran: a spy on the
+blocked function counts its traces (of a matrix of order >= BLOCKED_MIN) on the blocked
+side and none on the one-pivot side, so a blocked path that is never taken fails."""
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +23,21 @@ def _unblocked(monkeypatch):
         monkeypatch.setattr(mod, "BLOCKED_MIN", 10 ** 9)
 
 
+def _spy(monkeypatch, mod, name):
+    """Replace ``mod.name`` (a blocked elimination, looked up at trace time) by a wrapper
+    that records the order of the matrix it eliminates at each trace; returns that list.
+    Callers jit a fresh lambda each time, so that a trace cached by an earlier test (or an
+    earlier case of this one) cannot hide the call."""
+    real, seen = getattr(mod, name), []
+
+    def spy(S, *a, **k):
+        seen.append(S.shape[0])
+        return real(S, *a, **k)
+
+    monkeypatch.setattr(mod, name, spy)
+    return seen
+
+
 def _psd(rng, n, rank, scale=1.0):
     G = rng.normal(size=(n, rank)) * np.exp(scale * rng.normal(size=(n, 1)))
     M = G @ G.T
@@ -33,15 +50,19 @@ def _psd(rng, n, rank, scale=1.0):
 @pytest.mark.parametrize("rank,scale", [(N, 0.0), (N - 25, 0.0), (N, 2.0), (60, 1.0)])
 def test_blocked_psd_solve_minimises(rng, rank, scale, monkeypatch):
     assert N >= nm.BLOCKED_MIN
+    seen = _spy(monkeypatch, nm, "_psd_solve_blocked")
     M = _psd(rng, N, rank, scale)
     b = M @ rng.normal(size=(N, 2))         # in the range of M
-    x = np.asarray(jax.jit(nm.psd_solve)(jnp.asarray(M), jnp.asarray(b)))
+    x = np.asarray(jax.jit(lambda M, b: nm.psd_solve(M, b))(jnp.asarray(M), jnp.asarray(b)))
+    assert seen and all(n >= nm.BLOCKED_MIN for n in seen), seen        # the blocked path ran
+    seen.clear()
     val = lambda x: np.trace(x.T @ M @ x) / 2 - np.trace(b.T @ x)
     ref = np.linalg.pinv(M, rcond=1e-12) @ b
     assert abs(val(x) - val(ref)) <= 1e-9 * abs(val(ref))
     assert np.linalg.norm(M @ x - b) <= 1e-8 * np.linalg.norm(b)         # the solution itself, not only its value
     _unblocked(monkeypatch)
     x1 = np.asarray(jax.jit(lambda M, b: nm.psd_solve(M, b))(jnp.asarray(M), jnp.asarray(b)))
+    assert not seen                                                      # ... and here the one-pivot loop
     assert abs(val(x) - val(x1)) <= 1e-11 * abs(val(ref))
 
 
@@ -58,11 +79,15 @@ def test_blocked_condition_is_gaussian_conditioning(rng, monkeypatch):
     comps[50] = comps[49]                    # a component twice
     on = (rng.uniform(size=90) < 0.7).astype(float)
     on[:4] = 1.0
-    C = np.asarray(jax.jit(stage.condition)(jnp.asarray(S), jnp.asarray(comps), jnp.asarray(on)))
+    seen = _spy(monkeypatch, stage, "_condition_blocked")
+    C = np.asarray(jax.jit(lambda *a: stage.condition(*a))(jnp.asarray(S), jnp.asarray(comps), jnp.asarray(on)))
+    assert seen == [N] and N >= nm.BLOCKED_MIN                           # the blocked path ran
+    seen.clear()
     ref = _schur(S, [int(k) for k, o in zip(comps, on) if o])
     assert np.max(np.abs(C - ref)) <= 1e-9 * np.max(np.abs(S))
     _unblocked(monkeypatch)
     C1 = np.asarray(jax.jit(lambda *a: stage.condition(*a))(jnp.asarray(S), jnp.asarray(comps), jnp.asarray(on)))
+    assert not seen
     assert np.max(np.abs(C - C1)) <= 1e-11 * np.max(np.abs(S))
 
 
@@ -91,14 +116,20 @@ def test_blocked_filter_update_values_and_gradients(rng, monkeypatch):
         grad = np.asarray(jax.jit(jax.grad(loss))(args[2], args[0], args[1], args[3]))
         return out, grad
 
+    seen = _spy(monkeypatch, filt, "_condition_blocked")
     (Sp, X, G), g = run()
+    assert seen and all(k == n >= nm.BLOCKED_MIN for k in seen), seen  # values and gradients: blocked
+    seen.clear()
     # exact measurements (weight 1) condition like NumPy's Schur complement where the rest are 0
     w01 = (w > 0.5).astype(float)
     Sp01 = np.asarray(jax.jit(lambda S, w: filt._condition_on(S, w, args[3], n_m)[0])(args[0], jnp.asarray(w01)))
+    assert seen == [n]
     ref01 = _schur(S, [k for k in range(n_m) if w01[k]])
     assert np.max(np.abs(Sp01 - ref01)) <= 1e-9 * np.max(np.abs(S))
     _unblocked(monkeypatch)
+    seen.clear()
     (Sp1, X1, G1), g1 = run()
+    assert not seen
     for a, b in ((Sp, Sp1), (X, X1), (G, G1), (g, g1)):
         assert np.max(np.abs(a - b)) <= 1e-10 * max(np.max(np.abs(b)), 1e-300)
     assert np.max(np.abs(g)) > 0
@@ -123,17 +154,23 @@ def _reference_stage_value(data, h, mask):
 
 
 @pytest.mark.parametrize("n", [40, N])
-def test_stage_values_of_dense_masks_against_numpy(rng, n):
+def test_stage_values_of_dense_masks_against_numpy(rng, n, monkeypatch):
     """Stage values where most slots are shared (the blocked conditioning's rounding in the
     known components' rows, taken for information by the stage problem's pivot rule, gave
-    values like -8409 for 0.0186 before those rows were zeroed)."""
+    values like -8409 for 0.0186 before those rows were zeroed).  At n = N, Z_h's order is
+    past BLOCKED_MIN and the blocked conditioning is the one that ran (a spy); at n = 40 the
+    one-pivot loop."""
     from problems import random_problem
     p = random_problem(rng, "one_step_delay", n=n, H=2, dx=3)
     _, data = stage.stage_data(p)
     m = data.comp.shape[1]
     masks = (rng.uniform(size=(24, m)) < rng.uniform(0.2, 0.95, size=(24, 1))).astype(float)
     hs = np.arange(24) % 2
-    v = np.asarray(jax.jit(stage.stage_values)(data, jnp.asarray(hs), jnp.asarray(masks)))
+    seen = _spy(monkeypatch, stage, "_condition_blocked")
+    v = np.asarray(jax.jit(lambda *a: stage.stage_values(*a))(data, jnp.asarray(hs), jnp.asarray(masks)))
+    nZ = data.Sigma.shape[-1]
+    assert seen == ([nZ] if n == N else []), (seen, nZ)
+    assert (nZ >= nm.BLOCKED_MIN) == (n == N)
     ref = np.array([_reference_stage_value(data, h, mk) for h, mk in zip(hs, masks)])
     assert np.all(ref > 0)
     np.testing.assert_allclose(v, ref, rtol=1e-7)
