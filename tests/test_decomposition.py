@@ -109,25 +109,44 @@ def _superset_min_by_gathers(V, price, m):
 def test_superset_min_of_the_dynamic_program(rng, ties):
     """The DP's cost-to-go and argmin tables equal, bit for bit, a backward pass with the
     gather formulation (ties included: integer costs make many, and the first minimum found
-    must be kept), and W equals the minimum over every superset (to rounding)."""
+    must be kept), and W equals the minimum over every superset (to rounding).
+
+    Padded as the decomposition's tables pad (``decomposition_tables``): a time with fewer
+    slots than m has its top bits off in ``real``, their price inf and f not depending on
+    them (their components are switched off).  The tables put -1 in ``nxt`` there; here the
+    padded entries hold junk (positions of real slots of the next time), which only the mask
+    keeps out of the next state, so a DP that ignores ``real`` differs on the states with a
+    padded bit set (and fails)."""
     H, m = 4, 5
     n = 1 << m
+    bits = (np.arange(n)[:, None] >> np.arange(m)) & 1
+    k = rng.integers(2, m + 1, H)
+    k[0], k[1], k[rng.integers(2, H)] = m - 2, m - 1, m      # padded times before the last, one full
+    real = (np.arange(m)[None, :] < k[:, None]).astype(float)
     f = rng.integers(0, 4, (H, n)).astype(float) if ties else rng.standard_normal((H, n))
+    f = f[:, np.arange(n) & ((1 << k[:, None]) - 1)][np.arange(H), np.arange(H)]   # f(sigma) = f(sigma's real part)
     price = rng.integers(0, 3, (H, m)).astype(float) if ties else rng.uniform(0, 0.5, (H, m))
     price[rng.random((H, m)) < 0.2] = np.inf                   # slots that may not be added
-    nxt = np.array([rng.permutation(np.r_[np.arange(m - 1), -1]) for _ in range(H)])
-    real = np.ones((H, m))
+    price[real == 0] = np.inf                                  # padding is never added
+    nxt = np.full((H, m), -1)
+    for h in range(H):
+        kn = int(k[h + 1]) if h + 1 < H else m
+        targets = rng.permutation(np.r_[np.arange(kn), -np.ones(max(0, int(k[h]) - kn) + 1, int)])[: k[h]]
+        nxt[h, : k[h]] = targets                               # real slots: distinct next positions, or released
+        nxt[h, k[h]:] = rng.integers(0, kn, m - k[h])          # padding: junk the mask must keep out
+    assert (real == 0).any() and (nxt[real == 0] >= 0).any()
     rest, best, W = (np.asarray(x) for x in shortest_path(jnp.asarray(f), jnp.asarray(price), jnp.asarray(nxt),
                                                           jnp.asarray(real), m))
     W_next = np.zeros(n)
-    bits = (np.arange(n)[:, None] >> np.arange(m)) & 1
     for h in reversed(range(H)):
-        tau = bits @ np.where(nxt[h] >= 0, 1 << np.maximum(nxt[h], 0), 0)
+        live = (nxt[h] >= 0) & (real[h] > 0)
+        tau = bits @ np.where(live, 1 << np.maximum(nxt[h], 0), 0)
         V = f[h] + W_next[tau]
         W_ref, best_ref = _superset_min_by_gathers(V, price[h], m)
         assert np.array_equal(W[h], W_ref) and np.array_equal(best[h], best_ref), h
         brute = [min(V[s] + price[h][bits[s] > bits[t]].sum() for s in range(n) if s & t == t) for t in range(n)]
         np.testing.assert_allclose(W_ref, np.array(brute), rtol=1e-14, atol=1e-14)   # prices summed in another order
+        assert np.all(best_ref & ~((1 << k[h]) - 1) == np.arange(n) & ~((1 << k[h]) - 1))   # no padded bit added
         W_next = W_ref
     assert rest == W_next[0]
 
