@@ -272,6 +272,26 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound
 
 
+def _label_phases(monkeypatch):
+    """bounded_search's phases, each wrapped to write its name in the returned one-item list
+    while it runs (the spies of a test read which phase they were called from)."""
+    from jcco_jax.search.bounded import engine
+    running, real = [None], engine.run_phases
+
+    def labelled(ph):
+        def run(ctx, clock):
+            running[0] = ph.name
+            try:
+                return ph.run(ctx, clock)
+            finally:
+                running[0] = None
+        return ph._replace(run=run)
+
+    phases = [labelled(ph) for ph in bphases.PHASES]
+    monkeypatch.setattr(engine, "run_phases", lambda ctx, clock, phases=phases: real(ctx, clock, phases))
+    return running
+
+
 def _own_time_costs(p, info, f, const):
     """{frozenset of own-time options: J} for every own-time schedule, from the
     decomposition's tables and the structure's slots (not the search's variables)."""
@@ -387,21 +407,42 @@ def test_small_problems_and_the_relaxations_iteration_keep_the_proofs(kw, rng, m
     the search proves the decomposition's optimum.  The window dual's first iteration is the
     own-time relaxation's searches (docs/bounded.md): with one iteration the dual's bound is
     the relaxation's exactly, at most L at the own-time split (enumerated from the tables)
-    and within the stages' tolerances of it (a term 1 % high fails)."""
+    and within the stages' tolerances of it (a term 1 % high fails).  That part runs at a
+    price (0.1) where the own-time relaxation leaves a gap on all six problems, so the dual
+    runs on every case (asserted; at 0.02 the relaxation closes three of them and no dual
+    runs there), and that iteration solves no stage search of its own (a dual that re-solves
+    the relaxation's stages fails)."""
     _force_small(monkeypatch)
     p = _case(rng, kw, 0.02)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     r, st = bounded_search(p, info=info, time_limit=None, progress=False)
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    p = p._replace(alpha=tuple(0.1 for _ in p.alpha))
+    info = jcco_jax.compile_structure(p)            # the options' prices change
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
     f, const = _exact_tables(p, info), _const(p, info)
     price = np.asarray(info.layout.option_cost)
     own = _enumerated(info, f, const, {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
+    assert own < opt - 1e-9 * abs(opt)              # a gap the relaxation leaves: the dual runs
+    real_solver, dual_solves = bdual.stage_solver, []
+
+    def counting_solver(*a, **k):                   # the dual's (and the dual tree's) stage searches
+        solve = real_solver(*a, **k)
+
+        def counted(*b, **kw):
+            dual_solves.append(bphases_running[0])
+            return solve(*b, **kw)
+        return counted
+
+    bphases_running = _label_phases(monkeypatch)
+    monkeypatch.setattr(bdual, "stage_solver", counting_solver)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=1))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
     assert own - 1e-9 * abs(opt) <= st.relaxation_bound <= own + 1e-12 * abs(opt)
-    if st.dual_iterations:
-        assert st.dual_iterations == 1 and st.window_bound == st.relaxation_bound, (st.window_bound, own)
+    assert st.dual_iterations == 1, st
+    assert "window dual" not in dual_solves         # its one iteration taken whole from the relaxation
+    assert st.window_bound == st.relaxation_bound, (st.window_bound, st.relaxation_bound, own)
 
 
 def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
