@@ -445,6 +445,88 @@ def test_small_problems_and_the_relaxations_iteration_keep_the_proofs(kw, rng, m
     assert st.window_bound == st.relaxation_bound, (st.window_bound, st.relaxation_bound, own)
 
 
+def _covers(reduced, it):
+    """Whether (h, sigma) lies between the base and base + var that ``reduced`` gives stage h."""
+    h, sg = it
+    if not reduced or h not in reduced:
+        return False
+    base, var = reduced[h]
+    return sg & base == base and not sg & ~(base | var)
+
+
+def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch):
+    """docs/bounded.md, "Stage values of one-stage searches": the own-time relaxation's, the
+    window dual's and the dual tree's one-stage searches compute their stage values from
+    reduced problems (Sigma_h conditioned on the search's base once, restricted to the
+    state, the free columns and the variable slots' components).  Spied in one search with
+    the small problems forced on at this size (single controller, delay 4, H = 8, two dual
+    iterations so that each of the three phases computes values of its own): each of the
+    three computes values through a reduced record with its base; no value that the call's
+    (base, var) covers is computed by the one-pass program; and every value the reduced
+    path computed equals the one-pass program's (a fresh oracle with the small problems off,
+    1e-12 of the largest value).  At the default thresholds the same search computes none
+    through them (Z_h has 9 components here, below 2 x REDUCED_MIN)."""
+    from jcco_jax.search import stage as stage_mod
+    _force_small(monkeypatch)
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    running = _label_phases(monkeypatch)
+    Oracle = stage_mod.StageOracle
+    real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
+    active, one_pass, reduced_vals, oracles = [None], [], {}, []
+
+    def ensure(self, items, deadline=None, strict=True, reduced=None):
+        if self not in oracles:
+            oracles.append(self)
+        active[0] = reduced
+        try:
+            return real_ensure(self, items, deadline, strict, reduced)
+        finally:
+            active[0] = None
+
+    def run(self, part, size):
+        one_pass.extend((running[0], it, _covers(active[0], it)) for it in part)
+        return real_run(self, part, size)
+
+    def reduced_run(self, owner, r):
+        inner = real_reduced_run(self, owner, r)
+
+        def spied(part, size):
+            vals = inner(part, size)
+            for it, v in zip(part, vals):
+                reduced_vals[it] = (running[0], owner[it].full, owner[it].base, float(v))
+            return vals
+        return spied
+
+    monkeypatch.setattr(Oracle, "ensure", ensure)
+    monkeypatch.setattr(Oracle, "_run", run)
+    monkeypatch.setattr(Oracle, "_reduced_run", reduced_run)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert st.dual_iterations == 2 and st.dual_tree_nodes > 0, st
+    for phase in ("relaxation", "window dual", "dual tree"):
+        based = [it for it, (ph, full, base, _) in reduced_vals.items() if ph == phase and not full]
+        assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
+    assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]
+    # the values against the one-pass program
+    oracle, = oracles
+    ref = stage_mod.StageOracle(oracle.data, oracle.m)
+    ref.small = False
+    items = sorted(reduced_vals)
+    real_ensure(ref, items)
+    want = np.array([ref.cache[it] for it in items])
+    got = np.array([reduced_vals[it][3] for it in items])
+    assert np.array_equal(got, [oracle.cache[it] for it in items])          # what the searches read
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+    # at the default thresholds nothing here is small enough to gain
+    monkeypatch.setattr(stage_mod, "REDUCED_MIN", 64)
+    monkeypatch.setattr(stage_mod, "REDUCED_SHARE", 0.5)
+    reduced_vals.clear()
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
+    assert r.proven_optimal and not reduced_vals and oracle.data.Sigma.shape[-1] < 2 * stage_mod.REDUCED_MIN
+
+
 def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
     """On a problem whose one-iteration dual leaves a gap, the tree expands nodes and its
     bound is above the dual's (a tree that did nothing fails here)."""
