@@ -527,6 +527,94 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     assert r.proven_optimal and not reduced_vals and oracle.data.Sigma.shape[-1] < 2 * stage_mod.REDUCED_MIN
 
 
+class _FakeTime:
+    """A fake ``time`` whose ``perf_counter`` moves by a microsecond a read (every deadline of
+    the search is a number of reads away); the rest of ``time`` as it is."""
+
+    TICK = 1e-6
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def perf_counter(self):
+        self.now += self.TICK
+        return self.now
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+@pytest.mark.parametrize("case", ["sc-d4-H8", "tb3"])
+def test_relaxation_stopped_by_its_deadline_leaves_the_dual_a_proof(case, monkeypatch):
+    """The own-time relaxation stopped by its deadline (a fake clock: its deadline k reads of
+    the clock after it starts, for k from 0 to past what it needs, the rest of the search
+    unlimited), its open searches' bounds become the window dual's first iteration: every
+    bound the search reports (the relaxation's, the dual's, the dual tree's, the answer's)
+    stays at most the decomposition's optimum, the dual runs wherever the relaxation was
+    stopped, with one iteration the dual's bound is the stopped relaxation's value, and the
+    certificate rule holds (proven exactly where the printed bound meets the printed cost
+    within GAP_RTOL, and then the cost is the optimum), both run to proof and stopped early
+    (one dual iteration, one dual-tree node, the tree search's deadline at once)."""
+    from jcco_jax import certificate as cert
+    from jcco_jax.search import perspective, stage as stage_mod
+    from jcco_jax.search.bounded import clock as bclock, engine
+    if case == "tb3":
+        p = _case(np.random.default_rng(3), dict(structure="turn_based", n=3, H=5, dx=2), 0.1)
+    else:
+        p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    tol = 1e-12 * abs(opt)
+    bounded_search(p, info=info, time_limit=None, progress=False)        # compiled before the clock is faked
+    fake = _FakeTime()
+    for mod in (bclock, stage_mod, lag, perspective):
+        monkeypatch.setattr(mod, "time", fake)
+    real_run_phases, reads, relax = engine.run_phases, {}, []
+
+    def with_reads(ph):                             # the phase's deadline reads[name] reads away
+        def run(ctx, clock):
+            if ph.name not in reads:
+                return ph.run(ctx, clock)
+            t0 = fake.now
+            f = ph.run(ctx, clock._replace(deadline=fake.now + (reads[ph.name] + 0.5) * fake.TICK))
+            if ph.name == "relaxation":
+                relax.append((f, round((fake.now - t0) / fake.TICK)))
+            return f
+        return ph._replace(run=run)
+
+    phases = [with_reads(ph) for ph in bphases.PHASES]
+    monkeypatch.setattr(engine, "run_phases", lambda ctx, clock, phases=phases: real_run_phases(ctx, clock, phases))
+    reads["relaxation"] = 10 ** 9                   # unlimited: how many reads the relaxation makes
+    r, st = bounded_search(p, info=info, time_limit=1e6, progress=False)
+    (free, need), = relax
+    assert free.detail.open_stages == 0 and r.proven_optimal
+    stopped = 0
+    for k in sorted(set(range(need + 3)) | {21, 55}):
+        for early in (False, True):
+            reads.clear()
+            reads["relaxation"] = k
+            if early:
+                reads["tree search"] = 0
+            settings = Settings(dual_iterations=1, dual_tree_nodes=1) if early else Settings()
+            relax.clear()
+            r, st = bounded_search(p, info=info, time_limit=1e6, progress=False, settings=settings)
+            (f, _), = relax
+            stopped += f.detail.open_stages > 0
+            for b in (r.lower_bound, st.relaxation_bound, st.window_bound, st.dual_tree_bound, f.detail.bound):
+                assert b <= opt + tol, (k, b, opt)
+            if f.detail.open_stages:                # stopped before its proof: the dual runs from it
+                assert st.dual_iterations > 0, (k, st)
+                if early:
+                    assert st.window_bound == f.detail.bound, (k, st.window_bound, f.detail)
+            assert r.best_total >= opt - tol and r.lower_bound <= r.best_total
+            assert r.proven_optimal == cert.proven(r.lower_bound, r.best_total), (k, r.lower_bound, r.best_total)
+            if r.proven_optimal:
+                assert abs(r.best_total - opt) <= cert.GAP_RTOL * abs(opt), (k, r.best_total, opt)
+            else:
+                assert early, (k, r.lower_bound, r.best_total, opt)
+    assert stopped >= 8, stopped                    # most of the deadlines stopped the relaxation
+
+
 def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
     """On a problem whose one-iteration dual leaves a gap, the tree expands nodes and its
     bound is above the dual's (a tree that did nothing fails here)."""
