@@ -164,8 +164,18 @@ def blocks_of(n: int, b: int):
 
 def _psd_solve_blocked(M, b2, rtol: float):
     """:func:`psd_solve`'s Gauss-Jordan elimination, the same pivots in the same order with
-    the same skip rule, b pivots at a time (:func:`elimination_panel`)."""
+    the same skip rule, b pivots at a time (:func:`elimination_panel`).
+
+    M is first scaled to unit diagonal (D^-1/2 M D^-1/2, D = diag(M); a zero diagonal entry
+    left as it is), so that every pivot is at most 1: the panel writes pivot row k's update
+    as S[k] (1 + (1/p - 1)), which keeps 1/p to rounding only when 1/p is not far below 1
+    (unscaled, a matrix of entries 1e13 lost 7e-3 of the solution, 1e3 4e-13).  The skip
+    rule reads the same: p / d_k > rtol."""
     n = M.shape[0]
+    d = jnp.diagonal(M)
+    c = jnp.where(d > 0, 1.0 / jnp.sqrt(jnp.where(d > 0, d, 1.0)), 1.0)
+    M = M * c[:, None] * c[None, :]
+    b2 = b2 * c[:, None]
     n_pad, ks_all = blocks_of(n, block_size(n))
     S = jnp.zeros((n_pad, n_pad), M.dtype).at[:n, :n].set(M)     # padding: pivots 0, skipped
     r = jnp.zeros((n_pad, b2.shape[1]), M.dtype).at[:n].set(b2)
@@ -187,7 +197,7 @@ def _psd_solve_blocked(M, b2, rtol: float):
         return S + U @ S[ks], r + U @ r[ks], done.at[ks].set(ok)
 
     S, r, done = jax.lax.fori_loop(0, ks_all.shape[0], block, (S, r, jnp.zeros(n_pad, bool)))
-    return jnp.where(done[:, None], r, 0.0)[:n]
+    return jnp.where(done[:, None], r, 0.0)[:n] * c[:, None]
 
 
 def psd_solve(M, b, rtol: float = RTOL, unroll=None):

@@ -66,6 +66,25 @@ def test_blocked_psd_solve_minimises(rng, rank, scale, monkeypatch):
     assert abs(val(x) - val(x1)) <= 1e-11 * abs(val(ref))
 
 
+@pytest.mark.parametrize("s", [1e-13, 1e3, 1e13])
+def test_blocked_psd_solve_is_scale_free(rng, s, monkeypatch):
+    """M and b times s: the blocked solution is the same to rounding (1e-13 of NumPy's on a
+    well-conditioned matrix; on an ill-scaled one, cond 1e7-1e10, within 1e-9 of its own
+    solution at scale 1).  The panel updates the pivot row as S[k] (1 + (1/p - 1)), which
+    loses 1/p where p is far above 1: before the matrix was scaled to unit diagonal, the
+    errors were 1e-12 at s = 1e3 and 8e-3 at 1e13 (2e-3 on the ill-scaled matrix)."""
+    seen = _spy(monkeypatch, nm, "_psd_solve_blocked")
+    solve = lambda M, b: np.asarray(jax.jit(lambda M, b: nm.psd_solve(M, b))(jnp.asarray(M), jnp.asarray(b)))
+    G = rng.normal(size=(N, N))
+    M, b = G @ G.T / N + np.eye(N), rng.normal(size=(N, 2))
+    ref = np.linalg.solve(M, b)
+    assert np.max(np.abs(solve(s * M, s * b) - ref)) <= 1e-13 * np.max(np.abs(ref)), s
+    M, b = _psd(rng, N, N, 2.0) + 1e-3 * np.eye(N), rng.normal(size=(N, 2))
+    x1 = solve(M, b)
+    assert np.max(np.abs(solve(s * M, s * b) - x1)) <= 1e-9 * np.max(np.abs(x1)), s
+    assert len(seen) == 3 and all(k == N for k in seen)
+
+
 def _schur(S, ks):
     ks = sorted(set(ks))
     P = S[:, ks]
