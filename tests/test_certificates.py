@@ -18,6 +18,7 @@ import pytest
 import audit as A
 import jcco_jax
 import reference as R
+from jcco_jax import certificate as cert
 from jcco_jax.search.frontier import budget_search
 
 ALL = A.ENGINES
@@ -334,3 +335,54 @@ def test_the_units_and_json_checks_see_planted_errors(monkeypatch):
     monkeypatch.setattr(answers, "bound_json", lambda r, total=None: {**real(r), "lower": 0.99 * opt, "gap": 0.5,
                                                                       "proven_optimal": False})
     assert "json gap" in json_props()
+
+
+def test_units_at_the_blocked_order():
+    """Cost units where the eliminations run blocked (docs/numerics.md): one-step delay,
+    130 agents, H = 1 (Z_h of order 133, the Riccati's and the stage problem's solves of
+    order 130, all past BLOCKED_MIN = 128), Q1, Q2 and the price times 1e-13 and 1e13
+    (``audit.scaled_dict``, written and read as files).  Kept cheap (the programs at this
+    order are slow to run with the suite's XLA passes off): the stage oracle's constant and
+    its values of 12 slot sets (none, all, single shares, random) times s (1e-9 relative);
+    the bounded search stopped at once (``time_limit=0``: the root's certified bound and
+    the roots' schedules) and one that proves the optimum at its root (price 1; the setup's
+    gains and the greedy, 130 stage values each, skipped by their time shares of 0): the
+    same schedule, its cost, bound and reference costs times s
+    (1e-9), and the same certificate status (not proven, proven).  Before psd_solve's
+    blocked path scaled its matrix to unit diagonal, the Riccati gains at s = 1e13 were
+    40 % off, the constant 3 % and the stage values up to a factor 5."""
+    from jcco_jax._numerics import BLOCKED_MIN
+    from jcco_jax.core.team import max_slots
+    from jcco_jax.problem import problem_to_dict
+    from jcco_jax.search.bounded import Settings, bounded_search
+    from jcco_jax.search.stage import StageOracle, stage_data
+    from problems import random_problem, write_and_load
+    n = 130
+    base = problem_to_dict(random_problem(np.random.default_rng(1), "one_step_delay", n=n, H=1, dx=3, alpha=0.2))
+    rng = np.random.default_rng(2)
+    sets = [0, (1 << n) - 1] + [1 << b for b in range(0, n, 29)] + [int(x) for x in rng.integers(0, 1 << 62, 5)]
+    first = {}
+    for s in (1.0, 1e-13, 1e13):
+        p = write_and_load(A.scaled_dict(base, s))
+        info = jcco_jax.compile_structure(p)
+        const, data = jcco_jax._numerics.x64(stage_data)(p, info)
+        assert data.Sigma.shape[-1] >= BLOCKED_MIN and data.fr.shape[-1] >= BLOCKED_MIN
+        vals = StageOracle(data, max_slots(info)).values([(0, x) for x in sets])
+        got = {"values": (const, vals)}
+        for name, alpha, kw in (("stopped", 0.2, dict(time_limit=0.0)),     # the setup's gains and the greedy skipped:
+                                ("proven", 1.0, dict(time_limit=1e6, settings=Settings(setup_share=0.0, greedy_share=0.0)))):
+            q = write_and_load(A.scaled_dict(A.with_prices(base, [alpha] * n), s))
+            r, st = bounded_search(q, progress=False, **kw)
+            assert r.proven_optimal is (name == "proven") and r.proven_optimal == cert.proven(r.lower_bound, r.best_total)
+            got[name] = (r.best_bits, r.proven_optimal, np.array([r.best_total, r.lower_bound, r.best_control,
+                                                                  r.no_sharing_control, r.full_sharing_control]))
+        if s == 1.0:
+            first = got
+            continue
+        c1, v1 = first["values"]
+        assert abs(got["values"][0] - s * c1) <= 1e-9 * abs(s * c1), (s, got["values"][0] / s, c1)
+        np.testing.assert_allclose(got["values"][1], s * v1, rtol=1e-9, atol=0)
+        for name in ("stopped", "proven"):
+            (bits, proven, x), (bits1, proven1, x1) = got[name], first[name]
+            assert np.array_equal(bits, bits1) and proven == proven1, (s, name)
+            np.testing.assert_allclose(x, s * x1, rtol=1e-9, atol=0)
