@@ -248,3 +248,50 @@ def test_dense_refusal_is_one_line(monkeypatch):
     monkeypatch.setenv("JCCO_MEMORY_LIMIT", "1T")
     assert P.dense_policy_fits(info) and P.require_dense_policy_fits(info) == est
     assert P.recursion_bytes(info) < 10**7
+
+
+def test_controllers_under_jax_transformations(paper):
+    """compact_controller and policy_gains build NumPy arrays on the host (their docstrings).
+    Called inside jax.jit, jax.vmap or jax.grad on concrete inputs (a Solution closed over)
+    they work: the same arrays as outside, bit for bit, NumPy not tracers (under
+    jax.checking_leaks), usable by the traced computation.  Given a traced schedule or
+    traced problem arrays, each refuses with one ProblemError line naming itself and the
+    traced argument, raised by the check itself (no JAX error chained to it)."""
+    sol = jcco_jax.solve(paper)
+    assert sol.recursion is None                   # the controller's recursion computed inside the trace
+    eager, gains = jcco_jax.policy.compact_controller(sol), jcco_jax.policy_gains(sol)
+    seen = []
+
+    def controls(y):                               # u_2 of observation y at time 2, xi_2 = 0
+        c = jcco_jax.policy.compact_controller(sol)
+        seen.append((c, jcco_jax.policy_gains(sol)))
+        return c.steps[1].D @ y
+
+    y = jnp.array([0.3, -1.2])
+    with jax.checking_leaks():
+        outs = [jax.jit(controls)(y), jax.vmap(controls)(jnp.stack([y, 2 * y]))[0], controls(y)]
+        g = jax.grad(lambda y: jnp.sum(controls(y)))(y)
+    D = eager.steps[1].D
+    for out in outs:
+        np.testing.assert_allclose(np.asarray(out), D @ np.asarray(y), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(g), D.sum(axis=0), rtol=1e-15)
+    assert len(seen) == 4
+    for c, k in seen:
+        assert c.control_cost == eager.control_cost and [s.state for s in c.steps] == [s.state for s in eager.steps]
+        for s, e in zip(c.steps, eager.steps):
+            for a, b in zip(s[2:], e[2:]):
+                assert type(a) is np.ndarray and np.array_equal(a, b)
+        for a, b in zip(k[:4], gains[:4]):
+            assert type(a) is np.ndarray and np.array_equal(a, b)
+    bits = jnp.asarray(np.asarray(sol.bits), jnp.float64)
+    scaled = lambda s: paper._replace(params=paper.params._replace(Q1=paper.params.Q1 * s))
+    for name, fn in (("compact_controller", jcco_jax.policy.compact_controller), ("policy_gains", jcco_jax.policy_gains)):
+        for arg, call in (("bits", lambda: jax.jit(lambda b: fn(paper, b).control_cost)(bits)),
+                          ("bits", lambda: jax.vmap(lambda b: fn(paper, b).control_cost)(jnp.stack([bits, bits]))),
+                          ("problem", lambda: jax.grad(lambda s: fn(scaled(s), sol.bits).control_cost)(1.0)),
+                          ("bits", lambda: jax.jit(lambda b: fn(sol, b).control_cost)(bits))):
+            with pytest.raises(jcco_jax.ProblemError) as e:
+                call()
+            msg = str(e.value)
+            assert msg.startswith(f"{name}: {arg} is traced (inside jax.jit, jax.vmap or jax.grad)"), msg
+            assert "\n" not in msg and e.value.__cause__ is None and e.value.__context__ is None, msg

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Tuple
 
+import jax
 import numpy as np
 
 from ..errors import ProblemError
@@ -42,6 +43,13 @@ def policy_gains(solution, bits=None) -> ControllerGains:
     """The optimal strategy of ``solution`` (a :class:`~jcco_jax.solve.Solution`), or of a
     Problem and its schedule ``bits``, as :class:`ControllerGains` (plain NumPy arrays).
 
+    Runs on the host (NumPy).  Inside ``jax.jit``, ``jax.vmap`` or ``jax.grad`` it works on
+    concrete inputs (a Solution or Problem closed over): the arrays are computed eagerly and
+    are constants of the trace.  A traced schedule or traced problem arrays are refused with
+    one :class:`~jcco_jax.ProblemError` line ("policy_gains: bits is traced ..."): call it
+    outside the transformation.  For gradients in the problem's arrays use the pure core
+    (:func:`jcco_jax.control_cost`).
+
     Args:
         solution: a Solution of :func:`jcco_jax.solve`, or a Problem (then ``bits`` is needed).
         bits: (k,) 0/1 schedule (default: the solution's own).
@@ -57,7 +65,7 @@ def policy_gains(solution, bits=None) -> ControllerGains:
         >>> K.D.shape[0], round(K.control_cost, 3)
         (2, 45.947)
     """
-    st = _strategy_of(solution, bits)
+    st = _strategy_of(solution, bits, "policy_gains")
     return _controller_state_space(st.rec, st.problem.state_dim, sum(st.problem.obs_dims))
 
 
@@ -70,21 +78,37 @@ class _Strategy(NamedTuple):
     rec: PolicyRecursion
 
 
-def _strategy_of(solution, bits=None) -> _Strategy:
-    """The recursion (NumPy arrays) of a Solution, or of a Problem and ``bits``."""
+def _refuse_traced(where: str, **values) -> None:
+    """One ProblemError line where any leaf of ``values`` is a tracer: these controllers are
+    NumPy arrays built on the host, which a trace of jax.jit, jax.vmap or jax.grad cannot
+    carry (its values are unknown until it runs)."""
+    for name, value in values.items():
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value)):
+            raise ProblemError(f"{where}: {name} is traced (inside jax.jit, jax.vmap or jax.grad); the controller "
+                               "is built on the host from concrete arrays: call it outside the transformation")
+
+
+def _strategy_of(solution, bits=None, where: str = "policy_gains") -> _Strategy:
+    """The recursion (NumPy arrays) of a Solution, or of a Problem and ``bits``.  Concrete
+    inputs give concrete arrays also where the caller is inside a trace (computed eagerly,
+    ``jax.ensure_compile_time_eval``); traced inputs are refused in one line."""
     if isinstance(solution, Problem):
         if bits is None:
             raise ProblemError("bits: a Problem needs its schedule's bits (or pass the Solution of jcco_jax.solve)")
+        _refuse_traced(where, bits=bits, problem=(solution.params, solution.alpha))
         problem, info = solution, compile_structure(solution)
-        rec = policy_recursion(problem, bits, info)
+        with jax.ensure_compile_time_eval():
+            rec = policy_recursion(problem, bits, info)
     elif hasattr(solution, "problem") and hasattr(solution, "bits"):
+        _refuse_traced(where, bits=bits, solution=(solution.problem.params, solution.problem.alpha, solution.bits))
         problem, info = solution.problem, solution.info
         bits = solution.bits if bits is None else bits
         rec = solution.recursion if solution.recursion is not None and bits is solution.bits else None
         if rec is None:
-            rec = policy_recursion(problem, bits, info)
+            with jax.ensure_compile_time_eval():
+                rec = policy_recursion(problem, bits, info)
     else:
-        raise ProblemError(f"policy_gains: expected a Solution or a Problem, got {type(solution).__name__}")
+        raise ProblemError(f"{where}: expected a Solution or a Problem, got {type(solution).__name__}")
     return _Strategy(problem=problem, info=info, bits=np.asarray(bits),
                      rec=PolicyRecursion(*(np.asarray(a) for a in rec)))
 
@@ -174,6 +198,13 @@ def compact_controller(solution, bits=None) -> CompactController:
     (the estimates given C_t, t = h - 1) and ``Y~_{i,t}``, with ``(k)`` the component of a
     vector of more than one element.
 
+    Runs on the host (NumPy; the order of each step and the names depend on the values).
+    Inside ``jax.jit``, ``jax.vmap`` or ``jax.grad`` it works on concrete inputs (a Solution
+    or Problem closed over): the arrays are computed eagerly and are constants of the trace,
+    the same as outside.  A traced schedule or traced problem arrays are refused with one
+    :class:`~jcco_jax.ProblemError` line ("compact_controller: bits is traced ..."): call it
+    outside the transformation.
+
     Args:
         solution: a Solution of :func:`jcco_jax.solve`, or a Problem (then ``bits`` is needed).
         bits: (k,) 0/1 schedule (default: the solution's own).
@@ -188,7 +219,7 @@ def compact_controller(solution, bits=None) -> CompactController:
         >>> [s.state for s in steps], steps[1].D.shape
         ([(), ('E[X_1]', 'Y~_{2,1}')], (2, 2))
     """
-    st = _strategy_of(solution, bits)
+    st = _strategy_of(solution, bits, "compact_controller")
     problem, info = st.problem, st.info
     g = _controller_state_space(st.rec, problem.state_dim, sum(problem.obs_dims))
     A, B, C = _innovation_form(g, problem.state_dim)
