@@ -272,6 +272,26 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound
 
 
+def _label_phases(monkeypatch):
+    """bounded_search's phases, each wrapped to write its name in the returned one-item list
+    while it runs (the spies of a test read which phase they were called from)."""
+    from jcco_jax.search.bounded import engine
+    running, real = [None], engine.run_phases
+
+    def labelled(ph):
+        def run(ctx, clock):
+            running[0] = ph.name
+            try:
+                return ph.run(ctx, clock)
+            finally:
+                running[0] = None
+        return ph._replace(run=run)
+
+    phases = [labelled(ph) for ph in bphases.PHASES]
+    monkeypatch.setattr(engine, "run_phases", lambda ctx, clock, phases=phases: real(ctx, clock, phases))
+    return running
+
+
 def _own_time_costs(p, info, f, const):
     """{frozenset of own-time options: J} for every own-time schedule, from the
     decomposition's tables and the structure's slots (not the search's variables)."""
@@ -387,21 +407,212 @@ def test_small_problems_and_the_relaxations_iteration_keep_the_proofs(kw, rng, m
     the search proves the decomposition's optimum.  The window dual's first iteration is the
     own-time relaxation's searches (docs/bounded.md): with one iteration the dual's bound is
     the relaxation's exactly, at most L at the own-time split (enumerated from the tables)
-    and within the stages' tolerances of it (a term 1 % high fails)."""
+    and within the stages' tolerances of it (a term 1 % high fails).  That part runs at a
+    price (0.1) where the own-time relaxation leaves a gap on all six problems, so the dual
+    runs on every case (asserted; at 0.02 the relaxation closes three of them and no dual
+    runs there), and that iteration solves no stage search of its own (a dual that re-solves
+    the relaxation's stages fails)."""
     _force_small(monkeypatch)
     p = _case(rng, kw, 0.02)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     r, st = bounded_search(p, info=info, time_limit=None, progress=False)
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    p = p._replace(alpha=tuple(0.1 for _ in p.alpha))
+    info = jcco_jax.compile_structure(p)            # the options' prices change
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
     f, const = _exact_tables(p, info), _const(p, info)
     price = np.asarray(info.layout.option_cost)
     own = _enumerated(info, f, const, {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
+    assert own < opt - 1e-9 * abs(opt)              # a gap the relaxation leaves: the dual runs
+    real_solver, dual_solves = bdual.stage_solver, []
+
+    def counting_solver(*a, **k):                   # the dual's (and the dual tree's) stage searches
+        solve = real_solver(*a, **k)
+
+        def counted(*b, **kw):
+            dual_solves.append(bphases_running[0])
+            return solve(*b, **kw)
+        return counted
+
+    bphases_running = _label_phases(monkeypatch)
+    monkeypatch.setattr(bdual, "stage_solver", counting_solver)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=1))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
     assert own - 1e-9 * abs(opt) <= st.relaxation_bound <= own + 1e-12 * abs(opt)
-    if st.dual_iterations:
-        assert st.dual_iterations == 1 and st.window_bound == st.relaxation_bound, (st.window_bound, own)
+    assert st.dual_iterations == 1, st
+    assert "window dual" not in dual_solves         # its one iteration taken whole from the relaxation
+    assert st.window_bound == st.relaxation_bound, (st.window_bound, st.relaxation_bound, own)
+
+
+def _covers(reduced, it):
+    """Whether (h, sigma) lies between the base and base + var that ``reduced`` gives stage h."""
+    h, sg = it
+    if not reduced or h not in reduced:
+        return False
+    base, var = reduced[h]
+    return sg & base == base and not sg & ~(base | var)
+
+
+def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch):
+    """docs/bounded.md, "Stage values of one-stage searches": the own-time relaxation's, the
+    window dual's and the dual tree's one-stage searches compute their stage values from
+    reduced problems (Sigma_h conditioned on the search's base once, restricted to the
+    state, the free columns and the variable slots' components).  Spied in one search with
+    the small problems forced on at this size (single controller, delay 4, H = 8, two dual
+    iterations so that each of the three phases computes values of its own): each of the
+    three computes values through a reduced record with its base; no value that the call's
+    (base, var) covers is computed by the one-pass program; and every value the reduced
+    path computed equals the one-pass program's (a fresh oracle with the small problems off,
+    1e-12 of the largest value).  At the default thresholds the same search computes none
+    through them (Z_h has 9 components here, below 2 x REDUCED_MIN)."""
+    from jcco_jax.search import stage as stage_mod
+    _force_small(monkeypatch)
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    running = _label_phases(monkeypatch)
+    Oracle = stage_mod.StageOracle
+    real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
+    active, one_pass, reduced_vals, oracles = [None], [], {}, []
+
+    def ensure(self, items, deadline=None, strict=True, reduced=None):
+        if self not in oracles:
+            oracles.append(self)
+        active[0] = reduced
+        try:
+            return real_ensure(self, items, deadline, strict, reduced)
+        finally:
+            active[0] = None
+
+    def run(self, part, size):
+        one_pass.extend((running[0], it, _covers(active[0], it)) for it in part)
+        return real_run(self, part, size)
+
+    def reduced_run(self, owner, r):
+        inner = real_reduced_run(self, owner, r)
+
+        def spied(part, size):
+            vals = inner(part, size)
+            for it, v in zip(part, vals):
+                reduced_vals[it] = (running[0], owner[it].full, owner[it].base, float(v))
+            return vals
+        return spied
+
+    monkeypatch.setattr(Oracle, "ensure", ensure)
+    monkeypatch.setattr(Oracle, "_run", run)
+    monkeypatch.setattr(Oracle, "_reduced_run", reduced_run)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert st.dual_iterations == 2 and st.dual_tree_nodes > 0, st
+    for phase in ("relaxation", "window dual", "dual tree"):
+        based = [it for it, (ph, full, base, _) in reduced_vals.items() if ph == phase and not full]
+        assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
+    assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]
+    # the values against the one-pass program
+    oracle, = oracles
+    ref = stage_mod.StageOracle(oracle.data, oracle.m)
+    ref.small = False
+    items = sorted(reduced_vals)
+    real_ensure(ref, items)
+    want = np.array([ref.cache[it] for it in items])
+    got = np.array([reduced_vals[it][3] for it in items])
+    assert np.array_equal(got, [oracle.cache[it] for it in items])          # what the searches read
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+    # at the default thresholds nothing here is small enough to gain
+    monkeypatch.setattr(stage_mod, "REDUCED_MIN", 64)
+    monkeypatch.setattr(stage_mod, "REDUCED_SHARE", 0.5)
+    reduced_vals.clear()
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
+    assert r.proven_optimal and not reduced_vals and oracle.data.Sigma.shape[-1] < 2 * stage_mod.REDUCED_MIN
+
+
+class _FakeTime:
+    """A fake ``time`` whose ``perf_counter`` moves by a microsecond a read (every deadline of
+    the search is a number of reads away); the rest of ``time`` as it is."""
+
+    TICK = 1e-6
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def perf_counter(self):
+        self.now += self.TICK
+        return self.now
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+@pytest.mark.parametrize("case", ["sc-d4-H8", "tb3"])
+def test_relaxation_stopped_by_its_deadline_leaves_the_dual_a_proof(case, monkeypatch):
+    """The own-time relaxation stopped by its deadline (a fake clock: its deadline k reads of
+    the clock after it starts, for k from 0 to past what it needs, the rest of the search
+    unlimited), its open searches' bounds become the window dual's first iteration: every
+    bound the search reports (the relaxation's, the dual's, the dual tree's, the answer's)
+    stays at most the decomposition's optimum, the dual runs wherever the relaxation was
+    stopped, with one iteration the dual's bound is the stopped relaxation's value, and the
+    certificate rule holds (proven exactly where the printed bound meets the printed cost
+    within GAP_RTOL, and then the cost is the optimum), both run to proof and stopped early
+    (one dual iteration, one dual-tree node, the tree search's deadline at once)."""
+    from jcco_jax import certificate as cert
+    from jcco_jax.search import perspective, stage as stage_mod
+    from jcco_jax.search.bounded import clock as bclock, engine
+    if case == "tb3":
+        p = _case(np.random.default_rng(3), dict(structure="turn_based", n=3, H=5, dx=2), 0.1)
+    else:
+        p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    tol = 1e-12 * abs(opt)
+    bounded_search(p, info=info, time_limit=None, progress=False)        # compiled before the clock is faked
+    fake = _FakeTime()
+    for mod in (bclock, stage_mod, lag, perspective):
+        monkeypatch.setattr(mod, "time", fake)
+    real_run_phases, reads, relax = engine.run_phases, {}, []
+
+    def with_reads(ph):                             # the phase's deadline reads[name] reads away
+        def run(ctx, clock):
+            if ph.name not in reads:
+                return ph.run(ctx, clock)
+            t0 = fake.now
+            f = ph.run(ctx, clock._replace(deadline=fake.now + (reads[ph.name] + 0.5) * fake.TICK))
+            if ph.name == "relaxation":
+                relax.append((f, round((fake.now - t0) / fake.TICK)))
+            return f
+        return ph._replace(run=run)
+
+    phases = [with_reads(ph) for ph in bphases.PHASES]
+    monkeypatch.setattr(engine, "run_phases", lambda ctx, clock, phases=phases: real_run_phases(ctx, clock, phases))
+    reads["relaxation"] = 10 ** 9                   # unlimited: how many reads the relaxation makes
+    r, st = bounded_search(p, info=info, time_limit=1e6, progress=False)
+    (free, need), = relax
+    assert free.detail.open_stages == 0 and r.proven_optimal
+    stopped = 0
+    for k in sorted(set(range(need + 3)) | {21, 55}):
+        for early in (False, True):
+            reads.clear()
+            reads["relaxation"] = k
+            if early:
+                reads["tree search"] = 0
+            settings = Settings(dual_iterations=1, dual_tree_nodes=1) if early else Settings()
+            relax.clear()
+            r, st = bounded_search(p, info=info, time_limit=1e6, progress=False, settings=settings)
+            (f, _), = relax
+            stopped += f.detail.open_stages > 0
+            for b in (r.lower_bound, st.relaxation_bound, st.window_bound, st.dual_tree_bound, f.detail.bound):
+                assert b <= opt + tol, (k, b, opt)
+            if f.detail.open_stages:                # stopped before its proof: the dual runs from it
+                assert st.dual_iterations > 0, (k, st)
+                if early:
+                    assert st.window_bound == f.detail.bound, (k, st.window_bound, f.detail)
+            assert r.best_total >= opt - tol and r.lower_bound <= r.best_total
+            assert r.proven_optimal == cert.proven(r.lower_bound, r.best_total), (k, r.lower_bound, r.best_total)
+            if r.proven_optimal:
+                assert abs(r.best_total - opt) <= cert.GAP_RTOL * abs(opt), (k, r.best_total, opt)
+            else:
+                assert early, (k, r.lower_bound, r.best_total, opt)
+    assert stopped >= 8, stopped                    # most of the deadlines stopped the relaxation
 
 
 def test_dual_tree_runs_and_raises_the_bound(rng, monkeypatch):
