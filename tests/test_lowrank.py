@@ -13,6 +13,7 @@ import pytest
 
 import jcco_jax
 from jcco_jax.core.team import max_slots
+from jcco_jax.experiment import controller_mask
 from jcco_jax.search import lowrank
 import jcco_jax.search.bounded.setup as setup_mod
 from jcco_jax.search.bounded import bounded_search
@@ -31,16 +32,20 @@ def _block_diag(blocks):
 
 
 def structured_problem(rng, n=4, H=2, dx=2, dys=None, dus=None, corr=0.0, structure="one_step_delay",
-                       alpha=0.05, scale=1.0, noise_free=False, coupled_q2=False):
+                       alpha=0.05, scale=1.0, noise_free=False, coupled_q2=False, sigma0=1.0, cheap=1.0):
     """A random problem with the structure: Q2 block-diagonal by agent (blocks of 2 controls
     are full), observation noises independent across components unless ``corr`` (the
-    correlation within an agent's block); ``scale`` multiplies every cost matrix."""
+    correlation within an agent's block); ``scale`` multiplies every cost matrix, ``cheap``
+    Q2 alone (cheap control: Lambda ill-conditioned), ``sigma0`` the process noise; under
+    turn_based B is zero outside each time's controller."""
     dys = dys or [1] * n
     dus = dus or [1] * n
     dy, du = sum(dys), sum(dus)
     M = rng.normal(size=(dx, dx))
     A = np.stack([M * 0.9 / max(np.max(np.abs(np.linalg.eigvals(M))), 1e-9)] * H)
     B = rng.normal(size=(H, dx, du))
+    if structure == "turn_based":
+        B = B * np.repeat(controller_mask("turn_based", n, H), dus, axis=1)[:, None, :]
     E = rng.normal(size=(H, dy, dx))
 
     def psd(d, eps):
@@ -61,8 +66,9 @@ def structured_problem(rng, n=4, H=2, dx=2, dys=None, dus=None, corr=0.0, struct
     if coupled_q2:
         Q2[:, 0, 1] = Q2[:, 1, 0] = 0.1
     return jcco_jax.make_problem(
-        A=A, B=B, E=E, Sigma_1=psd(dx, 0.5), Sigma_0=np.stack([psd(dx, 0.2) for _ in range(H)]), Sigma_obs=So,
-        Q1=scale * np.stack([psd(dx, 0.5) for _ in range(H + 1)]), Q2=scale * Q2, obs_dims=dys, control_dims=dus,
+        A=A, B=B, E=E, Sigma_1=psd(dx, 0.5), Sigma_0=sigma0 * np.stack([psd(dx, 0.2) for _ in range(H)]),
+        Sigma_obs=So, Q1=scale * np.stack([psd(dx, 0.5) for _ in range(H + 1)]), Q2=scale * cheap * Q2,
+        obs_dims=dys, control_dims=dus,
         baseline={"structure": structure}, alpha=[alpha * scale * (1 + i % 3) for i in range(n)], name="structured")
 
 
@@ -116,8 +122,10 @@ def _enumerated(f, rows):
 
 STRUCTURED = [dict(n=4, H=2, dx=2),
               dict(n=3, H=2, dx=2, dys=[2, 1, 1], dus=[1, 2, 1]),           # blocks: 2 controls, 2 components
-              dict(n=3, H=2, dx=3, dys=[1, 2, 1], dus=[2, 1, 1], corr=0.2)]   # correlated: D~ gives up a margin
-STRUCTURED_IDS = ["scalar", "blocks", "correlated"]
+              dict(n=3, H=2, dx=3, dys=[1, 2, 1], dus=[2, 1, 1], corr=0.2),   # correlated: D~ gives up a margin
+              dict(n=4, H=3, dx=2, structure="turn_based", sigma0=1e-4),     # own entries 1, 2, 3: padded groups
+              dict(n=4, H=2, dx=2, cheap=1e-3)]                                 # cheap control: Lambda less well conditioned
+STRUCTURED_IDS = ["scalar", "blocks", "correlated", "turn_based", "cheap_control"]
 
 
 @pytest.mark.parametrize("kw", STRUCTURED, ids=STRUCTURED_IDS)
@@ -142,8 +150,9 @@ def test_structured_bound_is_below_the_enumeration_and_equals_the_dense_one(kw, 
     assert np.all(got <= best + 1e-9 * scale), np.max((got - best) / scale)
     if kw.get("corr"):
         assert margin > 1e-3                                   # the case exercises the margin
-        assert np.all(got <= dense + 1e-7 * scale)
         assert np.any(got < dense - 1e-6 * scale)
+    if margin > lowrank.EXACT_MARGIN:                          # a weaker problem: at most the dense bound
+        assert np.all(got <= dense + 1e-7 * scale)
     else:
         assert margin <= lowrank.EXACT_MARGIN
         np.testing.assert_allclose(got, dense, rtol=1e-7)
@@ -219,6 +228,13 @@ def test_problems_without_the_structure_get_the_dense_oracle(what, rng):
     else:
         kw[what] = True
     _, _, lr = _lowrank(structured_problem(rng, **kw))
+    assert lr is None
+
+
+def test_ill_conditioned_lambda_gets_the_dense_oracle(rng):
+    """Q2 times 1e-9 (cheap control): Lambda~'s condition number passes COND_MAX, where the
+    Woodbury inverse would lose enough to make a bound false; no structured form."""
+    _, _, lr = _lowrank(structured_problem(rng, n=4, H=2, dx=2, cheap=1e-9))
     assert lr is None
 
 

@@ -37,7 +37,8 @@ import numpy as np
 from .._numerics import psd_solve
 from ..types import Arr, Float, Int
 
-__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "iteration_work", "exact", "EXACT_MARGIN"]
+__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "iteration_work", "exact", "EXACT_MARGIN",
+           "BOUND_MARGIN", "COND_MAX"]
 
 _TINY = float(np.finfo(np.float64).tiny)
 #: An observation component is "noisy enough" for the structured form where its variance
@@ -45,6 +46,11 @@ _TINY = float(np.finfo(np.float64).tiny)
 NOISE_MIN = 1e-9
 #: Lambda_h - Q2_h must have rank <= d_x within this share of Lambda_h's largest entry.
 RESIDUAL_MAX = 1e-10
+#: Lambda~'s condition number at most this (estimated from above: Q2~'s largest row sum plus
+#: ||U||^2, over Q2~'s least block eigenvalue): the Woodbury inverse loses about eps times
+#: it, and that error enters the certificate's M^{-1} term (at 4e9 a bound passed the
+#: enumerated minimum by 5e-8; at 1e7 by 1e-10).
+COND_MAX = 1e6
 
 
 class LowRankData(NamedTuple):
@@ -80,10 +86,14 @@ class LowRankData(NamedTuple):
 
 #: Where every stage's margin is at most this, the structured stage values are the stage
 #: values (:func:`exact`): a stage cost of the structured problem is below the true one by at
-#: most this share (tr(M' Lambda M (Sigma - Sigma~)) <= margin tr(M' Lambda M D)), a tenth
-#: of the certificate's GAP_RTOL.  The margins of independent noises are rounding: about
-#: 3e-13 at n = 60, 8e-13 at n = 300.
-EXACT_MARGIN = 1e-10
+#: most about 4 x this share (Sigma - Sigma~ <= 2 diag(off) by Gershgorin, and the same for
+#: Lambda), a tenth of the certificate's GAP_RTOL.  The margins of independent noises are
+#: rounding: about 3e-13 at n = 60, 8e-13 at n = 300.
+EXACT_MARGIN = 2.5e-11
+#: The structured bound replaces the dense one only where every margin is at most this
+#: (with correlated noises it is weaker: 0.35-1.2 % of the optimum below the dense bound at
+#: margins 0.13-0.16), unless the dense bound is too costly to run at all.
+BOUND_MARGIN = 1e-3
 
 
 def exact(lr: Optional["LowRankData"]) -> bool:
@@ -174,6 +184,11 @@ def _lambda_factor(Lam: np.ndarray, Q2: np.ndarray, B: np.ndarray, idx, on):
             return None
         Qi[np.ix_(blk, blk)] = np.linalg.inv(sub)
     qi_val = np.where(on, Qi[rows, idx], 0.0)
+    low = min(float(np.linalg.eigvalsh(0.5 * (Qt[np.ix_(b, b)] + Qt[np.ix_(b, b)].T))[0])
+              for b in {tuple(idx[i][on[i]]) for i in range(du)})
+    high = float(np.max(np.abs(Qt).sum(axis=1))) + float(np.linalg.norm(U, 2)) ** 2
+    if not high <= COND_MAX * low:
+        return None
     V = Qi @ U
     CL = np.linalg.inv(np.eye(dx) + U.T @ V)
     margin = float(np.max(np.abs(E).sum(axis=1) / np.diagonal(Q2), initial=0.0))
@@ -215,6 +230,12 @@ def lowrank_data(Sigma, Lam, fr, fc, fon, Q2, B, control_dims: Sequence[int]) ->
         if sig is None or lam is None or grp is None:
             return None
         parts.append({**sig, **lam, **grp, "margin": max(sig["margin"], lam["margin"])})
+    bq = max(pt["grp"].shape[1] for pt in parts)            # stages' own-entry counts differ
+    nq = fr.shape[1]
+    for pt in parts:
+        pad = bq - pt["grp"].shape[1]
+        pt["grp"] = np.pad(pt["grp"], ((0, 0), (0, pad)), constant_values=nq)
+        pt["grp_on"] = np.pad(pt["grp_on"], ((0, 0), (0, pad)))
     fields = {k: np.stack([pt[k] for pt in parts]) for k in LowRankData._fields if k != "q_idx"}
     fields["q_idx"] = np.broadcast_to(idx, (H,) + idx.shape)
     return LowRankData(**{k: jnp.asarray(x) for k, x in fields.items()})

@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 from typing import List, NamedTuple, Optional, Sequence
 
+import numpy as np
+
 from ... import certificate as cert
 from ...core.team import max_slots
 from ...prepared import prepared
@@ -103,14 +105,19 @@ def _structured_work(data: StageData, info: InfoStructure) -> float:
 
 def structured_data(data: StageData, info: InfoStructure, problem):
     """The perspective data with the stages' structured form (:mod:`..lowrank`) where every
-    stage has it and its operators do less than the dense work; else None."""
-    from ..lowrank import lowrank_data
+    stage has it, its operators do less than the dense work, and it is as strong as the
+    dense form (every margin <= BOUND_MARGIN) or the dense form is too costly to run
+    (PERSPECTIVE_MAX_WORK); else None."""
+    from ..lowrank import BOUND_MARGIN, lowrank_data
     from ..perspective import perspective_data
-    if problem is None or not _structured_work(data, info) < _dense_work(data):
+    dense = _dense_work(data)
+    if problem is None or not _structured_work(data, info) < dense:
         return None
     lr = lowrank_data(data.Sigma, data.Lam, data.fr, data.fc, data.fon, problem.params.Q2, problem.params.B,
                       info.control_dims)
-    return None if lr is None else perspective_data(data, lr)
+    if lr is None or (float(np.max(np.asarray(lr.margin))) > BOUND_MARGIN and dense <= PERSPECTIVE_MAX_WORK):
+        return None
+    return perspective_data(data, lr)
 
 
 def _structured_values(structured):
