@@ -42,13 +42,12 @@ def stage_rate(p, info, params, layout, bits):
     how many stages that search runs per schedule."""
     import jax.numpy as jnp
     from jcco_jax._numerics import RTOL
-    from jcco_jax.filter import cib_filter, stage_arrays
     from jcco_jax.core.digits import radix_tables
-    from jcco_jax.search.exhaustive import _cost_step, _prefix_plan, _stage_xs, _with_mask
+    from jcco_jax.core.filter import cib_filter, stage_arrays
+    from jcco_jax.search.exhaustive import _cost_step, _prefix_plan, _stage_xs
     from jcco_jax.structure import schedule_mask
 
-    key = tuple(tuple(int(x) for x in a) for a in radix_tables(info))
-    plan = _prefix_plan(info, key)
+    plan = _prefix_plan(info, radix_tables(info))
     h = info.horizon - 1 if plan is None else plan[0] + 1
     xs = _stage_xs(params, layout)
     n_m = layout.may_measure.shape[-1]
@@ -56,8 +55,8 @@ def stage_rate(p, info, params, layout, bits):
     bits = jnp.asarray(bits)
     masks = jax.vmap(lambda b: schedule_mask(layout, b)[h])(bits)
     Sig = jax.vmap(lambda b: cib_filter(stages, layout, schedule_mask(layout, b)).Sigma[h])(bits)
-    x = tuple(a[h] for a in xs)
-    f = jax.jit(jax.vmap(lambda S, m: _cost_step(S, _with_mask(x, m), n_m, RTOL)))
+    x = jax.tree.map(lambda a: a[h], xs)
+    f = jax.jit(jax.vmap(lambda S, m: _cost_step(S, (x, m), n_m, RTOL)))
     f(Sig, masks)[1].block_until_ready()
     reps, t = 0, time.perf_counter()
     while time.perf_counter() - t < 2.0:

@@ -7,7 +7,7 @@ one-step delay n = 10, d_x = 4 (target < 10 s); single controller n = 4, delay 4
 states, < 30 s); turn-based n = 5 (period 5, 2^15 window states per phase, < 30 s).
 """
 
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -53,7 +53,11 @@ def turn(n=5, dx=2, seed=0):
 CASES = {"one_step": (one_step, 10.0), "single": (single, 30.0), "turn": (turn, 30.0)}
 
 if __name__ == "__main__":
-    names = sys.argv[1:] or list(CASES)
+    ap = argparse.ArgumentParser(description="Scale of jcco stationary (first call included).")
+    ap.add_argument("cases", nargs="*", metavar="CASE", help=f"cases to run, of {', '.join(CASES)} (default: all)")
+    names = ap.parse_args().cases or list(CASES)
+    if set(names) - set(CASES):
+        ap.error(f"unknown case {sorted(set(names) - set(CASES))[0]!r}: choose from {', '.join(CASES)}")
     t0 = time.perf_counter()
     from jcco_jax.stationary import solve_stationary  # noqa: E402  (import counted separately)
     print(f"import {time.perf_counter() - t0:.2f} s")
