@@ -214,6 +214,46 @@ def test_jcco_counts_from_the_start_of_main(clock, capsys, monkeypatch, tmp_path
     capsys.readouterr()
 
 
+def test_jcco_frontier_counts_from_the_start_of_main(clock, capsys, monkeypatch, tmp_path):
+    """``jcco frontier --time-limit 10`` as ``jcco solve``: JAX's import (1 s of the clock)
+    and the file's loading (1.5 s) count, and the exit's 0.25 s is kept; with --json also
+    10 us per bit of the points and pieces the answer may hold (at most JSON_ENTRIES)."""
+    from jcco_jax import cli, problem
+    from jcco_jax.cli import commands, frontier as cli_frontier
+    from jcco_jax.prepared import prepare
+    from jcco_jax.search import frontier as engine
+    from jcco_jax.search.frontier.preamble import max_elements
+    p = _problem()
+    path = _write(tmp_path, p, "a.json")
+    real_load, real_cache, real_frontier, limits = problem.load_problem, cli._compilation_cache, engine.frontier, []
+
+    def slow_load(path):
+        clock.now += 1.5
+        return real_load(path)
+
+    def slow_cache():
+        clock.now += 1.0
+        real_cache()
+
+    def recording(*a, **k):
+        limits.append(k["time_limit"])
+        return real_frontier(*a, **k)
+
+    monkeypatch.setattr(problem, "load_problem", slow_load)
+    monkeypatch.setattr(cli, "_compilation_cache", slow_cache)
+    monkeypatch.setattr(engine, "frontier", recording)
+    info = prepare(p).info
+    bits = min(cli_frontier.JSON_ENTRIES, 2 * (max_elements(info) + 1)) * info.n_options
+    assert main(["frontier", path, "--time-limit", "10", "--no-progress"]) == 0
+    assert limits[-1] == pytest.approx(10 - 2.5 - commands.EXIT_SECONDS, abs=1e-3)
+    assert main(["frontier", path, "--time-limit", "10", "--json", "--no-progress"]) == 0
+    assert limits[-1] == pytest.approx(10 - 2.5 - commands.EXIT_SECONDS - commands.JSON_SECONDS_PER_TERM * bits,
+                                       abs=1e-3)
+    assert main(["frontier", path, "--method", "bounded", "--no-progress"]) == 0      # the default limit, 60 s
+    assert limits[-1] == pytest.approx(60 - 2.5 - commands.EXIT_SECONDS, abs=1e-3)
+    capsys.readouterr()
+
+
 def _tty(monkeypatch):
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
 

@@ -17,7 +17,7 @@ import time
 from .translate import to_flags
 
 __all__ = ["UsageError", "parse_alpha", "with_alpha", "require_matplotlib", "run_solve", "run_check",
-           "run_relax", "run_experiment", "now", "solve_seconds", "answer_seconds", "EXIT_SECONDS",
+           "run_relax", "run_experiment", "now", "seconds_left", "solve_seconds", "answer_seconds", "EXIT_SECONDS",
            "JSON_SECONDS_PER_TERM"]
 
 #: seconds ``jcco solve`` keeps at the end of its time limit for the report, Python's start
@@ -107,13 +107,20 @@ def answer_seconds(info, args) -> float:
     return EXIT_SECONDS + (JSON_SECONDS_PER_TERM * terms if json_out else 0.0)
 
 
-def solve_seconds(args, started: float, info) -> float:
-    """The library's time limit for one file: ``--time-limit`` (default the bounded search's,
-    60 s) counted from ``started`` (the command's start for the first file, the file's own
-    start for the next), less what follows the solve (:func:`answer_seconds`); 0 at least."""
+def seconds_left(time_limit, started: float, keep: float) -> float:
+    """The library's time limit for a command's call: ``time_limit`` (default the bounded
+    search's, 60 s) counted from ``started`` (the command's start), less ``keep``, the
+    seconds kept for what follows the call (the output and the exit); 0 at least."""
     from ..search.bounded import DEFAULT_TIME_LIMIT
-    limit = DEFAULT_TIME_LIMIT if args.time_limit is None else args.time_limit
-    return max(0.0, limit - (now() - started) - answer_seconds(info, args))
+    limit = DEFAULT_TIME_LIMIT if time_limit is None else time_limit
+    return max(0.0, limit - (now() - started) - keep)
+
+
+def solve_seconds(args, started: float, info) -> float:
+    """The library's time limit for one file: ``--time-limit`` counted from ``started`` (the
+    command's start for the first file, the file's own start for the next), less what
+    follows the solve (:func:`answer_seconds`)."""
+    return seconds_left(args.time_limit, started, answer_seconds(info, args))
 
 
 def _solve_file(path, args, alpha, started: float):

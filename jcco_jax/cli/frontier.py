@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import sys
 
-from .commands import UsageError
+from .commands import EXIT_SECONDS, JSON_SECONDS_PER_TERM, UsageError, now, seconds_left
 from .parser import METHODS
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "run", "frontier_seconds", "JSON_ENTRIES"]
+
+#: the Pareto points and envelope pieces the JSON answer's reserve counts at most (each
+#: k bits and its shares: 5.7 us a bit measured, JSON_SECONDS_PER_TERM kept)
+JSON_ENTRIES = 200
 
 
 def add_parser(subparsers):
@@ -29,9 +33,21 @@ def add_parser(subparsers):
                         "(small problems); bounded: Lagrangian prices on the bounded search, certified bounds; "
                         "auto (default): the decomposition where it fits, else bounded")
     s.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="bounded method: seconds shared by all its searches (default 60)")
+                   help="bounded method: answer within this many seconds of the command's start (default 60)")
     s.add_argument("--no-progress", action="store_true", help="never show a progress bar")
     return s
+
+
+def frontier_seconds(args, started: float, info) -> float:
+    """The library's time limit: ``--time-limit`` counted from ``started`` (the command's
+    start), less the exit's :data:`~.commands.EXIT_SECONDS` and, with ``--json`` or ``-o``,
+    :data:`~.commands.JSON_SECONDS_PER_TERM` per bit of at most :data:`JSON_ENTRIES` points
+    and pieces (docs/cli.md, "Time limits")."""
+    from ..search.frontier.preamble import max_elements
+    entries = min(JSON_ENTRIES, 2 * (max_elements(info) + 1))
+    json_out = args.json or args.output
+    return seconds_left(args.time_limit, started, EXIT_SECONDS + (
+        JSON_SECONDS_PER_TERM * entries * info.n_options if json_out else 0.0))
 
 
 def run(args) -> int:
@@ -40,19 +56,23 @@ def run(args) -> int:
     from ..problem import load_problem
     from ..search.frontier import frontier
 
+    started = getattr(args, "started", None)
+    started = now() if started is None else started
     if args.time_limit is not None and not args.time_limit > 0:
         raise UsageError("--time-limit: must be > 0 seconds")
     problem = load_problem(args.problem)
     c = prepare(problem)
     info = c.info
-    fr = frontier(c, method=args.method, time_limit=args.time_limit, progress=False if args.no_progress else None)
+    fr = frontier(c, method=args.method, time_limit=frontier_seconds(args, started, info),
+                  progress=False if args.no_progress else None)
     text = None
     if args.json or args.output:
         text = dumps(frontier_json(info, fr, problem.name))
         if args.output:
             write_atomic(args.output, text)
-    if args.plot:
+    sys.stdout.write(text if args.json else frontier_report(info, fr, problem.name) + "\n")
+    sys.stdout.flush()
+    if args.plot:                                   # after the answer, outside the limit (as jcco solve)
         from ..figures import plot_frontier
         plot_frontier(fr, args.plot, problem.name)
-    sys.stdout.write(text if args.json else frontier_report(info, fr, problem.name) + "\n")
     return 0
