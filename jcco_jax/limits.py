@@ -11,19 +11,24 @@ as its flags.  The memory budget is 75% of the memory the operating system repor
 
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
 import jax
+import numpy as np
 
 from .errors import ProblemError
 from .memory import fmt_bytes, memory_budget, require_memory
+from .programs import register_cache
 from .prepared import require_structure_fits, structure_sizes
 from .schedule import schedule_count
 from .core.team import max_slots
 from .structure import InfoStructure
 
 __all__ = ["Estimate", "memory_budget", "structure_sizes", "require_structure_fits", "decomposition_estimate",
-           "exhaustive_estimate", "require_decomposition", "require_exhaustive", "require_memory", "fmt_bytes"]
+           "exhaustive_estimate", "require_decomposition", "require_exhaustive", "require_memory", "fmt_bytes",
+           "speed_factor", "decomposition_in_time", "decomposition_in_runs", "note_decomposition", "AUTO_LIMIT_SHARE",
+           "SPEED_CAP", "SPEED_REFERENCE_SECONDS", "RUNS_FROM_SECONDS"]
 
 #: exhaustive search: at most this many schedules (an int64 schedule number must hold them)
 MAX_EXHAUSTIVE = 2 ** 62
@@ -31,12 +36,30 @@ MAX_EXHAUSTIVE = 2 ** 62
 MAX_EXHAUSTIVE_SECONDS = 86400.0
 
 
+#: ``auto`` under a time limit runs the decomposition only where its estimated time on this
+#: machine now (:func:`decomposition_in_time`) is at most this share of the time left
+AUTO_LIMIT_SHARE = 0.5
+#: the slowest :func:`speed_factor` believed (past it the machine is called this slow)
+SPEED_CAP = 8.0
+#: :func:`speed_factor`'s work took this long on the 2-core x86_64 CPU of docs/performance.md
+#: (the least of 40 runs, 2026-12-24; the median 15.5 ms, other jobs running)
+SPEED_REFERENCE_SECONDS = 9.0e-3
+#: a time-limited decomposition whose estimate is at least this long runs its stage tables
+#: in several runs of times, the deadline checked between them (:func:`decomposition_in_runs`)
+RUNS_FROM_SECONDS = 0.5
+
+_COMPILED: set = set()          # the shapes whose decomposition this process compiled
+register_cache(_COMPILED.clear)     # forgotten with JAX's caches (jcco_jax.programs)
+
+
 class Estimate(NamedTuple):
-    """bytes and seconds (estimates) and whether the bytes fit :func:`memory_budget`."""
+    """bytes and seconds (estimates) and whether the bytes fit :func:`memory_budget`;
+    compile_seconds: what compiling its programs adds on a first run (no persistent cache)."""
 
     bytes: float
     seconds: float
     fits: bool
+    compile_seconds: float = 0.0
 
 
 def _fmt_seconds(s: float) -> str:
@@ -53,7 +76,10 @@ def decomposition_estimate(info: InfoStructure) -> Estimate:
     """The decomposition's tables: H x 2^m stage problems; the subset-lattice build holds
     about 3 x 2^b covariances of size (r + (m - b) d)^2 at level b, and the dynamic program
     three (H, 2^m) tables.  Time: 1e-8 s x H x 2^m x r^2 (the rate calibrated by
-    bench/bench_scaling.py)."""
+    bench/bench_scaling.py).  Compilation: 1 s + 0.5 s per element of its unrolled loops,
+    the larger of m d (the lattice's conditioning) and the most free gain entries at one time
+    (the stage problem's elimination); measured 1.1-1.7 s at 2, 1.5 s at 4, 4.2-5.1 s at 10,
+    13.3 s at 30 (2026-12-24, the 2-core x86_64 CPU, jax 0.10.2, no persistent cache)."""
     m = max_slots(info)
     d = max(info.obs_dims)
     r = info.state_dim + m * d
@@ -61,7 +87,50 @@ def decomposition_estimate(info: InfoStructure) -> Estimate:
     dp = 3 * 8 * info.horizon * 2.0 ** m
     nbytes = build + dp
     seconds = 1e-8 * info.horizon * 2.0 ** m * r ** 2
-    return Estimate(nbytes, seconds, nbytes <= memory_budget())
+    free = np.asarray(info.layout.free_on)[1:].sum(axis=-1)
+    unrolled = max(m * d, int(free.max()) if free.size else 0)
+    return Estimate(nbytes, seconds, nbytes <= memory_budget(), 1.0 + 0.5 * unrolled)
+
+
+def speed_factor() -> float:
+    """How many times slower than :data:`SPEED_REFERENCE_SECONDS` this machine runs a fixed
+    piece of work now (small NumPy products in a Python loop: 9 ms), between 1 and
+    :data:`SPEED_CAP`: the other jobs' load, or a slower CPU."""
+    t = time.perf_counter()
+    a, acc = np.eye(8) * 0.5, {}
+    for i in range(6000):
+        a = np.tanh(a @ a + 0.01)
+        acc[i % 64] = acc.get(i % 64, 0.0) + float(a[0, 0])
+    return min(SPEED_CAP, max(1.0, (time.perf_counter() - t) / SPEED_REFERENCE_SECONDS))
+
+
+def decomposition_in_runs(info: InfoStructure) -> bool:
+    """Whether a time-limited decomposition runs its stage tables in several runs of times
+    (estimated at least :data:`RUNS_FROM_SECONDS`), so that it can stop between them."""
+    return decomposition_estimate(info).seconds >= RUNS_FROM_SECONDS
+
+
+def _shape(info: InfoStructure, runs: bool) -> tuple:
+    lay = info.layout
+    return (info.horizon, info.state_dim, info.n_Z, tuple(info.obs_dims), tuple(info.control_dims),
+            max_slots(info), np.shape(lay.free_on), runs)
+
+
+def note_decomposition(info: InfoStructure, runs: bool) -> None:
+    """Record that this process compiled the decomposition of ``info``'s shape (in runs of
+    times or not): :func:`decomposition_in_time` then counts no compilation for it."""
+    _COMPILED.add(_shape(info, runs))
+
+
+def decomposition_in_time(info: InfoStructure, seconds: float) -> bool:
+    """Whether the decomposition (its compilation unless this process compiled its shape,
+    then its run), estimated on this machine now (:func:`speed_factor`, measured only where
+    it could matter), takes at most :data:`AUTO_LIMIT_SHARE` of ``seconds``."""
+    est = decomposition_estimate(info)
+    compiled = _shape(info, decomposition_in_runs(info)) in _COMPILED
+    need = est.seconds + (0.0 if compiled else est.compile_seconds)
+    room = AUTO_LIMIT_SHARE * seconds
+    return need <= room and (need * SPEED_CAP <= room or need * speed_factor() <= room)
 
 
 def exhaustive_estimate(info: InfoStructure, prune: bool = False) -> Estimate:

@@ -45,11 +45,12 @@ METHODS = ("auto", "exhaustive", "decomposition", "bounded")
 def choose_method(info: InfoStructure, method: str = "auto", seconds: Optional[float] = None) -> str:
     """``auto``: the decomposition (exact whenever the paper's conditions hold) where its
     tables fit this machine's memory and its estimated time is short (at most
-    :data:`AUTO_DECOMPOSITION_SECONDS`, and at most ``seconds``, the time a caller's limit
-    leaves, where given), else the bounded search (exact where it proves optimality, else a
-    certified gap).  An explicit method that cannot finish is refused in one line
-    (:mod:`jcco_jax.limits`)."""
-    from .limits import decomposition_estimate, require_decomposition, require_exhaustive
+    :data:`AUTO_DECOMPOSITION_SECONDS`), and, under a time limit (``seconds``: the time it
+    leaves), where its compilation and run, estimated on this machine now, take at most half
+    of that (:func:`~jcco_jax.limits.decomposition_in_time`); else the bounded search (exact
+    where it proves optimality, else a certified gap).  An explicit method that cannot
+    finish is refused in one line (:mod:`jcco_jax.limits`)."""
+    from .limits import decomposition_estimate, decomposition_in_time, require_decomposition, require_exhaustive
     if method not in METHODS:
         raise ProblemError(f"method={method!r}: expected one of {', '.join(map(repr, METHODS))}")
     if method == "exhaustive":
@@ -59,8 +60,9 @@ def choose_method(info: InfoStructure, method: str = "auto", seconds: Optional[f
     if method != "auto":
         return method
     est = decomposition_estimate(info)
-    short = AUTO_DECOMPOSITION_SECONDS if seconds is None else min(AUTO_DECOMPOSITION_SECONDS, seconds)
-    return "decomposition" if est.fits and est.seconds <= short else "bounded"
+    if not est.fits or est.seconds > AUTO_DECOMPOSITION_SECONDS:
+        return "bounded"
+    return "decomposition" if seconds is None or decomposition_in_time(info, seconds) else "bounded"
 
 
 #: exhaustive answers with at most this many schedules have every cost re-costed by the decomposition
@@ -117,7 +119,10 @@ def solve(problem: Problem, *, method: str = "auto", prune: bool = False, keep_a
             preparation and the policy leave (:func:`warm_finish`, :func:`search_seconds`;
             docs/bounded.md, "The time limit is kept"), or stops at certified relative gap
             ``gap``.  The exact methods are not stopped; ``auto`` picks the decomposition
-            only where its estimated time fits what is left.
+            only where its estimated compilation and run on this machine now take at most
+            half of what is left (:func:`choose_method`), and where it would still end past
+            the limit, stops it between runs of its stage tables and answers by the bounded
+            search with the time left.
         recursion: give the policy in recursive form too.
         budget: at most this many shared elements in all.
         budget_per_step: at most K (or K_h, one per time) shared elements at each time.
@@ -163,44 +168,73 @@ class _Call(NamedTuple):
 
 
 def _answer(problem, call: _Call, start: float, limit: Optional[float], status: Status) -> Solution:
-    """The solve after its clock started: prepare, choose, warm the finish, search, finish."""
+    """The solve after its clock started: prepare, (under a limit, warm the finish,) choose,
+    search, finish."""
     if not isinstance(problem, Compiled):
         status.say("preparing: checking the conditions, compiling the structure")
     c = prepared(problem)
     budgeted = call.budget is not None or call.budget_per_step is not None
     if budgeted:
         _budget_arguments(call.keep_all, call.prune, call.budget_per_step)
-    chosen = _method(c, call.method, budgeted, call.budget_per_step, limit, start)
-    left = _search_limit(c, chosen, limit, start, call.policy, call.recursion, status)
+    # auto under a limit: the finish's reserve first, so that the choice counts it
+    finish = warm_finish(c, call.policy, call.recursion, status) if (
+        call.method == "auto" and not budgeted and limit is not None) else None
+    chosen = _method(c, call.method, budgeted, call.budget_per_step, limit, start, finish)
+    left = _search_limit(c, chosen, limit, start, call, status, finish)
     status.say(f"searching ({chosen})")
     if budgeted:
         search = _budgeted(c, call.budget, call.budget_per_step, call.method, call.prune, call.keep_all, left,
                            call.progress)
+    elif finish is not None and chosen == "decomposition":
+        search = _decomposition_in_time(c, call, limit, start, finish, status)
     else:
-        search = _search(c, chosen, call.prune, call.keep_all, call.progress, call.chunk_size, left, call.gap)
+        search = _search(c, chosen, call, left)
     status.watch().say("building the policy" if call.policy else "finishing")
     return _finish(c, search, call.policy, call.recursion)
 
 
-def _method(c: Compiled, method: str, budgeted: bool, budget_per_step, limit, start: float) -> str:
-    """The search that will run (``auto`` resolved; the time left, where limited, counts)."""
+def _method(c: Compiled, method: str, budgeted: bool, budget_per_step, limit, start: float,
+            finish: Optional[Finish]) -> str:
+    """The search that will run (``auto`` resolved; the time left, where limited, counts,
+    less the finish's reserve where it was warmed)."""
     if budgeted:
         from .search.frontier.preamble import frontier_method
         return frontier_method(c.info, method, "budget=" if budget_per_step is None else "budget_per_step=")
-    return choose_method(c.info, method, None if limit is None else max(0.0, limit - (now() - start)))
+    if limit is None:
+        return choose_method(c.info, method)
+    left = max(0.0, limit - (now() - start)) if finish is None else search_seconds(limit, start, finish)
+    return choose_method(c.info, method, left)
 
 
-def _search_limit(c: Compiled, chosen: str, limit, start: float, policy: bool, recursion: bool,
-                  status: Status) -> Optional[float]:
+def _search_limit(c: Compiled, chosen: str, limit, start: float, call: _Call, status: Status,
+                  finish: Optional[Finish] = None) -> Optional[float]:
     """The seconds the bounded search may take (None where another method runs: those are
     exact and not stopped): what the limit (default
     :data:`~jcco_jax.search.bounded.DEFAULT_TIME_LIMIT`) leaves after the time spent so far
-    and the finish's reserve (:func:`warm_finish`, run now)."""
+    and the finish's reserve (:func:`warm_finish`, run now unless ``finish`` is given)."""
     if chosen != "bounded":
         return limit
     from .search.bounded import DEFAULT_TIME_LIMIT
-    finish = warm_finish(c, policy, recursion, status)
+    if finish is None:
+        finish = warm_finish(c, call.policy, call.recursion, status)
     return search_seconds(DEFAULT_TIME_LIMIT if limit is None else limit, start, finish)
+
+
+def _decomposition_in_time(c: Compiled, call: _Call, limit: float, start: float, finish: Finish,
+                           status: Status) -> SearchResult:
+    """``auto``'s decomposition under a limit: its stage tables in runs of times where its
+    estimate is long (:func:`~jcco_jax.limits.decomposition_in_runs`), stopped before a run that
+    would carry past the limit less the finish's reserve; then the bounded search with the
+    time left, whose certified bound is the answer's (docs/cli.md, "Time limits")."""
+    from .limits import decomposition_in_runs
+    from .search.decomposition import DeadlineReached
+    deadline = start + limit - finish.reserve if decomposition_in_runs(c.info) else None
+    try:
+        return _search(c, "decomposition", call, None, deadline)
+    except DeadlineReached:
+        status.say("searching (bounded: the decomposition would not end within the time limit)")
+        search = _search(c, "bounded", call, search_seconds(limit, start, finish))
+        return search._replace(detail="(the decomposition stopped at the time limit)")
 
 
 def search_seconds(limit: float, start: float, finish: Finish) -> float:
@@ -266,12 +300,11 @@ def _budget_arguments(keep_all: bool, prune: bool, budget_per_step) -> None:
                            "per-step budget; docs/frontier.md)")
 
 
-def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chunk_size, time_limit,
-            gap) -> SearchResult:
+def _search(c: Compiled, method: str, call: _Call, time_limit, deadline: Optional[float] = None) -> SearchResult:
     """The optimal schedule by ``method`` (already chosen; ``time_limit``: the bounded
-    search's seconds); with ``keep_all`` every schedule's costs (in the exhaustive search's
-    order)."""
-    info = c.info
+    search's seconds; ``deadline``: the decomposition's, :func:`_decomposition_in_time`);
+    with ``keep_all`` every schedule's costs (in the exhaustive search's order)."""
+    info, prune, keep_all = c.info, call.prune, call.keep_all
     from .search.bounded import bounded_search
     from .search.decomposition import decomposition_costs, decomposition_search
     if keep_all:
@@ -279,11 +312,11 @@ def _search(c: Compiled, method: str, prune: bool, keep_all: bool, progress, chu
         require_exhaustive(info, prune=prune, what="keep_all=True",
                            fix="leave out keep_all=True (the optimum alone needs no enumeration)")
     if method == "exhaustive":
-        search = _exhaustive(c, prune, keep_all, progress, chunk_size)
+        search = _exhaustive(c, prune, keep_all, call.progress, call.chunk_size)
     elif method == "bounded":
-        search, _ = bounded_search(c, check=False, progress=progress, gap=gap, time_limit=time_limit)
+        search, _ = bounded_search(c, check=False, progress=call.progress, gap=call.gap, time_limit=time_limit)
     else:
-        search = decomposition_search(c, prune=prune, check=False)
+        search = decomposition_search(c, prune=prune, check=False, deadline=deadline)
     if keep_all and search.control_costs is None:  # every schedule's cost by the decomposition (exhaustive order)
         all_bits = np.asarray(index_to_bits(info, np.arange(schedule_count(info, prune)), prune=prune))
         ctrl = decomposition_costs(c, all_bits, check=False)

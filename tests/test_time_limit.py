@@ -315,14 +315,70 @@ def test_the_status_names_the_program_being_compiled():
     quiet.close()
 
 
-def test_auto_keeps_to_the_time_left(paper):
-    """With a limit, auto picks the decomposition only where its estimated time fits what is
-    left; explicit methods are kept."""
+def test_auto_keeps_to_the_time_left(paper, monkeypatch):
+    """With a limit, auto picks the decomposition only where its estimated compilation and
+    run, times this machine's measured speed factor, take at most half the time left; a
+    shape this process compiled counts no compilation; the factor is measured only where it
+    could change the choice; explicit methods are kept."""
+    from jcco_jax import limits
     from jcco_jax.solve import choose_method
     info = jcco_jax.compile_structure(paper)
-    assert choose_method(info, "auto") == choose_method(info, "auto", 10.0) == "decomposition"
-    assert choose_method(info, "auto", 0.0) == "bounded"
+    est = limits.decomposition_estimate(info)
+    need = est.seconds + est.compile_seconds
+    assert est.compile_seconds >= 1.0
+    monkeypatch.setattr(limits, "_COMPILED", set())               # no shape compiled yet
+    speed = [1.0]
+    monkeypatch.setattr(limits, "speed_factor", lambda: speed[0])
+    assert choose_method(info, "auto") == choose_method(info, "auto", 2.02 * need) == "decomposition"
+    assert choose_method(info, "auto", 1.98 * need) == choose_method(info, "auto", 0.0) == "bounded"
+    speed[0] = 3.0                                                # a loaded machine: 3 times slower
+    assert choose_method(info, "auto", 2.02 * need) == "bounded"
+    assert choose_method(info, "auto", 3 * 2.02 * need) == "decomposition"
     assert choose_method(info, "decomposition", 0.0) == "decomposition"
+    jcco_jax.decomposition_search(paper)                          # compiled now: its run alone counts
+    assert choose_method(info, "auto", 2.02 * need) == "decomposition"
+
+    def unmeasured():
+        raise AssertionError("the speed factor was measured where it could not matter")
+
+    monkeypatch.setattr(limits, "speed_factor", unmeasured)
+    assert choose_method(info, "auto", 2.02 * limits.SPEED_CAP * need) == "decomposition"
+
+
+def test_auto_stops_the_decomposition_at_the_limit(clock, searches, monkeypatch):
+    """auto's decomposition under a limit (its stage tables in runs of times, 8 s of the
+    clock each here) stops before a run that would end past the limit less the finish's
+    reserve, and the bounded search answers with the time left (30 - 1 - 3 x 8 - 0.5 = 4.5 s
+    of 30): its own certified bound, proven only by the one rule.  With time for every
+    run, the decomposition's exact optimum."""
+    from jcco_jax import limits
+    from jcco_jax.search import decomposition
+    from jcco_jax.search.result import Method
+    p = _problem()
+    opt = jcco_jax.decomposition_search(p).best_total
+    tol = 1e-9 * abs(opt)
+    real_run = decomposition.stage_value_run
+
+    def slow_run(*a, **k):
+        clock.now += 8.0
+        return real_run(*a, **k)
+
+    monkeypatch.setattr(limits, "RUNS_FROM_SECONDS", 0.0)         # this small problem's tables in runs
+    monkeypatch.setattr(limits, "speed_factor", lambda: 1.0)
+    monkeypatch.setattr(decomposition, "time", clock)
+    monkeypatch.setattr(decomposition, "CompileWatch", _fake_watch(seconds=0.0, saved=0.0))
+    monkeypatch.setattr(decomposition, "stage_value_run", slow_run)
+    _warm_taking(monkeypatch, clock, 1.0, 0.5)
+    sol = jcco_jax.solve(p, time_limit=30.0, progress=False)
+    s = sol.search
+    assert s.method == Method.BOUNDED and "decomposition stopped" in s.method_text
+    assert len(searches) == 1 and searches[0][0] == pytest.approx(4.5, abs=1e-3)
+    assert s.proven_optimal == cert.proven(s.lower_bound, s.best_total)
+    assert s.lower_bound <= opt + tol and s.best_total >= opt - tol
+    assert abs(sol.total_cost - s.best_total) <= tol
+    sol = jcco_jax.solve(p, time_limit=100.0, progress=False)     # 5 runs of 8 s fit
+    assert sol.search.method == Method.DECOMPOSITION and len(searches) == 1
+    assert abs(sol.total_cost - opt) <= tol
 
 
 def test_a_cached_first_call_counts_what_compiling_costs(monkeypatch):

@@ -26,7 +26,7 @@ from ..types import Arr, Float, Int
 
 __all__ = ["MAX_SLOTS", "DecompositionTables", "max_slots", "decomposition_tables", "stage_value",
            "stage_values_lattice", "restricted_indices", "no_sharing_basis", "stage_value_tables", "stage_value_tables_given",
-           "stage_index", "StageIndex", "active_entries"]
+           "no_sharing_basis_given", "stage_value_run", "stage_index", "StageIndex", "active_entries"]
 
 #: Largest number of possibly-private observations at one time the tables are built for.
 MAX_SLOTS = 22
@@ -232,17 +232,33 @@ def _stage_value_tables_given(params: Params, layout: Layout, index, riccati, rt
     :func:`~jcco_jax.core.lqr.centralized_riccati` (of the same params and rtol)."""
     P, Lam, K = riccati
     const, Sigma = _basis_given(params, layout, P, rtol)
+    return const, _stage_value_rows(Sigma, index, Lam, K, rtol)
+
+
+def _stage_value_rows(Sigma, index, Lam, K, rtol):
+    """f (times, 2^m) of the times that Sigma, ``index``, Lam and K hold (one leading axis)."""
     ix: StageIndex = index
     xs = (Sigma, ix.ridx, ix.sidx, ix.s_on, Lam, K, ix.fr, ix.fcR, ix.fon)
-    f = jax.lax.map(lambda x: stage_values_lattice(*x, rtol), xs)
-    return const, f
+    return jax.lax.map(lambda x: stage_values_lattice(*x, rtol), xs)
 
+
+def _stage_value_run(Sigma, index, Lam, K, start, length: int, rtol: float = RTOL) -> Float[Arr, "L S"]:
+    """f of the ``length`` times from ``start`` (0-based, traced: one program serves every
+    start of a run length), given the no-sharing covariances Sigma of :func:`no_sharing_basis_given`
+    and Lam, K of the Riccati pass (H leading); the same values as the rows of
+    :func:`stage_value_tables`."""
+    cut = lambda x: jax.lax.dynamic_slice_in_dim(x, start, length)      # noqa: E731
+    return _stage_value_rows(cut(Sigma), jax.tree.map(cut, index), cut(Lam), cut(K), rtol)
 
 
 #: Jitted once for every caller (one compile cache; ``rtol`` traced like the arrays).
 stage_value_tables = jax.jit(_stage_value_tables)
 #: The same, for a caller that has run the Riccati pass (its program compiles without it).
 stage_value_tables_given = jax.jit(_stage_value_tables_given)
+#: The stage tables' constant and no-sharing covariances (const, Sigma (H, n_Z, n_Z)) given P.
+no_sharing_basis_given = jax.jit(_basis_given)
+#: The rows of a run of times (:func:`_stage_value_run`): the stage tables in several runs.
+stage_value_run = jax.jit(_stage_value_run, static_argnames="length")
 
 
 def stage_index(info: InfoStructure, tab: "DecompositionTables", Lams=None, Ks=None):

@@ -30,18 +30,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..programs import entry
+from ..programs import CompileWatch, entry
 from .. import certificate as cert
 from .._numerics import to_device, x64
 from ..core.dp import costs_from_tables, reconstruct_schedule, shortest_path
 from ..core.lqr import centralized_riccati
-from ..core.team import decomposition_tables, stage_index, stage_value_tables_given
+from ..core.team import (decomposition_tables, no_sharing_basis_given, stage_index, stage_value_run,
+                         stage_value_tables_given)
 from ..errors import ProblemError
 from ..problem import Problem
 from ..structure import InfoStructure
+from ..limits import note_decomposition
 from ..prepared import Compiled, prepared
 from ..schedule import schedule_count
 from .result import Method, SearchResult
+from .stage import DeadlineReached
+
+#: a decomposition with a deadline computes its stage tables in this many runs of times
+TABLE_RUNS = 8
 
 
 class StageTables(NamedTuple):
@@ -53,15 +59,42 @@ class StageTables(NamedTuple):
     f: object
 
 
-def stage_tables(c: Compiled, prune: bool = False) -> StageTables:
+def stage_tables(c: Compiled, prune: bool = False, deadline: Optional[float] = None) -> StageTables:
     """The decomposition's tables of a prepared problem: the slot tables, the centralized
-    Riccati pass and every stage's team value f_h(sigma)."""
+    Riccati pass and every stage's team value f_h(sigma); with a ``deadline``
+    (``time.perf_counter()``), f in :data:`TABLE_RUNS` runs of times (:func:`tables_in_runs`)."""
     tab = decomposition_tables(c.info, c.problem.alpha, prune)
     riccati = centralized_riccati(c.params)
-    const, f = stage_value_tables_given(c.params, c.layout, stage_index(c.info, tab, *riccati[1:]), riccati)
+    index = stage_index(c.info, tab, *riccati[1:])
+    if deadline is None:
+        const, f = stage_value_tables_given(c.params, c.layout, index, riccati)
+    else:
+        const, f = tables_in_runs(c, index, riccati, deadline)
     return StageTables(tab, const, f)
 
-__all__ = ["decomposition_search", "decomposition_costs", "StageTables", "stage_tables"]
+
+def tables_in_runs(c: Compiled, index, riccati, deadline: float):
+    """(const, f) as :func:`~jcco_jax.core.team.stage_value_tables_given` gives them, f
+    computed in :data:`TABLE_RUNS` runs of times; before each run, the deadline: where the
+    last run's time (less its compilation) would carry past it, :class:`DeadlineReached`."""
+    P, Lam, K = riccati
+    const, Sigma = no_sharing_basis_given(c.params, c.layout, P)
+    H = int(Sigma.shape[0])
+    L = -(-H // TABLE_RUNS)
+    rows, run = [], 0.0
+    for a in range(0, H, L):
+        if time.perf_counter() + run > deadline:
+            raise DeadlineReached(f"the decomposition's stage tables: {a} of {H} times done at the deadline")
+        start, t0 = min(a, H - L), time.perf_counter()
+        with CompileWatch() as w:
+            f = np.asarray(stage_value_run(Sigma, index, Lam, K, start, L))
+        run = max(0.0, time.perf_counter() - t0 - w.seconds)
+        rows.append(f[a - start:])
+    return const, to_device(np.concatenate(rows), np.float64)
+
+
+__all__ = ["decomposition_search", "decomposition_costs", "StageTables", "stage_tables", "tables_in_runs",
+           "TABLE_RUNS", "DeadlineReached"]
 
 
 def _schedule_states(tab, bits) -> np.ndarray:
@@ -79,7 +112,7 @@ def _extreme_values(f, full):
 @entry
 @x64
 def decomposition_search(problem: Problem, *, prune: bool = False, info: Optional[InfoStructure] = None,
-                         check: bool = True) -> SearchResult:
+                         check: bool = True, deadline: Optional[float] = None) -> SearchResult:
     """The exact optimal open-loop schedule by the per-time dynamic program.
 
     ``prune`` allows only sharing at the observation's own time (exact when prices do not
@@ -93,10 +126,16 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
         prune: only share-at-once-or-never schedules (the same optimum, fewer states).
         info: the compiled structure, if the caller has it.
         check: check the paper's conditions first.
+        deadline: a ``time.perf_counter()`` value: the stage tables are computed in runs of
+            times and the search stops between two runs that would carry past it
+            (:func:`tables_in_runs`; ``solve``'s ``auto`` under a time limit).
 
     Returns:
         A :class:`jcco_jax.search.SearchResult`; ``evaluated`` counts the schedules the
         dynamic program covers implicitly.
+
+    Raises:
+        DeadlineReached: where ``deadline`` would pass before the tables are done.
 
     Example:
         >>> import jcco_jax
@@ -108,7 +147,8 @@ def decomposition_search(problem: Problem, *, prune: bool = False, info: Optiona
     t0 = time.perf_counter()
     c = prepared(problem, check=check, info=info)
     info = c.info
-    tab, const, f = stage_tables(c, prune)
+    tab, const, f = stage_tables(c, prune, deadline)
+    note_decomposition(info, deadline is not None)
     H, m = tab.real.shape
     best_rest, best, _ = shortest_path(f, to_device(tab.price, np.float64), to_device(tab.nxt, np.int64),
                                        to_device(tab.real, np.float64), m)
