@@ -93,8 +93,9 @@ def _random_nodes(rng, info, count):
     return rows
 
 
-def _bounds(pd, rows, m, scale=1.0):
-    """Perspective bounds of the rows (to convergence) in batches of 4."""
+def _bounds(pd, rows, m, scale=1.0, shared=False):
+    """Perspective bounds of the rows (to convergence) in batches of 4; ``shared``: also
+    the per-slot bounds with that slot shared (B, m)."""
     B = len(rows)
     hs = np.array([r[0] for r in rows])
     sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
@@ -102,9 +103,10 @@ def _bounds(pd, rows, m, scale=1.0):
         ms = len(lab)
         sh[k, :ms], fr[k, :ms], pr[k, :ms] = lab == 1, lab == 0, lam * scale
     extra = (np.full(B, np.inf), np.full(B, -np.inf), np.zeros((B,) + pd.own.shape[1:]), np.zeros(B))
-    out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400,
-                                  per_node_nu=True)[0]) for i in range(0, B, 4)]
-    return np.concatenate(out)
+    out = [_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400, per_node_nu=True)
+           for i in range(0, B, 4)]
+    vals = np.concatenate([np.asarray(o[0]) for o in out])
+    return (vals, np.concatenate([np.asarray(o[3]) for o in out])) if shared else vals
 
 
 def _enumerated(f, rows):
@@ -229,6 +231,35 @@ def test_problems_without_the_structure_get_the_dense_oracle(what, rng):
         kw[what] = True
     _, _, lr = _lowrank(structured_problem(rng, **kw))
     assert lr is None
+
+
+@pytest.mark.parametrize("form", ["dense", "structured"])
+@pytest.mark.parametrize("kw", [STRUCTURED[0], STRUCTURED[1], STRUCTURED[3]], ids=["scalar", "blocks", "turn_based"])
+def test_bounds_with_one_more_slot_shared_are_below_the_enumeration(kw, form, rng):
+    """The kernel's per-slot bounds (docs/bounded.md, "Bounds for the children"): for each
+    free slot b of a random node, at most min over T in F with b in T of f_h(I + T) +
+    lambda(T), enumerated from the decomposition's tables (1e-9 relative), and above the
+    node's own bound where the enumeration is (so a bound that ignores b's price, or adds
+    kappa_b / 4 instead of taking it away, fails here); -inf on the slots that are not free."""
+    p = structured_problem(rng, **kw)
+    info, data, lr = _lowrank(p)
+    f = _exact_tables(p, info)
+    rows = _random_nodes(rng, info, 12)
+    m = max_slots(info)
+    vals, inb = _bounds(perspective_data(data, lr if form == "structured" else None), rows, m, shared=True)
+    raised = 0
+    for k, (h, lab, lam) in enumerate(rows):
+        I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
+        F = [b for b in range(len(lab)) if lab[b] == 0]
+        for j, b in enumerate(F):
+            want = min(f[h, I | sum(1 << F[i] for i in range(len(F)) if t >> i & 1)]
+                       + sum(lam[F[i]] for i in range(len(F)) if t >> i & 1)
+                       for t in range(1 << len(F)) if t >> j & 1)
+            assert inb[k, b] <= want + 1e-9 * abs(want), (k, b, inb[k, b], want)
+            assert inb[k, b] >= vals[k] - 1e-12 * abs(want)
+            raised += inb[k, b] > vals[k] + 1e-6 * abs(want)
+        assert np.all(np.isneginf(np.delete(inb[k], F)))
+    assert raised >= 3
 
 
 def test_ill_conditioned_lambda_gets_the_dense_oracle(rng):

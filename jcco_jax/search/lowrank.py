@@ -200,17 +200,21 @@ def _own_groups(fr: np.ndarray, fc: np.ndarray, fon: np.ndarray, agent: np.ndarr
     None where one Z column has own entries of two agents."""
     nq, G = fr.shape[0], int(agent.max(initial=-1)) + 1
     real = np.flatnonzero(fon > 0)
-    owner = {}
-    for q in real:
-        if owner.setdefault(int(fc[q]), int(agent[fr[q]])) != int(agent[fr[q]]):
-            return None
-    members = [[q for q in real if agent[fr[q]] == a] for a in range(G)]
-    bq = max(1, max((len(m) for m in members), default=1))
+    who = agent[fr[real]]
+    cols = fc[real]
+    order = np.lexsort((who, cols))                    # by column, then agent
+    c, w = cols[order], who[order]
+    if np.any((c[1:] == c[:-1]) & (w[1:] != w[:-1])):
+        return None
+    counts = np.bincount(who, minlength=G)
+    bq = max(1, int(counts.max(initial=0)))
+    by_agent = real[np.argsort(who, kind="stable")]
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(by_agent.size) - np.repeat(start, counts)
     grp = np.full((G, bq), nq, np.int64)
     on = np.zeros((G, bq))
-    for a, m in enumerate(members):
-        grp[a, :len(m)] = m
-        on[a, :len(m)] = 1.0
+    grp[np.repeat(np.arange(G), counts), slot] = by_agent
+    on[np.repeat(np.arange(G), counts), slot] = 1.0
     return dict(grp=grp, grp_on=on)
 
 

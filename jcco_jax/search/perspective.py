@@ -29,6 +29,7 @@ Shapes: H stages, n = n_Z, du controls, dx state, m slots, n_q own entries.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from typing import NamedTuple, Optional
 
@@ -224,12 +225,14 @@ class _Apg(NamedTuple):
 
 class _Blocks(NamedTuple):
     """The block loop's state: iterations run k, the iterations' state, the best
-    certificate so far and the relaxed objective at the iterate (scalars)."""
+    certificate so far and the relaxed objective at the iterate (scalars), and per slot
+    the best bound with that slot shared (m,; :func:`_values`)."""
 
     k: Int[Arr, ""]
     apg: _Apg
     best: Float[Arr, ""]
     primal: Float[Arr, ""]
+    inb: Float[Arr, "m"]
 
 
 def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, per_node_nu: bool):
@@ -391,11 +394,14 @@ def _apg_step(rx: _Relaxation, s: _Apg) -> _Apg:
 
 
 def _values(rx: _Relaxation, y, My):
-    """(certificate, primal value) at the point M^{-1} My (y, My (du, n); y recomputed
+    """(certificate, primal value, inb) at the point M^{-1} My (y, My (du, n); y recomputed
     from My, so the pair is consistent whatever rounding or a warm start did to it): a
     proven lower bound on the relaxation's minimum, and the relaxed objective there (an
     upper bound on that minimum); -inf and +inf where they are not finite (a diverged
-    iterate)."""
+    iterate).  inb (m,): for each free slot b, a proven lower bound on the node's schedules
+    that share b: the relaxation with s_b = 1 has the term lambda_b - kappa_b / 4 in place
+    of min(0, lambda_b - kappa_b / 4), so the certificate plus max(0, lambda_b - kappa_b / 4)
+    (docs/bounded.md, "Bounds for the children"); -inf on the other slots."""
     free, price = rx.free, rx.price
     My = rx.gated * My
     y = _minv(rx, My)
@@ -408,7 +414,9 @@ def _values(rx: _Relaxation, y, My):
     phi = jnp.where(t <= price, 2.0 * jnp.sqrt(jnp.maximum(price, 0.0) * t), t + price)
     cert = r - jnp.sum(g * y) + jnp.sum(m_b)
     primal = r + jnp.sum(jnp.where(free > 0, phi, 0.0))
-    return jnp.where(jnp.isfinite(cert), cert, -jnp.inf), jnp.where(jnp.isfinite(primal), primal, jnp.inf)
+    cert = jnp.where(jnp.isfinite(cert), cert, -jnp.inf)
+    inb = jnp.where(free > 0, cert + jnp.maximum(0.0, price - kappa / 4.0), -jnp.inf)
+    return cert, jnp.where(jnp.isfinite(primal), primal, jnp.inf), jnp.where(jnp.isfinite(inb), inb, -jnp.inf)
 
 
 def _block(rx: _Relaxation, scale, s: _Blocks) -> _Blocks:
@@ -416,29 +424,30 @@ def _block(rx: _Relaxation, scale, s: _Blocks) -> _Blocks:
     curvature) is undone and the step quartered."""
     old = s.apg
     new = jax.lax.fori_loop(0, _BLOCK, lambda _, a: _apg_step(rx, a), old)
-    cert, primal1 = _values(rx, new.y, new.My)
+    cert, primal1, inb = _values(rx, new.y, new.My)
     ok = primal1 <= s.primal + 1e-12 * scale
     pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
     apg = _Apg(y=pick(new.y, old.y), My=pick(new.My, old.My), z=pick(new.z, old.y), Mz=pick(new.Mz, old.My),
                tk=pick(new.tk, 1.0), tau=pick(old.tau, old.tau / 4.0))
-    return _Blocks(k=s.k + _BLOCK, apg=apg, best=jnp.maximum(s.best, cert), primal=pick(primal1, s.primal))
+    return _Blocks(k=s.k + _BLOCK, apg=apg, best=jnp.maximum(s.best, cert), primal=pick(primal1, s.primal),
+                   inb=jnp.maximum(s.inb, inb))
 
 
 def _start(rx: _Relaxation, nu, Sy_start, tau0, at_zero) -> _Blocks:
     """The block loop's first state: from S_c y_c of the parent's iterate (Sy_start (du, n),
     on this node's gated entries; S_c depends on the stage only), y from it (consistent by
-    construction), or from 0 where that is better; ``at_zero`` the (certificate, primal) at 0."""
+    construction), or from 0 where that is better; ``at_zero`` the :func:`_values` at 0."""
     zero = jnp.zeros_like(rx.Kpad)
     Mys = nu[None, :] * rx.gated * Sy_start
     ys = _minv(rx, Mys)
-    cert0, primal0 = at_zero
-    cert1, primal1 = _values(rx, ys, Mys)
+    cert0, primal0, inb0 = at_zero
+    cert1, primal1, inb1 = _values(rx, ys, Mys)
     use = primal1 < primal0
     y0 = jnp.where(use, ys, zero)
     My0 = jnp.where(use, Mys, zero)
     apg = _Apg(y=y0, My=My0, z=y0, Mz=My0, tk=jnp.ones((), rx.Kpad.dtype), tau=tau0)
     return _Blocks(k=jnp.zeros((), jnp.int32), apg=apg, best=jnp.maximum(cert0, cert1),
-                   primal=jnp.minimum(primal0, primal1))
+                   primal=jnp.minimum(primal0, primal1), inb=jnp.maximum(inb0, inb1))
 
 
 def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_start, L_start,
@@ -448,7 +457,8 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
     reaches target or the relaxed objective falls below floor); Sy_start (du, n), L_start
     (): a start (S_c y_c per column of a parent node's iterate y; S_c depends on the stage
     only; zeros: none) and a curvature (<= 0: estimate it).  Returns (bound, -inf where it
-    does not apply; S_c y_c of the last iterate; curvature)."""
+    does not apply; S_c y_c of the last iterate; curvature; inb (m,), per free slot a bound
+    on the schedules that share it, -inf elsewhere and where the bound does not apply)."""
     rx, nu, applicable = _relaxation(data, h, shared, free, price, rtol, per_node_nu)
     tau0 = _first_step(rx, L_start)
     zero = jnp.zeros_like(rx.Kpad)
@@ -462,8 +472,9 @@ def _one_bound(data: PerspectiveData, h, shared, free, price, target, floor, Sy_
         return (s.k < iterations) & open_
 
     out = jax.lax.while_loop(more, lambda s: _block(rx, scale, s), _start(rx, nu, Sy_start, tau0, at_zero))
-    bound = jnp.where(applicable & jnp.isfinite(out.best), out.best, -jnp.inf)
-    return bound, out.apg.My * rx.inv_nu[None, :], 1.0 / out.apg.tau
+    ok = applicable & jnp.isfinite(out.best)
+    bound = jnp.where(ok, out.best, -jnp.inf)
+    return bound, out.apg.My * rx.inv_nu[None, :], 1.0 / out.apg.tau, jnp.where(ok, out.inb, -jnp.inf)
 
 
 def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
@@ -480,7 +491,8 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
     ``nu0`` (False: no eigenvalue per node; as strong where N is diagonal, weaker where it
     is not; both valid).  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the relaxation does not apply; S_c y_c of the last
-    iterates (B, du, n); curvatures (B,)), the last two to warm-start children."""
+    iterates (B, du, n); curvatures (B,), these two to warm-start children; inb (B, m), per
+    free slot a bound on the problem's schedules that share it)."""
     return jax.vmap(lambda hh, s, f, p, t, fl, S0, L0: _one_bound(data, hh, s, f, p, t, fl, S0, L0,
                                                                   iterations, rtol, per_node_nu))(
         h, shared, free, price, target, floor, Sy_start, L_start)
@@ -559,6 +571,8 @@ class PerspectiveOracle:
         self.per_node_nu = not bool(np.all(np.asarray(data.n0_diag) > 0))
         self._warm = OrderedDict()
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
+        self._inb = OrderedDict()                  # key -> (m,) bounds with each free slot shared
+        self._inb_max = max(1, int(64e6 // (8 * self.m)))
 
     def get(self, key) -> float:
         return self.cache[key]
@@ -606,7 +620,7 @@ class PerspectiveOracle:
             t0 = time.perf_counter()
             out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
                               per_node_nu=self.per_node_nu)
-            vals, Sys, Ls = (np.asarray(x) for x in out)
+            vals, Sys, Ls, inb = (np.asarray(x) for x in out)
             self.seconds[size] = time.perf_counter() - t0
             self.evaluations += len(part)
             for r, k in enumerate(part):
@@ -614,3 +628,12 @@ class PerspectiveOracle:
                 self._warm[k] = (Sys[r], float(Ls[r]))
                 while len(self._warm) > self._warm_max:
                     self._warm.popitem(last=False)
+                self._inb[k] = inb[r]
+                while len(self._inb) > self._inb_max:
+                    self._inb.popitem(last=False)
+
+    def shared_bound(self, key, slot: int) -> float:
+        """A proven lower bound on the key's schedules that share ``slot`` (one of its free
+        slots; -inf where it is not known any more or the bound does not apply)."""
+        row = self._inb.get(key)
+        return -math.inf if row is None else float(row[slot])

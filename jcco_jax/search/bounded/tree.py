@@ -306,6 +306,32 @@ class Tree:
                 break
         return popped
 
+    def _shared_bounds(self, c: Component, node: Node, pk) -> dict:
+        """{r: a proven lower bound on the node's schedules that share v_r} for the variables
+        of one stage that the node leaves free, from the node's perspective bounds (their
+        relaxation with v_r's s_b fixed to 1, docs/bounded.md "Bounds for the children"):
+        per price split k, the node's total with stage s's term replaced by that bound, less
+        v_r's price share there plus its whole price."""
+        fI, fU = self.stage_values(c, node.shared), self.stage_values(c, node.upper)
+        d, I, U = node.depth, node.shared, node.upper
+        out = {}
+        for k, row in enumerate(pk):
+            terms = []
+            for s in range(len(fI)):
+                t = c.stage_bound(k, d, s, fI[s], fU[s], I, U)
+                if row[s] is not None and I[s] != U[s]:
+                    t = max(t, self.persp.get(row[s]))
+                terms.append(t)
+            total = node.price + sum(terms)
+            for r in range(d, min(d + max(1, node.width), c.K)):
+                if len(c.touch[r]) != 1 or row[c.touch[r][0][0]] is None:
+                    continue
+                s, bit = c.touch[r][0]
+                share = c.shares[k].get((s, bit), 0.0)
+                v = total - terms[s] + self.persp.shared_bound(row[s], bit.bit_length() - 1) + c.price[r] - share
+                out[r] = max(out.get(r, -math.inf), v)
+        return out
+
     def _expand(self, popped: List[_Popped], deadline) -> None:
         """Expand the popped nodes: their children's stage values in one batch (may raise
         DeadlineReached, with nothing changed), both schedules of each child offered as
@@ -313,8 +339,10 @@ class Tree:
         children, req = [], []
         for c, node in popped:
             pk = c.persp_keys(node.shared, node.upper) if self.persp is not None else None
+            inb = self._shared_bounds(c, node, pk) if pk is not None and node.tight else {}
             for kid in c.expand(node, self.chain):
-                children.append((c, kid, node.bound, pk))
+                children.append((c, kid, max(node.bound, inb.get(kid.depth - 1, -math.inf)
+                                             if kid.chosen != node.chosen else node.bound), pk))
                 req += [(c.stages[s], m) for s in range(len(c.stages)) for m in (kid.shared[s], kid.upper[s])
                         if m != node.shared[s] and m != node.upper[s]]
         self.oracle.ensure(req, deadline)
