@@ -56,7 +56,7 @@ RANDOM_FAMILIES = {
 }
 
 
-#: the next scale (60 s limit, a 2-core CPU): one-step delay proven at n = 300, H = 4 and
+#: the next scale and its aims (60 s limit, a 2-core CPU): one-step delay proven at n = 300, H = 4 and
 #: n = 100, H = 10, d_x = 4; the rest proven or within 0.01 %
 SCALE_FAMILIES = {
     "osd-n300-H4": dict(structure="one_step_delay", n=300, H=4),
