@@ -269,13 +269,36 @@ def test_ill_conditioned_lambda_gets_the_dense_oracle(rng):
     assert lr is None
 
 
-def test_correlated_noise_keeps_the_dense_stage_values(rng):
-    """A structured form with a margin past EXACT_MARGIN bounds but does not stand for the
-    stage costs: the stage oracle keeps the dense program."""
-    p = structured_problem(rng, n=3, H=2, dx=2, dys=[2, 1, 1], corr=0.2)
-    info, data, lr = _lowrank(p)
-    assert lr is not None and not lowrank.exact(lr)
-    assert setup_mod._structured_values(perspective_data(data, lr)) is None
+@pytest.mark.parametrize("corr", [0.0, 0.2], ids=["independent", "correlated"])
+def test_the_stage_oracle_keeps_structured_values_only_where_they_are_the_true_ones(corr, rng, monkeypatch):
+    """setup() with the structured form forced (the dense work made to look infinite): with
+    independent noises (margins at rounding) the oracle keeps the structured program and its
+    root values equal the dense oracle's; with a correlation its margins weigh past
+    EXACT_MARGIN and the oracle falls back to the dense program (its values are the dense
+    oracle's exactly), while the structured form still serves the bounds."""
+    p = structured_problem(rng, n=3, H=2, dx=2, dys=[2, 1, 1], corr=corr)
+    monkeypatch.setattr(setup_mod, "_dense_work", lambda data: np.inf)
+    s = setup_mod.setup(p)
+    assert s.structured is not None
+    assert (s.oracle.program is not None) == (corr == 0.0)
+    info = jcco_jax.compile_structure(p)
+    _, data = stage_data(p, info)
+    ref = StageOracle(data, max_slots(info))
+    ref.small = False
+    items = [(h, 0) for h in range(2)] + [(h, 1) for h in range(2)]
+    np.testing.assert_allclose(s.oracle.values(items), ref.values(items), rtol=1e-11 if corr == 0.0 else 1e-14)
+
+
+def test_exact_weighs_each_stages_margin_by_its_cost():
+    """lowrank.exact's rule: sum_h margin_h f_h(none) <= EXACT_MARGIN |smallest total|; a
+    large margin at a stage that costs little passes, the same margin at a costly stage does
+    not, and every margin alone (no values) must pass."""
+    lr = lowrank.LowRankData(*([None] * 10), margin=np.array([1e-13, 3e-9]))
+    assert lowrank.exact(lr, values=[30.0, 0.01], scale=38.0)
+    assert not lowrank.exact(lr, values=[0.01, 30.0], scale=38.0)
+    assert not lowrank.exact(lr)
+    assert lowrank.exact(lr._replace(margin=np.array([1e-13, 1e-12])))
+    assert not lowrank.exact(None)
 
 
 @pytest.mark.parametrize("scale", [1e-13, 1e13])

@@ -84,11 +84,13 @@ class LowRankData(NamedTuple):
     margin: Float[Arr, "H"]
 
 
-#: Where every stage's margin is at most this, the structured stage values are the stage
-#: values (:func:`exact`): a stage cost of the structured problem is below the true one by at
-#: most about 4 x this share (Sigma - Sigma~ <= 2 diag(off) by Gershgorin, and the same for
-#: Lambda), a tenth of the certificate's GAP_RTOL.  The margins of independent noises are
-#: rounding: about 3e-13 at n = 60, 8e-13 at n = 300.
+#: The structured stage values stand for the true ones (:func:`exact`) where the margins,
+#: weighted by the stages' costs, are at most this share of the smallest total: a stage cost
+#: of the structured problem is below the true one by at most about 4 x its margin x its
+#: value (Sigma - Sigma~ <= 2 margin D by Gershgorin, the same for Lambda), and f_h(sigma) <=
+#: f_h(no sharing); so every total is low by at most a tenth of the certificate's GAP_RTOL.
+#: The margins of independent noises are rounding: about 3e-13 at n = 60, 8e-13 at n = 300,
+#: 3e-9 at a stage whose state variance is 1e4 times its noises' (there weighted: 7e-12).
 EXACT_MARGIN = 2.5e-11
 #: The structured bound replaces the dense one only where every margin is at most this
 #: (with correlated noises it is weaker: 0.35-1.2 % of the optimum below the dense bound at
@@ -96,11 +98,19 @@ EXACT_MARGIN = 2.5e-11
 BOUND_MARGIN = 1e-3
 
 
-def exact(lr: Optional["LowRankData"]) -> bool:
-    """Whether ``lr`` describes the stages themselves (every margin <= :data:`EXACT_MARGIN`),
-    so its stage costs may stand for the true ones (upper bounds, incumbents), not only bound
-    them from below."""
-    return lr is not None and float(np.max(np.asarray(lr.margin), initial=0.0)) <= EXACT_MARGIN
+def exact(lr: Optional["LowRankData"], values=None, scale: Optional[float] = None) -> bool:
+    """Whether ``lr``'s stage costs may stand for the true ones (upper bounds, incumbents),
+    not only bound them from below: sum_h margin_h values_h <= EXACT_MARGIN |scale|, with
+    ``values`` (H,) each stage's cost with nothing shared (an upper bound on its costs) and
+    ``scale`` the smallest total (the full-sharing control cost); without them, every margin
+    <= EXACT_MARGIN (the same rule where every stage costs at most the total)."""
+    if lr is None:
+        return False
+    margin = np.asarray(lr.margin, np.float64)
+    if values is None:
+        return float(np.max(margin, initial=0.0)) <= EXACT_MARGIN
+    weighted = float(np.sum(margin * np.maximum(np.asarray(values, np.float64), 0.0)))
+    return weighted <= EXACT_MARGIN * abs(float(scale))
 
 
 def iteration_work(du: int, n: int, r: int, b: int) -> float:

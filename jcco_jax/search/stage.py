@@ -368,6 +368,14 @@ class StageOracle:
         #: every value by the one-pass program (the tests' reference); never with ``program``
         self.small = program is None
 
+    def set_program(self, program) -> None:
+        """Compute f_h with ``program`` from now on (None: :func:`stage_values`), forgetting
+        every value the other one gave."""
+        self.program = program
+        self._shapes = tuple(x.shape for x in self.data) + (() if program is None else ("structured",))
+        self.small = program is None
+        self.cache.clear()
+
     def _data_np(self):
         if self._np is None:
             d = self.data

@@ -12,6 +12,7 @@ from ... import certificate as cert
 from ...core.team import max_slots
 from ...prepared import prepared
 from ...structure import InfoStructure
+from ..lowrank import exact
 from ..stage import DeadlineReached, StageData, StageOracle, stage_data
 from .component import Component
 from .settings import PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
@@ -71,7 +72,12 @@ def setup(problem, info: Optional[InfoStructure] = None, deadline: Optional[floa
     vs = variables(info, c.problem.alpha)
     full_h = [(1 << len(info.slots[h + 1])) - 1 for h in range(H)]
     # root values (always: the bound needs them), then single-share gains (the branching order)
-    oracle.ensure([(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)])
+    roots = [(h, 0) for h in range(H)] + [(h, full_h[h]) for h in range(H)]
+    oracle.ensure(roots)
+    if oracle.program is not None and not exact(structured.lowrank, [oracle.get(h, 0) for h in range(H)],
+                                                const + sum(oracle.get(h, full_h[h]) for h in range(H))):
+        oracle.set_program(None)               # the structured costs only bound the true ones here
+        oracle.ensure(roots)
     gain = _gains(oracle, vs, deadline)
     no_share = const + sum(oracle.get(h, 0) for h in range(H))
     full_share = const + sum(oracle.get(h, full_h[h]) for h in range(H))
@@ -121,12 +127,11 @@ def structured_data(data: StageData, info: InfoStructure, problem):
 
 
 def _structured_values(structured):
-    """The stage oracle's program from the structured data where that is the problem itself
-    (:func:`..lowrank.exact`: a structured stage cost is then a true one, fit for incumbents),
-    else None (the dense program)."""
-    from ..lowrank import exact
+    """The stage oracle's program from the structured data (None without them: the dense
+    program).  :func:`setup` keeps it only where its costs are the true ones to a tenth of
+    the certificate's tolerance (:func:`..lowrank.exact`, judged on the root values)."""
     from ..perspective import structured_values_jit
-    if structured is None or not exact(structured.lowrank):
+    if structured is None:
         return None
     return lambda h, masks: structured_values_jit(structured, h, masks)
 
