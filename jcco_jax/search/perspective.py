@@ -636,4 +636,7 @@ class PerspectiveOracle:
         """A proven lower bound on the key's schedules that share ``slot`` (one of its free
         slots; -inf where it is not known any more or the bound does not apply)."""
         row = self._inb.get(key)
-        return -math.inf if row is None else float(row[slot])
+        if row is None:
+            return -math.inf
+        self._inb.move_to_end(key)                 # least recently used goes first
+        return float(row[slot])

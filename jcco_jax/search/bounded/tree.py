@@ -329,7 +329,8 @@ class Tree:
                 s, bit = c.touch[r][0]
                 share = c.shares[k].get((s, bit), 0.0)
                 v = total - terms[s] + self.persp.shared_bound(row[s], bit.bit_length() - 1) + c.price[r] - share
-                out[r] = max(out.get(r, -math.inf), v)
+                if v == v:                                  # a NaN (inf - inf) is no bound
+                    out[r] = max(out.get(r, -math.inf), v)
         return out
 
     def _expand(self, popped: List[_Popped], deadline) -> None:
