@@ -22,7 +22,7 @@ class Progress:
             from tqdm import tqdm
             pause_all()                          # a status line (jcco_jax.status) gives the line to the bar
             self.bar = tqdm(total=None, desc="bounded search", file=sys.stderr, leave=False,
-                            bar_format="{desc}: {postfix} [{elapsed}]")
+                            bar_format="{desc}{postfix} [{elapsed}]")          # tqdm puts ", " before the postfix
 
     def phase(self, label: str, upper: float, lower: float) -> None:
         """A phase's bound: ``label, gap ...``."""
