@@ -611,7 +611,9 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
     them) hold each of the node's schedules exactly once, their masks are those of the
     schedules they hold (rebuilt here from the variables' windows), and the chain's node
     doubles its width up to the cap.  Enumerated over every node of a depth and 16 random
-    choices at widths 1..K."""
+    choices at widths 1..K; and with random variables left out (``out``: every child leaves
+    them out of its U and none shares them), exactly the node's schedules that share none
+    of them."""
     from jcco_jax.search.bounded.node import Node
     from jcco_jax.search.bounded.setup import setup
     p = _case(rng, kw, 0.05)
@@ -659,6 +661,20 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
                 assert len(seen) == len(set(seen)) and set(seen) == parent, (d, width)
                 assert len(kids) == min(width, K - d) + 1
                 assert [k.width for k in kids] == [1] * (len(kids) - 1) + [min(2 * width, 8)]
+                # with variables left out (each pruned by a bound): the children hold exactly
+                # the node's schedules that share none of them, and their U and rest say so
+                out = frozenset(int(r) for r in range(d, K) if rng.random() < 0.3)
+                ob = sum(1 << r for r in out)
+                kids = c.expand(Node(0.0, 0, d, I, U, aI, chosen, width=width), chain=8, out=out)
+                seen = []
+                for k in kids:
+                    kfree = ((1 << K) - 1) ^ ((1 << k.depth) - 1)
+                    assert k.chosen & ob == 0
+                    assert k.upper == masks(k.chosen | (kfree & ~ob))
+                    bits, price = c.rest(k.depth, k.upper)
+                    assert bits == kfree & ~ob and abs(price - sum(c.price[r] for r in range(K) if bits >> r & 1)) <= 1e-12
+                    seen += [x for x in schedules(k.chosen, k.depth) if x & ob == 0]
+                assert len(seen) == len(set(seen)) and set(seen) == {x for x in parent if x & ob == 0}, (d, width, out)
                 checked += 1
     assert checked > 50
 
@@ -681,9 +697,9 @@ def test_exclusion_chains_prove_the_optimum_with_the_monotone_bound(kw, rng):
     widths = []
     expand = Component.expand
 
-    def recording(self, node, chain=1):
+    def recording(self, node, chain=1, out=frozenset()):
         widths.append(node.width)
-        return expand(self, node, chain)
+        return expand(self, node, chain, out)
 
     Component.expand = recording
     try:

@@ -111,23 +111,45 @@ class Component:
             lb = max(lb, tot)
         return lb
 
-    def expand(self, node: Node, chain: int = 1) -> List[Child]:
+    def expand(self, node: Node, chain: int = 1, out=frozenset()) -> List[Child]:
         """The children of ``node``: for r = d .. d + width - 1, the node sharing v_r and none
         of v_d..v_{r-1}; then the node sharing none of v_d..v_{d+width-1}.  Their schedule
         sets partition the node's (width 1: the binary tree's two children; every child is a
         node of the binary tree).  The last child, the exclusion chain's, has width
-        min(2 width, chain), the others 1."""
+        min(2 width, chain), the others 1.  ``out``: free variables (r >= d) none of whose
+        schedules needs a look (each is pruned by a bound, docs/bounded.md "Bounds for the
+        children"): every child leaves them out of its U, and none shares them."""
         d, I, U, width = node.depth, node.shared, node.upper, max(1, node.width)
+        U = self._without(U, out)
         kids = []
         for r in range(d, min(d + width, self.K)):
-            I_in, U_out = list(I), list(U)
+            if r in out:
+                continue
+            I_in = list(I)
             for s, bit in self.touch[r]:
                 I_in[s] |= bit
-                U_out[s] &= ~bit
             kids.append(Child(r + 1, tuple(I_in), U, node.price + self.price[r], node.chosen | (1 << r), 1))
-            U = tuple(U_out)
+            U = self._without(U, (r,))
         kids.append(Child(min(d + width, self.K), I, U, node.price, node.chosen, min(2 * width, chain)))
         return kids
+
+    def _without(self, U: Masks, rs) -> Masks:
+        """U with the slots of the variables ``rs`` cleared."""
+        U = list(U)
+        for r in rs:
+            for s, bit in self.touch[r]:
+                U[s] &= ~bit
+        return tuple(U)
+
+    def rest(self, depth: int, U: Masks) -> Tuple[int, float]:
+        """(bits, price) of the variables from ``depth`` on that U still holds (the schedule
+        sharing every one of them is U's)."""
+        bits, price = 0, 0.0
+        for r in range(depth, self.K):
+            if all(U[s] & bit for s, bit in self.touch[r]):
+                bits |= 1 << r
+                price += self.price[r]
+        return bits, price
 
     def lower(self, tol: float = 0.0) -> float:
         """A proven lower bound on the component's least cost: nodes with a bound within

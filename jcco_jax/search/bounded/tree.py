@@ -323,7 +323,7 @@ class Tree:
                     t = max(t, self.persp.get(row[s]))
                 terms.append(t)
             total = node.price + sum(terms)
-            for r in range(d, min(d + max(1, node.width), c.K)):
+            for r in range(d, c.K):
                 if len(c.touch[r]) != 1 or row[c.touch[r][0][0]] is None:
                     continue
                 s, bit = c.touch[r][0]
@@ -341,7 +341,8 @@ class Tree:
         for c, node in popped:
             pk = c.persp_keys(node.shared, node.upper) if self.persp is not None else None
             inb = self._shared_bounds(c, node, pk) if pk is not None and node.tight else {}
-            for kid in c.expand(node, self.chain):
+            out = frozenset(r for r, v in inb.items() if v >= c.best - self.tol)    # pruned, each
+            for kid in c.expand(node, self.chain, out):
                 children.append((c, kid, max(node.bound, inb.get(kid.depth - 1, -math.inf)
                                              if kid.chosen != node.chosen else node.bound), pk))
                 req += [(c.stages[s], m) for s in range(len(c.stages)) for m in (kid.shared[s], kid.upper[s])
@@ -357,8 +358,8 @@ class Tree:
             if depth == c.K or I == U:
                 continue
             fU = [get(h, m) for h, m in zip(c.stages, U)]
-            rest = ((1 << c.K) - 1) ^ ((1 << depth) - 1)
-            c.offer(kid.price + sum(c.price[depth:]) + sum(fU), kid.chosen | rest)
+            rest, rest_price = c.rest(depth, U)
+            c.offer(kid.price + rest_price + sum(fU), kid.chosen | rest)
             lb = max(c.bound(depth, fI, fU, I, U, kid.price), parent_bound)   # a child's schedules are its parent's
             if lb < c.best - tol:
                 heapq.heappush(c.heap, Node(lb, next(seq), depth, I, U, kid.price, kid.chosen, False, pk, kid.width))
