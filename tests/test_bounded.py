@@ -674,6 +674,16 @@ def test_exclusion_chain_children_partition_the_node(kw, rng):
                     bits, price = c.rest(k.depth, k.upper)
                     assert bits == kfree & ~ob and abs(price - sum(c.price[r] for r in range(K) if bits >> r & 1)) <= 1e-12
                     seen += [x for x in schedules(k.chosen, k.depth) if x & ob == 0]
+                    # a grandchild (no variable left out at its parent) still never shares what
+                    # its grandparent left out: its I within its U, and the partition holds
+                    if k.depth < K and k.shared != k.upper:
+                        mine = {x for x in schedules(k.chosen, k.depth) if x & ob == 0}
+                        got = []
+                        for g in c.expand(Node(0.0, 0, k.depth, k.shared, k.upper, k.price, k.chosen,
+                                               width=k.width), chain=8):
+                            assert all(i & ~u == 0 for i, u in zip(g.shared, g.upper)), (g, out)
+                            got += [x for x in schedules(g.chosen, g.depth) if x & ob == 0]
+                        assert len(got) == len(set(got)) and set(got) == mine
                 assert len(seen) == len(set(seen)) and set(seen) == {x for x in parent if x & ob == 0}, (d, width, out)
                 checked += 1
     assert checked > 50

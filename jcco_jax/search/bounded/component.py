@@ -123,8 +123,8 @@ class Component:
         U = self._without(U, out)
         kids = []
         for r in range(d, min(d + width, self.K)):
-            if r in out:
-                continue
+            if r in out or not all(U[s] & bit for s, bit in self.touch[r]):
+                continue                         # left out here or by an ancestor: no child shares it
             I_in = list(I)
             for s, bit in self.touch[r]:
                 I_in[s] |= bit
