@@ -26,26 +26,34 @@ from jcco_jax import certificate as cert
 from jcco_jax.cli import main
 from jcco_jax.problem import problem_to_dict
 from problems import random_problem
+from test_bounded import _Clock          # a fake time: perf_counter moves by a tick a read
 
 SOLVE = importlib.import_module("jcco_jax.solve")      # the module (jcco_jax.solve is the function)
 
 
-class _Clock:
-    """A fake ``time`` whose ``perf_counter`` reads ``now``, moved by the test and by a
-    microsecond a read (so that a deadline of now passes at the next read); the rest of the
-    ``time`` module as it is."""
+def _slow_start(monkeypatch, clock, module, name):
+    """The CLI's start made slow on the fake clock (JAX's cache set-up 1 s, each file's
+    loading 1.5 s), and ``module.name`` recording the time_limit it is called with; returns
+    the list of those limits."""
+    from jcco_jax import cli, problem
+    real_load, real_cache, real_call, limits = problem.load_problem, cli._compilation_cache, getattr(module, name), []
 
-    TICK = 1e-6
+    def slow_load(path):
+        clock.now += 1.5
+        return real_load(path)
 
-    def __init__(self):
-        self.now = 1000.0
+    def slow_cache():
+        clock.now += 1.0
+        real_cache()
 
-    def perf_counter(self):
-        self.now += self.TICK
-        return self.now
+    def recording(*a, **k):
+        limits.append(k["time_limit"])
+        return real_call(*a, **k)
 
-    def __getattr__(self, name):
-        return getattr(time, name)
+    monkeypatch.setattr(problem, "load_problem", slow_load)
+    monkeypatch.setattr(cli, "_compilation_cache", slow_cache)
+    monkeypatch.setattr(module, name, recording)
+    return limits
 
 
 @pytest.fixture
@@ -53,7 +61,7 @@ def clock(monkeypatch):
     from jcco_jax.cli import commands
     from jcco_jax.search import lagrangian, perspective, stage
     from jcco_jax.search.bounded import clock as bclock
-    fake = _Clock()
+    fake = _Clock(tick=1e-6)        # a microsecond a read: a deadline of now passes at the next read
     for mod in (bclock, stage, lagrangian, perspective, commands):
         monkeypatch.setattr(mod, "time", fake)
     return fake
@@ -180,29 +188,12 @@ def test_jcco_counts_from_the_start_of_main(clock, capsys, monkeypatch, tmp_path
     (1.5 s) count; the library gets the rest less what the output keeps (the exit's 0.25 s,
     and with --json 10 us per term of the largest policy).  A second file counts from its
     own start."""
-    from jcco_jax import cli, problem
     from jcco_jax.cli import commands
     from jcco_jax.policy.size import term_counts
     from jcco_jax.prepared import prepare
     p = _problem()
     paths = [_write(tmp_path, p, "a.json"), _write(tmp_path, p, "b.json")]
-    real_load, real_cache, real_solve, limits = problem.load_problem, cli._compilation_cache, SOLVE.solve, []
-
-    def slow_load(path):
-        clock.now += 1.5
-        return real_load(path)
-
-    def slow_cache():
-        clock.now += 1.0
-        real_cache()
-
-    def recording(*a, **k):
-        limits.append(k["time_limit"])
-        return real_solve(*a, **k)
-
-    monkeypatch.setattr(problem, "load_problem", slow_load)
-    monkeypatch.setattr(cli, "_compilation_cache", slow_cache)
-    monkeypatch.setattr(SOLVE, "solve", recording)
+    limits = _slow_start(monkeypatch, clock, SOLVE, "solve")
     terms = term_counts(prepare(p).info)[0]
     assert main(["solve", paths[0], "--time-limit", "10", "--no-progress"]) == 0
     assert limits[-1] == pytest.approx(10 - 1.0 - 1.5 - commands.EXIT_SECONDS, abs=1e-3)
@@ -218,30 +209,13 @@ def test_jcco_frontier_counts_from_the_start_of_main(clock, capsys, monkeypatch,
     """``jcco frontier --time-limit 10`` as ``jcco solve``: JAX's import (1 s of the clock)
     and the file's loading (1.5 s) count, and the exit's 0.25 s is kept; with --json also
     10 us per bit of the points and pieces the answer may hold (at most JSON_ENTRIES)."""
-    from jcco_jax import cli, problem
     from jcco_jax.cli import commands, frontier as cli_frontier
     from jcco_jax.prepared import prepare
     from jcco_jax.search import frontier as engine
     from jcco_jax.search.frontier.preamble import max_elements
     p = _problem()
     path = _write(tmp_path, p, "a.json")
-    real_load, real_cache, real_frontier, limits = problem.load_problem, cli._compilation_cache, engine.frontier, []
-
-    def slow_load(path):
-        clock.now += 1.5
-        return real_load(path)
-
-    def slow_cache():
-        clock.now += 1.0
-        real_cache()
-
-    def recording(*a, **k):
-        limits.append(k["time_limit"])
-        return real_frontier(*a, **k)
-
-    monkeypatch.setattr(problem, "load_problem", slow_load)
-    monkeypatch.setattr(cli, "_compilation_cache", slow_cache)
-    monkeypatch.setattr(engine, "frontier", recording)
+    limits = _slow_start(monkeypatch, clock, engine, "frontier")
     info = prepare(p).info
     bits = min(cli_frontier.JSON_ENTRIES, 2 * (max_elements(info) + 1)) * info.n_options
     assert main(["frontier", path, "--time-limit", "10", "--no-progress"]) == 0

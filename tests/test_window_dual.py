@@ -22,7 +22,7 @@ from jcco_jax.search import bounded, lagrangian as lag
 from jcco_jax.search.bounded import Settings, bounded_search, window_dual
 from jcco_jax.search.bounded import dual as bdual, phases as bphases
 from jcco_jax.search.bounded.setup import setup as bsetup
-from test_bounded import NODE_CASES, _case, _exact_tables, _force_small
+from test_bounded import NODE_CASES, _Clock, _case, _exact_tables, _force_small
 
 CASES = NODE_CASES[1:] + [dict(structure="single_controller", n=3, H=6, delay=4),
                           dict(structure="turn_based", n=3, H=5, dx=2)]
@@ -527,23 +527,6 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     assert r.proven_optimal and not reduced_vals and oracle.data.Sigma.shape[-1] < 2 * stage_mod.REDUCED_MIN
 
 
-class _FakeTime:
-    """A fake ``time`` whose ``perf_counter`` moves by a microsecond a read (every deadline of
-    the search is a number of reads away); the rest of ``time`` as it is."""
-
-    TICK = 1e-6
-
-    def __init__(self):
-        self.now = 1000.0
-
-    def perf_counter(self):
-        self.now += self.TICK
-        return self.now
-
-    def __getattr__(self, name):
-        return getattr(time, name)
-
-
 @pytest.mark.parametrize("case", ["sc-d4-H8", "tb3"])
 def test_relaxation_stopped_by_its_deadline_leaves_the_dual_a_proof(case, monkeypatch):
     """The own-time relaxation stopped by its deadline (a fake clock: its deadline k reads of
@@ -566,7 +549,7 @@ def test_relaxation_stopped_by_its_deadline_leaves_the_dual_a_proof(case, monkey
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     tol = 1e-12 * abs(opt)
     bounded_search(p, info=info, time_limit=None, progress=False)        # compiled before the clock is faked
-    fake = _FakeTime()
+    fake = _Clock(tick=1e-6)        # every deadline of the search a number of reads away
     for mod in (bclock, stage_mod, lag, perspective):
         monkeypatch.setattr(mod, "time", fake)
     real_run_phases, reads, relax = engine.run_phases, {}, []
@@ -576,9 +559,9 @@ def test_relaxation_stopped_by_its_deadline_leaves_the_dual_a_proof(case, monkey
             if ph.name not in reads:
                 return ph.run(ctx, clock)
             t0 = fake.now
-            f = ph.run(ctx, clock._replace(deadline=fake.now + (reads[ph.name] + 0.5) * fake.TICK))
+            f = ph.run(ctx, clock._replace(deadline=fake.now + (reads[ph.name] + 0.5) * fake.tick))
             if ph.name == "relaxation":
-                relax.append((f, round((fake.now - t0) / fake.TICK)))
+                relax.append((f, round((fake.now - t0) / fake.tick)))
             return f
         return ph._replace(run=run)
 
