@@ -182,26 +182,26 @@ def _lambda_factor(Lam: np.ndarray, Q2: np.ndarray, B: np.ndarray, idx, on):
     scale = float(np.max(np.abs(Lam), initial=0.0))
     if not np.max(np.abs(E), initial=0.0) <= RESIDUAL_MAX * scale:
         return None
-    Qt = Q2 - np.diag(np.abs(E).sum(axis=1))
+    e = np.abs(E).sum(axis=1)                              # each row's residual mass
+    Qt = Q2 - np.diag(e)
     rows = np.arange(du)[:, None]
     q_val = np.where(on, Qt[rows, idx], 0.0)
     Qi = np.zeros_like(Qt)
+    low = np.inf                                           # Q2~'s least block eigenvalue
     for blk in {tuple(idx[i][on[i]]) for i in range(du)}:
         sub = Qt[np.ix_(blk, blk)]
-        try:
-            np.linalg.cholesky(0.5 * (sub + sub.T))
-        except np.linalg.LinAlgError:
+        w_b, V_b = np.linalg.eigh(0.5 * (sub + sub.T))
+        if not w_b[0] > 0:
             return None
-        Qi[np.ix_(blk, blk)] = np.linalg.inv(sub)
+        low = min(low, float(w_b[0]))
+        Qi[np.ix_(blk, blk)] = (V_b / w_b) @ V_b.T
     qi_val = np.where(on, Qi[rows, idx], 0.0)
-    low = min(float(np.linalg.eigvalsh(0.5 * (Qt[np.ix_(b, b)] + Qt[np.ix_(b, b)].T))[0])
-              for b in {tuple(idx[i][on[i]]) for i in range(du)})
     high = float(np.max(np.abs(Qt).sum(axis=1))) + float(np.linalg.norm(U, 2)) ** 2
     if not high <= COND_MAX * low:
         return None
     V = Qi @ U
     CL = np.linalg.inv(np.eye(dx) + U.T @ V)
-    margin = float(np.max(np.abs(E).sum(axis=1) / np.diagonal(Q2), initial=0.0))
+    margin = float(np.max(e / np.diagonal(Q2), initial=0.0))
     return dict(q_val=q_val, qi_val=qi_val, U=U, V=V, CL=CL, margin=margin)
 
 

@@ -351,11 +351,7 @@ class StageOracle:
         self.m = max(1, m)
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
-        self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
-        #: program(h (B,), masks (B, m)) -> (B,): another program for f_h (the structured
-        #: one, docs/bounded.md); None: :func:`stage_values`
-        self.program = program
-        self._shapes = tuple(x.shape for x in data) + (() if program is None else ("structured",))
+        self.set_program(program)
         self.sizes = batch_sizes(data)
         self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
         self._reduced_bytes = 0
@@ -364,17 +360,18 @@ class StageOracle:
         self._small = None
         self._sig = None
         self._precision: Dict[int, Optional[tuple]] = {}    # h -> (J_h, slots, first, layout) or None
-        #: small problems where they are smaller (reduced records and sparse sets); False:
-        #: every value by the one-pass program (the tests' reference); never with ``program``
-        self.small = program is None
 
     def set_program(self, program) -> None:
         """Compute f_h with ``program`` from now on (None: :func:`stage_values`), forgetting
-        every value the other one gave."""
+        every value the other one gave.  ``program(h (B,), masks (B, m)) -> (B,)``: another
+        program for f_h (the structured one, docs/bounded.md)."""
         self.program = program
         self._shapes = tuple(x.shape for x in self.data) + (() if program is None else ("structured",))
+        #: small problems where they are smaller (reduced records and sparse sets); False:
+        #: every value by the one-pass program (the tests' reference); never with ``program``
         self.small = program is None
         self.cache.clear()
+        self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
 
     def _data_np(self):
         if self._np is None:
