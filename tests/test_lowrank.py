@@ -293,7 +293,7 @@ def test_exact_weighs_each_stages_margin_by_its_cost():
     """lowrank.exact's rule: sum_h margin_h f_h(none) <= EXACT_MARGIN |smallest total|; a
     large margin at a stage that costs little passes, the same margin at a costly stage does
     not, and every margin alone (no values) must pass."""
-    lr = lowrank.LowRankData(*([None] * 10), margin=np.array([1e-13, 3e-9]))
+    lr = lowrank.LowRankData(*([None] * (len(lowrank.LowRankData._fields) - 1)), margin=np.array([1e-13, 3e-9]))
     assert lowrank.exact(lr, values=[30.0, 0.01], scale=38.0)
     assert not lowrank.exact(lr, values=[0.01, 30.0], scale=38.0)
     assert not lowrank.exact(lr)

@@ -37,7 +37,7 @@ import numpy as np
 from .._numerics import psd_solve
 from ..types import Arr, Float, Int
 
-__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "iteration_work", "exact", "EXACT_MARGIN",
+__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "iteration_work", "latent_work", "exact", "EXACT_MARGIN",
            "BOUND_MARGIN", "COND_MAX"]
 
 _TINY = float(np.finfo(np.float64).tiny)
@@ -66,6 +66,8 @@ class LowRankData(NamedTuple):
     CL:     (H, r, r)   (I + U' Q2~^{-1} U)^{-1}  (Woodbury: Lambda~^{-1} = Q2~^{-1} - V CL V')
     grp:    (H, G, bq)  the own entries grouped by agent: positions in fr/fc (nq: padding)
     grp_on: (H, G, bq)  1 on real positions
+    col_rows: (H, n, bo) each Z column's own rows (its owner's controls with an own entry
+                        there; padding 0), col_on (H, n, bo) 1 on real ones (:mod:`.latent`)
     margin: (H,)        the largest share of a diagonal entry that D~ or Q2~ gave up (0 where
                         N_h is diagonal and Lambda_h - Q2_h has rank <= d_x exactly; at
                         rounding level the structured problem is the problem itself)
@@ -81,6 +83,8 @@ class LowRankData(NamedTuple):
     CL: Float[Arr, "H r r"]
     grp: Int[Arr, "H G bq"]
     grp_on: Float[Arr, "H G bq"]
+    col_rows: Int[Arr, "H n bo"]
+    col_on: Float[Arr, "H n bo"]
     margin: Float[Arr, "H"]
 
 
@@ -119,6 +123,12 @@ def iteration_work(du: int, n: int, r: int, b: int) -> float:
     what a multiply-add of the dense products does; measured on a 2-core CPU against the dense
     iteration at n = 40-1000, docs/bounded.md)."""
     return float(du) * n * (40 + 4 * b + 8 * r)
+
+
+def latent_work(du: int, n: int, r: int, b: int) -> float:
+    """One evaluation of the latent dual (:mod:`.latent`) in the same unit: about 10 passes
+    over its (du, r) and (n, b) arrays (products with Lambda~^{-1}, the columns' own blocks)."""
+    return 10.0 * (float(du) * r * (r + b) + float(n) * b * (b + r))
 
 
 def _sigma_factor(S: np.ndarray, dx: int):
@@ -228,6 +238,21 @@ def _own_groups(fr: np.ndarray, fc: np.ndarray, fon: np.ndarray, agent: np.ndarr
     return dict(grp=grp, grp_on=on)
 
 
+def _column_rows(fr: np.ndarray, fc: np.ndarray, fon: np.ndarray, n: int):
+    """(rows (n, bo), on (n, bo)): each Z column's own rows (padding 0, on 0)."""
+    real = np.flatnonzero(fon > 0)
+    cols, rws = fc[real], fr[real]
+    counts = np.bincount(cols, minlength=n)
+    bo = max(1, int(counts.max(initial=0)))
+    order = np.argsort(cols, kind="stable")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(real.size) - np.repeat(start, counts)
+    rows, on = np.zeros((n, bo), np.int64), np.zeros((n, bo))
+    rows[cols[order], slot] = rws[order]
+    on[cols[order], slot] = 1.0
+    return rows, on
+
+
 def lowrank_data(Sigma, Lam, fr, fc, fon, Q2, B, control_dims: Sequence[int]) -> Optional[LowRankData]:
     """The structured form of every stage (host side, O(H n^2 d_x)), or None where some
     stage lacks it (then the dense oracle is used).  Sigma (H, n, n), Lam (H, du, du) of the
@@ -244,6 +269,11 @@ def lowrank_data(Sigma, Lam, fr, fc, fon, Q2, B, control_dims: Sequence[int]) ->
         if sig is None or lam is None or grp is None:
             return None
         parts.append({**sig, **lam, **grp, "margin": max(sig["margin"], lam["margin"])})
+    col = [_column_rows(fr[h], fc[h], fon[h], Sigma.shape[1]) for h in range(H)]
+    bo = max(c[0].shape[1] for c in col)
+    for pt, (rows, on) in zip(parts, col):
+        pt["col_rows"] = np.pad(rows, ((0, 0), (0, bo - rows.shape[1])))
+        pt["col_on"] = np.pad(on, ((0, 0), (0, bo - on.shape[1])))
     bq = max(pt["grp"].shape[1] for pt in parts)            # stages' own-entry counts differ
     nq = fr.shape[1]
     for pt in parts:

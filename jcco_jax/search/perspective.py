@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import RTOL, on_cpu, psd_solve, sym, x64
+from .latent import latent_bounds_jit
 from .lowrank import LowRankData, LowRankOps, lowrank_ops
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
@@ -47,6 +48,8 @@ __all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "Perspec
 
 #: Most accelerated proximal-gradient iterations per bound (the certificate is valid at any).
 ITERATIONS = 400
+#: L-BFGS steps per latent-dual bound (over its smoothing levels; the bound is valid at any).
+LATENT_ITERATIONS = 600
 _BLOCK = 20
 _POWER = 30
 #: The step is 1 / (STEP_SAFETY x the power iteration's curvature estimate).
@@ -538,7 +541,8 @@ def batch_sizes(data: PerspectiveData):
 class _Batch(NamedTuple):
     """One padded batch of B problems, the arguments of :func:`perspective_bounds` after
     ``data`` (host arrays): h (B,), shared, free, price (B, m), target, floor (B,),
-    Sy_start (B, du, n), L_start (B,)."""
+    start (B, du, n) the parents' S_c y_c (with the latent dual: their Gamma (B, du, r)),
+    L_start (B,)."""
 
     h: np.ndarray
     shared: np.ndarray
@@ -546,7 +550,7 @@ class _Batch(NamedTuple):
     price: np.ndarray
     target: np.ndarray
     floor: np.ndarray
-    Sy_start: np.ndarray
+    start: np.ndarray
     L_start: np.ndarray
 
 
@@ -554,7 +558,9 @@ class PerspectiveOracle:
     """Host-side memo of perspective bounds, keyed by (stage, shared bits, free bits,
     prices of the free slots); computed in padded batches of fixed sizes, one compiled
     program per size.  The last iterates of recent problems are kept (at most
-    ``warm_bytes``) to start their children's.  With a deadline, :meth:`ensure` starts no
+    ``warm_bytes``) to start their children's.  With the structured form (``data.lowrank``)
+    the bounds come from the latent dual (:mod:`.latent`: the same relaxation, du r
+    variables, O(n) an evaluation), else from the accelerated proximal gradient.  With a deadline, :meth:`ensure` starts no
     batch (and no compilation) that its measured times say would end past it, and raises
     :class:`.stage.DeadlineReached` instead."""
 
@@ -564,7 +570,9 @@ class PerspectiveOracle:
         self.cache = {}
         self.evaluations = 0
         self.seconds = {}              # size -> last run time (the first includes compilation)
-        self._shape = tuple(data.own.shape[1:])
+        self.latent = data.lowrank is not None
+        du = data.own.shape[1]
+        self._shape = (du, data.lowrank.F.shape[-1]) if self.latent else tuple(data.own.shape[1:])
         self.sizes = batch_sizes(data)
         # the per-node eigenvalue only where some stage's N is not diagonal (there it is the
         # stronger bound; where every N is, the stage's nu0 is the same and costs nothing)
@@ -583,7 +591,7 @@ class PerspectiveOracle:
         n, m = len(part), self.m
         b = _Batch(h=np.zeros(size, np.int64), shared=np.zeros((size, m)), free=np.zeros((size, m)),
                    price=np.zeros((size, m)), target=np.full(size, np.inf), floor=np.full(size, -np.inf),
-                   Sy_start=np.zeros((size,) + self._shape), L_start=np.zeros(size))
+                   start=np.zeros((size,) + self._shape), L_start=np.zeros(size))
         b.h[:n] = [k[0] for k in part]
         b.shared[:n] = mask_bits([k[1] for k in part], m)
         b.free[:n] = mask_bits([k[2] for k in part], m)
@@ -593,7 +601,7 @@ class PerspectiveOracle:
             b.target[r], b.floor[r] = goals.get(k, (np.inf, -np.inf))
             w = self._warm.get(parents.get(k))
             if w is not None:
-                b.Sy_start[r], b.L_start[r] = w
+                b.start[r], b.L_start[r] = w
         return b
 
     def ensure(self, keys, deadline=None, goals=None, parents=None) -> None:
@@ -618,9 +626,7 @@ class PerspectiveOracle:
             lo += len(part)
             batch = self._batch(part, size, goals, parents)
             t0 = time.perf_counter()
-            out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
-                              per_node_nu=self.per_node_nu)
-            vals, Sys, Ls, inb = (np.asarray(x) for x in out)
+            vals, Sys, Ls, inb = self._run(batch)
             self.seconds[size] = time.perf_counter() - t0
             self.evaluations += len(part)
             for r, k in enumerate(part):
@@ -631,6 +637,17 @@ class PerspectiveOracle:
                 self._inb[k] = inb[r]
                 while len(self._inb) > self._inb_max:
                     self._inb.popitem(last=False)
+
+    def _run(self, batch: _Batch):
+        """(bounds, warm starts, curvatures, inb) of one batch (host arrays)."""
+        if self.latent:
+            vals, Gams, inb = latent_bounds_jit(self.data, *(jnp.asarray(x) for x in (
+                batch.h, batch.shared, batch.free, batch.price, batch.target, batch.start)),
+                iterations=LATENT_ITERATIONS)
+            return np.asarray(vals), np.asarray(Gams), np.zeros(len(batch.h)), np.asarray(inb)
+        out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
+                          per_node_nu=self.per_node_nu)
+        return tuple(np.asarray(x) for x in out)
 
     def shared_bound(self, key, slot: int) -> float:
         """A proven lower bound on the key's schedules that share ``slot`` (one of its free

@@ -109,6 +109,11 @@ def _structured_work(data: StageData, info: InfoStructure) -> float:
     return iteration_work(data.Lam.shape[-1], data.Sigma.shape[-1], data.K.shape[-1], max(info.control_dims, default=1))
 
 
+def _latent_work(data: StageData, info: InfoStructure) -> float:
+    from ..lowrank import latent_work
+    return latent_work(data.Lam.shape[-1], data.Sigma.shape[-1], data.K.shape[-1], max(info.control_dims, default=1))
+
+
 def structured_data(data: StageData, info: InfoStructure, problem):
     """The perspective data with the stages' structured form (:mod:`..lowrank`) where every
     stage has it, its operators do less than the dense work, and it is as strong as the
@@ -140,12 +145,13 @@ def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Compone
                        structured=None):
     """The perspective bounds' oracle (None: monotonicity only); ``perspective`` None means
     on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
-    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`.
+    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK` (with the
+    structured form the latent dual's evaluation, O(n): on at every size).
     ``structured``: :func:`structured_data`'s (the structured operators), or None (dense)."""
     from ..perspective import PerspectiveOracle, perspective_data
     if perspective is False:
         return None
-    work = _dense_work(data) if structured is None else _structured_work(data, info)
+    work = _dense_work(data) if structured is None else _latent_work(data, info)
     if perspective is None:
         perspective = work <= PERSPECTIVE_MAX_WORK and any(
             len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)

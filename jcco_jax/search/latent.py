@@ -1,0 +1,198 @@
+"""The structured perspective bound from its dual side: a bound whose evaluation costs
+O(n), not O(du n) (docs/bounded.md, "The latent dual").
+
+With the structured form (:mod:`.lowrank`) a node's conditioned covariance is
+Sigma~ = Gn Gn' + diag(dn) (Gn (n, r): the state's latent factor, r <= d_x), so for
+M = K + W in the sharing pattern
+
+    q(M) = tr(M' Lambda~ M Sigma~) = ||Lambda~^{1/2} M Gn||^2 + sum_c dn_c m_c' Lambda~ m_c,
+
+m_c the column of M at component c.  The only coupling between columns is V = M Gn
+(du, r).  By Fenchel-Young, ||Lambda~^{1/2} V||^2 >= 2 <Gamma, V> - tr(Gamma' Lambda~^{-1}
+Gamma) for every Gamma (du, r), and what is left separates by column: with g_c = Gamma Gn_c,
+
+    min over m_c in a row set R of  dn_c m_c' Lambda~ m_c + 2 g_c' m_c = -g_R' (Lambda~_RR)^{-1} g_R / dn_c,
+
+R the owner's rows (A_c: unshared) or every row (B_c: shared).  So for every Gamma
+
+    dual(Gamma) = 2 <Gamma, K Gn> - tr(Gamma' Lambda~^{-1} Gamma) + sum_{c outside the free slots} A_c
+                  + sum_{b free} min(A_b, lambda_b + B_b)
+                <= min over T in F of f~(I + T) + lambda(T),
+
+a proven bound of the *integer* problem at any Gamma (weak duality; no convergence needed).
+Its maximum is the perspective relaxation's minimum (the convex hull of each slot's two
+cases is its perspective term), so it is the same bound as :mod:`.perspective`'s, reached
+through du r variables instead of du n, and each evaluation costs O(du r^2 + n b (b + r)).
+Fixing s_b = 1 puts lambda_b + B_b in place of the minimum: the schedules that share b are
+bounded by dual(Gamma) + max(0, lambda_b + B_b - A_b) (the children's bounds).
+
+It is maximised by L-BFGS (optax) on a smoothed dual (each min replaced by a soft minimum,
+which is below it, with the smoothing shrunk in levels); the bound is the exact dual at the
+best iterate.  Shapes: n = n_Z, du controls, r latent columns, m slots, bo the most own
+rows of a column.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._numerics import psd_solve
+from .lowrank import _conditioned_factor
+from ..types import Arr, Float, Int
+
+__all__ = ["latent_bounds", "LEVELS"]
+
+_TINY = float(np.finfo(np.float64).tiny)
+#: The smoothing levels, relative to the node's scale: each min(a, b) is replaced by
+#: min(a, b) - mu log(1 + exp(-|a - b| / mu)) <= min(a, b), mu = level x scale.
+LEVELS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-8)
+_MEMORY = 10
+
+
+class _Latent(NamedTuple):
+    """One node's dual, the arrays its evaluations read.
+
+    Gn (n, r), idn (n,) 1 / dn (0 where a column is known), KG (du, r) = K Gn;
+    Lambda~^{-1} in Woodbury form: q_idx, qi_val (du, b), V (du, r), CL (r, r);
+    rows (n, bo) each column's own rows (padding 0), Loi (n, bo, bo) (Lambda~_oo)^{-1} on
+    them (0 on padding); col_slot (n,) (m: no slot), price, free (m,); ok: the bound
+    applies (no known column carries latent weight); scale = tr(KG' Lambda~ KG) (>= f~(I):
+    the cost of using no observation), the unit of the smoothing levels."""
+
+    Gn: Float[Arr, "n r"]
+    idn: Float[Arr, "n"]
+    KG: Float[Arr, "du r"]
+    q_idx: Int[Arr, "du b"]
+    qi_val: Float[Arr, "du b"]
+    V: Float[Arr, "du r"]
+    CL: Float[Arr, "r r"]
+    rows: Int[Arr, "n bo"]
+    Loi: Float[Arr, "n bo bo"]
+    col_slot: Int[Arr, "n"]
+    price: Float[Arr, "m"]
+    free: Float[Arr, "m"]
+    ok: Float[Arr, ""]
+    scale: Float[Arr, ""]
+
+    def lam_inv(self, Y):
+        """Lambda~^{-1} Y for Y (du, k) (Woodbury)."""
+        if self.qi_val.shape[1] == 1:
+            q = self.qi_val * Y
+        else:
+            q = jnp.einsum("ik,ikn->in", self.qi_val, Y[self.q_idx])
+        return q - self.V @ (self.CL @ (self.V.T @ Y))
+
+
+def _parts(data, h, shared, free, price) -> _Latent:
+    """The node's :class:`_Latent` at stage h: shared, free, price (m,) as in
+    :func:`.perspective.perspective_bounds` (``data`` a PerspectiveData with ``lowrank``)."""
+    lr = data.lowrank
+    n = data.Sigma.shape[-1]
+    J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
+        (shared[:, None] * data.comp_on[h]).reshape(-1))
+    Gn, dn = _conditioned_factor(lr.F[h], lr.d[h], J)
+    rows, on = lr.col_rows[h], lr.col_on[h]
+    q_idx, q_val, U = lr.q_idx[h], lr.q_val[h], lr.U[h]
+    Qab = jnp.sum(q_val[rows][:, :, None, :] * (q_idx[rows][:, :, None, :] == rows[:, None, :, None]), axis=-1)
+    m2 = on[:, :, None] * on[:, None, :]
+    eye = jnp.eye(rows.shape[1], dtype=Gn.dtype)
+    Loo = (Qab + jnp.einsum("car,cbr->cab", U[rows], U[rows])) * m2 + eye * (1.0 - on)[:, None, :]
+    Loi = jax.vmap(lambda M: psd_solve(M, eye, unroll=True))(Loo) * m2
+    live = dn > 0
+    idn = jnp.where(live, 1.0 / jnp.where(live, dn, 1.0), 0.0)
+    cs = data.col_slot[h]
+    slot_free = jnp.concatenate([free, jnp.zeros(1, free.dtype)])[cs] > 0
+    weight = jnp.sum(Gn * Gn, axis=1) > 0
+    ok = ~jnp.any(~live & weight & (slot_free | (jnp.sum(on, axis=1) > 0)))
+    K = data.K[h]
+    KG = K @ Gn[:K.shape[1]]
+    LKG = (q_val * KG if q_val.shape[1] == 1 else jnp.einsum("ik,ikn->in", q_val, KG[q_idx])) + U @ (U.T @ KG)
+    return _Latent(scale=jnp.sum(KG * LKG), Gn=Gn, idn=idn, KG=KG, q_idx=q_idx, qi_val=lr.qi_val[h], V=lr.V[h], CL=lr.CL[h], rows=rows,
+                   Loi=Loi, col_slot=cs, price=price, free=free, ok=ok.astype(Gn.dtype))
+
+
+def _dual(lt: _Latent, Gam, mu):
+    """(the dual at Gam (du, r) with each slot's min smoothed by mu >= 0 (mu = 0: exact),
+    per slot the increment max(0, lambda_b + B_b - A_b) of the bound with b shared (m,))."""
+    Cg = Gam.T @ lt.lam_inv(Gam)                                         # (r, r)
+    first = 2.0 * jnp.sum(Gam * lt.KG) - jnp.trace(Cg)
+    B = -jnp.sum((lt.Gn @ Cg) * lt.Gn, axis=1) * lt.idn                  # (n,)
+    go = jnp.einsum("cor,cr->co", Gam[lt.rows], lt.Gn)                   # (n, bo)
+    A = -jnp.einsum("co,cop,cp->c", go, lt.Loi, go) * lt.idn
+    m = lt.price.shape[0]
+    Ab = jax.ops.segment_sum(A, lt.col_slot, num_segments=m + 1)
+    Bb = jax.ops.segment_sum(B, lt.col_slot, num_segments=m + 1)[:m] + lt.price
+    fr = lt.free > 0
+    gap = Ab[:m] - Bb
+    soft = jnp.minimum(Ab[:m], Bb) - mu * jnp.log1p(jnp.exp(-jnp.abs(gap) / jnp.maximum(mu, _TINY)))
+    blocks = jnp.where(fr, jnp.where(mu > 0, soft, jnp.minimum(Ab[:m], Bb)), Ab[:m])
+    return first + jnp.sum(blocks) + Ab[m], jnp.where(fr, jnp.maximum(0.0, -gap), 0.0)
+
+
+class _State(NamedTuple):
+    """The L-BFGS loop's state: the iterate Gamma / scale, optax's state, the steps run, the
+    best exact dual so far and the best per-slot bounds (m,)."""
+
+    Gam: Float[Arr, "du r"]
+    opt: object
+    k: Int[Arr, ""]
+    best: Float[Arr, ""]
+    inb: Float[Arr, "m"]
+
+
+def _one(data, h, shared, free, price, target, Gam0, iterations: int):
+    """(bound, the last Gamma, inb (m,)) for one node; see :func:`latent_bounds`."""
+    lt = _parts(data, h, shared, free, price)
+    scale = jnp.maximum(lt.scale, _TINY)
+    per_level = max(1, iterations // len(LEVELS))
+
+    def exact(Gam):
+        v, inc = _dual(lt, Gam, 0.0)
+        ok = jnp.isfinite(v)
+        return jnp.where(ok, v, -jnp.inf), jnp.where((lt.free > 0) & ok, v + inc, -jnp.inf)
+
+    v0, inb0 = exact(Gam0)
+    z0, inbz = exact(jnp.zeros_like(Gam0))
+    # the iterates are Gamma / scale and the objective the dual / scale: the same numbers in
+    # every cost unit (Gamma and the dual scale with the costs)
+    X = jnp.where(v0 >= z0, 1.0, 0.0) * Gam0 / scale
+    state = _State(Gam=X, opt=None, k=jnp.zeros((), jnp.int32), best=jnp.maximum(v0, z0),
+                   inb=jnp.maximum(inb0, inbz))
+    for level in LEVELS:
+        f = lambda X, level=level: -_dual(lt, scale * X, level * scale)[0] / scale  # noqa: E731
+        solver = optax.lbfgs(memory_size=_MEMORY)
+        vg = optax.value_and_grad_from_state(f)
+
+        def step(s: _State, solver=solver, vg=vg, f=f) -> _State:
+            value, grad = vg(s.Gam, state=s.opt)
+            upd, opt = solver.update(grad, s.opt, s.Gam, value=value, grad=grad, value_fn=f)
+            X = optax.apply_updates(s.Gam, upd)
+            v, inb = exact(scale * X)
+            return _State(Gam=X, opt=opt, k=s.k + 1, best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb))
+
+        stop = state.k + per_level
+        state = jax.lax.while_loop(lambda s, stop=stop: (s.k < stop) & (s.best < target), step,
+                                   state._replace(opt=solver.init(state.Gam)))
+    ok = lt.ok > 0
+    return (jnp.where(ok, state.best, -jnp.inf), scale * state.Gam, jnp.where(ok, state.inb, -jnp.inf))
+
+
+def latent_bounds(data, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
+                  price: Float[Arr, "B m"], target: Float[Arr, "B"], Gam_start: Float[Arr, "B du r"],
+                  iterations: int = 300):
+    """Certified lower bounds of min_{T in F} f~_h(I + T) + lambda(T) for a batch, as
+    :func:`.perspective.perspective_bounds` (``data.lowrank`` not None): h (B,), shared,
+    free, price (B, m), target (B,) (stop once a bound reaches it), Gam_start (B, du, r) warm
+    starts (any values give valid bounds; zeros: none).  Pure and jittable (vmapped).
+    Returns (bounds (B,), -inf where the bound does not apply; the last Gammas (B, du, r);
+    inb (B, m), per free slot a bound on the schedules that share it, -inf elsewhere)."""
+    return jax.vmap(lambda hh, s, f, p, t, G0: _one(data, hh, s, f, p, t, G0, iterations))(
+        h, shared, free, price, target, Gam_start)
+
+
+latent_bounds_jit = jax.jit(latent_bounds, static_argnames=("iterations",))
