@@ -1,14 +1,18 @@
 """The perspective bound's dense and structured operators side by side (docs/bounded.md,
 "The structured perspective oracle").
 
-    python bench/bench_structured.py [--sizes 40 100 300 1000] [--horizon 2] [--seed 101]
+    python bench/bench_structured.py [--sizes 40 100 300 1000] [--horizon 2] [--seed 101] [--roots]
 
 For one-step-delay instances of each size (``random_family_instance`` of bench_bounded.py),
 prints per form: the time of one accelerated proximal-gradient iteration (one problem, the
 CPU's batch size for the structured form; the mean of 100 after a warm-up), the time of a
-batch of 4 bounds run to convergence on random nodes, and the ratio dense / structured of the latter; and
+batch of 4 bounds (at most ITERATIONS iterations each) on random nodes (``--roots``: the
+stages' roots at the problem's own prices), and the ratio dense / structured of the latter; and
 the largest relative difference of the 4 bounds (the two forms bound the same problem where
-the noises are independent).  The dense form is skipped past ``--dense-max`` agents.  Run by
+the noises are independent); and the same 4 bounds by the latent dual (the structured
+relaxation from its dual side, the search's oracle on structured data), with the ratio and
+the bounds' largest signed relative difference (positive: the latent bound is higher)
+against the structured primal kernel.  The dense form is skipped past ``--dense-max`` agents.  Run by
 hand; never by CI.
 """
 
@@ -57,21 +61,50 @@ def iteration_ms(pd, m: int, reps: int = 100) -> float:
     return (time.perf_counter() - t0 - one) / reps * 1e3
 
 
-def bounds(pd, info, m: int, rng) -> tuple:
-    """(seconds, values) of 4 bounds to convergence at random nodes (after a warm-up call)."""
+def nodes(info, m: int, rng, alpha, roots: bool):
+    """4 nodes (h, shared, free, price): random ones (slots free, shared or out at random,
+    prices uniform in [0, 0.2]) or, with ``roots``, the stages' roots (every slot free at
+    the problem's own prices: the search's first and hardest bounds)."""
     B = 4
-    hs = rng.integers(0, info.horizon, size=B)
+    hs = np.arange(B) % info.horizon if roots else rng.integers(0, info.horizon, size=B)
     sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
     for k in range(B):
-        ms = len(info.slots[hs[k] + 1])
-        lab = rng.integers(0, 3, size=ms)
+        slots = info.slots[hs[k] + 1]
+        ms = len(slots)
+        lab = np.zeros(ms, int) if roots else rng.integers(0, 3, size=ms)
         lab[0] = 0
-        sh[k, :ms], fr[k, :ms], pr[k, :ms] = lab == 1, lab == 0, rng.uniform(0, 0.2, ms)
+        sh[k, :ms], fr[k, :ms] = lab == 1, lab == 0
+        pr[k, :ms] = [alpha[a - 1] for a, _ in slots] if roots else rng.uniform(0, 0.2, ms)
+    return hs, sh, fr, pr
+
+
+def bounds(pd, node_set) -> tuple:
+    """(seconds, values) of 4 bounds (at most ITERATIONS iterations each) at ``node_set``
+    (after a warm-up call)."""
+    hs, sh, fr, pr = node_set
+    B = len(hs)
     extra = (np.full(B, np.inf), np.full(B, -np.inf), np.zeros((B,) + pd.own.shape[1:]), np.zeros(B))
     args = [jnp.asarray(x) for x in (hs, sh, fr, pr) + extra]
     np.asarray(P._bounds_jit(pd, *args, P.ITERATIONS, per_node_nu=True)[0])
     t0 = time.perf_counter()
     vals = np.asarray(P._bounds_jit(pd, *args, P.ITERATIONS, per_node_nu=True)[0])
+    return time.perf_counter() - t0, vals
+
+
+def latent_bounds(pd, node_set) -> tuple:
+    """(seconds, values) of the same 4 bounds by the latent dual (one node a call, as the
+    CPU oracle runs it; after a warm-up call)."""
+    from jcco_jax.search.latent import latent_bounds_jit
+    hs, sh, fr, pr = node_set
+    B = len(hs)
+    du, r = pd.own.shape[1], pd.lowrank.F.shape[-1]
+
+    def run():
+        return [float(latent_bounds_jit(pd, *(jnp.asarray(x[k: k + 1]) for x in (hs, sh, fr, pr)), jnp.full(1, np.inf),
+                                        jnp.zeros((1, du, r)), iterations=P.LATENT_ITERATIONS)[0][0]) for k in range(B)]
+    run()
+    t0 = time.perf_counter()
+    vals = np.array(run())
     return time.perf_counter() - t0, vals
 
 
@@ -81,8 +114,9 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=2)
     ap.add_argument("--seed", type=int, default=101)
     ap.add_argument("--dense-max", type=int, default=300, help="largest size timed in dense form")
+    ap.add_argument("--roots", action="store_true", help="the stages' roots at the problem's prices, not random nodes")
     args = ap.parse_args()
-    print(f"{'n':>6} {'form':>10} {'iteration':>11} {'4 bounds':>10} {'ratio':>7} {'max rel diff':>13}")
+    print(f"{'n':>6} {'form':>10} {'iteration':>11} {'4 bounds':>10} {'ratio':>7} {'rel diff':>13}")
     for n in args.sizes:
         p = random_family_instance(args.seed, "one_step_delay", n, args.horizon)
         info = jcco_jax.compile_structure(p)
@@ -93,12 +127,15 @@ def main() -> None:
         if n <= args.dense_max:
             forms.insert(0, ("dense", P.perspective_data(data)))
         rows = {}
+        node_set = nodes(info, m, np.random.default_rng(args.seed), np.asarray(p.alpha), args.roots)
         for name, pd in forms:
-            rows[name] = (iteration_ms(pd, m), *bounds(pd, info, m, np.random.default_rng(args.seed)))
+            rows[name] = (iteration_ms(pd, m), *bounds(pd, node_set))
+        if lr is not None:
+            rows["latent"] = (float("nan"), *latent_bounds(forms[-1][1], node_set))
         for name, (it, sec, vals) in rows.items():
-            ratio = rows["dense"][1] / sec if "dense" in rows and name == "structured" else float("nan")
-            diff = (float(np.max(np.abs(vals - rows["dense"][2]) / np.abs(rows["dense"][2])))
-                    if "dense" in rows and name == "structured" else float("nan"))
+            ref = {"structured": "dense", "latent": "structured"}.get(name)
+            ratio = rows[ref][1] / sec if ref in rows else float("nan")
+            diff = float(np.max((vals - rows[ref][2]) / np.abs(rows[ref][2]))) if ref in rows else float("nan")
             print(f"{n:>6} {name:>10} {it:>9.3f} ms {sec:>8.3f} s {ratio:>7.1f} {diff:>13.1e}", flush=True)
 
 

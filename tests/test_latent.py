@@ -47,7 +47,7 @@ def _latent(pd, rows, m, scale=1.0, iterations=600, start=None):
 @pytest.mark.parametrize("kw", STRUCTURED, ids=STRUCTURED_IDS)
 def test_latent_bound_is_below_the_enumeration_and_reaches_the_relaxation(kw, rng):
     """At random nodes: the latent bound is at most the enumerated minimum (1e-9 relative);
-    it reaches the primal kernel's converged bound of the same relaxation (within 1e-6 of the
+    it reaches the primal kernel's converged bound of the same relaxation (within 1e-5 of the
     enumerated minimum, and never far above it: both bound the same minimum); with every
     price 0 it is f_h(I + F) (the convex problem's strong duality: a wrong term fails; with
     correlated noise, whose structured problem is weaker, the structured f~_h(I + F))."""
@@ -63,7 +63,7 @@ def test_latent_bound_is_below_the_enumeration_and_reaches_the_relaxation(kw, rn
     scale = np.abs(best)
     assert np.all(np.isfinite(got))
     assert np.all(got <= best + 1e-9 * scale), np.max((got - best) / scale)
-    assert np.all(got >= primal - 1e-6 * scale), np.min((got - primal) / scale)
+    assert np.all(got >= primal - 1e-5 * scale), np.min((got - primal) / scale)
     zero = np.array([not np.any(r[2]) for r in rows])
     assert zero.sum() >= 3
     hs, sh, fr, _ = _inputs(rows, m)

@@ -52,6 +52,9 @@ _TINY = float(np.finfo(np.float64).tiny)
 #: min(a, b) - mu log(1 + exp(-|a - b| / mu)) <= min(a, b), mu = level x scale.
 LEVELS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-8)
 _MEMORY = 10
+#: A level ends once a step lowers the smoothed objective (in units of the node's scale) by
+#: at most this (the line search found nothing better).
+STALL = 1e-13
 
 
 class _Latent(NamedTuple):
@@ -136,13 +139,15 @@ def _dual(lt: _Latent, Gam, mu):
 
 class _State(NamedTuple):
     """The L-BFGS loop's state: the iterate Gamma / scale, optax's state, the steps run, the
-    best exact dual so far and the best per-slot bounds (m,)."""
+    best exact dual so far, the best per-slot bounds (m,) and the steps in a row that did
+    not lower the smoothed objective (two end a level)."""
 
     Gam: Float[Arr, "du r"]
     opt: object
     k: Int[Arr, ""]
     best: Float[Arr, ""]
     inb: Float[Arr, "m"]
+    stalls: Int[Arr, ""]
 
 
 def _one(data, h, shared, free, price, target, Gam0, iterations: int):
@@ -162,7 +167,7 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
     # every cost unit (Gamma and the dual scale with the costs)
     X = jnp.where(v0 >= z0, 1.0, 0.0) * Gam0 / scale
     state = _State(Gam=X, opt=None, k=jnp.zeros((), jnp.int32), best=jnp.maximum(v0, z0),
-                   inb=jnp.maximum(inb0, inbz))
+                   inb=jnp.maximum(inb0, inbz), stalls=jnp.zeros((), jnp.int32))
     for level in LEVELS:
         f = lambda X, level=level: -_dual(lt, scale * X, level * scale)[0] / scale  # noqa: E731
         solver = optax.lbfgs(memory_size=_MEMORY)
@@ -173,11 +178,15 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
             upd, opt = solver.update(grad, s.opt, s.Gam, value=value, grad=grad, value_fn=f)
             X = optax.apply_updates(s.Gam, upd)
             v, inb = exact(scale * X)
-            return _State(Gam=X, opt=opt, k=s.k + 1, best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb))
+            stalled = value - optax.tree_utils.tree_get(opt, "value") <= STALL
+            # a stalled step restarts the curvature memory; two in a row end the level
+            opt = jax.tree.map(lambda a, b: jnp.where(stalled, a, b), solver.init(X), opt)
+            return _State(Gam=X, opt=opt, k=s.k + 1, best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb),
+                          stalls=jnp.where(stalled, s.stalls + 1, 0))
 
         stop = state.k + per_level
-        state = jax.lax.while_loop(lambda s, stop=stop: (s.k < stop) & (s.best < target), step,
-                                   state._replace(opt=solver.init(state.Gam)))
+        go = lambda s, stop=stop: (s.k < stop) & (s.best < target) & (s.stalls < 2)  # noqa: E731
+        state = jax.lax.while_loop(go, step, state._replace(opt=solver.init(state.Gam), stalls=jnp.zeros((), jnp.int32)))
     ok = lt.ok > 0
     return (jnp.where(ok, state.best, -jnp.inf), scale * state.Gam, jnp.where(ok, state.inb, -jnp.inf))
 

@@ -68,6 +68,7 @@ class LowRankData(NamedTuple):
     grp_on: (H, G, bq)  1 on real positions
     col_rows: (H, n, bo) each Z column's own rows (its owner's controls with an own entry
                         there; padding 0), col_on (H, n, bo) 1 on real ones (:mod:`.latent`)
+    var:    (H, n)      Sigma_h's diagonal (the variances below which a component counts as known)
     margin: (H,)        the largest share of a diagonal entry that D~ or Q2~ gave up (0 where
                         N_h is diagonal and Lambda_h - Q2_h has rank <= d_x exactly; at
                         rounding level the structured problem is the problem itself)
@@ -85,6 +86,7 @@ class LowRankData(NamedTuple):
     grp_on: Float[Arr, "H G bq"]
     col_rows: Int[Arr, "H n bo"]
     col_on: Float[Arr, "H n bo"]
+    var: Float[Arr, "H n"]
     margin: Float[Arr, "H"]
 
 
@@ -268,7 +270,8 @@ def lowrank_data(Sigma, Lam, fr, fc, fon, Q2, B, control_dims: Sequence[int]) ->
         grp = _own_groups(fr[h], fc[h], fon[h], agent)
         if sig is None or lam is None or grp is None:
             return None
-        parts.append({**sig, **lam, **grp, "margin": max(sig["margin"], lam["margin"])})
+        parts.append({**sig, **lam, **grp, "var": np.diagonal(Sigma[h]).copy(),
+                      "margin": max(sig["margin"], lam["margin"])})
     col = [_column_rows(fr[h], fc[h], fon[h], Sigma.shape[1]) for h in range(H)]
     bo = max(c[0].shape[1] for c in col)
     for pt, (rows, on) in zip(parts, col):
@@ -365,6 +368,29 @@ class LowRankOps(NamedTuple):
         X = qM @ Gn + U @ (S2 @ Gn)                                          # Lambda M Gn
         LMS = jnp.concatenate([X, U], axis=1) @ jnp.concatenate([Gn.T, S2 * dn[None, :]], axis=0) + qM * dn[None, :]
         return jnp.vdot(LMS, M), gated * (2.0 * LMS)
+
+    def own_value(self, K):
+        """f~ at the node with nothing gated: q(K + E) with the own entries E optimal, K (du,
+        dx) the centralized gain on the state's columns.  Every term is a product with the thin
+        factors or the agents' own blocks, O((du + nq) r^2 + G bq^2 b): no (du, n) array (the
+        same value as :meth:`q_grad` at y = 0, which costs O(du n (b + r)))."""
+        Gn, dn, fr, fc = self.Gn, self.dn, self.fr, self.fc
+        dx = K.shape[1]
+        KG = K @ Gn[:dx]                                                     # (du, r)
+        LK = self.lam(K)
+        on_state = jnp.where(fc < dx, LK[fr, jnp.minimum(fc, dx - 1)], 0.0)  # (Lambda K)[fr, fc]
+        b = (jnp.sum(self.lam(KG)[fr] * Gn[fc], axis=1) + on_state * dn[fc]) * self.fon
+        u = -self.own_solve(b)
+        V = KG.at[fr].add(u[:, None] * Gn[fc])                              # M Gn
+        # sum_c dn_c m_c' Lambda~ m_c: pairs of own entries in one column, within one agent
+        up = jnp.concatenate([u, jnp.zeros(1, u.dtype)])[self.grp] * self.grp_on
+        pad = lambda x, v: jnp.concatenate([x, jnp.full((1,), v, x.dtype)])  # noqa: E731
+        ra, ca = pad(fr, 0)[self.grp], pad(fc, 0)[self.grp]
+        Qab = jnp.sum(self.q_val[ra][:, :, None, :] * (self.q_idx[ra][:, :, None, :] == ra[:, None, :, None]), axis=-1)
+        Lab = Qab + jnp.einsum("gar,gbr->gab", self.U[ra], self.U[ra])
+        Dab = (ca[:, :, None] == ca[:, None, :]) * dn[ca][:, :, None]
+        noise = jnp.einsum("ga,gab,gb->", up, Lab * Dab, up)
+        return jnp.vdot(V, self.lam(V)) + noise
 
     def lam_own(self, u, n: int):
         """Lambda~ E (du, n), E the own entries' values u (nq,) placed at (fr, fc)."""

@@ -284,7 +284,7 @@ def _lowrank_parts(data: PerspectiveData, h, shared, slot_free, rtol: float):
     n = data.Sigma.shape[-1]
     J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
         (shared[:, None] * data.comp_on[h]).reshape(-1))
-    known = rtol * jnp.maximum(jnp.diagonal(data.Sigma[h]), _TINY) + _TINY
+    known = rtol * jnp.maximum(data.lowrank.var[h], _TINY) + _TINY
     ops: LowRankOps = lowrank_ops(data.lowrank, h, J, known, data.fr[h], data.fc[h], data.fon[h])
     live = jnp.sum(ops.Gn * ops.Gn, axis=1) + ops.dn > known
     real = ops.dn > known
@@ -504,15 +504,16 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
 
 def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float[Arr, "B m"]) -> Float[Arr, "B"]:
     """f_h for a batch from the structured operators (``data.lowrank`` not None): h (B,)
-    0-based stages, mask (B, m) 0/1 the shared slots; the relaxed problem with nothing free
-    is the stage problem, so f_h(I) is q at y = 0 with the own entries optimal,
-    O(du n (b + r)) instead of the dense conditioning's O(n^3).  The stage costs of the
+    0-based stages, mask (B, m) 0/1 the shared slots; with nothing free the stage problem is
+    the own entries' least squares (:meth:`.lowrank.LowRankOps.own_value`),
+    O((du + n_q) r^2) instead of the dense conditioning's O(n^3).  The stage costs of the
     structured problem (:mod:`.lowrank`): the problem's own where :func:`.lowrank.exact`.
     Pure and jittable (vmapped)."""
     def one(hh, mm):
-        zero = jnp.zeros_like(mm)
-        rx, _, _ = _relaxation(data, hh, mm, zero, zero, RTOL, False)
-        return _q_grad(rx, jnp.zeros_like(rx.Kpad))[0]
+        J = jnp.concatenate([mm, jnp.zeros(1, mm.dtype)])[data.col_slot[hh]]     # a gather: each component's slot
+        known = RTOL * jnp.maximum(data.lowrank.var[hh], _TINY) + _TINY     # no (n, n) gather
+        ops = lowrank_ops(data.lowrank, hh, J, known, data.fr[hh], data.fc[hh], data.fon[hh])
+        return ops.own_value(data.K[hh])
     return jax.vmap(one)(h, mask)
 
 

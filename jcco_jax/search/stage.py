@@ -352,7 +352,6 @@ class StageOracle:
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
         self.set_program(program)
-        self.sizes = batch_sizes(data)
         self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
         self._reduced_bytes = 0
         self._reduced_seconds: Dict[tuple, Dict[int, float]] = {}    # (program, r) -> {size: run time}
@@ -370,6 +369,8 @@ class StageOracle:
         #: small problems where they are smaller (reduced records and sparse sets); False:
         #: every value by the one-pass program (the tests' reference); never with ``program``
         self.small = program is None
+        #: the structured program holds O(n d_x) a value, not (n, n): its batches are not capped
+        self.sizes = batch_sizes(self.data) if program is None else _SIZES
         self.cache.clear()
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
 
