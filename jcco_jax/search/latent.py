@@ -42,7 +42,7 @@ import numpy as np
 import optax
 
 from .._numerics import psd_solve
-from .lowrank import _conditioned_factor
+from .lowrank import conditioned_factor
 from ..types import Arr, Float, Int
 
 __all__ = ["latent_bounds", "LEVELS"]
@@ -98,7 +98,7 @@ def _parts(data, h, shared, free, price) -> _Latent:
     n = data.Sigma.shape[-1]
     J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
         (shared[:, None] * data.comp_on[h]).reshape(-1))
-    Gn, dn = _conditioned_factor(lr.F[h], lr.d[h], J)
+    Gn, dn = conditioned_factor(lr.F[h], lr.d[h], J)
     rows, on = lr.col_rows[h], lr.col_on[h]
     q_idx, q_val, U = lr.q_idx[h], lr.q_val[h], lr.U[h]
     Qab = jnp.sum(q_val[rows][:, :, None, :] * (q_idx[rows][:, :, None, :] == rows[:, None, :, None]), axis=-1)

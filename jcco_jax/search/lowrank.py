@@ -37,8 +37,8 @@ import numpy as np
 from .._numerics import psd_solve
 from ..types import Arr, Float, Int
 
-__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "iteration_work", "latent_work", "exact", "EXACT_MARGIN",
-           "BOUND_MARGIN", "COND_MAX"]
+__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "conditioned_factor", "iteration_work", "latent_work",
+           "exact", "EXACT_MARGIN", "BOUND_MARGIN", "COND_MAX"]
 
 _TINY = float(np.finfo(np.float64).tiny)
 #: An observation component is "noisy enough" for the structured form where its variance
@@ -398,7 +398,7 @@ class LowRankOps(NamedTuple):
         return self.lam(E)
 
 
-def _conditioned_factor(F, d, J):
+def conditioned_factor(F, d, J):
     """(Gn (n, r), dn (n,)): Sigma~ = F F' + diag(d) conditioned on the components J (n,)
     0/1: the state's latent factor's posterior (I + F_J' D_J^{-1} F_J)^{-1} = L^{-T} L^{-1},
     Gn = F~ L^{-T}, F~ and d with J's rows zeroed."""
@@ -415,7 +415,7 @@ def lowrank_ops(lr: LowRankData, h, J, live_diag_min, fr, fc, fon) -> LowRankOps
     """The node's :class:`LowRankOps` at stage h (a scalar): J (n,) 0/1 the shared
     components, ``live_diag_min`` (n,) the variance below which a component counts as known,
     fr, fc, fon (nq,) the stage's own entries."""
-    Gn, dn = _conditioned_factor(lr.F[h], lr.d[h], J)
+    Gn, dn = conditioned_factor(lr.F[h], lr.d[h], J)
     U = lr.U[h]
     var = jnp.sum(Gn * Gn, axis=1) + dn
     live = (fon > 0) & (var[fc] > live_diag_min[fc])
