@@ -55,6 +55,9 @@ _MEMORY = 10
 #: A level ends once a step lowers the smoothed objective (in units of the node's scale) by
 #: at most this (the line search found nothing better).
 STALL = 1e-13
+#: The iterations end once the upper bound on P and the bound are within this share of the
+#: node's scale.
+MEET = 1e-9
 
 
 class _Latent(NamedTuple):
@@ -71,7 +74,9 @@ class _Latent(NamedTuple):
     idn: Float[Arr, "n"]
     KG: Float[Arr, "du r"]
     q_idx: Int[Arr, "du b"]
+    q_val: Float[Arr, "du b"]
     qi_val: Float[Arr, "du b"]
+    U: Float[Arr, "du r"]
     V: Float[Arr, "du r"]
     CL: Float[Arr, "r r"]
     rows: Int[Arr, "n bo"]
@@ -82,13 +87,16 @@ class _Latent(NamedTuple):
     ok: Float[Arr, ""]
     scale: Float[Arr, ""]
 
+    def _q2(self, val, Y):
+        return val * Y if val.shape[1] == 1 else jnp.einsum("ik,ikn->in", val, Y[self.q_idx])
+
+    def lam(self, Y):
+        """Lambda~ Y for Y (du, k)."""
+        return self._q2(self.q_val, Y) + self.U @ (self.U.T @ Y)
+
     def lam_inv(self, Y):
         """Lambda~^{-1} Y for Y (du, k) (Woodbury)."""
-        if self.qi_val.shape[1] == 1:
-            q = self.qi_val * Y
-        else:
-            q = jnp.einsum("ik,ikn->in", self.qi_val, Y[self.q_idx])
-        return q - self.V @ (self.CL @ (self.V.T @ Y))
+        return self._q2(self.qi_val, Y) - self.V @ (self.CL @ (self.V.T @ Y))
 
 
 def _parts(data, h, shared, free, price) -> _Latent:
@@ -114,22 +122,38 @@ def _parts(data, h, shared, free, price) -> _Latent:
     ok = ~jnp.any(~live & weight & (slot_free | (jnp.sum(on, axis=1) > 0)))
     K = data.K[h]
     KG = K @ Gn[:K.shape[1]]
-    LKG = (q_val * KG if q_val.shape[1] == 1 else jnp.einsum("ik,ikn->in", q_val, KG[q_idx])) + U @ (U.T @ KG)
-    return _Latent(scale=jnp.sum(KG * LKG), Gn=Gn, idn=idn, KG=KG, q_idx=q_idx, qi_val=lr.qi_val[h], V=lr.V[h], CL=lr.CL[h], rows=rows,
-                   Loi=Loi, col_slot=cs, price=price, free=free, ok=ok.astype(Gn.dtype))
+    lt = _Latent(scale=jnp.zeros((), Gn.dtype), Gn=Gn, idn=idn, KG=KG, q_idx=q_idx, q_val=q_val, qi_val=lr.qi_val[h], U=U,
+                 V=lr.V[h], CL=lr.CL[h], rows=rows, Loi=Loi, col_slot=cs, price=price, free=free,
+                 ok=ok.astype(Gn.dtype))
+    return lt._replace(scale=jnp.sum(KG * lt.lam(KG)))
+
+
+def _columns(lt: _Latent, Gam):
+    """The pieces of the dual at Gam (du, r): (Cg = Gamma' Lambda~^{-1} Gamma (r, r), go (n, bo)
+    the owners' g_o, A (n,), B (n,) the columns' unshared and shared minima)."""
+    Cg = Gam.T @ lt.lam_inv(Gam)
+    B = -jnp.sum((lt.Gn @ Cg) * lt.Gn, axis=1) * lt.idn
+    go = jnp.einsum("cor,cr->co", Gam[lt.rows], lt.Gn)
+    A = -jnp.einsum("co,cop,cp->c", go, lt.Loi, go) * lt.idn
+    return Cg, go, A, B
+
+
+def _slots(lt: _Latent, A, B):
+    """(Ab (m + 1,) per slot the unshared minima, the last: components of no slot; Bb (m,) the
+    shared minima plus the price)."""
+    m = lt.price.shape[0]
+    Ab = jax.ops.segment_sum(A, lt.col_slot, num_segments=m + 1)
+    Bb = jax.ops.segment_sum(B, lt.col_slot, num_segments=m + 1)[:m] + lt.price
+    return Ab, Bb
 
 
 def _dual(lt: _Latent, Gam, mu):
     """(the dual at Gam (du, r) with each slot's min smoothed by mu >= 0 (mu = 0: exact),
     per slot the increment max(0, lambda_b + B_b - A_b) of the bound with b shared (m,))."""
-    Cg = Gam.T @ lt.lam_inv(Gam)                                         # (r, r)
+    Cg, _, A, B = _columns(lt, Gam)
     first = 2.0 * jnp.sum(Gam * lt.KG) - jnp.trace(Cg)
-    B = -jnp.sum((lt.Gn @ Cg) * lt.Gn, axis=1) * lt.idn                  # (n,)
-    go = jnp.einsum("cor,cr->co", Gam[lt.rows], lt.Gn)                   # (n, bo)
-    A = -jnp.einsum("co,cop,cp->c", go, lt.Loi, go) * lt.idn
-    m = lt.price.shape[0]
-    Ab = jax.ops.segment_sum(A, lt.col_slot, num_segments=m + 1)
-    Bb = jax.ops.segment_sum(B, lt.col_slot, num_segments=m + 1)[:m] + lt.price
+    Ab, Bb = _slots(lt, A, B)
+    m = Bb.shape[0]
     fr = lt.free > 0
     gap = Ab[:m] - Bb
     soft = jnp.minimum(Ab[:m], Bb) - mu * jnp.log1p(jnp.exp(-jnp.abs(gap) / jnp.maximum(mu, _TINY)))
@@ -137,20 +161,45 @@ def _dual(lt: _Latent, Gam, mu):
     return first + jnp.sum(blocks) + Ab[m], jnp.where(fr, jnp.maximum(0.0, -gap), 0.0)
 
 
+def _primal(lt: _Latent, Gam, mu):
+    """An upper bound on the relaxation's minimum P: its objective at the point Gam (du, r)
+    gives, each free slot shared with the soft minimum's weight s_b (0 or 1 at mu = 0) and
+    each column at its case's minimiser, w0_c (own rows) and w1_c (every row) mixed as
+    (1 - s_b) w0_c + s_b w1_c, whose perspective term is at most (1 - s_b) c0 + s_b c1 (a
+    convex hull).  Used only to stop early (a node its relaxation cannot prune, or the two
+    sides met), never as a bound."""
+    Cg, go, A, B = _columns(lt, Gam)
+    Ab, Bb = _slots(lt, A, B)
+    m = Bb.shape[0]
+    gap = (Bb - Ab[:m]) / jnp.maximum(mu, _TINY)
+    s_b = jnp.where(lt.free > 0, jnp.where(mu > 0, jax.nn.sigmoid(-gap), (gap < 0).astype(A.dtype)), 0.0)
+    s_c = jnp.concatenate([s_b, jnp.zeros(1, s_b.dtype)])[lt.col_slot]              # (n,)
+    LiG = lt.lam_inv(Gam)
+    w0 = -jnp.einsum("cop,cp->co", lt.Loi, go) * lt.idn[:, None]                     # (n, bo) on the owners' rows
+    V = lt.KG - LiG @ (lt.Gn.T @ ((s_c * lt.idn)[:, None] * lt.Gn))                  # the shared parts, rank r
+    V = V + jax.ops.segment_sum(((1.0 - s_c)[:, None] * w0).reshape(-1)[:, None]
+                                * jnp.repeat(lt.Gn, lt.rows.shape[1], axis=0), lt.rows.reshape(-1),
+                                num_segments=V.shape[0])
+    noise = jnp.sum((1.0 - s_c) * -A + s_c * -B)                                    # c0 = -A_c, c1 = -B_c
+    return jnp.vdot(V, lt.lam(V)) + noise + jnp.sum(s_b * lt.price)
+
+
 class _State(NamedTuple):
     """The L-BFGS loop's state: the iterate Gamma / scale, optax's state, the steps run, the
-    best exact dual so far, the best per-slot bounds (m,) and the steps in a row that did
-    not lower the smoothed objective (two end a level)."""
+    best exact dual so far, the best per-slot bounds (m,), the least upper bound on P seen
+    (:func:`_primal`) and the steps in a row that did not lower the smoothed objective (two
+    end a level)."""
 
     Gam: Float[Arr, "du r"]
     opt: object
     k: Int[Arr, ""]
     best: Float[Arr, ""]
     inb: Float[Arr, "m"]
+    primal: Float[Arr, ""]
     stalls: Int[Arr, ""]
 
 
-def _one(data, h, shared, free, price, target, Gam0, iterations: int):
+def _one(data, h, shared, free, price, target, floor, Gam0, iterations: int):
     """(bound, the last Gamma, inb (m,)) for one node; see :func:`latent_bounds`."""
     lt = _parts(data, h, shared, free, price)
     scale = jnp.maximum(lt.scale, _TINY)
@@ -167,7 +216,7 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
     # every cost unit (Gamma and the dual scale with the costs)
     X = jnp.where(v0 >= z0, 1.0, 0.0) * Gam0 / scale
     state = _State(Gam=X, opt=None, k=jnp.zeros((), jnp.int32), best=jnp.maximum(v0, z0),
-                   inb=jnp.maximum(inb0, inbz), stalls=jnp.zeros((), jnp.int32))
+                   inb=jnp.maximum(inb0, inbz), primal=jnp.asarray(jnp.inf, X.dtype), stalls=jnp.zeros((), jnp.int32))
     for level in LEVELS:
         f = lambda X, level=level: -_dual(lt, scale * X, level * scale)[0] / scale  # noqa: E731
         solver = optax.lbfgs(memory_size=_MEMORY)
@@ -178,30 +227,37 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
             upd, opt = solver.update(grad, s.opt, s.Gam, value=value, grad=grad, value_fn=f)
             X = optax.apply_updates(s.Gam, upd)
             v, inb = exact(scale * X)
+            up = _primal(lt, scale * X, level * scale)
             stalled = value - optax.tree_utils.tree_get(opt, "value") <= STALL
             # a stalled step restarts the curvature memory; two in a row end the level
             opt = jax.tree.map(lambda a, b: jnp.where(stalled, a, b), solver.init(X), opt)
             return _State(Gam=X, opt=opt, k=s.k + 1, best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb),
+                          primal=jnp.minimum(s.primal, jnp.where(jnp.isfinite(up), up, jnp.inf)),
                           stalls=jnp.where(stalled, s.stalls + 1, 0))
 
-        stop = state.k + per_level
-        go = lambda s, stop=stop: (s.k < stop) & (s.best < target) & (s.stalls < 2)  # noqa: E731
+        def go(s: _State, stop=state.k + per_level):
+            # until the bound reaches the target (pruned), the relaxation's minimum is known to
+            # lie below the floor (it cannot prune), the two sides meet, or the level's steps end
+            open_ = (s.best < target) & (s.primal >= floor) & (s.primal - s.best > MEET * scale)
+            return (s.k < stop) & open_ & (s.stalls < 2)
         state = jax.lax.while_loop(go, step, state._replace(opt=solver.init(state.Gam), stalls=jnp.zeros((), jnp.int32)))
     ok = lt.ok > 0
     return (jnp.where(ok, state.best, -jnp.inf), scale * state.Gam, jnp.where(ok, state.inb, -jnp.inf))
 
 
 def latent_bounds(data, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
-                  price: Float[Arr, "B m"], target: Float[Arr, "B"], Gam_start: Float[Arr, "B du r"],
-                  iterations: int = 300):
+                  price: Float[Arr, "B m"], target: Float[Arr, "B"], floor: Float[Arr, "B"],
+                  Gam_start: Float[Arr, "B du r"], iterations: int = 600):
     """Certified lower bounds of min_{T in F} f~_h(I + T) + lambda(T) for a batch, as
     :func:`.perspective.perspective_bounds` (``data.lowrank`` not None): h (B,), shared,
-    free, price (B, m), target (B,) (stop once a bound reaches it), Gam_start (B, du, r) warm
-    starts (any values give valid bounds; zeros: none).  Pure and jittable (vmapped).
+    free, price (B, m), target (B,) (stop once a bound reaches it), floor (B,) (stop once an
+    upper bound on the relaxation's minimum falls below it: the node cannot be pruned; pass
+    +inf and -inf to run to convergence), Gam_start (B, du, r) warm starts (any values give
+    valid bounds; zeros: none).  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the bound does not apply; the last Gammas (B, du, r);
     inb (B, m), per free slot a bound on the schedules that share it, -inf elsewhere)."""
-    return jax.vmap(lambda hh, s, f, p, t, G0: _one(data, hh, s, f, p, t, G0, iterations))(
-        h, shared, free, price, target, Gam_start)
+    return jax.vmap(lambda hh, s, f, p, t, fl, G0: _one(data, hh, s, f, p, t, fl, G0, iterations))(
+        h, shared, free, price, target, floor, Gam_start)
 
 
 latent_bounds_jit = jax.jit(latent_bounds, static_argnames=("iterations",))
