@@ -101,7 +101,7 @@ def latent_bounds(pd, node_set) -> tuple:
 
     def run():
         return [float(latent_bounds_jit(pd, *(jnp.asarray(x[k: k + 1]) for x in (hs, sh, fr, pr)), jnp.full(1, np.inf),
-                                        jnp.full(1, -np.inf), jnp.zeros((1, du, r)),
+                                        jnp.zeros((1, du, r)),
                                         iterations=P.LATENT_ITERATIONS)[0][0]) for k in range(B)]
     run()
     t0 = time.perf_counter()

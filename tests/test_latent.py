@@ -38,7 +38,7 @@ def _latent(pd, rows, m, scale=1.0, iterations=600, start=None):
     for k in range(len(rows)):
         G0 = np.zeros((1, du, r)) if start is None else start[k][None]
         v, _, inb = latent.latent_bounds_jit(pd, *(jnp.asarray(x[k: k + 1]) for x in (hs, sh, fr, pr)),
-                                             jnp.full(1, np.inf), jnp.full(1, -np.inf), jnp.asarray(G0),
+                                             jnp.full(1, np.inf), jnp.asarray(G0),
                                              iterations=iterations)
         vals.append(float(v[0]))
         inbs.append(np.asarray(inb[0]))
@@ -180,12 +180,12 @@ def test_latent_bounds_under_vmap_jit_and_warm_starts(rng):
     hs, sh, fr, pr = (jnp.asarray(x) for x in _inputs(rows, m))
     du, r = pd.own.shape[1], lr.F.shape[-1]
     run = jax.jit(lambda pd, *a: latent.latent_bounds(pd, *a, iterations=600)[0])
-    batch = np.asarray(run(pd, hs, sh, fr, pr, jnp.full(3, np.inf), jnp.full(3, -np.inf), jnp.zeros((3, du, r))))
+    batch = np.asarray(run(pd, hs, sh, fr, pr, jnp.full(3, np.inf), jnp.zeros((3, du, r))))
     np.testing.assert_allclose(batch, one, rtol=1e-9)
     best, _ = _enumerated(f, rows)
     warm, _ = _latent(pd, rows, m, start=rng.normal(size=(3, du, r)))
     assert np.all(warm <= best + 1e-9 * np.abs(best))
-    stopped = np.asarray(run(pd, hs, sh, fr, pr, jnp.asarray(one - 0.2 * np.abs(one)), jnp.full(3, -np.inf),
+    stopped = np.asarray(run(pd, hs, sh, fr, pr, jnp.asarray(one - 0.2 * np.abs(one)), 
                              jnp.zeros((3, du, r))))
     assert np.all(stopped <= one + 1e-12 * np.abs(one))
     assert np.all(stopped >= one - 0.2 * np.abs(one))
@@ -209,8 +209,8 @@ def test_the_structured_oracle_runs_the_latent_dual(rng):
 
 @pytest.mark.parametrize("kw", [STRUCTURED[0], STRUCTURED[1], STRUCTURED[3]], ids=["scalar", "blocks", "turn_based"])
 def test_the_stopping_rules_upper_bound_is_above_every_dual(kw, rng):
-    """The relaxed objective at the point a Gamma gives (latent._primal, which ends the
-    iterations of a node its relaxation cannot prune) is at least the exact dual at any other
+    """The relaxed objective at the point a Gamma gives (latent._primal, which ends a node's
+    iterations once it meets the bound) is at least the exact dual at any other
     Gamma (weak duality between the relaxation and its dual), at every smoothing level; and at
     the dual's optimum the two nearly meet (so the rule can end a node that has converged)."""
     for _ in range(5):                     # a draw may lack the form (a turn-based stage without noise left)
@@ -234,7 +234,7 @@ def test_the_stopping_rules_upper_bound_is_above_every_dual(kw, rng):
             for mu in (0.0, 1e-3 * float(lt.scale)):
                 assert float(latent._primal(lt, G, mu)) >= low - 1e-9 * abs(low)
         hs1, sh1, fr1, pr1 = (jnp.asarray(x[k: k + 1]) for x in (hs, sh, fr, pr))
-        _, G, _ = latent.latent_bounds_jit(pd, hs1, sh1, fr1, pr1, jnp.full(1, np.inf), jnp.full(1, -np.inf),
+        _, G, _ = latent.latent_bounds_jit(pd, hs1, sh1, fr1, pr1, jnp.full(1, np.inf),
                                            jnp.zeros((1, du, r)), iterations=600)
         up = float(latent._primal(lt, G[0], 1e-8 * float(lt.scale)))
         met += up - best[k] <= 1e-4 * abs(best[k])

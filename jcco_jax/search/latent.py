@@ -166,8 +166,7 @@ def _primal(lt: _Latent, Gam, mu):
     gives, each free slot shared with the soft minimum's weight s_b (0 or 1 at mu = 0) and
     each column at its case's minimiser, w0_c (own rows) and w1_c (every row) mixed as
     (1 - s_b) w0_c + s_b w1_c, whose perspective term is at most (1 - s_b) c0 + s_b c1 (a
-    convex hull).  Used only to stop early (a node its relaxation cannot prune, or the two
-    sides met), never as a bound."""
+    convex hull).  Used only to stop once the two sides meet, never as a bound."""
     Cg, go, A, B = _columns(lt, Gam)
     Ab, Bb = _slots(lt, A, B)
     m = Bb.shape[0]
@@ -186,24 +185,30 @@ def _primal(lt: _Latent, Gam, mu):
 
 class _State(NamedTuple):
     """The L-BFGS loop's state: the iterate Gamma / scale, optax's state, the steps run, the
-    best exact dual so far, the best per-slot bounds (m,), the least upper bound on P seen
-    (:func:`_primal`) and the steps in a row that did not lower the smoothed objective (two
-    end a level)."""
+    smoothing level and the steps run in it, the best exact dual so far, the best per-slot
+    bounds (m,), the least upper bound on P seen (:func:`_primal`) and the steps in a row
+    that did not lower the smoothed objective (two end a level)."""
 
     Gam: Float[Arr, "du r"]
     opt: object
     k: Int[Arr, ""]
+    level: Int[Arr, ""]
+    in_level: Int[Arr, ""]
     best: Float[Arr, ""]
     inb: Float[Arr, "m"]
     primal: Float[Arr, ""]
     stalls: Int[Arr, ""]
 
 
-def _one(data, h, shared, free, price, target, floor, Gam0, iterations: int):
-    """(bound, the last Gamma, inb (m,)) for one node; see :func:`latent_bounds`."""
+def _one(data, h, shared, free, price, target, Gam0, iterations: int):
+    """(bound, the last Gamma, inb (m,)) for one node; see :func:`latent_bounds`.  One loop
+    over the steps of every level (the level a value, not a Python loop: one L-BFGS step
+    traced, a fifth of the program to compile)."""
     lt = _parts(data, h, shared, free, price)
     scale = jnp.maximum(lt.scale, _TINY)
     per_level = max(1, iterations // len(LEVELS))
+    levels = jnp.asarray(LEVELS, lt.Gn.dtype)
+    solver = optax.lbfgs(memory_size=_MEMORY)          # zoom line search (backtracking: weaker, slower)
 
     def exact(Gam):
         v, inc = _dual(lt, Gam, 0.0)
@@ -215,49 +220,53 @@ def _one(data, h, shared, free, price, target, floor, Gam0, iterations: int):
     # the iterates are Gamma / scale and the objective the dual / scale: the same numbers in
     # every cost unit (Gamma and the dual scale with the costs)
     X = jnp.where(v0 >= z0, 1.0, 0.0) * Gam0 / scale
-    state = _State(Gam=X, opt=None, k=jnp.zeros((), jnp.int32), best=jnp.maximum(v0, z0),
-                   inb=jnp.maximum(inb0, inbz), primal=jnp.asarray(jnp.inf, X.dtype), stalls=jnp.zeros((), jnp.int32))
-    for level in LEVELS:
-        f = lambda X, level=level: -_dual(lt, scale * X, level * scale)[0] / scale  # noqa: E731
-        solver = optax.lbfgs(memory_size=_MEMORY)
-        vg = optax.value_and_grad_from_state(f)
+    zero = jnp.zeros((), jnp.int32)
+    state = _State(Gam=X, opt=solver.init(X), k=zero, level=zero, in_level=zero, best=jnp.maximum(v0, z0),
+                   inb=jnp.maximum(inb0, inbz), primal=jnp.asarray(jnp.inf, X.dtype), stalls=zero)
 
-        def step(s: _State, solver=solver, vg=vg, f=f) -> _State:
-            value, grad = vg(s.Gam, state=s.opt)
-            upd, opt = solver.update(grad, s.opt, s.Gam, value=value, grad=grad, value_fn=f)
-            X = optax.apply_updates(s.Gam, upd)
-            v, inb = exact(scale * X)
-            up = _primal(lt, scale * X, level * scale)
-            stalled = value - optax.tree_utils.tree_get(opt, "value") <= STALL
-            # a stalled step restarts the curvature memory; two in a row end the level
-            opt = jax.tree.map(lambda a, b: jnp.where(stalled, a, b), solver.init(X), opt)
-            return _State(Gam=X, opt=opt, k=s.k + 1, best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb),
-                          primal=jnp.minimum(s.primal, jnp.where(jnp.isfinite(up), up, jnp.inf)),
-                          stalls=jnp.where(stalled, s.stalls + 1, 0))
+    def step(s: _State) -> _State:
+        mu = levels[s.level] * scale
+        f = lambda X: -_dual(lt, scale * X, mu)[0] / scale  # noqa: E731
+        value, grad = optax.value_and_grad_from_state(f)(s.Gam, state=s.opt)
+        upd, opt = solver.update(grad, s.opt, s.Gam, value=value, grad=grad, value_fn=f)
+        X = optax.apply_updates(s.Gam, upd)
+        v, inb = exact(scale * X)
+        up = _primal(lt, scale * X, mu)
+        stalled = value - optax.tree_utils.tree_get(opt, "value") <= STALL
+        stalls = jnp.where(stalled, s.stalls + 1, 0)
+        # a level ends after its steps or two stalled steps in a row; a stalled step or a new
+        # level restarts the curvature memory (the smoothed function changed)
+        done = (s.in_level + 1 >= per_level) | (stalls >= 2)
+        opt = jax.tree.map(lambda a, b: jnp.where(stalled | done, a, b), solver.init(X), opt)
+        return _State(Gam=X, opt=opt, k=s.k + 1, level=s.level + done, in_level=jnp.where(done, 0, s.in_level + 1),
+                      best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb),
+                      primal=jnp.minimum(s.primal, jnp.where(jnp.isfinite(up), up, jnp.inf)),
+                      stalls=jnp.where(done, 0, stalls))
 
-        def go(s: _State, stop=state.k + per_level):
-            # until the bound reaches the target (pruned), the relaxation's minimum is known to
-            # lie below the floor (it cannot prune), the two sides meet, or the level's steps end
-            open_ = (s.best < target) & (s.primal >= floor) & (s.primal - s.best > MEET * scale)
-            return (s.k < stop) & open_ & (s.stalls < 2)
-        state = jax.lax.while_loop(go, step, state._replace(opt=solver.init(state.Gam), stalls=jnp.zeros((), jnp.int32)))
+    def go(s: _State):
+        # until the bound reaches the target (pruned), the two sides meet, or the last level
+        # ends; not at a floor: a node that cannot be pruned still gives its children their
+        # bounds with one slot shared, and those need the optimum (at one-step delay n = 1000
+        # stopping there took 30 nodes to 83)
+        return (s.level < len(LEVELS)) & (s.best < target) & (s.primal - s.best > MEET * scale)
+
+    state = jax.lax.while_loop(go, step, state)
     ok = lt.ok > 0
     return (jnp.where(ok, state.best, -jnp.inf), scale * state.Gam, jnp.where(ok, state.inb, -jnp.inf))
 
 
 def latent_bounds(data, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float[Arr, "B m"],
-                  price: Float[Arr, "B m"], target: Float[Arr, "B"], floor: Float[Arr, "B"],
-                  Gam_start: Float[Arr, "B du r"], iterations: int = 600):
+                  price: Float[Arr, "B m"], target: Float[Arr, "B"], Gam_start: Float[Arr, "B du r"],
+                  iterations: int = 600):
     """Certified lower bounds of min_{T in F} f~_h(I + T) + lambda(T) for a batch, as
     :func:`.perspective.perspective_bounds` (``data.lowrank`` not None): h (B,), shared,
-    free, price (B, m), target (B,) (stop once a bound reaches it), floor (B,) (stop once an
-    upper bound on the relaxation's minimum falls below it: the node cannot be pruned; pass
-    +inf and -inf to run to convergence), Gam_start (B, du, r) warm starts (any values give
-    valid bounds; zeros: none).  Pure and jittable (vmapped).
+    free, price (B, m), target (B,) (stop once a bound reaches it; +inf: to convergence, that
+    is until an upper bound on the relaxation's minimum meets it), Gam_start (B, du, r) warm
+    starts (any values give valid bounds; zeros: none).  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the bound does not apply; the last Gammas (B, du, r);
     inb (B, m), per free slot a bound on the schedules that share it, -inf elsewhere)."""
-    return jax.vmap(lambda hh, s, f, p, t, fl, G0: _one(data, hh, s, f, p, t, fl, G0, iterations))(
-        h, shared, free, price, target, floor, Gam_start)
+    return jax.vmap(lambda hh, s, f, p, t, G0: _one(data, hh, s, f, p, t, G0, iterations))(
+        h, shared, free, price, target, Gam_start)
 
 
 latent_bounds_jit = jax.jit(latent_bounds, static_argnames=("iterations",))

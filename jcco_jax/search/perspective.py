@@ -643,7 +643,7 @@ class PerspectiveOracle:
         """(bounds, warm starts, curvatures, inb) of one batch (host arrays)."""
         if self.latent:
             vals, Gams, inb = latent_bounds_jit(self.data, *(jnp.asarray(x) for x in (
-                batch.h, batch.shared, batch.free, batch.price, batch.target, batch.floor, batch.start)),
+                batch.h, batch.shared, batch.free, batch.price, batch.target, batch.start)),
                 iterations=LATENT_ITERATIONS)
             return np.asarray(vals), np.asarray(Gams), np.zeros(len(batch.h)), np.asarray(inb)
         out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
