@@ -55,6 +55,8 @@ _MEMORY = 10
 #: A level ends once a step lowers the smoothed objective (in units of the node's scale) by
 #: at most this (the line search found nothing better).
 STALL = 1e-13
+#: Stalled steps in a row that end a level (each restarts the curvature memory first).
+STALLS = 2
 #: The iterations end once the upper bound on P and the bound are within this share of the
 #: node's scale.
 MEET = 1e-9
@@ -236,7 +238,7 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
         stalls = jnp.where(stalled, s.stalls + 1, 0)
         # a level ends after its steps or two stalled steps in a row; a stalled step or a new
         # level restarts the curvature memory (the smoothed function changed)
-        done = (s.in_level + 1 >= per_level) | (stalls >= 2)
+        done = (s.in_level + 1 >= per_level) | (stalls >= STALLS)
         opt = jax.tree.map(lambda a, b: jnp.where(stalled | done, a, b), solver.init(X), opt)
         return _State(Gam=X, opt=opt, k=s.k + 1, level=s.level + done, in_level=jnp.where(done, 0, s.in_level + 1),
                       best=jnp.maximum(s.best, v), inb=jnp.maximum(s.inb, inb),
