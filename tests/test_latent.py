@@ -239,3 +239,78 @@ def test_the_stopping_rules_upper_bound_is_above_every_dual(kw, rng):
         up = float(latent._primal(lt, G[0], 1e-8 * float(lt.scale)))
         met += up - best[k] <= 1e-4 * abs(best[k])
     assert met >= len(rows) // 2
+
+
+def test_latent_bound_is_not_raised_by_the_inverses_rounding(rng):
+    """Cheap control (Lambda's condition number about 5e5, COND_MAX 1e6): the bound at random
+    nodes, and the exact dual at points near its optimum, are at most the enumerated minimum
+    within 1e-12 relative.  With Lambda~^{-1} (Woodbury form) in the value, its rounding,
+    about eps cond(Lambda~) of the cost, entered the dual, and the best of the iterates picked
+    it up: 1.3e-10 above the minimum here (about 3e-16 cond(Lambda~): 3e-10, a third of the
+    certificate's GAP_RTOL, at COND_MAX)."""
+    p = structured_problem(rng, n=4, H=2, dx=2, cheap=2e-5, sigma0=1e-3)
+    info, data, lr = _lowrank(p)
+    assert max(np.linalg.cond(np.asarray(data.Lam[h])) for h in range(2)) > 2e5
+    f = _exact_tables(p, info)
+    rows = _random_nodes(rng, info, 12)
+    m = max_slots(info)
+    pd = perspective_data(data, lr)
+    hs, sh, fr, pr = _inputs(rows, m)
+    B = len(rows)
+    du, r = pd.own.shape[1], lr.F.shape[-1]
+    got, Gams, _ = latent.latent_bounds_jit(pd, *(jnp.asarray(x) for x in (hs, sh, fr, pr)), jnp.full(B, np.inf),
+                                            jnp.zeros((B, du, r)), iterations=600)
+    got, Gams = np.asarray(got), np.asarray(Gams)
+    best, _ = _enumerated(f, rows)
+    assert np.all(np.isfinite(got))
+    assert np.all(got <= best + 1e-12 * np.abs(best)), np.max((got - best) / np.abs(best))
+    for k in range(B):
+        lt = latent._parts(pd, jnp.asarray(hs[k]), jnp.asarray(sh[k]), jnp.asarray(fr[k]), jnp.asarray(pr[k]))
+        for _ in range(10):
+            G = Gams[k] * (1.0 + 1e-7 * rng.normal(size=Gams[k].shape))
+            v = float(latent._dual(lt, jnp.asarray(G), 0.0)[0])
+            assert v <= best[k] + 1e-12 * abs(best[k]), (k, (v - best[k]) / abs(best[k]))
+
+
+def test_a_start_that_is_not_finite_is_not_taken(rng):
+    """A warm start with a NaN or an inf (a parent's diverged iterate) gives the bounds, per-slot
+    bounds and last Gammas of a cold start: never NaN, and not the dual at 0 (0 x NaN is NaN:
+    every iterate after it, and every child started from it, would be stuck there)."""
+    p = structured_problem(rng, n=4, H=2, dx=2)
+    info, data, lr = _lowrank(p)
+    rows = _random_nodes(rng, info, 3)
+    m = max_slots(info)
+    pd = perspective_data(data, lr)
+    hs, sh, fr, pr = (jnp.asarray(x) for x in _inputs(rows, m))
+    du, r = pd.own.shape[1], lr.F.shape[-1]
+    run = lambda G0: [np.asarray(x) for x in latent.latent_bounds_jit(  # noqa: E731
+        pd, hs, sh, fr, pr, jnp.full(3, np.inf), jnp.asarray(G0), iterations=600)]
+    cold = run(np.zeros((3, du, r)))
+    bad = np.full((3, du, r), 0.01)
+    bad[0, 0, 0], bad[1] = np.nan, np.inf
+    bad[2, -1, -1] = -np.inf
+    warm = run(bad)
+    for a, b in zip(warm, cold):
+        assert not np.any(np.isnan(a))
+        np.testing.assert_array_equal(a, b)
+    assert np.all(np.isfinite(warm[1]))
+    best, _ = _enumerated(_exact_tables(p, info), rows)
+    assert np.all(cold[0] > 0.5 * best)                      # the case is not the dual at 0
+
+
+def test_a_noise_free_column_that_can_be_used_makes_no_bound(rng):
+    """A column with no noise left (dn = 0) but latent weight, that a free slot or an owner can
+    use: its term of the dual is unbounded below, so the bound is -inf (as are the per-slot
+    bounds), where a dropped term would give a finite number (dn = 0 made here in the
+    structured data: lowrank_data itself refuses noise-free observations)."""
+    p = structured_problem(rng, n=4, H=2, dx=2)
+    info, data, lr = _lowrank(p)
+    m = max_slots(info)
+    dx = lr.F.shape[-1]
+    rows = [(0, np.zeros(len(info.slots[1]), int), np.full(len(info.slots[1]), 0.05))]     # every slot free
+    pd = perspective_data(data, lr)
+    before, _ = _latent(pd, rows, m)
+    assert np.all(np.isfinite(before))
+    pd0 = pd._replace(lowrank=lr._replace(d=lr.d.at[0, dx].set(0.0)))
+    got, inb = _latent(pd0, rows, m)
+    assert np.all(np.isneginf(got)) and np.all(np.isneginf(inb))

@@ -131,13 +131,21 @@ def _parts(data, h, shared, free, price) -> _Latent:
 
 
 def _columns(lt: _Latent, Gam):
-    """The pieces of the dual at Gam (du, r): (Cg = Gamma' Lambda~^{-1} Gamma (r, r), go (n, bo)
-    the owners' g_o, A (n,), B (n,) the columns' unshared and shared minima)."""
-    Cg = Gam.T @ lt.lam_inv(Gam)
+    """The pieces of the dual at Gam' = Lambda~ Y, Y = Lambda~^{-1} Gam as computed (Gam' =
+    Gam but for rounding): (Gam' (du, r), Y, Cg = Gam'' Lambda~^{-1} Gam' = Y' Gam' (r, r),
+    go (n, bo) the owners' g_o, A (n,), B (n,) the columns' unshared and shared minima).
+    At Gam' every term is a product by Lambda~, no inverse (g_c' Lambda~^{-1} g_c =
+    (Y Gn_c)' Lambda~ (Y Gn_c)), so the value is the dual at a point, a bound, to the rounding
+    of products.  With the inverse itself the Woodbury form's cancellation (about eps
+    cond(Lambda~) of the cost, 1e-10 at cond 5e5) entered the value, and the best of the
+    iterates picked it up: bounds 2e-10 above the enumerated minimum (a review's finding)."""
+    Y = lt.lam_inv(Gam)
+    G1 = lt.lam(Y)
+    Cg = Y.T @ G1
     B = -jnp.sum((lt.Gn @ Cg) * lt.Gn, axis=1) * lt.idn
-    go = jnp.einsum("cor,cr->co", Gam[lt.rows], lt.Gn)
+    go = jnp.einsum("cor,cr->co", G1[lt.rows], lt.Gn)
     A = -jnp.einsum("co,cop,cp->c", go, lt.Loi, go) * lt.idn
-    return Cg, go, A, B
+    return G1, Y, Cg, go, A, B
 
 
 def _slots(lt: _Latent, A, B):
@@ -152,8 +160,8 @@ def _slots(lt: _Latent, A, B):
 def _dual(lt: _Latent, Gam, mu):
     """(the dual at Gam (du, r) with each slot's min smoothed by mu >= 0 (mu = 0: exact),
     per slot the increment max(0, lambda_b + B_b - A_b) of the bound with b shared (m,))."""
-    Cg, _, A, B = _columns(lt, Gam)
-    first = 2.0 * jnp.sum(Gam * lt.KG) - jnp.trace(Cg)
+    G1, _, Cg, _, A, B = _columns(lt, Gam)
+    first = 2.0 * jnp.sum(G1 * lt.KG) - jnp.trace(Cg)
     Ab, Bb = _slots(lt, A, B)
     m = Bb.shape[0]
     fr = lt.free > 0
@@ -169,13 +177,12 @@ def _primal(lt: _Latent, Gam, mu):
     each column at its case's minimiser, w0_c (own rows) and w1_c (every row) mixed as
     (1 - s_b) w0_c + s_b w1_c, whose perspective term is at most (1 - s_b) c0 + s_b c1 (a
     convex hull).  Used only to stop once the two sides meet, never as a bound."""
-    Cg, go, A, B = _columns(lt, Gam)
+    _, LiG, _, go, A, B = _columns(lt, Gam)
     Ab, Bb = _slots(lt, A, B)
     m = Bb.shape[0]
     gap = (Bb - Ab[:m]) / jnp.maximum(mu, _TINY)
     s_b = jnp.where(lt.free > 0, jnp.where(mu > 0, jax.nn.sigmoid(-gap), (gap < 0).astype(A.dtype)), 0.0)
     s_c = jnp.concatenate([s_b, jnp.zeros(1, s_b.dtype)])[lt.col_slot]              # (n,)
-    LiG = lt.lam_inv(Gam)
     w0 = -jnp.einsum("cop,cp->co", lt.Loi, go) * lt.idn[:, None]                     # (n, bo) on the owners' rows
     V = lt.KG - LiG @ (lt.Gn.T @ ((s_c * lt.idn)[:, None] * lt.Gn))                  # the shared parts, rank r
     V = V + jax.ops.segment_sum(((1.0 - s_c)[:, None] * w0).reshape(-1)[:, None]
@@ -220,8 +227,11 @@ def _one(data, h, shared, free, price, target, Gam0, iterations: int):
     v0, inb0 = exact(Gam0)
     z0, inbz = exact(jnp.zeros_like(Gam0))
     # the iterates are Gamma / scale and the objective the dual / scale: the same numbers in
-    # every cost unit (Gamma and the dual scale with the costs)
-    X = jnp.where(v0 >= z0, 1.0, 0.0) * Gam0 / scale
+    # every cost unit (Gamma and the dual scale with the costs); a start that is not finite
+    # (a parent's diverged iterate) is not taken (0 x NaN would be NaN: every iterate and
+    # every child's start after it; a review's finding)
+    use = (v0 >= z0) & jnp.all(jnp.isfinite(Gam0))
+    X = jnp.where(use, Gam0, 0.0) / scale
     zero = jnp.zeros((), jnp.int32)
     state = _State(Gam=X, opt=solver.init(X), k=zero, level=zero, in_level=zero, best=jnp.maximum(v0, z0),
                    inb=jnp.maximum(inb0, inbz), primal=jnp.asarray(jnp.inf, X.dtype), stalls=zero)
