@@ -314,3 +314,31 @@ def test_a_noise_free_column_that_can_be_used_makes_no_bound(rng):
     pd0 = pd._replace(lowrank=lr._replace(d=lr.d.at[0, dx].set(0.0)))
     got, inb = _latent(pd0, rows, m)
     assert np.all(np.isneginf(got)) and np.all(np.isneginf(inb))
+
+
+def test_search_with_the_latent_dual_proves_the_decompositions_optimum(rng, monkeypatch):
+    """The bounded search with the latent dual as its perspective oracle (the structured form
+    forced, and the primal structured kernel made to look too costly, as past about 380
+    agents): it proves the decomposition's optimum (total within 1e-9) with perspective
+    bounds computed, on a one-step-delay and a block (2 controls, 2 components) team."""
+    from jcco_jax.search import perspective as P
+    from jcco_jax.search.bounded import bounded_search
+    import jcco_jax.search.bounded.setup as setup_mod
+    made = []
+    real = P.PerspectiveOracle
+
+    def spy(*a, **k):
+        o = real(*a, **k)
+        made.append(o.latent)
+        return o
+    monkeypatch.setattr(setup_mod, "_dense_work", lambda data: np.inf)
+    monkeypatch.setattr(setup_mod, "_structured_work", lambda data, info: 1e12)
+    monkeypatch.setattr(P, "PerspectiveOracle", spy)
+    for kw in (dict(n=8, H=2, dx=2, alpha=0.02), dict(n=5, H=2, dx=2, dys=[2, 1, 1, 2, 1], dus=[1, 2, 1, 1, 2], alpha=0.02)):
+        p = structured_problem(rng, **kw)
+        opt = jcco_jax.decomposition_search(p).best_total
+        r, st = bounded_search(p, time_limit=None, perspective=True, progress=False)
+        assert made[-1] is True
+        assert st.perspective_bounds > 0
+        assert r.proven_optimal
+        assert abs(r.best_total - opt) <= 1e-9 * abs(opt)

@@ -560,18 +560,20 @@ class PerspectiveOracle:
     prices of the free slots); computed in padded batches of fixed sizes, one compiled
     program per size.  The last iterates of recent problems are kept (at most
     ``warm_bytes``) to start their children's.  With the structured form (``data.lowrank``)
-    the bounds come from the latent dual (:mod:`.latent`: the same relaxation, du r
-    variables, O(n) an evaluation), else from the accelerated proximal gradient.  With a deadline, :meth:`ensure` starts no
+    and ``latent`` not False the bounds come from the latent dual (:mod:`.latent`: the same
+    relaxation, du r variables, O(n) an evaluation), else from the accelerated proximal
+    gradient.  With a deadline, :meth:`ensure` starts no
     batch (and no compilation) that its measured times say would end past it, and raises
     :class:`.stage.DeadlineReached` instead."""
 
-    def __init__(self, data: PerspectiveData, m: int, iterations: int = ITERATIONS, warm_bytes: float = 256e6):
+    def __init__(self, data: PerspectiveData, m: int, iterations: int = ITERATIONS, warm_bytes: float = 256e6,
+                 latent: Optional[bool] = None):
         from collections import OrderedDict
         self.data, self.m, self.iterations = data, max(1, m), iterations
         self.cache = {}
         self.evaluations = 0
         self.seconds = {}              # size -> last run time (the first includes compilation)
-        self.latent = data.lowrank is not None
+        self.latent = data.lowrank is not None and latent is not False     # None: wherever it applies
         du = data.own.shape[1]
         self._shape = (du, data.lowrank.F.shape[-1]) if self.latent else tuple(data.own.shape[1:])
         self.sizes = batch_sizes(data)

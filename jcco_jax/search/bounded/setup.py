@@ -145,16 +145,23 @@ def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Compone
                        structured=None):
     """The perspective bounds' oracle (None: monotonicity only); ``perspective`` None means
     on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
-    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK` (with the
-    structured form the latent dual's evaluation, O(n): on at every size).
+    variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`.  With the
+    structured form, the latent dual (an evaluation O(n): on at every size) where the primal
+    structured kernel's iteration passes that work, else the primal kernel.
     ``structured``: :func:`structured_data`'s (the structured operators), or None (dense)."""
     from ..perspective import PerspectiveOracle, perspective_data
     if perspective is False:
         return None
-    work = _dense_work(data) if structured is None else _latent_work(data, info)
+    # the latent dual where the primal structured kernel would be too costly to run (past
+    # about 380 agents at d_x = 3); below, the primal kernel, which measured faster there
+    # (one-step delay n = 100, H = 10, d_x = 4: 8.4 and 28.2 s with the latent dual, 0.8
+    # and 8.3 s with the primal kernel)
+    latent = structured is not None and _structured_work(data, info) > PERSPECTIVE_MAX_WORK
+    work = _dense_work(data) if structured is None else (_latent_work(data, info) if latent
+                                                         else _structured_work(data, info))
     if perspective is None:
         perspective = work <= PERSPECTIVE_MAX_WORK and any(
             len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
     if not perspective:
         return None
-    return PerspectiveOracle(perspective_data(data) if structured is None else structured, max_slots(info))
+    return PerspectiveOracle(perspective_data(data) if structured is None else structured, max_slots(info), latent=latent)
