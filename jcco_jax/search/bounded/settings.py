@@ -11,7 +11,8 @@ from typing import NamedTuple, Optional, Tuple
 
 from .. import lagrangian as lag
 
-__all__ = ["DEFAULT_TIME_LIMIT", "MAX_NODES", "CHAIN_MAX", "PERSPECTIVE_MAX_WORK", "PERSPECTIVE_MIN_VARIABLES",
+__all__ = ["DEFAULT_TIME_LIMIT", "MAX_NODES", "CHAIN_MAX", "PERSPECTIVE_MAX_WORK", "LATENT_MIN_WORK",
+           "PERSPECTIVE_MIN_VARIABLES",
            "DUAL_PROGRESS", "DUAL_STAGE_NODES", "Settings"]
 
 #: Seconds a bounded search runs by default when it cannot prove optimality sooner.
@@ -26,6 +27,13 @@ CHAIN_MAX = 32
 #: (du n (du + n) multiply-adds, du controls, n = n_Z) exceed this: its first batch could
 #: outlast a time limit before it is ever timed.
 PERSPECTIVE_MAX_WORK = 1e7
+#: With the structured form, the latent dual (docs/bounded.md, "The latent dual") replaces
+#: the primal structured kernel where the latter's iteration work passes this (about 170
+#: agents at d_x = 3): at one-step delay n = 100, H = 10, d_x = 4 the primal kernel proved
+#: in 8.3 and 0.8 s where the latent dual took 28.2 and 8.4 s; at n = 300, H = 4 the latent
+#: dual proved the harder one-price instance (seed 111, price 0.01) in 33.8 s, where the
+#: primal kernel left gap 4.4e-4 at 60 s.
+LATENT_MIN_WORK = 2e6
 #: Components of one stage with more free variables than this use the perspective bound by
 #: default (where windows overlap it does not raise the bound in time, docs/bounded.md).
 PERSPECTIVE_MIN_VARIABLES = 12

@@ -15,7 +15,7 @@ from ...structure import InfoStructure
 from ..lowrank import exact
 from ..stage import DeadlineReached, StageData, StageOracle, stage_data
 from .component import Component
-from .settings import PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
+from .settings import LATENT_MIN_WORK, PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
 from .variables import Variable, components, variables
 
 __all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "structured_data", "branching_order"]
@@ -147,16 +147,14 @@ def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Compone
     on where some component of one stage has more than :data:`PERSPECTIVE_MIN_VARIABLES`
     variables and one iteration's work is at most :data:`PERSPECTIVE_MAX_WORK`.  With the
     structured form, the latent dual (an evaluation O(n): on at every size) where the primal
-    structured kernel's iteration passes that work, else the primal kernel.
+    structured kernel's iteration passes :data:`LATENT_MIN_WORK`, else the primal kernel.
     ``structured``: :func:`structured_data`'s (the structured operators), or None (dense)."""
     from ..perspective import PerspectiveOracle, perspective_data
     if perspective is False:
         return None
-    # the latent dual where the primal structured kernel would be too costly to run (past
-    # about 380 agents at d_x = 3); below, the primal kernel, which measured faster there
-    # (one-step delay n = 100, H = 10, d_x = 4: 8.4 and 28.2 s with the latent dual, 0.8
-    # and 8.3 s with the primal kernel)
-    latent = structured is not None and _structured_work(data, info) > PERSPECTIVE_MAX_WORK
+    # the latent dual where the primal structured kernel's iteration passes LATENT_MIN_WORK
+    # (about 170 agents at d_x = 3); below, the primal kernel, which measured faster there
+    latent = structured is not None and _structured_work(data, info) > LATENT_MIN_WORK
     work = _dense_work(data) if structured is None else (_latent_work(data, info) if latent
                                                          else _structured_work(data, info))
     if perspective is None:
