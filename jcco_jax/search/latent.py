@@ -130,7 +130,18 @@ def _parts(data, h, shared, free, price) -> _Latent:
     return lt._replace(scale=jnp.sum(KG * lt.lam(KG)))
 
 
-def _columns(lt: _Latent, Gam):
+class _Columns(NamedTuple):
+    """The dual's pieces at a Gamma (:func:`_columns`)."""
+
+    G1: Float[Arr, "du r"]            # Gamma' = Lambda~ Y
+    Y: Float[Arr, "du r"]             # Lambda~^{-1} Gamma as computed
+    Cg: Float[Arr, "r r"]             # Y' Gamma'
+    go: Float[Arr, "n bo"]            # the owners' g_o
+    A: Float[Arr, "n"]                # the columns' unshared minima
+    B: Float[Arr, "n"]                # their shared minima
+
+
+def _columns(lt: _Latent, Gam) -> _Columns:
     """The pieces of the dual at Gam' = Lambda~ Y, Y = Lambda~^{-1} Gam as computed (Gam' =
     Gam but for rounding): (Gam' (du, r), Y, Cg = Gam'' Lambda~^{-1} Gam' = Y' Gam' (r, r),
     go (n, bo) the owners' g_o, A (n,), B (n,) the columns' unshared and shared minima).
@@ -145,7 +156,7 @@ def _columns(lt: _Latent, Gam):
     B = -jnp.sum((lt.Gn @ Cg) * lt.Gn, axis=1) * lt.idn
     go = jnp.einsum("cor,cr->co", G1[lt.rows], lt.Gn)
     A = -jnp.einsum("co,cop,cp->c", go, lt.Loi, go) * lt.idn
-    return G1, Y, Cg, go, A, B
+    return _Columns(G1=G1, Y=Y, Cg=Cg, go=go, A=A, B=B)
 
 
 def _slots(lt: _Latent, A, B):
@@ -160,9 +171,9 @@ def _slots(lt: _Latent, A, B):
 def _dual(lt: _Latent, Gam, mu):
     """(the dual at Gam (du, r) with each slot's min smoothed by mu >= 0 (mu = 0: exact),
     per slot the increment max(0, lambda_b + B_b - A_b) of the bound with b shared (m,))."""
-    G1, _, Cg, _, A, B = _columns(lt, Gam)
-    first = 2.0 * jnp.sum(G1 * lt.KG) - jnp.trace(Cg)
-    Ab, Bb = _slots(lt, A, B)
+    c = _columns(lt, Gam)
+    first = 2.0 * jnp.sum(c.G1 * lt.KG) - jnp.trace(c.Cg)
+    Ab, Bb = _slots(lt, c.A, c.B)
     m = Bb.shape[0]
     fr = lt.free > 0
     gap = Ab[:m] - Bb
@@ -177,7 +188,8 @@ def _primal(lt: _Latent, Gam, mu):
     each column at its case's minimiser, w0_c (own rows) and w1_c (every row) mixed as
     (1 - s_b) w0_c + s_b w1_c, whose perspective term is at most (1 - s_b) c0 + s_b c1 (a
     convex hull).  Used only to stop once the two sides meet, never as a bound."""
-    _, LiG, _, go, A, B = _columns(lt, Gam)
+    c = _columns(lt, Gam)
+    LiG, go, A, B = c.Y, c.go, c.A, c.B
     Ab, Bb = _slots(lt, A, B)
     m = Bb.shape[0]
     gap = (Bb - Ab[:m]) / jnp.maximum(mu, _TINY)
