@@ -42,7 +42,7 @@ import numpy as np
 import optax
 
 from .._numerics import psd_solve
-from .lowrank import conditioned_factor
+from .lowrank import conditioned_factor, lam_apply, lam_inv_apply, q2_block, shared_components
 from ..types import Arr, Float, Int
 
 __all__ = ["latent_bounds", "LEVELS"]
@@ -89,29 +89,23 @@ class _Latent(NamedTuple):
     ok: Float[Arr, ""]
     scale: Float[Arr, ""]
 
-    def _q2(self, val, Y):
-        return val * Y if val.shape[1] == 1 else jnp.einsum("ik,ikn->in", val, Y[self.q_idx])
-
     def lam(self, Y):
         """Lambda~ Y for Y (du, k)."""
-        return self._q2(self.q_val, Y) + self.U @ (self.U.T @ Y)
+        return lam_apply(self.q_idx, self.q_val, self.U, Y)
 
     def lam_inv(self, Y):
         """Lambda~^{-1} Y for Y (du, k) (Woodbury)."""
-        return self._q2(self.qi_val, Y) - self.V @ (self.CL @ (self.V.T @ Y))
+        return lam_inv_apply(self.q_idx, self.qi_val, self.V, self.CL, Y)
 
 
 def _parts(data, h, shared, free, price) -> _Latent:
     """The node's :class:`_Latent` at stage h: shared, free, price (m,) as in
     :func:`.perspective.perspective_bounds` (``data`` a PerspectiveData with ``lowrank``)."""
     lr = data.lowrank
-    n = data.Sigma.shape[-1]
-    J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
-        (shared[:, None] * data.comp_on[h]).reshape(-1))
-    Gn, dn = conditioned_factor(lr.F[h], lr.d[h], J)
+    Gn, dn = conditioned_factor(lr.F[h], lr.d[h], shared_components(data.col_slot[h], shared))
     rows, on = lr.col_rows[h], lr.col_on[h]
     q_idx, q_val, U = lr.q_idx[h], lr.q_val[h], lr.U[h]
-    Qab = jnp.sum(q_val[rows][:, :, None, :] * (q_idx[rows][:, :, None, :] == rows[:, None, :, None]), axis=-1)
+    Qab = q2_block(q_idx, q_val, rows)
     m2 = on[:, :, None] * on[:, None, :]
     eye = jnp.eye(rows.shape[1], dtype=Gn.dtype)
     Loo = (Qab + jnp.einsum("car,cbr->cab", U[rows], U[rows])) * m2 + eye * (1.0 - on)[:, None, :]

@@ -37,7 +37,8 @@ import numpy as np
 from .._numerics import psd_solve
 from ..types import Arr, Float, Int
 
-__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "conditioned_factor", "iteration_work", "latent_work",
+__all__ = ["LowRankData", "lowrank_data", "LowRankOps", "lowrank_ops", "conditioned_factor", "shared_components", "q2_apply", "lam_apply",
+           "lam_inv_apply", "q2_block", "iteration_work", "latent_work",
            "exact", "EXACT_MARGIN", "BOUND_MARGIN", "COND_MAX"]
 
 _TINY = float(np.finfo(np.float64).tiny)
@@ -288,6 +289,34 @@ def lowrank_data(Sigma, Lam, fr, fc, fon, Q2, B, control_dims: Sequence[int]) ->
     return LowRankData(**{k: jnp.asarray(x) for k, x in fields.items()})
 
 
+def shared_components(col_slot, mask):
+    """J (n,): 1 on the components of the slots in ``mask`` (m,) 0/1, from each component's
+    slot ``col_slot`` (n,; m: no slot) (a gather, not a scatter)."""
+    return jnp.concatenate([mask, jnp.zeros(1, mask.dtype)])[col_slot]
+
+
+def q2_apply(q_idx, val, Y):
+    """Q2~ Y (val = q_val) or Q2~^{-1} Y (val = qi_val) for Y (du, k): each row's agent block."""
+    if val.shape[1] == 1:                           # Q2 diagonal: the neighbour is the row itself
+        return val * Y
+    return jnp.einsum("ik,ikn->in", val, Y[q_idx])
+
+
+def lam_apply(q_idx, q_val, U, Y):
+    """Lambda~ Y = Q2~ Y + U (U' Y) for Y (du, k)."""
+    return q2_apply(q_idx, q_val, Y) + U @ (U.T @ Y)
+
+
+def lam_inv_apply(q_idx, qi_val, V, CL, Y):
+    """Lambda~^{-1} Y (Woodbury: Q2~^{-1} Y - V CL V' Y) for Y (du, k)."""
+    return q2_apply(q_idx, qi_val, Y) - V @ (CL @ (V.T @ Y))
+
+
+def q2_block(q_idx, q_val, rows):
+    """Q2~[rows, rows] for index sets rows (..., k) (zero between different agents' rows)."""
+    return jnp.sum(q_val[rows][..., :, None, :] * (q_idx[rows][..., :, None, :] == rows[..., None, :, None]), axis=-1)
+
+
 class LowRankOps(NamedTuple):
     """One node's structured operators (a pytree): Sigma~ conditioned on the node's shared
     components is Gn Gn' + diag(dn); the own entries' Hessian is blockdiag(Bq) + W W'.
@@ -317,17 +346,15 @@ class LowRankOps(NamedTuple):
     Cw: Float[Arr, "rr rr"]
 
     def _q2(self, val, Y):
-        if val.shape[1] == 1:                       # Q2 diagonal: the neighbour is the row itself
-            return val * Y
-        return jnp.einsum("ik,ikn->in", val, Y[self.q_idx])
+        return q2_apply(self.q_idx, val, Y)
 
     def lam(self, Y):
         """Lambda~ Y for Y (du, n)."""
-        return self._q2(self.q_val, Y) + self.U @ (self.U.T @ Y)
+        return lam_apply(self.q_idx, self.q_val, self.U, Y)
 
     def lam_inv(self, Y):
         """Lambda~^{-1} Y (Woodbury)."""
-        return self._q2(self.qi_val, Y) - self.V @ (self.CL @ (self.V.T @ Y))
+        return lam_inv_apply(self.q_idx, self.qi_val, self.V, self.CL, Y)
 
     def sig(self, Y):
         """Y Sigma~ (Sigma~ conditioned on the node's shared components) for Y (du, n)."""
@@ -386,8 +413,7 @@ class LowRankOps(NamedTuple):
         up = jnp.concatenate([u, jnp.zeros(1, u.dtype)])[self.grp] * self.grp_on
         pad = lambda x, v: jnp.concatenate([x, jnp.full((1,), v, x.dtype)])  # noqa: E731
         ra, ca = pad(fr, 0)[self.grp], pad(fc, 0)[self.grp]
-        Qab = jnp.sum(self.q_val[ra][:, :, None, :] * (self.q_idx[ra][:, :, None, :] == ra[:, None, :, None]), axis=-1)
-        Lab = Qab + jnp.einsum("gar,gbr->gab", self.U[ra], self.U[ra])
+        Lab = q2_block(self.q_idx, self.q_val, ra) + jnp.einsum("gar,gbr->gab", self.U[ra], self.U[ra])
         Dab = (ca[:, :, None] == ca[:, None, :]) * dn[ca][:, :, None]
         noise = jnp.einsum("ga,gab,gb->", up, Lab * Dab, up)
         return jnp.vdot(V, self.lam(V)) + noise
@@ -425,7 +451,7 @@ def lowrank_ops(lr: LowRankData, h, J, live_diag_min, fr, fc, fon) -> LowRankOps
     on = lr.grp_on[h] * onp[grp]                                              # (G, bq)
     ra, ca = frp[grp], fcp[grp]
     q_idx, q_val = lr.q_idx[h], lr.q_val[h]
-    Qab = jnp.sum(q_val[ra][:, :, None, :] * (q_idx[ra][:, :, None, :] == ra[:, None, :, None]), axis=-1)
+    Qab = q2_block(q_idx, q_val, ra)
     same = (ca[:, :, None] == ca[:, None, :]).astype(Gn.dtype)
     Dab = same * dn[ca][:, :, None]
     Gab = jnp.einsum("gar,gbr->gab", Gn[ca], Gn[ca])

@@ -39,7 +39,7 @@ import numpy as np
 
 from .._numerics import RTOL, on_cpu, psd_solve, sym, x64
 from .latent import latent_bounds_jit
-from .lowrank import LowRankData, LowRankOps, lowrank_ops
+from .lowrank import LowRankData, LowRankOps, lowrank_ops, shared_components
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
@@ -281,9 +281,7 @@ def _dense_parts(data: PerspectiveData, h, shared, slot_free, rtol: float, per_n
 def _lowrank_parts(data: PerspectiveData, h, shared, slot_free, rtol: float):
     """(ops, nu, applicable) of the structured oracle at stage h: N~ = D~ conditioned on
     the shared components is diagonal, so nu is its diagonal on the free components."""
-    n = data.Sigma.shape[-1]
-    J = jnp.zeros(n, data.Sigma.dtype).at[data.comp[h].reshape(-1)].max(
-        (shared[:, None] * data.comp_on[h]).reshape(-1))
+    J = shared_components(data.col_slot[h], shared)
     known = rtol * jnp.maximum(data.lowrank.var[h], _TINY) + _TINY
     ops: LowRankOps = lowrank_ops(data.lowrank, h, J, known, data.fr[h], data.fc[h], data.fon[h])
     live = jnp.sum(ops.Gn * ops.Gn, axis=1) + ops.dn > known
@@ -510,7 +508,7 @@ def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float
     structured problem (:mod:`.lowrank`): the problem's own where :func:`.lowrank.exact`.
     Pure and jittable (vmapped)."""
     def one(hh, mm):
-        J = jnp.concatenate([mm, jnp.zeros(1, mm.dtype)])[data.col_slot[hh]]     # a gather: each component's slot
+        J = shared_components(data.col_slot[hh], mm)
         known = RTOL * jnp.maximum(data.lowrank.var[hh], _TINY) + _TINY     # no (n, n) gather
         ops = lowrank_ops(data.lowrank, hh, J, known, data.fr[hh], data.fc[hh], data.fon[hh])
         return ops.own_value(data.K[hh])
