@@ -17,7 +17,8 @@ from jcco_jax.core.team import max_slots
 from jcco_jax.search import latent, lowrank
 from jcco_jax.search.perspective import PerspectiveOracle, perspective_data, structured_values_jit
 from test_bounded import _exact_tables
-from test_lowrank import STRUCTURED, STRUCTURED_IDS, _bounds, _enumerated, _lowrank, _random_nodes, structured_problem
+from test_lowrank import (STRUCTURED, STRUCTURED_IDS, _bounds, _check_slot_bounds, _enumerated, _enumerated_shared,
+                          _lowrank, _random_nodes, structured_problem)
 
 
 def _inputs(rows, m, scale=1.0):
@@ -96,8 +97,7 @@ def test_any_gamma_gives_a_bound(kw, rng):
     finite = moves = 0
     for k, (h, lab, lam) in enumerate(rows):
         lt = latent._parts(pd, jnp.asarray(hs[k]), jnp.asarray(sh[k]), jnp.asarray(fr[k]), jnp.asarray(pr[k]))
-        I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
-        F = [b for b in range(len(lab)) if lab[b] == 0]
+        want = _enumerated_shared(f, h, lab, lam)
         for size in (0.1, 1.0, 10.0):
             G = size * rng.normal(size=(du, r))
             v, inc = (np.asarray(x) for x in latent._dual(lt, jnp.asarray(G), 0.0))
@@ -110,11 +110,8 @@ def test_any_gamma_gives_a_bound(kw, rng):
                 moved = float(latent._dual(lt._replace(col_slot=jnp.asarray(cs)), jnp.asarray(G), 0.0)[0])
                 assert abs(moved - float(v)) <= 1e-12 * abs(float(v)), (moved, float(v))
                 moves += 1
-            for j, b in enumerate(F):
-                want = min(f[h, I | sum(1 << F[i] for i in range(len(F)) if t >> i & 1)]
-                           + sum(lam[F[i]] for i in range(len(F)) if t >> i & 1)
-                           for t in range(1 << len(F)) if t >> j & 1)
-                assert v + inc[b] <= want + 1e-9 * abs(want), (k, b)
+            for b, w in want.items():
+                assert v + inc[b] <= w + 1e-9 * abs(w), (k, b)
     assert finite == 3 * len(rows)
     assert moves >= 3
 
@@ -134,20 +131,8 @@ def test_latent_child_bounds_are_below_the_enumeration(kw, rng):
     pd = perspective_data(data, lr)
     vals, inb = _latent(pd, rows, m)
     _, inb_primal = _bounds(pd, rows, m, shared=True)
-    raised = stronger = 0
-    for k, (h, lab, lam) in enumerate(rows):
-        I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
-        F = [b for b in range(len(lab)) if lab[b] == 0]
-        for j, b in enumerate(F):
-            want = min(f[h, I | sum(1 << F[i] for i in range(len(F)) if t >> i & 1)]
-                       + sum(lam[F[i]] for i in range(len(F)) if t >> i & 1)
-                       for t in range(1 << len(F)) if t >> j & 1)
-            assert inb[k, b] <= want + 1e-9 * abs(want), (k, b, inb[k, b], want)
-            assert inb[k, b] >= vals[k] - 1e-12 * abs(want)
-            stronger += inb[k, b] > inb_primal[k, b] + 1e-6 * abs(want)
-            raised += inb[k, b] > vals[k] + 1e-6 * abs(want)
-        assert np.all(np.isneginf(np.delete(inb[k], F)))
-    assert raised >= 3
+    checked = _check_slot_bounds(f, rows, vals, inb)
+    stronger = sum(inb[k, b] > inb_primal[k, b] + 1e-6 * abs(w) for k, b, w in checked)
     print(f"stronger than the primal kernel's on {stronger} slots")
 
 

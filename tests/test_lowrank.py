@@ -122,6 +122,34 @@ def _enumerated(f, rows):
     return np.array(best), np.array(full)
 
 
+def _enumerated_shared(f, h, lab, lam):
+    """{b: min over T in F with b in T of f_h(I + T) + lambda(T)} for each free slot b of one
+    node (labels: 0 free, 1 shared, 2 not shared)."""
+    I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
+    F = [b for b in range(len(lab)) if lab[b] == 0]
+    vals = {t: f[h, I | sum(1 << F[i] for i in range(len(F)) if t >> i & 1)]
+            + sum(lam[F[i]] for i in range(len(F)) if t >> i & 1) for t in range(1 << len(F))}
+    return {b: min(v for t, v in vals.items() if t >> j & 1) for j, b in enumerate(F)}
+
+
+def _check_slot_bounds(f, rows, vals, inb):
+    """The per-slot bounds inb (B, m) of nodes whose bounds are vals (B,): each at most the
+    enumerated minimum over the node's schedules sharing the slot (1e-9 relative), at least
+    the node's bound, -inf on the slots not free; and above the node's bound on at least 3
+    slots.  Returns the (k, b, minimum) triples checked."""
+    checked, raised = [], 0
+    for k, (h, lab, lam) in enumerate(rows):
+        want = _enumerated_shared(f, h, lab, lam)
+        for b, w in want.items():
+            assert inb[k, b] <= w + 1e-9 * abs(w), (k, b, inb[k, b], w)
+            assert inb[k, b] >= vals[k] - 1e-12 * abs(w)
+            raised += inb[k, b] > vals[k] + 1e-6 * abs(w)
+            checked.append((k, b, w))
+        assert np.all(np.isneginf(np.delete(inb[k], list(want))))
+    assert raised >= 3
+    return checked
+
+
 STRUCTURED = [dict(n=4, H=2, dx=2),
               dict(n=3, H=2, dx=2, dys=[2, 1, 1], dus=[1, 2, 1]),           # blocks: 2 controls, 2 components
               dict(n=3, H=2, dx=3, dys=[1, 2, 1], dus=[2, 1, 1], corr=0.2),   # correlated: D~ gives up a margin
@@ -247,19 +275,7 @@ def test_bounds_with_one_more_slot_shared_are_below_the_enumeration(kw, form, rn
     rows = _random_nodes(rng, info, 12)
     m = max_slots(info)
     vals, inb = _bounds(perspective_data(data, lr if form == "structured" else None), rows, m, shared=True)
-    raised = 0
-    for k, (h, lab, lam) in enumerate(rows):
-        I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
-        F = [b for b in range(len(lab)) if lab[b] == 0]
-        for j, b in enumerate(F):
-            want = min(f[h, I | sum(1 << F[i] for i in range(len(F)) if t >> i & 1)]
-                       + sum(lam[F[i]] for i in range(len(F)) if t >> i & 1)
-                       for t in range(1 << len(F)) if t >> j & 1)
-            assert inb[k, b] <= want + 1e-9 * abs(want), (k, b, inb[k, b], want)
-            assert inb[k, b] >= vals[k] - 1e-12 * abs(want)
-            raised += inb[k, b] > vals[k] + 1e-6 * abs(want)
-        assert np.all(np.isneginf(np.delete(inb[k], F)))
-    assert raised >= 3
+    _check_slot_bounds(f, rows, vals, inb)
 
 
 def test_ill_conditioned_lambda_gets_the_dense_oracle(rng):
