@@ -43,7 +43,7 @@ from .lowrank import LowRankData, LowRankOps, lowrank_ops, shared_components
 from .stage import DeadlineReached, condition, mask_bits
 from ..types import Arr, Float, Int
 
-__all__ = ["PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS",
+__all__ = ["restricted_data", "PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS",
            "stage_values_structured", "structured_values_jit"]
 
 #: Most accelerated proximal-gradient iterations per bound (the certificate is valid at any).
@@ -74,6 +74,9 @@ class PerspectiveData(NamedTuple):
              strong as the per-node eigenvalue, see :func:`perspective_bounds`).
     lowrank: the stages' structured form (:mod:`.lowrank`), or None: the dense oracle.
              With it, Lam_inv is not formed (zeros) and nu0 is D~.
+    var0:    (H, n) the variances the known-component rule is relative to, or None: Sigma's
+             diagonal (:func:`restricted_data`'s Sigma is already conditioned, and keeps the
+             variances it started from, as the stage oracle's reduced problems do).
     """
 
     Sigma: Float[Arr, "H n n"]
@@ -91,6 +94,7 @@ class PerspectiveData(NamedTuple):
     nu0: Float[Arr, "H n"]
     n0_diag: Float[Arr, "H"]
     lowrank: Optional[LowRankData] = None
+    var0: Optional[Float[Arr, "H n"]] = None
 
 
 def _least_eigenvalue_below(w, xp=np):
@@ -136,6 +140,36 @@ def _dense_stage_parts(Sigma, Lam, dx: int):
     return Lam_inv, lam_ok, nu0, n0_diag
 
 
+def _acting_controls(Lam, K, fr, fon):
+    """The stage problems restricted to the control rows that act: a row c with
+    Lambda_h[c, c'] = 0 for every c' != c and K_h[c] = 0 (exact zeros: a control with no
+    effect, B_h[:, c] = 0, as under a single controller or turns) adds
+    E|W_c e_z|^2 Lambda_cc >= 0 to q, so its entries are 0 at the optimum of every pattern
+    and of the relaxation, and leaving them out changes neither (docs/bounded.md, "The
+    perspective bound in the one-stage searches").  Returns (Lam (H, du', du'), K (H, du',
+    dx), fr (H, n_q)) on the acting rows, du' their most over the stages, padded with rows
+    of Lambda 1 and K 0 that own nothing; the own entries' rows renumbered (an own entry
+    of a dropped row must be off: fon 0)."""
+    H, du = Lam.shape[0], Lam.shape[-1]
+    off = Lam - np.eye(du)[None] * Lam
+    acts = [np.nonzero(np.any(off[h] != 0, axis=1) | np.any(K[h] != 0, axis=1))[0] for h in range(H)]
+    d = max(1, max(len(a) for a in acts))
+    if d == du:
+        return Lam, K, fr
+    Lr, Kr, frr = np.tile(np.eye(d), (H, 1, 1)), np.zeros((H, d, K.shape[-1])), np.zeros_like(fr)
+    for h, a in enumerate(acts):
+        k = len(a)
+        Lr[h, :k, :k] = Lam[h][np.ix_(a, a)]
+        Kr[h, :k] = K[h][a]
+        pos = np.full(du, -1)
+        pos[a] = np.arange(k)
+        on = fon[h] > 0
+        if np.any(pos[fr[h][on]] < 0):
+            raise AssertionError("an own entry on a control row that does not act")
+        frr[h] = np.where(on, pos[fr[h]], 0)
+    return Lr, Kr, frr
+
+
 @x64
 def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> PerspectiveData:
     """Build the node-independent data from a :class:`.stage.StageData` (host side);
@@ -144,6 +178,8 @@ def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> Perspectiv
     Sigma, Lam, K = (np.asarray(x) for x in (stage.Sigma, stage.Lam, stage.K))
     fr, fc, fon = (np.asarray(x) for x in (stage.fr, stage.fc, stage.fon))
     comp, comp_on = np.asarray(stage.comp), np.asarray(stage.comp_on)
+    if lowrank is None:
+        Lam, K, fr = _acting_controls(Lam, K, fr, fon)
     H, n = Sigma.shape[0], Sigma.shape[-1]
     du, m = Lam.shape[-1], comp.shape[1]
     if lowrank is None:
@@ -161,6 +197,48 @@ def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> Perspectiv
     arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
                   fr=fr, fc=fc, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag)
     return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()}, lowrank=lowrank)
+
+
+def restricted_data(data: PerspectiveData, recs) -> PerspectiveData:
+    """The dense data of one-stage searches on their reduced problems (docs/bounded.md,
+    "The perspective bound in the one-stage searches"): ``recs`` a list of (stage h, its
+    reduced problem: the stage oracle's record of a base G and variable slots V, with ``idx``
+    (r,) the components kept (the state, the free columns, V's components), ``d0`` (r,)
+    their variances, ``pos``/``bit`` V's components' positions and slots, ``fcR`` the free
+    columns' positions, ``C`` (r, r) Sigma_h conditioned on G there).  Stage k of the result
+    is recs[k]'s: every bound of a node between G and G + V reads only C (the relaxation
+    reads the conditioned covariance on the state, the free columns and the free slots'
+    components), so the bounds are those of the full stage, at r components instead of n.
+    Host side; recs padded to their largest r."""
+    dense = data.lowrank is None and data.var0 is None
+    if not dense or not recs:
+        raise ValueError("restricted_data: needs the full dense data and at least one reduced problem")
+    r = max(rec.C.shape[0] for _, rec in recs)
+    S, m, d = len(recs), data.comp.shape[1], data.comp.shape[2]
+    fr, fon = np.asarray(data.fr), np.asarray(data.fon)
+    du = data.Lam.shape[-1]
+    Sigma, var0 = np.zeros((S, r, r)), np.zeros((S, r))
+    own, col_slot = np.zeros((S, du, r)), np.full((S, r), m, np.int64)
+    fc = np.zeros((S, fr.shape[-1]), np.int64)
+    comp, comp_on = np.zeros((S, m, d), np.int64), np.zeros((S, m, d))
+    hs = np.array([h for h, _ in recs], np.int64)
+    for k, (h, rec) in enumerate(recs):
+        q = rec.C.shape[0]
+        Sigma[k, :q, :q], var0[k, :q] = rec.C, rec.d0
+        fc[k] = rec.fcR
+        on = fon[h] > 0
+        own[k, fr[h][on], rec.fcR[on]] = 1.0
+        filled = np.zeros(m, np.int64)
+        for p, b in zip(rec.pos, rec.bit):
+            if b >= 0:
+                col_slot[k, p] = b
+                comp[k, b, filled[b]], comp_on[k, b, filled[b]] = p, 1.0
+                filled[b] += 1
+    Lam, K = np.asarray(data.Lam)[hs], np.asarray(data.K)[hs]
+    Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(Sigma, Lam, K.shape[-1])
+    arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
+                  fr=fr[hs], fc=fc, fon=fon[hs], comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag, var0=var0)
+    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()})
 
 
 class _DenseOps(NamedTuple):
@@ -238,14 +316,15 @@ class _Blocks(NamedTuple):
     inb: Float[Arr, "m"]
 
 
-def _separable_nu(data: PerspectiveData, h, Sig0, Sig, slot_free, rtol: float, per_node_nu: bool):
+def _separable_nu(data: PerspectiveData, h, d0, Sig, slot_free, rtol: float, per_node_nu: bool):
     """nu (n,): a part of each free component's variance the state does not explain, with
     N >= diag(nu) (N the covariance of Z given the state and I, from Sig (n, n)); also
-    N's diagonal dN (n,) and real (n,), where it is above rounding of Sig0's (n, n)."""
-    n, dx = Sig0.shape[0], data.K.shape[-1]
+    N's diagonal dN (n,) and real (n,), where it is above rounding of the starting
+    variances d0 (n,)."""
+    n, dx = Sig.shape[0], data.K.shape[-1]
     N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
     dN = jnp.diagonal(N)
-    real = dN > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    real = dN > rtol * jnp.maximum(d0, _TINY) + _TINY
     if per_node_nu:
         # t diag(N), t the least eigenvalue of N scaled to unit diagonal
         sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
@@ -269,9 +348,10 @@ def _dense_parts(data: PerspectiveData, h, shared, slot_free, rtol: float, per_n
     """(ops, nu, applicable) of the dense oracle at stage h."""
     Sig0, Lam = data.Sigma[h], data.Lam[h]
     fr, fc, fon = data.fr[h], data.fc[h], data.fon[h]
-    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol)
-    nu, dN, real = _separable_nu(data, h, Sig0, Sig, slot_free, rtol, per_node_nu)
-    live = jnp.diagonal(Sig) > rtol * jnp.maximum(jnp.diagonal(Sig0), _TINY) + _TINY
+    d0 = jnp.diagonal(Sig0) if data.var0 is None else data.var0[h]
+    Sig = condition(Sig0, data.comp[h].reshape(-1), (shared[:, None] * data.comp_on[h]).reshape(-1), rtol, d0=d0)
+    nu, dN, real = _separable_nu(data, h, d0, Sig, slot_free, rtol, per_node_nu)
+    live = jnp.diagonal(Sig) > rtol * jnp.maximum(d0, _TINY) + _TINY
     Hq = Lam[fr][:, fr] * (fon[:, None] * fon[None, :]) * Sig[fc][:, fc]
     X = psd_solve(Hq, jnp.eye(Hq.shape[0], dtype=Sig.dtype), rtol, unroll=False)  # solution map
     ops = _DenseOps(Lam=Lam, Li=data.Lam_inv[h], Sig=Sig, fr=fr, fc=fc, X=X, LamR=Lam[:, fr] * fon[None, :])
@@ -582,6 +662,24 @@ class PerspectiveOracle:
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
         self._inb = OrderedDict()                  # key -> (m,) bounds with each free slot shared
         self._inb_max = max(1, int(64e6 // (8 * self.m)))
+        self._root, self._hmap = self, None        # a view (:meth:`restricted`): its oracle, its stages
+        self._view_seconds = {}                    # per reduced size: the views' batch times
+
+    def restricted(self, recs) -> "PerspectiveOracle":
+        """This oracle as one-stage searches on reduced problems see it (``recs``: (stage,
+        the stage oracle's reduced record or None) pairs; :func:`restricted_data`): the keys
+        of those stages are computed at r components instead of n, the others by this
+        oracle; one memo (a key's bound is valid whichever computed it).  The dense oracle
+        only (itself otherwise, or where no record is given)."""
+        recs = [(h, rec) for h, rec in recs if rec is not None and rec.C is not None]
+        if self.latent or self.data.lowrank is not None or self._hmap is not None or not recs:
+            return self
+        view = PerspectiveOracle(restricted_data(self.data, recs), self.m, self.iterations, warm_bytes=64e6,
+                                 latent=False)
+        view.cache, view._inb, view._root = self.cache, self._inb, self
+        view._hmap = {h: k for k, (h, _) in enumerate(recs)}
+        view.seconds = self._view_seconds.setdefault(view.data.Sigma.shape[-1], {})
+        return view
 
     def get(self, key) -> float:
         return self.cache[key]
@@ -593,7 +691,7 @@ class PerspectiveOracle:
         b = _Batch(h=np.zeros(size, np.int64), shared=np.zeros((size, m)), free=np.zeros((size, m)),
                    price=np.zeros((size, m)), target=np.full(size, np.inf), floor=np.full(size, -np.inf),
                    start=np.zeros((size,) + self._shape), L_start=np.zeros(size))
-        b.h[:n] = [k[0] for k in part]
+        b.h[:n] = [k[0] if self._hmap is None else self._hmap[k[0]] for k in part]
         b.shared[:n] = mask_bits([k[1] for k in part], m)
         b.free[:n] = mask_bits([k[2] for k in part], m)
         for r, k in enumerate(part):
@@ -612,6 +710,11 @@ class PerspectiveOracle:
         ``parents`` a key to the key whose last iterate starts it."""
         goals, parents = goals or {}, parents or {}
         todo = list(dict.fromkeys(k for k in keys if k not in self.cache))
+        if self._hmap is not None:                 # a view: stages without a reduced problem go to its oracle
+            other = [k for k in todo if k[0] not in self._hmap]
+            if other:
+                self._root.ensure(other, deadline, goals, parents)
+                todo = [k for k in todo if k[0] in self._hmap]
         lo = 0
         while lo < len(todo):
             # every lane costs a whole problem (vmapped loops run to the slowest): the largest
@@ -629,7 +732,7 @@ class PerspectiveOracle:
             t0 = time.perf_counter()
             vals, Sys, Ls, inb = self._run(batch)
             self.seconds[size] = time.perf_counter() - t0
-            self.evaluations += len(part)
+            self._root.evaluations += len(part)
             for r, k in enumerate(part):
                 self.cache[k] = float(vals[r])
                 self._warm[k] = (Sys[r], float(Ls[r]))

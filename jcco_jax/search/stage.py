@@ -490,6 +490,15 @@ class StageOracle:
             self._reduced[key] = rec
         return self._reduced[key]
 
+    def reduced_record(self, h: int, base: int, var: int, deadline: Optional[float] = None):
+        """Stage h's reduced problem for the sets between ``base`` and ``base + var``, its C
+        computed (may raise DeadlineReached), or None where it would not be smaller than
+        Z_h (:func:`.perspective.restricted_data` reads it)."""
+        rec = self._record(h, base, var)
+        if rec is not None and rec.C is None:
+            self._restrict([rec], rec.r, deadline, True)
+        return rec
+
     def _sizes_for(self, r: int) -> Tuple[int, ...]:
         """The reduced program's batch sizes at r components: off the CPU (16, 256); on it one
         size, :data:`_REDUCED_CPU_SIZE` within :data:`CPU_BATCH_BYTES` (one compilation)."""

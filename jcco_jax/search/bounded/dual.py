@@ -38,7 +38,7 @@ class StageSolution(NamedTuple):
     closed: bool
 
 
-def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int):
+def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int, persp=None):
     """The window dual's stage minimisation (:func:`.lagrangian.dual_value`, and the dual
     tree's, :func:`.lagrangian.branch`): ``solve(h, prices, warm, deadline, exclude=0)``
     searches stage h over the priced slots (``prices``: {slot bit: price}) with the rest of
@@ -46,7 +46,8 @@ def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int)
     its lower bound is the search's less the prune tolerance where it closed (a node within
     it of the best was pruned).  ``exclude``: slot bits never shared (the dual tree's
     excluded observations); ``counter[0]`` counts the nodes expanded; ``max_nodes``: open
-    nodes at most (past it the search's proven bound is used)."""
+    nodes at most (past it the search's proven bound is used); ``persp``: the perspective
+    oracle the searches' nodes take their stage bounds from (None: monotonicity only)."""
     oracle, tol = s.oracle, s.tol
 
     def solve(h, prices, warm, deadline, exclude=0):
@@ -67,7 +68,9 @@ def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int)
         try:
             pos = stage_order(view, h, base, pos, deadline)
             c = single_stage(h, pos, [prices[b] for b in pos], pos, base)
-            tree = Tree([c], view, 0.0, tol, batch_nodes)
+            pv = None if persp is None else persp.restricted(
+                [(h, oracle.reduced_record(h, base, sum(1 << b for b in pos), deadline))])
+            tree = Tree([c], view, 0.0, tol, batch_nodes, pv)
             w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
             c.offer(tree.value(c, w, deadline), w)
             stopped = tree.search(deadline, 0.0, max_nodes)
@@ -122,7 +125,7 @@ class DualRun(NamedTuple):
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
              stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
-             first: Optional[lag.NodeValue] = None) -> DualRun:
+             first: Optional[lag.NodeValue] = None, persp=None) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent and the ascent resumed from the best split, while the
@@ -130,10 +133,10 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
     ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
     time).  ``first``: L at the own-time split (the own-time relaxation's per-stage proven
     bounds and minimisers, :func:`relaxation_value`), taken as the first iteration where
-    ``split`` is None.  Raises DeadlineReached if the supports' stage values do not fit
-    before the deadline."""
+    ``split`` is None; ``persp``: the stage searches' perspective oracle (:func:`stage_solver`).
+    Raises DeadlineReached if the supports' stage values do not fit before the deadline."""
     counter = [0]
-    solver = stage_solver(s, batch_nodes, counter, stage_nodes)
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
     windows, marginal = _windows(s, support_size, deadline)
     if split is not None:
         windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
@@ -183,12 +186,14 @@ class BranchRun(NamedTuple):
 
 
 def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, on_schedule, *,
-               batch_nodes: int = 64, stage_nodes: int = DUAL_STAGE_NODES, max_nodes: Optional[int] = None) -> BranchRun:
+               batch_nodes: int = 64, stage_nodes: int = DUAL_STAGE_NODES, max_nodes: Optional[int] = None,
+               persp=None) -> BranchRun:
     """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
-    own-time choices (with its shared observations) go to ``on_schedule``.  Every deadline
-    inside is caught there: the tree returns its proven bound."""
+    own-time choices (with its shared observations) go to ``on_schedule``; ``persp``: the
+    stage searches' perspective oracle (:func:`stage_solver`).  Every deadline inside is
+    caught there: the tree returns its proven bound."""
     counter = [0]
-    solver = stage_solver(s, batch_nodes, counter, stage_nodes)
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
     windows = [lag.Window(v.price, v.stages, v.bits, (np.asarray(x) > 0) | (np.arange(len(x)) == 0))
                for v, x in zip(s.variables, dual.split)]
 

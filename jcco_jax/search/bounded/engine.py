@@ -21,7 +21,7 @@ from .clock import Clock
 from .phases import PHASES, Context, Phase, State
 from .progress import Progress
 from .settings import DEFAULT_TIME_LIMIT, MAX_NODES, Settings
-from .setup import Setup, perspective_oracle, setup
+from .setup import Setup, perspective_oracle, setup, stage_perspective_oracle
 from .tree import Tree
 from .variables import ones
 
@@ -105,7 +105,8 @@ def _stats(s: Setup, ctx: Context, state: State, stopped: StopReason) -> Bounded
         nodes=sum(x.nodes for x in f.values()), stage_evaluations=s.oracle.evaluations, components=len(s.comps),
         closed_components=sum(c.closed for c in s.comps), stopped=stopped,
         relaxation_bound=f["relaxation"].bound if "relaxation" in f else -math.inf,
-        perspective_bounds=0 if ctx.persp is None else ctx.persp.evaluations,
+        perspective_bounds=sum(p.evaluations for p in {id(p): p for p in (ctx.persp, ctx.stage_persp)
+                                                       if p is not None}.values()),
         window_bound=-math.inf if dual is None else dual.bound, dual_iterations=0 if dual is None else dual.iterations,
         dual_tree_nodes=0 if tree is None else tree.nodes, dual_tree_bound=-math.inf if tree is None else tree.bound)
 
@@ -142,10 +143,10 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         progress: show a line with the gap (default: on a terminal).
         max_nodes: the most open nodes (memory).
         batch_nodes: nodes whose stage costs are computed in one batch.
-        perspective: use the perspective bound at every node (docs/bounded.md); None: in
-            components of one stage with more than
-            :data:`.settings.PERSPECTIVE_MIN_VARIABLES` variables, up to
-            :data:`.settings.PERSPECTIVE_MAX_WORK`; False: never.
+        perspective: the perspective bound at every node (docs/bounded.md); None: in components
+            of one stage with more than :data:`.settings.PERSPECTIVE_MIN_VARIABLES` variables and
+            in the one-stage searches where a stage has more own-time observations than that
+            (windows overlap), up to :data:`.settings.PERSPECTIVE_MAX_WORK`; False: never.
         settings: the phases' time shares and limits (:class:`.settings.Settings`).
 
     Returns:
@@ -165,7 +166,8 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     persp = perspective_oracle(s.data, c.info, s.comps, perspective, s.structured)
     tree = Tree(s.comps, s.oracle, s.const, s.tol, batch_nodes, persp, settings.chain)
     bar = Progress(progress)
-    ctx = Context(s, tree, persp, settings, gap, _max_nodes(s.comps, max_nodes), batch_nodes, bar, State())
+    ctx = Context(s, tree, persp, settings, gap, _max_nodes(s.comps, max_nodes), batch_nodes, bar, State(),
+                  stage_perspective_oracle(s, c.info, perspective, persp))
     try:
         state = run_phases(ctx, clock)
     finally:

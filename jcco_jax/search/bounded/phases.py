@@ -52,7 +52,8 @@ class State(NamedTuple):
 class Context(NamedTuple):
     """What every phase reads: the setup, the main tree (its incumbent and nodes), the
     perspective oracle (or None), the settings, the requested gap, the node limit, the nodes
-    per batch, the progress line and the engine's state."""
+    per batch, the progress line, the engine's state and the one-stage searches' perspective
+    oracle (the own-time relaxation's, the window dual's and the dual tree's; or None)."""
 
     setup: Setup
     tree: Tree
@@ -63,6 +64,7 @@ class Context(NamedTuple):
     batch_nodes: int
     progress: Any
     state: State
+    stage_persp: Any = None
 
     @property
     def upper(self) -> float:
@@ -102,7 +104,13 @@ def relaxation(ctx: Context, clock: Clock) -> Floor:
         pass                              # the setup's order (by the single-share gains)
     rcomps = [single_stage(h, [s.variables[j].bits[0] for j in own_vars[h]], [s.variables[j].price for j in own_vars[h]],
                            own_vars[h], reduced[h][0]) for h in range(H)]
-    relax = Tree(rcomps, view, s.const, s.tol, ctx.batch_nodes, ctx.persp)
+    persp = ctx.stage_persp
+    if persp is not None:
+        try:
+            persp = persp.restricted([(h, s.oracle.reduced_record(h, *reduced[h], clock.deadline)) for h in range(H)])
+        except DeadlineReached:
+            pass
+    relax = Tree(rcomps, view, s.const, s.tol, ctx.batch_nodes, persp)
     relax.greedy(clock.deadline)
     relax.search(clock.deadline, 0.0, ctx.max_nodes, ctx.progress.search)
     ctx.tree.offer_schedule(relax.shared_variables(), clock.end)
@@ -138,7 +146,7 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
         run = run_dual(s, lambda: ctx.upper, clock.deadline, target(ctx), batch_nodes=ctx.batch_nodes,
                        support_size=st.support_size, max_iterations=st.dual_iterations,
                        stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
-                       first=None if relax is None else relax.detail)
+                       first=None if relax is None else relax.detail, persp=ctx.stage_persp)
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0
@@ -157,7 +165,7 @@ def dual_tree(ctx: Context, clock: Clock) -> Floor:
 
     run = run_branch(s, lambda: ctx.upper, clock.deadline, target(ctx), ctx.state.floors["window dual"].detail,
                      offer, batch_nodes=ctx.batch_nodes, stage_nodes=ctx.settings.dual_stage_nodes,
-                     max_nodes=ctx.settings.dual_tree_nodes)
+                     max_nodes=ctx.settings.dual_tree_nodes, persp=ctx.stage_persp)
     return Floor(run.tree.bound, run.nodes, s.tol * len(s.full_h), run.tree)
 
 

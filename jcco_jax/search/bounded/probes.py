@@ -14,7 +14,7 @@ from .. import lagrangian as lag
 from .clock import Clock
 from .dual import WindowDual, given_split, run_dual, split_dict
 from .settings import Settings
-from .setup import perspective_oracle, setup
+from .setup import perspective_oracle, setup, stage_perspective_oracle
 from .tree import Tree
 
 __all__ = ["window_dual", "NodeBound", "node_bounds"]
@@ -25,7 +25,8 @@ __all__ = ["window_dual", "NodeBound", "node_bounds"]
 def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
                 split: Optional[Dict[Tuple[int, int], float]] = None, iterations: int = lag.MAX_ITERATIONS,
                 support_size: int = lag.SUPPORT_SIZE, time_limit: Optional[float] = None,
-                check: bool = True, settings: Settings = Settings()) -> WindowDual:
+                check: bool = True, settings: Settings = Settings(),
+                perspective: Optional[bool] = None) -> WindowDual:
     """The window dual's lower bound on the optimal total cost, as
     :func:`~jcco_jax.search.bounded.bounded_search` computes it (docs/bounded.md).
 
@@ -36,7 +37,8 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     support (own time and the ``support_size`` slots per stage that matter most, and the
     given shares) grown each time it stops.  ``time_limit``: seconds for the ascent (the
     setup's stage values are computed first); ``settings.dual_stage_nodes``: the stage
-    searches' node limit.
+    searches' node limit; ``perspective``: the stage searches' perspective bound (None: by
+    :func:`~jcco_jax.search.bounded.bounded_search`'s rule, True: on, False: off).
 
     Host-side (a search over stage values computed by the jitted stage oracle): not for use
     under ``jit``, ``grad`` or ``vmap``.
@@ -54,7 +56,8 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     if iterations > 1:
         tree.greedy(deadline)
     run = run_dual(s, lambda: tree.totals().upper, deadline, s.tol * (1 + c.info.horizon), split=start,
-                   support_size=support_size, max_iterations=iterations, stage_nodes=settings.dual_stage_nodes)
+                   support_size=support_size, max_iterations=iterations, stage_nodes=settings.dual_stage_nodes,
+                   persp=stage_perspective_oracle(s, c.info, perspective))
     return WindowDual(run.dual.bound, split_dict(s.variables, run.dual.split), run.dual.iterations,
                       run.dual.open_stages)
 

@@ -18,7 +18,8 @@ from .component import Component
 from .settings import LATENT_MIN_WORK, PERSPECTIVE_MAX_WORK, PERSPECTIVE_MIN_VARIABLES
 from .variables import Variable, components, variables
 
-__all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "structured_data", "branching_order"]
+__all__ = ["Setup", "setup", "tolerance", "perspective_oracle", "stage_perspective_oracle", "structured_data",
+           "branching_order"]
 
 
 class Setup(NamedTuple):
@@ -149,6 +150,27 @@ def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Compone
     structured form, the latent dual (an evaluation O(n): on at every size) where the primal
     structured kernel's iteration passes :data:`LATENT_MIN_WORK`, else the primal kernel.
     ``structured``: :func:`structured_data`'s (the structured operators), or None (dense)."""
+    return _oracle(data, info, [c.K for c in comps if len(c.stages) == 1], perspective, structured)
+
+
+def stage_perspective_oracle(s: Setup, info: InfoStructure, perspective: Optional[bool], main=None):
+    """The perspective oracle of the one-stage searches where windows overlap (the own-time
+    relaxation's, the window dual's and the dual tree's; docs/bounded.md, "The perspective
+    bound in the one-stage searches"), or None where no window overlaps: ``perspective`` None
+    means on where some stage has more than :data:`PERSPECTIVE_MIN_VARIABLES` own-time
+    observations (the relaxation's variables) and one iteration's work is at most
+    :data:`PERSPECTIVE_MAX_WORK`; ``main``, the main tree's oracle, is shared where there is
+    one (one memo)."""
+    if perspective is False or not any(len(v.stages) > 1 for v in s.variables):
+        return None
+    if main is not None:
+        return main
+    own = np.bincount([v.stages[0] for v in s.variables], minlength=len(s.full_h))
+    return _oracle(s.data, info, [int(k) for k in own], perspective, s.structured)
+
+
+def _oracle(data: StageData, info: InfoStructure, sizes: List[int], perspective: Optional[bool], structured):
+    """:func:`perspective_oracle` given the one-stage searches' variable counts ``sizes``."""
     from ..perspective import PerspectiveOracle, perspective_data
     if perspective is False:
         return None
@@ -158,8 +180,7 @@ def perspective_oracle(data: StageData, info: InfoStructure, comps: List[Compone
     work = _dense_work(data) if structured is None else (_latent_work(data, info) if latent
                                                          else _structured_work(data, info))
     if perspective is None:
-        perspective = work <= PERSPECTIVE_MAX_WORK and any(
-            len(c.stages) == 1 and c.K > PERSPECTIVE_MIN_VARIABLES for c in comps)
+        perspective = work <= PERSPECTIVE_MAX_WORK and any(k > PERSPECTIVE_MIN_VARIABLES for k in sizes)
     if not perspective:
         return None
     return PerspectiveOracle(perspective_data(data) if structured is None else structured, max_slots(info), latent=latent)
