@@ -4,8 +4,11 @@ tree's searches bound their nodes by the perspective relaxation, computed on the
 oracle's reduced problems and on the control rows that act.
 
 Oracles: the decomposition's subset-lattice tables (not the stage oracle, not the
-perspective kernel) enumerate every node's minimum; the full-size dense kernel (every
-control row, Z_h whole) is the reference the reduced forms are compared with.
+perspective kernel) enumerate every node's minimum and the own-time relaxation's and the
+window dual's values (tests/test_window_dual.py's enumeration); the full-size dense kernel
+(every control row, Z_h whole) is the reference the reduced forms are compared with.  The
+last three tests came from a sceptical review: views of several stages and acting rows of
+several agents, the floors against their enumeration, and keys outside a view's record.
 """
 
 import math
@@ -17,11 +20,12 @@ import jcco_jax
 from jcco_jax.core.team import max_slots
 from jcco_jax.search import perspective as persp_mod
 from jcco_jax.search.bounded import bounded_search, setup as bsetup_mod
-from jcco_jax.search.bounded import dual as bdual
+from jcco_jax.search.bounded.probes import window_dual
 from jcco_jax.search.perspective import PerspectiveOracle, perspective_data
+from problems import random_problem
 from test_bounded import _case, _exact_tables, _force_small
 from test_lowrank import _enumerated_shared
-from test_window_dual import CASES, IDS
+from test_window_dual import CASES, IDS, _const, _enumerated as _enumerated_split, _random_split, _windows
 
 
 def _nodes(info, h, rng, count):
@@ -192,3 +196,170 @@ def test_default_rule_for_the_stage_searches(rng):
         assert bsetup_mod.stage_perspective_oracle(s, info, False) is None
         main = bsetup_mod.perspective_oracle(s.data, info, s.comps, True)
         assert bsetup_mod.stage_perspective_oracle(s, info, True, main) is (main if want or p is small else None)
+
+
+def test_window_dual_takes_the_perspective_setting(rng, monkeypatch):
+    """``window_dual(perspective=...)``: with True its stage searches hold reduced views (the
+    reduced problems forced on), with False none; both bounds at most the decomposition's
+    optimum."""
+    _force_small(monkeypatch)
+    p = _case(rng, CASES[-2], 0.1)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    used = []
+    real = PerspectiveOracle.restricted
+    monkeypatch.setattr(PerspectiveOracle, "restricted", lambda self, recs: used.append(1) or real(self, recs))
+    on = window_dual(p, info, perspective=True)
+    assert used and on.bound <= opt + 1e-9 * abs(opt)
+    used.clear()
+    off = window_dual(p, info, perspective=False)
+    assert not used and off.bound <= opt + 1e-9 * abs(opt)
+
+
+def _problem(rng, structure, idle=False, dead_row=False, **kw):
+    """random_problem with Q2 diagonal (so the perspective data drop the control rows that do
+    not act); ``idle``: agent (h + 1) mod n without effect at stage h (the rows that act are
+    those of several agents, every stage drops one); ``dead_row``: the second control of the
+    first two-control agent without effect (an agent acting on one of its rows only)."""
+    p = random_problem(rng, structure, alpha=0.05, **kw)
+    P = p.params
+    B = np.array(P.B)
+    cu = np.concatenate([[0], np.cumsum(p.control_dims)]).astype(int)
+    if idle:
+        for h in range(B.shape[0]):
+            i = (h + 1) % p.agents
+            B[h, :, cu[i]:cu[i + 1]] = 0.0
+    if dead_row:
+        i = [j for j, d in enumerate(p.control_dims) if d > 1][0]
+        B[:, :, cu[i] + 1] = 0.0
+    Q2 = np.stack([np.diag(np.diagonal(q)) for q in np.asarray(P.Q2)])
+    return p._replace(params=P._replace(B=B, Q2=Q2))
+
+
+def _rows(rng, m, base, var, f, h, count):
+    """Nodes between base and base + var, prices on the scale of the stage's gains."""
+    gap = max(f[h, base] - f[h, base | var], 1e-300) / max(1, bin(var).count("1"))
+    rows = []
+    for _ in range(count):
+        lab = np.full(m, 2)
+        for b in range(m):
+            lab[b] = 1 if base >> b & 1 else (int(rng.choice([0, 0, 0, 1, 2])) if var >> b & 1 else 2)
+        lam = np.where(lab == 0, rng.exponential(size=m) * gap * float(rng.choice([0.03, 0.3, 1.0, 3.0])), 0.0)
+        if any(lab == 0):
+            rows.append((h, lab, lam))
+    return rows
+
+
+SWEEP = [dict(structure="single_controller", n=3, H=4, delay=3, dus=[2, 1, 1], dys=[1, 2, 1]),
+         dict(structure="turn_based", n=3, H=4, dx=2, dus=[2, 1, 2]),
+         dict(structure="one_step_delay", n=3, H=2, dx=2, dys=[1, 2, 1], idle=True),
+         dict(structure="one_step_delay", n=4, H=2, dx=1, idle=True),
+         dict(structure="one_step_delay", n=3, H=2, dx=2, dys=[2, 1, 1], dus=[1, 2, 1], dead_row=True)]
+SWEEP_IDS = ["sc-2row", "tb-2row", "osd-idle", "osd4-idle", "osd-dead-row"]
+
+
+@pytest.mark.parametrize("kw", SWEEP, ids=SWEEP_IDS)
+def test_views_of_several_stages_and_rows_of_several_agents(kw, rng, monkeypatch):
+    """Views of one stage and of every stage at once (the own-time relaxation's: the keys of
+    stage h go to its record's data, a routing slip reads another stage's), on problems whose
+    acting control rows are several (of one agent, of several agents: a renumbering slip
+    moves an own entry to another agent's row) or part of an agent's (its other row owns
+    entries and does not act): bounds and per-slot bounds at most the enumerated minima (1e-9
+    of the stages' largest value), and some within 1 % (so 1 % high fails)."""
+    _force_small(monkeypatch)
+    kw = dict(kw)
+    dead = kw.get("dead_row", False)
+    p = _problem(rng, kw.pop("structure"), **kw)
+    info = jcco_jax.compile_structure(p)
+    f = _exact_tables(p, info)
+    scale = np.max(np.abs(f))
+    s = bsetup_mod.setup(p, info)
+    root = PerspectiveOracle(perspective_data(s.data), max_slots(info))
+    # rows dropped (where an agent acts on part of its rows only, its other rows own entries)
+    assert dead or root.data.Lam.shape[-1] < s.data.Lam.shape[-1]
+    specs = []
+    for h in range(info.horizon):
+        m = len(info.slots[h + 1])
+        base = sum(1 << b for b in range(m) if rng.random() < 0.4)
+        var = ((1 << m) - 1) & ~base
+        if m and var:
+            specs.append((h, m, base, var, s.oracle.reduced_record(h, base, var)))
+    views = [(root.restricted([(h, rec)]), [sp]) for sp in specs for h, rec in [(sp[0], sp[4])]]
+    views.append((root.restricted([(h, rec) for h, _, _, _, rec in specs]), specs))
+    close = checked = 0
+    for view, sps in views:
+        assert view is not root and view.data.Sigma.shape[0] == len(sps)
+        rows = [r for h, m, base, var, _ in sps for r in _rows(rng, m, base, var, f, h, 6)]
+        rows = list({_key(*r): r for r in rows}.values())
+        keys = [_key(*r) for r in rows]
+        view.ensure(keys)
+        for k, row in zip(keys, rows):
+            g, want = view.get(k), _enumerated(f, *row)
+            assert g <= want + 1e-9 * scale, (k, g, want)
+            checked += math.isfinite(g)
+            close += bool(math.isfinite(g) and g >= want - 0.01 * abs(want))
+            inb = view._inb[k]
+            for b, w in _enumerated_shared(f, *row).items():
+                assert inb[b] <= w + 1e-9 * scale, (k, b, inb[b], w)
+    assert checked >= 10 and close >= 3
+
+
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_floors_with_the_stage_searches_perspective_are_enumerated(kw, rng, monkeypatch):
+    """With the views on (forced small problems, ``perspective=True``): the own-time
+    relaxation's proven bound is its enumerated optimum (a view bound too high, which the
+    search with its exact incumbent still 'proves', raises it), and the window dual at
+    random splits, one iteration, equals L(split) enumerated (1e-9 relative)."""
+    _force_small(monkeypatch)
+    p = random_problem(rng, kw["structure"], alpha=0.05, **{k: v for k, v in kw.items() if k != "structure"})
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    price = np.asarray(info.layout.option_cost)
+    own = _enumerated_split(info, f, const, {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
+    used = []
+    real = PerspectiveOracle.restricted
+
+    def spy(self, recs):
+        view = real(self, recs)
+        used.append(view is not self)
+        return view
+
+    monkeypatch.setattr(PerspectiveOracle, "restricted", spy)
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert any(used) and abs(st.relaxation_bound - own) <= 1e-9 * abs(opt), (st.relaxation_bound, own)
+    used.clear()
+    for split in [_random_split(info, rng) for _ in range(3)]:
+        got = window_dual(p, info=info, split=split, iterations=1, perspective=True)
+        want = _enumerated_split(info, f, const, split)
+        assert got.open_stages == 0 and abs(got.bound - want) <= 1e-9 * abs(want), (got.bound, want)
+    assert any(used)
+
+
+def test_view_outside_its_record_is_not_a_false_bound(rng, monkeypatch):
+    """A view asked for a key outside [G, G + V] (a free or shared slot its reduced problem
+    does not hold) must not compute it on that problem: the key is the memo's, which the
+    main tree reads too.  Bounds at most the enumerated minima."""
+    _force_small(monkeypatch)
+    p = random_problem(rng, "single_controller", n=3, H=4, delay=3, alpha=0.05)
+    info = jcco_jax.compile_structure(p)
+    f = _exact_tables(p, info)
+    scale = np.max(np.abs(f))
+    s = bsetup_mod.setup(p, info)
+    root = PerspectiveOracle(perspective_data(s.data), max_slots(info))
+    checked = 0
+    for h in range(info.horizon):
+        m = len(info.slots[h + 1])
+        if m < 3:
+            continue
+        G, V = 1, ((1 << m) - 1) & ~3                    # slot 1 neither in G nor in V
+        view = root.restricted([(h, s.oracle.reduced_record(h, G, V))])
+        for lab in ([1, 0] + [0] * (m - 2), [1, 1] + [0] * (m - 2), [2, 2] + [0] * (m - 2)):
+            lab = np.array(lab)
+            lam = np.where(lab == 0, 0.02, 0.0)
+            k = _key(h, lab, lam)
+            view.ensure([k])
+            assert view.get(k) <= _enumerated(f, h, lab, lam) + 1e-9 * scale, (h, lab, view.get(k))
+            checked += 1
+    assert checked >= 3

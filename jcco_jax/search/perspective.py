@@ -113,19 +113,21 @@ def _given_state(Sigma: Float[Arr, "H n n"], dx: int) -> Float[Arr, "H n n"]:
     return jax.vmap(lambda S: condition(S, jnp.arange(dx), jnp.ones(dx), RTOL))(Sigma)
 
 
-def _dense_stage_parts(Sigma, Lam, dx: int):
+def _dense_stage_parts(Sigma, Lam, dx: int, var0=None):
     """(Lam_inv, lam_ok, nu0, n0_diag) of the dense oracle: Lambda_h's inverse where it is
     PD, and the separable part's variances t_h diag(N_h), every stage's N_h in one vmapped
     call (one compilation whatever H; an eigenvalue per bound cost as much as the rest of a
-    warm-started bound's setup)."""
+    warm-started bound's setup).  ``var0`` (H, n): the variances the known-component rule is
+    relative to (default: Sigma's diagonal)."""
     H, n, du = Sigma.shape[0], Sigma.shape[-1], Lam.shape[-1]
+    var0 = np.stack([np.diagonal(S) for S in Sigma]) if var0 is None else var0
     Lam_inv, lam_ok = np.zeros_like(Lam), np.zeros(H)
     nu0, n0_diag = np.zeros((H, n)), np.ones(H)
     N_all = np.asarray(_given_state(jnp.asarray(Sigma), dx))
     for h in range(H):
         N = N_all[h]
         dN = np.diagonal(N)
-        real = dN > RTOL * np.maximum(np.diagonal(Sigma[h]), _TINY) + _TINY
+        real = dN > RTOL * np.maximum(var0[h], _TINY) + _TINY
         real[:dx] = False
         if real.any():
             sd = np.sqrt(dN[real])
@@ -143,7 +145,8 @@ def _dense_stage_parts(Sigma, Lam, dx: int):
 def _acting_controls(Lam, K, fr, fon):
     """The stage problems restricted to the control rows that act: a row c with
     Lambda_h[c, c'] = 0 for every c' != c and K_h[c] = 0 (exact zeros: a control with no
-    effect, B_h[:, c] = 0, as under a single controller or turns) adds
+    effect, B_h[:, c] = 0, as under a single controller or turns) that owns no entry of the
+    stage data (they are kept per agent, :func:`..core.team.active_entries`) adds
     E|W_c e_z|^2 Lambda_cc >= 0 to q, so its entries are 0 at the optimum of every pattern
     and of the relaxation, and leaving them out changes neither (docs/bounded.md, "The
     perspective bound in the one-stage searches").  Returns (Lam (H, du', du'), K (H, du',
@@ -152,7 +155,11 @@ def _acting_controls(Lam, K, fr, fon):
     of a dropped row must be off: fon 0)."""
     H, du = Lam.shape[0], Lam.shape[-1]
     off = Lam - np.eye(du)[None] * Lam
-    acts = [np.nonzero(np.any(off[h] != 0, axis=1) | np.any(K[h] != 0, axis=1))[0] for h in range(H)]
+    # a row that owns an entry is kept (its entries are 0 at the optimum, but the own-entry
+    # lists are the stage data's, per agent: team.active_entries keeps an agent's entries
+    # when any of its rows acts)
+    owns = [np.isin(np.arange(du), fr[h][fon[h] > 0]) for h in range(H)]
+    acts = [np.nonzero(np.any(off[h] != 0, axis=1) | np.any(K[h] != 0, axis=1) | owns[h])[0] for h in range(H)]
     d = max(1, max(len(a) for a in acts))
     if d == du:
         return Lam, K, fr
@@ -235,7 +242,7 @@ def restricted_data(data: PerspectiveData, recs) -> PerspectiveData:
                 comp[k, b, filled[b]], comp_on[k, b, filled[b]] = p, 1.0
                 filled[b] += 1
     Lam, K = np.asarray(data.Lam)[hs], np.asarray(data.K)[hs]
-    Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(Sigma, Lam, K.shape[-1])
+    Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(Sigma, Lam, K.shape[-1], var0)
     arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
                   fr=fr[hs], fc=fc, fon=fon[hs], comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag, var0=var0)
     return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()})
@@ -663,14 +670,16 @@ class PerspectiveOracle:
         self._inb = OrderedDict()                  # key -> (m,) bounds with each free slot shared
         self._inb_max = max(1, int(64e6 // (8 * self.m)))
         self._root, self._hmap = self, None        # a view (:meth:`restricted`): its oracle, its stages
+        self._span = {}                            # a view: stage -> its record's (base, var)
         self._view_seconds = {}                    # per reduced size: the views' batch times
 
     def restricted(self, recs) -> "PerspectiveOracle":
         """This oracle as one-stage searches on reduced problems see it (``recs``: (stage,
         the stage oracle's reduced record or None) pairs; :func:`restricted_data`): the keys
-        of those stages are computed at r components instead of n, the others by this
-        oracle; one memo (a key's bound is valid whichever computed it).  The dense oracle
-        only (itself otherwise, or where no record is given)."""
+        of those stages between the record's base G and G + V are computed at r components
+        instead of n, the others by this oracle (a key outside would be false there); one
+        memo (a key's bound is valid whichever computed it).  The dense oracle only (itself
+        otherwise, or where no record is given)."""
         recs = [(h, rec) for h, rec in recs if rec is not None and rec.C is not None]
         if self.latent or self.data.lowrank is not None or self._hmap is not None or not recs:
             return self
@@ -678,8 +687,18 @@ class PerspectiveOracle:
                                  latent=False)
         view.cache, view._inb, view._root = self.cache, self._inb, self
         view._hmap = {h: k for k, (h, _) in enumerate(recs)}
-        view.seconds = self._view_seconds.setdefault(view.data.Sigma.shape[-1], {})
+        view._span = {h: (int(rec.base), int(rec.var)) for h, rec in recs}
+        view.seconds = self._view_seconds.setdefault(view.data.Sigma.shape, {})     # one program per shape
         return view
+
+    def _holds(self, key) -> bool:
+        """Whether a view's reduced problem of the key's stage holds the key: base G shared,
+        every shared and free slot in G + V."""
+        span = self._span.get(key[0])
+        if span is None:
+            return False
+        G, V = span
+        return key[1] & G == G and not (key[1] | key[2]) & ~(G | V)
 
     def get(self, key) -> float:
         return self.cache[key]
@@ -711,10 +730,12 @@ class PerspectiveOracle:
         goals, parents = goals or {}, parents or {}
         todo = list(dict.fromkeys(k for k in keys if k not in self.cache))
         if self._hmap is not None:                 # a view: stages without a reduced problem go to its oracle
-            other = [k for k in todo if k[0] not in self._hmap]
+            # and keys outside [G, G + V] of their stage's record (its reduced problem does not
+            # hold them: computed there they would be false, and the memo is the oracle's)
+            other = [k for k in todo if not self._holds(k)]
             if other:
                 self._root.ensure(other, deadline, goals, parents)
-                todo = [k for k in todo if k[0] in self._hmap]
+                todo = [k for k in todo if self._holds(k)]
         lo = 0
         while lo < len(todo):
             # every lane costs a whole problem (vmapped loops run to the slowest): the largest
