@@ -79,15 +79,17 @@ def main():
     acting = P.PerspectiveOracle(P.perspective_data(s.data), m)
     recs = [(h, s.oracle.reduced_record(h, base, var)) for h, (base, var, _) in nodes.items()]
     reduced = P.PerspectiveOracle(P.perspective_data(s.data), m).restricted(recs)   # its own memo
-    if reduced.data.Sigma.shape == acting.data.Sigma.shape:
-        print("no reduced problem is smaller than Z_h here: (c) is (b)")
-    scale = np.array([s.oracle.values([(k[0], k[1])])[0] for k in keys])
+    sizes = sorted({v.data.Sigma.shape[-1] for v in getattr(reduced, "views", {0: reduced}).values()})
     print(f"{p.name}: {len(keys)} nodes, Z_h of {s.data.Sigma.shape[-1]} components, "
           f"{s.data.Lam.shape[-1]} control rows ({acting.data.Lam.shape[-1]} act), "
-          f"reduced size {reduced.data.Sigma.shape[-1]}")
-    t_a, b_a = _timed(whole, keys)
-    for name, o in (("(a) every row, Z_h whole", None), ("(b) acting rows", acting), ("(c) reduced problem", reduced)):
-        t, b = (t_a, b_a) if o is None else _timed(o, keys)
+          f"reduced sizes {sizes}" + ("" if sizes[-1] < s.data.Sigma.shape[-1] else " (none smaller: (c) is (b))"))
+    timed = {name: _timed(o, keys) for name, o in (("(a) every row, Z_h whole", whole), ("(b) acting rows", acting),
+                                                   ("(c) reduced problem", reduced))}
+    # f(I) after the timings: one large batch of stage values left the kernels after it 2x
+    # slower in this process (measured 2026-12-24; not understood)
+    scale = s.oracle.values([(k[0], k[1]) for k in keys])
+    t_a, b_a = timed["(a) every row, Z_h whole"]
+    for name, (t, b) in timed.items():
         d = (b - b_a) / np.abs(scale)
         ok = np.isfinite(d)
         print(f"  {name:28s} {t * 1e3:8.2f} ms a bound  ratio {t_a / t:6.1f}  "

@@ -155,28 +155,17 @@ def test_acting_controls_keep_the_bound(kw, rng, monkeypatch):
     assert checked >= 5
 
 
-@pytest.mark.parametrize("kw", CASES, ids=IDS)
-def test_search_with_the_stage_searches_perspective_proves_the_optimum(kw, rng, monkeypatch):
-    """With the perspective bound on (``perspective=True``: the main tree's and the
-    one-stage searches') and the reduced problems forced on, the search proves the
-    decomposition's optimum, and the window dual's stage searches took their bounds from
-    reduced problems (views asked for and used)."""
-    _force_small(monkeypatch)
-    p = _case(rng, kw, 0.1)
-    info = jcco_jax.compile_structure(p)
-    opt = jcco_jax.decomposition_search(p, info=info).best_total
-    used = []
-    real = PerspectiveOracle.restricted
+def _spy_views(monkeypatch) -> list:
+    """Record, for every ``PerspectiveOracle.restricted`` call, whether it gave a view."""
+    used, real = [], PerspectiveOracle.restricted
 
-    def recording(self, recs):
+    def spy(self, recs):
         view = real(self, recs)
         used.append(view is not self)
         return view
 
-    monkeypatch.setattr(PerspectiveOracle, "restricted", recording)
-    r, st = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
-    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
-    assert any(used) and st.perspective_bounds > 0
+    monkeypatch.setattr(PerspectiveOracle, "restricted", spy)
+    return used
 
 
 def test_default_rule_for_the_stage_searches(rng):
@@ -206,11 +195,9 @@ def test_window_dual_takes_the_perspective_setting(rng, monkeypatch):
     p = _case(rng, CASES[-2], 0.1)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
-    used = []
-    real = PerspectiveOracle.restricted
-    monkeypatch.setattr(PerspectiveOracle, "restricted", lambda self, recs: used.append(1) or real(self, recs))
+    used = _spy_views(monkeypatch)
     on = window_dual(p, info, perspective=True)
-    assert used and on.bound <= opt + 1e-9 * abs(opt)
+    assert any(used) and on.bound <= opt + 1e-9 * abs(opt)
     used.clear()
     off = window_dual(p, info, perspective=False)
     assert not used and off.bound <= opt + 1e-9 * abs(opt)
@@ -261,7 +248,7 @@ SWEEP_IDS = ["sc-2row", "tb-2row", "osd-idle", "osd4-idle", "osd-dead-row"]
 @pytest.mark.parametrize("kw", SWEEP, ids=SWEEP_IDS)
 def test_views_of_several_stages_and_rows_of_several_agents(kw, rng, monkeypatch):
     """Views of one stage and of every stage at once (the own-time relaxation's: the keys of
-    stage h go to its record's data, a routing slip reads another stage's), on problems whose
+    stage h go to its stage's view, a routing slip reads another stage's), on problems whose
     acting control rows are several (of one agent, of several agents: a renumbering slip
     moves an own entry to another agent's row) or part of an agent's (its other row owns
     entries and does not act): bounds and per-slot bounds at most the enumerated minima (1e-9
@@ -285,10 +272,12 @@ def test_views_of_several_stages_and_rows_of_several_agents(kw, rng, monkeypatch
         if m and var:
             specs.append((h, m, base, var, s.oracle.reduced_record(h, base, var)))
     views = [(root.restricted([(h, rec)]), [sp]) for sp in specs for h, rec in [(sp[0], sp[4])]]
-    views.append((root.restricted([(h, rec) for h, _, _, _, rec in specs]), specs))
+    several = root.restricted([(h, rec) for h, _, _, _, rec in specs])
+    views.append((several, specs))
+    assert len(specs) < 2 or set(several.views) == {sp[0] for sp in specs}
     close = checked = 0
     for view, sps in views:
-        assert view is not root and view.data.Sigma.shape[0] == len(sps)
+        assert view is not root
         rows = [r for h, m, base, var, _ in sps for r in _rows(rng, m, base, var, f, h, 6)]
         rows = list({_key(*r): r for r in rows}.values())
         keys = [_key(*r) for r in rows]
@@ -306,28 +295,23 @@ def test_views_of_several_stages_and_rows_of_several_agents(kw, rng, monkeypatch
 
 @pytest.mark.parametrize("kw", CASES, ids=IDS)
 def test_floors_with_the_stage_searches_perspective_are_enumerated(kw, rng, monkeypatch):
-    """With the views on (forced small problems, ``perspective=True``): the own-time
-    relaxation's proven bound is its enumerated optimum (a view bound too high, which the
-    search with its exact incumbent still 'proves', raises it), and the window dual at
-    random splits, one iteration, equals L(split) enumerated (1e-9 relative)."""
+    """With the views on (forced small problems, ``perspective=True``: the main tree's and
+    the one-stage searches'): the search proves the decomposition's optimum, its stage
+    searches holding views; the own-time relaxation's proven bound is its enumerated optimum
+    (a view bound too high, which the search with its exact incumbent still 'proves', raises
+    it), and the window dual at random splits, one iteration, equals L(split) enumerated
+    (1e-9 relative)."""
     _force_small(monkeypatch)
-    p = random_problem(rng, kw["structure"], alpha=0.05, **{k: v for k, v in kw.items() if k != "structure"})
+    p = _case(rng, kw, 0.1)
     info = jcco_jax.compile_structure(p)
     f, const = _exact_tables(p, info), _const(p, info)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     price = np.asarray(info.layout.option_cost)
     own = _enumerated_split(info, f, const, {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
-    used = []
-    real = PerspectiveOracle.restricted
-
-    def spy(self, recs):
-        view = real(self, recs)
-        used.append(view is not self)
-        return view
-
-    monkeypatch.setattr(PerspectiveOracle, "restricted", spy)
+    used = _spy_views(monkeypatch)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
-    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
+    assert st.perspective_bounds > 0 or kw.get("singular")      # there the search may close at its roots
     assert any(used) and abs(st.relaxation_bound - own) <= 1e-9 * abs(opt), (st.relaxation_bound, own)
     used.clear()
     for split in [_random_split(info, rng) for _ in range(3)]:
@@ -363,3 +347,30 @@ def test_view_outside_its_record_is_not_a_false_bound(rng, monkeypatch):
             assert view.get(k) <= _enumerated(f, h, lab, lam) + 1e-9 * scale, (h, lab, view.get(k))
             checked += 1
     assert checked >= 3
+
+
+@pytest.mark.parametrize("unit", [1e-13, 1e13])
+@pytest.mark.parametrize("kw", CASES[-2:], ids=IDS[-2:])
+def test_cost_units_leave_the_proof_and_the_floor(kw, unit, rng, monkeypatch):
+    """Every cost (Q1, Q2, the prices) times 1e-13 and 1e13, the views on: the search proves
+    the scaled problem's optimum, unit times the problem's own (1e-9 relative), the own-time
+    relaxation's bound is unit times its enumerated optimum, and the window dual at a random
+    split (scaled) unit times its enumerated value (a view 1 % high fails there)."""
+    _force_small(monkeypatch)
+    p = _case(rng, kw, 0.1)
+    info = jcco_jax.compile_structure(p)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    price = np.asarray(info.layout.option_cost)
+    own = _enumerated_split(info, _exact_tables(p, info), _const(p, info),
+                            {(k, st[0]): float(price[k]) for k, st in _windows(info).items()})
+    P = p.params
+    q = p._replace(params=P._replace(Q1=np.asarray(P.Q1) * unit, Q2=np.asarray(P.Q2) * unit),
+                   alpha=tuple(float(a) * unit for a in p.alpha))
+    used = _spy_views(monkeypatch)
+    r, st = bounded_search(q, time_limit=None, progress=False, perspective=True)
+    assert r.proven_optimal and abs(r.best_total - unit * opt) <= 1e-9 * unit * abs(opt), (r.best_total, unit * opt)
+    assert any(used) and abs(st.relaxation_bound - unit * own) <= 1e-9 * unit * abs(opt)
+    split = _random_split(info, rng)
+    want = _enumerated_split(info, _exact_tables(p, info), _const(p, info), split)
+    got = window_dual(q, split={k: x * unit for k, x in split.items()}, iterations=1, perspective=True)
+    assert got.open_stages == 0 and abs(got.bound - unit * want) <= 1e-9 * unit * abs(want), (got.bound, unit * want)

@@ -151,8 +151,7 @@ def _acting_controls(Lam, K, fr, fon):
     and of the relaxation, and leaving them out changes neither (docs/bounded.md, "The
     perspective bound in the one-stage searches").  Returns (Lam (H, du', du'), K (H, du',
     dx), fr (H, n_q)) on the acting rows, du' their most over the stages, padded with rows
-    of Lambda 1 and K 0 that own nothing; the own entries' rows renumbered (an own entry
-    of a dropped row must be off: fon 0)."""
+    of Lambda 1 and K 0 that own nothing; the own entries' rows renumbered."""
     H, du = Lam.shape[0], Lam.shape[-1]
     off = Lam - np.eye(du)[None] * Lam
     # a row that owns an entry is kept (its entries are 0 at the optimum, but the own-entry
@@ -170,10 +169,7 @@ def _acting_controls(Lam, K, fr, fon):
         Kr[h, :k] = K[h][a]
         pos = np.full(du, -1)
         pos[a] = np.arange(k)
-        on = fon[h] > 0
-        if np.any(pos[fr[h][on]] < 0):
-            raise AssertionError("an own entry on a control row that does not act")
-        frr[h] = np.where(on, pos[fr[h]], 0)
+        frr[h] = np.where(fon[h] > 0, pos[fr[h]], 0)          # a row that owns an entry is kept
     return Lr, Kr, frr
 
 
@@ -206,46 +202,35 @@ def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> Perspectiv
     return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()}, lowrank=lowrank)
 
 
-def restricted_data(data: PerspectiveData, recs) -> PerspectiveData:
-    """The dense data of one-stage searches on their reduced problems (docs/bounded.md,
-    "The perspective bound in the one-stage searches"): ``recs`` a list of (stage h, its
-    reduced problem: the stage oracle's record of a base G and variable slots V, with ``idx``
-    (r,) the components kept (the state, the free columns, V's components), ``d0`` (r,)
-    their variances, ``pos``/``bit`` V's components' positions and slots, ``fcR`` the free
-    columns' positions, ``C`` (r, r) Sigma_h conditioned on G there).  Stage k of the result
-    is recs[k]'s: every bound of a node between G and G + V reads only C (the relaxation
-    reads the conditioned covariance on the state, the free columns and the free slots'
-    components), so the bounds are those of the full stage, at r components instead of n.
-    Host side; recs padded to their largest r."""
-    dense = data.lowrank is None and data.var0 is None
-    if not dense or not recs:
-        raise ValueError("restricted_data: needs the full dense data and at least one reduced problem")
-    r = max(rec.C.shape[0] for _, rec in recs)
-    S, m, d = len(recs), data.comp.shape[1], data.comp.shape[2]
-    fr, fon = np.asarray(data.fr), np.asarray(data.fon)
-    du = data.Lam.shape[-1]
-    Sigma, var0 = np.zeros((S, r, r)), np.zeros((S, r))
-    own, col_slot = np.zeros((S, du, r)), np.full((S, r), m, np.int64)
-    fc = np.zeros((S, fr.shape[-1]), np.int64)
-    comp, comp_on = np.zeros((S, m, d), np.int64), np.zeros((S, m, d))
-    hs = np.array([h for h, _ in recs], np.int64)
-    for k, (h, rec) in enumerate(recs):
-        q = rec.C.shape[0]
-        Sigma[k, :q, :q], var0[k, :q] = rec.C, rec.d0
-        fc[k] = rec.fcR
-        on = fon[h] > 0
-        own[k, fr[h][on], rec.fcR[on]] = 1.0
-        filled = np.zeros(m, np.int64)
-        for p, b in zip(rec.pos, rec.bit):
-            if b >= 0:
-                col_slot[k, p] = b
-                comp[k, b, filled[b]], comp_on[k, b, filled[b]] = p, 1.0
-                filled[b] += 1
-    Lam, K = np.asarray(data.Lam)[hs], np.asarray(data.K)[hs]
-    Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(Sigma, Lam, K.shape[-1], var0)
-    arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
-                  fr=fr[hs], fc=fc, fon=fon[hs], comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag, var0=var0)
-    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()})
+def restricted_data(data: PerspectiveData, h: int, rec) -> PerspectiveData:
+    """The dense data of a one-stage search of stage h on its reduced problem (docs/bounded.md,
+    "The perspective bound in the one-stage searches"): ``rec`` the stage oracle's record of a
+    base G and variable slots V, with ``idx`` (r,) the components kept (the state, the free
+    columns, V's components), ``d0`` (r,) their variances, ``pos``/``bit`` V's components'
+    positions and slots, ``fcR`` the free columns' positions, ``C`` (r, r) Sigma_h
+    conditioned on G there.  Every bound of a node between G and G + V reads only C (the
+    relaxation reads the conditioned covariance on the state, the free columns and the free
+    slots' components), so the bounds are those of the full stage, at r components instead
+    of n.  One stage (index 0), whatever h: one compiled program per r.  Host side."""
+    if data.lowrank is not None or data.var0 is not None:
+        raise ValueError("restricted_data: needs the full dense data")
+    r, m, d = rec.C.shape[0], data.comp.shape[1], data.comp.shape[2]
+    fr, fon = np.asarray(data.fr)[h], np.asarray(data.fon)[h]
+    own, col_slot = np.zeros((data.Lam.shape[-1], r)), np.full(r, m, np.int64)
+    comp, comp_on = np.zeros((m, d), np.int64), np.zeros((m, d))
+    own[fr[fon > 0], rec.fcR[fon > 0]] = 1.0
+    filled = np.zeros(m, np.int64)
+    for p, b in zip(rec.pos, rec.bit):
+        if b >= 0:
+            col_slot[p] = b
+            comp[b, filled[b]], comp_on[b, filled[b]] = p, 1.0
+            filled[b] += 1
+    Lam, K = np.asarray(data.Lam)[h][None], np.asarray(data.K)[h][None]
+    Lam_inv, lam_ok, nu0, n0_diag = _dense_stage_parts(rec.C[None], Lam, K.shape[-1], rec.d0[None])
+    arrays = dict(Sigma=rec.C, Lam=Lam[0], K=K[0], Lam_inv=Lam_inv[0], lam_ok=lam_ok[0], own=own,
+                  col_slot=col_slot, fr=fr, fc=rec.fcR, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0[0],
+                  n0_diag=n0_diag[0], var0=rec.d0)
+    return PerspectiveData(**{k: jnp.asarray(x)[None] for k, x in arrays.items()})
 
 
 class _DenseOps(NamedTuple):
@@ -669,36 +654,36 @@ class PerspectiveOracle:
         self._warm_max = max(1, int(warm_bytes // (8 * max(1, int(np.prod(self._shape))))))
         self._inb = OrderedDict()                  # key -> (m,) bounds with each free slot shared
         self._inb_max = max(1, int(64e6 // (8 * self.m)))
-        self._root, self._hmap = self, None        # a view (:meth:`restricted`): its oracle, its stages
-        self._span = {}                            # a view: stage -> its record's (base, var)
+        self._root, self._span = self, None        # a view (:meth:`restricted`): its oracle, (stage, G, V)
         self._view_seconds = {}                    # per reduced size: the views' batch times
 
-    def restricted(self, recs) -> "PerspectiveOracle":
+    def restricted(self, recs):
         """This oracle as one-stage searches on reduced problems see it (``recs``: (stage,
         the stage oracle's reduced record or None) pairs; :func:`restricted_data`): the keys
         of those stages between the record's base G and G + V are computed at r components
         instead of n, the others by this oracle (a key outside would be false there); one
-        memo (a key's bound is valid whichever computed it).  The dense oracle only (itself
-        otherwise, or where no record is given)."""
+        memo (a key's bound is valid whichever computed it).  One view per stage (a
+        :class:`_Views` where there are several).  The dense oracle only (itself otherwise,
+        or where no record is given)."""
         recs = [(h, rec) for h, rec in recs if rec is not None and rec.C is not None]
-        if self.latent or self.data.lowrank is not None or self._hmap is not None or not recs:
+        if self.latent or self.data.lowrank is not None or self._span is not None or not recs:
             return self
-        view = PerspectiveOracle(restricted_data(self.data, recs), self.m, self.iterations, warm_bytes=64e6,
+        views = {h: self._view(h, rec) for h, rec in recs}
+        return next(iter(views.values())) if len(views) == 1 else _Views(self, views)
+
+    def _view(self, h: int, rec) -> "PerspectiveOracle":
+        view = PerspectiveOracle(restricted_data(self.data, h, rec), self.m, self.iterations, warm_bytes=64e6,
                                  latent=False)
         view.cache, view._inb, view._root = self.cache, self._inb, self
-        view._hmap = {h: k for k, (h, _) in enumerate(recs)}
-        view._span = {h: (int(rec.base), int(rec.var)) for h, rec in recs}
+        view._span = (h, int(rec.base), int(rec.var))
         view.seconds = self._view_seconds.setdefault(view.data.Sigma.shape, {})     # one program per shape
         return view
 
     def _holds(self, key) -> bool:
-        """Whether a view's reduced problem of the key's stage holds the key: base G shared,
-        every shared and free slot in G + V."""
-        span = self._span.get(key[0])
-        if span is None:
-            return False
-        G, V = span
-        return key[1] & G == G and not (key[1] | key[2]) & ~(G | V)
+        """Whether a view's reduced problem holds the key: its stage, base G shared, every
+        shared and free slot in G + V."""
+        h, G, V = self._span
+        return key[0] == h and key[1] & G == G and not (key[1] | key[2]) & ~(G | V)
 
     def get(self, key) -> float:
         return self.cache[key]
@@ -710,7 +695,7 @@ class PerspectiveOracle:
         b = _Batch(h=np.zeros(size, np.int64), shared=np.zeros((size, m)), free=np.zeros((size, m)),
                    price=np.zeros((size, m)), target=np.full(size, np.inf), floor=np.full(size, -np.inf),
                    start=np.zeros((size,) + self._shape), L_start=np.zeros(size))
-        b.h[:n] = [k[0] if self._hmap is None else self._hmap[k[0]] for k in part]
+        b.h[:n] = [k[0] if self._span is None else 0 for k in part]
         b.shared[:n] = mask_bits([k[1] for k in part], m)
         b.free[:n] = mask_bits([k[2] for k in part], m)
         for r, k in enumerate(part):
@@ -729,7 +714,7 @@ class PerspectiveOracle:
         ``parents`` a key to the key whose last iterate starts it."""
         goals, parents = goals or {}, parents or {}
         todo = list(dict.fromkeys(k for k in keys if k not in self.cache))
-        if self._hmap is not None:                 # a view: stages without a reduced problem go to its oracle
+        if self._span is not None:                 # a view: keys its reduced problem does not hold go to its oracle
             # and keys outside [G, G + V] of their stage's record (its reduced problem does not
             # hold them: computed there they would be false, and the memo is the oracle's)
             other = [k for k in todo if not self._holds(k)]
@@ -782,3 +767,25 @@ class PerspectiveOracle:
             return -math.inf
         self._inb.move_to_end(key)                 # least recently used goes first
         return float(row[slot])
+
+
+class _Views:
+    """Several stages' views (:meth:`PerspectiveOracle.restricted`) as one oracle: each key
+    goes to its stage's view (the rest to the oracle); one memo, the oracle's."""
+
+    def __init__(self, root: PerspectiveOracle, views):
+        self.root, self.views = root, views
+        self.cache, self._inb = root.cache, root._inb
+
+    def ensure(self, keys, deadline=None, goals=None, parents=None) -> None:
+        by = {}
+        for k in keys:
+            by.setdefault(self.views.get(k[0], self.root), []).append(k)
+        for oracle, part in by.items():
+            oracle.ensure(part, deadline, goals, parents)
+
+    def get(self, key) -> float:
+        return self.cache[key]
+
+    def shared_bound(self, key, slot: int) -> float:
+        return self.root.shared_bound(key, slot)
