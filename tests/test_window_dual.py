@@ -351,7 +351,7 @@ def test_dual_tree_bound_is_below_each_nodes_exact_minimum(kw, rng):
         for r in draws + [rng.integers(0, 3, size=len(variables)) for _ in range(12)]:   # 0 free, 1 shared, 2 never
             IN = frozenset(j for j in range(len(variables)) if r[j] == 1)
             OUT = frozenset(j for j in range(len(variables)) if r[j] == 2)
-            L, vals, sets, _ = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)
+            L = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT).bound
             want = opt_of(frozenset(opts[j] for j in IN), frozenset(opts[j] for j in OUT))
             assert L <= want + 1e-9 * scale, (L, want)
             if not (r == 0).any():
@@ -365,7 +365,7 @@ def test_dual_tree_bound_is_below_each_nodes_exact_minimum(kw, rng):
             assert L <= want + 1e-9 * scale, (IN, OUT, L, want)
             # the shortcuts' bound is the node's own (every stage search closes here): an
             # interior node's bound 1 % off fails
-            fresh = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT)[0]
+            fresh = lag.node_value(windows, shares, info.horizon, c0, solve, IN, OUT).bound
             assert abs(L - fresh) <= 2 * (info.horizon + 1) * tol + 1e-9 * scale, (IN, OUT, L, fresh)
         opt = min(costs.values())
         assert got.bound <= opt + 1e-9 * scale
@@ -624,7 +624,7 @@ def test_dual_tree_stopped_anywhere_keeps_a_proof(rng):
     own = {(k, st[0]): float(price[k]) for k, st in _windows(info).items()}
     c0, variables, windows, shares, solve, values, tol = _tree_parts(p, info, own)
     full = lag.branch(windows, shares, info.horizon, c0, solve, lambda: opt, values, target=(info.horizon + 1) * tol)
-    root = lag.node_value(windows, shares, info.horizon, c0, solve)[0]
+    root = lag.node_value(windows, shares, info.horizon, c0, solve).bound
     assert full.closed and root < opt - 1e-6 * abs(opt)
     calls = []
 

@@ -30,6 +30,8 @@ from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequenc
 
 import numpy as np
 
+from . import cutting_plane as cp
+
 __all__ = ["Window", "DualResult", "BranchResult", "NodeValue", "support", "grow", "project_split", "dual_value",
            "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
@@ -146,12 +148,15 @@ StageSolve = Callable[..., Tuple[float, float, int, bool]]
 class NodeValue(NamedTuple):
     """A node's bound (:func:`node_value`, :func:`dual_value`): the bound (const included),
     the per-stage terms (proven lower bounds), the per-stage minimisers (bits, free slots
-    included) and the number of stages whose search stopped before proof."""
+    included), the number of stages whose search stopped before proof, and the per-stage
+    best values found (f_h at the minimiser plus its priced slots' shares; None where not
+    recorded): the cuts of the bundle step (:mod:`.cutting_plane`)."""
 
     bound: float
     terms: List[float]
     sets: List[int]
     open_stages: int
+    best: Optional[List[float]] = None
 
 
 def _past(deadline: Optional[float]) -> bool:
@@ -223,6 +228,44 @@ def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[in
             for w, x, d in zip(windows, lam, dirs)]
 
 
+class _Step(NamedTuple):
+    """The bundle step's record (:func:`_bundle_step`): the bound at the box's centre when
+    the split was proposed, the model's value at that split, and whether the ascent has
+    converged (the box does not bind there, and the model's rise is below the convergence
+    tolerance: no split rises more above the best by the model, which lies above L)."""
+
+    center: float
+    model: float
+    converged: bool
+
+
+def _bundle_record(state: _Ascent, got: NodeValue, lam: List[np.ndarray], step: Optional[_Step]) -> _Ascent:
+    """The record after an iteration of the bundle step (``step``: the proposal's record, None
+    at the first iteration): a better bound is kept and moves the box's centre (a rise of at
+    least :data:`.cutting_plane.GROWTH` of the predicted one doubles the box, up to the whole
+    price); one that does not shrinks the box (:data:`.cutting_plane.SHRINK`)."""
+    if got.bound > state.best + 1e-15 * abs(got.bound):
+        radius = state.scale
+        if step is not None and got.bound - step.center >= cp.GROWTH * (step.model - step.center):
+            radius = min(1.0, 2 * radius)
+        return _Ascent(got.bound, [x.copy() for x in lam], got.open_stages, (got.terms, got.sets), radius, 0)
+    return state._replace(scale=state.scale * cp.SHRINK)
+
+
+def _bundle_step(planes: "cp.Planes", windows, state: _Ascent, ub: float, target: float):
+    """The bundle step from the best split (the box's centre): the model's maximiser within
+    the box (:meth:`.cutting_plane.Planes.propose`), projected per variable, and its
+    :class:`_Step`; None where the LP gave no split (the Polyak step is taken instead)."""
+    got = planes.propose(state.split, state.scale)
+    if got is None:
+        return None
+    lam = [project_split(x, w.price, w.support) for x, w in zip(got.split, windows)]
+    model = planes.value(lam)
+    gap = ub - state.best if math.isfinite(ub) else math.inf
+    tol = max(target, cp.CONVERGED * gap if math.isfinite(gap) else 1e-9 * abs(state.best))
+    return lam, _Step(state.best, model, not got.binds and model - state.best <= tol)
+
+
 def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: float) -> bool:
     """The ``progress`` = (k, fraction) rule of :func:`ascend` on the best bounds so far
     (``history``, one per iteration): the last k iterations raised the bound by less than
@@ -237,7 +280,8 @@ def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: flo
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
            deadline: Optional[float] = None, target: float = 0.0, max_iterations: int = MAX_ITERATIONS,
            on_sets: Optional[Callable[[List[int], float], None]] = None, split=None,
-           progress: Optional[Tuple[int, float]] = None, first: Optional[NodeValue] = None) -> DualResult:
+           progress: Optional[Tuple[int, float]] = None, first: Optional[NodeValue] = None,
+           planes: Optional["cp.Planes"] = None) -> DualResult:
     """Projected subgradient ascent on L from ``split`` (default: each price at its own time,
     the own-time relaxation).  ``upper()`` is the best schedule's cost (the Polyak target);
     stops once L >= upper() - target, when the steps have shrunk 1000-fold without a better
@@ -249,11 +293,17 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     has slowed; never while there is no finite schedule cost).  ``first``: L at the starting
     split where the caller has it (a :class:`NodeValue` whose terms are proven lower bounds
     of the stages' minima there, e.g. the own-time relaxation's searches): the first
-    iteration takes it instead of solving the stages again."""
+    iteration takes it instead of solving the stages again.  ``planes``: a cutting-plane
+    model over these windows (:class:`.cutting_plane.Planes`, kept by the caller across
+    supports): each iteration's minimisers become its cuts and the next split is the bundle
+    step's (:func:`_bundle_step`; the Polyak step where its LP gives none), the box's radius
+    in ``scale``; the ascent also stops where the model's rise within the box is below the
+    convergence tolerance.  Without it, Polyak steps."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
-    state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0, 0)
+    state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0 if planes is None else cp.RADIUS, 0)
     it, sets, history, stalled = 0, None, [], False
+    step: Optional[_Step] = None
     while it < max_iterations:
         if it == 0 and first is not None:
             got = first
@@ -263,7 +313,9 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
             break
         it += 1
         sets = got.sets
-        state = _record(state, got, lam)
+        if planes is not None and got.best is not None:
+            planes.add(lam, got.sets, got.best)
+        state = _record(state, got, lam) if planes is None else _bundle_record(state, got, lam, step)
         if on_sets is not None:
             on_sets(sets, state.best)
         ub = upper()
@@ -273,7 +325,11 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         if _slowed(history, progress, ub):
             stalled = True
             break
-        lam = _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target)
+        proposal = None if planes is None else _bundle_step(planes, windows, state, ub, target)
+        if proposal is not None and proposal[1].converged:
+            break
+        lam, step = proposal if proposal is not None else (
+            _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target), None)
         if lam is None:
             break
     return DualResult(state.best, state.split, it, state.open_stages, sets, state.terms, stalled)
@@ -330,17 +386,18 @@ def node_value(windows, split, H, const, solve: StageSolve, IN=frozenset(), OUT=
     search stopped before proof; their proven bounds are the terms), or None past the
     deadline."""
     at = _stage_terms(windows, split, H)
-    vals, sets, open_ = [], [], 0
+    vals, sets, bests, open_ = [], [], [], 0
     for h in range(H):
         if _past(deadline):
             return None
-        lo, _, chosen, closed = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
+        lo, best, chosen, closed = _node_stage(at[h], h, IN, OUT, solve, 0 if warm is None else warm[h], deadline)
         if not math.isfinite(lo):
             return None
         vals.append(lo)
         sets.append(chosen)
+        bests.append(best)
         open_ += not closed
-    return NodeValue(const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_)
+    return NodeValue(const + sum(windows[j].price for j in IN) + sum(vals), vals, sets, open_, bests)
 
 
 def _inconsistent(windows, split, IN, OUT, sets, values, cap, at=None):

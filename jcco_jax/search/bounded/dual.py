@@ -14,6 +14,7 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 
 from ...errors import ProblemError
+from .. import cutting_plane as cp
 from .. import lagrangian as lag
 from ..result import StopReason
 from ..stage import DeadlineReached
@@ -125,7 +126,7 @@ class DualRun(NamedTuple):
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
              stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
-             first: Optional[lag.NodeValue] = None, persp=None) -> DualRun:
+             first: Optional[lag.NodeValue] = None, persp=None, bundle: bool = False) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent and the ascent resumed from the best split, while the
@@ -133,26 +134,33 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
     ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
     time).  ``first``: L at the own-time split (the own-time relaxation's per-stage proven
     bounds and minimisers, :func:`relaxation_value`), taken as the first iteration where
-    ``split`` is None; ``persp``: the stage searches' perspective oracle (:func:`stage_solver`).
-    Raises DeadlineReached if the supports' stage values do not fit before the deadline."""
+    ``split`` is None; ``persp``: the stage searches' perspective oracle (:func:`stage_solver`);
+    ``bundle``: the bundle step (:mod:`..cutting_plane`, one model kept across supports; the
+    support grows from the best split's minimisers), else Polyak steps (from the last
+    iteration's).  Raises DeadlineReached if the supports' stage values do not fit before
+    the deadline."""
     counter = [0]
     solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
     windows, marginal = _windows(s, support_size, deadline)
     if split is not None:
         windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
+    planes = cp.Planes(windows, len(s.full_h), s.const) if bundle else None
     dual = lag.DualResult(-math.inf, split, 0, 0)
     while dual.iterations < max_iterations:
         got = lag.ascend(windows, len(s.full_h), s.const, solver, upper, deadline, target,
                          max_iterations - dual.iterations, on_sets, split=dual.split, progress=progress,
-                         first=first if split is None and not dual.iterations else None)
+                         first=first if split is None and not dual.iterations else None, planes=planes)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
                                                                   stalled=got.stalled)
         if got.sets is None or got.stalled or dual.bound >= upper() - target or passed(deadline):
             break
-        wider = lag.grow(windows, got.sets, marginal, lag.GROW_SIZE)
+        sets = dual.terms[1] if bundle and dual.terms is not None else got.sets
+        wider = lag.grow(windows, sets, marginal, lag.GROW_SIZE)
         if all((a.support == b.support).all() for a, b in zip(wider, windows)):
             break
         windows = wider
+        if planes is not None:
+            planes.widen(windows)
     return DualRun(dual, counter[0])
 
 
@@ -160,7 +168,8 @@ def relaxation_value(s: Setup, comps, tol: float) -> lag.NodeValue:
     """The own-time relaxation's searches (``comps``: one single-stage component per stage,
     stage h's own-time observations its variables, the rest of stage h shared free) as the
     window dual's value at the own-time split: per stage, the search's proven lower bound
-    (its incumbent less ``tol`` once closed) and its best set's bits (free slots included).
+    (its incumbent less ``tol`` once closed), its best set's bits (free slots included) and
+    its best value (the bundle step's cut).
     Each term bounds that stage's g_h there (docs/bounded.md, "The window dual": a slot
     priced 0 and a slot shared free give the same minimum)."""
     terms, sets, open_ = [], [], 0
@@ -169,7 +178,7 @@ def relaxation_value(s: Setup, comps, tol: float) -> lag.NodeValue:
         terms.append(c.lower(tol))
         sets.append(c.masks(c.best_set)[0])
         open_ += not c.closed
-    return lag.NodeValue(s.const + sum(terms), terms, sets, open_)
+    return lag.NodeValue(s.const + sum(terms), terms, sets, open_, [c.best for c in comps])
 
 
 def own_time_choices(vs: List[Variable], sets) -> set:

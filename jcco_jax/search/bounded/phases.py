@@ -146,7 +146,8 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
         run = run_dual(s, lambda: ctx.upper, clock.deadline, target(ctx), batch_nodes=ctx.batch_nodes,
                        support_size=st.support_size, max_iterations=st.dual_iterations,
                        stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
-                       first=None if relax is None else relax.detail, persp=ctx.stage_persp)
+                       first=None if relax is None else relax.detail, persp=ctx.stage_persp,
+                       bundle=st.dual_bundle)
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0

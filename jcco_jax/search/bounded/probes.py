@@ -37,7 +37,8 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     support (own time and the ``support_size`` slots per stage that matter most, and the
     given shares) grown each time it stops.  ``time_limit``: seconds for the ascent (the
     setup's stage values are computed first); ``settings.dual_stage_nodes``: the stage
-    searches' node limit; ``perspective``: the stage searches' perspective bound (None: by
+    searches' node limit, ``settings.dual_bundle`` its step; ``perspective``:
+    the stage searches' perspective bound (None: by
     :func:`~jcco_jax.search.bounded.bounded_search`'s rule, True: on, False: off).
 
     Host-side (a search over stage values computed by the jitted stage oracle): not for use
@@ -57,7 +58,7 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
         tree.greedy(deadline)
     run = run_dual(s, lambda: tree.totals().upper, deadline, s.tol * (1 + c.info.horizon), split=start,
                    support_size=support_size, max_iterations=iterations, stage_nodes=settings.dual_stage_nodes,
-                   persp=stage_perspective_oracle(s, c.info, perspective))
+                   persp=stage_perspective_oracle(s, c.info, perspective), bundle=settings.dual_bundle)
     return WindowDual(run.dual.bound, split_dict(s.variables, run.dual.split), run.dual.iterations,
                       run.dual.open_stages)
 

@@ -56,6 +56,8 @@ class Settings(NamedTuple):
     dual_progress:    (k, fraction): the window dual's stall rule (:data:`DUAL_PROGRESS`)
     dual_iterations:  the window dual's subgradient iterations at most, in all
     dual_stage_nodes: open nodes of one window-dual stage search at most
+    dual_bundle:      the window dual's step: the bundle step (True, :mod:`..cutting_plane`)
+                      or Polyak steps (False, the default)
     support_size:     the window dual's first support: slots per stage besides the own time
     dual_tree_nodes:  the dual tree's nodes at most (None: :data:`.lagrangian.BRANCH_NODES`)
     chain:            the longest exclusion chain (None: :data:`CHAIN_MAX` with the
@@ -70,6 +72,7 @@ class Settings(NamedTuple):
     dual_progress: Tuple[int, float] = DUAL_PROGRESS
     dual_iterations: int = lag.MAX_ITERATIONS
     dual_stage_nodes: int = DUAL_STAGE_NODES
+    dual_bundle: bool = False
     support_size: int = lag.SUPPORT_SIZE
     dual_tree_nodes: Optional[int] = None
     chain: Optional[int] = None
