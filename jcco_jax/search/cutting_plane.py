@@ -8,8 +8,9 @@ The model m(lambda) = const + sum_h (the least of stage h's cuts) lies above L e
 The step maximises m over the split's constraints within a box around the best split found
 (a linear program, scipy's HiGHS) and proposes that split; the ascent computes L there with
 the stage searches, and keeps the box's radius by how much of the model's predicted rise L
-made.  Where the model's rise within the box is below a tolerance, no split in the box beats
-the best by more than it (m lies above L): the ascent on this support has converged.
+made.  Where the model's maximum over every split is within a tolerance of the best L, no
+split beats the best by more than it (m lies above L): the ascent on this support has
+converged.
 
 The model only proposes splits; no bound is ever read from it.  Host-side (numpy, scipy):
 nothing here is traced.  A column is a stage's slot mask (free slots included: a slot off
@@ -20,13 +21,13 @@ when the support grows).
 from __future__ import annotations
 
 import math
-from typing import Dict, List, NamedTuple, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 
-__all__ = ["Planes", "Proposal", "RADIUS", "SHRINK", "GROWTH", "CONVERGED"]
+__all__ = ["Planes", "RADIUS", "SHRINK", "GROWTH", "CONVERGED"]
 
 #: The first box's radius, as a fraction of each observation's price.
 RADIUS = 0.1
@@ -35,18 +36,10 @@ SHRINK = 0.7
 #: A step that makes at least this fraction of the model's predicted rise doubles the box
 #: (up to the whole price).
 GROWTH = 0.7
-#: The ascent on a support has converged once the box does not bind at the model's maximiser
-#: and the model's rise there is below this fraction of the gap to the best schedule's cost.
+#: The ascent on a support has converged once the model's maximum over every split (an upper
+#: bound on L's there) is less than this fraction of the gap to the best schedule's cost above
+#: the best L.
 CONVERGED = 0.01
-
-
-class Proposal(NamedTuple):
-    """The model's maximiser in the box (per variable, shares over its window, >= 0; the
-    caller projects it on the split's constraints against the LP's rounding) and whether
-    the box binds there (where it does not, it is the model's maximiser over every split)."""
-
-    split: List[np.ndarray]
-    binds: bool
 
 
 class Planes:
@@ -103,11 +96,13 @@ class Planes:
             x[k] = split[j][r]
         return x
 
-    def propose(self, center, radius: float) -> Optional[Proposal]:
+    def propose(self, center, radius: Optional[float]) -> Optional[List[np.ndarray]]:
         """The split maximising m within the box |lambda - center| <= radius x price (per
-        share) on the split's constraints, and whether the box binds there; None where a
-        stage has no cut or the LP fails.  The LP is in units of the largest price, each
-        stage's cuts measured from its least value (well scaled in any cost unit)."""
+        share; ``radius=None``: over every split) on the split's constraints (per variable,
+        shares over its window, >= 0; the caller projects it on the constraints against the
+        LP's rounding); None where a stage has no cut or the LP fails.  The LP is in units
+        of the largest price, each stage's cuts measured from its least value (well scaled
+        in any cost unit)."""
         if any(not c for c in self.cols) or not len(self.var):
             return None
         unit = float(self.price.max())
@@ -129,17 +124,14 @@ class Planes:
         Aeq = coo_matrix((np.ones(nv), (eq_r, list(range(nv)))), shape=(len(self.windows), nv + H)).tocsr()
         beq = np.array([w.price for w in self.windows]) / unit
         c = self._flat(center) / unit
-        d = radius * self.price / unit
+        d = (1.0 if radius is None else radius) * self.price / unit
         lo, hi = np.maximum(0.0, c - d), np.minimum(self.price / unit, c + d)
         bounds = list(zip(lo, hi)) + [(None, None)] * H
         res = linprog(np.concatenate([np.zeros(nv), -np.ones(H)]), A_ub=A, b_ub=np.array(rhs), A_eq=Aeq, b_eq=beq,
                       bounds=bounds, method="highs")
         if res.status != 0:
             return None
-        y = res.x[:nv]
-        eps = 1e-9 * np.maximum(self.price / unit, 1.0)     # in units of the largest price: LP rounding
-        binds = bool(np.any(((hi < self.price / unit) & (y >= hi - eps)) | ((lo > 0) & (y <= lo + eps))))
         split = [np.zeros(len(w.stages)) for w in self.windows]
         for (j, r), k in self.var.items():
-            split[j][r] = max(y[k] * unit, 0.0)
-        return Proposal(split, binds)
+            split[j][r] = max(res.x[k] * unit, 0.0)
+        return split

@@ -231,8 +231,8 @@ def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[in
 class _Step(NamedTuple):
     """The bundle step's record (:func:`_bundle_step`): the bound at the box's centre when
     the split was proposed, the model's value at that split, and whether the ascent has
-    converged (the box does not bind there, and the model's rise is below the convergence
-    tolerance: no split rises more above the best by the model, which lies above L)."""
+    converged (the model's maximum over every split is within the convergence tolerance of
+    the best L: the model lies above L, so no split beats the best by more)."""
 
     center: float
     model: float
@@ -256,14 +256,19 @@ def _bundle_step(planes: "cp.Planes", windows, state: _Ascent, ub: float, target
     """The bundle step from the best split (the box's centre): the model's maximiser within
     the box (:meth:`.cutting_plane.Planes.propose`), projected per variable, and its
     :class:`_Step`; None where the LP gave no split (the Polyak step is taken instead)."""
-    got = planes.propose(state.split, state.scale)
-    if got is None:
+    raw = planes.propose(state.split, state.scale)
+    if raw is None:
         return None
-    lam = [project_split(x, w.price, w.support) for x, w in zip(got.split, windows)]
+    lam = [project_split(x, w.price, w.support) for x, w in zip(raw, windows)]
     model = planes.value(lam)
     gap = ub - state.best if math.isfinite(ub) else math.inf
     tol = max(target, cp.CONVERGED * gap if math.isfinite(gap) else 1e-9 * abs(state.best))
-    return lam, _Step(state.best, model, not got.binds and model - state.best <= tol)
+    converged = False
+    if model - state.best <= tol:                  # the box's rise is small: is the model's maximum?
+        top = planes.propose(state.split, None)
+        converged = top is not None and planes.value(
+            [project_split(x, w.price, w.support) for x, w in zip(top, windows)]) - state.best <= tol
+    return lam, _Step(state.best, model, converged)
 
 
 def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: float) -> bool:
