@@ -96,6 +96,22 @@ class Planes:
             x[k] = split[j][r]
         return x
 
+    def _cuts(self, unit: float):
+        """The cuts as LP rows over (shares, theta): theta_h - lambda_h(T) <= f_h(T), in units
+        of ``unit``, each stage's values less its least (a sparse matrix and its right side)."""
+        nv = len(self.var)
+        rows, cols, vals, rhs = [], [], [], []
+        for h in range(self.H):
+            base = min(self.cols[h].values())
+            for m, f in self.cols[h].items():
+                r = len(rhs)
+                rows.append(r), cols.append(nv + h), vals.append(1.0)
+                for b, k in self.at[h].items():
+                    if m >> b & 1:
+                        rows.append(r), cols.append(k), vals.append(-1.0)
+                rhs.append((f - base) / unit)
+        return coo_matrix((vals, (rows, cols)), shape=(len(rhs), nv + self.H)).tocsr(), np.array(rhs)
+
     def propose(self, center, radius: Optional[float]) -> Optional[List[np.ndarray]]:
         """The split maximising m within the box |lambda - center| <= radius x price (per
         share; ``radius=None``: over every split) on the split's constraints (per variable,
@@ -109,25 +125,15 @@ class Planes:
         if not unit > 0:
             return None
         nv, H = len(self.var), self.H
-        base = [min(c.values()) for c in self.cols]
-        rows, cols, vals, rhs = [], [], [], []
-        for h in range(H):
-            for m, f in self.cols[h].items():
-                r = len(rhs)
-                rows.append(r), cols.append(nv + h), vals.append(1.0)
-                for b, k in self.at[h].items():
-                    if m >> b & 1:
-                        rows.append(r), cols.append(k), vals.append(-1.0)
-                rhs.append((f - base[h]) / unit)
-        A = coo_matrix((vals, (rows, cols)), shape=(len(rhs), nv + H)).tocsr()
-        eq_r = [j for j, _ in self.var]
-        Aeq = coo_matrix((np.ones(nv), (eq_r, list(range(nv)))), shape=(len(self.windows), nv + H)).tocsr()
+        A, rhs = self._cuts(unit)
+        Aeq = coo_matrix((np.ones(nv), ([j for j, _ in self.var], list(range(nv)))),
+                         shape=(len(self.windows), nv + H)).tocsr()
         beq = np.array([w.price for w in self.windows]) / unit
         c = self._flat(center) / unit
         d = (1.0 if radius is None else radius) * self.price / unit
         lo, hi = np.maximum(0.0, c - d), np.minimum(self.price / unit, c + d)
         bounds = list(zip(lo, hi)) + [(None, None)] * H
-        res = linprog(np.concatenate([np.zeros(nv), -np.ones(H)]), A_ub=A, b_ub=np.array(rhs), A_eq=Aeq, b_eq=beq,
+        res = linprog(np.concatenate([np.zeros(nv), -np.ones(H)]), A_ub=A, b_ub=rhs, A_eq=Aeq, b_eq=beq,
                       bounds=bounds, method="highs")
         if res.status != 0:
             return None
