@@ -46,7 +46,9 @@ GROW_SIZE = 2
 MAX_ITERATIONS = 200
 #: Inconsistent observations whose two children are computed before the dual tree branches
 #: (strong branching; the one whose children's rises have the largest product is taken).
-BRANCH_CANDIDATES = 3
+#: One: the observation with the best estimate, at a third of the node's stage searches
+#: (docs/bounded.md, "The dual tree": 8 of 9 scale instances closer at 60 s than with 3).
+BRANCH_CANDIDATES = 1
 #: Nodes the dual tree expands at most (its open nodes are at most one more).
 BRANCH_NODES = 2_000
 
