@@ -12,7 +12,8 @@ priced above 0 at stage h and G_h the other slots of h (shared free),
 (monotonicity adds G_h; each stage then minimises alone).  The own-time relaxation is
 L at lambda_{j,t} = alpha_j.  Here L is raised by projected subgradient ascent: a stage's
 minimiser T_h is a supergradient of its term (1 on the slots in T_h), projected on the
-split's constraints per observation, with Polyak steps toward the best schedule's cost.
+split's constraints per observation, with Polyak steps toward the best schedule's cost
+(or, opt-in, the bundle step of :mod:`.cutting_plane`).
 Each stage's minimisation is a small search of its own, done by the caller (``solve``);
 where it stops early its proven lower bound is used, so every L reported is a proof.
 
@@ -258,19 +259,20 @@ def _bundle_step(planes: "cp.Planes", windows, state: _Ascent, ub: float, target
     """The bundle step from the best split (the box's centre): the model's maximiser within
     the box (:meth:`.cutting_plane.Planes.propose`), projected per variable, and its
     :class:`_Step`; None where the LP gave no split (the Polyak step is taken instead)."""
+    def projected(raw):
+        return [project_split(x, w.price, w.support) for x, w in zip(raw, windows)]
+
     raw = planes.propose(state.split, state.scale)
     if raw is None:
         return None
-    lam = [project_split(x, w.price, w.support) for x, w in zip(raw, windows)]
+    lam = projected(raw)
     model = planes.value(lam)
-    gap = ub - state.best if math.isfinite(ub) else math.inf
-    tol = max(target, cp.CONVERGED * gap if math.isfinite(gap) else 1e-9 * abs(state.best))
-    converged = False
-    if model - state.best <= tol:                  # the box's rise is small: is the model's maximum?
-        top = planes.propose(state.split, None)
-        converged = top is not None and planes.value(
-            [project_split(x, w.price, w.support) for x, w in zip(top, windows)]) - state.best <= tol
-    return lam, _Step(state.best, model, converged)
+    tol = max(target, cp.CONVERGED * (ub - state.best) if math.isfinite(ub) else 1e-9 * abs(state.best))
+    top = model
+    if model - state.best <= tol and state.scale < 1.0:     # the box's rise is small: is the model's maximum?
+        whole = planes.propose(state.split, None)
+        top = math.inf if whole is None else planes.value(projected(whole))
+    return lam, _Step(state.best, model, top - state.best <= tol)
 
 
 def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: float) -> bool:
@@ -304,8 +306,9 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     model over these windows (:class:`.cutting_plane.Planes`, kept by the caller across
     supports): each iteration's minimisers become its cuts and the next split is the bundle
     step's (:func:`_bundle_step`; the Polyak step where its LP gives none), the box's radius
-    in ``scale``; the ascent also stops where the model's rise within the box is below the
-    convergence tolerance.  Without it, Polyak steps."""
+    in ``scale``; the ascent also stops where it has converged on this support (the model's
+    maximum over every split within the convergence tolerance of the best L).  Without it,
+    Polyak steps."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0 if planes is None else cp.RADIUS, 0)

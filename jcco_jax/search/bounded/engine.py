@@ -97,6 +97,14 @@ def _answer(c: Compiled, s: Setup, ctx: Context, state: State, clock: Clock) -> 
     return res, _stats(s, ctx, state, stopped)
 
 
+def _perspective_bounds(ctx: Context) -> int:
+    """The perspective bounds computed: the main tree's oracle's and the one-stage searches'
+    (counted once where they are one oracle)."""
+    main, stage = ctx.persp, ctx.stage_persp
+    return sum(p.evaluations for p in ([main] if main is not None else [])
+               + ([stage] if stage is not None and stage is not main else []))
+
+
 def _stats(s: Setup, ctx: Context, state: State, stopped: StopReason) -> BoundedStats:
     f = state.floors
     dual = f["window dual"].detail if "window dual" in f else None
@@ -105,8 +113,7 @@ def _stats(s: Setup, ctx: Context, state: State, stopped: StopReason) -> Bounded
         nodes=sum(x.nodes for x in f.values()), stage_evaluations=s.oracle.evaluations, components=len(s.comps),
         closed_components=sum(c.closed for c in s.comps), stopped=stopped,
         relaxation_bound=f["relaxation"].bound if "relaxation" in f else -math.inf,
-        perspective_bounds=sum(p.evaluations for p in {id(p): p for p in (ctx.persp, ctx.stage_persp)
-                                                       if p is not None}.values()),
+        perspective_bounds=_perspective_bounds(ctx),
         window_bound=-math.inf if dual is None else dual.bound, dual_iterations=0 if dual is None else dual.iterations,
         dual_tree_nodes=0 if tree is None else tree.nodes, dual_tree_bound=-math.inf if tree is None else tree.bound)
 
