@@ -79,11 +79,11 @@ def _scaled(p, unit):
 
 @pytest.mark.parametrize("kw", CASES, ids=IDS)
 @pytest.mark.parametrize("seed", [1, 2])
-def test_bundle_ascent_reaches_the_dual_optimum(kw, seed):
+def test_bundle_ascent_reaches_the_dual_optimum(kw, seed, monkeypatch):
     """From the own-time split (below the dual's optimum on four of these six instances),
     the bundle ascent's bound is L at its split (enumerated, 1e-10), at most the dual's
-    optimum and within 1e-9 of it (Polyak steps leave 3.9e-5 on sc-d4, seed 2, after 80
-    iterations); the model lies above L at random splits and meets it (within the stage
+    optimum and within 1e-9 of it (plain Polyak steps leave 3.9e-5 on sc-d4, seed 2, after 80
+    iterations, deflected ones less); the model lies above L at random splits and meets it (within the stage
     searches' tolerances) at the best split, and its maximum over every split is at least
     the dual's optimum (it bounds L's)."""
     rng = np.random.default_rng(seed)
@@ -108,8 +108,11 @@ def test_bundle_ascent_reaches_the_dual_optimum(kw, seed):
     assert planes.value(top) >= best - 1e-10 * abs(best)
     assert own <= got.bound + (info.horizon + 1) * s.tol + 1e-12 * abs(best)
     if (kw["n"], seed) == (3, 2) and kw["structure"] == "single_controller":
-        polyak = lag.ascend(windows, info.horizon, s.const, solve, lambda: math.inf, max_iterations=80)
-        assert polyak.bound < best - 1e-6 * abs(best)
+        deflected = lag.ascend(windows, info.horizon, s.const, solve, lambda: math.inf, max_iterations=80)
+        monkeypatch.setattr(lag, "DEFLECTION", 0.0)
+        plain = lag.ascend(windows, info.horizon, s.const, solve, lambda: math.inf, max_iterations=80)
+        assert plain.bound < best - 1e-6 * abs(best)
+        assert plain.bound < deflected.bound <= best + 1e-10 * abs(best)
 
 
 @pytest.mark.parametrize("unit", [1e-13, 1e13])

@@ -649,10 +649,14 @@ def test_dual_tree_stopped_anywhere_keeps_a_proof(rng):
     assert got.nodes == 0 and abs(got.bound - root) <= 1e-9 * abs(opt)
 
 
-def test_ascent_stops_when_its_rise_slows():
+def test_ascent_stops_when_its_rise_slows(monkeypatch):
     """ascend's progress rule (k, fraction): a bound that stops rising stops the ascent after
     k + 1 iterations, marked stalled; one that closes half its gap each iteration runs on;
-    without the rule the flat bound runs until its step has shrunk (not stalled)."""
+    without the rule the flat bound runs until its step has shrunk (not stalled).  Plain
+    steps: the stage values here ignore the split, and the deflected second step keeps the
+    split where the third iteration's minimisers give a zero supergradient, where the ascent
+    rightly stops (no step raises a concave L there) after 3 iterations."""
+    monkeypatch.setattr(lag, "DEFLECTION", 0.0)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]
 
@@ -680,7 +684,9 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     """A bound that closes 9.5 % of its gap every 4 iterations stalls under (4, 0.1); one that
     closes 10.5 % runs on (the fraction, and the gap it is taken of, the one 4 iterations
     before, are pinned); with no finite schedule cost it never stalls; bounded_search
-    passes DUAL_PROGRESS, and a stalled ascent ends the dual without growing its support."""
+    passes DUAL_PROGRESS, and a stalled ascent ends the dual without growing its support.
+    Plain steps: the stage values here ignore the split (as in the test above)."""
+    monkeypatch.setattr(lag, "DEFLECTION", 0.0)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]
     start = [np.array([0.5, 0.5]), np.array([0.5])]
@@ -754,3 +760,52 @@ def test_wrong_estimates_only_reorder_the_search(kw, rng, monkeypatch):
         assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), (r.best_total, opt)
     if not sum(called):      # the bounds above held; but no estimate applied to change them
         pytest.skip("no estimate applies here (Sigma_h not positive definite, or Z_h too small)")
+
+
+def test_polyak_steps_are_deflected_where_they_turn_back(rng, monkeypatch):
+    """The deflection (Camerini, Fratta and Maffioli): where the supergradient d points away
+    from the last direction p, the step goes along d + 1.5 (-<d, p> / ||p||^2) p, which no
+    longer points away from p and keeps each variable's sum 0 over its support (so the
+    projection still gives a split of each price); unchanged where they agree, where there
+    is no last direction, or with the deflection off.  The ascent's splits stay valid and its
+    bound is L at its split either way (enumerated)."""
+    for _ in range(30):
+        dirs, prev = [], []
+        for _ in range(int(rng.integers(1, 6))):
+            m = rng.random(int(rng.integers(1, 5))) < 0.7
+            m[0] = True
+            d, p = (np.where(m, x - x[m].mean(), 0.0) for x in rng.normal(size=(2, len(m))))
+            dirs.append(d)
+            prev.append(p)
+        dot = sum(float(a @ b) for a, b in zip(dirs, prev))
+        pn = sum(float(b @ b) for b in prev)
+        got = lag._deflect(dirs, prev)
+        if dot < 0:
+            for g, a, b in zip(got, dirs, prev):
+                np.testing.assert_allclose(g, a + lag.DEFLECTION * (-dot / pn) * b, rtol=1e-12, atol=1e-15)
+                assert abs(g.sum()) <= 1e-12
+            assert sum(float(g @ b) for g, b in zip(got, prev)) >= -1e-12 * pn
+        else:
+            assert all(g is a for g, a in zip(got, dirs))
+        assert lag._deflect(dirs, None) is dirs
+    # directions turned straight back: deflected to exactly zero at DEFLECTION = 1 (d + p = 0)
+    monkeypatch.setattr(lag, "DEFLECTION", 1.0)
+    d = [np.array([1.0, -1.0]), np.array([0.5, 0.0, -0.5])]
+    zero = lag._deflect(d, [-x for x in d])
+    assert all(np.allclose(z, 0.0, atol=1e-15) for z in zero)
+    monkeypatch.setattr(lag, "DEFLECTION", 0.0)
+    assert lag._deflect(d, [-x for x in d]) is d
+    for deflection in (0.0, 1.5):
+        monkeypatch.setattr(lag, "DEFLECTION", deflection)
+        p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+        info = jcco_jax.compile_structure(p)
+        f, const = _exact_tables(p, info), _const(p, info)
+        opt = jcco_jax.decomposition_search(p, info=info).best_total
+        got = window_dual(p, info=info)
+        assert abs(got.bound - _enumerated(info, f, const, got.split)) <= 1e-10 * abs(opt)
+        assert got.bound <= opt + 1e-12 * abs(opt)
+    # the ascent passes each step its last direction (a deflection never reached fails here)
+    seen, real = [], lag._deflect
+    monkeypatch.setattr(lag, "_deflect", lambda d, p: seen.append(p is not None) or real(d, p))
+    window_dual(p, info=info)
+    assert len(seen) > 2 and not seen[0] and sum(seen) >= len(seen) // 2

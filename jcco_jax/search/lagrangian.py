@@ -45,6 +45,9 @@ SUPPORT_SIZE = 16
 GROW_SIZE = 2
 #: Subgradient steps at most.
 MAX_ITERATIONS = 200
+#: Polyak steps are deflected by the last step's direction where the two point apart
+#: (:func:`_deflect`; 0: plain supergradient steps).
+DEFLECTION = 1.5
 #: Inconsistent observations whose two children are computed before the dual tree branches
 #: (strong branching; the one whose children's rises have the largest product is taken).
 #: One: the observation with the best estimate, at a third of the node's stage searches
@@ -217,18 +220,36 @@ def _supergradient(windows: Sequence[Window], lam: List[np.ndarray], sets: List[
     return dirs, norm
 
 
+def _deflect(dirs: List[np.ndarray], prev: Optional[List[np.ndarray]]) -> List[np.ndarray]:
+    """The supergradient ``dirs`` deflected by the last step's direction ``prev`` where they
+    point apart (Camerini, Fratta and Maffioli's modified gradient): d + beta prev with
+    beta = DEFLECTION x max(0, -<d, prev>) / ||prev||^2; ``dirs`` where prev is None or they
+    do not.  Each variable's direction sums to 0 over its support, so the sum does too."""
+    if prev is None or DEFLECTION <= 0.0:
+        return dirs
+    dot = sum(float(d @ p) for d, p in zip(dirs, prev))
+    pn = sum(float(p @ p) for p in prev)
+    if dot >= 0.0 or pn == 0.0:
+        return dirs
+    beta = -DEFLECTION * dot / pn
+    return [d + beta * p for d, p in zip(dirs, prev)]
+
+
 def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[int], scale: float, L: float,
-                 ub: float, target: float) -> Optional[List[np.ndarray]]:
-    """The next split: a step toward the best schedule's cost ``ub`` (Polyak's, times
-    ``scale``) along the supergradient at ``lam`` (where L was reached), projected per
-    variable; None at a zero supergradient (no step can raise L)."""
+                 ub: float, target: float, prev: Optional[List[np.ndarray]] = None):
+    """The next split and the step's direction: a step toward the best schedule's cost
+    ``ub`` (Polyak's, times ``scale``) along the supergradient at ``lam`` (where L was
+    reached), deflected by the last direction ``prev`` (:func:`_deflect`), projected per
+    variable; (None, None) at a zero supergradient (no step can raise L)."""
     dirs, norm = _supergradient(windows, lam, sets)
     if norm == 0.0:
-        return None
+        return None, None
+    dirs = _deflect(dirs, prev)
+    norm = sum(float(d @ d) for d in dirs)
     room = ub - L if math.isfinite(ub) else 1e-3 * abs(L)
     step = scale * max(room, target, 1e-12 * abs(L)) / norm
     return [project_split(x + step * d, w.price, w.support) if d.any() else x
-            for w, x, d in zip(windows, lam, dirs)]
+            for w, x, d in zip(windows, lam, dirs)], dirs
 
 
 class _Step(NamedTuple):
@@ -313,7 +334,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0 if planes is None else cp.RADIUS, 0)
     it, sets, history, stalled = 0, None, [], False
-    step: Optional[_Step] = None
+    step, prev = None, None           # the bundle's last step (_Step), the last Polyak step's direction
     while it < max_iterations:
         if it == 0 and first is not None:
             got = first
@@ -338,8 +359,11 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         proposal = None if planes is None else _bundle_step(planes, windows, state, ub, target)
         if proposal is not None and proposal[1].converged:
             break
-        lam, step = proposal if proposal is not None else (
-            _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target), None)
+        if proposal is not None:
+            lam, step = proposal
+        else:
+            lam, prev = _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target, prev)
+            step = None
         if lam is None:
             break
     return DualResult(state.best, state.split, it, state.open_stages, sets, state.terms, stalled)
