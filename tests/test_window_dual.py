@@ -686,6 +686,7 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     before, are pinned); with no finite schedule cost it never stalls; bounded_search
     passes DUAL_PROGRESS, and a stalled ascent ends the dual without growing its support.
     Plain steps: the stage values here ignore the split (as in the test above)."""
+    default = lag.DEFLECTION
     monkeypatch.setattr(lag, "DEFLECTION", 0.0)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]
@@ -712,7 +713,8 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
 
     r = lag.ascend(windows, 2, 10.0, flat, lambda: math.inf, progress=(4, 0.1), max_iterations=9, split=start)
     assert not r.stalled and r.iterations == 9
-    # the search's wiring
+    # the search's wiring, with the default steps
+    monkeypatch.setattr(lag, "DEFLECTION", default)
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     seen, grown = [], []
     real_run, real_ascend = bphases.run_dual, lag.ascend
@@ -793,19 +795,58 @@ def test_polyak_steps_are_deflected_where_they_turn_back(rng, monkeypatch):
     d = [np.array([1.0, -1.0]), np.array([0.5, 0.0, -0.5])]
     zero = lag._deflect(d, [-x for x in d])
     assert all(np.allclose(z, 0.0, atol=1e-15) for z in zero)
+    # ... and the step then goes along d itself (no division by a zero norm)
+    w = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True]))]
+    lam, sets = [np.array([0.5, 0.5])], [1, 0]                # stage 0 shares, stage 1 does not
+    raw, _ = lag._supergradient(w, lam, sets)
+    new, direction = lag._polyak_step(w, lam, sets, 1.0, 1.0, 2.0, 0.0, [-x for x in raw])
+    assert np.array_equal(direction[0], raw[0]) and raw[0].any()
+    assert np.all(new[0] >= 0) and math.isclose(new[0].sum(), 1.0, rel_tol=1e-12)
     monkeypatch.setattr(lag, "DEFLECTION", 0.0)
     assert lag._deflect(d, [-x for x in d]) is d
+    p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    real_step, real_value = lag._polyak_step, lag.dual_value
     for deflection in (0.0, 1.5):
         monkeypatch.setattr(lag, "DEFLECTION", deflection)
-        p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
-        info = jcco_jax.compile_structure(p)
-        f, const = _exact_tables(p, info), _const(p, info)
-        opt = jcco_jax.decomposition_search(p, info=info).best_total
+        steps, splits = [], []
+
+        def step_spy(windows, lam, sets, scale, L, ub, target, prev=None):
+            out = real_step(windows, lam, sets, scale, L, ub, target, prev)
+            steps.append((windows, [x.copy() for x in lam], sets, scale, L, ub, target, prev, out))
+            return out
+
+        def value_spy(windows, split, *a, **k):
+            splits.append((windows, [x.copy() for x in split]))
+            return real_value(windows, split, *a, **k)
+
+        monkeypatch.setattr(lag, "_polyak_step", step_spy)
+        monkeypatch.setattr(lag, "dual_value", value_spy)
         got = window_dual(p, info=info)
         assert abs(got.bound - _enumerated(info, f, const, got.split)) <= 1e-10 * abs(opt)
         assert got.bound <= opt + 1e-12 * abs(opt)
-    # the ascent passes each step its last direction (a deflection never reached fails here)
-    seen, real = [], lag._deflect
-    monkeypatch.setattr(lag, "_deflect", lambda d, p: seen.append(p is not None) or real(d, p))
-    window_dual(p, info=info)
-    assert len(seen) > 2 and not seen[0] and sum(seen) >= len(seen) // 2
+        # every split the ascent computes L at is a split of each price over its support
+        assert len(splits) > 2
+        for windows, split in splits:
+            for wi, x in zip(windows, split):
+                assert np.all(x >= 0) and np.all(x[~wi.support] == 0)
+                assert abs(x.sum() - wi.price) <= 1e-12 * wi.price
+        # each step: the last step's direction passed on, the move (room / ||d'||^2) d' projected
+        linked = bent_steps = 0
+        for i, (windows, lam, sets, scale, L, ub, target, prev, (new, direction)) in enumerate(steps):
+            raw, _ = lag._supergradient(windows, lam, sets)
+            bent = lag._deflect(raw, prev)
+            want = bent if sum(float(x @ x) for x in bent) > 0 else raw
+            bent_steps += want is not raw
+            assert direction is not None and all(np.array_equal(a, b) for a, b in zip(direction, want))
+            size = scale * max(ub - L, target, 1e-12 * abs(L)) / sum(float(x @ x) for x in want)
+            for wi, x, dx, y in zip(windows, lam, want, new):
+                np.testing.assert_allclose(y, lag.project_split(x + size * dx, wi.price, wi.support) if dx.any() else x,
+                                           rtol=0, atol=1e-15 * wi.price)
+            if prev is not None:
+                assert i > 0 and prev is steps[i - 1][-1][1]
+                linked += 1
+        assert len(steps) > 2 and linked >= len(steps) // 2
+        assert (bent_steps > 0) == (deflection > 0)         # this instance turns back at least once

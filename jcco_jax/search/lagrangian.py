@@ -244,8 +244,10 @@ def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[in
     dirs, norm = _supergradient(windows, lam, sets)
     if norm == 0.0:
         return None, None
-    dirs = _deflect(dirs, prev)
-    norm = sum(float(d @ d) for d in dirs)
+    bent = _deflect(dirs, prev)
+    bent_norm = sum(float(d @ d) for d in bent)
+    if bent_norm > 0.0:                 # at DEFLECTION = 1, d = -p bends to 0: d itself then
+        dirs, norm = bent, bent_norm
     room = ub - L if math.isfinite(ub) else 1e-3 * abs(L)
     step = scale * max(room, target, 1e-12 * abs(L)) / norm
     return [project_split(x + step * d, w.price, w.support) if d.any() else x
@@ -360,7 +362,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         if proposal is not None and proposal[1].converged:
             break
         if proposal is not None:
-            lam, step = proposal
+            (lam, step), prev = proposal, None
         else:
             lam, prev = _polyak_step(windows, lam, sets, state.scale, got.bound, ub, target, prev)
             step = None
