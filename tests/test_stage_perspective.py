@@ -374,3 +374,41 @@ def test_cost_units_leave_the_proof_and_the_floor(kw, unit, rng, monkeypatch):
     want = _enumerated_split(info, _exact_tables(p, info), _const(p, info), split)
     got = window_dual(q, split={k: x * unit for k, x in split.items()}, iterations=1, perspective=True)
     assert got.open_stages == 0 and abs(got.bound - unit * want) <= 1e-9 * unit * abs(want), (got.bound, unit * want)
+
+
+#: The one-operation programs JAX compiles, per array shape, for eager work: ``jnp.asarray``
+#: of a NumPy array ("stage") and eager indexing or broadcasting.
+_EAGER_PROGRAMS = {"jit(stage)", "jit(broadcast_in_dim)", "jit(convert_element_type)"}
+
+
+def test_the_oracles_compile_no_program_per_array_shape(rng, monkeypatch):
+    """The stage and perspective oracles hand their host batches and tables to their jitted
+    programs as they are (NumPy, or ``jax.device_put``), never through ``jnp.asarray``, which
+    compiles a program for every new shape (docs/performance.md): a search with the one-stage
+    searches' reduced views on, every cache cleared first, compiles none of those (programs
+    this small are never read from the persistent cache: a fresh one, compiled in the same
+    window, is heard)."""
+    import jax
+    _force_small(monkeypatch)
+    p = _case(rng, CASES[-2], 0.1)
+    info = jcco_jax.compile_structure(p)
+    names = []
+
+    def heard(event, seconds, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names.append(kw.get("fun_name"))
+
+    used = _spy_views(monkeypatch)
+    jax.clear_caches()
+    jax.monitoring.register_event_duration_secs_listener(heard)
+    try:
+        r, st = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
+
+        def fresh(x):
+            return x * 3.0 + 1.0
+        jax.jit(fresh)(np.arange(7.0))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(heard)
+    assert r.proven_optimal and st.perspective_bounds > 0 and any(used)
+    assert "jit(fresh)" in names, names
+    assert not _EAGER_PROGRAMS & set(names), names

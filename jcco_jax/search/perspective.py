@@ -123,7 +123,7 @@ def _dense_stage_parts(Sigma, Lam, dx: int, var0=None):
     var0 = np.stack([np.diagonal(S) for S in Sigma]) if var0 is None else var0
     Lam_inv, lam_ok = np.zeros_like(Lam), np.zeros(H)
     nu0, n0_diag = np.zeros((H, n)), np.ones(H)
-    N_all = np.asarray(_given_state(jnp.asarray(Sigma), dx))
+    N_all = np.asarray(_given_state(np.asarray(Sigma), dx))
     for h in range(H):
         N = N_all[h]
         dN = np.diagonal(N)
@@ -199,7 +199,7 @@ def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> Perspectiv
         col_slot[h, comp[h][real]] = np.nonzero(real)[0]
     arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
                   fr=fr, fc=fc, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag)
-    return PerspectiveData(**{k: jnp.asarray(x) for k, x in arrays.items()}, lowrank=lowrank)
+    return PerspectiveData(**{k: jax.device_put(x) for k, x in arrays.items()}, lowrank=lowrank)
 
 
 def restricted_data(data: PerspectiveData, h: int, rec) -> PerspectiveData:
@@ -230,7 +230,7 @@ def restricted_data(data: PerspectiveData, h: int, rec) -> PerspectiveData:
     arrays = dict(Sigma=rec.C, Lam=Lam[0], K=K[0], Lam_inv=Lam_inv[0], lam_ok=lam_ok[0], own=own,
                   col_slot=col_slot, fr=fr, fc=rec.fcR, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0[0],
                   n0_diag=n0_diag[0], var0=rec.d0)
-    return PerspectiveData(**{k: jnp.asarray(x)[None] for k, x in arrays.items()})
+    return PerspectiveData(**{k: jax.device_put(np.asarray(x)[None]) for k, x in arrays.items()})
 
 
 class _DenseOps(NamedTuple):
@@ -751,11 +751,11 @@ class PerspectiveOracle:
     def _run(self, batch: _Batch):
         """(bounds, warm starts, curvatures, inb) of one batch (host arrays)."""
         if self.latent:
-            vals, Gams, inb = latent_bounds_jit(self.data, *(jnp.asarray(x) for x in (
-                batch.h, batch.shared, batch.free, batch.price, batch.target, batch.start)),
+            vals, Gams, inb = latent_bounds_jit(
+                self.data, batch.h, batch.shared, batch.free, batch.price, batch.target, batch.start,
                 iterations=LATENT_ITERATIONS)
             return np.asarray(vals), np.asarray(Gams), np.zeros(len(batch.h)), np.asarray(inb)
-        out = _bounds_jit(self.data, *(jnp.asarray(x) for x in batch), self.iterations,
+        out = _bounds_jit(self.data, *batch, self.iterations,
                           per_node_nu=self.per_node_nu)
         return tuple(np.asarray(x) for x in out)
 

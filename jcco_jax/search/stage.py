@@ -71,8 +71,9 @@ def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] 
     const, Sigma, Lam, K = _basis(c.params, c.layout)
     tab = decomposition_tables(info, c.problem.alpha, limit=False)
     fr, fc, fon = active_entries(info.layout, info.control_dims, np.asarray(Lam), np.asarray(K))
-    data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=jnp.asarray(fr), fc=jnp.asarray(fc), fon=jnp.asarray(fon),
-                     comp=jnp.asarray(tab.comp), comp_on=jnp.asarray(tab.comp_on))
+    put = jax.device_put                 # host tables to the device: no program compiled per shape
+    data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=put(fr), fc=put(fc), fon=put(fon), comp=put(tab.comp),
+                     comp_on=put(tab.comp_on))
     return float(const), data
 
 
@@ -453,7 +454,7 @@ class StageOracle:
         masks = np.zeros((size, self.m))
         masks[: len(part)] = self._bits([s for _, s in part])
         run = _stage_values if self.program is None else (lambda _, h, m: self.program(h, m))
-        return np.asarray(run(self.data, jnp.asarray(hs), jnp.asarray(masks)))[: len(part)]
+        return np.asarray(run(self.data, hs, masks))[: len(part)]
 
     def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
                strict: bool = True, reduced: Optional[Dict[int, Tuple[int, int]]] = None) -> None:
@@ -607,9 +608,8 @@ class StageOracle:
                 Cb[: len(part)] = C[sel]
                 lay = [self._precision[k[0]][3] for k in part] + [self._precision[part[0][0]][3]] * (size - len(part))
                 vals = np.asarray(_reduced_values(
-                    self.data, jnp.asarray(hs), jnp.asarray(Cb), jnp.asarray(np.stack([x.d0 for x in lay])),
-                    jnp.asarray(np.stack([x.pos for x in lay])), jnp.zeros((size, r)),
-                    jnp.asarray(np.stack([x.fcR for x in lay]))))[: len(part)]
+                    self.data, hs, Cb, np.stack([x.d0 for x in lay]), np.stack([x.pos for x in lay]),
+                    np.zeros((size, r)), np.stack([x.fcR for x in lay])))[: len(part)]
                 out.update({k: float(v) for k, v in zip(part, vals)})
                 return vals
 
@@ -640,7 +640,7 @@ class StageOracle:
             S[pad, :] = 0.0
             S[:, pad] = 0.0
             S[pad, pad] = 1.0
-            J = np.asarray(_precision(jnp.asarray(S)))
+            J = np.asarray(_precision(S))
             self._precision[h] = (J, slot_comps, first, layout) if np.all(np.isfinite(J)) else None
         return self._precision[h]
 
@@ -663,7 +663,7 @@ class StageOracle:
             hs[: len(part)] = [rec.h for rec in part]
             masks = np.zeros((size, self.m))
             masks[: len(part)] = self._bits([rec.base for rec in part])
-            C = np.asarray(_conditioned_batch(self.data, jnp.asarray(hs), jnp.asarray(masks)))
+            C = np.asarray(_conditioned_batch(self.data, hs, masks))
             pad = np.zeros((n + 1, n + 1))
             for rec, c in zip(part, C):
                 pad[:n, :n] = c
@@ -691,8 +691,7 @@ class StageOracle:
             for ks in by_rec.values():
                 rec = owner[part[ks[0]]]
                 on[ks] = rec.on([part[k][1] for k in ks], self.m)
-            return np.asarray(_reduced_values(self.data, jnp.asarray(hs), jnp.asarray(C), jnp.asarray(d0),
-                                              jnp.asarray(pos), jnp.asarray(on), jnp.asarray(fcR)))[: len(part)]
+            return np.asarray(_reduced_values(self.data, hs, C, d0, pos, on, fcR))[: len(part)]
         return run
 
     def values(self, items: List[Tuple[int, int]]) -> np.ndarray:
