@@ -376,22 +376,35 @@ def test_cost_units_leave_the_proof_and_the_floor(kw, unit, rng, monkeypatch):
     assert got.open_stages == 0 and abs(got.bound - unit * want) <= 1e-9 * unit * abs(want), (got.bound, unit * want)
 
 
-#: The one-operation programs JAX compiles, per array shape, for eager work: ``jnp.asarray``
-#: of a NumPy array ("stage") and eager indexing or broadcasting.
-_EAGER_PROGRAMS = {"jit(stage)", "jit(broadcast_in_dim)", "jit(convert_element_type)"}
+#: The programs a search's oracles compile (stage values one-pass and reduced, the
+#: conditioned covariances, the precision, the perspective and latent bounds, the setup's
+#: filter and N_h); anything else is a one-operation program JAX compiles per array shape for
+#: eager work (``jnp.asarray`` of a NumPy array: "stage"; eager indexing, diagonals, ...).
+_ORACLE_PROGRAMS = {"jit(no_sharing_basis)", "jit(stage_values)", "jit(_reduced_value)", "jit(conditioned_sigma)",
+                    "jit(_precision)", "jit(_given_state)", "jit(perspective_bounds)", "jit(latent_bounds)"}
 
 
 def test_the_oracles_compile_no_program_per_array_shape(rng, monkeypatch):
     """The stage and perspective oracles hand their host batches and tables to their jitted
-    programs as they are (NumPy, or ``jax.device_put``), never through ``jnp.asarray``, which
-    compiles a program for every new shape (docs/performance.md): a search with the one-stage
-    searches' reduced views on, every cache cleared first, compiles none of those (programs
-    this small are never read from the persistent cache: a fresh one, compiled in the same
-    window, is heard)."""
+    programs as they are (NumPy, or ``jax.device_put``), never through ``jnp.asarray`` or an
+    eager operation, which compile a program for every new shape (docs/performance.md).  With
+    JAX's caches and the library's cleared first, listening to JAX's compile events: a search
+    with the one-stage searches' reduced views on, a fresh stage oracle's one-pass values and
+    a structured oracle's latent bounds compile only the oracles' own programs (a fresh
+    function compiled in the same window is heard)."""
     import jax
+    from jcco_jax import programs
+    from jcco_jax.search import stage as stage_mod
+    from jcco_jax.search.stage import StageOracle
+    from test_lowrank import _lowrank, structured_problem
     _force_small(monkeypatch)
     p = _case(rng, CASES[-2], 0.1)
     info = jcco_jax.compile_structure(p)
+    s = bsetup_mod.setup(p, info)
+    sp = structured_problem(rng, n=4, H=2, dx=2)
+    sinfo, sdata, lr = _lowrank(sp)
+    m = max_slots(sinfo)
+    key = (0, 0, (1 << len(sinfo.slots[1])) - 1, tuple((b, 0.05) for b in range(len(sinfo.slots[1]))))
     names = []
 
     def heard(event, seconds, **kw):
@@ -399,10 +412,18 @@ def test_the_oracles_compile_no_program_per_array_shape(rng, monkeypatch):
             names.append(kw.get("fun_name"))
 
     used = _spy_views(monkeypatch)
-    jax.clear_caches()
+    limit = programs.set_program_limit(1)          # past one program since the last clear
+    try:
+        assert programs.keep_room()                  # JAX's caches and the library's, cleared
+    finally:
+        programs.set_program_limit(limit)
     jax.monitoring.register_event_duration_secs_listener(heard)
     try:
         r, st = bounded_search(p, info=info, time_limit=None, progress=False, perspective=True)
+        monkeypatch.setattr(stage_mod, "REDUCED_MIN", 10 ** 9)          # the one-pass values
+        fresh_values = StageOracle(s.oracle.data, s.oracle.m).values([(h, 0) for h in range(len(s.full_h))])
+        lat = PerspectiveOracle(perspective_data(sdata, lr), m)
+        lat.ensure([key])
 
         def fresh(x):
             return x * 3.0 + 1.0
@@ -410,5 +431,6 @@ def test_the_oracles_compile_no_program_per_array_shape(rng, monkeypatch):
     finally:
         jax.monitoring.unregister_event_duration_listener(heard)
     assert r.proven_optimal and st.perspective_bounds > 0 and any(used)
-    assert "jit(fresh)" in names, names
-    assert not _EAGER_PROGRAMS & set(names), names
+    assert np.all(np.isfinite(fresh_values)) and lat.latent and math.isfinite(lat.get(key))
+    assert "jit(fresh)" in names and "jit(stage_values)" in names and "jit(latent_bounds)" in names, sorted(set(names))
+    assert set(names) - {"jit(fresh)"} <= _ORACLE_PROGRAMS, sorted(set(names) - _ORACLE_PROGRAMS)

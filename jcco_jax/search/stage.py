@@ -71,7 +71,9 @@ def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] 
     const, Sigma, Lam, K = _basis(c.params, c.layout)
     tab = decomposition_tables(info, c.problem.alpha, limit=False)
     fr, fc, fon = active_entries(info.layout, info.control_dims, np.asarray(Lam), np.asarray(K))
-    put = jax.device_put                 # host tables to the device: no program compiled per shape
+    def put(x):                          # host tables to the device (a copy): no program compiled per shape
+        return jax.device_put(x, may_alias=False)
+
     data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=put(fr), fc=put(fc), fon=put(fon), comp=put(tab.comp),
                      comp_on=put(tab.comp_on))
     return float(const), data
@@ -379,7 +381,7 @@ class StageOracle:
         if self._np is None:
             d = self.data
             self._np = (np.asarray(d.comp), np.asarray(d.comp_on), np.asarray(d.fc), np.asarray(d.fon),
-                        np.asarray(jnp.diagonal(d.Sigma, axis1=-2, axis2=-1)))
+                        np.diagonal(np.asarray(d.Sigma), axis1=-2, axis2=-1).copy())
         return self._np
 
     def _compiled(self, size: int) -> bool:
