@@ -147,9 +147,14 @@ def test_the_warm_up_times_the_run_apart_from_the_compilation(clock, monkeypatch
         assert SOLVE.warm_finish(c, False, False) == (0.0, 0.0, 0.05)
     shape = random_problem(np.random.default_rng(11), "one_step_delay", n=2, H=7, dx=3, alpha=0.05)
     c = prepare(shape)                                       # a shape of this test's own
-    SOLVE.warm_finish(c, True, False)
-    before = programs.stats().compiled
-    jcco_jax.optimal_policy(c, np.ones(c.info.n_options, dtype=int))
+    # no clear by count in between (the suite's earlier programs may reach the limit here)
+    limit = programs.set_program_limit(None)
+    try:
+        SOLVE.warm_finish(c, True, False)
+        before = programs.stats().compiled
+        jcco_jax.optimal_policy(c, np.ones(c.info.n_options, dtype=int))
+    finally:
+        programs.set_program_limit(limit)
     assert programs.stats().compiled == before
 
 
