@@ -781,21 +781,25 @@ def test_polyak_steps_are_deflected_where_they_turn_back(rng, monkeypatch):
             prev.append(p)
         dot = sum(float(a @ b) for a, b in zip(dirs, prev))
         pn = sum(float(b @ b) for b in prev)
-        got = lag._deflect(dirs, prev)
+        norm = sum(float(a @ a) for a in dirs)
+        got, got_norm = lag._deflect(dirs, norm, prev)
         if dot < 0:
             for g, a, b in zip(got, dirs, prev):
                 np.testing.assert_allclose(g, a + lag.DEFLECTION * (-dot / pn) * b, rtol=1e-12, atol=1e-15)
                 assert abs(g.sum()) <= 1e-12
             assert sum(float(g @ b) for g, b in zip(got, prev)) >= -1e-12 * pn
+            assert math.isclose(got_norm, sum(float(g @ g) for g in got), rel_tol=1e-12)
         else:
-            assert all(g is a for g, a in zip(got, dirs))
-        assert lag._deflect(dirs, None) is dirs
-    # directions turned straight back: deflected to exactly zero at DEFLECTION = 1 (d + p = 0)
+            assert all(g is a for g, a in zip(got, dirs)) and got_norm == norm
+        same, same_norm = lag._deflect(dirs, norm, None)
+        assert same is dirs and same_norm == norm
+    # directions turned straight back: d + p = 0 at DEFLECTION = 1, so d itself (no zero norm)
     monkeypatch.setattr(lag, "DEFLECTION", 1.0)
     d = [np.array([1.0, -1.0]), np.array([0.5, 0.0, -0.5])]
-    zero = lag._deflect(d, [-x for x in d])
-    assert all(np.allclose(z, 0.0, atol=1e-15) for z in zero)
-    # ... and the step then goes along d itself (no division by a zero norm)
+    dn = sum(float(x @ x) for x in d)
+    back, back_norm = lag._deflect(d, dn, [-x for x in d])
+    assert back is d and back_norm == dn
+    # ... and the step goes along d itself
     w = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True]))]
     lam, sets = [np.array([0.5, 0.5])], [1, 0]                # stage 0 shares, stage 1 does not
     raw, _ = lag._supergradient(w, lam, sets)
@@ -803,7 +807,8 @@ def test_polyak_steps_are_deflected_where_they_turn_back(rng, monkeypatch):
     assert np.array_equal(direction[0], raw[0]) and raw[0].any()
     assert np.all(new[0] >= 0) and math.isclose(new[0].sum(), 1.0, rel_tol=1e-12)
     monkeypatch.setattr(lag, "DEFLECTION", 0.0)
-    assert lag._deflect(d, [-x for x in d]) is d
+    off, off_norm = lag._deflect(d, dn, [-x for x in d])
+    assert off is d and off_norm == dn
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     info = jcco_jax.compile_structure(p)
     f, const = _exact_tables(p, info), _const(p, info)
@@ -836,9 +841,8 @@ def test_polyak_steps_are_deflected_where_they_turn_back(rng, monkeypatch):
         # each step: the last step's direction passed on, the move (room / ||d'||^2) d' projected
         linked = bent_steps = 0
         for i, (windows, lam, sets, scale, L, ub, target, prev, (new, direction)) in enumerate(steps):
-            raw, _ = lag._supergradient(windows, lam, sets)
-            bent = lag._deflect(raw, prev)
-            want = bent if sum(float(x @ x) for x in bent) > 0 else raw
+            raw, raw_norm = lag._supergradient(windows, lam, sets)
+            want, _ = lag._deflect(raw, raw_norm, prev)
             bent_steps += want is not raw
             assert direction is not None and all(np.array_equal(a, b) for a, b in zip(direction, want))
             size = scale * max(ub - L, target, 1e-12 * abs(L)) / sum(float(x @ x) for x in want)

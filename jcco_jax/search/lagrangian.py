@@ -220,19 +220,22 @@ def _supergradient(windows: Sequence[Window], lam: List[np.ndarray], sets: List[
     return dirs, norm
 
 
-def _deflect(dirs: List[np.ndarray], prev: Optional[List[np.ndarray]]) -> List[np.ndarray]:
-    """The supergradient ``dirs`` deflected by the last step's direction ``prev`` where they
-    point apart (Camerini, Fratta and Maffioli's modified gradient): d + beta prev with
-    beta = DEFLECTION x max(0, -<d, prev>) / ||prev||^2; ``dirs`` where prev is None or they
-    do not.  Each variable's direction sums to 0 over its support, so the sum does too."""
+def _deflect(dirs: List[np.ndarray], norm: float, prev: Optional[List[np.ndarray]]):
+    """The supergradient ``dirs`` (squared norm ``norm``) deflected by the last step's
+    direction ``prev`` where they point apart (Camerini, Fratta and Maffioli's modified
+    gradient): (d + beta prev, its squared norm) with beta = DEFLECTION x max(0, -<d, prev>)
+    / ||prev||^2; (``dirs``, ``norm``) where prev is None, they do not point apart, or the
+    combination is 0 (at DEFLECTION = 1, d = -prev).  Each variable's direction sums to 0
+    over its support, so the sum does too."""
     if prev is None or DEFLECTION <= 0.0:
-        return dirs
+        return dirs, norm
     dot = sum(float(d @ p) for d, p in zip(dirs, prev))
     pn = sum(float(p @ p) for p in prev)
     if dot >= 0.0 or pn == 0.0:
-        return dirs
-    beta = -DEFLECTION * dot / pn
-    return [d + beta * p for d, p in zip(dirs, prev)]
+        return dirs, norm
+    bent = [d + (-DEFLECTION * dot / pn) * p for d, p in zip(dirs, prev)]
+    bent_norm = sum(float(d @ d) for d in bent)
+    return (bent, bent_norm) if bent_norm > 0.0 else (dirs, norm)
 
 
 def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[int], scale: float, L: float,
@@ -244,10 +247,7 @@ def _polyak_step(windows: Sequence[Window], lam: List[np.ndarray], sets: List[in
     dirs, norm = _supergradient(windows, lam, sets)
     if norm == 0.0:
         return None, None
-    bent = _deflect(dirs, prev)
-    bent_norm = sum(float(d @ d) for d in bent)
-    if bent_norm > 0.0:                 # at DEFLECTION = 1, d = -p bends to 0: d itself then
-        dirs, norm = bent, bent_norm
+    dirs, norm = _deflect(dirs, norm, prev)
     room = ub - L if math.isfinite(ub) else 1e-3 * abs(L)
     step = scale * max(room, target, 1e-12 * abs(L)) / norm
     return [project_split(x + step * d, w.price, w.support) if d.any() else x

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import RTOL, on_cpu, psd_solve, sym, x64
+from .._numerics import RTOL, as_jax, on_cpu, psd_solve, sym, x64
 from .latent import latent_bounds_jit
 from .lowrank import LowRankData, LowRankOps, lowrank_ops, shared_components
 from .stage import DeadlineReached, condition, mask_bits
@@ -199,7 +199,7 @@ def perspective_data(stage, lowrank: Optional[LowRankData] = None) -> Perspectiv
         col_slot[h, comp[h][real]] = np.nonzero(real)[0]
     arrays = dict(Sigma=Sigma, Lam=Lam, K=K, Lam_inv=Lam_inv, lam_ok=lam_ok, own=own, col_slot=col_slot,
                   fr=fr, fc=fc, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0, n0_diag=n0_diag)
-    return PerspectiveData(**{k: jax.device_put(x, may_alias=False) for k, x in arrays.items()}, lowrank=lowrank)
+    return PerspectiveData(**as_jax(arrays), lowrank=lowrank)
 
 
 def restricted_data(data: PerspectiveData, h: int, rec) -> PerspectiveData:
@@ -230,7 +230,7 @@ def restricted_data(data: PerspectiveData, h: int, rec) -> PerspectiveData:
     arrays = dict(Sigma=rec.C, Lam=Lam[0], K=K[0], Lam_inv=Lam_inv[0], lam_ok=lam_ok[0], own=own,
                   col_slot=col_slot, fr=fr, fc=rec.fcR, fon=fon, comp=comp, comp_on=comp_on, nu0=nu0[0],
                   n0_diag=n0_diag[0], var0=rec.d0)
-    return PerspectiveData(**{k: jax.device_put(np.asarray(x)[None], may_alias=False) for k, x in arrays.items()})
+    return PerspectiveData(**as_jax({k: np.asarray(x)[None] for k, x in arrays.items()}))
 
 
 class _DenseOps(NamedTuple):

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import BLOCKED_MIN, RTOL, block_size, blocks_of, elimination_panel, on_cpu, sym
+from .._numerics import BLOCKED_MIN, RTOL, as_jax, block_size, blocks_of, elimination_panel, on_cpu, sym
 from ..programs import CompileWatch, one_shot_jit, register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
@@ -71,11 +71,8 @@ def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] 
     const, Sigma, Lam, K = _basis(c.params, c.layout)
     tab = decomposition_tables(info, c.problem.alpha, limit=False)
     fr, fc, fon = active_entries(info.layout, info.control_dims, np.asarray(Lam), np.asarray(K))
-    def put(x):                          # host tables to the device (a copy): no program compiled per shape
-        return jax.device_put(x, may_alias=False)
-
-    data = StageData(Sigma=Sigma, Lam=Lam, K=K, fr=put(fr), fc=put(fc), fon=put(fon), comp=put(tab.comp),
-                     comp_on=put(tab.comp_on))
+    tables = as_jax(dict(fr=fr, fc=fc, fon=fon, comp=tab.comp, comp_on=tab.comp_on))   # no program per shape
+    data = StageData(Sigma=Sigma, Lam=Lam, K=K, **tables)
     return float(const), data
 
 
