@@ -355,7 +355,8 @@ def test_cost_units_leave_the_proof_and_the_floor(kw, unit, rng, monkeypatch):
     """Every cost (Q1, Q2, the prices) times 1e-13 and 1e13, the views on: the search proves
     the scaled problem's optimum, unit times the problem's own (1e-9 relative), the own-time
     relaxation's bound is unit times its enumerated optimum, and the window dual at a random
-    split (scaled) unit times its enumerated value (a view 1 % high fails there)."""
+    split (scaled) unit times its enumerated value (a view 1 % high fails there), and eight
+    iterations of the ascent reach unit times the unscaled ascent's bound."""
     _force_small(monkeypatch)
     p = _case(rng, kw, 0.1)
     info = jcco_jax.compile_structure(p)
@@ -374,6 +375,9 @@ def test_cost_units_leave_the_proof_and_the_floor(kw, unit, rng, monkeypatch):
     want = _enumerated_split(info, _exact_tables(p, info), _const(p, info), split)
     got = window_dual(q, split={k: x * unit for k, x in split.items()}, iterations=1, perspective=True)
     assert got.open_stages == 0 and abs(got.bound - unit * want) <= 1e-9 * unit * abs(want), (got.bound, unit * want)
+    # the ascent (its deflected Polyak steps) takes the same path in any unit
+    a, b = window_dual(p, iterations=8, perspective=True), window_dual(q, iterations=8, perspective=True)
+    assert a.iterations == b.iterations and abs(b.bound - unit * a.bound) <= 1e-9 * unit * abs(a.bound), (a, b)
 
 
 #: The programs a search's oracles compile (stage values one-pass and reduced, the
