@@ -2,6 +2,7 @@
 
     python bench/bench_bounded.py [--time-limit 60] [--only NAME ...]
     python bench/bench_bounded.py --random N [--time-limit 60] [--only NAME ...] [--seed S] [--set random|scale]
+                                  [--settings '{"stall_grow": 0}']
 
 Default: Section VI-B random instances (seed 1, alpha 0.1 unless named); prints, per family,
 the time to proof or the gap reached at the time limit, nodes, stage values computed and the
@@ -14,10 +15,12 @@ and, per family, the proven count, the worst and median certified gap, the media
 search time and the family's peak memory (VmHWM of its process); ``--set scale``: the seven
 families of the next scale (one-step delay n = 300 and 1000, single controller n = 60 and
 H = 60, turn-based 16 x 48 and 12 x 36) instead, timed from the call.  ``perspective`` counts the
-perspective bounds computed (docs/bounded.md).
+perspective bounds computed (docs/bounded.md); ``--settings``: the search's ``Settings`` fields
+as JSON (the same instances under another setting, side by side).
 """
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -35,7 +38,7 @@ from jcco_jax.certificate import relative_gap  # noqa: E402
 import jcco_jax.core.team  # noqa: E402
 from jcco_jax.experiment import random_instance  # noqa: E402
 from jcco_jax.problem import turn_based_controller  # noqa: E402
-from jcco_jax.search.bounded import bounded_search  # noqa: E402
+from jcco_jax.search.bounded import Settings, bounded_search  # noqa: E402
 
 FAMILIES = {
     "osd-n24-H4": dict(structure="one_step_delay", n=24, H=4),
@@ -109,7 +112,8 @@ def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int
         name=f"random {structure} n={n} H={H} dx={dx} seed={seed}" + ("" if price is None else f" price={price:g}"))
 
 
-def random_family(name: str, count: int, seed: int, time_limit: float, price=None, dx=None) -> None:
+def random_family(name: str, count: int, seed: int, time_limit: float, price=None, dx=None,
+                  settings: Settings = Settings()) -> None:
     """One family's instances (in this process) and its summary line; the time is the
     call's wall time (preparation and compilation included), the limit's measure."""
     gaps, times, proven = [], [], 0
@@ -120,7 +124,7 @@ def random_family(name: str, count: int, seed: int, time_limit: float, price=Non
             kw["dx"] = dx
         p = random_family_instance(seed + k, **kw)
         t0 = time.perf_counter()
-        r, st = bounded_search(p, time_limit=time_limit, progress=False)
+        r, st = bounded_search(p, time_limit=time_limit, progress=False, settings=settings)
         r = r._replace(seconds=time.perf_counter() - t0)
         gap = relative_gap(r.lower_bound, r.best_total)        # the certified gap, proven or not
         gaps.append(gap)
@@ -145,17 +149,19 @@ def main():
     ap.add_argument("--price", type=float, default=None, help="random instances: one price for every agent")
     ap.add_argument("--dx", type=int, default=None, help="random instances: the state's dimension")
     ap.add_argument("--set", default="random", choices=sorted(FAMILY_SETS), help="which families --random runs")
+    ap.add_argument("--settings", default="{}", metavar="JSON",
+                    help="random instances: Settings fields, e.g. '{\"stall_grow\": 0}'")
     ap.add_argument("--family", default=None, help=argparse.SUPPRESS)    # one family, in this process
     a = ap.parse_args()
     if a.family:
-        random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx)
+        random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx, Settings(**json.loads(a.settings)))
         return
     if a.random:
         for name in FAMILY_SETS[a.set]:
             if a.only and name not in a.only:
                 continue
             extra = (["--price", str(a.price)] if a.price is not None else []) + \
-                (["--dx", str(a.dx)] if a.dx is not None else [])
+                (["--dx", str(a.dx)] if a.dx is not None else []) + ["--settings", a.settings]
             subprocess.run([sys.executable, __file__, "--random", str(a.random), "--family", name,
                             "--seed", str(a.seed), "--time-limit", str(a.time_limit)] + extra, check=True)
         return

@@ -684,8 +684,9 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     """A bound that closes 9.5 % of its gap every 4 iterations stalls under (4, 0.1); one that
     closes 10.5 % runs on (the fraction, and the gap it is taken of, the one 4 iterations
     before, are pinned); with no finite schedule cost it never stalls; bounded_search
-    passes DUAL_PROGRESS, and a stalled ascent ends the dual without growing its support.
-    Plain steps: the stage values here ignore the split (as in the test above)."""
+    passes DUAL_PROGRESS, and a stalled ascent grows the support by STALL_GROW_SIZE slots
+    per stage (by default; with ``Settings(stall_grow=0)`` it ends the dual without growing
+    it).  Plain steps: the stage values here ignore the split (as in the test above)."""
     default = lag.DEFLECTION
     monkeypatch.setattr(lag, "DEFLECTION", 0.0)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
@@ -726,12 +727,79 @@ def test_progress_rule_near_its_threshold_and_in_the_search(monkeypatch):
     def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
         return real_ascend(windows, H, const, solve, upper, deadline, target, 2, *a, **k)._replace(stalled=True)
 
+    def unchanged(windows, sets, marginal, size):          # the support as it was: the dual ends
+        grown.append(size)
+        return windows
+
     monkeypatch.setattr(bphases, "run_dual", recording)
     monkeypatch.setattr(lag, "ascend", stalled)
-    monkeypatch.setattr(lag, "grow", lambda *a, **k: grown.append(1))
-    r, st = bounded_search(p, time_limit=None, progress=False)
-    assert seen == [bounded.DUAL_PROGRESS] and not grown and st.dual_iterations == 2
-    assert r.proven_optimal
+    monkeypatch.setattr(lag, "grow", unchanged)
+    for settings, sizes in ((Settings(), [lag.STALL_GROW_SIZE]), (Settings(stall_grow=0), [])):
+        seen.clear(), grown.clear()
+        r, st = bounded_search(p, time_limit=None, progress=False, settings=settings)
+        assert seen == [bounded.DUAL_PROGRESS] and grown == sizes and st.dual_iterations == 2, (grown, st)
+        assert r.proven_optimal
+
+
+@pytest.mark.parametrize("kw", [dict(structure="single_controller", n=3, H=8, delay=4),
+                                dict(structure="turn_based", n=3, H=6, dx=2)], ids=["sc-d4", "tb3"])
+def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
+    """From the own-time support, every ascent cut to two iterations and every other one
+    made to stall: the dual grows by ``stall_grow`` slots per stage after a stall and by
+    GROW_SIZE after another stop, each ascent on a strictly wider support than the last,
+    until a growth adds no slot; each resumed ascent starts from the best split so far, the
+    bound is the best ascent's and the iterations their sum, and the cap on iterations holds
+    across resumes; the bound is L enumerated from the decomposition's tables at the split it
+    reports (1e-9 relative) and at most the decomposition's optimum, and the search proves
+    that optimum.  (From a sceptical review: a dual ending at the first stall, growing by 2
+    at a stall or by the stall's size at another stop, growing once only, or from the first
+    support, resuming from the first split, or ignoring the cap fails here.)"""
+    p = _case(np.random.default_rng(11), kw, 0.02)
+    info = jcco_jax.compile_structure(p)
+    f, const = _exact_tables(p, info), _const(p, info)
+    opt = jcco_jax.decomposition_search(p, info=info).best_total
+    s = bsetup(p, info)
+    real_ascend, real_grow = lag.ascend, lag.grow
+    log = dict(masks=[], starts=[], caps=[], got=[], sizes=[], changed=[])
+
+    def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
+        log["masks"].append([w.support.copy() for w in windows])
+        log["starts"].append(k["split"]), log["caps"].append(max_iterations)
+        got = real_ascend(windows, H, const, solve, upper, deadline, target, min(2, max_iterations), *a, **k)
+        log["got"].append(got)
+        return got._replace(stalled=len(log["got"]) % 2 == 1)      # stalls on ascents 1, 3, 5, ...
+
+    def grow(windows, sets, marginal, size):
+        out = real_grow(windows, sets, marginal, size)
+        log["sizes"].append(size)
+        log["changed"].append(any((a.support != b.support).any() for a, b in zip(out, windows)))
+        return out
+
+    monkeypatch.setattr(lag, "ascend", stalled)
+    monkeypatch.setattr(lag, "grow", grow)
+    run = bdual.run_dual(s, lambda: opt, None, 0.0, support_size=0, progress=(8, 0.1), stall_grow=1)
+    got, n = log["got"], len(log["got"])
+    assert n >= 3, n
+    for a, b in zip(log["masks"], log["masks"][1:]):
+        assert all((x <= y).all() for x, y in zip(a, b)) and any((x < y).any() for x, y in zip(a, b))
+    assert log["sizes"] == [1 if i % 2 == 0 else lag.GROW_SIZE for i in range(n)], log["sizes"]
+    assert log["changed"] == [True] * (n - 1) + [False]
+    for i in range(1, n):
+        best = max(got[:i], key=lambda g: g.bound)
+        assert all(np.array_equal(x, y) for x, y in zip(log["starts"][i], best.split)), i
+    assert run.dual.bound == max(g.bound for g in got) and run.dual.iterations == sum(g.iterations for g in got)
+    want = _enumerated(info, f, const, bdual.split_dict(s.variables, run.dual.split))
+    assert abs(run.dual.bound - want) <= 1e-9 * abs(want), (run.dual.bound, want)
+    assert run.dual.bound <= opt + 1e-9 * abs(opt)
+    for key in log:
+        log[key] = []
+    capped = bdual.run_dual(s, lambda: opt, None, 0.0, support_size=0, progress=(8, 0.1), stall_grow=1,
+                            max_iterations=5)
+    done = [sum(g.iterations for g in log["got"][:i]) for i in range(len(log["got"]))]
+    assert log["caps"] == [5 - d for d in done] and capped.dual.iterations == 5, (log["caps"], capped.dual.iterations)
+    monkeypatch.undo()
+    r, _ = bounded_search(p, info=info, time_limit=None, progress=False)
+    assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
 
 
 @pytest.mark.parametrize("kw", CASES, ids=IDS)

@@ -34,7 +34,8 @@ import numpy as np
 from . import cutting_plane as cp
 
 __all__ = ["Window", "DualResult", "BranchResult", "NodeValue", "support", "grow", "project_split", "dual_value",
-           "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
+           "ascend", "node_value", "branch", "SUPPORT_SIZE", "GROW_SIZE", "STALL_GROW_SIZE",
+           "MAX_ITERATIONS", "BRANCH_CANDIDATES"]
 
 #: Slots of a stage, besides its own-time ones, that get a share of their price there: the
 #: ones whose sharing matters most at that stage (pricing every slot makes the one-stage
@@ -43,6 +44,10 @@ SUPPORT_SIZE = 16
 #: Slots per stage added to the support each time the ascent stops (:func:`grow`; each one
 #: added is another priced slot in that stage's search).
 GROW_SIZE = 2
+#: Slots per stage added where the ascent stalls (its progress rule, ``ascend``'s
+#: ``progress``) before the dual gives up its time: there the support is what limits the
+#: bound (docs/bounded.md, "Growing at a stall").
+STALL_GROW_SIZE = 16
 #: Subgradient steps at most.
 MAX_ITERATIONS = 200
 #: Polyak steps are deflected by the last step's direction where the two point apart

@@ -126,14 +126,17 @@ class DualRun(NamedTuple):
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
              stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
-             first: Optional[lag.NodeValue] = None, persp=None, bundle: bool = False) -> DualRun:
+             first: Optional[lag.NodeValue] = None, persp=None, bundle: bool = False,
+             stall_grow: int = 0) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
-    relaxation is inconsistent and the ascent resumed from the best split, while the
-    iterations (at most ``max_iterations`` in all) and the deadline last, and until the
-    ascent stalls by ``progress`` (:func:`.lagrangian.ascend`; then the dual tree gets the
-    time).  ``first``: L at the own-time split (the own-time relaxation's per-stage proven
-    bounds and minimisers, :func:`relaxation_value`), taken as the first iteration where
+    relaxation is inconsistent (by :data:`.lagrangian.GROW_SIZE` slots per stage, by
+    ``stall_grow`` where the ascent stalled by ``progress``, :func:`.lagrangian.ascend`) and
+    the ascent resumed from the best split, while the iterations (at most ``max_iterations``
+    in all) and the deadline last, and until a growth adds no slot or, with ``stall_grow``
+    0, the ascent stalls (then the dual tree gets the time).  ``first``: L at the own-time
+    split (the own-time relaxation's per-stage proven bounds and minimisers,
+    :func:`relaxation_value`), taken as the first iteration where
     ``split`` is None; ``persp``: the stage searches' perspective oracle (:func:`stage_solver`);
     ``bundle``: the bundle step (:mod:`..cutting_plane`, one model kept across supports; the
     support grows from the best split's minimisers), else Polyak steps (from the last
@@ -152,10 +155,11 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
                          first=first if split is None and not dual.iterations else None, planes=planes)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
                                                                   stalled=got.stalled)
-        if got.sets is None or got.stalled or dual.bound >= upper() - target or passed(deadline):
+        ended = got.stalled and not stall_grow
+        if got.sets is None or ended or dual.bound >= upper() - target or passed(deadline):
             break
         sets = dual.terms[1] if bundle and dual.terms is not None else got.sets
-        wider = lag.grow(windows, sets, marginal, lag.GROW_SIZE)
+        wider = lag.grow(windows, sets, marginal, stall_grow if got.stalled else lag.GROW_SIZE)
         if all((a.support == b.support).all() for a, b in zip(wider, windows)):
             break
         windows = wider

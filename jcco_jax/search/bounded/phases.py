@@ -147,7 +147,7 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
                        support_size=st.support_size, max_iterations=st.dual_iterations,
                        stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
                        first=None if relax is None else relax.detail, persp=ctx.stage_persp,
-                       bundle=st.dual_bundle)
+                       bundle=st.dual_bundle, stall_grow=st.stall_grow)
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0

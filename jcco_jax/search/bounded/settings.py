@@ -59,6 +59,8 @@ class Settings(NamedTuple):
     dual_bundle:      the window dual's step: the bundle step (True, :mod:`..cutting_plane`)
                       or Polyak steps (False, the default)
     support_size:     the window dual's first support: slots per stage besides the own time
+    stall_grow:       slots per stage the support grows by where the dual's ascent stalls
+                      (:data:`.lagrangian.STALL_GROW_SIZE`; 0: a stall ends the dual)
     dual_tree_nodes:  the dual tree's nodes at most (None: :data:`.lagrangian.BRANCH_NODES`)
     chain:            the longest exclusion chain (None: :data:`CHAIN_MAX` with the
                       perspective bound, 1 without)
@@ -76,3 +78,4 @@ class Settings(NamedTuple):
     support_size: int = lag.SUPPORT_SIZE
     dual_tree_nodes: Optional[int] = None
     chain: Optional[int] = None
+    stall_grow: int = lag.STALL_GROW_SIZE
