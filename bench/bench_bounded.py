@@ -153,8 +153,12 @@ def main():
                     help="random instances: Settings fields, e.g. '{\"stall_grow\": 0}'")
     ap.add_argument("--family", default=None, help=argparse.SUPPRESS)    # one family, in this process
     a = ap.parse_args()
+    try:
+        settings = Settings(**json.loads(a.settings))
+    except (ValueError, TypeError) as e:
+        ap.error(f"--settings: {e} (a JSON object of Settings fields: {', '.join(Settings._fields)})")
     if a.family:
-        random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx, Settings(**json.loads(a.settings)))
+        random_family(a.family, a.random, a.seed, a.time_limit, a.price, a.dx, settings)
         return
     if a.random:
         for name in FAMILY_SETS[a.set]:

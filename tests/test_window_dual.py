@@ -750,8 +750,9 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
     until a growth adds no slot; each resumed ascent starts from the best split so far, the
     bound is the best ascent's and the iterations their sum, and the cap on iterations holds
     across resumes; the bound is L enumerated from the decomposition's tables at the split it
-    reports (1e-9 relative) and at most the decomposition's optimum, and the search proves
-    that optimum.  (From a sceptical review: a dual ending at the first stall, growing by 2
+    reports (1e-9 relative) and at most the decomposition's optimum; every cost times 1e-13
+    and 1e13 gives the same supports and unit times the bound; and the search proves that
+    optimum.  (From a sceptical review: a dual ending at the first stall, growing by 2
     at a stall or by the stall's size at another stop, growing once only, or from the first
     support, resuming from the first split, or ignoring the cap fails here.)"""
     p = _case(np.random.default_rng(11), kw, 0.02)
@@ -791,6 +792,18 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
     want = _enumerated(info, f, const, bdual.split_dict(s.variables, run.dual.split))
     assert abs(run.dual.bound - want) <= 1e-9 * abs(want), (run.dual.bound, want)
     assert run.dual.bound <= opt + 1e-9 * abs(opt)
+    masks = log["masks"]
+    for unit in (1e-13, 1e13):                             # the same growths and unit times the bound
+        for key in log:
+            log[key] = []
+        P = p.params
+        q = p._replace(params=P._replace(Q1=np.asarray(P.Q1) * unit, Q2=np.asarray(P.Q2) * unit),
+                       alpha=tuple(float(a) * unit for a in p.alpha))
+        scaled = bdual.run_dual(bsetup(q, jcco_jax.compile_structure(q)), lambda: unit * opt, None, 0.0,
+                                support_size=0, progress=(8, 0.1), stall_grow=1)
+        assert len(log["masks"]) == len(masks) and all(
+            all(np.array_equal(x, y) for x, y in zip(a, b)) for a, b in zip(log["masks"], masks)), unit
+        assert abs(scaled.dual.bound - unit * run.dual.bound) <= 1e-9 * unit * abs(run.dual.bound), unit
     for key in log:
         log[key] = []
     capped = bdual.run_dual(s, lambda: opt, None, 0.0, support_size=0, progress=(8, 0.1), stall_grow=1,

@@ -127,7 +127,7 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
              stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
              first: Optional[lag.NodeValue] = None, persp=None, bundle: bool = False,
-             stall_grow: int = 0) -> DualRun:
+             stall_grow: int = lag.STALL_GROW_SIZE) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent (by :data:`.lagrangian.GROW_SIZE` slots per stage, by
