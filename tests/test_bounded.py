@@ -760,3 +760,28 @@ def test_a_time_limit_that_is_not_seconds_is_one_line(paper):
                 call(bad)
     r, _ = jcco_jax.bounded_search(paper, time_limit=np.int64(30), progress=False)
     assert r.proven_optimal
+
+
+def test_settings_out_of_range_are_one_line(paper):
+    """A Settings field out of its range (a share outside [0, 1] or not a finite number, a
+    negative count, a chain below 1, a malformed progress rule, a bundle flag that is not a
+    bool): one ProblemError naming the field and its value, from bounded_search and
+    window_dual, before any work (a negative stall_grow would otherwise grow all but one
+    candidate slot).  Values at the ends of each range are taken."""
+    from jcco_jax.search.bounded import Settings, window_dual
+    bad = [("dual_share", 1.5), ("setup_share", -0.1), ("greedy_share", float("nan")), ("dual_tree_share", "0.9"),
+           ("stall_grow", -1), ("support_size", 2.5), ("dual_iterations", True), ("dual_stage_nodes", -3),
+           ("dual_tree_nodes", -1), ("chain", 0), ("dual_progress", (0, 0.1)), ("dual_progress", (8, -0.1)),
+           ("dual_progress", [8, 0.1]), ("dual_bundle", 1)]
+    for name, value in bad:
+        st = Settings()._replace(**{name: value})
+        for call in (lambda: jcco_jax.bounded_search(paper, time_limit=60, progress=False, settings=st),
+                     lambda: window_dual(paper, settings=st)):
+            with pytest.raises(jcco_jax.ProblemError) as e:
+                call()
+            msg = str(e.value)
+            assert msg.startswith(f"Settings.{name}={value!r}: expected ") and "\n" not in msg, msg
+    edge = Settings(setup_share=0.0, dual_tree_share=1.0, stall_grow=0, support_size=0, dual_iterations=1,
+                    dual_stage_nodes=0, dual_tree_nodes=0, chain=1, dual_progress=None, dual_bundle=False)
+    r, _ = jcco_jax.bounded_search(paper, time_limit=60, progress=False, settings=edge)
+    assert r.proven_optimal

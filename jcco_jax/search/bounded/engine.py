@@ -154,7 +154,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
             of one stage with more than :data:`.settings.PERSPECTIVE_MIN_VARIABLES` variables and
             in the one-stage searches where a stage has more own-time observations than that
             (windows overlap), up to :data:`.settings.PERSPECTIVE_MAX_WORK`; False: never.
-        settings: the phases' time shares and limits (:class:`.settings.Settings`).
+        settings: the phases' time shares and limits (:class:`.settings.Settings`, checked).
 
     Returns:
         (:class:`~jcco_jax.search.SearchResult` with ``lower_bound`` (the search's own,
@@ -167,7 +167,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
         >>> r.proven_optimal, [int(b) for b in r.best_bits], round(r.best_total, 3)
         (True, [1, 0, 0, 1], 46.347)
     """
-    clock = Clock.started(time_limit)
+    clock, settings = Clock.started(time_limit), settings.checked()
     c = prepared(problem, check=check, info=info)
     s = setup(c, deadline=clock.at(settings.setup_share))
     persp = perspective_oracle(s.data, c.info, s.comps, perspective, s.structured)

@@ -47,8 +47,10 @@ def window_dual(problem: Problem, info: Optional[InfoStructure] = None, *,
     Raises:
         ProblemError: a share negative or not finite, outside the option's window, or shares
             not summing to the option's price (relative 1e-9); with ``check``, the paper's
-            conditions (as :func:`~jcco_jax.search.bounded.bounded_search`).
+            conditions (as :func:`~jcco_jax.search.bounded.bounded_search`); a
+            :class:`Settings` field out of its range (named).
     """
+    settings = settings.checked()
     c = prepared(problem, check=check, info=info)
     s = setup(c)
     start = None if split is None else given_split(s.variables, split)

@@ -7,8 +7,11 @@ from the search's start, by which it must have stopped (docs/bounded.md, "The ph
 
 from __future__ import annotations
 
+import math
+from numbers import Integral, Real
 from typing import NamedTuple, Optional, Tuple
 
+from ...errors import ProblemError
 from .. import lagrangian as lag
 
 __all__ = ["DEFAULT_TIME_LIMIT", "MAX_NODES", "CHAIN_MAX", "PERSPECTIVE_MAX_WORK", "LATENT_MIN_WORK",
@@ -79,3 +82,38 @@ class Settings(NamedTuple):
     dual_tree_nodes: Optional[int] = None
     chain: Optional[int] = None
     stall_grow: int = lag.STALL_GROW_SIZE
+
+    def checked(self) -> "Settings":
+        """These settings, or a ProblemError naming the first field out of its range."""
+        for name in _SHARES:
+            _need(name, getattr(self, name), _is_real(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0,
+                  "a share of the time limit in [0, 1]")
+        for name, least in _COUNTS.items():
+            value = getattr(self, name)
+            _need(name, value, (value is None and name in _OPTIONAL) or (_is_int(value) and value >= least),
+                  f"an integer >= {least}" + (" or None" if name in _OPTIONAL else ""))
+        k = self.dual_progress
+        _need("dual_progress", k, k is None or (isinstance(k, tuple) and len(k) == 2 and _is_int(k[0]) and k[0] >= 1
+                                                and _is_real(k[1]) and k[1] >= 0.0),
+              "(iterations >= 1, fraction >= 0) or None")
+        _need("dual_bundle", self.dual_bundle, isinstance(self.dual_bundle, bool), "True or False")
+        return self
+
+
+_SHARES = ("setup_share", "relaxation_share", "greedy_share", "dual_share", "dual_tree_share")
+_COUNTS = {"dual_iterations": 0, "dual_stage_nodes": 0, "support_size": 0, "dual_tree_nodes": 0, "chain": 1,
+           "stall_grow": 0}
+_OPTIONAL = ("dual_tree_nodes", "chain")
+
+
+def _is_real(x) -> bool:
+    return isinstance(x, Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, Integral) and not isinstance(x, bool)
+
+
+def _need(name: str, value, ok: bool, what: str) -> None:
+    if not ok:
+        raise ProblemError(f"Settings.{name}={value!r}: expected {what}")
