@@ -88,7 +88,7 @@ class Settings(NamedTuple):
         for name in _SHARES:
             _need(name, getattr(self, name), _is_real(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0,
                   "a share of the time limit in [0, 1]")
-        for name, least in _COUNTS.items():
+        for name, least in _COUNTS:
             value = getattr(self, name)
             _need(name, value, (value is None and name in _OPTIONAL) or (_is_int(value) and value >= least),
                   f"an integer >= {least}" + (" or None" if name in _OPTIONAL else ""))
@@ -101,8 +101,8 @@ class Settings(NamedTuple):
 
 
 _SHARES = ("setup_share", "relaxation_share", "greedy_share", "dual_share", "dual_tree_share")
-_COUNTS = {"dual_iterations": 0, "dual_stage_nodes": 0, "support_size": 0, "dual_tree_nodes": 0, "chain": 1,
-           "stall_grow": 0}
+_COUNTS = (("dual_iterations", 0), ("dual_stage_nodes", 0), ("support_size", 0), ("dual_tree_nodes", 0),
+           ("chain", 1), ("stall_grow", 0))                  # (field, least value)
 _OPTIONAL = ("dual_tree_nodes", "chain")
 
 
