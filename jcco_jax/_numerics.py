@@ -179,7 +179,7 @@ def _psd_solve_blocked(M, b2, rtol: float):
     n_pad, ks_all = blocks_of(n, block_size(n))
     S = jnp.zeros((n_pad, n_pad), M.dtype).at[:n, :n].set(M)     # padding: pivots 0, skipped
     r = jnp.zeros((n_pad, b2.shape[1]), M.dtype).at[:n].set(b2)
-    d0 = jnp.diagonal(S)
+    d0 = jnp.maximum(jnp.diagonal(S), 0.0)          # a diagonal rounded below 0 is 0 (psd_solve)
 
     def block(i, carry):
         S, r, done = carry
@@ -204,7 +204,8 @@ def psd_solve(M, b, rtol: float = RTOL, unroll=None):
     """A solution x of M x = b for symmetric PSD M, b in range(M) (a minimiser of x'Mx/2 - b'x).
 
     M: (n, n); b: (n,) or (n, m).  Gauss-Jordan elimination in a fixed pivot order; a
-    pivot below ``rtol`` times its starting diagonal is skipped and its unknown set to 0.
+    pivot below ``rtol`` times its starting diagonal (0 where rounding left it below 0) is
+    skipped and its unknown set to 0.
     When M is singular the minimiser is not unique; the minimum value is.  ``unroll``:
     unroll the elimination loop (default: for n <= 32; False compiles faster).  From
     n = :data:`BLOCKED_MIN` on (unless ``unroll``) the same elimination runs in blocks
@@ -217,7 +218,7 @@ def psd_solve(M, b, rtol: float = RTOL, unroll=None):
     if n >= BLOCKED_MIN and not unroll:
         x = _psd_solve_blocked(M, b2, rtol)
         return x[:, 0] if vec else x
-    d0 = jnp.diagonal(M)
+    d0 = jnp.maximum(jnp.diagonal(M), 0.0)          # rounded below 0: 0 (the threshold stays >= _TINY)
     eye = jnp.eye(n, dtype=M.dtype)
 
     def body(k, carry):

@@ -121,6 +121,19 @@ def _force_small(monkeypatch):
     monkeypatch.setattr(stage, "REDUCED_SHARE", 100.0)
 
 
+def _oracle_case(rng, kw):
+    """A case of ``CASES`` at price 0.1: (its structure, its stage data, the decomposition's
+    stage value tables f (H, states), the slots per stage at most)."""
+    p = _case(rng, kw, 0.1)
+    info = jcco_jax.compile_structure(p)
+    _, data = stage_data(p, info)
+    tab = decomposition_tables(info, p.alpha)
+    params = as_jax(p.params)
+    _, Lam, K = lqr_riccati(params)
+    f = np.asarray(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[1])
+    return info, data, f, max_slots(info)
+
+
 @pytest.mark.parametrize("kw", CASES, ids=IDS)
 def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
     """The oracle's small problems, forced on at these sizes, against the decomposition's
@@ -132,15 +145,8 @@ def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
     (ranking only) of the sets sharing all but one or two slots to 1e-9, left out where
     Sigma_h is singular (noise-free observations)."""
     _force_small(monkeypatch)
-    p = _case(rng, kw, 0.1)
-    info = jcco_jax.compile_structure(p)
-    const, data = stage_data(p, info)
-    tab = decomposition_tables(info, p.alpha)
-    params = as_jax(p.params)
-    _, Lam, K = lqr_riccati(params)
-    f = np.asarray(stage_value_tables(params, as_jax(info.layout), stage_index(info, tab, Lam, K))[1])
+    info, data, f, m = _oracle_case(rng, kw)
     scale = np.max(np.abs(f))
-    m = max_slots(info)
     for h in range(info.horizon):
         k = len(info.slots[h + 1])
         full = (1 << k) - 1
@@ -167,6 +173,99 @@ def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
     if kw.get("singular"):              # a noise-free observation: its Sigma_h is not positive definite
         est = StageOracle(data, m).estimates([(h, (1 << len(info.slots[h + 1])) - 1) for h in range(info.horizon)])
         assert len(est) < info.horizon
+
+
+def test_small_problems_where_a_known_variance_rounds_below_zero(monkeypatch):
+    """A noise-free observation whose variance in Sigma_h rounds below 0 (-1.7e-17 here):
+    a reduced record zeroes that known component, and the skip rule's threshold, rtol times
+    the starting variance, was negative, so its pivot of exactly 0 passed it and the whole
+    covariance became NaN, then 0 (f_h = 0 where the one-pass program gives 1.009: a
+    schedule priced below its cost).  The threshold takes such a variance as 0.  Every
+    (base, var) of every stage of six such problems (the small problems forced on) against
+    the one-pass program, 1e-12 of the largest value; one has a negative variance."""
+    _force_small(monkeypatch)
+    kw = CASES[IDS.index("singular")]
+    negative = 0
+    for seed in range(6):
+        p = _case(np.random.default_rng(seed), kw, 0.1)
+        info = jcco_jax.compile_structure(p)
+        const, data = stage_data(p, info)
+        m = max_slots(info)
+        negative += int(np.any(np.diagonal(np.asarray(data.Sigma), axis1=1, axis2=2) < 0))
+        one = StageOracle(data, m)
+        one.small = False
+        for h in range(info.horizon):
+            k = len(info.slots[h + 1])
+            specs = [(base, var) for var in range(1 << k) for base in range(1 << k) if not base & var]
+            want = one.values([(h, x) for x in range(1 << k)])
+            scale = max(np.max(np.abs(want)), np.finfo(float).tiny)
+            for base, var in specs:
+                sets = [base | t for t in range(1 << k) if not t & ~var]
+                oracle = StageOracle(data, m)
+                oracle.view({h: (base, var)}).ensure([(h, x) for x in sets])
+                got = np.array([oracle.get(h, x) for x in sets])
+                np.testing.assert_allclose(got, want[sets], rtol=0, atol=1e-12 * scale, err_msg=f"{seed} {h} {base} {var}")
+    assert negative
+
+
+def _flips_of(center: int, k: int, rng):
+    """Sets one or two slots from ``center`` (k slots), added only or removed only, and a
+    few that both add and remove (swaps)."""
+    out_bits = [b for b in range(k) if not center >> b & 1]
+    in_bits = [b for b in range(k) if center >> b & 1]
+    flips = [center ^ (1 << b) for b in range(k)]
+    flips += [center | 1 << a | 1 << b for a, b in zip(out_bits, out_bits[1:])]
+    flips += [center & ~(1 << a | 1 << b) for a, b in zip(in_bits, in_bits[1:])]
+    swaps = [center ^ (1 << a | 1 << b) for a, b in zip(rng.permutation(in_bits)[:2], out_bits[:2])]
+    return flips, swaps
+
+
+@pytest.mark.parametrize("least", [2, 64])
+@pytest.mark.parametrize("kw", CASES, ids=IDS)
+def test_flips_near_a_center_equal_the_tables(kw, least, rng, monkeypatch):
+    """The greedy's flips (``StageOracle.ensure(..., near={h: center})``, docs/bounded.md,
+    "The greedy's flips"): with the small problems forced on (their least padded size 2: many
+    groups of few slots; 64: one group a direction), every set that adds one slot to a random
+    center of a stage, or removes one, and every pair within one group (all of them at 64)
+    comes from a group's small problem (base the center for those adding, the center less
+    the group for those removing), never from the one-pass program, and equals that program
+    (1e-12 of the largest value) and the decomposition's tables (another code path and
+    order; 2e-11: on noise-free observations they round a true 0 to up to 7.5e-12), noise-free
+    observations included; a set that both adds and removes, or spans two groups, is left
+    to the other paths."""
+    from jcco_jax.search import stage
+    _force_small(monkeypatch)
+    monkeypatch.setattr(stage, "REDUCED_MIN", least)
+    info, data, f, m = _oracle_case(rng, kw)
+    scale = np.max(np.abs(f))
+    for h in range(info.horizon):
+        k = len(info.slots[h + 1])
+        for center in rng.integers(0, 1 << k, 2).tolist():
+            flips, swaps = _flips_of(center, k, rng)
+            oracle = StageOracle(data, m)
+            work, rest = oracle._near([(h, x) for x in flips + swaps], {h: center})
+            singles = {(h, center ^ (1 << b)) for b in range(k)}
+            near = {it for _, it in work}
+            assert singles <= near and not near & {(h, x) for x in swaps}
+            assert near | set(rest) == {(h, x) for x in flips + swaps} and not near & set(rest)
+            if least == 64:                          # one group a direction holds every pair
+                assert near == {(h, x) for x in flips}
+            for rec, (_, x) in work:                 # each between its record's base and base + var
+                assert x & rec.base == rec.base and not x & ~(rec.base | rec.var)
+                assert rec.base in (center, center & ~rec.var)
+
+            def no_one_pass(part, size):
+                raise AssertionError(f"one-pass program for {part[:3]}")
+            oracle._run = no_one_pass
+            mine = sorted(x for _, x in near)
+            oracle.ensure([(h, x) for x in mine], near={h: center})
+            assert oracle.evaluations == len(mine) and not oracle._reduced      # the records are not kept
+            got = np.array([oracle.get(h, x) for x in mine])
+            one = StageOracle(data, m)
+            one.small = False
+            np.testing.assert_allclose(got, one.values([(h, x) for x in mine]), rtol=0, atol=1e-12 * scale)
+            # the tables round a noise-free observation's true 0 to up to 7.5e-12 of the scale
+            np.testing.assert_allclose(got, f[h, mine], rtol=0, atol=2e-11 * scale)
 
 
 def test_stage_values_never_rise_with_sharing(rng):
@@ -720,6 +819,39 @@ def test_exclusion_chains_prove_the_optimum_with_the_monotone_bound(kw, rng):
     assert abs(ub - exact.best_total) <= 1e-9 * abs(exact.best_total)
     if max(c.K for c in comps) >= 6:                     # trees deep enough to chain
         assert max(widths) > 1, widths
+
+
+def test_one_perspective_program_serves_both_nu_rules(rng):
+    """The perspective oracle's program takes its nu rule (the node's eigenvalue, or the
+    stage's nu0) as a traced flag, so that one-stage views whose N is diagonal and views
+    whose N is not share one compiled program per shape (docs/bounded.md, "The perspective
+    bound in the one-stage searches": a second program cost 2.7-3.5 s of a 60 s limit at
+    turn-based n = 16): the oracle's two flags compile once, and each gives the bounds of
+    the program compiled with that branch alone, bit for bit."""
+    from jcco_jax.search import perspective as persp_mod
+    p = _case(rng, dict(structure="turn_based", n=3, H=5), 0.1)
+    info = jcco_jax.compile_structure(p)
+    _, data = stage_data(p, info)
+    pd, m = persp_mod.perspective_data(data), max_slots(info)
+    ms = len(info.slots[2])
+    hs, sh, fr = np.ones(4, np.int64), np.zeros((4, m)), np.zeros((4, m))
+    fr[:, :ms] = 1.0
+    sh[1:, 0], fr[1:, 0] = 1.0, 0.0
+    pr = np.where(fr > 0, rng.uniform(0, 0.2, (4, m)), 0.0)
+    rest = (np.full(4, np.inf), np.full(4, -np.inf), np.zeros((4,) + pd.own.shape[1:]), np.zeros(4))
+    oracle = persp_mod.PerspectiveOracle(pd, m)
+    before = persp_mod._bounds_jit._cache_size()
+    outs = {}
+    for flag in (True, False):
+        oracle.per_node_nu = flag
+        outs[flag] = oracle._run(persp_mod._Batch(hs, sh, fr, pr, *rest))
+    assert persp_mod._bounds_jit._cache_size() - before == 1
+    one_branch = jax.jit(persp_mod.perspective_bounds, static_argnums=(9, 11))
+    for flag, out in outs.items():
+        ref = one_branch(pd, *(jnp.asarray(x) for x in (hs, sh, fr, pr) + rest), oracle.iterations, persp_mod.RTOL, flag)
+        for x, y in zip(out, ref):
+            np.testing.assert_array_equal(x, np.asarray(y))
+    assert np.all(np.isfinite(outs[True][0])) and not np.array_equal(outs[True][0], outs[False][0])
 
 
 def test_perspective_eigenvalue_floor_is_below_the_true_one():

@@ -454,15 +454,25 @@ def _covers(reduced, it):
     return sg & base == base and not sg & ~(base | var)
 
 
+def _one_sided(near, it):
+    """Whether (h, sigma) adds slots to its stage's center in ``near`` or removes some, not
+    both (a greedy's flip)."""
+    h, sg = it
+    if not near or h not in near:
+        return False
+    return (sg & ~near[h] == 0) != (near[h] & ~sg == 0)
+
+
 def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch):
     """docs/bounded.md, "Stage values of one-stage searches": the own-time relaxation's, the
     window dual's and the dual tree's one-stage searches compute their stage values from
     reduced problems (Sigma_h conditioned on the search's base once, restricted to the
-    state, the free columns and the variable slots' components).  Spied in one search with
-    the small problems forced on at this size (single controller, delay 4, H = 8, two dual
-    iterations so that each of the three phases computes values of its own): each of the
-    three computes values through a reduced record with its base; no value that the call's
-    (base, var) covers is computed by the one-pass program; and every value the reduced
+    state, the free columns and the variable slots' components), and so do the greedy's
+    flips ("The greedy's flips").  Spied in one search with the small problems forced on at
+    this size (single controller, delay 4, H = 8, two dual iterations so that each of the
+    phases computes values of its own): each of the four computes values through a reduced
+    record with its base; no value that the call's (base, var) covers, and no flip of a
+    greedy's center, is computed by the one-pass program; and every value the reduced
     path computed equals the one-pass program's (a fresh oracle with the small problems off,
     1e-12 of the largest value).  At the default thresholds the same search computes none
     through them (Z_h has 9 components here, below 2 x REDUCED_MIN)."""
@@ -474,19 +484,19 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     running = _label_phases(monkeypatch)
     Oracle = stage_mod.StageOracle
     real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
-    active, one_pass, reduced_vals, oracles = [None], [], {}, []
+    active, centers, one_pass, reduced_vals, oracles = [None], [None], [], {}, []
 
-    def ensure(self, items, deadline=None, strict=True, reduced=None):
+    def ensure(self, items, deadline=None, strict=True, reduced=None, near=None):
         if self not in oracles:
             oracles.append(self)
-        active[0] = reduced
+        active[0], centers[0] = reduced, near
         try:
-            return real_ensure(self, items, deadline, strict, reduced)
+            return real_ensure(self, items, deadline, strict, reduced, near)
         finally:
-            active[0] = None
+            active[0], centers[0] = None, None
 
     def run(self, part, size):
-        one_pass.extend((running[0], it, _covers(active[0], it)) for it in part)
+        one_pass.extend((running[0], it, _covers(active[0], it) or _one_sided(centers[0], it)) for it in part)
         return real_run(self, part, size)
 
     def reduced_run(self, owner, r):
@@ -505,7 +515,7 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
     assert st.dual_iterations == 2 and st.dual_tree_nodes > 0, st
-    for phase in ("relaxation", "window dual", "dual tree"):
+    for phase in ("relaxation", "greedy", "window dual", "dual tree"):
         based = [it for it, (ph, full, base, _) in reduced_vals.items() if ph == phase and not full]
         assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
     assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]

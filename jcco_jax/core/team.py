@@ -127,7 +127,7 @@ def _condition_on_last(S, on, rtol):
     (those with ``on``), one pivot at a time; a pivot below rtol times its starting
     diagonal is skipped."""
     D, d = S.shape[1], on.shape[0]
-    d0 = jnp.diagonal(S, axis1=1, axis2=2)
+    d0 = jnp.maximum(jnp.diagonal(S, axis1=1, axis2=2), 0.0)     # rounded below 0: 0
     C = S
     for c in range(d):
         k = D - d + c

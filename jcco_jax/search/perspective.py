@@ -317,15 +317,23 @@ def _separable_nu(data: PerspectiveData, h, d0, Sig, slot_free, rtol: float, per
     N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
     dN = jnp.diagonal(N)
     real = dN > rtol * jnp.maximum(d0, _TINY) + _TINY
-    if per_node_nu:
+
+    def per_node(_):
         # t diag(N), t the least eigenvalue of N scaled to unit diagonal
         sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
         Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
         t = _least_eigenvalue_below(jnp.linalg.eigvalsh(sym(Nn)), xp=jnp)
-        return jnp.where(slot_free & real, t * dN, 0.0), dN, real
-    # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
-    # v' diag(nu0) v (w on I's components), no eigenvalue per node
-    return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0), dN, real
+        return jnp.where(slot_free & real, t * dN, 0.0)
+
+    def per_stage(_):
+        # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
+        # v' diag(nu0) v (w on I's components), no eigenvalue per node
+        return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0)
+
+    if isinstance(per_node_nu, bool):             # static: one branch compiled
+        return (per_node if per_node_nu else per_stage)(None), dN, real
+    # traced (one program for both; not batched, so one branch runs)
+    return jax.lax.cond(per_node_nu, per_node, per_stage, None), dN, real
 
 
 def _applicable(data: PerspectiveData, h, slot_free, live, real, nu, dN):
@@ -559,10 +567,11 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
     each problem iterates (in blocks, up to ``iterations``) until its bound reaches
     ``target`` (B,), its relaxed objective falls below ``floor`` (B,), or the two meet
     (pass +inf and -inf to run to convergence); Sy_start (B, du, n) and L_start (B,) warm
-    starts (zeros: none; any values give valid bounds).  ``per_node_nu`` (static): the
+    starts (zeros: none; any values give valid bounds).  ``per_node_nu``: the
     separable part's nu from the least eigenvalue of each node's N (True), or the stage's
     ``nu0`` (False: no eigenvalue per node; as strong where N is diagonal, weaker where it
-    is not; both valid).  Pure and jittable (vmapped).
+    is not; both valid); a Python bool compiles that branch alone, a traced bool (one for
+    the batch) both, one of which runs.  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the relaxation does not apply; S_c y_c of the last
     iterates (B, du, n); curvatures (B,), these two to warm-start children; inb (B, m), per
     free slot a bound on the problem's schedules that share it)."""
@@ -590,7 +599,9 @@ def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float
 structured_values_jit = jax.jit(stage_values_structured)
 
 
-_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9, 11), static_argnames=("iterations", "per_node_nu"))
+#: the oracle's program: ``per_node_nu`` traced (a bool array), so that the views whose N is
+#: diagonal and those whose N is not share one program per shape (docs/bounded.md)
+_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9,), static_argnames=("iterations",))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
 #: each size is another compilation, which a CPU's few lanes do not repay (docs/bounded.md).
@@ -756,7 +767,7 @@ class PerspectiveOracle:
                 iterations=LATENT_ITERATIONS)
             return np.asarray(vals), np.asarray(Gams), np.zeros(len(batch.h)), np.asarray(inb)
         out = _bounds_jit(self.data, *batch, self.iterations,
-                          per_node_nu=self.per_node_nu)
+                          per_node_nu=np.asarray(self.per_node_nu))
         return tuple(np.asarray(x) for x in out)
 
     def shared_bound(self, key, slot: int) -> float:

@@ -85,13 +85,15 @@ def _component_mask(data: StageData, h, mask):
 
 def condition(S, comps, on, rtol: float = RTOL, d0=None):
     """S (n, n) conditioned on its components comps (q,) where on (q,) is 1, one scalar at a
-    time (a pivot below ``rtol`` of its starting variance is skipped: already known, exact
-    for singular covariances); symmetric.  ``d0`` (n,): the starting variances (default S's
+    time (a pivot below ``rtol`` of its starting variance, 0 where rounding left that below
+    0, is skipped: already known, exact for singular covariances); symmetric.  ``d0`` (n,): the starting variances (default S's
     diagonal; a matrix already conditioned on other components passes the variances it
     started from, so that the skip rule is the one-pass rule).  From n =
     :data:`~jcco_jax._numerics.BLOCKED_MIN` on the same pivots run in blocks
     (:func:`~jcco_jax._numerics.elimination_panel`)."""
-    d0 = jnp.diagonal(S) if d0 is None else d0
+    # a variance rounded below 0 is 0: the threshold never falls below _TINY (a known
+    # component zeroed in a reduced record, its pivot exactly 0, passed it: a NaN matrix)
+    d0 = jnp.maximum(jnp.diagonal(S) if d0 is None else d0, 0.0)
     if S.shape[0] >= BLOCKED_MIN:
         return _known_zeroed(_condition_blocked(S, comps, on, rtol, d0), d0, rtol)
 
@@ -456,14 +458,21 @@ class StageOracle:
         return np.asarray(run(self.data, hs, masks))[: len(part)]
 
     def ensure(self, items: Iterable[Tuple[int, int]], deadline: Optional[float] = None,
-               strict: bool = True, reduced: Optional[Dict[int, Tuple[int, int]]] = None) -> None:
+               strict: bool = True, reduced: Optional[Dict[int, Tuple[int, int]]] = None,
+               near: Optional[Dict[int, int]] = None) -> None:
         """Compute every (h, sigma) not yet known (h 0-based); with ``deadline`` (a
         time.perf_counter() value) raise :class:`DeadlineReached` rather than start a batch
         that would end after it (``strict=False``: compute them all, in sizes already
         compiled once the deadline is near).  ``reduced``: {h: (base, var)}: the sets sigma of
         stage h with base <= sigma <= base + var are computed from Sigma_h conditioned on base
-        once, restricted to what the stage problem and var's slots read (:meth:`view`)."""
+        once, restricted to what the stage problem and var's slots read (:meth:`view`).
+        ``near``: {h: center}: the sets of stage h that add slots to center, or remove slots
+        from it, but not both (a greedy's flips) are computed from small problems too, the
+        slots in groups (:meth:`_near`)."""
         todo = list({it for it in items if it not in self.cache})
+        if todo and self.small and near:
+            work, todo = self._near(todo, near)
+            self._ensure_records(work, deadline, strict)
         if todo and self.small:
             todo = self._ensure_reduced(todo, reduced, deadline, strict)
         self._batches(todo, deadline, strict, self.sizes, lambda z: (z, self._shapes), self.run_seconds, self._run)
@@ -513,7 +522,7 @@ class StageOracle:
         (``reduced``: {h: (base, var)}) holds, from its C (computed first), and those whose
         shared slots are few, from Sigma_h restricted to the state, the free columns and
         their components (:meth:`_sparse`); by padded size r.  Returns the others."""
-        rest, groups = [], {}
+        rest, work = [], []
         n = self.data.Sigma.shape[-1]
         for h, sg in todo:
             spec = reduced.get(h) if reduced else None
@@ -522,32 +531,84 @@ class StageOracle:
                 if sg & base == base and not sg & ~(base | var):
                     rec = self._record(h, base, var)
                     if rec is not None:
-                        groups.setdefault(rec.r, []).append((rec, (h, sg)))
+                        work.append((rec, (h, sg)))
                         continue
             sparse = self._sparse(h, sg, n)
             if sparse is not None:
-                groups.setdefault(sparse.r, []).append((sparse, (h, sg)))
+                work.append((sparse, (h, sg)))
             else:
                 rest.append((h, sg))
-        for r, work in sorted(groups.items()):
-            recs = list({id(rec): rec for rec, _ in work if rec.C is None}.values())
+        self._ensure_records(work, deadline, strict)
+        return rest
+
+    def _ensure_records(self, work, deadline, strict) -> None:
+        """Compute each (record, item) of ``work`` from its record's C (computed first), by
+        padded size r."""
+        groups: Dict[int, list] = {}
+        for rec, it in work:
+            groups.setdefault(rec.r, []).append((rec, it))
+        for r, part in sorted(groups.items()):
+            recs = list({id(rec): rec for rec, _ in part if rec.C is None}.values())
             if recs:
                 self._restrict(recs, r, deadline, strict)
-            owner = {it: rec for rec, it in work}
+            owner = {it: rec for rec, it in part}
             self._batches(list(owner), deadline, strict, self._sizes_for(r),
                           lambda z, r=r: ("reduced", r, z, self._shapes),
                           self._reduced_seconds.setdefault(("reduced", r), {}), self._reduced_run(owner, r))
-        return rest
+
+    def _near(self, todo, near: Dict[int, int]):
+        """(work, rest): the items of ``todo`` that differ from their stage's center
+        (``near``: {h: center}) by added slots only or removed slots only, each with the
+        small problem that holds it, and the others.  Per stage and direction the slots
+        flipped are cut into groups G of as many slots as the least padded size holds
+        (:func:`_reduced_size`); an item adding slots of G is between center and center + G
+        (the record's base center, var G), one removing them between center - G and center
+        (base center - G, var G): one conditioning a group instead of one a set.  The
+        records are not kept (a greedy's centers move every round)."""
+        n, dx = self.data.Sigma.shape[-1], self.data.K.shape[-1]
+        nf, d, _ = self._layout()
+        flips, rest, bits = [], [], {}
+        for h, sg in todo:
+            c = near.get(h)
+            add, rem = (sg & ~c, c & ~sg) if c is not None else (0, 0)
+            if (add == 0) == (rem == 0):
+                rest.append((h, sg))
+                continue
+            flips.append((h, sg, add > 0, add | rem))
+            bits[(h, add > 0)] = bits.get((h, add > 0), 0) | add | rem
+        group_of = {}
+        for (h, adding), flipped in bits.items():
+            per = max(1, (_reduced_size(dx + nf[h] + d) - dx - nf[h]) // d)
+            order = list(_ones(flipped))
+            for lo in range(0, len(order), per):
+                G = sum(1 << b for b in order[lo: lo + per])
+                rec = _Reduced(self._data_np(), h, near[h] if adding else near[h] & ~G, G, n, dx)
+                for b in order[lo: lo + per]:
+                    group_of[(h, adding, b)] = rec if _smaller(rec.r, n) else None
+        work = []
+        for h, sg, adding, flipped in flips:
+            recs = {id(group_of[(h, adding, b)]): group_of[(h, adding, b)] for b in _ones(flipped)}
+            rec = next(iter(recs.values()))
+            if len(recs) == 1 and rec is not None:
+                work.append((rec, (h, sg)))
+            else:
+                rest.append((h, sg))
+        return work, rest
+
+    def _layout(self):
+        """(per stage the free columns' count, components a slot at most, d_x): what a small
+        problem's size is made of."""
+        if self._small is None:
+            comp_on, fc, fon = self._data_np()[1:4]
+            nf = [len({int(c) for c, o in zip(fc[k], fon[k]) if o > 0}) for k in range(len(fc))]
+            self._small = (nf, int(comp_on.shape[-1]), self.data.K.shape[-1])
+        return self._small
 
     def _sparse(self, h: int, sg: int, n: int) -> Optional[_Reduced]:
         """f_h(sg) as a small problem where sg shares few slots: a record with base 0 and
         var sg (every variable component conditioned on), C = Sigma_h restricted; None where
         its padded size would exceed half of Z_h's."""
-        if self._small is None:
-            comp_on, fc, fon = self._data_np()[1:4]
-            nf = [len({int(c) for c, o in zip(fc[k], fon[k]) if o > 0}) for k in range(len(fc))]
-            self._small = (nf, int(comp_on.shape[-1]), self.data.K.shape[-1])
-        nf, d, dx = self._small
+        nf, d, dx = self._layout()
         if not _smaller(_reduced_size(dx + nf[h] + d * bin(sg).count("1")), n):
             return None
         rec = _Reduced(self._data_np(), h, 0, sg, n, dx)
@@ -656,20 +717,24 @@ class StageOracle:
         to its components, in batches of this oracle's smallest size (the same deadline rules;
         not counted as values)."""
         n = self.data.Sigma.shape[-1]
+        by_base: Dict[Tuple[int, int], List[_Reduced]] = {}
+        for rec in recs:                               # records of one base: one conditioning
+            by_base.setdefault((rec.h, rec.base), []).append(rec)
 
         def run(part, size):
             hs = np.zeros(size, np.int64)
-            hs[: len(part)] = [rec.h for rec in part]
+            hs[: len(part)] = [h for h, _ in part]
             masks = np.zeros((size, self.m))
-            masks[: len(part)] = self._bits([rec.base for rec in part])
+            masks[: len(part)] = self._bits([base for _, base in part])
             C = np.asarray(_conditioned_batch(self.data, hs, masks))
             pad = np.zeros((n + 1, n + 1))
-            for rec, c in zip(part, C):
+            for key, c in zip(part, C):
                 pad[:n, :n] = c
-                rec.C = pad[np.ix_(rec.idx, rec.idx)]
+                for rec in by_base[key]:
+                    rec.C = pad[np.ix_(rec.idx, rec.idx)]
             return None
 
-        self._batches(list(recs), deadline, strict, self.sizes[:1], lambda z: ("restrict", z, self._shapes),
+        self._batches(list(by_base), deadline, strict, self.sizes[:1], lambda z: ("restrict", z, self._shapes),
                       self._reduced_seconds.setdefault(("restrict",), {}), run, store=False)
 
     def _reduced_run(self, owner, r: int):
@@ -706,7 +771,9 @@ class OracleView:
     def __init__(self, oracle: StageOracle, reduced: Dict[int, Tuple[int, int]]):
         self.oracle, self.reduced = oracle, dict(reduced)
 
-    def ensure(self, items, deadline=None, strict: bool = True) -> None:
+    def ensure(self, items, deadline=None, strict: bool = True, near=None) -> None:
+        """The oracle's :meth:`StageOracle.ensure` with this view's reduced problems (they
+        hold the search's sets: ``near`` is not needed)."""
         self.oracle.ensure(items, deadline, strict, reduced=self.reduced)
 
     def get(self, h: int, sigma: int) -> float:

@@ -121,8 +121,9 @@ class Tree:
         active = [c for c in self.comps if c.K]
         while active and (deadline is None or now() < deadline):
             moves = self._flips(active, state)
-            try:
-                self.oracle.ensure([it for m in moves for it in m.needs], deadline)
+            centers = {h: I for m in moves for h, I in zip(m.comp.stages, m.before)}
+            try:                                   # each flip's sets are near its stage's center
+                self.oracle.ensure([it for m in moves for it in m.needs], deadline, near=centers)
             except DeadlineReached:
                 break
             self.costed += len(moves)
