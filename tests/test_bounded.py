@@ -826,8 +826,9 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
     stage's nu0) as a traced flag, so that one-stage views whose N is diagonal and views
     whose N is not share one compiled program per shape (docs/bounded.md, "The perspective
     bound in the one-stage searches": a second program cost 2.7-3.5 s of a 60 s limit at
-    turn-based n = 16): the oracle's two flags compile once, and each gives the bounds of
-    the program compiled with that branch alone, bit for bit."""
+    turn-based n = 16): the oracle's second flag compiles nothing new (the test may run
+    after others compiled this shape), and each gives the bounds of the program compiled
+    with that branch alone, bit for bit."""
     from jcco_jax.search import perspective as persp_mod
     p = _case(rng, dict(structure="turn_based", n=3, H=5), 0.1)
     info = jcco_jax.compile_structure(p)
@@ -840,12 +841,16 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
     pr = np.where(fr > 0, rng.uniform(0, 0.2, (4, m)), 0.0)
     rest = (np.full(4, np.inf), np.full(4, -np.inf), np.zeros((4,) + pd.own.shape[1:]), np.zeros(4))
     oracle = persp_mod.PerspectiveOracle(pd, m)
-    before = persp_mod._bounds_jit._cache_size()
-    outs = {}
+    outs, programs = {}, []
     for flag in (True, False):
         oracle.per_node_nu = flag
         outs[flag] = oracle._run(persp_mod._Batch(hs, sh, fr, pr, *rest))
-    assert persp_mod._bounds_jit._cache_size() - before == 1
+        programs.append(persp_mod._bounds_jit._cache_size())
+    assert programs[1] == programs[0] >= 1             # the second rule compiled nothing new
+    args = [jnp.asarray(x) for x in (hs, sh, fr, pr) + rest]
+    texts = [persp_mod._bounds_jit.lower(pd, *args, oracle.iterations, per_node_nu=np.asarray(flag)).as_text()
+             for flag in (True, False)]
+    assert texts[0] == texts[1]                        # one program whatever ran before this test
     one_branch = jax.jit(persp_mod.perspective_bounds, static_argnums=(9, 11))
     for flag, out in outs.items():
         ref = one_branch(pd, *(jnp.asarray(x) for x in (hs, sh, fr, pr) + rest), oracle.iterations, persp_mod.RTOL, flag)
