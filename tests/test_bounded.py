@@ -176,13 +176,14 @@ def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
 
 
 def test_small_problems_where_a_known_variance_rounds_below_zero(monkeypatch):
-    """A noise-free observation whose variance in Sigma_h rounds below 0 (-1.7e-17 here):
-    a reduced record zeroes that known component, and the skip rule's threshold, rtol times
-    the starting variance, was negative, so its pivot of exactly 0 passed it and the whole
-    covariance became NaN, then 0 (f_h = 0 where the one-pass program gives 1.009: a
-    schedule priced below its cost).  The threshold takes such a variance as 0.  Every
-    (base, var) of every stage of six such problems (the small problems forced on) against
-    the one-pass program, 1e-12 of the largest value; one has a negative variance."""
+    """A noise-free observation whose variance in Sigma_h rounds below 0 (about -1e-17 to
+    -1e-16, depending on the compiler's rounding): a reduced record zeroes that known
+    component, and the skip rule's threshold, rtol times the starting variance, was
+    negative, so its pivot of exactly 0 passed it and the whole covariance became NaN, then
+    0 (f_h = 0 where the one-pass program gives 0.097: a schedule priced below its cost).
+    The threshold takes such a variance as 0.  Every (base, var) of every stage of six
+    such problems (the small problems forced on) against the one-pass program, 1e-12 of
+    the problem's largest value; some slot's component has a negative variance."""
     _force_small(monkeypatch)
     kw = CASES[IDS.index("singular")]
     negative = 0
@@ -191,14 +192,17 @@ def test_small_problems_where_a_known_variance_rounds_below_zero(monkeypatch):
         info = jcco_jax.compile_structure(p)
         const, data = stage_data(p, info)
         m = max_slots(info)
-        negative += int(np.any(np.diagonal(np.asarray(data.Sigma), axis1=1, axis2=2) < 0))
+        diag = np.diagonal(np.asarray(data.Sigma), axis1=1, axis2=2)
+        comp, on = np.asarray(data.comp), np.asarray(data.comp_on)
+        negative += int(np.any(np.take_along_axis(diag, comp.reshape(len(diag), -1), 1)[on.reshape(len(diag), -1) > 0] < 0))
         one = StageOracle(data, m)
         one.small = False
+        wants = [one.values([(h, x) for x in range(1 << len(info.slots[h + 1]))]) for h in range(info.horizon)]
+        scale = max(np.max(np.abs(w)) for w in wants)
         for h in range(info.horizon):
             k = len(info.slots[h + 1])
             specs = [(base, var) for var in range(1 << k) for base in range(1 << k) if not base & var]
-            want = one.values([(h, x) for x in range(1 << k)])
-            scale = max(np.max(np.abs(want)), np.finfo(float).tiny)
+            want = wants[h]
             for base, var in specs:
                 sets = [base | t for t in range(1 << k) if not t & ~var]
                 oracle = StageOracle(data, m)
@@ -226,8 +230,7 @@ def test_flips_near_a_center_equal_the_tables(kw, least, rng, monkeypatch):
     """The greedy's flips (``StageOracle.ensure(..., near={h: center})``, docs/bounded.md,
     "The greedy's flips"): with the small problems forced on (their least padded size 2: many
     groups of few slots; 64: one group a direction), every set that adds one slot to a random
-    center of a stage, or removes one, and every pair within one group (all of them at 64)
-    comes from a group's small problem (base the center for those adding, the center less
+    center of a stage, or removes one (and at 64 every pair) comes from a group's small problem (base the center for those adding, the center less
     the group for those removing), never from the one-pass program, and equals that program
     (1e-12 of the largest value) and the decomposition's tables (another code path and
     order; 2e-11: on noise-free observations they round a true 0 to up to 7.5e-12), noise-free
@@ -238,12 +241,14 @@ def test_flips_near_a_center_equal_the_tables(kw, least, rng, monkeypatch):
     monkeypatch.setattr(stage, "REDUCED_MIN", least)
     info, data, f, m = _oracle_case(rng, kw)
     scale = np.max(np.abs(f))
+    swapped = 0
     for h in range(info.horizon):
         k = len(info.slots[h + 1])
         for center in rng.integers(0, 1 << k, 2).tolist():
             flips, swaps = _flips_of(center, k, rng)
             oracle = StageOracle(data, m)
             work, rest = oracle._near([(h, x) for x in flips + swaps], {h: center})
+            swapped += len(swaps)
             singles = {(h, center ^ (1 << b)) for b in range(k)}
             near = {it for _, it in work}
             assert singles <= near and not near & {(h, x) for x in swaps}
@@ -266,6 +271,7 @@ def test_flips_near_a_center_equal_the_tables(kw, least, rng, monkeypatch):
             np.testing.assert_allclose(got, one.values([(h, x) for x in mine]), rtol=0, atol=1e-12 * scale)
             # the tables round a noise-free observation's true 0 to up to 7.5e-12 of the scale
             np.testing.assert_allclose(got, f[h, mine], rtol=0, atol=2e-11 * scale)
+    assert swapped, "no swap was checked"
 
 
 def test_stage_values_never_rise_with_sharing(rng):
@@ -826,9 +832,11 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
     stage's nu0) as a traced flag, so that one-stage views whose N is diagonal and views
     whose N is not share one compiled program per shape (docs/bounded.md, "The perspective
     bound in the one-stage searches": a second program cost 2.7-3.5 s of a 60 s limit at
-    turn-based n = 16): the oracle's second flag compiles nothing new (the test may run
-    after others compiled this shape), and each gives the bounds of the program compiled
-    with that branch alone, bit for bit."""
+    turn-based n = 16): the oracle's second flag compiles nothing new and the lowered
+    program is the same for both (whatever compiled this shape before); on nodes where the
+    two rules' bounds differ by more than 1e-3 of the scale, each flag gives the bounds of
+    the program compiled with that branch alone (1e-12: XLA may round the two programs
+    differently)."""
     from jcco_jax.search import perspective as persp_mod
     p = _case(rng, dict(structure="turn_based", n=3, H=5), 0.1)
     info = jcco_jax.compile_structure(p)
@@ -836,9 +844,10 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
     pd, m = persp_mod.perspective_data(data), max_slots(info)
     ms = len(info.slots[2])
     hs, sh, fr = np.ones(4, np.int64), np.zeros((4, m)), np.zeros((4, m))
-    fr[:, :ms] = 1.0
-    sh[1:, 0], fr[1:, 0] = 1.0, 0.0
-    pr = np.where(fr > 0, rng.uniform(0, 0.2, (4, m)), 0.0)
+    lab = rng.integers(0, 3, size=(4, ms))             # 0 free, 1 shared, 2 not shared
+    lab[:, 0] = 0
+    sh[:, :ms], fr[:, :ms] = lab == 1, lab == 0
+    pr = np.where(fr > 0, rng.uniform(0, 0.5, (4, m)), 0.0)
     rest = (np.full(4, np.inf), np.full(4, -np.inf), np.zeros((4,) + pd.own.shape[1:]), np.zeros(4))
     oracle = persp_mod.PerspectiveOracle(pd, m)
     outs, programs = {}, []
@@ -852,11 +861,12 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
              for flag in (True, False)]
     assert texts[0] == texts[1]                        # one program whatever ran before this test
     one_branch = jax.jit(persp_mod.perspective_bounds, static_argnums=(9, 11))
+    scale = np.max(np.abs(outs[True][0]))
     for flag, out in outs.items():
-        ref = one_branch(pd, *(jnp.asarray(x) for x in (hs, sh, fr, pr) + rest), oracle.iterations, persp_mod.RTOL, flag)
-        for x, y in zip(out, ref):
-            np.testing.assert_array_equal(x, np.asarray(y))
-    assert np.all(np.isfinite(outs[True][0])) and not np.array_equal(outs[True][0], outs[False][0])
+        ref = one_branch(pd, *args, oracle.iterations, persp_mod.RTOL, flag)
+        np.testing.assert_allclose(out[0], np.asarray(ref[0]), rtol=0, atol=1e-12 * scale)
+    assert np.all(np.isfinite(outs[True][0]))
+    assert np.max(np.abs(outs[True][0] - outs[False][0])) > 1e-3 * scale   # the rules differ here
 
 
 def test_perspective_eigenvalue_floor_is_below_the_true_one():

@@ -472,9 +472,9 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     this size (single controller, delay 4, H = 8, two dual iterations so that each of the
     phases computes values of its own): each of the four computes values through a reduced
     record with its base; no value that the call's (base, var) covers, and no flip of a
-    greedy's center, is computed by the one-pass program; and every value the reduced
-    path computed equals the one-pass program's (a fresh oracle with the small problems off,
-    1e-12 of the largest value).  At the default thresholds the same search computes none
+    greedy's center, is computed by the one-pass program (nor a flip by the sparse path);
+    and every value the reduced path computed equals the one-pass program's (a fresh oracle
+    with the small problems off, 1e-12 of the largest value).  At the default thresholds the same search computes none
     through them (Z_h has 9 components here, below 2 x REDUCED_MIN)."""
     from jcco_jax.search import stage as stage_mod
     _force_small(monkeypatch)
@@ -484,7 +484,7 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     running = _label_phases(monkeypatch)
     Oracle = stage_mod.StageOracle
     real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
-    active, centers, one_pass, reduced_vals, oracles = [None], [None], [], {}, []
+    active, centers, one_pass, reduced_vals, oracles, flips_elsewhere = [None], [None], [], {}, [], []
 
     def ensure(self, items, deadline=None, strict=True, reduced=None, near=None):
         if self not in oracles:
@@ -506,6 +506,8 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
             vals = inner(part, size)
             for it, v in zip(part, vals):
                 reduced_vals[it] = (running[0], owner[it].full, owner[it].base, float(v))
+                if owner[it].full and _one_sided(centers[0], it):
+                    flips_elsewhere.append(it)           # a greedy's flip not from its group's record
             return vals
         return spied
 
@@ -519,6 +521,7 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
         based = [it for it, (ph, full, base, _) in reduced_vals.items() if ph == phase and not full]
         assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
     assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]
+    assert not flips_elsewhere, flips_elsewhere[:5]
     # the values against the one-pass program
     oracle, = oracles
     ref = stage_mod.StageOracle(oracle.data, oracle.m)
