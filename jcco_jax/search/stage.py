@@ -560,31 +560,32 @@ class StageOracle:
         """(work, rest): the items of ``todo`` that differ from their stage's center
         (``near``: {h: center}) by added slots only or removed slots only, each with the
         small problem that holds it, and the others.  Per stage and direction the slots
-        flipped are cut into groups G of as many slots as the least padded size holds
-        (:func:`_reduced_size`); an item adding slots of G is between center and center + G
-        (the record's base center, var G), one removing them between center - G and center
-        (base center - G, var G): one conditioning a group instead of one a set.  The
-        records are not kept (a greedy's centers move every round)."""
+        flipped are cut into groups G of as many slots as the padded size of one slot's
+        problem holds (:func:`_reduced_size`); an item adding slots of G is between center
+        and center + G (the record's base center, var G), one removing them between
+        center - G and center (base center - G, var G): one conditioning a group instead of
+        one a set.  Stages where even one slot's problem is not smaller than Z_h are left
+        to the rest.  The records are not kept (a greedy's centers move every round)."""
         n, dx = self.data.Sigma.shape[-1], self.data.K.shape[-1]
         nf, d, _ = self._layout()
         flips, rest, bits = [], [], {}
         for h, sg in todo:
             c = near.get(h)
             add, rem = (sg & ~c, c & ~sg) if c is not None else (0, 0)
-            if (add == 0) == (rem == 0):
+            if (add == 0) == (rem == 0) or not _smaller(_reduced_size(dx + nf[h] + d), n):
                 rest.append((h, sg))
                 continue
             flips.append((h, sg, add > 0, add | rem))
             bits[(h, add > 0)] = bits.get((h, add > 0), 0) | add | rem
-        group_of = {}
+        group_of = {}                                   # (h, adding, slot) -> its group's record or None
         for (h, adding), flipped in bits.items():
             per = max(1, (_reduced_size(dx + nf[h] + d) - dx - nf[h]) // d)
             order = list(_ones(flipped))
             for lo in range(0, len(order), per):
                 G = sum(1 << b for b in order[lo: lo + per])
                 rec = _Reduced(self._data_np(), h, near[h] if adding else near[h] & ~G, G, n, dx)
-                for b in order[lo: lo + per]:
-                    group_of[(h, adding, b)] = rec if _smaller(rec.r, n) else None
+                rec = rec if _smaller(rec.r, n) else None
+                group_of.update({(h, adding, b): rec for b in order[lo: lo + per]})
         work = []
         for h, sg, adding, flipped in flips:
             recs = {id(group_of[(h, adding, b)]): group_of[(h, adding, b)] for b in _ones(flipped)}
