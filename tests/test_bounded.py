@@ -175,6 +175,51 @@ def test_small_stage_problems_equal_the_tables(kw, rng, monkeypatch):
         assert len(est) < info.horizon
 
 
+def test_estimates_are_kept_apart_and_asked_again_for_free(rng, monkeypatch):
+    """``StageOracle.estimates`` keeps its last estimates apart from the values' memo (the
+    dual tree's children ask for nearly their parents' sets): asked again, the same sets cost
+    no program and give the same numbers; a call mixing known and new sets runs the program
+    on the new ones only, each equal to a fresh oracle's estimate (1e-12 of the largest
+    value) and to the tables (1e-9); nothing enters the values' memo; the memo holds at most
+    its cap; a new program forgets them."""
+    from jcco_jax.search import stage
+    _force_small(monkeypatch)
+    info, data, f, m = _oracle_case(rng, CASES[3])
+    scale = np.max(np.abs(f))
+    runs, real = [], stage._reduced_values
+
+    def counted(data, hs, *a):
+        runs.append(len(hs))
+        return real(data, hs, *a)
+
+    monkeypatch.setattr(stage, "_reduced_values", counted)
+    items = []
+    for h in range(info.horizon):
+        full = (1 << len(info.slots[h + 1])) - 1
+        items += [(h, full)] + [(h, full & ~(1 << b)) for b in range(len(info.slots[h + 1]))]
+    first, later = items[: len(items) // 2], items[len(items) // 2:]
+    oracle = StageOracle(data, m)
+    got = oracle.estimates(first)
+    assert set(got) == set(first) and runs
+    runs.clear()
+    assert oracle.estimates(first) == got and not runs          # asked again: no program
+    both = oracle.estimates(first + later)
+    assert runs and all(both[it] == got[it] for it in first)
+    fresh = StageOracle(data, m).estimates(later)
+    for it in later:
+        assert abs(both[it] - fresh[it]) <= 1e-12 * scale, it
+    for it in items:
+        assert abs(both[it] - f[it]) <= 1e-9 * scale, it
+    assert not oracle.cache and oracle.evaluations == 0
+    monkeypatch.setattr(stage, "_ESTIMATE_MEMO", 5)
+    capped = StageOracle(data, m)
+    capped.estimates(later)
+    assert 0 < len(capped._estimated) <= 5 and set(capped._estimated) <= set(later)
+    assert all(abs(capped._estimated[it] - both[it]) <= 1e-12 * scale for it in capped._estimated)
+    oracle.set_program(None)
+    assert not oracle._estimated
+
+
 def test_small_problems_where_a_known_variance_rounds_below_zero(monkeypatch):
     """A noise-free observation whose variance in Sigma_h rounds below 0 (about -1e-17 to
     -1e-16, depending on the compiler's rounding): a reduced record zeroes that known

@@ -261,15 +261,70 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     real = bphases.run_dual
 
     def recording(s, upper, deadline, *a, **k):
-        seen.append((time.perf_counter(), deadline))
+        seen.append((time.perf_counter(), deadline, k["finish"]))
         return real(s, upper, deadline, *a, **k)
 
     monkeypatch.setattr(bphases, "run_dual", recording)
     t0 = time.perf_counter()
     r, st = bounded_search(p, time_limit=40.0, progress=False)
-    (t_call, deadline), = seen
+    (t_call, deadline, finish), = seen
     assert t0 < deadline - 32.0 <= t_call                   # t0 + 80 % of 40 s
+    assert abs(finish - deadline - 6.0) < 1e-9              # an iteration may run to 95 %
     assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound
+
+
+class _StoppedClock:
+    """A ``time`` whose perf_counter stands still until a test moves it (``now``)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        return self.now
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+@pytest.mark.parametrize("deadline, finish, last, iterations",
+                         [(5.0, 9.0, 0.0, 3), (5.0, None, 0.0, 2), (4.5, 9.0, 0.0, 2), (5.0, 9.0, 12.0, 0)])
+def test_an_iteration_started_in_time_runs_to_its_finish(deadline, finish, last, iterations, monkeypatch):
+    """An iteration cut by the deadline gives no bound, so its time would be lost: with
+    ``finish``, ascend starts an iteration only while the time left before the deadline is
+    at least half the last one's, and lets a started one run until ``finish``.  On a clock
+    that only the stage searches move (1 s a stage, 2 stages, L rising every iteration, a
+    search refusing to start what would end past its deadline): iterations end at 2, 4 and
+    6 s; with the deadline at 5 s and finish at 9 s the third (started at 4 s) runs to 6 s
+    and counts, and no fourth starts (6 + 1 > 5); without finish the third is cut (2
+    iterations); with the deadline at 4.5 s the third does not start (4 + 1 > 4.5), nothing
+    runs past 4 s; after an earlier ascent whose last iteration took 12 s, none starts
+    (0 + 6 > 5).  The result carries the last iteration's seconds (2 s)."""
+    clock = _StoppedClock()
+    monkeypatch.setattr(lag, "time", clock)
+    windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
+               lag.Window(0.5, (1,), (1,), np.array([True]))]
+    calls = []
+
+    def solve(h, prices, warm, deadline, exclude=0):
+        if deadline is not None and clock.now + 1.0 > deadline:
+            return -math.inf, math.inf, 0, False
+        clock.now += 1.0
+        calls.append((clock.now, deadline))
+        it = (len(calls) + 1) // 2
+        return 5.0 * (1 - 0.5 ** it), 5.0, (1 - it % 2) if h else it % 2, True
+
+    start = [np.array([0.5, 0.5]), np.array([0.5])]           # inside: the stages' choices move it
+    r = lag.ascend(windows, 2, 10.0, solve, lambda: 20.0, deadline=deadline, finish=finish, split=start, last=last)
+    assert r.iterations == iterations, (r, calls)
+    assert r.seconds == (2.0 if iterations else last)
+    if not iterations:
+        assert r.bound == -math.inf and not calls
+        return
+    assert r.bound == 10.0 + 10.0 * (1 - 0.5 ** iterations)
+    assert clock.now <= (6.0 if iterations == 3 else 5.0)
+    if deadline == 4.5:
+        assert clock.now == 4.0
+    assert all(d == (deadline if finish is None else finish) for _, d in calls)
 
 
 def _label_phases(monkeypatch):
@@ -468,16 +523,21 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     window dual's and the dual tree's one-stage searches compute their stage values from
     reduced problems (Sigma_h conditioned on the search's base once, restricted to the
     state, the free columns and the variable slots' components), and so do the greedy's
-    flips ("The greedy's flips").  Spied in one search with the small problems forced on at
-    this size (single controller, delay 4, H = 8, two dual iterations so that each of the
-    phases computes values of its own): each of the four computes values through a reduced
-    record with its base; no value that the call's (base, var) covers, and no flip of a
-    greedy's center, is computed by the one-pass program (nor a flip by the sparse path);
+    flips ("The greedy's flips"), and the dual tree's branching values where Sigma_h's
+    precision gives no estimate (its single flips of the node's minimisers).  Spied in one
+    search with the small problems forced on at this size and the estimates off (single
+    controller, delay 4, H = 8, two dual iterations so that each of the phases computes
+    values of its own, a first support of 2 slots so that the tree flips slots its stage
+    searches share free): each of the four computes values through a reduced record with its
+    base; the greedy and the dual tree price flips of their centers from those records; no
+    value that the call's (base, var) covers, and no flip of a center, is computed by the
+    one-pass program (nor a flip by the sparse path);
     and every value the reduced path computed equals the one-pass program's (a fresh oracle
     with the small problems off, 1e-12 of the largest value).  At the default thresholds the same search computes none
     through them (Z_h has 9 components here, below 2 x REDUCED_MIN)."""
     from jcco_jax.search import stage as stage_mod
     _force_small(monkeypatch)
+    monkeypatch.setattr(stage_mod, "_ESTIMATE_MAX", 0)      # no estimate: the tree's flips computed
     p = _case(np.random.default_rng(7), dict(structure="single_controller", n=3, H=8, delay=4), 0.02)
     info = jcco_jax.compile_structure(p)
     opt = jcco_jax.decomposition_search(p, info=info).best_total
@@ -485,6 +545,7 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     Oracle = stage_mod.StageOracle
     real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
     active, centers, one_pass, reduced_vals, oracles, flips_elsewhere = [None], [None], [], {}, [], []
+    flip_phases = set()
 
     def ensure(self, items, deadline=None, strict=True, reduced=None, near=None):
         if self not in oracles:
@@ -507,14 +568,16 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
             for it, v in zip(part, vals):
                 reduced_vals[it] = (running[0], owner[it].full, owner[it].base, float(v))
                 if owner[it].full and _one_sided(centers[0], it):
-                    flips_elsewhere.append(it)           # a greedy's flip not from its group's record
+                    flips_elsewhere.append(it)           # a flip not from its group's record
+                elif _one_sided(centers[0], it):
+                    flip_phases.add(running[0])
             return vals
         return spied
 
     monkeypatch.setattr(Oracle, "ensure", ensure)
     monkeypatch.setattr(Oracle, "_run", run)
     monkeypatch.setattr(Oracle, "_reduced_run", reduced_run)
-    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2))
+    r, st = bounded_search(p, info=info, time_limit=None, progress=False, settings=Settings(dual_iterations=2, support_size=2))
     assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt)
     assert st.dual_iterations == 2 and st.dual_tree_nodes > 0, st
     for phase in ("relaxation", "greedy", "window dual", "dual tree"):
@@ -522,6 +585,7 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
         assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
     assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]
     assert not flips_elsewhere, flips_elsewhere[:5]
+    assert flip_phases == {"greedy", "dual tree"}, flip_phases        # flips of centers: both price them so
     # the values against the one-pass program
     oracle, = oracles
     ref = stage_mod.StageOracle(oracle.data, oracle.m)
@@ -774,10 +838,11 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     s = bsetup(p, info)
     real_ascend, real_grow = lag.ascend, lag.grow
-    log = dict(masks=[], starts=[], caps=[], got=[], sizes=[], changed=[])
+    log = dict(masks=[], starts=[], caps=[], got=[], sizes=[], changed=[], lasts=[])
 
     def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
         log["masks"].append([w.support.copy() for w in windows])
+        log["lasts"].append(k["last"])
         log["starts"].append(k["split"]), log["caps"].append(max_iterations)
         got = real_ascend(windows, H, const, solve, upper, deadline, target, min(2, max_iterations), *a, **k)
         log["got"].append(got)
@@ -802,6 +867,11 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
         best = max(got[:i], key=lambda g: g.bound)
         assert all(np.array_equal(x, y) for x, y in zip(log["starts"][i], best.split)), i
     assert run.dual.bound == max(g.bound for g in got) and run.dual.iterations == sum(g.iterations for g in got)
+    carried = 0.0
+    for i in range(n):              # each resumed ascent knows the last iteration's seconds (its start rule)
+        assert log["lasts"][i] == carried, (i, log["lasts"])
+        carried = got[i].seconds or carried
+    assert carried > 0
     want = _enumerated(info, f, const, bdual.split_dict(s.variables, run.dual.split))
     assert abs(run.dual.bound - want) <= 1e-9 * abs(want), (run.dual.bound, want)
     assert run.dual.bound <= opt + 1e-9 * abs(opt)

@@ -77,8 +77,9 @@ class DualResult(NamedTuple):
     (per variable, shares over the window), the iterations run, the stage searches that
     stopped before proof at the best split (their bounds were used), the last
     iteration's stage minimisers (bits per stage, free slots included; None if none ran),
-    the best split's (per-stage proven terms, per-stage minimisers), and whether the ascent
-    stopped by its ``progress`` rule (:func:`ascend`)."""
+    the best split's (per-stage proven terms, per-stage minimisers), whether the ascent
+    stopped by its ``progress`` rule, and the seconds of its last iteration solved (0: none;
+    :func:`ascend`'s ``last``)."""
 
     bound: float
     split: List[np.ndarray]
@@ -87,6 +88,7 @@ class DualResult(NamedTuple):
     sets: Optional[List[int]] = None
     terms: Optional[Tuple[List[float], List[int]]] = None
     stalled: bool = False
+    seconds: float = 0.0
 
 
 def _top_per_stage(candidates: Dict[int, List[Tuple[float, int, int]]], size: int, sup: List[np.ndarray]):
@@ -314,11 +316,26 @@ def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: flo
     return history[-1] - then < progress[1] * (ub - then)
 
 
+def _timed_iteration(windows, lam, H, const, solve: StageSolve, sets, deadline, finish, last: float):
+    """One iteration of :func:`ascend`, L at ``lam`` (:func:`dual_value`, warm from the last
+    minimisers ``sets``), and its seconds: (None, ``last``) where it is cut or not started.
+    An iteration cut short gives no bound, so its time would be lost: with ``finish`` (at
+    least ``deadline``), it starts only while the time left before ``deadline`` is at least
+    half the last iteration's seconds (``last``, carried across ascents), and once started
+    it may run until ``finish``."""
+    if finish is not None and deadline is not None and time.perf_counter() + 0.5 * last > deadline:
+        return None, last
+    t0 = time.perf_counter()
+    got = dual_value(windows, lam, H, const, solve, sets,
+                     deadline if finish is None or deadline is None else max(deadline, finish))
+    return got, (last if got is None else time.perf_counter() - t0)
+
+
 def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, upper: Callable[[], float],
            deadline: Optional[float] = None, target: float = 0.0, max_iterations: int = MAX_ITERATIONS,
            on_sets: Optional[Callable[[List[int], float], None]] = None, split=None,
            progress: Optional[Tuple[int, float]] = None, first: Optional[NodeValue] = None,
-           planes: Optional["cp.Planes"] = None) -> DualResult:
+           planes: Optional["cp.Planes"] = None, finish: Optional[float] = None, last: float = 0.0) -> DualResult:
     """Projected subgradient ascent on L from ``split`` (default: each price at its own time,
     the own-time relaxation).  ``upper()`` is the best schedule's cost (the Polyak target);
     stops once L >= upper() - target, when the steps have shrunk 1000-fold without a better
@@ -336,7 +353,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
     step's (:func:`_bundle_step`; the Polyak step where its LP gives none), the box's radius
     in ``scale``; the ascent also stops where it has converged on this support (the model's
     maximum over every split within the convergence tolerance of the best L).  Without it,
-    Polyak steps."""
+    Polyak steps.  ``finish``, ``last``: when an iteration starts, :func:`_timed_iteration`."""
     lam = [np.asarray(s, np.float64).copy() for s in split] if split is not None else \
         [np.eye(1, len(w.stages))[0] * w.price for w in windows]
     state = _Ascent(-math.inf, [x.copy() for x in lam], 0, None, 1.0 if planes is None else cp.RADIUS, 0)
@@ -346,7 +363,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
         if it == 0 and first is not None:
             got = first
         else:
-            got = dual_value(windows, lam, H, const, solve, sets, deadline)    # warm: the last minimisers
+            got, last = _timed_iteration(windows, lam, H, const, solve, sets, deadline, finish, last)
         if got is None:
             break
         it += 1
@@ -373,7 +390,7 @@ def ascend(windows: Sequence[Window], H: int, const: float, solve: StageSolve, u
             step = None
         if lam is None:
             break
-    return DualResult(state.best, state.split, it, state.open_stages, sets, state.terms, stalled)
+    return DualResult(state.best, state.split, it, state.open_stages, sets, state.terms, stalled, last)
 
 
 class BranchResult(NamedTuple):
@@ -448,9 +465,10 @@ def _inconsistent(windows, split, IN, OUT, sets, values, cap, at=None):
     flipped, so the "share" child rises at most sum over the stages not sharing it of
     lambda + f(S + b) - f(S), the "never" child at most sum over those sharing it of
     f(S - b) - f(S) - lambda.  ``values(items, stages)`` gives f_h at (h, bits) pairs (None:
-    the deadline); ``stages`` ({h: (excluded bits, priced bits)} at the node, from ``at``,
-    the split's :func:`_stage_terms`; None without it) says which sets the node's stage
-    searches range over.  Returns [(score, j)], best first, or None."""
+    the deadline); ``stages`` ({h: (excluded bits, priced bits, minimiser S_h)} at the node,
+    from ``at``, the split's :func:`_stage_terms`; None without it) says which sets the
+    node's stage searches range over, and which set the items are single flips of.
+    Returns [(score, j)], best first, or None."""
     cand, items = [], []
     for j, (w, lam) in enumerate(zip(windows, split)):
         if j in IN or j in OUT:
@@ -467,7 +485,7 @@ def _inconsistent(windows, split, IN, OUT, sets, values, cap, at=None):
         for h, _ in items:
             if h not in stages:
                 prices, exclude = _node_prices(at[h], IN, OUT)
-                stages[h] = (exclude, sum(1 << b for b in prices))
+                stages[h] = (exclude, sum(1 << b for b in prices), sets[h])
     got = values(items, stages)
     if got is None:
         return None
@@ -600,8 +618,8 @@ def branch(windows: Sequence[Window], split, H: int, const: float, solve: StageS
     tree").  A node shares the observations IN and never OUT; its bound is
     :func:`node_value`.  The node is split on an observation its stages' minimisers treat
     inconsistently (``values(items, stages)``: the stage values f_h at (h, bits), None past
-    the deadline; ``stages``: {h: (excluded bits, priced bits)} at the node, a hint for how
-    to compute them): of the first ``candidates`` by the product of their children's estimated
+    the deadline; ``stages``: {h: (excluded bits, priced bits, the node's minimiser)} at the
+    node, a hint for how to compute them): of the first ``candidates`` by the product of their children's estimated
     rises (:func:`_inconsistent`), both children are computed and the one whose children's
     rises have the largest product is taken, a pruned child's rise counted up to the prune
     level (strong branching).  A child re-solves only the stages of the observation's

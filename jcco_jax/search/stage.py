@@ -18,6 +18,7 @@ Cholesky-based Schur complement, whose batched XLA kernels are slow on the CPU.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import jax
@@ -201,6 +202,9 @@ def _precision(S):
 
 #: Components left unshared at most in a set :meth:`StageOracle.estimates` computes.
 _ESTIMATE_MAX = 64
+#: Estimates an oracle keeps (the most recent; about 40 MB at most): the dual tree's nodes
+#: ask for nearly the same sets as their parents'.
+_ESTIMATE_MEMO = 1 << 17
 
 
 def _ones(x: int):
@@ -353,6 +357,7 @@ class StageOracle:
         self.m = max(1, m)
         self.cache: Dict[Tuple[int, int], float] = {}
         self.evaluations = 0
+        self._estimated: "OrderedDict[Tuple[int, int], float]" = OrderedDict()    # estimates only: they rank
         self.set_program(program)
         self._reduced: Dict[Tuple[int, int, int], Optional[_Reduced]] = {}    # (h, base, var) -> record
         self._reduced_bytes = 0
@@ -374,6 +379,7 @@ class StageOracle:
         #: the structured program holds O(n d_x) a value, not (n, n): its batches are not capped
         self.sizes = batch_sizes(self.data) if program is None else _SIZES
         self.cache.clear()
+        self._estimated.clear()
         self.run_seconds: Dict[int, float] = {}          # size -> run time (recent, decaying max)
 
     def _data_np(self):
@@ -627,12 +633,19 @@ class StageOracle:
         small inverse and one small stage problem a set.  Exact in exact arithmetic where
         Sigma_h is positive definite; its rounding grows with Sigma_h's condition, so these
         values only rank (the window dual's support, the dual tree's branching estimates)
-        and are never stored in the memo nor used in a bound.  The items it leaves out
+        and are never stored in the values' memo nor used in a bound (the oracle keeps the
+        last :data:`_ESTIMATE_MEMO` apart: a dual tree's child asks for its parent's sets).  The items it leaves out
         (Sigma_h not positive definite, U above :data:`_ESTIMATE_MAX` components, or Z_h too
         small to gain) are for :meth:`ensure`.  May raise DeadlineReached."""
         n = self.data.Sigma.shape[-1]
+        memo = self._estimated
+        out: Dict[Tuple[int, int], float] = {}
         groups: Dict[Tuple[int, int], list] = {}
-        for h, sg in set(items):
+        for h, sg in dict.fromkeys(items):
+            if (h, sg) in memo:
+                memo.move_to_end((h, sg))
+                out[(h, sg)] = memo[(h, sg)]
+                continue
             st = self._precision_of(h, n, deadline)
             if st is None:
                 continue
@@ -643,40 +656,41 @@ class StageOracle:
             if len(U) > _ESTIMATE_MAX:
                 continue
             groups.setdefault((layout.r, max(8, 1 << max(0, len(U) - 1).bit_length())), []).append((h, sg, U))
-        out: Dict[Tuple[int, int], float] = {}
         for (r, a), work in groups.items():
-            M = np.broadcast_to(np.eye(a), (len(work), a, a)).copy()
-            Rmap = np.full((len(work), r), a, np.int64)
-            for row, (h, sg, U) in enumerate(work):
-                J, _, _, layout = self._precision[h]
-                M[row, : len(U), : len(U)] = J[np.ix_(U, U)]
-                at = {k: i for i, k in enumerate(U)}
-                for i, k in enumerate(layout.idx):
-                    if int(k) in at:
-                        Rmap[row, i] = at[int(k)]
-            cov = np.linalg.inv(M)
-            covp = np.zeros((len(work), a + 1, a + 1))
-            covp[:, :a, :a] = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-            C = covp[np.arange(len(work))[:, None, None], Rmap[:, :, None], Rmap[:, None, :]]
-            keys = [(h, sg) for h, sg, _ in work]
-            at_key = {k: i for i, k in enumerate(keys)}
+            at_key = {(h, sg): U for h, sg, U in work}
 
-            def run(part, size, C=C, at_key=at_key, r=r):
-                sel = [at_key[k] for k in part]
-                hs = np.zeros(size, np.int64)
-                hs[: len(part)] = [k[0] for k in part]
-                Cb = np.zeros((size, r, r))
-                Cb[: len(part)] = C[sel]
+            def run(part, size, at_key=at_key, r=r, a=a):
                 lay = [self._precision[k[0]][3] for k in part] + [self._precision[part[0][0]][3]] * (size - len(part))
                 vals = np.asarray(_reduced_values(
-                    self.data, hs, Cb, np.stack([x.d0 for x in lay]), np.stack([x.pos for x in lay]),
-                    np.zeros((size, r)), np.stack([x.fcR for x in lay])))[: len(part)]
-                out.update({k: float(v) for k, v in zip(part, vals)})
+                    self.data, np.array([k[0] for k in part] + [part[0][0]] * (size - len(part)), np.int64),
+                    self._estimate_covariances(part, at_key, size, r, a), np.stack([x.d0 for x in lay]),
+                    np.stack([x.pos for x in lay]), np.zeros((size, r)), np.stack([x.fcR for x in lay])))[: len(part)]
+                for k, v in zip(part, vals):
+                    out[k] = memo[k] = float(v)
+                while len(memo) > _ESTIMATE_MEMO:
+                    memo.popitem(last=False)
                 return vals
 
-            self._batches(keys, deadline, True, self._sizes_for(r), lambda z, r=r: ("reduced", r, z, self._shapes),
+            self._batches(list(at_key), deadline, True, self._sizes_for(r), lambda z, r=r: ("reduced", r, z, self._shapes),
                           self._reduced_seconds.setdefault(("reduced", r), {}), run, store=False)
         return out
+
+    def _estimate_covariances(self, part, at_key, size: int, r: int, a: int) -> np.ndarray:
+        """(size, r, r): per set of ``part`` (U = ``at_key[set]``, at most a components),
+        inv(J_h restricted to U) on its stage's layout (zero off U and on the padding)."""
+        M = np.broadcast_to(np.eye(a), (size, a, a)).copy()
+        Rmap = np.full((size, r), a, np.int64)
+        for row, (h, sg) in enumerate(part):
+            U = at_key[(h, sg)]
+            J, _, _, layout = self._precision[h]
+            M[row, : len(U), : len(U)] = J[np.ix_(U, U)]
+            where = np.full(J.shape[0] + 1, a, np.int64)          # component -> its place in U (a: none)
+            where[U] = np.arange(len(U))
+            Rmap[row] = where[np.minimum(layout.idx, J.shape[0])]
+        cov = np.linalg.inv(M)
+        covp = np.zeros((size, a + 1, a + 1))
+        covp[:, :a, :a] = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return covp[np.arange(size)[:, None, None], Rmap[:, :, None], Rmap[:, None, :]]
 
     def _precision_of(self, h: int, n: int, deadline):
         """Stage h's (J_h on the host, {slot: its components}, the state and the components

@@ -127,7 +127,7 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
              split=None, support_size: int = lag.SUPPORT_SIZE, max_iterations: int = lag.MAX_ITERATIONS,
              stage_nodes: int = DUAL_STAGE_NODES, on_sets=None, progress=None,
              first: Optional[lag.NodeValue] = None, persp=None, bundle: bool = False,
-             stall_grow: int = lag.STALL_GROW_SIZE) -> DualRun:
+             stall_grow: int = lag.STALL_GROW_SIZE, finish: Optional[float] = None) -> DualRun:
     """The window dual (docs/bounded.md): the ascent from ``split`` (default: the own-time
     one), and each time it stops short of ``upper() - target``, the support grown where the
     relaxation is inconsistent (by :data:`.lagrangian.GROW_SIZE` slots per stage, by
@@ -140,8 +140,9 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
     ``split`` is None; ``persp``: the stage searches' perspective oracle (:func:`stage_solver`);
     ``bundle``: the bundle step (:mod:`..cutting_plane`, one model kept across supports; the
     support grows from the best split's minimisers), else Polyak steps (from the last
-    iteration's).  Raises DeadlineReached if the supports' stage values do not fit before
-    the deadline."""
+    iteration's); ``finish``: how long an iteration started before the deadline may run
+    (:func:`.lagrangian.ascend`).  Raises DeadlineReached if the supports' stage values do
+    not fit before the deadline."""
     counter = [0]
     solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
     windows, marginal = _windows(s, support_size, deadline)
@@ -152,9 +153,11 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
     while dual.iterations < max_iterations:
         got = lag.ascend(windows, len(s.full_h), s.const, solver, upper, deadline, target,
                          max_iterations - dual.iterations, on_sets, split=dual.split, progress=progress,
-                         first=first if split is None and not dual.iterations else None, planes=planes)
+                         first=first if split is None and not dual.iterations else None, planes=planes,
+                         finish=finish, last=dual.seconds)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
-                                                                  stalled=got.stalled)
+                                                                  stalled=got.stalled,
+                                                                  seconds=got.seconds or dual.seconds)
         ended = got.stalled and not stall_grow
         if got.sets is None or ended or dual.bound >= upper() - target or passed(deadline):
             break
@@ -216,15 +219,18 @@ def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, o
     def values(items, stages=None):
         # only the branching estimates read these: the node's stage sets lie between its stage
         # searches' base and base + priced slots (reduced problems); a set off them that shares
-        # nearly every slot is estimated from Sigma_h's precision (never a bound)
-        reduced = {} if stages is None else {h: (s.full_h[h] & ~ex & ~pr, pr) for h, (ex, pr) in stages.items()}
+        # nearly every slot is estimated from Sigma_h's precision (never a bound), and the
+        # others are single flips of the node's minimisers (small problems near them)
+        stages = stages or {}
+        reduced = {h: (s.full_h[h] & ~ex & ~pr, pr) for h, (ex, pr, _) in stages.items()}
         inside = [(h, m) for h, m in items if h in reduced and m & reduced[h][0] == reduced[h][0]
                   and not m & ~(reduced[h][0] | reduced[h][1])]
         try:
             s.oracle.ensure(inside, deadline, reduced=reduced)
             rest = [it for it in items if it not in s.oracle.cache]
             est = s.oracle.estimates(rest, deadline)
-            s.oracle.ensure([it for it in rest if it not in est], deadline)
+            s.oracle.ensure([it for it in rest if it not in est], deadline,
+                            near={h: center for h, (_, _, center) in stages.items()})
         except DeadlineReached:
             return None
         return [est[it] if it in est else s.oracle.get(*it) for it in items]

@@ -133,7 +133,8 @@ def greedy(ctx: Context, clock: Clock) -> Floor:
 
 def window_dual(ctx: Context, clock: Clock) -> Floor:
     """The window dual (docs/bounded.md) raises the floor; each iteration's own-time choices
-    are costed as candidates."""
+    are costed as candidates.  An iteration started within its share may run into the dual
+    tree's (the phases' table, docs/bounded.md)."""
     s, progress, floor = ctx.setup, ctx.progress, ctx.state.floor
 
     def offer(sets, best):
@@ -147,7 +148,7 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
                        support_size=st.support_size, max_iterations=st.dual_iterations,
                        stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
                        first=None if relax is None else relax.detail, persp=ctx.stage_persp,
-                       bundle=st.dual_bundle, stall_grow=st.stall_grow)
+                       bundle=st.dual_bundle, stall_grow=st.stall_grow, finish=clock.at(st.dual_tree_share))
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0
