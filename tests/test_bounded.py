@@ -193,6 +193,13 @@ def test_estimates_are_kept_apart_and_asked_again_for_free(rng, monkeypatch):
         return real(data, hs, *a)
 
     monkeypatch.setattr(stage, "_reduced_values", counted)
+    asked, real_cov = [], StageOracle._estimate_covariances
+
+    def covariances(self, part, *a):
+        asked.extend(part)
+        return real_cov(self, part, *a)
+
+    monkeypatch.setattr(StageOracle, "_estimate_covariances", covariances)
     items = []
     for h in range(info.horizon):
         full = (1 << len(info.slots[h + 1])) - 1
@@ -203,7 +210,9 @@ def test_estimates_are_kept_apart_and_asked_again_for_free(rng, monkeypatch):
     assert set(got) == set(first) and runs
     runs.clear()
     assert oracle.estimates(first) == got and not runs          # asked again: no program
+    asked.clear()
     both = oracle.estimates(first + later)
+    assert sorted(asked) == sorted(later)                       # the new sets only, each once
     assert runs and all(both[it] == got[it] for it in first)
     fresh = StageOracle(data, m).estimates(later)
     for it in later:
@@ -216,6 +225,14 @@ def test_estimates_are_kept_apart_and_asked_again_for_free(rng, monkeypatch):
     capped.estimates(later)
     assert 0 < len(capped._estimated) <= 5 and set(capped._estimated) <= set(later)
     assert all(abs(capped._estimated[it] - both[it]) <= 1e-12 * scale for it in capped._estimated)
+    assert len(later) > 6
+    runs.clear()
+    assert capped.estimates(later[-5:]) and not runs                  # the most recent are kept
+    lru = StageOracle(data, m)
+    lru.estimates(later[:5])
+    lru.estimates(later[:1])                                          # a hit: now the most recent
+    lru.estimates(later[5:6])                                         # evicts later[1], not later[0]
+    assert later[0] in lru._estimated and later[1] not in lru._estimated
     oracle.set_program(None)
     assert not oracle._estimated
 

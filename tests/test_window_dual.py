@@ -286,19 +286,23 @@ class _StoppedClock:
         return getattr(time, name)
 
 
-@pytest.mark.parametrize("deadline, finish, last, iterations",
-                         [(5.0, 9.0, 0.0, 3), (5.0, None, 0.0, 2), (4.5, 9.0, 0.0, 2), (5.0, 9.0, 12.0, 0)])
-def test_an_iteration_started_in_time_runs_to_its_finish(deadline, finish, last, iterations, monkeypatch):
+@pytest.mark.parametrize("deadline, finish, last, iterations, end", [
+    (5.0, 9.0, 0.0, 3, 6.0),      # the third runs past the deadline and counts
+    (5.0, None, 0.0, 2, 5.0),     # without finish: the third is cut at its second stage
+    (4.5, 9.0, 0.0, 2, 4.0),      # less than half an iteration left: the third does not start
+    (5.0, 5.5, 0.0, 2, 4.0),      # it would not end by the finish: it does not start
+    (5.0, 4.0, 0.0, 2, 4.0),      # a finish before the deadline counts as the deadline
+    (5.0, 9.0, 12.0, 0, 0.0),     # after a 12 s iteration in an earlier ascent: none starts
+])
+def test_an_iteration_started_in_time_runs_to_its_finish(deadline, finish, last, iterations, end, monkeypatch):
     """An iteration cut by the deadline gives no bound, so its time would be lost: with
     ``finish``, ascend starts an iteration only while the time left before the deadline is
-    at least half the last one's, and lets a started one run until ``finish``.  On a clock
-    that only the stage searches move (1 s a stage, 2 stages, L rising every iteration, a
-    search refusing to start what would end past its deadline): iterations end at 2, 4 and
-    6 s; with the deadline at 5 s and finish at 9 s the third (started at 4 s) runs to 6 s
-    and counts, and no fourth starts (6 + 1 > 5); without finish the third is cut (2
-    iterations); with the deadline at 4.5 s the third does not start (4 + 1 > 4.5), nothing
-    runs past 4 s; after an earlier ascent whose last iteration took 12 s, none starts
-    (0 + 6 > 5).  The result carries the last iteration's seconds (2 s)."""
+    at least half the last one's and the time left before the finish all of it, and lets a
+    started one run until the finish.  On a clock that only the stage searches move (1 s a
+    stage, 2 stages, L rising every iteration, a search refusing to start what would end
+    past its deadline), iterations end at 2, 4 and 6 s; each case says how many count and
+    where the clock stops (the cases' comments).  The result carries the last iteration's
+    seconds (2 s).  (Without the rule the first, third, fourth and sixth cases fail.)"""
     clock = _StoppedClock()
     monkeypatch.setattr(lag, "time", clock)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
@@ -318,13 +322,11 @@ def test_an_iteration_started_in_time_runs_to_its_finish(deadline, finish, last,
     assert r.iterations == iterations, (r, calls)
     assert r.seconds == (2.0 if iterations else last)
     if not iterations:
-        assert r.bound == -math.inf and not calls
+        assert r.bound == -math.inf and not calls and clock.now == end
         return
     assert r.bound == 10.0 + 10.0 * (1 - 0.5 ** iterations)
-    assert clock.now <= (6.0 if iterations == 3 else 5.0)
-    if deadline == 4.5:
-        assert clock.now == 4.0
-    assert all(d == (deadline if finish is None else finish) for _, d in calls)
+    assert clock.now == end, (clock.now, calls)
+    assert all(d == (deadline if finish is None else max(deadline, finish)) for _, d in calls)
 
 
 def _label_phases(monkeypatch):
@@ -546,11 +548,14 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
     real_ensure, real_run, real_reduced_run = Oracle.ensure, Oracle._run, Oracle._reduced_run
     active, centers, one_pass, reduced_vals, oracles, flips_elsewhere = [None], [None], [], {}, [], []
     flip_phases = set()
+    near_items = []
 
     def ensure(self, items, deadline=None, strict=True, reduced=None, near=None):
         if self not in oracles:
             oracles.append(self)
         active[0], centers[0] = reduced, near
+        if near and running[0] == "dual tree":
+            near_items.extend((h, sg, near[h]) for h, sg in items if h in near)
         try:
             return real_ensure(self, items, deadline, strict, reduced, near)
         finally:
@@ -585,7 +590,8 @@ def test_one_stage_searches_take_their_values_from_reduced_problems(monkeypatch)
         assert based and any(reduced_vals[it][2] for it in based), phase        # a record with a base
     assert not [x for x in one_pass if x[2]], [x for x in one_pass if x[2]][:5]
     assert not flips_elsewhere, flips_elsewhere[:5]
-    assert flip_phases == {"greedy", "dual tree"}, flip_phases        # flips of centers: both price them so
+    assert flip_phases == {"greedy", "dual tree"}, flip_phases
+    assert near_items and all(bin(sg ^ c).count("1") == 1 for _, sg, c in near_items), near_items[:5]        # flips of centers: both price them so
     # the values against the one-pass program
     oracle, = oracles
     ref = stage_mod.StageOracle(oracle.data, oracle.m)
@@ -838,11 +844,11 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
     opt = jcco_jax.decomposition_search(p, info=info).best_total
     s = bsetup(p, info)
     real_ascend, real_grow = lag.ascend, lag.grow
-    log = dict(masks=[], starts=[], caps=[], got=[], sizes=[], changed=[], lasts=[])
+    log = dict(masks=[], starts=[], caps=[], got=[], sizes=[], changed=[], lasts=[], finish=[])
 
     def stalled(windows, H, const, solve, upper, deadline, target, max_iterations, *a, **k):
         log["masks"].append([w.support.copy() for w in windows])
-        log["lasts"].append(k["last"])
+        log["lasts"].append(k["last"]), log["finish"].append(k["finish"])
         log["starts"].append(k["split"]), log["caps"].append(max_iterations)
         got = real_ascend(windows, H, const, solve, upper, deadline, target, min(2, max_iterations), *a, **k)
         log["got"].append(got)
@@ -856,7 +862,7 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
 
     monkeypatch.setattr(lag, "ascend", stalled)
     monkeypatch.setattr(lag, "grow", grow)
-    run = bdual.run_dual(s, lambda: opt, None, 0.0, support_size=0, progress=(8, 0.1), stall_grow=1)
+    run = bdual.run_dual(s, lambda: opt, None, 0.0, support_size=0, progress=(8, 0.1), stall_grow=1, finish=1e9)
     got, n = log["got"], len(log["got"])
     assert n >= 3, n
     for a, b in zip(log["masks"], log["masks"][1:]):
@@ -871,7 +877,7 @@ def test_a_stall_grows_the_support_and_the_ascent_resumes(kw, monkeypatch):
     for i in range(n):              # each resumed ascent knows the last iteration's seconds (its start rule)
         assert log["lasts"][i] == carried, (i, log["lasts"])
         carried = got[i].seconds or carried
-    assert carried > 0
+    assert carried > 0 and log["finish"] == [1e9] * n
     want = _enumerated(info, f, const, bdual.split_dict(s.variables, run.dual.split))
     assert abs(run.dual.bound - want) <= 1e-9 * abs(want), (run.dual.bound, want)
     assert run.dual.bound <= opt + 1e-9 * abs(opt)

@@ -319,15 +319,16 @@ def _slowed(history: List[float], progress: Optional[Tuple[int, float]], ub: flo
 def _timed_iteration(windows, lam, H, const, solve: StageSolve, sets, deadline, finish, last: float):
     """One iteration of :func:`ascend`, L at ``lam`` (:func:`dual_value`, warm from the last
     minimisers ``sets``), and its seconds: (None, ``last``) where it is cut or not started.
-    An iteration cut short gives no bound, so its time would be lost: with ``finish`` (at
-    least ``deadline``), it starts only while the time left before ``deadline`` is at least
-    half the last iteration's seconds (``last``, carried across ascents), and once started
-    it may run until ``finish``."""
-    if finish is not None and deadline is not None and time.perf_counter() + 0.5 * last > deadline:
-        return None, last
+    An iteration cut short gives no bound, so its time would be lost: with ``finish`` (a
+    finish before ``deadline`` counts as ``deadline``), it starts only while the time left
+    before ``deadline`` is at least half the last iteration's seconds (``last``, carried
+    across ascents) and the time left before the finish at least the whole of them, and
+    once started it may run until the finish."""
+    hard = deadline if finish is None or deadline is None else max(deadline, finish)
     t0 = time.perf_counter()
-    got = dual_value(windows, lam, H, const, solve, sets,
-                     deadline if finish is None or deadline is None else max(deadline, finish))
+    if finish is not None and deadline is not None and (t0 + 0.5 * last > deadline or t0 + last > hard):
+        return None, last
+    got = dual_value(windows, lam, H, const, solve, sets, hard)
     return got, (last if got is None else time.perf_counter() - t0)
 
 

@@ -135,20 +135,20 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
     """The window dual (docs/bounded.md) raises the floor; each iteration's own-time choices
     are costed as candidates.  An iteration started within its share may run into the dual
     tree's (the phases' table, docs/bounded.md)."""
-    s, progress, floor = ctx.setup, ctx.progress, ctx.state.floor
+    s, progress, floor, st = ctx.setup, ctx.progress, ctx.state.floor, ctx.settings
+    finish = None if clock.limit is None else max(clock.deadline, clock.at(st.dual_tree_share))
 
-    def offer(sets, best):
-        ctx.tree.offer_schedule(own_time_choices(s.variables, sets), clock.deadline)
+    def offer(sets, best):              # an iteration run past the dual's share is costed too
+        ctx.tree.offer_schedule(own_time_choices(s.variables, sets), finish)
         progress.phase("window dual", ctx.upper, max(floor, best))
 
-    st = ctx.settings
     relax = ctx.state.floors.get("relaxation")
     try:
         run = run_dual(s, lambda: ctx.upper, clock.deadline, target(ctx), batch_nodes=ctx.batch_nodes,
                        support_size=st.support_size, max_iterations=st.dual_iterations,
                        stage_nodes=st.dual_stage_nodes, on_sets=offer, progress=st.dual_progress,
                        first=None if relax is None else relax.detail, persp=ctx.stage_persp,
-                       bundle=st.dual_bundle, stall_grow=st.stall_grow, finish=clock.at(st.dual_tree_share))
+                       bundle=st.dual_bundle, stall_grow=st.stall_grow, finish=finish)
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0
