@@ -273,19 +273,6 @@ def test_deadlines_of_the_dual(rng, monkeypatch):
     assert st.dual_iterations > 0 and r.lower_bound >= st.window_bound
 
 
-class _StoppedClock:
-    """A ``time`` whose perf_counter stands still until a test moves it (``now``)."""
-
-    def __init__(self):
-        self.now = 0.0
-
-    def perf_counter(self):
-        return self.now
-
-    def __getattr__(self, name):
-        return getattr(time, name)
-
-
 @pytest.mark.parametrize("deadline, finish, last, iterations, end", [
     (5.0, 9.0, 0.0, 3, 6.0),      # the third runs past the deadline and counts
     (5.0, None, 0.0, 2, 5.0),     # without finish: the third is cut at its second stage
@@ -303,7 +290,8 @@ def test_an_iteration_started_in_time_runs_to_its_finish(deadline, finish, last,
     past its deadline), iterations end at 2, 4 and 6 s; each case says how many count and
     where the clock stops (the cases' comments).  The result carries the last iteration's
     seconds (2 s).  (Without the rule the first, third, fourth and sixth cases fail.)"""
-    clock = _StoppedClock()
+    clock = _Clock()                # it stands still: the stage searches move it
+    clock.now = 0.0
     monkeypatch.setattr(lag, "time", clock)
     windows = [lag.Window(1.0, (0, 1), (0, 0), np.array([True, True])),
                lag.Window(0.5, (1,), (1,), np.array([True]))]

@@ -686,7 +686,7 @@ class StageOracle:
             M[row, : len(U), : len(U)] = J[np.ix_(U, U)]
             where = np.full(J.shape[0] + 1, a, np.int64)          # component -> its place in U (a: none)
             where[U] = np.arange(len(U))
-            Rmap[row] = where[np.minimum(layout.idx, J.shape[0])]
+            Rmap[row] = where[layout.idx]                          # idx pads with n: none
         cov = np.linalg.inv(M)
         covp = np.zeros((size, a + 1, a + 1))
         covp[:, :a, :a] = 0.5 * (cov + np.swapaxes(cov, 1, 2))

@@ -156,8 +156,7 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
                          first=first if split is None and not dual.iterations else None, planes=planes,
                          finish=finish, last=dual.seconds)
         dual = (got if got.bound > dual.bound else dual)._replace(iterations=dual.iterations + got.iterations,
-                                                                  stalled=got.stalled,
-                                                                  seconds=got.seconds or dual.seconds)
+                                                                  stalled=got.stalled, seconds=got.seconds)
         ended = got.stalled and not stall_grow
         if got.sets is None or ended or dual.bound >= upper() - target or passed(deadline):
             break

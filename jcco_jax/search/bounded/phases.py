@@ -136,7 +136,7 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
     are costed as candidates.  An iteration started within its share may run into the dual
     tree's (the phases' table, docs/bounded.md)."""
     s, progress, floor, st = ctx.setup, ctx.progress, ctx.state.floor, ctx.settings
-    finish = None if clock.limit is None else max(clock.deadline, clock.at(st.dual_tree_share))
+    finish = clock.at(max(st.dual_share, st.dual_tree_share))        # None: no limit
 
     def offer(sets, best):              # an iteration run past the dual's share is costed too
         ctx.tree.offer_schedule(own_time_choices(s.variables, sets), finish)
