@@ -23,6 +23,14 @@ import): every program compiled or read from the persistent compilation cache (J
 reports the counts; :func:`set_program_limit` changes the limit (None: never clear);
 :class:`CompileWatch` measures the compilation inside a stretch of work (the time-limited
 solve separates a program's compilation from its run this way).
+
+On the CPU the top-level calls also run one at a time in a process: a call made while
+another thread's runs waits for it (:func:`entry`).  XLA's CPU runtime (jaxlib 0.10.2)
+can hang for good when two threads run at once programs with LAPACK calls (eigh, solve; the
+perspective bound's program is one): a race, not every time (``bench/threads_hang.py``
+counts it), but two threads each running ``bounded_search`` with a 40 s limit on single
+controller n = 60 had not answered after 170 s, every thread waiting, 0 % CPU
+(docs/performance.md, "Several threads").
 """
 
 from __future__ import annotations
@@ -81,6 +89,7 @@ class _State:
         self.limit: Optional[int] = PROGRAM_LIMIT
         self.caches: List[Callable[[], None]] = []
         self.active = 0                  # library calls running, in every thread
+        self.calls = threading.RLock()   # held by the thread whose top-level call runs (CPU)
         self.maps_read_at = -1           # the compile count when the mappings were last read
 
 
@@ -271,22 +280,36 @@ def one_shot_jit(fn, **jit_kwargs):
     return call
 
 
+def _one_at_a_time():
+    """The lock a top-level call holds while it runs: where its programs may run on the CPU
+    (the CPU backend, or a CPU default device set with ``jax.default_device``) the process's
+    one (re-entrant: a call inside a call of the same thread passes), else none."""
+    import contextlib
+    import jax
+    dev = jax.config.jax_default_device
+    cpu = jax.default_backend() == "cpu" or getattr(dev, "platform", dev) == "cpu"
+    return _STATE.calls if cpu else contextlib.nullcontext()
+
+
 def entry(fn):
     """Mark a top-level library call: a call that starts while no other library call runs
     (in any thread) keeps room first (:func:`keep_room`), so a running solve never sees the
-    programs it is using cleared."""
+    programs it is using cleared.  On the CPU a call waits while another thread's call runs
+    (XLA's CPU runtime hangs when two of the library's programs run at once; see the module
+    docstring)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         _listen()
-        with _STATE.lock:
-            if _STATE.active == 0:
-                _keep_room_locked()
-            _STATE.active += 1
-        try:
-            return fn(*args, **kwargs)
-        finally:
+        with _one_at_a_time():
             with _STATE.lock:
-                _STATE.active -= 1
+                if _STATE.active == 0:
+                    _keep_room_locked()
+                _STATE.active += 1
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                with _STATE.lock:
+                    _STATE.active -= 1
 
     return wrapper

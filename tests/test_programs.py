@@ -128,3 +128,77 @@ def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
     f = programs.one_shot_jit(lambda x: 2.0 * x + 1.0)
     np.testing.assert_array_equal(np.asarray(f(np.arange(3.0))), [1.0, 3.0, 5.0])
     np.testing.assert_array_equal(np.asarray(f(np.arange(2.0))), [1.0, 3.0])
+
+
+
+_THREADS_CHILD = """
+import json, sys, threading, time
+import numpy as np
+import jax
+import jcco_jax
+from jcco_jax import programs
+import importlib
+mod = importlib.import_module("jcco_jax.solve")
+real, guard, inside, overlaps = mod._answer, threading.Lock(), [0], [0]
+
+def answer(*a, **k):                     # the body of jcco_jax.solve, inside its entry
+    with guard:
+        inside[0] += 1
+        overlaps[0] += inside[0] > 1
+    try:
+        time.sleep(0.2)                  # room for the other thread to come in, were it let
+        return real(*a, **k)
+    finally:
+        with guard:
+            inside[0] -= 1
+
+mod._answer = answer
+rng = np.random.default_rng(5)
+n, H = 3, 3
+p = jcco_jax.from_matrices(0.8 * np.eye(1), rng.normal(size=(1, n)), rng.normal(size=(n, 1)),
+                           control_dims=[1] * n, obs_dims=[1] * n, W=np.eye(1), V=np.eye(n), Q=np.eye(1),
+                           R=np.eye(n), Sigma_1=np.eye(1), horizon=H, alpha=0.05)
+got, spans = {}, []
+def run(k):
+    t0 = time.perf_counter()
+    got[k] = jcco_jax.solve(p, policy=True).total_cost        # nested entries: the search's, the policy's
+    spans.append((t0, time.perf_counter()))
+threads = [threading.Thread(target=run, args=(k,), daemon=True) for k in range(2)]
+for t in threads:
+    t.start()
+end = time.perf_counter() + 120
+for t in threads:
+    t.join(timeout=max(0.0, end - time.perf_counter()))
+free = programs._STATE.calls.acquire(timeout=5)
+alone = jcco_jax.solve(p, policy=True).total_cost if free else None
+print(json.dumps(dict(cpu=jax.default_backend() == "cpu", alive=sum(t.is_alive() for t in threads),
+                      overlaps=overlaps[0], got=[got.get(0), got.get(1)], alone=alone, free=free)))
+"""
+
+
+def test_top_level_calls_of_two_threads_run_one_at_a_time():
+    """On the CPU a top-level call waits while another thread's runs (XLA's CPU runtime can
+    hang when two threads run the perspective program at once: bench/threads_hang.py): in a
+    child process, two threads each calling ``jcco_jax.solve`` (its body wrapped to count
+    the threads inside it, with a pause that lets the other in were it not held out) never
+    overlap there, their nested entries (the search's, the policy's) pass, both finish, the
+    lock is free after, and both answers equal a third, single-threaded solve."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        out = subprocess.run([sys.executable, "-c", _THREADS_CHILD], capture_output=True, text=True, timeout=400,
+                             env=env)
+    except subprocess.TimeoutExpired:                # a call that never returns (a deadlock)
+        pytest.fail("the two threads' solves did not finish in 400 s")
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    if not res["cpu"]:
+        pytest.skip("the calls are serialised on the CPU only")
+    assert res["alive"] == 0 and res["free"], res
+    assert res["overlaps"] == 0, res
+    assert res["got"][0] == res["got"][1] == res["alone"], res

@@ -143,7 +143,7 @@ def bounded_search(problem: Problem, *, time_limit: Optional[float] = DEFAULT_TI
     Args:
         problem: a validated problem, or one :func:`~jcco_jax.prepared.prepare` d (any size:
             stage costs are computed a batch at a time).
-        time_limit: seconds (compilation included), or None.
+        time_limit: seconds (compilation included, not a wait for another thread's call), or None.
         gap: stop once the certified relative gap is at most this.
         info: the compiled structure, if the caller has it.
         check: check the paper's conditions first.
