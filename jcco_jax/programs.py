@@ -35,6 +35,7 @@ controller n = 60 had not answered after 170 s, every thread waiting, 0 % CPU
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import gc
 import threading
@@ -284,7 +285,6 @@ def _one_at_a_time():
     """The lock a top-level call holds while it runs: where its programs may run on the CPU
     (the CPU backend, or a CPU default device set with ``jax.default_device``) the process's
     one (re-entrant: a call inside a call of the same thread passes), else none."""
-    import contextlib
     import jax
     dev = jax.config.jax_default_device
     cpu = jax.default_backend() == "cpu" or getattr(dev, "platform", dev) == "cpu"

@@ -130,14 +130,13 @@ def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
     np.testing.assert_array_equal(np.asarray(f(np.arange(2.0))), [1.0, 3.0])
 
 
-
 _THREADS_CHILD = """
-import json, sys, threading, time
-import numpy as np
+import importlib, json, sys, threading, time
 import jax
 import jcco_jax
 from jcco_jax import programs
-import importlib
+sys.path.insert(0, {tests!r})
+from test_programs import _problem
 mod = importlib.import_module("jcco_jax.solve")
 real, guard, inside, overlaps = mod._answer, threading.Lock(), [0], [0]
 
@@ -153,23 +152,17 @@ def answer(*a, **k):                     # the body of jcco_jax.solve, inside it
             inside[0] -= 1
 
 mod._answer = answer
-rng = np.random.default_rng(5)
-n, H = 3, 3
-p = jcco_jax.from_matrices(0.8 * np.eye(1), rng.normal(size=(1, n)), rng.normal(size=(n, 1)),
-                           control_dims=[1] * n, obs_dims=[1] * n, W=np.eye(1), V=np.eye(n), Q=np.eye(1),
-                           R=np.eye(n), Sigma_1=np.eye(1), horizon=H, alpha=0.05)
-got, spans = {}, []
+p = _problem(3, 3, 5)
+got = {{}}
 def run(k):
-    t0 = time.perf_counter()
     got[k] = jcco_jax.solve(p, policy=True).total_cost        # nested entries: the search's, the policy's
-    spans.append((t0, time.perf_counter()))
 threads = [threading.Thread(target=run, args=(k,), daemon=True) for k in range(2)]
 for t in threads:
     t.start()
 end = time.perf_counter() + 120
 for t in threads:
     t.join(timeout=max(0.0, end - time.perf_counter()))
-free = programs._STATE.calls.acquire(timeout=5)
+free = programs._STATE.calls.acquire(timeout=5)         # no thread still holds it
 alone = jcco_jax.solve(p, policy=True).total_cost if free else None
 print(json.dumps(dict(cpu=jax.default_backend() == "cpu", alive=sum(t.is_alive() for t in threads),
                       overlaps=overlaps[0], got=[got.get(0), got.get(1)], alone=alone, free=free)))
@@ -188,11 +181,11 @@ def test_top_level_calls_of_two_threads_run_one_at_a_time():
     import subprocess
     import sys
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    tests = os.path.dirname(os.path.abspath(__file__))
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(tests) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    child = _THREADS_CHILD.format(tests=tests)
     try:
-        out = subprocess.run([sys.executable, "-c", _THREADS_CHILD], capture_output=True, text=True, timeout=400,
-                             env=env)
+        out = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=400, env=env)
     except subprocess.TimeoutExpired:                # a call that never returns (a deadlock)
         pytest.fail("the two threads' solves did not finish in 400 s")
     assert out.returncode == 0, out.stderr[-3000:]
