@@ -70,7 +70,14 @@ SCALE_FAMILIES = {
     "tb-n16-H48": dict(structure="turn_based", n=16, H=48),
     "tb-n12-H36-dx2": dict(structure="turn_based", n=12, H=36, dx=2),
 }
-FAMILY_SETS = {"random": RANDOM_FAMILIES, "scale": SCALE_FAMILIES}
+#: agents with state of their own (d_x above the agents' count): where the state adds to the
+#: perspective bound's separable part (docs/bounded.md, "The state's part")
+LOCAL_FAMILIES = {
+    "osd-n20-H10-dx24": dict(structure="one_step_delay", n=20, H=10, dx=24),
+    "osd-n30-H8-dx40": dict(structure="one_step_delay", n=30, H=8, dx=40),
+    "osd-n40-H6-dx48": dict(structure="one_step_delay", n=40, H=6, dx=48),
+}
+FAMILY_SETS = {"random": RANDOM_FAMILIES, "scale": SCALE_FAMILIES, "local": LOCAL_FAMILIES}
 
 
 def random_family_instance(seed: int, structure: str, n: int, H: int, delay: int = 2, dx=None, price=None):
@@ -117,7 +124,7 @@ def random_family(name: str, count: int, seed: int, time_limit: float, price=Non
     """One family's instances (in this process) and its summary line; the time is the
     call's wall time (preparation and compilation included), the limit's measure."""
     gaps, times, proven = [], [], 0
-    families = {**RANDOM_FAMILIES, **SCALE_FAMILIES}
+    families = {**RANDOM_FAMILIES, **SCALE_FAMILIES, **LOCAL_FAMILIES}
     for k in range(count):
         kw = dict(families[name], price=price)
         if dx is not None:

@@ -6,6 +6,7 @@ NumPy Ho-Chu reference (tests/reference.py, no library code) for the reported sc
 cost, and a NumPy centralized Kalman filter + LQR for the full-sharing cost.
 """
 
+import itertools
 import time
 
 import chex
@@ -515,6 +516,109 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
     diag = np.asarray(pd.n0_diag)[hs] > 0
     np.testing.assert_allclose(got["converged", False][diag], got["converged", True][diag], rtol=1e-6)
     return diag
+
+
+def _kernel_at(pd, rows, m, per_node=False):
+    """Converged perspective bounds (batches of 4; nu the stage's, or per node) at ``rows`` of
+    (stage, labels: 0 free, 1 shared, 2 not shared, prices)."""
+    from jcco_jax.search.perspective import _bounds_jit
+    rows = rows + rows[: (-len(rows)) % 4]
+    B = len(rows)
+    hs = np.array([r[0] for r in rows])
+    sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
+    for k, (h, lab, lam) in enumerate(rows):
+        sh[k, :len(lab)], fr[k, :len(lab)], pr[k, :len(lab)] = lab == 1, lab == 0, lam
+    extra = (np.full(B, np.inf), np.full(B, -np.inf), np.zeros((B,) + pd.own.shape[1:]), np.zeros(B))
+    return np.concatenate([np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra),
+                                                  400, per_node_nu=per_node)[0]) for i in range(0, B, 4)])
+
+
+def _separable_part_holds(pd, rows, per_node):
+    """At every node of ``rows``: the nu the kernel takes (:func:`perspective._separable_nu`)
+    satisfies Sigma_zz >= diag(nu) there, Sigma_zz conditioned on the shared slots'
+    components by a NumPy Schur complement (least eigenvalue at unit diagonal >= -1e-12);
+    per node, nu is whichever of t diag(N) and the stage's clipped nu0 sums larger.  Returns
+    the nodes where the two candidates differ."""
+    from jcco_jax._numerics import RTOL
+    from jcco_jax.search.perspective import _separable_nu
+    from jcco_jax.search.stage import condition
+    dx, differ = pd.K.shape[-1], 0
+    for h, lab, _ in rows:
+        S0 = np.asarray(pd.Sigma[h])
+        comp, on = np.asarray(pd.comp[h]), np.asarray(pd.comp_on[h])
+        m = comp.shape[0]
+        shared = np.zeros(m)
+        shared[:len(lab)] = lab == 1
+        slot = np.full(S0.shape[0], -1)
+        for b in range(len(lab)):
+            slot[comp[b][on[b] > 0]] = b
+        I = [c for c in range(dx, S0.shape[0]) if slot[c] >= 0 and shared[slot[c]]]
+        P = [c for c in range(dx, S0.shape[0]) if c not in I]
+        Szz = S0[np.ix_(P, P)] - S0[np.ix_(P, I)] @ np.linalg.pinv(S0[np.ix_(I, I)]) @ S0[np.ix_(I, P)] if I \
+            else S0[np.ix_(P, P)]
+        Sig = condition(jnp.asarray(S0), jnp.asarray(comp.reshape(-1)),
+                        jnp.asarray((shared[:, None] * on).reshape(-1)), RTOL)
+        slot_free = jnp.asarray([slot[c] >= 0 and lab[slot[c]] == 0 for c in range(S0.shape[0])])
+        d0 = jnp.diagonal(jnp.asarray(S0))
+        nu = np.asarray(_separable_nu(pd, h, d0, Sig, slot_free, RTOL, per_node)[0])
+        if per_node:
+            stage = np.asarray(_separable_nu(pd, h, d0, Sig, slot_free, RTOL, False)[0])
+            if not np.allclose(nu, stage):        # the per-node t diag(N) taken: it sums larger
+                differ += 1
+                assert nu.sum() >= stage.sum(), (h, lab)
+        sd = np.sqrt(np.maximum(np.diagonal(Szz), 1e-300))
+        w = np.linalg.eigvalsh((Szz - np.diag(nu[P])) / sd[:, None] / sd[None, :])
+        assert w[0] >= -1e-12, (h, lab, per_node, w[0])
+    return differ
+
+
+@pytest.mark.parametrize("seed,dys", [(0, None), (1, None), (2, [2, 1, 1])], ids=["s0", "s1", "correlated"])
+def test_the_states_separable_part_is_valid_and_raises_the_bound(seed, dys):
+    """With more state dimensions than observations (one-step delay, n = 3, d_x = 6; one
+    case with a two-component observation whose noise is correlated, so N = Cov(Z | X) is
+    not diagonal), Sigma_zz = C P C' + R holds a separable part beyond the noise's
+    (docs/bounded.md, "The state's part"): the stage's nu0 with it exceeds t diag(N) at some
+    stage; at every node of every stage (each slot shared, free or not shared, random prices)
+    the nu the kernel takes, by either rule, keeps Sigma_zz - diag(nu) PSD there (a NumPy
+    Schur complement, 1e-12; :func:`_separable_part_holds`); the converged kernel's bound
+    with it is at most the node's minimum enumerated from the decomposition's tables (1e-9
+    relative), at least the bound without it (1e-8), and above it by 0.1 % of the minimum at
+    some node; nu0 doubled (not a separable part of Sigma_zz) exceeds the minimum at some
+    node, so the enumeration can fail; the search with the bound at every node (an
+    end-to-end check: it expands few nodes) proves the decomposition's optimum."""
+    from jcco_jax.search.perspective import _dense_stage_parts, perspective_data
+    rng = np.random.default_rng(100 + seed)
+    p = random_problem(rng, "one_step_delay", n=3, H=3, dx=6, dys=dys, alpha=0.05)
+    info = jcco_jax.compile_structure(p)
+    pd = perspective_data(stage_data(p, info)[1])
+    assert (np.asarray(pd.n0_diag) > 0).all() == (dys is None)
+    nuN = _dense_stage_parts(np.asarray(pd.Sigma), np.asarray(pd.Lam), pd.K.shape[-1], state_part=False)[2]
+    assert np.max(np.asarray(pd.nu0) - nuN) > 1e-3 * np.max(nuN)
+    f = _exact_tables(p, info)
+    rows = [(h, np.array(lab), rng.uniform(0.0, 0.3, size=len(lab))) for h in range(info.horizon)
+            for lab in itertools.product(range(3), repeat=len(info.slots[h + 1])) if 0 in lab]
+    exact = np.array([min(f[h, sum(1 << b for b in range(len(lab)) if lab[b] == 1 or (lab[b] == 0 and t >> b & 1))]
+                          + sum(lam[b] for b in range(len(lab)) if lab[b] == 0 and t >> b & 1)
+                          for t in range(1 << len(lab))) for h, lab, lam in rows])
+    scale, m = np.abs(exact), max_slots(info)
+    got = _kernel_at(pd, rows, m)[: len(rows)]
+    without = _kernel_at(pd._replace(nu0=jnp.asarray(nuN)), rows, m)[: len(rows)]
+    doubled = _kernel_at(pd._replace(nu0=2 * pd.nu0), rows, m)[: len(rows)]
+    assert np.all(np.isfinite(got)) and np.all(got <= exact + 1e-9 * scale), np.max((got - exact) / scale)
+    assert np.all(got >= without - 1e-8 * scale), np.min((got - without) / scale)
+    assert np.max((got - without) / scale) > 1e-3
+    assert np.max((doubled - exact) / scale) > 1e-3
+    _separable_part_holds(pd, rows, False)
+    if dys is not None:                  # N not diagonal: the search takes nu per node
+        node = _kernel_at(pd, rows, m, per_node=True)[: len(rows)]
+        assert np.all(node <= exact + 1e-9 * scale), np.max((node - exact) / scale)
+        assert _separable_part_holds(pd, rows, True) > 0
+    for alpha in (0.01, 0.05):
+        q = p._replace(alpha=tuple(alpha for _ in p.alpha))
+        qi = jcco_jax.compile_structure(q)
+        opt = jcco_jax.decomposition_search(q, info=qi).best_total
+        r, _ = bounded_search(q, info=qi, time_limit=None, progress=False, perspective=True, batch_nodes=2)
+        assert r.proven_optimal and abs(r.best_total - opt) <= 1e-9 * abs(opt), alpha
 
 
 @pytest.mark.parametrize("kw", NODE_CASES, ids=NODE_IDS)

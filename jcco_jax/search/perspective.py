@@ -67,11 +67,12 @@ class PerspectiveData(NamedTuple):
     col_slot:(H, n) int slot of each Z component (m for the state's and padding).
     fr, fc, fon: (H, n_q) the own entries as lists (for the exact own-entry solve).
     comp, comp_on: (H, m, d) the slots' components (for conditioning on I).
-    nu0:     (H, n) t_h diag(N_h), N_h = Cov(Z_h | X_h) with no slot shared and t_h the least
-             eigenvalue of N_h scaled to unit diagonal (0 on the state's and noise-free
-             components): N_h >= diag(nu0_h), and so is N_h conditioned on any shared slots.
-    n0_diag: (H,) 1 where N_h is diagonal within 1e-9 (scaled; there t_h ~ 1 and nu0 is as
-             strong as the per-node eigenvalue, see :func:`perspective_bounds`).
+    nu0:     (H, n) t_h diag(N_h) + nu2_h, N_h = Cov(Z_h | X_h) with no slot shared, t_h the
+             least eigenvalue of N_h scaled to unit diagonal (0 on the state's and noise-free
+             components) and nu2_h the part the state adds (:func:`_state_part`):
+             Sigma_zz,h >= diag(nu0_h), and so is Sigma_zz,h conditioned on any shared slots.
+    n0_diag: (H,) 1 where N_h is diagonal within 1e-9 (scaled; there t_h ~ 1 and nu0 is at
+             least as strong as the per-node eigenvalue, see :func:`perspective_bounds`).
     lowrank: the stages' structured form (:mod:`.lowrank`), or None: the dense oracle.
              With it, Lam_inv is not formed (zeros) and nu0 is D~.
     var0:    (H, n) the variances the known-component rule is relative to, or None: Sigma's
@@ -113,9 +114,10 @@ def _given_state(Sigma: Float[Arr, "H n n"], dx: int) -> Float[Arr, "H n n"]:
     return jax.vmap(lambda S: condition(S, jnp.arange(dx), jnp.ones(dx), RTOL))(Sigma)
 
 
-def _dense_stage_parts(Sigma, Lam, dx: int, var0=None):
+def _dense_stage_parts(Sigma, Lam, dx: int, var0=None, state_part: bool = True):
     """(Lam_inv, lam_ok, nu0, n0_diag) of the dense oracle: Lambda_h's inverse where it is
-    PD, and the separable part's variances t_h diag(N_h), every stage's N_h in one vmapped
+    PD, and the separable part's variances t_h diag(N_h) plus the part the state adds
+    (:func:`_state_part`; ``state_part=False``: without it), every stage's N_h in one vmapped
     call (one compilation whatever H; an eigenvalue per bound cost as much as the rest of a
     warm-started bound's setup).  ``var0`` (H, n): the variances the known-component rule is
     relative to (default: Sigma's diagonal)."""
@@ -135,11 +137,35 @@ def _dense_stage_parts(Sigma, Lam, dx: int, var0=None):
             t = _least_eigenvalue_below(np.linalg.eigvalsh(0.5 * (Nn + Nn.T)), xp=np)
             nu0[h, real] = t * dN[real]
             n0_diag[h] = float(np.max(np.abs(Nn - np.diag(np.diagonal(Nn))), initial=0.0) <= 1e-9)
+        S = np.asarray(Sigma[h])
+        zs = np.diagonal(S) > RTOL * np.maximum(var0[h], _TINY) + _TINY      # the Z components with variance
+        zs[:dx] = False
+        if real.any() and state_part:
+            nu0[h, zs] += _state_part(S[np.ix_(zs, zs)], nu0[h, zs]) * real[zs]
         w, V = np.linalg.eigh(0.5 * (Lam[h] + Lam[h].T))
         if w.size and w[0] > 1e-10 * max(w[-1], _TINY):
             Lam_inv[h] = (V / w) @ V.T
             lam_ok[h] = 1.0
     return Lam_inv, lam_ok, nu0, n0_diag
+
+
+def _state_part(Szz, nu):
+    """The separable part the state adds: nu2 (k,) >= 0 with Szz >= diag(nu + nu2), given
+    Szz (k, k) the covariance of the Z components with variance (the state *not* conditioned
+    on: the Hessian of q is Sigma_zz x Lambda) and nu (k,) with N >= diag(nu), N = Szz given
+    the state, so that M = Szz - diag(nu) >= Szz - N >= 0: nu2 = t2 diag(M), t2 the least
+    eigenvalue of M scaled to unit diagonal (0 where the state's part of Szz is singular on
+    these components, e.g. where they outnumber the state's dimensions, or observations sum
+    to a function of the noise alone).  The scaling's diagonal is raised by 1e-12 of Szz's
+    (M >= t2 (diag M + that) >= t2 diag M) and t2 lowered by the rounding of M's diagonal
+    in those units."""
+    M = 0.5 * (Szz + Szz.T) - np.diag(nu)
+    dS = np.maximum(np.diagonal(Szz), _TINY)
+    dM = np.maximum(np.diagonal(M), 0.0) + 1e-12 * dS
+    sd = np.sqrt(dM)
+    t2 = _least_eigenvalue_below(np.linalg.eigvalsh(M / sd[:, None] / sd[None, :]), xp=np)
+    t2 = max(0.0, t2 - 8.0 * float(np.finfo(np.float64).eps) * float(np.max(dS / dM)))
+    return t2 * np.maximum(np.diagonal(M), 0.0)
 
 
 def _acting_controls(Lam, K, fr, fon):
@@ -309,26 +335,29 @@ class _Blocks(NamedTuple):
 
 
 def _separable_nu(data: PerspectiveData, h, d0, Sig, slot_free, rtol: float, per_node_nu: bool):
-    """nu (n,): a part of each free component's variance the state does not explain, with
-    N >= diag(nu) (N the covariance of Z given the state and I, from Sig (n, n)); also
-    N's diagonal dN (n,) and real (n,), where it is above rounding of the starting
-    variances d0 (n,)."""
+    """nu (n,) on the free components, with Sigma_zz >= diag(nu) at the node (Sig (n, n),
+    Sigma conditioned on I): the stage's nu0 (per_stage), or t diag(N), N the covariance of
+    Z given the state and I and t its least eigenvalue at unit diagonal, where that is the
+    larger in all (per_node); also N's diagonal dN (n,) and real (n,), where it is above
+    rounding of the starting variances d0 (n,)."""
     n, dx = Sig.shape[0], data.K.shape[-1]
     N = condition(Sig, jnp.arange(dx), jnp.ones(dx), rtol)
     dN = jnp.diagonal(N)
     real = dN > rtol * jnp.maximum(d0, _TINY) + _TINY
+
+    def per_stage(_):
+        # the stage's nu0: Sigma_zz,0 >= diag(nu0) gives v' Sigma_zz v = min_w [v; w]'
+        # Sigma_zz,0 [v; w] >= v' diag(nu0) v (w on I's components), no eigenvalue per node
+        return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], jnp.diagonal(Sig)), 0.0)
 
     def per_node(_):
         # t diag(N), t the least eigenvalue of N scaled to unit diagonal
         sd = jnp.where(real, jnp.sqrt(jnp.where(real, dN, 1.0)), 1.0)
         Nn = jnp.where(real[:, None] & real[None, :], N / sd[:, None] / sd[None, :], jnp.eye(n))
         t = _least_eigenvalue_below(jnp.linalg.eigvalsh(sym(Nn)), xp=jnp)
-        return jnp.where(slot_free & real, t * dN, 0.0)
-
-    def per_stage(_):
-        # the stage's nu0: N_0 >= diag(nu0) gives v' N v = min_w [v; w]' N_0 [v; w] >=
-        # v' diag(nu0) v (w on I's components), no eigenvalue per node
-        return jnp.where(slot_free & real, jnp.minimum(data.nu0[h], dN), 0.0)
+        node = jnp.where(slot_free & real, t * dN, 0.0)
+        stage = per_stage(None)                   # either is valid: the larger in all
+        return jnp.where(jnp.sum(stage) > jnp.sum(node), stage, node)
 
     if isinstance(per_node_nu, bool):             # static: one branch compiled
         return (per_node if per_node_nu else per_stage)(None), dN, real
@@ -568,9 +597,9 @@ def perspective_bounds(data: PerspectiveData, h: Int[Arr, "B"], shared: Float[Ar
     ``target`` (B,), its relaxed objective falls below ``floor`` (B,), or the two meet
     (pass +inf and -inf to run to convergence); Sy_start (B, du, n) and L_start (B,) warm
     starts (zeros: none; any values give valid bounds).  ``per_node_nu``: the
-    separable part's nu from the least eigenvalue of each node's N (True), or the stage's
-    ``nu0`` (False: no eigenvalue per node; as strong where N is diagonal, weaker where it
-    is not; both valid); a Python bool compiles that branch alone, a traced bool (one for
+    separable part's nu from the least eigenvalue of each node's N or the stage's ``nu0``,
+    whichever is the larger in all (True), or the stage's ``nu0`` (False: no eigenvalue per
+    node; at least as strong where N is diagonal; both valid); a Python bool compiles that branch alone, a traced bool (one for
     the batch) both, one of which runs.  Pure and jittable (vmapped).
     Returns (bounds (B,), -inf where the relaxation does not apply; S_c y_c of the last
     iterates (B, du, n); curvatures (B,), these two to warm-start children; inb (B, m), per
