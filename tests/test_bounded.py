@@ -6,6 +6,7 @@ NumPy Ho-Chu reference (tests/reference.py, no library code) for the reported sc
 cost, and a NumPy centralized Kalman filter + LQR for the full-sharing cost.
 """
 
+import functools
 import itertools
 import time
 
@@ -542,6 +543,13 @@ def _separable_part_holds(pd, rows, per_node):
     from jcco_jax._numerics import RTOL
     from jcco_jax.search.perspective import _separable_nu
     from jcco_jax.search.stage import condition
+
+    @functools.partial(jax.jit, static_argnums=5)          # one program a rule, not eager ops per node
+    def nu_at(pd, h, comps, on, slot_free, per_node):
+        S0 = pd.Sigma[h]
+        Sig = condition(S0, comps, on, RTOL)
+        return _separable_nu(pd, h, jnp.diagonal(S0), Sig, slot_free, RTOL, per_node)[0]
+
     dx, differ = pd.K.shape[-1], 0
     for h, lab, _ in rows:
         S0 = np.asarray(pd.Sigma[h])
@@ -556,13 +564,11 @@ def _separable_part_holds(pd, rows, per_node):
         P = [c for c in range(dx, S0.shape[0]) if c not in I]
         Szz = S0[np.ix_(P, P)] - S0[np.ix_(P, I)] @ np.linalg.pinv(S0[np.ix_(I, I)]) @ S0[np.ix_(I, P)] if I \
             else S0[np.ix_(P, P)]
-        Sig = condition(jnp.asarray(S0), jnp.asarray(comp.reshape(-1)),
-                        jnp.asarray((shared[:, None] * on).reshape(-1)), RTOL)
-        slot_free = jnp.asarray([slot[c] >= 0 and lab[slot[c]] == 0 for c in range(S0.shape[0])])
-        d0 = jnp.diagonal(jnp.asarray(S0))
-        nu = np.asarray(_separable_nu(pd, h, d0, Sig, slot_free, RTOL, per_node)[0])
+        args = (pd, h, jnp.asarray(comp.reshape(-1)), jnp.asarray((shared[:, None] * on).reshape(-1)),
+                jnp.asarray([slot[c] >= 0 and lab[slot[c]] == 0 for c in range(S0.shape[0])]))
+        nu = np.asarray(nu_at(*args, per_node))
         if per_node:
-            stage = np.asarray(_separable_nu(pd, h, d0, Sig, slot_free, RTOL, False)[0])
+            stage = np.asarray(nu_at(*args, False))
             if not np.allclose(nu, stage):        # the per-node t diag(N) taken: it sums larger
                 differ += 1
                 assert nu.sum() >= stage.sum(), (h, lab)
