@@ -1041,6 +1041,47 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
     assert np.max(np.abs(outs[True][0] - outs[False][0])) > 1e-3 * scale   # the rules differ here
 
 
+def test_perspective_batches_time_the_run_not_the_first_compilation(rng, monkeypatch):
+    """A first batch's compilation is paid once: the oracle keeps its run time less the
+    compilation (JAX's compile spans, :class:`~jcco_jax.programs.CompileWatch`) as the next
+    batch's estimate, so a deadline after the compile but before another compilation's time
+    still runs a batch (before, the first batch's 4.6-5.2 s was taken as every batch's, and
+    the 20-car platoon's search stopped 3.5-4.5 s before its limit with no node expanded);
+    a size not yet compiled is still estimated by the first runs seen (no compilation is
+    started that they say would end past the deadline).  The run is faked: it sleeps and
+    records a compile span of 0.4 s (no wall-clock assertion: the deadlines are 20 times
+    the fake run's other work)."""
+    import jax.monitoring
+    from jcco_jax.search import perspective as persp_mod
+    from jcco_jax.search.stage import DeadlineReached
+    p = _case(rng, dict(structure="one_step_delay", n=3, H=2), 0.1)
+    info = jcco_jax.compile_structure(p)
+    oracle = persp_mod.PerspectiveOracle(persp_mod.perspective_data(stage_data(p, info)[1]), max_slots(info))
+    runs = []
+
+    def fake_run(batch):
+        t0 = time.perf_counter()
+        if not runs:                                   # the first: a compilation of 0.4 s
+            time.sleep(0.4)
+            jax.monitoring.record_event_time_span("/jax/core/compile/backend_compile_duration", t0,
+                                                  time.perf_counter())
+        runs.append(len(batch.h))
+        B = len(batch.h)
+        return np.zeros(B), np.zeros((B,) + oracle._shape), np.zeros(B), np.zeros((B, oracle.m))
+
+    monkeypatch.setattr(oracle, "_run", fake_run)
+    keys = [(0, 0, 1 << b, ((b, 0.1),)) for b in range(3)] + [(1, 0, 1 << b, ((b, 0.2),)) for b in range(3)]
+    oracle.ensure(keys[:1])
+    size = oracle.sizes[0]
+    assert oracle.first_seconds[size] >= 0.4 > 0.02 > oracle.seconds[size]
+    oracle.ensure(keys[1:2], deadline=time.perf_counter() + 0.2)     # after the compile: it runs
+    assert len(runs) == 2 and keys[1] in oracle.cache
+    oracle.seconds.clear()                                           # as if no size were compiled
+    with pytest.raises(DeadlineReached):
+        oracle.ensure(keys[2:3], deadline=time.perf_counter() + 0.2)
+    assert len(runs) == 2
+
+
 def test_perspective_eigenvalue_floor_is_below_the_true_one():
     """The separable part of the perspective bound scales N's diagonal by a number at most
     N's least eigenvalue (unit diagonal).  Where that eigenvalue is near rounding, a relative

@@ -41,6 +41,7 @@ from .._numerics import RTOL, as_jax, on_cpu, psd_solve, sym, x64
 from .latent import latent_bounds_jit
 from .lowrank import LowRankData, LowRankOps, lowrank_ops, shared_components
 from .stage import DeadlineReached, condition, mask_bits
+from ..programs import CompileWatch
 from ..types import Arr, Float, Int
 
 __all__ = ["restricted_data", "PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS",
@@ -674,7 +675,8 @@ class PerspectiveOracle:
     relaxation, du r variables, O(n) an evaluation), else from the accelerated proximal
     gradient.  With a deadline, :meth:`ensure` starts no
     batch (and no compilation) that its measured times say would end past it, and raises
-    :class:`.stage.DeadlineReached` instead."""
+    :class:`.stage.DeadlineReached` instead: a compiled size's runs (less any compilation
+    inside them), else the first runs seen, compilation included."""
 
     def __init__(self, data: PerspectiveData, m: int, iterations: int = ITERATIONS, warm_bytes: float = 256e6,
                  latent: Optional[bool] = None):
@@ -682,7 +684,8 @@ class PerspectiveOracle:
         self.data, self.m, self.iterations = data, max(1, m), iterations
         self.cache = {}
         self.evaluations = 0
-        self.seconds = {}              # size -> last run time (the first includes compilation)
+        self.seconds = {}              # size -> last run time (a first run's less its compilation)
+        self.first_seconds = {}        # size -> its first run, compilation included
         self.latent = data.lowrank is not None and latent is not False     # None: wherever it applies
         du = data.own.shape[1]
         self._shape = (du, data.lowrank.F.shape[-1]) if self.latent else tuple(data.own.shape[1:])
@@ -716,7 +719,8 @@ class PerspectiveOracle:
                                  latent=False)
         view.cache, view._inb, view._root = self.cache, self._inb, self
         view._span = (h, int(rec.base), int(rec.var))
-        view.seconds = self._view_seconds.setdefault(view.data.Sigma.shape, {})     # one program per shape
+        # one program per shape: its times shared by the views of that shape
+        view.seconds, view.first_seconds = self._view_seconds.setdefault(view.data.Sigma.shape, ({}, {}))
         return view
 
     def _holds(self, key) -> bool:
@@ -768,16 +772,20 @@ class PerspectiveOracle:
             left = len(todo) - lo
             size = max([s for s in self.sizes if s <= left] or [self.sizes[0]])
             est = self.seconds.get(size)
-            if est is None and self.seconds:                   # not compiled: the worst time seen
-                est = max(self.seconds.values())
+            if est is None and self.first_seconds:             # not compiled: the worst first run seen
+                est = max(self.first_seconds.values())
             if deadline is not None and time.perf_counter() + (est or 0.0) > deadline:
                 raise DeadlineReached()
             part = todo[lo: lo + size]
             lo += len(part)
             batch = self._batch(part, size, goals, parents)
             t0 = time.perf_counter()
-            vals, Sys, Ls, inb = self._run(batch)
-            self.seconds[size] = time.perf_counter() - t0
+            with CompileWatch() as watch:
+                vals, Sys, Ls, inb = self._run(batch)
+            dt = time.perf_counter() - t0
+            self.first_seconds.setdefault(size, dt)
+            # a compilation is paid once: the next batch of this size costs the run
+            self.seconds[size] = max(dt - watch.seconds, 0.0)
             self._root.evaluations += len(part)
             for r, k in enumerate(part):
                 self.cache[k] = float(vals[r])
