@@ -116,9 +116,11 @@ def _on_count(name: str, **_kw) -> None:
 
 def _on_span(name: str, start: float, end: float, **_kw) -> None:
     if _STATE.watches and name in COMPILE_EVENTS:
+        me = threading.get_ident()          # JAX records a span in the thread that made the program
         with _STATE.lock:
             for w in _STATE.watches:
-                w.spans.append((start, end))
+                if w.thread == me:
+                    w.spans.append((start, end))
 
 
 def _listen() -> None:
@@ -138,11 +140,14 @@ class CompileWatch:
     making programs (tracing, lowering, compiling or reading the persistent cache: the union
     of their time spans, so a program traced inside another counts once); ``w.saved`` the
     compilation seconds the persistent cache saved it (what JAX recorded when it compiled
-    the programs it read: what compiling them here would have cost)."""
+    the programs it read: what compiling them here would have cost).  Only the programs
+    made by the thread that opened it count (another thread's compilation is not this
+    work's)."""
 
     def __init__(self):
         self.spans: List[tuple] = []
         self.saved = 0.0
+        self.thread = threading.get_ident()
 
     def __enter__(self) -> "CompileWatch":
         _listen()

@@ -1042,18 +1042,21 @@ def test_one_perspective_program_serves_both_nu_rules(rng):
 
 
 def test_perspective_batches_time_the_run_not_the_first_compilation(rng, monkeypatch):
-    """A first batch's compilation is paid once: the oracle keeps its run time less the
-    compilation (JAX's compile spans, :class:`~jcco_jax.programs.CompileWatch`) as the next
-    batch's estimate, so a deadline after the compile but before another compilation's time
-    still runs a batch (before, the first batch's 4.6-5.2 s was taken as every batch's, and
-    the 20-car platoon's search stopped 3.5-4.5 s before its limit with no node expanded);
-    a size not yet compiled is still estimated by the first runs seen (no compilation is
-    started that they say would end past the deadline).  The run is faked: it sleeps and
-    records a compile span of 0.4 s (no wall-clock assertion: the deadlines are 20 times
-    the fake run's other work)."""
+    """A first batch's compilation is paid once: the oracle keeps its run less the
+    compilation (JAX's compile spans of its own thread, :class:`~jcco_jax.programs.
+    CompileWatch`) as the next batch's estimate, so a deadline past the run but before the
+    compile's time still runs a batch, and one before the run is refused (before, the first
+    batch's 4.6-5.2 s was taken as every batch's, and the 20-car platoon's search stopped
+    3.5-4.5 s before its limit with no node expanded); a span that began before the run,
+    or another thread's, does not drive the estimate below half the last; a size not yet
+    compiled is estimated by the first run whole (no compilation is started that it says
+    would end past the deadline).  The run is faked: 0.05 s of work and, the first time, a
+    recorded compile span of 0.4 s; the deadlines are 0.01, 0.25 and 0.3 s away."""
+    import threading
     import jax.monitoring
     from jcco_jax.search import perspective as persp_mod
     from jcco_jax.search.stage import DeadlineReached
+    span = "/jax/core/compile/backend_compile_duration"
     p = _case(rng, dict(structure="one_step_delay", n=3, H=2), 0.1)
     info = jcco_jax.compile_structure(p)
     oracle = persp_mod.PerspectiveOracle(persp_mod.perspective_data(stage_data(p, info)[1]), max_slots(info))
@@ -1063,8 +1066,13 @@ def test_perspective_batches_time_the_run_not_the_first_compilation(rng, monkeyp
         t0 = time.perf_counter()
         if not runs:                                   # the first: a compilation of 0.4 s
             time.sleep(0.4)
-            jax.monitoring.record_event_time_span("/jax/core/compile/backend_compile_duration", t0,
-                                                  time.perf_counter())
+            jax.monitoring.record_event_time_span(span, t0, time.perf_counter())
+        elif len(runs) == 2:                           # a span begun before, and another thread's
+            jax.monitoring.record_event_time_span(span, t0 - 5.0, t0)
+            other = threading.Thread(target=jax.monitoring.record_event_time_span, args=(span, t0, t0 + 0.05))
+            other.start()
+            other.join()
+        time.sleep(0.05)
         runs.append(len(batch.h))
         B = len(batch.h)
         return np.zeros(B), np.zeros((B,) + oracle._shape), np.zeros(B), np.zeros((B, oracle.m))
@@ -1073,13 +1081,18 @@ def test_perspective_batches_time_the_run_not_the_first_compilation(rng, monkeyp
     keys = [(0, 0, 1 << b, ((b, 0.1),)) for b in range(3)] + [(1, 0, 1 << b, ((b, 0.2),)) for b in range(3)]
     oracle.ensure(keys[:1])
     size = oracle.sizes[0]
-    assert oracle.first_seconds[size] >= 0.4 > 0.02 > oracle.seconds[size]
-    oracle.ensure(keys[1:2], deadline=time.perf_counter() + 0.2)     # after the compile: it runs
+    assert oracle.first_seconds[size] >= 0.45 and 0.05 <= oracle.seconds[size] < 0.4
+    with pytest.raises(DeadlineReached):                             # before the run's end: refused
+        oracle.ensure(keys[1:2], deadline=time.perf_counter() + 0.01)
+    oracle.ensure(keys[1:2], deadline=time.perf_counter() + 0.25)    # past the run: it runs
     assert len(runs) == 2 and keys[1] in oracle.cache
+    last = oracle.seconds[size]
+    oracle.ensure(keys[2:3])                                         # the spans of the third run
+    assert len(runs) == 3 and oracle.seconds[size] >= 0.5 * last > 0
     oracle.seconds.clear()                                           # as if no size were compiled
     with pytest.raises(DeadlineReached):
-        oracle.ensure(keys[2:3], deadline=time.perf_counter() + 0.2)
-    assert len(runs) == 2
+        oracle.ensure(keys[3:4], deadline=time.perf_counter() + 0.3)
+    assert len(runs) == 3
 
 
 def test_perspective_eigenvalue_floor_is_below_the_true_one():

@@ -5,6 +5,8 @@ The measured run at scale (thousands of solves, with and without the persistent 
 ``bench/long_lived.py``; here a small program limit shows the same mechanism in a minute.
 """
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -85,8 +87,9 @@ def test_program_limit_is_checked():
 
 
 def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
-    """CompileWatch adds up the union of the compilation stages' time spans (a program traced
-    inside another's trace counts once; other events not at all) and the seconds the
+    """CompileWatch adds up the union of the compilation stages' time spans of its thread (a
+    program traced inside another's trace counts once; other events and another thread's
+    spans not at all) and the seconds the
     persistent cache saved; stats() counts the cache's hits and the programs compiled."""
     import jax
     import jax.monitoring as m
@@ -100,6 +103,9 @@ def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
         m.record_event_time_span("/jax/not/a/compilation", 30.0, 40.0)
         m.record_event_duration_secs("/jax/compilation_cache/compile_time_saved_sec", 2.5)
         m.record_event("/jax/compilation_cache/cache_hits")
+        other = threading.Thread(target=m.record_event_time_span, args=(backend, 70.0, 80.0))
+        other.start()                                           # another thread's: not this work's
+        other.join()
     m.record_event_time_span(trace, 50.0, 60.0)                 # after the watch
     assert w.seconds == pytest.approx(3.5) and w.saved == 2.5
     assert programs.stats().cache_hits == before.cache_hits + 1

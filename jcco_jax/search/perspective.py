@@ -784,8 +784,9 @@ class PerspectiveOracle:
                 vals, Sys, Ls, inb = self._run(batch)
             dt = time.perf_counter() - t0
             self.first_seconds.setdefault(size, dt)
-            # a compilation is paid once: the next batch of this size costs the run
-            self.seconds[size] = max(dt - watch.seconds, 0.0)
+            # a compilation is paid once: the next batch of this size costs the run (at least
+            # half the last run's estimate, as the stage oracle keeps)
+            self.seconds[size] = max(dt - watch.seconds, 0.5 * self.seconds.get(size, 0.0), 0.0)
             self._root.evaluations += len(part)
             for r, k in enumerate(part):
                 self.cache[k] = float(vals[r])
