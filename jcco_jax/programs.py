@@ -103,9 +103,11 @@ def _on_event(name: str, seconds: float, **_kw) -> None:
             _STATE.compiled += 1
             _STATE.compile_seconds += seconds
     elif name == _SAVED_EVENT and _STATE.watches:
+        me = threading.get_ident()
         with _STATE.lock:
             for w in _STATE.watches:
-                w.saved += max(0.0, seconds)
+                if w.thread == me:
+                    w.saved += max(0.0, seconds)
 
 
 def _on_count(name: str, **_kw) -> None:

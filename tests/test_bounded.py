@@ -457,6 +457,40 @@ def test_every_node_bound_is_below_the_nodes_exact_minimum(kw, perspective, rng)
         assert diag.any() != (kw["structure"] == "one_step_delay"), diag
 
 
+def _node_batch(rows, m):
+    """(stages, shared, free, prices) arrays (B,), (B, m) x 3 of ``rows`` of (stage, labels:
+    0 free, 1 shared, 2 not shared, prices)."""
+    B = len(rows)
+    hs = np.array([r[0] for r in rows])
+    sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
+    for k, (h, lab, lam) in enumerate(rows):
+        sh[k, :len(lab)], fr[k, :len(lab)], pr[k, :len(lab)] = lab == 1, lab == 0, lam
+    return hs, sh, fr, pr
+
+
+def _node_minimum(f, h, lab, lam):
+    """min over T in F of f_h(I + T) + lambda(T) at a node (I: labels 1, F: labels 0),
+    enumerated from the decomposition's tables f (H, 2^m)."""
+    I = sum(1 << b for b in range(len(lab)) if lab[b] == 1)
+    F = [b for b in range(len(lab)) if lab[b] == 0]
+    return min(f[h, I | sum(1 << F[j] for j in range(len(F)) if t >> j & 1)]
+               + sum(lam[F[j]] for j in range(len(F)) if t >> j & 1) for t in range(1 << len(F)))
+
+
+def _kernel_at(pd, batch, per_node=False, extra=None):
+    """Perspective bounds (batches of 4, the search's compiled size; nu the stage's, or per
+    node) of a :func:`_node_batch`; ``extra``: (targets, floors, starts, curvatures), default
+    run to convergence from zero."""
+    from jcco_jax.search.perspective import _bounds_jit
+    B = len(batch[0])
+    if extra is None:
+        extra = (np.full(B, np.inf), np.full(B, -np.inf), np.zeros((B,) + pd.own.shape[1:]), np.zeros(B))
+    pad = [np.concatenate([x, x[: (-B) % 4]]) for x in tuple(batch) + tuple(extra)]
+    out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in pad), 400, per_node_nu=per_node)[0])
+           for i in range(0, len(pad[0]), 4)]
+    return np.concatenate(out)[:B]
+
+
 def _perspective_kernel_against_enumeration(p, info, f, rng):
     """perspective_bounds (the kernel, docs/bounded.md "The perspective bound") at random
     nodes (I shared, F free, random prices, some 0): at most min over T in F of
@@ -467,7 +501,7 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
     nu from the node's eigenvalue and from the stage's nu0, which agree where the stage's
     N = Cov(Z | X) is diagonal (returned: those rows).  Batches of 4, the search's compiled
     size."""
-    from jcco_jax.search.perspective import _bounds_jit, perspective_data
+    from jcco_jax.search.perspective import perspective_data
     _, data = stage_data(p, info)
     pd = perspective_data(data)
     m = max_slots(info)
@@ -483,18 +517,10 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
             rows.append((h, lab, np.zeros(ms)))
     rows = rows[: 4 * (len(rows) // 4)]
     B = len(rows)
-    hs = np.array([r[0] for r in rows])
-    sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
-    exact, f_all = np.zeros(B), np.zeros(B)
-    for k, (h, lab, lam) in enumerate(rows):
-        ms = len(lab)
-        sh[k, :ms], fr[k, :ms], pr[k, :ms] = lab == 1, lab == 0, lam
-        I = sum(1 << b for b in range(ms) if lab[b] == 1)
-        F = [b for b in range(ms) if lab[b] == 0]
-        vals = [f[h, I | sum(1 << F[j] for j in range(len(F)) if t >> j & 1)]
-                + sum(lam[F[j]] for j in range(len(F)) if t >> j & 1) for t in range(1 << len(F))]
-        exact[k] = min(vals)
-        f_all[k] = f[h, I | sum(1 << b for b in F)]
+    batch = _node_batch(rows, m)
+    hs = batch[0]
+    exact = np.array([_node_minimum(f, h, lab, lam) for h, lab, lam in rows])
+    f_all = np.array([f[h, sum(1 << b for b in range(len(lab)) if lab[b] != 2)] for h, lab, _ in rows])
     inf = np.full(B, np.inf)
     z = np.zeros((B,) + shape)
     starts = {"converged": (inf, -inf, z, np.zeros(B)),
@@ -503,9 +529,7 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
     got = {}
     for per_node in (True, False):             # nu from each node's eigenvalue, or the stage's nu0
         for name, extra in starts.items():
-            out = [np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra), 400,
-                                          per_node_nu=per_node)[0]) for i in range(0, B, 4)]
-            got[name, per_node] = np.concatenate(out)
+            got[name, per_node] = _kernel_at(pd, batch, per_node, extra)
     scale = np.abs(exact)
     for name, g in got.items():
         assert np.all(np.isfinite(g)), name             # it applies (noise on every observation)
@@ -517,21 +541,6 @@ def _perspective_kernel_against_enumeration(p, info, f, rng):
     diag = np.asarray(pd.n0_diag)[hs] > 0
     np.testing.assert_allclose(got["converged", False][diag], got["converged", True][diag], rtol=1e-6)
     return diag
-
-
-def _kernel_at(pd, rows, m, per_node=False):
-    """Converged perspective bounds (batches of 4; nu the stage's, or per node) at ``rows`` of
-    (stage, labels: 0 free, 1 shared, 2 not shared, prices)."""
-    from jcco_jax.search.perspective import _bounds_jit
-    rows = rows + rows[: (-len(rows)) % 4]
-    B = len(rows)
-    hs = np.array([r[0] for r in rows])
-    sh, fr, pr = np.zeros((B, m)), np.zeros((B, m)), np.zeros((B, m))
-    for k, (h, lab, lam) in enumerate(rows):
-        sh[k, :len(lab)], fr[k, :len(lab)], pr[k, :len(lab)] = lab == 1, lab == 0, lam
-    extra = (np.full(B, np.inf), np.full(B, -np.inf), np.zeros((B,) + pd.own.shape[1:]), np.zeros(B))
-    return np.concatenate([np.asarray(_bounds_jit(pd, *(jnp.asarray(x[i: i + 4]) for x in (hs, sh, fr, pr) + extra),
-                                                  400, per_node_nu=per_node)[0]) for i in range(0, B, 4)])
 
 
 def _separable_part_holds(pd, rows, per_node):
@@ -603,20 +612,18 @@ def test_the_states_separable_part_is_valid_and_raises_the_bound(seed, dys):
     f = _exact_tables(p, info)
     rows = [(h, np.array(lab), rng.uniform(0.0, 0.3, size=len(lab))) for h in range(info.horizon)
             for lab in itertools.product(range(3), repeat=len(info.slots[h + 1])) if 0 in lab]
-    exact = np.array([min(f[h, sum(1 << b for b in range(len(lab)) if lab[b] == 1 or (lab[b] == 0 and t >> b & 1))]
-                          + sum(lam[b] for b in range(len(lab)) if lab[b] == 0 and t >> b & 1)
-                          for t in range(1 << len(lab))) for h, lab, lam in rows])
-    scale, m = np.abs(exact), max_slots(info)
-    got = _kernel_at(pd, rows, m)[: len(rows)]
-    without = _kernel_at(pd._replace(nu0=jnp.asarray(nuN)), rows, m)[: len(rows)]
-    doubled = _kernel_at(pd._replace(nu0=2 * pd.nu0), rows, m)[: len(rows)]
+    exact = np.array([_node_minimum(f, h, lab, lam) for h, lab, lam in rows])
+    scale, batch = np.abs(exact), _node_batch(rows, max_slots(info))
+    got = _kernel_at(pd, batch)
+    without = _kernel_at(pd._replace(nu0=jnp.asarray(nuN)), batch)
+    doubled = _kernel_at(pd._replace(nu0=2 * pd.nu0), batch)
     assert np.all(np.isfinite(got)) and np.all(got <= exact + 1e-9 * scale), np.max((got - exact) / scale)
     assert np.all(got >= without - 1e-8 * scale), np.min((got - without) / scale)
     assert np.max((got - without) / scale) > 1e-3
     assert np.max((doubled - exact) / scale) > 1e-3
     _separable_part_holds(pd, rows, False)
     if dys is not None:                  # N not diagonal: the search takes nu per node
-        node = _kernel_at(pd, rows, m, per_node=True)[: len(rows)]
+        node = _kernel_at(pd, batch, per_node=True)
         assert np.all(node <= exact + 1e-9 * scale), np.max((node - exact) / scale)
         assert _separable_part_holds(pd, rows, True) > 0
     for alpha in (0.01, 0.05):

@@ -103,7 +103,9 @@ def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
         m.record_event_time_span("/jax/not/a/compilation", 30.0, 40.0)
         m.record_event_duration_secs("/jax/compilation_cache/compile_time_saved_sec", 2.5)
         m.record_event("/jax/compilation_cache/cache_hits")
-        other = threading.Thread(target=m.record_event_time_span, args=(backend, 70.0, 80.0))
+        other = threading.Thread(target=lambda: (m.record_event_time_span(backend, 70.0, 80.0),
+                                                 m.record_event_duration_secs(
+                                                     "/jax/compilation_cache/compile_time_saved_sec", 4.0)))
         other.start()                                           # another thread's: not this work's
         other.join()
     m.record_event_time_span(trace, 50.0, 60.0)                 # after the watch

@@ -138,10 +138,10 @@ def _dense_stage_parts(Sigma, Lam, dx: int, var0=None, state_part: bool = True):
             t = _least_eigenvalue_below(np.linalg.eigvalsh(0.5 * (Nn + Nn.T)), xp=np)
             nu0[h, real] = t * dN[real]
             n0_diag[h] = float(np.max(np.abs(Nn - np.diag(np.diagonal(Nn))), initial=0.0) <= 1e-9)
-        S = np.asarray(Sigma[h])
-        zs = np.diagonal(S) > RTOL * np.maximum(var0[h], _TINY) + _TINY      # the Z components with variance
-        zs[:dx] = False
         if real.any() and state_part:
+            S = np.asarray(Sigma[h])
+            zs = np.diagonal(S) > RTOL * np.maximum(var0[h], _TINY) + _TINY      # the Z components with variance
+            zs[:dx] = False
             nu0[h, zs] += _state_part(S[np.ix_(zs, zs)], nu0[h, zs]) * real[zs]
         w, V = np.linalg.eigh(0.5 * (Lam[h] + Lam[h].T))
         if w.size and w[0] > 1e-10 * max(w[-1], _TINY):
@@ -161,12 +161,12 @@ def _state_part(Szz, nu):
     (M >= t2 (diag M + that) >= t2 diag M) and t2 lowered by the rounding of M's diagonal
     in those units."""
     M = 0.5 * (Szz + Szz.T) - np.diag(nu)
-    dS = np.maximum(np.diagonal(Szz), _TINY)
-    dM = np.maximum(np.diagonal(M), 0.0) + 1e-12 * dS
+    dS, dM0 = np.maximum(np.diagonal(Szz), _TINY), np.maximum(np.diagonal(M), 0.0)
+    dM = dM0 + 1e-12 * dS
     sd = np.sqrt(dM)
     t2 = _least_eigenvalue_below(np.linalg.eigvalsh(M / sd[:, None] / sd[None, :]), xp=np)
     t2 = max(0.0, t2 - 8.0 * float(np.finfo(np.float64).eps) * float(np.max(dS / dM)))
-    return t2 * np.maximum(np.diagonal(M), 0.0)
+    return t2 * dM0
 
 
 def _acting_controls(Lam, K, fr, fon):
@@ -786,7 +786,7 @@ class PerspectiveOracle:
             self.first_seconds.setdefault(size, dt)
             # a compilation is paid once: the next batch of this size costs the run (at least
             # half the last run's estimate, as the stage oracle keeps)
-            self.seconds[size] = max(dt - watch.seconds, 0.5 * self.seconds.get(size, 0.0), 0.0)
+            self.seconds[size] = max(dt - watch.seconds, 0.5 * self.seconds.get(size, 0.0))
             self._root.evaluations += len(part)
             for r, k in enumerate(part):
                 self.cache[k] = float(vals[r])
