@@ -41,6 +41,22 @@ def pytest_configure(config):
         atomic_cache_writes()
 
 
+#: The test files that take longest (measured with ``--durations=0``, 2026-12-25: 75-165 s of
+#: a worker each), longest first.  The two workers take files in collection order (``-p xdist
+#: --dist loadfile --no-loadscope-reorder``), so these start first and the short files fill
+#: the end: by xdist's default order (most tests first) the 119 s of test_transforms.py came
+#: last and one worker ran alone for a minute.  A file not listed keeps its place after them.
+LONGEST_FIRST = ("test_bounded.py", "test_stage_perspective.py", "test_relaxation.py", "test_latent.py",
+                 "test_transforms.py", "test_certificates.py", "test_cli.py", "test_frontier.py",
+                 "test_sharding.py", "test_window_dual.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest files first (:data:`LONGEST_FIRST`), the rest in their collected order."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))      # a stable sort
+
+
 def pytest_report_header(config):
     """How this run compiles (tests/compile_settings.py), so that a probe that failed shows."""
     return compile_settings.describe()

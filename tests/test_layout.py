@@ -7,7 +7,8 @@ and on real calls:
 * no string outside the CLI that names a command-line flag (the library speaks in its
   arguments' names; the CLI translates);
 * one preparation per call: ``compile_structure`` entered once by a solve, a frontier or
-  a budget search, whatever the method.
+  a budget search, whatever the method;
+* the suite's own order: the files ``tests/conftest.py`` starts first exist.
 """
 
 from __future__ import annotations
@@ -140,3 +141,20 @@ def test_one_preparation_per_frontier_and_budget(method, compile_count):
     r = budget_search(p, budget=1, method=method, time_limit=20)
     assert np.isfinite(r.best_total)
     assert len(compile_count) == 1, compile_count
+
+
+def test_the_suites_longest_first_order_names_its_files():
+    """conftest's LONGEST_FIRST names test files that exist (a renamed file would silently
+    lose its place), and the collection puts them first, in that order."""
+    import conftest
+    here = pathlib.Path(__file__).resolve().parent
+    missing = [n for n in conftest.LONGEST_FIRST if not (here / n).is_file()]
+    assert not missing, f"tests/conftest.py LONGEST_FIRST names files that do not exist: {missing}"
+
+    class Item:
+        def __init__(self, name):
+            self.path = here / name
+    items = [Item(n) for n in ("test_a.py", conftest.LONGEST_FIRST[1], "test_b.py", conftest.LONGEST_FIRST[0])]
+    conftest.pytest_collection_modifyitems(None, items)
+    assert [i.path.name for i in items] == [conftest.LONGEST_FIRST[0], conftest.LONGEST_FIRST[1], "test_a.py",
+                                            "test_b.py"]
