@@ -42,8 +42,8 @@ import threading
 from typing import Callable, List, NamedTuple, Optional
 
 __all__ = ["PROGRAM_LIMIT", "MAP_SHARE", "ProgramStats", "CompileWatch", "entry", "keep_room", "stats",
-           "set_program_limit", "register_cache", "memory_maps", "max_map_count", "COMPILE_EVENTS", "one_shot_jit",
-           "ONE_SHOT_OPTIONS"]
+           "set_program_limit", "register_cache", "memory_maps", "max_map_count", "COMPILE_EVENTS", "older_emitters_jit",
+           "OLDER_EMITTERS"]
 
 #: programs compiled since the last clear past which the caches are cleared (about 21,000
 #: mappings on the CPU: a third of Linux's default limit)
@@ -257,26 +257,34 @@ def _trim_heap() -> None:
         pass
 
 
-#: XLA's options for the programs a solve runs once, whose compilation is most of their cost
-#: (the policy's two forms, the bounded search's filter): XLA's older CPU emitters compile
-#: them in 35-60 % less CPU time and run them as fast or faster (docs/performance.md, "First and warm
-#: runs"); the programs the searches run many times keep XLA's defaults
-ONE_SHOT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: XLA's options for the programs measured to compile faster and run as fast or faster with
+#: XLA's older CPU emitters: those a solve runs once, whose compilation is most of their cost
+#: (the policy's two forms, the bounded search's filter: 35-60 % less CPU time compiling,
+#: docs/performance.md, "First and warm runs"), and the perspective bound's programs (the
+#: kernel, the structured stage values, the latent dual: 40-50 % less compiling and the
+#: kernel's batch in 4.3 ms against 7.8 ms, docs/performance.md, "The perspective programs'
+#: emitters").  The stage oracle and the decomposition's tables keep XLA's defaults (the
+#: tables run slower with the older emitters)
+OLDER_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
 
-def one_shot_jit(fn, **jit_kwargs):
-    """``jax.jit(fn)`` compiled with :data:`ONE_SHOT_OPTIONS` (CPU options: on the CPU
+def older_emitters_jit(fn, **jit_kwargs):
+    """``jax.jit(fn)`` compiled with :data:`OLDER_EMITTERS` (CPU options: on the CPU
     backend only); where this XLA does not know them ("No such compile option"), with XLA's
-    defaults from then on."""
+    defaults from then on.  Like a jitted function it has ``lower`` (of the program it would
+    run) and ``_cache_size`` (its compiled programs)."""
     import jax
-    fast, plain = jax.jit(fn, compiler_options=ONE_SHOT_OPTIONS, **jit_kwargs), jax.jit(fn, **jit_kwargs)
+    fast, plain = jax.jit(fn, compiler_options=OLDER_EMITTERS, **jit_kwargs), jax.jit(fn, **jit_kwargs)
     use = [None]
+
+    def chosen():
+        if use[0] is None:
+            use[0] = fast if jax.default_backend() == "cpu" else plain
+        return use[0]
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        if use[0] is None:
-            use[0] = fast if jax.default_backend() == "cpu" else plain
-        if use[0] is fast:
+        if chosen() is fast:
             try:
                 return fast(*args, **kwargs)
             except Exception as e:              # JAX's runtime error; the message says which
@@ -285,6 +293,8 @@ def one_shot_jit(fn, **jit_kwargs):
                 use[0] = plain
         return plain(*args, **kwargs)
 
+    call.lower = lambda *args, **kwargs: chosen().lower(*args, **kwargs)
+    call._cache_size = lambda: fast._cache_size() + plain._cache_size()
     return call
 
 

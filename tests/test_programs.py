@@ -132,8 +132,8 @@ def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
         K_ref, c0_ref = jax.jit(dense.policy_matrices.__wrapped__)(*args)
         np.testing.assert_allclose(np.asarray(K), np.asarray(K_ref), rtol=1e-12, atol=1e-12)
         assert abs(float(c0) - float(c0_ref)) <= 1e-12 * abs(float(c0_ref))
-    monkeypatch.setitem(programs.ONE_SHOT_OPTIONS, "xla_cpu_no_such_option", False)
-    f = programs.one_shot_jit(lambda x: 2.0 * x + 1.0)
+    monkeypatch.setitem(programs.OLDER_EMITTERS, "xla_cpu_no_such_option", False)
+    f = programs.older_emitters_jit(lambda x: 2.0 * x + 1.0)
     np.testing.assert_array_equal(np.asarray(f(np.arange(3.0))), [1.0, 3.0, 5.0])
     np.testing.assert_array_equal(np.asarray(f(np.arange(2.0))), [1.0, 3.0])
 

@@ -292,7 +292,7 @@ AUDITED = {
     "jcco_jax.programs.max_map_count": "no arguments; stores an int read from /proc",
     "jcco_jax.cli.translate.SWITCHES": "constant strings (API argument and value -> flag)",
     "jcco_jax.cli.translate.CLI_HINT_WORDS": "constant strings (a report's pointer -> flags)",
-    "jcco_jax.programs.ONE_SHOT_OPTIONS": "constant XLA option names and values",
+    "jcco_jax.programs.OLDER_EMITTERS": "constant XLA option names and values",
     "jcco_jax.status.PROGRAMS": "constant strings (a program's name -> what the status line says)",
     "jcco_jax.cli.translate.VALUED": "constant strings (API argument -> flag)",
     "jcco_jax.search.stage._COMPILED": "keys: (batch size, tuple of int shapes), or a program name, ints and such a shape tuple; stores measured compile seconds (floats)",

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..programs import entry, one_shot_jit
+from ..programs import entry, older_emitters_jit
 from .._numerics import RTOL, as_jax, block_offsets, x64
 from ..core.filter import cib_filter, stage_arrays
 from ..problem import Params, Problem
@@ -133,7 +133,7 @@ def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights,
     return K[1:], ric.c0
 
 
-policy_matrices = one_shot_jit(policy_matrices)      # one run per solve: compiled for a fast compile
+policy_matrices = older_emitters_jit(policy_matrices)      # one run per solve: compiled for a fast compile
 
 
 def info_masks(info: InfoStructure, bits):

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..programs import entry, one_shot_jit
+from ..programs import entry, older_emitters_jit
 from .._numerics import RTOL, block_offsets, x64
 from ..errors import ProblemError
 from ..core.filter import cib_filter, stage_arrays
@@ -101,7 +101,7 @@ def recursion_arrays(params: Params, layout: Layout, weights, slot_idx, rtol: fl
                            slot_index=jnp.asarray(slot_idx), control_cost=ric.c0)
 
 
-_recursion_jit = one_shot_jit(recursion_arrays)     # one run per solve: compiled for a fast compile
+_recursion_jit = older_emitters_jit(recursion_arrays)     # one run per solve: compiled for a fast compile
 
 
 @entry

@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from .._numerics import psd_solve
+from ..programs import older_emitters_jit
 from .lowrank import conditioned_factor, lam_apply, lam_inv_apply, q2_block, shared_components
 from ..types import Arr, Float, Int
 
@@ -287,4 +288,4 @@ def latent_bounds(data, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float
         h, shared, free, price, target, Gam_start)
 
 
-latent_bounds_jit = jax.jit(latent_bounds, static_argnames=("iterations",))
+latent_bounds_jit = older_emitters_jit(latent_bounds, static_argnames=("iterations",))   # programs.OLDER_EMITTERS

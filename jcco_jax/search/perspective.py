@@ -41,7 +41,7 @@ from .._numerics import RTOL, as_jax, on_cpu, psd_solve, sym, x64
 from .latent import latent_bounds_jit
 from .lowrank import LowRankData, LowRankOps, lowrank_ops, shared_components
 from .stage import DeadlineReached, condition, mask_bits
-from ..programs import CompileWatch
+from ..programs import CompileWatch, older_emitters_jit
 from ..types import Arr, Float, Int
 
 __all__ = ["restricted_data", "PerspectiveData", "perspective_data", "perspective_bounds", "PerspectiveOracle", "ITERATIONS",
@@ -626,12 +626,12 @@ def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float
     return jax.vmap(one)(h, mask)
 
 
-structured_values_jit = jax.jit(stage_values_structured)
+structured_values_jit = older_emitters_jit(stage_values_structured)        # programs.OLDER_EMITTERS: why
 
 
 #: the oracle's program: ``per_node_nu`` traced (a bool array), so that the views whose N is
 #: diagonal and those whose N is not share one program per shape (docs/bounded.md)
-_bounds_jit = jax.jit(perspective_bounds, static_argnums=(9,), static_argnames=("iterations",))
+_bounds_jit = older_emitters_jit(perspective_bounds, static_argnums=(9,), static_argnames=("iterations",))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and
 #: each size is another compilation, which a CPU's few lanes do not repay (docs/bounded.md).

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import BLOCKED_MIN, RTOL, as_jax, block_size, blocks_of, elimination_panel, on_cpu, sym
-from ..programs import CompileWatch, one_shot_jit, register_cache
+from ..programs import CompileWatch, older_emitters_jit, register_cache
 from ..prepared import Compiled, prepared
 from ..problem import Problem
 from ..structure import InfoStructure
@@ -58,7 +58,7 @@ class StageData(NamedTuple):
     comp_on: jnp.ndarray
 
 
-_basis = one_shot_jit(no_sharing_basis)          # one run per search: compiled for a fast compile
+_basis = older_emitters_jit(no_sharing_basis)          # one run per search: compiled for a fast compile
 
 
 def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] = None):
