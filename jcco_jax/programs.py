@@ -271,8 +271,9 @@ OLDER_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 def older_emitters_jit(fn, **jit_kwargs):
     """``jax.jit(fn)`` compiled with :data:`OLDER_EMITTERS` (CPU options: on the CPU
     backend only); where this XLA does not know them ("No such compile option"), with XLA's
-    defaults from then on.  Like a jitted function it has ``lower`` (of the program it would
-    run) and ``_cache_size`` (its compiled programs)."""
+    defaults from then on.  Like a jitted function it has ``lower`` (of the copy in use;
+    before the first call on an XLA without these options, its ``compile()`` raises) and
+    ``_cache_size`` (the programs of both copies)."""
     import jax
     fast, plain = jax.jit(fn, compiler_options=OLDER_EMITTERS, **jit_kwargs), jax.jit(fn, **jit_kwargs)
     use = [None]

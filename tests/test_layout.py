@@ -144,17 +144,23 @@ def test_one_preparation_per_frontier_and_budget(method, compile_count):
 
 
 def test_the_suites_longest_first_order_names_its_files():
-    """conftest's LONGEST_FIRST names test files that exist (a renamed file would silently
-    lose its place), and the collection puts them first, in that order."""
+    """conftest's LONGEST_FIRST names test files that exist, once each (a renamed file would
+    silently lose its place); the collection puts them first, in that order, the others after
+    in their own order; and xdist hands files out in that order (pyproject's addopts)."""
+    import tomllib
     import conftest
     here = pathlib.Path(__file__).resolve().parent
-    missing = [n for n in conftest.LONGEST_FIRST if not (here / n).is_file()]
+    names = conftest.LONGEST_FIRST
+    missing = [n for n in names if not (here / n).is_file()]
     assert not missing, f"tests/conftest.py LONGEST_FIRST names files that do not exist: {missing}"
+    assert len(set(names)) == len(names), names
+    addopts = tomllib.loads((here.parent / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]["addopts"]
+    assert "--dist loadfile" in addopts and "--no-loadscope-reorder" in addopts.split(), addopts
 
     class Item:
         def __init__(self, name):
             self.path = here / name
-    items = [Item(n) for n in ("test_a.py", conftest.LONGEST_FIRST[1], "test_b.py", conftest.LONGEST_FIRST[0])]
+    mixed = [n for pair in zip(("test_a.py", "test_b.py", "test_c.py") * 4, reversed(names)) for n in pair]
+    items = [Item(n) for n in mixed]
     conftest.pytest_collection_modifyitems(None, items)
-    assert [i.path.name for i in items] == [conftest.LONGEST_FIRST[0], conftest.LONGEST_FIRST[1], "test_a.py",
-                                            "test_b.py"]
+    assert [i.path.name for i in items] == list(names) + [n for n in mixed if n not in names]

@@ -118,9 +118,10 @@ def test_compile_watch_counts_each_moment_once_and_the_cache_reads():
     assert after.compile_seconds > before.compile_seconds
 
 
-def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
-    """A program compiled with the one-shot options (the policy's dense forms) gives what XLA's
-    defaults give, to rounding; where XLA does not know an option, the defaults serve."""
+def test_older_emitters_programs_compute_the_same_and_fall_back(monkeypatch):
+    """A program compiled with the older emitters' options (the policy's dense forms) gives what
+    XLA's defaults give, to rounding; its ``lower`` and ``_cache_size`` are a jitted function's;
+    where XLA does not know an option, the defaults serve."""
     import jax
     from jcco_jax._numerics import as_jax
     from jcco_jax.policy import dense
@@ -132,6 +133,17 @@ def test_one_shot_programs_compute_the_same_and_fall_back(monkeypatch):
         K_ref, c0_ref = jax.jit(dense.policy_matrices.__wrapped__)(*args)
         np.testing.assert_allclose(np.asarray(K), np.asarray(K_ref), rtol=1e-12, atol=1e-12)
         assert abs(float(c0) - float(c0_ref)) <= 1e-12 * abs(float(c0_ref))
+    def triple(x):
+        return 3.0 * x
+    g = programs.older_emitters_jit(triple)
+    n0 = g._cache_size()
+    g(np.ones(2)), g(np.ones(2))
+    assert g._cache_size() == n0 + 1                  # one program per shape, as jax.jit
+    g(np.ones(5))
+    assert g._cache_size() == n0 + 2
+    assert "multiply" in g.lower(np.ones(2)).as_text()
+    if jax.default_backend() == "cpu":                # the copy with the older emitters ran, not
+        assert jax.jit(triple)._cache_size() == 0     # the defaults' (a plain jit shares its cache)
     monkeypatch.setitem(programs.OLDER_EMITTERS, "xla_cpu_no_such_option", False)
     f = programs.older_emitters_jit(lambda x: 2.0 * x + 1.0)
     np.testing.assert_array_equal(np.asarray(f(np.arange(3.0))), [1.0, 3.0, 5.0])
