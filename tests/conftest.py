@@ -42,8 +42,8 @@ def pytest_configure(config):
 
 
 #: The test files that take longest (measured with ``--durations=0``, 2026-12-25: 75-165 s of
-#: a worker each), longest first.  The two workers take files in collection order (``-p xdist
-#: --dist loadfile --no-loadscope-reorder``), so these start first and the short files fill
+#: a worker each), longest first.  The two workers take files in collection order (``-n 2 --dist
+#: loadfile --no-loadscope-reorder``, pyproject.toml), so these start first and the short files fill
 #: the end: by xdist's default order (most tests first) the 119 s of test_transforms.py came
 #: last and one worker ran alone for a minute.  A file not listed keeps its place after them.
 LONGEST_FIRST = ("test_bounded.py", "test_stage_perspective.py", "test_relaxation.py", "test_latent.py",

@@ -133,7 +133,7 @@ def policy_matrices(params: Params, layout: Layout, maps: VariableMaps, weights,
     return K[1:], ric.c0
 
 
-policy_matrices = older_emitters_jit(policy_matrices)      # one run per solve: compiled for a fast compile
+policy_matrices = older_emitters_jit(policy_matrices)    # one run per solve: compiled for a fast compile
 
 
 def info_masks(info: InfoStructure, bits):

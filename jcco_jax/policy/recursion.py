@@ -101,7 +101,7 @@ def recursion_arrays(params: Params, layout: Layout, weights, slot_idx, rtol: fl
                            slot_index=jnp.asarray(slot_idx), control_cost=ric.c0)
 
 
-_recursion_jit = older_emitters_jit(recursion_arrays)     # one run per solve: compiled for a fast compile
+_recursion_jit = older_emitters_jit(recursion_arrays)    # one run per solve: compiled for a fast compile
 
 
 @entry

@@ -288,4 +288,4 @@ def latent_bounds(data, h: Int[Arr, "B"], shared: Float[Arr, "B m"], free: Float
         h, shared, free, price, target, Gam_start)
 
 
-latent_bounds_jit = older_emitters_jit(latent_bounds, static_argnames=("iterations",))   # programs.OLDER_EMITTERS
+latent_bounds_jit = older_emitters_jit(latent_bounds, static_argnames=("iterations",))    # programs.OLDER_EMITTERS

@@ -626,11 +626,12 @@ def stage_values_structured(data: PerspectiveData, h: Int[Arr, "B"], mask: Float
     return jax.vmap(one)(h, mask)
 
 
-structured_values_jit = older_emitters_jit(stage_values_structured)        # programs.OLDER_EMITTERS: why
+structured_values_jit = older_emitters_jit(stage_values_structured)    # programs.OLDER_EMITTERS: faster
 
 
 #: the oracle's program: ``per_node_nu`` traced (a bool array), so that the views whose N is
-#: diagonal and those whose N is not share one program per shape (docs/bounded.md)
+#: diagonal and those whose N is not share one program per shape (docs/bounded.md); the older
+#: emitters compile it faster and it runs faster (programs.OLDER_EMITTERS)
 _bounds_jit = older_emitters_jit(perspective_bounds, static_argnums=(9,), static_argnames=("iterations",))
 _SIZES = (4, 16)
 #: On the CPU one size, 4: a vmapped batch iterates until its slowest problem converges, and

@@ -58,7 +58,7 @@ class StageData(NamedTuple):
     comp_on: jnp.ndarray
 
 
-_basis = older_emitters_jit(no_sharing_basis)          # one run per search: compiled for a fast compile
+_basis = older_emitters_jit(no_sharing_basis)    # one run per search: compiled for a fast compile
 
 
 def stage_data(problem: Union[Problem, Compiled], info: Optional[InfoStructure] = None):
