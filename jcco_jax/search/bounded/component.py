@@ -12,16 +12,21 @@ S = I + T, T in F, of the node costs at least
 and then costs at least f_h(I_h + F_h) by monotonicity and pays at least the cheapest price
 share).  Two splits are used, the whole price at the own time and equal shares; the bound
 is the larger (docs/bounded.md).
+
+A node may also hold variables past its depth *fixed in* (their bits in ``chosen`` and their
+slots in I): a restarted search's node that a bound pruned as "every schedule sharing v_r"
+(:mod:`.restart`).  Such a variable is never branched on, and a schedule's rest leaves it out.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .node import Child, Masks, Node
+from .settings import COVER_NODES
 from .variables import ones
 
 __all__ = ["Component"]
@@ -50,6 +55,17 @@ class Component:
         self.best = math.inf
         self.best_set = 0                       # bit d: the d-th variable shared
         self.closed = False
+        self.cover: Optional[List[Node]] = None  # a list: the nodes the tree drops are kept (:meth:`drop`)
+
+    def drop(self, node: Node) -> None:
+        """A node the search leaves for good (pruned by its bound, or a leaf: its bound is its
+        schedule's cost); kept where :attr:`cover` is a list (with the heap, the kept nodes
+        contain every schedule of the component, :mod:`.restart`).  Past :data:`COVER_NODES`
+        the list is dropped (None: no cover)."""
+        if self.cover is not None:
+            self.cover.append(node)
+            if len(self.cover) > COVER_NODES:
+                self.cover = None
 
     def add_split(self, shares: Sequence[Sequence[float]]) -> None:
         """Another price split: shares[d][r] >= 0 the part of the d-th variable's price put on
@@ -123,8 +139,8 @@ class Component:
         U = self._without(U, out)
         kids = []
         for r in range(d, min(d + width, self.K)):
-            if r in out or not all(U[s] & bit for s, bit in self.touch[r]):
-                continue                         # left out here or by an ancestor: no child shares it
+            if r in out or node.chosen >> r & 1 or not all(U[s] & bit for s, bit in self.touch[r]):
+                continue                         # left out here or by an ancestor (no child shares it), or fixed in
             I_in = list(I)
             for s, bit in self.touch[r]:
                 I_in[s] |= bit
@@ -141,12 +157,12 @@ class Component:
                 U[s] &= ~bit
         return tuple(U)
 
-    def rest(self, depth: int, U: Masks) -> Tuple[int, float]:
-        """(bits, price) of the variables from ``depth`` on that U still holds (the schedule
-        sharing every one of them is U's)."""
+    def rest(self, depth: int, U: Masks, chosen: int = 0) -> Tuple[int, float]:
+        """(bits, price) of the variables from ``depth`` on that U still holds, less those
+        ``chosen`` fixes in already (the schedule sharing every one of them is U's)."""
         bits, price = 0, 0.0
         for r in range(depth, self.K):
-            if all(U[s] & bit for s, bit in self.touch[r]):
+            if not chosen >> r & 1 and all(U[s] & bit for s, bit in self.touch[r]):
                 bits |= 1 << r
                 price += self.price[r]
         return bits, price

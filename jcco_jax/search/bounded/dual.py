@@ -20,6 +20,7 @@ from ..result import StopReason
 from ..stage import DeadlineReached
 from .clock import passed
 from .component import single_stage, stage_order
+from .restart import Covers, restart
 from .settings import DUAL_STAGE_NODES
 from .setup import Setup
 from .tree import Tree
@@ -39,7 +40,42 @@ class StageSolution(NamedTuple):
     closed: bool
 
 
-def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int, persp=None):
+class _Search(NamedTuple):
+    """One stage search (:func:`stage_solver`): its tree and component, base slots, variables'
+    slot bits in branching order, why it stopped and :attr:`.restart.Cover.fresh`."""
+
+    tree: Tree
+    comp: object
+    base: int
+    order: List[int]
+    stopped: StopReason
+    fresh: int
+
+
+def _exact_stage(s: Setup, h: int, base: int, deadline) -> StageSolution:
+    """Stage h with no variable: its value at ``base`` (no bound where the deadline passes first)."""
+    try:
+        s.oracle.ensure([(h, base)], deadline)
+    except DeadlineReached:
+        return StageSolution(-math.inf, math.inf, base, False)
+    return StageSolution(s.oracle.get(h, base), s.oracle.get(h, base), base, True)
+
+
+def _stage_tree(s: Setup, persp, batch_nodes: int, h: int, prices, pos, base: int, ordered: bool, deadline):
+    """The tree of a one-stage search of stage h over the slots ``pos`` (ordered here by
+    :func:`.component.stage_order` where ``ordered``, else in this order; unpriced ones at
+    price 0) with ``base`` shared, on the reduced problem's view, and that view (may raise
+    DeadlineReached).  The component's ``option`` is the slots in branching order."""
+    view = s.oracle.view({h: (base, sum(1 << b for b in pos))})
+    pos = stage_order(view, h, base, pos, deadline) if ordered else list(pos)
+    c = single_stage(h, pos, [prices.get(b, 0.0) for b in pos], pos, base)
+    pv = None if persp is None else persp.restricted(
+        [(h, s.oracle.reduced_record(h, base, sum(1 << b for b in pos), deadline))])
+    return Tree([c], view, 0.0, s.tol, batch_nodes, pv), view
+
+
+def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int, persp=None, restarts: bool = True,
+                 covers: Optional[Covers] = None):
     """The window dual's stage minimisation (:func:`.lagrangian.dual_value`, and the dual
     tree's, :func:`.lagrangian.branch`): ``solve(h, prices, warm, deadline, exclude=0)``
     searches stage h over the priced slots (``prices``: {slot bit: price}) with the rest of
@@ -48,39 +84,51 @@ def stage_solver(s: Setup, batch_nodes: int, counter: List[int], max_nodes: int,
     it of the best was pruned).  ``exclude``: slot bits never shared (the dual tree's
     excluded observations); ``counter[0]`` counts the nodes expanded; ``max_nodes``: open
     nodes at most (past it the search's proven bound is used); ``persp``: the perspective
-    oracle the searches' nodes take their stage bounds from (None: monotonicity only)."""
-    oracle, tol = s.oracle, s.tol
+    oracle the searches' nodes take their stage bounds from (None: monotonicity only);
+    ``restarts``: a search whose priced slots are among its stage's last search's variables
+    (the same slots excluded) starts from that search's cover, in its order, the slots no
+    longer priced kept as variables at price 0 (:mod:`.restart`; False: every search from its
+    root); ``covers``: the covers to start from and keep (default: new)."""
+    tol = s.tol
+    covers = Covers() if covers is None else covers
+
+    def search(h, prices, warm, deadline, pos, base, last=None) -> Optional[_Search]:
+        # stage h over the slots pos (in this order where ``last`` is given, else ordered
+        # here) with ``base`` shared; from last's cover, or None where the restart is refused
+        tree, view = _stage_tree(s, persp, batch_nodes, h, prices, pos, base, last is None, deadline)
+        c, pos = tree.comps[0], tree.comps[0].option
+        c.cover = [] if restarts else None
+        w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
+        c.offer(tree.value(c, w, deadline), w)
+        if last is not None:
+            if not restart(last, c, tol, tree.seq, most=max_nodes // 2):
+                return None
+            view.ensure([(h, m) for nd in c.heap for m in (nd.shared[0], nd.upper[0])], deadline)
+        try:
+            stopped = tree.search(deadline, 0.0, max_nodes)
+        finally:
+            counter[0] += tree.nodes
+        return _Search(tree, c, base, pos, stopped, tree.nodes if last is None else last.fresh)
 
     def solve(h, prices, warm, deadline, exclude=0):
         if passed(deadline):
             return StageSolution(-math.inf, math.inf, 0, False)
         pos = sorted(prices)
-        base = s.full_h[h] & ~exclude
-        for b in pos:
-            base &= ~(1 << b)
+        base = s.full_h[h] & ~exclude & ~sum(1 << b for b in pos)
         if not pos:                                      # no variable: exact (with exclusions, maybe new)
-            try:
-                oracle.ensure([(h, base)], deadline)
-            except DeadlineReached:
-                return StageSolution(-math.inf, math.inf, base, False)
-            return StageSolution(oracle.get(h, base), oracle.get(h, base), base, True)
-        view = oracle.view({h: (base, sum(1 << b for b in pos))})
-        tree = None
+            return _exact_stage(s, h, base, deadline)
+        last = covers.fitting(h, prices, exclude) if restarts else None
         try:
-            pos = stage_order(view, h, base, pos, deadline)
-            c = single_stage(h, pos, [prices[b] for b in pos], pos, base)
-            pv = None if persp is None else persp.restricted(
-                [(h, oracle.reduced_record(h, base, sum(1 << b for b in pos), deadline))])
-            tree = Tree([c], view, 0.0, tol, batch_nodes, pv)
-            w = sum(1 << d for d, b in enumerate(pos) if warm >> b & 1)
-            c.offer(tree.value(c, w, deadline), w)
-            stopped = tree.search(deadline, 0.0, max_nodes)
+            got = None if last is None else search(h, prices, warm, deadline, list(last.order), last.base, last)
+            got = search(h, prices, warm, deadline, pos, base) if got is None else got
         except DeadlineReached:
             return StageSolution(-math.inf, math.inf, base, False)
-        finally:
-            counter[0] += 0 if tree is None else tree.nodes
-        return StageSolution(tree.totals().lower, c.best, base | sum(1 << pos[d] for d in ones(c.best_set)),
-                             stopped is StopReason.PROVEN)
+        c = got.comp
+        if restarts:
+            covers.keep(h, c, got.base, exclude, got.order, got.fresh)
+        free = sum(1 << b for b in got.order if b not in prices)        # at price 0: shared free as well
+        return StageSolution(got.tree.totals().lower, c.best, got.base | free | sum(1 << got.order[d] for d in ones(c.best_set)),
+                             got.stopped is StopReason.PROVEN)
 
     return solve
 
@@ -116,11 +164,12 @@ def _windows(s: Setup, size: int, deadline=None):
 
 
 class DualRun(NamedTuple):
-    """The window dual's answer (:class:`.lagrangian.DualResult`, iterations summed) and the
-    stage-search nodes it expanded."""
+    """The window dual's answer (:class:`.lagrangian.DualResult`, iterations summed), the
+    stage-search nodes it expanded and its stage searches' last covers (:mod:`.restart`)."""
 
     dual: lag.DualResult
     nodes: int
+    covers: Optional[Covers] = None
 
 
 def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, batch_nodes: int = 64,
@@ -144,7 +193,8 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
     (:func:`.lagrangian.ascend`).  Raises DeadlineReached if the supports' stage values do
     not fit before the deadline."""
     counter = [0]
-    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
+    covers = Covers()
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp, covers=covers)
     windows, marginal = _windows(s, support_size, deadline)
     if split is not None:
         windows = [w._replace(support=w.support | (x > 0)) for w, x in zip(windows, split)]
@@ -167,7 +217,7 @@ def run_dual(s: Setup, upper: Callable[[], float], deadline, target: float, *, b
         windows = wider
         if planes is not None:
             planes.widen(windows)
-    return DualRun(dual, counter[0])
+    return DualRun(dual, counter[0], covers)
 
 
 def relaxation_value(s: Setup, comps, tol: float) -> lag.NodeValue:
@@ -202,13 +252,14 @@ class BranchRun(NamedTuple):
 
 def run_branch(s: Setup, upper, deadline, target: float, dual: lag.DualResult, on_schedule, *,
                batch_nodes: int = 64, stage_nodes: int = DUAL_STAGE_NODES, max_nodes: Optional[int] = None,
-               persp=None) -> BranchRun:
+               persp=None, covers: Optional[Covers] = None) -> BranchRun:
     """The dual tree (:func:`.lagrangian.branch`) at the window dual's best split; each node's
     own-time choices (with its shared observations) go to ``on_schedule``; ``persp``: the
-    stage searches' perspective oracle (:func:`stage_solver`).  Every deadline inside is
+    stage searches' perspective oracle (:func:`stage_solver`); ``covers``: stage searches'
+    covers to restart from (the window dual's, :class:`DualRun`).  Every deadline inside is
     caught there: the tree returns its proven bound."""
     counter = [0]
-    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp)
+    solver = stage_solver(s, batch_nodes, counter, stage_nodes, persp, covers=covers)
     windows = [lag.Window(v.price, v.stages, v.bits, (np.asarray(x) > 0) | (np.arange(len(x)) == 0))
                for v, x in zip(s.variables, dual.split)]
 

@@ -20,7 +20,9 @@ Masks = Tuple[int, ...]
 class Node(NamedTuple):
     """bound: its proven lower bound; seq: heap order among equal bounds; depth, chosen,
     shared, upper, price: the node (above); tight: its perspective bound is in; persp_keys:
-    its parent's perspective keys (warm starts), or None; width: its exclusion chain."""
+    its parent's perspective keys (warm starts), or None; width: its exclusion chain;
+    exact: a leaf costed exactly (its bound is its one schedule's cost; a search's cover,
+    :mod:`.restart`, keeps such nodes)."""
 
     bound: float
     seq: int
@@ -32,6 +34,7 @@ class Node(NamedTuple):
     tight: bool = False
     persp_keys: Optional[list] = None
     width: int = 1
+    exact: bool = False
 
 
 class Child(NamedTuple):

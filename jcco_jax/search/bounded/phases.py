@@ -29,12 +29,14 @@ class Floor(NamedTuple):
     expanded, how far below its own prune tolerances the bound may sit (``slack``: the
     window dual's stage values are each less their tolerance) and the phase's own answer
     (``detail``: a :class:`.lagrangian.DualResult`, a :class:`.lagrangian.BranchResult`, the
-    tree search's :class:`~..result.StopReason`, or None)."""
+    tree search's :class:`~..result.StopReason`, or None) and its one-stage searches' covers
+    for a later phase's searches to restart from (:class:`.restart.Covers`, or None)."""
 
     bound: float = -math.inf
     nodes: int = 0
     slack: float = 0.0
     detail: Any = None
+    covers: Any = None
 
 
 class State(NamedTuple):
@@ -152,7 +154,7 @@ def window_dual(ctx: Context, clock: Clock) -> Floor:
     except DeadlineReached:
         return Floor(detail=lag.DualResult(-math.inf, [], 0, 0))
     slack = s.tol * len(s.full_h) if run.dual.iterations else 0.0
-    return Floor(run.dual.bound, run.nodes, slack, run.dual)
+    return Floor(run.dual.bound, run.nodes, slack, run.dual, run.covers)
 
 
 def dual_tree(ctx: Context, clock: Clock) -> Floor:
@@ -165,9 +167,10 @@ def dual_tree(ctx: Context, clock: Clock) -> Floor:
         ctx.tree.offer_schedule(shared, clock.deadline)
         ctx.progress.phase("dual tree", ctx.upper, floor)
 
-    run = run_branch(s, lambda: ctx.upper, clock.deadline, target(ctx), ctx.state.floors["window dual"].detail,
+    dual = ctx.state.floors["window dual"]
+    run = run_branch(s, lambda: ctx.upper, clock.deadline, target(ctx), dual.detail,
                      offer, batch_nodes=ctx.batch_nodes, stage_nodes=ctx.settings.dual_stage_nodes,
-                     max_nodes=ctx.settings.dual_tree_nodes, persp=ctx.stage_persp)
+                     max_nodes=ctx.settings.dual_tree_nodes, persp=ctx.stage_persp, covers=dual.covers)
     return Floor(run.tree.bound, run.nodes, s.tol * len(s.full_h), run.tree)
 
 

@@ -16,7 +16,7 @@ from .. import lagrangian as lag
 
 __all__ = ["DEFAULT_TIME_LIMIT", "MAX_NODES", "CHAIN_MAX", "PERSPECTIVE_MAX_WORK", "LATENT_MIN_WORK",
            "PERSPECTIVE_MIN_VARIABLES",
-           "DUAL_PROGRESS", "DUAL_STAGE_NODES", "Settings"]
+           "DUAL_PROGRESS", "DUAL_STAGE_NODES", "COVER_NODES", "Settings"]
 
 #: Seconds a bounded search runs by default when it cannot prove optimality sooner.
 DEFAULT_TIME_LIMIT = 60.0
@@ -46,6 +46,10 @@ PERSPECTIVE_MIN_VARIABLES = 12
 DUAL_PROGRESS = (8, 0.1)
 #: Open nodes a window-dual stage search holds at most; past it its proven bound is used.
 DUAL_STAGE_NODES = 20_000
+#: Nodes kept for restarts (about 0.3 kB each): a one-stage search's cover at most, and the
+#: covers one stage solver keeps, all stages together (:mod:`.restart`); past it a search
+#: keeps none (its next search starts from its root) and the oldest stage's cover is dropped.
+COVER_NODES = 250_000
 
 
 class Settings(NamedTuple):

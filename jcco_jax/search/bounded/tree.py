@@ -219,6 +219,8 @@ class Tree:
             lb = self.persp_bound(w.comp, w.node, w.keys, w.fI, w.fU)
             if lb < w.comp.best - self.tol:
                 heapq.heappush(w.comp.heap, w.node._replace(bound=lb, tight=True))
+            else:
+                w.comp.drop(w.node._replace(bound=lb, tight=True))
         return ready
 
     def _goals(self, c, nd, nkeys, fI, fU, keys, goals, parents) -> None:
@@ -272,7 +274,7 @@ class Tree:
         open_comps = []
         for c in self.comps:
             while c.heap and c.heap[0].bound >= c.best - self.tol:
-                heapq.heappop(c.heap)
+                c.drop(heapq.heappop(c.heap))
             if not c.heap:
                 c.closed = True
             if not c.closed:
@@ -303,6 +305,8 @@ class Tree:
                 node = heapq.heappop(c.heap)
                 if node.bound < c.best - self.tol:
                     popped.append(_Popped(c, node))
+                else:
+                    c.drop(node)
             if len(popped) >= self.batch:
                 break
         return popped
@@ -325,7 +329,7 @@ class Tree:
                 terms.append(t)
             total = node.price + sum(terms)
             for r in range(d, c.K):
-                if len(c.touch[r]) != 1 or row[c.touch[r][0][0]] is None:
+                if len(c.touch[r]) != 1 or row[c.touch[r][0][0]] is None or node.chosen >> r & 1:
                     continue
                 s, bit = c.touch[r][0]
                 share = c.shares[k].get((s, bit), 0.0)
@@ -338,11 +342,12 @@ class Tree:
         """Expand the popped nodes: their children's stage values in one batch (may raise
         DeadlineReached, with nothing changed), both schedules of each child offered as
         incumbents, and each child that may hold a better schedule pushed with its bound."""
-        children, req = [], []
+        children, req, pruned = [], [], []
         for c, node in popped:
             pk = c.persp_keys(node.shared, node.upper) if self.persp is not None else None
             inb = self._shared_bounds(c, node, pk) if pk is not None and node.tight else {}
             out = frozenset(r for r, v in inb.items() if v >= c.best - self.tol)    # pruned, each
+            pruned += [(c, node, r, max(node.bound, inb[r])) for r in sorted(out)] if c.cover is not None else []
             for kid in c.expand(node, self.chain, out):
                 children.append((c, kid, max(node.bound, inb.get(kid.depth - 1, -math.inf)
                                              if kid.chosen != node.chosen else node.bound), pk))
@@ -351,16 +356,24 @@ class Tree:
         self.oracle.ensure(req, deadline)
         self.nodes += len(popped)
         self.costed += 2 * len(children)
+        for c, node, r, lb in pruned:                  # every schedule of the node sharing v_r: v_r fixed in
+            I = c.masks(1 << r)
+            c.drop(Node(lb, next(self.seq), node.depth, tuple(a | b for a, b in zip(node.shared, I)), node.upper,
+                        node.price + c.price[r], node.chosen | 1 << r, False, None, node.width))
         get, tol, seq = self.oracle.get, self.tol, self.seq     # the search's innermost loop: locals
         for c, kid, parent_bound, pk in children:
             I, U, depth = kid.shared, kid.upper, kid.depth
             fI = [get(h, m) for h, m in zip(c.stages, I)]
             c.offer(kid.price + sum(fI), kid.chosen)
             if depth == c.K or I == U:
+                if c.cover is not None:                # a leaf: its bound is its schedule's cost
+                    c.drop(Node(kid.price + sum(fI), next(seq), depth, I, I, kid.price, kid.chosen, exact=True))
                 continue
             fU = [get(h, m) for h, m in zip(c.stages, U)]
-            rest, rest_price = c.rest(depth, U)
+            rest, rest_price = c.rest(depth, U, kid.chosen)
             c.offer(kid.price + rest_price + sum(fU), kid.chosen | rest)
             lb = max(c.bound(depth, fI, fU, I, U, kid.price), parent_bound)   # a child's schedules are its parent's
             if lb < c.best - tol:
                 heapq.heappush(c.heap, Node(lb, next(seq), depth, I, U, kid.price, kid.chosen, False, pk, kid.width))
+            elif c.cover is not None:
+                c.drop(Node(lb, next(seq), depth, I, U, kid.price, kid.chosen, False, None, kid.width))
