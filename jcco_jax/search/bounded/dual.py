@@ -19,7 +19,7 @@ from .. import lagrangian as lag
 from ..result import StopReason
 from ..stage import DeadlineReached
 from .clock import passed
-from .component import single_stage, stage_order
+from .component import Component, single_stage, stage_order
 from .restart import Covers, restart
 from .settings import DUAL_STAGE_NODES
 from .setup import Setup
@@ -45,7 +45,7 @@ class _Search(NamedTuple):
     slot bits in branching order, why it stopped and :attr:`.restart.Cover.fresh`."""
 
     tree: Tree
-    comp: object
+    comp: Component
     base: int
     order: List[int]
     stopped: StopReason
